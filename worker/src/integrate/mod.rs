@@ -1,0 +1,336 @@
+//! Time integration of first-order systems y' = f(t, y).
+//!
+//! The integrators are step-wise (argmin/diffsol style): a [`Solver`] owns
+//! the current state and takes one step per call, so the caller (the sampling
+//! driver in `simulate`) owns the loop, checks cancellation between steps and
+//! decides when to stop. Every step leaves behind a dense-output interpolant
+//! valid over the step just taken, which is how samples end up evenly spaced
+//! in time whatever steps the adaptive controller chose.
+//!
+//! Systems are fixed-size (`[f64; N]`): the models here have 1 to 12 state
+//! components, and stack arrays let the compiler unroll the stage loops,
+//! which matters when the five-bar mechanism is stepped a million times a
+//! second.
+//!
+//! Constrained systems hook in through [`OdeSystem::project`], called after
+//! every accepted step: the five-bar mechanism uses it to put positions and
+//! velocities back on the constraint manifold.
+
+mod dopri5;
+mod rk4;
+
+pub use dopri5::Dopri5Options;
+
+use crate::model::ModelError;
+use serde::{Deserialize, Serialize};
+
+/// A first-order system of `N` ordinary differential equations.
+pub trait OdeSystem<const N: usize> {
+    /// Evaluates the right-hand side f(t, y) into `dydt`.
+    fn rhs(&self, t: f64, y: &[f64; N], dydt: &mut [f64; N]) -> Result<(), ModelError>;
+
+    /// Maps a state back onto the system's invariant manifold after an
+    /// accepted step. Returns `true` when the state was changed (the solver
+    /// then re-evaluates the derivative there). The default does nothing.
+    fn project(&self, _t: f64, _y: &mut [f64; N]) -> Result<bool, ModelError> {
+        Ok(false)
+    }
+
+    /// How many leading components take part in adaptive error control.
+    /// Trailing components (e.g. the integral of an absolute power, which is
+    /// not smooth) are integrated but do not steer the step size.
+    fn error_controlled(&self) -> usize {
+        N
+    }
+}
+
+/// Which integration method advances the system, with its settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Method {
+    /// Classical fixed-step fourth-order Runge-Kutta (the paper's method),
+    /// `step` in the system's time unit.
+    Rk4 { step: f64 },
+    /// Dormand-Prince 5(4) with error control and dense output.
+    Dopri5(Dopri5Options),
+}
+
+/// Work done by a solver so far.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StepStats {
+    /// Accepted steps.
+    pub steps: u64,
+    /// Steps rejected by the error controller (always 0 for RK4).
+    pub rejected_steps: u64,
+    /// Right-hand-side evaluations.
+    pub rhs_evaluations: u64,
+    /// Accepted steps after which the projection changed the state.
+    pub projections: u64,
+}
+
+/// Why an integration stopped early.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum IntegrateError {
+    #[error("at t = {t}: {source}")]
+    Model {
+        t: f64,
+        #[source]
+        source: ModelError,
+    },
+    #[error("the solution diverged at t = {t}: state component {component} is {value}")]
+    Diverged {
+        t: f64,
+        component: usize,
+        value: f64,
+    },
+    #[error(
+        "step size underflow at t = {t}: the controller asked for h = {step:e}, below the minimum {min_step:e}"
+    )]
+    StepSizeUnderflow { t: f64, step: f64, min_step: f64 },
+    #[error("step limit reached at t = {t}: {steps} steps taken")]
+    TooManySteps { t: f64, steps: u64 },
+    #[error("invalid integrator setting `{name}` = {value}: {reason}")]
+    InvalidSetting {
+        name: &'static str,
+        value: f64,
+        reason: &'static str,
+    },
+}
+
+/// Magnitude above which a state component counts as having overflowed.
+/// Far beyond any physical value of these models, far below f64::MAX so the
+/// next step's arithmetic cannot turn it into infinity unnoticed.
+pub const DIVERGENCE_LIMIT: f64 = 1e100;
+
+/// Dense output over the last accepted step.
+#[derive(Debug, Clone, Copy)]
+enum Dense<const N: usize> {
+    /// Cubic Hermite through (y0, f0) and (y1, f1): third order, used by RK4.
+    Hermite {
+        y0: [f64; N],
+        f0: [f64; N],
+        y1: [f64; N],
+        f1: [f64; N],
+    },
+    /// Dormand-Prince's own fourth-order continuous extension.
+    Dopri([[f64; N]; 5]),
+}
+
+/// An integration in progress: the current state, the last step's
+/// interpolant and the work counters.
+#[derive(Debug, Clone)]
+pub struct Solver<const N: usize> {
+    method: Method,
+    t0: f64,
+    t: f64,
+    y: [f64; N],
+    f: [f64; N],
+    t_prev: f64,
+    dense: Option<Dense<N>>,
+    /// The step the adaptive controller proposes next.
+    h_next: f64,
+    /// Error norm of the last accepted step (PI controller memory).
+    err_prev: f64,
+    stats: StepStats,
+}
+
+impl<const N: usize> Solver<N> {
+    /// Starts an integration at (t0, y0). The initial state is projected
+    /// (for constrained systems) and the derivative evaluated there.
+    pub fn new<S: OdeSystem<N>>(
+        system: &S,
+        method: Method,
+        t0: f64,
+        mut y0: [f64; N],
+    ) -> Result<Self, IntegrateError> {
+        match method {
+            Method::Rk4 { step } => {
+                if !(step.is_finite() && step > 0.0) {
+                    return Err(IntegrateError::InvalidSetting {
+                        name: "step",
+                        value: step,
+                        reason: "must be a positive finite number",
+                    });
+                }
+            }
+            Method::Dopri5(options) => options.validate()?,
+        }
+        let model_err = |source| IntegrateError::Model { t: t0, source };
+        system.project(t0, &mut y0).map_err(model_err)?;
+        let mut f = [0.0; N];
+        system.rhs(t0, &y0, &mut f).map_err(model_err)?;
+        check_finite(t0, &y0)?;
+        check_finite(t0, &f)?;
+        let mut solver = Solver {
+            method,
+            t0,
+            t: t0,
+            y: y0,
+            f,
+            t_prev: t0,
+            dense: None,
+            h_next: 0.0,
+            err_prev: 1e-4,
+            stats: StepStats {
+                rhs_evaluations: 1,
+                ..StepStats::default()
+            },
+        };
+        if let Method::Dopri5(options) = method {
+            solver.h_next = match options.initial_step {
+                Some(h) => h,
+                None => dopri5::initial_step(system, &mut solver, &options)?,
+            };
+        }
+        Ok(solver)
+    }
+
+    /// Takes one accepted step (the adaptive method may reject and retry
+    /// internally). Afterwards [`Solver::interpolate`] covers
+    /// `[t_prev, t]`.
+    pub fn step<S: OdeSystem<N>>(&mut self, system: &S) -> Result<(), IntegrateError> {
+        match self.method {
+            Method::Rk4 { step } => rk4::step(self, system, step),
+            Method::Dopri5(options) => dopri5::step(self, system, &options),
+        }
+    }
+
+    /// The current time.
+    pub fn t(&self) -> f64 {
+        self.t
+    }
+
+    /// The start of the last accepted step.
+    pub fn t_prev(&self) -> f64 {
+        self.t_prev
+    }
+
+    /// The current state.
+    pub fn y(&self) -> &[f64; N] {
+        &self.y
+    }
+
+    /// The derivative at the current state.
+    pub fn derivative(&self) -> &[f64; N] {
+        &self.f
+    }
+
+    /// Work counters so far.
+    pub fn stats(&self) -> StepStats {
+        self.stats
+    }
+
+    /// The state at time `t` within the last step, from the dense output.
+    /// At the step's end point the state itself is returned, bit for bit, so
+    /// that samples aligned with the step grid carry no interpolation error.
+    pub fn interpolate(&self, t: f64) -> [f64; N] {
+        let h = self.t - self.t_prev;
+        let Some(dense) = &self.dense else {
+            return self.y;
+        };
+        if h <= 0.0 || (t - self.t).abs() <= 1e-9 * h {
+            return self.y;
+        }
+        let theta = ((t - self.t_prev) / h).clamp(0.0, 1.0);
+        let mut out = [0.0; N];
+        match dense {
+            Dense::Hermite { y0, f0, y1, f1 } => {
+                let t2 = theta * theta;
+                let t3 = t2 * theta;
+                let h00 = 2.0 * t3 - 3.0 * t2 + 1.0;
+                let h10 = t3 - 2.0 * t2 + theta;
+                let h01 = -2.0 * t3 + 3.0 * t2;
+                let h11 = t3 - t2;
+                for i in 0..N {
+                    out[i] = h00 * y0[i] + h10 * h * f0[i] + h01 * y1[i] + h11 * h * f1[i];
+                }
+            }
+            Dense::Dopri(r) => {
+                let theta1 = 1.0 - theta;
+                for i in 0..N {
+                    out[i] = r[0][i]
+                        + theta
+                            * (r[1][i] + theta1 * (r[2][i] + theta * (r[3][i] + theta1 * r[4][i])));
+                }
+            }
+        }
+        out
+    }
+
+    /// Accepts a new state at `t_new`: projects it, evaluates the derivative
+    /// if needed, checks it for divergence, and records the interpolant
+    /// (`None`: the cubic Hermite through the step's two end points).
+    fn accept<S: OdeSystem<N>>(
+        &mut self,
+        system: &S,
+        t_new: f64,
+        mut y_new: [f64; N],
+        f_new: Option<[f64; N]>,
+        dense: Option<Dense<N>>,
+    ) -> Result<(), IntegrateError> {
+        check_finite(t_new, &y_new)?;
+        let model_err = |source| IntegrateError::Model { t: t_new, source };
+        let projected = system.project(t_new, &mut y_new).map_err(model_err)?;
+        if projected {
+            self.stats.projections += 1;
+        }
+        let f_new = match f_new {
+            Some(f) if !projected => f,
+            _ => {
+                let mut f = [0.0; N];
+                system.rhs(t_new, &y_new, &mut f).map_err(model_err)?;
+                self.stats.rhs_evaluations += 1;
+                f
+            }
+        };
+        check_finite(t_new, &f_new)?;
+        let dense = dense.unwrap_or(Dense::Hermite {
+            y0: self.y,
+            f0: self.f,
+            y1: y_new,
+            f1: f_new,
+        });
+        self.t_prev = self.t;
+        self.t = t_new;
+        self.y = y_new;
+        self.f = f_new;
+        self.dense = Some(dense);
+        self.stats.steps += 1;
+        Ok(())
+    }
+}
+
+fn check_finite<const N: usize>(t: f64, y: &[f64; N]) -> Result<(), IntegrateError> {
+    for (component, &value) in y.iter().enumerate() {
+        if !value.is_finite() || value.abs() > DIVERGENCE_LIMIT {
+            return Err(IntegrateError::Diverged {
+                t,
+                component,
+                value,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// `out = y + h * sum_j a_j k_j`, the stage combination every explicit
+/// Runge-Kutta method needs.
+#[inline(always)]
+fn combine<const N: usize, const S: usize>(
+    y: &[f64; N],
+    h: f64,
+    coefficients: [f64; S],
+    stages: [&[f64; N]; S],
+) -> [f64; N] {
+    let mut out = *y;
+    for i in 0..N {
+        let mut acc = 0.0;
+        for s in 0..S {
+            acc += coefficients[s] * stages[s][i];
+        }
+        out[i] += h * acc;
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,3 @@
+//! Chaos indicators computed from point sets.
+
+pub mod uniformity;

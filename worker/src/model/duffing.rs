@@ -1,0 +1,92 @@
+//! The forced Duffing oscillator (model.md section 3):
+//! x' = y, y' = -r y + k x - s x^3 + F cos(w t).
+//!
+//! Every coefficient is a parameter, with the paper's values as defaults
+//! (r = 1, k = 1, s = 5, w = 1: a damped double well); the forcing amplitude
+//! F is what the paper sweeps. The forcing period 2 pi / w defines the
+//! stroboscopic (Poincare) section.
+
+use super::{ModelError, finite, non_negative, positive};
+use crate::integrate::OdeSystem;
+use std::f64::consts::PI;
+
+/// The Duffing oscillator's coefficients and initial state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Duffing {
+    /// Damping coefficient r.
+    pub r: f64,
+    /// Linear stiffness k (k > 0: a double well).
+    pub k: f64,
+    /// Cubic stiffness s.
+    pub s: f64,
+    /// Forcing amplitude F.
+    pub f: f64,
+    /// Forcing angular frequency w (rad per time unit).
+    pub w: f64,
+    /// Initial displacement.
+    pub x0: f64,
+    /// Initial velocity.
+    pub y0: f64,
+}
+
+impl Default for Duffing {
+    fn default() -> Self {
+        Duffing {
+            r: 1.0,
+            k: 1.0,
+            s: 5.0,
+            f: 0.465,
+            w: 1.0,
+            x0: 0.0,
+            y0: 0.0,
+        }
+    }
+}
+
+impl Duffing {
+    /// Checks the coefficients: all finite, damping not negative, forcing
+    /// frequency positive (it defines the Poincare period).
+    pub fn validated(self) -> Result<Self, ModelError> {
+        non_negative("r", self.r)?;
+        finite("k", self.k)?;
+        finite("s", self.s)?;
+        finite("F", self.f)?;
+        positive("w", self.w)?;
+        finite("x0", self.x0)?;
+        finite("y0", self.y0)?;
+        Ok(self)
+    }
+
+    /// The forcing period 2 pi / w.
+    pub fn forcing_period(&self) -> f64 {
+        2.0 * PI / self.w
+    }
+
+    /// The initial state (x, y).
+    pub fn initial_state(&self) -> [f64; 2] {
+        [self.x0, self.y0]
+    }
+
+    /// Observable names of the v1 contract.
+    pub const OBSERVABLES: &'static [&'static str] = &["t", "x", "y"];
+
+    /// The named observable at (t, state), `None` for an unknown name.
+    pub fn observable(name: &str, t: f64, y: &[f64; 2]) -> Option<f64> {
+        match name {
+            "t" => Some(t),
+            "x" => Some(y[0]),
+            "y" => Some(y[1]),
+            _ => None,
+        }
+    }
+}
+
+impl OdeSystem<2> for Duffing {
+    #[inline]
+    fn rhs(&self, t: f64, y: &[f64; 2], dydt: &mut [f64; 2]) -> Result<(), ModelError> {
+        let x = y[0];
+        dydt[0] = y[1];
+        dydt[1] = -self.r * y[1] + self.k * x - self.s * x * x * x + self.f * (self.w * t).cos();
+        Ok(())
+    }
+}

@@ -1,0 +1,678 @@
+//! The closed-chain under-actuated five-bar mechanism (model.md section 4).
+//!
+//! Crank OB (l1) is driven at constant speed; links BC (l2) and CD (l3)
+//! follow; D rides a slider on the x-axis at x4. Generalised coordinates
+//! q = (th1, th2, th3, x4) carry two loop constraints and one driving
+//! constraint, so the equations of motion are an index-3 DAE. We solve them
+//! the way the paper does, as the Lagrange equations of the first kind with
+//! the constraints differentiated twice:
+//!
+//! ```text
+//! M q'' + Phi_q^T mu = Q - h
+//! Phi_q q''          = gamma - 2 alpha Phi' - beta^2 Phi
+//! ```
+//!
+//! and never through explicit formulas that divide by cos th3 (link 3 turns
+//! full circles for every l3 of the paper's range). The 7 x 7 saddle-point
+//! system is solved by its range-space form: M is symmetric positive
+//! definite (a kinetic energy), so q'' = M^-1 (Q - h - Phi_q^T mu) and the
+//! multipliers come from the 3 x 3 Schur complement Phi_q M^-1 Phi_q^T, which
+//! is positive definite exactly while the loop is away from a locking
+//! position. Both factorisations are nalgebra Choleskys of fixed-size
+//! matrices; a failing Schur factorisation is how a lock is detected.
+//!
+//! The state carries, besides q and q', the work integrals that the energy
+//! balance needs (motor, applied torques, friction) and the total energy
+//! exchanged, integrated by the same Runge-Kutta stages as the motion so
+//! the balance is checked to the integrator's own accuracy rather than to a
+//! quadrature's.
+//!
+//! Drift control is a parameter ([`Stabilisation`]): none, Baumgarte (the
+//! paper's stiff values are [`Stabilisation::paper`]) or projection of
+//! positions and velocities onto the constraint manifold after every step,
+//! mass-weighted so the velocity correction changes the kinetic energy least.
+
+use super::{ModelError, finite, non_negative, positive};
+use crate::integrate::OdeSystem;
+use nalgebra::{Cholesky, Matrix3, U3, Vector3};
+use serde::{Deserialize, Serialize};
+use std::f64::consts::PI;
+
+/// Mass per metre shared by all three links of Table 1 (kg/m).
+pub const LINK_MASS_PER_METRE: f64 = 0.9375;
+/// Moment of inertia per metre shared by all three links of Table 1 (kg m).
+/// Table 1's inertias are proportional to length (not to length cubed, as a
+/// uniform slender rod's would be); we follow the table.
+pub const LINK_INERTIA_PER_METRE: f64 = 3.3456e-4;
+
+/// Converts a crank speed from revolutions per minute to rad/s.
+pub fn rpm_to_rad_per_s(rpm: f64) -> f64 {
+    rpm * 2.0 * PI / 60.0
+}
+
+/// Indices into the five-bar state vector.
+pub mod state {
+    /// Crank angle (rad).
+    pub const TH1: usize = 0;
+    /// Link 2 angle (rad).
+    pub const TH2: usize = 1;
+    /// Link 3 angle (rad).
+    pub const TH3: usize = 2;
+    /// Slider position (m).
+    pub const X4: usize = 3;
+    /// Angular rates (rad/s) and slider velocity (m/s) follow at +4.
+    pub const W1: usize = 4;
+    pub const W2: usize = 5;
+    pub const W3: usize = 6;
+    pub const V4: usize = 7;
+    /// Work done by the motor, integral of tau th1' dt (J).
+    pub const W_MOTOR: usize = 8;
+    /// Work done by the applied torques Mr2, Mr3 (J).
+    pub const W_TORQUES: usize = 9;
+    /// Work done by friction, slider and joints (J, never positive).
+    pub const W_FRICTION: usize = 10;
+    /// Energy exchanged: integral of |P_motor| + |P_torques| + |P_friction|
+    /// (J), the scale against which the energy residual is judged.
+    pub const E_EXCHANGED: usize = 11;
+    /// Length of the state vector.
+    pub const LEN: usize = 12;
+}
+
+/// How the constraint drift of the index-reduced equations is controlled.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Stabilisation {
+    /// Plain index-1 equations: drift grows with the integration error.
+    None,
+    /// Phi'' = -2 alpha Phi' - beta^2 Phi (alpha in 1/s, beta in 1/s).
+    Baumgarte { alpha: f64, beta: f64 },
+    /// Newton projection of positions, then of velocities, onto the
+    /// constraint manifold after every accepted step.
+    Projection,
+}
+
+impl Stabilisation {
+    /// The paper's values for RK4 with step `h`: Phi'' = -(2/h) Phi' - (1/h)
+    /// Phi, i.e. alpha = 1/h and beta^2 = 1/h. They only suit fixed-step RK4
+    /// near that h (the fast mode sits at -2/h, inside RK4's stability
+    /// interval only while h stays the same).
+    pub fn paper(h: f64) -> Self {
+        Stabilisation::Baumgarte {
+            alpha: 1.0 / h,
+            beta: (1.0 / h).sqrt(),
+        }
+    }
+}
+
+/// Every physical parameter of the mechanism, in SI units except the crank
+/// speed, which is given in r/min as researchers state it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FiveBarParams {
+    /// Link lengths (m).
+    pub l1: f64,
+    pub l2: f64,
+    pub l3: f64,
+    /// Link and slider masses (kg).
+    pub m1: f64,
+    pub m2: f64,
+    pub m3: f64,
+    pub m4: f64,
+    /// Link moments of inertia about their centres of mass (kg m^2).
+    pub j1: f64,
+    pub j2: f64,
+    pub j3: f64,
+    /// Crank speed (r/min).
+    pub omega_rpm: f64,
+    /// Constant torques on links 2 and 3, Mr2 and Mr3 (N m).
+    pub torque2: f64,
+    pub torque3: f64,
+    /// Viscous friction on the slider (N s/m).
+    pub slider_viscous: f64,
+    /// Coulomb friction force on the slider (N), smoothed as
+    /// F tanh(v / coulomb_velocity) so that the right-hand side stays smooth.
+    pub slider_coulomb: f64,
+    /// Speed below which Coulomb friction is smoothed (m/s).
+    pub coulomb_velocity: f64,
+    /// Viscous friction in each of the four revolute joints (N m s).
+    pub joint_viscous: f64,
+    /// Constraint-drift control.
+    pub stabilisation: Stabilisation,
+}
+
+impl Default for FiveBarParams {
+    /// Table 1 of the paper at 300 r/min, frictionless, with projection.
+    fn default() -> Self {
+        FiveBarParams {
+            l1: 0.14,
+            l2: 0.32,
+            l3: 0.16,
+            m1: 0.131,
+            m2: 0.3,
+            m3: 0.15,
+            m4: 0.698,
+            j1: 4.684e-5,
+            j2: 1.0706e-4,
+            j3: 5.353e-5,
+            omega_rpm: 300.0,
+            torque2: 0.0,
+            torque3: 0.0,
+            slider_viscous: 0.0,
+            slider_coulomb: 0.0,
+            coulomb_velocity: 0.01,
+            joint_viscous: 0.0,
+            stabilisation: Stabilisation::Projection,
+        }
+    }
+}
+
+/// Accelerations and multipliers at one state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Dynamics {
+    /// q'' = (th1'', th2'', th3'', x4'').
+    pub qdd: [f64; 4],
+    /// Lagrange multipliers of (loop x, loop y, drive).
+    pub mu: [f64; 3],
+    /// Motor torque holding the crank at constant speed, tau = -mu3 (N m).
+    pub motor_torque: f64,
+    /// Power of the applied torques Mr2, Mr3 (W).
+    pub torque_power: f64,
+    /// Power of friction (W, never positive).
+    pub friction_power: f64,
+}
+
+/// The mechanism, built from checked parameters, ready to integrate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FiveBar {
+    params: FiveBarParams,
+    /// Crank speed (rad/s).
+    omega: f64,
+    m11: f64,
+    m22: f64,
+    m33: f64,
+    a12: f64,
+    a13: f64,
+    a23: f64,
+    /// 2 alpha and beta^2 of the Baumgarte term (0 when not in use).
+    two_alpha: f64,
+    beta_sq: f64,
+}
+
+impl FiveBar {
+    /// Checks the parameters and precomputes the constant mass terms.
+    ///
+    /// Geometry: the loop closes for every crank angle only if
+    /// l1 <= l2 + l3, and the constraint Jacobian loses rank only when links
+    /// 2 and 3 are both vertical, which some crank angle reaches exactly when
+    /// l1 >= |l2 - l3|. Both are rejected, so a valid mechanism never locks.
+    pub fn new(params: FiveBarParams) -> Result<Self, ModelError> {
+        let p = params;
+        positive("l1", p.l1)?;
+        positive("l2", p.l2)?;
+        positive("l3", p.l3)?;
+        positive("m1", p.m1)?;
+        positive("m2", p.m2)?;
+        positive("m3", p.m3)?;
+        positive("m4", p.m4)?;
+        positive("j1", p.j1)?;
+        positive("j2", p.j2)?;
+        positive("j3", p.j3)?;
+        positive("omega_rpm", p.omega_rpm)?;
+        finite("torque2", p.torque2)?;
+        finite("torque3", p.torque3)?;
+        non_negative("slider_viscous", p.slider_viscous)?;
+        non_negative("slider_coulomb", p.slider_coulomb)?;
+        positive("coulomb_velocity", p.coulomb_velocity)?;
+        non_negative("joint_viscous", p.joint_viscous)?;
+        if p.l1 > p.l2 + p.l3 {
+            return Err(ModelError::LoopCannotClose {
+                l1: p.l1,
+                l2: p.l2,
+                l3: p.l3,
+            });
+        }
+        let gap = (p.l2 - p.l3).abs();
+        if p.l1 >= gap {
+            return Err(ModelError::LoopCanLock {
+                l1: p.l1,
+                l2: p.l2,
+                l3: p.l3,
+                gap,
+            });
+        }
+        let (two_alpha, beta_sq) = match p.stabilisation {
+            Stabilisation::Baumgarte { alpha, beta } => {
+                non_negative("alpha", alpha)?;
+                non_negative("beta", beta)?;
+                (2.0 * alpha, beta * beta)
+            }
+            Stabilisation::None | Stabilisation::Projection => (0.0, 0.0),
+        };
+        Ok(FiveBar {
+            params,
+            omega: rpm_to_rad_per_s(p.omega_rpm),
+            m11: p.m1 * p.l1 * p.l1 / 4.0 + p.j1 + (p.m2 + p.m3) * p.l1 * p.l1,
+            m22: p.m2 * p.l2 * p.l2 / 4.0 + p.j2 + p.m3 * p.l2 * p.l2,
+            m33: p.m3 * p.l3 * p.l3 / 4.0 + p.j3,
+            a12: (p.m2 / 2.0 + p.m3) * p.l1 * p.l2,
+            a13: (p.m3 / 2.0) * p.l1 * p.l3,
+            a23: (p.m3 / 2.0) * p.l2 * p.l3,
+            two_alpha,
+            beta_sq,
+        })
+    }
+
+    /// The parameters it was built from.
+    pub fn params(&self) -> &FiveBarParams {
+        &self.params
+    }
+
+    /// Crank speed (rad/s).
+    pub fn omega(&self) -> f64 {
+        self.omega
+    }
+
+    /// One crank revolution (s).
+    pub fn crank_period(&self) -> f64 {
+        2.0 * PI / self.omega
+    }
+
+    /// The paper's initial state (Fig. 6): all links along the x-axis, crank
+    /// at full speed, th3' = -l1 w / l3 so that Phi' = 0; work integrals 0.
+    pub fn initial_state(&self) -> [f64; state::LEN] {
+        let p = &self.params;
+        let mut y = [0.0; state::LEN];
+        y[state::X4] = p.l1 + p.l2 + p.l3;
+        y[state::W1] = self.omega;
+        y[state::W3] = -p.l1 * self.omega / p.l3;
+        y
+    }
+
+    /// The symmetric 3 x 3 angular block of the mass matrix M(q) (the slider
+    /// entry M44 = m4 is decoupled).
+    fn angular_mass(&self, trig: &Trig) -> Matrix3<f64> {
+        let m12 = self.a12 * trig.c12;
+        let m13 = self.a13 * trig.c13;
+        let m23 = self.a23 * trig.c23;
+        Matrix3::new(
+            self.m11, m12, m13, //
+            m12, self.m22, m23, //
+            m13, m23, self.m33,
+        )
+    }
+
+    /// The full 4 x 4 mass matrix M(q), row-major.
+    pub fn mass_matrix(&self, q: &[f64; 4]) -> [[f64; 4]; 4] {
+        let trig = Trig::new(q);
+        let a = self.angular_mass(&trig);
+        let mut m = [[0.0; 4]; 4];
+        for i in 0..3 {
+            for j in 0..3 {
+                m[i][j] = a[(i, j)];
+            }
+        }
+        m[3][3] = self.params.m4;
+        m
+    }
+
+    /// The velocity terms h(q, q') (Coriolis and centripetal).
+    pub fn velocity_terms(&self, q: &[f64; 4], qd: &[f64; 4]) -> [f64; 4] {
+        let t = Trig::new(q);
+        let (w1s, w2s, w3s) = (qd[0] * qd[0], qd[1] * qd[1], qd[2] * qd[2]);
+        [
+            self.a12 * t.s12 * w2s + self.a13 * t.s13 * w3s,
+            -self.a12 * t.s12 * w1s + self.a23 * t.s23 * w3s,
+            -self.a13 * t.s13 * w1s - self.a23 * t.s23 * w2s,
+            0.0,
+        ]
+    }
+
+    /// Kinetic energy T = q'^T M q' / 2 (J).
+    pub fn kinetic_energy(&self, y: &[f64; state::LEN]) -> f64 {
+        let q = [y[0], y[1], y[2], y[3]];
+        let m = self.mass_matrix(&q);
+        let qd = [y[4], y[5], y[6], y[7]];
+        let mut e = 0.0;
+        for i in 0..4 {
+            for j in 0..4 {
+                e += qd[i] * m[i][j] * qd[j];
+            }
+        }
+        0.5 * e
+    }
+
+    /// Constraint residuals Phi(q, t): loop x (m), loop y (m), drive (rad).
+    pub fn constraints(&self, t: f64, y: &[f64]) -> [f64; 3] {
+        let p = &self.params;
+        let trig = Trig::new(&[y[0], y[1], y[2], y[3]]);
+        [
+            p.l1 * trig.s1 + p.l2 * trig.s2 + p.l3 * trig.s3,
+            p.l1 * trig.c1 + p.l2 * trig.c2 + p.l3 * trig.c3 - y[state::X4],
+            y[state::TH1] - self.omega * t,
+        ]
+    }
+
+    /// Constraint velocity residuals Phi' = Phi_q q' + Phi_t.
+    pub fn constraint_rates(&self, y: &[f64]) -> [f64; 3] {
+        let trig = Trig::new(&[y[0], y[1], y[2], y[3]]);
+        let g = self.jacobian(&trig);
+        let qd = [y[4], y[5], y[6], y[7]];
+        let mut r = [0.0; 3];
+        for (i, row) in g.iter().enumerate() {
+            r[i] = row.iter().zip(&qd).map(|(a, b)| a * b).sum();
+        }
+        r[2] -= self.omega;
+        r
+    }
+
+    /// Phi_q, the 3 x 4 constraint Jacobian.
+    fn jacobian(&self, t: &Trig) -> [[f64; 4]; 3] {
+        let p = &self.params;
+        [
+            [p.l1 * t.c1, p.l2 * t.c2, p.l3 * t.c3, 0.0],
+            [-p.l1 * t.s1, -p.l2 * t.s2, -p.l3 * t.s3, -1.0],
+            [1.0, 0.0, 0.0, 0.0],
+        ]
+    }
+
+    /// Generalised friction forces (joint and slider) for velocities q'.
+    fn friction_forces(&self, qd: &[f64; 4]) -> [f64; 4] {
+        let p = &self.params;
+        let c = p.joint_viscous;
+        // Joints O (ground-crank), B (1-2), C (2-3), D (3-slider); each
+        // resists the relative angular rate of the two bodies it joins.
+        let (w1, w2, w3) = (qd[0], qd[1], qd[2]);
+        let rel_b = w2 - w1;
+        let rel_c = w3 - w2;
+        let slider =
+            -p.slider_viscous * qd[3] - p.slider_coulomb * (qd[3] / p.coulomb_velocity).tanh();
+        [
+            -c * w1 + c * rel_b,
+            -c * rel_b + c * rel_c,
+            -c * rel_c - c * w3,
+            slider,
+        ]
+    }
+
+    /// M^-1 Phi_q^T (4 x 3, column c = M^-1 times row c of Phi_q) and the
+    /// Cholesky factor of the Schur complement Phi_q M^-1 Phi_q^T.
+    fn reduced(&self, mass: &Matrix3<f64>, g: &[[f64; 4]; 3]) -> Result<Reduced, ModelError> {
+        let chol = mass.cholesky().ok_or(ModelError::SingularConstraints)?;
+        let inv_m4 = 1.0 / self.params.m4;
+        let mut minv_gt = [[0.0; 4]; 3];
+        for c in 0..3 {
+            let v = chol.solve(&Vector3::new(g[c][0], g[c][1], g[c][2]));
+            minv_gt[c] = [v[0], v[1], v[2], g[c][3] * inv_m4];
+        }
+        let mut schur = Matrix3::zeros();
+        for r in 0..3 {
+            for c in r..3 {
+                let v: f64 = (0..4).map(|j| g[r][j] * minv_gt[c][j]).sum();
+                schur[(r, c)] = v;
+                schur[(c, r)] = v;
+            }
+        }
+        Ok((chol, minv_gt, schur))
+    }
+
+    /// Solves the Lagrange equations of the first kind at (t, y).
+    pub fn dynamics(&self, t: f64, y: &[f64; state::LEN]) -> Result<Dynamics, ModelError> {
+        let p = &self.params;
+        let q = [y[0], y[1], y[2], y[3]];
+        let qd = [y[4], y[5], y[6], y[7]];
+        let trig = Trig::new(&q);
+        let mass = self.angular_mass(&trig);
+        let g = self.jacobian(&trig);
+        let (chol, minv_gt, schur) = self.reduced(&mass, &g)?;
+        let schur_chol = checked_cholesky(&schur)?;
+
+        let h = self.velocity_terms_trig(&trig, &qd);
+        let friction = self.friction_forces(&qd);
+        let force = [
+            friction[0] - h[0],
+            p.torque2 + friction[1] - h[1],
+            p.torque3 + friction[2] - h[2],
+            friction[3] - h[3],
+        ];
+        let u_ang = chol.solve(&Vector3::new(force[0], force[1], force[2]));
+        let u = [u_ang[0], u_ang[1], u_ang[2], force[3] / p.m4];
+
+        let (w1s, w2s, w3s) = (qd[0] * qd[0], qd[1] * qd[1], qd[2] * qd[2]);
+        let mut rhs = Vector3::new(
+            p.l1 * trig.s1 * w1s + p.l2 * trig.s2 * w2s + p.l3 * trig.s3 * w3s,
+            p.l1 * trig.c1 * w1s + p.l2 * trig.c2 * w2s + p.l3 * trig.c3 * w3s,
+            0.0,
+        );
+        if self.two_alpha != 0.0 || self.beta_sq != 0.0 {
+            let phi = [
+                p.l1 * trig.s1 + p.l2 * trig.s2 + p.l3 * trig.s3,
+                p.l1 * trig.c1 + p.l2 * trig.c2 + p.l3 * trig.c3 - q[3],
+                q[0] - self.omega * t,
+            ];
+            for i in 0..3 {
+                let mut rate: f64 = (0..4).map(|j| g[i][j] * qd[j]).sum();
+                if i == 2 {
+                    rate -= self.omega;
+                }
+                rhs[i] -= self.two_alpha * rate + self.beta_sq * phi[i];
+            }
+        }
+        // S mu = Phi_q u - (gamma - stabilisation)
+        let mut b = Vector3::zeros();
+        for i in 0..3 {
+            b[i] = (0..4).map(|j| g[i][j] * u[j]).sum::<f64>() - rhs[i];
+        }
+        let mu = schur_chol.solve(&b);
+        let mut qdd = [0.0; 4];
+        for j in 0..4 {
+            qdd[j] = u[j] - (0..3).map(|c| minv_gt[c][j] * mu[c]).sum::<f64>();
+        }
+        let motor_torque = -mu[2];
+        Ok(Dynamics {
+            qdd,
+            mu: [mu[0], mu[1], mu[2]],
+            motor_torque,
+            torque_power: p.torque2 * qd[1] + p.torque3 * qd[2],
+            friction_power: (0..4).map(|j| friction[j] * qd[j]).sum(),
+        })
+    }
+
+    fn velocity_terms_trig(&self, t: &Trig, qd: &[f64; 4]) -> [f64; 4] {
+        let (w1s, w2s, w3s) = (qd[0] * qd[0], qd[1] * qd[1], qd[2] * qd[2]);
+        [
+            self.a12 * t.s12 * w2s + self.a13 * t.s13 * w3s,
+            -self.a12 * t.s12 * w1s + self.a23 * t.s23 * w3s,
+            -self.a13 * t.s13 * w1s - self.a23 * t.s23 * w2s,
+            0.0,
+        ]
+    }
+
+    /// Observable names of the v1 contract.
+    pub const OBSERVABLES: &'static [&'static str] = &[
+        "t",
+        "theta1",
+        "theta2",
+        "theta3",
+        "theta1_dot",
+        "theta2_dot",
+        "theta3_dot",
+        "x4",
+        "x4_dm",
+        "x4_dot",
+        "torque",
+        "energy",
+    ];
+
+    /// Whether an observable needs the multipliers (a dynamics solve).
+    pub fn observable_needs_dynamics(name: &str) -> bool {
+        name == "torque"
+    }
+
+    /// The named observable; `dynamics` must be supplied for `torque`.
+    pub fn observable(
+        &self,
+        name: &str,
+        t: f64,
+        y: &[f64; state::LEN],
+        dynamics: Option<&Dynamics>,
+    ) -> Option<f64> {
+        Some(match name {
+            "t" => t,
+            "theta1" => y[state::TH1],
+            "theta2" => y[state::TH2],
+            "theta3" => y[state::TH3],
+            "theta1_dot" => y[state::W1],
+            "theta2_dot" => y[state::W2],
+            "theta3_dot" => y[state::W3],
+            "x4" => y[state::X4],
+            "x4_dm" => 10.0 * y[state::X4],
+            "x4_dot" => y[state::V4],
+            "torque" => dynamics?.motor_torque,
+            "energy" => self.kinetic_energy(y),
+            _ => return None,
+        })
+    }
+
+    /// Mass-weighted Newton projection of positions onto Phi = 0, then the
+    /// linear projection of velocities onto Phi' = 0.
+    fn project_state(&self, t: f64, y: &mut [f64; state::LEN]) -> Result<(), ModelError> {
+        // Loop residuals below 1e-14 m are at the round-off of coordinates
+        // of order 0.5 m; the drive residual is judged relative to w t.
+        let tol_loop = 1e-14;
+        let tol_drive = 1e-15 * (self.omega * t).abs().max(1.0);
+        let mut converged = false;
+        for _ in 0..10 {
+            let phi = self.constraints(t, &y[..]);
+            if phi[0].abs() <= tol_loop && phi[1].abs() <= tol_loop && phi[2].abs() <= tol_drive {
+                converged = true;
+                break;
+            }
+            let q = [y[0], y[1], y[2], y[3]];
+            let trig = Trig::new(&q);
+            let (_, minv_gt, schur) =
+                self.reduced(&self.angular_mass(&trig), &self.jacobian(&trig))?;
+            let lambda = checked_cholesky(&schur)?.solve(&Vector3::new(phi[0], phi[1], phi[2]));
+            for j in 0..4 {
+                y[j] -= (0..3).map(|c| minv_gt[c][j] * lambda[c]).sum::<f64>();
+            }
+        }
+        if !converged {
+            let phi = self.constraints(t, &y[..]);
+            let residual = phi[0].abs().max(phi[1].abs());
+            if !(residual <= 1e-10) {
+                return Err(ModelError::ProjectionFailed { residual });
+            }
+        }
+        let q = [y[0], y[1], y[2], y[3]];
+        let trig = Trig::new(&q);
+        let g = self.jacobian(&trig);
+        let (_, minv_gt, schur) = self.reduced(&self.angular_mass(&trig), &g)?;
+        let rate = self.constraint_rates(&y[..]);
+        let lambda = checked_cholesky(&schur)?.solve(&Vector3::new(rate[0], rate[1], rate[2]));
+        for j in 0..4 {
+            y[4 + j] -= (0..3).map(|c| minv_gt[c][j] * lambda[c]).sum::<f64>();
+        }
+        Ok(())
+    }
+}
+
+/// The Cholesky factor of M's angular block, M^-1 Phi_q^T, and the Schur
+/// complement Phi_q M^-1 Phi_q^T.
+type Reduced = (Cholesky<f64, U3>, [[f64; 4]; 3], Matrix3<f64>);
+
+/// Cholesky of the Schur complement, refusing a numerically singular one:
+/// a pivot below 1e-12 of the largest diagonal entry means the constraint
+/// Jacobian has (nearly) lost rank, i.e. a locking position.
+fn checked_cholesky(schur: &Matrix3<f64>) -> Result<Cholesky<f64, U3>, ModelError> {
+    let scale = schur[(0, 0)].max(schur[(1, 1)]).max(schur[(2, 2)]);
+    let chol = schur.cholesky().ok_or(ModelError::SingularConstraints)?;
+    let l = chol.l_dirty();
+    for i in 0..3 {
+        if !(l[(i, i)] * l[(i, i)] > 1e-12 * scale) {
+            return Err(ModelError::SingularConstraints);
+        }
+    }
+    Ok(chol)
+}
+
+/// Sines and cosines of the three angles and of their differences,
+/// computed once per evaluation (three sin_cos, the differences by the
+/// addition formulas).
+#[derive(Debug, Clone, Copy)]
+struct Trig {
+    s1: f64,
+    c1: f64,
+    s2: f64,
+    c2: f64,
+    s3: f64,
+    c3: f64,
+    s12: f64,
+    c12: f64,
+    s13: f64,
+    c13: f64,
+    s23: f64,
+    c23: f64,
+}
+
+impl Trig {
+    #[inline]
+    fn new(q: &[f64; 4]) -> Self {
+        let (s1, c1) = q[0].sin_cos();
+        let (s2, c2) = q[1].sin_cos();
+        let (s3, c3) = q[2].sin_cos();
+        Trig {
+            s1,
+            c1,
+            s2,
+            c2,
+            s3,
+            c3,
+            s12: s1 * c2 - c1 * s2,
+            c12: c1 * c2 + s1 * s2,
+            s13: s1 * c3 - c1 * s3,
+            c13: c1 * c3 + s1 * s3,
+            s23: s2 * c3 - c2 * s3,
+            c23: c2 * c3 + s2 * s3,
+        }
+    }
+}
+
+impl OdeSystem<{ state::LEN }> for FiveBar {
+    #[inline]
+    fn rhs(
+        &self,
+        t: f64,
+        y: &[f64; state::LEN],
+        dydt: &mut [f64; state::LEN],
+    ) -> Result<(), ModelError> {
+        let d = self.dynamics(t, y)?;
+        dydt[..4].copy_from_slice(&y[4..8]);
+        dydt[4..8].copy_from_slice(&d.qdd);
+        let motor_power = d.motor_torque * y[state::W1];
+        dydt[state::W_MOTOR] = motor_power;
+        dydt[state::W_TORQUES] = d.torque_power;
+        dydt[state::W_FRICTION] = d.friction_power;
+        dydt[state::E_EXCHANGED] =
+            motor_power.abs() + d.torque_power.abs() + d.friction_power.abs();
+        Ok(())
+    }
+
+    fn project(&self, t: f64, y: &mut [f64; state::LEN]) -> Result<bool, ModelError> {
+        match self.params.stabilisation {
+            Stabilisation::Projection => {
+                self.project_state(t, y)?;
+                Ok(true)
+            }
+            Stabilisation::None | Stabilisation::Baumgarte { .. } => Ok(false),
+        }
+    }
+
+    /// The absolute-power integral is not smooth (|P| has kinks where P
+    /// changes sign) and only scales the energy residual: keep it out of
+    /// error control.
+    fn error_controlled(&self) -> usize {
+        state::E_EXCHANGED
+    }
+}
+
+#[cfg(test)]
+mod tests;

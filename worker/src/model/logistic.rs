@@ -1,0 +1,65 @@
+//! The logistic map x_{n+1} = r x_n (1 - x_n) (model.md section 2; the
+//! paper calls r "k"). A map, not a flow: it is iterated, not integrated.
+
+use super::{ModelError, finite};
+
+/// The logistic map's growth rate and starting value.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Logistic {
+    /// Growth rate r, in [0, 4] so that [0, 1] maps into itself.
+    pub r: f64,
+    /// Starting value x_0 in [0, 1].
+    pub x0: f64,
+}
+
+impl Default for Logistic {
+    fn default() -> Self {
+        Logistic { r: 3.83, x0: 0.1 }
+    }
+}
+
+impl Logistic {
+    /// Checks r in [0, 4] and x0 in [0, 1]: outside them the iterates escape
+    /// to infinity, which is not the logistic map anyone studies.
+    pub fn validated(self) -> Result<Self, ModelError> {
+        finite("r", self.r)?;
+        finite("x0", self.x0)?;
+        if !(0.0..=4.0).contains(&self.r) {
+            return Err(ModelError::InvalidParameter {
+                name: "r",
+                value: self.r,
+                reason: "must lie in [0, 4] (outside it the iterates escape [0, 1])",
+            });
+        }
+        if !(0.0..=1.0).contains(&self.x0) {
+            return Err(ModelError::InvalidParameter {
+                name: "x0",
+                value: self.x0,
+                reason: "must lie in [0, 1]",
+            });
+        }
+        Ok(self)
+    }
+
+    /// One iteration.
+    #[inline]
+    pub fn next(&self, x: f64) -> f64 {
+        self.r * x * (1.0 - x)
+    }
+
+    /// Observable names of the v1 contract.
+    pub const OBSERVABLES: &'static [&'static str] = &["n", "x"];
+
+    /// Iterates: drops `transient` iterates after x0, then calls `sample`
+    /// with (n, x_n) for the next `count` iterates.
+    pub fn iterate(&self, transient: u64, count: u64, mut sample: impl FnMut(u64, f64)) {
+        let mut x = self.x0;
+        for _ in 0..transient {
+            x = self.next(x);
+        }
+        for i in 0..count {
+            sample(transient + i, x);
+            x = self.next(x);
+        }
+    }
+}
