@@ -12,3 +12,4 @@ pub mod integrate;
 pub mod metric;
 pub mod model;
 pub mod simulate;
+pub mod study;

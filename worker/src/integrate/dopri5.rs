@@ -43,43 +43,46 @@ impl Default for Dopri5Options {
 }
 
 impl Dopri5Options {
-    pub(super) fn validate(&self) -> Result<(), IntegrateError> {
-        let bad = |name, value, reason| {
-            Err(IntegrateError::InvalidSetting {
-                name,
-                value,
-                reason,
-            })
-        };
+    /// Checks the settings; on failure names the setting and the reason.
+    pub fn check(&self) -> Result<(), (&'static str, &'static str)> {
         if !(self.rtol.is_finite() && self.rtol > 0.0 && self.rtol < 1.0) {
-            return bad("rtol", self.rtol, "must be in (0, 1)");
+            return Err(("rtol", "must be in (0, 1)"));
         }
         if !(self.rtol >= 1e-14) {
-            return bad(
-                "rtol",
-                self.rtol,
-                "below 1e-14 is beneath double-precision round-off",
-            );
+            return Err(("rtol", "below 1e-14 is beneath double-precision round-off"));
         }
         if !(self.atol.is_finite() && self.atol > 0.0) {
-            return bad("atol", self.atol, "must be a positive finite number");
+            return Err(("atol", "must be a positive finite number"));
         }
         if let Some(h) = self.initial_step
             && !(h.is_finite() && h > 0.0)
         {
-            return bad("initial_step", h, "must be a positive finite number");
+            return Err(("initial_step", "must be a positive finite number"));
         }
         if !(self.min_step >= 0.0 && self.min_step.is_finite()) {
-            return bad(
-                "min_step",
-                self.min_step,
-                "must be a non-negative finite number",
-            );
+            return Err(("min_step", "must be a non-negative finite number"));
         }
         if !(self.max_step > self.min_step) {
-            return bad("max_step", self.max_step, "must exceed min_step");
+            return Err(("max_step", "must exceed min_step"));
         }
         Ok(())
+    }
+
+    pub(super) fn validate(&self) -> Result<(), IntegrateError> {
+        self.check().map_err(|(name, reason)| {
+            let value = match name {
+                "rtol" => self.rtol,
+                "atol" => self.atol,
+                "initial_step" => self.initial_step.unwrap_or(f64::NAN),
+                "min_step" => self.min_step,
+                _ => self.max_step,
+            };
+            IntegrateError::InvalidSetting {
+                name,
+                value,
+                reason,
+            }
+        })
     }
 }
 

@@ -6,12 +6,16 @@
 //! F is what the paper sweeps. The forcing period 2 pi / w defines the
 //! stroboscopic (Poincare) section.
 
+use super::five_bar::ParameterInfo;
 use super::{ModelError, finite, non_negative, positive};
 use crate::integrate::OdeSystem;
+use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
-/// The Duffing oscillator's coefficients and initial state.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// The Duffing oscillator's coefficients and initial state; as a job states
+/// it, every field optional with the paper's defaults.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct Duffing {
     /// Damping coefficient r.
     pub r: f64,
@@ -20,6 +24,7 @@ pub struct Duffing {
     /// Cubic stiffness s.
     pub s: f64,
     /// Forcing amplitude F.
+    #[serde(rename = "F")]
     pub f: f64,
     /// Forcing angular frequency w (rad per time unit).
     pub w: f64,
@@ -44,6 +49,52 @@ impl Default for Duffing {
 }
 
 impl Duffing {
+    /// The parameters a job may set (and a sweep or swarm may vary).
+    pub const PARAMETERS: &'static [ParameterInfo] = &[
+        ParameterInfo {
+            name: "r",
+            unit: "1",
+            default: Some(1.0),
+            description: "damping coefficient",
+        },
+        ParameterInfo {
+            name: "k",
+            unit: "1",
+            default: Some(1.0),
+            description: "linear stiffness (k > 0: double well)",
+        },
+        ParameterInfo {
+            name: "s",
+            unit: "1",
+            default: Some(5.0),
+            description: "cubic stiffness",
+        },
+        ParameterInfo {
+            name: "F",
+            unit: "1",
+            default: Some(0.465),
+            description: "forcing amplitude",
+        },
+        ParameterInfo {
+            name: "w",
+            unit: "rad per time unit",
+            default: Some(1.0),
+            description: "forcing frequency",
+        },
+        ParameterInfo {
+            name: "x0",
+            unit: "1",
+            default: Some(0.0),
+            description: "initial displacement",
+        },
+        ParameterInfo {
+            name: "y0",
+            unit: "1",
+            default: Some(0.0),
+            description: "initial velocity",
+        },
+    ];
+
     /// Checks the coefficients: all finite, damping not negative, forcing
     /// frequency positive (it defines the Poincare period).
     pub fn validated(self) -> Result<Self, ModelError> {

@@ -165,6 +165,212 @@ impl Default for FiveBarParams {
     }
 }
 
+/// The five-bar as a job states it: every parameter optional, defaults from
+/// Table 1. A link's mass and inertia follow its length (in proportion to
+/// Table 1's values, which share one mass and one inertia per metre) unless
+/// they are given; `total_length` couples l2 = total_length - l3, the
+/// paper's l2 = 0.48 - l3.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FiveBarConfig {
+    pub l1: Option<f64>,
+    pub l2: Option<f64>,
+    pub l3: Option<f64>,
+    pub m1: Option<f64>,
+    pub m2: Option<f64>,
+    pub m3: Option<f64>,
+    pub m4: Option<f64>,
+    pub j1: Option<f64>,
+    pub j2: Option<f64>,
+    pub j3: Option<f64>,
+    pub omega_rpm: Option<f64>,
+    pub torque2: Option<f64>,
+    pub torque3: Option<f64>,
+    pub slider_viscous: Option<f64>,
+    pub slider_coulomb: Option<f64>,
+    pub coulomb_velocity: Option<f64>,
+    pub joint_viscous: Option<f64>,
+    pub total_length: Option<f64>,
+}
+
+/// A model parameter as `/v1/models` describes it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ParameterInfo {
+    pub name: &'static str,
+    pub unit: &'static str,
+    /// `None` where the default is derived (a mass from its length...).
+    pub default: Option<f64>,
+    pub description: &'static str,
+}
+
+impl FiveBarConfig {
+    /// The parameters a job may set (and a sweep or swarm may vary).
+    pub const PARAMETERS: &'static [ParameterInfo] = &[
+        ParameterInfo {
+            name: "l1",
+            unit: "m",
+            default: Some(0.14),
+            description: "crank length",
+        },
+        ParameterInfo {
+            name: "l2",
+            unit: "m",
+            default: Some(0.32),
+            description: "coupler length (total_length - l3 when total_length is given)",
+        },
+        ParameterInfo {
+            name: "l3",
+            unit: "m",
+            default: Some(0.16),
+            description: "rocker length",
+        },
+        ParameterInfo {
+            name: "m1",
+            unit: "kg",
+            default: None,
+            description: "crank mass (follows l1: 0.131 kg at 0.14 m)",
+        },
+        ParameterInfo {
+            name: "m2",
+            unit: "kg",
+            default: None,
+            description: "coupler mass (follows l2: 0.9375 kg/m)",
+        },
+        ParameterInfo {
+            name: "m3",
+            unit: "kg",
+            default: None,
+            description: "rocker mass (follows l3: 0.9375 kg/m)",
+        },
+        ParameterInfo {
+            name: "m4",
+            unit: "kg",
+            default: Some(0.698),
+            description: "slider mass",
+        },
+        ParameterInfo {
+            name: "j1",
+            unit: "kg m^2",
+            default: None,
+            description: "crank inertia about its centre (follows l1)",
+        },
+        ParameterInfo {
+            name: "j2",
+            unit: "kg m^2",
+            default: None,
+            description: "coupler inertia about its centre (follows l2: 3.3456e-4 kg m)",
+        },
+        ParameterInfo {
+            name: "j3",
+            unit: "kg m^2",
+            default: None,
+            description: "rocker inertia about its centre (follows l3: 3.3456e-4 kg m)",
+        },
+        ParameterInfo {
+            name: "omega_rpm",
+            unit: "r/min",
+            default: Some(300.0),
+            description: "crank speed",
+        },
+        ParameterInfo {
+            name: "torque2",
+            unit: "N m",
+            default: Some(0.0),
+            description: "constant torque Mr2 on link 2",
+        },
+        ParameterInfo {
+            name: "torque3",
+            unit: "N m",
+            default: Some(0.0),
+            description: "constant torque Mr3 on link 3",
+        },
+        ParameterInfo {
+            name: "slider_viscous",
+            unit: "N s/m",
+            default: Some(0.0),
+            description: "viscous friction on the slider",
+        },
+        ParameterInfo {
+            name: "slider_coulomb",
+            unit: "N",
+            default: Some(0.0),
+            description: "Coulomb friction on the slider, smoothed as F tanh(v / coulomb_velocity)",
+        },
+        ParameterInfo {
+            name: "coulomb_velocity",
+            unit: "m/s",
+            default: Some(0.01),
+            description: "speed below which Coulomb friction is smoothed",
+        },
+        ParameterInfo {
+            name: "joint_viscous",
+            unit: "N m s",
+            default: Some(0.0),
+            description: "viscous friction in each revolute joint",
+        },
+        ParameterInfo {
+            name: "total_length",
+            unit: "m",
+            default: None,
+            description: "when given, l2 = total_length - l3",
+        },
+    ];
+
+    /// Resolves the defaults and builds the mechanism's parameters
+    /// (validated by [`FiveBar::new`]).
+    pub fn resolve(&self, stabilisation: Stabilisation) -> Result<FiveBarParams, ModelError> {
+        let table = FiveBarParams::default();
+        let l1 = self.l1.unwrap_or(table.l1);
+        let l3 = self.l3.unwrap_or(table.l3);
+        let l2 = match (self.l2, self.total_length) {
+            (Some(_), Some(total)) => {
+                return Err(ModelError::InvalidParameter {
+                    name: "total_length",
+                    value: total,
+                    reason: "give either l2 or total_length (which sets l2 = total_length - l3), not both",
+                });
+            }
+            (Some(l2), None) => l2,
+            (None, Some(total)) => {
+                let l2 = finite("total_length", total)? - l3;
+                if !(l2 > 0.0) {
+                    return Err(ModelError::InvalidParameter {
+                        name: "total_length",
+                        value: total,
+                        reason: "must exceed l3 (l2 = total_length - l3 must be positive)",
+                    });
+                }
+                l2
+            }
+            (None, None) => table.l2,
+        };
+        // In proportion to Table 1, so the defaults are Table 1 exactly.
+        let follow = |given: Option<f64>, table_value: f64, length: f64, table_length: f64| {
+            given.unwrap_or(table_value * length / table_length)
+        };
+        Ok(FiveBarParams {
+            l1,
+            l2,
+            l3,
+            m1: follow(self.m1, table.m1, l1, table.l1),
+            m2: follow(self.m2, table.m2, l2, table.l2),
+            m3: follow(self.m3, table.m3, l3, table.l3),
+            m4: self.m4.unwrap_or(table.m4),
+            j1: follow(self.j1, table.j1, l1, table.l1),
+            j2: follow(self.j2, table.j2, l2, table.l2),
+            j3: follow(self.j3, table.j3, l3, table.l3),
+            omega_rpm: self.omega_rpm.unwrap_or(table.omega_rpm),
+            torque2: self.torque2.unwrap_or(0.0),
+            torque3: self.torque3.unwrap_or(0.0),
+            slider_viscous: self.slider_viscous.unwrap_or(0.0),
+            slider_coulomb: self.slider_coulomb.unwrap_or(0.0),
+            coulomb_velocity: self.coulomb_velocity.unwrap_or(table.coulomb_velocity),
+            joint_viscous: self.joint_viscous.unwrap_or(0.0),
+            stabilisation,
+        })
+    }
+}
+
 /// Accelerations and multipliers at one state.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Dynamics {

@@ -1,10 +1,14 @@
 //! The logistic map x_{n+1} = r x_n (1 - x_n) (model.md section 2; the
 //! paper calls r "k"). A map, not a flow: it is iterated, not integrated.
 
+use super::five_bar::ParameterInfo;
 use super::{ModelError, finite};
+use serde::{Deserialize, Serialize};
 
-/// The logistic map's growth rate and starting value.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// The logistic map's growth rate and starting value; as a job states it,
+/// both optional with the paper's defaults.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct Logistic {
     /// Growth rate r, in [0, 4] so that [0, 1] maps into itself.
     pub r: f64,
@@ -19,6 +23,22 @@ impl Default for Logistic {
 }
 
 impl Logistic {
+    /// The parameters a job may set (and a sweep or swarm may vary).
+    pub const PARAMETERS: &'static [ParameterInfo] = &[
+        ParameterInfo {
+            name: "r",
+            unit: "1",
+            default: Some(3.83),
+            description: "growth rate (the paper's k)",
+        },
+        ParameterInfo {
+            name: "x0",
+            unit: "1",
+            default: Some(0.1),
+            description: "starting value",
+        },
+    ];
+
     /// Checks r in [0, 4] and x0 in [0, 1]: outside them the iterates escape
     /// to infinity, which is not the logistic map anyone studies.
     pub fn validated(self) -> Result<Self, ModelError> {
@@ -48,7 +68,8 @@ impl Logistic {
     }
 
     /// Observable names of the v1 contract.
-    pub const OBSERVABLES: &'static [&'static str] = &["n", "x"];
+    /// `x_next` is x_{n+1}, for the delay embedding (x_n, x_{n+1}).
+    pub const OBSERVABLES: &'static [&'static str] = &["n", "x", "x_next"];
 
     /// Iterates: drops `transient` iterates after x0, then calls `sample`
     /// with (n, x_n) for the next `count` iterates.

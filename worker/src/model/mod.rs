@@ -11,7 +11,7 @@ pub mod five_bar;
 pub mod logistic;
 
 pub use duffing::Duffing;
-pub use five_bar::{FiveBar, FiveBarParams, Stabilisation};
+pub use five_bar::{FiveBar, FiveBarConfig, FiveBarParams, ParameterInfo, Stabilisation};
 pub use logistic::Logistic;
 
 /// Why a model cannot be built or evaluated.

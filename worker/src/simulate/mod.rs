@@ -15,7 +15,7 @@
 
 mod sampling;
 
-pub use sampling::{SampleGrid, Sampling, TimeWindow};
+pub use sampling::{SampleGrid, Sampling, TimeWindow, map_grid};
 
 use crate::control::{CancelToken, NoProgress, Progress};
 use crate::integrate::{IntegrateError, Method, OdeSystem, Solver, StepStats};
@@ -246,7 +246,7 @@ fn run_map(
     cancel: &CancelToken,
     progress: &dyn Progress,
 ) -> Result<Diagnostics, SimulateError> {
-    let (transient, stride, count) = sampling::map_grid(&spec.window, &spec.sampling)?;
+    let (transient, stride, count) = map_grid(&spec.window, &spec.sampling)?;
     let mut x = map.x0;
     let mut n: u64 = 0;
     let last = transient + stride * count.saturating_sub(1);
@@ -262,7 +262,11 @@ fn run_map(
             }
         }
         for (col, name) in columns.iter_mut().zip(&spec.observables) {
-            col.push(if name == "n" { n as f64 } else { x });
+            col.push(match name.as_str() {
+                "n" => n as f64,
+                "x_next" => map.next(x),
+                _ => x,
+            });
         }
     }
     progress.report(PROGRESS_TOTAL, PROGRESS_TOTAL);

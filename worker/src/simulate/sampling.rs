@@ -134,7 +134,7 @@ impl SampleGrid {
 }
 
 /// The grid of a map: (iterates dropped, stride, samples kept).
-pub(super) fn map_grid(
+pub fn map_grid(
     window: &TimeWindow,
     sampling: &Sampling,
 ) -> Result<(u64, u64, u64), SimulateError> {

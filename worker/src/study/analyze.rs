@@ -1,0 +1,327 @@
+//! The analyze job: L of measured data, so a lab's phase portrait is scored
+//! exactly like a simulation's.
+//!
+//! Either the points are given, or a displacement series x(t) is, and the
+//! velocity is estimated from it. The estimator is a local polynomial
+//! least-squares fit (a Savitzky-Golay filter generalised to uneven time
+//! stamps): around each sample, a polynomial of degree 2 (by default) is
+//! fitted to the `window` nearest samples in time order, in the samples'
+//! own time stamps, and its derivative is taken at the sample's time. Lab
+//! data have uneven stamps (a grating ruler read by a polling loop) and
+//! noise: a finite difference amplifies noise by 1/dt and assumes even
+//! spacing, whereas the fit uses the true stamps and averages the noise
+//! over the window, while a quadratic keeps the estimate unbiased where the
+//! motion curves. Near the ends the window is shifted inwards so that it
+//! keeps its size.
+
+use super::error::{SpecError, deserialize, join};
+use super::simulate::Portrait;
+use super::spec::Limits;
+use super::{JobError, RunContext};
+use crate::metric::uniformity::{
+    AxisScale, PointSet, Resolution, Uniformity, UniformityOptions, uniformity,
+};
+use nalgebra::{DMatrix, DVector};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SeriesWire {
+    t: Vec<f64>,
+    x: Vec<f64>,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct VelocityWire {
+    window: Option<usize>,
+    degree: Option<usize>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AnalyzeWire {
+    points: Option<Vec<Vec<f64>>>,
+    series: Option<SeriesWire>,
+    velocity: Option<VelocityWire>,
+    scale: Option<AxisScale>,
+    resolution: Option<f64>,
+}
+
+/// How velocities are estimated from a displacement series.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct VelocityEstimator {
+    /// Always `local_polynomial`.
+    pub method: &'static str,
+    /// Samples per local fit (odd).
+    pub window: usize,
+    /// Degree of the local polynomial.
+    pub degree: usize,
+}
+
+/// What is scored.
+#[derive(Debug, Clone, PartialEq)]
+pub enum AnalyzeInput {
+    Points {
+        dim: usize,
+        coords: Vec<f64>,
+    },
+    Series {
+        t: Vec<f64>,
+        x: Vec<f64>,
+        estimator: VelocityEstimator,
+    },
+}
+
+/// A checked analysis.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AnalyzePlan {
+    pub input: AnalyzeInput,
+    pub options: UniformityOptions,
+}
+
+/// The estimated velocity series.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct VelocityOut {
+    pub estimator: VelocityEstimator,
+    pub values: Vec<f64>,
+}
+
+/// The result of an analyze job.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AnalyzeResult {
+    pub kind: &'static str,
+    pub uniformity: Uniformity,
+    /// For a series: the (x, v) portrait that was scored.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub portrait: Option<Portrait>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub velocity: Option<VelocityOut>,
+}
+
+pub(super) fn parse(body: &Value, limits: &Limits) -> Result<AnalyzePlan, SpecError> {
+    let wire: AnalyzeWire = deserialize(body, "")?;
+    let resolution = match wire.resolution {
+        None => Resolution::default(),
+        Some(r) if r.is_finite() && r > 0.0 => Resolution::Absolute(r),
+        Some(_) => {
+            return Err(SpecError::new(
+                "/resolution",
+                "must be a positive finite number",
+            ));
+        }
+    };
+    let options = UniformityOptions {
+        scale: wire.scale.unwrap_or(AxisScale::Raw),
+        resolution,
+    };
+    let input = match (wire.points, wire.series) {
+        (Some(points), None) => {
+            if wire.velocity.is_some() {
+                return Err(SpecError::new(
+                    "/velocity",
+                    "applies to a `series`, not to `points`",
+                ));
+            }
+            if points.len() < 2 {
+                return Err(SpecError::new("/points", "needs at least 2 points"));
+            }
+            if points.len() > limits.max_analyze_points {
+                return Err(SpecError::new(
+                    "/points",
+                    format!(
+                        "{} points exceed the limit of {}",
+                        points.len(),
+                        limits.max_analyze_points
+                    ),
+                ));
+            }
+            let dim = points[0].len();
+            if dim == 0 {
+                return Err(SpecError::new(
+                    "/points/0",
+                    "a point needs at least one coordinate",
+                ));
+            }
+            let mut coords = Vec::with_capacity(points.len() * dim);
+            for (i, p) in points.iter().enumerate() {
+                if p.len() != dim {
+                    return Err(SpecError::new(
+                        join("/points", i),
+                        format!("has {} coordinates, the first point has {dim}", p.len()),
+                    ));
+                }
+                coords.extend_from_slice(p);
+            }
+            AnalyzeInput::Points { dim, coords }
+        }
+        (None, Some(series)) => {
+            let n = series.t.len();
+            if series.x.len() != n {
+                return Err(SpecError::new(
+                    "/series/x",
+                    format!("has {} values, `t` has {n}", series.x.len()),
+                ));
+            }
+            if n > limits.max_analyze_points {
+                return Err(SpecError::new(
+                    "/series",
+                    format!(
+                        "{n} samples exceed the limit of {}",
+                        limits.max_analyze_points
+                    ),
+                ));
+            }
+            for i in 1..n {
+                if !(series.t[i] > series.t[i - 1]) {
+                    return Err(SpecError::new(
+                        join("/series/t", i),
+                        "time stamps must increase strictly",
+                    ));
+                }
+            }
+            let v = wire.velocity.unwrap_or_default();
+            let degree = v.degree.unwrap_or(2);
+            if !(1..=4).contains(&degree) {
+                return Err(SpecError::new(
+                    "/velocity/degree",
+                    "must lie between 1 and 4",
+                ));
+            }
+            let window = v.window.unwrap_or(7);
+            if window.is_multiple_of(2) || window <= degree {
+                return Err(SpecError::new(
+                    "/velocity/window",
+                    "must be odd and larger than the degree",
+                ));
+            }
+            if n < window.max(2) {
+                return Err(SpecError::new(
+                    "/series/t",
+                    format!(
+                        "needs at least {} samples for a window of {window}",
+                        window.max(2)
+                    ),
+                ));
+            }
+            AnalyzeInput::Series {
+                t: series.t,
+                x: series.x,
+                estimator: VelocityEstimator {
+                    method: "local_polynomial",
+                    window,
+                    degree,
+                },
+            }
+        }
+        _ => {
+            return Err(SpecError::new(
+                "",
+                "give exactly one of `points` or `series`",
+            ));
+        }
+    };
+    Ok(AnalyzePlan { input, options })
+}
+
+/// The derivative of x at every t by local polynomial least squares.
+pub fn estimate_velocity(t: &[f64], x: &[f64], window: usize, degree: usize) -> Vec<f64> {
+    let n = t.len();
+    let half = window / 2;
+    (0..n)
+        .map(|i| {
+            let start = i.saturating_sub(half).min(n - window);
+            let t0 = t[i];
+            // Time relative to the sample and scaled by the window's span
+            // keeps the normal equations well conditioned.
+            let span = (t[start + window - 1] - t[start]).max(f64::MIN_POSITIVE);
+            let a = DMatrix::from_fn(window, degree + 1, |r, c| {
+                ((t[start + r] - t0) / span).powi(c as i32)
+            });
+            let b = DVector::from_fn(window, |r, _| x[start + r]);
+            // Least squares through the SVD: robust to clustered stamps.
+            match a.svd(true, true).solve(&b, 1e-12) {
+                Ok(coef) => coef[1] / span,
+                Err(_) => 0.0,
+            }
+        })
+        .collect()
+}
+
+pub(super) fn run(plan: &AnalyzePlan, context: &RunContext<'_>) -> Result<AnalyzeResult, JobError> {
+    let failed = |e: crate::metric::uniformity::MetricError| JobError::Failed {
+        reason: e.to_string(),
+    };
+    let result = match &plan.input {
+        AnalyzeInput::Points { dim, coords } => {
+            let set = PointSet::new(*dim, coords.clone()).map_err(failed)?;
+            AnalyzeResult {
+                kind: "analyze",
+                uniformity: uniformity(&set, &plan.options).map_err(failed)?,
+                portrait: None,
+                velocity: None,
+            }
+        }
+        AnalyzeInput::Series { t, x, estimator } => {
+            let v = estimate_velocity(t, x, estimator.window, estimator.degree);
+            let coords: Vec<f64> = x.iter().zip(&v).flat_map(|(a, b)| [*a, *b]).collect();
+            let set = PointSet::new(2, coords).map_err(failed)?;
+            AnalyzeResult {
+                kind: "analyze",
+                uniformity: uniformity(&set, &plan.options).map_err(failed)?,
+                portrait: Some(Portrait {
+                    axes: vec!["x".into(), "x_dot".into()],
+                    units: vec!["1".into(), "1/s".into()],
+                    points: x.iter().zip(&v).map(|(a, b)| vec![*a, *b]).collect(),
+                }),
+                velocity: Some(VelocityOut {
+                    estimator: *estimator,
+                    values: v,
+                }),
+            }
+        }
+    };
+    context.progress.report(1, 1);
+    Ok(result)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn velocity_of_a_sine_with_uneven_stamps_and_noise() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut t = vec![0.0];
+        for _ in 1..2000 {
+            let last = *t.last().expect("non-empty");
+            t.push(last + 0.004 + 0.004 * rng.random::<f64>());
+        }
+        let clean: Vec<f64> = t.iter().map(|s| (2.0 * s).sin()).collect();
+        // Exact data: the quadratic fit's error is O(h^2) relative.
+        let v = estimate_velocity(&t, &clean, 7, 2);
+        let worst = t[10..1990]
+            .iter()
+            .zip(&v[10..1990])
+            .map(|(s, e)| (e - 2.0 * (2.0 * s).cos()).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-3, "exact data: {worst}");
+        // Noise of 1e-4 on a unit signal: a central difference over ~6 ms
+        // would err by ~1e-4 / 6e-3 ~ 2e-2; a 21-sample fit averages it down.
+        let noisy: Vec<f64> = clean
+            .iter()
+            .map(|x| x + 1e-4 * (rng.random::<f64>() - 0.5) * 3.46)
+            .collect();
+        let v = estimate_velocity(&t, &noisy, 21, 2);
+        let rms = (t[20..1980]
+            .iter()
+            .zip(&v[20..1980])
+            .map(|(s, e)| (e - 2.0 * (2.0 * s).cos()).powi(2))
+            .sum::<f64>()
+            / 1960.0)
+            .sqrt();
+        assert!(rms < 3e-3, "noisy data: rms error {rms}");
+    }
+}

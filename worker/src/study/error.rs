@@ -1,0 +1,76 @@
+//! Field-level errors in job specs.
+//!
+//! A spec is checked completely before any work starts, and every problem is
+//! reported with the JSON Pointer (RFC 6901) of the field that caused it, so
+//! a client can highlight the exact input and the server can put the list
+//! straight into an RFC 9457 problem body.
+
+use serde::Serialize;
+
+/// One problem with one field.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct FieldError {
+    /// JSON Pointer to the offending field, e.g. `/model/l3`.
+    pub pointer: String,
+    /// What is wrong, in words a researcher understands.
+    pub reason: String,
+}
+
+/// Everything wrong with a spec (at least one entry).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{}", .errors.iter().map(|e| format!("{}: {}", if e.pointer.is_empty() { "/" } else { &e.pointer }, e.reason)).collect::<Vec<_>>().join("; "))]
+pub struct SpecError {
+    pub errors: Vec<FieldError>,
+}
+
+impl SpecError {
+    pub fn new(pointer: impl Into<String>, reason: impl Into<String>) -> Self {
+        SpecError {
+            errors: vec![FieldError {
+                pointer: pointer.into(),
+                reason: reason.into(),
+            }],
+        }
+    }
+}
+
+/// Appends a reference token to a JSON Pointer, escaping as RFC 6901 says.
+pub fn join(pointer: &str, token: impl std::fmt::Display) -> String {
+    let token = token.to_string().replace('~', "~0").replace('/', "~1");
+    format!("{pointer}/{token}")
+}
+
+/// Deserialises `value` into `T`, turning serde's error into a field error
+/// whose pointer is `prefix` plus the path serde had reached (and, for an
+/// unknown field, the field itself).
+pub fn deserialize<T: serde::de::DeserializeOwned>(
+    value: &serde_json::Value,
+    prefix: &str,
+) -> Result<T, SpecError> {
+    serde_path_to_error::deserialize::<_, T>(value).map_err(|e| {
+        let mut pointer = prefix.to_string();
+        for segment in e.path().iter() {
+            use serde_path_to_error::Segment;
+            match segment {
+                Segment::Seq { index } => pointer = join(&pointer, index),
+                Segment::Map { key } | Segment::Enum { variant: key } => {
+                    pointer = join(&pointer, key)
+                }
+                Segment::Unknown => {}
+            }
+        }
+        let message = e.into_inner().to_string();
+        // serde names an unknown field only in its message.
+        if let Some(rest) = message.strip_prefix("unknown field `")
+            && let Some(field) = rest.split('`').next()
+            && !pointer.ends_with(&join("", field))
+        {
+            pointer = join(&pointer, field);
+        }
+        let reason = match message.find(" at line ") {
+            Some(i) => message[..i].to_string(),
+            None => message,
+        };
+        SpecError::new(pointer, reason)
+    })
+}

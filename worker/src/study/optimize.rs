@@ -1,0 +1,325 @@
+//! The optimize job: a particle swarm over bounded model parameters that
+//! minimises or maximises L (the paper's section 4).
+//!
+//! Each evaluation is a full simulation of the base spec with the
+//! particle's parameters set, scored by L; the evaluations of one
+//! generation run in parallel (see [`super::pso`] for why the result is
+//! still reproducible). Only small per-evaluation records are kept; the
+//! best point's portrait is recomputed at the end (simulations are
+//! deterministic, so this is the same portrait), which keeps memory flat
+//! for large swarms.
+
+use super::error::{SpecError, deserialize, join};
+use super::pso::{Generation, Goal, SwarmError, SwarmOptions, optimise};
+use super::simulate::{Portrait, evaluate_quietly};
+use super::spec::{
+    Limits, ModelType, SimulationPlan, find_parameter, parse_simulation, set_model_parameter,
+};
+use super::{JobError, RunContext};
+use crate::metric::uniformity::Uniformity;
+use crate::simulate::Diagnostics;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use std::collections::BTreeMap;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct BoundWire {
+    param: String,
+    min: f64,
+    max: f64,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SwarmWire {
+    particles: Option<usize>,
+    iterations: Option<usize>,
+    inertia: Option<f64>,
+    c1: Option<f64>,
+    c2: Option<f64>,
+    seed: Option<u64>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct OptimizeWire {
+    base: Value,
+    parameters: Vec<BoundWire>,
+    goal: Goal,
+    swarm: Option<SwarmWire>,
+}
+
+/// A bounded parameter.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Bound {
+    pub param: String,
+    pub unit: String,
+    pub min: f64,
+    pub max: f64,
+}
+
+/// A checked optimisation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OptimizePlan {
+    pub model_type: ModelType,
+    /// The base spec (JSON), into which each particle's parameters go.
+    base: Value,
+    limits: Limits,
+    pub parameters: Vec<Bound>,
+    pub goal: Goal,
+    pub swarm: SwarmOptions,
+}
+
+impl OptimizePlan {
+    pub fn evaluations(&self) -> usize {
+        self.swarm.particles * self.swarm.iterations
+    }
+
+    /// The simulation at one position of the swarm.
+    fn plan_at(&self, position: &[f64]) -> Result<SimulationPlan, SpecError> {
+        let mut spec = self.base.clone();
+        for (i, (bound, value)) in self.parameters.iter().zip(position).enumerate() {
+            set_model_parameter(
+                &mut spec,
+                &bound.param,
+                *value,
+                &join(&join("/parameters", i), "param"),
+            )?;
+        }
+        parse_simulation(&spec, "/base", &self.limits)
+    }
+}
+
+/// One evaluation as the result reports it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EvaluationOut {
+    pub iteration: usize,
+    pub particle: usize,
+    /// Parameter values in the order of `parameters`.
+    pub params: Vec<f64>,
+    #[serde(rename = "L", skip_serializing_if = "Option::is_none")]
+    pub l: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+/// The best point found.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BestOut {
+    pub params: BTreeMap<String, f64>,
+    #[serde(rename = "L")]
+    pub l: f64,
+    pub iteration: usize,
+    pub particle: usize,
+    pub uniformity: Uniformity,
+    pub diagnostics: Diagnostics,
+    pub portrait: Portrait,
+}
+
+/// The result of an optimize job.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct OptimizeResult {
+    pub kind: &'static str,
+    pub model: &'static str,
+    pub goal: Goal,
+    pub parameters: Vec<Bound>,
+    pub swarm: SwarmOptions,
+    pub best: BestOut,
+    pub history: Vec<Generation>,
+    pub evaluations: Vec<EvaluationOut>,
+}
+
+pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecError> {
+    let wire: OptimizeWire = deserialize(body, "")?;
+    let base = parse_simulation(&wire.base, "/base", limits)?;
+    let model_type = base.model_type;
+    if wire.parameters.is_empty() || wire.parameters.len() > 8 {
+        return Err(SpecError::new(
+            "/parameters",
+            "give one to eight parameters",
+        ));
+    }
+    let mut parameters = Vec::new();
+    for (i, b) in wire.parameters.iter().enumerate() {
+        let pointer = join("/parameters", i);
+        let info = find_parameter(model_type, &b.param, &join(&pointer, "param"))?;
+        if parameters.iter().any(|p: &Bound| p.param == b.param) {
+            return Err(SpecError::new(
+                join(&pointer, "param"),
+                "each parameter may appear once",
+            ));
+        }
+        if !(b.min.is_finite() && b.max.is_finite() && b.min < b.max) {
+            return Err(SpecError::new(
+                join(&pointer, "max"),
+                "need finite bounds with min < max",
+            ));
+        }
+        parameters.push(Bound {
+            param: b.param.clone(),
+            unit: info.unit.to_string(),
+            min: b.min,
+            max: b.max,
+        });
+    }
+    let s = wire.swarm.clone().unwrap_or_default();
+    let d = SwarmOptions::default();
+    let swarm = SwarmOptions {
+        particles: s.particles.unwrap_or(d.particles),
+        iterations: s.iterations.unwrap_or(d.iterations),
+        inertia: s.inertia.unwrap_or(d.inertia),
+        c1: s.c1.unwrap_or(d.c1),
+        c2: s.c2.unwrap_or(d.c2),
+        seed: s.seed.unwrap_or(d.seed),
+    };
+    if swarm.particles < 1 {
+        return Err(SpecError::new("/swarm/particles", "must be at least 1"));
+    }
+    if swarm.iterations < 1 {
+        return Err(SpecError::new("/swarm/iterations", "must be at least 1"));
+    }
+    if !(0.0..=1.5).contains(&swarm.inertia) {
+        return Err(SpecError::new("/swarm/inertia", "must lie in [0, 1.5]"));
+    }
+    for (name, c) in [("c1", swarm.c1), ("c2", swarm.c2)] {
+        if !(0.0..=4.0).contains(&c) {
+            return Err(SpecError::new(
+                join("/swarm", name),
+                "must lie in [0, 4] (the paper's range)",
+            ));
+        }
+    }
+    let evaluations = swarm.particles.saturating_mul(swarm.iterations);
+    if evaluations > limits.max_evaluations {
+        return Err(SpecError::new(
+            "/swarm",
+            format!(
+                "{evaluations} evaluations (particles x iterations) exceed the limit of {}",
+                limits.max_evaluations
+            ),
+        ));
+    }
+    let plan = OptimizePlan {
+        model_type,
+        base: wire.base,
+        limits: *limits,
+        parameters,
+        goal: wire.goal,
+        swarm,
+    };
+    // Every corner of the box must be a valid model (a length range that
+    // reaches a locking geometry is a spec error, not a run-time surprise).
+    let dim = plan.parameters.len();
+    for corner in 0..(1usize << dim) {
+        let position: Vec<f64> = plan
+            .parameters
+            .iter()
+            .enumerate()
+            .map(|(i, b)| if corner >> i & 1 == 1 { b.max } else { b.min })
+            .collect();
+        plan.plan_at(&position).map_err(|e| {
+            let at: Vec<String> = plan
+                .parameters
+                .iter()
+                .zip(&position)
+                .map(|(b, v)| format!("{} = {v}", b.param))
+                .collect();
+            let blame = plan
+                .parameters
+                .iter()
+                .position(|b| e.errors[0].pointer.ends_with(&format!("/{}", b.param)))
+                .unwrap_or(0);
+            SpecError::new(
+                join("/parameters", blame),
+                format!("at the corner {}: {}", at.join(", "), e.errors[0].reason),
+            )
+        })?;
+    }
+    Ok(plan)
+}
+
+type Payload = (Uniformity, Diagnostics);
+
+pub(super) fn run(
+    plan: &OptimizePlan,
+    context: &RunContext<'_>,
+) -> Result<OptimizeResult, JobError> {
+    let bounds: Vec<(f64, f64)> = plan.parameters.iter().map(|b| (b.min, b.max)).collect();
+    let total = plan.evaluations() as u64;
+    context.progress.report(0, total);
+    let objective = |position: &[f64]| -> Result<(f64, Payload), Option<String>> {
+        let sim = plan.plan_at(position).map_err(|e| Some(e.to_string()))?;
+        match evaluate_quietly(&sim, context.cancel) {
+            Ok((simulation, _, uniformity)) => {
+                Ok((uniformity.l, (uniformity, simulation.diagnostics)))
+            }
+            Err(e) if e.is_cancelled() => Err(None),
+            Err(e) => Err(Some(e.to_string())),
+        }
+    };
+    let on_evaluated = |done: usize| context.progress.report(done as u64, total);
+    let outcome = optimise(
+        &bounds,
+        plan.goal,
+        &plan.swarm,
+        context.cancel,
+        objective,
+        &on_evaluated,
+    )
+    .map_err(|SwarmError::Cancelled| JobError::Cancelled)?;
+    let Some(best_index) = outcome.best else {
+        let first = outcome
+            .evaluations
+            .iter()
+            .find_map(|e| e.outcome.as_ref().err())
+            .cloned()
+            .unwrap_or_default();
+        return Err(JobError::Failed {
+            reason: format!("every evaluation failed; the first: {first}"),
+        });
+    };
+    let best = &outcome.evaluations[best_index];
+    let Ok((l, (uniformity, diagnostics))) = &best.outcome else {
+        return Err(JobError::Failed {
+            reason: "the best evaluation has no value".to_string(),
+        });
+    };
+    let best_plan = plan.plan_at(&best.position).map_err(JobError::Invalid)?;
+    let (_, portrait, _) =
+        evaluate_quietly(&best_plan, context.cancel).map_err(|e| e.into_job_error())?;
+    context.progress.report(total, total);
+    Ok(OptimizeResult {
+        kind: "optimize",
+        model: plan.model_type.name(),
+        goal: plan.goal,
+        parameters: plan.parameters.clone(),
+        swarm: plan.swarm,
+        best: BestOut {
+            params: plan
+                .parameters
+                .iter()
+                .map(|b| b.param.clone())
+                .zip(best.position.iter().copied())
+                .collect(),
+            l: *l,
+            iteration: best.iteration,
+            particle: best.particle,
+            uniformity: uniformity.clone(),
+            diagnostics: diagnostics.clone(),
+            portrait,
+        },
+        history: outcome.history,
+        evaluations: outcome
+            .evaluations
+            .iter()
+            .map(|e| EvaluationOut {
+                iteration: e.iteration,
+                particle: e.particle,
+                params: e.position.clone(),
+                l: e.outcome.as_ref().ok().map(|o| o.0),
+                error: e.outcome.as_ref().err().cloned(),
+            })
+            .collect(),
+    })
+}

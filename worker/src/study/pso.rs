@@ -1,0 +1,384 @@
+//! Particle swarm optimisation (model.md section 5, the paper's Table 2).
+//!
+//! v <- w v + c1 r1 (p_best - x) + c2 r2 (g_best - x);  x <- x + v, with r1
+//! and r2 uniform in [0, 1) per particle and dimension. Shaped for
+//! reproducibility: every random number is drawn on the calling thread, in
+//! a fixed order, from a ChaCha8 stream seeded by the spec; only the
+//! objective evaluations of one iteration run in parallel, and their results
+//! are folded into the personal and global bests in particle order. So the
+//! same seed gives the same swarm on any number of threads.
+//!
+//! Bounds: a coordinate that leaves its interval is clamped to the wall and
+//! that velocity component is zeroed (the particle stops at the wall rather
+//! than bouncing), and speeds are capped at the width of the interval so
+//! one wild step cannot fling the swarm against the walls. A failed
+//! evaluation (a diverging simulation) scores worst and can never become a
+//! best.
+
+use crate::control::CancelToken;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Which way the objective is pushed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Goal {
+    Minimize,
+    Maximize,
+}
+
+/// The swarm's settings (Table 2's names).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SwarmOptions {
+    pub particles: usize,
+    /// Generations, the first being the random initial swarm.
+    pub iterations: usize,
+    /// Inertia factor w.
+    pub inertia: f64,
+    /// Acceleration towards the particle's own best.
+    pub c1: f64,
+    /// Acceleration towards the swarm's best.
+    pub c2: f64,
+    pub seed: u64,
+}
+
+impl Default for SwarmOptions {
+    /// The paper's 10 particles and 10 generations, with the constriction
+    /// coefficients of Clerc and Kennedy (w = 0.7298, c1 = c2 = 1.49618).
+    fn default() -> Self {
+        SwarmOptions {
+            particles: 10,
+            iterations: 10,
+            inertia: 0.7298,
+            c1: 1.49618,
+            c2: 1.49618,
+            seed: 1,
+        }
+    }
+}
+
+/// One objective evaluation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Evaluation<T> {
+    pub iteration: usize,
+    pub particle: usize,
+    pub position: Vec<f64>,
+    /// The objective value, or why it could not be computed.
+    pub outcome: Result<(f64, T), String>,
+}
+
+/// One generation's summary.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Generation {
+    pub iteration: usize,
+    /// Best value found so far (after this generation); null until a
+    /// successful evaluation.
+    pub best: Option<f64>,
+    /// Mean of this generation's successful values.
+    pub mean: Option<f64>,
+    /// Evaluations of this generation that failed.
+    pub failed: usize,
+}
+
+/// The swarm's answer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SwarmOutcome<T> {
+    /// Index into `evaluations` of the best one; `None` if all failed.
+    pub best: Option<usize>,
+    pub history: Vec<Generation>,
+    pub evaluations: Vec<Evaluation<T>>,
+}
+
+/// Why the swarm stopped without an answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum SwarmError {
+    #[error("cancelled")]
+    Cancelled,
+}
+
+/// Runs the swarm. `objective` returns the value (and any payload worth
+/// keeping, such as a portrait) or an error string; it may also report
+/// `Err(None)` for cancellation. `on_evaluated` is told the number of
+/// evaluations finished so far.
+pub fn optimise<T: Send, F>(
+    bounds: &[(f64, f64)],
+    goal: Goal,
+    options: &SwarmOptions,
+    cancel: &CancelToken,
+    objective: F,
+    on_evaluated: &(dyn Fn(usize) + Sync),
+) -> Result<SwarmOutcome<T>, SwarmError>
+where
+    F: Fn(&[f64]) -> Result<(f64, T), Option<String>> + Sync,
+{
+    let dim = bounds.len();
+    let n = options.particles;
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
+    let sign = match goal {
+        Goal::Minimize => 1.0,
+        Goal::Maximize => -1.0,
+    };
+    let mut x: Vec<Vec<f64>> = (0..n)
+        .map(|_| {
+            bounds
+                .iter()
+                .map(|&(lo, hi)| rng.random_range(lo..=hi))
+                .collect()
+        })
+        .collect();
+    let mut v: Vec<Vec<f64>> = (0..n)
+        .map(|_| {
+            bounds
+                .iter()
+                .map(|&(lo, hi)| 0.1 * (hi - lo) * rng.random_range(-1.0..=1.0))
+                .collect()
+        })
+        .collect();
+    let mut personal_best: Vec<Option<(f64, Vec<f64>)>> = vec![None; n];
+    let mut global_best: Option<(f64, Vec<f64>, usize)> = None;
+    let mut evaluations: Vec<Evaluation<T>> = Vec::with_capacity(n * options.iterations);
+    let mut history = Vec::with_capacity(options.iterations);
+    let finished = std::sync::atomic::AtomicUsize::new(0);
+
+    for iteration in 0..options.iterations {
+        if iteration > 0 {
+            // Draw every random number of this generation first, in order.
+            let r: Vec<Vec<(f64, f64)>> = (0..n)
+                .map(|_| {
+                    (0..dim)
+                        .map(|_| (rng.random::<f64>(), rng.random::<f64>()))
+                        .collect()
+                })
+                .collect();
+            for p in 0..n {
+                for d in 0..dim {
+                    let (lo, hi) = bounds[d];
+                    let width = hi - lo;
+                    let (r1, r2) = r[p][d];
+                    let to_own = personal_best[p]
+                        .as_ref()
+                        .map_or(0.0, |(_, b)| b[d] - x[p][d]);
+                    let to_swarm = global_best.as_ref().map_or(0.0, |(_, b, _)| b[d] - x[p][d]);
+                    let mut vel = options.inertia * v[p][d]
+                        + options.c1 * r1 * to_own
+                        + options.c2 * r2 * to_swarm;
+                    vel = vel.clamp(-width, width);
+                    let mut pos = x[p][d] + vel;
+                    if pos < lo {
+                        pos = lo;
+                        vel = 0.0;
+                    } else if pos > hi {
+                        pos = hi;
+                        vel = 0.0;
+                    }
+                    x[p][d] = pos;
+                    v[p][d] = vel;
+                }
+            }
+        }
+        if cancel.is_cancelled() {
+            return Err(SwarmError::Cancelled);
+        }
+        let outcomes: Vec<Result<(f64, T), Option<String>>> = x
+            .par_iter()
+            .map(|position| {
+                let outcome = objective(position);
+                let done = finished.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                on_evaluated(done);
+                outcome
+            })
+            .collect();
+        let mut values = Vec::new();
+        let mut failed = 0;
+        for (p, outcome) in outcomes.into_iter().enumerate() {
+            let outcome = match outcome {
+                Err(None) => return Err(SwarmError::Cancelled),
+                Err(Some(reason)) => {
+                    failed += 1;
+                    Err(reason)
+                }
+                Ok((value, payload)) if value.is_finite() => {
+                    values.push(value);
+                    let score = sign * value;
+                    if personal_best[p].as_ref().is_none_or(|(b, _)| score < *b) {
+                        personal_best[p] = Some((score, x[p].clone()));
+                    }
+                    if global_best.as_ref().is_none_or(|(b, _, _)| score < *b) {
+                        global_best = Some((score, x[p].clone(), evaluations.len()));
+                    }
+                    Ok((value, payload))
+                }
+                Ok(_) => {
+                    failed += 1;
+                    Err("the objective is not finite".to_string())
+                }
+            };
+            evaluations.push(Evaluation {
+                iteration,
+                particle: p,
+                position: x[p].clone(),
+                outcome,
+            });
+        }
+        history.push(Generation {
+            iteration,
+            best: global_best.as_ref().map(|(score, _, _)| sign * score),
+            mean: (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64),
+            failed,
+        });
+    }
+    Ok(SwarmOutcome {
+        best: global_best.map(|(_, _, index)| index),
+        history,
+        evaluations,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(
+        f: fn(&[f64]) -> f64,
+        bounds: &[(f64, f64)],
+        goal: Goal,
+        options: SwarmOptions,
+    ) -> (Vec<f64>, f64) {
+        let out = optimise(
+            bounds,
+            goal,
+            &options,
+            &CancelToken::new(),
+            |x| Ok((f(x), ())),
+            &|_| {},
+        )
+        .expect("not cancelled");
+        let best = &out.evaluations[out.best.expect("a best")];
+        (best.position.clone(), best.outcome.as_ref().expect("ok").0)
+    }
+
+    fn sphere(x: &[f64]) -> f64 {
+        x.iter().map(|v| (v - 0.5) * (v - 0.5)).sum()
+    }
+
+    fn rastrigin(x: &[f64]) -> f64 {
+        10.0 * x.len() as f64
+            + x.iter()
+                .map(|v| v * v - 10.0 * (2.0 * std::f64::consts::PI * v).cos())
+                .sum::<f64>()
+    }
+
+    #[test]
+    fn finds_the_minimum_of_the_sphere() {
+        let options = SwarmOptions {
+            particles: 20,
+            iterations: 100,
+            ..SwarmOptions::default()
+        };
+        let (x, value) = run(sphere, &[(-5.0, 5.0), (-5.0, 5.0)], Goal::Minimize, options);
+        // Minimum 0 at (0.5, 0.5): the swarm converges geometrically.
+        assert!(value < 1e-8, "f = {value} at {x:?}");
+        assert!(x.iter().all(|v| (v - 0.5).abs() < 1e-4), "{x:?}");
+    }
+
+    #[test]
+    fn finds_the_global_minimum_of_rastrigin() {
+        let options = SwarmOptions {
+            particles: 40,
+            iterations: 100,
+            seed: 3,
+            ..SwarmOptions::default()
+        };
+        let (x, value) = run(
+            rastrigin,
+            &[(-5.12, 5.12), (-5.12, 5.12)],
+            Goal::Minimize,
+            options,
+        );
+        // The nearest local minima, at distance 1 from the origin, score
+        // about 1: below 1e-6 means the global basin was found and resolved.
+        assert!(value < 1e-6, "f = {value} at {x:?}");
+        assert!(x.iter().all(|v| v.abs() < 1e-4), "{x:?}");
+    }
+
+    #[test]
+    fn maximises_and_respects_bounds() {
+        let options = SwarmOptions {
+            particles: 10,
+            iterations: 30,
+            ..SwarmOptions::default()
+        };
+        // The sphere's maximum on the box is at a corner, on the walls.
+        let (x, value) = run(sphere, &[(-1.0, 3.0), (-3.0, 1.0)], Goal::Maximize, options);
+        assert!(
+            (value - (2.5f64.powi(2) + 3.5f64.powi(2))).abs() < 1e-9,
+            "{value} at {x:?}"
+        );
+        assert_eq!(x, vec![3.0, -3.0]);
+    }
+
+    #[test]
+    fn history_is_monotone_and_best_is_the_best_evaluation() {
+        let options = SwarmOptions {
+            particles: 8,
+            iterations: 12,
+            seed: 9,
+            ..SwarmOptions::default()
+        };
+        let out = optimise(
+            &[(-5.12, 5.12); 2],
+            Goal::Minimize,
+            &options,
+            &CancelToken::new(),
+            |x| Ok((rastrigin(x), ())),
+            &|_| {},
+        )
+        .expect("runs");
+        assert_eq!(out.evaluations.len(), 96);
+        let best = out.evaluations[out.best.expect("best")]
+            .outcome
+            .as_ref()
+            .expect("ok")
+            .0;
+        let min = out
+            .evaluations
+            .iter()
+            .filter_map(|e| e.outcome.as_ref().ok())
+            .map(|o| o.0)
+            .fold(f64::INFINITY, f64::min);
+        assert_eq!(best, min);
+        for pair in out.history.windows(2) {
+            assert!(pair[1].best <= pair[0].best);
+        }
+        assert_eq!(out.history.last().and_then(|g| g.best), Some(best));
+    }
+
+    #[test]
+    fn failed_evaluations_never_win() {
+        let options = SwarmOptions {
+            particles: 6,
+            iterations: 5,
+            ..SwarmOptions::default()
+        };
+        let out = optimise(
+            &[(0.0, 1.0)],
+            Goal::Minimize,
+            &options,
+            &CancelToken::new(),
+            |x| {
+                if x[0] < 0.5 {
+                    Err(Some("diverged".to_string()))
+                } else {
+                    Ok((x[0], ()))
+                }
+            },
+            &|_| {},
+        )
+        .expect("runs");
+        let best = &out.evaluations[out.best.expect("some succeed")];
+        assert!(best.position[0] >= 0.5);
+        assert!(out.history.iter().map(|g| g.failed).sum::<usize>() > 0);
+    }
+}

@@ -1,0 +1,138 @@
+//! The simulate job: one simulation, its portrait and its uniformity.
+
+use super::spec::{ModelType, PortraitPlan, SimulationPlan};
+use super::{JobError, RunContext};
+use crate::control::{CancelToken, NoProgress, Progress};
+use crate::metric::uniformity::{PointSet, Uniformity, uniformity};
+use crate::simulate::{Diagnostics, SimulateError, Simulation, simulate};
+use serde::{Deserialize, Serialize};
+
+/// A sampled observable with its unit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SeriesOut {
+    pub name: String,
+    pub unit: String,
+    pub values: Vec<f64>,
+}
+
+/// The phase portrait: one point per sample, coordinates in axis order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Portrait {
+    pub axes: Vec<String>,
+    pub units: Vec<String>,
+    pub points: Vec<Vec<f64>>,
+}
+
+/// The result of a simulate job.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SimulateResult {
+    pub kind: &'static str,
+    pub model: &'static str,
+    pub uniformity: Uniformity,
+    pub series: Vec<SeriesOut>,
+    pub portrait: Portrait,
+    pub diagnostics: Diagnostics,
+}
+
+/// Why one evaluation (a simulation and its score) failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EvaluationError {
+    #[error(transparent)]
+    Simulate(#[from] SimulateError),
+    #[error("the portrait cannot be scored: {0}")]
+    Metric(#[from] crate::metric::uniformity::MetricError),
+}
+
+impl EvaluationError {
+    /// Converts to a job error: cancellation stays cancellation.
+    pub fn into_job_error(self) -> JobError {
+        match self {
+            EvaluationError::Simulate(SimulateError::Cancelled { .. }) => JobError::Cancelled,
+            other => JobError::Failed {
+                reason: other.to_string(),
+            },
+        }
+    }
+
+    pub fn is_cancelled(&self) -> bool {
+        matches!(
+            self,
+            EvaluationError::Simulate(SimulateError::Cancelled { .. })
+        )
+    }
+}
+
+/// The portrait points of a finished simulation.
+pub fn portrait_of(simulation: &Simulation, plan: &PortraitPlan, model: ModelType) -> Portrait {
+    let columns: Vec<&[f64]> = plan
+        .axes
+        .iter()
+        .map(|a| simulation.series(a).unwrap_or(&[]))
+        .collect();
+    let n = columns.iter().map(|c| c.len()).min().unwrap_or(0);
+    Portrait {
+        axes: plan.axes.clone(),
+        units: plan
+            .axes
+            .iter()
+            .map(|a| model.unit(a).to_string())
+            .collect(),
+        points: (0..n)
+            .map(|i| columns.iter().map(|c| c[i]).collect())
+            .collect(),
+    }
+}
+
+/// L of a portrait.
+pub fn score(portrait: &Portrait, plan: &PortraitPlan) -> Result<Uniformity, EvaluationError> {
+    let dim = portrait.axes.len();
+    let coords: Vec<f64> = portrait.points.iter().flatten().copied().collect();
+    let set = PointSet::new(dim, coords)?;
+    Ok(uniformity(&set, &plan.options)?)
+}
+
+/// Simulates and scores, the unit of work of sweeps and swarms.
+pub fn evaluate(
+    plan: &SimulationPlan,
+    cancel: &CancelToken,
+    progress: &dyn Progress,
+) -> Result<(Simulation, Portrait, Uniformity), EvaluationError> {
+    let simulation = simulate(&plan.spec, cancel, progress)?;
+    let portrait = portrait_of(&simulation, &plan.portrait, plan.model_type);
+    let uniformity = score(&portrait, &plan.portrait)?;
+    Ok((simulation, portrait, uniformity))
+}
+
+pub(super) fn run(
+    plan: &SimulationPlan,
+    context: &RunContext<'_>,
+) -> Result<SimulateResult, JobError> {
+    let (simulation, portrait, uniformity) = evaluate(plan, context.cancel, context.progress)
+        .map_err(EvaluationError::into_job_error)?;
+    let series = simulation
+        .series
+        .into_iter()
+        .map(|s| SeriesOut {
+            unit: plan.model_type.unit(&s.name).to_string(),
+            name: s.name,
+            values: s.values,
+        })
+        .collect();
+    Ok(SimulateResult {
+        kind: "simulate",
+        model: plan.model_type.name(),
+        uniformity,
+        series,
+        portrait,
+        diagnostics: simulation.diagnostics,
+    })
+}
+
+/// Evaluates without progress, for sweeps and swarms (which report progress
+/// per evaluation instead).
+pub fn evaluate_quietly(
+    plan: &SimulationPlan,
+    cancel: &CancelToken,
+) -> Result<(Simulation, Portrait, Uniformity), EvaluationError> {
+    evaluate(plan, cancel, &NoProgress)
+}

@@ -1,0 +1,679 @@
+//! The v1 simulation spec: wire shape in, checked plan out.
+//!
+//! Parsing happens in two stages. Serde turns the JSON into wire structs
+//! whose fields are mostly optional (so the error for a wrong type names the
+//! field); then [`parse_simulation`] fills in the defaults of model.md and
+//! architecture.md, builds the model (which checks the physics), lays the
+//! sample grid, and checks the work against the [`Limits`]. Only the plan,
+//! never the wire struct, reaches the numerics.
+//!
+//! The model stays a JSON object until that second stage because sweeps and
+//! swarms vary model parameters by name: they set one field of the base's
+//! model object and parse the result again, so couplings (l2 from
+//! total_length, masses from lengths) behave exactly as if the user had
+//! written the varied spec by hand.
+
+use super::error::{SpecError, deserialize, join};
+use crate::integrate::{Dopri5Options, Method};
+use crate::metric::uniformity::{AxisScale, Resolution, UniformityOptions};
+use crate::model::{Duffing, FiveBar, FiveBarConfig, Logistic, ParameterInfo, Stabilisation};
+use crate::simulate::{Model, SampleGrid, Sampling, SimulationSpec, TimeWindow};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use std::f64::consts::PI;
+
+/// Bounds on the work one job may ask for. The server sets them from its
+/// configuration; `chaoslab run` uses the defaults.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Limits {
+    /// Points of one sweep.
+    pub max_sweep_points: usize,
+    /// Integration steps of one simulation (RK4: known in advance; the
+    /// adaptive method is stopped there).
+    pub max_steps_per_simulation: u64,
+    /// Samples kept by one simulation.
+    pub max_samples: usize,
+    /// Evaluations of one optimisation (particles x iterations).
+    pub max_evaluations: usize,
+    /// Points of one analysis.
+    pub max_analyze_points: usize,
+    /// Bifurcation values kept per sweep point.
+    pub max_bifurcation_points: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_sweep_points: 10_000,
+            max_steps_per_simulation: 50_000_000,
+            max_samples: 1_000_000,
+            max_evaluations: 10_000,
+            max_analyze_points: 10_000_000,
+            max_bifurcation_points: 10_000,
+        }
+    }
+}
+
+/// The model types of the v1 contract.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelType {
+    FiveBar,
+    Duffing,
+    Logistic,
+}
+
+impl ModelType {
+    pub const ALL: [ModelType; 3] = [ModelType::FiveBar, ModelType::Duffing, ModelType::Logistic];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelType::FiveBar => "five_bar",
+            ModelType::Duffing => "duffing",
+            ModelType::Logistic => "logistic",
+        }
+    }
+
+    fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|t| t.name() == name)
+    }
+
+    /// The numeric parameters a job may set, sweep or optimise.
+    pub fn parameters(self) -> &'static [ParameterInfo] {
+        match self {
+            ModelType::FiveBar => FiveBarConfig::PARAMETERS,
+            ModelType::Duffing => Duffing::PARAMETERS,
+            ModelType::Logistic => Logistic::PARAMETERS,
+        }
+    }
+
+    /// Observable names.
+    pub fn observables(self) -> &'static [&'static str] {
+        match self {
+            ModelType::FiveBar => FiveBar::OBSERVABLES,
+            ModelType::Duffing => Duffing::OBSERVABLES,
+            ModelType::Logistic => Logistic::OBSERVABLES,
+        }
+    }
+
+    /// The unit of an observable, for labels and CSV headers.
+    pub fn unit(self, observable: &str) -> &'static str {
+        match (self, observable) {
+            (ModelType::FiveBar, "t") => "s",
+            (ModelType::FiveBar, "theta1" | "theta2" | "theta3") => "rad",
+            (ModelType::FiveBar, "theta1_dot" | "theta2_dot" | "theta3_dot") => "rad/s",
+            (ModelType::FiveBar, "x4") => "m",
+            (ModelType::FiveBar, "x4_dm") => "dm",
+            (ModelType::FiveBar, "x4_dot") => "m/s",
+            (ModelType::FiveBar, "torque") => "N m",
+            (ModelType::FiveBar, "energy") => "J",
+            _ => "1",
+        }
+    }
+
+    /// The default phase portrait: the paper's (x4 in dm, x4'), Duffing's
+    /// (x, y), the logistic map's 1-D iterates (model.md section 2).
+    pub fn default_portrait(self) -> &'static [&'static str] {
+        match self {
+            ModelType::FiveBar => &["x4_dm", "x4_dot"],
+            ModelType::Duffing => &["x", "y"],
+            ModelType::Logistic => &["x"],
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum MethodName {
+    Rk4,
+    Dopri5,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct IntegratorWire {
+    method: MethodName,
+    step: Option<f64>,
+    rtol: Option<f64>,
+    atol: Option<f64>,
+    min_step: Option<f64>,
+    max_step: Option<f64>,
+    max_steps: Option<u64>,
+    stabilisation: Option<Stabilisation>,
+}
+
+/// The unit of `transient` and `duration`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum TimeUnit {
+    /// Seconds for flows (time units for Duffing), iterations for maps.
+    #[default]
+    Seconds,
+    /// Crank revolutions or forcing periods: a sweep over crank speed then
+    /// samples the same number of revolutions at every speed.
+    Periods,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TimeWire {
+    transient: Option<f64>,
+    duration: f64,
+    #[serde(default)]
+    unit: TimeUnit,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SamplingWire {
+    every: Option<f64>,
+    count: Option<u64>,
+    poincare: Option<bool>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PortraitWire {
+    x: Option<String>,
+    y: Option<String>,
+    z: Option<String>,
+    /// For n-D portraits: the axes in order (instead of x, y, z).
+    axes: Option<Vec<String>>,
+    scale: Option<AxisScale>,
+    /// Absolute resolution in the portrait's raw units (default: 1e-9 of
+    /// each axis's largest magnitude).
+    resolution: Option<f64>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SimulationWire {
+    model: Value,
+    integrator: Option<IntegratorWire>,
+    time: Option<TimeWire>,
+    sampling: Option<SamplingWire>,
+    observables: Option<Vec<String>>,
+    portrait: Option<PortraitWire>,
+}
+
+/// The portrait on which L is computed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PortraitPlan {
+    pub axes: Vec<String>,
+    pub options: UniformityOptions,
+}
+
+/// A checked simulation, ready to run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimulationPlan {
+    pub model_type: ModelType,
+    pub spec: SimulationSpec,
+    pub portrait: PortraitPlan,
+    /// The sample grid's size, checked against the limits.
+    pub samples: usize,
+}
+
+/// The type of the model object at `pointer` (which must hold `type`).
+pub fn model_type(model: &Value, pointer: &str) -> Result<ModelType, SpecError> {
+    let Some(object) = model.as_object() else {
+        return Err(SpecError::new(pointer, "must be an object with a `type`"));
+    };
+    let type_pointer = join(pointer, "type");
+    match object.get("type") {
+        None => Err(SpecError::new(
+            type_pointer,
+            "missing: one of five_bar, duffing, logistic",
+        )),
+        Some(Value::String(name)) => ModelType::from_name(name).ok_or_else(|| {
+            SpecError::new(
+                type_pointer,
+                format!("unknown model `{name}`: one of five_bar, duffing, logistic"),
+            )
+        }),
+        Some(_) => Err(SpecError::new(type_pointer, "must be a string")),
+    }
+}
+
+fn model_error(pointer: &str, e: crate::model::ModelError) -> SpecError {
+    use crate::model::ModelError as E;
+    let field = match &e {
+        E::InvalidParameter { name, .. } => join(pointer, name),
+        E::LoopCanLock { .. } | E::LoopCannotClose { .. } => join(pointer, "l1"),
+        _ => pointer.to_string(),
+    };
+    SpecError::new(field, e.to_string())
+}
+
+fn positive(value: f64, pointer: &str) -> Result<f64, SpecError> {
+    if value.is_finite() && value > 0.0 {
+        Ok(value)
+    } else {
+        Err(SpecError::new(pointer, "must be a positive finite number"))
+    }
+}
+
+/// Parses and checks one simulation (a simulate job without `kind`, or a
+/// sweep's or swarm's base) found at `pointer`.
+pub fn parse_simulation(
+    value: &Value,
+    pointer: &str,
+    limits: &Limits,
+) -> Result<SimulationPlan, SpecError> {
+    let wire: SimulationWire = deserialize(value, pointer)?;
+    let model_pointer = join(pointer, "model");
+    let model_type = model_type(&wire.model, &model_pointer)?;
+    let mut model_fields = wire.model.clone();
+    if let Some(object) = model_fields.as_object_mut() {
+        object.remove("type");
+    }
+    let integrator_pointer = join(pointer, "integrator");
+
+    // The integrator, with defaults per model: the paper's RK4 step for
+    // Duffing; for the five-bar, Dormand-Prince at a tolerance that agrees
+    // with RK4 h = 1e-5 to 1e-7 m at a twentieth of the work.
+    let (method, stabilisation) = match (&wire.integrator, model_type) {
+        (Some(_), ModelType::Logistic) => {
+            return Err(SpecError::new(
+                integrator_pointer,
+                "the logistic map is iterated, not integrated: leave the integrator out",
+            ));
+        }
+        (None, ModelType::Logistic) => (Method::Rk4 { step: 1.0 }, Stabilisation::None),
+        (None, ModelType::Duffing) => (Method::Rk4 { step: PI / 50.0 }, Stabilisation::None),
+        (None, ModelType::FiveBar) => (
+            Method::Dopri5(Dopri5Options {
+                rtol: 1e-9,
+                atol: 1e-9,
+                max_steps: limits.max_steps_per_simulation,
+                ..Dopri5Options::default()
+            }),
+            Stabilisation::Projection,
+        ),
+        (Some(i), _) => {
+            let at = |field| join(&integrator_pointer, field);
+            if i.stabilisation.is_some() && model_type != ModelType::FiveBar {
+                return Err(SpecError::new(
+                    at("stabilisation"),
+                    "only a constrained model (five_bar) has constraints to stabilise",
+                ));
+            }
+            let stabilisation = i.stabilisation.unwrap_or(Stabilisation::Projection);
+            let method = match i.method {
+                MethodName::Rk4 => {
+                    for (name, given) in [
+                        ("rtol", i.rtol.is_some()),
+                        ("atol", i.atol.is_some()),
+                        ("min_step", i.min_step.is_some()),
+                        ("max_step", i.max_step.is_some()),
+                        ("max_steps", i.max_steps.is_some()),
+                    ] {
+                        if given {
+                            return Err(SpecError::new(
+                                at(name),
+                                "applies to dopri5 only; rk4 takes a fixed `step`",
+                            ));
+                        }
+                    }
+                    let step = match i.step {
+                        Some(h) => positive(h, &at("step"))?,
+                        None if model_type == ModelType::FiveBar => 1e-5,
+                        None => PI / 50.0,
+                    };
+                    Method::Rk4 { step }
+                }
+                MethodName::Dopri5 => {
+                    if i.step.is_some() {
+                        return Err(SpecError::new(
+                            at("step"),
+                            "dopri5 chooses its own steps: give rtol and atol (and optionally max_step)",
+                        ));
+                    }
+                    let defaults = Dopri5Options::default();
+                    let max_steps = i.max_steps.unwrap_or(limits.max_steps_per_simulation);
+                    if max_steps > limits.max_steps_per_simulation {
+                        return Err(SpecError::new(
+                            at("max_steps"),
+                            format!(
+                                "exceeds the limit of {} steps per simulation",
+                                limits.max_steps_per_simulation
+                            ),
+                        ));
+                    }
+                    let options = Dopri5Options {
+                        rtol: i.rtol.unwrap_or(defaults.rtol),
+                        atol: i.atol.unwrap_or(defaults.atol),
+                        initial_step: None,
+                        min_step: i.min_step.unwrap_or(defaults.min_step),
+                        max_step: i.max_step.unwrap_or(defaults.max_step),
+                        max_steps,
+                    };
+                    options
+                        .check()
+                        .map_err(|(name, reason)| SpecError::new(at(name), reason))?;
+                    Method::Dopri5(options)
+                }
+            };
+            (method, stabilisation)
+        }
+    };
+    if let Stabilisation::Baumgarte { alpha, beta } = stabilisation {
+        for (name, v) in [("alpha", alpha), ("beta", beta)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(SpecError::new(
+                    join(&join(&integrator_pointer, "stabilisation"), name),
+                    "must be a non-negative finite number",
+                ));
+            }
+        }
+    }
+
+    let model = match model_type {
+        ModelType::FiveBar => {
+            let config: FiveBarConfig = deserialize(&model_fields, &model_pointer)?;
+            let params = config
+                .resolve(stabilisation)
+                .map_err(|e| model_error(&model_pointer, e))?;
+            Model::FiveBar(FiveBar::new(params).map_err(|e| model_error(&model_pointer, e))?)
+        }
+        ModelType::Duffing => {
+            let d: Duffing = deserialize(&model_fields, &model_pointer)?;
+            Model::Duffing(d.validated().map_err(|e| model_error(&model_pointer, e))?)
+        }
+        ModelType::Logistic => {
+            let l: Logistic = deserialize(&model_fields, &model_pointer)?;
+            Model::Logistic(l.validated().map_err(|e| model_error(&model_pointer, e))?)
+        }
+    };
+
+    // Time window defaults: model.md's reference settings.
+    let time_pointer = join(pointer, "time");
+    let window = match &wire.time {
+        Some(t) => {
+            let transient = t.transient.unwrap_or(0.0);
+            if !(transient.is_finite() && transient >= 0.0) {
+                return Err(SpecError::new(
+                    join(&time_pointer, "transient"),
+                    "must be a non-negative finite number",
+                ));
+            }
+            positive(t.duration, &join(&time_pointer, "duration"))?;
+            let scale = match (t.unit, model.section_period()) {
+                (TimeUnit::Seconds, _) => 1.0,
+                (TimeUnit::Periods, Some(period)) => period,
+                (TimeUnit::Periods, None) => {
+                    return Err(SpecError::new(
+                        join(&time_pointer, "unit"),
+                        "a map has no period: its time is counted in iterations",
+                    ));
+                }
+            };
+            TimeWindow {
+                transient: transient * scale,
+                duration: t.duration * scale,
+            }
+        }
+        None => match &model {
+            // Discard 2 s, then 100 crank revolutions.
+            Model::FiveBar(m) => TimeWindow {
+                transient: 2.0,
+                duration: 100.0 * m.crank_period(),
+            },
+            // 300 forcing periods, then 4000 steps of pi/50.
+            Model::Duffing(d) => TimeWindow {
+                transient: 300.0 * d.forcing_period(),
+                duration: 4000.0 * PI / 50.0,
+            },
+            // The paper iterates 2000 times per r.
+            Model::Logistic(_) => TimeWindow {
+                transient: 1000.0,
+                duration: 2000.0,
+            },
+        },
+    };
+    if model_type == ModelType::Logistic {
+        for (name, v) in [
+            ("transient", window.transient),
+            ("duration", window.duration),
+        ] {
+            if v.fract() != 0.0 {
+                return Err(SpecError::new(
+                    join(&time_pointer, name),
+                    "a map counts iterations: must be a whole number",
+                ));
+            }
+        }
+    }
+
+    let sampling_pointer = join(pointer, "sampling");
+    let sampling = match &wire.sampling {
+        None => match (model_type, method) {
+            (ModelType::Logistic, _) => Sampling::Every(1.0),
+            (ModelType::Duffing, Method::Rk4 { step }) => Sampling::Every(step),
+            _ => Sampling::Count(4000),
+        },
+        Some(s) => {
+            let given = [
+                s.every.is_some(),
+                s.count.is_some(),
+                s.poincare == Some(true),
+            ];
+            if given.iter().filter(|g| **g).count() != 1 {
+                return Err(SpecError::new(
+                    sampling_pointer,
+                    "give exactly one of `every`, `count` or `\"poincare\": true`",
+                ));
+            }
+            if let Some(every) = s.every {
+                Sampling::Every(positive(every, &join(&sampling_pointer, "every"))?)
+            } else if let Some(count) = s.count {
+                Sampling::Count(count)
+            } else {
+                Sampling::Poincare
+            }
+        }
+    };
+    let samples = if model_type == ModelType::Logistic {
+        let (_, stride, count) = crate::simulate::map_grid(&window, &sampling)
+            .map_err(|e| SpecError::new(&sampling_pointer, e.to_string()))?;
+        let _ = stride;
+        count as usize
+    } else {
+        SampleGrid::new(&window, &sampling, model_section_period(&model))
+            .map_err(|e| SpecError::new(&sampling_pointer, e.to_string()))?
+            .count
+    };
+    if samples > limits.max_samples {
+        return Err(SpecError::new(
+            sampling_pointer,
+            format!(
+                "{samples} samples exceed the limit of {} per simulation",
+                limits.max_samples
+            ),
+        ));
+    }
+    if let Method::Rk4 { step } = method
+        && model_type != ModelType::Logistic
+    {
+        let steps = (window.end() / step).ceil();
+        if steps > limits.max_steps_per_simulation as f64 {
+            return Err(SpecError::new(
+                join(&integrator_pointer, "step"),
+                format!(
+                    "{steps:.0} RK4 steps exceed the limit of {} per simulation",
+                    limits.max_steps_per_simulation
+                ),
+            ));
+        }
+    }
+
+    // Portrait and observables.
+    let known = model_type.observables();
+    let portrait_pointer = join(pointer, "portrait");
+    let (axes, options) = match &wire.portrait {
+        None => (
+            model_type
+                .default_portrait()
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            UniformityOptions::default(),
+        ),
+        Some(p) => {
+            let named: Vec<String> = [&p.x, &p.y, &p.z].into_iter().flatten().cloned().collect();
+            let axes = match (&p.axes, named.is_empty()) {
+                (Some(_), false) => {
+                    return Err(SpecError::new(
+                        join(&portrait_pointer, "axes"),
+                        "give either `axes` or `x`/`y`/`z`, not both",
+                    ));
+                }
+                (Some(axes), true) => axes.clone(),
+                (None, false) => named,
+                (None, true) => model_type
+                    .default_portrait()
+                    .iter()
+                    .map(|s| s.to_string())
+                    .collect(),
+            };
+            let resolution = match p.resolution {
+                None => Resolution::default(),
+                Some(r) => {
+                    Resolution::Absolute(positive(r, &join(&portrait_pointer, "resolution"))?)
+                }
+            };
+            (
+                axes,
+                UniformityOptions {
+                    scale: p.scale.unwrap_or(AxisScale::Raw),
+                    resolution,
+                },
+            )
+        }
+    };
+    if axes.is_empty() {
+        return Err(SpecError::new(portrait_pointer, "needs at least one axis"));
+    }
+    for (i, axis) in axes.iter().enumerate() {
+        if !known.contains(&axis.as_str()) {
+            let field = match (&wire.portrait, i) {
+                (Some(p), _) if p.axes.is_some() => join(&join(&portrait_pointer, "axes"), i),
+                (_, 0) => join(&portrait_pointer, "x"),
+                (_, 1) => join(&portrait_pointer, "y"),
+                _ => join(&portrait_pointer, "z"),
+            };
+            return Err(SpecError::new(
+                field,
+                format!(
+                    "unknown observable `{axis}` for {}: one of {}",
+                    model_type.name(),
+                    known.join(", ")
+                ),
+            ));
+        }
+    }
+    if samples < 2 {
+        return Err(SpecError::new(
+            sampling_pointer,
+            "the portrait needs at least 2 samples to score",
+        ));
+    }
+    let observables_pointer = join(pointer, "observables");
+    let mut observables: Vec<String> = match &wire.observables {
+        Some(list) => {
+            for (i, name) in list.iter().enumerate() {
+                if !known.contains(&name.as_str()) {
+                    return Err(SpecError::new(
+                        join(&observables_pointer, i),
+                        format!(
+                            "unknown observable `{name}` for {}: one of {}",
+                            model_type.name(),
+                            known.join(", ")
+                        ),
+                    ));
+                }
+            }
+            list.clone()
+        }
+        None => vec![
+            if model_type == ModelType::Logistic {
+                "n"
+            } else {
+                "t"
+            }
+            .to_string(),
+        ],
+    };
+    for axis in &axes {
+        if !observables.contains(axis) {
+            observables.push(axis.clone());
+        }
+    }
+    let mut deduplicated = Vec::with_capacity(observables.len());
+    for name in observables {
+        if !deduplicated.contains(&name) {
+            deduplicated.push(name);
+        }
+    }
+    Ok(SimulationPlan {
+        model_type,
+        spec: SimulationSpec {
+            model,
+            method,
+            window,
+            sampling,
+            observables: deduplicated,
+        },
+        portrait: PortraitPlan { axes, options },
+        samples,
+    })
+}
+
+fn model_section_period(model: &Model) -> Option<f64> {
+    model.section_period()
+}
+
+/// The model's parameter named `name`, or a field error at `pointer`
+/// listing the parameters there are.
+pub fn find_parameter(
+    model_type: ModelType,
+    name: &str,
+    pointer: &str,
+) -> Result<&'static ParameterInfo, SpecError> {
+    model_type
+        .parameters()
+        .iter()
+        .find(|p| p.name == name)
+        .ok_or_else(|| {
+            let known: Vec<&str> = model_type.parameters().iter().map(|p| p.name).collect();
+            SpecError::new(
+                pointer,
+                format!(
+                    "unknown parameter `{name}` for {}: one of {}",
+                    model_type.name(),
+                    known.join(", ")
+                ),
+            )
+        })
+}
+
+/// Sets `param` of the model object inside a simulation spec to `value`,
+/// checking that the model has such a parameter.
+pub fn set_model_parameter(
+    simulation: &mut Value,
+    param: &str,
+    value: f64,
+    pointer: &str,
+) -> Result<(), SpecError> {
+    let model_pointer = "/model";
+    let Some(model) = simulation.get_mut("model") else {
+        return Err(SpecError::new(pointer, "the base has no model"));
+    };
+    find_parameter(model_type(model, model_pointer)?, param, pointer)?;
+    let number = serde_json::Number::from_f64(value)
+        .ok_or_else(|| SpecError::new(pointer, "must be a finite number"))?;
+    if let Some(object) = model.as_object_mut() {
+        object.insert(param.to_string(), Value::Number(number));
+    }
+    Ok(())
+}

@@ -1,0 +1,421 @@
+//! Study-level tests: the paper's sweeps, reproducibility across thread
+//! counts, cancellation and progress, and field-level validation.
+
+use super::*;
+use crate::control::{CancelToken, Progress};
+use serde_json::json;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+fn run_quietly(spec: &Value) -> JobResult {
+    let job = parse(spec, &Limits::default()).expect("valid spec");
+    let cancel = CancelToken::new();
+    let context = RunContext {
+        progress: &crate::control::NoProgress,
+        cancel: &cancel,
+        checkpoint: None,
+    };
+    run(&job, context).expect("runs").result
+}
+
+fn sweep_l(result: &JobResult) -> (&[f64], Vec<Option<f64>>) {
+    let JobResult::Sweep(s) = result else {
+        panic!("not a sweep")
+    };
+    (&s.axes[0].values, s.l.clone())
+}
+
+#[test]
+fn logistic_sweep_finds_the_period_three_window() {
+    let spec = json!({
+        "kind": "sweep",
+        "base": { "model": { "type": "logistic" }, "time": { "transient": 1000, "duration": 2000 } },
+        "axes": [ { "param": "r", "from": 2.8, "to": 4.0, "count": 241 } ]
+    });
+    let result = run_quietly(&spec);
+    let (r, l) = sweep_l(&result);
+    assert_eq!(r.len(), 241);
+    assert_eq!(r[240], 4.0);
+    let mut inside = 0;
+    for (r, l) in r.iter().zip(&l) {
+        let l = l.expect("every point succeeds");
+        if (3.8285..=3.8415).contains(r) {
+            inside += 1;
+            assert!(l < 1e-3, "L({r}) = {l} inside the period-3 window");
+        }
+    }
+    assert!(inside >= 2, "the grid has points in the window");
+    assert!(l[240].expect("r = 4") > 0.3, "L(4.0) = {:?}", l[240]);
+}
+
+#[test]
+fn duffing_sweep_separates_periodic_from_chaotic_forcing() {
+    let spec = json!({
+        "kind": "sweep",
+        "base": {
+            "model": { "type": "duffing" },
+            "integrator": { "method": "rk4", "step": std::f64::consts::PI / 50.0 },
+            "time": { "transient": 300.0 * 2.0 * std::f64::consts::PI, "duration": 3999.0 * std::f64::consts::PI / 50.0 },
+            "sampling": { "every": std::f64::consts::PI / 50.0 }
+        },
+        "axes": [ { "param": "F", "from": 0.40, "to": 0.60, "count": 41 } ]
+    });
+    let result = run_quietly(&spec);
+    let JobResult::Sweep(s) = &result else {
+        panic!()
+    };
+    assert_eq!(
+        s.points[0].uniformity.as_ref().map(|u| u.points),
+        Some(4000)
+    );
+    let (f, l) = sweep_l(&result);
+    for (f, l) in f.iter().zip(&l) {
+        let l = l.expect("succeeds");
+        if (f - 0.465).abs() < 1e-9 {
+            // A period-3 orbit whose Floquet multiplier is ~0.995 per
+            // forcing period: after 300 periods successive loops still
+            // differ by ~1e-5, far above the 1e-9 resolution. Measured
+            // L = 1.297e-6 here; scipy's DOP853 at 1e-12 gives 1.310e-6 on
+            // the same samples. model.md's "L = 0" needs a longer transient
+            // (see `duffing_suppression_and_enhancement` in
+            // tests/paper.rs).
+            assert!(
+                l < 1e-5,
+                "F = {f}: slowly converging period-3 orbit, got {l}"
+            );
+        } else if *f <= 0.48 + 1e-9 {
+            // Exactly 0 for every F but 0.48, a period-9 orbit whose
+            // earliest kept loops still differ by a few 1e-9 (one pair just
+            // above the resolution: L = 3.7e-18).
+            assert!(l <= 1e-15, "F = {f}: periodic motion scores 0, got {l}");
+        } else if (0.485 - 1e-9..=0.56 + 1e-9).contains(f) {
+            assert!(l > 0.1, "F = {f}: chaotic motion, got L = {l}");
+        }
+    }
+}
+
+fn in_pool<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("pool")
+        .install(f)
+}
+
+#[test]
+fn results_are_byte_identical_on_one_and_two_threads() {
+    let sweep = json!({
+        "kind": "sweep",
+        "base": {
+            "model": { "type": "five_bar", "total_length": 0.48, "slider_viscous": 0.1 },
+            "time": { "transient": 0.2, "duration": 0.4 },
+            "sampling": { "count": 400 }
+        },
+        "axes": [ { "param": "omega_rpm", "values": [200, 300, 400] },
+                  { "param": "l3", "values": [0.06, 0.151] } ],
+        "bifurcation": { "observable": "x4_dm", "max_points": 50 }
+    });
+    let optimize = json!({
+        "kind": "optimize",
+        "base": {
+            "model": { "type": "duffing" },
+            "time": { "transient": 100.0, "duration": 100.0 }
+        },
+        "parameters": [ { "param": "F", "min": 0.3, "max": 0.6 }, { "param": "r", "min": 0.5, "max": 1.5 } ],
+        "goal": "maximize",
+        "swarm": { "particles": 6, "iterations": 4, "seed": 42 }
+    });
+    for spec in [sweep, optimize] {
+        let one = in_pool(1, || serde_json::to_vec(&run_quietly(&spec)).expect("json"));
+        let two = in_pool(2, || serde_json::to_vec(&run_quietly(&spec)).expect("json"));
+        assert!(
+            one == two,
+            "{} differs between 1 and 2 threads",
+            spec["kind"]
+        );
+        assert!(!String::from_utf8_lossy(&one).contains("NaN"));
+    }
+}
+
+#[test]
+fn swarm_best_is_the_best_of_its_evaluations_on_the_five_bar() {
+    for goal in ["minimize", "maximize"] {
+        let spec = json!({
+            "kind": "optimize",
+            "base": {
+                "model": { "type": "five_bar", "total_length": 0.48 },
+                "time": { "transient": 0.3, "duration": 0.6 },
+                "sampling": { "count": 600 }
+            },
+            "parameters": [ { "param": "omega_rpm", "min": 40, "max": 400 },
+                            { "param": "l3", "min": 0.01, "max": 0.16 } ],
+            "goal": goal,
+            "swarm": { "particles": 6, "iterations": 3, "seed": 7 }
+        });
+        let JobResult::Optimize(result) = run_quietly(&spec) else {
+            panic!()
+        };
+        let values: Vec<f64> = result.evaluations.iter().filter_map(|e| e.l).collect();
+        assert_eq!(values.len(), 18, "every evaluation succeeds");
+        let extreme = if goal == "minimize" {
+            values.iter().copied().fold(f64::INFINITY, f64::min)
+        } else {
+            values.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+        };
+        assert_eq!(result.best.l, extreme, "{goal}");
+        assert_eq!(result.best.uniformity.l, extreme);
+        assert_eq!(result.history.len(), 3);
+        assert_eq!(result.history[2].best, Some(extreme));
+        assert!(!result.best.portrait.points.is_empty());
+        // The recomputed portrait is the one that was scored.
+        assert_eq!(
+            result.best.portrait.points.len(),
+            result.best.uniformity.points
+        );
+    }
+}
+
+struct Recorder(Mutex<Vec<(u64, u64)>>);
+
+impl Progress for Recorder {
+    fn report(&self, done: u64, total: u64) {
+        self.0.lock().expect("lock").push((done, total));
+    }
+}
+
+#[test]
+fn progress_reaches_its_total_and_never_goes_backwards() {
+    let spec = json!({
+        "kind": "sweep",
+        "base": { "model": { "type": "duffing" }, "time": { "transient": 50.0, "duration": 50.0 } },
+        "axes": [ { "param": "F", "from": 0.3, "to": 0.5, "count": 24 } ]
+    });
+    let job = parse(&spec, &Limits::default()).expect("valid");
+    let recorder = Recorder(Mutex::new(Vec::new()));
+    let cancel = CancelToken::new();
+    run(
+        &job,
+        RunContext {
+            progress: &recorder,
+            cancel: &cancel,
+            checkpoint: None,
+        },
+    )
+    .expect("runs");
+    let reports = recorder.0.into_inner().expect("lock");
+    assert_eq!(reports.last(), Some(&(24, 24)));
+    for pair in reports.windows(2) {
+        assert!(pair[1].0 >= pair[0].0, "progress went back: {pair:?}");
+    }
+}
+
+#[test]
+fn a_running_sweep_stops_promptly_when_cancelled() {
+    // Each point is seconds of five-bar RK4: far longer than the test.
+    let spec = json!({
+        "kind": "sweep",
+        "base": {
+            "model": { "type": "five_bar" },
+            "integrator": { "method": "rk4", "step": 1e-5 },
+            "time": { "transient": 10.0, "duration": 10.0 }
+        },
+        "axes": [ { "param": "omega_rpm", "from": 100, "to": 400, "count": 8 } ]
+    });
+    let job = parse(&spec, &Limits::default()).expect("valid");
+    let cancel = CancelToken::new();
+    let canceller = cancel.clone();
+    let handle = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(300));
+        canceller.cancel();
+        Instant::now()
+    });
+    let outcome = run(
+        &job,
+        RunContext {
+            progress: &crate::control::NoProgress,
+            cancel: &cancel,
+            checkpoint: None,
+        },
+    );
+    let stopped = Instant::now();
+    let cancelled_at = handle.join().expect("thread");
+    assert_eq!(outcome.map(|_| ()), Err(JobError::Cancelled));
+    let latency = stopped.duration_since(cancelled_at);
+    assert!(
+        latency < Duration::from_millis(500),
+        "stopped {latency:?} after the cancel"
+    );
+}
+
+/// Parses a spec that must fail and returns the first error's pointer.
+fn pointer_of(spec: Value) -> String {
+    pointer_with(spec, &Limits::default())
+}
+
+fn pointer_with(spec: Value, limits: &Limits) -> String {
+    match parse(&spec, limits) {
+        Ok(_) => panic!("accepted: {spec}"),
+        Err(e) => {
+            assert!(!e.errors[0].reason.is_empty());
+            e.errors[0].pointer.clone()
+        }
+    }
+}
+
+#[test]
+fn validation_errors_name_the_field() {
+    let sim = |extra: Value| {
+        let mut base = json!({ "kind": "simulate", "model": { "type": "duffing" } });
+        for (k, v) in extra.as_object().expect("object") {
+            base[k] = v.clone();
+        }
+        base
+    };
+    // Unknown kind, model, parameter, observable.
+    assert_eq!(pointer_of(json!({ "kind": "bake" })), "/kind");
+    assert_eq!(pointer_of(json!({ "model": {} })), "/kind");
+    assert_eq!(
+        pointer_of(sim(json!({ "model": { "type": "pendulum" } }))),
+        "/model/type"
+    );
+    assert_eq!(
+        pointer_of(sim(json!({ "model": { "type": "duffing", "G": 1 } }))),
+        "/model/G"
+    );
+    assert_eq!(
+        pointer_of(sim(json!({ "observables": ["t", "z"] }))),
+        "/observables/1"
+    );
+    assert_eq!(
+        pointer_of(sim(json!({ "portrait": { "x": "x", "y": "q" } }))),
+        "/portrait/y"
+    );
+    assert_eq!(pointer_of(sim(json!({ "colour": "red" }))), "/colour");
+    // Wrong types.
+    assert_eq!(
+        pointer_of(sim(json!({ "model": { "type": "duffing", "F": "big" } }))),
+        "/model/F"
+    );
+    assert_eq!(
+        pointer_of(sim(json!({ "time": { "duration": [1] } }))),
+        "/time/duration"
+    );
+    // Out of range and non-finite values.
+    assert_eq!(
+        pointer_of(json!({ "kind": "simulate", "model": { "type": "logistic", "r": 4.5 } })),
+        "/model/r"
+    );
+    assert_eq!(
+        pointer_of(json!({ "kind": "simulate", "model": { "type": "five_bar", "l3": 0.2 } })),
+        "/model/l1"
+    );
+    assert_eq!(
+        pointer_of(json!({ "kind": "simulate", "model": { "type": "five_bar", "m2": -1 } })),
+        "/model/m2"
+    );
+    assert_eq!(
+        pointer_of(sim(json!({ "time": { "duration": -1 } }))),
+        "/time/duration"
+    );
+    assert_eq!(
+        pointer_of(sim(json!({ "integrator": { "method": "rk4", "step": 0 } }))),
+        "/integrator/step"
+    );
+    assert_eq!(
+        pointer_of(sim(json!({ "integrator": { "method": "euler" } }))),
+        "/integrator/method"
+    );
+    assert_eq!(
+        pointer_of(sim(json!({ "sampling": { "every": 1, "count": 3 } }))),
+        "/sampling"
+    );
+    // Sweep and swarm fields.
+    let sweep = |axes: Value| json!({ "kind": "sweep", "base": { "model": { "type": "five_bar", "total_length": 0.48 } }, "axes": axes });
+    assert_eq!(
+        pointer_of(sweep(json!([{ "param": "colour", "values": [1] }]))),
+        "/axes/0/param"
+    );
+    assert_eq!(
+        pointer_of(sweep(json!([{ "param": "l3", "from": 0.1 }]))),
+        "/axes/0"
+    );
+    assert_eq!(
+        pointer_of(sweep(json!([{ "param": "l3", "values": [0.1, 0.19] }]))),
+        "/axes/0/values"
+    );
+    let optimize = |swarm: Value| {
+        json!({
+        "kind": "optimize", "base": { "model": { "type": "duffing" } },
+        "parameters": [ { "param": "F", "min": 0.2, "max": 0.6 } ], "goal": "minimize", "swarm": swarm })
+    };
+    assert_eq!(pointer_of(optimize(json!({ "c1": 5 }))), "/swarm/c1");
+    assert_eq!(
+        pointer_of(optimize(json!({ "particles": 0 }))),
+        "/swarm/particles"
+    );
+    let mut bad_goal = optimize(json!({}));
+    bad_goal["goal"] = json!("sideways");
+    assert_eq!(pointer_of(bad_goal), "/goal");
+    // Analyze.
+    assert_eq!(
+        pointer_of(json!({ "kind": "analyze", "points": [[0, 1], [1]] })),
+        "/points/1"
+    );
+    assert_eq!(
+        pointer_of(
+            json!({ "kind": "analyze", "series": { "t": [0, 1, 1, 2, 3, 4, 5, 6], "x": [0, 1, 2, 3, 4, 5, 6, 7] } })
+        ),
+        "/series/t/2"
+    );
+}
+
+#[test]
+fn work_above_the_limits_is_refused_with_the_limit_named() {
+    let limits = Limits {
+        max_sweep_points: 10,
+        max_steps_per_simulation: 1000,
+        max_samples: 100,
+        max_evaluations: 20,
+        ..Limits::default()
+    };
+    let sweep = json!({ "kind": "sweep", "base": { "model": { "type": "logistic" }, "time": { "duration": 50 } },
+                        "axes": [ { "param": "r", "from": 3, "to": 4, "count": 11 } ] });
+    assert_eq!(pointer_with(sweep.clone(), &limits), "/axes");
+    let err = parse(&sweep, &limits).expect_err("too big");
+    assert!(err.errors[0].reason.contains("limit of 10"), "{err}");
+    let steps = json!({ "kind": "simulate", "model": { "type": "duffing" },
+                        "integrator": { "method": "rk4", "step": 0.01 }, "time": { "duration": 20 }, "sampling": { "count": 50 } });
+    assert_eq!(pointer_with(steps, &limits), "/integrator/step");
+    let samples =
+        json!({ "kind": "simulate", "model": { "type": "logistic" }, "time": { "duration": 500 } });
+    assert_eq!(pointer_with(samples, &limits), "/sampling");
+    let swarm = json!({ "kind": "optimize", "base": { "model": { "type": "logistic" }, "time": { "duration": 50 } },
+                        "parameters": [ { "param": "r", "min": 3, "max": 4 } ], "goal": "maximize",
+                        "swarm": { "particles": 5, "iterations": 5 } });
+    assert_eq!(pointer_with(swarm, &limits), "/swarm");
+}
+
+#[test]
+fn a_diverging_point_fails_alone() {
+    // Negative damping makes the Duffing oscillator blow up; the sweep
+    // records those points as failed and finishes the rest.
+    let spec = json!({
+        "kind": "sweep",
+        "base": { "model": { "type": "duffing", "s": -5.0, "k": 1.0 }, "time": { "transient": 0, "duration": 200.0 },
+                  "sampling": { "count": 100 } },
+        "axes": [ { "param": "F", "values": [0.0, 0.5] }, { "param": "x0", "values": [0.0, 2.0] } ]
+    });
+    let JobResult::Sweep(result) = run_quietly(&spec) else {
+        panic!()
+    };
+    assert!(result.failed >= 1, "{:?}", result.l);
+    assert!(result.failed < 4);
+    for p in &result.points {
+        match p.status {
+            sweep::PointStatus::Failed => {
+                assert!(p.error.as_deref().is_some_and(|e| e.contains("diverged")))
+            }
+            sweep::PointStatus::Succeeded => assert!(p.uniformity.is_some()),
+        }
+    }
+}
