@@ -79,22 +79,26 @@ fn dopri(tol: f64) -> Method {
 }
 
 fn equal_accuracy(c: &mut Criterion) {
-    // The reference: Dormand-Prince at 1e-13, far tighter than either
-    // contender.
-    let (reference, _) = x4_series(dopri(1e-13));
+    // The reference: Dormand-Prince at 1e-14, tighter than any contender.
+    let (reference, _) = x4_series(dopri(1e-14));
     let error = |x: &[f64]| {
         x.iter()
             .zip(&reference)
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f64::max)
     };
-    let rk4 = Method::Rk4 { step: 1e-5 };
-    let (x, evals) = x4_series(rk4);
-    eprintln!(
-        "rk4 h=1e-5: max |x4 - ref| = {:.2e} m, {evals} evaluations",
-        error(&x)
-    );
-    for tol in [1e-9, 1e-10, 1e-11] {
+    // Pairs of settings at matched accuracy: RK4's error falls as h^4,
+    // Dormand-Prince's with its tolerance.
+    let rk4_steps = [1e-4, 3e-5, 1e-5];
+    let tolerances = [1e-9, 1e-11, 1e-13];
+    for h in rk4_steps {
+        let (x, evals) = x4_series(Method::Rk4 { step: h });
+        eprintln!(
+            "rk4 h={h:e}: max |x4 - ref| = {:.2e} m, {evals} evaluations",
+            error(&x)
+        );
+    }
+    for tol in tolerances {
         let (x, evals) = x4_series(dopri(tol));
         eprintln!(
             "dopri5 tol={tol:e}: max |x4 - ref| = {:.2e} m, {evals} evaluations",
@@ -103,8 +107,12 @@ fn equal_accuracy(c: &mut Criterion) {
     }
     let mut group = c.benchmark_group("five_bar_0.5s_300rpm");
     group.sample_size(10);
-    group.bench_function("rk4_h1e-5", |b| b.iter(|| black_box(x4_series(rk4))));
-    for tol in [1e-9, 1e-10, 1e-11] {
+    for h in rk4_steps {
+        group.bench_function(format!("rk4_h{h:e}"), |b| {
+            b.iter(|| black_box(x4_series(Method::Rk4 { step: h })))
+        });
+    }
+    for tol in tolerances {
         group.bench_function(format!("dopri5_tol{tol:e}"), |b| {
             b.iter(|| black_box(x4_series(dopri(tol))))
         });
