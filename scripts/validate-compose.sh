@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Validates docker-compose.yml with a real Compose parser, no engine needed:
+# Debian's docker-compose package (installed if missing) resolves and
+# prints the configuration, failing on any schema or interpolation error.
+# Also checks that the Dockerfile's build inputs exist.
+set -euo pipefail
+root=$(cd "$(dirname "$0")/.." && pwd)
+cd "$root"
+
+if ! command -v docker-compose >/dev/null 2>&1; then
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq docker-compose >/dev/null
+fi
+
+# The token is required at `up` time; any value does for validation.
+resolved=$(CHAOSLAB_TOKEN=validation-only docker-compose -f docker-compose.yml config)
+echo "$resolved"
+for want in 'chaoslab-data' 'healthz' '/var/lib/chaoslab'; do
+    grep -q -- "$want" <<<"$resolved" || { echo "docker-compose.yml: expected $want in the resolved config" >&2; exit 1; }
+done
+# Without a token the file must refuse to resolve (the server would refuse
+# to listen on 0.0.0.0 without one anyway).
+if env -u CHAOSLAB_TOKEN docker-compose -f docker-compose.yml config >/dev/null 2>&1; then
+    echo "docker-compose.yml resolves without CHAOSLAB_TOKEN" >&2
+    exit 1
+fi
+for path in $(sed -n 's/^COPY \([^-][^ ]*\) .*/\1/p' Dockerfile); do
+    [ -e "$path" ] || { echo "Dockerfile copies $path, which does not exist" >&2; exit 1; }
+done
+echo "docker-compose.yml and Dockerfile: OK"

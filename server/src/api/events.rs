@@ -1,0 +1,359 @@
+//! `GET /v1/jobs/{id}/events` and `GET /v1/events`: live progress as
+//! server-sent events, fed by the in-process hub (`crate::events`).
+//!
+//! A stream is a small state machine over one hub subscription: a queue of
+//! events ready to send, the live receiver, and a cursor (the newest hub id
+//! it has dealt with) that drops anything already sent, so a replay that
+//! overlaps the live feed never shows twice. A job's stream starts with
+//! the job's state (a `status` and a `progress` event, or `progress` and
+//! `final` for a finished job) and ends after its `final` event. With
+//! `Last-Event-ID` it replays what the client missed instead; an id the
+//! ring buffer no longer holds (or another process's) gets a `resync` event
+//! with the current state from the store. A client that asks again after
+//! the final event it already saw gets `204 No Content`, which tells an
+//! `EventSource` to stop reconnecting. Each event's `id` is the hub's, so
+//! ids grow along a stream; snapshot events carry the hub's head (or no id),
+//! never an id of their own. Streams end when the server shuts down, since
+//! an open stream would otherwise hold the graceful shutdown forever.
+
+use super::AppState;
+use super::extract::ApiPath;
+use super::jobs::{MAX_PAGE_SIZE, job_id};
+use crate::error::ApiError;
+use crate::events::{self, EventHub, EventType, JobState, Replay, Subscription};
+use crate::store::{JobRow, JobStatus, ListQuery, Store};
+use axum::extract::State;
+use axum::http::{HeaderMap, HeaderName, HeaderValue, StatusCode};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use std::collections::VecDeque;
+use std::convert::Infallible;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::broadcast::error::RecvError;
+use tokio::sync::{broadcast, watch};
+
+/// The header an `EventSource` resumes with.
+pub static LAST_EVENT_ID: HeaderName = HeaderName::from_static("last-event-id");
+
+fn last_event_id(headers: &HeaderMap) -> Result<Option<u64>, ApiError> {
+    let Some(value) = headers.get(&LAST_EVENT_ID) else {
+        return Ok(None);
+    };
+    let text = value.to_str().map(str::trim).unwrap_or("-");
+    if text.is_empty() {
+        return Ok(None);
+    }
+    text.parse().map(Some).map_err(|_| {
+        ApiError::BadRequest("Last-Event-ID must be the id of an event this server sent".into())
+    })
+}
+
+fn state_of(row: &JobRow) -> JobState {
+    JobState {
+        kind: Some(row.kind.clone()),
+        status: row.status,
+        attempt: (row.attempts > 0).then_some(row.attempts),
+        progress: Some((row.progress_done, row.progress_total)),
+    }
+}
+
+fn sse(kind: &str, id: Option<u64>, data: &str) -> Event {
+    let event = Event::default().event(kind).data(data);
+    match id {
+        Some(id) => event.id(id.to_string()),
+        None => event,
+    }
+}
+
+/// `status` or `final`, as the state says.
+fn status_type(status: JobStatus) -> &'static str {
+    if status.is_finished() {
+        EventType::Final.name()
+    } else {
+        EventType::Status.name()
+    }
+}
+
+/// One client's stream.
+struct Feed {
+    hub: EventHub,
+    store: Store,
+    /// The job a job stream follows (`None`: every job).
+    job: Option<Arc<str>>,
+    live: broadcast::Receiver<Arc<events::Event>>,
+    closed: watch::Receiver<bool>,
+    queue: VecDeque<Event>,
+    /// The newest hub id dealt with.
+    cursor: u64,
+    /// Nothing more after the queue (a job's final event was queued).
+    ended: bool,
+}
+
+impl Feed {
+    fn new(
+        hub: EventHub,
+        store: Store,
+        job: Option<Arc<str>>,
+        live: broadcast::Receiver<Arc<events::Event>>,
+        closed: watch::Receiver<bool>,
+    ) -> Feed {
+        Feed {
+            hub,
+            store,
+            job,
+            live,
+            closed,
+            queue: VecDeque::new(),
+            cursor: 0,
+            ended: false,
+        }
+    }
+
+    fn accept(&mut self, event: &events::Event) {
+        if event.id <= self.cursor || self.ended {
+            return;
+        }
+        self.cursor = event.id;
+        if let Some(job) = &self.job {
+            if *event.job != **job {
+                return;
+            }
+            if event.kind == EventType::Final {
+                self.ended = true;
+            }
+        }
+        self.queue
+            .push_back(sse(event.kind.name(), Some(event.id), &event.data));
+    }
+
+    /// Queues the current state from the store, as of hub id `head`.
+    async fn resync(&mut self, head: u64) {
+        self.cursor = self.cursor.max(head);
+        match &self.job {
+            Some(job) => match self.store.get_job(job).await {
+                Ok(Some(row)) => {
+                    let state = state_of(&row);
+                    let data = events::status_data(job, &state, row.error.as_deref());
+                    self.queue.push_back(sse("resync", Some(head), &data));
+                    if row.status.is_finished() {
+                        self.queue
+                            .push_back(sse(EventType::Final.name(), None, &data));
+                        self.ended = true;
+                    }
+                }
+                Ok(None) => self.ended = true,
+                Err(e) => {
+                    // The client reconnects and tries again.
+                    tracing::warn!(error = %e, job = %job, "resync failed; closing the stream");
+                    self.ended = true;
+                }
+            },
+            None => match self.unfinished().await {
+                Ok(data) => self.queue.push_back(sse("resync", Some(head), &data)),
+                Err(e) => {
+                    tracing::warn!(error = %e, "resync failed; closing the stream");
+                    self.ended = true;
+                }
+            },
+        }
+    }
+
+    /// `{"jobs": [...]}`: every queued and running job, as status data.
+    async fn unfinished(&self) -> Result<String, crate::store::StoreError> {
+        let mut jobs = Vec::new();
+        for status in [JobStatus::Running, JobStatus::Queued] {
+            let rows = self
+                .store
+                .list_jobs(&ListQuery {
+                    status: Some(status),
+                    limit: MAX_PAGE_SIZE,
+                    ..ListQuery::default()
+                })
+                .await?;
+            jobs.extend(
+                rows.iter()
+                    .map(|row| events::status_data(&row.id, &state_of(row), None)),
+            );
+        }
+        Ok(format!("{{\"jobs\":[{}]}}", jobs.join(",")))
+    }
+
+    async fn catch_up(&mut self) {
+        match self.hub.replay(self.cursor) {
+            Replay::Events(missed) => {
+                for event in &missed {
+                    self.accept(event);
+                }
+            }
+            Replay::Gap => {
+                let head = self.hub.head();
+                self.resync(head).await;
+            }
+        }
+    }
+
+    async fn next(&mut self) -> Option<Event> {
+        loop {
+            if let Some(event) = self.queue.pop_front() {
+                return Some(event);
+            }
+            if self.ended {
+                return None;
+            }
+            let received = tokio::select! {
+                biased;
+                _ = self.closed.wait_for(|closed| *closed) => return None,
+                received = self.live.recv() => received,
+            };
+            match received {
+                Ok(event) => self.accept(&event),
+                Err(RecvError::Lagged(_)) => self.catch_up().await,
+                Err(RecvError::Closed) => return None,
+            }
+        }
+    }
+}
+
+fn respond(feed: Feed, keep_alive: Duration) -> Response {
+    let stream = futures_util::stream::unfold(feed, |mut feed| async move {
+        feed.next()
+            .await
+            .map(|event| (Ok::<_, Infallible>(event), feed))
+    });
+    let mut response = Sse::new(stream)
+        .keep_alive(KeepAlive::new().interval(keep_alive))
+        .into_response();
+    // Reverse proxies must pass events on as they come.
+    response.headers_mut().insert(
+        HeaderName::from_static("x-accel-buffering"),
+        HeaderValue::from_static("no"),
+    );
+    response
+}
+
+/// `GET /v1/jobs/{id}/events`
+pub async fn job_events(
+    State(state): State<AppState>,
+    ApiPath(raw): ApiPath<String>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let id = job_id(&raw)?;
+    let after = last_event_id(&headers)?;
+    let hub = state.dispatcher.events().clone();
+    // Subscribe before reading the store: whatever happens after the read
+    // is on the live feed.
+    let Subscription {
+        live,
+        head,
+        replay,
+        state: seen,
+        finished,
+        closed,
+    } = hub.subscribe(after, Some(&id));
+    let row = state
+        .store
+        .get_job(&id)
+        .await?
+        .ok_or_else(|| ApiError::JobNotFound { id: id.clone() })?;
+    let mut feed = Feed::new(
+        hub,
+        state.store.clone(),
+        Some(Arc::from(id.as_str())),
+        live,
+        closed,
+    );
+    match (after, replay) {
+        (None, _) => {
+            // The hub's state is exactly as of `head`; the store's (a job
+            // this process has not seen change) may be a moment newer.
+            let snapshot = seen.unwrap_or_else(|| state_of(&row));
+            let (done, total) = snapshot
+                .progress
+                .unwrap_or((row.progress_done, row.progress_total));
+            let progress = events::progress_data(&id, done, total);
+            if snapshot.status.is_finished() {
+                let data = events::status_data(&id, &snapshot, row.error.as_deref());
+                feed.queue
+                    .push_back(sse(EventType::Progress.name(), None, &progress));
+                feed.queue
+                    .push_back(sse(EventType::Final.name(), Some(head), &data));
+                feed.ended = true;
+            } else {
+                let data = events::status_data(&id, &snapshot, None);
+                feed.queue
+                    .push_back(sse(status_type(snapshot.status), None, &data));
+                feed.queue
+                    .push_back(sse(EventType::Progress.name(), Some(head), &progress));
+            }
+        }
+        (Some(_), Replay::Events(missed)) => {
+            if missed.is_empty() && seen.is_none() && row.status.is_finished() {
+                if finished {
+                    // It saw the final event; tell EventSource to stop.
+                    return Ok(StatusCode::NO_CONTENT.into_response());
+                }
+                // Finished, and its final event not (yet) published here.
+                let data = events::status_data(&id, &state_of(&row), row.error.as_deref());
+                feed.queue
+                    .push_back(sse(EventType::Final.name(), None, &data));
+                feed.ended = true;
+            }
+            for event in &missed {
+                feed.accept(event);
+            }
+        }
+        (Some(_), Replay::Gap) => feed.resync(head).await,
+    }
+    feed.cursor = feed.cursor.max(head);
+    Ok(respond(feed, state.sse_keep_alive))
+}
+
+/// `GET /v1/events`
+pub async fn all_events(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let after = last_event_id(&headers)?;
+    let hub = state.dispatcher.events().clone();
+    let Subscription {
+        live,
+        head,
+        replay,
+        closed,
+        ..
+    } = hub.subscribe(after, None);
+    let mut feed = Feed::new(hub, state.store.clone(), None, live, closed);
+    match (after, replay) {
+        // An id without data fires no event but sets the client's last
+        // event id, so even a reconnect before the first event resumes.
+        (None, _) => feed
+            .queue
+            .push_back(Event::default().id(head.to_string()).comment("live")),
+        (Some(_), Replay::Events(missed)) => {
+            for event in &missed {
+                feed.accept(event);
+            }
+        }
+        (Some(_), Replay::Gap) => feed.resync(head).await,
+    }
+    feed.cursor = feed.cursor.max(head);
+    Ok(respond(feed, state.sse_keep_alive))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn last_event_ids_are_numbers() {
+        let mut h = HeaderMap::new();
+        assert_eq!(last_event_id(&h).expect("none"), None);
+        h.insert(&LAST_EVENT_ID, HeaderValue::from_static(" 42 "));
+        assert_eq!(last_event_id(&h).expect("some"), Some(42));
+        h.insert(&LAST_EVENT_ID, HeaderValue::from_static(""));
+        assert_eq!(last_event_id(&h).expect("empty"), None);
+        h.insert(&LAST_EVENT_ID, HeaderValue::from_static("x1"));
+        assert!(last_event_id(&h).is_err());
+    }
+}

@@ -1,0 +1,757 @@
+//! `/v1/jobs`: submit, list, inspect, cancel and delete jobs, and read
+//! their results and portraits.
+//!
+//! A submission is checked completely with the worker's own `study::parse`
+//! before anything is stored, so the queue only ever holds specs that run;
+//! the parse (and the JSON parse before it, and the spec hash) are CPU work
+//! on a blocking thread, since an analyze upload may be tens of megabytes.
+//! The spec is stored as the bytes that were sent. Its content hash is the
+//! SHA-256 of a canonical rendering (object keys sorted at every level,
+//! whatever order the client used), which is what `reuse=true` and
+//! `spec_hash=` match on.
+
+use super::AppState;
+use super::cache::Rendered;
+use super::extract::{ApiPath, ApiQuery, JsonBody};
+use super::resource::{JobResource, etag_of, not_modified, quoted, retry_after};
+use crate::error::ApiError;
+use crate::store::{
+    Cancellation, Deletion, Encoding, Insertion, JobRow, JobStatus, ListQuery, NewJob, now_micros,
+};
+use axum::body::{Body, Bytes};
+use axum::extract::State;
+use axum::http::{HeaderMap, HeaderName, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use chaoslab_worker::control::{CancelToken, NoProgress};
+use chaoslab_worker::study::simulate::Portrait;
+use chaoslab_worker::study::{self, Job, JobKind, Limits};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use std::sync::Arc;
+
+/// Jobs per page unless asked otherwise, and at most.
+pub const DEFAULT_PAGE_SIZE: u32 = 50;
+pub const MAX_PAGE_SIZE: u32 = 1000;
+
+/// The header that makes a submission idempotent.
+pub static IDEMPOTENCY_KEY: HeaderName = HeaderName::from_static("idempotency-key");
+
+/// Writes `value` with object keys sorted at every level.
+pub fn write_canonical(value: &Value, out: &mut Vec<u8>) {
+    match value {
+        Value::Object(map) => {
+            let mut entries: Vec<(&String, &Value)> = map.iter().collect();
+            entries.sort_by(|a, b| a.0.cmp(b.0));
+            out.push(b'{');
+            for (i, (key, v)) in entries.into_iter().enumerate() {
+                if i > 0 {
+                    out.push(b',');
+                }
+                let _ = serde_json::to_writer(&mut *out, key);
+                out.push(b':');
+                write_canonical(v, out);
+            }
+            out.push(b'}');
+        }
+        Value::Array(items) => {
+            out.push(b'[');
+            for (i, v) in items.iter().enumerate() {
+                if i > 0 {
+                    out.push(b',');
+                }
+                write_canonical(v, out);
+            }
+            out.push(b']');
+        }
+        scalar => {
+            let _ = serde_json::to_writer(&mut *out, scalar);
+        }
+    }
+}
+
+/// SHA-256 (hex) of a spec's canonical JSON.
+pub fn spec_hash(value: &Value) -> String {
+    let mut canonical = Vec::new();
+    write_canonical(value, &mut canonical);
+    crate::auth::hex(&crate::auth::sha256(&canonical))
+}
+
+/// A checked submission.
+struct Checked {
+    spec: String,
+    hash: String,
+    kind: JobKind,
+    total: u64,
+}
+
+/// Bodies up to this size are checked on the async thread; larger ones,
+/// and every sweep (whose points are all parsed), on a blocking thread.
+const INLINE_CHECK_BYTES: usize = 16 * 1024;
+
+fn parse_body(body: &[u8]) -> Result<Value, ApiError> {
+    serde_json::from_slice(body).map_err(|e| ApiError::MalformedJson(e.to_string()))
+}
+
+fn check_spec(body: Bytes, value: Value, limits: &Limits) -> Result<Checked, ApiError> {
+    let job: Job = study::parse(&value, limits).map_err(ApiError::InvalidSpec)?;
+    let hash = spec_hash(&value);
+    drop(value);
+    let spec =
+        String::from_utf8(body.to_vec()).map_err(|e| ApiError::MalformedJson(e.to_string()))?;
+    Ok(Checked {
+        spec,
+        hash,
+        kind: job.kind(),
+        total: job.work_units(),
+    })
+}
+
+async fn check_submission(body: Bytes, limits: Limits) -> Result<Checked, ApiError> {
+    if body.len() <= INLINE_CHECK_BYTES {
+        let value = parse_body(&body)?;
+        if study::kind_of(&value).is_ok_and(|k| k != JobKind::Sweep) {
+            return check_spec(body, value, &limits);
+        }
+        return tokio::task::spawn_blocking(move || check_spec(body, value, &limits))
+            .await
+            .map_err(|e| ApiError::Internal(format!("validation task: {e}")))?;
+    }
+    tokio::task::spawn_blocking(move || {
+        let value = parse_body(&body)?;
+        check_spec(body, value, &limits)
+    })
+    .await
+    .map_err(|e| ApiError::Internal(format!("validation task: {e}")))?
+}
+
+pub(crate) fn job_id(raw: &str) -> Result<String, ApiError> {
+    uuid::Uuid::parse_str(raw)
+        .map(|u| u.hyphenated().to_string())
+        .map_err(|_| ApiError::JobNotFound {
+            id: raw.chars().take(64).collect(),
+        })
+}
+
+/// Renders a job resource with its ETag.
+fn render(row: JobRow) -> Result<Arc<Rendered>, ApiError> {
+    let body = serde_json::to_vec(&JobResource::from_row(row))
+        .map_err(|e| ApiError::Internal(format!("serialising a job: {e}")))?;
+    let etag = etag_of(&body);
+    Ok(Arc::new(Rendered {
+        body: Bytes::from(body),
+        etag,
+    }))
+}
+
+/// The job resource as a response, with its validators.
+fn job_response(
+    status: StatusCode,
+    job_status: JobStatus,
+    id: &str,
+    rendered: &Rendered,
+    request: &HeaderMap,
+    location: bool,
+) -> Response {
+    let mut headers = HeaderMap::new();
+    if let Some(seconds) = retry_after(job_status) {
+        headers.insert(header::RETRY_AFTER, seconds);
+    }
+    if location && let Ok(value) = HeaderValue::from_str(&format!("/v1/jobs/{id}")) {
+        headers.insert(header::LOCATION, value);
+    }
+    headers.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
+    headers.insert(header::ETAG, rendered.etag.clone());
+    if status == StatusCode::OK && not_modified(request, &rendered.etag) {
+        return (StatusCode::NOT_MODIFIED, headers).into_response();
+    }
+    headers.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/json"),
+    );
+    (status, headers, rendered.body.clone()).into_response()
+}
+
+/// A job row as a response.
+fn row_response(
+    status: StatusCode,
+    row: JobRow,
+    request: &HeaderMap,
+    location: bool,
+) -> Result<Response, ApiError> {
+    let (job_status, id) = (row.status, row.id.clone());
+    let rendered = render(row)?;
+    Ok(job_response(
+        status, job_status, &id, &rendered, request, location,
+    ))
+}
+
+#[derive(Debug, Deserialize)]
+pub struct SubmitQuery {
+    /// Return an earlier succeeded job with the same spec instead.
+    #[serde(default)]
+    reuse: bool,
+}
+
+/// `POST /v1/jobs`
+pub async fn submit(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    ApiQuery(query): ApiQuery<SubmitQuery>,
+    JsonBody(body): JsonBody,
+) -> Result<Response, ApiError> {
+    let key = match headers.get(&IDEMPOTENCY_KEY) {
+        None => None,
+        Some(v) => {
+            let key = v
+                .to_str()
+                .ok()
+                .map(str::trim)
+                .filter(|k| !k.is_empty() && k.len() <= 255);
+            Some(
+                key.ok_or_else(|| {
+                    ApiError::BadRequest(
+                        "Idempotency-Key must be 1 to 255 visible ASCII characters".into(),
+                    )
+                })?
+                .to_owned(),
+            )
+        }
+    };
+    let checked = check_submission(body, state.limits).await?;
+    if query.reuse
+        && let Some(row) = state.store.find_succeeded(&checked.hash).await?
+    {
+        return row_response(StatusCode::OK, row, &headers, true);
+    }
+    let new = NewJob {
+        id: uuid::Uuid::now_v7().hyphenated().to_string(),
+        kind: checked.kind.name(),
+        spec: checked.spec,
+        spec_hash: checked.hash,
+        idempotency_key: key,
+        progress_total: i64::try_from(checked.total).unwrap_or(i64::MAX),
+    };
+    match state.store.insert_job(new, now_micros()).await? {
+        Insertion::Created(row) => {
+            state
+                .dispatcher
+                .events()
+                .created(&row.id, &row.kind, row.progress_total);
+            state.dispatcher.wake();
+            row_response(StatusCode::ACCEPTED, row, &headers, true)
+        }
+        Insertion::Replayed(row) => row_response(StatusCode::OK, row, &headers, true),
+        Insertion::KeyConflict => Err(ApiError::Unprocessable {
+            slug: "idempotency-key-reused",
+            title: "Idempotency-Key reused",
+            detail: "this Idempotency-Key was used for a different job spec".into(),
+        }),
+    }
+}
+
+#[derive(Debug, Deserialize)]
+pub struct ListParams {
+    status: Option<String>,
+    kind: Option<String>,
+    spec_hash: Option<String>,
+    page_size: Option<u32>,
+    page_token: Option<String>,
+}
+
+#[derive(Debug, Serialize)]
+struct JobList {
+    jobs: Vec<JobResource>,
+    next_page_token: Option<String>,
+}
+
+/// An opaque page token: the keyset position, hex-encoded.
+fn encode_token(created_at: i64, id: &str) -> String {
+    crate::auth::hex(format!("{created_at}:{id}").as_bytes())
+}
+
+fn decode_token(token: &str) -> Option<(i64, String)> {
+    if !token.len().is_multiple_of(2) || token.len() > 256 {
+        return None;
+    }
+    let bytes: Option<Vec<u8>> = (0..token.len())
+        .step_by(2)
+        .map(|i| {
+            token
+                .get(i..i + 2)
+                .and_then(|pair| u8::from_str_radix(pair, 16).ok())
+        })
+        .collect();
+    let text = String::from_utf8(bytes?).ok()?;
+    let (created_at, id) = text.split_once(':')?;
+    let id = uuid::Uuid::parse_str(id).ok()?.hyphenated().to_string();
+    Some((created_at.parse().ok()?, id))
+}
+
+/// `GET /v1/jobs`
+pub async fn list(
+    State(state): State<AppState>,
+    ApiQuery(params): ApiQuery<ListParams>,
+) -> Result<Response, ApiError> {
+    let status = match params.status.as_deref() {
+        None => None,
+        Some(s) => Some(
+            JobStatus::ALL
+                .into_iter()
+                .find(|st| st.name() == s)
+                .ok_or_else(|| {
+                    ApiError::BadRequest(format!(
+                        "status `{s}`: one of queued, running, succeeded, failed, cancelled"
+                    ))
+                })?,
+        ),
+    };
+    let kind = match params.kind.as_deref() {
+        None => None,
+        Some(k) => Some(
+            JobKind::ALL
+                .into_iter()
+                .find(|kind| kind.name() == k)
+                .ok_or_else(|| {
+                    ApiError::BadRequest(format!(
+                        "kind `{k}`: one of simulate, sweep, optimize, analyze"
+                    ))
+                })?
+                .name()
+                .to_owned(),
+        ),
+    };
+    let page_size = params.page_size.unwrap_or(DEFAULT_PAGE_SIZE);
+    if !(1..=MAX_PAGE_SIZE).contains(&page_size) {
+        return Err(ApiError::BadRequest(format!(
+            "page_size must lie between 1 and {MAX_PAGE_SIZE}"
+        )));
+    }
+    let before = match params.page_token.as_deref() {
+        None => None,
+        Some(t) => Some(decode_token(t).ok_or_else(|| {
+            ApiError::BadRequest("page_token is not one this server issued".into())
+        })?),
+    };
+    let mut rows = state
+        .store
+        .list_jobs(&ListQuery {
+            status,
+            kind,
+            spec_hash: params.spec_hash,
+            before,
+            limit: page_size + 1,
+        })
+        .await?;
+    let next_page_token = if rows.len() > page_size as usize {
+        rows.truncate(page_size as usize);
+        rows.last().map(|r| encode_token(r.created_at, &r.id))
+    } else {
+        None
+    };
+    let list = JobList {
+        jobs: rows.into_iter().map(JobResource::from_row).collect(),
+        next_page_token,
+    };
+    Ok((StatusCode::OK, axum::Json(list)).into_response())
+}
+
+/// `GET /v1/jobs/{id}`
+pub async fn get(
+    State(state): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let id = job_id(&id)?;
+    if let Some(rendered) = state.jobs.get(&id) {
+        // Only finished jobs are cached (and so get no Retry-After).
+        return Ok(job_response(
+            StatusCode::OK,
+            JobStatus::Succeeded,
+            &id,
+            &rendered,
+            &headers,
+            false,
+        ));
+    }
+    let row = state
+        .store
+        .get_job(&id)
+        .await?
+        .ok_or(ApiError::JobNotFound { id: id.clone() })?;
+    let job_status = row.status;
+    let rendered = render(row)?;
+    if job_status.is_finished() {
+        state.jobs.insert(&id, rendered.clone());
+    }
+    Ok(job_response(
+        StatusCode::OK,
+        job_status,
+        &id,
+        &rendered,
+        &headers,
+        false,
+    ))
+}
+
+/// `POST /v1/jobs/{id}/cancel`
+pub async fn cancel(
+    State(state): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let id = job_id(&id)?;
+    match state.store.cancel_job(&id, now_micros()).await? {
+        Cancellation::Cancelled(row) => {
+            state.dispatcher.cancel(&id);
+            state
+                .dispatcher
+                .events()
+                .finished(&id, JobStatus::Cancelled, None);
+            row_response(StatusCode::OK, row, &headers, false)
+        }
+        Cancellation::Finished(row) => Err(ApiError::Conflict {
+            slug: "job-finished",
+            title: "The job has already finished",
+            detail: format!(
+                "job {id} is {}; only queued or running jobs can be cancelled",
+                row.status.name()
+            ),
+        }),
+        Cancellation::NotFound => Err(ApiError::JobNotFound { id }),
+    }
+}
+
+/// `DELETE /v1/jobs/{id}`
+pub async fn delete(
+    State(state): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+) -> Result<Response, ApiError> {
+    let id = job_id(&id)?;
+    match state.store.delete_job(&id).await? {
+        Deletion::Deleted => {
+            state.jobs.remove(&id);
+            Ok(StatusCode::NO_CONTENT.into_response())
+        }
+        Deletion::NotFinished => Err(ApiError::Conflict {
+            slug: "job-not-finished",
+            title: "The job has not finished",
+            detail: format!("job {id} is queued or running; cancel it first"),
+        }),
+        Deletion::NotFound => Err(ApiError::JobNotFound { id }),
+    }
+}
+
+/// The job, which must have succeeded.
+pub(crate) async fn succeeded(state: &AppState, id: &str) -> Result<JobRow, ApiError> {
+    let row = state
+        .store
+        .get_job(id)
+        .await?
+        .ok_or_else(|| ApiError::JobNotFound { id: id.to_owned() })?;
+    match row.status {
+        JobStatus::Succeeded => Ok(row),
+        JobStatus::Queued | JobStatus::Running => Err(ApiError::Conflict {
+            slug: "job-not-finished",
+            title: "The job has not finished",
+            detail: format!(
+                "job {id} is {}; poll it until it succeeds",
+                row.status.name()
+            ),
+        }),
+        JobStatus::Failed | JobStatus::Cancelled => Err(ApiError::Conflict {
+            slug: "no-result",
+            title: "The job has no result",
+            detail: format!("job {id} {}; see its `error`", row.status.name()),
+        }),
+    }
+}
+
+fn accepts_gzip(headers: &HeaderMap) -> bool {
+    headers
+        .get_all(header::ACCEPT_ENCODING)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .any(|list| {
+            list.split(',').any(|item| {
+                let mut parts = item.split(';').map(str::trim);
+                let coding = parts.next().unwrap_or("");
+                let refused = parts
+                    .filter_map(|p| p.strip_prefix("q="))
+                    .any(|q| q.trim().parse::<f64>().is_ok_and(|q| q == 0.0));
+                coding.eq_ignore_ascii_case("gzip") && !refused
+            })
+        })
+}
+
+/// `GET /v1/jobs/{id}/result`
+pub async fn result(
+    State(state): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let id = job_id(&id)?;
+    succeeded(&state, &id).await?;
+    let (encoding, _, sha) = state
+        .store
+        .result_meta(&id)
+        .await?
+        .ok_or_else(|| ApiError::Internal(format!("job {id} succeeded without a result")))?;
+    let gzip = encoding == Encoding::Gzip && accepts_gzip(&headers);
+    let etag = quoted(&if gzip { format!("{sha}.gz") } else { sha });
+    let mut out = HeaderMap::new();
+    out.insert(header::VARY, HeaderValue::from_static("accept-encoding"));
+    out.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
+    if not_modified(&headers, &etag) {
+        out.insert(header::ETAG, etag);
+        return Ok((StatusCode::NOT_MODIFIED, out).into_response());
+    }
+    let stored = state
+        .store
+        .result(&id)
+        .await?
+        .ok_or_else(|| ApiError::Internal(format!("job {id}'s result vanished")))?;
+    let body = if gzip {
+        out.insert(header::CONTENT_ENCODING, HeaderValue::from_static("gzip"));
+        stored.data
+    } else {
+        tokio::task::spawn_blocking(move || stored.decode())
+            .await
+            .map_err(|e| ApiError::Internal(format!("decoding task: {e}")))?
+            .map_err(|e| ApiError::Internal(format!("decoding job {id}'s result: {e}")))?
+    };
+    out.insert(header::ETAG, etag);
+    out.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/json"),
+    );
+    Ok((StatusCode::OK, out, Body::from(body)).into_response())
+}
+
+#[derive(Debug, Deserialize)]
+pub struct PortraitParams {
+    max_points: Option<usize>,
+    point: Option<usize>,
+}
+
+#[derive(Debug, Deserialize)]
+struct PortraitCarrier {
+    portrait: Option<Portrait>,
+    best: Option<BestCarrier>,
+}
+
+#[derive(Debug, Deserialize)]
+struct BestCarrier {
+    portrait: Portrait,
+}
+
+#[derive(Debug, Serialize)]
+struct PortraitOut {
+    job_id: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    point: Option<usize>,
+    axes: Vec<String>,
+    units: Vec<String>,
+    /// Points in the full portrait.
+    total_points: usize,
+    /// Every `stride`-th point is returned, starting with the first.
+    stride: usize,
+    points: Vec<Vec<f64>>,
+}
+
+/// Every `stride`-th point, with the stride that keeps at most `max`.
+pub fn decimate(points: Vec<Vec<f64>>, max: Option<usize>) -> (usize, Vec<Vec<f64>>) {
+    match max {
+        Some(max) if max > 0 && points.len() > max => {
+            let stride = points.len().div_ceil(max);
+            (stride, points.into_iter().step_by(stride).collect())
+        }
+        _ => (1, points),
+    }
+}
+
+fn no_portrait(detail: String) -> ApiError {
+    ApiError::Conflict {
+        slug: "no-portrait",
+        title: "The job has no portrait",
+        detail,
+    }
+}
+
+/// `GET /v1/jobs/{id}/portrait`
+pub async fn portrait(
+    State(state): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+    ApiQuery(params): ApiQuery<PortraitParams>,
+) -> Result<Response, ApiError> {
+    let id = job_id(&id)?;
+    if params.max_points == Some(0) {
+        return Err(ApiError::BadRequest("max_points must be at least 1".into()));
+    }
+    let row = succeeded(&state, &id).await?;
+    let portrait = if row.kind == JobKind::Sweep.name() {
+        let Some(index) = params.point else {
+            return Err(no_portrait(format!(
+                "a sweep has no single portrait: ask for one point with ?point=N (0 to {})",
+                row.progress_total - 1
+            )));
+        };
+        if i64::try_from(index).map_or(true, |i| i >= row.progress_total) {
+            return Err(ApiError::BadRequest(format!(
+                "point must be below {} for this sweep",
+                row.progress_total
+            )));
+        }
+        sweep_point_portrait(&state, &id, index).await?
+    } else {
+        if params.point.is_some() {
+            return Err(ApiError::BadRequest(
+                "`point` applies to sweep jobs only".into(),
+            ));
+        }
+        let stored =
+            state.store.result(&id).await?.ok_or_else(|| {
+                ApiError::Internal(format!("job {id} succeeded without a result"))
+            })?;
+        let carrier = tokio::task::spawn_blocking(move || {
+            let json = stored.decode().map_err(|e| e.to_string())?;
+            serde_json::from_slice::<PortraitCarrier>(&json).map_err(|e| e.to_string())
+        })
+        .await
+        .map_err(|e| ApiError::Internal(format!("portrait task: {e}")))?
+        .map_err(|e| ApiError::Internal(format!("reading job {id}'s result: {e}")))?;
+        carrier
+            .portrait
+            .or(carrier.best.map(|b| b.portrait))
+            .ok_or_else(|| {
+                no_portrait(
+                    "this analysis was given its points directly; it has no portrait of its own"
+                        .into(),
+                )
+            })?
+    };
+    let total_points = portrait.points.len();
+    let (stride, points) = decimate(portrait.points, params.max_points);
+    let out = PortraitOut {
+        job_id: id,
+        point: params.point,
+        axes: portrait.axes,
+        units: portrait.units,
+        total_points,
+        stride,
+        points,
+    };
+    Ok((StatusCode::OK, axum::Json(out)).into_response())
+}
+
+/// Recomputes one sweep point's simulation (deterministic: the portrait
+/// the sweep scored) on the job pool.
+async fn sweep_point_portrait(
+    state: &AppState,
+    id: &str,
+    index: usize,
+) -> Result<Portrait, ApiError> {
+    let spec = state
+        .store
+        .get_spec(id)
+        .await?
+        .ok_or_else(|| ApiError::JobNotFound { id: id.to_owned() })?;
+    let limits = state.limits;
+    state
+        .dispatcher
+        .run_cpu(move || -> Result<Portrait, ApiError> {
+            let value: Value = serde_json::from_str(&spec)
+                .map_err(|e| ApiError::Internal(format!("stored spec: {e}")))?;
+            let Ok(Job::Sweep(plan)) = study::parse(&value, &limits) else {
+                return Err(ApiError::Internal(
+                    "the stored sweep no longer parses".into(),
+                ));
+            };
+            let point = plan.points.get(index).ok_or_else(|| {
+                ApiError::BadRequest(format!(
+                    "point must be below {} for this sweep",
+                    plan.points.len()
+                ))
+            })?;
+            study::simulate::evaluate(&point.plan, &CancelToken::new(), &NoProgress)
+                .map(|(_, portrait, _)| portrait)
+                .map_err(|e| no_portrait(format!("point {index} failed: {e}")))
+        })
+        .await
+        .ok_or_else(|| ApiError::Internal("recomputing a sweep point panicked".into()))?
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn the_hash_ignores_key_order_and_whitespace() {
+        let a: Value =
+            serde_json::from_str(r#"{"kind":"analyze","points":[[1,2],[3,4]],"scale":"raw"}"#)
+                .expect("json");
+        let b: Value = serde_json::from_str(
+            r#"{ "scale": "raw", "points": [[1, 2], [3, 4]], "kind": "analyze" }"#,
+        )
+        .expect("json");
+        assert_eq!(spec_hash(&a), spec_hash(&b));
+        let c = json!({"kind": "analyze", "points": [[1, 2], [3, 5]], "scale": "raw"});
+        assert_ne!(spec_hash(&a), spec_hash(&c));
+        let mut canonical = Vec::new();
+        write_canonical(
+            &json!({"b": {"d": 1, "c": [true, null]}, "a": "x"}),
+            &mut canonical,
+        );
+        assert_eq!(
+            String::from_utf8(canonical).expect("utf-8"),
+            r#"{"a":"x","b":{"c":[true,null],"d":1}}"#
+        );
+    }
+
+    #[test]
+    fn page_tokens_round_trip_and_reject_forgeries() {
+        let id = uuid::Uuid::now_v7().hyphenated().to_string();
+        assert_eq!(decode_token(&encode_token(1234, &id)), Some((1234, id)));
+        for bad in [
+            "",
+            "zz",
+            "abc",
+            &crate::auth::hex(b"12:not-a-uuid"),
+            &crate::auth::hex(b"x:0190c0c0-0000-7000-8000-000000000000"),
+        ] {
+            assert_eq!(decode_token(bad), None, "{bad}");
+        }
+    }
+
+    #[test]
+    fn decimation_is_an_even_stride() {
+        let points: Vec<Vec<f64>> = (0..10).map(|i| vec![f64::from(i)]).collect();
+        assert_eq!(decimate(points.clone(), None), (1, points.clone()));
+        assert_eq!(decimate(points.clone(), Some(20)).1.len(), 10);
+        let (stride, kept) = decimate(points.clone(), Some(4));
+        assert_eq!(stride, 3);
+        assert_eq!(kept, vec![vec![0.0], vec![3.0], vec![6.0], vec![9.0]]);
+        assert_eq!(decimate(points, Some(1)).1, vec![vec![0.0]]);
+    }
+
+    #[test]
+    fn gzip_is_sent_only_when_accepted() {
+        let mut h = HeaderMap::new();
+        assert!(!accepts_gzip(&h));
+        h.insert(
+            header::ACCEPT_ENCODING,
+            HeaderValue::from_static("gzip, deflate"),
+        );
+        assert!(accepts_gzip(&h));
+        h.insert(
+            header::ACCEPT_ENCODING,
+            HeaderValue::from_static("br;q=1.0, gzip;q=0"),
+        );
+        assert!(!accepts_gzip(&h));
+        h.insert(
+            header::ACCEPT_ENCODING,
+            HeaderValue::from_static("gzip;q=0.5"),
+        );
+        assert!(accepts_gzip(&h));
+    }
+}

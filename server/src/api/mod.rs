@@ -1,0 +1,167 @@
+//! The v1 HTTP interface: one module per resource, assembled here.
+//!
+//! [`routes`] is the single table of (method, path, handler) the router is
+//! built from; the OpenAPI test compares the same table with the committed
+//! document, so a route cannot be added, renamed or dropped without the
+//! document following. [`app`] wraps the routes in the cross-cutting
+//! layers, outermost first: request tracing, the task-local request path
+//! that problems report as `instance`, CORS (so preflights never need a
+//! token), bearer authentication, and the body limit. Fallbacks for unknown
+//! paths and methods answer with problems too, so every error a client can
+//! receive has the same shape.
+
+pub mod cache;
+pub mod events;
+pub mod export;
+pub mod extract;
+pub mod jobs;
+pub mod media;
+pub mod models;
+pub mod openapi;
+pub mod plot;
+pub mod resource;
+
+use crate::config::{Config, CorsOrigins};
+use crate::dashboard;
+use crate::dispatch::Dispatcher;
+use crate::error::{ApiError, scope_instance};
+use crate::store::Store;
+use axum::Router;
+use axum::extract::{DefaultBodyLimit, State};
+use axum::http::{HeaderName, Method, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{MethodRouter, delete, get, post};
+use chaoslab_worker::study::Limits;
+use serde::Serialize;
+use tower_http::cors::{AllowOrigin, CorsLayer};
+use tower_http::trace::{DefaultMakeSpan, DefaultOnResponse, TraceLayer};
+use tracing::Level;
+
+/// What every handler can reach.
+#[derive(Debug, Clone)]
+pub struct AppState {
+    pub store: Store,
+    pub dispatcher: Dispatcher,
+    pub limits: Limits,
+    pub max_body_bytes: usize,
+    /// Rendered resources of finished jobs.
+    pub jobs: cache::JobCache,
+    /// How often an idle event stream sends a keep-alive comment.
+    pub sse_keep_alive: std::time::Duration,
+}
+
+/// Every route: method, path (axum syntax, as in OpenAPI), handler.
+pub fn routes() -> Vec<(Method, &'static str, MethodRouter<AppState>)> {
+    vec![
+        (Method::POST, "/v1/jobs", post(jobs::submit)),
+        (Method::GET, "/v1/jobs", get(jobs::list)),
+        (Method::GET, "/v1/jobs/{id}", get(jobs::get)),
+        (Method::DELETE, "/v1/jobs/{id}", delete(jobs::delete)),
+        (Method::POST, "/v1/jobs/{id}/cancel", post(jobs::cancel)),
+        (Method::GET, "/v1/jobs/{id}/result", get(export::result)),
+        (Method::GET, "/v1/jobs/{id}/portrait", get(jobs::portrait)),
+        (Method::GET, "/v1/jobs/{id}/plot", get(plot::plot)),
+        (Method::GET, "/v1/jobs/{id}/events", get(events::job_events)),
+        (Method::GET, "/v1/events", get(events::all_events)),
+        (Method::GET, "/v1/models", get(models::list)),
+        (Method::GET, "/healthz", get(health)),
+        (Method::GET, "/openapi.json", get(openapi::document)),
+        (Method::GET, dashboard::INDEX_PATH, get(dashboard::index)),
+        (Method::GET, dashboard::SCRIPT_PATH, get(dashboard::app_js)),
+        (
+            Method::GET,
+            dashboard::STYLE_PATH,
+            get(dashboard::style_css),
+        ),
+    ]
+}
+
+/// (method, path) of every route.
+pub fn route_list() -> Vec<(Method, &'static str)> {
+    routes()
+        .into_iter()
+        .map(|(method, path, _)| (method, path))
+        .collect()
+}
+
+#[derive(Debug, Serialize)]
+struct Health {
+    status: &'static str,
+    workers: usize,
+    running: usize,
+}
+
+/// `GET /healthz`: the process answers and its database does.
+async fn health(State(state): State<AppState>) -> Result<Response, ApiError> {
+    state.store.ping().await?;
+    let health = Health {
+        status: "ok",
+        workers: state.dispatcher.workers(),
+        running: state.dispatcher.running(),
+    };
+    Ok((StatusCode::OK, axum::Json(health)).into_response())
+}
+
+async fn not_found() -> ApiError {
+    ApiError::RouteNotFound
+}
+
+async fn method_not_allowed() -> ApiError {
+    ApiError::MethodNotAllowed
+}
+
+fn cors(origins: &CorsOrigins) -> Option<CorsLayer> {
+    let allow = match origins {
+        CorsOrigins::None => return None,
+        CorsOrigins::Any => AllowOrigin::any(),
+        CorsOrigins::List(list) => AllowOrigin::list(list.iter().cloned()),
+    };
+    Some(
+        CorsLayer::new()
+            .allow_origin(allow)
+            .allow_methods([Method::GET, Method::POST, Method::DELETE])
+            .allow_headers([
+                header::AUTHORIZATION,
+                header::CONTENT_TYPE,
+                header::IF_NONE_MATCH,
+                HeaderName::from_static("idempotency-key"),
+                HeaderName::from_static("last-event-id"),
+            ])
+            .expose_headers([
+                header::LOCATION,
+                header::ETAG,
+                header::RETRY_AFTER,
+                header::CONTENT_DISPOSITION,
+            ])
+            .max_age(std::time::Duration::from_secs(600)),
+    )
+}
+
+/// The whole application.
+pub fn app(state: AppState, config: &Config) -> Router {
+    let mut router = Router::new();
+    for (_, path, handler) in routes() {
+        router = router.route(path, handler);
+    }
+    let mut router = router
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(DefaultBodyLimit::max(config.max_body_bytes));
+    if let Some(tokens) = &config.tokens {
+        router = router.layer(axum::middleware::from_fn_with_state(
+            tokens.clone(),
+            crate::auth::require_bearer,
+        ));
+    }
+    if let Some(cors) = cors(&config.cors) {
+        router = router.layer(cors);
+    }
+    router
+        .layer(axum::middleware::from_fn(scope_instance))
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(DefaultMakeSpan::new().level(Level::DEBUG))
+                .on_response(DefaultOnResponse::new().level(Level::DEBUG)),
+        )
+        .with_state(state)
+}

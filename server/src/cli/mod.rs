@@ -1,0 +1,65 @@
+//! The `chaoslab` command line: one clap `Cli` with a subcommand per task.
+//!
+//! `main.rs` only parses and calls [`run`]; each subcommand lives in its own
+//! module with its own arguments and error enum, and [`CliError`] gathers
+//! those errors so that `main` can print one line and pick the exit status
+//! (2 for bad input, as clap does for bad arguments). A new subcommand is a
+//! module, a `Command` variant, a `CliError` variant and a match arm.
+
+pub mod run;
+pub mod serve;
+pub mod uniformity;
+
+/// chaoslab: chaos in under-actuated mechanisms, scored by the uniformity L.
+#[derive(Debug, clap::Parser)]
+#[command(name = "chaoslab", version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Debug, clap::Subcommand)]
+pub enum Command {
+    /// The uniformity L of a point file: JSON on stdout.
+    Uniformity(uniformity::UniformityArgs),
+    /// The HTTP job server with embedded workers and an SQLite queue.
+    Serve(serve::ServeArgs),
+    /// Run one job locally: the result JSON on stdout, progress on stderr.
+    Run(run::RunArgs),
+}
+
+/// Why a subcommand failed.
+#[derive(Debug, thiserror::Error)]
+pub enum CliError {
+    #[error(transparent)]
+    Uniformity(#[from] uniformity::UniformityError),
+    #[error(transparent)]
+    Serve(#[from] serve::ServeError),
+    #[error(transparent)]
+    Run(#[from] run::RunError),
+}
+
+impl CliError {
+    /// The process exit status for this failure.
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            Self::Uniformity(e) => e.exit_code(),
+            Self::Serve(e) => e.exit_code(),
+            Self::Run(e) => e.exit_code(),
+        }
+    }
+}
+
+/// Runs the subcommand `cli` names, writing its result to stdout.
+///
+/// # Errors
+/// The subcommand's error, ready to print as one line.
+pub fn run(cli: Cli) -> Result<(), CliError> {
+    match cli.command {
+        Command::Uniformity(args) => uniformity::run(&args, &mut std::io::stdout().lock())?,
+        Command::Serve(args) => serve::run(args)?,
+        Command::Run(args) => run::run(&args)?,
+    }
+    Ok(())
+}

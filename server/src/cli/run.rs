@@ -1,0 +1,191 @@
+//! `chaoslab run SPEC.json`: one job, locally, exactly as the server would
+//! run it.
+//!
+//! The spec goes through the same `study::parse` and `study::run` as a
+//! posted job, so the JSON printed here is byte-for-byte the result the
+//! server stores. Progress is drawn on stderr only when stderr is a
+//! terminal (a redirected log gets the final summary line alone), and
+//! Ctrl-C fires the job's cancel token: the integrators notice within
+//! microseconds, and the command exits with status 130 and one line.
+//! `--plot FILE.svg` (or `.png`) also draws the result's main figure.
+
+use chaoslab_worker::control::{CancelToken, Progress};
+use chaoslab_worker::study::{self, JobError, Limits, RunContext};
+use std::io::{IsTerminal, Read, Write};
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::time::Instant;
+
+/// Arguments of `chaoslab run`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// The job spec (JSON); `-` reads standard input.
+    pub spec: PathBuf,
+    /// Worker threads (default: one per core). Results do not depend on it.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Write the result JSON here instead of standard output.
+    #[arg(long, short)]
+    pub output: Option<PathBuf>,
+    /// Also draw the job's main plot into this file (.svg or .png).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+}
+
+/// How `chaoslab run` can fail; each maps to one line and an exit status.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("cannot read {path}: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{path} is not JSON: {source}")]
+    Json {
+        path: String,
+        source: serde_json::Error,
+    },
+    #[error("invalid spec: {0}")]
+    Invalid(#[from] study::SpecError),
+    #[error("the job failed: {reason}")]
+    Failed { reason: String },
+    #[error("cancelled")]
+    Cancelled,
+    #[error("cannot write the result: {0}")]
+    Write(std::io::Error),
+    #[error("cannot start the worker pool: {0}")]
+    Pool(String),
+    #[error("cannot draw the plot: {0}")]
+    Plot(#[from] crate::plot::PlotError),
+}
+
+impl RunError {
+    /// 2 for bad input, 1 for a failed computation, 130 for Ctrl-C.
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            RunError::Read { .. } | RunError::Json { .. } | RunError::Invalid(_) => 2,
+            RunError::Cancelled => 130,
+            RunError::Failed { .. }
+            | RunError::Write(_)
+            | RunError::Pool(_)
+            | RunError::Plot(_) => 1,
+        }
+    }
+}
+
+/// A one-line progress bar on stderr.
+struct Bar {
+    started: Instant,
+    last: Mutex<u64>,
+}
+
+impl Progress for Bar {
+    fn report(&self, done: u64, total: u64) {
+        let Ok(mut last) = self.last.lock() else {
+            return;
+        };
+        if done < *last {
+            return;
+        }
+        *last = done;
+        let fraction = if total == 0 {
+            1.0
+        } else {
+            done as f64 / total as f64
+        };
+        let width = 30;
+        let filled = (fraction * width as f64).round() as usize;
+        let mut err = std::io::stderr().lock();
+        let _ = write!(
+            err,
+            "\r[{}{}] {:5.1}% ({done}/{total}) {:6.1} s",
+            "#".repeat(filled.min(width)),
+            ".".repeat(width - filled.min(width)),
+            100.0 * fraction,
+            self.started.elapsed().as_secs_f64()
+        );
+        let _ = err.flush();
+    }
+}
+
+struct Silent;
+
+impl Progress for Silent {
+    fn report(&self, _done: u64, _total: u64) {}
+}
+
+fn read_spec(path: &PathBuf) -> Result<serde_json::Value, RunError> {
+    let name = path.display().to_string();
+    let mut text = String::new();
+    let read = if name == "-" {
+        std::io::stdin().read_to_string(&mut text).map(|_| ())
+    } else {
+        std::fs::read_to_string(path).map(|t| text = t)
+    };
+    read.map_err(|source| RunError::Read {
+        path: name.clone(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|source| RunError::Json { path: name, source })
+}
+
+/// Runs the job and prints its result.
+pub fn run(args: &RunArgs) -> Result<(), RunError> {
+    let spec = read_spec(&args.spec)?;
+    let job = study::parse(&spec, &Limits::default())?;
+    let cancel = CancelToken::new();
+    let on_interrupt = cancel.clone();
+    // A second handler cannot be installed in the same process (tests call
+    // this function more than once): ignore that error, the first works.
+    let _ = ctrlc::set_handler(move || on_interrupt.cancel());
+
+    let terminal = std::io::stderr().is_terminal();
+    let bar = Bar {
+        started: Instant::now(),
+        last: Mutex::new(0),
+    };
+    let progress: &dyn Progress = if terminal { &bar } else { &Silent };
+    let mut builder = rayon::ThreadPoolBuilder::new();
+    if let Some(n) = args.threads {
+        builder = builder.num_threads(n);
+    }
+    let pool = builder.build().map_err(|e| RunError::Pool(e.to_string()))?;
+    let outcome = pool.install(|| {
+        study::run(
+            &job,
+            RunContext {
+                progress,
+                cancel: &cancel,
+                checkpoint: None,
+            },
+        )
+    });
+    if terminal {
+        eprintln!();
+    }
+    let output = outcome.map_err(|e| match e {
+        JobError::Invalid(e) => RunError::Invalid(e),
+        JobError::Failed { reason } => RunError::Failed { reason },
+        JobError::Cancelled => RunError::Cancelled,
+    })?;
+    let value = serde_json::to_value(&output.result).map_err(|e| RunError::Write(e.into()))?;
+    if let Some(path) = &args.plot {
+        crate::plot::write_plot(&value, path)?;
+    }
+    let mut bytes = serde_json::to_vec(&output.result).map_err(|e| RunError::Write(e.into()))?;
+    bytes.push(b'\n');
+    match &args.output {
+        Some(path) => std::fs::write(path, &bytes).map_err(RunError::Write)?,
+        None => {
+            let mut out = std::io::stdout().lock();
+            out.write_all(&bytes).map_err(RunError::Write)?;
+            out.flush().map_err(RunError::Write)?;
+        }
+    }
+    eprintln!(
+        "chaoslab: {} job finished in {:.3} s",
+        job.kind().name(),
+        output.wall_time.as_secs_f64()
+    );
+    Ok(())
+}

@@ -1,0 +1,61 @@
+//! `chaoslab serve`: the flags are `config::ServeArgs`; this is the glue
+//! that sets up logging and the tokio runtime and runs `serve::run`.
+//!
+//! Logs go to stderr (stdout carries only the `listening on` line), filtered
+//! by CHAOSLAB_LOG or RUST_LOG (default `info`: one line per request and per
+//! job transition), written off the request path by a logging thread. A
+//! refused configuration exits with status 2, like a bad
+//! argument; a server that fails while running exits with 1.
+
+pub use crate::config::ServeArgs;
+use crate::config::{Config, ConfigError, TOKEN_ENV};
+use std::io::IsTerminal;
+use tracing_subscriber::EnvFilter;
+
+/// Why `chaoslab serve` stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("{0}")]
+    Config(#[from] ConfigError),
+    #[error("cannot start the runtime: {0}")]
+    Runtime(std::io::Error),
+    #[error("{0:#}")]
+    Server(anyhow::Error),
+}
+
+impl ServeError {
+    /// The process exit status for this failure.
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            ServeError::Config(_) => 2,
+            ServeError::Runtime(_) | ServeError::Server(_) => 1,
+        }
+    }
+}
+
+/// Runs the server until SIGTERM or Ctrl-C.
+pub fn run(args: ServeArgs) -> Result<(), ServeError> {
+    let filter = EnvFilter::try_from_env("CHAOSLAB_LOG")
+        .or_else(|_| EnvFilter::try_from_default_env())
+        .unwrap_or_else(|_| EnvFilter::new("info"));
+    // Lines are written by a background thread, so a request never waits
+    // on the log's file or pipe; the guard flushes what is left at exit.
+    let (writer, _flush) = tracing_appender::non_blocking::NonBlockingBuilder::default()
+        .lossy(false)
+        .thread_name("chaoslab-log")
+        .finish(std::io::stderr());
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_writer(writer)
+        .try_init();
+    let config = Config::from_args(&args, std::env::var(TOKEN_ENV).ok().as_deref())?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("chaoslab-io")
+        .build()
+        .map_err(ServeError::Runtime)?;
+    runtime
+        .block_on(crate::serve::run(config))
+        .map_err(ServeError::Server)
+}

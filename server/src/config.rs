@@ -1,0 +1,389 @@
+//! `chaoslab serve`'s configuration: clap flags, each with an environment
+//! variable, checked into a [`Config`] before anything starts.
+//!
+//! The flags are a clap `Args` struct so that the binary's `Command` enum
+//! can embed them as the `serve` subcommand; every default works with no
+//! configuration at all (loopback, `./data/chaoslab.db`, one worker per
+//! core). [`Config::from_args`] is the one place that turns the loose wire
+//! values into checked ones (durations, token hashes, the database's
+//! connect options), so the rest of the server never sees an unchecked
+//! setting and a bad flag fails at start-up with a message, not later.
+
+use crate::auth::Tokens;
+use chaoslab_worker::study::Limits;
+use clap::Args;
+use sqlx::sqlite::SqliteConnectOptions;
+use std::net::SocketAddr;
+use std::num::NonZeroUsize;
+use std::path::PathBuf;
+use std::str::FromStr;
+use std::time::Duration;
+
+/// The environment variable with comma-separated plain bearer tokens.
+pub const TOKEN_ENV: &str = "CHAOSLAB_TOKEN";
+
+/// Flags of `chaoslab serve`.
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    /// Address to listen on; port 0 picks a free port. The first line on
+    /// stdout is always `listening on http://ADDR`.
+    #[arg(long, env = "CHAOSLAB_BIND", default_value = "127.0.0.1:8080")]
+    pub bind: SocketAddr,
+
+    /// SQLite database: a path or a `sqlite:` URL (the directory is created).
+    #[arg(long, env = "CHAOSLAB_DATABASE", default_value = "./data/chaoslab.db")]
+    pub database: String,
+
+    /// Jobs run at once, and the size of the rayon pool (default: one per core).
+    #[arg(long, env = "CHAOSLAB_WORKERS")]
+    pub workers: Option<NonZeroUsize>,
+
+    /// A file of SHA-256 (hex) hashes of bearer tokens, one per line. Plain
+    /// tokens may also come from CHAOSLAB_TOKEN (comma-separated).
+    #[arg(long, env = "CHAOSLAB_TOKENS", value_name = "FILE")]
+    pub tokens: Option<PathBuf>,
+
+    /// Allow listening on a non-loopback address without tokens.
+    #[arg(long, env = "CHAOSLAB_INSECURE_NO_AUTH")]
+    pub insecure_no_auth: bool,
+
+    /// An origin allowed by CORS (repeat, or comma-separate in the variable;
+    /// `*` allows any).
+    #[arg(
+        long = "cors-origin",
+        env = "CHAOSLAB_CORS_ORIGINS",
+        value_delimiter = ','
+    )]
+    pub cors_origins: Vec<String>,
+
+    /// Largest request body in bytes (an analyze upload can be large).
+    #[arg(long, env = "CHAOSLAB_MAX_BODY_BYTES", default_value_t = 64 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+
+    /// How long a claimed job stays leased without a heartbeat, in seconds.
+    #[arg(long, env = "CHAOSLAB_LEASE_SECONDS", default_value_t = 30.0)]
+    pub lease_seconds: f64,
+
+    /// How often running jobs renew their lease, in seconds.
+    #[arg(long, env = "CHAOSLAB_HEARTBEAT_SECONDS", default_value_t = 5.0)]
+    pub heartbeat_seconds: f64,
+
+    /// How often the queue is polled when no submission wakes it, in seconds.
+    #[arg(long, env = "CHAOSLAB_POLL_SECONDS", default_value_t = 1.0)]
+    pub poll_seconds: f64,
+
+    /// How often an idle event stream (SSE) sends a keep-alive comment, in
+    /// seconds, so proxies and clients do not time it out.
+    #[arg(long, env = "CHAOSLAB_SSE_KEEP_ALIVE_SECONDS", default_value_t = 15.0)]
+    pub sse_keep_alive_seconds: f64,
+
+    /// Attempts a job gets when the server fails it (a panic, a store
+    /// error, a dead process); its own failures are never retried.
+    #[arg(long, env = "CHAOSLAB_MAX_ATTEMPTS", default_value_t = 3)]
+    pub max_attempts: u32,
+
+    /// Nice value of the job threads (0 to 19; 0 leaves them alone), so
+    /// that computations never starve the API of CPU (Linux only).
+    #[arg(long, env = "CHAOSLAB_WORKER_NICE", default_value_t = 10, value_parser = clap::value_parser!(i32).range(0..=19))]
+    pub worker_nice: i32,
+
+    /// Points of one sweep at most.
+    #[arg(long, env = "CHAOSLAB_MAX_SWEEP_POINTS", default_value_t = Limits::default().max_sweep_points)]
+    pub max_sweep_points: usize,
+
+    /// Integration steps of one simulation at most.
+    #[arg(long, env = "CHAOSLAB_MAX_STEPS", default_value_t = Limits::default().max_steps_per_simulation)]
+    pub max_steps: u64,
+
+    /// Samples kept by one simulation at most.
+    #[arg(long, env = "CHAOSLAB_MAX_SAMPLES", default_value_t = Limits::default().max_samples)]
+    pub max_samples: usize,
+
+    /// Evaluations (particles x iterations) of one optimisation at most.
+    #[arg(long, env = "CHAOSLAB_MAX_EVALUATIONS", default_value_t = Limits::default().max_evaluations)]
+    pub max_evaluations: usize,
+
+    /// Points of one analysis at most.
+    #[arg(long, env = "CHAOSLAB_MAX_ANALYZE_POINTS", default_value_t = Limits::default().max_analyze_points)]
+    pub max_analyze_points: usize,
+}
+
+/// Why the configuration was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("--database {0:?}: {1}")]
+    Database(String, String),
+    #[error("cannot create the database directory {0}: {1}")]
+    Directory(PathBuf, std::io::Error),
+    #[error("{0}")]
+    Tokens(#[from] crate::auth::TokenError),
+    #[error(
+        "refusing to listen on {0} without authentication: configure tokens \
+         (--tokens FILE or CHAOSLAB_TOKEN) or pass --insecure-no-auth"
+    )]
+    InsecureBind(SocketAddr),
+    #[error("--{0} must be a positive number of seconds")]
+    Duration(&'static str),
+    #[error("--heartbeat-seconds must be shorter than --lease-seconds")]
+    HeartbeatNotShorter,
+    #[error("--max-attempts must be at least 1")]
+    MaxAttempts,
+    #[error("--cors-origin {0:?} is not a valid origin")]
+    CorsOrigin(String),
+    #[error("--max-body-bytes must be at least 1024")]
+    BodyLimit,
+}
+
+/// Who may call the API.
+#[derive(Debug, Clone)]
+pub enum CorsOrigins {
+    None,
+    Any,
+    List(Vec<axum::http::HeaderValue>),
+}
+
+/// The checked configuration.
+#[derive(Debug, Clone)]
+pub struct Config {
+    pub bind: SocketAddr,
+    pub database: SqliteConnectOptions,
+    pub database_display: String,
+    pub workers: usize,
+    pub tokens: Option<Tokens>,
+    pub cors: CorsOrigins,
+    pub max_body_bytes: usize,
+    pub lease: Duration,
+    pub heartbeat: Duration,
+    pub poll: Duration,
+    pub sse_keep_alive: Duration,
+    pub max_attempts: u32,
+    pub worker_nice: i32,
+    pub limits: Limits,
+}
+
+fn seconds(value: f64, flag: &'static str) -> Result<Duration, ConfigError> {
+    if value.is_finite() && value > 0.0 && value < 1e9 {
+        Ok(Duration::from_secs_f64(value))
+    } else {
+        Err(ConfigError::Duration(flag))
+    }
+}
+
+/// Connect options for a path or a `sqlite:` URL, creating the directory.
+pub fn database_options(database: &str) -> Result<SqliteConnectOptions, ConfigError> {
+    let options = if database.starts_with("sqlite:") {
+        SqliteConnectOptions::from_str(database)
+            .map_err(|e| ConfigError::Database(database.to_owned(), e.to_string()))?
+    } else {
+        SqliteConnectOptions::new().filename(database)
+    };
+    let filename = options.get_filename();
+    if database.contains(":memory:")
+        || database.contains("mode=memory")
+        || filename.as_os_str().is_empty()
+    {
+        return Err(ConfigError::Database(
+            database.to_owned(),
+            "an in-memory database would lose every job on restart; give a file".into(),
+        ));
+    }
+    if let Some(dir) = filename.parent()
+        && !dir.as_os_str().is_empty()
+    {
+        std::fs::create_dir_all(dir).map_err(|e| ConfigError::Directory(dir.to_owned(), e))?;
+    }
+    Ok(options.create_if_missing(true))
+}
+
+impl Config {
+    /// Checks the flags; `plain_tokens` is the value of CHAOSLAB_TOKEN.
+    pub fn from_args(args: &ServeArgs, plain_tokens: Option<&str>) -> Result<Config, ConfigError> {
+        let mut tokens = match &args.tokens {
+            Some(path) => Some(Tokens::from_file(path)?),
+            None => None,
+        };
+        if let Some(plain) = plain_tokens.filter(|s| !s.trim().is_empty()) {
+            let from_env = Tokens::from_plain(plain)?;
+            tokens = Some(match tokens {
+                Some(file) => file.union(from_env),
+                None => from_env,
+            });
+        }
+        if tokens.is_none() && !args.bind.ip().is_loopback() && !args.insecure_no_auth {
+            return Err(ConfigError::InsecureBind(args.bind));
+        }
+        let lease = seconds(args.lease_seconds, "lease-seconds")?;
+        let heartbeat = seconds(args.heartbeat_seconds, "heartbeat-seconds")?;
+        if heartbeat >= lease {
+            return Err(ConfigError::HeartbeatNotShorter);
+        }
+        if args.max_attempts == 0 {
+            return Err(ConfigError::MaxAttempts);
+        }
+        if args.max_body_bytes < 1024 {
+            return Err(ConfigError::BodyLimit);
+        }
+        let origins: Vec<&str> = args
+            .cors_origins
+            .iter()
+            .map(|s| s.trim())
+            .filter(|s| !s.is_empty())
+            .collect();
+        let cors = if origins.is_empty() {
+            CorsOrigins::None
+        } else if origins.contains(&"*") {
+            CorsOrigins::Any
+        } else {
+            CorsOrigins::List(
+                origins
+                    .iter()
+                    .map(|o| {
+                        axum::http::HeaderValue::from_str(o)
+                            .ok()
+                            .filter(|_| o.starts_with("http://") || o.starts_with("https://"))
+                            .ok_or_else(|| ConfigError::CorsOrigin((*o).to_owned()))
+                    })
+                    .collect::<Result<_, _>>()?,
+            )
+        };
+        let workers = match args.workers {
+            Some(n) => n.get(),
+            None => std::thread::available_parallelism().map_or(1, NonZeroUsize::get),
+        };
+        Ok(Config {
+            bind: args.bind,
+            database: database_options(&args.database)?,
+            database_display: args.database.clone(),
+            workers,
+            tokens,
+            cors,
+            max_body_bytes: args.max_body_bytes,
+            lease,
+            heartbeat,
+            poll: seconds(args.poll_seconds, "poll-seconds")?,
+            sse_keep_alive: seconds(args.sse_keep_alive_seconds, "sse-keep-alive-seconds")?,
+            max_attempts: args.max_attempts,
+            worker_nice: args.worker_nice,
+            limits: Limits {
+                max_sweep_points: args.max_sweep_points,
+                max_steps_per_simulation: args.max_steps,
+                max_samples: args.max_samples,
+                max_evaluations: args.max_evaluations,
+                max_analyze_points: args.max_analyze_points,
+                ..Limits::default()
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Wrapper {
+        #[command(flatten)]
+        serve: ServeArgs,
+    }
+
+    fn args(list: &[&str]) -> ServeArgs {
+        let mut argv = vec!["serve"];
+        argv.extend_from_slice(list);
+        Wrapper::try_parse_from(argv).expect("parses").serve
+    }
+
+    #[test]
+    fn defaults_need_nothing() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let db = dir.path().join("sub/dir/jobs.db");
+        let a = args(&["--database", db.to_str().expect("utf-8")]);
+        let config = Config::from_args(&a, None).expect("valid");
+        assert_eq!(config.bind.to_string(), "127.0.0.1:8080");
+        assert!(config.workers >= 1);
+        assert!(config.tokens.is_none());
+        assert_eq!(config.lease, Duration::from_secs(30));
+        assert!(
+            db.parent().expect("parent").is_dir(),
+            "the directory is created"
+        );
+        assert_eq!(config.limits, Limits::default());
+    }
+
+    #[test]
+    fn non_loopback_needs_tokens_or_the_insecure_flag() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let db = dir.path().join("a.db");
+        let db = db.to_str().expect("utf-8");
+        let open = args(&["--bind", "0.0.0.0:0", "--database", db]);
+        assert!(matches!(
+            Config::from_args(&open, None),
+            Err(ConfigError::InsecureBind(_))
+        ));
+        assert!(Config::from_args(&open, Some("s3cret")).is_ok());
+        let insecure = args(&[
+            "--bind",
+            "0.0.0.0:0",
+            "--database",
+            db,
+            "--insecure-no-auth",
+        ]);
+        assert!(Config::from_args(&insecure, None).is_ok());
+    }
+
+    #[test]
+    fn bad_values_are_refused() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let db = dir.path().join("a.db");
+        let db = db.to_str().expect("utf-8");
+        type Case<'a> = (&'a [&'a str], fn(&ConfigError) -> bool);
+        let cases: [Case<'_>; 5] = [
+            (&["--lease-seconds", "1", "--heartbeat-seconds", "2"], |e| {
+                matches!(e, ConfigError::HeartbeatNotShorter)
+            }),
+            (&["--lease-seconds", "0"], |e| {
+                matches!(e, ConfigError::Duration(_))
+            }),
+            (&["--max-attempts", "0"], |e| {
+                matches!(e, ConfigError::MaxAttempts)
+            }),
+            (&["--cors-origin", "not an origin"], |e| {
+                matches!(e, ConfigError::CorsOrigin(_))
+            }),
+            (&["--max-body-bytes", "10"], |e| {
+                matches!(e, ConfigError::BodyLimit)
+            }),
+        ];
+        for (flags, expected) in cases {
+            let mut list = vec!["--database", db];
+            list.extend_from_slice(flags);
+            let error = Config::from_args(&args(&list), None).expect_err("refused");
+            assert!(expected(&error), "{flags:?}: {error}");
+        }
+        let memory = args(&["--database", "sqlite::memory:"]);
+        assert!(matches!(
+            Config::from_args(&memory, None),
+            Err(ConfigError::Database(..))
+        ));
+    }
+
+    #[test]
+    fn sqlite_urls_and_cors_lists() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let url = format!("sqlite://{}/x/y.db", dir.path().display());
+        let a = args(&[
+            "--database",
+            &url,
+            "--cors-origin",
+            "https://a.example,http://b.example:8000",
+        ]);
+        let config = Config::from_args(&a, None).expect("valid");
+        assert!(dir.path().join("x").is_dir());
+        assert!(matches!(config.cors, CorsOrigins::List(ref v) if v.len() == 2));
+        let any = args(&["--database", &url, "--cors-origin", "*"]);
+        assert!(matches!(
+            Config::from_args(&any, None).expect("valid").cors,
+            CorsOrigins::Any
+        ));
+    }
+}

@@ -1,0 +1,305 @@
+//! The dispatcher's retry policy, concurrency bound, cancellation and
+//! shutdown, with executors that misbehave on purpose.
+
+use super::*;
+use crate::store::{Insertion, JobRow, JobStatus, NewJob};
+use std::sync::atomic::{AtomicU32, AtomicUsize};
+use std::time::Instant;
+
+const SPEC: &str = r#"{"kind":"analyze","points":[[0.1],[0.5],[0.9]]}"#;
+
+async fn store() -> (tempfile::TempDir, Store) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let options = crate::config::database_options(dir.path().join("d.db").to_str().expect("utf-8"))
+        .expect("options");
+    (dir, Store::open(options, 2).await.expect("opens"))
+}
+
+fn config(workers: usize, max_attempts: u32) -> DispatchConfig {
+    DispatchConfig {
+        workers,
+        lease: Duration::from_secs(30),
+        heartbeat: Duration::from_millis(100),
+        poll: Duration::from_millis(50),
+        max_attempts,
+        worker_nice: 10,
+        limits: Limits::default(),
+    }
+}
+
+async fn submit(store: &Store, n: usize) -> Vec<String> {
+    let mut ids = Vec::new();
+    for i in 0..n {
+        let id = format!("job-{i:03}");
+        let job = NewJob {
+            id: id.clone(),
+            kind: "analyze",
+            spec: SPEC.into(),
+            spec_hash: "h".into(),
+            idempotency_key: None,
+            progress_total: 1,
+        };
+        assert!(matches!(
+            store.insert_job(job, i as i64).await.expect("insert"),
+            Insertion::Created(_)
+        ));
+        ids.push(id);
+    }
+    ids
+}
+
+async fn wait_for(store: &Store, id: &str, what: impl Fn(&JobRow) -> bool) -> JobRow {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let row = store.get_job(id).await.expect("get").expect("exists");
+        if what(&row) {
+            return row;
+        }
+        assert!(Instant::now() < deadline, "job {id} stuck at {row:?}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+/// Panics a given number of times, then runs the job for real.
+struct Flaky {
+    panics_left: AtomicU32,
+}
+
+impl Executor for Flaky {
+    fn execute(&self, job: &Job, context: RunContext<'_>) -> Result<JobOutput, JobError> {
+        if self.panics_left.load(Ordering::SeqCst) > 0 {
+            self.panics_left.fetch_sub(1, Ordering::SeqCst);
+            panic!("injected failure");
+        }
+        study::run(job, context)
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_panic_is_retried_and_then_succeeds() {
+    let (_dir, store) = store().await;
+    let (dispatcher, _) = Dispatcher::start(
+        store.clone(),
+        config(1, 3),
+        Arc::new(Flaky {
+            panics_left: AtomicU32::new(1),
+        }),
+    )
+    .expect("starts");
+    let ids = submit(&store, 1).await;
+    dispatcher.wake();
+    let row = wait_for(&store, &ids[0], |r| r.status.is_finished()).await;
+    assert_eq!((row.status, row.attempts), (JobStatus::Succeeded, 2));
+    assert!(store.result_meta(&ids[0]).await.expect("meta").is_some());
+    dispatcher.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn panics_exhaust_the_attempts_and_fail_the_job() {
+    let (_dir, store) = store().await;
+    let (dispatcher, _) = Dispatcher::start(
+        store.clone(),
+        config(1, 3),
+        Arc::new(Flaky {
+            panics_left: AtomicU32::new(99),
+        }),
+    )
+    .expect("starts");
+    let ids = submit(&store, 1).await;
+    let row = wait_for(&store, &ids[0], |r| r.status.is_finished()).await;
+    assert_eq!((row.status, row.attempts), (JobStatus::Failed, 3));
+    let problem: Problem =
+        serde_json::from_str(row.error.as_deref().expect("error")).expect("problem");
+    assert_eq!(problem.status, 500);
+    assert!(
+        problem.problem_type.ends_with("/job-internal-error"),
+        "{problem:?}"
+    );
+    assert!(
+        !problem.detail.contains("injected"),
+        "panic messages stay in the log"
+    );
+    dispatcher.shutdown().await;
+}
+
+struct FailsComputation;
+
+impl Executor for FailsComputation {
+    fn execute(&self, _: &Job, _: RunContext<'_>) -> Result<JobOutput, JobError> {
+        Err(JobError::Failed {
+            reason: "the integration diverged at t = 1.5 s".into(),
+        })
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_failed_computation_is_not_retried() {
+    let (_dir, store) = store().await;
+    let (dispatcher, _) =
+        Dispatcher::start(store.clone(), config(1, 3), Arc::new(FailsComputation)).expect("starts");
+    let ids = submit(&store, 1).await;
+    let row = wait_for(&store, &ids[0], |r| r.status.is_finished()).await;
+    assert_eq!((row.status, row.attempts), (JobStatus::Failed, 1));
+    let problem: Problem =
+        serde_json::from_str(row.error.as_deref().expect("error")).expect("problem");
+    assert_eq!(problem.detail, "the integration diverged at t = 1.5 s");
+    dispatcher.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_invalid_stored_spec_fails_for_good() {
+    let (_dir, store) = store().await;
+    let (dispatcher, _) =
+        Dispatcher::start(store.clone(), config(1, 3), Arc::new(StudyExecutor)).expect("starts");
+    // Valid when stored under other limits, say; the worker refuses it now.
+    let job = NewJob {
+        id: "bad".into(),
+        kind: "analyze",
+        spec: r#"{"kind":"analyze","points":[[1.0]]}"#.into(),
+        spec_hash: "h".into(),
+        idempotency_key: None,
+        progress_total: 1,
+    };
+    store.insert_job(job, 1).await.expect("insert");
+    dispatcher.wake();
+    let row = wait_for(&store, "bad", |r| r.status.is_finished()).await;
+    assert_eq!((row.status, row.attempts), (JobStatus::Failed, 1));
+    let problem: Problem =
+        serde_json::from_str(row.error.as_deref().expect("error")).expect("problem");
+    assert_eq!(problem.errors[0].pointer, "/points");
+    dispatcher.shutdown().await;
+}
+
+/// Runs until cancelled, counting how many run at once.
+#[derive(Default)]
+struct UntilCancelled {
+    now: AtomicUsize,
+    peak: AtomicUsize,
+    started: AtomicUsize,
+}
+
+impl Executor for UntilCancelled {
+    fn execute(&self, _: &Job, context: RunContext<'_>) -> Result<JobOutput, JobError> {
+        let n = self.now.fetch_add(1, Ordering::SeqCst) + 1;
+        self.peak.fetch_max(n, Ordering::SeqCst);
+        self.started.fetch_add(1, Ordering::SeqCst);
+        while !context.cancel.is_cancelled() {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        self.now.fetch_sub(1, Ordering::SeqCst);
+        Err(JobError::Cancelled)
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn at_most_workers_jobs_run_and_cancel_frees_a_slot() {
+    let (_dir, store) = store().await;
+    let executor = Arc::new(UntilCancelled::default());
+    let (dispatcher, _) =
+        Dispatcher::start(store.clone(), config(2, 3), executor.clone()).expect("starts");
+    let ids = submit(&store, 4).await;
+    dispatcher.wake();
+    wait_for(&store, &ids[1], |r| r.status == JobStatus::Running).await;
+    // Give the claim loop every chance to overreach.
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    assert_eq!(
+        store
+            .get_job(&ids[2])
+            .await
+            .expect("get")
+            .expect("row")
+            .status,
+        JobStatus::Queued
+    );
+    assert_eq!(executor.peak.load(Ordering::SeqCst), 2);
+    assert_eq!(dispatcher.running(), 2);
+
+    // The API's cancel: the store first, then the token.
+    assert!(matches!(
+        store
+            .cancel_job(&ids[0], now_micros())
+            .await
+            .expect("cancel"),
+        crate::store::Cancellation::Cancelled(_)
+    ));
+    dispatcher.cancel(&ids[0]);
+    wait_for(&store, &ids[2], |r| r.status == JobStatus::Running).await;
+    assert_eq!(
+        store
+            .get_job(&ids[0])
+            .await
+            .expect("get")
+            .expect("row")
+            .status,
+        JobStatus::Cancelled
+    );
+
+    // Shutdown interrupts the rest and puts them back uncounted.
+    dispatcher.shutdown().await;
+    assert_eq!(dispatcher.running(), 0);
+    for id in &ids[1..3] {
+        let row = store.get_job(id).await.expect("get").expect("row");
+        assert_eq!((row.status, row.attempts), (JobStatus::Queued, 0), "{id}");
+    }
+    assert_eq!(
+        store
+            .get_job(&ids[3])
+            .await
+            .expect("get")
+            .expect("row")
+            .status,
+        JobStatus::Queued
+    );
+    assert_eq!(executor.peak.load(Ordering::SeqCst), 2);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_heartbeat_that_finds_the_job_gone_stops_the_attempt() {
+    let (_dir, store) = store().await;
+    let executor = Arc::new(UntilCancelled::default());
+    let (dispatcher, _) =
+        Dispatcher::start(store.clone(), config(1, 3), executor.clone()).expect("starts");
+    let ids = submit(&store, 1).await;
+    wait_for(&store, &ids[0], |r| r.status == JobStatus::Running).await;
+    // Cancelled behind the dispatcher's back (another process, say): only
+    // the heartbeat can notice.
+    store
+        .cancel_job(&ids[0], now_micros())
+        .await
+        .expect("cancel");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while dispatcher.running() > 0 {
+        assert!(
+            Instant::now() < deadline,
+            "the heartbeat never stopped the attempt"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert_eq!(executor.now.load(Ordering::SeqCst), 0);
+    dispatcher.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cpu_work_runs_on_the_pool_and_panics_are_contained() {
+    let (_dir, store) = store().await;
+    let (dispatcher, _) =
+        Dispatcher::start(store, config(1, 3), Arc::new(StudyExecutor)).expect("starts");
+    let name = dispatcher
+        .run_cpu(|| std::thread::current().name().map(str::to_owned))
+        .await;
+    assert_eq!(name, Some(Some("chaoslab-worker-0".to_owned())));
+    #[cfg(target_os = "linux")]
+    {
+        let nice = dispatcher
+            .run_cpu(|| rustix::process::getpriority_process(Some(rustix::thread::gettid())))
+            .await;
+        let nice = nice.and_then(Result::ok).expect("a priority");
+        assert!(
+            nice >= 10,
+            "job threads run at nice 10 or lower priority, not {nice}"
+        );
+    }
+    let panicked: Option<()> = dispatcher.run_cpu(|| panic!("contained")).await;
+    assert_eq!(panicked, None);
+    dispatcher.shutdown().await;
+}

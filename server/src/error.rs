@@ -1,0 +1,301 @@
+//! The one error type of the HTTP surface, rendered as RFC 9457 problems.
+//!
+//! Every way a request can fail, from a malformed body to a store error,
+//! is a variant of [`ApiError`], and only its `IntoResponse` decides what
+//! the client sees: `application/problem+json` with `type`, `title`,
+//! `status`, `detail` and `instance`, plus the field errors of a rejected
+//! job spec. Internal failures are logged in full and reach the client as a
+//! bare 500, so no SQL or panic message ever leaves the server.
+//!
+//! `instance` is the request path. `IntoResponse` cannot see the request,
+//! so a middleware ([`scope_instance`]) puts the path in a task-local for
+//! the duration of the request; an error rendered outside any request (a
+//! stored job failure) names its job instead.
+
+use axum::extract::Request;
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use chaoslab_worker::study::{FieldError, SpecError};
+use serde::{Deserialize, Serialize};
+
+/// The media type of every error body.
+pub const PROBLEM_JSON: &str = "application/problem+json";
+
+/// Problem types are URIs under this base, one slug per kind of problem
+/// (documented in the OpenAPI document).
+pub const PROBLEM_BASE: &str = "https://example.invalid/chaoslab/problems/";
+
+tokio::task_local! {
+    static INSTANCE: String;
+}
+
+/// Runs the rest of the stack with the request path available to
+/// [`ApiError`]'s rendering.
+pub async fn scope_instance(request: Request, next: Next) -> Response {
+    let path = request.uri().path().to_owned();
+    INSTANCE.scope(path, next.run(request)).await
+}
+
+/// An RFC 9457 problem body.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Problem {
+    #[serde(rename = "type")]
+    pub problem_type: String,
+    pub title: String,
+    pub status: u16,
+    pub detail: String,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub instance: Option<String>,
+    /// Field errors of a rejected spec (JSON Pointer and reason).
+    #[serde(skip_serializing_if = "Vec::is_empty", default)]
+    pub errors: Vec<ProblemField>,
+}
+
+/// One field error inside a problem (the worker's [`FieldError`]).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ProblemField {
+    pub pointer: String,
+    pub reason: String,
+}
+
+impl From<&FieldError> for ProblemField {
+    fn from(e: &FieldError) -> Self {
+        ProblemField {
+            pointer: e.pointer.clone(),
+            reason: e.reason.clone(),
+        }
+    }
+}
+
+impl Problem {
+    pub fn new(slug: &str, title: &str, status: StatusCode, detail: impl Into<String>) -> Self {
+        Problem {
+            problem_type: format!("{PROBLEM_BASE}{slug}"),
+            title: title.to_owned(),
+            status: status.as_u16(),
+            detail: detail.into(),
+            instance: None,
+            errors: Vec::new(),
+        }
+    }
+
+    /// The problem a job spec's field errors make.
+    pub fn invalid_spec(error: &SpecError) -> Self {
+        Problem {
+            errors: error.errors.iter().map(ProblemField::from).collect(),
+            ..Problem::new(
+                "invalid-spec",
+                "The job spec is invalid",
+                StatusCode::UNPROCESSABLE_ENTITY,
+                format!(
+                    "{} problem(s) in the job spec; see `errors`",
+                    error.errors.len()
+                ),
+            )
+        }
+    }
+
+    pub fn with_instance(mut self, instance: impl Into<String>) -> Self {
+        self.instance = Some(instance.into());
+        self
+    }
+
+    pub fn to_json(&self) -> String {
+        // A struct of strings and numbers always serialises.
+        serde_json::to_string(self).unwrap_or_else(|_| String::from("{}"))
+    }
+}
+
+/// Everything that can go wrong with a request.
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    #[error("malformed JSON: {0}")]
+    MalformedJson(String),
+    #[error("unsupported media type: expected {expected}")]
+    UnsupportedMediaType { expected: &'static str },
+    #[error("request body over {limit} bytes")]
+    PayloadTooLarge { limit: usize },
+    #[error("bad request: {0}")]
+    BadRequest(String),
+    #[error("invalid job spec: {0}")]
+    InvalidSpec(SpecError),
+    #[error("no job {id}")]
+    JobNotFound { id: String },
+    #[error("no such route")]
+    RouteNotFound,
+    #[error("method not allowed")]
+    MethodNotAllowed,
+    /// The job is in a state that does not allow the request.
+    #[error("{title}: {detail}")]
+    Conflict {
+        slug: &'static str,
+        title: &'static str,
+        detail: String,
+    },
+    /// Well-formed, but it cannot be done (an Idempotency-Key reused for
+    /// another body, a portrait a sweep does not have).
+    #[error("{title}: {detail}")]
+    Unprocessable {
+        slug: &'static str,
+        title: &'static str,
+        detail: String,
+    },
+    #[error("unauthorized: {detail}")]
+    Unauthorized { detail: &'static str },
+    #[error("shutting down")]
+    ShuttingDown,
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl From<crate::store::StoreError> for ApiError {
+    fn from(e: crate::store::StoreError) -> Self {
+        ApiError::Internal(e.to_string())
+    }
+}
+
+impl ApiError {
+    pub fn status(&self) -> StatusCode {
+        match self {
+            ApiError::MalformedJson(_) | ApiError::BadRequest(_) => StatusCode::BAD_REQUEST,
+            ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ApiError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::InvalidSpec(_) | ApiError::Unprocessable { .. } => {
+                StatusCode::UNPROCESSABLE_ENTITY
+            }
+            ApiError::JobNotFound { .. } | ApiError::RouteNotFound => StatusCode::NOT_FOUND,
+            ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
+            ApiError::Conflict { .. } => StatusCode::CONFLICT,
+            ApiError::Unauthorized { .. } => StatusCode::UNAUTHORIZED,
+            ApiError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    /// The problem body, without `instance`.
+    pub fn problem(&self) -> Problem {
+        let status = self.status();
+        match self {
+            ApiError::MalformedJson(detail) => Problem::new(
+                "malformed-json",
+                "The body is not valid JSON",
+                status,
+                detail.clone(),
+            ),
+            ApiError::UnsupportedMediaType { expected } => Problem::new(
+                "unsupported-media-type",
+                "Unsupported media type",
+                status,
+                format!("send the body as {expected}"),
+            ),
+            ApiError::PayloadTooLarge { limit } => Problem::new(
+                "payload-too-large",
+                "The body is too large",
+                status,
+                format!("the request body exceeds the limit of {limit} bytes"),
+            ),
+            ApiError::BadRequest(detail) => {
+                Problem::new("bad-request", "Bad request", status, detail.clone())
+            }
+            ApiError::InvalidSpec(e) => Problem::invalid_spec(e),
+            ApiError::JobNotFound { id } => Problem::new(
+                "job-not-found",
+                "No such job",
+                status,
+                format!("there is no job `{id}`"),
+            ),
+            ApiError::RouteNotFound => Problem::new(
+                "route-not-found",
+                "Not found",
+                status,
+                "no resource at this path; see /openapi.json",
+            ),
+            ApiError::MethodNotAllowed => Problem::new(
+                "method-not-allowed",
+                "Method not allowed",
+                status,
+                "this resource does not support the method; see the Allow header",
+            ),
+            ApiError::Conflict {
+                slug,
+                title,
+                detail,
+            }
+            | ApiError::Unprocessable {
+                slug,
+                title,
+                detail,
+            } => Problem::new(slug, title, status, detail.clone()),
+            ApiError::Unauthorized { detail } => {
+                Problem::new("unauthorized", "Unauthorized", status, *detail)
+            }
+            ApiError::ShuttingDown => Problem::new(
+                "shutting-down",
+                "The server is shutting down",
+                status,
+                "retry against the restarted server",
+            ),
+            ApiError::Internal(_) => Problem::new(
+                "internal",
+                "Internal server error",
+                status,
+                "the server failed; the error is logged",
+            ),
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        if let ApiError::Internal(detail) = &self {
+            tracing::error!(%detail, "internal error");
+        }
+        let mut problem = self.problem();
+        problem.instance = INSTANCE.try_with(Clone::clone).ok();
+        let mut response = (self.status(), problem.to_json()).into_response();
+        let headers = response.headers_mut();
+        headers.insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
+        match self {
+            ApiError::Unauthorized { .. } => {
+                headers.insert(
+                    header::WWW_AUTHENTICATE,
+                    HeaderValue::from_static("Bearer realm=\"chaoslab\""),
+                );
+            }
+            ApiError::ShuttingDown => {
+                headers.insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+            }
+            _ => {}
+        }
+        response
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spec_errors_become_the_errors_array() {
+        let e = ApiError::InvalidSpec(SpecError::new("/model/l3", "must be positive"));
+        let p = e.problem();
+        assert_eq!(p.status, 422);
+        assert_eq!(
+            p.errors,
+            vec![ProblemField {
+                pointer: "/model/l3".into(),
+                reason: "must be positive".into()
+            }]
+        );
+        let json: serde_json::Value = serde_json::from_str(&p.to_json()).expect("json");
+        assert_eq!(json["type"], format!("{PROBLEM_BASE}invalid-spec"));
+    }
+
+    #[test]
+    fn internal_details_stay_inside() {
+        let p = ApiError::Internal("SQLITE_CORRUPT at page 7".into()).problem();
+        assert!(!p.detail.contains("SQLITE"));
+        assert!(!p.to_json().contains("errors"));
+    }
+}

@@ -1,0 +1,588 @@
+//! The in-process event hub behind the server-sent event streams.
+//!
+//! Every change of a job's state (created, started, progress written,
+//! finished, requeued) is published here by the one place that makes it,
+//! after the store has committed it, so an event never announces a state a
+//! client cannot read back. Events are numbered from one counter and kept
+//! twice: in a bounded ring buffer, so a client that reconnects with
+//! `Last-Event-ID` gets exactly what it missed, and on a tokio broadcast
+//! channel that wakes live subscribers. Publishing appends to the ring and
+//! sends on the channel under one lock, and subscribing takes its receiver
+//! and reads the ring under the same lock, so a subscriber's replay ends
+//! exactly where its live feed begins: no gap and no duplicate, without a
+//! second look at the database. A subscriber that falls behind the channel
+//! catches up from the ring; one whose position has left the ring (or comes
+//! from another process) is told to resync from the store.
+//!
+//! Ids start at the process's start time in microseconds, so they grow
+//! across restarts too: an id from an earlier process is older than this
+//! one's ring and leads to a resync, never to a silently wrong replay. The
+//! hub also keeps the latest state of each unfinished job it has seen, so a
+//! new subscriber's first snapshot is consistent with the id it resumes
+//! from; a progress report of an attempt that no longer holds its job is
+//! dropped here, as the store drops its write.
+
+use crate::store::{JobStatus, now_micros};
+use serde::Serialize;
+use std::collections::{HashMap, HashSet, VecDeque};
+use std::sync::{Arc, Mutex, MutexGuard};
+use tokio::sync::{broadcast, watch};
+
+/// Events kept for replay.
+pub const BUFFER: usize = 10_000;
+
+/// Events a live subscriber may fall behind before it catches up from the
+/// ring buffer.
+const CHANNEL: usize = 1024;
+
+/// Finished jobs remembered, so that a late `created` cannot follow a job's
+/// final event.
+const FINISHED_MEMORY: usize = 4096;
+
+/// The SSE event types.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EventType {
+    /// `{id, done, total}`
+    Progress,
+    /// `{id, status, kind?, attempt?, done?, total?}` while queued or running.
+    Status,
+    /// Like `status`, for succeeded, failed (with `error`) or cancelled: the
+    /// job will not change again.
+    Final,
+}
+
+impl EventType {
+    pub fn name(self) -> &'static str {
+        match self {
+            EventType::Progress => "progress",
+            EventType::Status => "status",
+            EventType::Final => "final",
+        }
+    }
+}
+
+/// One published event, shared by every subscriber.
+#[derive(Debug)]
+pub struct Event {
+    pub id: u64,
+    pub job: Arc<str>,
+    pub kind: EventType,
+    /// The event's JSON data.
+    pub data: String,
+}
+
+/// What the hub knows of an unfinished job.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct JobState {
+    pub kind: Option<String>,
+    pub status: JobStatus,
+    pub attempt: Option<i64>,
+    /// (done, total), when known.
+    pub progress: Option<(i64, i64)>,
+}
+
+#[derive(Debug, Serialize)]
+struct ProgressData<'a> {
+    id: &'a str,
+    done: i64,
+    total: i64,
+}
+
+#[derive(Debug, Serialize)]
+struct StatusData<'a> {
+    id: &'a str,
+    status: JobStatus,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    kind: Option<&'a str>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    attempt: Option<i64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    done: Option<i64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    total: Option<i64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    error: Option<serde_json::Value>,
+}
+
+/// The data of a `progress` event.
+pub fn progress_data(job: &str, done: i64, total: i64) -> String {
+    serde_json::to_string(&ProgressData {
+        id: job,
+        done,
+        total,
+    })
+    .unwrap_or_default()
+}
+
+/// The data of a `status` or `final` event (`error`: a stored problem).
+pub fn status_data(job: &str, state: &JobState, error: Option<&str>) -> String {
+    serde_json::to_string(&StatusData {
+        id: job,
+        status: state.status,
+        kind: state.kind.as_deref(),
+        attempt: state.attempt,
+        done: state.progress.map(|(done, _)| done),
+        total: state.progress.map(|(_, total)| total),
+        error: error.and_then(|e| serde_json::from_str(e).ok()),
+    })
+    .unwrap_or_default()
+}
+
+/// A state change, as its publisher knows it.
+#[derive(Debug, Clone, Copy)]
+enum Change<'a> {
+    Created {
+        kind: &'a str,
+        total: i64,
+    },
+    Started {
+        kind: &'a str,
+        attempt: i64,
+        total: i64,
+    },
+    Progress {
+        attempt: i64,
+        done: i64,
+        total: i64,
+    },
+    Requeued,
+    Finished {
+        status: JobStatus,
+    },
+}
+
+/// What a subscriber missed since the id it gave.
+#[derive(Debug)]
+pub enum Replay {
+    /// The events after it, oldest first (only the job's, for a job feed).
+    Events(Vec<Arc<Event>>),
+    /// It is older than the ring buffer, or not one of this process's ids:
+    /// the subscriber must resync from the store.
+    Gap,
+}
+
+/// A new subscription: a live receiver and what came before it.
+#[derive(Debug)]
+pub struct Subscription {
+    pub live: broadcast::Receiver<Arc<Event>>,
+    /// The newest event published before `live` starts; every later one
+    /// arrives on `live`.
+    pub head: u64,
+    /// Events after the requested id up to `head` (empty without one).
+    pub replay: Replay,
+    /// For a job feed: the job's state as of `head`, if unfinished and seen.
+    pub state: Option<JobState>,
+    /// For a job feed: the job's final event was published before `head`
+    /// (while this process remembers it).
+    pub finished: bool,
+    /// Becomes true when the server shuts down.
+    pub closed: watch::Receiver<bool>,
+}
+
+#[derive(Debug)]
+struct Ring {
+    next: u64,
+    /// Every id up to this one has left the buffer (or predates the process).
+    evicted_through: u64,
+    events: VecDeque<Arc<Event>>,
+    active: HashMap<Arc<str>, JobState>,
+    finished: HashSet<Arc<str>>,
+    finished_order: VecDeque<Arc<str>>,
+}
+
+impl Ring {
+    fn head(&self) -> u64 {
+        self.next - 1
+    }
+
+    fn replay(&self, after: u64, job: Option<&str>) -> Replay {
+        if after < self.evicted_through || after > self.head() {
+            return Replay::Gap;
+        }
+        let start = self.events.partition_point(|e| e.id <= after);
+        Replay::Events(
+            self.events
+                .range(start..)
+                .filter(|e| job.is_none_or(|j| *e.job == *j))
+                .cloned()
+                .collect(),
+        )
+    }
+
+    fn remember_finished(&mut self, job: &Arc<str>) {
+        if self.finished.insert(job.clone()) {
+            self.finished_order.push_back(job.clone());
+            if self.finished_order.len() > FINISHED_MEMORY
+                && let Some(old) = self.finished_order.pop_front()
+            {
+                self.finished.remove(&old);
+            }
+        }
+    }
+}
+
+#[derive(Debug)]
+struct Inner {
+    ring: Mutex<Ring>,
+    live: broadcast::Sender<Arc<Event>>,
+    closed: watch::Sender<bool>,
+    capacity: usize,
+}
+
+/// The hub (cheap to clone).
+#[derive(Debug, Clone)]
+pub struct EventHub {
+    inner: Arc<Inner>,
+}
+
+impl Default for EventHub {
+    fn default() -> Self {
+        EventHub::new()
+    }
+}
+
+impl EventHub {
+    /// A hub keeping [`BUFFER`] events.
+    pub fn new() -> EventHub {
+        EventHub::with_capacity(BUFFER)
+    }
+
+    /// A hub keeping `capacity` events (at least one).
+    pub fn with_capacity(capacity: usize) -> EventHub {
+        let first = u64::try_from(now_micros()).unwrap_or(0).max(1);
+        let (live, _) = broadcast::channel(CHANNEL);
+        let (closed, _) = watch::channel(false);
+        EventHub {
+            inner: Arc::new(Inner {
+                ring: Mutex::new(Ring {
+                    next: first,
+                    evicted_through: first - 1,
+                    events: VecDeque::new(),
+                    active: HashMap::new(),
+                    finished: HashSet::new(),
+                    finished_order: VecDeque::new(),
+                }),
+                live,
+                closed,
+                capacity: capacity.max(1),
+            }),
+        }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Ring> {
+        // Every update leaves the ring consistent before it can panic.
+        self.inner
+            .ring
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// A job was queued by a submission.
+    pub fn created(&self, job: &str, kind: &str, total: i64) {
+        self.publish(job, Change::Created { kind, total }, None);
+    }
+
+    /// An attempt claimed the job.
+    pub fn started(&self, job: &str, kind: &str, attempt: i64, total: i64) {
+        self.publish(
+            job,
+            Change::Started {
+                kind,
+                attempt,
+                total,
+            },
+            None,
+        );
+    }
+
+    /// An attempt's progress reached the store.
+    pub fn progress(&self, job: &str, attempt: i64, done: i64, total: i64) {
+        self.publish(
+            job,
+            Change::Progress {
+                attempt,
+                done,
+                total,
+            },
+            None,
+        );
+    }
+
+    /// The job went back to the queue.
+    pub fn requeued(&self, job: &str) {
+        self.publish(job, Change::Requeued, None);
+    }
+
+    /// The job succeeded, failed (`error`: its stored problem) or was
+    /// cancelled.
+    pub fn finished(&self, job: &str, status: JobStatus, error: Option<&str>) {
+        debug_assert!(status.is_finished());
+        self.publish(job, Change::Finished { status }, error);
+    }
+
+    fn publish(&self, job: &str, change: Change<'_>, error: Option<&str>) {
+        let mut ring = self.lock();
+        let previous = ring.active.get(job);
+        let state = match change {
+            Change::Created { kind, total } => {
+                // The dispatcher may have claimed (or even finished) the job
+                // before its submitter got here.
+                if previous.is_some() || ring.finished.contains(job) {
+                    return;
+                }
+                JobState {
+                    kind: Some(kind.to_owned()),
+                    status: JobStatus::Queued,
+                    attempt: None,
+                    progress: Some((0, total)),
+                }
+            }
+            Change::Started {
+                kind,
+                attempt,
+                total,
+            } => JobState {
+                kind: Some(kind.to_owned()),
+                status: JobStatus::Running,
+                attempt: Some(attempt),
+                progress: Some((previous.and_then(|p| p.progress).map_or(0, |p| p.0), total)),
+            },
+            Change::Progress {
+                attempt,
+                done,
+                total,
+            } => match previous {
+                Some(p) if p.status == JobStatus::Running && p.attempt == Some(attempt) => {
+                    if p.progress == Some((done, total)) {
+                        return;
+                    }
+                    JobState {
+                        progress: Some((done, total)),
+                        ..p.clone()
+                    }
+                }
+                // A late report of an attempt that lost its job.
+                _ => return,
+            },
+            Change::Requeued => JobState {
+                status: JobStatus::Queued,
+                ..previous.cloned().unwrap_or(JobState {
+                    kind: None,
+                    status: JobStatus::Queued,
+                    attempt: None,
+                    progress: None,
+                })
+            },
+            Change::Finished { status } => {
+                let mut state = previous.cloned().unwrap_or(JobState {
+                    kind: None,
+                    status,
+                    attempt: None,
+                    progress: None,
+                });
+                state.status = status;
+                if status == JobStatus::Succeeded {
+                    state.progress = state.progress.map(|(_, total)| (total, total));
+                }
+                state
+            }
+        };
+        let (kind, data) = match change {
+            Change::Progress { done, total, .. } => {
+                (EventType::Progress, progress_data(job, done, total))
+            }
+            Change::Finished { .. } => (EventType::Final, status_data(job, &state, error)),
+            _ => (EventType::Status, status_data(job, &state, None)),
+        };
+        let job: Arc<str> = Arc::from(job);
+        if state.status.is_finished() {
+            ring.active.remove(&job);
+            ring.remember_finished(&job);
+        } else {
+            ring.active.insert(job.clone(), state);
+        }
+        let event = Arc::new(Event {
+            id: ring.next,
+            job,
+            kind,
+            data,
+        });
+        ring.next += 1;
+        ring.events.push_back(event.clone());
+        while ring.events.len() > self.inner.capacity {
+            if let Some(old) = ring.events.pop_front() {
+                ring.evicted_through = old.id;
+            }
+        }
+        // No receivers is not an error: nobody is listening.
+        let _ = self.inner.live.send(event);
+    }
+
+    /// Subscribes to every event (`job: None`) or one job's, resuming after
+    /// `after` when given.
+    pub fn subscribe(&self, after: Option<u64>, job: Option<&str>) -> Subscription {
+        let ring = self.lock();
+        let live = self.inner.live.subscribe();
+        let head = ring.head();
+        let replay = match after {
+            None => Replay::Events(Vec::new()),
+            Some(after) => ring.replay(after, job),
+        };
+        let finished = job.is_some_and(|j| ring.finished.contains(j));
+        let state = job.and_then(|j| ring.active.get(j).cloned());
+        drop(ring);
+        Subscription {
+            live,
+            head,
+            replay,
+            state,
+            finished,
+            closed: self.inner.closed.subscribe(),
+        }
+    }
+
+    /// Every event after `after` (for a subscriber that fell behind).
+    pub fn replay(&self, after: u64) -> Replay {
+        self.lock().replay(after, None)
+    }
+
+    /// The newest event's id.
+    pub fn head(&self) -> u64 {
+        self.lock().head()
+    }
+
+    /// Ends every stream (at shutdown: open streams would hold the server's
+    /// graceful shutdown forever).
+    pub fn close(&self) {
+        let _ = self.inner.closed.send(true);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ids(replay: &Replay) -> Vec<u64> {
+        match replay {
+            Replay::Events(events) => events.iter().map(|e| e.id).collect(),
+            Replay::Gap => panic!("unexpected gap"),
+        }
+    }
+
+    #[test]
+    fn ids_are_consecutive_and_replay_resumes_exactly() {
+        let hub = EventHub::with_capacity(100);
+        let start = hub.head();
+        hub.created("a", "sweep", 10);
+        hub.started("a", "sweep", 1, 10);
+        hub.created("b", "simulate", 1);
+        hub.progress("a", 1, 3, 10);
+        let sub = hub.subscribe(Some(start + 1), Some("a"));
+        assert_eq!(sub.head, start + 4);
+        assert_eq!(ids(&sub.replay), [start + 2, start + 4]);
+        assert_eq!(
+            sub.state.as_ref().map(|s| (s.status, s.progress)),
+            Some((JobStatus::Running, Some((3, 10))))
+        );
+        let all = hub.subscribe(Some(start), None);
+        assert_eq!(
+            ids(&all.replay),
+            [start + 1, start + 2, start + 3, start + 4]
+        );
+        assert!(matches!(
+            hub.subscribe(Some(start + 5), None).replay,
+            Replay::Gap
+        ));
+        assert!(matches!(
+            hub.subscribe(Some(start - 1), None).replay,
+            Replay::Gap
+        ));
+    }
+
+    #[tokio::test]
+    async fn a_subscriber_gets_live_events_after_its_head_only() {
+        let hub = EventHub::new();
+        hub.created("a", "simulate", 5);
+        let mut sub = hub.subscribe(None, None);
+        hub.started("a", "simulate", 1, 5);
+        let event = sub.live.recv().await.expect("an event");
+        assert_eq!(event.id, sub.head + 1);
+        assert_eq!(event.kind, EventType::Status);
+        let data: serde_json::Value = serde_json::from_str(&event.data).expect("JSON");
+        assert_eq!(
+            data,
+            serde_json::json!({"id": "a", "status": "running", "kind": "simulate",
+                               "attempt": 1, "done": 0, "total": 5})
+        );
+    }
+
+    #[test]
+    fn the_ring_is_bounded_and_old_ids_resync() {
+        let hub = EventHub::with_capacity(3);
+        let start = hub.head();
+        hub.created("a", "sweep", 10);
+        hub.started("a", "sweep", 1, 10);
+        for done in 1..=4 {
+            hub.progress("a", 1, done, 10);
+        }
+        assert_eq!(hub.head(), start + 6);
+        assert!(matches!(hub.replay(start + 2), Replay::Gap));
+        assert_eq!(
+            ids(&hub.replay(start + 3)),
+            [start + 4, start + 5, start + 6]
+        );
+    }
+
+    #[test]
+    fn stale_and_late_reports_are_dropped() {
+        let hub = EventHub::new();
+        let start = hub.head();
+        hub.created("a", "simulate", 4);
+        hub.started("a", "simulate", 2, 4);
+        hub.progress("a", 1, 1, 4);
+        hub.progress("a", 2, 1, 4);
+        hub.progress("a", 2, 1, 4);
+        hub.finished("a", JobStatus::Succeeded, None);
+        hub.progress("a", 2, 3, 4);
+        hub.created("a", "simulate", 4);
+        let kinds: Vec<(EventType, String)> = match hub.replay(start) {
+            Replay::Events(events) => events.iter().map(|e| (e.kind, e.data.clone())).collect(),
+            Replay::Gap => panic!("gap"),
+        };
+        assert_eq!(
+            kinds.iter().map(|k| k.0).collect::<Vec<_>>(),
+            [
+                EventType::Status,
+                EventType::Status,
+                EventType::Progress,
+                EventType::Final
+            ]
+        );
+        let last: serde_json::Value = serde_json::from_str(&kinds[3].1).expect("JSON");
+        assert_eq!(last["status"], "succeeded");
+        assert_eq!(
+            (last["done"].as_i64(), last["total"].as_i64()),
+            (Some(4), Some(4))
+        );
+        let sub = hub.subscribe(Some(hub.head()), Some("a"));
+        assert!(sub.finished && sub.state.is_none());
+    }
+
+    #[test]
+    fn failures_carry_their_problem() {
+        let hub = EventHub::new();
+        let start = hub.head();
+        hub.finished(
+            "x",
+            JobStatus::Failed,
+            Some(r#"{"type":"t","title":"The computation failed","status":422,"detail":"d"}"#),
+        );
+        let Replay::Events(events) = hub.replay(start) else {
+            panic!("gap")
+        };
+        let data: serde_json::Value = serde_json::from_str(&events[0].data).expect("JSON");
+        assert_eq!(data["status"], "failed");
+        assert_eq!(data["error"]["title"], "The computation failed");
+        assert!(data.get("done").is_none());
+    }
+}

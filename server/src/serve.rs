@@ -1,0 +1,121 @@
+//! `chaoslab serve`: opens the store, starts the dispatcher, serves the API
+//! and shuts all of it down in order.
+//!
+//! Start-up requeues nothing by itself: the dispatcher's reaper does that
+//! for leases that ran out. The listener is bound before the first line is
+//! printed, so `listening on http://ADDR` always carries the real port (a
+//! test or a supervisor can bind port 0 and read it). On SIGTERM or Ctrl-C
+//! the HTTP side stops accepting and drains, then the dispatcher stops
+//! claiming and puts running jobs back in the queue, then the database is
+//! closed: a restart picks up exactly where this process stopped.
+
+use crate::api::{self, AppState};
+use crate::config::Config;
+use crate::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
+use crate::store::Store;
+use anyhow::Context;
+use std::io::Write;
+use std::sync::Arc;
+
+/// Reader connections beside the one writer.
+const READERS: u32 = 4;
+
+/// Runs the server until a shutdown signal.
+pub async fn run(config: Config) -> anyhow::Result<()> {
+    run_with(config, Arc::new(StudyExecutor), shutdown_signal()).await
+}
+
+/// Runs the server with a given executor until `shutdown` completes.
+pub async fn run_with(
+    config: Config,
+    executor: Arc<dyn Executor>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let store = Store::open(config.database.clone(), READERS)
+        .await
+        .with_context(|| format!("opening the database {}", config.database_display))?;
+    let listener = tokio::net::TcpListener::bind(config.bind)
+        .await
+        .with_context(|| format!("binding {}", config.bind))?;
+    let address = listener.local_addr()?;
+    {
+        let mut stdout = std::io::stdout().lock();
+        writeln!(stdout, "listening on http://{address}")?;
+        stdout.flush()?;
+    }
+    match &config.tokens {
+        Some(tokens) => tracing::info!(tokens = tokens.len(), "bearer authentication on"),
+        None if address.ip().is_loopback() => {
+            tracing::warn!(%address, "no tokens configured: authentication is off, listening on loopback only")
+        }
+        None => {
+            tracing::warn!(%address, "no tokens configured and --insecure-no-auth given: anyone who reaches this address can use the API")
+        }
+    }
+    let (dispatcher, dispatch_loops) = Dispatcher::start(
+        store.clone(),
+        DispatchConfig {
+            workers: config.workers,
+            lease: config.lease,
+            heartbeat: config.heartbeat,
+            poll: config.poll,
+            max_attempts: config.max_attempts,
+            worker_nice: config.worker_nice,
+            limits: config.limits,
+        },
+        executor,
+    )?;
+    tracing::info!(%address, database = %config.database_display, workers = config.workers, "chaoslab serving");
+    let state = AppState {
+        store: store.clone(),
+        dispatcher: dispatcher.clone(),
+        limits: config.limits,
+        max_body_bytes: config.max_body_bytes,
+        jobs: api::cache::JobCache::default(),
+        sse_keep_alive: config.sse_keep_alive,
+    };
+    let app = api::app(state, &config);
+    let events = dispatcher.events().clone();
+    axum::serve(listener, app)
+        .with_graceful_shutdown(async move {
+            shutdown.await;
+            // Open event streams would hold the graceful shutdown forever.
+            events.close();
+        })
+        .await
+        .context("serving HTTP")?;
+    tracing::info!("shutting down: requeueing running jobs");
+    dispatcher.shutdown().await;
+    let _ = dispatch_loops.await;
+    store.close().await;
+    tracing::info!("stopped");
+    Ok(())
+}
+
+/// Completes on SIGTERM or Ctrl-C.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::error!(error = %e, "cannot listen for Ctrl-C");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut signal) => {
+                signal.recv().await;
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "cannot listen for SIGTERM");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => tracing::info!("Ctrl-C received"),
+        () = terminate => tracing::info!("SIGTERM received"),
+    }
+}

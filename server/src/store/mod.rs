@@ -1,0 +1,916 @@
+//! The durable side: jobs, results and sweep checkpoints in SQLite, and
+//! the queue operations on them (claim, heartbeat, complete, requeue).
+//!
+//! All SQL of the server lives here. SQLite allows one writer at a time, so
+//! the store keeps two pools over the same WAL-mode file: a single-connection
+//! writer pool, through which every write goes in a `BEGIN IMMEDIATE`
+//! transaction (the write lock is taken up front, so a transaction never
+//! fails half-way with `SQLITE_BUSY` on lock upgrade, and in-process writers
+//! queue on the pool instead of spinning on the busy timeout), and a reader
+//! pool that WAL lets run beside it. `synchronous = NORMAL` in WAL mode keeps
+//! every commit atomic and durable across a process crash (the case that
+//! matters here); only an OS crash can lose the last commits.
+//!
+//! Every write made on behalf of a running attempt (progress, sweep points,
+//! heartbeats, completion) carries the attempt number and is a no-op unless
+//! `attempts = ? AND status = 'running'` still holds: a job that was
+//! cancelled, or requeued because its lease ran out, cannot be completed by
+//! the attempt that lost it.
+//!
+//! Submissions are the one write that arrives in bursts from many clients,
+//! so they are group-committed: a batcher task takes whatever submissions
+//! queued up during the previous commit and writes them in one transaction.
+
+pub mod result;
+
+pub use result::{Encoding, StoredResult};
+
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+};
+use sqlx::{FromRow, QueryBuilder, Row, Sqlite};
+use std::collections::HashMap;
+use std::time::Duration;
+use tokio::sync::{mpsc, oneshot};
+
+/// The store's failures (all internal: the API reports them as 500).
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("database: {0}")]
+    Sqlx(#[from] sqlx::Error),
+    #[error("migration: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("stored data is damaged: {0}")]
+    Corrupt(String),
+    /// A batched write failed for every request in its batch.
+    #[error("batched write: {0}")]
+    Batch(String),
+    #[error("the store is closed")]
+    Closed,
+}
+
+/// A job's status.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, sqlx::Type, serde::Serialize, serde::Deserialize)]
+#[sqlx(type_name = "TEXT", rename_all = "lowercase")]
+#[serde(rename_all = "lowercase")]
+pub enum JobStatus {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl JobStatus {
+    pub const ALL: [JobStatus; 5] = [
+        JobStatus::Queued,
+        JobStatus::Running,
+        JobStatus::Succeeded,
+        JobStatus::Failed,
+        JobStatus::Cancelled,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            JobStatus::Queued => "queued",
+            JobStatus::Running => "running",
+            JobStatus::Succeeded => "succeeded",
+            JobStatus::Failed => "failed",
+            JobStatus::Cancelled => "cancelled",
+        }
+    }
+
+    pub fn is_finished(self) -> bool {
+        matches!(
+            self,
+            JobStatus::Succeeded | JobStatus::Failed | JobStatus::Cancelled
+        )
+    }
+}
+
+/// A job row without its spec and result.
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
+pub struct JobRow {
+    pub id: String,
+    pub kind: String,
+    pub status: JobStatus,
+    pub spec_hash: String,
+    pub progress_done: i64,
+    pub progress_total: i64,
+    pub attempts: i64,
+    pub created_at: i64,
+    pub started_at: Option<i64>,
+    pub finished_at: Option<i64>,
+    /// RFC 9457 problem JSON, without `instance`.
+    pub error: Option<String>,
+    pub wall_time_us: Option<i64>,
+    pub points_restored: Option<i64>,
+    pub points_computed: Option<i64>,
+}
+
+macro_rules! job_columns {
+    () => {
+        "id, kind, status, spec_hash, progress_done, progress_total, attempts, created_at, \
+         started_at, finished_at, error, wall_time_us, points_restored, points_computed"
+    };
+}
+
+/// A validated job to enqueue.
+#[derive(Debug, Clone)]
+pub struct NewJob {
+    pub id: String,
+    pub kind: &'static str,
+    /// The submitted JSON text.
+    pub spec: String,
+    pub spec_hash: String,
+    pub idempotency_key: Option<String>,
+    pub progress_total: i64,
+}
+
+/// What an insert did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Insertion {
+    Created(JobRow),
+    /// The Idempotency-Key was seen before with the same spec.
+    Replayed(JobRow),
+    /// The Idempotency-Key was seen before with another spec.
+    KeyConflict,
+}
+
+/// A claimed job, ready to run.
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
+pub struct Claimed {
+    pub id: String,
+    pub kind: String,
+    pub spec: String,
+    /// The attempt number: the fencing token of every write that follows.
+    pub attempts: i64,
+    pub progress_total: i64,
+}
+
+/// Filters and position of a job listing.
+#[derive(Debug, Clone, Default)]
+pub struct ListQuery {
+    pub status: Option<JobStatus>,
+    pub kind: Option<String>,
+    pub spec_hash: Option<String>,
+    /// Only jobs strictly older than this (created_at, id), newest first.
+    pub before: Option<(i64, String)>,
+    pub limit: u32,
+}
+
+/// What a cancellation did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Cancellation {
+    /// Now cancelled (or already was).
+    Cancelled(JobRow),
+    /// It had already finished otherwise.
+    Finished(JobRow),
+    NotFound,
+}
+
+/// What a deletion did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Deletion {
+    Deleted,
+    NotFinished,
+    NotFound,
+}
+
+/// What releasing a failed attempt did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Release {
+    Requeued,
+    Failed,
+    /// The attempt no longer held the job.
+    Stale,
+}
+
+/// Progress of one attempt.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ProgressUpdate<'a> {
+    pub job_id: &'a str,
+    pub attempt: i64,
+    pub done: i64,
+    pub total: i64,
+}
+
+/// A finished sweep point of one attempt.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PointRecord<'a> {
+    pub job_id: &'a str,
+    pub attempt: i64,
+    pub index: i64,
+    /// The point's JSON.
+    pub data: &'a str,
+}
+
+/// How a successful attempt ends.
+#[derive(Debug, Clone)]
+pub struct Success {
+    pub result: StoredResult,
+    pub wall_time_us: i64,
+    pub points_restored: Option<i64>,
+    pub points_computed: Option<i64>,
+}
+
+/// Expired leases handled by [`Store::requeue_expired`].
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Expired {
+    pub requeued: Vec<String>,
+    pub failed: Vec<String>,
+}
+
+/// Microseconds since the Unix epoch.
+pub fn now_micros() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| i64::try_from(d.as_micros()).unwrap_or(i64::MAX))
+}
+
+/// Microseconds of a duration, saturating.
+pub fn micros(d: Duration) -> i64 {
+    i64::try_from(d.as_micros()).unwrap_or(i64::MAX)
+}
+
+/// The jobs database.
+#[derive(Debug, Clone)]
+pub struct Store {
+    writer: SqlitePool,
+    reader: SqlitePool,
+    checkpointer: SqlitePool,
+    inserts: mpsc::Sender<InsertRequest>,
+}
+
+const BEGIN_IMMEDIATE: &str = "BEGIN IMMEDIATE";
+
+/// How often the WAL is checkpointed, and its size (in pages) above which
+/// a checkpoint also restarts it.
+const CHECKPOINT_INTERVAL: Duration = Duration::from_millis(250);
+const RESTART_WAL_PAGES: i64 = 4096;
+
+/// Copies the WAL back into the database, beside the writer.
+///
+/// SQLite's automatic checkpoint runs inside whichever commit crosses its
+/// threshold, and its copying and fsyncs then stall that commit and every
+/// write queued behind the one writer (measured: the p99 of submissions
+/// under load roughly halves without it). Here a connection of its own
+/// runs a passive checkpoint a few times a second, which does that work
+/// while the writer goes on appending; once the WAL holds more than 16 MiB
+/// a RESTART checkpoint (quick, the frames being copied already) makes the
+/// next writer start the WAL from its beginning, so it stays bounded under
+/// a steady stream of writes.
+async fn run_checkpoints(connection: SqlitePool) {
+    let mut tick = tokio::time::interval(CHECKPOINT_INTERVAL);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        if connection.is_closed() {
+            break;
+        }
+        if let Err(e) = checkpoint(&connection, RESTART_WAL_PAGES).await
+            && !connection.is_closed()
+        {
+            tracing::warn!(error = %e, "WAL checkpoint failed");
+        }
+    }
+}
+
+/// One passive checkpoint, and a RESTART one when the WAL held more than
+/// `restart_above` pages.
+async fn checkpoint(connection: &SqlitePool, restart_above: i64) -> Result<(), sqlx::Error> {
+    let (_, wal_pages, _): (i64, i64, i64) =
+        sqlx::query_as("PRAGMA wal_checkpoint(PASSIVE)").fetch_one(connection).await?;
+    if wal_pages > restart_above {
+        sqlx::query("PRAGMA wal_checkpoint(RESTART)").execute(connection).await?;
+    }
+    Ok(())
+}
+
+/// Rows per multi-row progress or checkpoint statement (4 parameters each,
+/// well below SQLite's limit of 32766).
+const PROGRESS_CHUNK: usize = 1024;
+
+/// Submissions committed in one transaction at most.
+const INSERT_BATCH: usize = 128;
+
+/// A submission waiting for the insert batcher.
+#[derive(Debug)]
+struct InsertRequest {
+    job: NewJob,
+    now: i64,
+    reply: oneshot::Sender<Result<Insertion, StoreError>>,
+}
+
+/// Group commit for submissions: whatever has queued up while the last
+/// transaction ran goes into the next one, so a burst of clients costs one
+/// commit per batch instead of one per job. Each request still gets its
+/// own outcome; a failed transaction fails (and stores) none of its batch.
+async fn run_inserts(writer: SqlitePool, mut rx: mpsc::Receiver<InsertRequest>) {
+    let mut batch = Vec::with_capacity(INSERT_BATCH);
+    while rx.recv_many(&mut batch, INSERT_BATCH).await > 0 {
+        match insert_batch(&writer, &batch).await {
+            Ok(outcomes) => {
+                for (request, outcome) in batch.drain(..).zip(outcomes) {
+                    let _ = request.reply.send(Ok(outcome));
+                }
+            }
+            Err(e) => {
+                let message = e.to_string();
+                for request in batch.drain(..) {
+                    let _ = request.reply.send(Err(StoreError::Batch(message.clone())));
+                }
+            }
+        }
+    }
+}
+
+async fn insert_batch(
+    writer: &SqlitePool,
+    batch: &[InsertRequest],
+) -> Result<Vec<Insertion>, StoreError> {
+    // Every statement is a round trip to the connection's thread, so the
+    // batch is one SELECT for its Idempotency-Keys and one multi-row INSERT.
+    let mut tx = writer.begin_with(BEGIN_IMMEDIATE).await?;
+    let keys: Vec<&str> = batch
+        .iter()
+        .filter_map(|r| r.job.idempotency_key.as_deref())
+        .collect();
+    let mut known: HashMap<String, JobRow> = HashMap::new();
+    if !keys.is_empty() {
+        let mut q = QueryBuilder::<Sqlite>::new(concat!(
+            "SELECT idempotency_key, ",
+            job_columns!(),
+            " FROM jobs WHERE idempotency_key IN ("
+        ));
+        let mut list = q.separated(", ");
+        for key in &keys {
+            list.push_bind(*key);
+        }
+        q.push(")");
+        for row in q.build().fetch_all(&mut *tx).await? {
+            let key: String = row.try_get("idempotency_key")?;
+            known.insert(key, JobRow::from_row(&row)?);
+        }
+    }
+    // Decide each request; a key repeated inside the batch refers to the
+    // first request that carried it.
+    enum Plan {
+        Insert,
+        Existing(Box<JobRow>),
+        SameAs(usize),
+        Conflict,
+    }
+    let mut first_with_key: HashMap<&str, usize> = HashMap::new();
+    let mut plans = Vec::with_capacity(batch.len());
+    for (i, InsertRequest { job, .. }) in batch.iter().enumerate() {
+        let plan = match job.idempotency_key.as_deref() {
+            None => Plan::Insert,
+            Some(key) => match (known.get(key), first_with_key.get(key)) {
+                (Some(row), _) if row.spec_hash == job.spec_hash => Plan::Existing(Box::new(row.clone())),
+                (Some(_), _) => Plan::Conflict,
+                (None, Some(&first)) if batch[first].job.spec_hash == job.spec_hash => {
+                    Plan::SameAs(first)
+                }
+                (None, Some(_)) => Plan::Conflict,
+                (None, None) => {
+                    first_with_key.insert(key, i);
+                    Plan::Insert
+                }
+            },
+        };
+        plans.push(plan);
+    }
+    let mut inserted: HashMap<String, JobRow> = HashMap::new();
+    if plans.iter().any(|p| matches!(p, Plan::Insert)) {
+        let mut q = QueryBuilder::<Sqlite>::new(
+            "INSERT INTO jobs (id, kind, status, spec, spec_hash, idempotency_key, progress_total, created_at) ",
+        );
+        let rows = batch
+            .iter()
+            .zip(&plans)
+            .filter(|(_, p)| matches!(p, Plan::Insert));
+        q.push_values(rows, |mut values, (InsertRequest { job, now, .. }, _)| {
+            values
+                .push_bind(job.id.as_str())
+                .push_bind(job.kind)
+                .push_bind("queued")
+                .push_bind(job.spec.as_str())
+                .push_bind(job.spec_hash.as_str())
+                .push_bind(job.idempotency_key.as_deref())
+                .push_bind(job.progress_total)
+                .push_bind(*now);
+        });
+        q.push(concat!(" RETURNING ", job_columns!()));
+        // RETURNING yields rows in no promised order: match them by id.
+        for row in q.build_query_as::<JobRow>().fetch_all(&mut *tx).await? {
+            inserted.insert(row.id.clone(), row);
+        }
+    }
+    tx.commit().await?;
+    let mut outcomes = Vec::with_capacity(batch.len());
+    for (request, plan) in batch.iter().zip(&plans) {
+        outcomes.push(match plan {
+            Plan::Insert => {
+                Insertion::Created(inserted.get(&request.job.id).cloned().ok_or_else(|| {
+                    StoreError::Corrupt("an inserted job was not returned".into())
+                })?)
+            }
+            Plan::Existing(row) => Insertion::Replayed((**row).clone()),
+            Plan::SameAs(first) => {
+                Insertion::Replayed(inserted.get(&batch[*first].job.id).cloned().ok_or_else(
+                    || StoreError::Corrupt("an inserted job was not returned".into()),
+                )?)
+            }
+            Plan::Conflict => Insertion::KeyConflict,
+        });
+    }
+    Ok(outcomes)
+}
+
+impl Store {
+    /// Opens (creating if needed) and migrates the database.
+    pub async fn open(options: SqliteConnectOptions, readers: u32) -> Result<Store, StoreError> {
+        let options = options
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .busy_timeout(Duration::from_secs(10))
+            .foreign_keys(true)
+            .statement_cache_capacity(64)
+            // Checkpoints run beside the writer (`run_checkpoints`), never
+            // inside a commit; the WAL file is cut back to 64 MiB after one.
+            .pragma("wal_autocheckpoint", "0")
+            .pragma("journal_size_limit", "67108864");
+        // A local file needs no liveness ping before each use (sqlx's
+        // default), which would be one more round trip per transaction.
+        let writer = SqlitePoolOptions::new()
+            .test_before_acquire(false)
+            .max_connections(1)
+            .min_connections(1)
+            .idle_timeout(None)
+            .max_lifetime(None)
+            .acquire_timeout(Duration::from_secs(60))
+            .connect_with(options.clone())
+            .await?;
+        sqlx::migrate!("../migrations").run(&writer).await?;
+        let reader = SqlitePoolOptions::new()
+            .test_before_acquire(false)
+            .max_connections(readers.max(1))
+            .idle_timeout(None)
+            .max_lifetime(None)
+            .acquire_timeout(Duration::from_secs(60))
+            .connect_with(options.clone())
+            .await?;
+        let (inserts, rx) = mpsc::channel(4 * INSERT_BATCH);
+        tokio::spawn(run_inserts(writer.clone(), rx));
+        let checkpointer = SqlitePoolOptions::new()
+            .test_before_acquire(false)
+            .max_connections(1)
+            .idle_timeout(None)
+            .max_lifetime(None)
+            .connect_with(options)
+            .await?;
+        tokio::spawn(run_checkpoints(checkpointer.clone()));
+        Ok(Store {
+            writer,
+            reader,
+            checkpointer,
+            inserts,
+        })
+    }
+
+    /// Waits for in-flight statements and closes the database.
+    pub async fn close(&self) {
+        self.checkpointer.close().await;
+        self.reader.close().await;
+        self.writer.close().await;
+    }
+
+    /// Checkpoints the WAL now (restarting it above `restart_above` pages),
+    /// as the background task does every 250 ms.
+    pub async fn checkpoint(&self, restart_above: i64) -> Result<(), StoreError> {
+        Ok(checkpoint(&self.checkpointer, restart_above).await?)
+    }
+
+    /// Checks that the database answers.
+    pub async fn ping(&self) -> Result<(), StoreError> {
+        sqlx::query("SELECT 1").execute(&self.reader).await?;
+        Ok(())
+    }
+
+    /// Enqueues a job, honouring its Idempotency-Key (batched with
+    /// concurrent submissions into one transaction).
+    pub async fn insert_job(&self, job: NewJob, now: i64) -> Result<Insertion, StoreError> {
+        let (reply, outcome) = oneshot::channel();
+        self.inserts
+            .send(InsertRequest { job, now, reply })
+            .await
+            .map_err(|_| StoreError::Closed)?;
+        outcome.await.map_err(|_| StoreError::Closed)?
+    }
+
+    pub async fn get_job(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
+        Ok(sqlx::query_as(concat!(
+            "SELECT ",
+            job_columns!(),
+            " FROM jobs WHERE id = ?"
+        ))
+        .bind(id)
+        .fetch_optional(&self.reader)
+        .await?)
+    }
+
+    /// The spec of a job as submitted.
+    pub async fn get_spec(&self, id: &str) -> Result<Option<String>, StoreError> {
+        Ok(sqlx::query_scalar("SELECT spec FROM jobs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.reader)
+            .await?)
+    }
+
+    /// The latest succeeded job with this spec hash.
+    pub async fn find_succeeded(&self, spec_hash: &str) -> Result<Option<JobRow>, StoreError> {
+        Ok(sqlx::query_as(concat!(
+            "SELECT ",
+            job_columns!(),
+            " FROM jobs WHERE spec_hash = ? AND status = 'succeeded' ORDER BY finished_at DESC, id DESC LIMIT 1"
+        ))
+        .bind(spec_hash)
+        .fetch_optional(&self.reader)
+        .await?)
+    }
+
+    /// Jobs newest first, keyset-paginated on (created_at, id).
+    pub async fn list_jobs(&self, query: &ListQuery) -> Result<Vec<JobRow>, StoreError> {
+        let (created_at, id) = query.before.clone().unwrap_or((i64::MAX, String::new()));
+        let mut q = QueryBuilder::<Sqlite>::new(concat!(
+            "SELECT ",
+            job_columns!(),
+            " FROM jobs WHERE (created_at, id) < ("
+        ));
+        q.push_bind(created_at).push(", ").push_bind(id).push(")");
+        if let Some(status) = query.status {
+            q.push(" AND status = ").push_bind(status);
+        }
+        if let Some(kind) = &query.kind {
+            q.push(" AND kind = ").push_bind(kind.clone());
+        }
+        if let Some(hash) = &query.spec_hash {
+            q.push(" AND spec_hash = ").push_bind(hash.clone());
+        }
+        q.push(" ORDER BY created_at DESC, id DESC LIMIT ")
+            .push_bind(i64::from(query.limit));
+        Ok(q.build_query_as::<JobRow>().fetch_all(&self.reader).await?)
+    }
+
+    /// Cancels a queued or running job.
+    pub async fn cancel_job(&self, id: &str, now: i64) -> Result<Cancellation, StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        let cancelled: Option<JobRow> = sqlx::query_as(concat!(
+            "UPDATE jobs SET status = 'cancelled', finished_at = ?, lease_expires_at = NULL \
+             WHERE id = ? AND status IN ('queued', 'running') RETURNING ",
+            job_columns!()
+        ))
+        .bind(now)
+        .bind(id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let outcome = match cancelled {
+            Some(row) => Cancellation::Cancelled(row),
+            None => {
+                let row: Option<JobRow> = sqlx::query_as(concat!(
+                    "SELECT ",
+                    job_columns!(),
+                    " FROM jobs WHERE id = ?"
+                ))
+                .bind(id)
+                .fetch_optional(&mut *tx)
+                .await?;
+                match row {
+                    None => Cancellation::NotFound,
+                    Some(row) if row.status == JobStatus::Cancelled => Cancellation::Cancelled(row),
+                    Some(row) => Cancellation::Finished(row),
+                }
+            }
+        };
+        tx.commit().await?;
+        Ok(outcome)
+    }
+
+    /// Deletes a finished job with its result and checkpoint.
+    pub async fn delete_job(&self, id: &str) -> Result<Deletion, StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        let deleted = sqlx::query(
+            "DELETE FROM jobs WHERE id = ? AND status IN ('succeeded', 'failed', 'cancelled')",
+        )
+        .bind(id)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        let outcome = if deleted == 1 {
+            Deletion::Deleted
+        } else {
+            let exists: Option<i64> = sqlx::query_scalar("SELECT 1 FROM jobs WHERE id = ?")
+                .bind(id)
+                .fetch_optional(&mut *tx)
+                .await?;
+            if exists.is_some() {
+                Deletion::NotFinished
+            } else {
+                Deletion::NotFound
+            }
+        };
+        tx.commit().await?;
+        Ok(outcome)
+    }
+
+    /// The result's encoding, size and hash, without the blob.
+    pub async fn result_meta(
+        &self,
+        id: &str,
+    ) -> Result<Option<(Encoding, i64, String)>, StoreError> {
+        Ok(
+            sqlx::query_as("SELECT encoding, size, sha256 FROM results WHERE job_id = ?")
+                .bind(id)
+                .fetch_optional(&self.reader)
+                .await?,
+        )
+    }
+
+    pub async fn result(&self, id: &str) -> Result<Option<StoredResult>, StoreError> {
+        Ok(
+            sqlx::query_as("SELECT encoding, size, sha256, data FROM results WHERE job_id = ?")
+                .bind(id)
+                .fetch_optional(&self.reader)
+                .await?,
+        )
+    }
+
+    /// Claims the oldest queued job for a new attempt leased until
+    /// `lease_until`.
+    pub async fn claim(&self, now: i64, lease_until: i64) -> Result<Option<Claimed>, StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        let claimed: Option<Claimed> = sqlx::query_as(
+            "UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = ?1, \
+                 heartbeat_at = ?1, lease_expires_at = ?2 \
+             WHERE id = (SELECT id FROM jobs WHERE status = 'queued' ORDER BY created_at, id LIMIT 1) \
+             RETURNING id, kind, spec, attempts, progress_total",
+        )
+        .bind(now)
+        .bind(lease_until)
+        .fetch_optional(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(claimed)
+    }
+
+    /// Renews the leases of running attempts; returns, per attempt, whether
+    /// it still holds its job.
+    pub async fn heartbeat(
+        &self,
+        attempts: &[(&str, i64)],
+        now: i64,
+        lease_until: i64,
+    ) -> Result<Vec<bool>, StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        let mut held = Vec::with_capacity(attempts.len());
+        for (id, attempt) in attempts {
+            let n = sqlx::query(
+                "UPDATE jobs SET heartbeat_at = ?, lease_expires_at = ? \
+                 WHERE id = ? AND attempts = ? AND status = 'running'",
+            )
+            .bind(now)
+            .bind(lease_until)
+            .bind(id)
+            .bind(attempt)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+            held.push(n == 1);
+        }
+        tx.commit().await?;
+        Ok(held)
+    }
+
+    /// Requeues running jobs whose lease ran out (their process died), or
+    /// fails them once they used up `max_attempts`.
+    pub async fn requeue_expired(
+        &self,
+        now: i64,
+        max_attempts: u32,
+        exhausted_problem: &str,
+    ) -> Result<Expired, StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        let failed: Vec<String> = sqlx::query_scalar(
+            "UPDATE jobs SET status = 'failed', finished_at = ?1, lease_expires_at = NULL, error = ?3 \
+             WHERE status = 'running' AND lease_expires_at < ?1 AND attempts >= ?2 RETURNING id",
+        )
+        .bind(now)
+        .bind(i64::from(max_attempts))
+        .bind(exhausted_problem)
+        .fetch_all(&mut *tx)
+        .await?;
+        let requeued: Vec<String> = sqlx::query_scalar(
+            "UPDATE jobs SET status = 'queued', started_at = NULL, lease_expires_at = NULL \
+             WHERE status = 'running' AND lease_expires_at < ? RETURNING id",
+        )
+        .bind(now)
+        .fetch_all(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(Expired { requeued, failed })
+    }
+
+    /// Writes progress and finished sweep points of running attempts, in
+    /// one transaction; writes of attempts that lost their job are dropped.
+    pub async fn record_progress(
+        &self,
+        points: &[PointRecord<'_>],
+        progress: &[ProgressUpdate<'_>],
+    ) -> Result<(), StoreError> {
+        // One statement per kind and chunk: the writer is shared with
+        // submissions, and every statement is a round trip to its thread.
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        for chunk in points.chunks(PROGRESS_CHUNK) {
+            let mut q = QueryBuilder::<Sqlite>::new(
+                "INSERT INTO sweep_points (job_id, point_index, attempt, data) \
+                 SELECT v.column1, v.column2, v.column3, v.column4 FROM (",
+            );
+            q.push_values(chunk, |mut row, p| {
+                row.push_bind(p.job_id)
+                    .push_bind(p.index)
+                    .push_bind(p.attempt)
+                    .push_bind(p.data);
+            });
+            q.push(
+                ") AS v JOIN jobs ON jobs.id = v.column1 AND jobs.attempts = v.column3 \
+                 AND jobs.status = 'running' WHERE true ON CONFLICT (job_id, point_index) DO NOTHING",
+            );
+            q.build().execute(&mut *tx).await?;
+        }
+        for chunk in progress.chunks(PROGRESS_CHUNK) {
+            let mut q = QueryBuilder::<Sqlite>::new(
+                "UPDATE jobs SET progress_done = v.column3, progress_total = v.column4 FROM (",
+            );
+            q.push_values(chunk, |mut row, u| {
+                row.push_bind(u.job_id)
+                    .push_bind(u.attempt)
+                    .push_bind(u.done)
+                    .push_bind(u.total);
+            });
+            q.push(") AS v WHERE jobs.id = v.column1 AND jobs.attempts = v.column2 AND jobs.status = 'running'");
+            q.build().execute(&mut *tx).await?;
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// The saved points of a sweep, by index.
+    pub async fn sweep_points(&self, id: &str) -> Result<Vec<(i64, String)>, StoreError> {
+        Ok(sqlx::query_as(
+            "SELECT point_index, data FROM sweep_points WHERE job_id = ? ORDER BY point_index",
+        )
+        .bind(id)
+        .fetch_all(&self.reader)
+        .await?)
+    }
+
+    /// The attempt that computed each saved point of a sweep.
+    pub async fn sweep_point_attempts(&self, id: &str) -> Result<Vec<(i64, i64)>, StoreError> {
+        Ok(sqlx::query_as(
+            "SELECT point_index, attempt FROM sweep_points WHERE job_id = ? ORDER BY point_index",
+        )
+        .bind(id)
+        .fetch_all(&self.reader)
+        .await?)
+    }
+
+    /// Completes an attempt with its result; false if the attempt no
+    /// longer held the job (the result is then dropped).
+    pub async fn complete_succeeded(
+        &self,
+        id: &str,
+        attempt: i64,
+        success: &Success,
+        now: i64,
+    ) -> Result<bool, StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        let n = sqlx::query(
+            "UPDATE jobs SET status = 'succeeded', finished_at = ?, progress_done = progress_total, \
+                 lease_expires_at = NULL, error = NULL, wall_time_us = ?, points_restored = ?, points_computed = ? \
+             WHERE id = ? AND attempts = ? AND status = 'running'",
+        )
+        .bind(now)
+        .bind(success.wall_time_us)
+        .bind(success.points_restored)
+        .bind(success.points_computed)
+        .bind(id)
+        .bind(attempt)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if n == 1 {
+            let r = &success.result;
+            sqlx::query(
+                "INSERT INTO results (job_id, encoding, size, sha256, data) VALUES (?, ?, ?, ?, ?) \
+                 ON CONFLICT (job_id) DO UPDATE SET encoding = excluded.encoding, size = excluded.size, \
+                     sha256 = excluded.sha256, data = excluded.data",
+            )
+            .bind(id)
+            .bind(r.encoding)
+            .bind(r.size)
+            .bind(&r.sha256)
+            .bind(&r.data)
+            .execute(&mut *tx)
+            .await?;
+            if success.points_computed.is_some() {
+                // A sweep's checkpoint has served its purpose.
+                sqlx::query("DELETE FROM sweep_points WHERE job_id = ?")
+                    .bind(id)
+                    .execute(&mut *tx)
+                    .await?;
+            }
+        }
+        tx.commit().await?;
+        Ok(n == 1)
+    }
+
+    /// Fails an attempt for good (an invalid spec, a failed computation).
+    pub async fn complete_failed(
+        &self,
+        id: &str,
+        attempt: i64,
+        problem: &str,
+        now: i64,
+    ) -> Result<bool, StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        let n = sqlx::query(
+            "UPDATE jobs SET status = 'failed', finished_at = ?, lease_expires_at = NULL, error = ? \
+             WHERE id = ? AND attempts = ? AND status = 'running'",
+        )
+        .bind(now)
+        .bind(problem)
+        .bind(id)
+        .bind(attempt)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        tx.commit().await?;
+        Ok(n == 1)
+    }
+
+    /// Ends an attempt that failed through no fault of the job (a panic, a
+    /// store error): requeued while attempts remain, else failed.
+    pub async fn release_failed_attempt(
+        &self,
+        id: &str,
+        attempt: i64,
+        max_attempts: u32,
+        problem: &str,
+        now: i64,
+    ) -> Result<Release, StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        let status: Option<JobStatus> = sqlx::query_scalar(
+            "UPDATE jobs SET \
+                 status = CASE WHEN attempts >= ?1 THEN 'failed' ELSE 'queued' END, \
+                 finished_at = CASE WHEN attempts >= ?1 THEN ?2 ELSE NULL END, \
+                 error = CASE WHEN attempts >= ?1 THEN ?3 ELSE NULL END, \
+                 started_at = CASE WHEN attempts >= ?1 THEN started_at ELSE NULL END, \
+                 lease_expires_at = NULL \
+             WHERE id = ?4 AND attempts = ?5 AND status = 'running' RETURNING status",
+        )
+        .bind(i64::from(max_attempts))
+        .bind(now)
+        .bind(problem)
+        .bind(id)
+        .bind(attempt)
+        .fetch_optional(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(match status {
+            Some(JobStatus::Queued) => Release::Requeued,
+            Some(_) => Release::Failed,
+            None => Release::Stale,
+        })
+    }
+
+    /// Puts back an attempt interrupted by a shutdown without counting it.
+    pub async fn requeue_interrupted(&self, id: &str, attempt: i64) -> Result<bool, StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        let n = sqlx::query(
+            "UPDATE jobs SET status = 'queued', attempts = attempts - 1, started_at = NULL, lease_expires_at = NULL \
+             WHERE id = ? AND attempts = ? AND status = 'running'",
+        )
+        .bind(id)
+        .bind(attempt)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        tx.commit().await?;
+        Ok(n == 1)
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,179 @@
+// The dashboard in a real browser: headless Chromium (Debian's, driven by
+// playwright-core) against a running `chaoslab serve` at CHAOSLAB_URL.
+//
+// It submits three of the repository's examples through the form: the
+// Duffing bifurcation sweep of Figure 3 (a second or so), whose progress
+// bar must move through intermediate values as live events arrive; a long
+// sweep that it cancels with the page's button; and the five-bar
+// simulation of Figure 8, whose progress bar must reach 100 % and whose
+// phase portrait must load as an image. Any console error, page
+// error or failed API response fails the run, so a content security policy
+// violation or a broken request cannot pass unnoticed. With CHAOSLAB_TOKEN
+// set it first answers the page's token dialog (the server must require
+// that token); with SCREENSHOT set it saves a 1280 x 800 screenshot there.
+import { chromium } from 'playwright-core';
+import { mkdtempSync, rmSync } from 'node:fs';
+import { tmpdir } from 'node:os';
+import { join } from 'node:path';
+
+const base = process.env.CHAOSLAB_URL;
+const token = process.env.CHAOSLAB_TOKEN || '';
+const screenshot = process.env.SCREENSHOT || '';
+const timeout = Number(process.env.BROWSER_TIMEOUT_MS || 60000);
+if (!base) throw new Error('set CHAOSLAB_URL to the server under test');
+
+const started = Date.now();
+const step = (text) => console.log(`[${((Date.now() - started) / 1000).toFixed(1)} s] ${text}`);
+
+const profile = mkdtempSync(join(tmpdir(), 'chaoslab-chromium-'));
+const context = await chromium.launchPersistentContext(profile, {
+  executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
+  headless: true,
+  args: [
+    '--no-sandbox',
+    '--disable-gpu',
+    '--disable-quic',
+    '--no-first-run',
+    '--disable-background-networking',
+    '--disable-component-update',
+    '--disable-sync',
+  ],
+  viewport: { width: 1280, height: 800 },
+  deviceScaleFactor: 1,
+});
+context.setDefaultTimeout(timeout);
+
+const problems = [];
+let signedIn = !token;
+// Refusals the script provokes on purpose (an invalid spec).
+let expectRefusal = false;
+
+try {
+  const page = context.pages()[0] || (await context.newPage());
+  page.on('pageerror', (error) => problems.push(`page error: ${error.message}`));
+  page.on('console', (message) => {
+    // Before the token is given, the page's first API call is refused on
+    // purpose (that is how it learns it needs one).
+    const provoked = (!signedIn && /401/.test(message.text())) || (expectRefusal && /422/.test(message.text()));
+    if (message.type() === 'error' && !provoked) {
+      problems.push(`console error: ${message.text()}`);
+    }
+  });
+  page.on('response', (response) => {
+    const status = response.status();
+    if (status >= 400 && !(status === 401 && !signedIn) && !(status === 422 && expectRefusal)) {
+      problems.push(`HTTP ${status} from ${response.url()}`);
+    }
+  });
+
+  step(`opening ${base}/`);
+  await page.goto(`${base}/`);
+  if (token) {
+    await page.waitForSelector('#token-dialog[open]');
+    step('the page asks for a token');
+    signedIn = true;
+    await page.fill('#token', token);
+    await page.click('#token-form button[type=submit]');
+  }
+  await page.waitForSelector('#connection[data-state="live"]');
+  step('live event stream connected');
+
+  const submit = async (example) => {
+    await page.selectOption('#example', example);
+    const spec = JSON.parse(await page.inputValue('#spec'));
+    if (!spec.kind) throw new Error(`the ${example} example did not fill the form`);
+    const before = page.url();
+    await page.click('#submit');
+    await page.waitForFunction((old) => location.href !== old && /#\/jobs\/[0-9a-f-]{36}$/.test(location.hash), before);
+    const id = new URL(page.url()).hash.split('/').pop();
+    await page.waitForSelector(`li.job-row[data-id="${id}"]`);
+    step(`submitted ${example} as ${id}`);
+    return id;
+  };
+
+  // An invalid spec is refused with its field errors shown, and no job.
+  expectRefusal = true;
+  await page.fill('#spec', '{"kind": "simulate", "model": {"type": "duffing"}, "integrator": {"method": "rk5"}}');
+  await page.click('#submit');
+  await page.waitForSelector('#submit-errors:not([hidden]) code');
+  const refusal = await page.textContent('#submit-errors');
+  if (!refusal.includes('/integrator/method') || refusal.includes('null')) {
+    throw new Error(`the refusal reads: ${refusal}`);
+  }
+  expectRefusal = false;
+  step('an invalid spec was refused with its field errors');
+
+  // Every value the job page's bar shows on its way, as live events move it.
+  const watchBar = () => page.evaluate(() => {
+    window.__seen = [];
+    const bar = document.getElementById('job-progress');
+    window.__seen.push(Number(bar.getAttribute('aria-valuenow')));
+    new MutationObserver(() => window.__seen.push(Number(bar.getAttribute('aria-valuenow'))))
+      .observe(bar, { attributes: true, attributeFilter: ['aria-valuenow'] });
+  });
+  const barValues = async () => {
+    const seen = await page.evaluate(() => window.__seen);
+    for (let i = 1; i < seen.length; i++) {
+      if (seen[i] < seen[i - 1]) throw new Error(`the progress bar went back: ${seen.join(' → ')}`);
+    }
+    return seen;
+  };
+
+  const sweep = await submit('fig3-duffing-bifurcation');
+  await watchBar();
+  await page.waitForSelector(`li.job-row[data-id="${sweep}"][data-status="succeeded"]`);
+  await page.waitForSelector('#job-progress[aria-valuenow="100"]');
+  const moving = await barValues();
+  if (!moving.some((v) => v > 0 && v < 100)) {
+    throw new Error(`the bar showed no progress on its way: ${moving.join(' → ')}`);
+  }
+  step(`the sweep's bar moved live (${moving.join(' → ')})`);
+  await page.waitForFunction(() => {
+    const img = document.querySelector('#figures img[data-kind="bifurcation"]');
+    return img && img.complete && img.naturalWidth > 0;
+  });
+  step('the sweep succeeded and its bifurcation diagram loaded');
+
+  const long = await submit('fig7-five-bar-sweep');
+  await page.waitForSelector(`li.job-row[data-id="${long}"][data-status="running"]`);
+  await page.click('.job-actions button');
+  await page.waitForSelector(`#job-status[data-status="cancelled"]`);
+  await page.waitForSelector(`li.job-row[data-id="${long}"][data-status="cancelled"]`);
+  step('the long sweep was cancelled from its page');
+
+  const id = await submit('fig8-five-bar-1200rpm-l3-0.151');
+  await watchBar();
+  await page.waitForSelector('#job-progress[aria-valuenow="100"]');
+  await page.waitForSelector(`li.job-row[data-id="${id}"] .progress[aria-valuenow="100"]`);
+  await page.waitForSelector('#job-status[data-status="succeeded"]');
+  step(`progress reached 100 % (${(await barValues()).join(' → ')})`);
+
+  await page.waitForFunction(() => {
+    const img = document.querySelector('#figures img[data-kind="portrait"]');
+    return img && img.complete && img.naturalWidth > 0;
+  });
+  step('the phase portrait loaded');
+  await page.waitForFunction(() => [...document.querySelectorAll('#figures img')]
+    .every((img) => img.complete && img.naturalWidth > 0));
+  const diagnostics = await page.textContent('#diagnostics');
+  if (!/Uniformity/.test(diagnostics) || !/Energy balance/.test(diagnostics)) {
+    throw new Error(`diagnostics missing: ${diagnostics}`);
+  }
+  const downloads = await page.$$eval('#downloads a', (links) => links.map((a) => a.getAttribute('href')));
+  if (!downloads.some((href) => href.includes('format=csv&table=series'))) {
+    throw new Error(`no CSV download among ${downloads.join(', ')}`);
+  }
+  step('diagnostics and downloads are shown');
+
+  if (screenshot) {
+    await page.evaluate(() => document.querySelector('#detail').scrollTo(0, 0));
+    // Transitions end (the bars' width) before the picture is taken.
+    await page.screenshot({ path: screenshot, animations: 'disabled' });
+    step(`screenshot saved to ${screenshot}`);
+  }
+  if (problems.length) throw new Error(`the page reported problems:\n  ${problems.join('\n  ')}`);
+  step('dashboard test passed');
+} finally {
+  await context.close();
+  rmSync(profile, { recursive: true, force: true });
+}

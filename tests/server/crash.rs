@@ -1,0 +1,113 @@
+//! Nothing is lost when the process dies: a sweep killed with SIGKILL half
+//! way resumes on restart from its checkpoint, without recomputing saved
+//! points, and ends with the bytes of an uninterrupted run; a SIGTERM puts
+//! running work back in the queue without spending an attempt.
+
+use crate::support::{Options, Server, reference_result};
+use serde_json::{Value, json};
+use std::time::Duration;
+
+/// 12 points of about half a second each.
+fn crash_sweep() -> Value {
+    json!({ "kind": "sweep",
+            "base": { "model": { "type": "duffing" }, "integrator": { "method": "rk4", "step": 0.0628 },
+                      "time": { "transient": 0, "duration": 6.0e5 }, "sampling": { "count": 2000 } },
+            "axes": [ { "param": "F", "from": 0.40, "to": 0.51, "count": 12 } ] })
+}
+
+fn short_leases(options: Options) -> Options {
+    options
+        .arg("--lease-seconds", "1.5")
+        .arg("--heartbeat-seconds", "0.25")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sweep_killed_half_way_resumes_where_it_was() {
+    let spec = crash_sweep();
+    let reference = tokio::task::spawn_blocking({
+        let spec = spec.clone();
+        move || reference_result(&spec)
+    });
+    let mut first = Server::start(short_leases(Options::default().workers(2))).await;
+    let id = first.submit(&spec).await;
+    let seen = first
+        .wait_for(&id, Duration::from_secs(60), |j| {
+            j["progress"]["done"].as_i64().is_some_and(|d| d >= 3)
+        })
+        .await;
+    first.kill();
+    let done_before = seen["progress"]["done"].as_i64().expect("done");
+    assert!(
+        done_before < 12,
+        "the sweep finished before the kill: make it longer"
+    );
+
+    let second = Server::start_in(
+        first.dir.clone(),
+        short_leases(Options::default().workers(2)),
+    )
+    .await;
+    let job = second.finish(&id, Duration::from_secs(90)).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["attempts"], 2, "the killed attempt counts");
+    let restored = job["checkpoint"]["points_restored"]
+        .as_i64()
+        .expect("restored");
+    let computed = job["checkpoint"]["points_computed"]
+        .as_i64()
+        .expect("computed");
+    assert!(
+        restored >= done_before,
+        "{restored} points restored, {done_before} were saved before the kill"
+    );
+    assert_eq!(restored + computed, 12, "no saved point was computed again");
+    let got = second.result_bytes(&id).await;
+    assert!(
+        got == reference.await.expect("reference"),
+        "the resumed sweep differs from an uninterrupted run"
+    );
+    assert!(second.log_text().contains("lease expired: requeued"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_requeues_running_work_without_spending_an_attempt() {
+    let mut first = Server::start(short_leases(Options::default().workers(1))).await;
+    let id = first.submit(&crash_sweep()).await;
+    first
+        .wait_for(&id, Duration::from_secs(60), |j| {
+            j["progress"]["done"].as_i64().is_some_and(|d| d >= 1)
+        })
+        .await;
+    let status = first.terminate(Duration::from_secs(15));
+    assert!(
+        status.success(),
+        "exit status {status:?}; log:\n{}",
+        first.log_text()
+    );
+    assert!(
+        first
+            .log_text()
+            .contains("job interrupted by shutdown: requeued"),
+        "{}",
+        first.log_text()
+    );
+
+    let second = Server::start_in(first.dir.clone(), Options::default().workers(2)).await;
+    let queued = second.job(&id).await;
+    assert!(
+        matches!(
+            queued["status"].as_str(),
+            Some("queued" | "running" | "succeeded")
+        ),
+        "{queued}"
+    );
+    let job = second.finish(&id, Duration::from_secs(90)).await;
+    assert_eq!(job["status"], "succeeded");
+    assert_eq!(job["attempts"], 1, "an interrupted attempt does not count");
+    assert!(
+        job["checkpoint"]["points_restored"]
+            .as_i64()
+            .expect("restored")
+            >= 1
+    );
+}

@@ -1,0 +1,361 @@
+//! The harness: start `chaoslab serve` on port 0 with a temporary
+//! database, find its address on the first stdout line, and talk to it.
+//!
+//! The server's stderr (its log) goes to a file beside the database, so a
+//! chatty server can never block on a full pipe, and a failing test can
+//! print the log. Dropping a [`Server`] kills the process.
+
+use serde_json::Value;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdout, Command, ExitStatus, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// The binary under test: this package's `chaoslab`, or the one named by
+/// CHAOSLAB_TEST_BINARY (to run the suite against another build).
+pub fn binary() -> String {
+    std::env::var("CHAOSLAB_TEST_BINARY")
+        .unwrap_or_else(|_| env!("CARGO_BIN_EXE_chaoslab").to_owned())
+}
+
+/// What `chaoslab run SPEC` prints for `spec`: the bytes a job's result
+/// must equal. Switching to the binary is the one line below.
+pub fn reference_result(spec: &Value) -> Vec<u8> {
+    library_result(spec)
+    // binary_result(spec)
+}
+
+/// The worker library called exactly as `chaoslab run` calls it.
+pub fn library_result(spec: &Value) -> Vec<u8> {
+    use chaoslab_worker::control::{CancelToken, NoProgress};
+    use chaoslab_worker::study::{self, Limits, RunContext};
+    let job = study::parse(spec, &Limits::default()).expect("a valid spec");
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .expect("pool");
+    let cancel = CancelToken::new();
+    let output = pool
+        .install(|| {
+            study::run(
+                &job,
+                RunContext {
+                    progress: &NoProgress,
+                    cancel: &cancel,
+                    checkpoint: None,
+                },
+            )
+        })
+        .expect("the job runs");
+    serde_json::to_vec(&output.result).expect("serialises")
+}
+
+/// `chaoslab run -` with the spec on stdin.
+#[expect(
+    dead_code,
+    reason = "the other side of the one-line switch in reference_result"
+)]
+pub fn binary_result(spec: &Value) -> Vec<u8> {
+    use std::io::Write;
+    let mut child = Command::new(binary())
+        .args(["run", "-"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("chaoslab run starts");
+    child
+        .stdin
+        .take()
+        .expect("stdin")
+        .write_all(spec.to_string().as_bytes())
+        .expect("spec written");
+    let out = child.wait_with_output().expect("chaoslab run ends");
+    assert!(out.status.success(), "chaoslab run failed");
+    let mut bytes = out.stdout;
+    while bytes.last() == Some(&b'\n') {
+        bytes.pop();
+    }
+    bytes
+}
+
+/// How to start a server.
+#[derive(Debug, Clone)]
+pub struct Options {
+    pub workers: usize,
+    pub args: Vec<String>,
+    pub env: Vec<(String, String)>,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Options {
+            workers: 2,
+            args: Vec::new(),
+            env: Vec::new(),
+        }
+    }
+}
+
+impl Options {
+    pub fn workers(mut self, n: usize) -> Self {
+        self.workers = n;
+        self
+    }
+
+    pub fn arg(mut self, flag: &str, value: &str) -> Self {
+        self.args.push(flag.to_owned());
+        self.args.push(value.to_owned());
+        self
+    }
+
+    pub fn env(mut self, key: &str, value: &str) -> Self {
+        self.env.push((key.to_owned(), value.to_owned()));
+        self
+    }
+}
+
+/// A running `chaoslab serve`.
+#[derive(Debug)]
+pub struct Server {
+    child: Child,
+    _stdout: BufReader<ChildStdout>,
+    pub base: String,
+    pub dir: Arc<tempfile::TempDir>,
+    pub log: PathBuf,
+    pub http: reqwest::Client,
+    token: Option<String>,
+}
+
+impl Server {
+    /// A server on a fresh database.
+    pub async fn start(options: Options) -> Server {
+        Server::start_in(Arc::new(tempfile::tempdir().expect("tempdir")), options).await
+    }
+
+    /// A server on the database in `dir` (a restart when one ran there).
+    pub async fn start_in(dir: Arc<tempfile::TempDir>, options: Options) -> Server {
+        let database = dir.path().join("chaoslab.db");
+        let log = dir.path().join(format!(
+            "server-{}.log",
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos())
+        ));
+        let token = options
+            .env
+            .iter()
+            .find(|(k, _)| k == "CHAOSLAB_TOKEN")
+            .map(|(_, v)| v.split(',').next().unwrap_or_default().to_owned());
+        let mut command = Command::new(binary());
+        command
+            .arg("serve")
+            .args(["--bind", "127.0.0.1:0", "--database"])
+            .arg(&database)
+            .args(["--workers", &options.workers.to_string()])
+            .args(&options.args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(&log).expect("log file"));
+        for (key, _) in std::env::vars() {
+            if key.starts_with("CHAOSLAB_") {
+                command.env_remove(key);
+            }
+        }
+        command.env("CHAOSLAB_LOG", "info");
+        for (key, value) in &options.env {
+            command.env(key, value);
+        }
+        let mut child = command.spawn().expect("chaoslab serve starts");
+        let mut stdout = BufReader::new(child.stdout.take().expect("stdout"));
+        let (stdout, line) = tokio::task::spawn_blocking(move || {
+            let mut line = String::new();
+            let _ = stdout.read_line(&mut line);
+            (stdout, line)
+        })
+        .await
+        .expect("reader");
+        let Some(address) = line.trim().strip_prefix("listening on ") else {
+            let _ = child.kill();
+            panic!(
+                "first stdout line was {line:?}; log:\n{}",
+                std::fs::read_to_string(&log).unwrap_or_default()
+            );
+        };
+        Server {
+            child,
+            _stdout: stdout,
+            base: address.to_owned(),
+            dir,
+            log,
+            http: reqwest::Client::builder()
+                .pool_max_idle_per_host(64)
+                .build()
+                .expect("client"),
+            token,
+        }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    /// A request with the server's token, if it has one.
+    pub fn request(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
+        let builder = self.http.request(method, self.url(path));
+        match &self.token {
+            Some(token) => builder.bearer_auth(token),
+            None => builder,
+        }
+    }
+
+    pub async fn post_json(&self, path: &str, body: &Value) -> reqwest::Response {
+        self.request(reqwest::Method::POST, path)
+            .header("content-type", "application/json")
+            .body(body.to_string())
+            .send()
+            .await
+            .expect("request sent")
+    }
+
+    pub async fn get(&self, path: &str) -> reqwest::Response {
+        self.request(reqwest::Method::GET, path)
+            .send()
+            .await
+            .expect("request sent")
+    }
+
+    pub async fn get_json(&self, path: &str) -> Value {
+        let response = self.get(path).await;
+        assert_eq!(response.status(), 200, "GET {path}");
+        response.json().await.expect("JSON")
+    }
+
+    /// Posts a job and returns its id (asserting 202).
+    pub async fn submit(&self, spec: &Value) -> String {
+        let response = self.post_json("/v1/jobs", spec).await;
+        let status = response.status();
+        let body: Value = response.json().await.expect("JSON");
+        assert_eq!(status, 202, "submitting {spec}: {body}");
+        body["id"].as_str().expect("id").to_owned()
+    }
+
+    pub async fn job(&self, id: &str) -> Value {
+        self.get_json(&format!("/v1/jobs/{id}")).await
+    }
+
+    /// Polls a job until `done` holds (or panics after `timeout`).
+    pub async fn wait_for(
+        &self,
+        id: &str,
+        timeout: Duration,
+        done: impl Fn(&Value) -> bool,
+    ) -> Value {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let job = self.job(id).await;
+            if done(&job) {
+                return job;
+            }
+            if Instant::now() > deadline {
+                panic!(
+                    "job {id} did not get there in {timeout:?}: {job}\nlog:\n{}",
+                    self.log_text()
+                );
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// Polls a job until it has finished.
+    pub async fn finish(&self, id: &str, timeout: Duration) -> Value {
+        self.wait_for(id, timeout, |j| {
+            matches!(
+                j["status"].as_str(),
+                Some("succeeded" | "failed" | "cancelled")
+            )
+        })
+        .await
+    }
+
+    /// The result bytes of a succeeded job.
+    pub async fn result_bytes(&self, id: &str) -> Vec<u8> {
+        let response = self.get(&format!("/v1/jobs/{id}/result")).await;
+        assert_eq!(response.status(), 200);
+        response.bytes().await.expect("body").to_vec()
+    }
+
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// SIGKILL: the process dies at once, as in a crash.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// SIGTERM, then waits for the exit.
+    pub fn terminate(&mut self, timeout: Duration) -> ExitStatus {
+        let pid = self.child.id().to_string();
+        let sent = Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .expect("kill runs");
+        assert!(sent.success());
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(status) = self.child.try_wait().expect("wait") {
+                return status;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "no exit {timeout:?} after SIGTERM; log:\n{}",
+                self.log_text()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Asserts an RFC 9457 response and returns its body.
+pub async fn assert_problem(response: reqwest::Response, status: u16, slug: &str) -> Value {
+    let path = response.url().path().to_owned();
+    assert_eq!(response.status().as_u16(), status, "{path}");
+    let content_type = response
+        .headers()
+        .get("content-type")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_owned();
+    assert_eq!(content_type, "application/problem+json", "{path}");
+    let body: Value = response.json().await.expect("JSON problem");
+    assert_eq!(body["status"], status, "{body}");
+    assert!(
+        body["type"]
+            .as_str()
+            .is_some_and(|t| t.ends_with(&format!("/problems/{slug}"))),
+        "expected a {slug} problem, got {body}"
+    );
+    for field in ["title", "detail", "instance"] {
+        assert!(
+            body[field].as_str().is_some_and(|s| !s.is_empty()),
+            "{field} missing in {body}"
+        );
+    }
+    assert_eq!(body["instance"], path, "{body}");
+    body
+}
+
+/// The committed OpenAPI document.
+pub fn openapi_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../openapi/openapi.json")
+}
