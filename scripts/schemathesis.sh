@@ -12,6 +12,7 @@
 #
 #   scripts/schemathesis.sh            # defaults: 100 examples per operation
 #   SCHEMATHESIS_MAX_EXAMPLES=200 scripts/schemathesis.sh
+#   SCHEMATHESIS_ARGS="--phases fuzzing" scripts/schemathesis.sh   # extra options
 set -euo pipefail
 
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -61,6 +62,8 @@ if [ -z "$address" ]; then
 fi
 echo "schemathesis against $address ($examples examples per operation)"
 
+# The two event streams never end, so a request to them can only time out:
+# tests/server/events.rs covers them instead.
 status=0
 "$venv/bin/schemathesis" run "$root/openapi/openapi.json" \
     --url "$address" \
@@ -69,7 +72,8 @@ status=0
     --max-examples "$examples" \
     --seed "$seed" \
     --request-timeout 30 \
-    --no-color || status=$?
+    --exclude-operation-id getEvents --exclude-operation-id getJobEvents \
+    --no-color ${SCHEMATHESIS_ARGS:-} || status=$?
 
 if grep -q -E 'panicked|ERROR' "$work/server.log"; then
     echo "the server logged errors:" >&2

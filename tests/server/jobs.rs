@@ -467,3 +467,65 @@ async fn models_and_health() {
         json!({ "status": "ok", "workers": 3, "running": 0 })
     );
 }
+
+#[tokio::test]
+async fn large_results_are_stored_compressed_and_sent_gzip_when_accepted() {
+    use std::io::Read;
+    let server = Server::start(Options::default()).await;
+    // Some 4 000 samples of three series and the portrait: a few hundred KiB.
+    let spec = json!({ "kind": "simulate", "model": { "type": "duffing" },
+                       "time": { "transient": 0.0, "duration": 250.0 }, "sampling": { "count": 4000 },
+                       "observables": ["t", "x", "y"] });
+    let id = server.submit(&spec).await;
+    assert_eq!(server.finish(&id, LONG).await["status"], "succeeded");
+    let plain = server.result_bytes(&id).await;
+    assert!(
+        plain.len() > 64 * 1024,
+        "{} bytes: not a large result",
+        plain.len()
+    );
+    let path = format!("/v1/jobs/{id}/result");
+    let gzip = server
+        .request(reqwest::Method::GET, &path)
+        .header("accept-encoding", "gzip")
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(gzip.status(), 200);
+    assert_eq!(gzip.headers()["content-encoding"], "gzip");
+    let etag = gzip.headers()["etag"].clone();
+    let compressed = gzip.bytes().await.expect("body");
+    assert!(
+        compressed.len() < plain.len() / 2,
+        "{} of {} bytes",
+        compressed.len(),
+        plain.len()
+    );
+    let mut inflated = Vec::new();
+    flate2::read::GzDecoder::new(&compressed[..])
+        .read_to_end(&mut inflated)
+        .expect("gzip");
+    assert!(
+        inflated == plain,
+        "the gzip representation holds the same bytes"
+    );
+    let cached = server
+        .request(reqwest::Method::GET, &path)
+        .header("accept-encoding", "gzip")
+        .header("if-none-match", etag.clone())
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(cached.status(), 304);
+    let identity = server
+        .request(reqwest::Method::GET, &path)
+        .header("if-none-match", etag)
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(
+        identity.status(),
+        200,
+        "the identity representation has its own ETag"
+    );
+}

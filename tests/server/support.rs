@@ -20,13 +20,18 @@ pub fn binary() -> String {
 }
 
 /// What `chaoslab run SPEC` prints for `spec`: the bytes a job's result
-/// must equal. Switching to the binary is the one line below.
+/// must equal. Switching to the library (before `chaoslab run` existed) is
+/// the one line below.
 pub fn reference_result(spec: &Value) -> Vec<u8> {
-    library_result(spec)
-    // binary_result(spec)
+    binary_result(spec)
+    // library_result(spec)
 }
 
 /// The worker library called exactly as `chaoslab run` calls it.
+#[expect(
+    dead_code,
+    reason = "the other side of the one-line switch in reference_result"
+)]
 pub fn library_result(spec: &Value) -> Vec<u8> {
     use chaoslab_worker::control::{CancelToken, NoProgress};
     use chaoslab_worker::study::{self, Limits, RunContext};
@@ -52,10 +57,6 @@ pub fn library_result(spec: &Value) -> Vec<u8> {
 }
 
 /// `chaoslab run -` with the spec on stdin.
-#[expect(
-    dead_code,
-    reason = "the other side of the one-line switch in reference_result"
-)]
 pub fn binary_result(spec: &Value) -> Vec<u8> {
     use std::io::Write;
     let mut child = Command::new(binary())

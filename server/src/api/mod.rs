@@ -158,6 +158,10 @@ pub fn app(state: AppState, config: &Config) -> Router {
     }
     router
         .layer(axum::middleware::from_fn(scope_instance))
+        // Every request gets a span and a response event at DEBUG: an
+        // access log at INFO cost about 40 % of the submission rate in the
+        // load test. CHAOSLAB_LOG=info,tower_http=debug turns it on; 5xx
+        // responses are logged at ERROR whatever the level.
         .layer(
             TraceLayer::new_for_http()
                 .make_span_with(DefaultMakeSpan::new().level(Level::DEBUG))

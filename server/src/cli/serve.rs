@@ -2,10 +2,11 @@
 //! that sets up logging and the tokio runtime and runs `serve::run`.
 //!
 //! Logs go to stderr (stdout carries only the `listening on` line), filtered
-//! by CHAOSLAB_LOG or RUST_LOG (default `info`: one line per request and per
-//! job transition), written off the request path by a logging thread. A
-//! refused configuration exits with status 2, like a bad
-//! argument; a server that fails while running exits with 1.
+//! by CHAOSLAB_LOG or RUST_LOG (default `info`: start-up, job transitions,
+//! errors; `info,tower_http=debug` adds one line per request), written off
+//! the request path by a logging thread. A refused configuration exits with
+//! status 2, like a bad argument; a server that fails while running exits
+//! with 1.
 
 pub use crate::config::ServeArgs;
 use crate::config::{Config, ConfigError, TOKEN_ENV};

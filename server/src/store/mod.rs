@@ -279,10 +279,13 @@ async fn run_checkpoints(connection: SqlitePool) {
 /// One passive checkpoint, and a RESTART one when the WAL held more than
 /// `restart_above` pages.
 async fn checkpoint(connection: &SqlitePool, restart_above: i64) -> Result<(), sqlx::Error> {
-    let (_, wal_pages, _): (i64, i64, i64) =
-        sqlx::query_as("PRAGMA wal_checkpoint(PASSIVE)").fetch_one(connection).await?;
+    let (_, wal_pages, _): (i64, i64, i64) = sqlx::query_as("PRAGMA wal_checkpoint(PASSIVE)")
+        .fetch_one(connection)
+        .await?;
     if wal_pages > restart_above {
-        sqlx::query("PRAGMA wal_checkpoint(RESTART)").execute(connection).await?;
+        sqlx::query("PRAGMA wal_checkpoint(RESTART)")
+            .execute(connection)
+            .await?;
     }
     Ok(())
 }
@@ -367,7 +370,9 @@ async fn insert_batch(
         let plan = match job.idempotency_key.as_deref() {
             None => Plan::Insert,
             Some(key) => match (known.get(key), first_with_key.get(key)) {
-                (Some(row), _) if row.spec_hash == job.spec_hash => Plan::Existing(Box::new(row.clone())),
+                (Some(row), _) if row.spec_hash == job.spec_hash => {
+                    Plan::Existing(Box::new(row.clone()))
+                }
                 (Some(_), _) => Plan::Conflict,
                 (None, Some(&first)) if batch[first].job.spec_hash == job.spec_hash => {
                     Plan::SameAs(first)

@@ -69,8 +69,14 @@ async fn insert_get_and_reopen() {
     );
     store.ping().await.expect("ping");
     // Both checkpoint statements (the background task runs them too).
-    store.checkpoint(0).await.expect("passive and restart checkpoints");
-    store.checkpoint(i64::MAX).await.expect("passive checkpoint");
+    store
+        .checkpoint(0)
+        .await
+        .expect("passive and restart checkpoints");
+    store
+        .checkpoint(i64::MAX)
+        .await
+        .expect("passive checkpoint");
     assert!(store.get_job("a").await.expect("get").is_some());
     store.close().await;
     // Durable across a reopen, and migrations run only once.
