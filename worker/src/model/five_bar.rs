@@ -522,34 +522,28 @@ impl FiveBar {
 
     /// The velocity terms h(q, q') (Coriolis and centripetal).
     pub fn velocity_terms(&self, q: &[f64; 4], qd: &[f64; 4]) -> [f64; 4] {
-        let t = Trig::new(q);
-        let (w1s, w2s, w3s) = (qd[0] * qd[0], qd[1] * qd[1], qd[2] * qd[2]);
-        [
-            self.a12 * t.s12 * w2s + self.a13 * t.s13 * w3s,
-            -self.a12 * t.s12 * w1s + self.a23 * t.s23 * w3s,
-            -self.a13 * t.s13 * w1s - self.a23 * t.s23 * w2s,
-            0.0,
-        ]
+        self.velocity_terms_trig(&Trig::new(q), qd)
     }
 
     /// Kinetic energy T = q'^T M q' / 2 (J).
     pub fn kinetic_energy(&self, y: &[f64; state::LEN]) -> f64 {
-        let q = [y[0], y[1], y[2], y[3]];
-        let m = self.mass_matrix(&q);
-        let qd = [y[4], y[5], y[6], y[7]];
-        let mut e = 0.0;
-        for i in 0..4 {
-            for j in 0..4 {
-                e += qd[i] * m[i][j] * qd[j];
-            }
-        }
-        0.5 * e
+        self.kinetic_energy_trig(&Trig::of(y), y)
+    }
+
+    fn kinetic_energy_trig(&self, trig: &Trig, y: &[f64]) -> f64 {
+        let a = self.angular_mass(trig);
+        let w = Vector3::new(y[state::W1], y[state::W2], y[state::W3]);
+        let v4 = y[state::V4];
+        0.5 * (w.dot(&(a * w)) + self.params.m4 * v4 * v4)
     }
 
     /// Constraint residuals Phi(q, t): loop x (m), loop y (m), drive (rad).
     pub fn constraints(&self, t: f64, y: &[f64]) -> [f64; 3] {
+        self.constraints_trig(&Trig::of(y), t, y)
+    }
+
+    fn constraints_trig(&self, trig: &Trig, t: f64, y: &[f64]) -> [f64; 3] {
         let p = &self.params;
-        let trig = Trig::new(&[y[0], y[1], y[2], y[3]]);
         [
             p.l1 * trig.s1 + p.l2 * trig.s2 + p.l3 * trig.s3,
             p.l1 * trig.c1 + p.l2 * trig.c2 + p.l3 * trig.c3 - y[state::X4],
@@ -559,8 +553,11 @@ impl FiveBar {
 
     /// Constraint velocity residuals Phi' = Phi_q q' + Phi_t.
     pub fn constraint_rates(&self, y: &[f64]) -> [f64; 3] {
-        let trig = Trig::new(&[y[0], y[1], y[2], y[3]]);
-        let g = self.jacobian(&trig);
+        self.constraint_rates_trig(&Trig::of(y), y)
+    }
+
+    fn constraint_rates_trig(&self, trig: &Trig, y: &[f64]) -> [f64; 3] {
+        let g = self.jacobian(trig);
         let qd = [y[4], y[5], y[6], y[7]];
         let mut r = [0.0; 3];
         for (i, row) in g.iter().enumerate() {
@@ -568,6 +565,18 @@ impl FiveBar {
         }
         r[2] -= self.omega;
         r
+    }
+
+    /// Constraint residuals, their rates and the kinetic energy at once,
+    /// from one evaluation of the sines and cosines: the per-step check of
+    /// drift and energy balance, which runs after every accepted step.
+    pub fn checks(&self, t: f64, y: &[f64; state::LEN]) -> ([f64; 3], [f64; 3], f64) {
+        let trig = Trig::of(y);
+        (
+            self.constraints_trig(&trig, t, y),
+            self.constraint_rates_trig(&trig, y),
+            self.kinetic_energy_trig(&trig, y),
+        )
     }
 
     /// Phi_q, the 3 x 4 constraint Jacobian.
@@ -820,6 +829,12 @@ struct Trig {
 }
 
 impl Trig {
+    /// Of the angles at the head of a state vector.
+    #[inline]
+    fn of(y: &[f64]) -> Self {
+        Self::new(&[y[0], y[1], y[2], y[3]])
+    }
+
     #[inline]
     fn new(q: &[f64; 4]) -> Self {
         let (s1, c1) = q[0].sin_cos();

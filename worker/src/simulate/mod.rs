@@ -299,8 +299,7 @@ fn run_five_bar(
         .iter()
         .any(|n| FiveBar::observable_needs_dynamics(n));
     let mut monitor = |t: f64, y: &[f64; state::LEN]| {
-        let phi = mechanism.constraints(t, y);
-        let rate = mechanism.constraint_rates(y);
+        let (phi, rate, kinetic) = mechanism.checks(t, y);
         drift.max_position_residual_m = drift
             .max_position_residual_m
             .max(phi[0].abs())
@@ -311,7 +310,7 @@ fn run_five_bar(
             .max(rate[1].abs());
         drift.max_drive_residual_rad = drift.max_drive_residual_rad.max(phi[2].abs());
         let work = y[state::W_MOTOR] + y[state::W_TORQUES] + y[state::W_FRICTION];
-        let residual = mechanism.kinetic_energy(y) - t0_energy - work;
+        let residual = kinetic - t0_energy - work;
         max_residual = max_residual.max(residual.abs());
     };
     monitor(0.0, &y0);

@@ -474,12 +474,11 @@ pub fn parse_simulation(
         }
     };
     let samples = if model_type == ModelType::Logistic {
-        let (_, stride, count) = crate::simulate::map_grid(&window, &sampling)
+        let (_, _, count) = crate::simulate::map_grid(&window, &sampling)
             .map_err(|e| SpecError::new(&sampling_pointer, e.to_string()))?;
-        let _ = stride;
         count as usize
     } else {
-        SampleGrid::new(&window, &sampling, model_section_period(&model))
+        SampleGrid::new(&window, &sampling, model.section_period())
             .map_err(|e| SpecError::new(&sampling_pointer, e.to_string()))?
             .count
     };
@@ -627,10 +626,6 @@ pub fn parse_simulation(
         portrait: PortraitPlan { axes, options },
         samples,
     })
-}
-
-fn model_section_period(model: &Model) -> Option<f64> {
-    model.section_period()
 }
 
 /// The model's parameter named `name`, or a field error at `pointer`
