@@ -256,11 +256,18 @@ const RESTART_WAL_PAGES: i64 = 4096;
 /// write queued behind the one writer (measured: the p99 of submissions
 /// under load roughly halves without it). Here a connection of its own
 /// runs a passive checkpoint a few times a second, which does that work
-/// while the writer goes on appending; once the WAL holds more than 16 MiB
-/// a RESTART checkpoint (quick, the frames being copied already) makes the
-/// next writer start the WAL from its beginning, so it stays bounded under
-/// a steady stream of writes.
-async fn run_checkpoints(connection: SqlitePool) {
+/// while the writer goes on appending and never takes the write lock.
+///
+/// A passive checkpoint alone never lets the WAL start over under a steady
+/// stream of writes, so once it holds more than 16 MiB a RESTART checkpoint
+/// follows. That one holds the write lock, and it goes through the writer
+/// connection, in turn with every other write: run from a connection of its
+/// own it had to win the write lock from the writer through SQLite's busy
+/// handler, and the writer, locked out meanwhile, slept in the busy
+/// handler's coarse steps too (measured: BEGIN IMMEDIATE waiting 35 to 66 ms
+/// at 2 000 submissions/s). Since the passive checkpoint just copied nearly
+/// every frame, the RESTART has little left to copy.
+async fn run_checkpoints(connection: SqlitePool, writer: SqlitePool) {
     let mut tick = tokio::time::interval(CHECKPOINT_INTERVAL);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
@@ -268,7 +275,7 @@ async fn run_checkpoints(connection: SqlitePool) {
         if connection.is_closed() {
             break;
         }
-        if let Err(e) = checkpoint(&connection, RESTART_WAL_PAGES).await
+        if let Err(e) = checkpoint(&connection, &writer, RESTART_WAL_PAGES).await
             && !connection.is_closed()
         {
             tracing::warn!(error = %e, "WAL checkpoint failed");
@@ -276,15 +283,19 @@ async fn run_checkpoints(connection: SqlitePool) {
     }
 }
 
-/// One passive checkpoint, and a RESTART one when the WAL held more than
-/// `restart_above` pages.
-async fn checkpoint(connection: &SqlitePool, restart_above: i64) -> Result<(), sqlx::Error> {
+/// One passive checkpoint on `connection`, and a RESTART one on `writer`
+/// when the WAL held more than `restart_above` pages.
+async fn checkpoint(
+    connection: &SqlitePool,
+    writer: &SqlitePool,
+    restart_above: i64,
+) -> Result<(), sqlx::Error> {
     let (_, wal_pages, _): (i64, i64, i64) = sqlx::query_as("PRAGMA wal_checkpoint(PASSIVE)")
         .fetch_one(connection)
         .await?;
     if wal_pages > restart_above {
         sqlx::query("PRAGMA wal_checkpoint(RESTART)")
-            .execute(connection)
+            .execute(writer)
             .await?;
     }
     Ok(())
@@ -476,7 +487,7 @@ impl Store {
             .max_lifetime(None)
             .connect_with(options)
             .await?;
-        tokio::spawn(run_checkpoints(checkpointer.clone()));
+        tokio::spawn(run_checkpoints(checkpointer.clone(), writer.clone()));
         Ok(Store {
             writer,
             reader,
@@ -495,7 +506,7 @@ impl Store {
     /// Checkpoints the WAL now (restarting it above `restart_above` pages),
     /// as the background task does every 250 ms.
     pub async fn checkpoint(&self, restart_above: i64) -> Result<(), StoreError> {
-        Ok(checkpoint(&self.checkpointer, restart_above).await?)
+        Ok(checkpoint(&self.checkpointer, &self.writer, restart_above).await?)
     }
 
     /// Checks that the database answers.
