@@ -34,7 +34,9 @@ pub struct ServeArgs {
     #[arg(long, env = "CHAOSLAB_DATABASE", default_value = "./data/chaoslab.db")]
     pub database: String,
 
-    /// Jobs run at once, and the size of the rayon pool (default: one per core).
+    /// Jobs run at once (default: one per core). Each runs on a rayon pool of
+    /// its own with this many threads, so a sweep using all of them does not
+    /// hold up the job beside it; the kernel shares the cores between them.
     #[arg(long, env = "CHAOSLAB_WORKERS")]
     pub workers: Option<NonZeroUsize>,
 

@@ -72,6 +72,32 @@ async fn cancelling_a_running_sweep_frees_its_worker_within_a_second() {
 }
 
 #[tokio::test]
+async fn a_quick_job_runs_beside_a_sweep_that_fills_the_pool() {
+    // Two workers: the sweep spreads over both threads of its pool, and the
+    // small job still runs at once on the other slot's pool.
+    let server = Server::start(Options::default().workers(2)).await;
+    let sweep = server.submit(&long_sweep()).await;
+    // A finished point: both threads are inside the sweep by now.
+    server
+        .wait_for(&sweep, Duration::from_secs(60), |j| {
+            j["progress"]["done"].as_i64().is_some_and(|done| done >= 1)
+        })
+        .await;
+    let small = server.submit(&tiny_logistic(3.7)).await;
+    let done = server.finish(&small, Duration::from_secs(10)).await;
+    assert_eq!(done["status"], "succeeded");
+    let running = server.job(&sweep).await;
+    assert_eq!(running["status"], "running");
+    assert!(running["progress"]["done"].as_i64().expect("done") < 30);
+    let response = server
+        .request(reqwest::Method::POST, &format!("/v1/jobs/{sweep}/cancel"))
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(response.status(), 200);
+}
+
+#[tokio::test]
 async fn a_cancelled_queued_job_never_runs() {
     let server = Server::start(Options::default().workers(1)).await;
     let blocker = server.submit(&long_sweep()).await;

@@ -4,12 +4,18 @@
 //! It is the queue's only consumer and keeps the HTTP layer out of the
 //! job's life: handlers talk to the store and at most [`Dispatcher::wake`]
 //! or [`Dispatcher::cancel`] it. A semaphore with one permit per worker
-//! bounds the jobs running at once to the pool's size; a permit is taken
-//! before a claim, so a job is never claimed (and its lease never starts)
-//! while it would only wait for a thread. Each attempt runs in
-//! `pool.spawn` under `catch_unwind` and answers on a oneshot channel, so no
-//! CPU work runs on a tokio thread and a panic is an outcome, not a dead
-//! server.
+//! bounds the jobs running at once; a permit is taken before a claim, so a
+//! job is never claimed (and its lease never starts) while it would only
+//! wait for a thread. Each permit comes with a slot, and each slot has a
+//! rayon pool of its own, as many threads as there are workers: a sweep
+//! spreads over every thread of its pool, and on one shared pool the job
+//! claimed beside it waited in rayon's global queue until the sweep had no
+//! work left to hand out (rayon's threads steal from each other before
+//! they look there). With a pool per slot the kernel shares the cores
+//! between the running jobs, and a quick simulation finishes beside an
+//! hour-long sweep. Each attempt runs in `pool.spawn` under `catch_unwind`
+//! and answers on a oneshot channel, so no CPU work runs on a tokio thread
+//! and a panic is an outcome, not a dead server.
 //!
 //! Outcomes map to the retry policy: a spec the worker rejects or a
 //! computation that fails is deterministic and fails the job for good; a
@@ -96,9 +102,14 @@ struct Running {
 struct Inner {
     store: Store,
     config: DispatchConfig,
-    pool: rayon::ThreadPool,
+    /// One pool per slot; a running job owns its slot's pool.
+    pools: Vec<rayon::ThreadPool>,
+    /// Request-driven CPU work ([`Dispatcher::run_cpu`]).
+    cpu: rayon::ThreadPool,
     executor: Arc<dyn Executor>,
     slots: Arc<Semaphore>,
+    /// The slots whose pool is free: as many as `slots` has permits.
+    free_slots: Mutex<Vec<usize>>,
     running: Mutex<HashMap<Arc<str>, Running>>,
     wake: Notify,
     shutdown: watch::Sender<bool>,
@@ -136,11 +147,42 @@ enum Outcome {
     Internal(String),
 }
 
-fn lock(running: &Mutex<HashMap<Arc<str>, Running>>) -> MutexGuard<'_, HashMap<Arc<str>, Running>> {
-    // The map holds no invariant a panic could break half-way.
-    running
+fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
+    // The running map and the free-slot list hold no invariant a panic
+    // could break half-way.
+    mutex
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// The right to run one job: a permit and the pool that goes with it.
+/// Dropping it hands the pool back before the permit, so a free permit
+/// always finds a free pool.
+struct Slot {
+    index: usize,
+    inner: Arc<Inner>,
+    _permit: OwnedSemaphorePermit,
+}
+
+impl Slot {
+    fn take(inner: &Arc<Inner>, permit: OwnedSemaphorePermit) -> Option<Slot> {
+        let index = lock(&inner.free_slots).pop()?;
+        Some(Slot {
+            index,
+            inner: inner.clone(),
+            _permit: permit,
+        })
+    }
+
+    fn pool(&self) -> &rayon::ThreadPool {
+        &self.inner.pools[self.index]
+    }
+}
+
+impl Drop for Slot {
+    fn drop(&mut self) {
+        lock(&self.inner.free_slots).push(self.index);
+    }
 }
 
 fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
@@ -173,21 +215,29 @@ impl Dispatcher {
     ) -> std::io::Result<(Dispatcher, JoinHandle<()>)> {
         let workers = config.workers.max(1);
         let nice = config.worker_nice;
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(workers)
-            .thread_name(|i| format!("chaoslab-worker-{i}"))
-            .start_handler(move |_| lower_priority(nice))
-            .build()
-            .map_err(std::io::Error::other)?;
+        let pool = |name: String| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(workers)
+                .thread_name(move |i| format!("{name}-{i}"))
+                .start_handler(move |_| lower_priority(nice))
+                .build()
+                .map_err(std::io::Error::other)
+        };
+        let pools = (0..workers)
+            .map(|slot| pool(format!("chaoslab-worker-{slot}")))
+            .collect::<std::io::Result<Vec<_>>>()?;
+        let cpu = pool("chaoslab-cpu".to_owned())?;
         let (writer, writer_rx) = tokio::sync::mpsc::unbounded_channel();
         let (shutdown, _) = watch::channel(false);
         let events = EventHub::new();
         let inner = Arc::new(Inner {
             store: store.clone(),
             config: DispatchConfig { workers, ..config },
-            pool,
+            pools,
+            cpu,
             executor,
             slots: Arc::new(Semaphore::new(workers)),
+            free_slots: Mutex::new((0..workers).rev().collect()),
             running: Mutex::new(HashMap::new()),
             wake: Notify::new(),
             shutdown,
@@ -238,7 +288,7 @@ impl Dispatcher {
         F: FnOnce() -> T + Send + 'static,
     {
         let (tx, rx) = oneshot::channel();
-        self.inner.pool.spawn(move || {
+        self.inner.cpu.spawn(move || {
             let _ = tx.send(std::panic::catch_unwind(AssertUnwindSafe(f)));
         });
         rx.await.ok()?.ok()
@@ -308,6 +358,10 @@ async fn claim_loop(inner: Arc<Inner>) {
             },
             () = wait_shutdown(&mut stop) => break,
         };
+        let Some(slot) = Slot::take(&inner, permit) else {
+            tracing::error!("a worker permit without a free pool: claiming stopped");
+            break;
+        };
         loop {
             if *stop.borrow() {
                 break 'slots;
@@ -315,7 +369,7 @@ async fn claim_loop(inner: Arc<Inner>) {
             let now = now_micros();
             match inner.store.claim(now, now.saturating_add(lease)).await {
                 Ok(Some(claimed)) => {
-                    tokio::spawn(run_attempt(inner.clone(), claimed, permit));
+                    tokio::spawn(run_attempt(inner.clone(), claimed, slot));
                     continue 'slots;
                 }
                 Ok(None) => {}
@@ -419,7 +473,7 @@ where
     }
 }
 
-async fn run_attempt(inner: Arc<Inner>, claimed: Claimed, permit: OwnedSemaphorePermit) {
+async fn run_attempt(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
     let id: Arc<str> = Arc::from(claimed.id.as_str());
     let attempt = claimed.attempts;
     let cancel = CancelToken::new();
@@ -442,7 +496,7 @@ async fn run_attempt(inner: Arc<Inner>, claimed: Claimed, permit: OwnedSemaphore
         .events
         .started(&id, &claimed.kind, attempt, claimed.progress_total);
 
-    let outcome = execute(&inner, &id, attempt, claimed, cancel).await;
+    let outcome = execute(&inner, slot.pool(), &id, attempt, claimed, cancel).await;
     let now = now_micros();
     let store = &inner.store;
     let written = match outcome {
@@ -549,12 +603,13 @@ async fn run_attempt(inner: Arc<Inner>, claimed: Claimed, permit: OwnedSemaphore
         tracing::error!(job = %id, attempt, error = %e, "could not record the outcome");
     }
     lock(&inner.running).remove(&id);
-    drop(permit);
+    drop(slot);
 }
 
-/// Loads the checkpoint, runs the job on the pool and encodes its result.
+/// Loads the checkpoint, runs the job on `pool` and encodes its result.
 async fn execute(
     inner: &Arc<Inner>,
+    pool: &rayon::ThreadPool,
     id: &Arc<str>,
     attempt: i64,
     claimed: Claimed,
@@ -581,7 +636,7 @@ async fn execute(
     let limits = inner.config.limits;
     let executor = inner.executor.clone();
     let (tx, rx) = oneshot::channel();
-    inner.pool.spawn(move || {
+    pool.spawn(move || {
         let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
             run_on_worker(
                 &*executor,

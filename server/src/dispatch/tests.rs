@@ -3,7 +3,7 @@
 
 use super::*;
 use crate::store::{Insertion, JobRow, JobStatus, NewJob};
-use std::sync::atomic::{AtomicU32, AtomicUsize};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicUsize};
 use std::time::Instant;
 
 const SPEC: &str = r#"{"kind":"analyze","points":[[0.1],[0.5],[0.9]]}"#;
@@ -280,14 +280,14 @@ async fn a_heartbeat_that_finds_the_job_gone_stops_the_attempt() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn cpu_work_runs_on_the_pool_and_panics_are_contained() {
+async fn cpu_work_runs_on_its_pool_and_panics_are_contained() {
     let (_dir, store) = store().await;
     let (dispatcher, _) =
         Dispatcher::start(store, config(1, 3), Arc::new(StudyExecutor)).expect("starts");
     let name = dispatcher
         .run_cpu(|| std::thread::current().name().map(str::to_owned))
         .await;
-    assert_eq!(name, Some(Some("chaoslab-worker-0".to_owned())));
+    assert_eq!(name, Some(Some("chaoslab-cpu-0".to_owned())));
     #[cfg(target_os = "linux")]
     {
         let nice = dispatcher
@@ -301,5 +301,65 @@ async fn cpu_work_runs_on_the_pool_and_panics_are_contained() {
     }
     let panicked: Option<()> = dispatcher.run_cpu(|| panic!("contained")).await;
     assert_eq!(panicked, None);
+    dispatcher.shutdown().await;
+}
+
+/// The first job spreads over every thread of its pool, as a sweep does,
+/// until the test lets it go; every job then runs for real.
+#[derive(Default)]
+struct Hog {
+    calls: AtomicUsize,
+    hogging: AtomicUsize,
+    released: AtomicBool,
+}
+
+impl Executor for Hog {
+    fn execute(&self, job: &Job, context: RunContext<'_>) -> Result<JobOutput, JobError> {
+        if self.calls.fetch_add(1, Ordering::SeqCst) == 0 {
+            rayon::broadcast(|_| {
+                self.hogging.fetch_add(1, Ordering::SeqCst);
+                while !self.released.load(Ordering::SeqCst) {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            });
+        }
+        study::run(job, context)
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_beside_one_that_fills_its_pool_still_runs() {
+    let (_dir, store) = store().await;
+    let executor = Arc::new(Hog::default());
+    let (dispatcher, _) =
+        Dispatcher::start(store.clone(), config(2, 3), executor.clone()).expect("starts");
+    let ids = submit(&store, 1).await;
+    dispatcher.wake();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while executor.hogging.load(Ordering::SeqCst) < 2 {
+        assert!(
+            Instant::now() < deadline,
+            "the first job never filled its pool"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    // Every thread the first job's pool has is busy with it; the next job
+    // runs on a pool of its own.
+    let beside = NewJob {
+        id: "job-beside".into(),
+        kind: "analyze",
+        spec: SPEC.into(),
+        spec_hash: "h".into(),
+        idempotency_key: None,
+        progress_total: 1,
+    };
+    store.insert_job(beside, 100).await.expect("insert");
+    dispatcher.wake();
+    wait_for(&store, "job-beside", |r| r.status == JobStatus::Succeeded).await;
+    let first = store.get_job(&ids[0]).await.expect("get").expect("row");
+    assert_eq!(first.status, JobStatus::Running);
+
+    executor.released.store(true, Ordering::SeqCst);
+    wait_for(&store, &ids[0], |r| r.status == JobStatus::Succeeded).await;
     dispatcher.shutdown().await;
 }
