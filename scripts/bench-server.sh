@@ -1,13 +1,23 @@
 #!/usr/bin/env bash
-# Load benchmark of `chaoslab serve` on loopback: GET /v1/jobs/{id} per
-# second (queue idle), then job submissions per second (the dispatcher
-# running the submitted jobs meanwhile, on the same cores), each closed-loop
-# (as fast as CONNECTIONS clients go) and at a fixed target rate, with
-# latency percentiles. Every run is bounded in time (DURATION seconds) and
-# targets only 127.0.0.1.
+# Load benchmark of `chaoslab serve` on loopback, in three groups, each on a
+# fresh server and database:
+#
+#   A. GET /v1/jobs/{id} per second with the queue idle, closed loop (as fast
+#      as CONNECTIONS clients go) and at READ_RATE;
+#   B. while a long sweep computes on every core: GET at SUBMIT_RATE (the
+#      floor this machine sets for any request while its cores compute) and
+#      POST /v1/jobs at SUBMIT_RATE (the other worker slot runs the submitted
+#      jobs meanwhile);
+#   C. POST /v1/jobs closed loop, then at SUBMIT_RATE with a queue so deep
+#      that both worker slots run tiny jobs back to back.
+#
+# Each phase reports latency percentiles and the CPU time the hypervisor
+# stole from this machine meanwhile (/proc/stat). Every run is bounded in
+# time (DURATION seconds) and targets only 127.0.0.1.
 #
 # The load generator is oha (crates.io; installed into target/oha when
-# missing, which takes a few minutes), or wrk (Debian) with LOADGEN=wrk.
+# missing, which takes a few minutes), or wrk (Debian) with LOADGEN=wrk
+# (closed loop only: groups A and C).
 #
 #   scripts/bench-server.sh
 #   DURATION=20 CONNECTIONS=64 READ_RATE=15000 SUBMIT_RATE=2000 scripts/bench-server.sh
@@ -38,61 +48,102 @@ wrk)
 esac
 
 work=$(mktemp -d)
-CHAOSLAB_LOG=${CHAOSLAB_LOG:-info} "$bin" serve --bind 127.0.0.1:0 --database "$work/chaoslab.db" \
-    --workers "$workers" >"$work/stdout" 2>"$work/server.log" &
-server=$!
+server=
+stop_server() {
+    if [ -n "$server" ]; then
+        kill "$server" 2>/dev/null || true
+        wait "$server" 2>/dev/null || true
+        errors=$((errors + $(grep -c ' ERROR ' "$work/server.log" || true)))
+        server=
+    fi
+}
+errors=0
 cleanup() {
-    kill "$server" 2>/dev/null || true
-    wait "$server" 2>/dev/null || true
+    stop_server
     rm -rf "$work"
 }
 trap cleanup EXIT
-for _ in $(seq 1 300); do [ -s "$work/stdout" ] && break; sleep 0.1; done
-address=$(head -n 1 "$work/stdout" | sed -n 's/^listening on //p')
-[ -n "$address" ] || { cat "$work/server.log" >&2; exit 1; }
+start_server() {
+    stop_server
+    rm -f "$work"/chaoslab.db*
+    CHAOSLAB_LOG=${CHAOSLAB_LOG:-info} "$bin" serve --bind 127.0.0.1:0 --database "$work/chaoslab.db" \
+        --workers "$workers" >"$work/stdout" 2>"$work/server.log" &
+    server=$!
+    for _ in $(seq 1 300); do [ -s "$work/stdout" ] && break; sleep 0.1; done
+    address=$(head -n 1 "$work/stdout" | sed -n 's/^listening on //p')
+    [ -n "$address" ] || { cat "$work/server.log" >&2; exit 1; }
+}
+submit() { # spec -> job id
+    curl -sf -X POST -H 'content-type: application/json' -d "$1" "$address/v1/jobs" | sed -n 's/^{"id":"\([^"]*\)".*/\1/p'
+}
+wait_until() { # id jq-free pattern, up to 60 s
+    for _ in $(seq 1 600); do
+        curl -sf "$address/v1/jobs/$1" | grep -q "$2" && return 0
+        sleep 0.1
+    done
+    echo "job $1 never matched $2" >&2
+    exit 1
+}
 
 spec='{"kind":"simulate","model":{"type":"logistic","r":3.7},"time":{"transient":10,"duration":50}}'
-id=$(curl -sf -X POST -H 'content-type: application/json' -d "$spec" "$address/v1/jobs" | sed -n 's/^{"id":"\([^"]*\)".*/\1/p')
-for _ in $(seq 1 100); do
-    curl -sf "$address/v1/jobs/$id" | grep -q '"status":"succeeded"' && break
-    sleep 0.05
-done
+# About a minute of CPU on each of 2 cores: 60 Duffing points of 2 s each.
+sweep='{"kind":"sweep","base":{"model":{"type":"duffing"},"integrator":{"method":"rk4","step":0.0628},"time":{"transient":0,"duration":2.4e6},"sampling":{"count":2000}},"axes":[{"param":"F","from":0.3,"to":0.6,"count":60}]}'
 
+steal_ms() { awk '/^cpu /{print $9 * 10}' /proc/stat; }
 summary() { grep -E 'Success rate|Requests/sec|50.00%|99.00%|99.90%|^ *\[[0-9]{3}\] [0-9]+ responses' || true; }
-get() { # rate (0: closed loop)
-    local q=()
-    [ "$1" -gt 0 ] && q=(-q "$1")
+load() { # rate (0: closed loop), then oha's request arguments
+    local rate=$1 q=() before
+    shift
+    [ "$rate" -gt 0 ] && q=(-q "$rate")
+    before=$(steal_ms)
     if [ "$loadgen" = oha ]; then
-        "$oha" --no-tui -z "${duration}s" -c "$connections" "${q[@]}" "$address/v1/jobs/$id" | summary
+        "$oha" --no-tui -z "${duration}s" -c "$connections" "${q[@]}" "$@" | summary
     else
-        wrk -t2 -c"$connections" -d"${duration}s" --latency "$address/v1/jobs/$id"
+        local url=${*: -1}
+        if [ "$#" -gt 1 ]; then
+            printf 'wrk.method = "POST"\nwrk.body = %s\nwrk.headers["Content-Type"] = "application/json"\n' "'$spec'" >"$work/post.lua"
+            wrk -t2 -c"$connections" -d"${duration}s" --latency -s "$work/post.lua" "$url"
+        else
+            wrk -t2 -c"$connections" -d"${duration}s" --latency "$url"
+        fi
     fi
+    echo "  steal: $(($(steal_ms) - before)) ms of CPU taken by the hypervisor"
 }
-post() {
-    local q=()
-    [ "$1" -gt 0 ] && q=(-q "$1")
-    if [ "$loadgen" = oha ]; then
-        "$oha" --no-tui -z "${duration}s" -c "$connections" "${q[@]}" -m POST -T application/json -d "$spec" "$address/v1/jobs" | summary
-    else
-        printf 'wrk.method = "POST"\nwrk.body = %s\nwrk.headers["Content-Type"] = "application/json"\n' "'$spec'" >"$work/post.lua"
-        wrk -t2 -c"$connections" -d"${duration}s" --latency -s "$work/post.lua" "$address/v1/jobs"
-    fi
-}
+get() { load "$1" "$address/v1/jobs/$2"; }
+post() { load "$1" -m POST -T application/json -d "$spec" "$address/v1/jobs"; }
 
 echo "== machine: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //'), $(uname -sr)"
-echo "== server: $bin serve --workers $workers (release), CHAOSLAB_LOG=${CHAOSLAB_LOG:-info}; load: $loadgen, $connections connections, ${duration}s"
-echo "== GET /v1/jobs/{id}, closed loop"
-get 0
+echo "== server: $bin serve --workers $workers (release), CHAOSLAB_LOG=${CHAOSLAB_LOG:-info}; load: $loadgen, $connections connections, ${duration}s per phase"
+
+start_server
+id=$(submit "$spec")
+wait_until "$id" '"status":"succeeded"'
+echo "== A. GET /v1/jobs/{id}, closed loop, queue idle"
+get 0 "$id"
 if [ "$loadgen" = oha ]; then
-    echo "== GET /v1/jobs/{id} at $read_rate/s"
-    get "$read_rate"
+    echo "== A. GET /v1/jobs/{id} at $read_rate/s, queue idle"
+    get "$read_rate" "$id"
+
+    start_server
+    id=$(submit "$spec")
+    wait_until "$id" '"status":"succeeded"'
+    long=$(submit "$sweep")
+    wait_until "$long" '"progress":{"done":[1-9]'
+    echo "== B. GET /v1/jobs/{id} at $submit_rate/s while a sweep computes on every core"
+    get "$submit_rate" "$id"
+    echo "== B. POST /v1/jobs at $submit_rate/s while a sweep computes on every core"
+    post "$submit_rate"
+    curl -sf -X POST "$address/v1/jobs/$long/cancel" >/dev/null
 fi
-echo "== POST /v1/jobs, closed loop (the dispatcher runs the jobs meanwhile)"
+
+start_server
+echo "== C. POST /v1/jobs, closed loop (the dispatcher runs the jobs meanwhile)"
 post 0
 if [ "$loadgen" = oha ]; then
-    echo "== POST /v1/jobs at $submit_rate/s"
+    echo "== C. POST /v1/jobs at $submit_rate/s, queue deep (both slots run tiny jobs back to back)"
     post "$submit_rate"
 fi
 counts=$(curl -sf "$address/healthz" >/dev/null && sqlite3 "$work/chaoslab.db" "SELECT status || ' ' || count(*) FROM jobs GROUP BY status" 2>/dev/null | tr '\n' ',' || true)
-echo "== jobs by status after the run: ${counts%,}"
-echo "== error lines in the server log: $(grep -c ' ERROR ' "$work/server.log" || true)"
+echo "== C. jobs by status after the run: ${counts%,}"
+stop_server
+echo "== error lines in the server logs: $errors"
