@@ -13,9 +13,9 @@
 
 use super::AppState;
 use super::extract::{ApiPath, ApiQuery};
-use super::jobs::{self, job_id, succeeded};
+use super::jobs::{self, StoredOrNotModified, job_id, stored_result};
 use super::media;
-use super::resource::{etag_of, not_modified};
+use super::resource::etag_of;
 use crate::error::ApiError;
 use crate::export::{self, CsvTable, ExportError};
 use axum::extract::State;
@@ -98,25 +98,14 @@ async fn csv_result(
     headers: &HeaderMap,
 ) -> Result<Response, ApiError> {
     let id = job_id(raw)?;
-    succeeded(&state, &id).await?;
-    let (_, _, sha) = state
-        .store
-        .result_meta(&id)
-        .await?
-        .ok_or_else(|| ApiError::Internal(format!("job {id} succeeded without a result")))?;
-    let etag =
-        etag_of(format!("csv\n{sha}\n{}", table.map_or("default", CsvTable::name)).as_bytes());
-    let mut out = HeaderMap::new();
-    out.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
-    out.insert(header::ETAG, etag.clone());
-    if not_modified(headers, &etag) {
-        return Ok((StatusCode::NOT_MODIFIED, out).into_response());
-    }
-    let stored = state
-        .store
-        .result(&id)
-        .await?
-        .ok_or_else(|| ApiError::Internal(format!("job {id}'s result vanished")))?;
+    let (stored, mut out) = match stored_result(&state, &id, headers, None, |_, sha| {
+        etag_of(format!("csv\n{sha}\n{}", table.map_or("default", CsvTable::name)).as_bytes())
+    })
+    .await?
+    {
+        StoredOrNotModified::Stored { result, headers } => (result, headers),
+        StoredOrNotModified::NotModified(response) => return Ok(response),
+    };
     let task_id = id.clone();
     let (text, name) = tokio::task::spawn_blocking(move || {
         let json = stored

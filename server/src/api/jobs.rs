@@ -16,7 +16,8 @@ use super::extract::{ApiPath, ApiQuery, JsonBody};
 use super::resource::{JobResource, etag_of, not_modified, quoted, retry_after};
 use crate::error::ApiError;
 use crate::store::{
-    Cancellation, Deletion, Encoding, Insertion, JobRow, JobStatus, ListQuery, NewJob, now_micros,
+    Cancellation, Deletion, Encoding, Insertion, JobRow, JobStatus, ListQuery, NewJob,
+    StoredResult, now_micros,
 };
 use axum::body::{Body, Bytes};
 use axum::extract::State;
@@ -466,6 +467,55 @@ pub(crate) async fn succeeded(state: &AppState, id: &str) -> Result<JobRow, ApiE
     }
 }
 
+/// A succeeded job's stored result, or the 304 that saved reading it.
+pub(crate) enum StoredOrNotModified {
+    /// The result, and the response headers so far.
+    Stored {
+        result: StoredResult,
+        headers: HeaderMap,
+    },
+    NotModified(Response),
+}
+
+/// The shared start of every representation of a result (JSON, CSV, a
+/// plot): the job must have succeeded, the ETag comes from the stored
+/// result's encoding and hash, a matching `If-None-Match` gets its 304, and
+/// only then is the (possibly large) result read. The headers start with
+/// `Cache-Control: no-cache`, the ETag and, when given, `Vary`.
+pub(crate) async fn stored_result(
+    state: &AppState,
+    id: &str,
+    request: &HeaderMap,
+    vary: Option<&'static str>,
+    etag: impl FnOnce(Encoding, String) -> HeaderValue,
+) -> Result<StoredOrNotModified, ApiError> {
+    succeeded(state, id).await?;
+    let (encoding, _, sha) = state
+        .store
+        .result_meta(id)
+        .await?
+        .ok_or_else(|| ApiError::Internal(format!("job {id} succeeded without a result")))?;
+    let etag = etag(encoding, sha);
+    let mut headers = HeaderMap::new();
+    if let Some(vary) = vary {
+        headers.insert(header::VARY, HeaderValue::from_static(vary));
+    }
+    headers.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
+    if not_modified(request, &etag) {
+        headers.insert(header::ETAG, etag);
+        return Ok(StoredOrNotModified::NotModified(
+            (StatusCode::NOT_MODIFIED, headers).into_response(),
+        ));
+    }
+    headers.insert(header::ETAG, etag);
+    let result = state
+        .store
+        .result(id)
+        .await?
+        .ok_or_else(|| ApiError::Internal(format!("job {id}'s result vanished")))?;
+    Ok(StoredOrNotModified::Stored { result, headers })
+}
+
 fn accepts_gzip(headers: &HeaderMap) -> bool {
     headers
         .get_all(header::ACCEPT_ENCODING)
@@ -490,27 +540,26 @@ pub async fn result(
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let id = job_id(&id)?;
-    succeeded(&state, &id).await?;
-    let (encoding, _, sha) = state
-        .store
-        .result_meta(&id)
-        .await?
-        .ok_or_else(|| ApiError::Internal(format!("job {id} succeeded without a result")))?;
-    let gzip = encoding == Encoding::Gzip && accepts_gzip(&headers);
-    let etag = quoted(&if gzip { format!("{sha}.gz") } else { sha });
-    let mut out = HeaderMap::new();
-    out.insert(header::VARY, HeaderValue::from_static("accept-encoding"));
-    out.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
-    if not_modified(&headers, &etag) {
-        out.insert(header::ETAG, etag);
-        return Ok((StatusCode::NOT_MODIFIED, out).into_response());
-    }
-    let stored = state
-        .store
-        .result(&id)
-        .await?
-        .ok_or_else(|| ApiError::Internal(format!("job {id}'s result vanished")))?;
-    let body = if gzip {
+    let gzip = |encoding| encoding == Encoding::Gzip && accepts_gzip(&headers);
+    let (stored, mut out) = match stored_result(
+        &state,
+        &id,
+        &headers,
+        Some("accept-encoding"),
+        |encoding, sha| {
+            quoted(&if gzip(encoding) {
+                format!("{sha}.gz")
+            } else {
+                sha
+            })
+        },
+    )
+    .await?
+    {
+        StoredOrNotModified::Stored { result, headers } => (result, headers),
+        StoredOrNotModified::NotModified(response) => return Ok(response),
+    };
+    let body = if gzip(stored.encoding) {
         out.insert(header::CONTENT_ENCODING, HeaderValue::from_static("gzip"));
         stored.data
     } else {
@@ -519,7 +568,6 @@ pub async fn result(
             .map_err(|e| ApiError::Internal(format!("decoding task: {e}")))?
             .map_err(|e| ApiError::Internal(format!("decoding job {id}'s result: {e}")))?
     };
-    out.insert(header::ETAG, etag);
     out.insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static("application/json"),

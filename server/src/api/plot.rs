@@ -14,9 +14,9 @@
 
 use super::AppState;
 use super::extract::{ApiPath, ApiQuery};
-use super::jobs::{job_id, succeeded};
+use super::jobs::{StoredOrNotModified, job_id, stored_result};
 use super::media;
-use super::resource::{etag_of, not_modified};
+use super::resource::etag_of;
 use crate::error::ApiError;
 use crate::plot::{self, PlotError, PlotFormat, PlotKind, PlotRequest};
 use axum::extract::State;
@@ -158,25 +158,14 @@ pub async fn plot(
 ) -> Result<Response, ApiError> {
     let id = job_id(&id)?;
     let request = request(params, &headers)?;
-    succeeded(&state, &id).await?;
-    let (_, _, sha) = state
-        .store
-        .result_meta(&id)
-        .await?
-        .ok_or_else(|| ApiError::Internal(format!("job {id} succeeded without a result")))?;
-    let etag = etag_of(format!("plot\n{sha}\n{}", canonical(&request)).as_bytes());
-    let mut out = HeaderMap::new();
-    out.insert(header::VARY, HeaderValue::from_static("accept"));
-    out.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
-    out.insert(header::ETAG, etag.clone());
-    if not_modified(&headers, &etag) {
-        return Ok((StatusCode::NOT_MODIFIED, out).into_response());
-    }
-    let stored = state
-        .store
-        .result(&id)
-        .await?
-        .ok_or_else(|| ApiError::Internal(format!("job {id}'s result vanished")))?;
+    let (stored, mut out) = match stored_result(&state, &id, &headers, Some("accept"), |_, sha| {
+        etag_of(format!("plot\n{sha}\n{}", canonical(&request)).as_bytes())
+    })
+    .await?
+    {
+        StoredOrNotModified::Stored { result, headers } => (result, headers),
+        StoredOrNotModified::NotModified(response) => return Ok(response),
+    };
     let _permit = RENDERING
         .acquire()
         .await
