@@ -21,6 +21,7 @@
 #
 #   scripts/bench-server.sh
 #   DURATION=20 CONNECTIONS=64 READ_RATE=15000 SUBMIT_RATE=2000 scripts/bench-server.sh
+#   SERVER_ARGS=--worker-idle scripts/bench-server.sh    # extra flags for the server
 set -euo pipefail
 
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -67,7 +68,7 @@ start_server() {
     stop_server
     rm -f "$work"/chaoslab.db*
     CHAOSLAB_LOG=${CHAOSLAB_LOG:-info} "$bin" serve --bind 127.0.0.1:0 --database "$work/chaoslab.db" \
-        --workers "$workers" >"$work/stdout" 2>"$work/server.log" &
+        --workers "$workers" ${SERVER_ARGS:-} >"$work/stdout" 2>"$work/server.log" &
     server=$!
     for _ in $(seq 1 300); do [ -s "$work/stdout" ] && break; sleep 0.1; done
     address=$(head -n 1 "$work/stdout" | sed -n 's/^listening on //p')
@@ -113,7 +114,7 @@ get() { load "$1" "$address/v1/jobs/$2"; }
 post() { load "$1" -m POST -T application/json -d "$spec" "$address/v1/jobs"; }
 
 echo "== machine: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //'), $(uname -sr)"
-echo "== server: $bin serve --workers $workers (release), CHAOSLAB_LOG=${CHAOSLAB_LOG:-info}; load: $loadgen, $connections connections, ${duration}s per phase"
+echo "== server: $bin serve --workers $workers ${SERVER_ARGS:-}(release), CHAOSLAB_LOG=${CHAOSLAB_LOG:-info}; load: $loadgen, $connections connections, ${duration}s per phase"
 
 start_server
 id=$(submit "$spec")

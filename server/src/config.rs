@@ -89,6 +89,13 @@ pub struct ServeArgs {
     #[arg(long, env = "CHAOSLAB_WORKER_NICE", default_value_t = 10, value_parser = clap::value_parser!(i32).range(0..=19))]
     pub worker_nice: i32,
 
+    /// Run the job threads under SCHED_IDLE: they get a core only when
+    /// nothing else on the machine wants it, so requests stay quick while
+    /// every core computes. Best on a dedicated server; on a shared machine
+    /// jobs stop while anything else is busy (Linux only).
+    #[arg(long, env = "CHAOSLAB_WORKER_IDLE")]
+    pub worker_idle: bool,
+
     /// Points of one sweep at most.
     #[arg(long, env = "CHAOSLAB_MAX_SWEEP_POINTS", default_value_t = Limits::default().max_sweep_points)]
     pub max_sweep_points: usize,
@@ -160,6 +167,7 @@ pub struct Config {
     pub sse_keep_alive: Duration,
     pub max_attempts: u32,
     pub worker_nice: i32,
+    pub worker_idle: bool,
     pub limits: Limits,
 }
 
@@ -266,6 +274,7 @@ impl Config {
             sse_keep_alive: seconds(args.sse_keep_alive_seconds, "sse-keep-alive-seconds")?,
             max_attempts: args.max_attempts,
             worker_nice: args.worker_nice,
+            worker_idle: args.worker_idle,
             limits: Limits {
                 max_sweep_points: args.max_sweep_points,
                 max_steps_per_simulation: args.max_steps,

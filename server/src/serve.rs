@@ -61,6 +61,7 @@ pub async fn run_with(
             poll: config.poll,
             max_attempts: config.max_attempts,
             worker_nice: config.worker_nice,
+            worker_idle: config.worker_idle,
             limits: config.limits,
         },
         executor,

@@ -87,6 +87,9 @@ pub struct DispatchConfig {
     pub max_attempts: u32,
     /// Nice value of the pool's threads (0: unchanged).
     pub worker_nice: i32,
+    /// Job threads under SCHED_IDLE (the request-driven pool keeps its nice
+    /// value only: a client is waiting on it).
+    pub worker_idle: bool,
     pub limits: Limits,
 }
 
@@ -215,18 +218,18 @@ impl Dispatcher {
     ) -> std::io::Result<(Dispatcher, JoinHandle<()>)> {
         let workers = config.workers.max(1);
         let nice = config.worker_nice;
-        let pool = |name: String| {
+        let pool = |name: String, idle: bool| {
             rayon::ThreadPoolBuilder::new()
                 .num_threads(workers)
                 .thread_name(move |i| format!("{name}-{i}"))
-                .start_handler(move |_| lower_priority(nice))
+                .start_handler(move |_| lower_priority(nice, idle))
                 .build()
                 .map_err(std::io::Error::other)
         };
         let pools = (0..workers)
-            .map(|slot| pool(format!("chaoslab-worker-{slot}")))
+            .map(|slot| pool(format!("chaoslab-worker-{slot}"), config.worker_idle))
             .collect::<std::io::Result<Vec<_>>>()?;
-        let cpu = pool("chaoslab-cpu".to_owned())?;
+        let cpu = pool("chaoslab-cpu".to_owned(), false)?;
         let (writer, writer_rx) = tokio::sync::mpsc::unbounded_channel();
         let (shutdown, _) = watch::channel(false);
         let events = EventHub::new();
@@ -325,8 +328,28 @@ impl Dispatcher {
 /// the CPU to the API's threads whenever both want it, so request latency
 /// holds up while every core computes (and jobs lose nothing when the API
 /// is idle).
+///
+/// A nice value still lets a running job thread finish its time slice
+/// before a woken request thread gets the core (measured: submissions p50
+/// 2.4 ms with both cores computing at nice 10); a SCHED_IDLE thread is
+/// preempted the moment a normal one wakes (p50 0.46 ms), but then gets
+/// nothing while any other process on the machine is busy, so it is the
+/// operator's choice (`--worker-idle`).
 #[cfg(target_os = "linux")]
-fn lower_priority(nice: i32) {
+fn lower_priority(nice: i32, idle: bool) {
+    if idle {
+        use thread_priority::unix::{
+            NormalThreadSchedulePolicy, ThreadSchedulePolicy, set_thread_priority_and_policy,
+            thread_native_id,
+        };
+        if let Err(e) = set_thread_priority_and_policy(
+            thread_native_id(),
+            thread_priority::ThreadPriority::Min,
+            ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle),
+        ) {
+            tracing::warn!(error = ?e, "cannot put the job threads under SCHED_IDLE");
+        }
+    }
     if nice == 0 {
         return;
     }
@@ -341,7 +364,7 @@ fn lower_priority(nice: i32) {
 }
 
 #[cfg(not(target_os = "linux"))]
-fn lower_priority(_nice: i32) {}
+fn lower_priority(_nice: i32, _idle: bool) {}
 
 async fn wait_shutdown(rx: &mut watch::Receiver<bool>) {
     let _ = rx.wait_for(|stop| *stop).await;

@@ -23,6 +23,7 @@ fn config(workers: usize, max_attempts: u32) -> DispatchConfig {
         poll: Duration::from_millis(50),
         max_attempts,
         worker_nice: 10,
+        worker_idle: false,
         limits: Limits::default(),
     }
 }
@@ -361,5 +362,50 @@ async fn a_job_beside_one_that_fills_its_pool_still_runs() {
 
     executor.released.store(true, Ordering::SeqCst);
     wait_for(&store, &ids[0], |r| r.status == JobStatus::Succeeded).await;
+    dispatcher.shutdown().await;
+}
+
+/// Records the scheduling policy of the thread that runs the job.
+#[cfg(target_os = "linux")]
+#[derive(Default)]
+struct Policy {
+    seen: Mutex<Option<thread_priority::unix::ThreadSchedulePolicy>>,
+}
+
+#[cfg(target_os = "linux")]
+impl Executor for Policy {
+    fn execute(&self, job: &Job, context: RunContext<'_>) -> Result<JobOutput, JobError> {
+        *lock(&self.seen) = thread_priority::unix::thread_schedule_policy().ok();
+        study::run(job, context)
+    }
+}
+
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn worker_idle_runs_jobs_under_sched_idle_but_not_request_work() {
+    use thread_priority::unix::{NormalThreadSchedulePolicy, ThreadSchedulePolicy};
+    let (_dir, store) = store().await;
+    let executor = Arc::new(Policy::default());
+    let mut idle = config(1, 3);
+    idle.worker_idle = true;
+    let (dispatcher, _) = Dispatcher::start(store.clone(), idle, executor.clone()).expect("starts");
+    let ids = submit(&store, 1).await;
+    wait_for(&store, &ids[0], |r| r.status == JobStatus::Succeeded).await;
+    assert_eq!(
+        *lock(&executor.seen),
+        Some(ThreadSchedulePolicy::Normal(
+            NormalThreadSchedulePolicy::Idle
+        ))
+    );
+    let request_work = dispatcher
+        .run_cpu(|| thread_priority::unix::thread_schedule_policy().ok())
+        .await
+        .flatten();
+    assert_eq!(
+        request_work,
+        Some(ThreadSchedulePolicy::Normal(
+            NormalThreadSchedulePolicy::Other
+        ))
+    );
     dispatcher.shutdown().await;
 }
