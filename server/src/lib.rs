@@ -20,6 +20,7 @@ pub mod dispatch;
 pub mod error;
 pub mod events;
 pub mod export;
+pub mod instance;
 pub mod plot;
 pub mod serve;
 pub mod store;

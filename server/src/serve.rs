@@ -1,8 +1,11 @@
 //! `chaoslab serve`: opens the store, starts the dispatcher, serves the API
 //! and shuts all of it down in order.
 //!
-//! Start-up requeues nothing by itself: the dispatcher's reaper does that
-//! for leases that ran out. The listener is bound before the first line is
+//! Start-up takes the server lock beside the database (see
+//! [`crate::instance`]): a server alone on its database puts the jobs a
+//! crashed predecessor left running straight back in the queue; otherwise
+//! the dispatcher's reaper requeues them when their leases run out. The
+//! listener is bound before the first line is
 //! printed, so `listening on http://ADDR` always carries the real port (a
 //! test or a supervisor can bind port 0 and read it). On SIGTERM or Ctrl-C
 //! the HTTP side stops accepting and drains, then the dispatcher stops
@@ -11,7 +14,8 @@
 
 use crate::api::{self, AppState};
 use crate::config::Config;
-use crate::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
+use crate::dispatch::{self, DispatchConfig, Dispatcher, Executor, StudyExecutor};
+use crate::instance::{self, ServerLock};
 use crate::store::Store;
 use anyhow::Context;
 use std::io::Write;
@@ -19,6 +23,36 @@ use std::sync::Arc;
 
 /// Reader connections beside the one writer.
 const READERS: u32 = 4;
+
+/// Takes the server lock and, when no other server is alive on the
+/// database, requeues the jobs left running by one that died. Without a
+/// lock file (a read-only directory, say) the leases still bring those
+/// jobs back, later.
+async fn take_server_lock(config: &Config, store: &Store) -> anyhow::Result<Option<ServerLock>> {
+    let path = instance::lock_path(config.database.get_filename());
+    let lock = match ServerLock::acquire(&path) {
+        Ok(lock) => lock,
+        Err(e) => {
+            tracing::warn!(path = %path.display(), error = %e, "cannot take the server lock; jobs left running by a crash wait for their leases");
+            return Ok(None);
+        }
+    };
+    if lock.alone() {
+        let orphans = dispatch::requeue_orphans(store, config.max_attempts)
+            .await
+            .context("requeueing the jobs a stopped server left running")?;
+        if !orphans.requeued.is_empty() || !orphans.failed.is_empty() {
+            tracing::info!(
+                requeued = orphans.requeued.len(),
+                failed = orphans.failed.len(),
+                "no other server is alive on this database: recovered the jobs left running"
+            );
+        }
+    }
+    Ok(Some(lock.share().with_context(|| {
+        format!("sharing the server lock {}", path.display())
+    })?))
+}
 
 /// Runs the server until a shutdown signal.
 pub async fn run(config: Config) -> anyhow::Result<()> {
@@ -34,6 +68,8 @@ pub async fn run_with(
     let store = Store::open(config.database.clone(), READERS)
         .await
         .with_context(|| format!("opening the database {}", config.database_display))?;
+    // Held until this function returns, after the dispatcher has stopped.
+    let _server_lock = take_server_lock(&config, &store).await?;
     let listener = tokio::net::TcpListener::bind(config.bind)
         .await
         .with_context(|| format!("binding {}", config.bind))?;

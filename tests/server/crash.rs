@@ -1,7 +1,9 @@
 //! Nothing is lost when the process dies: a sweep killed with SIGKILL half
 //! way resumes on restart from its checkpoint, without recomputing saved
-//! points, and ends with the bytes of an uninterrupted run; a SIGTERM puts
-//! running work back in the queue without spending an attempt.
+//! points, and ends with the bytes of an uninterrupted run; a server that
+//! outlives the one that died takes its work over once the lease runs out;
+//! a SIGTERM puts running work back in the queue without spending an
+//! attempt.
 
 use crate::support::{Options, Server, reference_result};
 use serde_json::{Value, json};
@@ -28,7 +30,9 @@ async fn a_sweep_killed_half_way_resumes_where_it_was() {
         let spec = spec.clone();
         move || reference_result(&spec)
     });
-    let mut first = Server::start(short_leases(Options::default().workers(2))).await;
+    // The default 30 s lease: the restarted server, alone on the database,
+    // must not wait for it.
+    let mut first = Server::start(Options::default().workers(2)).await;
     let id = first.submit(&spec).await;
     let seen = first
         .wait_for(&id, Duration::from_secs(60), |j| {
@@ -42,12 +46,9 @@ async fn a_sweep_killed_half_way_resumes_where_it_was() {
         "the sweep finished before the kill: make it longer"
     );
 
-    let second = Server::start_in(
-        first.dir.clone(),
-        short_leases(Options::default().workers(2)),
-    )
-    .await;
-    let job = second.finish(&id, Duration::from_secs(90)).await;
+    let second = Server::start_in(first.dir.clone(), Options::default().workers(2)).await;
+    // Well under the lease: the orphan went back to the queue at start-up.
+    let job = second.finish(&id, Duration::from_secs(20)).await;
     assert_eq!(job["status"], "succeeded", "{job}");
     assert_eq!(job["attempts"], 2, "the killed attempt counts");
     let restored = job["checkpoint"]["points_restored"]
@@ -66,7 +67,46 @@ async fn a_sweep_killed_half_way_resumes_where_it_was() {
         got == reference.await.expect("reference"),
         "the resumed sweep differs from an uninterrupted run"
     );
-    assert!(second.log_text().contains("lease expired: requeued"));
+    assert!(
+        second
+            .log_text()
+            .contains("left running by a server that stopped: requeued"),
+        "{}",
+        second.log_text()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_beside_one_that_dies_takes_its_sweep_over() {
+    let spec = crash_sweep();
+    let a = Server::start(short_leases(Options::default().workers(1))).await;
+    let b = Server::start_in(a.dir.clone(), short_leases(Options::default().workers(1))).await;
+    let id = a.submit(&spec).await;
+    a.wait_for(&id, Duration::from_secs(60), |j| {
+        j["progress"]["done"].as_i64().is_some_and(|d| d >= 2)
+    })
+    .await;
+    // Either server may have claimed it; kill that one.
+    let (mut dying, survivor) = if a.get_json("/healthz").await["running"] == 1 {
+        (a, b)
+    } else {
+        (b, a)
+    };
+    dying.kill();
+    let job = survivor.finish(&id, Duration::from_secs(60)).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["attempts"], 2, "the killed attempt counts");
+    assert!(
+        job["checkpoint"]["points_restored"]
+            .as_i64()
+            .expect("restored")
+            >= 2
+    );
+    assert!(
+        survivor.log_text().contains("lease expired: requeued"),
+        "{}",
+        survivor.log_text()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

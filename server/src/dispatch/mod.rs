@@ -474,6 +474,28 @@ async fn reap_expired(inner: &Inner, problem: &str) {
     }
 }
 
+/// Puts back in the queue every job a dead server left running: for a
+/// server alone on its database (see [`crate::instance`]), called at
+/// start-up before its dispatcher claims anything, instead of waiting for
+/// the leases to run out. The dead attempt counts, as it would have had its
+/// lease run out, so a job that keeps killing its server fails in the end.
+pub async fn requeue_orphans(
+    store: &Store,
+    max_attempts: u32,
+) -> Result<crate::store::Expired, StoreError> {
+    let problem = exhausted_problem(max_attempts, "the job's server stopped while running it");
+    let orphans = store
+        .requeue_expired(i64::MAX, max_attempts, &problem)
+        .await?;
+    for id in &orphans.requeued {
+        tracing::warn!(job = %id, "left running by a server that stopped: requeued");
+    }
+    for id in &orphans.failed {
+        tracing::error!(job = %id, "left running by a server that stopped, no attempts left: failed");
+    }
+    Ok(orphans)
+}
+
 /// Retries a store write a few times: a completion is worth waiting for.
 async fn with_retries<T, F, Fut>(what: &str, mut f: F) -> Result<T, StoreError>
 where
