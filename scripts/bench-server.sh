@@ -66,7 +66,8 @@ cleanup() {
 trap cleanup EXIT
 start_server() {
     stop_server
-    rm -f "$work"/chaoslab.db*
+    rm -f "$work"/chaoslab.db* "$work/stdout" "$work/server.log"
+    : >"$work/stdout"
     CHAOSLAB_LOG=${CHAOSLAB_LOG:-info} "$bin" serve --bind 127.0.0.1:0 --database "$work/chaoslab.db" \
         --workers "$workers" ${SERVER_ARGS:-} >"$work/stdout" 2>"$work/server.log" &
     server=$!
@@ -79,7 +80,7 @@ submit() { # spec -> job id
 }
 wait_until() { # id jq-free pattern, up to 60 s
     for _ in $(seq 1 600); do
-        curl -sf "$address/v1/jobs/$1" | grep -q "$2" && return 0
+        grep -q "$2" <<<"$(curl -sf "$address/v1/jobs/$1" || true)" && return 0
         sleep 0.1
     done
     echo "job $1 never matched $2" >&2
@@ -87,7 +88,9 @@ wait_until() { # id jq-free pattern, up to 60 s
 }
 
 spec='{"kind":"simulate","model":{"type":"logistic","r":3.7},"time":{"transient":10,"duration":50}}'
-# About a minute of CPU on each of 2 cores: 60 Duffing points of 2 s each.
+# About a minute of CPU on each of 2 cores (60 Duffing points of 2 s each),
+# longer than group B on this machine; a faster or wider one finishes
+# sooner, and group B's figures then say less.
 sweep='{"kind":"sweep","base":{"model":{"type":"duffing"},"integrator":{"method":"rk4","step":0.0628},"time":{"transient":0,"duration":2.4e6},"sampling":{"count":2000}},"axes":[{"param":"F","from":0.3,"to":0.6,"count":60}]}'
 
 steal_ms() { awk '/^cpu /{print $9 * 10}' /proc/stat; }
@@ -114,7 +117,7 @@ get() { load "$1" "$address/v1/jobs/$2"; }
 post() { load "$1" -m POST -T application/json -d "$spec" "$address/v1/jobs"; }
 
 echo "== machine: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //'), $(uname -sr)"
-echo "== server: $bin serve --workers $workers ${SERVER_ARGS:-}(release), CHAOSLAB_LOG=${CHAOSLAB_LOG:-info}; load: $loadgen, $connections connections, ${duration}s per phase"
+echo "== server: $bin serve --workers $workers ${SERVER_ARGS:+$SERVER_ARGS }(release), CHAOSLAB_LOG=${CHAOSLAB_LOG:-info}; load: $loadgen, $connections connections, ${duration}s per phase"
 
 start_server
 id=$(submit "$spec")
@@ -134,7 +137,8 @@ if [ "$loadgen" = oha ]; then
     get "$submit_rate" "$id"
     echo "== B. POST /v1/jobs at $submit_rate/s while a sweep computes on every core"
     post "$submit_rate"
-    curl -sf -X POST "$address/v1/jobs/$long/cancel" >/dev/null
+    # Still running unless the machine is much faster than this one.
+    curl -s -X POST "$address/v1/jobs/$long/cancel" >/dev/null || true
 fi
 
 start_server

@@ -35,8 +35,9 @@ pub struct ServeArgs {
     pub database: String,
 
     /// Jobs run at once (default: one per core). Each runs on a rayon pool of
-    /// its own with this many threads, so a sweep using all of them does not
-    /// hold up the job beside it; the kernel shares the cores between them.
+    /// its own with this many threads (at most one per core, 2048 in all),
+    /// so a sweep using all of them does not hold up the job beside it; the
+    /// kernel shares the cores between them.
     #[arg(long, env = "CHAOSLAB_WORKERS")]
     pub workers: Option<NonZeroUsize>,
 
@@ -92,7 +93,7 @@ pub struct ServeArgs {
     /// Run the job threads under SCHED_IDLE: they get a core only when
     /// nothing else on the machine wants it, so requests stay quick while
     /// every core computes. Best on a dedicated server; on a shared machine
-    /// jobs stop while anything else is busy (Linux only).
+    /// jobs nearly stop while anything else is busy (Linux only).
     #[arg(long, env = "CHAOSLAB_WORKER_IDLE")]
     pub worker_idle: bool,
 

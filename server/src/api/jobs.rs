@@ -692,7 +692,7 @@ pub async fn portrait(
 }
 
 /// Recomputes one sweep point's simulation (deterministic: the portrait
-/// the sweep scored) on the job pool.
+/// the sweep scored) on the request-driven CPU pool.
 async fn sweep_point_portrait(
     state: &AppState,
     id: &str,

@@ -1,4 +1,4 @@
-//! The dispatcher: claims queued jobs, runs them on the rayon pool, and
+//! The dispatcher: claims queued jobs, runs them on rayon pools, and
 //! writes their outcome back under the attempt's fence.
 //!
 //! It is the queue's only consumer and keeps the HTTP layer out of the
@@ -7,7 +7,8 @@
 //! bounds the jobs running at once; a permit is taken before a claim, so a
 //! job is never claimed (and its lease never starts) while it would only
 //! wait for a thread. Each permit comes with a slot, and each slot has a
-//! rayon pool of its own, as many threads as there are workers: a sweep
+//! rayon pool of its own, as many threads as there are workers (see
+//! [`threads_per_slot`] for the bound on big machines): a sweep
 //! spreads over every thread of its pool, and on one shared pool the job
 //! claimed beside it waited in rayon's global queue until the sweep had no
 //! work left to hand out (rayon's threads steal from each other before
@@ -217,10 +218,16 @@ impl Dispatcher {
         executor: Arc<dyn Executor>,
     ) -> std::io::Result<(Dispatcher, JoinHandle<()>)> {
         let workers = config.workers.max(1);
+        let threads = threads_per_slot(workers, available_cores());
         let nice = config.worker_nice;
+        tracing::debug!(
+            workers,
+            threads_per_slot = threads,
+            "starting the worker pools"
+        );
         let pool = |name: String, idle: bool| {
             rayon::ThreadPoolBuilder::new()
-                .num_threads(workers)
+                .num_threads(threads)
                 .thread_name(move |i| format!("{name}-{i}"))
                 .start_handler(move |_| lower_priority(nice, idle))
                 .build()
@@ -284,7 +291,9 @@ impl Dispatcher {
         &self.inner.events
     }
 
-    /// Runs CPU work on the job pool and awaits it; `None` if it panicked.
+    /// Runs request-driven CPU work on its own pool (never under
+    /// SCHED_IDLE: a client waits on it) and awaits it; `None` if it
+    /// panicked.
     pub async fn run_cpu<T, F>(&self, f: F) -> Option<T>
     where
         T: Send + 'static,
@@ -324,6 +333,25 @@ impl Dispatcher {
     }
 }
 
+/// All the job threads of a server at most, over every slot's pool.
+const MAX_JOB_THREADS: usize = 2048;
+
+fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+}
+
+/// Threads of each slot's pool: as many as there are workers (a lone sweep
+/// may then use every core the server was given), never more than the
+/// machine's cores, and fewer when the slots times their threads would
+/// pass [`MAX_JOB_THREADS`]: the pools are `workers` squared threads, and
+/// a 64-core machine would otherwise start 4 096 of them.
+pub fn threads_per_slot(workers: usize, cores: usize) -> usize {
+    let workers = workers.max(1);
+    workers
+        .min(cores.max(1))
+        .min((MAX_JOB_THREADS / workers).max(1))
+}
+
 /// Lowers the calling thread's scheduling priority: the job threads yield
 /// the CPU to the API's threads whenever both want it, so request latency
 /// holds up while every core computes (and jobs lose nothing when the API
@@ -342,12 +370,20 @@ fn lower_priority(nice: i32, idle: bool) {
             NormalThreadSchedulePolicy, ThreadSchedulePolicy, set_thread_priority_and_policy,
             thread_native_id,
         };
+        static WARNED: std::sync::Once = std::sync::Once::new();
+        let idle_policy = ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle);
+        // The crate sets the policy, then the nice value it thinks goes with
+        // it (0), which fails without privileges under an inherited positive
+        // nice: only the policy matters here.
         if let Err(e) = set_thread_priority_and_policy(
             thread_native_id(),
             thread_priority::ThreadPriority::Min,
-            ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle),
-        ) {
-            tracing::warn!(error = ?e, "cannot put the job threads under SCHED_IDLE");
+            idle_policy,
+        ) && thread_priority::unix::thread_schedule_policy().ok() != Some(idle_policy)
+        {
+            WARNED.call_once(|| {
+                tracing::warn!(error = ?e, "cannot put the job threads under SCHED_IDLE");
+            });
         }
     }
     if nice == 0 {

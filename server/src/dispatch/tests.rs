@@ -310,6 +310,8 @@ async fn cpu_work_runs_on_its_pool_and_panics_are_contained() {
 #[derive(Default)]
 struct Hog {
     calls: AtomicUsize,
+    /// The first job's pool size, once it runs.
+    threads: AtomicUsize,
     hogging: AtomicUsize,
     released: AtomicBool,
 }
@@ -317,6 +319,8 @@ struct Hog {
 impl Executor for Hog {
     fn execute(&self, job: &Job, context: RunContext<'_>) -> Result<JobOutput, JobError> {
         if self.calls.fetch_add(1, Ordering::SeqCst) == 0 {
+            self.threads
+                .store(rayon::current_num_threads(), Ordering::SeqCst);
             rayon::broadcast(|_| {
                 self.hogging.fetch_add(1, Ordering::SeqCst);
                 while !self.released.load(Ordering::SeqCst) {
@@ -337,7 +341,11 @@ async fn a_job_beside_one_that_fills_its_pool_still_runs() {
     let ids = submit(&store, 1).await;
     dispatcher.wake();
     let deadline = Instant::now() + Duration::from_secs(20);
-    while executor.hogging.load(Ordering::SeqCst) < 2 {
+    let filled = |h: &Hog| {
+        let threads = h.threads.load(Ordering::SeqCst);
+        threads > 0 && h.hogging.load(Ordering::SeqCst) == threads
+    };
+    while !filled(&executor) {
         assert!(
             Instant::now() < deadline,
             "the first job never filled its pool"
@@ -408,4 +416,15 @@ async fn worker_idle_runs_jobs_under_sched_idle_but_not_request_work() {
         ))
     );
     dispatcher.shutdown().await;
+}
+
+#[test]
+fn slot_pools_are_bounded_by_cores_and_by_the_thread_budget() {
+    assert_eq!(threads_per_slot(2, 2), 2);
+    assert_eq!(threads_per_slot(1, 8), 1);
+    assert_eq!(threads_per_slot(8, 2), 2, "never more threads than cores");
+    assert_eq!(threads_per_slot(16, 16), 16);
+    assert_eq!(threads_per_slot(64, 64), 32, "64 x 32 = 2 048 threads");
+    assert_eq!(threads_per_slot(4096, 64), 1);
+    assert_eq!(threads_per_slot(0, 0), 1);
 }
