@@ -74,11 +74,6 @@ pub async fn run_with(
         .await
         .with_context(|| format!("binding {}", config.bind))?;
     let address = listener.local_addr()?;
-    {
-        let mut stdout = std::io::stdout().lock();
-        writeln!(stdout, "listening on http://{address}")?;
-        stdout.flush()?;
-    }
     match &config.tokens {
         Some(tokens) => tracing::info!(tokens = tokens.len(), "bearer authentication on"),
         None if address.ip().is_loopback() => {
@@ -101,7 +96,14 @@ pub async fn run_with(
             limits: config.limits,
         },
         executor,
-    )?;
+    )
+    .context("starting the worker pools")?;
+    // Announced once everything that can fail at start-up has succeeded.
+    {
+        let mut stdout = std::io::stdout().lock();
+        writeln!(stdout, "listening on http://{address}")?;
+        stdout.flush()?;
+    }
     tracing::info!(%address, database = %config.database_display, workers = config.workers, "chaoslab serving");
     let state = AppState {
         store: store.clone(),
