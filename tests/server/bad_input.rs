@@ -163,16 +163,7 @@ async fn bad_requests_get_problems_and_queued_jobs_still_complete() {
         "job-not-found",
     )
     .await;
-    assert_problem(
-        server
-            .request(reqwest::Method::POST, &format!("/v1/jobs/{unknown}/cancel"))
-            .send()
-            .await
-            .expect("sent"),
-        404,
-        "job-not-found",
-    )
-    .await;
+    assert_problem(server.cancel(unknown).await, 404, "job-not-found").await;
     assert_problem(
         server.get(&format!("/v1/jobs/{busy}/result")).await,
         409,
@@ -271,16 +262,7 @@ async fn bad_requests_get_problems_and_queued_jobs_still_complete() {
         server.finish(&busy, Duration::from_secs(60)).await["status"],
         "succeeded"
     );
-    assert_problem(
-        server
-            .request(reqwest::Method::POST, &format!("/v1/jobs/{queued}/cancel"))
-            .send()
-            .await
-            .expect("sent"),
-        409,
-        "job-finished",
-    )
-    .await;
+    assert_problem(server.cancel(&queued).await, 409, "job-finished").await;
     let all = server.get_json("/v1/jobs").await;
     assert_eq!(
         all["jobs"].as_array().expect("jobs").len(),

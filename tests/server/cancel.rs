@@ -26,11 +26,7 @@ async fn cancelling_a_running_sweep_frees_its_worker_within_a_second() {
     // Well inside the first point's integration.
     tokio::time::sleep(Duration::from_millis(300)).await;
     let started = Instant::now();
-    let response = server
-        .request(reqwest::Method::POST, &format!("/v1/jobs/{sweep}/cancel"))
-        .send()
-        .await
-        .expect("sent");
+    let response = server.cancel(&sweep).await;
     assert_eq!(response.status(), 200);
     let body: Value = response.json().await.expect("JSON");
     assert_eq!(body["status"], "cancelled");
@@ -63,11 +59,7 @@ async fn cancelling_a_running_sweep_frees_its_worker_within_a_second() {
         "no-result",
     )
     .await;
-    let again = server
-        .request(reqwest::Method::POST, &format!("/v1/jobs/{sweep}/cancel"))
-        .send()
-        .await
-        .expect("sent");
+    let again = server.cancel(&sweep).await;
     assert_eq!(again.status(), 200, "cancelling twice is harmless");
 }
 
@@ -89,11 +81,7 @@ async fn a_quick_job_runs_beside_a_sweep_that_fills_the_pool() {
     let running = server.job(&sweep).await;
     assert_eq!(running["status"], "running");
     assert!(running["progress"]["done"].as_i64().expect("done") < 30);
-    let response = server
-        .request(reqwest::Method::POST, &format!("/v1/jobs/{sweep}/cancel"))
-        .send()
-        .await
-        .expect("sent");
+    let response = server.cancel(&sweep).await;
     assert_eq!(response.status(), 200);
 }
 
@@ -107,17 +95,9 @@ async fn a_cancelled_queued_job_never_runs() {
             j["status"] == "running"
         })
         .await;
-    let response = server
-        .request(reqwest::Method::POST, &format!("/v1/jobs/{queued}/cancel"))
-        .send()
-        .await
-        .expect("sent");
+    let response = server.cancel(&queued).await;
     assert_eq!(response.status(), 200);
-    server
-        .request(reqwest::Method::POST, &format!("/v1/jobs/{blocker}/cancel"))
-        .send()
-        .await
-        .expect("sent");
+    server.cancel(&blocker).await;
     let next = server.submit(&tiny_logistic(3.8)).await;
     server.finish(&next, Duration::from_secs(10)).await;
     let job = server.job(&queued).await;

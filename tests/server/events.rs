@@ -310,11 +310,7 @@ async fn the_global_stream_follows_every_job_resyncs_and_ends_at_shutdown() {
             .collect::<Vec<_>>(),
         ["resync", "final"]
     );
-    let cancel = server
-        .request(reqwest::Method::POST, &format!("/v1/jobs/{long}/cancel"))
-        .send()
-        .await
-        .expect("sent");
+    let cancel = server.cancel(&long).await;
     assert_eq!(cancel.status(), 200);
     let cancelled = loop {
         let event = behind.next().await.expect("events");

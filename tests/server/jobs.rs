@@ -250,11 +250,7 @@ async fn submissions_carry_location_etags_and_retry_after() {
         "job-not-finished",
     )
     .await;
-    server
-        .request(reqwest::Method::POST, &format!("/v1/jobs/{blocker}/cancel"))
-        .send()
-        .await
-        .expect("sent");
+    server.cancel(&blocker).await;
 
     let done = server.finish(&id, LONG).await;
     assert_eq!(done["status"], "succeeded");
@@ -413,11 +409,7 @@ async fn finished_jobs_can_be_deleted_and_running_ones_cannot() {
         "job-not-finished",
     )
     .await;
-    let cancelled = server
-        .request(reqwest::Method::POST, &format!("/v1/jobs/{blocker}/cancel"))
-        .send()
-        .await
-        .expect("sent");
+    let cancelled = server.cancel(&blocker).await;
     assert_eq!(cancelled.status(), 200);
     let id = server.submit(&tiny_logistic(3.7)).await;
     server.finish(&id, LONG).await;

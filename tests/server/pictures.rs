@@ -76,11 +76,7 @@ async fn plots_and_tables_of_results_with_their_validators_and_problems() {
         assert_problem(server.get(&path).await, 404, "job-not-found").await;
     }
     // A sweep spreads over the whole pool: stop it so the others can run.
-    let cancelled = server
-        .request(reqwest::Method::POST, &format!("/v1/jobs/{blocker}/cancel"))
-        .send()
-        .await
-        .expect("sent");
+    let cancelled = server.cancel(&blocker).await;
     assert_eq!(cancelled.status(), 200);
     assert_problem(
         server.get(&format!("/v1/jobs/{blocker}/plot")).await,

@@ -233,6 +233,14 @@ impl Server {
         response.json().await.expect("JSON")
     }
 
+    /// `POST /v1/jobs/{id}/cancel`, whatever it answers.
+    pub async fn cancel(&self, id: &str) -> reqwest::Response {
+        self.request(reqwest::Method::POST, &format!("/v1/jobs/{id}/cancel"))
+            .send()
+            .await
+            .expect("request sent")
+    }
+
     /// Posts a job and returns its id (asserting 202).
     pub async fn submit(&self, spec: &Value) -> String {
         let response = self.post_json("/v1/jobs", spec).await;

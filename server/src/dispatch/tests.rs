@@ -49,6 +49,10 @@ async fn submit(store: &Store, n: usize) -> Vec<String> {
     ids
 }
 
+async fn row(store: &Store, id: &str) -> JobRow {
+    store.get_job(id).await.expect("get").expect("row")
+}
+
 async fn wait_for(store: &Store, id: &str, what: impl Fn(&JobRow) -> bool) -> JobRow {
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
@@ -203,15 +207,7 @@ async fn at_most_workers_jobs_run_and_cancel_frees_a_slot() {
     wait_for(&store, &ids[1], |r| r.status == JobStatus::Running).await;
     // Give the claim loop every chance to overreach.
     tokio::time::sleep(Duration::from_millis(200)).await;
-    assert_eq!(
-        store
-            .get_job(&ids[2])
-            .await
-            .expect("get")
-            .expect("row")
-            .status,
-        JobStatus::Queued
-    );
+    assert_eq!(row(&store, &ids[2]).await.status, JobStatus::Queued);
     assert_eq!(executor.peak.load(Ordering::SeqCst), 2);
     assert_eq!(dispatcher.running(), 2);
 
@@ -225,32 +221,16 @@ async fn at_most_workers_jobs_run_and_cancel_frees_a_slot() {
     ));
     dispatcher.cancel(&ids[0]);
     wait_for(&store, &ids[2], |r| r.status == JobStatus::Running).await;
-    assert_eq!(
-        store
-            .get_job(&ids[0])
-            .await
-            .expect("get")
-            .expect("row")
-            .status,
-        JobStatus::Cancelled
-    );
+    assert_eq!(row(&store, &ids[0]).await.status, JobStatus::Cancelled);
 
     // Shutdown interrupts the rest and puts them back uncounted.
     dispatcher.shutdown().await;
     assert_eq!(dispatcher.running(), 0);
     for id in &ids[1..3] {
-        let row = store.get_job(id).await.expect("get").expect("row");
-        assert_eq!((row.status, row.attempts), (JobStatus::Queued, 0), "{id}");
+        let job = row(&store, id).await;
+        assert_eq!((job.status, job.attempts), (JobStatus::Queued, 0), "{id}");
     }
-    assert_eq!(
-        store
-            .get_job(&ids[3])
-            .await
-            .expect("get")
-            .expect("row")
-            .status,
-        JobStatus::Queued
-    );
+    assert_eq!(row(&store, &ids[3]).await.status, JobStatus::Queued);
     assert_eq!(executor.peak.load(Ordering::SeqCst), 2);
 }
 
@@ -365,7 +345,7 @@ async fn a_job_beside_one_that_fills_its_pool_still_runs() {
     store.insert_job(beside, 100).await.expect("insert");
     dispatcher.wake();
     wait_for(&store, "job-beside", |r| r.status == JobStatus::Succeeded).await;
-    let first = store.get_job(&ids[0]).await.expect("get").expect("row");
+    let first = row(&store, &ids[0]).await;
     assert_eq!(first.status, JobStatus::Running);
 
     executor.released.store(true, Ordering::SeqCst);
