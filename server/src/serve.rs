@@ -30,7 +30,13 @@ const READERS: u32 = 4;
 /// jobs back, later.
 async fn take_server_lock(config: &Config, store: &Store) -> anyhow::Result<Option<ServerLock>> {
     let path = instance::lock_path(config.database.get_filename());
-    let lock = match ServerLock::acquire(&path) {
+    // flock may wait (for a server that is itself starting): not on a
+    // tokio thread.
+    let taken = {
+        let path = path.clone();
+        tokio::task::spawn_blocking(move || ServerLock::acquire(&path)).await?
+    };
+    let lock = match taken {
         Ok(lock) => lock,
         Err(e) => {
             tracing::warn!(path = %path.display(), error = %e, "cannot take the server lock; jobs left running by a crash wait for their leases");
@@ -38,20 +44,15 @@ async fn take_server_lock(config: &Config, store: &Store) -> anyhow::Result<Opti
         }
     };
     if lock.alone() {
-        let orphans = dispatch::requeue_orphans(store, config.max_attempts)
+        // Each recovered job is logged by name.
+        dispatch::requeue_orphans(store, config.max_attempts)
             .await
             .context("requeueing the jobs a stopped server left running")?;
-        if !orphans.requeued.is_empty() || !orphans.failed.is_empty() {
-            tracing::info!(
-                requeued = orphans.requeued.len(),
-                failed = orphans.failed.len(),
-                "no other server is alive on this database: recovered the jobs left running"
-            );
-        }
     }
-    Ok(Some(lock.share().with_context(|| {
-        format!("sharing the server lock {}", path.display())
-    })?))
+    let shared = tokio::task::spawn_blocking(move || lock.share())
+        .await?
+        .with_context(|| format!("sharing the server lock {}", path.display()))?;
+    Ok(Some(shared))
 }
 
 /// Runs the server until a shutdown signal.
