@@ -8,10 +8,17 @@
 //! values into checked ones (durations, token hashes, the database's
 //! connect options), so the rest of the server never sees an unchecked
 //! setting and a bad flag fails at start-up with a message, not later.
+//!
+//! The database is a path or a `sqlite:` URL (SQLite, the default) or a
+//! `postgres://` / `postgresql://` URL; the backend is chosen here, once.
+//! Anything else that looks like a URL scheme is refused rather than taken
+//! as a file name (`postgres:` once became a directory of that name).
 
 use crate::auth::Tokens;
+use crate::store::Database;
 use chaoslab_worker::study::Limits;
 use clap::Args;
+use sqlx::postgres::PgConnectOptions;
 use sqlx::sqlite::SqliteConnectOptions;
 use std::net::SocketAddr;
 use std::num::NonZeroUsize;
@@ -30,9 +37,23 @@ pub struct ServeArgs {
     #[arg(long, env = "CHAOSLAB_BIND", default_value = "127.0.0.1:8080")]
     pub bind: SocketAddr,
 
-    /// SQLite database: a path or a `sqlite:` URL (the directory is created).
+    /// The database: an SQLite file (a path or a `sqlite:` URL; the
+    /// directory is created) or PostgreSQL (`postgres://user:password@host/db`),
+    /// which any number of servers may share.
     #[arg(long, env = "CHAOSLAB_DATABASE", default_value = "./data/chaoslab.db")]
     pub database: String,
+
+    /// Connections to the database: SQLite's readers beside its one
+    /// writer (default 4), or this server's whole PostgreSQL pool (default
+    /// 16; mind the database's `max_connections` over all servers).
+    #[arg(long, env = "CHAOSLAB_DATABASE_CONNECTIONS",
+          value_parser = clap::value_parser!(u32).range(1..=1000))]
+    pub database_connections: Option<u32>,
+
+    /// How long a request waits for a database connection before it is
+    /// answered 503 (the database is down or overloaded), in seconds.
+    #[arg(long, env = "CHAOSLAB_DATABASE_TIMEOUT_SECONDS", default_value_t = 3.0)]
+    pub database_timeout_seconds: f64,
 
     /// Jobs run at once (default: one per core). Each runs on a rayon pool of
     /// its own with this many threads (at most one per core, 2048 in all),
@@ -156,8 +177,11 @@ pub enum CorsOrigins {
 #[derive(Debug, Clone)]
 pub struct Config {
     pub bind: SocketAddr,
-    pub database: SqliteConnectOptions,
+    pub database: Database,
+    /// The database as logged: a PostgreSQL URL without its password.
     pub database_display: String,
+    pub database_connections: u32,
+    pub database_timeout: Duration,
     pub workers: usize,
     pub tokens: Option<Tokens>,
     pub cors: CorsOrigins,
@@ -177,6 +201,61 @@ fn seconds(value: f64, flag: &'static str) -> Result<Duration, ConfigError> {
         Ok(Duration::from_secs_f64(value))
     } else {
         Err(ConfigError::Duration(flag))
+    }
+}
+
+/// The URL scheme `database` starts with, if it has one: letters, digits,
+/// `+`, `-` or `.` before a colon, at least two of them (so `C:\jobs.db`
+/// is a path).
+fn scheme(database: &str) -> Option<String> {
+    let (head, _) = database.split_once(':')?;
+    let mut chars = head.chars();
+    let well_formed = chars.next().is_some_and(|c| c.is_ascii_alphabetic())
+        && chars.all(|c| c.is_ascii_alphanumeric() || matches!(c, '+' | '-' | '.'))
+        && head.len() >= 2;
+    well_formed.then(|| head.to_ascii_lowercase())
+}
+
+/// The database `--database` names: SQLite or PostgreSQL by its scheme.
+pub fn database(database: &str) -> Result<(Database, String), ConfigError> {
+    match scheme(database).as_deref() {
+        Some("postgres" | "postgresql") => {
+            let options = PgConnectOptions::from_str(database)
+                .map_err(|e| ConfigError::Database(redact(database), e.to_string()))?;
+            let display = format!(
+                "postgres://{}@{}:{}/{}",
+                options.get_username(),
+                options.get_host(),
+                options.get_port(),
+                options.get_database().unwrap_or_default()
+            );
+            Ok((Database::Postgres(options), display))
+        }
+        None | Some("sqlite") => Ok((
+            Database::Sqlite(database_options(database)?),
+            database.to_owned(),
+        )),
+        Some(other) => Err(ConfigError::Database(
+            redact(database),
+            format!(
+                "unknown scheme `{other}:`; give a file path, a sqlite: URL or a postgres:// URL \
+                 (a file whose name has a colon: prefix it with ./)"
+            ),
+        )),
+    }
+}
+
+/// A URL without the password it may carry, for messages.
+fn redact(url: &str) -> String {
+    match (url.find("://"), url.rfind('@')) {
+        (Some(start), Some(at)) if at > start => {
+            let credentials = &url[start + 3..at];
+            match credentials.split_once(':') {
+                Some((user, _)) => format!("{}{user}:***{}", &url[..start + 3], &url[at..]),
+                None => url.to_owned(),
+            }
+        }
+        _ => url.to_owned(),
     }
 }
 
@@ -261,10 +340,18 @@ impl Config {
             Some(n) => n.get(),
             None => std::thread::available_parallelism().map_or(1, NonZeroUsize::get),
         };
+        let (database, database_display) = database(&args.database)?;
         Ok(Config {
             bind: args.bind,
-            database: database_options(&args.database)?,
-            database_display: args.database.clone(),
+            database_display,
+            database_connections: args.database_connections.unwrap_or(
+                if matches!(database, Database::Postgres(_)) {
+                    16
+                } else {
+                    4
+                },
+            ),
+            database_timeout: seconds(args.database_timeout_seconds, "database-timeout-seconds")?,
             workers,
             tokens,
             cors,
@@ -276,6 +363,7 @@ impl Config {
             max_attempts: args.max_attempts,
             worker_nice: args.worker_nice,
             worker_idle: args.worker_idle,
+            database,
             limits: Limits {
                 max_sweep_points: args.max_sweep_points,
                 max_steps_per_simulation: args.max_steps,
@@ -372,11 +460,56 @@ mod tests {
             let error = Config::from_args(&args(&list), None).expect_err("refused");
             assert!(expected(&error), "{flags:?}: {error}");
         }
+        for unknown in [
+            "mysql://root@localhost/jobs",
+            "https://example.invalid/x",
+            "file:jobs.db",
+        ] {
+            let error =
+                Config::from_args(&args(&["--database", unknown]), None).expect_err("refused");
+            assert!(
+                matches!(error, ConfigError::Database(..))
+                    && error.to_string().contains("unknown scheme"),
+                "{unknown}: {error}"
+            );
+        }
+        let secret = args(&["--database", "mysql://me:hunter2@db/jobs"]);
+        let error = Config::from_args(&secret, None).expect_err("refused");
+        assert!(!error.to_string().contains("hunter2"), "{error}");
         let memory = args(&["--database", "sqlite::memory:"]);
         assert!(matches!(
             Config::from_args(&memory, None),
             Err(ConfigError::Database(..))
         ));
+    }
+
+    #[test]
+    fn postgres_urls_choose_the_second_backend_and_create_nothing() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let before = std::env::current_dir().expect("cwd");
+        for url in [
+            "postgres://chaoslab:s3cret@db.example:5433/jobs",
+            "postgresql://chaoslab:s3cret@db.example:5433/jobs",
+            "POSTGRES://chaoslab:s3cret@db.example:5433/jobs",
+        ] {
+            let config = Config::from_args(&args(&["--database", url]), None).expect("valid");
+            let Database::Postgres(options) = &config.database else {
+                panic!("{url}: not PostgreSQL");
+            };
+            assert_eq!(
+                (options.get_host(), options.get_port()),
+                ("db.example", 5433)
+            );
+            assert_eq!(
+                config.database_display,
+                "postgres://chaoslab@db.example:5433/jobs"
+            );
+        }
+        assert!(!before.join("postgres:").exists() && !before.join("postgresql:").exists());
+        // A drive letter is a path, not a scheme.
+        assert_eq!(scheme("C:\\jobs.db"), None);
+        assert_eq!(scheme("./a:b.db"), None);
+        drop(dir);
     }
 
     #[test]

@@ -145,13 +145,20 @@ pub enum ApiError {
     Unauthorized { detail: &'static str },
     #[error("shutting down")]
     ShuttingDown,
+    /// The database cannot be reached for now (restarting, overloaded).
+    #[error("database unavailable: {0}")]
+    Unavailable(String),
     #[error("internal error: {0}")]
     Internal(String),
 }
 
 impl From<crate::store::StoreError> for ApiError {
     fn from(e: crate::store::StoreError) -> Self {
-        ApiError::Internal(e.to_string())
+        if e.is_unavailable() {
+            ApiError::Unavailable(e.to_string())
+        } else {
+            ApiError::Internal(e.to_string())
+        }
     }
 }
 
@@ -168,7 +175,7 @@ impl ApiError {
             ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
             ApiError::Conflict { .. } => StatusCode::CONFLICT,
             ApiError::Unauthorized { .. } => StatusCode::UNAUTHORIZED,
-            ApiError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::ShuttingDown | ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -236,6 +243,12 @@ impl ApiError {
                 status,
                 "retry against the restarted server",
             ),
+            ApiError::Unavailable(_) => Problem::new(
+                "database-unavailable",
+                "The database is unavailable",
+                status,
+                "the server cannot reach its database right now; retry after the time in Retry-After",
+            ),
             ApiError::Internal(_) => Problem::new(
                 "internal",
                 "Internal server error",
@@ -248,8 +261,12 @@ impl ApiError {
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        if let ApiError::Internal(detail) = &self {
-            tracing::error!(%detail, "internal error");
+        match &self {
+            ApiError::Internal(detail) => tracing::error!(%detail, "internal error"),
+            ApiError::Unavailable(detail) => {
+                tracing::warn!(%detail, "database unavailable: answered 503");
+            }
+            _ => {}
         }
         let mut problem = self.problem();
         problem.instance = INSTANCE.try_with(Clone::clone).ok();
@@ -265,6 +282,9 @@ impl IntoResponse for ApiError {
             }
             ApiError::ShuttingDown => {
                 headers.insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+            }
+            ApiError::Unavailable(_) => {
+                headers.insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
             }
             _ => {}
         }
@@ -290,6 +310,20 @@ mod tests {
         );
         let json: serde_json::Value = serde_json::from_str(&p.to_json()).expect("json");
         assert_eq!(json["type"], format!("{PROBLEM_BASE}invalid-spec"));
+    }
+
+    #[test]
+    fn an_unreachable_database_is_a_503_to_retry_not_a_500() {
+        let e = ApiError::from(crate::store::StoreError::Unavailable(
+            "connection refused at 10.0.0.7:5432".into(),
+        ));
+        let response = e.into_response();
+        assert_eq!(response.status(), StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(response.headers()[header::RETRY_AFTER], "1");
+        assert_eq!(response.headers()[header::CONTENT_TYPE], PROBLEM_JSON);
+        let p = ApiError::Unavailable("connection refused at 10.0.0.7:5432".into()).problem();
+        assert!(!p.detail.contains("10.0.0.7"), "{}", p.detail);
+        assert!(p.problem_type.ends_with("/database-unavailable"));
     }
 
     #[test]

@@ -21,12 +21,22 @@
 //! new subscriber's first snapshot is consistent with the id it resumes
 //! from; a progress report of an attempt that no longer holds its job is
 //! dropped here, as the store drops its write.
+//!
+//! Servers sharing a PostgreSQL database also hear each other's changes:
+//! with a relay set ([`EventHub::relay_to`]) every change published here
+//! is handed on (see `crate::relay`), and a change that came from another
+//! server enters through [`EventHub::apply_remote`], numbered by this hub
+//! like its own, so a stream never needs to know where a job runs. Such
+//! changes are hints: a lost one is made good by [`EventHub::gap`], which
+//! tells every stream to resync from the store, and job streams on a
+//! shared hub poll the store as well.
 
 use crate::store::{JobStatus, now_micros};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, HashSet, VecDeque};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
-use tokio::sync::{broadcast, watch};
+use tokio::sync::{broadcast, mpsc, watch};
 
 /// Events kept for replay.
 pub const BUFFER: usize = 10_000;
@@ -128,15 +138,17 @@ pub fn status_data(job: &str, state: &JobState, error: Option<&str>) -> String {
     .unwrap_or_default()
 }
 
-/// A state change, as its publisher knows it.
-#[derive(Debug, Clone, Copy)]
-enum Change<'a> {
+/// A state change, as its publisher knows it (and as it travels between
+/// servers).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "change", rename_all = "lowercase")]
+pub enum Change {
     Created {
-        kind: &'a str,
+        kind: String,
         total: i64,
     },
     Started {
-        kind: &'a str,
+        kind: String,
         attempt: i64,
         total: i64,
     },
@@ -149,6 +161,17 @@ enum Change<'a> {
     Finished {
         status: JobStatus,
     },
+}
+
+/// A change of one job, handed to the relay.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Relayed {
+    pub job: String,
+    #[serde(flatten)]
+    pub change: Change,
+    /// A failed job's stored problem.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub error: Option<String>,
 }
 
 /// What a subscriber missed since the id it gave.
@@ -177,6 +200,8 @@ pub struct Subscription {
     pub finished: bool,
     /// Becomes true when the server shuts down.
     pub closed: watch::Receiver<bool>,
+    /// Changes when other servers' changes may have been missed: resync.
+    pub gaps: watch::Receiver<u64>,
 }
 
 #[derive(Debug)]
@@ -227,6 +252,11 @@ struct Inner {
     live: broadcast::Sender<Arc<Event>>,
     closed: watch::Sender<bool>,
     capacity: usize,
+    /// Where this hub's own changes go for other servers.
+    relay: Mutex<Option<mpsc::UnboundedSender<Relayed>>>,
+    /// Whether other servers feed this hub (job streams then also poll).
+    shared: AtomicBool,
+    gaps: watch::Sender<u64>,
 }
 
 /// The hub (cheap to clone).
@@ -252,6 +282,7 @@ impl EventHub {
         let first = u64::try_from(now_micros()).unwrap_or(0).max(1);
         let (live, _) = broadcast::channel(CHANNEL);
         let (closed, _) = watch::channel(false);
+        let (gaps, _) = watch::channel(0);
         EventHub {
             inner: Arc::new(Inner {
                 ring: Mutex::new(Ring {
@@ -265,6 +296,9 @@ impl EventHub {
                 live,
                 closed,
                 capacity: capacity.max(1),
+                relay: Mutex::new(None),
+                shared: AtomicBool::new(false),
+                gaps,
             }),
         }
     }
@@ -277,9 +311,47 @@ impl EventHub {
             .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
+    /// Hands every change published from now on to `relay` as well, and
+    /// marks the hub as shared with other servers.
+    pub fn relay_to(&self, relay: mpsc::UnboundedSender<Relayed>) {
+        *self
+            .inner
+            .relay
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = Some(relay);
+        self.inner.shared.store(true, Ordering::SeqCst);
+    }
+
+    /// Whether other servers' changes reach this hub.
+    pub fn is_shared(&self) -> bool {
+        self.inner.shared.load(Ordering::SeqCst)
+    }
+
+    /// Publishes a change another server made (not relayed again).
+    pub fn apply_remote(&self, relayed: &Relayed) {
+        self.publish_from(
+            &relayed.job,
+            relayed.change.clone(),
+            relayed.error.as_deref(),
+            true,
+        );
+    }
+
+    /// Other servers' changes may have been lost: every stream resyncs.
+    pub fn gap(&self) {
+        self.inner.gaps.send_modify(|n| *n += 1);
+    }
+
     /// A job was queued by a submission.
     pub fn created(&self, job: &str, kind: &str, total: i64) {
-        self.publish(job, Change::Created { kind, total }, None);
+        self.publish(
+            job,
+            Change::Created {
+                kind: kind.to_owned(),
+                total,
+            },
+            None,
+        );
     }
 
     /// An attempt claimed the job.
@@ -287,7 +359,7 @@ impl EventHub {
         self.publish(
             job,
             Change::Started {
-                kind,
+                kind: kind.to_owned(),
                 attempt,
                 total,
             },
@@ -320,10 +392,28 @@ impl EventHub {
         self.publish(job, Change::Finished { status }, error);
     }
 
-    fn publish(&self, job: &str, change: Change<'_>, error: Option<&str>) {
+    fn publish(&self, job: &str, change: Change, error: Option<&str>) {
+        self.publish_from(job, change, error, false);
+    }
+
+    fn publish_from(&self, job: &str, change: Change, error: Option<&str>, remote: bool) {
+        if !remote
+            && let Some(relay) = self
+                .inner
+                .relay
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .as_ref()
+        {
+            let _ = relay.send(Relayed {
+                job: job.to_owned(),
+                change: change.clone(),
+                error: error.map(str::to_owned),
+            });
+        }
         let mut ring = self.lock();
         let previous = ring.active.get(job);
-        let state = match change {
+        let state = match &change {
             Change::Created { kind, total } => {
                 // The dispatcher may have claimed (or even finished) the job
                 // before its submitter got here.
@@ -331,10 +421,10 @@ impl EventHub {
                     return;
                 }
                 JobState {
-                    kind: Some(kind.to_owned()),
+                    kind: Some(kind.clone()),
                     status: JobStatus::Queued,
                     attempt: None,
-                    progress: Some((0, total)),
+                    progress: Some((0, *total)),
                 }
             }
             Change::Started {
@@ -342,25 +432,33 @@ impl EventHub {
                 attempt,
                 total,
             } => JobState {
-                kind: Some(kind.to_owned()),
+                kind: Some(kind.clone()),
                 status: JobStatus::Running,
-                attempt: Some(attempt),
-                progress: Some((previous.and_then(|p| p.progress).map_or(0, |p| p.0), total)),
+                attempt: Some(*attempt),
+                progress: Some((previous.and_then(|p| p.progress).map_or(0, |p| p.0), *total)),
             },
             Change::Progress {
                 attempt,
                 done,
                 total,
             } => match previous {
-                Some(p) if p.status == JobStatus::Running && p.attempt == Some(attempt) => {
-                    if p.progress == Some((done, total)) {
+                Some(p) if p.status == JobStatus::Running && p.attempt == Some(*attempt) => {
+                    if p.progress == Some((*done, *total)) {
                         return;
                     }
                     JobState {
-                        progress: Some((done, total)),
+                        progress: Some((*done, *total)),
                         ..p.clone()
                     }
                 }
+                // Another server's job this hub did not see start (it
+                // began before this server did, or its start was lost).
+                None if remote && !ring.finished.contains(job) => JobState {
+                    kind: None,
+                    status: JobStatus::Running,
+                    attempt: Some(*attempt),
+                    progress: Some((*done, *total)),
+                },
                 // A late report of an attempt that lost its job.
                 _ => return,
             },
@@ -374,6 +472,12 @@ impl EventHub {
                 })
             },
             Change::Finished { status } => {
+                let status = *status;
+                if remote && ring.finished.contains(job) {
+                    // Both servers saw it end (a cancel through one of
+                    // them, say): one final event is enough.
+                    return;
+                }
                 let mut state = previous.cloned().unwrap_or(JobState {
                     kind: None,
                     status,
@@ -438,6 +542,7 @@ impl EventHub {
             state,
             finished,
             closed: self.inner.closed.subscribe(),
+            gaps: self.inner.gaps.subscribe(),
         }
     }
 

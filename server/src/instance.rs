@@ -1,26 +1,38 @@
-//! Which servers are alive on a database: an advisory lock file beside it.
+//! Which servers are alive on a database, so that the jobs of one that
+//! died go back to the queue at once instead of after their leases.
 //!
 //! Leases are how a job finds its way back to the queue when the process
 //! running it dies, but a lease only runs out after `--lease-seconds`, so a
 //! server restarted after a crash would sit for that long before resuming
-//! the work it had. Every server therefore holds a shared `flock` on
-//! `<database>-server.lock` for as long as it runs (the kernel drops it the
-//! moment the process dies, however it dies). At start-up, before its
-//! dispatcher claims anything, a server first tries for the lock
-//! exclusively: if it gets it, no other server is alive on this database,
-//! every job still marked running belongs to a dead process, and those jobs
-//! can go back to the queue at once. If it does not, another server is
-//! alive, its running jobs may be real, and their leases decide as before.
-//! Several servers may share a database (the queue's claims and fencing are
-//! made for it); the lock only ever tells one whether it is alone.
+//! the work it had. Each backend therefore keeps its own record of the
+//! live servers, the one that fails the moment a process dies:
 //!
-//! `flock` is advisory and local: a database on a network file system (where
-//! SQLite's own locking is unreliable too) gets no help from it, and then
-//! the leases still bring every job back.
+//! - SQLite, a file on one machine: every server holds a shared `flock` on
+//!   `<database>-server.lock` for as long as it runs (the kernel drops it
+//!   however the process dies). At start-up, before its dispatcher claims
+//!   anything, a server first tries for the lock exclusively: if it gets
+//!   it, no other server is alive on this database, every job still marked
+//!   running belongs to a dead process, and those jobs go back to the queue
+//!   at once. If it does not, another server is alive and the leases
+//!   decide as before. A heartbeat row would only be slower here (a dead
+//!   server's row has to expire first), and the file's servers all share
+//!   one kernel, which knows at once. `flock` is advisory and local: a
+//!   database on a network file system (where SQLite's own locking is
+//!   unreliable too) gets no help from it, and then the leases still bring
+//!   every job back.
+//! - PostgreSQL, shared by many machines: a row per server in `servers`,
+//!   renewed by the heartbeat, and a session lock held on a connection of
+//!   the server's own, which PostgreSQL drops when that connection dies
+//!   with its process (see the store's migration). Every reaper round
+//!   requeues the running jobs of servers the database no longer counts as
+//!   alive; a clean shutdown leaves the table.
 
+use crate::store::{Store, micros, now_micros};
+use anyhow::Context;
 use std::fs::{File, OpenOptions, TryLockError};
 use std::io;
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 /// The lock file of a database file.
 pub fn lock_path(database: &Path) -> PathBuf {
@@ -74,6 +86,76 @@ impl ServerLock {
             self.alone = false;
         }
         Ok(self)
+    }
+}
+
+/// This server's standing among the live servers of its database, held
+/// until it stops.
+#[derive(Debug)]
+pub enum Presence {
+    /// SQLite: the shared lock file (none if it could not be made).
+    LockFile(Option<ServerLock>),
+    /// PostgreSQL: the row and session lock in the database.
+    Registered(Store),
+}
+
+impl Presence {
+    /// Joins the live servers, and requeues the jobs of servers that are
+    /// not alive (on SQLite only when this server is alone). Called before
+    /// the dispatcher claims anything.
+    pub async fn announce(
+        store: &Store,
+        lease: Duration,
+        max_attempts: u32,
+    ) -> anyhow::Result<Presence> {
+        let Some(sqlite) = store.as_sqlite() else {
+            let now = now_micros();
+            store
+                .register_server(now, now.saturating_add(micros(lease)))
+                .await
+                .context("entering this server among the database's live servers")?;
+            // Each recovered job is logged by name.
+            crate::dispatch::requeue_orphans(store, max_attempts, Some(now))
+                .await
+                .context("requeueing the jobs of servers that stopped")?;
+            return Ok(Presence::Registered(store.clone()));
+        };
+        let path = lock_path(sqlite.filename());
+        // flock may wait (for a server that is itself starting): not on a
+        // tokio thread.
+        let taken = {
+            let path = path.clone();
+            tokio::task::spawn_blocking(move || ServerLock::acquire(&path)).await?
+        };
+        let lock = match taken {
+            Ok(lock) => lock,
+            Err(e) => {
+                tracing::warn!(path = %path.display(), error = %e, "cannot take the server lock; jobs left running by a crash wait for their leases");
+                return Ok(Presence::LockFile(None));
+            }
+        };
+        if lock.alone() {
+            crate::dispatch::requeue_orphans(store, max_attempts, None)
+                .await
+                .context("requeueing the jobs a stopped server left running")?;
+        }
+        let shared = tokio::task::spawn_blocking(move || lock.share())
+            .await?
+            .with_context(|| format!("sharing the server lock {}", path.display()))?;
+        Ok(Presence::LockFile(Some(shared)))
+    }
+
+    /// Leaves the live servers (after the dispatcher stopped).
+    pub async fn leave(self) {
+        match self {
+            Presence::LockFile(lock) => drop(lock),
+            Presence::Registered(store) => {
+                if let Err(e) = store.deregister_server().await {
+                    // The row expires; the jobs were requeued already.
+                    tracing::warn!(error = %e, "could not leave the table of live servers");
+                }
+            }
+        }
     }
 }
 

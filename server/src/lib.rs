@@ -7,7 +7,8 @@
 //! `config` turns flags into checked settings, `serve` wires the pieces
 //! together and shuts them down in order, and `cli` is the command line.
 //! `events` carries every job's state changes to the live (SSE) streams,
-//! and `dashboard` is the web page the binary serves at `/`.
+//! and `dashboard` is the web page the binary serves at `/`; `relay` and
+//! `instance` are how servers sharing one database learn of each other.
 //! Everything CPU-bound comes from chaoslab-worker, which knows nothing of
 //! HTTP or SQL.
 
@@ -22,5 +23,6 @@ pub mod events;
 pub mod export;
 pub mod instance;
 pub mod plot;
+pub mod relay;
 pub mod serve;
 pub mod store;

@@ -1,59 +1,26 @@
 //! `chaoslab serve`: opens the store, starts the dispatcher, serves the API
 //! and shuts all of it down in order.
 //!
-//! Start-up takes the server lock beside the database (see
-//! [`crate::instance`]): a server alone on its database puts the jobs a
-//! crashed predecessor left running straight back in the queue; otherwise
-//! the dispatcher's reaper requeues them when their leases run out. The
-//! listener is bound before the first line is
+//! Start-up joins the database's live servers (see [`crate::instance`]):
+//! the jobs of servers that died go straight back in the queue; on
+//! PostgreSQL it also starts the relay that carries job events, wake-ups
+//! and cancellations between the servers sharing the database
+//! ([`crate::relay`]). The listener is bound before the first line is
 //! printed, so `listening on http://ADDR` always carries the real port (a
 //! test or a supervisor can bind port 0 and read it). On SIGTERM or Ctrl-C
 //! the HTTP side stops accepting and drains, then the dispatcher stops
-//! claiming and puts running jobs back in the queue, then the database is
-//! closed: a restart picks up exactly where this process stopped.
+//! claiming and puts running jobs back in the queue, then the server
+//! leaves the live servers and the database is closed: a restart picks up
+//! exactly where this process stopped.
 
 use crate::api::{self, AppState};
 use crate::config::Config;
-use crate::dispatch::{self, DispatchConfig, Dispatcher, Executor, StudyExecutor};
-use crate::instance::{self, ServerLock};
-use crate::store::Store;
+use crate::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
+use crate::instance::Presence;
+use crate::store::{Backend, OpenOptions, Store};
 use anyhow::Context;
 use std::io::Write;
 use std::sync::Arc;
-
-/// Reader connections beside the one writer.
-const READERS: u32 = 4;
-
-/// Takes the server lock and, when no other server is alive on the
-/// database, requeues the jobs left running by one that died. Without a
-/// lock file (a read-only directory, say) the leases still bring those
-/// jobs back, later.
-async fn take_server_lock(config: &Config, store: &Store) -> anyhow::Result<Option<ServerLock>> {
-    let path = instance::lock_path(config.database.get_filename());
-    // flock may wait (for a server that is itself starting): not on a
-    // tokio thread.
-    let taken = {
-        let path = path.clone();
-        tokio::task::spawn_blocking(move || ServerLock::acquire(&path)).await?
-    };
-    let lock = match taken {
-        Ok(lock) => lock,
-        Err(e) => {
-            tracing::warn!(path = %path.display(), error = %e, "cannot take the server lock; jobs left running by a crash wait for their leases");
-            return Ok(None);
-        }
-    };
-    if lock.alone() {
-        // Each recovered job is logged by name.
-        dispatch::requeue_orphans(store, config.max_attempts)
-            .await
-            .context("requeueing the jobs a stopped server left running")?;
-    }
-    let shared = tokio::task::spawn_blocking(move || lock.share())
-        .await?
-        .with_context(|| format!("sharing the server lock {}", path.display()))?;
-    Ok(Some(shared))
-}
 
 /// Runs the server until a shutdown signal.
 pub async fn run(config: Config) -> anyhow::Result<()> {
@@ -66,11 +33,17 @@ pub async fn run_with(
     executor: Arc<dyn Executor>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
-    let store = Store::open(config.database.clone(), READERS)
-        .await
-        .with_context(|| format!("opening the database {}", config.database_display))?;
-    // Held until this function returns, after the dispatcher has stopped.
-    let _server_lock = take_server_lock(&config, &store).await?;
+    let store = Store::open(
+        &config.database,
+        OpenOptions {
+            connections: config.database_connections,
+            acquire_timeout: config.database_timeout,
+        },
+    )
+    .await
+    .with_context(|| format!("opening the database {}", config.database_display))?;
+    // Held until the dispatcher has stopped.
+    let presence = Presence::announce(&store, config.lease, config.max_attempts).await?;
     let listener = tokio::net::TcpListener::bind(config.bind)
         .await
         .with_context(|| format!("binding {}", config.bind))?;
@@ -99,6 +72,11 @@ pub async fn run_with(
         executor,
     )
     .context("starting the worker pools")?;
+    if store.backend() == Backend::Postgres {
+        crate::relay::start(&store, &dispatcher)
+            .await
+            .context("listening for the other servers on the database")?;
+    }
     // Announced once everything that can fail at start-up has succeeded.
     {
         let mut stdout = std::io::stdout().lock();
@@ -127,6 +105,7 @@ pub async fn run_with(
     tracing::info!("shutting down: requeueing running jobs");
     dispatcher.shutdown().await;
     let _ = dispatch_loops.await;
+    presence.leave().await;
     store.close().await;
     tracing::info!("stopped");
     Ok(())

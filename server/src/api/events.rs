@@ -15,6 +15,12 @@
 //! ids grow along a stream; snapshot events carry the hub's head (or no id),
 //! never an id of their own. Streams end when the server shuts down, since
 //! an open stream would otherwise hold the graceful shutdown forever.
+//!
+//! On a hub shared with other servers (PostgreSQL), the events of a job
+//! running elsewhere arrive as notifications, which are hints: when the
+//! hub reports a gap every stream resyncs, and a job's stream also reads
+//! the job from the store every [`POLL`] while nothing arrives, so its
+//! final event comes even if every notification about it was lost.
 
 use super::AppState;
 use super::extract::ApiPath;
@@ -32,6 +38,10 @@ use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::broadcast::error::RecvError;
 use tokio::sync::{broadcast, watch};
+
+/// How often a job stream on a shared hub reads its job from the store
+/// while no event arrives.
+pub const POLL: Duration = Duration::from_secs(1);
 
 /// The header an `EventSource` resumes with.
 pub static LAST_EVENT_ID: HeaderName = HeaderName::from_static("last-event-id");
@@ -83,6 +93,7 @@ struct Feed {
     job: Option<Arc<str>>,
     live: broadcast::Receiver<Arc<events::Event>>,
     closed: watch::Receiver<bool>,
+    gaps: watch::Receiver<u64>,
     queue: VecDeque<Event>,
     /// The newest hub id dealt with.
     cursor: u64,
@@ -97,6 +108,7 @@ impl Feed {
         job: Option<Arc<str>>,
         live: broadcast::Receiver<Arc<events::Event>>,
         closed: watch::Receiver<bool>,
+        gaps: watch::Receiver<u64>,
     ) -> Feed {
         Feed {
             hub,
@@ -104,6 +116,7 @@ impl Feed {
             job,
             live,
             closed,
+            gaps,
             queue: VecDeque::new(),
             cursor: 0,
             ended: false,
@@ -179,6 +192,23 @@ impl Feed {
         Ok(format!("{{\"jobs\":[{}]}}", jobs.join(",")))
     }
 
+    /// Ends a job stream whose job finished where no event said so.
+    async fn poll_job(&mut self) {
+        let Some(job) = self.job.clone() else {
+            return;
+        };
+        match self.store.get_job(&job).await {
+            Ok(Some(row)) if row.status.is_finished() => {
+                let head = self.hub.head();
+                self.resync(head).await;
+            }
+            Ok(Some(_)) => {}
+            Ok(None) => self.ended = true,
+            // The store is away for a moment: the next poll tries again.
+            Err(e) => tracing::debug!(error = %e, job = %job, "polling a job stream's job failed"),
+        }
+    }
+
     async fn catch_up(&mut self) {
         match self.hub.replay(self.cursor) {
             Replay::Events(missed) => {
@@ -201,10 +231,33 @@ impl Feed {
             if self.ended {
                 return None;
             }
-            let received = tokio::select! {
+            // Only a job stream on a shared hub polls its job.
+            let poll = self.hub.is_shared() && self.job.is_some();
+            enum Woken {
+                Closed,
+                Received(Result<Arc<events::Event>, RecvError>),
+                Gap,
+                Poll,
+            }
+            let woken = tokio::select! {
                 biased;
-                _ = self.closed.wait_for(|closed| *closed) => return None,
-                received = self.live.recv() => received,
+                _ = self.closed.wait_for(|closed| *closed) => Woken::Closed,
+                received = self.live.recv() => Woken::Received(received),
+                Ok(()) = self.gaps.changed() => Woken::Gap,
+                () = tokio::time::sleep(POLL), if poll => Woken::Poll,
+            };
+            let received = match woken {
+                Woken::Closed => return None,
+                Woken::Received(received) => received,
+                Woken::Gap => {
+                    let head = self.hub.head();
+                    self.resync(head).await;
+                    continue;
+                }
+                Woken::Poll => {
+                    self.poll_job().await;
+                    continue;
+                }
             };
             match received {
                 Ok(event) => self.accept(&event),
@@ -250,6 +303,7 @@ pub async fn job_events(
         state: seen,
         finished,
         closed,
+        gaps,
     } = hub.subscribe(after, Some(&id));
     let row = state
         .store
@@ -262,6 +316,7 @@ pub async fn job_events(
         Some(Arc::from(id.as_str())),
         live,
         closed,
+        gaps,
     );
     match (after, replay) {
         (None, _) => {
@@ -321,9 +376,10 @@ pub async fn all_events(
         head,
         replay,
         closed,
+        gaps,
         ..
     } = hub.subscribe(after, None);
-    let mut feed = Feed::new(hub, state.store.clone(), None, live, closed);
+    let mut feed = Feed::new(hub, state.store.clone(), None, live, closed, gaps);
     match (after, replay) {
         // An id without data fires no event but sets the client's last
         // event id, so even a reconnect before the first event resumes.

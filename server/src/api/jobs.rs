@@ -363,7 +363,7 @@ pub async fn get(
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let id = job_id(&id)?;
-    if let Some(rendered) = state.jobs.get(&id) {
+    if let Some(rendered) = state.jobs.get(&id, &state.store).await? {
         // Only finished jobs are cached (and so get no Retry-After).
         return Ok(job_response(
             StatusCode::OK,
@@ -374,6 +374,9 @@ pub async fn get(
             false,
         ));
     }
+    // Taken before the row is read: a deletion after this point that the
+    // cache learns of first keeps this row out of it.
+    let epoch = state.jobs.epoch();
     let row = state
         .store
         .get_job(&id)
@@ -382,7 +385,13 @@ pub async fn get(
     let job_status = row.status;
     let rendered = render(row)?;
     if job_status.is_finished() {
-        state.jobs.insert(&id, rendered.clone());
+        if epoch.is_some() {
+            state.jobs.insert(&id, rendered.clone(), epoch);
+        } else {
+            // The first finished job this server reads: learn the
+            // counter, for the next read to be served from memory.
+            state.jobs.prime(&state.store).await?;
+        }
     }
     Ok(job_response(
         StatusCode::OK,

@@ -455,13 +455,12 @@ async fn heartbeat_loop(inner: Arc<Inner>) {
             () = tokio::time::sleep(inner.config.heartbeat) => {}
             () = wait_shutdown(&mut stop) => break,
         }
+        // Even with nothing running: on PostgreSQL the heartbeat also
+        // renews this server's row among the live servers.
         let held: Vec<(Arc<str>, i64)> = lock(&inner.running)
             .iter()
             .map(|(id, r)| (id.clone(), r.attempt))
             .collect();
-        if held.is_empty() {
-            continue;
-        }
         let now = now_micros();
         let attempts: Vec<(&str, i64)> = held.iter().map(|(id, a)| (&**id, *a)).collect();
         match inner
@@ -510,18 +509,21 @@ async fn reap_expired(inner: &Inner, problem: &str) {
     }
 }
 
-/// Puts back in the queue every job a dead server left running: for a
-/// server alone on its database (see [`crate::instance`]), called at
-/// start-up before its dispatcher claims anything, instead of waiting for
-/// the leases to run out. The dead attempt counts, as it would have had its
-/// lease run out, so a job that keeps killing its server fails in the end.
+/// Puts back in the queue every job a dead server left running, called at
+/// start-up before the dispatcher claims anything, instead of waiting for
+/// the leases to run out (see [`crate::instance`]): with `now` (PostgreSQL)
+/// the jobs of servers the database counts as dead and expired leases;
+/// without (SQLite, a server alone on its file) every running job. The
+/// dead attempt counts, as it would have had its lease run out, so a job
+/// that keeps killing its server fails in the end.
 pub async fn requeue_orphans(
     store: &Store,
     max_attempts: u32,
+    now: Option<i64>,
 ) -> Result<crate::store::Expired, StoreError> {
     let problem = exhausted_problem(max_attempts, "the job's server stopped while running it");
     let orphans = store
-        .requeue_expired(i64::MAX, max_attempts, &problem)
+        .requeue_expired(now.unwrap_or(i64::MAX), max_attempts, &problem)
         .await?;
     for id in &orphans.requeued {
         tracing::warn!(job = %id, "left running by a server that stopped: requeued");
@@ -532,18 +534,27 @@ pub async fn requeue_orphans(
     Ok(orphans)
 }
 
-/// Retries a store write a few times: a completion is worth waiting for.
-async fn with_retries<T, F, Fut>(what: &str, mut f: F) -> Result<T, StoreError>
+/// Retries a store write: a completion is worth waiting for. A failed
+/// statement is tried four more times; an unreachable database (restarting,
+/// say) for as long as `patience`, the attempt's lease: past that the
+/// reaper may have requeued the job, and the fence refuses the write anyway.
+async fn with_retries<T, F, Fut>(what: &str, patience: Duration, mut f: F) -> Result<T, StoreError>
 where
     F: FnMut() -> Fut,
     Fut: Future<Output = Result<T, StoreError>>,
 {
+    let started = std::time::Instant::now();
     let mut delay = Duration::from_millis(50);
     let mut tries = 0;
     loop {
         match f().await {
             Ok(v) => return Ok(v),
-            Err(e) if tries < 4 => {
+            Err(e) if e.is_unavailable() && started.elapsed() < patience => {
+                tracing::warn!(error = %e, what, "database unavailable; retrying the write");
+                tokio::time::sleep(delay).await;
+                delay = (delay * 2).min(Duration::from_secs(1));
+            }
+            Err(e) if tries < 4 && !e.is_unavailable() => {
                 tracing::warn!(error = %e, what, "store write failed; retrying");
                 tokio::time::sleep(delay).await;
                 delay *= 2;
@@ -580,6 +591,7 @@ async fn run_attempt(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
     let outcome = execute(&inner, slot.pool(), &id, attempt, claimed, cancel).await;
     let now = now_micros();
     let store = &inner.store;
+    let patience = inner.config.lease;
     let written = match outcome {
         Outcome::Succeeded {
             result,
@@ -593,7 +605,7 @@ async fn run_attempt(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
                 points_restored: checkpoint.map(|(restored, _)| count(restored)),
                 points_computed: checkpoint.map(|(_, computed)| count(computed)),
             };
-            with_retries("completion", || store.complete_succeeded(&id, attempt, &success, now))
+            with_retries("completion", patience, || store.complete_succeeded(&id, attempt, &success, now))
                 .await
                 .map(|held| {
                     if held {
@@ -604,7 +616,7 @@ async fn run_attempt(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
         }
         Outcome::Invalid(e) => {
             let problem = Problem::invalid_spec(&e).to_json();
-            with_retries("failure", || {
+            with_retries("failure", patience, || {
                 store.complete_failed(&id, attempt, &problem, now)
             })
             .await
@@ -625,7 +637,7 @@ async fn run_attempt(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
                 reason.clone(),
             )
             .to_json();
-            with_retries("failure", || {
+            with_retries("failure", patience, || {
                 store.complete_failed(&id, attempt, &problem, now)
             })
             .await
@@ -639,14 +651,16 @@ async fn run_attempt(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
             })
         }
         Outcome::Cancelled if interrupted.load(Ordering::SeqCst) => {
-            with_retries("requeue", || store.requeue_interrupted(&id, attempt))
-                .await
-                .map(|held| {
-                    if held {
-                        inner.events.requeued(&id);
-                    }
-                    tracing::info!(job = %id, attempt, "job interrupted by shutdown: requeued");
-                })
+            with_retries("requeue", patience, || {
+                store.requeue_interrupted(&id, attempt, now)
+            })
+            .await
+            .map(|held| {
+                if held {
+                    inner.events.requeued(&id);
+                }
+                tracing::info!(job = %id, attempt, "job interrupted by shutdown: requeued");
+            })
         }
         Outcome::Cancelled => {
             tracing::info!(job = %id, attempt, "job cancelled");
@@ -658,7 +672,7 @@ async fn run_attempt(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
                 inner.config.max_attempts,
                 "the server failed while running the job",
             );
-            with_retries("release", || {
+            with_retries("release", patience, || {
                 store.release_failed_attempt(&id, attempt, inner.config.max_attempts, &problem, now)
             })
             .await

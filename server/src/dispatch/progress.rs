@@ -99,7 +99,10 @@ pub async fn run_writer(
             })
             .collect();
         if !(point_records.is_empty() && updates.is_empty()) {
-            match store.record_progress(&point_records, &updates).await {
+            match store
+                .record_progress(&point_records, &updates, crate::store::now_micros())
+                .await
+            {
                 Ok(()) => {
                     for u in &updates {
                         events.progress(u.job_id, u.attempt, u.done, u.total);

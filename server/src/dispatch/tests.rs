@@ -10,9 +10,12 @@ const SPEC: &str = r#"{"kind":"analyze","points":[[0.1],[0.5],[0.9]]}"#;
 
 async fn store() -> (tempfile::TempDir, Store) {
     let dir = tempfile::tempdir().expect("tempdir");
-    let options = crate::config::database_options(dir.path().join("d.db").to_str().expect("utf-8"))
-        .expect("options");
-    (dir, Store::open(options, 2).await.expect("opens"))
+    let (database, _) =
+        crate::config::database(dir.path().join("d.db").to_str().expect("utf-8")).expect("options");
+    let store = Store::open(&database, crate::store::OpenOptions::default())
+        .await
+        .expect("opens");
+    (dir, store)
 }
 
 fn config(workers: usize, max_attempts: u32) -> DispatchConfig {

@@ -1,43 +1,47 @@
-//! The durable side: jobs, results and sweep checkpoints in SQLite, and
-//! the queue operations on them (claim, heartbeat, complete, requeue).
+//! The durable side: jobs, results and sweep checkpoints, and the queue
+//! operations on them (claim, heartbeat, complete, requeue), on SQLite or
+//! on PostgreSQL.
 //!
-//! All SQL of the server lives here. SQLite allows one writer at a time, so
-//! the store keeps two pools over the same WAL-mode file: a single-connection
-//! writer pool, through which every write goes in a `BEGIN IMMEDIATE`
-//! transaction (the write lock is taken up front, so a transaction never
-//! fails half-way with `SQLITE_BUSY` on lock upgrade, and in-process writers
-//! queue on the pool instead of spinning on the busy timeout), and a reader
-//! pool that WAL lets run beside it. `synchronous = NORMAL` in WAL mode keeps
-//! every commit atomic and durable across a process crash (the case that
-//! matters here); only an OS crash can lose the last commits.
+//! All SQL of the server lives under this module, one submodule per
+//! backend (`sqlite`, `postgres`), each with its own migrations
+//! (`migrations/sqlite/`, `migrations/postgres/`, numbered alike). The rest
+//! of the server holds a [`Store`], chosen once from the database URL at
+//! start-up, and never learns which backend it talks to; the two follow
+//! atuin's and River's shape (one interface, SQL kept per backend, one
+//! conformance suite in `tests.rs` that both must pass), which `sqlx::Any`
+//! cannot give: the claim and the typed queries differ per backend. The
+//! handle is an enum over the two stores rather than a trait object, so
+//! every call is a plain `match` with no boxed future, and a method added
+//! to one backend and not the other fails to compile.
 //!
 //! Every write made on behalf of a running attempt (progress, sweep points,
-//! heartbeats, completion) carries the attempt number and is a no-op unless
-//! `attempts = ? AND status = 'running'` still holds: a job that was
-//! cancelled, or requeued because its lease ran out, cannot be completed by
-//! the attempt that lost it.
+//! heartbeats, completion) is matched on the job's id, its attempt number,
+//! `status = 'running'` and an unexpired lease (`lease_expires_at >= now`),
+//! and is a no-op otherwise: a job that was cancelled, or requeued because
+//! its lease ran out, cannot be written by the attempt that lost it.
 //!
-//! Submissions are the one write that arrives in bursts from many clients,
-//! so they are group-committed: a batcher task takes whatever submissions
-//! queued up during the previous commit and writes them in one transaction.
+//! Failures that mean "the database cannot be reached right now" (a
+//! refused or dropped connection, a pool that timed out, a server shutting
+//! down) are [`StoreError::Unavailable`], which the API answers with 503 and
+//! `Retry-After`; everything else is an internal error.
 
+mod batch;
+pub mod postgres;
 pub mod result;
+pub mod sqlite;
 
 pub use result::{Encoding, StoredResult};
 
-use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
-};
-use sqlx::{FromRow, QueryBuilder, Row, Sqlite};
-use std::collections::HashMap;
 use std::time::Duration;
-use tokio::sync::{mpsc, oneshot};
 
-/// The store's failures (all internal: the API reports them as 500).
+/// The store's failures.
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
+    /// The database cannot be reached now; the request may be retried.
+    #[error("the database is unavailable: {0}")]
+    Unavailable(String),
     #[error("database: {0}")]
-    Sqlx(#[from] sqlx::Error),
+    Sqlx(sqlx::Error),
     #[error("migration: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
     #[error("stored data is damaged: {0}")]
@@ -45,13 +49,51 @@ pub enum StoreError {
     /// A batched write failed for every request in its batch.
     #[error("batched write: {0}")]
     Batch(String),
+    /// This backend cannot do it (notifications on SQLite).
+    #[error("{0} is not supported by this database backend")]
+    Unsupported(&'static str),
     #[error("the store is closed")]
     Closed,
 }
 
+impl From<sqlx::Error> for StoreError {
+    fn from(e: sqlx::Error) -> Self {
+        if is_unavailable(&e) {
+            StoreError::Unavailable(e.to_string())
+        } else {
+            StoreError::Sqlx(e)
+        }
+    }
+}
+
+impl StoreError {
+    /// Whether retrying later may succeed (the database was unreachable).
+    pub fn is_unavailable(&self) -> bool {
+        matches!(self, StoreError::Unavailable(_))
+    }
+}
+
+/// Errors that say the database is out of reach rather than that the
+/// statement was wrong: I/O on the connection, a pool with no connection
+/// to give, and PostgreSQL's connection-exception (08), shutdown (57P01 to
+/// 57P03) and too-many-connections (53300) classes.
+fn is_unavailable(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Io(_)
+        | sqlx::Error::PoolTimedOut
+        | sqlx::Error::PoolClosed
+        | sqlx::Error::WorkerCrashed
+        | sqlx::Error::Tls(_) => true,
+        sqlx::Error::Database(db) => db.code().is_some_and(|code| {
+            code.starts_with("08") || matches!(&*code, "57P01" | "57P02" | "57P03" | "53300")
+        }),
+        sqlx::Error::Protocol(message) => message.contains("closed"),
+        _ => false,
+    }
+}
+
 /// A job's status.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, sqlx::Type, serde::Serialize, serde::Deserialize)]
-#[sqlx(type_name = "TEXT", rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum JobStatus {
     Queued,
@@ -80,6 +122,10 @@ impl JobStatus {
         }
     }
 
+    pub fn from_name(name: &str) -> Option<JobStatus> {
+        JobStatus::ALL.into_iter().find(|s| s.name() == name)
+    }
+
     pub fn is_finished(self) -> bool {
         matches!(
             self,
@@ -87,6 +133,56 @@ impl JobStatus {
         )
     }
 }
+
+/// A Rust enum kept as a TEXT column on both backends. sqlx's derive would
+/// declare a PostgreSQL type of that name (an `ENUM` the migrations do not
+/// create), so the impls are written out: encode the name, decode a `&str`.
+macro_rules! text_column {
+    ($ty:ty, $name:expr, $parse:expr) => {
+        impl sqlx::Type<sqlx::Sqlite> for $ty {
+            fn type_info() -> sqlx::sqlite::SqliteTypeInfo {
+                <str as sqlx::Type<sqlx::Sqlite>>::type_info()
+            }
+            fn compatible(ty: &sqlx::sqlite::SqliteTypeInfo) -> bool {
+                <&str as sqlx::Type<sqlx::Sqlite>>::compatible(ty)
+            }
+        }
+        impl sqlx::Type<sqlx::Postgres> for $ty {
+            fn type_info() -> sqlx::postgres::PgTypeInfo {
+                <str as sqlx::Type<sqlx::Postgres>>::type_info()
+            }
+            fn compatible(ty: &sqlx::postgres::PgTypeInfo) -> bool {
+                <&str as sqlx::Type<sqlx::Postgres>>::compatible(ty)
+            }
+        }
+        impl<'q, DB: sqlx::Database> sqlx::Encode<'q, DB> for $ty
+        where
+            &'q str: sqlx::Encode<'q, DB>,
+        {
+            fn encode_by_ref(
+                &self,
+                buf: &mut <DB as sqlx::Database>::ArgumentBuffer,
+            ) -> Result<sqlx::encode::IsNull, sqlx::error::BoxDynError> {
+                let name: &'static str = $name(*self);
+                <&str as sqlx::Encode<'q, DB>>::encode(name, buf)
+            }
+        }
+        impl<'r, DB: sqlx::Database> sqlx::Decode<'r, DB> for $ty
+        where
+            &'r str: sqlx::Decode<'r, DB>,
+        {
+            fn decode(
+                value: <DB as sqlx::Database>::ValueRef<'r>,
+            ) -> Result<Self, sqlx::error::BoxDynError> {
+                let text = <&str as sqlx::Decode<'r, DB>>::decode(value)?;
+                $parse(text).ok_or_else(|| format!("unknown {} {text:?}", stringify!($ty)).into())
+            }
+        }
+    };
+}
+
+text_column!(JobStatus, JobStatus::name, JobStatus::from_name);
+text_column!(Encoding, Encoding::name, Encoding::from_name);
 
 /// A job row without its spec and result.
 #[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
@@ -114,6 +210,7 @@ macro_rules! job_columns {
          started_at, finished_at, error, wall_time_us, points_restored, points_computed"
     };
 }
+pub(crate) use job_columns;
 
 /// A validated job to enqueue.
 #[derive(Debug, Clone)]
@@ -221,6 +318,16 @@ pub struct Expired {
     pub failed: Vec<String>,
 }
 
+/// A message from the database's notification channel.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Notice {
+    /// A payload some server (maybe this one) published.
+    Payload(String),
+    /// The listening connection was lost and is back: anything published
+    /// meanwhile was missed, so whoever relies on notices should resync.
+    Gap,
+}
+
 /// Microseconds since the Unix epoch.
 pub fn now_micros() -> i64 {
     std::time::SystemTime::now()
@@ -233,412 +340,141 @@ pub fn micros(d: Duration) -> i64 {
     i64::try_from(d.as_micros()).unwrap_or(i64::MAX)
 }
 
-/// The jobs database.
+/// Where the jobs live, parsed from `--database`.
+#[derive(Debug, Clone)]
+pub enum Database {
+    Sqlite(sqlx::sqlite::SqliteConnectOptions),
+    Postgres(sqlx::postgres::PgConnectOptions),
+}
+
+/// Which backend a store runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    Sqlite,
+    Postgres,
+}
+
+/// How a store is opened.
+#[derive(Debug, Clone, Copy)]
+pub struct OpenOptions {
+    /// Reader connections on SQLite; the whole pool on PostgreSQL.
+    pub connections: u32,
+    /// How long a request waits for a connection before the database
+    /// counts as unavailable.
+    pub acquire_timeout: Duration,
+}
+
+impl Default for OpenOptions {
+    fn default() -> Self {
+        OpenOptions {
+            connections: 4,
+            acquire_timeout: Duration::from_secs(3),
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Inner {
+    Sqlite(sqlite::SqliteStore),
+    Postgres(postgres::PgStore),
+}
+
+/// The jobs database (cheap to clone).
 #[derive(Debug, Clone)]
 pub struct Store {
-    writer: SqlitePool,
-    reader: SqlitePool,
-    checkpointer: SqlitePool,
-    inserts: mpsc::Sender<InsertRequest>,
+    inner: Inner,
 }
 
-const BEGIN_IMMEDIATE: &str = "BEGIN IMMEDIATE";
-
-/// How often the WAL is checkpointed, and its size (in pages) above which
-/// a checkpoint also restarts it.
-const CHECKPOINT_INTERVAL: Duration = Duration::from_millis(250);
-const RESTART_WAL_PAGES: i64 = 4096;
-
-/// Copies the WAL back into the database, beside the writer.
-///
-/// SQLite's automatic checkpoint runs inside whichever commit crosses its
-/// threshold, and its copying and fsyncs then stall that commit and every
-/// write queued behind the one writer (measured: the p99 of submissions
-/// under load roughly halves without it). Here a connection of its own
-/// runs a passive checkpoint a few times a second, which does that work
-/// while the writer goes on appending and never takes the write lock.
-///
-/// A passive checkpoint alone never lets the WAL start over under a steady
-/// stream of writes, so once it holds more than 16 MiB a RESTART checkpoint
-/// follows. That one holds the write lock, and it goes through the writer
-/// connection, in turn with every other write: run from a connection of its
-/// own it had to win the write lock from the writer through SQLite's busy
-/// handler, and the writer, locked out meanwhile, slept in the busy
-/// handler's coarse steps too (measured: BEGIN IMMEDIATE waiting 35 to 66 ms
-/// at 2 000 submissions/s). Since the passive checkpoint just copied nearly
-/// every frame, the RESTART has little left to copy.
-async fn run_checkpoints(connection: SqlitePool, writer: SqlitePool) {
-    let mut tick = tokio::time::interval(CHECKPOINT_INTERVAL);
-    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    loop {
-        tick.tick().await;
-        if connection.is_closed() {
-            break;
+/// Calls the same method on whichever backend the store has.
+macro_rules! on_backend {
+    ($self:ident, $s:ident => $call:expr) => {
+        match &$self.inner {
+            Inner::Sqlite($s) => $call,
+            Inner::Postgres($s) => $call,
         }
-        if let Err(e) = checkpoint(&connection, &writer, RESTART_WAL_PAGES).await
-            && !connection.is_closed()
-        {
-            tracing::warn!(error = %e, "WAL checkpoint failed");
-        }
-    }
-}
-
-/// One passive checkpoint on `connection`, and a RESTART one on `writer`
-/// when the WAL held more than `restart_above` pages.
-async fn checkpoint(
-    connection: &SqlitePool,
-    writer: &SqlitePool,
-    restart_above: i64,
-) -> Result<(), sqlx::Error> {
-    let (_, wal_pages, _): (i64, i64, i64) = sqlx::query_as("PRAGMA wal_checkpoint(PASSIVE)")
-        .fetch_one(connection)
-        .await?;
-    if wal_pages > restart_above {
-        sqlx::query("PRAGMA wal_checkpoint(RESTART)")
-            .execute(writer)
-            .await?;
-    }
-    Ok(())
-}
-
-/// Rows per multi-row progress or checkpoint statement (4 parameters each,
-/// well below SQLite's limit of 32766).
-const PROGRESS_CHUNK: usize = 1024;
-
-/// Submissions committed in one transaction at most.
-const INSERT_BATCH: usize = 128;
-
-/// A submission waiting for the insert batcher.
-#[derive(Debug)]
-struct InsertRequest {
-    job: NewJob,
-    now: i64,
-    reply: oneshot::Sender<Result<Insertion, StoreError>>,
-}
-
-/// Group commit for submissions: whatever has queued up while the last
-/// transaction ran goes into the next one, so a burst of clients costs one
-/// commit per batch instead of one per job. Each request still gets its
-/// own outcome; a failed transaction fails (and stores) none of its batch.
-async fn run_inserts(writer: SqlitePool, mut rx: mpsc::Receiver<InsertRequest>) {
-    let mut batch = Vec::with_capacity(INSERT_BATCH);
-    while rx.recv_many(&mut batch, INSERT_BATCH).await > 0 {
-        match insert_batch(&writer, &batch).await {
-            Ok(outcomes) => {
-                for (request, outcome) in batch.drain(..).zip(outcomes) {
-                    let _ = request.reply.send(Ok(outcome));
-                }
-            }
-            Err(e) => {
-                let message = e.to_string();
-                for request in batch.drain(..) {
-                    let _ = request.reply.send(Err(StoreError::Batch(message.clone())));
-                }
-            }
-        }
-    }
-}
-
-async fn insert_batch(
-    writer: &SqlitePool,
-    batch: &[InsertRequest],
-) -> Result<Vec<Insertion>, StoreError> {
-    // Every statement is a round trip to the connection's thread, so the
-    // batch is one SELECT for its Idempotency-Keys and one multi-row INSERT.
-    let mut tx = writer.begin_with(BEGIN_IMMEDIATE).await?;
-    let keys: Vec<&str> = batch
-        .iter()
-        .filter_map(|r| r.job.idempotency_key.as_deref())
-        .collect();
-    let mut known: HashMap<String, JobRow> = HashMap::new();
-    if !keys.is_empty() {
-        let mut q = QueryBuilder::<Sqlite>::new(concat!(
-            "SELECT idempotency_key, ",
-            job_columns!(),
-            " FROM jobs WHERE idempotency_key IN ("
-        ));
-        let mut list = q.separated(", ");
-        for key in &keys {
-            list.push_bind(*key);
-        }
-        q.push(")");
-        for row in q.build().fetch_all(&mut *tx).await? {
-            let key: String = row.try_get("idempotency_key")?;
-            known.insert(key, JobRow::from_row(&row)?);
-        }
-    }
-    // Decide each request; a key repeated inside the batch refers to the
-    // first request that carried it.
-    enum Plan {
-        Insert,
-        Existing(Box<JobRow>),
-        SameAs(usize),
-        Conflict,
-    }
-    let mut first_with_key: HashMap<&str, usize> = HashMap::new();
-    let mut plans = Vec::with_capacity(batch.len());
-    for (i, InsertRequest { job, .. }) in batch.iter().enumerate() {
-        let plan = match job.idempotency_key.as_deref() {
-            None => Plan::Insert,
-            Some(key) => match (known.get(key), first_with_key.get(key)) {
-                (Some(row), _) if row.spec_hash == job.spec_hash => {
-                    Plan::Existing(Box::new(row.clone()))
-                }
-                (Some(_), _) => Plan::Conflict,
-                (None, Some(&first)) if batch[first].job.spec_hash == job.spec_hash => {
-                    Plan::SameAs(first)
-                }
-                (None, Some(_)) => Plan::Conflict,
-                (None, None) => {
-                    first_with_key.insert(key, i);
-                    Plan::Insert
-                }
-            },
-        };
-        plans.push(plan);
-    }
-    let mut inserted: HashMap<String, JobRow> = HashMap::new();
-    if plans.iter().any(|p| matches!(p, Plan::Insert)) {
-        let mut q = QueryBuilder::<Sqlite>::new(
-            "INSERT INTO jobs (id, kind, status, spec, spec_hash, idempotency_key, progress_total, created_at) ",
-        );
-        let rows = batch
-            .iter()
-            .zip(&plans)
-            .filter(|(_, p)| matches!(p, Plan::Insert));
-        q.push_values(rows, |mut values, (InsertRequest { job, now, .. }, _)| {
-            values
-                .push_bind(job.id.as_str())
-                .push_bind(job.kind)
-                .push_bind("queued")
-                .push_bind(job.spec.as_str())
-                .push_bind(job.spec_hash.as_str())
-                .push_bind(job.idempotency_key.as_deref())
-                .push_bind(job.progress_total)
-                .push_bind(*now);
-        });
-        q.push(concat!(" RETURNING ", job_columns!()));
-        // RETURNING yields rows in no promised order: match them by id.
-        for row in q.build_query_as::<JobRow>().fetch_all(&mut *tx).await? {
-            inserted.insert(row.id.clone(), row);
-        }
-    }
-    tx.commit().await?;
-    let mut outcomes = Vec::with_capacity(batch.len());
-    for (request, plan) in batch.iter().zip(&plans) {
-        outcomes.push(match plan {
-            Plan::Insert => {
-                Insertion::Created(inserted.get(&request.job.id).cloned().ok_or_else(|| {
-                    StoreError::Corrupt("an inserted job was not returned".into())
-                })?)
-            }
-            Plan::Existing(row) => Insertion::Replayed((**row).clone()),
-            Plan::SameAs(first) => {
-                Insertion::Replayed(inserted.get(&batch[*first].job.id).cloned().ok_or_else(
-                    || StoreError::Corrupt("an inserted job was not returned".into()),
-                )?)
-            }
-            Plan::Conflict => Insertion::KeyConflict,
-        });
-    }
-    Ok(outcomes)
+    };
 }
 
 impl Store {
     /// Opens (creating if needed) and migrates the database.
-    pub async fn open(options: SqliteConnectOptions, readers: u32) -> Result<Store, StoreError> {
-        let options = options
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(SqliteSynchronous::Normal)
-            .busy_timeout(Duration::from_secs(10))
-            .foreign_keys(true)
-            .statement_cache_capacity(64)
-            // Checkpoints run beside the writer (`run_checkpoints`), never
-            // inside a commit; the WAL file is cut back to 64 MiB after one.
-            .pragma("wal_autocheckpoint", "0")
-            .pragma("journal_size_limit", "67108864");
-        // A local file needs no liveness ping before each use (sqlx's
-        // default), which would be one more round trip per transaction.
-        let writer = SqlitePoolOptions::new()
-            .test_before_acquire(false)
-            .max_connections(1)
-            .min_connections(1)
-            .idle_timeout(None)
-            .max_lifetime(None)
-            .acquire_timeout(Duration::from_secs(60))
-            .connect_with(options.clone())
-            .await?;
-        sqlx::migrate!("../migrations").run(&writer).await?;
-        let reader = SqlitePoolOptions::new()
-            .test_before_acquire(false)
-            .max_connections(readers.max(1))
-            .idle_timeout(None)
-            .max_lifetime(None)
-            .acquire_timeout(Duration::from_secs(60))
-            .connect_with(options.clone())
-            .await?;
-        let (inserts, rx) = mpsc::channel(4 * INSERT_BATCH);
-        tokio::spawn(run_inserts(writer.clone(), rx));
-        let checkpointer = SqlitePoolOptions::new()
-            .test_before_acquire(false)
-            .max_connections(1)
-            .idle_timeout(None)
-            .max_lifetime(None)
-            .connect_with(options)
-            .await?;
-        tokio::spawn(run_checkpoints(checkpointer.clone(), writer.clone()));
-        Ok(Store {
-            writer,
-            reader,
-            checkpointer,
-            inserts,
-        })
+    pub async fn open(database: &Database, options: OpenOptions) -> Result<Store, StoreError> {
+        let inner = match database {
+            Database::Sqlite(o) => {
+                Inner::Sqlite(sqlite::SqliteStore::open(o.clone(), options).await?)
+            }
+            Database::Postgres(o) => {
+                Inner::Postgres(postgres::PgStore::open(o.clone(), options).await?)
+            }
+        };
+        Ok(Store { inner })
+    }
+
+    pub fn backend(&self) -> Backend {
+        match self.inner {
+            Inner::Sqlite(_) => Backend::Sqlite,
+            Inner::Postgres(_) => Backend::Postgres,
+        }
+    }
+
+    /// The SQLite store, for what only SQLite has (its file, checkpoints).
+    pub fn as_sqlite(&self) -> Option<&sqlite::SqliteStore> {
+        match &self.inner {
+            Inner::Sqlite(s) => Some(s),
+            Inner::Postgres(_) => None,
+        }
     }
 
     /// Waits for in-flight statements and closes the database.
     pub async fn close(&self) {
-        self.checkpointer.close().await;
-        self.reader.close().await;
-        self.writer.close().await;
-    }
-
-    /// Checkpoints the WAL now (restarting it above `restart_above` pages),
-    /// as the background task does every 250 ms.
-    pub async fn checkpoint(&self, restart_above: i64) -> Result<(), StoreError> {
-        Ok(checkpoint(&self.checkpointer, &self.writer, restart_above).await?)
+        on_backend!(self, s => s.close().await)
     }
 
     /// Checks that the database answers.
     pub async fn ping(&self) -> Result<(), StoreError> {
-        sqlx::query("SELECT 1").execute(&self.reader).await?;
-        Ok(())
+        on_backend!(self, s => s.ping().await)
     }
 
     /// Enqueues a job, honouring its Idempotency-Key (batched with
     /// concurrent submissions into one transaction).
     pub async fn insert_job(&self, job: NewJob, now: i64) -> Result<Insertion, StoreError> {
-        let (reply, outcome) = oneshot::channel();
-        self.inserts
-            .send(InsertRequest { job, now, reply })
-            .await
-            .map_err(|_| StoreError::Closed)?;
-        outcome.await.map_err(|_| StoreError::Closed)?
+        on_backend!(self, s => s.insert_job(job, now).await)
     }
 
     pub async fn get_job(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
-        Ok(sqlx::query_as(concat!(
-            "SELECT ",
-            job_columns!(),
-            " FROM jobs WHERE id = ?"
-        ))
-        .bind(id)
-        .fetch_optional(&self.reader)
-        .await?)
+        on_backend!(self, s => s.get_job(id).await)
     }
 
     /// The spec of a job as submitted.
     pub async fn get_spec(&self, id: &str) -> Result<Option<String>, StoreError> {
-        Ok(sqlx::query_scalar("SELECT spec FROM jobs WHERE id = ?")
-            .bind(id)
-            .fetch_optional(&self.reader)
-            .await?)
+        on_backend!(self, s => s.get_spec(id).await)
     }
 
     /// The latest succeeded job with this spec hash.
     pub async fn find_succeeded(&self, spec_hash: &str) -> Result<Option<JobRow>, StoreError> {
-        Ok(sqlx::query_as(concat!(
-            "SELECT ",
-            job_columns!(),
-            " FROM jobs WHERE spec_hash = ? AND status = 'succeeded' ORDER BY finished_at DESC, id DESC LIMIT 1"
-        ))
-        .bind(spec_hash)
-        .fetch_optional(&self.reader)
-        .await?)
+        on_backend!(self, s => s.find_succeeded(spec_hash).await)
     }
 
     /// Jobs newest first, keyset-paginated on (created_at, id).
     pub async fn list_jobs(&self, query: &ListQuery) -> Result<Vec<JobRow>, StoreError> {
-        let (created_at, id) = query.before.clone().unwrap_or((i64::MAX, String::new()));
-        let mut q = QueryBuilder::<Sqlite>::new(concat!(
-            "SELECT ",
-            job_columns!(),
-            " FROM jobs WHERE (created_at, id) < ("
-        ));
-        q.push_bind(created_at).push(", ").push_bind(id).push(")");
-        if let Some(status) = query.status {
-            q.push(" AND status = ").push_bind(status);
-        }
-        if let Some(kind) = &query.kind {
-            q.push(" AND kind = ").push_bind(kind.clone());
-        }
-        if let Some(hash) = &query.spec_hash {
-            q.push(" AND spec_hash = ").push_bind(hash.clone());
-        }
-        q.push(" ORDER BY created_at DESC, id DESC LIMIT ")
-            .push_bind(i64::from(query.limit));
-        Ok(q.build_query_as::<JobRow>().fetch_all(&self.reader).await?)
+        on_backend!(self, s => s.list_jobs(query).await)
     }
 
     /// Cancels a queued or running job.
     pub async fn cancel_job(&self, id: &str, now: i64) -> Result<Cancellation, StoreError> {
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let cancelled: Option<JobRow> = sqlx::query_as(concat!(
-            "UPDATE jobs SET status = 'cancelled', finished_at = ?, lease_expires_at = NULL \
-             WHERE id = ? AND status IN ('queued', 'running') RETURNING ",
-            job_columns!()
-        ))
-        .bind(now)
-        .bind(id)
-        .fetch_optional(&mut *tx)
-        .await?;
-        let outcome = match cancelled {
-            Some(row) => Cancellation::Cancelled(row),
-            None => {
-                let row: Option<JobRow> = sqlx::query_as(concat!(
-                    "SELECT ",
-                    job_columns!(),
-                    " FROM jobs WHERE id = ?"
-                ))
-                .bind(id)
-                .fetch_optional(&mut *tx)
-                .await?;
-                match row {
-                    None => Cancellation::NotFound,
-                    Some(row) if row.status == JobStatus::Cancelled => Cancellation::Cancelled(row),
-                    Some(row) => Cancellation::Finished(row),
-                }
-            }
-        };
-        tx.commit().await?;
-        Ok(outcome)
+        on_backend!(self, s => s.cancel_job(id, now).await)
     }
 
-    /// Deletes a finished job with its result and checkpoint.
+    /// Deletes a finished job with its result and checkpoint, and counts
+    /// the deletion (see [`Store::deletions`]).
     pub async fn delete_job(&self, id: &str) -> Result<Deletion, StoreError> {
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let deleted = sqlx::query(
-            "DELETE FROM jobs WHERE id = ? AND status IN ('succeeded', 'failed', 'cancelled')",
-        )
-        .bind(id)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        let outcome = if deleted == 1 {
-            Deletion::Deleted
-        } else {
-            let exists: Option<i64> = sqlx::query_scalar("SELECT 1 FROM jobs WHERE id = ?")
-                .bind(id)
-                .fetch_optional(&mut *tx)
-                .await?;
-            if exists.is_some() {
-                Deletion::NotFinished
-            } else {
-                Deletion::NotFound
-            }
-        };
-        tx.commit().await?;
-        Ok(outcome)
+        on_backend!(self, s => s.delete_job(id).await)
+    }
+
+    /// How many jobs were ever deleted from this database, by any server:
+    /// one indexed row, the version a cache of finished jobs is checked
+    /// against (a finished job changes only by being deleted).
+    pub async fn deletions(&self) -> Result<i64, StoreError> {
+        on_backend!(self, s => s.deletions().await)
     }
 
     /// The result's encoding, size and hash, without the blob.
@@ -646,42 +482,21 @@ impl Store {
         &self,
         id: &str,
     ) -> Result<Option<(Encoding, i64, String)>, StoreError> {
-        Ok(
-            sqlx::query_as("SELECT encoding, size, sha256 FROM results WHERE job_id = ?")
-                .bind(id)
-                .fetch_optional(&self.reader)
-                .await?,
-        )
+        on_backend!(self, s => s.result_meta(id).await)
     }
 
     pub async fn result(&self, id: &str) -> Result<Option<StoredResult>, StoreError> {
-        Ok(
-            sqlx::query_as("SELECT encoding, size, sha256, data FROM results WHERE job_id = ?")
-                .bind(id)
-                .fetch_optional(&self.reader)
-                .await?,
-        )
+        on_backend!(self, s => s.result(id).await)
     }
 
     /// Claims the oldest queued job for a new attempt leased until
     /// `lease_until`.
     pub async fn claim(&self, now: i64, lease_until: i64) -> Result<Option<Claimed>, StoreError> {
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let claimed: Option<Claimed> = sqlx::query_as(
-            "UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = ?1, \
-                 heartbeat_at = ?1, lease_expires_at = ?2 \
-             WHERE id = (SELECT id FROM jobs WHERE status = 'queued' ORDER BY created_at, id LIMIT 1) \
-             RETURNING id, kind, spec, attempts, progress_total",
-        )
-        .bind(now)
-        .bind(lease_until)
-        .fetch_optional(&mut *tx)
-        .await?;
-        tx.commit().await?;
-        Ok(claimed)
+        on_backend!(self, s => s.claim(now, lease_until).await)
     }
 
-    /// Renews the leases of running attempts; returns, per attempt, whether
+    /// Renews the leases of running attempts (and, on PostgreSQL, this
+    /// server's row among the live servers); returns, per attempt, whether
     /// it still holds its job.
     pub async fn heartbeat(
         &self,
@@ -689,53 +504,19 @@ impl Store {
         now: i64,
         lease_until: i64,
     ) -> Result<Vec<bool>, StoreError> {
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let mut held = Vec::with_capacity(attempts.len());
-        for (id, attempt) in attempts {
-            let n = sqlx::query(
-                "UPDATE jobs SET heartbeat_at = ?, lease_expires_at = ? \
-                 WHERE id = ? AND attempts = ? AND status = 'running'",
-            )
-            .bind(now)
-            .bind(lease_until)
-            .bind(id)
-            .bind(attempt)
-            .execute(&mut *tx)
-            .await?
-            .rows_affected();
-            held.push(n == 1);
-        }
-        tx.commit().await?;
-        Ok(held)
+        on_backend!(self, s => s.heartbeat(attempts, now, lease_until).await)
     }
 
-    /// Requeues running jobs whose lease ran out (their process died), or
-    /// fails them once they used up `max_attempts`.
+    /// Requeues running jobs whose lease ran out, or whose server is no
+    /// longer alive (PostgreSQL), or fails them once they used up
+    /// `max_attempts`.
     pub async fn requeue_expired(
         &self,
         now: i64,
         max_attempts: u32,
         exhausted_problem: &str,
     ) -> Result<Expired, StoreError> {
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let failed: Vec<String> = sqlx::query_scalar(
-            "UPDATE jobs SET status = 'failed', finished_at = ?1, lease_expires_at = NULL, error = ?3 \
-             WHERE status = 'running' AND lease_expires_at < ?1 AND attempts >= ?2 RETURNING id",
-        )
-        .bind(now)
-        .bind(i64::from(max_attempts))
-        .bind(exhausted_problem)
-        .fetch_all(&mut *tx)
-        .await?;
-        let requeued: Vec<String> = sqlx::query_scalar(
-            "UPDATE jobs SET status = 'queued', started_at = NULL, lease_expires_at = NULL \
-             WHERE status = 'running' AND lease_expires_at < ? RETURNING id",
-        )
-        .bind(now)
-        .fetch_all(&mut *tx)
-        .await?;
-        tx.commit().await?;
-        Ok(Expired { requeued, failed })
+        on_backend!(self, s => s.requeue_expired(now, max_attempts, exhausted_problem).await)
     }
 
     /// Writes progress and finished sweep points of running attempts, in
@@ -744,62 +525,19 @@ impl Store {
         &self,
         points: &[PointRecord<'_>],
         progress: &[ProgressUpdate<'_>],
+        now: i64,
     ) -> Result<(), StoreError> {
-        // One statement per kind and chunk: the writer is shared with
-        // submissions, and every statement is a round trip to its thread.
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        for chunk in points.chunks(PROGRESS_CHUNK) {
-            let mut q = QueryBuilder::<Sqlite>::new(
-                "INSERT INTO sweep_points (job_id, point_index, attempt, data) \
-                 SELECT v.column1, v.column2, v.column3, v.column4 FROM (",
-            );
-            q.push_values(chunk, |mut row, p| {
-                row.push_bind(p.job_id)
-                    .push_bind(p.index)
-                    .push_bind(p.attempt)
-                    .push_bind(p.data);
-            });
-            q.push(
-                ") AS v JOIN jobs ON jobs.id = v.column1 AND jobs.attempts = v.column3 \
-                 AND jobs.status = 'running' WHERE true ON CONFLICT (job_id, point_index) DO NOTHING",
-            );
-            q.build().execute(&mut *tx).await?;
-        }
-        for chunk in progress.chunks(PROGRESS_CHUNK) {
-            let mut q = QueryBuilder::<Sqlite>::new(
-                "UPDATE jobs SET progress_done = v.column3, progress_total = v.column4 FROM (",
-            );
-            q.push_values(chunk, |mut row, u| {
-                row.push_bind(u.job_id)
-                    .push_bind(u.attempt)
-                    .push_bind(u.done)
-                    .push_bind(u.total);
-            });
-            q.push(") AS v WHERE jobs.id = v.column1 AND jobs.attempts = v.column2 AND jobs.status = 'running'");
-            q.build().execute(&mut *tx).await?;
-        }
-        tx.commit().await?;
-        Ok(())
+        on_backend!(self, s => s.record_progress(points, progress, now).await)
     }
 
     /// The saved points of a sweep, by index.
     pub async fn sweep_points(&self, id: &str) -> Result<Vec<(i64, String)>, StoreError> {
-        Ok(sqlx::query_as(
-            "SELECT point_index, data FROM sweep_points WHERE job_id = ? ORDER BY point_index",
-        )
-        .bind(id)
-        .fetch_all(&self.reader)
-        .await?)
+        on_backend!(self, s => s.sweep_points(id).await)
     }
 
     /// The attempt that computed each saved point of a sweep.
     pub async fn sweep_point_attempts(&self, id: &str) -> Result<Vec<(i64, i64)>, StoreError> {
-        Ok(sqlx::query_as(
-            "SELECT point_index, attempt FROM sweep_points WHERE job_id = ? ORDER BY point_index",
-        )
-        .bind(id)
-        .fetch_all(&self.reader)
-        .await?)
+        on_backend!(self, s => s.sweep_point_attempts(id).await)
     }
 
     /// Completes an attempt with its result; false if the attempt no
@@ -811,45 +549,7 @@ impl Store {
         success: &Success,
         now: i64,
     ) -> Result<bool, StoreError> {
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let n = sqlx::query(
-            "UPDATE jobs SET status = 'succeeded', finished_at = ?, progress_done = progress_total, \
-                 lease_expires_at = NULL, error = NULL, wall_time_us = ?, points_restored = ?, points_computed = ? \
-             WHERE id = ? AND attempts = ? AND status = 'running'",
-        )
-        .bind(now)
-        .bind(success.wall_time_us)
-        .bind(success.points_restored)
-        .bind(success.points_computed)
-        .bind(id)
-        .bind(attempt)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        if n == 1 {
-            let r = &success.result;
-            sqlx::query(
-                "INSERT INTO results (job_id, encoding, size, sha256, data) VALUES (?, ?, ?, ?, ?) \
-                 ON CONFLICT (job_id) DO UPDATE SET encoding = excluded.encoding, size = excluded.size, \
-                     sha256 = excluded.sha256, data = excluded.data",
-            )
-            .bind(id)
-            .bind(r.encoding)
-            .bind(r.size)
-            .bind(&r.sha256)
-            .bind(&r.data)
-            .execute(&mut *tx)
-            .await?;
-            if success.points_computed.is_some() {
-                // A sweep's checkpoint has served its purpose.
-                sqlx::query("DELETE FROM sweep_points WHERE job_id = ?")
-                    .bind(id)
-                    .execute(&mut *tx)
-                    .await?;
-            }
-        }
-        tx.commit().await?;
-        Ok(n == 1)
+        on_backend!(self, s => s.complete_succeeded(id, attempt, success, now).await)
     }
 
     /// Fails an attempt for good (an invalid spec, a failed computation).
@@ -860,20 +560,7 @@ impl Store {
         problem: &str,
         now: i64,
     ) -> Result<bool, StoreError> {
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let n = sqlx::query(
-            "UPDATE jobs SET status = 'failed', finished_at = ?, lease_expires_at = NULL, error = ? \
-             WHERE id = ? AND attempts = ? AND status = 'running'",
-        )
-        .bind(now)
-        .bind(problem)
-        .bind(id)
-        .bind(attempt)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        tx.commit().await?;
-        Ok(n == 1)
+        on_backend!(self, s => s.complete_failed(id, attempt, problem, now).await)
     }
 
     /// Ends an attempt that failed through no fault of the job (a panic, a
@@ -886,45 +573,61 @@ impl Store {
         problem: &str,
         now: i64,
     ) -> Result<Release, StoreError> {
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let status: Option<JobStatus> = sqlx::query_scalar(
-            "UPDATE jobs SET \
-                 status = CASE WHEN attempts >= ?1 THEN 'failed' ELSE 'queued' END, \
-                 finished_at = CASE WHEN attempts >= ?1 THEN ?2 ELSE NULL END, \
-                 error = CASE WHEN attempts >= ?1 THEN ?3 ELSE NULL END, \
-                 started_at = CASE WHEN attempts >= ?1 THEN started_at ELSE NULL END, \
-                 lease_expires_at = NULL \
-             WHERE id = ?4 AND attempts = ?5 AND status = 'running' RETURNING status",
-        )
-        .bind(i64::from(max_attempts))
-        .bind(now)
-        .bind(problem)
-        .bind(id)
-        .bind(attempt)
-        .fetch_optional(&mut *tx)
-        .await?;
-        tx.commit().await?;
-        Ok(match status {
-            Some(JobStatus::Queued) => Release::Requeued,
-            Some(_) => Release::Failed,
-            None => Release::Stale,
-        })
+        on_backend!(self, s => s.release_failed_attempt(id, attempt, max_attempts, problem, now).await)
     }
 
     /// Puts back an attempt interrupted by a shutdown without counting it.
-    pub async fn requeue_interrupted(&self, id: &str, attempt: i64) -> Result<bool, StoreError> {
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let n = sqlx::query(
-            "UPDATE jobs SET status = 'queued', attempts = attempts - 1, started_at = NULL, lease_expires_at = NULL \
-             WHERE id = ? AND attempts = ? AND status = 'running'",
-        )
-        .bind(id)
-        .bind(attempt)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        tx.commit().await?;
-        Ok(n == 1)
+    pub async fn requeue_interrupted(
+        &self,
+        id: &str,
+        attempt: i64,
+        now: i64,
+    ) -> Result<bool, StoreError> {
+        on_backend!(self, s => s.requeue_interrupted(id, attempt, now).await)
+    }
+
+    /// Enters this server among the database's live servers (PostgreSQL: a
+    /// heartbeat row and a session lock that dies with the process; SQLite
+    /// keeps a lock file instead, see [`crate::instance`]).
+    pub async fn register_server(&self, now: i64, until: i64) -> Result<(), StoreError> {
+        match &self.inner {
+            Inner::Sqlite(_) => Err(StoreError::Unsupported("a table of live servers")),
+            Inner::Postgres(s) => s.register_server(now, until).await,
+        }
+    }
+
+    /// Leaves the live servers (at a clean shutdown).
+    pub async fn deregister_server(&self) -> Result<(), StoreError> {
+        match &self.inner {
+            Inner::Sqlite(_) => Err(StoreError::Unsupported("a table of live servers")),
+            Inner::Postgres(s) => s.deregister_server().await,
+        }
+    }
+
+    /// Ids of the servers the database counts as alive now.
+    pub async fn live_servers(&self, now: i64) -> Result<Vec<String>, StoreError> {
+        match &self.inner {
+            Inner::Sqlite(_) => Err(StoreError::Unsupported("a table of live servers")),
+            Inner::Postgres(s) => s.live_servers(now).await,
+        }
+    }
+
+    /// Sends payloads to every server listening on this database
+    /// (PostgreSQL NOTIFY; a hint only, receivers also poll).
+    pub async fn publish(&self, payloads: &[String]) -> Result<(), StoreError> {
+        match &self.inner {
+            Inner::Sqlite(_) => Err(StoreError::Unsupported("notifications")),
+            Inner::Postgres(s) => s.publish(payloads).await,
+        }
+    }
+
+    /// Starts listening for published payloads; the receiver also gets a
+    /// [`Notice::Gap`] after every lost and restored connection.
+    pub async fn listen(&self) -> Result<tokio::sync::mpsc::Receiver<Notice>, StoreError> {
+        match &self.inner {
+            Inner::Sqlite(_) => Err(StoreError::Unsupported("notifications")),
+            Inner::Postgres(s) => s.listen().await,
+        }
     }
 }
 

@@ -16,11 +16,26 @@ use std::io::{Read, Write};
 pub const COMPRESS_ABOVE: usize = 64 * 1024;
 
 /// How the bytes of a stored result are encoded.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, sqlx::Type)]
-#[sqlx(type_name = "TEXT", rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Encoding {
     Identity,
     Gzip,
+}
+
+impl Encoding {
+    /// The name stored in the `encoding` column.
+    pub fn name(self) -> &'static str {
+        match self {
+            Encoding::Identity => "identity",
+            Encoding::Gzip => "gzip",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Encoding> {
+        [Encoding::Identity, Encoding::Gzip]
+            .into_iter()
+            .find(|e| e.name() == name)
+    }
 }
 
 /// A result as it is stored.

@@ -1,15 +1,115 @@
-//! Every statement of the store against a real SQLite file: the queue's
-//! claim order, fencing by attempt, lease expiry, idempotency, pagination.
+//! The store conformance suite: every test runs against both backends, a
+//! real SQLite file and a real PostgreSQL database (never a mock), from one
+//! source. Each test is written once against [`Store`] and instantiated per
+//! backend by [`suite!`], each on a database of its own; a test branches on
+//! the backend only where a capability differs, and then asserts the exact
+//! `Unsupported` error. Times are passed in (`now` in every lease-related
+//! call), so leases expire by the test's clock, not the wall's.
 
 use super::*;
+use std::collections::HashSet;
 
-async fn store() -> (tempfile::TempDir, Store) {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let options = crate::config::database_options(dir.path().join("t.db").to_str().expect("utf-8"))
-        .expect("options");
-    let store = Store::open(options, 2).await.expect("opens");
-    (dir, store)
+#[path = "../../../tests/support/postgres.rs"]
+#[expect(
+    dead_code,
+    reason = "the private clusters are for the black-box outage test"
+)]
+mod harness;
+
+/// A store on a fresh database, and what it takes to open it again.
+struct Fixture {
+    store: Store,
+    database: Database,
+    _dir: Option<tempfile::TempDir>,
+    _pg: Option<harness::TestDatabase>,
 }
+
+impl Fixture {
+    async fn sqlite() -> Option<Fixture> {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let (database, _) =
+            crate::config::database(dir.path().join("t.db").to_str().expect("utf-8"))
+                .expect("options");
+        let store = Store::open(&database, options()).await.expect("opens");
+        Some(Fixture {
+            store,
+            database,
+            _dir: Some(dir),
+            _pg: None,
+        })
+    }
+
+    async fn postgres() -> Option<Fixture> {
+        let cluster = harness::Cluster::shared()?;
+        let db = cluster.database().await;
+        let (database, _) = crate::config::database(&db.url).expect("options");
+        let store = Store::open(&database, options()).await.expect("opens");
+        Some(Fixture {
+            store,
+            database,
+            _dir: None,
+            _pg: Some(db),
+        })
+    }
+
+    /// A second handle on the same database (a restart, or another server).
+    async fn open_again(&self) -> Store {
+        Store::open(&self.database, options())
+            .await
+            .expect("reopens")
+    }
+}
+
+fn options() -> OpenOptions {
+    OpenOptions {
+        connections: 4,
+        acquire_timeout: Duration::from_secs(10),
+    }
+}
+
+/// Instantiates each named test once per backend.
+macro_rules! suite {
+    ($($name:ident),* $(,)?) => {
+        mod sqlite {
+            $(
+                #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+                async fn $name() {
+                    let fixture = super::Fixture::sqlite().await.expect("SQLite is embedded");
+                    super::$name(fixture).await;
+                }
+            )*
+        }
+        mod postgres {
+            $(
+                #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+                async fn $name() {
+                    // None: no PostgreSQL, and the harness said so (or failed under CI).
+                    if let Some(fixture) = super::Fixture::postgres().await {
+                        super::$name(fixture).await;
+                    }
+                }
+            )*
+        }
+    };
+}
+
+suite!(
+    insert_get_and_reopen,
+    idempotency_keys_replay_or_conflict,
+    a_burst_of_submissions_with_shared_keys_is_one_job_per_key,
+    claims_oldest_first_and_fences_completion,
+    concurrent_claims_take_each_job_once,
+    heartbeats_renew_only_held_leases_and_expired_ones_are_requeued,
+    writes_of_an_attempt_whose_lease_ran_out_are_refused,
+    progress_and_points_are_fenced_and_cleared_on_success,
+    failed_attempts_are_retried_until_the_budget_is_spent,
+    interrupted_attempts_go_back_uncounted,
+    cancel_and_delete_follow_the_status,
+    deletions_are_counted_for_every_handle,
+    cancelling_a_running_job_fences_its_attempt,
+    lists_paginate_newest_first_and_filter,
+    live_servers_and_notifications,
+);
 
 fn job(id: &str, hash: &str, key: Option<&str>) -> NewJob {
     NewJob {
@@ -38,9 +138,8 @@ fn success(body: &[u8]) -> Success {
     }
 }
 
-#[tokio::test]
-async fn insert_get_and_reopen() {
-    let (dir, store) = store().await;
+async fn insert_get_and_reopen(fixture: Fixture) {
+    let store = &fixture.store;
     let row = created(
         store
             .insert_job(job("a", "h1", None), 10)
@@ -68,27 +167,26 @@ async fn insert_get_and_reopen() {
             .contains(r#""tag":"a""#)
     );
     store.ping().await.expect("ping");
-    // Both checkpoint statements (the background task runs them too).
-    store
-        .checkpoint(0)
-        .await
-        .expect("passive and restart checkpoints");
-    store
-        .checkpoint(i64::MAX)
-        .await
-        .expect("passive checkpoint");
+    if let Some(sqlite) = store.as_sqlite() {
+        // Both checkpoint statements (the background task runs them too).
+        sqlite
+            .checkpoint(0)
+            .await
+            .expect("passive and restart checkpoints");
+        sqlite
+            .checkpoint(i64::MAX)
+            .await
+            .expect("passive checkpoint");
+    }
     assert!(store.get_job("a").await.expect("get").is_some());
     store.close().await;
     // Durable across a reopen, and migrations run only once.
-    let options = crate::config::database_options(dir.path().join("t.db").to_str().expect("utf-8"))
-        .expect("options");
-    let again = Store::open(options, 1).await.expect("reopens");
+    let again = fixture.open_again().await;
     assert_eq!(again.get_job("a").await.expect("get"), Some(row));
 }
 
-#[tokio::test]
-async fn idempotency_keys_replay_or_conflict() {
-    let (_dir, store) = store().await;
+async fn idempotency_keys_replay_or_conflict(fixture: Fixture) {
+    let store = &fixture.store;
     let first = created(
         store
             .insert_job(job("a", "h1", Some("k")), 1)
@@ -114,9 +212,8 @@ async fn idempotency_keys_replay_or_conflict() {
     );
 }
 
-#[tokio::test]
-async fn claims_oldest_first_and_fences_completion() {
-    let (_dir, store) = store().await;
+async fn claims_oldest_first_and_fences_completion(fixture: Fixture) {
+    let store = &fixture.store;
     for (i, id) in ["a", "b"].iter().enumerate() {
         created(
             store
@@ -125,15 +222,15 @@ async fn claims_oldest_first_and_fences_completion() {
                 .expect("insert"),
         );
     }
-    let a = store.claim(100, 200).await.expect("claim").expect("a job");
+    let a = store.claim(100, 1000).await.expect("claim").expect("a job");
     assert_eq!(
         (a.id.as_str(), a.attempts, a.kind.as_str()),
         ("a", 1, "analyze")
     );
-    let b = store.claim(100, 200).await.expect("claim").expect("b job");
+    let b = store.claim(100, 1000).await.expect("claim").expect("b job");
     assert_eq!(b.id, "b");
     assert_eq!(
-        store.claim(100, 200).await.expect("claim"),
+        store.claim(100, 1000).await.expect("claim"),
         None,
         "queue empty"
     );
@@ -194,9 +291,8 @@ async fn claims_oldest_first_and_fences_completion() {
     assert_eq!(store.result_meta("b").await.expect("meta"), None);
 }
 
-#[tokio::test]
-async fn heartbeats_renew_only_held_leases_and_expired_ones_are_requeued() {
-    let (_dir, store) = store().await;
+async fn heartbeats_renew_only_held_leases_and_expired_ones_are_requeued(fixture: Fixture) {
+    let store = &fixture.store;
     created(
         store
             .insert_job(job("a", "h", None), 1)
@@ -255,9 +351,8 @@ async fn heartbeats_renew_only_held_leases_and_expired_ones_are_requeued() {
     );
 }
 
-#[tokio::test]
-async fn progress_and_points_are_fenced_and_cleared_on_success() {
-    let (_dir, store) = store().await;
+async fn progress_and_points_are_fenced_and_cleared_on_success(fixture: Fixture) {
+    let store = &fixture.store;
     created(
         store
             .insert_job(job("s", "h", None), 1)
@@ -306,7 +401,7 @@ async fn progress_and_points_are_fenced_and_cleared_on_success() {
         },
     ];
     store
-        .record_progress(&points, &progress)
+        .record_progress(&points, &progress, 2)
         .await
         .expect("record");
     assert_eq!(
@@ -331,9 +426,8 @@ async fn progress_and_points_are_fenced_and_cleared_on_success() {
     );
 }
 
-#[tokio::test]
-async fn failed_attempts_are_retried_until_the_budget_is_spent() {
-    let (_dir, store) = store().await;
+async fn failed_attempts_are_retried_until_the_budget_is_spent(fixture: Fixture) {
+    let store = &fixture.store;
     created(
         store
             .insert_job(job("p", "h", None), 1)
@@ -376,9 +470,8 @@ async fn failed_attempts_are_retried_until_the_budget_is_spent() {
     );
 }
 
-#[tokio::test]
-async fn interrupted_attempts_go_back_uncounted() {
-    let (_dir, store) = store().await;
+async fn interrupted_attempts_go_back_uncounted(fixture: Fixture) {
+    let store = &fixture.store;
     created(
         store
             .insert_job(job("i", "h", None), 1)
@@ -386,10 +479,10 @@ async fn interrupted_attempts_go_back_uncounted() {
             .expect("insert"),
     );
     let claimed = store.claim(1, 100).await.expect("claim").expect("i");
-    assert!(!store.requeue_interrupted("i", 5).await.expect("requeue"));
+    assert!(!store.requeue_interrupted("i", 5, 2).await.expect("requeue"));
     assert!(
         store
-            .requeue_interrupted("i", claimed.attempts)
+            .requeue_interrupted("i", claimed.attempts, 2)
             .await
             .expect("requeue")
     );
@@ -397,9 +490,8 @@ async fn interrupted_attempts_go_back_uncounted() {
     assert_eq!((row.status, row.attempts), (JobStatus::Queued, 0));
 }
 
-#[tokio::test]
-async fn cancel_and_delete_follow_the_status() {
-    let (_dir, store) = store().await;
+async fn cancel_and_delete_follow_the_status(fixture: Fixture) {
+    let store = &fixture.store;
     created(
         store
             .insert_job(job("q", "h", None), 1)
@@ -456,9 +548,8 @@ async fn cancel_and_delete_follow_the_status() {
     );
 }
 
-#[tokio::test]
-async fn cancelling_a_running_job_fences_its_attempt() {
-    let (_dir, store) = store().await;
+async fn cancelling_a_running_job_fences_its_attempt(fixture: Fixture) {
+    let store = &fixture.store;
     created(
         store
             .insert_job(job("c", "h", None), 1)
@@ -489,9 +580,8 @@ async fn cancelling_a_running_job_fences_its_attempt() {
     );
 }
 
-#[tokio::test]
-async fn lists_paginate_newest_first_and_filter() {
-    let (_dir, store) = store().await;
+async fn lists_paginate_newest_first_and_filter(fixture: Fixture) {
+    let store = &fixture.store;
     // Equal timestamps exercise the id tie-break of the keyset.
     for i in 0..7 {
         let mut j = job(
@@ -572,4 +662,335 @@ async fn lists_paginate_newest_first_and_filter() {
         Some("j0".into())
     );
     assert_eq!(store.find_succeeded("odd").await.expect("find"), None);
+}
+
+async fn a_burst_of_submissions_with_shared_keys_is_one_job_per_key(fixture: Fixture) {
+    // Two handles (two servers on PostgreSQL, two processes' worth of
+    // pools on SQLite) submit the same keys at once: one job per key.
+    let other = fixture.open_again().await;
+    let stores = [fixture.store.clone(), other];
+    let mut tasks = tokio::task::JoinSet::new();
+    for n in 0..64 {
+        let store = stores[n % 2].clone();
+        tasks.spawn(async move {
+            let key = format!("k{}", n % 8);
+            store
+                .insert_job(job(&format!("id{n:03}"), "same", Some(&key)), n as i64)
+                .await
+                .expect("insert")
+        });
+    }
+    let mut ids = HashSet::new();
+    let mut answered = 0;
+    while let Some(outcome) = tasks.join_next().await {
+        match outcome.expect("task") {
+            Insertion::Created(row) | Insertion::Replayed(row) => ids.insert(row.id),
+            Insertion::KeyConflict => panic!("same spec, same key: never a conflict"),
+        };
+        answered += 1;
+    }
+    assert_eq!(answered, 64);
+    assert_eq!(ids.len(), 8, "one job per key: {ids:?}");
+    let all = fixture
+        .store
+        .list_jobs(&ListQuery {
+            limit: 100,
+            ..ListQuery::default()
+        })
+        .await
+        .expect("list");
+    assert_eq!(all.len(), 8);
+    // A different spec under a taken key, from the other handle.
+    assert_eq!(
+        stores[1]
+            .insert_job(job("late", "different", Some("k3")), 100)
+            .await
+            .expect("insert"),
+        Insertion::KeyConflict
+    );
+}
+
+async fn concurrent_claims_take_each_job_once(fixture: Fixture) {
+    const JOBS: usize = 40;
+    for i in 0..JOBS {
+        created(
+            fixture
+                .store
+                .insert_job(job(&format!("c{i:02}"), "h", None), i as i64)
+                .await
+                .expect("insert"),
+        );
+    }
+    let other = fixture.open_again().await;
+    let stores = [fixture.store.clone(), other];
+    let mut tasks = tokio::task::JoinSet::new();
+    for claimer in 0..8 {
+        let store = stores[claimer % 2].clone();
+        tasks.spawn(async move {
+            let mut mine = Vec::new();
+            while let Some(claimed) = store.claim(1_000, 100_000).await.expect("claim") {
+                assert_eq!(claimed.attempts, 1);
+                mine.push(claimed.id);
+            }
+            mine
+        });
+    }
+    let mut seen = HashSet::new();
+    while let Some(mine) = tasks.join_next().await {
+        for id in mine.expect("task") {
+            assert!(seen.insert(id.clone()), "{id} claimed twice");
+        }
+    }
+    assert_eq!(seen.len(), JOBS, "every job claimed");
+}
+
+async fn writes_of_an_attempt_whose_lease_ran_out_are_refused(fixture: Fixture) {
+    let store = &fixture.store;
+    created(
+        store
+            .insert_job(job("l", "h", None), 1)
+            .await
+            .expect("insert"),
+    );
+    let l = store.claim(10, 20).await.expect("claim").expect("l");
+    // Nobody reaped it yet, but the lease is over at 21: every write of
+    // the attempt is refused, as after a requeue.
+    assert_eq!(
+        store
+            .heartbeat(&[("l", l.attempts)], 21, 100)
+            .await
+            .expect("heartbeat"),
+        vec![false]
+    );
+    store
+        .record_progress(
+            &[PointRecord {
+                job_id: "l",
+                attempt: l.attempts,
+                index: 0,
+                data: "{}",
+            }],
+            &[ProgressUpdate {
+                job_id: "l",
+                attempt: l.attempts,
+                done: 1,
+                total: 1,
+            }],
+            21,
+        )
+        .await
+        .expect("record");
+    assert!(store.sweep_points("l").await.expect("points").is_empty());
+    assert_eq!(
+        store
+            .get_job("l")
+            .await
+            .expect("get")
+            .expect("row")
+            .progress_done,
+        0
+    );
+    assert!(
+        !store
+            .complete_succeeded("l", l.attempts, &success(b"{}"), 21)
+            .await
+            .expect("complete")
+    );
+    assert!(
+        !store
+            .complete_failed("l", l.attempts, "{}", 21)
+            .await
+            .expect("fail")
+    );
+    assert_eq!(
+        store
+            .release_failed_attempt("l", l.attempts, 3, "{}", 21)
+            .await
+            .expect("release"),
+        Release::Stale
+    );
+    assert!(
+        !store
+            .requeue_interrupted("l", l.attempts, 21)
+            .await
+            .expect("requeue")
+    );
+    // At the lease's last microsecond the attempt still holds the job.
+    assert!(
+        store
+            .complete_succeeded("l", l.attempts, &success(b"{}"), 20)
+            .await
+            .expect("complete")
+    );
+}
+
+async fn deletions_are_counted_for_every_handle(fixture: Fixture) {
+    let store = &fixture.store;
+    let other = fixture.open_again().await;
+    assert_eq!(store.deletions().await.expect("count"), 0);
+    for id in ["d1", "d2"] {
+        created(
+            store
+                .insert_job(job(id, "h", None), 1)
+                .await
+                .expect("insert"),
+        );
+        let c = store.claim(2, 100).await.expect("claim").expect("job");
+        assert!(
+            store
+                .complete_succeeded(&c.id, c.attempts, &success(b"{}"), 3)
+                .await
+                .expect("complete")
+        );
+    }
+    assert_eq!(
+        store.delete_job("d1").await.expect("delete"),
+        Deletion::Deleted
+    );
+    assert_eq!(other.deletions().await.expect("count"), 1);
+    assert_eq!(
+        other.delete_job("d1").await.expect("delete"),
+        Deletion::NotFound
+    );
+    assert_eq!(
+        other.delete_job("d2").await.expect("delete"),
+        Deletion::Deleted
+    );
+    assert_eq!(
+        store.deletions().await.expect("count"),
+        2,
+        "seen from the other handle"
+    );
+}
+
+async fn live_servers_and_notifications(fixture: Fixture) {
+    let store = &fixture.store;
+    if store.backend() == Backend::Sqlite {
+        // SQLite has neither: a lock file tells who is alive, and the
+        // servers of one file have no channel between them.
+        assert!(matches!(
+            store.register_server(1, 2).await,
+            Err(StoreError::Unsupported("a table of live servers"))
+        ));
+        assert!(matches!(
+            store.live_servers(1).await,
+            Err(StoreError::Unsupported("a table of live servers"))
+        ));
+        assert!(matches!(
+            store.publish(&["x".into()]).await,
+            Err(StoreError::Unsupported("notifications"))
+        ));
+        assert!(matches!(
+            store.listen().await,
+            Err(StoreError::Unsupported("notifications"))
+        ));
+        return;
+    }
+    let now = now_micros();
+    let lease = 60_000_000;
+    // Notifications reach every listener, the sender's own included.
+    let mut heard = store.listen().await.expect("listen");
+    let other = fixture.open_again().await;
+    other
+        .publish(&["one".into(), "two".into()])
+        .await
+        .expect("publish");
+    for expected in ["one", "two"] {
+        let notice = tokio::time::timeout(Duration::from_secs(10), heard.recv())
+            .await
+            .expect("in time")
+            .expect("a notice");
+        assert_eq!(notice, Notice::Payload(expected.into()));
+    }
+
+    // Two live servers; each claims a job.
+    store
+        .register_server(now, now + lease)
+        .await
+        .expect("register");
+    other
+        .register_server(now, now + lease)
+        .await
+        .expect("register");
+    assert_eq!(store.live_servers(now).await.expect("live").len(), 2);
+    for id in ["mine", "theirs"] {
+        created(
+            store
+                .insert_job(job(id, "h", None), 1)
+                .await
+                .expect("insert"),
+        );
+    }
+    let mine = store
+        .claim(now, now + lease)
+        .await
+        .expect("claim")
+        .expect("mine");
+    let theirs = other
+        .claim(now, now + lease)
+        .await
+        .expect("claim")
+        .expect("theirs");
+    assert_eq!((mine.id.as_str(), theirs.id.as_str()), ("mine", "theirs"));
+    // Nothing is reaped while both live and their leases hold.
+    assert_eq!(
+        store.requeue_expired(now, 3, "{}").await.expect("reap"),
+        Expired::default()
+    );
+    // The other server dies without leaving: its session lock goes with
+    // its connections, and its job is requeued at once, lease or not.
+    other.close().await;
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    let expired = loop {
+        let expired = store.requeue_expired(now, 3, "{}").await.expect("reap");
+        if !expired.requeued.is_empty() || std::time::Instant::now() > deadline {
+            break expired;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_eq!(expired.requeued, ["theirs"]);
+    assert_eq!(store.live_servers(now).await.expect("live").len(), 1);
+    assert_eq!(
+        store
+            .get_job("mine")
+            .await
+            .expect("get")
+            .expect("row")
+            .status,
+        JobStatus::Running,
+        "a live server's job stays"
+    );
+    // A server whose heartbeat row expired is dead too, lock or not.
+    assert!(
+        store
+            .live_servers(now + lease + 1)
+            .await
+            .expect("live")
+            .is_empty()
+    );
+    // A clean exit leaves the table; what it still ran goes back at once.
+    store.deregister_server().await.expect("leave");
+    let expired = store.requeue_expired(now, 3, "{}").await.expect("reap");
+    assert_eq!(expired.requeued, ["mine"]);
+}
+
+#[test]
+fn migrations_are_numbered_alike_on_both_backends() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../migrations");
+    let numbers = |backend: &str| -> Vec<String> {
+        let mut names: Vec<String> = std::fs::read_dir(root.join(backend))
+            .expect("migrations folder")
+            .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".sql"))
+            .collect();
+        names.sort();
+        names
+    };
+    let sqlite = numbers("sqlite");
+    assert!(!sqlite.is_empty());
+    assert_eq!(
+        sqlite,
+        numbers("postgres"),
+        "every migration exists under one number and name on both backends"
+    );
 }

@@ -1,0 +1,164 @@
+//! What the servers sharing one PostgreSQL database tell each other.
+//!
+//! Every change a server's event hub publishes (a job queued, started,
+//! making progress, finished or requeued) is sent on the database's
+//! notification channel, packed many to a payload, and every other server
+//! feeds it to its own hub. That gives three things at once: event streams
+//! on any server show jobs running on any other; a queued job wakes idle
+//! dispatchers everywhere, not only the submitter's; and a job cancelled
+//! through one server stops within moments on the one running it.
+//!
+//! All of it is a hint. A lost notification delays, never loses, anything:
+//! dispatchers poll the queue (`--poll-seconds`), a cancelled attempt finds
+//! itself fenced out at its next heartbeat, and streams resync from the
+//! store on a gap and poll their job (see `api::events`).
+
+use crate::dispatch::Dispatcher;
+use crate::events::{Change, Relayed};
+use crate::store::{JobStatus, Notice, Store, StoreError};
+use serde::{Deserialize, Serialize};
+use std::time::Duration;
+use tokio::sync::mpsc;
+
+/// PostgreSQL takes payloads under 8000 bytes.
+const MAX_PAYLOAD: usize = 7900;
+
+/// Changes sent in one round at most.
+const BATCH: usize = 512;
+
+#[derive(Debug, Serialize, Deserialize)]
+struct Payload {
+    /// The sending process, so that it skips its own payloads.
+    origin: String,
+    changes: Vec<Relayed>,
+}
+
+/// Starts relaying between this server's hub and the others'.
+pub async fn start(store: &Store, dispatcher: &Dispatcher) -> Result<(), StoreError> {
+    let notices = store.listen().await?;
+    let origin = uuid::Uuid::now_v7().hyphenated().to_string();
+    let (tx, rx) = mpsc::unbounded_channel();
+    dispatcher.events().relay_to(tx);
+    tokio::spawn(send(store.clone(), origin.clone(), rx));
+    tokio::spawn(receive(dispatcher.clone(), origin, notices));
+    Ok(())
+}
+
+/// Packs changes into payloads of at most [`MAX_PAYLOAD`] bytes.
+fn pack(origin: &str, changes: Vec<Relayed>) -> Vec<String> {
+    let mut payloads = Vec::new();
+    let mut current: Vec<Relayed> = Vec::new();
+    let mut size = 0;
+    let encode = |changes: Vec<Relayed>| {
+        serde_json::to_string(&Payload {
+            origin: origin.to_owned(),
+            changes,
+        })
+        .unwrap_or_default()
+    };
+    for mut change in changes {
+        let mut length = serde_json::to_string(&change).map_or(0, |s| s.len()) + 1;
+        if length + origin.len() + 40 > MAX_PAYLOAD {
+            // A huge stored problem: the receiver reads it from the store.
+            change.error = None;
+            length = serde_json::to_string(&change).map_or(0, |s| s.len()) + 1;
+        }
+        if size + length + origin.len() + 40 > MAX_PAYLOAD && !current.is_empty() {
+            payloads.push(encode(std::mem::take(&mut current)));
+            size = 0;
+        }
+        size += length;
+        current.push(change);
+    }
+    if !current.is_empty() {
+        payloads.push(encode(current));
+    }
+    payloads
+}
+
+async fn send(store: Store, origin: String, mut rx: mpsc::UnboundedReceiver<Relayed>) {
+    let mut batch = Vec::with_capacity(BATCH);
+    while rx.recv_many(&mut batch, BATCH).await > 0 {
+        let payloads = pack(&origin, std::mem::take(&mut batch));
+        for attempt in 0..3 {
+            match store.publish(&payloads).await {
+                Ok(()) => break,
+                Err(e) => {
+                    tracing::debug!(error = %e, attempt, "could not notify the other servers");
+                    tokio::time::sleep(Duration::from_millis(100 << attempt)).await;
+                }
+            }
+        }
+    }
+}
+
+async fn receive(dispatcher: Dispatcher, origin: String, mut notices: mpsc::Receiver<Notice>) {
+    let hub = dispatcher.events().clone();
+    while let Some(notice) = notices.recv().await {
+        let payload = match notice {
+            Notice::Payload(text) => text,
+            Notice::Gap => {
+                hub.gap();
+                dispatcher.wake();
+                continue;
+            }
+        };
+        let Ok(payload) = serde_json::from_str::<Payload>(&payload) else {
+            tracing::debug!("ignoring a notification that is not chaoslab's");
+            continue;
+        };
+        if payload.origin == origin {
+            continue;
+        }
+        for relayed in &payload.changes {
+            hub.apply_remote(relayed);
+            match relayed.change {
+                Change::Created { .. } | Change::Requeued => dispatcher.wake(),
+                Change::Finished {
+                    status: JobStatus::Cancelled,
+                } => dispatcher.cancel(&relayed.job),
+                _ => {}
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn payloads_stay_under_the_limit_and_keep_every_change() {
+        let changes: Vec<Relayed> = (0..500)
+            .map(|i| Relayed {
+                job: format!("0190c0c0-0000-7000-8000-{i:012}"),
+                change: Change::Progress {
+                    attempt: 1,
+                    done: i,
+                    total: 500,
+                },
+                error: None,
+            })
+            .collect();
+        let payloads = pack("origin", changes.clone());
+        assert!(payloads.len() > 1);
+        let mut back = Vec::new();
+        for p in &payloads {
+            assert!(p.len() <= MAX_PAYLOAD, "{}", p.len());
+            let decoded: Payload = serde_json::from_str(p).expect("JSON");
+            assert_eq!(decoded.origin, "origin");
+            back.extend(decoded.changes);
+        }
+        assert_eq!(back, changes);
+        let huge = Relayed {
+            job: "j".into(),
+            change: Change::Finished {
+                status: JobStatus::Failed,
+            },
+            error: Some("x".repeat(20_000)),
+        };
+        let payloads = pack("origin", vec![huge]);
+        assert_eq!(payloads.len(), 1);
+        assert!(payloads[0].len() <= MAX_PAYLOAD);
+    }
+}
