@@ -2,7 +2,7 @@
 //! the jobs already queued.
 
 use crate::jobs::tiny_logistic;
-use crate::support::{Options, Server, assert_problem};
+use crate::support::{Backend, Options, Server, assert_problem};
 use serde_json::{Value, json};
 use std::time::Duration;
 
@@ -25,9 +25,9 @@ fn pointers(problem: &Value) -> Vec<String> {
         .collect()
 }
 
-#[tokio::test]
-async fn bad_requests_get_problems_and_queued_jobs_still_complete() {
+async fn bad_requests_get_problems_and_queued_jobs_still_complete(backend: Backend) {
     let server = Server::start(
+        backend,
         Options::default()
             .workers(1)
             .env("CHAOSLAB_TOKEN", TOKEN)
@@ -271,14 +271,13 @@ async fn bad_requests_get_problems_and_queued_jobs_still_complete() {
     );
 }
 
-#[tokio::test]
-async fn hashed_token_files_are_honoured() {
-    let dir = std::sync::Arc::new(tempfile::tempdir().expect("tempdir"));
+async fn hashed_token_files_are_honoured(backend: Backend) {
+    let dir = tempfile::tempdir().expect("tempdir");
     let file = dir.path().join("tokens");
     let digest = chaoslab_server::auth::hex(&chaoslab_server::auth::sha256(b"from-a-file"));
     std::fs::write(&file, format!("# lab dashboards\n{digest}\n")).expect("write");
-    let server = Server::start_in(
-        dir.clone(),
+    let server = Server::start(
+        backend,
         Options::default().arg("--tokens", file.to_str().expect("utf-8")),
     )
     .await;
@@ -299,3 +298,8 @@ async fn hashed_token_files_are_honoured() {
         .expect("sent");
     assert_problem(no, 401, "unauthorized").await;
 }
+
+crate::backends!(
+    bad_requests_get_problems_and_queued_jobs_still_complete,
+    hashed_token_files_are_honoured,
+);

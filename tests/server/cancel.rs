@@ -2,7 +2,7 @@
 //! takes the next job, and the aborted attempt cannot complete the job.
 
 use crate::jobs::tiny_logistic;
-use crate::support::{Options, Server, assert_problem};
+use crate::support::{Backend, Options, Server, assert_problem};
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
 
@@ -14,9 +14,8 @@ pub fn long_sweep() -> Value {
             "axes": [ { "param": "F", "from": 0.3, "to": 0.6, "count": 30 } ] })
 }
 
-#[tokio::test]
-async fn cancelling_a_running_sweep_frees_its_worker_within_a_second() {
-    let server = Server::start(Options::default().workers(1)).await;
+async fn cancelling_a_running_sweep_frees_its_worker_within_a_second(backend: Backend) {
+    let server = Server::start(backend, Options::default().workers(1)).await;
     let sweep = server.submit(&long_sweep()).await;
     server
         .wait_for(&sweep, Duration::from_secs(30), |j| {
@@ -63,11 +62,10 @@ async fn cancelling_a_running_sweep_frees_its_worker_within_a_second() {
     assert_eq!(again.status(), 200, "cancelling twice is harmless");
 }
 
-#[tokio::test]
-async fn a_quick_job_runs_beside_a_sweep_that_fills_the_pool() {
+async fn a_quick_job_runs_beside_a_sweep_that_fills_the_pool(backend: Backend) {
     // Two workers: the sweep spreads over both threads of its pool, and the
     // small job still runs at once on the other slot's pool.
-    let server = Server::start(Options::default().workers(2)).await;
+    let server = Server::start(backend, Options::default().workers(2)).await;
     let sweep = server.submit(&long_sweep()).await;
     // A finished point: both threads are inside the sweep by now.
     server
@@ -85,9 +83,8 @@ async fn a_quick_job_runs_beside_a_sweep_that_fills_the_pool() {
     assert_eq!(response.status(), 200);
 }
 
-#[tokio::test]
-async fn a_cancelled_queued_job_never_runs() {
-    let server = Server::start(Options::default().workers(1)).await;
+async fn a_cancelled_queued_job_never_runs(backend: Backend) {
+    let server = Server::start(backend, Options::default().workers(1)).await;
     let blocker = server.submit(&long_sweep()).await;
     let queued = server.submit(&tiny_logistic(3.7)).await;
     server
@@ -107,3 +104,9 @@ async fn a_cancelled_queued_job_never_runs() {
     );
     assert!(job["started_at"].is_null());
 }
+
+crate::backends!(
+    cancelling_a_running_sweep_frees_its_worker_within_a_second,
+    a_quick_job_runs_beside_a_sweep_that_fills_the_pool,
+    a_cancelled_queued_job_never_runs,
+);

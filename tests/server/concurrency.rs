@@ -2,7 +2,7 @@
 //! client ever sees a 5xx (such as a leaked "database is locked").
 
 use crate::jobs::tiny_logistic;
-use crate::support::{Options, Server};
+use crate::support::{Backend, Options, Server};
 use serde_json::Value;
 use std::collections::HashSet;
 use std::sync::Arc;
@@ -11,9 +11,8 @@ use std::time::Duration;
 const JOBS: usize = 500;
 const CLIENTS: usize = 32;
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn five_hundred_jobs_from_thirty_two_clients_run_exactly_once() {
-    let server = Arc::new(Server::start(Options::default().workers(2)).await);
+async fn five_hundred_jobs_from_thirty_two_clients_run_exactly_once(backend: Backend) {
+    let server = Arc::new(Server::start(backend, Options::default().workers(2)).await);
     let mut tasks = tokio::task::JoinSet::new();
     for client in 0..CLIENTS {
         let server = server.clone();
@@ -84,3 +83,5 @@ async fn five_hundred_jobs_from_thirty_two_clients_run_exactly_once() {
         "each job completed once"
     );
 }
+
+crate::backends!(five_hundred_jobs_from_thirty_two_clients_run_exactly_once,);

@@ -5,7 +5,7 @@
 //! a SIGTERM puts running work back in the queue without spending an
 //! attempt.
 
-use crate::support::{Options, Server, reference_result};
+use crate::support::{Backend, Options, Server, reference_result};
 use serde_json::{Value, json};
 use std::time::Duration;
 
@@ -23,8 +23,7 @@ fn short_leases(options: Options) -> Options {
         .arg("--heartbeat-seconds", "0.25")
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_sweep_killed_half_way_resumes_where_it_was() {
+async fn a_sweep_killed_half_way_resumes_where_it_was(backend: Backend) {
     let spec = crash_sweep();
     let reference = tokio::task::spawn_blocking({
         let spec = spec.clone();
@@ -32,7 +31,7 @@ async fn a_sweep_killed_half_way_resumes_where_it_was() {
     });
     // The default 30 s lease: the restarted server, alone on the database,
     // must not wait for it.
-    let mut first = Server::start(Options::default().workers(2)).await;
+    let mut first = Server::start(backend, Options::default().workers(2)).await;
     let id = first.submit(&spec).await;
     let seen = first
         .wait_for(&id, Duration::from_secs(60), |j| {
@@ -46,7 +45,7 @@ async fn a_sweep_killed_half_way_resumes_where_it_was() {
         "the sweep finished before the kill: make it longer"
     );
 
-    let second = Server::start_in(first.dir.clone(), Options::default().workers(2)).await;
+    let second = Server::start_in(first.db.clone(), Options::default().workers(2)).await;
     // Well under the lease: the orphan went back to the queue at start-up.
     let job = second.finish(&id, Duration::from_secs(20)).await;
     assert_eq!(job["status"], "succeeded", "{job}");
@@ -76,11 +75,10 @@ async fn a_sweep_killed_half_way_resumes_where_it_was() {
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_server_beside_one_that_dies_takes_its_sweep_over() {
+async fn a_server_beside_one_that_dies_takes_its_sweep_over(backend: Backend) {
     let spec = crash_sweep();
-    let a = Server::start(short_leases(Options::default().workers(1))).await;
-    let b = Server::start_in(a.dir.clone(), short_leases(Options::default().workers(1))).await;
+    let a = Server::start(backend, short_leases(Options::default().workers(1))).await;
+    let b = Server::start_in(a.db.clone(), short_leases(Options::default().workers(1))).await;
     let id = a.submit(&spec).await;
     a.wait_for(&id, Duration::from_secs(60), |j| {
         j["progress"]["done"].as_i64().is_some_and(|d| d >= 2)
@@ -109,9 +107,8 @@ async fn a_server_beside_one_that_dies_takes_its_sweep_over() {
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn sigterm_requeues_running_work_without_spending_an_attempt() {
-    let mut first = Server::start(short_leases(Options::default().workers(1))).await;
+async fn sigterm_requeues_running_work_without_spending_an_attempt(backend: Backend) {
+    let mut first = Server::start(backend, short_leases(Options::default().workers(1))).await;
     let id = first.submit(&crash_sweep()).await;
     first
         .wait_for(&id, Duration::from_secs(60), |j| {
@@ -132,7 +129,7 @@ async fn sigterm_requeues_running_work_without_spending_an_attempt() {
         first.log_text()
     );
 
-    let second = Server::start_in(first.dir.clone(), Options::default().workers(2)).await;
+    let second = Server::start_in(first.db.clone(), Options::default().workers(2)).await;
     let queued = second.job(&id).await;
     assert!(
         matches!(
@@ -151,3 +148,9 @@ async fn sigterm_requeues_running_work_without_spending_an_attempt() {
             >= 1
     );
 }
+
+crate::backends!(
+    a_sweep_killed_half_way_resumes_where_it_was,
+    a_server_beside_one_that_dies_takes_its_sweep_over,
+    sigterm_requeues_running_work_without_spending_an_attempt,
+);

@@ -7,7 +7,7 @@
 
 use crate::cancel::long_sweep;
 use crate::jobs::tiny_logistic;
-use crate::support::{Options, Server, assert_problem};
+use crate::support::{Backend, Options, Server, assert_problem};
 use serde_json::{Value, json};
 use std::time::Duration;
 
@@ -134,9 +134,9 @@ fn ids(events: &[SseEvent]) -> Vec<u64> {
     events.iter().filter_map(|e| e.id).collect()
 }
 
-#[tokio::test]
-async fn progress_arrives_in_order_and_a_resumed_stream_misses_nothing() {
+async fn progress_arrives_in_order_and_a_resumed_stream_misses_nothing(backend: Backend) {
     let server = Server::start(
+        backend,
         Options::default()
             .workers(1)
             .arg("--sse-keep-alive-seconds", "0.2"),
@@ -239,9 +239,8 @@ async fn progress_arrives_in_order_and_a_resumed_stream_misses_nothing() {
     );
 }
 
-#[tokio::test]
-async fn the_global_stream_follows_every_job_resyncs_and_ends_at_shutdown() {
-    let mut server = Server::start(Options::default()).await;
+async fn the_global_stream_follows_every_job_resyncs_and_ends_at_shutdown(backend: Backend) {
+    let mut server = Server::start(backend, Options::default()).await;
     let mut all = Stream::open(&server, "/v1/events", None).await;
     let id = server.submit(&tiny_logistic(3.7)).await;
     let mut seen = Vec::new();
@@ -343,3 +342,8 @@ async fn the_global_stream_follows_every_job_resyncs_and_ends_at_shutdown() {
     assert!(status.success(), "{status:?}\n{}", server.log_text());
     assert_eq!(open.next().await, None);
 }
+
+crate::backends!(
+    progress_arrives_in_order_and_a_resumed_stream_misses_nothing,
+    the_global_stream_follows_every_job_resyncs_and_ends_at_shutdown,
+);

@@ -1,7 +1,7 @@
 //! Each job kind end to end, against what `chaoslab run` prints; and the
 //! resource's contract: links, validators, pagination, idempotency, reuse.
 
-use crate::support::{Options, Server, assert_problem, reference_result};
+use crate::support::{Backend, Options, Server, assert_problem, reference_result};
 use serde_json::{Value, json};
 use std::collections::HashSet;
 use std::time::Duration;
@@ -40,9 +40,8 @@ pub fn tiny_logistic(r: f64) -> Value {
     json!({ "kind": "simulate", "model": { "type": "logistic", "r": r }, "time": { "transient": 10, "duration": 50 } })
 }
 
-#[tokio::test]
-async fn every_kind_gives_what_chaoslab_run_prints() {
-    let server = Server::start(Options::default()).await;
+async fn every_kind_gives_what_chaoslab_run_prints(backend: Backend) {
+    let server = Server::start(backend, Options::default()).await;
     let specs = [
         duffing_simulate(),
         logistic_sweep(6),
@@ -95,9 +94,8 @@ async fn every_kind_gives_what_chaoslab_run_prints() {
     assert!(server.job(&ids[0]).await["checkpoint"].is_null());
 }
 
-#[tokio::test]
-async fn portraits_are_served_and_decimated() {
-    let server = Server::start(Options::default()).await;
+async fn portraits_are_served_and_decimated(backend: Backend) {
+    let server = Server::start(backend, Options::default()).await;
     let simulate = server.submit(&duffing_simulate()).await;
     let sweep = server.submit(&logistic_sweep(5)).await;
     let optimize = server.submit(&logistic_optimize()).await;
@@ -199,10 +197,9 @@ async fn portraits_are_served_and_decimated() {
     .await;
 }
 
-#[tokio::test]
-async fn submissions_carry_location_etags_and_retry_after() {
+async fn submissions_carry_location_etags_and_retry_after(backend: Backend) {
     // One worker, busy with a sweep, so the next job stays queued.
-    let server = Server::start(Options::default().workers(1)).await;
+    let server = Server::start(backend, Options::default().workers(1)).await;
     let blocker = server.submit(&crate::cancel::long_sweep()).await;
     let response = server.post_json("/v1/jobs", &tiny_logistic(3.7)).await;
     assert_eq!(response.status(), 202);
@@ -274,9 +271,8 @@ async fn submissions_carry_location_etags_and_retry_after() {
     assert!(cached.bytes().await.expect("body").is_empty());
 }
 
-#[tokio::test]
-async fn idempotency_keys_and_reuse_of_identical_specs() {
-    let server = Server::start(Options::default()).await;
+async fn idempotency_keys_and_reuse_of_identical_specs(backend: Backend) {
+    let server = Server::start(backend, Options::default()).await;
     let spec = tiny_logistic(3.9);
     let post = |key: &'static str, body: Value| {
         let request = server
@@ -330,9 +326,8 @@ async fn idempotency_keys_and_reuse_of_identical_specs() {
     assert_eq!(listed, HashSet::from([id, fresh.as_str()]));
 }
 
-#[tokio::test]
-async fn pages_are_stable_under_inserts_and_filter() {
-    let server = Server::start(Options::default().workers(1)).await;
+async fn pages_are_stable_under_inserts_and_filter(backend: Backend) {
+    let server = Server::start(backend, Options::default().workers(1)).await;
     let mut older = Vec::new();
     for i in 0..7 {
         older.push(
@@ -391,9 +386,8 @@ async fn pages_are_stable_under_inserts_and_filter() {
     assert!(succeeded["jobs"].as_array().expect("jobs").len() >= 8);
 }
 
-#[tokio::test]
-async fn finished_jobs_can_be_deleted_and_running_ones_cannot() {
-    let server = Server::start(Options::default().workers(1)).await;
+async fn finished_jobs_can_be_deleted_and_running_ones_cannot(backend: Backend) {
+    let server = Server::start(backend, Options::default().workers(1)).await;
     let blocker = server.submit(&crate::cancel::long_sweep()).await;
     server
         .wait_for(&blocker, LONG, |j| j["status"] == "running")
@@ -434,9 +428,8 @@ async fn finished_jobs_can_be_deleted_and_running_ones_cannot() {
     );
 }
 
-#[tokio::test]
-async fn models_and_health() {
-    let server = Server::start(Options::default().workers(3)).await;
+async fn models_and_health(backend: Backend) {
+    let server = Server::start(backend, Options::default().workers(3)).await;
     let models = server.get_json("/v1/models").await;
     let names: Vec<&str> = models["models"]
         .as_array()
@@ -460,10 +453,9 @@ async fn models_and_health() {
     );
 }
 
-#[tokio::test]
-async fn large_results_are_stored_compressed_and_sent_gzip_when_accepted() {
+async fn large_results_are_stored_compressed_and_sent_gzip_when_accepted(backend: Backend) {
     use std::io::Read;
-    let server = Server::start(Options::default()).await;
+    let server = Server::start(backend, Options::default()).await;
     // Some 4 000 samples of three series and the portrait: a few hundred KiB.
     let spec = json!({ "kind": "simulate", "model": { "type": "duffing" },
                        "time": { "transient": 0.0, "duration": 250.0 }, "sampling": { "count": 4000 },
@@ -521,3 +513,14 @@ async fn large_results_are_stored_compressed_and_sent_gzip_when_accepted() {
         "the identity representation has its own ETag"
     );
 }
+
+crate::backends!(
+    every_kind_gives_what_chaoslab_run_prints,
+    portraits_are_served_and_decimated,
+    submissions_carry_location_etags_and_retry_after,
+    idempotency_keys_and_reuse_of_identical_specs,
+    pages_are_stable_under_inserts_and_filter,
+    finished_jobs_can_be_deleted_and_running_ones_cannot,
+    models_and_health,
+    large_results_are_stored_compressed_and_sent_gzip_when_accepted,
+);

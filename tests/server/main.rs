@@ -1,5 +1,6 @@
 //! Black-box tests of `chaoslab serve`: every test starts the real binary
-//! on port 0 with its own temporary database and talks HTTP to it.
+//! on port 0 with its own database and talks HTTP to it, once on SQLite
+//! and once on PostgreSQL (`support::backends!`).
 //!
 //! One test binary (zero-to-production's layout), so the binary is built
 //! once and the tests share its start-up cost; `support` holds the harness.
@@ -12,4 +13,6 @@ mod events;
 mod jobs;
 mod openapi;
 mod pictures;
+#[path = "../support/postgres.rs"]
+mod postgres;
 mod support;

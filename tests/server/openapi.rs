@@ -1,6 +1,6 @@
 //! The committed OpenAPI document, the served one and the router agree.
 
-use crate::support::{Options, Server, openapi_path};
+use crate::support::{Backend, Options, Server, openapi_path};
 use serde_json::Value;
 use std::collections::BTreeSet;
 
@@ -16,8 +16,7 @@ fn documented(doc: &Value) -> BTreeSet<(String, String)> {
     out
 }
 
-#[tokio::test]
-async fn the_document_matches_the_router_and_is_served_verbatim() {
+async fn the_document_matches_the_router_and_is_served_verbatim(backend: Backend) {
     let committed = std::fs::read(openapi_path()).expect("openapi/openapi.json");
     let doc: Value = serde_json::from_slice(&committed).expect("the document is JSON");
     assert_eq!(doc["openapi"], "3.1.0");
@@ -27,7 +26,7 @@ async fn the_document_matches_the_router_and_is_served_verbatim() {
         .collect();
     assert_eq!(documented(&doc), routed, "document and router disagree");
 
-    let server = Server::start(Options::default()).await;
+    let server = Server::start(backend, Options::default()).await;
     let served = server.get("/openapi.json").await;
     assert_eq!(served.headers()["content-type"], "application/json");
     assert!(
@@ -101,3 +100,5 @@ fn every_operation_documents_its_problems_and_refs_resolve() {
         ["analyze", "optimize", "simulate", "sweep"]
     );
 }
+
+crate::backends!(the_document_matches_the_router_and_is_served_verbatim,);

@@ -5,7 +5,7 @@
 
 use crate::cancel::long_sweep;
 use crate::jobs::{duffing_simulate, logistic_sweep};
-use crate::support::{Options, Server, assert_problem};
+use crate::support::{Backend, Options, Server, assert_problem};
 use serde_json::Value;
 use std::time::Duration;
 
@@ -54,9 +54,8 @@ fn read_csv(text: &str) -> (Vec<String>, Vec<Vec<String>>) {
     (head, rows)
 }
 
-#[tokio::test]
-async fn plots_and_tables_of_results_with_their_validators_and_problems() {
-    let server = Server::start(Options::default()).await;
+async fn plots_and_tables_of_results_with_their_validators_and_problems(backend: Backend) {
+    let server = Server::start(backend, Options::default()).await;
     let blocker = server.submit(&long_sweep()).await;
     let simulate = server.submit(&duffing_simulate()).await;
     let sweep = server.submit(&logistic_sweep(5)).await;
@@ -296,9 +295,12 @@ async fn plots_and_tables_of_results_with_their_validators_and_problems() {
     }
 }
 
-#[tokio::test]
-async fn the_dashboard_is_public_self_contained_and_strict() {
-    let server = Server::start(Options::default().env("CHAOSLAB_TOKEN", "dashboard-secret")).await;
+async fn the_dashboard_is_public_self_contained_and_strict(backend: Backend) {
+    let server = Server::start(
+        backend,
+        Options::default().env("CHAOSLAB_TOKEN", "dashboard-secret"),
+    )
+    .await;
     let page = server.http.get(server.url("/")).send().await.expect("sent");
     assert_eq!(page.status(), 200, "the page needs no token");
     assert_eq!(header(&page, "content-type"), "text/html; charset=utf-8");
@@ -379,3 +381,8 @@ async fn the_dashboard_is_public_self_contained_and_strict() {
     assert_eq!(live.status(), 200);
     assert_eq!(header(&live, "content-type"), "text/event-stream");
 }
+
+crate::backends!(
+    plots_and_tables_of_results_with_their_validators_and_problems,
+    the_dashboard_is_public_self_contained_and_strict,
+);

@@ -1,9 +1,17 @@
-//! The harness: start `chaoslab serve` on port 0 with a temporary
-//! database, find its address on the first stdout line, and talk to it.
+//! The harness: start `chaoslab serve` on port 0 with a fresh database,
+//! find its address on the first stdout line, and talk to it.
 //!
-//! The server's stderr (its log) goes to a file beside the database, so a
-//! chatty server can never block on a full pipe, and a failing test can
-//! print the log. Dropping a [`Server`] kills the process.
+//! Every test runs on both backends from one source: [`backends!`] makes
+//! a `sqlite` and a `postgres` test of each test function, which takes the
+//! [`Backend`] to start its servers on (a temporary SQLite file, or a
+//! database of its own on the harness's PostgreSQL, see
+//! tests/support/postgres.rs). Servers started on one [`Database`] share
+//! it, as servers on one machine share a file or many machines one
+//! PostgreSQL.
+//!
+//! The server's stderr (its log) goes to a file in the test's temporary
+//! folder, so a chatty server can never block on a full pipe, and a
+//! failing test can print the log. Dropping a [`Server`] kills the process.
 
 use serde_json::Value;
 use std::io::{BufRead, BufReader};
@@ -81,6 +89,87 @@ pub fn binary_result(spec: &Value) -> Vec<u8> {
     bytes
 }
 
+/// The database backend a test runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    Sqlite,
+    Postgres,
+}
+
+/// Instantiates each named test function once per backend:
+/// `backends!(a, b)` gives `sqlite::a`, `postgres::a`, `sqlite::b`, ...
+#[macro_export]
+macro_rules! backends {
+    ($($name:ident),* $(,)?) => {
+        mod sqlite {
+            $(
+                #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+                async fn $name() {
+                    super::$name($crate::support::Backend::Sqlite).await;
+                }
+            )*
+        }
+        mod postgres {
+            $(
+                #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+                async fn $name() {
+                    // No PostgreSQL: the harness said so loudly (and failed under CI).
+                    if $crate::postgres::Cluster::shared().is_some() {
+                        super::$name($crate::support::Backend::Postgres).await;
+                    }
+                }
+            )*
+        }
+    };
+}
+
+/// Where a test's servers keep their jobs, and its temporary folder.
+#[derive(Debug)]
+pub struct Database {
+    pub backend: Backend,
+    pub dir: tempfile::TempDir,
+    /// The PostgreSQL database (dropped with this).
+    pub postgres: Option<crate::postgres::TestDatabase>,
+}
+
+impl Database {
+    /// A fresh database on `backend`.
+    pub async fn new(backend: Backend) -> Arc<Database> {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let postgres = match backend {
+            Backend::Sqlite => None,
+            Backend::Postgres => Some(
+                crate::postgres::Cluster::shared()
+                    .expect("PostgreSQL (the test checked)")
+                    .database()
+                    .await,
+            ),
+        };
+        Arc::new(Database {
+            backend,
+            dir,
+            postgres,
+        })
+    }
+
+    /// A database on a cluster the test owns (one it stops and starts).
+    pub async fn on(cluster: &crate::postgres::Cluster) -> Arc<Database> {
+        Arc::new(Database {
+            backend: Backend::Postgres,
+            dir: tempfile::tempdir().expect("tempdir"),
+            postgres: Some(cluster.database_owned().await),
+        })
+    }
+
+    /// What `--database` gets.
+    pub fn argument(&self) -> String {
+        match &self.postgres {
+            Some(db) => db.url.clone(),
+            None => self.dir.path().join("chaoslab.db").display().to_string(),
+        }
+    }
+}
+
 /// How to start a server.
 #[derive(Debug, Clone)]
 pub struct Options {
@@ -123,7 +212,7 @@ pub struct Server {
     child: Child,
     _stdout: BufReader<ChildStdout>,
     pub base: String,
-    pub dir: Arc<tempfile::TempDir>,
+    pub db: Arc<Database>,
     pub log: PathBuf,
     pub http: reqwest::Client,
     token: Option<String>,
@@ -131,14 +220,15 @@ pub struct Server {
 
 impl Server {
     /// A server on a fresh database.
-    pub async fn start(options: Options) -> Server {
-        Server::start_in(Arc::new(tempfile::tempdir().expect("tempdir")), options).await
+    pub async fn start(backend: Backend, options: Options) -> Server {
+        Server::start_in(Database::new(backend).await, options).await
     }
 
-    /// A server on the database in `dir` (a restart when one ran there).
-    pub async fn start_in(dir: Arc<tempfile::TempDir>, options: Options) -> Server {
-        let database = dir.path().join("chaoslab.db");
-        let log = dir.path().join(format!(
+    /// A server on `db` (a restart when one ran there, another server
+    /// beside it when one runs).
+    pub async fn start_in(db: Arc<Database>, options: Options) -> Server {
+        let database = db.argument();
+        let log = db.dir.path().join(format!(
             "server-{}.log",
             std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
@@ -188,7 +278,7 @@ impl Server {
             child,
             _stdout: stdout,
             base: address.to_owned(),
-            dir,
+            db,
             log,
             http: reqwest::Client::builder()
                 .pool_max_idle_per_host(64)
