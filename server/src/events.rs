@@ -546,6 +546,12 @@ impl EventHub {
         }
     }
 
+    /// Whether the hub holds the state of this unfinished job (it was
+    /// published here, by this server or, relayed, by another).
+    pub fn follows(&self, job: &str) -> bool {
+        self.lock().active.contains_key(job)
+    }
+
     /// Every event after `after` (for a subscriber that fell behind).
     pub fn replay(&self, after: u64) -> Replay {
         self.lock().replay(after, None)

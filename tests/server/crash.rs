@@ -77,6 +77,10 @@ async fn a_sweep_killed_half_way_resumes_where_it_was(backend: Backend) {
 
 async fn a_server_beside_one_that_dies_takes_its_sweep_over(backend: Backend) {
     let spec = crash_sweep();
+    let reference = tokio::task::spawn_blocking({
+        let spec = spec.clone();
+        move || reference_result(&spec)
+    });
     let a = Server::start(backend, short_leases(Options::default().workers(1))).await;
     let b = Server::start_in(a.db.clone(), short_leases(Options::default().workers(1))).await;
     let id = a.submit(&spec).await;
@@ -104,6 +108,11 @@ async fn a_server_beside_one_that_dies_takes_its_sweep_over(backend: Backend) {
         survivor.log_text().contains("lease expired: requeued"),
         "{}",
         survivor.log_text()
+    );
+    // The L grid (and every other byte) as `chaoslab run` prints it.
+    assert!(
+        survivor.result_bytes(&id).await == reference.await.expect("reference"),
+        "the sweep finished by the survivor differs from an uninterrupted run"
     );
 }
 

@@ -7,7 +7,7 @@
 
 use crate::cancel::long_sweep;
 use crate::jobs::tiny_logistic;
-use crate::support::{Backend, Options, Server, assert_problem};
+use crate::support::{Backend, Database, Options, Server, assert_problem};
 use serde_json::{Value, json};
 use std::time::Duration;
 
@@ -343,7 +343,47 @@ async fn the_global_stream_follows_every_job_resyncs_and_ends_at_shutdown(backen
     assert_eq!(open.next().await, None);
 }
 
+async fn a_stream_on_one_server_follows_a_job_running_on_another(backend: Backend) {
+    let db = Database::new(backend).await;
+    let a = Server::start_in(db.clone(), Options::default().workers(1)).await;
+    let id = a.submit(&paced_sweep()).await;
+    a.wait_for(&id, WITHIN, |j| j["status"] == "running").await;
+    // B starts once A runs the job: B cannot have claimed it.
+    let b = Server::start_in(db.clone(), Options::default().workers(1)).await;
+    let mut all = Stream::open(&b, "/v1/events", None).await;
+    let events = Stream::open(&b, &format!("/v1/jobs/{id}/events"), None)
+        .await
+        .rest()
+        .await;
+    assert_eq!(a.get_json("/healthz").await["running"], 0);
+    let last = events.last().expect("events");
+    assert_eq!(last.kind, "final", "{events:?}");
+    assert_eq!(last.data["status"], "succeeded", "{events:?}");
+    let done: Vec<i64> = events
+        .iter()
+        .filter(|e| e.kind == "progress")
+        .map(|e| e.data["done"].as_i64().expect("done"))
+        .collect();
+    assert!(
+        done.len() >= 2 && done.windows(2).all(|w| w[0] <= w[1]) && done[0] < 16,
+        "progress of the job running on A, in order: {events:?}"
+    );
+    if backend == Backend::Postgres {
+        // The global stream too hears of the job running elsewhere.
+        let event = loop {
+            let event = all.next().await.expect("events");
+            if event.kind == "final" {
+                break event;
+            }
+            assert_eq!(event.data["id"], id.as_str(), "{event:?}");
+        };
+        assert_eq!(event.data["id"], id.as_str());
+        assert_eq!(event.data["status"], "succeeded");
+    }
+}
+
 crate::backends!(
+    a_stream_on_one_server_follows_a_job_running_on_another,
     progress_arrives_in_order_and_a_resumed_stream_misses_nothing,
     the_global_stream_follows_every_job_resyncs_and_ends_at_shutdown,
 );

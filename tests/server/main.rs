@@ -15,4 +15,5 @@ mod openapi;
 mod pictures;
 #[path = "../support/postgres.rs"]
 mod postgres;
+mod servers;
 mod support;

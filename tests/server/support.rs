@@ -176,6 +176,8 @@ pub struct Options {
     pub workers: usize,
     pub args: Vec<String>,
     pub env: Vec<(String, String)>,
+    /// The server's working directory (default: the test's).
+    pub cwd: Option<PathBuf>,
 }
 
 impl Default for Options {
@@ -184,6 +186,7 @@ impl Default for Options {
             workers: 2,
             args: Vec::new(),
             env: Vec::new(),
+            cwd: None,
         }
     }
 }
@@ -202,6 +205,11 @@ impl Options {
 
     pub fn env(mut self, key: &str, value: &str) -> Self {
         self.env.push((key.to_owned(), value.to_owned()));
+        self
+    }
+
+    pub fn cwd(mut self, dir: &Path) -> Self {
+        self.cwd = Some(dir.to_owned());
         self
     }
 }
@@ -257,6 +265,9 @@ impl Server {
         command.env("CHAOSLAB_LOG", "info");
         for (key, value) in &options.env {
             command.env(key, value);
+        }
+        if let Some(dir) = &options.cwd {
+            command.current_dir(dir);
         }
         let mut child = command.spawn().expect("chaoslab serve starts");
         let mut stdout = BufReader::new(child.stdout.take().expect("stdout"));

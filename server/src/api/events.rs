@@ -16,11 +16,15 @@
 //! never an id of their own. Streams end when the server shuts down, since
 //! an open stream would otherwise hold the graceful shutdown forever.
 //!
-//! On a hub shared with other servers (PostgreSQL), the events of a job
-//! running elsewhere arrive as notifications, which are hints: when the
-//! hub reports a gap every stream resyncs, and a job's stream also reads
-//! the job from the store every [`POLL`] while nothing arrives, so its
-//! final event comes even if every notification about it was lost.
+//! A job may run on another server of the same database. On PostgreSQL its
+//! events arrive as notifications, which are hints: when the hub reports a
+//! gap every stream resyncs. And every job stream reads its job from the
+//! store every [`POLL`], sending the progress the store has when no event
+//! brought it and the final event when the job finished unannounced: so a
+//! job stream ends even if every notification about its job was lost, and
+//! on SQLite, whose servers have no channel between them, shows a job
+//! running on another server at that pace. (The global stream shows the
+//! jobs of this server and, on PostgreSQL, of the others.)
 
 use super::AppState;
 use super::extract::ApiPath;
@@ -39,8 +43,7 @@ use std::time::Duration;
 use tokio::sync::broadcast::error::RecvError;
 use tokio::sync::{broadcast, watch};
 
-/// How often a job stream on a shared hub reads its job from the store
-/// while no event arrives.
+/// How often a job stream reads its job from the store.
 pub const POLL: Duration = Duration::from_secs(1);
 
 /// The header an `EventSource` resumes with.
@@ -99,6 +102,9 @@ struct Feed {
     cursor: u64,
     /// Nothing more after the queue (a job's final event was queued).
     ended: bool,
+    /// A job stream's store poll, and the last progress it sent.
+    poll: Option<tokio::time::Interval>,
+    last_progress: Option<(i64, i64)>,
 }
 
 impl Feed {
@@ -120,7 +126,17 @@ impl Feed {
             queue: VecDeque::new(),
             cursor: 0,
             ended: false,
+            poll: None,
+            last_progress: None,
         }
+    }
+
+    /// Makes a job stream poll its job.
+    fn polling(mut self) -> Feed {
+        let mut interval = tokio::time::interval_at(tokio::time::Instant::now() + POLL, POLL);
+        interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        self.poll = Some(interval);
+        self
     }
 
     fn accept(&mut self, event: &events::Event) {
@@ -134,6 +150,12 @@ impl Feed {
             }
             if event.kind == EventType::Final {
                 self.ended = true;
+            }
+            if event.kind == EventType::Progress
+                && let Ok(p) = serde_json::from_str::<serde_json::Value>(&event.data)
+                && let (Some(done), Some(total)) = (p["done"].as_i64(), p["total"].as_i64())
+            {
+                self.last_progress = Some((done, total));
             }
         }
         self.queue
@@ -192,7 +214,8 @@ impl Feed {
         Ok(format!("{{\"jobs\":[{}]}}", jobs.join(",")))
     }
 
-    /// Ends a job stream whose job finished where no event said so.
+    /// Sends what the store knows of the job and no event brought: its
+    /// progress, or its end.
     async fn poll_job(&mut self) {
         let Some(job) = self.job.clone() else {
             return;
@@ -202,7 +225,23 @@ impl Feed {
                 let head = self.hub.head();
                 self.resync(head).await;
             }
-            Ok(Some(_)) => {}
+            Ok(Some(row)) => {
+                let progress = (row.progress_done, row.progress_total);
+                // Only for a job this server hears nothing of (running on
+                // another SQLite server, or its notifications lost): a job
+                // the hub follows gets its progress, numbered, from there.
+                if row.status == JobStatus::Running
+                    && self.last_progress != Some(progress)
+                    && !self.hub.follows(&job)
+                {
+                    self.last_progress = Some(progress);
+                    self.queue.push_back(sse(
+                        EventType::Progress.name(),
+                        None,
+                        &events::progress_data(&job, progress.0, progress.1),
+                    ));
+                }
+            }
             Ok(None) => self.ended = true,
             // The store is away for a moment: the next poll tries again.
             Err(e) => tracing::debug!(error = %e, job = %job, "polling a job stream's job failed"),
@@ -231,8 +270,6 @@ impl Feed {
             if self.ended {
                 return None;
             }
-            // Only a job stream on a shared hub polls its job.
-            let poll = self.hub.is_shared() && self.job.is_some();
             enum Woken {
                 Closed,
                 Received(Result<Arc<events::Event>, RecvError>),
@@ -244,7 +281,7 @@ impl Feed {
                 _ = self.closed.wait_for(|closed| *closed) => Woken::Closed,
                 received = self.live.recv() => Woken::Received(received),
                 Ok(()) = self.gaps.changed() => Woken::Gap,
-                () = tokio::time::sleep(POLL), if poll => Woken::Poll,
+                _ = tick(&mut self.poll) => Woken::Poll,
             };
             let received = match woken {
                 Woken::Closed => return None,
@@ -265,6 +302,16 @@ impl Feed {
                 Err(RecvError::Closed) => return None,
             }
         }
+    }
+}
+
+/// The next tick of a poll, or never without one.
+async fn tick(poll: &mut Option<tokio::time::Interval>) {
+    match poll {
+        Some(interval) => {
+            interval.tick().await;
+        }
+        None => std::future::pending().await,
     }
 }
 
@@ -317,7 +364,8 @@ pub async fn job_events(
         live,
         closed,
         gaps,
-    );
+    )
+    .polling();
     match (after, replay) {
         (None, _) => {
             // The hub's state is exactly as of `head`; the store's (a job
@@ -326,6 +374,7 @@ pub async fn job_events(
             let (done, total) = snapshot
                 .progress
                 .unwrap_or((row.progress_done, row.progress_total));
+            feed.last_progress = Some((done, total));
             let progress = events::progress_data(&id, done, total);
             if snapshot.status.is_finished() {
                 let data = events::status_data(&id, &snapshot, row.error.as_deref());
