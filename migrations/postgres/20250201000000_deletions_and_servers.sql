@@ -30,3 +30,8 @@ CREATE TABLE servers (
 );
 
 ALTER TABLE jobs ADD COLUMN server_id TEXT COLLATE "C";
+
+-- A random token per claim, so that a claim whose answer was lost with
+-- its connection (the database restarted at the commit) is found again
+-- and run, instead of sitting claimed by nobody until its lease runs out.
+ALTER TABLE jobs ADD COLUMN claim_token TEXT COLLATE "C";

@@ -12,6 +12,7 @@ mod crash;
 mod events;
 mod jobs;
 mod openapi;
+mod outage;
 mod pictures;
 #[path = "../support/postgres.rs"]
 mod postgres;

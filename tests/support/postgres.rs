@@ -119,11 +119,17 @@ impl OwnCluster {
     }
 
     fn start(&self) -> Result<(), String> {
+        // No fsync: the tests never outlive the machine. A private cluster
+        // is stopped as if it crashed, so its commits must reach the WAL
+        // before they are acknowledged (synchronous_commit on, PostgreSQL's
+        // default), as a real database's do; the shared one may lose its
+        // last commits on a crash, which never comes.
         let options = format!(
-            "-p {} -k {} -c listen_addresses=127.0.0.1 -c fsync=off -c synchronous_commit=off \
+            "-p {} -k {} -c listen_addresses=127.0.0.1 -c fsync=off -c synchronous_commit={} \
              -c full_page_writes=off -c max_connections=400 -c shared_buffers=64MB",
             self.port,
-            self.dir.display()
+            self.dir.display(),
+            if self.stop_on_drop { "on" } else { "off" }
         );
         self.pg_ctl(&[
             "-l",

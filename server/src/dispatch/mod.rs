@@ -402,6 +402,17 @@ fn lower_priority(nice: i32, idle: bool) {
 #[cfg(not(target_os = "linux"))]
 fn lower_priority(_nice: i32, _idle: bool) {}
 
+/// Logs a failed queue operation: a warning while the database is out of
+/// reach (the loop tries again on its next round, and nothing is lost), an
+/// error otherwise.
+fn store_failed(e: &StoreError, what: &'static str) {
+    if e.is_unavailable() {
+        tracing::warn!(error = %e, "{what}: the database is unavailable");
+    } else {
+        tracing::error!(error = %e, "{what}");
+    }
+}
+
 async fn wait_shutdown(rx: &mut watch::Receiver<bool>) {
     let _ = rx.wait_for(|stop| *stop).await;
 }
@@ -432,7 +443,7 @@ async fn claim_loop(inner: Arc<Inner>) {
                     continue 'slots;
                 }
                 Ok(None) => {}
-                Err(e) => tracing::error!(error = %e, "claiming a job failed"),
+                Err(e) => store_failed(&e, "claiming a job failed"),
             }
             tokio::select! {
                 () = inner.wake.notified() => {}
@@ -481,7 +492,7 @@ async fn heartbeat_loop(inner: Arc<Inner>) {
                     }
                 }
             }
-            Err(e) => tracing::error!(error = %e, "heartbeat failed"),
+            Err(e) => store_failed(&e, "heartbeat failed"),
         }
     }
 }
@@ -505,7 +516,7 @@ async fn reap_expired(inner: &Inner, problem: &str) {
                 inner.wake.notify_one();
             }
         }
-        Err(e) => tracing::error!(error = %e, "requeueing expired leases failed"),
+        Err(e) => store_failed(&e, "requeueing expired leases failed"),
     }
 }
 
@@ -565,6 +576,15 @@ where
     }
 }
 
+/// Whether a completion refused by the fence was this attempt's own,
+/// committed by a try whose answer the connection lost.
+async fn committed_earlier(store: &Store, id: &str, attempt: i64) -> Result<bool, StoreError> {
+    Ok(store
+        .get_job(id)
+        .await?
+        .is_some_and(|row| row.status == JobStatus::Succeeded && row.attempts == attempt))
+}
+
 async fn run_attempt(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
     let id: Arc<str> = Arc::from(claimed.id.as_str());
     let attempt = claimed.attempts;
@@ -605,8 +625,17 @@ async fn run_attempt(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
                 points_restored: checkpoint.map(|(restored, _)| count(restored)),
                 points_computed: checkpoint.map(|(_, computed)| count(computed)),
             };
-            with_retries("completion", patience, || store.complete_succeeded(&id, attempt, &success, now))
-                .await
+            let completed = with_retries("completion", patience, || {
+                store.complete_succeeded(&id, attempt, &success, now)
+            })
+            .await;
+            let completed = match completed {
+                // A retry after a connection lost at the commit finds the
+                // first try's commit: it did hold the job.
+                Ok(false) => committed_earlier(store, &id, attempt).await,
+                other => other,
+            };
+            completed
                 .map(|held| {
                     if held {
                         inner.events.finished(&id, JobStatus::Succeeded, None);

@@ -67,6 +67,8 @@ pub struct PgStore {
     /// recovered by its lease alone).
     registered: Arc<AtomicBool>,
     registration: Arc<Mutex<Option<Registration>>>,
+    /// Tokens of claims sent whose answer was lost.
+    unanswered_claims: Arc<Mutex<Vec<String>>>,
 }
 
 /// Live servers, by id: rows not expired whose lock is held, or was not
@@ -193,6 +195,7 @@ impl PgStore {
             server_id: Arc::from(uuid::Uuid::now_v7().hyphenated().to_string()),
             registered: Arc::new(AtomicBool::new(false)),
             registration: Arc::new(Mutex::new(None)),
+            unanswered_claims: Arc::new(Mutex::new(Vec::new())),
         })
     }
 
@@ -347,14 +350,43 @@ impl PgStore {
         )
     }
 
+    /// Claims the oldest queued job. A claim whose outcome is unknown (the
+    /// connection failed, so the commit may or may not have happened) is
+    /// remembered by its token, and the next call first looks for it: a
+    /// claim that did commit is handed out then, with its lease still
+    /// running, rather than left to expire.
     pub async fn claim(&self, now: i64, lease_until: i64) -> Result<Option<Claimed>, StoreError> {
-        Ok(sqlx::query_as(
+        let pending: Vec<String> = self.unanswered_claims.lock().await.clone();
+        if !pending.is_empty() {
+            let found = sqlx::query(
+                "SELECT id, kind, spec, attempts, progress_total, claim_token FROM jobs \
+                 WHERE claim_token = ANY($1) AND status = 'running' AND lease_expires_at >= $2 LIMIT 1",
+            )
+            .bind(&pending)
+            .bind(now)
+            .fetch_optional(&self.pool)
+            .await?;
+            let mut unanswered = self.unanswered_claims.lock().await;
+            match found {
+                Some(row) => {
+                    let token: String = row.try_get("claim_token")?;
+                    unanswered.retain(|t| *t != token);
+                    let claimed = Claimed::from_row(&row)?;
+                    tracing::info!(job = %claimed.id, "found a claim whose answer was lost; running it");
+                    return Ok(Some(claimed));
+                }
+                // None of them committed (or their jobs moved on since).
+                None => unanswered.clear(),
+            }
+        }
+        let token = uuid::Uuid::now_v7().simple().to_string();
+        let claimed = sqlx::query_as(
             "WITH next AS ( \
                  SELECT id FROM jobs WHERE status = 'queued' ORDER BY created_at, id \
                  LIMIT 1 FOR UPDATE SKIP LOCKED \
              ) \
              UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = $1, \
-                 heartbeat_at = $1, lease_expires_at = $2, server_id = $3 \
+                 heartbeat_at = $1, lease_expires_at = $2, server_id = $3, claim_token = $4 \
              FROM next WHERE jobs.id = next.id \
              RETURNING jobs.id, jobs.kind, jobs.spec, jobs.attempts, jobs.progress_total",
         )
@@ -365,8 +397,19 @@ impl PgStore {
                 .load(Ordering::SeqCst)
                 .then_some(&*self.server_id),
         )
+        .bind(&token)
         .fetch_optional(&self.pool)
-        .await?)
+        .await;
+        match claimed {
+            Ok(claimed) => Ok(claimed),
+            Err(e) => {
+                let e = StoreError::from(e);
+                if e.is_unavailable() {
+                    self.unanswered_claims.lock().await.push(token);
+                }
+                Err(e)
+            }
+        }
     }
 
     pub async fn heartbeat(
