@@ -18,6 +18,26 @@ echo "$resolved"
 for want in 'chaoslab-data' 'healthz' '/var/lib/chaoslab'; do
     grep -q -- "$want" <<<"$resolved" || { echo "docker-compose.yml: expected $want in the resolved config" >&2; exit 1; }
 done
+# The PostgreSQL profile: a database and a server on it; the plain
+# `docker compose up` (no profile) starts the SQLite server alone.
+# docker-compose's own Python has PyYAML.
+resolved_pg=$(CHAOSLAB_TOKEN=validation-only CHAOSLAB_POSTGRES_PASSWORD=validation-only \
+    docker-compose -f docker-compose.yml --profile postgres config)
+/usr/bin/python3 - "$resolved" "$resolved_pg" <<'PY'
+import sys, yaml
+plain, pg = (yaml.safe_load(text)["services"] for text in sys.argv[1:3])
+active = sorted(name for name, s in plain.items() if not s.get("profiles"))
+assert active == ["chaoslab"], f"without a profile only the SQLite server starts: {active}"
+assert plain["chaoslab"]["environment"]["CHAOSLAB_DATABASE"].startswith("/var/lib/chaoslab/")
+for name in ("postgres", "chaoslab-postgres"):
+    assert pg[name].get("profiles") == ["postgres"], f"{name} belongs to the postgres profile"
+server = pg["chaoslab-postgres"]
+url = server["environment"]["CHAOSLAB_DATABASE"]
+assert url == "postgres://chaoslab:validation-only@postgres:5432/chaoslab", url
+assert "postgres" in server["depends_on"], "the server waits for its database"
+assert any("pg_isready" in part for part in pg["postgres"]["healthcheck"]["test"])
+print("profiles: OK")
+PY
 # Without a token the file must refuse to resolve (the server would refuse
 # to listen on 0.0.0.0 without one anyway).
 if env -u CHAOSLAB_TOKEN docker-compose -f docker-compose.yml config >/dev/null 2>&1; then
