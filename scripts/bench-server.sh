@@ -19,8 +19,16 @@
 # missing, which takes a few minutes), or wrk (Debian) with LOADGEN=wrk
 # (closed loop only: groups A and C).
 #
+# BACKENDS says which databases, one after the other in this run (default
+# both, so their figures come from the same machine state): sqlite, a
+# fresh file per group; postgres, a fresh database per group on a
+# throwaway PostgreSQL cluster the script starts on a free loopback port
+# from the installed binaries (as the postgres user when run as root; its
+# settings are PostgreSQL's defaults, fsync and synchronous commits on), or
+# on BENCH_POSTGRES (a server URL whose user may create databases).
+#
 #   scripts/bench-server.sh
-#   DURATION=20 CONNECTIONS=64 READ_RATE=15000 SUBMIT_RATE=2000 scripts/bench-server.sh
+#   BACKENDS=postgres DURATION=20 CONNECTIONS=64 scripts/bench-server.sh
 #   SERVER_ARGS=--worker-idle scripts/bench-server.sh    # extra flags for the server
 set -euo pipefail
 
@@ -31,6 +39,7 @@ read_rate=${READ_RATE:-15000}
 submit_rate=${SUBMIT_RATE:-2000}
 workers=${WORKERS:-2}
 loadgen=${LOADGEN:-oha}
+backends=${BACKENDS:-sqlite postgres}
 
 bin=${CHAOSLAB_BIN:-}
 if [ -z "$bin" ]; then
@@ -49,7 +58,30 @@ wrk)
 esac
 
 work=$(mktemp -d)
+chmod 755 "$work"
 server=
+pg_base=${BENCH_POSTGRES:-}
+pg_own=
+backend=sqlite
+database=
+start_postgres() {
+    [ -n "$pg_base" ] && return 0
+    local bin run=()
+    bin=$(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -n 1)
+    [ -x "$bin/initdb" ] || { echo "no PostgreSQL binaries: install postgresql or set BENCH_POSTGRES" >&2; exit 1; }
+    [ "$(id -u)" -eq 0 ] && run=(runuser -u postgres --)
+    mkdir "$work/pg"
+    [ "$(id -u)" -eq 0 ] && chown postgres: "$work/pg"
+    "${run[@]}" "$bin/initdb" -D "$work/pg/data" -U postgres --auth=trust -E UTF8 --locale=C >/dev/null
+    local port
+    port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+    "${run[@]}" "$bin/pg_ctl" -D "$work/pg/data" -l "$work/pg/log" -w \
+        -o "-p $port -k $work/pg -c listen_addresses=127.0.0.1 -c max_connections=200" start >/dev/null
+    pg_own="${run[*]} $bin/pg_ctl -D $work/pg/data -m fast -w stop"
+    pg_base="postgres://postgres@127.0.0.1:$port"
+    psql_bin=$bin/psql
+}
+psql_bin=$(command -v psql || ls -d /usr/lib/postgresql/*/bin/psql 2>/dev/null | tail -n 1 || true)
 stop_server() {
     if [ -n "$server" ]; then
         kill "$server" 2>/dev/null || true
@@ -61,6 +93,7 @@ stop_server() {
 errors=0
 cleanup() {
     stop_server
+    if [ -n "$pg_own" ]; then $pg_own >/dev/null 2>&1 || true; fi
     rm -rf "$work"
 }
 trap cleanup EXIT
@@ -68,7 +101,14 @@ start_server() {
     stop_server
     rm -f "$work"/chaoslab.db* "$work/stdout" "$work/server.log"
     : >"$work/stdout"
-    CHAOSLAB_LOG=${CHAOSLAB_LOG:-info} "$bin" serve --bind 127.0.0.1:0 --database "$work/chaoslab.db" \
+    if [ "$backend" = postgres ]; then
+        local name=bench_$RANDOM$RANDOM
+        "$psql_bin" -q "$pg_base/postgres" -c "CREATE DATABASE $name" >/dev/null
+        database=$pg_base/$name
+    else
+        database=$work/chaoslab.db
+    fi
+    CHAOSLAB_LOG=${CHAOSLAB_LOG:-info} "$bin" serve --bind 127.0.0.1:0 --database "$database" \
         --workers "$workers" ${SERVER_ARGS:-} >"$work/stdout" 2>"$work/server.log" &
     server=$!
     for _ in $(seq 1 300); do [ -s "$work/stdout" ] && break; sleep 0.1; done
@@ -93,6 +133,29 @@ spec='{"kind":"simulate","model":{"type":"logistic","r":3.7},"time":{"transient"
 # sooner, and group B's figures then say less.
 sweep='{"kind":"sweep","base":{"model":{"type":"duffing"},"integrator":{"method":"rk4","step":0.0628},"time":{"transient":0,"duration":2.4e6},"sampling":{"count":2000}},"axes":[{"param":"F","from":0.3,"to":0.6,"count":60}]}'
 
+# Jobs completed per second while the queue stayed deep (group C), from the
+# server's own log: the rate of claim + run + complete of tiny jobs, and
+# its inverse, the time one job costs the dispatcher.
+claim_complete() {
+    python3 - "$work/server.log" <<'PY'
+import re, sys
+from datetime import datetime
+times = []
+for line in open(sys.argv[1], errors="replace"):
+    if "job succeeded" in line and "held=true" in line:
+        stamp = line.split()[0].rstrip("Z")[:26]
+        times.append(datetime.fromisoformat(stamp))
+if len(times) < 100:
+    print("too few jobs")
+else:
+    times.sort()
+    # The busiest stretch: the middle 80 % of completions.
+    lo, hi = times[len(times) // 10], times[len(times) * 9 // 10]
+    n = len(times) * 8 // 10
+    span = (hi - lo).total_seconds()
+    print(f"{n / span:.0f} jobs/s, {1000 * span / n:.2f} ms per job")
+PY
+}
 steal_ms() { awk '/^cpu /{print $9 * 10}' /proc/stat; }
 summary() { grep -E 'Success rate|Requests/sec|50.00%|99.00%|99.90%|^ *\[[0-9]{3}\] [0-9]+ responses' || true; }
 load() { # rate (0: closed loop), then oha's request arguments
@@ -117,6 +180,10 @@ get() { load "$1" "$address/v1/jobs/$2"; }
 post() { load "$1" -m POST -T application/json -d "$spec" "$address/v1/jobs"; }
 
 echo "== machine: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //'), $(uname -sr)"
+echo "== load average before: $(cut -d' ' -f1-3 /proc/loadavg)"
+for backend in $backends; do
+[ "$backend" = postgres ] && start_postgres
+echo "==== backend: $backend"
 echo "== server: $bin serve --workers $workers ${SERVER_ARGS:+$SERVER_ARGS }(release), CHAOSLAB_LOG=${CHAOSLAB_LOG:-info}; load: $loadgen, $connections connections, ${duration}s per phase"
 
 start_server
@@ -148,7 +215,15 @@ if [ "$loadgen" = oha ]; then
     echo "== C. POST /v1/jobs at $submit_rate/s, queue deep (both slots run tiny jobs back to back)"
     post "$submit_rate"
 fi
-counts=$(curl -sf "$address/healthz" >/dev/null && sqlite3 "$work/chaoslab.db" "SELECT status || ' ' || count(*) FROM jobs GROUP BY status" 2>/dev/null | tr '\n' ',' || true)
+count_sql="SELECT status || ' ' || count(*) FROM jobs GROUP BY status"
+if [ "$backend" = postgres ]; then
+    counts=$("$psql_bin" -Atq "$database" -c "$count_sql" 2>/dev/null | tr '\n' ',' || true)
+else
+    counts=$(sqlite3 "$work/chaoslab.db" "$count_sql" 2>/dev/null | tr '\n' ',' || true)
+fi
 echo "== C. jobs by status after the run: ${counts%,}"
+echo "== C. claim+complete per job: $(claim_complete) (tiny jobs, both slots, from the log of this group)"
 stop_server
-echo "== error lines in the server logs: $errors"
+echo "== error lines in the server logs so far: $errors"
+echo "== load average after $backend: $(cut -d' ' -f1-3 /proc/loadavg)"
+done

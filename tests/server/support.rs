@@ -126,7 +126,6 @@ macro_rules! backends {
 /// Where a test's servers keep their jobs, and its temporary folder.
 #[derive(Debug)]
 pub struct Database {
-    pub backend: Backend,
     pub dir: tempfile::TempDir,
     /// The PostgreSQL database (dropped with this).
     pub postgres: Option<crate::postgres::TestDatabase>,
@@ -145,17 +144,12 @@ impl Database {
                     .await,
             ),
         };
-        Arc::new(Database {
-            backend,
-            dir,
-            postgres,
-        })
+        Arc::new(Database { dir, postgres })
     }
 
     /// A database on a cluster the test owns (one it stops and starts).
     pub async fn on(cluster: &crate::postgres::Cluster) -> Arc<Database> {
         Arc::new(Database {
-            backend: Backend::Postgres,
             dir: tempfile::tempdir().expect("tempdir"),
             postgres: Some(cluster.database_owned().await),
         })

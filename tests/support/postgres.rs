@@ -17,7 +17,7 @@
 //! always runs them.
 
 use std::os::unix::fs::MetadataExt;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
@@ -373,10 +373,4 @@ impl Drop for TestDatabase {
         });
         let _ = done.join();
     }
-}
-
-/// The path of a test's own cluster log, for failure messages.
-pub fn log_of(cluster: &Cluster) -> Option<String> {
-    let own = cluster.own.as_ref()?;
-    std::fs::read_to_string(Path::new(&own.dir).join("postgres.log")).ok()
 }
