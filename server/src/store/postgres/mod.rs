@@ -80,31 +80,41 @@ const DEAD_SERVERS: &str = "SELECT s.id FROM servers s WHERE s.expires_at < $1 \
          AND l.database = (SELECT oid FROM pg_database WHERE datname = current_database()) \
          AND l.classid = 1667787874::oid AND l.objid = s.lock_key::oid AND l.objsubid = 2))";
 
+/// The jobs that carry these Idempotency-Keys, by key.
+async fn jobs_by_key(
+    tx: &mut PgConnection,
+    keys: &[&str],
+) -> Result<HashMap<String, JobRow>, StoreError> {
+    let mut found = HashMap::new();
+    if keys.is_empty() {
+        return Ok(found);
+    }
+    let rows = sqlx::query(concat!(
+        "SELECT idempotency_key, ",
+        job_columns!(),
+        " FROM jobs WHERE idempotency_key = ANY($1)"
+    ))
+    .bind(keys)
+    .fetch_all(&mut *tx)
+    .await?;
+    for row in rows {
+        let key: String = row.try_get("idempotency_key")?;
+        found.insert(key, JobRow::from_row(&row)?);
+    }
+    Ok(found)
+}
+
 async fn insert_batch(
     pool: &PgPool,
     batch: &[InsertRequest],
 ) -> Result<Vec<Insertion>, StoreError> {
     let mut tx = pool.begin().await?;
     let keys = batch::keys(batch);
-    let mut known: HashMap<String, JobRow> = HashMap::new();
-    if !keys.is_empty() {
-        let rows = sqlx::query(concat!(
-            "SELECT idempotency_key, ",
-            job_columns!(),
-            " FROM jobs WHERE idempotency_key = ANY($1)"
-        ))
-        .bind(&keys)
-        .fetch_all(&mut *tx)
-        .await?;
-        for row in rows {
-            let key: String = row.try_get("idempotency_key")?;
-            known.insert(key, JobRow::from_row(&row)?);
-        }
-    }
+    let known = jobs_by_key(&mut tx, &keys).await?;
     let plans = batch::plan(batch, &known);
     let rows: Vec<&InsertRequest> = batch::to_insert(batch, &plans).collect();
     let mut inserted: HashMap<String, JobRow> = HashMap::new();
-    let mut raced: HashMap<String, JobRow> = HashMap::new();
+    let mut raced = HashMap::new();
     if !rows.is_empty() {
         let ids: Vec<&str> = rows.iter().map(|r| r.job.id.as_str()).collect();
         let kinds: Vec<&str> = rows.iter().map(|r| r.job.kind).collect();
@@ -144,20 +154,7 @@ async fn insert_batch(
             .filter(|r| !inserted.contains_key(&r.job.id))
             .filter_map(|r| r.job.idempotency_key.as_deref())
             .collect();
-        if !lost.is_empty() {
-            let rows = sqlx::query(concat!(
-                "SELECT idempotency_key, ",
-                job_columns!(),
-                " FROM jobs WHERE idempotency_key = ANY($1)"
-            ))
-            .bind(&lost)
-            .fetch_all(&mut *tx)
-            .await?;
-            for row in rows {
-                let key: String = row.try_get("idempotency_key")?;
-                raced.insert(key, JobRow::from_row(&row)?);
-            }
-        }
+        raced = jobs_by_key(&mut tx, &lost).await?;
     }
     tx.commit().await?;
     batch::outcomes(batch, &plans, &inserted, &raced)
