@@ -46,8 +46,13 @@ async fn a_sweep_killed_half_way_resumes_where_it_was(backend: Backend) {
     );
 
     let second = Server::start_in(first.db.clone(), Options::default().workers(2)).await;
-    // Well under the lease: the orphan went back to the queue at start-up.
-    let job = second.finish(&id, Duration::from_secs(20)).await;
+    // Well under the lease (30 s): the orphan went back to the queue at
+    // start-up and runs again at once. Finishing it may take longer on a
+    // busy machine (the job threads run at nice 10).
+    second
+        .wait_for(&id, Duration::from_secs(15), |j| j["attempts"] == 2)
+        .await;
+    let job = second.finish(&id, Duration::from_secs(120)).await;
     assert_eq!(job["status"], "succeeded", "{job}");
     assert_eq!(job["attempts"], 2, "the killed attempt counts");
     let restored = job["checkpoint"]["points_restored"]
