@@ -327,7 +327,16 @@ fn skip(reason: &str) {
         !in_ci(),
         "PostgreSQL tests cannot run under CI=true: {reason}"
     );
-    eprintln!("SKIPPED (no PostgreSQL): {reason}");
+    // Straight to stderr, not through eprintln!, which the test harness
+    // captures (and shows only for failing tests): once per test binary.
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIPPED (no PostgreSQL): every PostgreSQL test of this binary passes without running: {reason}"
+        );
+    });
 }
 
 /// A database of one test.
