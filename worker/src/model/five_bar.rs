@@ -79,8 +79,9 @@ pub mod state {
 }
 
 /// How the constraint drift of the index-reduced equations is controlled.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+/// (A job states it as `integrator.stabilisation`; `study::spec` reads that
+/// form, including the named preset, into this one.)
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Stabilisation {
     /// Plain index-1 equations: drift grows with the integration error.
     None,

@@ -140,7 +140,91 @@ struct IntegratorWire {
     min_step: Option<f64>,
     max_step: Option<f64>,
     max_steps: Option<u64>,
-    stabilisation: Option<Stabilisation>,
+    stabilisation: Option<StabilisationWire>,
+}
+
+/// The five-bar's drift control as a job states it. Baumgarte takes either
+/// both constants or a named preset, which is resolved once the step is
+/// known ([`resolve_stabilisation`]).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+enum StabilisationWire {
+    None,
+    Baumgarte {
+        alpha: Option<f64>,
+        beta: Option<f64>,
+        /// A named set of constants; the one there is, `paper`, is the
+        /// paper's Phi'' = -(2/h) Phi' - (1/h) Phi for RK4 with step h.
+        preset: Option<String>,
+    },
+    Projection,
+}
+
+/// The stabilisation a checked spec asks for. The paper's preset is tied
+/// to a fixed step: with RK4 it is [`Stabilisation::paper`] of the step in
+/// use (given or default); dopri5 has no fixed step, so the preset is
+/// refused there rather than guessed from a tolerance.
+fn resolve_stabilisation(
+    wire: &StabilisationWire,
+    method: &Method,
+    pointer: &str,
+) -> Result<Stabilisation, SpecError> {
+    Ok(match *wire {
+        StabilisationWire::None => Stabilisation::None,
+        StabilisationWire::Projection => Stabilisation::Projection,
+        StabilisationWire::Baumgarte {
+            alpha,
+            beta,
+            preset: None,
+        } => {
+            let constant = |name: &str, value: Option<f64>| match value {
+                Some(v) if v.is_finite() && v >= 0.0 => Ok(v),
+                Some(_) => Err(SpecError::new(
+                    join(pointer, name),
+                    "must be a non-negative finite number",
+                )),
+                None => Err(SpecError::new(
+                    join(pointer, name),
+                    "missing: give `alpha` and `beta` (1/s), or `\"preset\": \"paper\"`",
+                )),
+            };
+            Stabilisation::Baumgarte {
+                alpha: constant("alpha", alpha)?,
+                beta: constant("beta", beta)?,
+            }
+        }
+        StabilisationWire::Baumgarte {
+            alpha,
+            beta,
+            preset: Some(ref preset),
+        } => {
+            if preset != "paper" {
+                return Err(SpecError::new(
+                    join(pointer, "preset"),
+                    format!("unknown preset `{preset}`: the one preset is `paper`"),
+                ));
+            }
+            if let Some(name) = [("alpha", alpha), ("beta", beta)]
+                .into_iter()
+                .find_map(|(name, v)| v.map(|_| name))
+            {
+                return Err(SpecError::new(
+                    join(pointer, name),
+                    "give either a `preset` or the constants `alpha` and `beta`, not both",
+                ));
+            }
+            match *method {
+                Method::Rk4 { step } => Stabilisation::paper(step),
+                Method::Dopri5(_) => {
+                    return Err(SpecError::new(
+                        join(pointer, "preset"),
+                        "the paper's constants (alpha = 1/h, beta = sqrt(1/h)) belong to RK4's fixed \
+                         step h; dopri5 has none: use rk4, or give `alpha` and `beta`",
+                    ));
+                }
+            }
+        }
+    })
 }
 
 /// The unit of `transient` and `duration`.
@@ -298,7 +382,6 @@ pub fn parse_simulation(
                     "only a constrained model (five_bar) has constraints to stabilise",
                 ));
             }
-            let stabilisation = i.stabilisation.unwrap_or(Stabilisation::Projection);
             let method = match i.method {
                 MethodName::Rk4 => {
                     for (name, given) in [
@@ -354,19 +437,13 @@ pub fn parse_simulation(
                     Method::Dopri5(options)
                 }
             };
+            let stabilisation = match &i.stabilisation {
+                None => Stabilisation::Projection,
+                Some(wire) => resolve_stabilisation(wire, &method, &at("stabilisation"))?,
+            };
             (method, stabilisation)
         }
     };
-    if let Stabilisation::Baumgarte { alpha, beta } = stabilisation {
-        for (name, v) in [("alpha", alpha), ("beta", beta)] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(SpecError::new(
-                    join(&join(&integrator_pointer, "stabilisation"), name),
-                    "must be a non-negative finite number",
-                ));
-            }
-        }
-    }
 
     let model = match model_type {
         ModelType::FiveBar => {

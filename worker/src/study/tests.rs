@@ -419,3 +419,88 @@ fn a_diverging_point_fails_alone() {
         }
     }
 }
+
+/// A short five-bar run on RK4 with the given stabilisation, as result
+/// bytes. `step: None` leaves the step to the default (the paper's 1e-5).
+fn five_bar_rk4_bytes(step: Option<f64>, stabilisation: Value) -> Vec<u8> {
+    let mut integrator = json!({ "method": "rk4", "stabilisation": stabilisation });
+    if let Some(h) = step {
+        integrator["step"] = json!(h);
+    }
+    let spec = json!({
+        "kind": "simulate",
+        "model": { "type": "five_bar", "omega_rpm": 1200, "l3": 0.151, "total_length": 0.48 },
+        "integrator": integrator,
+        "time": { "transient": 0.0, "duration": 0.05 },
+        "sampling": { "count": 500 },
+        "observables": ["t", "x4", "x4_dot", "torque", "energy"]
+    });
+    serde_json::to_vec(&run_quietly(&spec)).expect("serialises")
+}
+
+#[test]
+fn the_paper_preset_is_the_papers_constants_byte_for_byte() {
+    for h in [1e-5, 2e-5] {
+        let preset = five_bar_rk4_bytes(Some(h), json!({ "type": "baumgarte", "preset": "paper" }));
+        // alpha = 1/h and beta = sqrt(1/h) as a user computes and writes them.
+        let explicit = five_bar_rk4_bytes(
+            Some(h),
+            json!({ "type": "baumgarte", "alpha": 1.0 / h, "beta": (1.0 / h).sqrt() }),
+        );
+        assert!(
+            preset == explicit,
+            "h = {h}: the preset differs from its constants"
+        );
+        let projected = five_bar_rk4_bytes(Some(h), json!({ "type": "projection" }));
+        assert!(
+            preset != projected,
+            "h = {h}: the stabilisation was ignored"
+        );
+    }
+    // Without a step the preset follows the default step, the paper's 1e-5.
+    let default_step = five_bar_rk4_bytes(None, json!({ "type": "baumgarte", "preset": "paper" }));
+    let paper_step = five_bar_rk4_bytes(
+        Some(1e-5),
+        json!({ "type": "baumgarte", "preset": "paper" }),
+    );
+    assert!(
+        default_step == paper_step,
+        "the preset did not follow the default step"
+    );
+}
+
+#[test]
+fn the_paper_preset_is_refused_where_it_has_no_meaning() {
+    let with = |integrator: Value| json!({ "kind": "simulate", "model": { "type": "five_bar" }, "integrator": integrator });
+    let preset = json!({ "type": "baumgarte", "preset": "paper" });
+    // dopri5 has no fixed step for alpha = 1/h to follow.
+    assert_eq!(
+        pointer_of(with(json!({ "method": "dopri5", "stabilisation": preset }))),
+        "/integrator/stabilisation/preset"
+    );
+    // A preset and constants at once.
+    assert_eq!(
+        pointer_of(with(json!({ "method": "rk4", "stabilisation":
+            { "type": "baumgarte", "preset": "paper", "beta": 1.0 } }))),
+        "/integrator/stabilisation/beta"
+    );
+    // Constants missing, or a preset that does not exist.
+    assert_eq!(
+        pointer_of(with(
+            json!({ "method": "rk4", "stabilisation": { "type": "baumgarte", "alpha": 1.0 } })
+        )),
+        "/integrator/stabilisation/beta"
+    );
+    assert_eq!(
+        pointer_of(with(
+            json!({ "method": "rk4", "stabilisation": { "type": "baumgarte", "preset": "stiff" } })
+        )),
+        "/integrator/stabilisation/preset"
+    );
+    assert_eq!(
+        pointer_of(with(
+            json!({ "method": "rk4", "stabilisation": { "type": "baumgarte", "alpha": -1.0, "beta": 1.0 } })
+        )),
+        "/integrator/stabilisation/alpha"
+    );
+}
