@@ -36,61 +36,66 @@ pub struct Duffing {
 
 impl Default for Duffing {
     fn default() -> Self {
-        Duffing {
-            r: 1.0,
-            k: 1.0,
-            s: 5.0,
-            f: 0.465,
-            w: 1.0,
-            x0: 0.0,
-            y0: 0.0,
-        }
+        Self::PAPER
     }
 }
 
 impl Duffing {
+    /// The paper's coefficients (r = 1, k = 1, s = 5, w = 1), its
+    /// suppression case F = 0.465, starting at rest: the one place the
+    /// defaults are written ([`Duffing::PARAMETERS`] reads them here).
+    pub const PAPER: Duffing = Duffing {
+        r: 1.0,
+        k: 1.0,
+        s: 5.0,
+        f: 0.465,
+        w: 1.0,
+        x0: 0.0,
+        y0: 0.0,
+    };
+
     /// The parameters a job may set (and a sweep or swarm may vary).
     pub const PARAMETERS: &'static [ParameterInfo] = &[
         ParameterInfo {
             name: "r",
             unit: "1",
-            default: Some(1.0),
+            default: Some(Self::PAPER.r),
             description: "damping coefficient",
         },
         ParameterInfo {
             name: "k",
             unit: "1",
-            default: Some(1.0),
+            default: Some(Self::PAPER.k),
             description: "linear stiffness (k > 0: double well)",
         },
         ParameterInfo {
             name: "s",
             unit: "1",
-            default: Some(5.0),
+            default: Some(Self::PAPER.s),
             description: "cubic stiffness",
         },
         ParameterInfo {
             name: "F",
             unit: "1",
-            default: Some(0.465),
+            default: Some(Self::PAPER.f),
             description: "forcing amplitude",
         },
         ParameterInfo {
             name: "w",
             unit: "rad per time unit",
-            default: Some(1.0),
+            default: Some(Self::PAPER.w),
             description: "forcing frequency",
         },
         ParameterInfo {
             name: "x0",
             unit: "1",
-            default: Some(0.0),
+            default: Some(Self::PAPER.x0),
             description: "initial displacement",
         },
         ParameterInfo {
             name: "y0",
             unit: "1",
-            default: Some(0.0),
+            default: Some(Self::PAPER.y0),
             description: "initial velocity",
         },
     ];

@@ -38,13 +38,6 @@ use nalgebra::{Cholesky, Matrix3, U3, Vector3};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
-/// Mass per metre shared by all three links of Table 1 (kg/m).
-pub const LINK_MASS_PER_METRE: f64 = 0.9375;
-/// Moment of inertia per metre shared by all three links of Table 1 (kg m).
-/// Table 1's inertias are proportional to length (not to length cubed, as a
-/// uniform slender rod's would be); we follow the table.
-pub const LINK_INERTIA_PER_METRE: f64 = 3.3456e-4;
-
 /// Converts a crank speed from revolutions per minute to rad/s.
 pub fn rpm_to_rad_per_s(rpm: f64) -> f64 {
     rpm * 2.0 * PI / 60.0
@@ -140,37 +133,47 @@ pub struct FiveBarParams {
     pub stabilisation: Stabilisation,
 }
 
+impl FiveBarParams {
+    /// Table 1 of the paper at 300 r/min, frictionless, with projection:
+    /// the one place the five-bar's defaults are written.
+    /// [`FiveBarConfig::PARAMETERS`] and [`FiveBarConfig::resolve`] both
+    /// read them from here.
+    pub const TABLE_1: FiveBarParams = FiveBarParams {
+        l1: 0.14,
+        l2: 0.32,
+        l3: 0.16,
+        m1: 0.131,
+        m2: 0.3,
+        m3: 0.15,
+        m4: 0.698,
+        j1: 4.684e-5,
+        j2: 1.0706e-4,
+        j3: 5.353e-5,
+        omega_rpm: 300.0,
+        torque2: 0.0,
+        torque3: 0.0,
+        slider_viscous: 0.0,
+        slider_coulomb: 0.0,
+        coulomb_velocity: 0.01,
+        joint_viscous: 0.0,
+        stabilisation: Stabilisation::Projection,
+    };
+}
+
 impl Default for FiveBarParams {
-    /// Table 1 of the paper at 300 r/min, frictionless, with projection.
     fn default() -> Self {
-        FiveBarParams {
-            l1: 0.14,
-            l2: 0.32,
-            l3: 0.16,
-            m1: 0.131,
-            m2: 0.3,
-            m3: 0.15,
-            m4: 0.698,
-            j1: 4.684e-5,
-            j2: 1.0706e-4,
-            j3: 5.353e-5,
-            omega_rpm: 300.0,
-            torque2: 0.0,
-            torque3: 0.0,
-            slider_viscous: 0.0,
-            slider_coulomb: 0.0,
-            coulomb_velocity: 0.01,
-            joint_viscous: 0.0,
-            stabilisation: Stabilisation::Projection,
-        }
+        Self::TABLE_1
     }
 }
 
 /// The five-bar as a job states it: every parameter optional, defaults from
-/// Table 1. A link's mass and inertia follow its length (in proportion to
-/// Table 1's values, which share one mass and one inertia per metre) unless
-/// they are given; `total_length` couples l2 = total_length - l3, the
-/// paper's l2 = 0.48 - l3.
+/// Table 1. A link's mass and inertia follow its length unless they are
+/// given, each in proportion to that link's own Table 1 values
+/// (m_i = m_i,table * l_i / l_i,table): the per-metre figures are nearly but
+/// not quite shared (links 2 and 3 carry 0.9375 kg/m, link 1
+/// 0.131 / 0.14 = 0.9357 kg/m), so no single density is assumed.
+/// `total_length` couples l2 = total_length - l3, the paper's
+/// l2 = 0.48 - l3.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FiveBarConfig {
@@ -210,103 +213,103 @@ impl FiveBarConfig {
         ParameterInfo {
             name: "l1",
             unit: "m",
-            default: Some(0.14),
+            default: Some(FiveBarParams::TABLE_1.l1),
             description: "crank length",
         },
         ParameterInfo {
             name: "l2",
             unit: "m",
-            default: Some(0.32),
+            default: Some(FiveBarParams::TABLE_1.l2),
             description: "coupler length (total_length - l3 when total_length is given)",
         },
         ParameterInfo {
             name: "l3",
             unit: "m",
-            default: Some(0.16),
+            default: Some(FiveBarParams::TABLE_1.l3),
             description: "rocker length",
         },
         ParameterInfo {
             name: "m1",
             unit: "kg",
             default: None,
-            description: "crank mass (follows l1: 0.131 kg at 0.14 m)",
+            description: "crank mass (unless given, follows l1 in proportion to Table 1)",
         },
         ParameterInfo {
             name: "m2",
             unit: "kg",
             default: None,
-            description: "coupler mass (follows l2: 0.9375 kg/m)",
+            description: "coupler mass (unless given, follows l2 in proportion to Table 1)",
         },
         ParameterInfo {
             name: "m3",
             unit: "kg",
             default: None,
-            description: "rocker mass (follows l3: 0.9375 kg/m)",
+            description: "rocker mass (unless given, follows l3 in proportion to Table 1)",
         },
         ParameterInfo {
             name: "m4",
             unit: "kg",
-            default: Some(0.698),
+            default: Some(FiveBarParams::TABLE_1.m4),
             description: "slider mass",
         },
         ParameterInfo {
             name: "j1",
             unit: "kg m^2",
             default: None,
-            description: "crank inertia about its centre (follows l1)",
+            description: "crank inertia about its centre (unless given, follows l1 in proportion to Table 1)",
         },
         ParameterInfo {
             name: "j2",
             unit: "kg m^2",
             default: None,
-            description: "coupler inertia about its centre (follows l2: 3.3456e-4 kg m)",
+            description: "coupler inertia about its centre (unless given, follows l2 in proportion to Table 1)",
         },
         ParameterInfo {
             name: "j3",
             unit: "kg m^2",
             default: None,
-            description: "rocker inertia about its centre (follows l3: 3.3456e-4 kg m)",
+            description: "rocker inertia about its centre (unless given, follows l3 in proportion to Table 1)",
         },
         ParameterInfo {
             name: "omega_rpm",
             unit: "r/min",
-            default: Some(300.0),
+            default: Some(FiveBarParams::TABLE_1.omega_rpm),
             description: "crank speed",
         },
         ParameterInfo {
             name: "torque2",
             unit: "N m",
-            default: Some(0.0),
+            default: Some(FiveBarParams::TABLE_1.torque2),
             description: "constant torque Mr2 on link 2",
         },
         ParameterInfo {
             name: "torque3",
             unit: "N m",
-            default: Some(0.0),
+            default: Some(FiveBarParams::TABLE_1.torque3),
             description: "constant torque Mr3 on link 3",
         },
         ParameterInfo {
             name: "slider_viscous",
             unit: "N s/m",
-            default: Some(0.0),
+            default: Some(FiveBarParams::TABLE_1.slider_viscous),
             description: "viscous friction on the slider",
         },
         ParameterInfo {
             name: "slider_coulomb",
             unit: "N",
-            default: Some(0.0),
+            default: Some(FiveBarParams::TABLE_1.slider_coulomb),
             description: "Coulomb friction on the slider, smoothed as F tanh(v / coulomb_velocity)",
         },
         ParameterInfo {
             name: "coulomb_velocity",
             unit: "m/s",
-            default: Some(0.01),
+            default: Some(FiveBarParams::TABLE_1.coulomb_velocity),
             description: "speed below which Coulomb friction is smoothed",
         },
         ParameterInfo {
             name: "joint_viscous",
             unit: "N m s",
-            default: Some(0.0),
+            default: Some(FiveBarParams::TABLE_1.joint_viscous),
             description: "viscous friction in each revolute joint",
         },
         ParameterInfo {
@@ -320,7 +323,7 @@ impl FiveBarConfig {
     /// Resolves the defaults and builds the mechanism's parameters
     /// (validated by [`FiveBar::new`]).
     pub fn resolve(&self, stabilisation: Stabilisation) -> Result<FiveBarParams, ModelError> {
-        let table = FiveBarParams::default();
+        let table = FiveBarParams::TABLE_1;
         let l1 = self.l1.unwrap_or(table.l1);
         let l3 = self.l3.unwrap_or(table.l3);
         let l2 = match (self.l2, self.total_length) {
@@ -361,12 +364,12 @@ impl FiveBarConfig {
             j2: follow(self.j2, table.j2, l2, table.l2),
             j3: follow(self.j3, table.j3, l3, table.l3),
             omega_rpm: self.omega_rpm.unwrap_or(table.omega_rpm),
-            torque2: self.torque2.unwrap_or(0.0),
-            torque3: self.torque3.unwrap_or(0.0),
-            slider_viscous: self.slider_viscous.unwrap_or(0.0),
-            slider_coulomb: self.slider_coulomb.unwrap_or(0.0),
+            torque2: self.torque2.unwrap_or(table.torque2),
+            torque3: self.torque3.unwrap_or(table.torque3),
+            slider_viscous: self.slider_viscous.unwrap_or(table.slider_viscous),
+            slider_coulomb: self.slider_coulomb.unwrap_or(table.slider_coulomb),
             coulomb_velocity: self.coulomb_velocity.unwrap_or(table.coulomb_velocity),
-            joint_viscous: self.joint_viscous.unwrap_or(0.0),
+            joint_viscous: self.joint_viscous.unwrap_or(table.joint_viscous),
             stabilisation,
         })
     }

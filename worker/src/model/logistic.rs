@@ -18,23 +18,27 @@ pub struct Logistic {
 
 impl Default for Logistic {
     fn default() -> Self {
-        Logistic { r: 3.83, x0: 0.1 }
+        Self::PAPER
     }
 }
 
 impl Logistic {
+    /// The paper's x0 = 0.1, and r = 3.83 (where it sees the period-3
+    /// window open): the one place the defaults are written.
+    pub const PAPER: Logistic = Logistic { r: 3.83, x0: 0.1 };
+
     /// The parameters a job may set (and a sweep or swarm may vary).
     pub const PARAMETERS: &'static [ParameterInfo] = &[
         ParameterInfo {
             name: "r",
             unit: "1",
-            default: Some(3.83),
+            default: Some(Self::PAPER.r),
             description: "growth rate (the paper's k)",
         },
         ParameterInfo {
             name: "x0",
             unit: "1",
-            default: Some(0.1),
+            default: Some(Self::PAPER.x0),
             description: "starting value",
         },
     ];

@@ -504,3 +504,108 @@ fn the_paper_preset_is_refused_where_it_has_no_meaning() {
         "/integrator/stabilisation/alpha"
     );
 }
+
+/// The five-bar's resolved parameters as numbers, for comparisons that
+/// allow for the rounding of l2 = total_length - l3.
+fn five_bar_numbers(model: &crate::simulate::Model) -> Vec<f64> {
+    let crate::simulate::Model::FiveBar(m) = model else {
+        panic!("not a five-bar")
+    };
+    let p = m.params();
+    vec![
+        p.l1,
+        p.l2,
+        p.l3,
+        p.m1,
+        p.m2,
+        p.m3,
+        p.m4,
+        p.j1,
+        p.j2,
+        p.j3,
+        p.omega_rpm,
+        p.torque2,
+        p.torque3,
+        p.slider_viscous,
+        p.slider_coulomb,
+        p.coulomb_velocity,
+        p.joint_viscous,
+    ]
+}
+
+#[test]
+fn every_listed_default_is_the_default_the_model_uses() {
+    use crate::model::{Duffing, FiveBarConfig, FiveBarParams, Logistic};
+    let table = FiveBarParams::TABLE_1;
+    for model_type in ModelType::ALL {
+        let base = json!({ "model": { "type": model_type.name() } });
+        let plain = spec::parse_simulation(&base, "", &Limits::default()).expect("defaults run");
+        for info in model_type.parameters() {
+            // Derived defaults: what the Table 1 geometry gives.
+            let value = info.default.unwrap_or_else(|| match info.name {
+                "m1" => table.m1,
+                "m2" => table.m2,
+                "m3" => table.m3,
+                "j1" => table.j1,
+                "j2" => table.j2,
+                "j3" => table.j3,
+                "total_length" => table.l2 + table.l3,
+                other => panic!("{other} has no default and no rule for one"),
+            });
+            let mut given = base.clone();
+            spec::set_model_parameter(&mut given, info.name, value, "").expect(info.name);
+            let explicit = spec::parse_simulation(&given, "", &Limits::default())
+                .unwrap_or_else(|e| panic!("{} = {value}: {e}", info.name));
+            if model_type == ModelType::FiveBar {
+                let (a, b) = (
+                    five_bar_numbers(&plain.spec.model),
+                    five_bar_numbers(&explicit.spec.model),
+                );
+                for (x, y) in a.iter().zip(&b) {
+                    assert!(
+                        (x - y).abs() <= 1e-15 * x.abs(),
+                        "five_bar {} = {value}: {a:?} != {b:?}",
+                        info.name
+                    );
+                }
+            } else {
+                assert_eq!(
+                    plain.spec.model,
+                    explicit.spec.model,
+                    "{} {}",
+                    model_type.name(),
+                    info.name
+                );
+            }
+        }
+    }
+    // The listed names are exactly the fields a job may give, and the
+    // serialised defaults of the small models are the listed ones.
+    let names = |list: &[crate::model::ParameterInfo]| -> Vec<String> {
+        let mut v: Vec<String> = list.iter().map(|p| p.name.to_string()).collect();
+        v.sort();
+        v
+    };
+    let keys = |value: Value| -> Vec<String> {
+        let mut v: Vec<String> = value.as_object().expect("object").keys().cloned().collect();
+        v.sort();
+        v
+    };
+    let config = serde_json::to_value(FiveBarConfig::default()).expect("serialises");
+    assert_eq!(keys(config), names(FiveBarConfig::PARAMETERS));
+    for (list, defaults) in [
+        (
+            Duffing::PARAMETERS,
+            serde_json::to_value(Duffing::default()).expect("json"),
+        ),
+        (
+            Logistic::PARAMETERS,
+            serde_json::to_value(Logistic::default()).expect("json"),
+        ),
+    ] {
+        assert_eq!(keys(defaults.clone()), names(list));
+        for info in list {
+            assert_eq!(defaults[info.name].as_f64(), info.default, "{}", info.name);
+        }
+    }
+}
