@@ -24,11 +24,14 @@ fn run_file(path: &Path, extra: &[&str]) -> Output {
 }
 
 /// The examples that take about a second or less; the README lists the
-/// runtimes of all of them (the five-bar sweep and swarms take a minute).
+/// runtimes of all of them (the five-bar sweeps and swarms take from several
+/// seconds to half a minute).
 const SMALL_EXAMPLES: &[&str] = &[
     "fig2-logistic-sweep.json",
     "fig3-duffing-bifurcation.json",
-    "fig4-duffing-uniformity.json",
+    "fig3-duffing-uniformity.json",
+    "fig4-duffing-F0.465.json",
+    "fig4-duffing-F0.493.json",
     "fig8-five-bar-1200rpm-l3-0.06.json",
     "fig8-five-bar-1200rpm-l3-0.151.json",
     "analyze-points.json",

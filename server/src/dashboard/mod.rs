@@ -55,12 +55,24 @@ pub const EXAMPLES: &[(&str, &str)] = &[
         include_str!("../../../examples/fig3-duffing-bifurcation.json"),
     ),
     (
-        "fig4-duffing-uniformity",
-        include_str!("../../../examples/fig4-duffing-uniformity.json"),
+        "fig3-duffing-uniformity",
+        include_str!("../../../examples/fig3-duffing-uniformity.json"),
+    ),
+    (
+        "fig4-duffing-F0.465",
+        include_str!("../../../examples/fig4-duffing-F0.465.json"),
+    ),
+    (
+        "fig4-duffing-F0.493",
+        include_str!("../../../examples/fig4-duffing-F0.493.json"),
     ),
     (
         "fig7-five-bar-sweep",
         include_str!("../../../examples/fig7-five-bar-sweep.json"),
+    ),
+    (
+        "fig7-five-bar-sweep-to-1200rpm",
+        include_str!("../../../examples/fig7-five-bar-sweep-to-1200rpm.json"),
     ),
     (
         "fig10-pso-minimize",
