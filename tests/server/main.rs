@@ -6,6 +6,7 @@
 
 mod bad_input;
 mod cancel;
+mod citations;
 mod concurrency;
 mod crash;
 mod events;

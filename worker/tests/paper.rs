@@ -1,5 +1,5 @@
 //! The paper's logistic and Duffing results, through the public job API
-//! (model.md sections 2 and 3 give the reference values used here).
+//! (docs/model.md sections 2 and 3 give the reference values used here).
 
 use chaoslab_worker::control::{CancelToken, NoProgress};
 use chaoslab_worker::study::{JobResult, Limits, RunContext, parse, run};
@@ -36,7 +36,7 @@ fn logistic(r: f64) -> f64 {
 fn logistic_periodic_window_and_chaotic_bands() {
     let periodic = logistic(3.83);
     assert!(periodic < 1e-3, "L(3.83) = {periodic}");
-    // model.md: 0.48 at r = 3.9, 0.51 at r = 4.0.
+    // docs/model.md: 0.48 at r = 3.9, 0.51 at r = 4.0.
     for r in [3.9, 4.0] {
         let l = logistic(r);
         assert!(l > 0.3, "L({r}) = {l}");
@@ -70,7 +70,7 @@ fn duffing(f: f64, transient_periods: f64) -> f64 {
 #[test]
 fn duffing_suppression_and_enhancement() {
     // F = 0.465 is a period-3 orbit whose Floquet multiplier is about 0.995
-    // per forcing period: after model.md's 300-period transient successive
+    // per forcing period: after docs/model.md's 300-period transient successive
     // loops still differ by ~1e-5, so L is small but not 0 (measured
     // 1.297e-6; scipy DOP853 at rtol 1e-12 gives 1.310e-6 on the same
     // samples). After 3000 periods the loops coincide to ~1e-12, and L
@@ -79,14 +79,14 @@ fn duffing_suppression_and_enhancement() {
     assert!(early < 1e-5, "L(0.465, 300 periods) = {early}");
     assert_eq!(duffing(0.465, 3000.0), 0.0);
     let chaotic = duffing(0.493, 300.0);
-    // model.md: between 0.17 and 0.28 depending on the integrator.
+    // docs/model.md: between 0.17 and 0.28 depending on the integrator.
     assert!(chaotic > 0.1, "L(0.493) = {chaotic}");
     assert!(chaotic < 0.4, "L(0.493) = {chaotic}");
 }
 
 #[test]
 fn duffing_from_rest_is_closest_to_the_papers_numbers() {
-    // The first 4000 steps from rest (no transient): model.md measured
+    // The first 4000 steps from rest (no transient): docs/model.md measured
     // L = 0.011 at F = 0.465 (paper 0.01517) and 0.30 at F = 0.493
     // (paper 0.262).
     let h = PI / 50.0;
@@ -110,7 +110,7 @@ fn duffing_from_rest_is_closest_to_the_papers_numbers() {
 
 #[test]
 fn stroboscopic_samples_of_chaos_are_sparse() {
-    // model.md: 2000 Poincare points of the chaotic attractor score ~0.007.
+    // docs/model.md: 2000 Poincare points of the chaotic attractor score ~0.007.
     let l = l_of(json!({
         "kind": "simulate",
         "model": { "type": "duffing", "F": 0.493 },

@@ -61,7 +61,7 @@ fn lattice_gives_m_over_m_minus_one_to_the_n() {
 fn uniform_points_in_the_plane_give_one_over_pi() {
     // Measured once over 50 seeds (ChaCha8, seeds 1000..1050, k = 1e5):
     // mean 0.319234, standard deviation 0.000896 (range 0.3168..0.3220).
-    // The mean sits 0.0009 above 1/pi from edge effects (model.md: 0.3196 at
+    // The mean sits 0.0009 above 1/pi from edge effects (docs/model.md section 1: 0.3196 at
     // 1e5). Bound: that bias plus 5 standard deviations.
     let u = l_of(&uniform(100_000, 2, 7));
     let bound = 0.0009 + 5.0 * 0.000896;

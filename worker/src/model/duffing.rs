@@ -1,4 +1,4 @@
-//! The forced Duffing oscillator (model.md section 3):
+//! The forced Duffing oscillator (docs/model.md section 3):
 //! x' = y, y' = -r y + k x - s x^3 + F cos(w t).
 //!
 //! Every coefficient is a parameter, with the paper's values as defaults

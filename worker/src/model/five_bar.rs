@@ -1,4 +1,4 @@
-//! The closed-chain under-actuated five-bar mechanism (model.md section 4).
+//! The closed-chain under-actuated five-bar mechanism (docs/model.md section 4).
 //!
 //! Crank OB (l1) is driven at constant speed; links BC (l2) and CD (l3)
 //! follow; D rides a slider on the x-axis at x4. Generalised coordinates

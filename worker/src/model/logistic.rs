@@ -1,4 +1,4 @@
-//! The logistic map x_{n+1} = r x_n (1 - x_n) (model.md section 2; the
+//! The logistic map x_{n+1} = r x_n (1 - x_n) (docs/model.md section 2; the
 //! paper calls r "k"). A map, not a flow: it is iterated, not integrated.
 
 use super::five_bar::ParameterInfo;

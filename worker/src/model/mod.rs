@@ -1,4 +1,4 @@
-//! The dynamical systems chaoslab studies (model.md sections 2 to 4).
+//! The dynamical systems chaoslab studies (docs/model.md sections 2 to 4).
 //!
 //! Each model is a plain struct of physical parameters, checked when it is
 //! built ([`FiveBar::new`] and friends return structured errors), so the

@@ -1,4 +1,4 @@
-//! Particle swarm optimisation (model.md section 5, the paper's Table 2).
+//! Particle swarm optimisation (docs/model.md section 5, the paper's Table 2).
 //!
 //! v <- w v + c1 r1 (p_best - x) + c2 r2 (g_best - x);  x <- x + v, with r1
 //! and r2 uniform in [0, 1) per particle and dimension. Shaped for

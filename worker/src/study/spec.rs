@@ -2,8 +2,8 @@
 //!
 //! Parsing happens in two stages. Serde turns the JSON into wire structs
 //! whose fields are mostly optional (so the error for a wrong type names the
-//! field); then [`parse_simulation`] fills in the defaults of model.md and
-//! architecture.md, builds the model (which checks the physics), lays the
+//! field); then [`parse_simulation`] fills in the defaults (docs/model.md
+//! section 7), builds the model (which checks the physics), lays the
 //! sample grid, and checks the work against the [`Limits`]. Only the plan,
 //! never the wire struct, reaches the numerics.
 //!
@@ -113,7 +113,7 @@ impl ModelType {
     }
 
     /// The default phase portrait: the paper's (x4 in dm, x4'), Duffing's
-    /// (x, y), the logistic map's 1-D iterates (model.md section 2).
+    /// (x, y), the logistic map's 1-D iterates (docs/model.md section 2).
     pub fn default_portrait(self) -> &'static [&'static str] {
         match self {
             ModelType::FiveBar => &["x4_dm", "x4_dot"],
@@ -463,7 +463,7 @@ pub fn parse_simulation(
         }
     };
 
-    // Time window defaults: model.md's reference settings.
+    // Time window defaults: docs/model.md section 7.
     let time_pointer = join(pointer, "time");
     let window = match &wire.time {
         Some(t) => {

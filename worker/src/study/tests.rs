@@ -76,9 +76,9 @@ fn duffing_sweep_separates_periodic_from_chaotic_forcing() {
             // forcing period: after 300 periods successive loops still
             // differ by ~1e-5, far above the 1e-9 resolution. Measured
             // L = 1.297e-6 here; scipy's DOP853 at 1e-12 gives 1.310e-6 on
-            // the same samples. model.md's "L = 0" needs a longer transient
-            // (see `duffing_suppression_and_enhancement` in
-            // tests/paper.rs).
+            // the same samples. L = 0 needs a longer transient (3000
+            // periods, docs/model.md section 3, and
+            // `duffing_suppression_and_enhancement` in worker/tests/paper.rs).
             assert!(
                 l < 1e-5,
                 "F = {f}: slowly converging period-3 orbit, got {l}"

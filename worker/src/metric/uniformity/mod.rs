@@ -2,8 +2,9 @@
 //!
 //! For k points in R^n, M(x) is the distance from x to its nearest other
 //! point, A_v the volume of the axis-aligned bounding box, and
-//! L = sum M(x)^n / A_v. A lattice scores about 1, i.i.d. uniform points
-//! 1/V_n(1) (1/pi in the plane), a periodic orbit 0.
+//! L = sum M(x)^n / A_v. A lattice of m points a side scores (m/(m-1))^n
+//! (above 1: L has no upper bound of 1, whatever the paper says), i.i.d.
+//! uniform points about 1/V_n(1) (1/pi in the plane), a periodic orbit 0.
 //!
 //! The definition needs decisions the paper leaves open; they are made here
 //! once, for every caller:

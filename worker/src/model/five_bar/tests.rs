@@ -1,7 +1,7 @@
 //! The five-bar's equations checked against first principles: the kinetic
 //! energy written from the links' velocities (not from M), Lagrange's
 //! equations by finite differences, conservation of energy, the constraint
-//! manifold, and the crank-speed symmetry of model.md.
+//! manifold, and the crank-speed symmetry of docs/model.md section 4.
 
 use super::*;
 use crate::control::CancelToken;
