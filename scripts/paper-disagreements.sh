@@ -97,6 +97,15 @@ print(f"slider_viscous = {sys.argv[1]} N s/m: L(l3 = 0.151) / L(l3 = 0.06) at "
       + ", ".join(f"{v:g}" for v in w) + " r/min: " + ", ".join(f"{q:.2f}" for q in ratios))
 EOF
 
+cat >"$work/apart.py" <<'EOF'
+import json, sys
+a, b = ({x["name"]: x["values"] for x in json.load(open(f))["series"]}["x4"] for f in sys.argv[1:])
+gaps = [abs(x - y) for x, y in zip(a, b)]
+first = next((i for i, g in enumerate(gaps) if g > 0), None)
+print(f"preset vs decimals: max |x4 difference| over 1 s = {max(gaps):.2g} m, "
+      f"first differing sample: {first} of {len(gaps)}")
+EOF
+
 cat >"$work/optima.py" <<'EOF'
 import json, sys
 r = json.load(sys.stdin)
@@ -198,6 +207,18 @@ done
 jq '{kind: "sweep", base: .base, axes: [{param: "omega_rpm", values: [40, 100, 200, 300, 400]}, {param: "l3", values: [0.038810993232732405]}]}' \
     "$root/examples/fig10-pso-minimize.json" >"$work/window.json"
 run "$work/window.json" | summary window
+
+echo
+echo "== 7. The paper's Baumgarte constants: the preset and the decimals"
+# 1 s at 1200 r/min on RK4 h = 1e-5: the preset (alpha = 1/h, beta =
+# sqrt(1/h) as doubles) against 1e5 and sqrt(1e5) written as decimals.
+for constants in '{"preset": "paper"}' '{"alpha": 1e5, "beta": 316.22776601683796}'; do
+    jq --argjson c "$constants" '.integrator = {method: "rk4", step: 1e-5, stabilisation: ({type: "baumgarte"} + $c)}
+            | .time = {transient: 0, duration: 1} | .sampling = {count: 1000} | .observables = ["t", "x4"]' \
+        "$root/examples/fig8-five-bar-1200rpm-l3-0.151.json" >"$work/baumgarte.json"
+    run "$work/baumgarte.json" >"$work/baumgarte-$(echo "$constants" | cut -c3-7).out"
+done
+summary apart "$work/baumgarte-prese.out" "$work/baumgarte-alpha.out"
 
 echo
 echo "load after: $(uptime | sed 's/.*load average/load average/')"
