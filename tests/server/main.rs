@@ -7,6 +7,7 @@
 
 mod bad_input;
 mod cancel;
+mod citations;
 mod concurrency;
 mod crash;
 mod events;
