@@ -17,5 +17,6 @@ mod outage;
 mod pictures;
 #[path = "../support/postgres.rs"]
 mod postgres;
+mod remote;
 mod servers;
 mod support;

@@ -229,6 +229,12 @@ impl Server {
     /// A server on `db` (a restart when one ran there, another server
     /// beside it when one runs).
     pub async fn start_in(db: Arc<Database>, options: Options) -> Server {
+        Server::start_on(db, options, "127.0.0.1:0").await
+    }
+
+    /// A server on `db` listening on `bind`: a restart on the address its
+    /// clients know.
+    pub async fn start_on(db: Arc<Database>, options: Options, bind: &str) -> Server {
         let database = db.argument();
         let log = db.dir.path().join(format!(
             "server-{}.log",
@@ -244,7 +250,7 @@ impl Server {
         let mut command = Command::new(binary());
         command
             .arg("serve")
-            .args(["--bind", "127.0.0.1:0", "--database"])
+            .args(["--bind", bind, "--database"])
             .arg(&database)
             .args(["--workers", &options.workers.to_string()])
             .args(&options.args)

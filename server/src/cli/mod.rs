@@ -6,6 +6,8 @@
 //! (2 for bad input, as clap does for bad arguments). A new subcommand is a
 //! module, a `Command` variant, a `CliError` variant and a match arm.
 
+pub mod bar;
+pub mod remote;
 pub mod run;
 pub mod serve;
 pub mod uniformity;
@@ -27,6 +29,9 @@ pub enum Command {
     Serve(serve::ServeArgs),
     /// Run one job locally: the result JSON on stdout, progress on stderr.
     Run(run::RunArgs),
+    /// The commands for a server elsewhere (submit, status, watch, ...).
+    #[command(flatten)]
+    Remote(remote::RemoteCommand),
 }
 
 /// Why a subcommand failed.
@@ -38,6 +43,8 @@ pub enum CliError {
     Serve(#[from] serve::ServeError),
     #[error(transparent)]
     Run(#[from] run::RunError),
+    #[error(transparent)]
+    Remote(#[from] remote::RemoteError),
 }
 
 impl CliError {
@@ -47,6 +54,7 @@ impl CliError {
             Self::Uniformity(e) => e.exit_code(),
             Self::Serve(e) => e.exit_code(),
             Self::Run(e) => e.exit_code(),
+            Self::Remote(e) => e.exit_code(),
         }
     }
 }
@@ -60,6 +68,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Uniformity(args) => uniformity::run(&args, &mut std::io::stdout().lock())?,
         Command::Serve(args) => serve::run(args)?,
         Command::Run(args) => run::run(&args)?,
+        Command::Remote(command) => remote::run(command)?,
     }
     Ok(())
 }

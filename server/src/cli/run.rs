@@ -9,12 +9,11 @@
 //! microseconds, and the command exits with status 130 and one line.
 //! `--plot FILE.svg` (or `.png`) also draws the result's main figure.
 
+use super::bar::Bar;
 use chaoslab_worker::control::{CancelToken, Progress};
 use chaoslab_worker::study::{self, JobError, Limits, RunContext};
 use std::io::{IsTerminal, Read, Write};
 use std::path::PathBuf;
-use std::sync::Mutex;
-use std::time::Instant;
 
 /// Arguments of `chaoslab run`.
 #[derive(Debug, Clone, clap::Args)]
@@ -73,41 +72,6 @@ impl RunError {
     }
 }
 
-/// A one-line progress bar on stderr.
-struct Bar {
-    started: Instant,
-    last: Mutex<u64>,
-}
-
-impl Progress for Bar {
-    fn report(&self, done: u64, total: u64) {
-        let Ok(mut last) = self.last.lock() else {
-            return;
-        };
-        if done < *last {
-            return;
-        }
-        *last = done;
-        let fraction = if total == 0 {
-            1.0
-        } else {
-            done as f64 / total as f64
-        };
-        let width = 30;
-        let filled = (fraction * width as f64).round() as usize;
-        let mut err = std::io::stderr().lock();
-        let _ = write!(
-            err,
-            "\r[{}{}] {:5.1}% ({done}/{total}) {:6.1} s",
-            "#".repeat(filled.min(width)),
-            ".".repeat(width - filled.min(width)),
-            100.0 * fraction,
-            self.started.elapsed().as_secs_f64()
-        );
-        let _ = err.flush();
-    }
-}
-
 struct Silent;
 
 impl Progress for Silent {
@@ -140,10 +104,7 @@ pub fn run(args: &RunArgs) -> Result<(), RunError> {
     let _ = ctrlc::set_handler(move || on_interrupt.cancel());
 
     let terminal = std::io::stderr().is_terminal();
-    let bar = Bar {
-        started: Instant::now(),
-        last: Mutex::new(0),
-    };
+    let bar = Bar::new();
     let progress: &dyn Progress = if terminal { &bar } else { &Silent };
     let mut builder = rayon::ThreadPoolBuilder::new();
     if let Some(n) = args.threads {
@@ -160,9 +121,7 @@ pub fn run(args: &RunArgs) -> Result<(), RunError> {
             },
         )
     });
-    if terminal {
-        eprintln!();
-    }
+    bar.finish();
     let output = outcome.map_err(|e| match e {
         JobError::Invalid(e) => RunError::Invalid(e),
         JobError::Failed { reason } => RunError::Failed { reason },
