@@ -15,11 +15,20 @@
 //! Constrained systems hook in through [`OdeSystem::project`], called after
 //! every accepted step: the five-bar mechanism uses it to put positions and
 //! velocities back on the constraint manifold.
+//!
+//! Lyapunov exponents need the variational equations integrated with the
+//! trajectory by the same method. [`variational`] builds them as one more
+//! [`OdeSystem`] (the state followed by k tangent vectors), so the
+//! integrators stay generic and never learn that tangents exist; the driver
+//! re-orthonormalises the tangents between steps through
+//! [`Solver::replace_state`].
 
 mod dopri5;
 mod rk4;
+pub mod variational;
 
 pub use dopri5::Dopri5Options;
+pub use variational::{TangentSystem, Variational};
 
 use crate::model::ModelError;
 use serde::{Deserialize, Serialize};
@@ -217,6 +226,31 @@ impl<const N: usize> Solver<N> {
     /// Work counters so far.
     pub fn stats(&self) -> StepStats {
         self.stats
+    }
+
+    /// Replaces the state at the current time and re-evaluates the
+    /// derivative there (counted as one evaluation), so the next step starts
+    /// from a consistent pair. The Lyapunov driver uses it to put
+    /// re-orthonormalised tangent vectors back; the part of the state it
+    /// leaves alone gets bit-for-bit the derivative it had. The last step's
+    /// dense output is kept: it still interpolates every component the
+    /// caller did not change.
+    pub fn replace_state<S: OdeSystem<N>>(
+        &mut self,
+        system: &S,
+        y: [f64; N],
+    ) -> Result<(), IntegrateError> {
+        let t = self.t;
+        check_finite(t, &y)?;
+        let mut f = [0.0; N];
+        system
+            .rhs(t, &y, &mut f)
+            .map_err(|source| IntegrateError::Model { t, source })?;
+        check_finite(t, &f)?;
+        self.stats.rhs_evaluations += 1;
+        self.y = y;
+        self.f = f;
+        Ok(())
     }
 
     /// The state at time `t` within the last step, from the dense output.

@@ -1,0 +1,280 @@
+//! The variational equations: a flow and k tangent vectors, advanced
+//! together as one system.
+//!
+//! Lyapunov exponents measure how tangent vectors grow under the
+//! linearised flow, v' = Df(t, y) v. Integrating them with the trajectory by
+//! the same Runge-Kutta stages is what makes them exact for the numerical
+//! map (the variational equations of a Runge-Kutta step are the same
+//! Runge-Kutta step applied to the variational equations), so [`Variational`]
+//! simply appends the tangents to the state and is itself an [`OdeSystem`]:
+//! RK4 and Dormand-Prince stay generic and never learn that tangents exist.
+//!
+//! Three decisions are made here:
+//!
+//! - the tangent vectors come after the state and
+//!   [`OdeSystem::error_controlled`] stops before them, so Dormand-Prince's
+//!   step control sees only the trajectory: the trajectory, its samples and
+//!   L are bit-for-bit those of the run without tangents, and the tangents
+//!   are integrated on the steps the trajectory needed (tested against the
+//!   exact trace identities in `metric::lyapunov`'s tests);
+//! - a model's Jacobian-vector product is its own function beside its
+//!   right-hand side ([`TangentSystem::tangent_rhs`]), never fused into the
+//!   integrator; a model may share work between the two through
+//!   [`TangentSystem::rhs_and_tangent`], which must give the same bits;
+//! - constrained models confine the tangents to the tangent space of their
+//!   constraint manifold after every accepted step
+//!   ([`TangentSystem::project_tangent`]), as the state itself is projected.
+
+use super::OdeSystem;
+use crate::model::ModelError;
+
+/// A flow whose linearisation is known.
+///
+/// Tangent vectors have [`phase_dimension`](Self::phase_dimension) = D
+/// components: the leading D components of the state span the phase space,
+/// and trailing ones (the five-bar's work integrals) are carried along but
+/// never feed back into the motion, so their tangents are not needed.
+/// Several tangent vectors are passed as one slice, vector after vector.
+pub trait TangentSystem<const N: usize>: OdeSystem<N> {
+    /// D, the dimension of the phase space (at most N).
+    fn phase_dimension(&self) -> usize {
+        N
+    }
+
+    /// The dimension of the phase space of the motion itself: D, or less
+    /// for a constrained system whose tangents live in the tangent space of
+    /// its constraint manifold. The most exponents there are.
+    fn exponent_count(&self) -> usize {
+        self.phase_dimension()
+    }
+
+    /// Jacobian-vector products: for every tangent vector v (D components)
+    /// in `tangents`, the matching D components of `out` become
+    /// D_y f(t, y) v, restricted to the leading D components.
+    fn tangent_rhs(
+        &self,
+        t: f64,
+        y: &[f64; N],
+        tangents: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), ModelError>;
+
+    /// The right-hand side and the Jacobian-vector products at once. The
+    /// default calls the two; a model may override it to share work, as
+    /// long as `dydt` gets exactly the bits [`OdeSystem::rhs`] would give.
+    fn rhs_and_tangent(
+        &self,
+        t: f64,
+        y: &[f64; N],
+        dydt: &mut [f64; N],
+        tangents: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), ModelError> {
+        self.rhs(t, y, dydt)?;
+        self.tangent_rhs(t, y, tangents, out)
+    }
+
+    /// Puts the tangent vectors back into the tangent space of the system's
+    /// invariant manifold at `y` (after `y` itself was projected). Returns
+    /// whether anything changed. The default does nothing.
+    fn project_tangent(
+        &self,
+        _t: f64,
+        _y: &[f64; N],
+        _tangents: &mut [f64],
+    ) -> Result<bool, ModelError> {
+        Ok(false)
+    }
+
+    /// The starting tangent vectors at (t, y): the first of a basis of the
+    /// tangent space. The default is the unit vectors e_1, e_2, ...
+    fn initial_tangents(
+        &self,
+        _t: f64,
+        _y: &[f64; N],
+        tangents: &mut [f64],
+    ) -> Result<(), ModelError> {
+        let d = self.phase_dimension();
+        tangents.fill(0.0);
+        for (j, vector) in tangents.chunks_exact_mut(d).enumerate() {
+            vector[j % d] = 1.0;
+        }
+        Ok(())
+    }
+
+    /// Weights w_i of the inner product sum_i w_i u_i v_i in which the
+    /// tangents are orthonormalised (default: all 1, the Euclidean one).
+    /// Any fixed weights give the same exponents in the limit; a model
+    /// chooses them so that its finite-time estimates respect its
+    /// symmetries (the five-bar measures velocities per radian of crank).
+    fn tangent_weights(&self, weights: &mut [f64]) {
+        weights.fill(1.0);
+    }
+
+    /// ln c(t, y) of a conformal factor c that turns the weighted metric
+    /// into one whose area element on the tangent space is the flow's own
+    /// invariant one (the symplectic area of a Hamiltonian system). The
+    /// exponents are corrected by (ln c(end) - ln c(start)) / T, which
+    /// changes none of them in the limit but makes their sum the exact
+    /// volume growth. The default, 0, is right when the state's own
+    /// coordinates are the phase space (Lorenz, Duffing).
+    fn log_volume_factor(&self, _t: f64, _y: &[f64; N]) -> Result<f64, ModelError> {
+        Ok(0.0)
+    }
+}
+
+/// A system and k tangent vectors as one system of M = N + k D
+/// components: the state first, then the tangents one after another.
+#[derive(Debug, Clone, Copy)]
+pub struct Variational<'a, S, const N: usize, const M: usize> {
+    system: &'a S,
+    dimension: usize,
+    vectors: usize,
+}
+
+impl<'a, S: TangentSystem<N>, const N: usize, const M: usize> Variational<'a, S, N, M> {
+    /// Wraps `system`; M - N must be a positive multiple of its phase
+    /// dimension D, and k = (M - N) / D at most its exponent count.
+    pub fn new(system: &'a S) -> Result<Self, ModelError> {
+        const { assert!(M > N, "the tangent vectors need room after the state") };
+        let dimension = system.phase_dimension();
+        let invalid = |reason| ModelError::InvalidParameter {
+            name: "exponents",
+            value: (M - N) as f64,
+            reason,
+        };
+        if dimension == 0 || dimension > N || !(M - N).is_multiple_of(dimension) {
+            return Err(invalid("tangent storage is not a whole number of vectors"));
+        }
+        let vectors = (M - N) / dimension;
+        if vectors > system.exponent_count() {
+            return Err(invalid(
+                "more tangent vectors than the phase space has dimensions",
+            ));
+        }
+        Ok(Variational {
+            system,
+            dimension,
+            vectors,
+        })
+    }
+
+    /// k, the number of tangent vectors.
+    pub fn vectors(&self) -> usize {
+        self.vectors
+    }
+
+    /// D, the components of each tangent vector.
+    pub fn dimension(&self) -> usize {
+        self.dimension
+    }
+
+    /// The system the tangents belong to.
+    pub fn system(&self) -> &'a S {
+        self.system
+    }
+
+    /// The augmented state: `y` followed by the system's initial tangents.
+    pub fn initial_state(&self, t: f64, y: &[f64; N]) -> Result<[f64; M], ModelError> {
+        let mut out = [0.0; M];
+        let (state, tangents) = split_mut::<N, M>(&mut out);
+        *state = *y;
+        self.system.initial_tangents(t, y, tangents)?;
+        Ok(out)
+    }
+}
+
+/// The state part and the tangent part of an augmented state.
+#[inline]
+pub fn split<const N: usize, const M: usize>(y: &[f64; M]) -> (&[f64; N], &[f64]) {
+    const { assert!(M > N) };
+    match y.split_first_chunk::<N>() {
+        Some(parts) => parts,
+        None => unreachable!("M > N is checked at compile time"),
+    }
+}
+
+/// [`split`] for a mutable augmented state.
+#[inline]
+pub fn split_mut<const N: usize, const M: usize>(y: &mut [f64; M]) -> (&mut [f64; N], &mut [f64]) {
+    const { assert!(M > N) };
+    match y.split_first_chunk_mut::<N>() {
+        Some(parts) => parts,
+        None => unreachable!("M > N is checked at compile time"),
+    }
+}
+
+impl<S: TangentSystem<N>, const N: usize, const M: usize> OdeSystem<M>
+    for Variational<'_, S, N, M>
+{
+    #[inline]
+    fn rhs(&self, t: f64, y: &[f64; M], dydt: &mut [f64; M]) -> Result<(), ModelError> {
+        let (state, tangents) = split::<N, M>(y);
+        let (f, out) = split_mut::<N, M>(dydt);
+        self.system.rhs_and_tangent(t, state, f, tangents, out)
+    }
+
+    fn project(&self, t: f64, y: &mut [f64; M]) -> Result<bool, ModelError> {
+        let (state, tangents) = split_mut::<N, M>(y);
+        let moved = self.system.project(t, state)?;
+        let turned = self.system.project_tangent(t, state, tangents)?;
+        Ok(moved || turned)
+    }
+
+    /// The trajectory's own error control, which stops before the
+    /// tangents: the controller chooses the steps the trajectory needs.
+    fn error_controlled(&self) -> usize {
+        self.system.error_controlled().min(N)
+    }
+}
+
+/// Checks of a model's tangent dynamics against finite differences, shared
+/// by the models' tests.
+#[cfg(test)]
+pub(crate) mod checks {
+    use super::*;
+
+    /// The largest relative gap, over the tangent vectors in `tangents`,
+    /// between [`TangentSystem::tangent_rhs`] and the central difference
+    /// (f(y + eps v) - f(y - eps v)) / (2 eps) on the leading D components;
+    /// also asserts that `rhs_and_tangent` gives `rhs`'s bits.
+    pub fn tangent_rhs_gap<const N: usize, S: TangentSystem<N>>(
+        system: &S,
+        t: f64,
+        y: &[f64; N],
+        tangents: &[f64],
+        eps: f64,
+    ) -> f64 {
+        let d = system.phase_dimension();
+        let mut jv = vec![0.0; tangents.len()];
+        system
+            .tangent_rhs(t, y, tangents, &mut jv)
+            .expect("tangent rhs");
+        let mut f = [0.0; N];
+        let mut fused = [0.0; N];
+        let mut fused_jv = vec![0.0; tangents.len()];
+        system.rhs(t, y, &mut f).expect("rhs");
+        system
+            .rhs_and_tangent(t, y, &mut fused, tangents, &mut fused_jv)
+            .expect("fused");
+        assert!(f == fused, "rhs_and_tangent changed the right-hand side");
+        assert!(jv == fused_jv, "rhs_and_tangent changed the tangents");
+        let mut worst: f64 = 0.0;
+        for (v, jv) in tangents.chunks_exact(d).zip(jv.chunks_exact(d)) {
+            let (mut plus, mut minus) = (*y, *y);
+            for i in 0..d {
+                plus[i] += eps * v[i];
+                minus[i] -= eps * v[i];
+            }
+            let (mut fp, mut fm) = ([0.0; N], [0.0; N]);
+            system.rhs(t, &plus, &mut fp).expect("rhs +");
+            system.rhs(t, &minus, &mut fm).expect("rhs -");
+            let fd: Vec<f64> = (0..d).map(|i| (fp[i] - fm[i]) / (2.0 * eps)).collect();
+            let scale = fd.iter().chain(jv).fold(0.0_f64, |a, b| a.max(b.abs()));
+            for i in 0..d {
+                worst = worst.max((jv[i] - fd[i]).abs() / scale.max(f64::MIN_POSITIVE));
+            }
+        }
+        worst
+    }
+}
