@@ -8,7 +8,7 @@
 
 use super::five_bar::ParameterInfo;
 use super::{ModelError, finite, non_negative, positive};
-use crate::integrate::OdeSystem;
+use crate::integrate::{OdeSystem, TangentSystem};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
@@ -138,6 +138,26 @@ impl OdeSystem<2> for Duffing {
         let x = y[0];
         dydt[0] = y[1];
         dydt[1] = -self.r * y[1] + self.k * x - self.s * x * x * x + self.f * (self.w * t).cos();
+        Ok(())
+    }
+}
+
+impl TangentSystem<2> for Duffing {
+    /// J v with J = [[0, 1], [k - 3 s x^2, -r]]: the trace is -r
+    /// everywhere, so the two exponents sum to -r.
+    #[inline]
+    fn tangent_rhs(
+        &self,
+        _t: f64,
+        y: &[f64; 2],
+        tangents: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), ModelError> {
+        let stiffness = self.k - 3.0 * self.s * y[0] * y[0];
+        for (d, o) in tangents.chunks_exact(2).zip(out.chunks_exact_mut(2)) {
+            o[0] = d[1];
+            o[1] = stiffness * d[0] - self.r * d[1];
+        }
         Ok(())
     }
 }

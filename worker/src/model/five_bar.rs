@@ -33,7 +33,7 @@
 //! mass-weighted so the velocity correction changes the kinetic energy least.
 
 use super::{ModelError, finite, non_negative, positive};
-use crate::integrate::OdeSystem;
+use crate::integrate::{OdeSystem, TangentSystem};
 use nalgebra::{Cholesky, Matrix3, U3, Vector3};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
@@ -631,6 +631,12 @@ impl FiveBar {
 
     /// Solves the Lagrange equations of the first kind at (t, y).
     pub fn dynamics(&self, t: f64, y: &[f64; state::LEN]) -> Result<Dynamics, ModelError> {
+        Ok(self.solve(t, y)?.dynamics)
+    }
+
+    /// The dynamics at (t, y) with the factorisations that produced them,
+    /// which the tangent dynamics reuse.
+    fn solve(&self, t: f64, y: &[f64; state::LEN]) -> Result<Solved, ModelError> {
         let p = &self.params;
         let q = [y[0], y[1], y[2], y[3]];
         let qd = [y[4], y[5], y[6], y[7]];
@@ -682,13 +688,227 @@ impl FiveBar {
             qdd[j] = u[j] - (0..3).map(|c| minv_gt[c][j] * mu[c]).sum::<f64>();
         }
         let motor_torque = -mu[2];
-        Ok(Dynamics {
-            qdd,
-            mu: [mu[0], mu[1], mu[2]],
-            motor_torque,
-            torque_power: p.torque2 * qd[1] + p.torque3 * qd[2],
-            friction_power: (0..4).map(|j| friction[j] * qd[j]).sum(),
+        Ok(Solved {
+            dynamics: Dynamics {
+                qdd,
+                mu: [mu[0], mu[1], mu[2]],
+                motor_torque,
+                torque_power: p.torque2 * qd[1] + p.torque3 * qd[2],
+                friction_power: (0..4).map(|j| friction[j] * qd[j]).sum(),
+            },
+            trig,
+            g,
+            chol,
+            minv_gt,
+            schur_chol,
         })
+    }
+
+    /// The right-hand side from solved dynamics (shared by `rhs` and the
+    /// tangent dynamics, so both give the same bits).
+    fn fill_rhs(y: &[f64; state::LEN], d: &Dynamics, dydt: &mut [f64; state::LEN]) {
+        dydt[..4].copy_from_slice(&y[4..8]);
+        dydt[4..8].copy_from_slice(&d.qdd);
+        let motor_power = d.motor_torque * y[state::W1];
+        dydt[state::W_MOTOR] = motor_power;
+        dydt[state::W_TORQUES] = d.torque_power;
+        dydt[state::W_FRICTION] = d.friction_power;
+        dydt[state::E_EXCHANGED] =
+            motor_power.abs() + d.torque_power.abs() + d.friction_power.abs();
+    }
+
+    /// The linearised accelerations: for a tangent (dq, dv) at a state with
+    /// solved dynamics, d(q'') from differentiating both rows of the
+    /// saddle-point system,
+    ///
+    /// ```text
+    /// M dq'' + Phi_q^T dmu = dQ - dh - (dM) q'' - (dPhi_q)^T mu
+    /// Phi_q dq''           = dgamma - (dPhi_q) q'' - 2 alpha dPhi' - beta^2 dPhi
+    /// ```
+    ///
+    /// solved with the factorisations of the state's own solve (docs/model.md,
+    /// "Chaos indicators", derives it).
+    fn tangent_accelerations(
+        &self,
+        solved: &Solved,
+        y: &[f64; state::LEN],
+        dq: &[f64],
+        dv: &[f64],
+    ) -> [f64; 4] {
+        let p = &self.params;
+        let t = &solved.trig;
+        let g = &solved.g;
+        let a = solved.dynamics.qdd;
+        let mu = solved.dynamics.mu;
+        let (w1, w2, w3, v4) = (y[state::W1], y[state::W2], y[state::W3], y[state::V4]);
+        let (d12, d13, d23) = (dq[0] - dq[1], dq[0] - dq[2], dq[1] - dq[2]);
+        // (dM) q'': only the couplings M12, M13, M23 depend on q.
+        let dm12 = -self.a12 * t.s12 * d12;
+        let dm13 = -self.a13 * t.s13 * d13;
+        let dm23 = -self.a23 * t.s23 * d23;
+        let dma = [
+            dm12 * a[1] + dm13 * a[2],
+            dm12 * a[0] + dm23 * a[2],
+            dm13 * a[0] + dm23 * a[1],
+        ];
+        // dh, from h1 = a12 s12 w2^2 + a13 s13 w3^2 and its two siblings.
+        let dh = [
+            self.a12 * (t.c12 * d12 * w2 * w2 + 2.0 * t.s12 * w2 * dv[1])
+                + self.a13 * (t.c13 * d13 * w3 * w3 + 2.0 * t.s13 * w3 * dv[2]),
+            -self.a12 * (t.c12 * d12 * w1 * w1 + 2.0 * t.s12 * w1 * dv[0])
+                + self.a23 * (t.c23 * d23 * w3 * w3 + 2.0 * t.s23 * w3 * dv[2]),
+            -self.a13 * (t.c13 * d13 * w1 * w1 + 2.0 * t.s13 * w1 * dv[0])
+                - self.a23 * (t.c23 * d23 * w2 * w2 + 2.0 * t.s23 * w2 * dv[1]),
+        ];
+        // dQ: the friction forces are linear in the rates except the
+        // smoothed Coulomb term F tanh(v / v_c).
+        let c = p.joint_viscous;
+        let (rel_b, rel_c) = (dv[1] - dv[0], dv[2] - dv[1]);
+        let sech = 1.0 / (v4 / p.coulomb_velocity).cosh();
+        let d_slider =
+            -(p.slider_viscous + p.slider_coulomb * sech * sech / p.coulomb_velocity) * dv[3];
+        let dfriction = [
+            -c * dv[0] + c * rel_b,
+            -c * rel_b + c * rel_c,
+            -c * rel_c - c * dv[2],
+            d_slider,
+        ];
+        // dPhi_q: rows 1 and 2 of Phi_q depend on the angles, row 3 does not.
+        let (ls1, ls2, ls3) = (p.l1 * t.s1, p.l2 * t.s2, p.l3 * t.s3);
+        let (lc1, lc2, lc3) = (p.l1 * t.c1, p.l2 * t.c2, p.l3 * t.c3);
+        let dg0 = [-ls1 * dq[0], -ls2 * dq[1], -ls3 * dq[2], 0.0];
+        let dg1 = [-lc1 * dq[0], -lc2 * dq[1], -lc3 * dq[2], 0.0];
+        let mut r1 = [0.0; 4];
+        for j in 0..4 {
+            let coupling = if j < 3 { dma[j] + dh[j] } else { 0.0 };
+            r1[j] = dfriction[j] - coupling - (dg0[j] * mu[0] + dg1[j] * mu[1]);
+        }
+        let dot = |row: &[f64; 4], v: &[f64]| -> f64 { (0..4).map(|j| row[j] * v[j]).sum() };
+        let (w1s, w2s, w3s) = (w1 * w1, w2 * w2, w3 * w3);
+        let dgamma = [
+            lc1 * dq[0] * w1s
+                + lc2 * dq[1] * w2s
+                + lc3 * dq[2] * w3s
+                + 2.0 * (ls1 * w1 * dv[0] + ls2 * w2 * dv[1] + ls3 * w3 * dv[2]),
+            -ls1 * dq[0] * w1s - ls2 * dq[1] * w2s - ls3 * dq[2] * w3s
+                + 2.0 * (lc1 * w1 * dv[0] + lc2 * w2 * dv[1] + lc3 * w3 * dv[2]),
+        ];
+        let mut r2 = [dgamma[0] - dot(&dg0, &a), dgamma[1] - dot(&dg1, &a), 0.0];
+        if self.two_alpha != 0.0 || self.beta_sq != 0.0 {
+            let qd = [w1, w2, w3, v4];
+            let dg = [dg0, dg1, [0.0; 4]];
+            for i in 0..3 {
+                let d_rate = dot(&dg[i], &qd) + dot(&g[i], dv);
+                let d_phi = dot(&g[i], dq);
+                r2[i] -= self.two_alpha * d_rate + self.beta_sq * d_phi;
+            }
+        }
+        let u_ang = solved.chol.solve(&Vector3::new(r1[0], r1[1], r1[2]));
+        let u = [u_ang[0], u_ang[1], u_ang[2], r1[3] / p.m4];
+        let mut b = Vector3::zeros();
+        for i in 0..3 {
+            b[i] = dot(&g[i], &u) - r2[i];
+        }
+        let dmu = solved.schur_chol.solve(&b);
+        let mut out = [0.0; 4];
+        for j in 0..4 {
+            out[j] = u[j] - (0..3).map(|c| solved.minv_gt[c][j] * dmu[c]).sum::<f64>();
+        }
+        out
+    }
+
+    /// The direction of the constraint manifold at fixed time: the null
+    /// vector of Phi_q, (0, l3 cos th3, -l2 cos th2, l2 l3 sin(th3 - th2)).
+    /// It vanishes only where links 2 and 3 are both vertical, which
+    /// [`FiveBar::new`] rules out.
+    fn constraint_direction(&self, t: &Trig) -> [f64; 4] {
+        let p = &self.params;
+        [0.0, p.l3 * t.c3, -p.l2 * t.c2, -p.l2 * p.l3 * t.s23]
+    }
+
+    /// A basis (b1, b2) of the tangent space of the constraint manifold at
+    /// y: b1 moves along the manifold's direction t_q with the velocity
+    /// change that keeps Phi' = 0 (the mass-weighted least one), b2 changes
+    /// only the rate along t_q. 8 components each.
+    fn tangent_basis(&self, y: &[f64; state::LEN]) -> Result<[[f64; 8]; 2], ModelError> {
+        let trig = Trig::of(y);
+        let g = self.jacobian(&trig);
+        let (_, minv_gt, schur) = self.reduced(&self.angular_mass(&trig), &g)?;
+        let schur_chol = checked_cholesky(&schur)?;
+        let tq = self.constraint_direction(&trig);
+        let mut b1 = [0.0; 8];
+        b1[..4].copy_from_slice(&tq);
+        self.project_rates(&trig, &g, &minv_gt, &schur_chol, y, &mut b1);
+        let mut b2 = [0.0; 8];
+        b2[4..].copy_from_slice(&tq);
+        Ok([b1, b2])
+    }
+
+    /// Makes the rate part dv of a tangent (dq, dv), whose dq already
+    /// satisfies Phi_q dq = 0, satisfy the differentiated velocity
+    /// constraint Phi_q dv + (dPhi_q) q' = 0, changing dv least in the
+    /// mass-weighted sense.
+    fn project_rates(
+        &self,
+        trig: &Trig,
+        g: &[[f64; 4]; 3],
+        minv_gt: &[[f64; 4]; 3],
+        schur_chol: &Cholesky<f64, U3>,
+        y: &[f64; state::LEN],
+        tangent: &mut [f64],
+    ) {
+        let p = &self.params;
+        let (dq, dv) = tangent.split_at_mut(4);
+        let qd = [y[state::W1], y[state::W2], y[state::W3], y[state::V4]];
+        let dg0 = [
+            -p.l1 * trig.s1 * dq[0],
+            -p.l2 * trig.s2 * dq[1],
+            -p.l3 * trig.s3 * dq[2],
+            0.0,
+        ];
+        let dg1 = [
+            -p.l1 * trig.c1 * dq[0],
+            -p.l2 * trig.c2 * dq[1],
+            -p.l3 * trig.c3 * dq[2],
+            0.0,
+        ];
+        let dot = |row: &[f64; 4], v: &[f64]| -> f64 { (0..4).map(|j| row[j] * v[j]).sum() };
+        let residual = Vector3::new(
+            dot(&g[0], dv) + dot(&dg0, &qd),
+            dot(&g[1], dv) + dot(&dg1, &qd),
+            dot(&g[2], dv),
+        );
+        let lambda = schur_chol.solve(&residual);
+        for j in 0..4 {
+            dv[j] -= (0..3).map(|c| minv_gt[c][j] * lambda[c]).sum::<f64>();
+        }
+    }
+
+    /// The symplectic area Omega(u, v) = dq_u . dp_v - dq_v . dp_u of two
+    /// tangents, with dp = M dv + (dM dq) q' the change of the momenta
+    /// p = M q'. On the tangent space of the constraint manifold it is the
+    /// canonical area of the one-degree-of-freedom motion, which the
+    /// frictionless flow preserves.
+    fn symplectic_area(&self, y: &[f64; state::LEN], u: &[f64], v: &[f64]) -> f64 {
+        let trig = Trig::of(y);
+        let mass = self.mass_matrix(&[y[0], y[1], y[2], y[3]]);
+        let qd = [y[state::W1], y[state::W2], y[state::W3], y[state::V4]];
+        let momentum_change = |t: &[f64]| -> [f64; 4] {
+            let (dq, dv) = (&t[..4], &t[4..]);
+            let dm12 = -self.a12 * trig.s12 * (dq[0] - dq[1]);
+            let dm13 = -self.a13 * trig.s13 * (dq[0] - dq[2]);
+            let dm23 = -self.a23 * trig.s23 * (dq[1] - dq[2]);
+            let mut dp = [0.0; 4];
+            for i in 0..4 {
+                dp[i] = (0..4).map(|j| mass[i][j] * dv[j]).sum();
+            }
+            dp[0] += dm12 * qd[1] + dm13 * qd[2];
+            dp[1] += dm12 * qd[0] + dm23 * qd[2];
+            dp[2] += dm13 * qd[0] + dm23 * qd[1];
+            dp
+        };
+        let (pu, pv) = (momentum_change(u), momentum_change(v));
+        (0..4).map(|i| u[i] * pv[i] - v[i] * pu[i]).sum()
     }
 
     fn velocity_terms_trig(&self, t: &Trig, qd: &[f64; 4]) -> [f64; 4] {
@@ -794,6 +1014,17 @@ impl FiveBar {
 /// complement Phi_q M^-1 Phi_q^T.
 type Reduced = (Cholesky<f64, U3>, [[f64; 4]; 3], Matrix3<f64>);
 
+/// One solve of the equations of motion and the factorisations behind it.
+#[derive(Debug, Clone)]
+struct Solved {
+    dynamics: Dynamics,
+    trig: Trig,
+    g: [[f64; 4]; 3],
+    chol: Cholesky<f64, U3>,
+    minv_gt: [[f64; 4]; 3],
+    schur_chol: Cholesky<f64, U3>,
+}
+
 /// Cholesky of the Schur complement, refusing a numerically singular one:
 /// a pivot below 1e-12 of the largest diagonal entry means the constraint
 /// Jacobian has (nearly) lost rank, i.e. a locking position.
@@ -866,14 +1097,7 @@ impl OdeSystem<{ state::LEN }> for FiveBar {
         dydt: &mut [f64; state::LEN],
     ) -> Result<(), ModelError> {
         let d = self.dynamics(t, y)?;
-        dydt[..4].copy_from_slice(&y[4..8]);
-        dydt[4..8].copy_from_slice(&d.qdd);
-        let motor_power = d.motor_torque * y[state::W1];
-        dydt[state::W_MOTOR] = motor_power;
-        dydt[state::W_TORQUES] = d.torque_power;
-        dydt[state::W_FRICTION] = d.friction_power;
-        dydt[state::E_EXCHANGED] =
-            motor_power.abs() + d.torque_power.abs() + d.friction_power.abs();
+        Self::fill_rhs(y, &d, dydt);
         Ok(())
     }
 
@@ -892,6 +1116,147 @@ impl OdeSystem<{ state::LEN }> for FiveBar {
     /// error control.
     fn error_controlled(&self) -> usize {
         state::E_EXCHANGED
+    }
+}
+
+/// Components of a tangent vector: (dq, dq').
+const TANGENT_DIMENSION: usize = 8;
+
+impl TangentSystem<{ state::LEN }> for FiveBar {
+    /// q and q'; the work integrals never feed back.
+    fn phase_dimension(&self) -> usize {
+        TANGENT_DIMENSION
+    }
+
+    /// One degree of freedom after the drive: the tangent space of the
+    /// constraint manifold is two-dimensional.
+    fn exponent_count(&self) -> usize {
+        2
+    }
+
+    fn tangent_rhs(
+        &self,
+        t: f64,
+        y: &[f64; state::LEN],
+        tangents: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), ModelError> {
+        let solved = self.solve(t, y)?;
+        self.tangents_from(&solved, y, tangents, out);
+        Ok(())
+    }
+
+    /// One solve of the equations of motion serves the trajectory and every
+    /// tangent: the Jacobian-vector products reuse its factorisations.
+    fn rhs_and_tangent(
+        &self,
+        t: f64,
+        y: &[f64; state::LEN],
+        dydt: &mut [f64; state::LEN],
+        tangents: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), ModelError> {
+        let solved = self.solve(t, y)?;
+        Self::fill_rhs(y, &solved.dynamics, dydt);
+        self.tangents_from(&solved, y, tangents, out);
+        Ok(())
+    }
+
+    /// Mass-weighted projection onto the tangent space of the constraint
+    /// manifold, the linearisation of the state's own projection: first
+    /// dq onto Phi_q dq = 0, then dv onto Phi_q dv + (dPhi_q) q' = 0. Done
+    /// whatever the stabilisation, because the exponents are those of the
+    /// constrained motion: without it, round-off would feed the neutral
+    /// directions off the manifold (Phi' constant, Phi growing linearly)
+    /// into the second exponent.
+    fn project_tangent(
+        &self,
+        _t: f64,
+        y: &[f64; state::LEN],
+        tangents: &mut [f64],
+    ) -> Result<bool, ModelError> {
+        let trig = Trig::of(y);
+        let g = self.jacobian(&trig);
+        let (_, minv_gt, schur) = self.reduced(&self.angular_mass(&trig), &g)?;
+        let schur_chol = checked_cholesky(&schur)?;
+        for tangent in tangents.chunks_exact_mut(TANGENT_DIMENSION) {
+            let dq = &mut tangent[..4];
+            let residual = Vector3::new(
+                (0..4).map(|j| g[0][j] * dq[j]).sum(),
+                (0..4).map(|j| g[1][j] * dq[j]).sum(),
+                (0..4).map(|j| g[2][j] * dq[j]).sum(),
+            );
+            let lambda = schur_chol.solve(&residual);
+            for j in 0..4 {
+                dq[j] -= (0..3).map(|c| minv_gt[c][j] * lambda[c]).sum::<f64>();
+            }
+            self.project_rates(&trig, &g, &minv_gt, &schur_chol, y, tangent);
+        }
+        Ok(true)
+    }
+
+    /// b1 and b2 of [`FiveBar::tangent_basis`].
+    fn initial_tangents(
+        &self,
+        _t: f64,
+        y: &[f64; state::LEN],
+        tangents: &mut [f64],
+    ) -> Result<(), ModelError> {
+        let basis = self.tangent_basis(y)?;
+        for (vector, b) in tangents.chunks_exact_mut(TANGENT_DIMENSION).zip(basis) {
+            vector.copy_from_slice(&b);
+        }
+        Ok(())
+    }
+
+    /// Rates are measured per radian of crank (dq' / w): dimensionally they
+    /// then match the angles, and the crank-speed symmetry (a change of
+    /// speed only rescales time) maps the metric onto itself, so the
+    /// exponents per second scale exactly with the speed.
+    fn tangent_weights(&self, weights: &mut [f64]) {
+        let per_radian = 1.0 / (self.omega * self.omega);
+        for (i, w) in weights.iter_mut().enumerate() {
+            *w = if i < 4 { 1.0 } else { per_radian };
+        }
+    }
+
+    /// ln c = (ln Omega(b1, b2) / w - ln A(b1, b2)) / 2 for the basis of
+    /// [`FiveBar::tangent_basis`], A its area in the weighted metric: the
+    /// metric scaled by c^2 measures areas in the symplectic area (over w,
+    /// so the factor is invariant under the crank-speed symmetry), and
+    /// Omega(b1, b2) = t_q . M t_q > 0 never vanishes.
+    fn log_volume_factor(&self, _t: f64, y: &[f64; state::LEN]) -> Result<f64, ModelError> {
+        let [b1, b2] = self.tangent_basis(y)?;
+        let mut weights = [0.0; TANGENT_DIMENSION];
+        self.tangent_weights(&mut weights);
+        let inner = |u: &[f64; 8], v: &[f64; 8]| -> f64 {
+            (0..TANGENT_DIMENSION)
+                .map(|i| weights[i] * u[i] * v[i])
+                .sum()
+        };
+        let gram = inner(&b1, &b1) * inner(&b2, &b2) - inner(&b1, &b2).powi(2);
+        let omega = self.symplectic_area(y, &b1, &b2) / self.omega;
+        Ok(0.5 * (omega.abs().ln() - 0.5 * gram.ln()))
+    }
+}
+
+impl FiveBar {
+    fn tangents_from(
+        &self,
+        solved: &Solved,
+        y: &[f64; state::LEN],
+        tangents: &[f64],
+        out: &mut [f64],
+    ) {
+        for (d, o) in tangents
+            .chunks_exact(TANGENT_DIMENSION)
+            .zip(out.chunks_exact_mut(TANGENT_DIMENSION))
+        {
+            let (dq, dv) = d.split_at(4);
+            let dqdd = self.tangent_accelerations(solved, y, dq, dv);
+            o[..4].copy_from_slice(dv);
+            o[4..].copy_from_slice(&dqdd);
+        }
     }
 }
 

@@ -2,7 +2,7 @@
 //! paper calls r "k"). A map, not a flow: it is iterated, not integrated.
 
 use super::five_bar::ParameterInfo;
-use super::{ModelError, finite};
+use super::{IteratedMap, ModelError, finite};
 use serde::{Deserialize, Serialize};
 
 /// The logistic map's growth rate and starting value; as a job states it,
@@ -67,6 +67,13 @@ impl Logistic {
         self.r * x * (1.0 - x)
     }
 
+    /// The derivative r (1 - 2x): the tangent map, and the factor by which
+    /// one iteration stretches a small interval at x.
+    #[inline]
+    pub fn derivative(&self, x: f64) -> f64 {
+        self.r * (1.0 - 2.0 * x)
+    }
+
     /// Observable names of the v1 contract.
     /// `x_next` is x_{n+1}, for the delay embedding (x_n, x_{n+1}).
     pub const OBSERVABLES: &'static [&'static str] = &["n", "x", "x_next"];
@@ -82,5 +89,21 @@ impl Logistic {
             sample(transient + i, x);
             x = self.next(x);
         }
+    }
+}
+
+impl IteratedMap<1> for Logistic {
+    fn initial_state(&self) -> [f64; 1] {
+        [self.x0]
+    }
+
+    #[inline]
+    fn iterate_state(&self, x: &[f64; 1]) -> [f64; 1] {
+        [self.next(x[0])]
+    }
+
+    #[inline]
+    fn tangent_map(&self, x: &[f64; 1], v: &[f64; 1]) -> [f64; 1] {
+        [self.derivative(x[0]) * v[0]]
     }
 }

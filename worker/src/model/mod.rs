@@ -3,16 +3,37 @@
 //! Each model is a plain struct of physical parameters, checked when it is
 //! built ([`FiveBar::new`] and friends return structured errors), so the
 //! integrators and the studies never see an impossible mechanism. Flows
-//! implement [`crate::integrate::OdeSystem`]; the logistic map is iterated
-//! directly. Observables are looked up by the names of the v1 contract.
+//! implement [`crate::integrate::OdeSystem`] and, beside their right-hand
+//! side, its Jacobian-vector product
+//! ([`crate::integrate::TangentSystem`]); maps implement [`IteratedMap`],
+//! the map and its tangent map. Observables are looked up by the names of
+//! the v1 contract. The logistic map (section 2 of model.md), Duffing
+//! (section 3) and the five-bar (section 4) are the paper's; the Henon map
+//! and the Lorenz system are the calibration systems of the chaos
+//! indicators (their Lyapunov spectra are textbook values).
 
 pub mod duffing;
 pub mod five_bar;
+pub mod henon;
 pub mod logistic;
+pub mod lorenz;
 
 pub use duffing::Duffing;
 pub use five_bar::{FiveBar, FiveBarConfig, FiveBarParams, ParameterInfo, Stabilisation};
+pub use henon::Henon;
 pub use logistic::Logistic;
+pub use lorenz::Lorenz;
+
+/// A map x_{n+1} = F(x_n) of N variables, with its tangent map.
+pub trait IteratedMap<const N: usize> {
+    /// x_0.
+    fn initial_state(&self) -> [f64; N];
+    /// F(x).
+    fn iterate_state(&self, x: &[f64; N]) -> [f64; N];
+    /// DF(x) v, the Jacobian-vector product that carries a tangent vector
+    /// from x_n to x_{n+1}.
+    fn tangent_map(&self, x: &[f64; N], v: &[f64; N]) -> [f64; N];
+}
 
 /// Why a model cannot be built or evaluated.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -152,6 +152,7 @@ fn run(
         },
         sampling: Sampling::Count(10),
         observables: vec!["x4".into()],
+        lyapunov: None,
     };
     crate::simulate::simulate_simple(&spec)
         .expect("simulation")
