@@ -729,8 +729,10 @@ async fn sweep_point_portrait(
                     plan.points.len()
                 ))
             })?;
-            study::simulate::evaluate(&point.plan, &CancelToken::new(), &NoProgress)
-                .map(|(_, portrait, _)| portrait)
+            // The portrait does not depend on the indicators: skip their cost.
+            let plan = point.plan.without_indicators();
+            study::simulate::evaluate(&plan, &CancelToken::new(), &NoProgress)
+                .map(|e| e.portrait)
                 .map_err(|e| no_portrait(format!("point {index} failed: {e}")))
         })
         .await

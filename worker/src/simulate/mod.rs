@@ -12,15 +12,29 @@
 //! The result carries no wall-clock time: results must be byte-identical
 //! whenever the spec is, so wall time travels beside them
 //! ([`Simulation::wall_time`]).
+//!
+//! Lyapunov exponents, when asked for, come from the same run: a map's
+//! tangent vectors are carried by its tangent map iteration by iteration, a
+//! flow's by its variational equations integrated with the trajectory
+//! ([`crate::integrate::Variational`]), both from the start so that the
+//! vectors are aligned with the dominant directions by the time the
+//! averaging window (the `duration` after the `transient`) opens. The
+//! trajectory, its samples and its diagnostics other than the evaluation
+//! count are bit-for-bit those of the run without tangents.
 
 mod sampling;
 
 pub use sampling::{SampleGrid, Sampling, TimeWindow, map_grid};
 
 use crate::control::{CancelToken, NoProgress, Progress};
-use crate::integrate::{IntegrateError, Method, OdeSystem, Solver, StepStats};
+use crate::integrate::variational::{split, split_mut};
+use crate::integrate::{
+    DIVERGENCE_LIMIT, IntegrateError, Method, OdeSystem, Solver, StepStats, TangentSystem,
+    Variational,
+};
+use crate::metric::lyapunov::{LyapunovError, LyapunovEstimate, Spectrum};
 use crate::model::five_bar::state;
-use crate::model::{Duffing, FiveBar, Logistic, ModelError};
+use crate::model::{Duffing, FiveBar, Henon, IteratedMap, Logistic, Lorenz, ModelError};
 use serde::{Deserialize, Serialize};
 use std::time::{Duration, Instant};
 
@@ -30,6 +44,8 @@ pub enum Model {
     FiveBar(FiveBar),
     Duffing(Duffing),
     Logistic(Logistic),
+    Henon(Henon),
+    Lorenz(Lorenz),
 }
 
 impl Model {
@@ -39,23 +55,49 @@ impl Model {
             Model::FiveBar(_) => FiveBar::OBSERVABLES,
             Model::Duffing(_) => Duffing::OBSERVABLES,
             Model::Logistic(_) => Logistic::OBSERVABLES,
+            Model::Henon(_) => Henon::OBSERVABLES,
+            Model::Lorenz(_) => Lorenz::OBSERVABLES,
         }
     }
 
     /// The period of the stroboscopic section: the crank revolution or the
-    /// forcing period; `None` for maps.
+    /// forcing period; `None` for maps and autonomous flows.
     pub fn section_period(&self) -> Option<f64> {
         match self {
             Model::FiveBar(m) => Some(m.crank_period()),
             Model::Duffing(m) => Some(m.forcing_period()),
-            Model::Logistic(_) => None,
+            Model::Logistic(_) | Model::Henon(_) | Model::Lorenz(_) => None,
         }
     }
 
     /// Whether time is continuous (a flow) rather than iterations (a map).
     pub fn is_flow(&self) -> bool {
-        !matches!(self, Model::Logistic(_))
+        !matches!(self, Model::Logistic(_) | Model::Henon(_))
     }
+
+    /// The dimension of the motion's phase space: the most Lyapunov
+    /// exponents there are (the five-bar has one degree of freedom after
+    /// its drive, so two).
+    pub fn phase_dimension(&self) -> usize {
+        match self {
+            Model::FiveBar(m) => m.exponent_count(),
+            Model::Duffing(m) => m.exponent_count(),
+            Model::Lorenz(m) => m.exponent_count(),
+            Model::Logistic(_) => 1,
+            Model::Henon(_) => 2,
+        }
+    }
+}
+
+/// Lyapunov exponents to compute beside the trajectory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LyapunovSpec {
+    /// k, the number of exponents (tangent vectors), 1 to the phase
+    /// dimension.
+    pub exponents: usize,
+    /// Accepted steps (flows) or iterations (maps) between
+    /// re-orthonormalisations.
+    pub renormalise_every: u64,
 }
 
 /// Everything one simulation needs, already checked.
@@ -68,6 +110,8 @@ pub struct SimulationSpec {
     pub sampling: Sampling,
     /// Observable names, each one of `model.observables()`.
     pub observables: Vec<String>,
+    /// Lyapunov exponents to carry along, if any.
+    pub lyapunov: Option<LyapunovSpec>,
 }
 
 /// One sampled observable.
@@ -126,6 +170,8 @@ pub struct Simulation {
     /// One series per requested observable, in the requested order.
     pub series: Vec<Series>,
     pub diagnostics: Diagnostics,
+    /// The Lyapunov exponents, when the spec asked for them.
+    pub lyapunov: Option<LyapunovEstimate>,
     /// Wall-clock time spent; kept out of the deterministic result.
     pub wall_time: Duration,
 }
@@ -153,6 +199,12 @@ pub enum SimulateError {
     InvalidSampling { reason: String },
     #[error("sample {index} of `{name}` is not finite")]
     NonFiniteSample { name: String, index: usize },
+    #[error("Lyapunov exponents at t = {t}: {source}")]
+    Lyapunov {
+        t: f64,
+        #[source]
+        source: LyapunovError,
+    },
 }
 
 /// How often the driver looks at the cancel token and reports progress (in
@@ -162,6 +214,22 @@ const CHECK_EVERY: u64 = 64;
 const PROGRESS_EVERY: u64 = 4096;
 /// Progress of a single simulation is reported in thousandths.
 pub const PROGRESS_TOTAL: u64 = 1000;
+
+/// Runs `$system` through [`integrate`] with tangent storage M = N + k D
+/// for the k the spec asks for (`$n` is N; the arms list k => M). Without a
+/// Lyapunov spec the k = 1 instance runs, without tangents.
+macro_rules! by_exponent_count {
+    ($spec:expr, $system:expr, $args:expr, $n:literal, [$($k:literal => $m:literal),+ $(,)?]) => {{
+        let (spec, y0, grid, cancel, progress, on_step, on_sample) = $args;
+        match $spec.lyapunov.map_or(1, |l| l.exponents) {
+            $($k => integrate::<$n, $m, _>($system, spec, y0, grid, cancel, progress, on_step, on_sample),)+
+            k => Err(SimulateError::Lyapunov {
+                t: 0.0,
+                source: LyapunovError::TooManyExponents { asked: k },
+            }),
+        }
+    }};
+}
 
 /// Runs a simulation to completion, or until cancelled.
 pub fn simulate(
@@ -179,34 +247,64 @@ pub fn simulate(
         }
     }
     let mut columns: Vec<Vec<f64>> = vec![Vec::new(); spec.observables.len()];
-    let diagnostics = match &spec.model {
-        Model::Logistic(map) => run_map(map, spec, &mut columns, cancel, progress)?,
+    let (diagnostics, lyapunov) = match &spec.model {
+        Model::Logistic(map) => run_map(
+            map,
+            spec,
+            &mut columns,
+            cancel,
+            progress,
+            |name, n, x| match name {
+                "n" => n as f64,
+                "x_next" => map.next(x[0]),
+                _ => x[0],
+            },
+        )?,
+        Model::Henon(map) => run_map(map, spec, &mut columns, cancel, progress, |name, n, x| {
+            Henon::observable(name, n, x).unwrap_or(f64::NAN)
+        })?,
         Model::Duffing(duffing) => {
             let grid =
                 SampleGrid::new(&spec.window, &spec.sampling, Some(duffing.forcing_period()))?;
-            let observe = |t: f64, y: &[f64; 2], out: &mut Vec<Vec<f64>>| {
-                for (col, name) in out.iter_mut().zip(&spec.observables) {
+            let observe = |t: f64, y: &[f64; 2]| {
+                for (col, name) in columns.iter_mut().zip(&spec.observables) {
                     col.push(Duffing::observable(name, t, y).unwrap_or(f64::NAN));
                 }
                 Ok(())
             };
-            let (stats, t_end) = drive(
-                duffing,
-                spec.method,
-                duffing.initial_state(),
-                spec.window.end(),
+            let y0 = duffing.initial_state();
+            let args = (
+                spec,
+                y0,
                 &grid,
                 cancel,
                 progress,
-                |_, _| {},
-                |t, y| observe(t, y, &mut columns),
-            )?;
-            Diagnostics {
-                stats,
-                simulated: t_end,
-                constraints: None,
-                energy: None,
-            }
+                |_: f64, _: &[f64; 2]| {},
+                observe,
+            );
+            let run = by_exponent_count!(spec, duffing, args, 2, [1 => 4, 2 => 6])?;
+            run.plain_diagnostics()
+        }
+        Model::Lorenz(lorenz) => {
+            let grid = SampleGrid::new(&spec.window, &spec.sampling, None)?;
+            let observe = |t: f64, y: &[f64; 3]| {
+                for (col, name) in columns.iter_mut().zip(&spec.observables) {
+                    col.push(Lorenz::observable(name, t, y).unwrap_or(f64::NAN));
+                }
+                Ok(())
+            };
+            let y0 = lorenz.initial_state();
+            let args = (
+                spec,
+                y0,
+                &grid,
+                cancel,
+                progress,
+                |_: f64, _: &[f64; 3]| {},
+                observe,
+            );
+            let run = by_exponent_count!(spec, lorenz, args, 3, [1 => 6, 2 => 9, 3 => 12])?;
+            run.plain_diagnostics()
         }
         Model::FiveBar(mechanism) => run_five_bar(mechanism, spec, &mut columns, cancel, progress)?,
     };
@@ -230,6 +328,7 @@ pub fn simulate(
     Ok(Simulation {
         series,
         diagnostics,
+        lyapunov,
         wall_time: started.elapsed(),
     })
 }
@@ -239,43 +338,142 @@ pub fn simulate_simple(spec: &SimulationSpec) -> Result<Simulation, SimulateErro
     simulate(spec, &CancelToken::new(), &NoProgress)
 }
 
-fn run_map(
-    map: &Logistic,
+/// Iterates a map: samples at the grid's iterates and, with a Lyapunov
+/// spec, carries tangent vectors through the tangent map from x_0 up to
+/// iterate transient + duration, averaging over the last `duration`.
+fn run_map<const N: usize, F: IteratedMap<N>>(
+    map: &F,
     spec: &SimulationSpec,
     columns: &mut [Vec<f64>],
     cancel: &CancelToken,
     progress: &dyn Progress,
-) -> Result<Diagnostics, SimulateError> {
+    observe: impl Fn(&str, u64, &[f64; N]) -> f64,
+) -> Result<(Diagnostics, Option<LyapunovEstimate>), SimulateError> {
     let (transient, stride, count) = map_grid(&spec.window, &spec.sampling)?;
-    let mut x = map.x0;
-    let mut n: u64 = 0;
-    let last = transient + stride * count.saturating_sub(1);
-    for target in (0..count).map(|j| transient + j * stride) {
-        while n < target {
-            x = map.next(x);
-            n += 1;
-            if n.is_multiple_of(1 << 16) {
-                if cancel.is_cancelled() {
-                    return Err(SimulateError::Cancelled { t: n as f64 });
-                }
-                progress.report(n * PROGRESS_TOTAL / last.max(1), PROGRESS_TOTAL);
-            }
+    let last_sample = transient + stride * count.saturating_sub(1);
+    let window_end = transient + spec.window.duration as u64;
+    let mut tangents = spec.lyapunov.map(|l| MapTangents::new(l, N, spec));
+    let last = match tangents {
+        Some(_) => window_end,
+        None => last_sample,
+    };
+    let lyapunov_err = |n: u64| {
+        move |source| SimulateError::Lyapunov {
+            t: n as f64,
+            source,
         }
-        for (col, name) in columns.iter_mut().zip(&spec.observables) {
-            col.push(match name.as_str() {
-                "n" => n as f64,
-                "x_next" => map.next(x),
-                _ => x,
-            });
+    };
+    let mut x = map.initial_state();
+    let mut j = 0;
+    let mut n: u64 = 0;
+    loop {
+        if j < count && n == transient + j * stride {
+            for (col, name) in columns.iter_mut().zip(&spec.observables) {
+                col.push(observe(name, n, &x));
+            }
+            j += 1;
+        }
+        if let Some(t) = &mut tangents {
+            t.at(n, transient).map_err(lyapunov_err(n))?;
+        }
+        if n >= last {
+            break;
+        }
+        if let Some(t) = &mut tangents {
+            t.advance(map, &x);
+        }
+        x = map.iterate_state(&x);
+        n += 1;
+        if let Some((component, &value)) = x
+            .iter()
+            .enumerate()
+            .find(|(_, v)| !(v.abs() <= DIVERGENCE_LIMIT))
+        {
+            return Err(SimulateError::Integrate(IntegrateError::Diverged {
+                t: n as f64,
+                component,
+                value,
+            }));
+        }
+        if n.is_multiple_of(1 << 16) {
+            if cancel.is_cancelled() {
+                return Err(SimulateError::Cancelled { t: n as f64 });
+            }
+            progress.report(n * PROGRESS_TOTAL / last.max(1), PROGRESS_TOTAL);
         }
     }
     progress.report(PROGRESS_TOTAL, PROGRESS_TOTAL);
-    Ok(Diagnostics {
-        stats: StepStats::default(),
-        simulated: n as f64,
-        constraints: None,
-        energy: None,
-    })
+    let lyapunov = match tangents {
+        Some(t) => Some(t.finish(n).map_err(lyapunov_err(n))?),
+        None => None,
+    };
+    Ok((
+        Diagnostics {
+            stats: StepStats::default(),
+            simulated: n as f64,
+            constraints: None,
+            energy: None,
+        },
+        lyapunov,
+    ))
+}
+
+/// A map's tangent vectors and their accumulation.
+struct MapTangents {
+    spectrum: Spectrum,
+    vectors: Vec<f64>,
+    dimension: usize,
+    every: u64,
+    since: u64,
+}
+
+impl MapTangents {
+    fn new(lyapunov: LyapunovSpec, dimension: usize, spec: &SimulationSpec) -> Self {
+        let k = lyapunov.exponents;
+        let mut vectors = vec![0.0; k * dimension];
+        for (i, v) in vectors.chunks_exact_mut(dimension).enumerate() {
+            v[i] = 1.0;
+        }
+        MapTangents {
+            spectrum: Spectrum::new(k, dimension, vec![1.0; dimension], spec.window.duration),
+            vectors,
+            dimension,
+            every: lyapunov.renormalise_every,
+            since: 0,
+        }
+    }
+
+    /// At iterate n: opens the window at the transient's end, and
+    /// re-orthonormalises every `every` iterations (counting inside the
+    /// window only).
+    fn at(&mut self, n: u64, transient: u64) -> Result<(), LyapunovError> {
+        if n == transient {
+            self.since = 0;
+            return self.spectrum.begin(n as f64, 0.0, &mut self.vectors);
+        }
+        if self.since >= self.every {
+            self.since = 0;
+            self.spectrum.renormalise(&mut self.vectors)?;
+            if self.spectrum.record_due(n as f64) {
+                self.spectrum.record(n as f64, 0.0);
+            }
+        }
+        Ok(())
+    }
+
+    /// Carries every vector from x_n to x_{n+1}.
+    fn advance<const N: usize, F: IteratedMap<N>>(&mut self, map: &F, x: &[f64; N]) {
+        for v in self.vectors.chunks_exact_mut(self.dimension) {
+            let mut tangent = [0.0; N];
+            tangent.copy_from_slice(v);
+            v.copy_from_slice(&map.tangent_map(x, &tangent));
+        }
+        self.since += 1;
+    }
+
+    fn finish(mut self, n: u64) -> Result<LyapunovEstimate, LyapunovError> {
+        self.spectrum.finish(n as f64, 0.0, &mut self.vectors)
+    }
 }
 
 fn run_five_bar(
@@ -284,7 +482,7 @@ fn run_five_bar(
     columns: &mut [Vec<f64>],
     cancel: &CancelToken,
     progress: &dyn Progress,
-) -> Result<Diagnostics, SimulateError> {
+) -> Result<(Diagnostics, Option<LyapunovEstimate>), SimulateError> {
     let grid = SampleGrid::new(&spec.window, &spec.sampling, Some(mechanism.crank_period()))?;
     let y0 = mechanism.initial_state();
     let t0_energy = mechanism.kinetic_energy(&y0);
@@ -329,21 +527,9 @@ fn run_five_bar(
         }
         Ok(())
     };
-    let mut y_end = y0;
-    let (stats, t_end) = drive(
-        mechanism,
-        spec.method,
-        y0,
-        spec.window.end(),
-        &grid,
-        cancel,
-        progress,
-        |t, y| {
-            monitor(t, y);
-            y_end = *y;
-        },
-        &mut sample,
-    )?;
+    let args = (spec, y0, &grid, cancel, progress, &mut monitor, &mut sample);
+    let run = by_exponent_count!(spec, mechanism, args, 12, [1 => 20, 2 => 28])?;
+    let (stats, t_end, y_end) = (run.stats, run.t, run.y);
     let exchanged = y_end[state::E_EXCHANGED];
     let energy = EnergyBalance {
         initial_kinetic_j: t0_energy,
@@ -359,12 +545,25 @@ fn run_five_bar(
             0.0
         },
     };
-    Ok(Diagnostics {
-        stats,
-        simulated: t_end,
-        constraints: Some(drift),
-        energy: Some(energy),
-    })
+    Ok((
+        Diagnostics {
+            stats,
+            simulated: t_end,
+            constraints: Some(drift),
+            energy: Some(energy),
+        },
+        run.lyapunov,
+    ))
+}
+
+/// Where a driven integration ended.
+#[derive(Debug, Clone, Copy)]
+pub struct DriveEnd<const N: usize> {
+    pub stats: StepStats,
+    /// The end of the last step, at or just past `t_end`.
+    pub t: f64,
+    /// The state there.
+    pub y: [f64; N],
 }
 
 /// The integration loop shared by every flow: steps from t = 0 until
@@ -385,8 +584,44 @@ pub fn drive<const N: usize, S: OdeSystem<N>>(
     cancel: &CancelToken,
     progress: &dyn Progress,
     mut on_step: impl FnMut(f64, &[f64; N]),
-    mut on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+    on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
 ) -> Result<(StepStats, f64), SimulateError> {
+    let end = drive_steps(
+        system,
+        method,
+        y0,
+        t_end,
+        grid,
+        cancel,
+        progress,
+        |t, y| {
+            on_step(t, y);
+            Ok(None)
+        },
+        on_sample,
+    )?;
+    Ok((end.stats, end.t))
+}
+
+/// [`drive`], with an `on_step` that may hand back a replacement for the
+/// state just reached (the Lyapunov driver's re-orthonormalised tangents;
+/// the solver re-evaluates the derivative there), and the final state in
+/// the answer.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the loop's inputs are all distinct"
+)]
+pub fn drive_steps<const N: usize, S: OdeSystem<N>>(
+    system: &S,
+    method: Method,
+    y0: [f64; N],
+    t_end: f64,
+    grid: &SampleGrid,
+    cancel: &CancelToken,
+    progress: &dyn Progress,
+    mut on_step: impl FnMut(f64, &[f64; N]) -> Result<Option<[f64; N]>, ModelError>,
+    mut on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+) -> Result<DriveEnd<N>, SimulateError> {
     let mut solver = Solver::new(system, method, 0.0, y0)?;
     // Adaptive steps may overshoot t_end; the grid never extends past it.
     let t_last = t_end.max(grid.last_time().unwrap_or(0.0));
@@ -403,7 +638,9 @@ pub fn drive<const N: usize, S: OdeSystem<N>>(
         solver.step(system)?;
         steps += 1;
         let (t_prev, t) = (solver.t_prev(), solver.t());
-        on_step(t, solver.y());
+        if let Some(replacement) = on_step(t, solver.y()).map_err(sample_err(t))? {
+            solver.replace_state(system, replacement)?;
+        }
         let tolerance = 1e-9 * (t - t_prev);
         while j < grid.count && grid.time(j) <= t + tolerance {
             let ts = grid.time(j);
@@ -425,7 +662,183 @@ pub fn drive<const N: usize, S: OdeSystem<N>>(
         }
     }
     progress.report(PROGRESS_TOTAL, PROGRESS_TOTAL);
-    Ok((solver.stats(), solver.t()))
+    Ok(DriveEnd {
+        stats: solver.stats(),
+        t: solver.t(),
+        y: *solver.y(),
+    })
+}
+
+/// A flow run's end, with its exponents when it carried tangents.
+#[derive(Debug, Clone)]
+pub struct FlowRun<const N: usize> {
+    pub stats: StepStats,
+    pub t: f64,
+    pub y: [f64; N],
+    pub lyapunov: Option<LyapunovEstimate>,
+}
+
+impl<const N: usize> FlowRun<N> {
+    /// Diagnostics of a flow without constraints.
+    fn plain_diagnostics(self) -> (Diagnostics, Option<LyapunovEstimate>) {
+        (
+            Diagnostics {
+                stats: self.stats,
+                simulated: self.t,
+                constraints: None,
+                energy: None,
+            },
+            self.lyapunov,
+        )
+    }
+}
+
+/// A flow from its initial state over the spec's window: plain, or with
+/// k = (M - N) / D tangent vectors when the spec asks for exponents.
+/// `on_step` and `on_sample` see the state only, never the tangents.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the loop's inputs are all distinct"
+)]
+pub fn integrate<const N: usize, const M: usize, S: TangentSystem<N>>(
+    system: &S,
+    spec: &SimulationSpec,
+    y0: [f64; N],
+    grid: &SampleGrid,
+    cancel: &CancelToken,
+    progress: &dyn Progress,
+    mut on_step: impl FnMut(f64, &[f64; N]),
+    mut on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+) -> Result<FlowRun<N>, SimulateError> {
+    let t_end = spec.window.end();
+    let Some(lyapunov) = spec.lyapunov else {
+        let end = drive_steps(
+            system,
+            spec.method,
+            y0,
+            t_end,
+            grid,
+            cancel,
+            progress,
+            |t, y| {
+                on_step(t, y);
+                Ok(None)
+            },
+            on_sample,
+        )?;
+        return Ok(FlowRun {
+            stats: end.stats,
+            t: end.t,
+            y: end.y,
+            lyapunov: None,
+        });
+    };
+    let model_err = |t| move |source| SimulateError::Integrate(IntegrateError::Model { t, source });
+    let lyapunov_err = |t| move |source| SimulateError::Lyapunov { t, source };
+    let augmented = Variational::<S, N, M>::new(system).map_err(model_err(0.0))?;
+    let mut weights = vec![0.0; augmented.dimension()];
+    system.tangent_weights(&mut weights);
+    let mut spectrum = Spectrum::new(
+        augmented.vectors(),
+        augmented.dimension(),
+        weights,
+        spec.window.duration,
+    );
+    let mut y = augmented.initial_state(0.0, &y0).map_err(model_err(0.0))?;
+    let transient = spec.window.transient;
+    {
+        let (state, tangents) = split_mut::<N, M>(&mut y);
+        if transient <= 0.0 {
+            let factor = system
+                .log_volume_factor(0.0, state)
+                .map_err(model_err(0.0))?;
+            spectrum
+                .begin(0.0, factor, tangents)
+                .map_err(lyapunov_err(0.0))?;
+        } else {
+            spectrum
+                .orthonormalise(tangents)
+                .map_err(lyapunov_err(0.0))?;
+        }
+    }
+    let every = lyapunov.renormalise_every;
+    let mut since = 0;
+    let mut failure = None;
+    let run = drive_steps(
+        &augmented,
+        spec.method,
+        y,
+        t_end,
+        grid,
+        cancel,
+        progress,
+        |t, y| {
+            on_step(t, split::<N, M>(y).0);
+            since += 1;
+            let opens = !spectrum.started() && t >= transient * (1.0 - 1e-12);
+            if !opens && since < every {
+                return Ok(None);
+            }
+            since = 0;
+            let mut next = *y;
+            let (state, tangents) = split_mut::<N, M>(&mut next);
+            let outcome = if opens {
+                let factor = system.log_volume_factor(t, state)?;
+                spectrum.begin(t, factor, tangents)
+            } else {
+                let outcome = spectrum.renormalise(tangents);
+                if outcome.is_ok() && spectrum.record_due(t) {
+                    spectrum.record(t, system.log_volume_factor(t, state)?);
+                }
+                outcome
+            };
+            match outcome {
+                Ok(()) => Ok(Some(next)),
+                Err(e) => {
+                    // Stop at once: the run cannot give exponents.
+                    failure = Some((t, e));
+                    Err(ModelError::InvalidParameter {
+                        name: "renormalise_every",
+                        value: every as f64,
+                        reason: "the tangent vectors could not be re-orthonormalised",
+                    })
+                }
+            }
+        },
+        |t, y| on_sample(t, split::<N, M>(y).0),
+    );
+    let run = match (run, failure) {
+        (_, Some((t, source))) => return Err(SimulateError::Lyapunov { t, source }),
+        // The solver's own overflow check catches growing tangents first.
+        (
+            Err(SimulateError::Integrate(IntegrateError::Diverged {
+                t,
+                component,
+                value,
+            })),
+            None,
+        ) if component >= N => {
+            return Err(SimulateError::Lyapunov {
+                t,
+                source: LyapunovError::Overflow { norm: value },
+            });
+        }
+        (run, None) => run?,
+    };
+    let (state, tangents) = split::<N, M>(&run.y);
+    let mut tangents = tangents.to_vec();
+    let factor = system
+        .log_volume_factor(run.t, state)
+        .map_err(model_err(run.t))?;
+    let estimate = spectrum
+        .finish(run.t, factor, &mut tangents)
+        .map_err(lyapunov_err(run.t))?;
+    Ok(FlowRun {
+        stats: run.stats,
+        t: run.t,
+        y: *state,
+        lyapunov: Some(estimate),
+    })
 }
 
 #[cfg(test)]

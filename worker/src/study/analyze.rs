@@ -13,8 +13,15 @@
 //! over the window, while a quadratic keeps the estimate unbiased where the
 //! motion curves. Near the ends the window is shifted inwards so that it
 //! keeps its size.
+//!
+//! The series-based chaos indicators (the 0-1 test, permutation entropy)
+//! apply to measured data too: they read the displacement `x` or the
+//! estimated velocity `x_dot` of a series, or a column of the points by
+//! its index (`"0"`, `"1"`, ...), in the order given. Lyapunov exponents
+//! need the equations of motion and are refused here.
 
 use super::error::{SpecError, deserialize, join};
+use super::indicators::{self, IndicatorPlan, IndicatorResults, IndicatorsWire};
 use super::simulate::Portrait;
 use super::spec::Limits;
 use super::{JobError, RunContext};
@@ -47,6 +54,7 @@ struct AnalyzeWire {
     velocity: Option<VelocityWire>,
     scale: Option<AxisScale>,
     resolution: Option<f64>,
+    indicators: Option<IndicatorsWire>,
 }
 
 /// How velocities are estimated from a displacement series.
@@ -79,6 +87,7 @@ pub enum AnalyzeInput {
 pub struct AnalyzePlan {
     pub input: AnalyzeInput,
     pub options: UniformityOptions,
+    pub indicators: Option<IndicatorPlan>,
 }
 
 /// The estimated velocity series.
@@ -98,6 +107,8 @@ pub struct AnalyzeResult {
     pub portrait: Option<Portrait>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub velocity: Option<VelocityOut>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub indicators: Option<IndicatorResults>,
 }
 
 pub(super) fn parse(body: &Value, limits: &Limits) -> Result<AnalyzePlan, SpecError> {
@@ -222,7 +233,34 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<AnalyzePlan, SpecEr
             ));
         }
     };
-    Ok(AnalyzePlan { input, options })
+    let columns: Vec<String> = match &input {
+        AnalyzeInput::Points { dim, .. } => (0..*dim).map(|i| i.to_string()).collect(),
+        AnalyzeInput::Series { .. } => vec!["x".to_string(), "x_dot".to_string()],
+    };
+    let names: Vec<&str> = columns.iter().map(String::as_str).collect();
+    let samples = match &input {
+        AnalyzeInput::Points { dim, coords } => coords.len() / dim,
+        AnalyzeInput::Series { t, .. } => t.len(),
+    };
+    let indicators = indicators::parse(
+        wire.indicators.as_ref(),
+        &indicators::Context {
+            pointer: "",
+            subject: "analyze",
+            observables: &names,
+            default_observable: names[0],
+            samples,
+            phase_dimension: None,
+            lyapunov_unit: "",
+            duration: 0.0,
+            fixed_step: None,
+        },
+    )?;
+    Ok(AnalyzePlan {
+        input,
+        options,
+        indicators,
+    })
 }
 
 /// The derivative of x at every t by local polynomial least squares.
@@ -261,6 +299,22 @@ pub(super) fn run(plan: &AnalyzePlan, context: &RunContext<'_>) -> Result<Analyz
                 uniformity: uniformity(&set, &plan.options).map_err(failed)?,
                 portrait: None,
                 velocity: None,
+                indicators: plan.indicators.as_ref().map(|i| {
+                    let column = |name: &str| -> Option<Vec<f64>> {
+                        let c: usize = name.parse().ok()?;
+                        Some(coords.iter().skip(c).step_by(*dim).copied().collect())
+                    };
+                    let read: Vec<(&str, Vec<f64>)> = i
+                        .series_observables()
+                        .into_iter()
+                        .filter_map(|name| Some((name, column(name)?)))
+                        .collect();
+                    indicators::evaluate(i, None, |name| {
+                        read.iter()
+                            .find(|(n, _)| *n == name)
+                            .map(|(_, v)| v.as_slice())
+                    })
+                }),
             }
         }
         AnalyzeInput::Series { t, x, estimator } => {
@@ -274,6 +328,13 @@ pub(super) fn run(plan: &AnalyzePlan, context: &RunContext<'_>) -> Result<Analyz
                     axes: vec!["x".into(), "x_dot".into()],
                     units: vec!["1".into(), "1/s".into()],
                     points: x.iter().zip(&v).map(|(a, b)| vec![*a, *b]).collect(),
+                }),
+                indicators: plan.indicators.as_ref().map(|i| {
+                    indicators::evaluate(i, None, |name| match name {
+                        "x" => Some(x.as_slice()),
+                        "x_dot" => Some(v.as_slice()),
+                        _ => None,
+                    })
                 }),
                 velocity: Some(VelocityOut {
                     estimator: *estimator,

@@ -12,6 +12,7 @@
 
 pub mod analyze;
 pub mod error;
+pub mod indicators;
 pub mod optimize;
 pub mod pso;
 pub mod simulate;

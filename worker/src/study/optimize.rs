@@ -1,5 +1,8 @@
 //! The optimize job: a particle swarm over bounded model parameters that
-//! minimises or maximises L (the paper's section 4).
+//! minimises or maximises L (the paper's section 4), or any chaos indicator
+//! the base computes (`"objective": {"indicator": "lyapunov"}` pushes the
+//! largest exponent; L stays the default, and then the result has exactly
+//! its former shape).
 //!
 //! Each evaluation is a full simulation of the base spec with the
 //! particle's parameters set, scored by L; the evaluations of one
@@ -10,6 +13,7 @@
 //! for large swarms.
 
 use super::error::{SpecError, deserialize, join};
+use super::indicators::{Indicator, IndicatorResults};
 use super::pso::{Generation, Goal, SwarmError, SwarmOptions, optimise};
 use super::simulate::{Portrait, evaluate_quietly};
 use super::spec::{
@@ -43,11 +47,18 @@ struct SwarmWire {
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
+struct ObjectiveWire {
+    indicator: Indicator,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
 struct OptimizeWire {
     base: Value,
     parameters: Vec<BoundWire>,
     goal: Goal,
     swarm: Option<SwarmWire>,
+    objective: Option<ObjectiveWire>,
 }
 
 /// A bounded parameter.
@@ -69,6 +80,10 @@ pub struct OptimizePlan {
     pub parameters: Vec<Bound>,
     pub goal: Goal,
     pub swarm: SwarmOptions,
+    /// What is minimised or maximised.
+    pub objective: Indicator,
+    /// The unit of the objective ("1" for L and K).
+    objective_unit: &'static str,
 }
 
 impl OptimizePlan {
@@ -100,6 +115,9 @@ pub struct EvaluationOut {
     pub params: Vec<f64>,
     #[serde(rename = "L", skip_serializing_if = "Option::is_none")]
     pub l: Option<f64>,
+    /// The objective's value, when it is not L.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub value: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
 }
@@ -115,6 +133,18 @@ pub struct BestOut {
     pub uniformity: Uniformity,
     pub diagnostics: Diagnostics,
     pub portrait: Portrait,
+    /// The objective's value, when it is not L.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub value: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub indicators: Option<IndicatorResults>,
+}
+
+/// The objective of a swarm that does not optimise L.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ObjectiveOut {
+    pub indicator: Indicator,
+    pub unit: &'static str,
 }
 
 /// The result of an optimize job.
@@ -125,6 +155,10 @@ pub struct OptimizeResult {
     pub goal: Goal,
     pub parameters: Vec<Bound>,
     pub swarm: SwarmOptions,
+    /// Absent when the objective is L; `history` and every evaluation's
+    /// `value` are the objective's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub objective: Option<ObjectiveOut>,
     pub best: BestOut,
     pub history: Vec<Generation>,
     pub evaluations: Vec<EvaluationOut>,
@@ -200,6 +234,23 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecE
             ),
         ));
     }
+    let objective = wire
+        .objective
+        .as_ref()
+        .map_or(Indicator::Uniformity, |o| o.indicator);
+    if !objective.computed_by(base.indicators.as_ref()) {
+        return Err(SpecError::new(
+            "/objective/indicator",
+            format!(
+                "the base computes no `{0}`: add \"indicators\": {{\"{0}\": {{}}}} to it",
+                objective.name()
+            ),
+        ));
+    }
+    let objective_unit = match objective {
+        Indicator::Lyapunov => model_type.exponent_unit(),
+        _ => "1",
+    };
     let plan = OptimizePlan {
         model_type,
         base: wire.base,
@@ -207,6 +258,8 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecE
         parameters,
         goal: wire.goal,
         swarm,
+        objective,
+        objective_unit,
     };
     // Every corner of the box must be a valid model (a length range that
     // reaches a locking geometry is a spec error, not a run-time surprise).
@@ -239,7 +292,7 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecE
     Ok(plan)
 }
 
-type Payload = (Uniformity, Diagnostics);
+type Payload = (Uniformity, Diagnostics, Option<IndicatorResults>);
 
 pub(super) fn run(
     plan: &OptimizePlan,
@@ -251,8 +304,13 @@ pub(super) fn run(
     let objective = |position: &[f64]| -> Result<(f64, Payload), Option<String>> {
         let sim = plan.plan_at(position).map_err(|e| Some(e.to_string()))?;
         match evaluate_quietly(&sim, context.cancel) {
-            Ok((simulation, _, uniformity)) => {
-                Ok((uniformity.l, (uniformity, simulation.diagnostics)))
+            Ok(e) => {
+                let indicators = e.indicators.map(IndicatorResults::without_convergence);
+                let value = plan
+                    .objective
+                    .value(&e.uniformity, indicators.as_ref())
+                    .ok_or_else(|| Some(format!("no {} computed", plan.objective.name())))?;
+                Ok((value, (e.uniformity, e.simulation.diagnostics, indicators)))
             }
             Err(e) if e.is_cancelled() => Err(None),
             Err(e) => Err(Some(e.to_string())),
@@ -280,14 +338,14 @@ pub(super) fn run(
         });
     };
     let best = &outcome.evaluations[best_index];
-    let Ok((l, (uniformity, diagnostics))) = &best.outcome else {
+    let Ok((value, (uniformity, diagnostics, _))) = &best.outcome else {
         return Err(JobError::Failed {
             reason: "the best evaluation has no value".to_string(),
         });
     };
     let best_plan = plan.plan_at(&best.position).map_err(JobError::Invalid)?;
-    let (_, portrait, _) =
-        evaluate_quietly(&best_plan, context.cancel).map_err(|e| e.into_job_error())?;
+    let again = evaluate_quietly(&best_plan, context.cancel).map_err(|e| e.into_job_error())?;
+    let optimises_l = plan.objective == Indicator::Uniformity;
     context.progress.report(total, total);
     Ok(OptimizeResult {
         kind: "optimize",
@@ -295,6 +353,10 @@ pub(super) fn run(
         goal: plan.goal,
         parameters: plan.parameters.clone(),
         swarm: plan.swarm,
+        objective: (!optimises_l).then_some(ObjectiveOut {
+            indicator: plan.objective,
+            unit: plan.objective_unit,
+        }),
         best: BestOut {
             params: plan
                 .parameters
@@ -302,12 +364,14 @@ pub(super) fn run(
                 .map(|b| b.param.clone())
                 .zip(best.position.iter().copied())
                 .collect(),
-            l: *l,
+            l: uniformity.l,
             iteration: best.iteration,
             particle: best.particle,
             uniformity: uniformity.clone(),
             diagnostics: diagnostics.clone(),
-            portrait,
+            portrait: again.portrait,
+            value: (!optimises_l).then_some(*value),
+            indicators: again.indicators,
         },
         history: outcome.history,
         evaluations: outcome
@@ -317,7 +381,13 @@ pub(super) fn run(
                 iteration: e.iteration,
                 particle: e.particle,
                 params: e.position.clone(),
-                l: e.outcome.as_ref().ok().map(|o| o.0),
+                l: e.outcome.as_ref().ok().map(|o| o.1.0.l),
+                value: e
+                    .outcome
+                    .as_ref()
+                    .ok()
+                    .filter(|_| !optimises_l)
+                    .map(|o| o.0),
                 error: e.outcome.as_ref().err().cloned(),
             })
             .collect(),

@@ -1,5 +1,7 @@
-//! The simulate job: one simulation, its portrait and its uniformity.
+//! The simulate job: one simulation, its portrait, its uniformity and the
+//! chaos indicators beside it.
 
+use super::indicators::{IndicatorResults, evaluate as evaluate_indicators};
 use super::spec::{ModelType, PortraitPlan, SimulationPlan};
 use super::{JobError, RunContext};
 use crate::control::{CancelToken, NoProgress, Progress};
@@ -32,6 +34,8 @@ pub struct SimulateResult {
     pub series: Vec<SeriesOut>,
     pub portrait: Portrait,
     pub diagnostics: Diagnostics,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub indicators: Option<IndicatorResults>,
 }
 
 /// Why one evaluation (a simulation and its score) failed.
@@ -91,25 +95,45 @@ pub fn score(portrait: &Portrait, plan: &PortraitPlan) -> Result<Uniformity, Eva
     Ok(uniformity(&set, &plan.options)?)
 }
 
-/// Simulates and scores, the unit of work of sweeps and swarms.
+/// One simulation with everything computed from it: the unit of work of
+/// sweeps and swarms.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Evaluation {
+    pub simulation: Simulation,
+    pub portrait: Portrait,
+    pub uniformity: Uniformity,
+    pub indicators: Option<IndicatorResults>,
+}
+
+/// Simulates, scores and computes the indicators.
 pub fn evaluate(
     plan: &SimulationPlan,
     cancel: &CancelToken,
     progress: &dyn Progress,
-) -> Result<(Simulation, Portrait, Uniformity), EvaluationError> {
-    let simulation = simulate(&plan.spec, cancel, progress)?;
+) -> Result<Evaluation, EvaluationError> {
+    let mut simulation = simulate(&plan.spec, cancel, progress)?;
     let portrait = portrait_of(&simulation, &plan.portrait, plan.model_type);
     let uniformity = score(&portrait, &plan.portrait)?;
-    Ok((simulation, portrait, uniformity))
+    let indicators = plan.indicators.as_ref().map(|indicators| {
+        let lyapunov = simulation.lyapunov.take();
+        evaluate_indicators(indicators, lyapunov, |name| simulation.series(name))
+    });
+    Ok(Evaluation {
+        simulation,
+        portrait,
+        uniformity,
+        indicators,
+    })
 }
 
 pub(super) fn run(
     plan: &SimulationPlan,
     context: &RunContext<'_>,
 ) -> Result<SimulateResult, JobError> {
-    let (simulation, portrait, uniformity) = evaluate(plan, context.cancel, context.progress)
+    let evaluation = evaluate(plan, context.cancel, context.progress)
         .map_err(EvaluationError::into_job_error)?;
-    let series = simulation
+    let series = evaluation
+        .simulation
         .series
         .into_iter()
         .map(|s| SeriesOut {
@@ -121,10 +145,11 @@ pub(super) fn run(
     Ok(SimulateResult {
         kind: "simulate",
         model: plan.model_type.name(),
-        uniformity,
+        uniformity: evaluation.uniformity,
         series,
-        portrait,
-        diagnostics: simulation.diagnostics,
+        portrait: evaluation.portrait,
+        diagnostics: evaluation.simulation.diagnostics,
+        indicators: evaluation.indicators,
     })
 }
 
@@ -133,6 +158,6 @@ pub(super) fn run(
 pub fn evaluate_quietly(
     plan: &SimulationPlan,
     cancel: &CancelToken,
-) -> Result<(Simulation, Portrait, Uniformity), EvaluationError> {
+) -> Result<Evaluation, EvaluationError> {
     evaluate(plan, cancel, &NoProgress)
 }

@@ -14,9 +14,12 @@
 //! written the varied spec by hand.
 
 use super::error::{SpecError, deserialize, join};
+use super::indicators::{self, IndicatorPlan, IndicatorsWire};
 use crate::integrate::{Dopri5Options, Method};
 use crate::metric::uniformity::{AxisScale, Resolution, UniformityOptions};
-use crate::model::{Duffing, FiveBar, FiveBarConfig, Logistic, ParameterInfo, Stabilisation};
+use crate::model::{
+    Duffing, FiveBar, FiveBarConfig, Henon, Logistic, Lorenz, ParameterInfo, Stabilisation,
+};
 use crate::simulate::{Model, SampleGrid, Sampling, SimulationSpec, TimeWindow};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -55,6 +58,10 @@ impl Default for Limits {
     }
 }
 
+/// RK4's default step for Lorenz: 0.005, the step of the cost benchmark
+/// (RK4's error in the largest exponent is then below 1e-4).
+const LORENZ_STEP: f64 = 0.005;
+
 /// The model types of the v1 contract.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -62,21 +69,50 @@ pub enum ModelType {
     FiveBar,
     Duffing,
     Logistic,
+    Henon,
+    Lorenz,
 }
 
 impl ModelType {
-    pub const ALL: [ModelType; 3] = [ModelType::FiveBar, ModelType::Duffing, ModelType::Logistic];
+    pub const ALL: [ModelType; 5] = [
+        ModelType::FiveBar,
+        ModelType::Duffing,
+        ModelType::Logistic,
+        ModelType::Henon,
+        ModelType::Lorenz,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
             ModelType::FiveBar => "five_bar",
             ModelType::Duffing => "duffing",
             ModelType::Logistic => "logistic",
+            ModelType::Henon => "henon",
+            ModelType::Lorenz => "lorenz",
         }
     }
 
     fn from_name(name: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|t| t.name() == name)
+    }
+
+    /// Whether the model is a map (iterated, time in iterations).
+    pub fn is_map(self) -> bool {
+        matches!(self, ModelType::Logistic | ModelType::Henon)
+    }
+
+    /// The unit of Lyapunov exponents: per second, per (dimensionless)
+    /// time unit, or per iteration.
+    pub fn exponent_unit(self) -> &'static str {
+        match self {
+            ModelType::FiveBar => "1/s",
+            ModelType::Duffing | ModelType::Lorenz => "1/time unit",
+            ModelType::Logistic | ModelType::Henon => "1/iteration",
+        }
+    }
+
+    fn names() -> String {
+        Self::ALL.map(Self::name).join(", ")
     }
 
     /// The numeric parameters a job may set, sweep or optimise.
@@ -85,6 +121,8 @@ impl ModelType {
             ModelType::FiveBar => FiveBarConfig::PARAMETERS,
             ModelType::Duffing => Duffing::PARAMETERS,
             ModelType::Logistic => Logistic::PARAMETERS,
+            ModelType::Henon => Henon::PARAMETERS,
+            ModelType::Lorenz => Lorenz::PARAMETERS,
         }
     }
 
@@ -94,6 +132,8 @@ impl ModelType {
             ModelType::FiveBar => FiveBar::OBSERVABLES,
             ModelType::Duffing => Duffing::OBSERVABLES,
             ModelType::Logistic => Logistic::OBSERVABLES,
+            ModelType::Henon => Henon::OBSERVABLES,
+            ModelType::Lorenz => Lorenz::OBSERVABLES,
         }
     }
 
@@ -113,12 +153,15 @@ impl ModelType {
     }
 
     /// The default phase portrait: the paper's (x4 in dm, x4'), Duffing's
-    /// (x, y), the logistic map's 1-D iterates (model.md section 2).
+    /// (x, y), the logistic map's 1-D iterates (model.md section 2), the
+    /// Henon attractor in its plane and Lorenz's butterfly in (x, z).
     pub fn default_portrait(self) -> &'static [&'static str] {
         match self {
             ModelType::FiveBar => &["x4_dm", "x4_dot"],
             ModelType::Duffing => &["x", "y"],
             ModelType::Logistic => &["x"],
+            ModelType::Henon => &["x", "y"],
+            ModelType::Lorenz => &["x", "z"],
         }
     }
 }
@@ -195,6 +238,7 @@ struct SimulationWire {
     sampling: Option<SamplingWire>,
     observables: Option<Vec<String>>,
     portrait: Option<PortraitWire>,
+    indicators: Option<IndicatorsWire>,
 }
 
 /// The portrait on which L is computed.
@@ -212,6 +256,9 @@ pub struct SimulationPlan {
     pub portrait: PortraitPlan,
     /// The sample grid's size, checked against the limits.
     pub samples: usize,
+    /// The chaos indicators beside L, if any (their Lyapunov part is also
+    /// in `spec.lyapunov`, where the simulation reads it).
+    pub indicators: Option<IndicatorPlan>,
 }
 
 /// The type of the model object at `pointer` (which must hold `type`).
@@ -223,12 +270,12 @@ pub fn model_type(model: &Value, pointer: &str) -> Result<ModelType, SpecError> 
     match object.get("type") {
         None => Err(SpecError::new(
             type_pointer,
-            "missing: one of five_bar, duffing, logistic",
+            format!("missing: one of {}", ModelType::names()),
         )),
         Some(Value::String(name)) => ModelType::from_name(name).ok_or_else(|| {
             SpecError::new(
                 type_pointer,
-                format!("unknown model `{name}`: one of five_bar, duffing, logistic"),
+                format!("unknown model `{name}`: one of {}", ModelType::names()),
             )
         }),
         Some(_) => Err(SpecError::new(type_pointer, "must be a string")),
@@ -273,13 +320,19 @@ pub fn parse_simulation(
     // Duffing; for the five-bar, Dormand-Prince at a tolerance that agrees
     // with RK4 h = 1e-5 to 1e-7 m at a twentieth of the work.
     let (method, stabilisation) = match (&wire.integrator, model_type) {
-        (Some(_), ModelType::Logistic) => {
+        (Some(_), ModelType::Logistic | ModelType::Henon) => {
             return Err(SpecError::new(
                 integrator_pointer,
-                "the logistic map is iterated, not integrated: leave the integrator out",
+                format!(
+                    "the {} map is iterated, not integrated: leave the integrator out",
+                    model_type.name()
+                ),
             ));
         }
-        (None, ModelType::Logistic) => (Method::Rk4 { step: 1.0 }, Stabilisation::None),
+        (None, ModelType::Logistic | ModelType::Henon) => {
+            (Method::Rk4 { step: 1.0 }, Stabilisation::None)
+        }
+        (None, ModelType::Lorenz) => (Method::Rk4 { step: LORENZ_STEP }, Stabilisation::None),
         (None, ModelType::Duffing) => (Method::Rk4 { step: PI / 50.0 }, Stabilisation::None),
         (None, ModelType::FiveBar) => (
             Method::Dopri5(Dopri5Options {
@@ -318,6 +371,7 @@ pub fn parse_simulation(
                     let step = match i.step {
                         Some(h) => positive(h, &at("step"))?,
                         None if model_type == ModelType::FiveBar => 1e-5,
+                        None if model_type == ModelType::Lorenz => LORENZ_STEP,
                         None => PI / 50.0,
                     };
                     Method::Rk4 { step }
@@ -384,6 +438,14 @@ pub fn parse_simulation(
             let l: Logistic = deserialize(&model_fields, &model_pointer)?;
             Model::Logistic(l.validated().map_err(|e| model_error(&model_pointer, e))?)
         }
+        ModelType::Henon => {
+            let h: Henon = deserialize(&model_fields, &model_pointer)?;
+            Model::Henon(h.validated().map_err(|e| model_error(&model_pointer, e))?)
+        }
+        ModelType::Lorenz => {
+            let l: Lorenz = deserialize(&model_fields, &model_pointer)?;
+            Model::Lorenz(l.validated().map_err(|e| model_error(&model_pointer, e))?)
+        }
     };
 
     // Time window defaults: model.md's reference settings.
@@ -424,14 +486,20 @@ pub fn parse_simulation(
                 transient: 300.0 * d.forcing_period(),
                 duration: 4000.0 * PI / 50.0,
             },
-            // The paper iterates 2000 times per r.
-            Model::Logistic(_) => TimeWindow {
+            // The paper iterates 2000 times per r; Henon alike.
+            Model::Logistic(_) | Model::Henon(_) => TimeWindow {
                 transient: 1000.0,
                 duration: 2000.0,
             },
+            // 100 time units onto the attractor, then 1000 (some 900
+            // e-foldings of the largest exponent).
+            Model::Lorenz(_) => TimeWindow {
+                transient: 100.0,
+                duration: 1000.0,
+            },
         },
     };
-    if model_type == ModelType::Logistic {
+    if model_type.is_map() {
         for (name, v) in [
             ("transient", window.transient),
             ("duration", window.duration),
@@ -448,7 +516,7 @@ pub fn parse_simulation(
     let sampling_pointer = join(pointer, "sampling");
     let sampling = match &wire.sampling {
         None => match (model_type, method) {
-            (ModelType::Logistic, _) => Sampling::Every(1.0),
+            (ModelType::Logistic | ModelType::Henon, _) => Sampling::Every(1.0),
             (ModelType::Duffing, Method::Rk4 { step }) => Sampling::Every(step),
             _ => Sampling::Count(4000),
         },
@@ -473,7 +541,7 @@ pub fn parse_simulation(
             }
         }
     };
-    let samples = if model_type == ModelType::Logistic {
+    let samples = if model_type.is_map() {
         let (_, _, count) = crate::simulate::map_grid(&window, &sampling)
             .map_err(|e| SpecError::new(&sampling_pointer, e.to_string()))?;
         count as usize
@@ -492,7 +560,7 @@ pub fn parse_simulation(
         ));
     }
     if let Method::Rk4 { step } = method
-        && model_type != ModelType::Logistic
+        && !model_type.is_map()
     {
         let steps = (window.end() / step).ceil();
         if steps > limits.max_steps_per_simulation as f64 {
@@ -594,19 +662,32 @@ pub fn parse_simulation(
             }
             list.clone()
         }
-        None => vec![
-            if model_type == ModelType::Logistic {
-                "n"
-            } else {
-                "t"
-            }
-            .to_string(),
-        ],
+        None => vec![if model_type.is_map() { "n" } else { "t" }.to_string()],
     };
     for axis in &axes {
         if !observables.contains(axis) {
             observables.push(axis.clone());
         }
+    }
+    let indicators = indicators::parse(
+        wire.indicators.as_ref(),
+        &indicators::Context {
+            pointer,
+            subject: model_type.name(),
+            observables: known,
+            default_observable: &axes[0],
+            samples,
+            phase_dimension: Some(model.phase_dimension()),
+            lyapunov_unit: model_type.exponent_unit(),
+            duration: window.duration,
+            fixed_step: match method {
+                Method::Rk4 { step } if !model_type.is_map() => Some(step),
+                _ => None,
+            },
+        },
+    )?;
+    if let Some(plan) = &indicators {
+        observables.extend(plan.series_observables().into_iter().map(String::from));
     }
     let mut deduplicated = Vec::with_capacity(observables.len());
     for name in observables {
@@ -622,9 +703,11 @@ pub fn parse_simulation(
             window,
             sampling,
             observables: deduplicated,
+            lyapunov: indicators.as_ref().and_then(|i| i.lyapunov),
         },
         portrait: PortraitPlan { axes, options },
         samples,
+        indicators,
     })
 }
 

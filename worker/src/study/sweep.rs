@@ -4,13 +4,17 @@
 //! Every point is parsed and checked before the first one runs (a sweep
 //! into a locking geometry is a spec error, reported at the axis that
 //! caused it). A point that fails at run time (divergence) is recorded as
-//! failed with its reason and the sweep goes on. Finished points go to the
+//! failed with its reason and the sweep goes on. The chaos indicators of
+//! the base are computed at every point and gathered into grids shaped like
+//! L (`indicators.<name>`), without the Lyapunov running estimates, which
+//! would multiply a grid's size. Finished points go to the
 //! [`SweepCheckpoint`](super::SweepCheckpoint) as they finish, and points an
 //! earlier attempt finished are taken from it rather than recomputed; the
 //! result is assembled by index, so neither the thread count nor an
 //! interruption changes a byte of it.
 
 use super::error::{SpecError, deserialize, join};
+use super::indicators::{IndicatorPlan, IndicatorResults};
 use super::simulate::evaluate_quietly;
 use super::spec::{
     Limits, ModelType, SimulationPlan, find_parameter, parse_simulation, set_model_parameter,
@@ -76,6 +80,8 @@ pub struct SweepPlan {
     pub points: Vec<PointPlan>,
     /// Observable and number of values kept per point.
     pub bifurcation: Option<(String, usize)>,
+    /// The indicators every point computes (the base's).
+    pub indicators: Option<IndicatorPlan>,
 }
 
 /// Whether a point produced a score.
@@ -101,6 +107,52 @@ pub struct SweepPoint {
     /// The first `max_points` values of the bifurcation observable.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub bifurcation: Option<Vec<f64>>,
+    /// The chaos indicators (no Lyapunov running estimates).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub indicators: Option<IndicatorResults>,
+}
+
+/// Each indicator the base computes as a grid shaped like `L`: row-major,
+/// null where the point failed. The Lyapunov grid holds each point's list
+/// of exponents, largest first.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct IndicatorGrids {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lyapunov: Option<Vec<Option<Vec<f64>>>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub zero_one: Option<Vec<Option<f64>>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub permutation_entropy: Option<Vec<Option<f64>>>,
+}
+
+impl IndicatorGrids {
+    fn gather(plan: &IndicatorPlan, points: &[SweepPoint]) -> Self {
+        let each = |f: &dyn Fn(&IndicatorResults) -> Option<f64>| -> Vec<Option<f64>> {
+            points
+                .iter()
+                .map(|p| p.indicators.as_ref().and_then(f))
+                .collect()
+        };
+        IndicatorGrids {
+            lyapunov: plan.lyapunov.map(|_| {
+                points
+                    .iter()
+                    .map(|p| {
+                        let l = p.indicators.as_ref()?.lyapunov.as_ref()?;
+                        Some(l.exponents.clone())
+                    })
+                    .collect()
+            }),
+            zero_one: plan
+                .zero_one
+                .as_ref()
+                .map(|_| each(&|i| i.zero_one.as_ref().map(|z| z.k))),
+            permutation_entropy: plan
+                .permutation_entropy
+                .as_ref()
+                .map(|_| each(&|i| i.permutation_entropy.as_ref().map(|p| p.value))),
+        }
+    }
 }
 
 /// The bifurcation data's description (the values are per point).
@@ -126,6 +178,8 @@ pub struct SweepResult {
     pub points: Vec<SweepPoint>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub bifurcation: Option<BifurcationOut>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub indicators: Option<IndicatorGrids>,
 }
 
 fn axis_values(axis: &AxisWire, pointer: &str) -> Result<Vec<f64>, SpecError> {
@@ -294,6 +348,7 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<SweepPlan, SpecErro
         axes,
         points,
         bifurcation,
+        indicators: base.indicators,
     })
 }
 
@@ -321,17 +376,18 @@ pub(super) fn run(plan: &SweepPlan, context: &RunContext<'_>) -> Result<SweepRes
                 return Err(JobError::Cancelled);
             }
             let finished = match evaluate_quietly(&point.plan, context.cancel) {
-                Ok((simulation, _, uniformity)) => SweepPoint {
+                Ok(e) => SweepPoint {
                     index: point.index.clone(),
                     params: point.params.clone(),
                     status: PointStatus::Succeeded,
-                    uniformity: Some(uniformity),
+                    uniformity: Some(e.uniformity),
                     bifurcation: plan.bifurcation.as_ref().map(|(name, max)| {
-                        let values = simulation.series(name).unwrap_or(&[]);
+                        let values = e.simulation.series(name).unwrap_or(&[]);
                         values[..values.len().min(*max)].to_vec()
                     }),
-                    diagnostics: Some(simulation.diagnostics),
+                    diagnostics: Some(e.simulation.diagnostics),
                     error: None,
+                    indicators: e.indicators.map(IndicatorResults::without_convergence),
                 },
                 Err(e) if e.is_cancelled() => return Err(JobError::Cancelled),
                 Err(e) => SweepPoint {
@@ -342,6 +398,7 @@ pub(super) fn run(plan: &SweepPlan, context: &RunContext<'_>) -> Result<SweepRes
                     diagnostics: None,
                     error: Some(e.to_string()),
                     bifurcation: None,
+                    indicators: None,
                 },
             };
             if let Some(checkpoint) = context.checkpoint {
@@ -358,6 +415,10 @@ pub(super) fn run(plan: &SweepPlan, context: &RunContext<'_>) -> Result<SweepRes
         .iter()
         .map(|p| p.uniformity.as_ref().map(|u| u.l))
         .collect();
+    let indicators = plan
+        .indicators
+        .as_ref()
+        .map(|i| IndicatorGrids::gather(i, &points));
     Ok(SweepResult {
         kind: "sweep",
         model: plan.model_type.name(),
@@ -377,5 +438,6 @@ pub(super) fn run(plan: &SweepPlan, context: &RunContext<'_>) -> Result<SweepRes
                 observable: observable.clone(),
                 max_points: *max_points,
             }),
+        indicators,
     })
 }

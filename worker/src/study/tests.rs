@@ -419,3 +419,350 @@ fn a_diverging_point_fails_alone() {
         }
     }
 }
+
+// --- the chaos indicators through the job API ------------------------------
+
+#[test]
+fn indicator_settings_out_of_range_name_their_field() {
+    let sim = |model: &str, indicators: Value| json!({ "kind": "simulate", "model": { "type": model }, "indicators": indicators });
+    let cases = [
+        // More exponents than the phase space has dimensions.
+        (
+            sim("lorenz", json!({ "lyapunov": { "exponents": 4 } })),
+            "/indicators/lyapunov/exponents",
+        ),
+        (
+            sim("five_bar", json!({ "lyapunov": { "exponents": 3 } })),
+            "/indicators/lyapunov/exponents",
+        ),
+        (
+            sim("logistic", json!({ "lyapunov": { "exponents": 2 } })),
+            "/indicators/lyapunov/exponents",
+        ),
+        (
+            sim("henon", json!({ "lyapunov": { "exponents": 0 } })),
+            "/indicators/lyapunov/exponents",
+        ),
+        (
+            sim("duffing", json!({ "lyapunov": { "renormalise_every": 0 } })),
+            "/indicators/lyapunov/renormalise_every",
+        ),
+        (
+            sim("duffing", json!({ "lyapunov": { "exponents": 1.5 } })),
+            "/indicators/lyapunov/exponents",
+        ),
+        // Orders outside 2..=10.
+        (
+            sim("logistic", json!({ "permutation_entropy": { "order": 1 } })),
+            "/indicators/permutation_entropy/order",
+        ),
+        (
+            sim(
+                "logistic",
+                json!({ "permutation_entropy": { "order": 11 } }),
+            ),
+            "/indicators/permutation_entropy/order",
+        ),
+        (
+            sim("logistic", json!({ "permutation_entropy": { "delay": 0 } })),
+            "/indicators/permutation_entropy/delay",
+        ),
+        // Unknown observables.
+        (
+            sim("duffing", json!({ "zero_one": { "observable": "x4" } })),
+            "/indicators/zero_one/observable",
+        ),
+        (
+            sim(
+                "henon",
+                json!({ "permutation_entropy": { "observable": "z" } }),
+            ),
+            "/indicators/permutation_entropy/observable",
+        ),
+        (
+            sim("duffing", json!({ "zero_one": { "c_count": 0 } })),
+            "/indicators/zero_one/c_count",
+        ),
+        // Unknown indicators and settings.
+        (sim("duffing", json!({ "hurst": {} })), "/indicators/hurst"),
+        (
+            sim("duffing", json!({ "zero_one": { "colour": 1 } })),
+            "/indicators/zero_one/colour",
+        ),
+    ];
+    for (spec, pointer) in cases {
+        assert_eq!(pointer_of(spec.clone()), pointer, "{spec}");
+    }
+    // Too short a series: 50 samples for the 0-1 test (at least 100), and
+    // 119 windows where order 5 needs 120.
+    let short = json!({ "kind": "simulate", "model": { "type": "logistic" },
+        "time": { "transient": 10, "duration": 50 }, "indicators": { "zero_one": {} } });
+    assert_eq!(pointer_of(short), "/indicators/zero_one");
+    let short = json!({ "kind": "simulate", "model": { "type": "logistic" },
+        "time": { "transient": 10, "duration": 123 }, "indicators": { "permutation_entropy": {} } });
+    assert_eq!(pointer_of(short.clone()), "/indicators/permutation_entropy");
+    let err = parse(&short, &Limits::default()).expect_err("short");
+    assert!(err.errors[0].reason.contains("120"), "{err}");
+    let mut long_enough = short;
+    long_enough["time"]["duration"] = json!(124);
+    assert!(parse(&long_enough, &Limits::default()).is_ok());
+    // An RK4 window shorter than one step has nothing to average.
+    let tiny = json!({ "kind": "simulate", "model": { "type": "lorenz" },
+        "integrator": { "method": "rk4", "step": 0.01 }, "time": { "transient": 1, "duration": 0.005 },
+        "sampling": { "count": 2 }, "indicators": { "lyapunov": {} } });
+    assert_eq!(pointer_of(tiny), "/indicators/lyapunov");
+    // In a sweep's and a swarm's base the pointer starts at /base.
+    let sweep = json!({ "kind": "sweep",
+        "base": { "model": { "type": "duffing" }, "indicators": { "lyapunov": { "exponents": 3 } } },
+        "axes": [ { "param": "F", "values": [0.4] } ] });
+    assert_eq!(pointer_of(sweep), "/base/indicators/lyapunov/exponents");
+    // Analyze: only the series-based indicators, on its own columns.
+    let series = json!({ "t": (0..200).collect::<Vec<_>>(), "x": (0..200).map(|i| (f64::from(i) * 0.3).sin()).collect::<Vec<_>>() });
+    let analyze = |indicators: Value| json!({ "kind": "analyze", "series": series, "indicators": indicators });
+    assert_eq!(
+        pointer_of(analyze(json!({ "lyapunov": {} }))),
+        "/indicators/lyapunov"
+    );
+    assert_eq!(
+        pointer_of(analyze(json!({ "zero_one": { "observable": "y" } }))),
+        "/indicators/zero_one/observable"
+    );
+    assert!(
+        parse(
+            &analyze(json!({ "zero_one": { "observable": "x_dot" } })),
+            &Limits::default()
+        )
+        .is_ok()
+    );
+    let points = json!({ "kind": "analyze", "points": [[0, 1], [1, 0], [0.5, 0.5]],
+        "indicators": { "zero_one": { "observable": "1" } } });
+    assert_eq!(pointer_of(points), "/indicators/zero_one");
+    // A swarm may only push an indicator its base computes.
+    let swarm = |objective: Value, indicators: Value| {
+        json!({ "kind": "optimize", "base": { "model": { "type": "duffing" }, "indicators": indicators },
+        "parameters": [ { "param": "F", "min": 0.4, "max": 0.6 } ], "goal": "maximize", "objective": objective })
+    };
+    assert_eq!(
+        pointer_of(swarm(json!({ "indicator": "lyapunov" }), json!({}))),
+        "/objective/indicator"
+    );
+    assert_eq!(
+        pointer_of(swarm(json!({ "indicator": "hurst" }), json!({}))),
+        "/objective/indicator"
+    );
+    assert!(
+        parse(
+            &swarm(
+                json!({ "indicator": "lyapunov" }),
+                json!({ "lyapunov": {} })
+            ),
+            &Limits::default()
+        )
+        .is_ok()
+    );
+}
+
+#[test]
+fn a_simulation_reports_every_indicator_beside_l() {
+    let spec = json!({
+        "kind": "simulate",
+        "model": { "type": "henon" },
+        "time": { "transient": 1000, "duration": 20000 },
+        "indicators": {
+            "lyapunov": { "exponents": 2, "renormalise_every": 1 },
+            "zero_one": { "observable": "x", "c_count": 50, "seed": 3 },
+            "permutation_entropy": { "observable": "y", "order": 4 }
+        }
+    });
+    let JobResult::Simulate(result) = run_quietly(&spec) else {
+        panic!()
+    };
+    let value = serde_json::to_value(&result).expect("json");
+    let i = &value["indicators"];
+    let exponents = i["lyapunov"]["exponents"].as_array().expect("list");
+    assert_eq!(exponents.len(), 2);
+    let (l1, l2) = (
+        exponents[0].as_f64().expect("number"),
+        exponents[1].as_f64().expect("number"),
+    );
+    assert!((l1 + l2 - 0.3f64.ln()).abs() < 1e-6);
+    assert_eq!(i["lyapunov"]["unit"], "1/iteration");
+    let convergence = &i["lyapunov"]["convergence"];
+    let times = convergence["t"].as_array().expect("t");
+    assert!(times.len() > 100 && times.len() <= 200, "{}", times.len());
+    assert_eq!(
+        convergence["exponents"][times.len() - 1],
+        i["lyapunov"]["exponents"]
+    );
+    // The Henon map is chaotic: K near 1.
+    assert!(i["zero_one"]["K"].as_f64().expect("K") > 0.9, "{i}");
+    assert_eq!(i["zero_one"]["samples"], 20000);
+    let pe = i["permutation_entropy"]["value"].as_f64().expect("value");
+    assert!(pe > 0.3 && pe < 1.0, "{pe}");
+    // The indicators' observables are sampled, whether listed or not.
+    assert!(result.series.iter().any(|s| s.name == "y"));
+    // A spec without indicators has no such field at all.
+    let JobResult::Simulate(plain) =
+        run_quietly(&json!({ "kind": "simulate", "model": { "type": "henon" } }))
+    else {
+        panic!()
+    };
+    assert!(
+        serde_json::to_value(&plain)
+            .expect("json")
+            .get("indicators")
+            .is_none()
+    );
+}
+
+#[test]
+fn a_sweep_grids_its_indicators_like_l_and_a_swarm_can_push_one() {
+    let sweep = json!({
+        "kind": "sweep",
+        "base": {
+            "model": { "type": "logistic" },
+            "time": { "transient": 1000, "duration": 4000 },
+            "indicators": { "lyapunov": {}, "zero_one": {}, "permutation_entropy": {} }
+        },
+        "axes": [ { "param": "r", "values": [3.5, 3.83, 3.9, 4.0] } ]
+    });
+    let JobResult::Sweep(result) = run_quietly(&sweep) else {
+        panic!()
+    };
+    let grids = result.indicators.as_ref().expect("grids");
+    let lyapunov = grids.lyapunov.as_ref().expect("lyapunov");
+    let k = grids.zero_one.as_ref().expect("K");
+    let pe = grids.permutation_entropy.as_ref().expect("pe");
+    assert_eq!((lyapunov.len(), k.len(), pe.len()), (4, 4, 4));
+    let largest: Vec<f64> = lyapunov
+        .iter()
+        .map(|e| e.as_ref().expect("ok")[0])
+        .collect();
+    // Periodic at 3.5 (period 4) and 3.83 (period 3): negative exponent, K
+    // near 0; chaotic at 3.9 and 4: positive, K near 1. L agrees.
+    for (i, periodic) in [true, true, false, false].into_iter().enumerate() {
+        let (l, kk) = (result.l[i].expect("L"), k[i].expect("K"));
+        if periodic {
+            assert!(
+                largest[i] < 0.0 && kk < 0.1 && l < 1e-3,
+                "point {i}: {largest:?} {k:?}"
+            );
+        } else {
+            assert!(
+                largest[i] > 0.4 && kk > 0.9 && l > 0.3,
+                "point {i}: {largest:?} {k:?}"
+            );
+        }
+    }
+    // The points carry the same numbers, without the running estimates.
+    for (p, e) in result.points.iter().zip(lyapunov) {
+        let l = p
+            .indicators
+            .as_ref()
+            .and_then(|i| i.lyapunov.as_ref())
+            .expect("point");
+        assert_eq!(Some(&l.exponents), e.as_ref());
+        assert!(l.convergence.is_none());
+    }
+    // The swarm that maximises the largest exponent over r lands in the
+    // chaotic band, and its best is the best of its evaluations.
+    let swarm = json!({
+        "kind": "optimize",
+        "base": { "model": { "type": "logistic" }, "time": { "transient": 500, "duration": 2000 },
+                  "indicators": { "lyapunov": {} } },
+        "parameters": [ { "param": "r", "min": 3.4, "max": 4.0 } ],
+        "goal": "maximize",
+        "objective": { "indicator": "lyapunov" },
+        "swarm": { "particles": 6, "iterations": 4, "seed": 2 }
+    });
+    let JobResult::Optimize(result) = run_quietly(&swarm) else {
+        panic!()
+    };
+    let values: Vec<f64> = result.evaluations.iter().filter_map(|e| e.value).collect();
+    assert_eq!(values.len(), 24);
+    let best = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    assert_eq!(result.best.value, Some(best));
+    assert_eq!(result.history[3].best, Some(best));
+    assert!(best > 0.5, "{best}");
+    let json = serde_json::to_value(&result).expect("json");
+    assert_eq!(
+        json["objective"],
+        json!({ "indicator": "lyapunov", "unit": "1/iteration" })
+    );
+    assert_eq!(
+        json["best"]["indicators"]["lyapunov"]["exponents"][0].as_f64(),
+        Some(best)
+    );
+}
+
+#[test]
+fn an_analysis_scores_a_measured_series_with_the_series_indicators() {
+    let t: Vec<f64> = (0..2000).map(|i| f64::from(i) * 0.05).collect();
+    let x: Vec<f64> = t.iter().map(|s| (1.3 * s).sin()).collect();
+    let spec = json!({ "kind": "analyze", "series": { "t": t, "x": x },
+        "indicators": { "zero_one": { "observable": "x" }, "permutation_entropy": { "observable": "x_dot", "order": 3 } } });
+    let JobResult::Analyze(result) = run_quietly(&spec) else {
+        panic!()
+    };
+    let i = result.indicators.expect("indicators");
+    // A sine is as regular as it gets.
+    assert!(i.zero_one.expect("K").k < 0.1);
+    let pe = i.permutation_entropy.expect("pe");
+    assert_eq!(pe.observable, "x_dot");
+    assert!(pe.value < 0.5, "{pe:?}");
+    // Points: a column by its index.
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(4);
+    let points: Vec<[f64; 2]> = (0..500)
+        .map(|_| {
+            [
+                rand::Rng::random::<f64>(&mut rng),
+                rand::Rng::random::<f64>(&mut rng),
+            ]
+        })
+        .collect();
+    let spec = json!({ "kind": "analyze", "points": points,
+        "indicators": { "zero_one": { "observable": "1" } } });
+    let JobResult::Analyze(result) = run_quietly(&spec) else {
+        panic!()
+    };
+    // Independent noise is no regular motion: K near 1.
+    assert!(result.indicators.expect("i").zero_one.expect("K").k > 0.8);
+}
+
+#[test]
+fn results_with_indicators_are_byte_identical_on_one_and_two_threads() {
+    let sweep = json!({
+        "kind": "sweep",
+        "base": {
+            "model": { "type": "duffing" },
+            "time": { "transient": 100.0, "duration": 100.0 },
+            "indicators": { "lyapunov": { "exponents": 2 }, "zero_one": { "c_count": 20 },
+                            "permutation_entropy": { "order": 4 } }
+        },
+        "axes": [ { "param": "F", "values": [0.40, 0.465, 0.493, 0.52] } ]
+    });
+    let optimize = json!({
+        "kind": "optimize",
+        "base": {
+            "model": { "type": "five_bar", "total_length": 0.48, "slider_viscous": 0.1 },
+            "time": { "transient": 0.1, "duration": 0.2 },
+            "sampling": { "count": 200 },
+            "indicators": { "lyapunov": { "exponents": 2 } }
+        },
+        "parameters": [ { "param": "l3", "min": 0.05, "max": 0.15 } ],
+        "goal": "maximize",
+        "objective": { "indicator": "lyapunov" },
+        "swarm": { "particles": 4, "iterations": 2, "seed": 9 }
+    });
+    for spec in [sweep, optimize] {
+        let one = in_pool(1, || serde_json::to_vec(&run_quietly(&spec)).expect("json"));
+        let two = in_pool(2, || serde_json::to_vec(&run_quietly(&spec)).expect("json"));
+        assert!(
+            one == two,
+            "{} differs between 1 and 2 threads",
+            spec["kind"]
+        );
+        let text = String::from_utf8_lossy(&one);
+        assert!(!text.contains("NaN") && text.contains("\"indicators\""));
+    }
+}
