@@ -10,7 +10,7 @@
 //! (first same as last), so an accepted step costs six evaluations unless a
 //! projection moves the state.
 
-use super::{Dense, IntegrateError, OdeSystem, Solver, combine};
+use super::{IntegrateError, OdeSystem, Solver, combine};
 
 /// Settings of the adaptive integrator.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -154,9 +154,10 @@ pub(super) fn step<const N: usize, S: OdeSystem<N>>(
     o: &Dopri5Options,
 ) -> Result<(), IntegrateError> {
     let t = solver.t;
-    let y = solver.y;
-    let k1 = solver.f;
+    let y = *solver.y();
+    let k1 = *solver.derivative();
     let controlled = system.error_controlled().min(N);
+    let checked = system.divergence_checked().min(N);
     let mut h = solver.h_next.min(o.max_step);
     let mut rejected_last = false;
     loop {
@@ -206,7 +207,14 @@ pub(super) fn step<const N: usize, S: OdeSystem<N>>(
         // try a smaller step, not yet a divergence: only a failure at the
         // minimum step ends the integration.
         let y_new = match stages {
-            Ok(y_new) if y_new.iter().chain(k7.iter()).all(|v| v.is_finite()) => y_new,
+            Ok(y_new)
+                if y_new[..checked]
+                    .iter()
+                    .chain(&k7[..checked])
+                    .all(|v| v.is_finite()) =>
+            {
+                y_new
+            }
             Ok(_) | Err(_) if h * FAC_MIN >= o.min_step => {
                 solver.stats.rejected_steps += 1;
                 h *= FAC_MIN;
@@ -244,7 +252,7 @@ pub(super) fn step<const N: usize, S: OdeSystem<N>>(
                     * (D1 * k1[i] + D3 * k3[i] + D4 * k4[i] + D5 * k5[i] + D6 * k6[i] + D7 * k7[i]);
             }
             solver.h_next = h_new;
-            return solver.accept(system, t + h, y_new, Some(k7), Some(Dense::Dopri(dense)));
+            return solver.accept(system, t + h, y_new, Some(k7), Some(&dense));
         }
         solver.stats.rejected_steps += 1;
         h /= (fac11 / SAFETY).min(1.0 / FAC_MIN);
@@ -261,7 +269,7 @@ pub(super) fn initial_step<const N: usize, S: OdeSystem<N>>(
     o: &Dopri5Options,
 ) -> Result<f64, IntegrateError> {
     let controlled = system.error_controlled().min(N).max(1);
-    let (t, y, f) = (solver.t, solver.y, solver.f);
+    let (t, y, f) = (solver.t, *solver.y(), *solver.derivative());
     let scale = |i: usize| o.atol + o.rtol * y[i].abs();
     let rms = |v: &dyn Fn(usize) -> f64| {
         ((0..controlled).map(|i| v(i) * v(i)).sum::<f64>() / controlled as f64).sqrt()

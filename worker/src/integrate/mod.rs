@@ -51,6 +51,14 @@ pub trait OdeSystem<const N: usize> {
     fn error_controlled(&self) -> usize {
         N
     }
+
+    /// How many leading components the solver checks for divergence after
+    /// every step (default: all). Trailing components that never feed back
+    /// into the others may be left to whoever reads them: the tangent
+    /// vectors of [`variational`], which their re-orthonormalisation checks.
+    fn divergence_checked(&self) -> usize {
+        N
+    }
 }
 
 /// Which integration method advances the system, with its settings.
@@ -110,18 +118,18 @@ pub enum IntegrateError {
 /// next step's arithmetic cannot turn it into infinity unnoticed.
 pub const DIVERGENCE_LIMIT: f64 = 1e100;
 
-/// Dense output over the last accepted step.
-#[derive(Debug, Clone, Copy)]
-enum Dense<const N: usize> {
-    /// Cubic Hermite through (y0, f0) and (y1, f1): third order, used by RK4.
-    Hermite {
-        y0: [f64; N],
-        f0: [f64; N],
-        y1: [f64; N],
-        f1: [f64; N],
-    },
-    /// Dormand-Prince's own fourth-order continuous extension.
-    Dopri([[f64; N]; 5]),
+/// Which dense output covers the last accepted step. Its data are the
+/// solver's own fields, so that a step copies nothing it need not.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Dense {
+    /// No step taken yet.
+    None,
+    /// Cubic Hermite through the step's two end points and slopes: third
+    /// order, used by RK4.
+    Hermite,
+    /// Dormand-Prince's own fourth-order continuous extension, whose
+    /// coefficients are in `Solver::dopri`.
+    Dopri,
 }
 
 /// An integration in progress: the current state, the last step's
@@ -131,10 +139,15 @@ pub struct Solver<const N: usize> {
     method: Method,
     t0: f64,
     t: f64,
-    y: [f64; N],
-    f: [f64; N],
+    /// The state and its derivative at the end of the last step (slot
+    /// `current`) and at its start (the other slot): a step writes the new
+    /// pair over the old one and flips, so nothing is copied twice.
+    ys: [[f64; N]; 2],
+    fs: [[f64; N]; 2],
+    current: usize,
     t_prev: f64,
-    dense: Option<Dense<N>>,
+    dense: Dense,
+    dopri: [[f64; N]; 5],
     /// The step the adaptive controller proposes next.
     h_next: f64,
     /// Error norm of the last accepted step (PI controller memory).
@@ -167,16 +180,18 @@ impl<const N: usize> Solver<N> {
         system.project(t0, &mut y0).map_err(model_err)?;
         let mut f = [0.0; N];
         system.rhs(t0, &y0, &mut f).map_err(model_err)?;
-        check_finite(t0, &y0)?;
-        check_finite(t0, &f)?;
+        check_finite(t0, &y0, system.divergence_checked())?;
+        check_finite(t0, &f, system.divergence_checked())?;
         let mut solver = Solver {
             method,
             t0,
             t: t0,
-            y: y0,
-            f,
+            ys: [y0; 2],
+            fs: [f; 2],
+            current: 0,
             t_prev: t0,
-            dense: None,
+            dense: Dense::None,
+            dopri: [[0.0; N]; 5],
             h_next: 0.0,
             err_prev: 1e-4,
             stats: StepStats {
@@ -215,12 +230,12 @@ impl<const N: usize> Solver<N> {
 
     /// The current state.
     pub fn y(&self) -> &[f64; N] {
-        &self.y
+        &self.ys[self.current]
     }
 
     /// The derivative at the current state.
     pub fn derivative(&self) -> &[f64; N] {
-        &self.f
+        &self.fs[self.current]
     }
 
     /// Work counters so far.
@@ -234,22 +249,23 @@ impl<const N: usize> Solver<N> {
     /// re-orthonormalised tangent vectors back; the part of the state it
     /// leaves alone gets bit-for-bit the derivative it had. The last step's
     /// dense output is kept: it still interpolates every component the
-    /// caller did not change.
+    /// caller did not change (the changed ones it no longer can).
     pub fn replace_state<S: OdeSystem<N>>(
         &mut self,
         system: &S,
         y: [f64; N],
     ) -> Result<(), IntegrateError> {
         let t = self.t;
-        check_finite(t, &y)?;
+        let checked = system.divergence_checked();
+        check_finite(t, &y, checked)?;
         let mut f = [0.0; N];
         system
             .rhs(t, &y, &mut f)
             .map_err(|source| IntegrateError::Model { t, source })?;
-        check_finite(t, &f)?;
+        check_finite(t, &f, checked)?;
         self.stats.rhs_evaluations += 1;
-        self.y = y;
-        self.f = f;
+        self.ys[self.current] = y;
+        self.fs[self.current] = f;
         Ok(())
     }
 
@@ -258,16 +274,17 @@ impl<const N: usize> Solver<N> {
     /// that samples aligned with the step grid carry no interpolation error.
     pub fn interpolate(&self, t: f64) -> [f64; N] {
         let h = self.t - self.t_prev;
-        let Some(dense) = &self.dense else {
-            return self.y;
-        };
-        if h <= 0.0 || (t - self.t).abs() <= 1e-9 * h {
-            return self.y;
+        if self.dense == Dense::None || h <= 0.0 || (t - self.t).abs() <= 1e-9 * h {
+            return *self.y();
         }
         let theta = ((t - self.t_prev) / h).clamp(0.0, 1.0);
         let mut out = [0.0; N];
-        match dense {
-            Dense::Hermite { y0, f0, y1, f1 } => {
+        match self.dense {
+            Dense::None => return *self.y(),
+            Dense::Hermite => {
+                let previous = 1 - self.current;
+                let (y0, f0) = (&self.ys[previous], &self.fs[previous]);
+                let (y1, f1) = (&self.ys[self.current], &self.fs[self.current]);
                 let t2 = theta * theta;
                 let t3 = t2 * theta;
                 let h00 = 2.0 * t3 - 3.0 * t2 + 1.0;
@@ -278,7 +295,8 @@ impl<const N: usize> Solver<N> {
                     out[i] = h00 * y0[i] + h10 * h * f0[i] + h01 * y1[i] + h11 * h * f1[i];
                 }
             }
-            Dense::Dopri(r) => {
+            Dense::Dopri => {
+                let r = &self.dopri;
                 let theta1 = 1.0 - theta;
                 for i in 0..N {
                     out[i] = r[0][i]
@@ -292,58 +310,80 @@ impl<const N: usize> Solver<N> {
 
     /// Accepts a new state at `t_new`: projects it, evaluates the derivative
     /// if needed, checks it for divergence, and records the interpolant
-    /// (`None`: the cubic Hermite through the step's two end points).
+    /// (Dormand-Prince's coefficients, or `None`: the cubic Hermite through
+    /// the step's two end points).
     fn accept<S: OdeSystem<N>>(
         &mut self,
         system: &S,
         t_new: f64,
         mut y_new: [f64; N],
         f_new: Option<[f64; N]>,
-        dense: Option<Dense<N>>,
+        dopri: Option<&[[f64; N]; 5]>,
     ) -> Result<(), IntegrateError> {
-        check_finite(t_new, &y_new)?;
+        let checked = system.divergence_checked();
+        check_finite(t_new, &y_new, checked)?;
         let model_err = |source| IntegrateError::Model { t: t_new, source };
         let projected = system.project(t_new, &mut y_new).map_err(model_err)?;
         if projected {
             self.stats.projections += 1;
         }
-        let f_new = match f_new {
-            Some(f) if !projected => f,
+        // The new pair goes over the start of the step just taken; only
+        // after every check does it become current (a failure leaves the
+        // current state as it was).
+        let next = 1 - self.current;
+        self.ys[next] = y_new;
+        match f_new {
+            Some(f) if !projected => self.fs[next] = f,
             _ => {
-                let mut f = [0.0; N];
-                system.rhs(t_new, &y_new, &mut f).map_err(model_err)?;
+                system
+                    .rhs(t_new, &self.ys[next], &mut self.fs[next])
+                    .map_err(model_err)?;
                 self.stats.rhs_evaluations += 1;
-                f
             }
-        };
-        check_finite(t_new, &f_new)?;
-        let dense = dense.unwrap_or(Dense::Hermite {
-            y0: self.y,
-            f0: self.f,
-            y1: y_new,
-            f1: f_new,
-        });
+        }
+        check_finite(t_new, &self.fs[next], checked)?;
+        self.current = next;
         self.t_prev = self.t;
         self.t = t_new;
-        self.y = y_new;
-        self.f = f_new;
-        self.dense = Some(dense);
+        self.dense = match dopri {
+            Some(coefficients) => {
+                self.dopri = *coefficients;
+                Dense::Dopri
+            }
+            None => Dense::Hermite,
+        };
         self.stats.steps += 1;
         Ok(())
     }
 }
 
-fn check_finite<const N: usize>(t: f64, y: &[f64; N]) -> Result<(), IntegrateError> {
-    for (component, &value) in y.iter().enumerate() {
-        if !value.is_finite() || value.abs() > DIVERGENCE_LIMIT {
-            return Err(IntegrateError::Diverged {
-                t,
-                component,
-                value,
-            });
-        }
+/// Checks the leading `checked` components for divergence.
+fn check_finite<const N: usize>(
+    t: f64,
+    y: &[f64; N],
+    checked: usize,
+) -> Result<(), IntegrateError> {
+    // One pass without an early exit vectorises (this runs twice a step);
+    // `!(|v| <= limit)` also catches NaN and infinity. The offending
+    // component is looked for only once there is one.
+    let y = &y[..checked.min(N)];
+    let bounded = y
+        .iter()
+        .fold(true, |ok, v| ok & (v.abs() <= DIVERGENCE_LIMIT));
+    if bounded {
+        return Ok(());
     }
-    Ok(())
+    let (component, value) = y
+        .iter()
+        .copied()
+        .enumerate()
+        .find(|(_, v)| !(v.abs() <= DIVERGENCE_LIMIT))
+        .unwrap_or((0, f64::NAN));
+    Err(IntegrateError::Diverged {
+        t,
+        component,
+        value,
+    })
 }
 
 /// `out = y + h * sum_j a_j k_j`, the stage combination every explicit

@@ -15,27 +15,27 @@ pub(super) fn step<const N: usize, S: OdeSystem<N>>(
     h: f64,
 ) -> Result<(), IntegrateError> {
     let t = solver.t;
-    let y = solver.y;
-    let k1 = solver.f;
+    // Borrowed, not copied: the state is read until the step is combined.
+    let (y, k1) = (solver.y(), solver.derivative());
     let model_err = |source| IntegrateError::Model { t, source };
     let mut k2 = [0.0; N];
     let mut k3 = [0.0; N];
     let mut k4 = [0.0; N];
     let half = 0.5 * h;
     system
-        .rhs(t + half, &combine(&y, half, [1.0], [&k1]), &mut k2)
+        .rhs(t + half, &combine(y, half, [1.0], [k1]), &mut k2)
         .map_err(model_err)?;
     system
-        .rhs(t + half, &combine(&y, half, [1.0], [&k2]), &mut k3)
+        .rhs(t + half, &combine(y, half, [1.0], [&k2]), &mut k3)
         .map_err(model_err)?;
     system
-        .rhs(t + h, &combine(&y, h, [1.0], [&k3]), &mut k4)
+        .rhs(t + h, &combine(y, h, [1.0], [&k3]), &mut k4)
         .map_err(model_err)?;
     let y_new = combine(
-        &y,
+        y,
         h,
         [1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0],
-        [&k1, &k2, &k3, &k4],
+        [k1, &k2, &k3, &k4],
     );
     solver.stats.rhs_evaluations += 3;
     // t0 + n h, not t + h: no accumulated round-off in the time grid.

@@ -12,6 +12,10 @@
 //! log of the volume growth of the i-parallelepiped, because det Q = +-1:
 //! that is why the exponents of the Henon map sum to ln b to round-off.
 //!
+//! Tangents come component-major, as the integrators carry them
+//! (component i of vector j at `i * k + j`), and the QR works on them in
+//! place.
+//!
 //! This module only accumulates; it never sees a model. Two model-given
 //! ingredients enter: the weights of the inner product (any fixed metric
 //! gives the same limit), and a conformal factor ln c(t, y) by which a
@@ -90,6 +94,8 @@ pub struct Spectrum {
     records: Convergence,
     renormalisations: u64,
     collapsed: bool,
+    /// ln R_ii of the last QR (kept to spare an allocation per QR).
+    logs: Vec<f64>,
 }
 
 impl Spectrum {
@@ -107,6 +113,7 @@ impl Spectrum {
             records: Convergence::default(),
             renormalisations: 0,
             collapsed: false,
+            logs: vec![0.0; vectors],
         }
     }
 
@@ -115,81 +122,37 @@ impl Spectrum {
         self.start.is_some()
     }
 
-    fn inner(&self, u: &[f64], v: &[f64]) -> f64 {
-        let mut acc = 0.0;
-        for i in 0..self.dimension {
-            acc += self.weights[i] * u[i] * v[i];
-        }
-        acc
-    }
-
-    /// QR of the tangents in place: they become Q, and `logs[i]` ln R_ii.
+    /// QR of the (component-major) tangents in place: they become Q, and
+    /// `logs[i]` ln R_ii. The shapes the models have are spelled out, so
+    /// that each gets a copy of [`qr`] with its sizes known and its loops
+    /// unrolled (this runs every `renormalise_every` steps).
     fn orthonormalise_into(
         &mut self,
         tangents: &mut [f64],
         logs: &mut [f64],
     ) -> Result<(), LyapunovError> {
-        let d = self.dimension;
-        for (i, log) in logs.iter_mut().enumerate().take(self.vectors) {
-            let (done, rest) = tangents.split_at_mut(i * d);
-            let v = &mut rest[..d];
-            for _pass in 0..2 {
-                for q in done.chunks_exact(d) {
-                    let projection = self.inner(v, q);
-                    for (x, y) in v.iter_mut().zip(q) {
-                        *x -= projection * y;
-                    }
-                }
-            }
-            let norm = self.inner(v, v).sqrt();
-            if !norm.is_finite() {
-                return Err(LyapunovError::Overflow { norm });
-            }
-            if norm >= f64::MIN_POSITIVE {
-                for x in v.iter_mut() {
-                    *x /= norm;
-                }
-                *log = norm.ln();
-            } else {
-                self.collapsed = true;
-                *log = COLLAPSE_LOG;
-                self.replace_collapsed(done, v);
-            }
-        }
-        Ok(())
-    }
-
-    /// A unit vector orthogonal to `done`, from the first coordinate axis
-    /// that is not (nearly) in their span.
-    fn replace_collapsed(&self, done: &[f64], v: &mut [f64]) {
-        let d = self.dimension;
-        for axis in 0..d {
-            v.fill(0.0);
-            v[axis] = 1.0;
-            let before = self.inner(v, v).sqrt();
-            for _pass in 0..2 {
-                for q in done.chunks_exact(d) {
-                    let projection = self.inner(v, q);
-                    for (x, y) in v.iter_mut().zip(q) {
-                        *x -= projection * y;
-                    }
-                }
-            }
-            let norm = self.inner(v, v).sqrt();
-            if norm > 0.5 * before {
-                for x in v.iter_mut() {
-                    *x /= norm;
-                }
-                return;
-            }
+        let w = &self.weights;
+        let c = &mut self.collapsed;
+        match (self.vectors, self.dimension) {
+            (1, 1) => qr(1, 1, w, tangents, logs, c),
+            (1, 2) => qr(1, 2, w, tangents, logs, c),
+            (2, 2) => qr(2, 2, w, tangents, logs, c),
+            (1, 3) => qr(1, 3, w, tangents, logs, c),
+            (2, 3) => qr(2, 3, w, tangents, logs, c),
+            (3, 3) => qr(3, 3, w, tangents, logs, c),
+            (1, 8) => qr(1, 8, w, tangents, logs, c),
+            (2, 8) => qr(2, 8, w, tangents, logs, c),
+            (k, d) => qr(k, d, w, tangents, logs, c),
         }
     }
 
     /// Orthonormalises without counting (the starting vectors, and the
     /// transient, where growth must be tamed but not averaged).
     pub fn orthonormalise(&mut self, tangents: &mut [f64]) -> Result<(), LyapunovError> {
-        let mut logs = vec![0.0; self.vectors];
-        self.orthonormalise_into(tangents, &mut logs)
+        let mut logs = std::mem::take(&mut self.logs);
+        let outcome = self.orthonormalise_into(tangents, &mut logs);
+        self.logs = logs;
+        outcome
     }
 
     /// Starts the averaging window at `t`, where ln c = `log_factor`:
@@ -211,10 +174,9 @@ impl Spectrum {
 
     /// Re-orthonormalises; inside the window the logs are counted.
     pub fn renormalise(&mut self, tangents: &mut [f64]) -> Result<(), LyapunovError> {
-        let mut logs = vec![0.0; self.vectors];
-        self.orthonormalise_into(tangents, &mut logs)?;
+        self.orthonormalise(tangents)?;
         if self.start.is_some() {
-            for (s, l) in self.sums.iter_mut().zip(&logs) {
+            for (s, l) in self.sums.iter_mut().zip(&self.logs) {
                 *s += l;
             }
             self.renormalisations += 1;
@@ -280,6 +242,88 @@ impl Spectrum {
     }
 }
 
+/// Modified Gram-Schmidt on the `k` vectors of `d` components in
+/// `tangents` (component-major), applied twice (the second pass restores
+/// orthogonality lost to cancellation when a vector was nearly in the span
+/// of those before it), indexing the layout directly.
+#[inline(always)]
+fn qr(
+    k: usize,
+    d: usize,
+    weights: &[f64],
+    tangents: &mut [f64],
+    logs: &mut [f64],
+    collapsed: &mut bool,
+) -> Result<(), LyapunovError> {
+    let weights = &weights[..d];
+    let t = &mut tangents[..k * d];
+    for (i, log) in logs.iter_mut().enumerate().take(k) {
+        for _pass in 0..2 {
+            for j in 0..i {
+                let mut projection = 0.0;
+                for (c, w) in weights.iter().enumerate() {
+                    projection += w * t[c * k + i] * t[c * k + j];
+                }
+                for c in 0..d {
+                    t[c * k + i] -= projection * t[c * k + j];
+                }
+            }
+        }
+        let mut square = 0.0;
+        for (c, w) in weights.iter().enumerate() {
+            square += w * t[c * k + i] * t[c * k + i];
+        }
+        let norm = square.sqrt();
+        if !norm.is_finite() {
+            return Err(LyapunovError::Overflow { norm });
+        }
+        if norm >= f64::MIN_POSITIVE {
+            for c in 0..d {
+                t[c * k + i] /= norm;
+            }
+            *log = norm.ln();
+        } else {
+            *collapsed = true;
+            *log = COLLAPSE_LOG;
+            replace_collapsed(weights, t, k, i);
+        }
+    }
+    Ok(())
+}
+
+/// Replaces vector `i` of the `k` in `t` (component-major, the vectors
+/// before it orthonormal) by a unit vector orthogonal to them, from the
+/// first coordinate axis that is not (nearly) in their span.
+fn replace_collapsed(weights: &[f64], t: &mut [f64], k: usize, i: usize) {
+    let d = weights.len();
+    let inner = |t: &[f64], a: usize, b: usize| -> f64 {
+        (0..d)
+            .map(|c| weights[c] * t[c * k + a] * t[c * k + b])
+            .sum()
+    };
+    for axis in 0..d {
+        for c in 0..d {
+            t[c * k + i] = if c == axis { 1.0 } else { 0.0 };
+        }
+        let before = inner(t, i, i).sqrt();
+        for _pass in 0..2 {
+            for j in 0..i {
+                let projection = inner(t, i, j);
+                for c in 0..d {
+                    t[c * k + i] -= projection * t[c * k + j];
+                }
+            }
+        }
+        let norm = inner(t, i, i).sqrt();
+        if norm > 0.5 * before {
+            for c in 0..d {
+                t[c * k + i] /= norm;
+            }
+            return;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -289,13 +333,15 @@ mod tests {
         // v <- A v with A = diag(3, 0.5): exponents ln 3 and ln 0.5 exactly,
         // whatever the (generic) starting vectors.
         let mut spectrum = Spectrum::new(2, 2, vec![1.0, 1.0], 100.0);
+        // Component-major: (x of both vectors, y of both): v1 = (1, 1),
+        // v2 = (1, -0.5).
         let mut v = vec![1.0, 1.0, 1.0, -0.5];
         spectrum.begin(0.0, 0.0, &mut v).expect("begin");
         for n in 1..=100 {
-            for chunk in v.chunks_exact_mut(2) {
-                chunk[0] *= 3.0;
-                chunk[1] *= 0.5;
-            }
+            v[0] *= 3.0;
+            v[1] *= 3.0;
+            v[2] *= 0.5;
+            v[3] *= 0.5;
             if n % 5 == 0 && n < 100 {
                 spectrum.renormalise(&mut v).expect("renormalise");
             }

@@ -154,9 +154,12 @@ impl TangentSystem<2> for Duffing {
         out: &mut [f64],
     ) -> Result<(), ModelError> {
         let stiffness = self.k - 3.0 * self.s * y[0] * y[0];
-        for (d, o) in tangents.chunks_exact(2).zip(out.chunks_exact_mut(2)) {
-            o[0] = d[1];
-            o[1] = stiffness * d[0] - self.r * d[1];
+        let k = tangents.len() / 2;
+        let (dx, dy) = tangents.split_at(k);
+        let (ox, oy) = out.split_at_mut(k);
+        for j in 0..k {
+            ox[j] = dy[j];
+            oy[j] = stiffness * dx[j] - self.r * dy[j];
         }
         Ok(())
     }

@@ -33,6 +33,7 @@
 //! mass-weighted so the velocity correction changes the kinetic energy least.
 
 use super::{ModelError, finite, non_negative, positive};
+use crate::integrate::variational::{set_vector, vector};
 use crate::integrate::{OdeSystem, TangentSystem};
 use nalgebra::{Cholesky, Matrix3, U3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -1179,7 +1180,10 @@ impl TangentSystem<{ state::LEN }> for FiveBar {
         let g = self.jacobian(&trig);
         let (_, minv_gt, schur) = self.reduced(&self.angular_mass(&trig), &g)?;
         let schur_chol = checked_cholesky(&schur)?;
-        for tangent in tangents.chunks_exact_mut(TANGENT_DIMENSION) {
+        let k = tangents.len() / TANGENT_DIMENSION;
+        for which in 0..k {
+            let mut tangent = [0.0; TANGENT_DIMENSION];
+            vector(tangents, k, which, &mut tangent);
             let dq = &mut tangent[..4];
             let residual = Vector3::new(
                 (0..4).map(|j| g[0][j] * dq[j]).sum(),
@@ -1190,7 +1194,8 @@ impl TangentSystem<{ state::LEN }> for FiveBar {
             for j in 0..4 {
                 dq[j] -= (0..3).map(|c| minv_gt[c][j] * lambda[c]).sum::<f64>();
             }
-            self.project_rates(&trig, &g, &minv_gt, &schur_chol, y, tangent);
+            self.project_rates(&trig, &g, &minv_gt, &schur_chol, y, &mut tangent);
+            set_vector(tangents, k, which, &tangent);
         }
         Ok(true)
     }
@@ -1203,8 +1208,9 @@ impl TangentSystem<{ state::LEN }> for FiveBar {
         tangents: &mut [f64],
     ) -> Result<(), ModelError> {
         let basis = self.tangent_basis(y)?;
-        for (vector, b) in tangents.chunks_exact_mut(TANGENT_DIMENSION).zip(basis) {
-            vector.copy_from_slice(&b);
+        let k = tangents.len() / TANGENT_DIMENSION;
+        for (j, b) in basis.iter().enumerate().take(k) {
+            set_vector(tangents, k, j, b);
         }
         Ok(())
     }
@@ -1248,14 +1254,16 @@ impl FiveBar {
         tangents: &[f64],
         out: &mut [f64],
     ) {
-        for (d, o) in tangents
-            .chunks_exact(TANGENT_DIMENSION)
-            .zip(out.chunks_exact_mut(TANGENT_DIMENSION))
-        {
+        let k = tangents.len() / TANGENT_DIMENSION;
+        for j in 0..k {
+            let mut d = [0.0; TANGENT_DIMENSION];
+            vector(tangents, k, j, &mut d);
             let (dq, dv) = d.split_at(4);
             let dqdd = self.tangent_accelerations(solved, y, dq, dv);
+            let mut o = [0.0; TANGENT_DIMENSION];
             o[..4].copy_from_slice(dv);
             o[4..].copy_from_slice(&dqdd);
+            set_vector(out, k, j, &o);
         }
     }
 }

@@ -133,7 +133,8 @@ impl OdeSystem<3> for Lorenz {
 }
 
 impl TangentSystem<3> for Lorenz {
-    /// J v with J = [[-sigma, sigma, 0], [rho - z, -1, -x], [y, x, -beta]].
+    /// J v with J = [[-sigma, sigma, 0], [rho - z, -1, -x], [y, x, -beta]],
+    /// each row for all vectors at once (the component-major layout).
     #[inline]
     fn tangent_rhs(
         &self,
@@ -144,10 +145,15 @@ impl TangentSystem<3> for Lorenz {
     ) -> Result<(), ModelError> {
         let [x, v, z] = *y;
         let rz = self.rho - z;
-        for (d, o) in tangents.chunks_exact(3).zip(out.chunks_exact_mut(3)) {
-            o[0] = self.sigma * (d[1] - d[0]);
-            o[1] = rz * d[0] - d[1] - x * d[2];
-            o[2] = v * d[0] + x * d[1] - self.beta * d[2];
+        let k = tangents.len() / 3;
+        let (dx, rest) = tangents.split_at(k);
+        let (dy, dz) = rest.split_at(k);
+        let (ox, rest) = out.split_at_mut(k);
+        let (oy, oz) = rest.split_at_mut(k);
+        for j in 0..k {
+            ox[j] = self.sigma * (dy[j] - dx[j]);
+            oy[j] = rz * dx[j] - dy[j] - x * dz[j];
+            oz[j] = v * dx[j] + x * dy[j] - self.beta * dz[j];
         }
         Ok(())
     }

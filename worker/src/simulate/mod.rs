@@ -27,7 +27,7 @@ mod sampling;
 pub use sampling::{SampleGrid, Sampling, TimeWindow, map_grid};
 
 use crate::control::{CancelToken, NoProgress, Progress};
-use crate::integrate::variational::{split, split_mut};
+use crate::integrate::variational::{set_vector, split, split_mut, vector};
 use crate::integrate::{
     DIVERGENCE_LIMIT, IntegrateError, Method, OdeSystem, Solver, StepStats, TangentSystem,
     Variational,
@@ -430,9 +430,10 @@ struct MapTangents {
 impl MapTangents {
     fn new(lyapunov: LyapunovSpec, dimension: usize, spec: &SimulationSpec) -> Self {
         let k = lyapunov.exponents;
+        // Component-major, as Spectrum takes them: unit vectors e_1..e_k.
         let mut vectors = vec![0.0; k * dimension];
-        for (i, v) in vectors.chunks_exact_mut(dimension).enumerate() {
-            v[i] = 1.0;
+        for j in 0..k {
+            vectors[j * k + j] = 1.0;
         }
         MapTangents {
             spectrum: Spectrum::new(k, dimension, vec![1.0; dimension], spec.window.duration),
@@ -463,10 +464,11 @@ impl MapTangents {
 
     /// Carries every vector from x_n to x_{n+1}.
     fn advance<const N: usize, F: IteratedMap<N>>(&mut self, map: &F, x: &[f64; N]) {
-        for v in self.vectors.chunks_exact_mut(self.dimension) {
+        let k = self.vectors.len() / self.dimension;
+        for j in 0..k {
             let mut tangent = [0.0; N];
-            tangent.copy_from_slice(v);
-            v.copy_from_slice(&map.tangent_map(x, &tangent));
+            vector(&self.vectors, k, j, &mut tangent);
+            set_vector(&mut self.vectors, k, j, &map.tangent_map(x, &tangent));
         }
         self.since += 1;
     }
@@ -809,20 +811,6 @@ pub fn integrate<const N: usize, const M: usize, S: TangentSystem<N>>(
     );
     let run = match (run, failure) {
         (_, Some((t, source))) => return Err(SimulateError::Lyapunov { t, source }),
-        // The solver's own overflow check catches growing tangents first.
-        (
-            Err(SimulateError::Integrate(IntegrateError::Diverged {
-                t,
-                component,
-                value,
-            })),
-            None,
-        ) if component >= N => {
-            return Err(SimulateError::Lyapunov {
-                t,
-                source: LyapunovError::Overflow { norm: value },
-            });
-        }
         (run, None) => run?,
     };
     let (state, tangents) = split::<N, M>(&run.y);

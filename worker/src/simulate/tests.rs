@@ -14,6 +14,7 @@
 use super::*;
 use crate::integrate::Dopri5Options;
 use crate::integrate::variational::checks::tangent_rhs_gap;
+use crate::integrate::variational::vector;
 use crate::model::{FiveBarParams, Stabilisation};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -436,8 +437,12 @@ fn flow_gap<const N: usize, const M: usize, S: TangentSystem<N>>(
     }
     let (_, tangents) = split::<N, M>(s.y());
     let (_, initial) = split::<N, M>(&start);
+    let k = (M - N) / d;
     let mut worst: f64 = 0.0;
-    for (v0, v) in initial.chunks_exact(d).zip(tangents.chunks_exact(d)) {
+    for j in 0..k {
+        let (mut v0, mut v) = (vec![0.0; d], vec![0.0; d]);
+        vector(initial, k, j, &mut v0);
+        vector(tangents, k, j, &mut v);
         let (mut plus, mut minus) = (y0, y0);
         for i in 0..d {
             plus[i] += eps * v0[i];
@@ -499,7 +504,9 @@ fn five_bar_tangents_stay_in_the_tangent_space_of_the_constraints() {
     }
     let (y, tangents) = split::<12, 28>(s.y());
     let p = m.params();
-    for v in tangents.chunks_exact(8) {
+    for j in 0..2 {
+        let mut v = [0.0; 8];
+        vector(tangents, 2, j, &mut v);
         let (dq, dv) = (&v[..4], &v[4..]);
         let (s1, c1) = y[0].sin_cos();
         let (s2, c2) = y[1].sin_cos();
