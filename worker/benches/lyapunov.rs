@@ -25,6 +25,7 @@
 
 use chaoslab_worker::control::{CancelToken, NoProgress};
 use chaoslab_worker::integrate::Method;
+use chaoslab_worker::metric::zero_one::{frequencies, zero_one_test};
 use chaoslab_worker::model::{FiveBar, FiveBarParams, Lorenz};
 use chaoslab_worker::simulate::{
     LyapunovSpec, Model, SampleGrid, Sampling, SimulationSpec, TimeWindow, integrate,
@@ -123,6 +124,18 @@ fn lorenz_job(exponents: Option<usize>) -> usize {
     simulate_simple(&spec).expect("runs").series[1].values.len()
 }
 
+/// The 0-1 test of 4000 samples at the default 100 frequencies.
+fn zero_one_4000() -> f64 {
+    let mut x = 0.1;
+    let series: Vec<f64> = (0..4000)
+        .map(|_| {
+            x = 3.9 * x * (1.0 - x);
+            x
+        })
+        .collect();
+    zero_one_test(&series, &frequencies(100, 0)).k
+}
+
 fn run_once(case: &str) {
     match case {
         "lorenz_plain" => drop(black_box(lorenz_trajectory(None))),
@@ -132,6 +145,7 @@ fn run_once(case: &str) {
         "lorenz_job_lyapunov3" => drop(black_box(lorenz_job(Some(3)))),
         "five_bar_plain" => drop(black_box(five_bar(None))),
         "five_bar_lyapunov2" => drop(black_box(five_bar(Some(2)))),
+        "zero_one_4000" => drop(black_box(zero_one_4000())),
         "none" => {}
         other => {
             eprintln!("unknown case `{other}`");
@@ -155,6 +169,9 @@ fn lorenz(c: &mut Criterion) {
         b.iter(|| black_box(lorenz_job(Some(3))))
     });
     group.finish();
+    c.bench_function("zero_one_4000_samples_100_frequencies", |b| {
+        b.iter(|| black_box(zero_one_4000()))
+    });
     let mut group = c.benchmark_group("five_bar_rk4_1e-5_0.1s");
     group.sample_size(20);
     group.bench_function("plain", |b| b.iter(|| black_box(five_bar(None))));

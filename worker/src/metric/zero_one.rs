@@ -116,14 +116,22 @@ fn k_of(series: &[f64], c: f64, mean: f64, lags: usize, fft: &Fft, w: &mut Works
     w.re.fill(0.0);
     w.im.fill(0.0);
     let (mut p, mut q) = (0.0, 0.0);
+    // e^{i j c} by rotation, resynchronised with sin_cos every 256 samples:
+    // the rotation's error grows by ~1e-16 a step, so it stays below 3e-14,
+    // at a tenth of the cost of a sin_cos per sample.
+    let (step_sin, step_cos) = c.sin_cos();
+    let (mut s, mut co) = (step_sin, step_cos);
     for (j, &phi) in series.iter().enumerate() {
         // Matthews' indices run from 1: phi_j e^{i j c}.
-        let (s, co) = ((j + 1) as f64 * c).sin_cos();
+        if j % 256 == 0 {
+            (s, co) = ((j + 1) as f64 * c).sin_cos();
+        }
         p += phi * co;
         q += phi * s;
         w.re[j] = p;
         w.im[j] = q;
         w.prefix[j + 1] = w.prefix[j] + p * p + q * q;
+        (s, co) = (s * step_cos + co * step_sin, co * step_cos - s * step_sin);
     }
     // sum_j z(j + n) conj z(j) = inverse FFT of |FFT z|^2 at lag n.
     fft.transform(&mut w.re, &mut w.im, false);
@@ -170,53 +178,81 @@ fn correlation_with_index(d: &[f64], scale: f64) -> f64 {
     (sxd / (sxx * sdd).sqrt()).clamp(-1.0, 1.0)
 }
 
-/// An iterative radix-2 complex FFT with precomputed twiddles.
+/// An iterative radix-2 complex FFT with precomputed twiddles, stored
+/// level by level so that every butterfly pass reads its factors in order
+/// (the pass over blocks of `len` uses e^{-2 pi i k / len}, k < len / 2, at
+/// offset len / 2 - 1), and the bit-reversal permutation as a list of swaps.
 struct Fft {
     size: usize,
-    /// e^{-2 pi i k / size} for k < size / 2.
     cos: Vec<f64>,
     sin: Vec<f64>,
+    swaps: Vec<(usize, usize)>,
 }
 
 impl Fft {
     fn new(size: usize) -> Self {
         debug_assert!(size.is_power_of_two());
-        let half = size / 2;
-        let (sin, cos) = (0..half)
-            .map(|k| (-2.0 * PI * k as f64 / size as f64).sin_cos())
-            .unzip();
-        Fft { size, cos, sin }
+        let (mut cos, mut sin) = (Vec::with_capacity(size), Vec::with_capacity(size));
+        let mut len = 2;
+        while len <= size {
+            for k in 0..len / 2 {
+                let (s, c) = (-2.0 * PI * k as f64 / len as f64).sin_cos();
+                cos.push(c);
+                sin.push(s);
+            }
+            len *= 2;
+        }
+        let bits = size.trailing_zeros();
+        let swaps = if bits == 0 {
+            Vec::new()
+        } else {
+            (0..size)
+                .map(|i| (i, i.reverse_bits() >> (usize::BITS - bits)))
+                .filter(|(i, j)| j > i)
+                .collect()
+        };
+        Fft {
+            size,
+            cos,
+            sin,
+            swaps,
+        }
     }
 
     /// In place; the inverse is unscaled (divide by `size`).
     fn transform(&self, re: &mut [f64], im: &mut [f64], inverse: bool) {
         let n = self.size;
-        let bits = n.trailing_zeros();
-        if bits == 0 {
-            return;
+        let (re, im) = (&mut re[..n], &mut im[..n]);
+        for &(i, j) in &self.swaps {
+            re.swap(i, j);
+            im.swap(i, j);
         }
-        for i in 0..n {
-            let j = i.reverse_bits() >> (usize::BITS - bits);
-            if j > i {
-                re.swap(i, j);
-                im.swap(i, j);
-            }
+        // Blocks of 2: the twiddle is 1.
+        for (r, i) in re.chunks_exact_mut(2).zip(im.chunks_exact_mut(2)) {
+            let (tr, ti) = (r[1], i[1]);
+            r[1] = r[0] - tr;
+            i[1] = i[0] - ti;
+            r[0] += tr;
+            i[0] += ti;
         }
         let sign = if inverse { -1.0 } else { 1.0 };
-        let mut len = 2;
+        let mut len = 4;
         while len <= n {
             let half = len / 2;
-            let stride = n / len;
-            for start in (0..n).step_by(len) {
+            let cos = &self.cos[half - 1..len - 1];
+            let sin = &self.sin[half - 1..len - 1];
+            for (re_block, im_block) in re.chunks_exact_mut(len).zip(im.chunks_exact_mut(len)) {
+                let (a_re, b_re) = re_block.split_at_mut(half);
+                let (a_im, b_im) = im_block.split_at_mut(half);
+                let (b_re, b_im) = (&mut b_re[..half], &mut b_im[..half]);
                 for k in 0..half {
-                    let (wr, wi) = (self.cos[k * stride], sign * self.sin[k * stride]);
-                    let (a, b) = (start + k, start + k + half);
-                    let tr = wr * re[b] - wi * im[b];
-                    let ti = wr * im[b] + wi * re[b];
-                    re[b] = re[a] - tr;
-                    im[b] = im[a] - ti;
-                    re[a] += tr;
-                    im[a] += ti;
+                    let (wr, wi) = (cos[k], sign * sin[k]);
+                    let tr = wr * b_re[k] - wi * b_im[k];
+                    let ti = wr * b_im[k] + wi * b_re[k];
+                    b_re[k] = a_re[k] - tr;
+                    b_im[k] = a_im[k] - ti;
+                    a_re[k] += tr;
+                    a_im[k] += ti;
                 }
             }
             len *= 2;
@@ -301,8 +337,9 @@ mod tests {
     fn chaos_scores_near_one_and_periodic_motion_near_zero() {
         let c = frequencies(100, 0);
         // Logistic map: fully chaotic at r = 4, period 3 at r = 3.83.
-        // Measured K = 0.998 and 0.0007 (N = 5000); Gottwald and Melbourne
-        // report K within 0.01 of 1 and 0 for such series.
+        // Measured K = 0.998 and -0.005 (N = 5000, the convergence study in
+        // simulate's tests prints them); Gottwald and Melbourne report K
+        // within 0.01 of 1 and 0 for such series.
         let chaotic = zero_one_test(&logistic(4.0, 5000), &c);
         assert!(chaotic.k > 0.95, "{chaotic:?}");
         let periodic = zero_one_test(&logistic(3.83, 5000), &c);

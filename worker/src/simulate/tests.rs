@@ -637,4 +637,29 @@ fn lyapunov_convergence_study() {
             );
         }
     }
+    println!("0-1 test, 100 frequencies from seed 0, N = 5000 (and its cost at N = 4000):");
+    let c = crate::metric::zero_one::frequencies(100, 0);
+    let logistic = |r: f64, n: usize| {
+        let mut x = 0.1;
+        for _ in 0..1000 {
+            x = r * x * (1.0 - x);
+        }
+        (0..n)
+            .map(|_| {
+                x = r * x * (1.0 - x);
+                x
+            })
+            .collect::<Vec<f64>>()
+    };
+    for r in [4.0, 3.83] {
+        let k = crate::metric::zero_one::zero_one_test(&logistic(r, 5000), &c).k;
+        println!("  logistic r = {r}: K = {k:.4}");
+    }
+    let series = logistic(3.9, 4000);
+    let started = Instant::now();
+    let k = crate::metric::zero_one::zero_one_test(&series, &c).k;
+    println!(
+        "  N = 4000, 100 frequencies: {:.1} ms (K = {k:.3})",
+        started.elapsed().as_secs_f64() * 1e3
+    );
 }
