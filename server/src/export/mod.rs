@@ -10,7 +10,11 @@
 //! without chaoslab still says what its numbers are. Numbers are written
 //! with Rust's shortest round-trip formatting (`{}`, `{:e}` for very small
 //! or large magnitudes), so reading a value back gives the same `f64`; a
-//! missing value (a failed point's L) is an empty field, never `NaN`. The
+//! missing value (a failed point's L) is an empty field, never `NaN`. A
+//! result with chaos indicators has them as columns too: a sweep's grid
+//! gets `lambda_1 (1/s)`..., `K` and `permutation_entropy` beside `L`, a
+//! simulation's running exponent estimates are the `convergence` table,
+//! and a swarm that optimised an indicator names it in its columns. The
 //! result is parsed with the same typed views as the plots
 //! (`plot::view`), so both refuse a malformed result alike.
 
@@ -38,16 +42,19 @@ pub enum CsvTable {
     History,
     /// Optimize: every particle's evaluation.
     Evaluations,
+    /// Simulate with Lyapunov exponents: their running estimates.
+    Convergence,
 }
 
 impl CsvTable {
-    pub const ALL: [CsvTable; 6] = [
+    pub const ALL: [CsvTable; 7] = [
         CsvTable::Series,
         CsvTable::Portrait,
         CsvTable::Grid,
         CsvTable::Bifurcation,
         CsvTable::History,
         CsvTable::Evaluations,
+        CsvTable::Convergence,
     ];
 
     pub fn name(self) -> &'static str {
@@ -58,6 +65,7 @@ impl CsvTable {
             CsvTable::Bifurcation => "bifurcation",
             CsvTable::History => "history",
             CsvTable::Evaluations => "evaluations",
+            CsvTable::Convergence => "convergence",
         }
     }
 }
@@ -90,7 +98,7 @@ pub const CONTENT_TYPE: &str = "text/csv; charset=utf-8";
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ExportError {
     #[error(
-        "unknown table `{name}`: one of series, portrait, grid, bifurcation, history, evaluations"
+        "unknown table `{name}`: one of series, portrait, grid, bifurcation, history, evaluations, convergence"
     )]
     UnknownTable { name: String },
     #[error("a {result} result has no {table} table; it has: {}", list(available))]
@@ -130,7 +138,14 @@ pub fn tables(result: &Value) -> Result<Vec<CsvTable>, ExportError> {
 
 fn tables_of(view: &ResultView) -> Vec<CsvTable> {
     match view {
-        ResultView::Simulate(_) => vec![CsvTable::Series, CsvTable::Portrait],
+        ResultView::Simulate(s) => {
+            let mut tables = vec![CsvTable::Series, CsvTable::Portrait];
+            let lyapunov = s.indicators.as_ref().and_then(|i| i.lyapunov.as_ref());
+            if lyapunov.is_some_and(|l| l.convergence.is_some()) {
+                tables.push(CsvTable::Convergence);
+            }
+            tables
+        }
         ResultView::Sweep(s) if s.bifurcation.is_some() => {
             vec![CsvTable::Grid, CsvTable::Bifurcation]
         }
@@ -170,6 +185,27 @@ pub fn to_csv(result: &Value, table: Option<CsvTable>) -> Result<String, ExportE
             }
         }
         (ResultView::Simulate(s), CsvTable::Portrait) => portrait(&mut csv, &s.portrait),
+        (ResultView::Simulate(s), CsvTable::Convergence) => {
+            let Some(l) = s.indicators.as_ref().and_then(|i| i.lyapunov.as_ref()) else {
+                return Err(not_available(table));
+            };
+            let Some(c) = &l.convergence else {
+                return Err(not_available(table));
+            };
+            let time = match l.unit.as_str() {
+                "1/iteration" => "n".to_string(),
+                "1/s" => column("t", "s"),
+                _ => column("t", "1"),
+            };
+            csv.header(
+                std::iter::once(time).chain(
+                    (1..=l.exponents.len()).map(|i| column(&format!("lambda_{i}"), &l.unit)),
+                ),
+            );
+            for (t, e) in c.t.iter().zip(&c.exponents) {
+                csv.row(std::iter::once(number(*t)).chain(e.iter().map(|v| number(*v))));
+            }
+        }
         (ResultView::Analyze(a), CsvTable::Portrait) => {
             if let Some(p) = &a.portrait {
                 portrait(&mut csv, p);
@@ -194,7 +230,13 @@ pub fn to_csv(result: &Value, table: Option<CsvTable>) -> Result<String, ExportE
             }
         }
         (ResultView::Optimize(o), CsvTable::History) => {
-            csv.header(["iteration", "best_L", "mean_L", "failed"].map(String::from));
+            let name = view::Objective::short(o.objective.as_ref());
+            csv.header([
+                "iteration".to_string(),
+                format!("best_{name}"),
+                format!("mean_{name}"),
+                "failed".to_string(),
+            ]);
             for g in &o.history {
                 csv.row([
                     g.iteration.to_string(),
@@ -205,18 +247,27 @@ pub fn to_csv(result: &Value, table: Option<CsvTable>) -> Result<String, ExportE
             }
         }
         (ResultView::Optimize(o), CsvTable::Evaluations) => {
+            let objective: Vec<String> = o
+                .objective
+                .iter()
+                .map(|ob| column(&ob.indicator, &ob.unit))
+                .collect();
             csv.header(
                 ["iteration".to_string(), "particle".to_string()]
                     .into_iter()
                     .chain(o.parameters.iter().map(|b| column(&b.param, &b.unit)))
-                    .chain(["L".to_string(), "error".to_string()]),
+                    .chain(["L".to_string()])
+                    .chain(objective.iter().cloned())
+                    .chain(["error".to_string()]),
             );
             for e in &o.evaluations {
                 csv.row(
                     [e.iteration.to_string(), e.particle.to_string()]
                         .into_iter()
                         .chain(e.params.iter().map(|p| number(*p)))
-                        .chain([optional(e.l), e.error.clone().unwrap_or_default()]),
+                        .chain([optional(e.l)])
+                        .chain(objective.iter().map(|_| optional(e.value)))
+                        .chain([e.error.clone().unwrap_or_default()]),
                 );
             }
         }
@@ -268,20 +319,57 @@ fn grid(csv: &mut Csv, s: &view::Sweep) {
             extra.push((name, path));
         }
     }
+    // The indicators, right after L: one column per exponent, then K and
+    // permutation entropy.
+    let grids = s.indicators.as_ref();
+    let exponents = grids
+        .and_then(|g| g.lyapunov.as_ref())
+        .map_or(0, |l| l.iter().flatten().map(Vec::len).max().unwrap_or(0));
+    let unit = s.exponent_unit();
+    let has_k = grids.is_some_and(|g| g.zero_one.is_some());
+    let has_pe = grids.is_some_and(|g| g.permutation_entropy.is_some());
+    let indicator_columns: Vec<String> = (1..=exponents)
+        .map(|i| column(&format!("lambda_{i}"), &unit))
+        .chain(has_k.then(|| "K".to_string()))
+        .chain(has_pe.then(|| "permutation_entropy".to_string()))
+        .collect();
     csv.header(
         s.axes
             .iter()
             .map(|a| column(&a.param, &a.unit))
-            .chain(["L", "points", "status", "error"].map(String::from))
+            .chain(["L".to_string()])
+            .chain(indicator_columns)
+            .chain(["points", "status", "error"].map(String::from))
             .chain(extra.iter().map(|(name, _)| name.clone())),
     );
     for (flat, p) in s.points.iter().enumerate() {
+        let lambdas = grids
+            .and_then(|g| g.lyapunov.as_ref())
+            .and_then(|l| l[flat].as_ref());
+        let indicators: Vec<String> = (0..exponents)
+            .map(|i| optional(lambdas.and_then(|e| e.get(i).copied())))
+            .chain(has_k.then(|| {
+                optional(
+                    grids
+                        .and_then(|g| g.zero_one.as_ref())
+                        .and_then(|k| k[flat]),
+                )
+            }))
+            .chain(has_pe.then(|| {
+                optional(
+                    grids
+                        .and_then(|g| g.permutation_entropy.as_ref())
+                        .and_then(|v| v[flat]),
+                )
+            }))
+            .collect();
         csv.row(
             p.params
                 .iter()
                 .map(|x| number(*x))
+                .chain([optional(s.l[flat])])
+                .chain(indicators)
                 .chain([
-                    optional(s.l[flat]),
                     p.uniformity
                         .as_ref()
                         .map_or(String::new(), |u| u.points.to_string()),

@@ -214,3 +214,88 @@ fn tables_a_result_lacks_are_refused_with_the_ones_it_has() {
         Err(ExportError::Malformed { ref pointer, .. }) if pointer == "/L"
     ));
 }
+
+#[test]
+fn indicators_are_columns_beside_l() {
+    let result = logistic_sweep_indicators();
+    let (header, rows) = read(&to_csv(result, Some(CsvTable::Grid)).expect("exports"));
+    assert_eq!(
+        &header[..5],
+        [
+            "r (1)",
+            "L",
+            "lambda_1 (1/iteration)",
+            "K",
+            "permutation_entropy"
+        ]
+    );
+    assert_eq!(rows.len(), 11);
+    let grids = &result["indicators"];
+    for (i, row) in rows.iter().enumerate() {
+        assert_eq!(
+            row[2].parse::<f64>().expect("lambda"),
+            grids["lyapunov"][i][0].as_f64().expect("number")
+        );
+        assert_eq!(
+            row[3].parse::<f64>().expect("K"),
+            grids["zero_one"][i].as_f64().expect("number")
+        );
+        assert_eq!(
+            row[4].parse::<f64>().expect("pe"),
+            grids["permutation_entropy"][i].as_f64().expect("number")
+        );
+    }
+    // Two exponents get two columns; a failed point leaves them empty.
+    let failed = with_failed_point(duffing_sweep_indicators(), 2, "diverged");
+    let (header, rows) = read(&to_csv(&failed, None).expect("exports"));
+    assert_eq!(
+        &header[..5],
+        [
+            "F (1)",
+            "r (1)",
+            "L",
+            "lambda_1 (1/time unit)",
+            "lambda_2 (1/time unit)"
+        ]
+    );
+    assert_eq!((rows[2][3].as_str(), rows[2][4].as_str()), ("", ""));
+    assert!(rows[1][3].parse::<f64>().is_ok());
+    // A simulation's running estimates.
+    let result = henon_simulate_lyapunov();
+    assert!(
+        tables(result)
+            .expect("tables")
+            .contains(&CsvTable::Convergence)
+    );
+    let (header, rows) = read(&to_csv(result, Some(CsvTable::Convergence)).expect("exports"));
+    assert_eq!(
+        header,
+        ["n", "lambda_1 (1/iteration)", "lambda_2 (1/iteration)"]
+    );
+    let last = rows.last().expect("rows");
+    let exponents = &result["indicators"]["lyapunov"]["exponents"];
+    assert_eq!(
+        last[1].parse::<f64>().expect("number"),
+        exponents[0].as_f64().expect("l1")
+    );
+    // A swarm that optimised an indicator names it.
+    let result = logistic_optimize_lyapunov();
+    let (header, rows) = read(&to_csv(result, Some(CsvTable::Evaluations)).expect("exports"));
+    assert_eq!(
+        header,
+        [
+            "iteration",
+            "particle",
+            "r (1)",
+            "L",
+            "lyapunov (1/iteration)",
+            "error"
+        ]
+    );
+    assert_eq!(rows.len(), 12);
+    let (header, _) = read(&to_csv(result, Some(CsvTable::History)).expect("exports"));
+    assert_eq!(
+        header,
+        ["iteration", "best_lyapunov", "mean_lyapunov", "failed"]
+    );
+}

@@ -1,5 +1,7 @@
 //! Swarm convergence: the best and the mean L per iteration (Figures 10b
-//! and 11b).
+//! and 11b), or of the indicator the swarm optimised; and a simulation's
+//! running Lyapunov exponent estimates, which show whether the averaging
+//! window was long enough (the curves flatten) or not.
 //!
 //! The best curve shows what the optimisation found and when; the mean
 //! shows whether the swarm as a whole moved or only one particle got lucky,
@@ -8,10 +10,11 @@
 //! its curve breaks there rather than joining across the gap, and the note
 //! counts the failures.
 
-use super::figure::{Axis, BLUE, Figure, Layer, ORANGE, Panel};
+use super::PlotError;
+use super::figure::{Axis, BLUE, FAILED, Figure, GREEN, Layer, ORANGE, Panel};
 use super::portrait::with_unit;
-use super::ticks::{bounds, padded, significant};
-use super::view::Optimize;
+use super::ticks::{bounds, padded, quantity, significant};
+use super::view::{Objective, Optimize, Simulate};
 
 pub(crate) fn figure(result: &Optimize) -> Figure {
     let history = &result.history;
@@ -52,9 +55,15 @@ pub(crate) fn figure(result: &Optimize) -> Figure {
         })
         .collect::<Vec<_>>()
         .join(", ");
-    let best_l = result.best.l.map_or("undefined".to_string(), significant);
+    let objective = result.objective.as_ref();
+    let name = Objective::short(objective);
+    let best_value = match objective {
+        None => result.best.l,
+        Some(_) => result.best.value,
+    };
+    let best_value = best_value.map_or("undefined".to_string(), significant);
     let mut notes = vec![format!(
-        "best L = {best_l} at {best_params} (iteration {}, particle {})",
+        "best {name} = {best_value} at {best_params} (iteration {}, particle {})",
         result.best.iteration, result.best.particle
     )];
     notes.push(format!(
@@ -68,11 +77,17 @@ pub(crate) fn figure(result: &Optimize) -> Figure {
         }
     ));
     Figure {
-        title: format!("{}: swarm convergence ({} L)", result.model, result.goal),
+        title: format!(
+            "{}: swarm convergence ({} {name})",
+            result.model, result.goal
+        ),
         notes,
         panels: vec![Panel {
             x: Axis::new("iteration", padded(0.0, last.max(1.0), 0.04)).integer(),
-            y: Axis::new("uniformity L", legend_room(padded(lo, hi, 0.05))),
+            y: Axis::new(
+                Objective::label(objective),
+                legend_room(padded(lo, hi, 0.05)),
+            ),
             weight: 1.0,
             grid: true,
             layers: vec![
@@ -88,7 +103,7 @@ pub(crate) fn figure(result: &Optimize) -> Figure {
                     color: ORANGE,
                     radius: 3.0,
                     points: mean.iter().flatten().copied().collect(),
-                    legend: Some("mean L of the swarm".to_string()),
+                    legend: Some(format!("mean {name} of the swarm")),
                 },
                 Layer::Lines {
                     class: "best-line",
@@ -102,7 +117,7 @@ pub(crate) fn figure(result: &Optimize) -> Figure {
                     color: BLUE,
                     radius: 3.0,
                     points: best.iter().flatten().copied().collect(),
-                    legend: Some("best L so far".to_string()),
+                    legend: Some(format!("best {name} so far")),
                 },
             ],
         }],
@@ -113,4 +128,72 @@ pub(crate) fn figure(result: &Optimize) -> Figure {
 /// Head room over the curves for the legend.
 fn legend_room((lo, hi): (f64, f64)) -> (f64, f64) {
     (lo, hi + (hi - lo) * 0.2)
+}
+
+/// The running estimates of a simulation's Lyapunov exponents against
+/// the time (or iterate) they were taken at, one curve per exponent.
+pub(crate) fn lyapunov(result: &Simulate) -> Result<Figure, PlotError> {
+    let nothing = PlotError::NothingToPlot {
+        result: "simulate",
+        reason: "it carries no Lyapunov running estimates",
+    };
+    let lyapunov = result
+        .indicators
+        .as_ref()
+        .and_then(|i| i.lyapunov.as_ref())
+        .ok_or(nothing)?;
+    let Some(c) = &lyapunov.convergence else {
+        return Err(PlotError::NothingToPlot {
+            result: "simulate",
+            reason: "it carries no Lyapunov running estimates",
+        });
+    };
+    let time = match lyapunov.unit.as_str() {
+        "1/iteration" => quantity("n", "iteration"),
+        "1/s" => quantity("t", "s"),
+        _ => "t".to_string(),
+    };
+    let colors = [BLUE, ORANGE, GREEN, FAILED];
+    let mut layers = Vec::new();
+    for (i, final_value) in lyapunov.exponents.iter().enumerate() {
+        let path: Vec<(f64, f64)> =
+            c.t.iter()
+                .zip(&c.exponents)
+                .filter_map(|(t, e)| Some((*t, *e.get(i)?)))
+                .filter(|(t, v)| t.is_finite() && v.is_finite())
+                .collect();
+        layers.push(Layer::Lines {
+            class: "exponent",
+            color: colors[i % colors.len()],
+            width: 1.5,
+            paths: vec![path],
+            legend: Some(format!(
+                "exponent {} -> {}",
+                i + 1,
+                with_unit(significant(*final_value), &lyapunov.unit)
+            )),
+        });
+    }
+    let (x_lo, x_hi) = bounds(c.t.iter().copied()).unwrap_or((0.0, 1.0));
+    let (lo, hi) = bounds(c.exponents.iter().flatten().copied()).unwrap_or((-1.0, 1.0));
+    let (lo, hi) = (lo.min(0.0), hi.max(0.0));
+    let hi = if hi > lo { hi } else { lo + 1.0 };
+    Ok(Figure {
+        title: format!("{}: running Lyapunov exponent estimates", result.model),
+        notes: vec![format!(
+            "{} estimates over the averaging window; the last is the result",
+            c.t.len()
+        )],
+        panels: vec![Panel {
+            x: Axis::new(time, padded(x_lo, x_hi, 0.02)),
+            y: Axis::new(
+                quantity("Lyapunov exponent", &lyapunov.unit),
+                legend_room(padded(lo, hi, 0.05)),
+            ),
+            weight: 1.0,
+            grid: true,
+            layers,
+        }],
+        colorbar: None,
+    })
 }

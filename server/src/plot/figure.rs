@@ -23,6 +23,8 @@ pub(crate) const MUTED: RGBColor = RGBColor(0x55, 0x55, 0x55);
 pub(crate) const GRID: RGBColor = RGBColor(0xe6, 0xe6, 0xe6);
 pub(crate) const BLUE: RGBColor = RGBColor(0x1f, 0x77, 0xb4);
 pub(crate) const ORANGE: RGBColor = RGBColor(0xff, 0x7f, 0x0e);
+pub(crate) const GREEN: RGBColor = RGBColor(0x2c, 0xa0, 0x2c);
+pub(crate) const PURPLE: RGBColor = RGBColor(0x94, 0x67, 0xbd);
 pub(crate) const FAILED: RGBColor = RGBColor(0xd6, 0x27, 0x28);
 pub(crate) const SELECTED: RGBColor = RGBColor(0x88, 0x88, 0x88);
 

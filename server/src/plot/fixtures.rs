@@ -138,6 +138,53 @@ fixture!(
     })
 );
 
+// Chaos indicators: a logistic sweep through periodic windows and
+// chaotic bands, with its bifurcation diagram.
+fixture!(
+    logistic_sweep_indicators,
+    json!({
+        "kind": "sweep",
+        "base": { "model": { "type": "logistic" }, "time": { "transient": 500, "duration": 1000 },
+                  "indicators": { "lyapunov": {}, "zero_one": { "c_count": 20 },
+                                  "permutation_entropy": { "order": 4 } } },
+        "axes": [ { "param": "r", "from": 3.5, "to": 4.0, "count": 11 } ],
+        "bifurcation": { "observable": "x", "max_points": 30 }
+    })
+);
+
+fixture!(
+    duffing_sweep_indicators,
+    json!({
+        "kind": "sweep",
+        "base": { "model": { "type": "duffing" }, "time": { "transient": 20.0, "duration": 40.0 },
+                  "sampling": { "count": 200 }, "indicators": { "lyapunov": { "exponents": 2 } } },
+        "axes": [ { "param": "F", "values": [0.3, 0.5] }, { "param": "r", "values": [0.5, 1.0, 1.5] } ]
+    })
+);
+
+fixture!(
+    henon_simulate_lyapunov,
+    json!({
+        "kind": "simulate",
+        "model": { "type": "henon" },
+        "time": { "transient": 100, "duration": 2000 },
+        "indicators": { "lyapunov": { "exponents": 2 } }
+    })
+);
+
+fixture!(
+    logistic_optimize_lyapunov,
+    json!({
+        "kind": "optimize",
+        "base": { "model": { "type": "logistic" }, "time": { "transient": 100, "duration": 500 },
+                  "indicators": { "lyapunov": {} } },
+        "parameters": [ { "param": "r", "min": 3.5, "max": 4.0 } ],
+        "goal": "maximize",
+        "objective": { "indicator": "lyapunov" },
+        "swarm": { "particles": 4, "iterations": 3, "seed": 1 }
+    })
+);
+
 fixture!(analyze_series, {
     let t: Vec<f64> = (0..800).map(|i| f64::from(i) * 0.01).collect();
     let x: Vec<f64> = t
@@ -153,18 +200,24 @@ fixture!(
 );
 
 /// A copy of a sweep result with grid point `flat` failed, as the worker
-/// writes a failed point: status, error, no uniformity, diagnostics or
-/// bifurcation, a null L, and the failure counted.
+/// writes a failed point: status, error, no uniformity, diagnostics,
+/// bifurcation or indicators, a null L and null indicator grid cells, and
+/// the failure counted.
 pub(crate) fn with_failed_point(result: &Value, flat: usize, error: &str) -> Value {
     let mut result = result.clone();
     let point = &mut result["points"][flat];
     let object = point.as_object_mut().expect("a point is an object");
-    for key in ["uniformity", "diagnostics", "bifurcation"] {
+    for key in ["uniformity", "diagnostics", "bifurcation", "indicators"] {
         object.remove(key);
     }
     object.insert("status".into(), json!("failed"));
     object.insert("error".into(), json!(error));
     result["L"][flat] = Value::Null;
+    if let Some(grids) = result.get_mut("indicators").and_then(Value::as_object_mut) {
+        for grid in grids.values_mut() {
+            grid[flat] = Value::Null;
+        }
+    }
     let failed = result["failed"].as_u64().expect("a count") + 1;
     result["failed"] = json!(failed);
     result

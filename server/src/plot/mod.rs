@@ -3,7 +3,10 @@
 //! A result is JSON written by chaoslab-worker; [`render`] turns it into one
 //! figure, chosen by a [`PlotKind`] or, by default, the result's main
 //! picture (a simulation's phase portrait, a sweep's bifurcation diagram or
-//! L map, a swarm's convergence). The work is split in three so each part
+//! L map, a swarm's convergence). Results that carry chaos indicators have
+//! two more: a sweep's L beside its largest Lyapunov exponent (and K and
+//! permutation entropy) over the swept parameter, and a simulation's
+//! running exponent estimates. The work is split in three so each part
 //! is checked on its own: the result is parsed into typed views (`view`),
 //! a view becomes a [`figure::Figure`], a plain description of panels and
 //! marks, where every request error is found before anything is drawn
@@ -23,8 +26,11 @@
 //! map-iterate dots), `series` (a time-series curve), `lpt` and `lline` (L
 //! against a parameter: markers and curve segments), `failed` (a sweep
 //! point or iteration that failed), `cell` and `cell-failed` (heat-map
-//! cells), `best`, `mean`, `best-line`, `mean-line` (swarm convergence) and
-//! `selected` (the requested sweep point).
+//! cells), `best`, `mean`, `best-line`, `mean-line` (swarm convergence),
+//! `lyap`, `lyap-line`, `k`, `k-line`, `pe`, `pe-line` (the indicators
+//! against a parameter), `zero` (the zero line under the exponents),
+//! `exponent` (running exponent estimates) and `selected` (the requested
+//! sweep point).
 
 mod convergence;
 mod figure;
@@ -79,18 +85,26 @@ pub enum PlotKind {
     /// L over two swept parameters, coloured, with a colour bar; Figure 7.
     #[serde(rename = "heatmap")]
     HeatMap,
-    /// The swarm's best and mean L per iteration; Figures 10b, 11b.
+    /// The swarm's best and mean L (or objective) per iteration; Figures
+    /// 10b, 11b. For a simulation with Lyapunov exponents, their running
+    /// estimates over the averaging window.
     Convergence,
+    /// A sweep with indicators: L, the largest Lyapunov exponent, K and
+    /// permutation entropy (those it has) in panels on the shared axis of
+    /// the swept parameter, under the bifurcation diagram when there is
+    /// one.
+    Indicators,
 }
 
 impl PlotKind {
-    pub const ALL: [PlotKind; 6] = [
+    pub const ALL: [PlotKind; 7] = [
         PlotKind::Portrait,
         PlotKind::TimeSeries,
         PlotKind::Bifurcation,
         PlotKind::Uniformity,
         PlotKind::HeatMap,
         PlotKind::Convergence,
+        PlotKind::Indicators,
     ];
 
     pub fn name(self) -> &'static str {
@@ -101,6 +115,7 @@ impl PlotKind {
             PlotKind::Uniformity => "uniformity",
             PlotKind::HeatMap => "heatmap",
             PlotKind::Convergence => "convergence",
+            PlotKind::Indicators => "indicators",
         }
     }
 }
@@ -236,7 +251,7 @@ pub struct Plot {
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
     #[error(
-        "unknown plot kind `{name}`: one of portrait, series, bifurcation, uniformity, heatmap, convergence"
+        "unknown plot kind `{name}`: one of portrait, series, bifurcation, uniformity, heatmap, convergence, indicators"
     )]
     UnknownKind { name: String },
     #[error("unknown plot format `{name}`: svg or png")]
@@ -327,7 +342,14 @@ pub fn available(result: &Value) -> Result<Vec<PlotKind>, PlotError> {
 
 fn kinds_of(view: &ResultView) -> Vec<PlotKind> {
     match view {
-        ResultView::Simulate(_) => vec![PlotKind::Portrait, PlotKind::TimeSeries],
+        ResultView::Simulate(s) => {
+            let mut kinds = vec![PlotKind::Portrait, PlotKind::TimeSeries];
+            let lyapunov = s.indicators.as_ref().and_then(|i| i.lyapunov.as_ref());
+            if lyapunov.is_some_and(|l| l.convergence.is_some()) {
+                kinds.push(PlotKind::Convergence);
+            }
+            kinds
+        }
         ResultView::Sweep(s) => {
             let mut kinds = Vec::new();
             if s.axes.len() >= 2 {
@@ -337,6 +359,9 @@ fn kinds_of(view: &ResultView) -> Vec<PlotKind> {
                 kinds.push(PlotKind::Bifurcation);
             }
             kinds.push(PlotKind::Uniformity);
+            if s.indicators.is_some() {
+                kinds.push(PlotKind::Indicators);
+            }
             kinds
         }
         ResultView::Optimize(_) => vec![PlotKind::Convergence, PlotKind::Portrait],
@@ -425,7 +450,7 @@ fn build(view: &ResultView, request: &PlotRequest) -> Result<Figure, PlotError> 
         ("y_axis", request.y_axis.is_some()),
     ];
     let allowed: &[&str] = match plot {
-        PlotKind::Bifurcation | PlotKind::Uniformity => &["point", "x_axis"],
+        PlotKind::Bifurcation | PlotKind::Uniformity | PlotKind::Indicators => &["point", "x_axis"],
         PlotKind::HeatMap => &["point", "x_axis", "y_axis"],
         _ => &[],
     };
@@ -450,6 +475,8 @@ fn build(view: &ResultView, request: &PlotRequest) -> Result<Figure, PlotError> 
         (ResultView::Sweep(s), PlotKind::HeatMap) => sweep::heat_map(s, request)?,
         (ResultView::Sweep(s), PlotKind::Bifurcation) => sweep::bifurcation(s, request, budget)?,
         (ResultView::Sweep(s), PlotKind::Uniformity) => sweep::uniformity(s, request)?,
+        (ResultView::Sweep(s), PlotKind::Indicators) => sweep::indicators(s, request, budget)?,
+        (ResultView::Simulate(s), PlotKind::Convergence) => convergence::lyapunov(s)?,
         (ResultView::Optimize(o), PlotKind::Convergence) => convergence::figure(o),
         (ResultView::Optimize(o), PlotKind::Portrait) => portrait::optimize(o, budget),
         (ResultView::Analyze(a), PlotKind::Portrait) => portrait::analyze(a, budget)?,

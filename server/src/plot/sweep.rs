@@ -8,9 +8,17 @@
 //! break the L curve, stand as red markers on its axis, and are red cells
 //! with their own swatch in the map, because where a sweep fails (a
 //! locking mechanism, a divergent integration) is itself a finding.
+//!
+//! A sweep with chaos indicators also draws them beside L: each in a panel
+//! of its own on the shared parameter axis (their units differ: L and K are
+//! unitless, the exponent is per second or per iteration), under the
+//! bifurcation diagram when the sweep kept one, so the eye reads down one
+//! column where L, the exponent and K agree (periodic: L near 0, exponent
+//! at most 0, K near 0) and where they do not.
 
 use super::figure::{
-    Axis, BLUE, Cell, ColorBar, FAILED, Figure, INK, Layer, Panel, stride, thinned, viridis,
+    Axis, BLUE, Cell, ColorBar, FAILED, Figure, GREEN, GRID, INK, Layer, ORANGE, PURPLE, Panel,
+    stride, thinned, viridis,
 };
 use super::portrait::with_unit;
 use super::ticks::{bounds, padded, quantity, significant};
@@ -98,7 +106,7 @@ fn slice(sweep: &Sweep, request: &PlotRequest) -> Result<Slice, PlotError> {
     })
 }
 
-fn l_range(values: impl IntoIterator<Item = f64>) -> (f64, f64) {
+fn l_range(values: Vec<f64>) -> (f64, f64) {
     match bounds(values) {
         // L is a non-negative score: keep 0 in view so the eye can compare.
         Some((lo, hi)) => {
@@ -113,19 +121,48 @@ fn l_range(values: impl IntoIterator<Item = f64>) -> (f64, f64) {
 /// The L panel of a slice: curve segments between successful neighbours,
 /// a marker per successful point, a red marker per failed one.
 fn l_panel(sweep: &Sweep, slice: &Slice, x: Axis, request: &PlotRequest) -> Panel {
-    let values = &sweep.axes[slice.axis].values;
+    let curve = Curve {
+        label: "uniformity L".to_string(),
+        classes: ("lline", "lpt"),
+        color: BLUE,
+        zero_line: false,
+    };
+    curve_panel(sweep, slice, x, request, &sweep.l, curve, l_range)
+}
+
+/// How one quantity over the swept parameter is drawn.
+struct Curve {
+    label: String,
+    /// Classes of the segments and of the markers.
+    classes: (&'static str, &'static str),
+    color: plotters::style::RGBColor,
+    /// A line at 0 (the sign of an exponent is the finding).
+    zero_line: bool,
+}
+
+/// A panel of `values` (one per grid point, flat order) along a slice.
+fn curve_panel(
+    sweep: &Sweep,
+    slice: &Slice,
+    x: Axis,
+    request: &PlotRequest,
+    values: &[Option<f64>],
+    curve: Curve,
+    range: fn(Vec<f64>) -> (f64, f64),
+) -> Panel {
+    let params = &sweep.axes[slice.axis].values;
     let mut paths: Vec<Vec<(f64, f64)>> = Vec::new();
     let mut current = Vec::new();
     let mut failures = Vec::new();
     let mut markers = Vec::new();
     for (i, &flat) in slice.points.iter().enumerate() {
-        match sweep.l[flat] {
-            Some(l) if sweep.succeeded(flat) && l.is_finite() => {
-                current.push((values[i], l));
-                markers.push((values[i], l));
+        match values.get(flat).copied().flatten() {
+            Some(v) if sweep.succeeded(flat) && v.is_finite() => {
+                current.push((params[i], v));
+                markers.push((params[i], v));
             }
             _ => {
-                failures.push(values[i]);
+                failures.push(params[i]);
                 if !current.is_empty() {
                     paths.push(std::mem::take(&mut current));
                 }
@@ -137,20 +174,32 @@ fn l_panel(sweep: &Sweep, slice: &Slice, x: Axis, request: &PlotRequest) -> Pane
     }
     let mut layers = vec![
         Layer::Lines {
-            class: "lline",
-            color: BLUE,
+            class: curve.classes.0,
+            color: curve.color,
             width: 1.5,
             paths,
             legend: None,
         },
         Layer::Dots {
-            class: "lpt",
-            color: BLUE,
+            class: curve.classes.1,
+            color: curve.color,
             radius: if markers.len() > 100 { 1.4 } else { 2.5 },
             points: markers.clone(),
             legend: None,
         },
     ];
+    if curve.zero_line {
+        layers.insert(
+            0,
+            Layer::Lines {
+                class: "zero",
+                color: GRID,
+                width: 1.5,
+                paths: vec![vec![(x.range.0, 0.0), (x.range.1, 0.0)]],
+                legend: None,
+            },
+        );
+    }
     if !failures.is_empty() {
         let count = failures.len();
         layers.push(Layer::Failures {
@@ -169,11 +218,28 @@ fn l_panel(sweep: &Sweep, slice: &Slice, x: Axis, request: &PlotRequest) -> Pane
     }
     Panel {
         x,
-        y: Axis::new("uniformity L", l_range(markers.iter().map(|m| m.1))),
+        y: Axis::new(curve.label, range(markers.iter().map(|m| m.1).collect())),
         weight: 1.0,
         grid: true,
         layers,
     }
+}
+
+/// An exponent's range: 0 always in view, with its sign the finding.
+fn signed_range(values: Vec<f64>) -> (f64, f64) {
+    match bounds(values) {
+        Some((lo, hi)) => {
+            let (lo, hi) = (lo.min(0.0), hi.max(0.0));
+            let hi = if hi > lo { hi } else { lo + 1.0 };
+            padded(lo, hi, 0.08)
+        }
+        None => (-1.0, 1.0),
+    }
+}
+
+/// K and permutation entropy live in [0, 1].
+fn unit_range(_values: Vec<f64>) -> (f64, f64) {
+    padded(0.0, 1.0, 0.05)
 }
 
 fn x_axis_of(sweep: &Sweep, axis: usize) -> Axis {
@@ -215,6 +281,32 @@ pub(crate) fn bifurcation(
     request: &PlotRequest,
     budget: Budget,
 ) -> Result<Figure, PlotError> {
+    let slice = slice(sweep, request)?;
+    let x = x_axis_of(sweep, slice.axis);
+    let (top, mut notes) = bifurcation_panel(sweep, &slice, x.clone(), request, budget)?;
+    let bottom = l_panel(sweep, &slice, x, request);
+    notes.extend(failed_note(sweep, &slice));
+    notes.extend(selected_note(sweep, request));
+    Ok(Figure {
+        title: format!(
+            "{}: bifurcation diagram and uniformity L over {}",
+            sweep.model, sweep.axes[slice.axis].param
+        ),
+        notes,
+        panels: vec![top, bottom],
+        colorbar: None,
+    })
+}
+
+/// The sampled values of the bifurcation observable per parameter value,
+/// and the notes that say what it holds.
+fn bifurcation_panel(
+    sweep: &Sweep,
+    slice: &Slice,
+    x: Axis,
+    request: &PlotRequest,
+    budget: Budget,
+) -> Result<(Panel, Vec<String>), PlotError> {
     let Some(observable) = &sweep.bifurcation else {
         return Err(PlotError::KindNotAvailable {
             plot: PlotKind::Bifurcation,
@@ -222,7 +314,6 @@ pub(crate) fn bifurcation(
             available: vec![PlotKind::Uniformity],
         });
     };
-    let slice = slice(sweep, request)?;
     let values = &sweep.axes[slice.axis].values;
     let columns: Vec<(f64, &[f64])> = slice
         .points
@@ -241,7 +332,6 @@ pub(crate) fn bifurcation(
         .filter(|(_, v)| v.is_finite())
         .collect();
     let (lo, hi) = bounds(dots.iter().map(|d| d.1)).unwrap_or((0.0, 1.0));
-    let x = x_axis_of(sweep, slice.axis);
     let mut top_layers = vec![Layer::Dots {
         class: "pt",
         color: INK,
@@ -258,7 +348,7 @@ pub(crate) fn bifurcation(
         );
     }
     let top = Panel {
-        x: x.clone(),
+        x,
         y: Axis::new(
             quantity(&observable.observable, &observable.unit),
             padded(lo, hi, 0.04),
@@ -267,7 +357,6 @@ pub(crate) fn bifurcation(
         grid: false,
         layers: top_layers,
     };
-    let bottom = l_panel(sweep, &slice, x, request);
     let mut notes: Vec<String> = slice.fixed.clone().into_iter().collect();
     notes.push(if step > 1 {
         thinned(step, total, "values")
@@ -278,15 +367,118 @@ pub(crate) fn bifurcation(
             columns.len()
         )
     });
+    Ok((top, notes))
+}
+
+/// L and the indicators over one swept parameter, on a shared axis.
+pub(crate) fn indicators(
+    sweep: &Sweep,
+    request: &PlotRequest,
+    budget: Budget,
+) -> Result<Figure, PlotError> {
+    let Some(grids) = &sweep.indicators else {
+        return Err(PlotError::KindNotAvailable {
+            plot: PlotKind::Indicators,
+            result: "sweep",
+            available: vec![PlotKind::Uniformity],
+        });
+    };
+    let slice = slice(sweep, request)?;
+    let x = x_axis_of(sweep, slice.axis);
+    let mut panels = Vec::new();
+    let mut notes = Vec::new();
+    if sweep.bifurcation.is_some() {
+        let (top, top_notes) = bifurcation_panel(sweep, &slice, x.clone(), request, budget)?;
+        panels.push(top);
+        notes = top_notes;
+    } else {
+        notes.extend(slice.fixed.clone());
+    }
+    // Short labels: four panels share the height, and a label longer than
+    // its panel would be squeezed into the tick labels.
+    let l_curve = Curve {
+        label: "L".to_string(),
+        classes: ("lline", "lpt"),
+        color: BLUE,
+        zero_line: false,
+    };
+    panels.push(curve_panel(
+        sweep,
+        &slice,
+        x.clone(),
+        request,
+        &sweep.l,
+        l_curve,
+        l_range,
+    ));
+    let mut shown = vec!["L"];
+    if let Some(lyapunov) = &grids.lyapunov {
+        let largest: Vec<Option<f64>> = lyapunov
+            .iter()
+            .map(|e| e.as_ref().and_then(|e| e.first().copied()))
+            .collect();
+        let curve = Curve {
+            label: quantity("λ₁", &sweep.exponent_unit()),
+            classes: ("lyap-line", "lyap"),
+            color: ORANGE,
+            zero_line: true,
+        };
+        panels.push(curve_panel(
+            sweep,
+            &slice,
+            x.clone(),
+            request,
+            &largest,
+            curve,
+            signed_range,
+        ));
+        shown.push("the largest Lyapunov exponent");
+    }
+    if let Some(k) = &grids.zero_one {
+        let curve = Curve {
+            label: "K (0-1 test)".to_string(),
+            classes: ("k-line", "k"),
+            color: GREEN,
+            zero_line: false,
+        };
+        panels.push(curve_panel(
+            sweep,
+            &slice,
+            x.clone(),
+            request,
+            k,
+            curve,
+            unit_range,
+        ));
+        shown.push("K");
+    }
+    if let Some(pe) = &grids.permutation_entropy {
+        let curve = Curve {
+            label: "PE".to_string(),
+            classes: ("pe-line", "pe"),
+            color: PURPLE,
+            zero_line: false,
+        };
+        panels.push(curve_panel(
+            sweep, &slice, x, request, pe, curve, unit_range,
+        ));
+        shown.push("permutation entropy");
+    }
     notes.extend(failed_note(sweep, &slice));
     notes.extend(selected_note(sweep, request));
+    let last = shown.pop().unwrap_or("L");
+    let listed = if shown.is_empty() {
+        last.to_string()
+    } else {
+        format!("{} and {last}", shown.join(", "))
+    };
     Ok(Figure {
         title: format!(
-            "{}: bifurcation diagram and uniformity L over {}",
+            "{}: {listed} over {}",
             sweep.model, sweep.axes[slice.axis].param
         ),
         notes,
-        panels: vec![top, bottom],
+        panels,
         colorbar: None,
     })
 }

@@ -158,6 +158,10 @@ fn every_plot_of_every_result_renders_as_png_at_the_requested_size() {
         duffing_sweep_3d(),
         five_bar_optimize(),
         analyze_series(),
+        logistic_sweep_indicators(),
+        duffing_sweep_indicators(),
+        henon_simulate_lyapunov(),
+        logistic_optimize_lyapunov(),
     ];
     let mut drawn = Vec::new();
     for result in results {
@@ -627,4 +631,81 @@ fn write_plot_takes_the_format_from_the_file_name() {
         write_plot(five_bar_simulate(), &missing),
         Err(PlotError::Write { .. })
     ));
+}
+
+#[test]
+fn l_and_the_indicators_share_the_parameter_axis_under_the_bifurcation_diagram() {
+    let result = logistic_sweep_indicators();
+    let kinds = available(result).expect("kinds");
+    assert_eq!(
+        kinds,
+        [
+            PlotKind::Bifurcation,
+            PlotKind::Uniformity,
+            PlotKind::Indicators
+        ]
+    );
+    let svg = svg_of(result, &request(Some(PlotKind::Indicators)));
+    // One marker per grid point in every panel, and the bifurcation dots.
+    for class in ["lpt", "lyap", "k", "pe"] {
+        assert_eq!(svg.count(class), 11, "{class}");
+    }
+    assert_eq!(svg.count("pt"), 11 * 30);
+    assert_eq!(svg.count("zero"), 1, "the exponent's zero line");
+    for label in ["L", "λ₁ (1/iteration)", "K (0-1 test)", "PE"] {
+        assert!(svg.has_text(label), "{label} in {:?}", svg.texts);
+    }
+    assert!(
+        svg.has_text_containing(
+            "L, the largest Lyapunov exponent, K and permutation entropy over r"
+        )
+    );
+    // A failed point breaks every curve and is marked in each panel.
+    let failed = with_failed_point(result, 4, "diverged");
+    let svg = svg_of(&failed, &request(Some(PlotKind::Indicators)));
+    assert_eq!(svg.count("lyap"), 10);
+    assert_eq!(svg.count("failed"), 4);
+    // Two axes: a slice through the requested point, without a diagram.
+    let result = duffing_sweep_indicators();
+    let svg = svg_of(
+        result,
+        &PlotRequest {
+            kind: Some(PlotKind::Indicators),
+            x_axis: Some(1),
+            point: Some(3),
+            ..PlotRequest::default()
+        },
+    );
+    assert_eq!(svg.count("lyap"), 3);
+    assert_eq!(svg.count("pt"), 0);
+    assert!(svg.has_text("λ₁ (1/time unit)"));
+    assert!(svg.has_text_containing("at F = 0.5"), "{:?}", svg.texts);
+    // A sweep without indicators has no such figure.
+    let e = render(five_bar_sweep(), &request(Some(PlotKind::Indicators))).expect_err("none");
+    assert!(matches!(e, PlotError::KindNotAvailable { .. }), "{e}");
+}
+
+#[test]
+fn running_exponent_estimates_and_a_swarm_that_pushed_one() {
+    let result = henon_simulate_lyapunov();
+    assert_eq!(
+        available(result).expect("kinds"),
+        [
+            PlotKind::Portrait,
+            PlotKind::TimeSeries,
+            PlotKind::Convergence
+        ]
+    );
+    let svg = svg_of(result, &request(Some(PlotKind::Convergence)));
+    assert_eq!(svg.count("exponent"), 2, "one curve per exponent");
+    assert!(svg.has_text("Lyapunov exponent (1/iteration)"));
+    assert!(svg.has_text("n (iteration)"));
+    let svg = svg_of(logistic_optimize_lyapunov(), &PlotRequest::default());
+    assert!(
+        svg.has_text("largest Lyapunov exponent (1/iteration)"),
+        "{:?}",
+        svg.texts
+    );
+    assert!(svg.has_text("best lyapunov so far"));
+    assert!(svg.has_text_containing("best lyapunov = "));
 }

@@ -55,12 +55,46 @@ pub(crate) struct Portrait {
     pub points: Vec<Vec<f64>>,
 }
 
+/// The running estimates of the exponents.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub(crate) struct Convergence {
+    pub t: Vec<f64>,
+    pub exponents: Vec<Vec<f64>>,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub(crate) struct Lyapunov {
+    pub exponents: Vec<f64>,
+    pub unit: String,
+    pub convergence: Option<Convergence>,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub(crate) struct ZeroOne {
+    #[serde(rename = "K")]
+    pub k: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub(crate) struct PermutationEntropy {
+    pub value: f64,
+}
+
+/// `indicators` of a simulation, a sweep point or an analysis.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub(crate) struct Indicators {
+    pub lyapunov: Option<Lyapunov>,
+    pub zero_one: Option<ZeroOne>,
+    pub permutation_entropy: Option<PermutationEntropy>,
+}
+
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 pub(crate) struct Simulate {
     pub model: String,
     pub uniformity: Uniformity,
     pub series: Vec<Series>,
     pub portrait: Portrait,
+    pub indicators: Option<Indicators>,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -81,6 +115,16 @@ pub(crate) struct SweepPoint {
     pub diagnostics: Option<Value>,
     pub error: Option<String>,
     pub bifurcation: Option<Vec<f64>>,
+    pub indicators: Option<Indicators>,
+}
+
+/// A sweep's indicators as grids shaped like `L`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub(crate) struct IndicatorGrids {
+    /// Each point's exponents, largest first.
+    pub lyapunov: Option<Vec<Option<Vec<f64>>>>,
+    pub zero_one: Option<Vec<Option<f64>>>,
+    pub permutation_entropy: Option<Vec<Option<f64>>>,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -101,9 +145,19 @@ pub(crate) struct Sweep {
     /// Sorted here by flat index, so `points[i]` is grid cell `i`.
     pub points: Vec<SweepPoint>,
     pub bifurcation: Option<Bifurcation>,
+    pub indicators: Option<IndicatorGrids>,
 }
 
 impl Sweep {
+    /// The unit of the Lyapunov exponents, from the first point that has
+    /// them.
+    pub fn exponent_unit(&self) -> String {
+        self.points
+            .iter()
+            .find_map(|p| Some(p.indicators.as_ref()?.lyapunov.as_ref()?.unit.clone()))
+            .unwrap_or_else(|| "1".to_string())
+    }
+
     /// Row-major strides: `flat = sum(index[k] * strides[k])`.
     pub fn strides(&self) -> Vec<usize> {
         let mut strides = vec![1; self.shape.len()];
@@ -145,6 +199,8 @@ pub(crate) struct Best {
     pub iteration: usize,
     pub particle: usize,
     pub portrait: Portrait,
+    /// The objective's value, when it is not L.
+    pub value: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -162,7 +218,43 @@ pub(crate) struct Evaluation {
     pub params: Vec<f64>,
     #[serde(rename = "L")]
     pub l: Option<f64>,
+    /// The objective's value, when it is not L.
+    pub value: Option<f64>,
     pub error: Option<String>,
+}
+
+/// What a swarm optimised, when it is not L.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub(crate) struct Objective {
+    pub indicator: String,
+    pub unit: String,
+}
+
+impl Objective {
+    /// The objective's name on an axis: "largest Lyapunov exponent (1/s)".
+    pub fn label(objective: Option<&Objective>) -> String {
+        match objective {
+            None => "uniformity L".to_string(),
+            Some(o) => {
+                let name = match o.indicator.as_str() {
+                    "lyapunov" => "largest Lyapunov exponent",
+                    "zero_one" => "0-1 test K",
+                    "permutation_entropy" => "permutation entropy",
+                    other => other,
+                };
+                if o.unit == "1" {
+                    name.to_string()
+                } else {
+                    format!("{name} ({})", o.unit)
+                }
+            }
+        }
+    }
+
+    /// The short name in a note or a legend: "L", "lyapunov", ...
+    pub fn short(objective: Option<&Objective>) -> &str {
+        objective.map_or("L", |o| o.indicator.as_str())
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -170,6 +262,7 @@ pub(crate) struct Optimize {
     pub model: String,
     pub goal: String,
     pub parameters: Vec<Bound>,
+    pub objective: Option<Objective>,
     pub best: Best,
     pub history: Vec<Generation>,
     pub evaluations: Vec<Evaluation>,
@@ -179,6 +272,7 @@ pub(crate) struct Optimize {
 pub(crate) struct Analyze {
     pub uniformity: Uniformity,
     pub portrait: Option<Portrait>,
+    pub indicators: Option<Indicators>,
 }
 
 /// A parsed, checked result.
@@ -211,6 +305,9 @@ impl ResultView {
                 let view: Simulate = typed(result)?;
                 check_series(&view.series)?;
                 check_portrait(&view.portrait, "/portrait")?;
+                if let Some(l) = view.indicators.as_ref().and_then(|i| i.lyapunov.as_ref()) {
+                    check_lyapunov(l, "/indicators/lyapunov")?;
+                }
                 ResultView::Simulate(view)
             }
             "sweep" => ResultView::Sweep(check_sweep(typed(result)?)?),
@@ -284,6 +381,67 @@ fn check_series(series: &[Series]) -> Result<(), Malformed> {
     Ok(())
 }
 
+fn check_lyapunov(l: &Lyapunov, pointer: &str) -> Result<(), Malformed> {
+    if l.exponents.is_empty() {
+        return Err(Malformed::new(
+            format!("{pointer}/exponents"),
+            "no exponents",
+        ));
+    }
+    if let Some(c) = &l.convergence {
+        if c.t.len() != c.exponents.len() {
+            return Err(Malformed::new(
+                format!("{pointer}/convergence/exponents"),
+                format!("{} estimates for {} times", c.exponents.len(), c.t.len()),
+            ));
+        }
+        if let Some(i) = c
+            .exponents
+            .iter()
+            .position(|e| e.len() != l.exponents.len())
+        {
+            return Err(Malformed::new(
+                format!("{pointer}/convergence/exponents/{i}"),
+                format!("{} exponents expected", l.exponents.len()),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn check_grids(grids: &IndicatorGrids, total: usize) -> Result<(), Malformed> {
+    let lengths = [
+        ("lyapunov", grids.lyapunov.as_ref().map(Vec::len)),
+        ("zero_one", grids.zero_one.as_ref().map(Vec::len)),
+        (
+            "permutation_entropy",
+            grids.permutation_entropy.as_ref().map(Vec::len),
+        ),
+    ];
+    for (name, len) in lengths {
+        if let Some(n) = len
+            && n != total
+        {
+            return Err(Malformed::new(
+                format!("/indicators/{name}"),
+                format!("{n} values for {total} grid points"),
+            ));
+        }
+    }
+    if let Some(i) = grids
+        .lyapunov
+        .iter()
+        .flatten()
+        .position(|e| e.as_ref().is_some_and(Vec::is_empty))
+    {
+        return Err(Malformed::new(
+            format!("/indicators/lyapunov/{i}"),
+            "no exponents",
+        ));
+    }
+    Ok(())
+}
+
 fn check_portrait(portrait: &Portrait, pointer: &str) -> Result<(), Malformed> {
     let dimension = portrait.axes.len();
     if dimension == 0 {
@@ -331,6 +489,9 @@ fn check_sweep(mut sweep: Sweep) -> Result<Sweep, Malformed> {
             "/points",
             format!("{} points for {total} grid points", sweep.points.len()),
         ));
+    }
+    if let Some(grids) = &sweep.indicators {
+        check_grids(grids, total)?;
     }
     let mut seen = vec![false; total];
     for (i, point) in sweep.points.iter().enumerate() {
