@@ -6,7 +6,8 @@
 // bar must move through intermediate values as live events arrive; a long
 // sweep that it cancels with the page's button; and the five-bar
 // simulation of Figure 8, whose progress bar must reach 100 % and whose
-// phase portrait must load as an image. Any console error, page
+// phase portrait must load as an image; and the Lorenz spectrum example,
+// whose indicator cards and running-estimate figure must show. Any console error, page
 // error or failed API response fails the run, so a content security policy
 // violation or a broken request cannot pass unnoticed. With CHAOSLAB_TOKEN
 // set it first answers the page's token dialog (the server must require
@@ -171,6 +172,25 @@ try {
     await page.screenshot({ path: screenshot, animations: 'disabled' });
     step(`screenshot saved to ${screenshot}`);
   }
+  // The chaos indicators beside L: the Lorenz spectrum, K and permutation
+  // entropy in the diagnostics, the running estimates as a figure.
+  const lorenz = await submit('indicators-lorenz-spectrum');
+  await page.waitForSelector(`li.job-row[data-id="${lorenz}"][data-status="succeeded"]`);
+  await page.waitForSelector('#job-status[data-status="succeeded"]');
+  await page.waitForFunction(() => {
+    const img = document.querySelector('#figures img[data-kind="convergence"]');
+    return img && img.complete && img.naturalWidth > 0;
+  });
+  const indicators = await page.textContent('#diagnostics');
+  for (const card of ['Lyapunov exponents', '0-1 test', 'Permutation entropy']) {
+    if (!indicators.includes(card)) throw new Error(`no ${card} card in: ${indicators}`);
+  }
+  const tables = await page.$$eval('#downloads a', (links) => links.map((a) => a.getAttribute('href')));
+  if (!tables.some((href) => href.includes('table=convergence'))) {
+    throw new Error(`no convergence CSV among ${tables.join(', ')}`);
+  }
+  step('the Lorenz spectrum shows its exponents, K, entropy and running estimates');
+
   if (problems.length) throw new Error(`the page reported problems:\n  ${problems.join('\n  ')}`);
   step('dashboard test passed');
 } finally {

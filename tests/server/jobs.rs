@@ -437,7 +437,10 @@ async fn models_and_health(backend: Backend) {
         .iter()
         .filter_map(|m| m["type"].as_str())
         .collect();
-    assert_eq!(names, ["five_bar", "duffing", "logistic"]);
+    assert_eq!(
+        names,
+        ["five_bar", "duffing", "logistic", "henon", "lorenz"]
+    );
     let duffing = &models["models"][1];
     assert!(
         duffing["parameters"]
@@ -514,6 +517,182 @@ async fn large_results_are_stored_compressed_and_sent_gzip_when_accepted(backend
     );
 }
 
+/// Jobs with every chaos indicator, one of each kind.
+fn indicator_specs() -> Vec<Value> {
+    let t: Vec<f64> = (0..600).map(|i| f64::from(i) * 0.05).collect();
+    let x: Vec<f64> = t.iter().map(|s| (1.3 * s).sin()).collect();
+    vec![
+        json!({ "kind": "simulate", "model": { "type": "henon" },
+                "time": { "transient": 100, "duration": 3000 },
+                "indicators": { "lyapunov": { "exponents": 2 }, "zero_one": { "c_count": 30 },
+                                "permutation_entropy": { "observable": "y", "order": 4 } } }),
+        json!({ "kind": "simulate", "model": { "type": "lorenz" },
+                "integrator": { "method": "dopri5", "rtol": 1e-8, "atol": 1e-8 },
+                "time": { "transient": 10, "duration": 40 }, "sampling": { "count": 1000 },
+                "indicators": { "lyapunov": { "exponents": 3 } } }),
+        json!({ "kind": "sweep",
+                "base": { "model": { "type": "logistic" }, "time": { "transient": 200, "duration": 800 },
+                          "indicators": { "lyapunov": {}, "zero_one": { "c_count": 20 } } },
+                "axes": [ { "param": "r", "from": 3.5, "to": 4.0, "count": 6 } ],
+                "bifurcation": { "observable": "x", "max_points": 20 } }),
+        json!({ "kind": "optimize",
+                "base": { "model": { "type": "duffing" }, "time": { "transient": 50.0, "duration": 100.0 },
+                          "indicators": { "lyapunov": { "exponents": 2 } } },
+                "parameters": [ { "param": "F", "min": 0.4, "max": 0.6 } ], "goal": "maximize",
+                "objective": { "indicator": "lyapunov" },
+                "swarm": { "particles": 3, "iterations": 2, "seed": 4 } }),
+        json!({ "kind": "analyze", "series": { "t": t, "x": x },
+                "indicators": { "zero_one": {}, "permutation_entropy": { "observable": "x_dot", "order": 3 } } }),
+    ]
+}
+
+async fn indicators_come_out_of_the_server_as_out_of_chaoslab_run(backend: Backend) {
+    let server = Server::start(backend, Options::default()).await;
+    let specs = indicator_specs();
+    let mut ids = Vec::new();
+    for spec in &specs {
+        ids.push(server.submit(spec).await);
+    }
+    for (spec, id) in specs.iter().zip(&ids) {
+        let job = server.finish(id, LONG).await;
+        assert_eq!(job["status"], "succeeded", "{job}");
+        let got = server.result_bytes(id).await;
+        assert!(
+            got == reference_result(spec),
+            "{} with indicators differs from chaoslab run's",
+            spec["kind"]
+        );
+        let result: Value = serde_json::from_slice(&got).expect("JSON");
+        let indicators = match spec["kind"].as_str() {
+            Some("optimize") => &result["best"]["indicators"],
+            _ => &result["indicators"],
+        };
+        assert!(indicators.is_object(), "{}: {result}", spec["kind"]);
+    }
+    // The Henon simulation: the sum of its exponents is ln b.
+    let henon: Value = serde_json::from_slice(&server.result_bytes(&ids[0]).await).expect("JSON");
+    let e = &henon["indicators"]["lyapunov"]["exponents"];
+    let sum = e[0].as_f64().expect("l1") + e[1].as_f64().expect("l2");
+    assert!((sum - 0.3f64.ln()).abs() < 1e-6, "{e}");
+    // The sweep's figure of L beside the indicators, and its CSV columns.
+    let sweep = &ids[2];
+    let plot = server
+        .get(&format!("/v1/jobs/{sweep}/plot?kind=indicators&format=png"))
+        .await;
+    assert_eq!(plot.status(), 200);
+    assert_eq!(plot.headers()["content-type"], "image/png");
+    let svg = server
+        .get(&format!("/v1/jobs/{sweep}/plot?kind=indicators&format=svg"))
+        .await
+        .text()
+        .await
+        .expect("svg");
+    assert_eq!(
+        svg.matches("class=\"lyap\"").count(),
+        6,
+        "one marker per point"
+    );
+    let csv = server
+        .get(&format!("/v1/jobs/{sweep}/result?format=csv&table=grid"))
+        .await
+        .text()
+        .await
+        .expect("csv");
+    assert!(
+        csv.starts_with("r (1),L,lambda_1 (1/iteration),K,points,status"),
+        "{csv}"
+    );
+    // The Lorenz simulation's running estimates, as a figure and a table.
+    let lorenz = &ids[1];
+    let plot = server
+        .get(&format!(
+            "/v1/jobs/{lorenz}/plot?kind=convergence&format=svg"
+        ))
+        .await;
+    assert_eq!(plot.status(), 200);
+    let csv = server
+        .get(&format!(
+            "/v1/jobs/{lorenz}/result?format=csv&table=convergence"
+        ))
+        .await
+        .text()
+        .await
+        .expect("csv");
+    assert!(
+        csv.starts_with(
+            "t (1),lambda_1 (1/time unit),lambda_2 (1/time unit),lambda_3 (1/time unit)\n"
+        ),
+        "{csv}"
+    );
+    // A sweep without indicators has no such figure: a 422 that says so.
+    let plain = server.submit(&logistic_sweep(3)).await;
+    assert_eq!(server.finish(&plain, LONG).await["status"], "succeeded");
+    assert_problem(
+        server
+            .get(&format!("/v1/jobs/{plain}/plot?kind=indicators"))
+            .await,
+        422,
+        "plot-not-available",
+    )
+    .await;
+}
+
+async fn bad_indicator_settings_get_a_422_naming_the_field(backend: Backend) {
+    let server = Server::start(backend, Options::default()).await;
+    let series =
+        json!({ "t": [0, 1, 2, 3, 4, 5, 6, 7, 8, 9], "x": [0, 1, 0, 1, 0, 1, 0, 1, 0, 1] });
+    let cases = [
+        (
+            json!({ "kind": "simulate", "model": { "type": "lorenz" }, "indicators": { "lyapunov": { "exponents": 4 } } }),
+            "/indicators/lyapunov/exponents",
+        ),
+        (
+            json!({ "kind": "simulate", "model": { "type": "logistic" }, "indicators": { "permutation_entropy": { "order": 1 } } }),
+            "/indicators/permutation_entropy/order",
+        ),
+        (
+            json!({ "kind": "simulate", "model": { "type": "logistic" }, "indicators": { "permutation_entropy": { "order": 11 } } }),
+            "/indicators/permutation_entropy/order",
+        ),
+        (
+            json!({ "kind": "simulate", "model": { "type": "logistic" }, "time": { "duration": 50 }, "indicators": { "zero_one": {} } }),
+            "/indicators/zero_one",
+        ),
+        (
+            json!({ "kind": "simulate", "model": { "type": "duffing" }, "indicators": { "zero_one": { "observable": "z" } } }),
+            "/indicators/zero_one/observable",
+        ),
+        (
+            json!({ "kind": "analyze", "series": series, "indicators": { "permutation_entropy": {} } }),
+            "/indicators/permutation_entropy",
+        ),
+        (
+            json!({ "kind": "analyze", "series": series, "indicators": { "lyapunov": {} } }),
+            "/indicators/lyapunov",
+        ),
+        (
+            json!({ "kind": "sweep", "base": { "model": { "type": "henon" }, "indicators": { "lyapunov": { "exponents": 3 } } },
+                    "axes": [ { "param": "a", "values": [1.4] } ] }),
+            "/base/indicators/lyapunov/exponents",
+        ),
+        (
+            json!({ "kind": "optimize", "base": { "model": { "type": "logistic" } },
+                    "parameters": [ { "param": "r", "min": 3.5, "max": 4.0 } ], "goal": "maximize",
+                    "objective": { "indicator": "zero_one" } }),
+            "/objective/indicator",
+        ),
+    ];
+    for (spec, pointer) in cases {
+        let p = assert_problem(
+            server.post_json("/v1/jobs", &spec).await,
+            422,
+            "invalid-spec",
+        )
+        .await;
+        assert_eq!(p["errors"][0]["pointer"], pointer, "{spec}: {p}");
+    }
+}
+
 crate::backends!(
     every_kind_gives_what_chaoslab_run_prints,
     portraits_are_served_and_decimated,
@@ -523,4 +702,6 @@ crate::backends!(
     finished_jobs_can_be_deleted_and_running_ones_cannot,
     models_and_health,
     large_results_are_stored_compressed_and_sent_gzip_when_accepted,
+    indicators_come_out_of_the_server_as_out_of_chaoslab_run,
+    bad_indicator_settings_get_a_422_naming_the_field,
 );

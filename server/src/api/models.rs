@@ -75,7 +75,10 @@ mod tests {
         let value: serde_json::Value = serde_json::from_slice(&super::render()).expect("json");
         let models = value["models"].as_array().expect("array");
         let names: Vec<&str> = models.iter().filter_map(|m| m["type"].as_str()).collect();
-        assert_eq!(names, ["five_bar", "duffing", "logistic"]);
+        assert_eq!(
+            names,
+            ["five_bar", "duffing", "logistic", "henon", "lorenz"]
+        );
         let five_bar = &models[0];
         assert!(
             five_bar["parameters"]
@@ -92,5 +95,30 @@ mod tests {
                 .any(|o| o["name"] == "x4_dm" && o["unit"] == "dm")
         );
         assert_eq!(models[2]["default_portrait"], serde_json::json!(["x"]));
+        let lorenz = &models[4];
+        assert_eq!(
+            lorenz["observables"]
+                .as_array()
+                .expect("observables")
+                .iter()
+                .filter_map(|o| o["name"].as_str())
+                .collect::<Vec<_>>(),
+            ["t", "x", "y", "z"]
+        );
+        assert!(
+            lorenz["parameters"]
+                .as_array()
+                .expect("parameters")
+                .iter()
+                .any(|p| p["name"] == "beta"
+                    && (p["default"].as_f64().expect("default") - 8.0 / 3.0).abs() < 1e-15)
+        );
+        assert!(
+            models[3]["parameters"]
+                .as_array()
+                .expect("parameters")
+                .iter()
+                .any(|p| p["name"] == "b" && p["default"] == 0.3)
+        );
     }
 }

@@ -36,7 +36,8 @@ const PLOT_TITLES = {
   bifurcation: 'Bifurcation diagram',
   uniformity: 'Uniformity L against the parameter',
   heatmap: 'Uniformity L map',
-  convergence: 'Swarm convergence',
+  convergence: 'Convergence',
+  indicators: 'L beside the chaos indicators',
 };
 
 const KIND_TITLES = {
@@ -536,12 +537,13 @@ async function submitJob(event) {
 function plotKinds(result) {
   switch (result.kind) {
     case 'simulate':
-      return ['portrait', 'series'];
+      return hasRunningEstimates(result) ? ['portrait', 'series', 'convergence'] : ['portrait', 'series'];
     case 'sweep': {
       const kinds = [];
       if ((result.axes || []).length >= 2) kinds.push('heatmap');
       if (result.bifurcation) kinds.push('bifurcation');
       kinds.push('uniformity');
+      if (result.indicators) kinds.push('indicators');
       return kinds;
     }
     case 'optimize':
@@ -553,10 +555,15 @@ function plotKinds(result) {
   }
 }
 
+function hasRunningEstimates(result) {
+  const lyapunov = (result.indicators || {}).lyapunov;
+  return Boolean(lyapunov && lyapunov.convergence);
+}
+
 function csvTables(result) {
   switch (result.kind) {
     case 'simulate':
-      return ['series', 'portrait'];
+      return hasRunningEstimates(result) ? ['series', 'portrait', 'convergence'] : ['series', 'portrait'];
     case 'sweep':
       return result.bifurcation ? ['grid', 'bifurcation'] : ['grid'];
     case 'optimize':
@@ -764,6 +771,36 @@ function diagCard(title, entries, highlight) {
     el('dl', {}, entries.flatMap(([k, v]) => [el('dt', { text: k }), el('dd', { text: v })])));
 }
 
+// The chaos indicators beside L: the exponents with their unit, K, the
+// permutation entropy, and how each was computed.
+function indicatorCards(indicators) {
+  const cards = [];
+  if (!indicators) return cards;
+  const { lyapunov, zero_one: zeroOne, permutation_entropy: entropy } = indicators;
+  if (lyapunov) {
+    const { exponents, unit, convergence, ...rest } = lyapunov;
+    const list = (exponents || []).map(fmtNumber).join(', ');
+    cards.push(diagCard('Lyapunov exponents', [[`exponents (${unit})`, list]].concat(rows(rest)),
+      exponents && exponents.length ? [`largest (${unit})`, fmtNumber(exponents[0])] : null));
+  }
+  if (zeroOne) {
+    const { K, ...rest } = zeroOne;
+    cards.push(diagCard('0-1 test', rows(rest), ['K', fmtNumber(K)]));
+  }
+  if (entropy) {
+    const { value, ...rest } = entropy;
+    cards.push(diagCard('Permutation entropy', rows(rest), ['normalised', fmtNumber(value)]));
+  }
+  return cards;
+}
+
+// min … max of a sweep's indicator grid (the largest exponent per point).
+function gridRange(values) {
+  const numbers = (values || []).map((v) => (Array.isArray(v) ? v[0] : v)).filter((x) => typeof x === 'number');
+  if (!numbers.length) return null;
+  return `${fmtNumber(Math.min(...numbers))} … ${fmtNumber(Math.max(...numbers))}`;
+}
+
 function renderDiagnostics(result) {
   const cards = [];
   const uniformity = (u) => {
@@ -772,6 +809,7 @@ function renderDiagnostics(result) {
   };
   if (result.kind === 'simulate') {
     cards.push(uniformity(result.uniformity));
+    cards.push(...indicatorCards(result.indicators));
     const { constraints, energy, ...steps } = result.diagnostics || {};
     cards.push(diagCard('Integration', rows(steps)));
     if (energy) cards.push(diagCard('Energy balance', rows(energy)));
@@ -790,6 +828,17 @@ function renderDiagnostics(result) {
       ['L mean', fmtNumber(values.reduce((s, x) => s + x, 0) / values.length)],
     ] : [];
     cards.push(diagCard('Sweep', summary.concat(stats)));
+    const grids = result.indicators;
+    if (grids) {
+      const first = (result.points || []).find((p) => p.indicators && p.indicators.lyapunov);
+      const unit = first ? first.indicators.lyapunov.unit : '';
+      const entries = [
+        [`largest exponent (${unit})`, gridRange(grids.lyapunov)],
+        ['K', gridRange(grids.zero_one)],
+        ['permutation entropy', gridRange(grids.permutation_entropy)],
+      ].filter(([, v]) => v !== null);
+      cards.push(diagCard('Chaos indicators (min … max)', entries));
+    }
   } else if (result.kind === 'optimize') {
     const best = result.best || {};
     const params = Object.entries(best.params || {}).map(([k, v]) => [k, fmtNumber(v)]);
@@ -797,7 +846,10 @@ function renderDiagnostics(result) {
       ['goal', result.goal],
       ['iteration', fmtNumber(best.iteration)],
       ['particle', fmtNumber(best.particle)],
-    ]), typeof best.L === 'number' ? ['L', fmtNumber(best.L)] : null));
+    ]), result.objective && typeof best.value === 'number'
+      ? [result.objective.indicator, fmtNumber(best.value)]
+      : (typeof best.L === 'number' ? ['L', fmtNumber(best.L)] : null)));
+    cards.push(...indicatorCards(best.indicators));
     cards.push(diagCard('Swarm', rows(result.swarm)));
     if (best.diagnostics) cards.push(diagCard('Integration (best)', rows(best.diagnostics)));
   } else if (result.kind === 'analyze') {
@@ -805,6 +857,7 @@ function renderDiagnostics(result) {
     if (result.velocity && result.velocity.estimator) {
       cards.push(diagCard('Velocity estimate', rows(result.velocity.estimator)));
     }
+    cards.push(...indicatorCards(result.indicators));
   }
   $('diagnostics').replaceChildren(...cards);
   $('job-diagnostics').hidden = cards.length === 0;

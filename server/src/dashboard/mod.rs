@@ -78,6 +78,22 @@ pub const EXAMPLES: &[(&str, &str)] = &[
         "analyze-points",
         include_str!("../../../examples/analyze-points.json"),
     ),
+    (
+        "indicators-lorenz-spectrum",
+        include_str!("../../../examples/indicators-lorenz-spectrum.json"),
+    ),
+    (
+        "indicators-duffing-fig3b",
+        include_str!("../../../examples/indicators-duffing-fig3b.json"),
+    ),
+    (
+        "indicators-duffing-poincare",
+        include_str!("../../../examples/indicators-duffing-poincare.json"),
+    ),
+    (
+        "indicators-five-bar-fig7",
+        include_str!("../../../examples/indicators-five-bar-fig7.json"),
+    ),
 ];
 
 /// The examples as a JSON array of `{name, spec}`, safe inside a
