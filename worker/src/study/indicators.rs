@@ -110,11 +110,12 @@ impl IndicatorPlan {
 
     /// The factor by which the indicators multiply a simulation's
     /// integration work: a Lyapunov run advances k tangent vectors beside
-    /// the state, each costing about one more evaluation of the right-hand
-    /// side, so 1 + k (an upper bound: measured 2.6 for Lorenz with k = 3
-    /// and 2.0 for the five-bar with k = 2, which shares one solve of its
-    /// equations of motion between state and tangents; docs/BENCHMARKS.md).
-    /// 1 without Lyapunov exponents.
+    /// the state, each costing at most about one more evaluation of the
+    /// right-hand side, so 1 + k (an upper bound: measured in instructions
+    /// 2.9 for Lorenz with k = 3, 1.8 with k = 1, and 2.3 for the five-bar
+    /// with k = 2, which shares one solve of its equations of motion
+    /// between state and tangents; docs/BENCHMARKS.md). 1 without Lyapunov
+    /// exponents.
     pub fn step_cost_factor(&self) -> f64 {
         self.lyapunov.map_or(1.0, |l| 1.0 + l.exponents as f64)
     }
