@@ -434,35 +434,36 @@ pub(crate) fn indicators(
         ));
         shown.push("the largest Lyapunov exponent");
     }
-    if let Some(k) = &grids.zero_one {
-        let curve = Curve {
-            label: "K (0-1 test)".to_string(),
-            classes: ("k-line", "k"),
-            color: GREEN,
-            zero_line: false,
-        };
-        panels.push(curve_panel(
-            sweep,
-            &slice,
-            x.clone(),
-            request,
-            k,
-            curve,
-            unit_range,
-        ));
-        shown.push("K");
-    }
-    if let Some(pe) = &grids.permutation_entropy {
-        let curve = Curve {
-            label: "PE".to_string(),
-            classes: ("pe-line", "pe"),
-            color: PURPLE,
-            zero_line: false,
-        };
-        panels.push(curve_panel(
-            sweep, &slice, x, request, pe, curve, unit_range,
-        ));
-        shown.push("permutation entropy");
+    // K and permutation entropy live in [0, 1].
+    let unitless = [
+        (&grids.zero_one, "K (0-1 test)", ("k-line", "k"), GREEN, "K"),
+        (
+            &grids.permutation_entropy,
+            "PE",
+            ("pe-line", "pe"),
+            PURPLE,
+            "permutation entropy",
+        ),
+    ];
+    for (grid, label, classes, color, name) in unitless {
+        if let Some(values) = grid {
+            let curve = Curve {
+                label: label.to_string(),
+                classes,
+                color,
+                zero_line: false,
+            };
+            panels.push(curve_panel(
+                sweep,
+                &slice,
+                x.clone(),
+                request,
+                values,
+                curve,
+                unit_range,
+            ));
+            shown.push(name);
+        }
     }
     notes.extend(failed_note(sweep, &slice));
     notes.extend(selected_note(sweep, request));

@@ -264,14 +264,9 @@ pub fn simulate(
             Henon::observable(name, n, x).unwrap_or(f64::NAN)
         })?,
         Model::Duffing(duffing) => {
-            let grid =
-                SampleGrid::new(&spec.window, &spec.sampling, Some(duffing.forcing_period()))?;
-            let observe = |t: f64, y: &[f64; 2]| {
-                for (col, name) in columns.iter_mut().zip(&spec.observables) {
-                    col.push(Duffing::observable(name, t, y).unwrap_or(f64::NAN));
-                }
-                Ok(())
-            };
+            let period = Some(duffing.forcing_period());
+            let grid = SampleGrid::new(&spec.window, &spec.sampling, period)?;
+            let observe = recorder(&mut columns, &spec.observables, Duffing::observable);
             let y0 = duffing.initial_state();
             let args = (
                 spec,
@@ -282,17 +277,11 @@ pub fn simulate(
                 |_: f64, _: &[f64; 2]| {},
                 observe,
             );
-            let run = by_exponent_count!(spec, duffing, args, 2, [1 => 4, 2 => 6])?;
-            run.plain_diagnostics()
+            by_exponent_count!(spec, duffing, args, 2, [1 => 4, 2 => 6])?.plain_diagnostics()
         }
         Model::Lorenz(lorenz) => {
             let grid = SampleGrid::new(&spec.window, &spec.sampling, None)?;
-            let observe = |t: f64, y: &[f64; 3]| {
-                for (col, name) in columns.iter_mut().zip(&spec.observables) {
-                    col.push(Lorenz::observable(name, t, y).unwrap_or(f64::NAN));
-                }
-                Ok(())
-            };
+            let observe = recorder(&mut columns, &spec.observables, Lorenz::observable);
             let y0 = lorenz.initial_state();
             let args = (
                 spec,
@@ -303,8 +292,8 @@ pub fn simulate(
                 |_: f64, _: &[f64; 3]| {},
                 observe,
             );
-            let run = by_exponent_count!(spec, lorenz, args, 3, [1 => 6, 2 => 9, 3 => 12])?;
-            run.plain_diagnostics()
+            by_exponent_count!(spec, lorenz, args, 3, [1 => 6, 2 => 9, 3 => 12])?
+                .plain_diagnostics()
         }
         Model::FiveBar(mechanism) => run_five_bar(mechanism, spec, &mut columns, cancel, progress)?,
     };
@@ -331,6 +320,20 @@ pub fn simulate(
         lyapunov,
         wall_time: started.elapsed(),
     })
+}
+
+/// A sampler that pushes each named observable of (t, y) onto its column.
+fn recorder<'a, const N: usize>(
+    columns: &'a mut [Vec<f64>],
+    names: &'a [String],
+    observable: fn(&str, f64, &[f64; N]) -> Option<f64>,
+) -> impl FnMut(f64, &[f64; N]) -> Result<(), ModelError> + 'a {
+    move |t, y| {
+        for (column, name) in columns.iter_mut().zip(names) {
+            column.push(observable(name, t, y).unwrap_or(f64::NAN));
+        }
+        Ok(())
+    }
 }
 
 /// Runs with no cancellation and no progress: for tests and examples.
