@@ -602,6 +602,26 @@ async fn indicators_come_out_of_the_server_as_out_of_chaoslab_run(backend: Backe
         csv.starts_with("r (1),L,lambda_1 (1/iteration),K,points,status"),
         "{csv}"
     );
+    // A point's portrait is recomputed without the indicators, and is the
+    // one the same sweep without them gives: tangents never move the
+    // trajectory.
+    let mut bare = specs[2].clone();
+    bare["base"]
+        .as_object_mut()
+        .expect("base")
+        .remove("indicators");
+    let bare = server.submit(&bare).await;
+    assert_eq!(server.finish(&bare, LONG).await["status"], "succeeded");
+    for point in [0, 3, 5] {
+        let with = server
+            .get_json(&format!("/v1/jobs/{sweep}/portrait?point={point}"))
+            .await;
+        let without = server
+            .get_json(&format!("/v1/jobs/{bare}/portrait?point={point}"))
+            .await;
+        assert_eq!(with["points"], without["points"], "point {point}");
+        assert_eq!(with["total_points"], 800);
+    }
     // The Lorenz simulation's running estimates, as a figure and a table.
     let lorenz = &ids[1];
     let plot = server
