@@ -588,10 +588,32 @@ pub fn drive<const N: usize, S: OdeSystem<N>>(
     grid: &SampleGrid,
     cancel: &CancelToken,
     progress: &dyn Progress,
-    mut on_step: impl FnMut(f64, &[f64; N]),
+    on_step: impl FnMut(f64, &[f64; N]),
     on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
 ) -> Result<(StepStats, f64), SimulateError> {
-    let end = drive_steps(
+    let end = drive_plain(
+        system, method, y0, t_end, grid, cancel, progress, on_step, on_sample,
+    )?;
+    Ok((end.stats, end.t))
+}
+
+/// [`drive`] with the final state in the answer.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the loop's inputs are all distinct"
+)]
+fn drive_plain<const N: usize, S: OdeSystem<N>>(
+    system: &S,
+    method: Method,
+    y0: [f64; N],
+    t_end: f64,
+    grid: &SampleGrid,
+    cancel: &CancelToken,
+    progress: &dyn Progress,
+    mut on_step: impl FnMut(f64, &[f64; N]),
+    on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+) -> Result<DriveEnd<N>, SimulateError> {
+    drive_steps(
         system,
         method,
         y0,
@@ -604,8 +626,7 @@ pub fn drive<const N: usize, S: OdeSystem<N>>(
             Ok(None)
         },
         on_sample,
-    )?;
-    Ok((end.stats, end.t))
+    )
 }
 
 /// [`drive`], with an `on_step` that may hand back a replacement for the
@@ -717,7 +738,7 @@ pub fn integrate<const N: usize, const M: usize, S: TangentSystem<N>>(
 ) -> Result<FlowRun<N>, SimulateError> {
     let t_end = spec.window.end();
     let Some(lyapunov) = spec.lyapunov else {
-        let end = drive_steps(
+        let end = drive_plain(
             system,
             spec.method,
             y0,
@@ -725,10 +746,7 @@ pub fn integrate<const N: usize, const M: usize, S: TangentSystem<N>>(
             grid,
             cancel,
             progress,
-            |t, y| {
-                on_step(t, y);
-                Ok(None)
-            },
+            on_step,
             on_sample,
         )?;
         return Ok(FlowRun {
