@@ -25,40 +25,44 @@ pub struct Henon {
 
 impl Default for Henon {
     fn default() -> Self {
-        Henon {
-            a: 1.4,
-            b: 0.3,
-            x0: 0.0,
-            y0: 0.0,
-        }
+        Self::CLASSIC
     }
 }
 
 impl Henon {
+    /// Henon's own values (a = 1.4, b = 0.3) from the origin: the one
+    /// place the defaults are written ([`Henon::PARAMETERS`] reads them).
+    pub const CLASSIC: Henon = Henon {
+        a: 1.4,
+        b: 0.3,
+        x0: 0.0,
+        y0: 0.0,
+    };
+
     /// The parameters a job may set (and a sweep or swarm may vary).
     pub const PARAMETERS: &'static [ParameterInfo] = &[
         ParameterInfo {
             name: "a",
             unit: "1",
-            default: Some(1.4),
+            default: Some(Self::CLASSIC.a),
             description: "nonlinearity",
         },
         ParameterInfo {
             name: "b",
             unit: "1",
-            default: Some(0.3),
+            default: Some(Self::CLASSIC.b),
             description: "contraction (the Jacobian determinant is -b)",
         },
         ParameterInfo {
             name: "x0",
             unit: "1",
-            default: Some(0.0),
+            default: Some(Self::CLASSIC.x0),
             description: "starting x",
         },
         ParameterInfo {
             name: "y0",
             unit: "1",
-            default: Some(0.0),
+            default: Some(Self::CLASSIC.y0),
             description: "starting y",
         },
     ];

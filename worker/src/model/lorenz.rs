@@ -31,54 +31,59 @@ pub struct Lorenz {
 
 impl Default for Lorenz {
     fn default() -> Self {
-        Lorenz {
-            sigma: 10.0,
-            rho: 28.0,
-            beta: 8.0 / 3.0,
-            x0: 1.0,
-            y0: 1.0,
-            z0: 1.0,
-        }
+        Self::CLASSIC
     }
 }
 
 impl Lorenz {
+    /// Lorenz's own values (sigma = 10, rho = 28, beta = 8/3) from
+    /// (1, 1, 1): the one place the defaults are written
+    /// ([`Lorenz::PARAMETERS`] reads them).
+    pub const CLASSIC: Lorenz = Lorenz {
+        sigma: 10.0,
+        rho: 28.0,
+        beta: 8.0 / 3.0,
+        x0: 1.0,
+        y0: 1.0,
+        z0: 1.0,
+    };
+
     /// The parameters a job may set (and a sweep or swarm may vary).
     pub const PARAMETERS: &'static [ParameterInfo] = &[
         ParameterInfo {
             name: "sigma",
             unit: "1",
-            default: Some(10.0),
+            default: Some(Self::CLASSIC.sigma),
             description: "Prandtl number",
         },
         ParameterInfo {
             name: "rho",
             unit: "1",
-            default: Some(28.0),
+            default: Some(Self::CLASSIC.rho),
             description: "Rayleigh number",
         },
         ParameterInfo {
             name: "beta",
             unit: "1",
-            default: Some(8.0 / 3.0),
+            default: Some(Self::CLASSIC.beta),
             description: "geometric factor",
         },
         ParameterInfo {
             name: "x0",
             unit: "1",
-            default: Some(1.0),
+            default: Some(Self::CLASSIC.x0),
             description: "initial x",
         },
         ParameterInfo {
             name: "y0",
             unit: "1",
-            default: Some(1.0),
+            default: Some(Self::CLASSIC.y0),
             description: "initial y",
         },
         ParameterInfo {
             name: "z0",
             unit: "1",
-            default: Some(1.0),
+            default: Some(Self::CLASSIC.z0),
             description: "initial z",
         },
     ];
