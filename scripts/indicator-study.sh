@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The README's study of L beside the chaos indicators: runs the three
-# sweeps of examples/indicators-*.json with `chaoslab run`, draws the
+# sweeps examples/indicators-duffing-fig3b.json, -duffing-poincare.json
+# and -five-bar-fig7.json with `chaoslab run`, draws the
 # figure through a live server's own plot endpoint (the PNG committed as
 # docs/indicators-duffing.png), and prints the table of measured figures.
 #

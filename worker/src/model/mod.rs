@@ -7,7 +7,7 @@
 //! side, its Jacobian-vector product
 //! ([`crate::integrate::TangentSystem`]); maps implement [`IteratedMap`],
 //! the map and its tangent map. Observables are looked up by the names of
-//! the v1 contract. The logistic map (section 2 of model.md), Duffing
+//! the v1 contract. The logistic map (docs/model.md section 2), Duffing
 //! (section 3) and the five-bar (section 4) are the paper's; the Henon map
 //! and the Lorenz system are the calibration systems of the chaos
 //! indicators (their Lyapunov spectra are textbook values).

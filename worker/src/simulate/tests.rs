@@ -163,10 +163,10 @@ fn duffing_exponents_sum_to_minus_the_damping() {
             assert!((sum(&e) + 1.0).abs() < 1e-6, "F = {f}, {method:?}: {e:?}");
         }
     }
-    // model.md: periodic at F = 0.465 (largest exponent < 0), chaotic at
+    // docs/model.md section 3: periodic at F = 0.465 (largest exponent < 0), chaotic at
     // 0.493 (about +0.1).
     // At 0.465 the period-3 orbit's Floquet multiplier is about 0.995 per
-    // forcing period (model.md), an exponent of ln(0.995) / (2 pi) =
+    // forcing period (docs/model.md section 3), an exponent of ln(0.995) / (2 pi) =
     // -8.0e-4 per time unit.
     let e = exponents(&spec(
         duffing(0.465),
