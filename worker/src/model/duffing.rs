@@ -8,7 +8,7 @@
 
 use super::five_bar::ParameterInfo;
 use super::{ModelError, finite, non_negative, positive};
-use crate::integrate::OdeSystem;
+use crate::integrate::{OdeSystem, TangentSystem};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
@@ -143,6 +143,29 @@ impl OdeSystem<2> for Duffing {
         let x = y[0];
         dydt[0] = y[1];
         dydt[1] = -self.r * y[1] + self.k * x - self.s * x * x * x + self.f * (self.w * t).cos();
+        Ok(())
+    }
+}
+
+impl TangentSystem<2> for Duffing {
+    /// J v with J = [[0, 1], [k - 3 s x^2, -r]]: the trace is -r
+    /// everywhere, so the two exponents sum to -r.
+    #[inline]
+    fn tangent_rhs(
+        &self,
+        _t: f64,
+        y: &[f64; 2],
+        tangents: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), ModelError> {
+        let stiffness = self.k - 3.0 * self.s * y[0] * y[0];
+        let k = tangents.len() / 2;
+        let (dx, dy) = tangents.split_at(k);
+        let (ox, oy) = out.split_at_mut(k);
+        for j in 0..k {
+            ox[j] = dy[j];
+            oy[j] = stiffness * dx[j] - self.r * dy[j];
+        }
         Ok(())
     }
 }
