@@ -65,27 +65,43 @@ fn spawn(mut command: Command, stdin: Option<&[u8]>) -> Child {
     child
 }
 
-/// Waits for a command, killing it after `timeout`.
+/// Waits for a command, killing it after `timeout`. Its output is read
+/// while it runs: a result larger than a pipe's buffer would otherwise
+/// block the command on a full pipe that nobody empties.
 async fn finish(child: Child, timeout: Duration) -> Ran {
     tokio::task::spawn_blocking(move || {
         let mut child = child;
+        let drain = |pipe: Option<Box<dyn std::io::Read + Send>>| {
+            std::thread::spawn(move || {
+                let mut bytes = Vec::new();
+                if let Some(mut pipe) = pipe {
+                    let _ = pipe.read_to_end(&mut bytes);
+                }
+                bytes
+            })
+        };
+        let stdout = drain(child.stdout.take().map(|p| Box::new(p) as _));
+        let stderr = drain(child.stderr.take().map(|p| Box::new(p) as _));
         let deadline = Instant::now() + timeout;
-        while child.try_wait().expect("wait").is_none() {
+        let status = loop {
+            if let Some(status) = child.try_wait().expect("wait") {
+                break status;
+            }
             if Instant::now() > deadline {
                 let _ = child.kill();
-                let out = child.wait_with_output().expect("output");
+                let _ = child.wait();
+                let stderr = stderr.join().expect("stderr");
                 panic!(
                     "chaoslab ran over {timeout:?}; stderr:\n{}",
-                    String::from_utf8_lossy(&out.stderr)
+                    String::from_utf8_lossy(&stderr)
                 );
             }
             std::thread::sleep(Duration::from_millis(20));
-        }
-        let out = child.wait_with_output().expect("output");
+        };
         Ran {
-            code: out.status.code().unwrap_or(-1),
-            stdout: out.stdout,
-            stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+            code: status.code().unwrap_or(-1),
+            stdout: stdout.join().expect("stdout"),
+            stderr: String::from_utf8_lossy(&stderr.join().expect("stderr")).into_owned(),
         }
     })
     .await
@@ -618,6 +634,8 @@ async fn tls_proxy(dir: &Path, upstream: String) -> Option<(u16, std::path::Path
         ])
         .args(["-nodes", "-days", "1", "-subj", "/CN=localhost"])
         .args(["-addext", "subjectAltName=DNS:localhost"])
+        // A server's certificate, not a CA's (webpki refuses a CA as one).
+        .args(["-addext", "basicConstraints=critical,CA:FALSE"])
         .arg("-keyout")
         .arg(&key)
         .arg("-out")
@@ -694,8 +712,12 @@ async fn https_through_a_tls_terminating_proxy() {
     // A certificate nobody vouched for is refused, not retried for long.
     let mut untrusted = chaoslab(&url, None);
     untrusted.env("SSL_CERT_FILE", "/dev/null");
-    untrusted.env("SSL_CERT_DIR", server.db.dir.path());
+    // An empty directory: the test's own certificate lies beside the database.
+    let no_roots = server.db.dir.path().join("no-roots");
+    std::fs::create_dir_all(&no_roots).expect("directory");
+    untrusted.env("SSL_CERT_DIR", &no_roots);
     untrusted.env("CHAOSLAB_RETRY_SECONDS", "0");
     let refused = run_with(untrusted, &["jobs"], None).await;
     assert_ne!(refused.code, 0, "{}", refused.stderr);
+    assert!(refused.stderr.contains("certificate"), "{}", refused.stderr);
 }

@@ -222,10 +222,10 @@ pub enum RemoteError {
     Json { path: String, detail: String },
     /// A spec the server refused: one line per field error.
     #[error("{}", invalid_lines(.0))]
-    Invalid(Problem),
+    Invalid(Box<Problem>),
     /// Any other refusal, with its problem document.
     #[error("{}", problem_lines(.0))]
-    Refused(Problem),
+    Refused(Box<Problem>),
     #[error("{0}")]
     Argument(String),
     #[error("`{url}` is not a server URL: {reason}")]
@@ -243,7 +243,7 @@ pub enum RemoteError {
     #[error("job {id} failed: {}", .problem.as_ref().map_or("no reason given".to_owned(), |p| p.detail.clone()))]
     Failed {
         id: String,
-        problem: Option<Problem>,
+        problem: Option<Box<Problem>>,
     },
     #[error("job {id} was cancelled")]
     Cancelled { id: String },
@@ -290,9 +290,9 @@ impl RemoteError {
             && problem.problem_type.ends_with("/invalid-spec")
             && !problem.errors.is_empty()
         {
-            RemoteError::Invalid(problem)
+            RemoteError::Invalid(Box::new(problem))
         } else {
-            RemoteError::Refused(problem)
+            RemoteError::Refused(Box::new(problem))
         }
     }
 
@@ -403,7 +403,10 @@ async fn submit(args: &SubmitArgs) -> Result<(), RemoteError> {
     }
     eprintln!("chaoslab: job {} submitted", job.id);
     let ended = follow_to_end(&remote, &job.id).await?;
-    finish(&remote, &job.id, ended)?;
+    finish(&job.id, ended)?;
+    if remote.verbose {
+        eprintln!("chaoslab: job {} succeeded", job.id);
+    }
     let call = Call::get(job_path(&job.id, "/result")?);
     write_output(&remote, &call, args.output.as_deref()).await
 }
@@ -419,18 +422,13 @@ async fn follow_to_end(remote: &Remote, id: &str) -> Result<Ended, RemoteError> 
 }
 
 /// Succeeded, or the error that says how the job ended.
-fn finish(remote: &Remote, id: &str, ended: Ended) -> Result<(), RemoteError> {
+fn finish(id: &str, ended: Ended) -> Result<(), RemoteError> {
     match ended.status.as_str() {
-        "succeeded" => {
-            if remote.verbose {
-                eprintln!("chaoslab: job {id} succeeded");
-            }
-            Ok(())
-        }
+        "succeeded" => Ok(()),
         "cancelled" => Err(RemoteError::Cancelled { id: id.to_owned() }),
         _ => Err(RemoteError::Failed {
             id: id.to_owned(),
-            problem: ended.error,
+            problem: ended.error.map(Box::new),
         }),
     }
 }
@@ -441,7 +439,7 @@ async fn watch(args: &WatchArgs) -> Result<(), RemoteError> {
     // A job that does not exist is refused here, before any stream.
     remote.json::<JobView>(&Call::get(path)).await?;
     let ended = follow_to_end(&remote, &args.id).await?;
-    finish(&remote, &args.id, ended)?;
+    finish(&args.id, ended)?;
     eprintln!("chaoslab: job {} succeeded", args.id);
     Ok(())
 }
