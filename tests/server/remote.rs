@@ -433,19 +433,20 @@ async fn bad_input_failed_jobs_and_no_server_have_their_exit_statuses(backend: B
         let socket = std::net::TcpListener::bind("127.0.0.1:0").expect("port");
         socket.local_addr().expect("address")
     };
-    let started = Instant::now();
     let mut command = chaoslab(&format!("http://{closed}"), None);
     command.env("CHAOSLAB_RETRY_SECONDS", "1");
-    let unreachable = run_with(command, &["submit", &failing, "--wait"], None).await;
+    let unreachable = run_with(command, &["submit", &failing, "--wait", "--verbose"], None).await;
     assert_code(&unreachable, 3, "no server");
     assert!(
         unreachable.stderr.contains("cannot reach"),
         "{}",
         unreachable.stderr
     );
+    // It retried before giving up (the window, not a count, ends it).
     assert!(
-        started.elapsed() >= Duration::from_millis(500),
-        "it retried"
+        unreachable.stderr.contains("again in"),
+        "{}",
+        unreachable.stderr
     );
     for command in ["status", "watch", "result", "cancel"] {
         let closed = format!("http://{closed}");

@@ -11,10 +11,11 @@
 //! server that stays away is then [`RemoteError::Unreachable`] (exit
 //! status 3). Everything else the server answers is handed back as it is.
 //!
-//! Requests carry what the server's browser defences ask of a script
-//! (docs/SECURITY.md): a JSON Content-Type on every POST and an
-//! `X-Requested-With` header (a body-less cancel has only that), the bearer
-//! token when there is one, and the Host of the URL given. Bodies are read
+//! Requests carry what the server's browser defences ask of a script (its
+//! cross-site rule: a POST is a script's when it has a JSON Content-Type,
+//! an Authorization or an `X-Requested-With` header): a JSON Content-Type
+//! and `X-Requested-With` on every POST, a body-less cancel included, the
+//! bearer token when there is one, and the Host of the URL given. Bodies are read
 //! frame by frame with an idle timeout, so a stalled server cannot hang a
 //! command, and a download cut off half way starts again.
 
