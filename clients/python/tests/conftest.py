@@ -96,32 +96,26 @@ class Server:
                 self.kill()
 
 
-@pytest.fixture
-def server() -> Iterator[Server]:
+def running(token: str | None = None) -> Iterator[Server]:
     with tempfile.TemporaryDirectory() as directory:
-        s = Server(Path(directory))
+        s = Server(Path(directory), token=token)
         try:
             yield s
         finally:
             s.stop()
+
+
+@pytest.fixture
+def server() -> Iterator[Server]:
+    yield from running()
 
 
 @pytest.fixture
 def token_server() -> Iterator[Server]:
-    with tempfile.TemporaryDirectory() as directory:
-        s = Server(Path(directory), token="python-secret")
-        try:
-            yield s
-        finally:
-            s.stop()
+    yield from running(token="python-secret")
 
 
 @pytest.fixture(scope="module")
 def shared_server() -> Iterator[Server]:
     """One server for the table tests, which only read."""
-    with tempfile.TemporaryDirectory() as directory:
-        s = Server(Path(directory))
-        try:
-            yield s
-        finally:
-            s.stop()
+    yield from running()

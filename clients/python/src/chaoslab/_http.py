@@ -44,7 +44,7 @@ USER_AGENT = "chaoslab-client/0.1.0 (python)"
 def backoff(attempt: int) -> float:
     """Doubling from FIRST_BACKOFF to LAST_BACKOFF, each between half and all of it."""
     full = min(FIRST_BACKOFF * (2 ** min(attempt, 16)), LAST_BACKOFF)
-    return full / 2 + random.random() * full / 2
+    return float(full / 2 + random.random() * full / 2)
 
 
 def retry_after(headers: Any) -> float | None:
@@ -196,31 +196,29 @@ class Transport:
         headers: dict[str, str] | None = None,
     ) -> tuple[int, Any, Any]:
         """Status, headers and JSON body; a body cut off is fetched again."""
+        status, response_headers, data = self._whole(method, path, body, headers)
+        return status, response_headers, json.loads(data)
+
+    def content(self, path: str, headers: dict[str, str] | None = None) -> tuple[Any, bytes]:
+        """Headers and the whole body of a GET; a body cut off is fetched again."""
+        _, response_headers, data = self._whole("GET", path, None, headers)
+        return response_headers, data
+
+    def _whole(
+        self,
+        method: str,
+        path: str,
+        body: bytes | None,
+        headers: dict[str, str] | None,
+    ) -> tuple[int, Any, bytes]:
+        """Sends and reads the whole body, asking again (within the retry
+        window) when the body breaks half way."""
         first_failure: float | None = None
         attempt = 0
         while True:
             response = self.send(method, path, body, headers)
             try:
-                data = response.read()
-                return response.status, response.headers, json.loads(data)
-            except (http.client.HTTPException, OSError, ValueError) as error:
-                # A body broken half way (or truncated into invalid JSON).
-                now = time.monotonic()
-                first_failure = first_failure or now
-                wait = backoff(attempt)
-                if now - first_failure + wait > self.retry_seconds:
-                    raise UnreachableError(self.url(path), f"the answer broke: {error}") from None
-                time.sleep(wait)
-                attempt += 1
-
-    def bytes(self, path: str, headers: dict[str, str] | None = None) -> tuple[Any, bytes]:
-        """Headers and the whole body of a GET; a body cut off is fetched again."""
-        first_failure: float | None = None
-        attempt = 0
-        while True:
-            response = self.send("GET", path, None, headers)
-            try:
-                return response.headers, response.read()
+                return response.status, response.headers, response.read()
             except (http.client.HTTPException, OSError) as error:
                 now = time.monotonic()
                 first_failure = first_failure or now

@@ -268,13 +268,16 @@ class Job:
     def csv(self, table: str | None = None) -> str:
         """One table of the result as the server's CSV."""
         query = _query(format="csv", table=table)
-        _, body = self.client._http.bytes(f"/v1/jobs/{_id(self.id)}/result{query}")
+        _, body = self.client._http.content(f"/v1/jobs/{_id(self.id)}/result{query}")
         return body.decode("utf-8")
 
     def portrait(self, point: int | None = None, max_points: int | None = None) -> Portrait:
         """The phase portrait (at most ``max_points``; a sweep's ``point``)."""
         query = _query(point=point, max_points=max_points)
-        return self.client._http.json("GET", f"/v1/jobs/{_id(self.id)}/portrait{query}")[2]
+        portrait: Portrait = self.client._http.json(
+            "GET", f"/v1/jobs/{_id(self.id)}/portrait{query}"
+        )[2]
+        return portrait
 
     def plot(self, kind: str | None = None, format: str = "svg", **params: Any) -> Plot:
         """A figure as bytes (SVG or PNG), shown inline when it ends a Jupyter cell.
@@ -285,7 +288,7 @@ class Job:
         if format not in ("svg", "png"):
             raise ValueError("format must be 'svg' or 'png'")
         query = _query(kind=kind, format=format, **params)
-        _, body = self.client._http.bytes(f"/v1/jobs/{_id(self.id)}/plot{query}")
+        _, body = self.client._http.content(f"/v1/jobs/{_id(self.id)}/plot{query}")
         return Plot(body, format)
 
     def cancel(self) -> Job:

@@ -58,7 +58,7 @@ class JobFailed(ChaoslabError):
     def __init__(self, job_id: str, problem: Problem | None) -> None:
         self.job_id = job_id
         self.problem = problem
-        detail = (problem or {}).get("detail", "no reason given")
+        detail = problem.get("detail", "no reason given") if problem else "no reason given"
         super().__init__(f"job {job_id} failed: {detail}")
 
 

@@ -99,7 +99,10 @@ def _notebook() -> Any:
         shell = ipython.get_ipython()
         if shell is None or type(shell).__name__ != "ZMQInteractiveShell":
             return None
-        from IPython.display import HTML, display
+        from IPython.display import (  # type: ignore[import-not-found, unused-ignore]
+            HTML,
+            display,
+        )
 
         return display, HTML
     except Exception:

@@ -206,7 +206,7 @@ def _evaluations(result: dict[str, Any]) -> tuple[list[str], list[Row]]:
 def to_pandas(result: dict[str, Any], name: str | None = None) -> Any:
     """One table of a result as a pandas DataFrame (``pip install pandas``)."""
     try:
-        import pandas
+        import pandas  # type: ignore[import-untyped, unused-ignore]
     except ImportError as error:  # pragma: no cover - depends on the install
         raise ImportError(
             "to_pandas needs pandas: pip install 'chaoslab-client[pandas]'"
