@@ -25,8 +25,17 @@ const ROOTS: &[&str] = &[
     "worker/",
 ];
 
-/// Never scanned: build output, history, installed packages.
-const SKIPPED_DIRECTORIES: &[&str] = &["target", ".git", "node_modules"];
+/// Never scanned: build output, history, installed packages (and what
+/// `pip install ./clients/python` and pytest leave in the source tree).
+const SKIPPED_DIRECTORIES: &[&str] = &[
+    "target",
+    ".git",
+    "node_modules",
+    "build",
+    "chaoslab_client.egg-info",
+    "__pycache__",
+    ".pytest_cache",
+];
 
 /// Files that name paths without citing them: ignore lists (whose entries
 /// need not exist) and this test, whose strings are about citations.
