@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import tempfile
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -34,54 +32,52 @@ def binary() -> str:
     pytest.fail("no chaoslab binary: set CHAOSLAB_BIN or build it (cargo build -p chaoslab-server)")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 class Server:
     def __init__(self, directory: Path, token: str | None = None, workers: int = 2) -> None:
         self.directory = directory
         self.token = token
         self.workers = workers
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
+        self.port = 0
+        self.url = ""
         self.process: subprocess.Popen[bytes] | None = None
         self.starts = 0
         self.start()
 
     def start(self) -> None:
+        """Starts the server: on a free port the first time, then on the
+        same port, so that a restart is at the address its clients know."""
         env = {k: v for k, v in os.environ.items() if not k.startswith("CHAOSLAB_")}
         env["CHAOSLAB_LOG"] = "warn"
         if self.token:
             env["CHAOSLAB_TOKEN"] = self.token
         self.starts += 1
-        log = open(self.directory / f"server-{self.starts}.log", "wb")
-        self.process = subprocess.Popen(
-            [binary(), "serve", "--bind", f"127.0.0.1:{self.port}",
-             "--database", str(self.directory / "chaoslab.db"),
-             "--workers", str(self.workers)],
-            stdout=subprocess.DEVNULL, stderr=log, env=env,
-        )
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise RuntimeError(
-                    "chaoslab serve exited: "
-                    + (self.directory / f"server-{self.starts}.log").read_text()
-                )
-            try:
-                with socket.create_connection(("127.0.0.1", self.port), timeout=0.5):
-                    return
-            except OSError:
-                time.sleep(0.05)
-        raise RuntimeError("chaoslab serve did not listen within 30 s")
+        log_path = self.directory / f"server-{self.starts}.log"
+        with open(log_path, "wb") as log:
+            self.process = subprocess.Popen(
+                [binary(), "serve", "--bind", f"127.0.0.1:{self.port}",
+                 "--database", str(self.directory / "chaoslab.db"),
+                 "--workers", str(self.workers)],
+                stdout=subprocess.PIPE, stderr=log, env=env,
+            )
+        # The first line on stdout is always `listening on http://ADDR`
+        # (the pipe stays open: the server writes nothing more there).
+        assert self.process.stdout is not None
+        first = self.process.stdout.readline().decode().strip()
+        if not first.startswith("listening on http://"):
+            self.process.wait(timeout=10)
+            raise RuntimeError(f"chaoslab serve did not start: {log_path.read_text()}")
+        self.url = first.removeprefix("listening on ")
+        self.port = int(self.url.rsplit(":", 1)[1])
 
     def kill(self) -> None:
         if self.process is not None and self.process.poll() is None:
             self.process.send_signal(signal.SIGKILL)
             self.process.wait()
+        self._close()
+
+    def _close(self) -> None:
+        if self.process is not None and self.process.stdout is not None:
+            self.process.stdout.close()
 
     def restart(self) -> None:
         self.kill()
@@ -94,6 +90,7 @@ class Server:
                 self.process.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 self.kill()
+        self._close()
 
 
 def running(token: str | None = None) -> Iterator[Server]:
