@@ -1,10 +1,15 @@
-//! Cooperative cancellation and progress reporting.
+//! Cooperative cancellation, step budgets and progress reporting.
 //!
 //! Long computations are step-wise and check a [`CancelToken`] between steps
 //! (an atomic load, cheap enough for every integration step), so a cancelled
-//! job stops within a fraction of a second wherever it is. Progress goes to a
-//! [`Progress`] sink as (done, total) units of work; [`RateLimited`] keeps a
-//! chatty computation from flooding whoever listens (a database, a terminal).
+//! job stops within a fraction of a second wherever it is. A [`StepBudget`]
+//! is the same kind of stop condition for work that cannot be counted
+//! before it runs (an adaptive integrator's steps): every simulation of a
+//! job charges one shared counter at the same points where it looks at the
+//! cancel token, and stops once the job as a whole has spent its budget.
+//! Progress goes to a [`Progress`] sink as (done, total) units of work;
+//! [`RateLimited`] keeps a chatty computation from flooding whoever listens
+//! (a database, a terminal).
 
 use std::sync::Arc;
 use std::sync::Mutex;
@@ -30,6 +35,45 @@ impl CancelToken {
     #[inline]
     pub fn is_cancelled(&self) -> bool {
         self.0.load(Ordering::Relaxed)
+    }
+}
+
+/// Steps a whole job may still take, shared by all of its simulations (and
+/// threads). Charging is one atomic addition, done every few dozen steps.
+#[derive(Debug)]
+pub struct StepBudget {
+    limit: u64,
+    used: AtomicU64,
+}
+
+impl StepBudget {
+    /// A budget of `limit` steps.
+    pub fn new(limit: u64) -> Self {
+        StepBudget {
+            limit,
+            used: AtomicU64::new(0),
+        }
+    }
+
+    /// No limit at all (a single simulation, whose own cap suffices).
+    pub fn unlimited() -> Self {
+        Self::new(u64::MAX)
+    }
+
+    /// Records `steps` more; `false` once the total has passed the limit.
+    #[inline]
+    pub fn charge(&self, steps: u64) -> bool {
+        let before = self.used.fetch_add(steps, Ordering::Relaxed);
+        before.saturating_add(steps) <= self.limit
+    }
+
+    pub fn limit(&self) -> u64 {
+        self.limit
+    }
+
+    /// Steps charged so far.
+    pub fn used(&self) -> u64 {
+        self.used.load(Ordering::Relaxed)
     }
 }
 
@@ -100,5 +144,21 @@ impl Progress for RateLimited<'_> {
             *last = Some(now);
             self.inner.report(done, total);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_budget_runs_out_once_for_all_its_users() {
+        let budget = StepBudget::new(100);
+        assert!(budget.charge(60));
+        assert!(budget.charge(40), "exactly the limit is still within it");
+        assert!(!budget.charge(1));
+        assert_eq!(budget.used(), 101);
+        let unlimited = StepBudget::unlimited();
+        assert!(unlimited.charge(u64::MAX / 2) && unlimited.charge(u64::MAX / 2));
     }
 }

@@ -17,7 +17,7 @@ mod sampling;
 
 pub use sampling::{SampleGrid, Sampling, TimeWindow, map_grid};
 
-use crate::control::{CancelToken, NoProgress, Progress};
+use crate::control::{CancelToken, NoProgress, Progress, StepBudget};
 use crate::integrate::{IntegrateError, Method, OdeSystem, Solver, StepStats};
 use crate::model::five_bar::state;
 use crate::model::{Duffing, FiveBar, Logistic, ModelError};
@@ -147,6 +147,9 @@ pub enum SimulateError {
     Integrate(#[from] IntegrateError),
     #[error("cancelled at t = {t}")]
     Cancelled { t: f64 },
+    /// The job's shared step budget ran out (see [`StepBudget`]).
+    #[error("the job's budget of {limit} steps ran out at t = {t}")]
+    OverBudget { t: f64, limit: u64 },
     #[error("unknown observable `{name}` for this model (known: {known})")]
     UnknownObservable { name: String, known: String },
     #[error("invalid sampling: {reason}")]
@@ -169,6 +172,18 @@ pub fn simulate(
     cancel: &CancelToken,
     progress: &dyn Progress,
 ) -> Result<Simulation, SimulateError> {
+    simulate_within(spec, cancel, &StepBudget::unlimited(), progress)
+}
+
+/// Runs a simulation that charges its steps (map iterations) to a job's
+/// shared `budget`, stopping with [`SimulateError::OverBudget`] once the job
+/// has spent it.
+pub fn simulate_within(
+    spec: &SimulationSpec,
+    cancel: &CancelToken,
+    budget: &StepBudget,
+    progress: &dyn Progress,
+) -> Result<Simulation, SimulateError> {
     let started = Instant::now();
     for name in &spec.observables {
         if !spec.model.observables().contains(&name.as_str()) {
@@ -180,7 +195,7 @@ pub fn simulate(
     }
     let mut columns: Vec<Vec<f64>> = vec![Vec::new(); spec.observables.len()];
     let diagnostics = match &spec.model {
-        Model::Logistic(map) => run_map(map, spec, &mut columns, cancel, progress)?,
+        Model::Logistic(map) => run_map(map, spec, &mut columns, cancel, budget, progress)?,
         Model::Duffing(duffing) => {
             let grid =
                 SampleGrid::new(&spec.window, &spec.sampling, Some(duffing.forcing_period()))?;
@@ -190,13 +205,14 @@ pub fn simulate(
                 }
                 Ok(())
             };
-            let (stats, t_end) = drive(
+            let (stats, t_end) = drive_within(
                 duffing,
                 spec.method,
                 duffing.initial_state(),
                 spec.window.end(),
                 &grid,
                 cancel,
+                budget,
                 progress,
                 |_, _| {},
                 |t, y| observe(t, y, &mut columns),
@@ -208,7 +224,9 @@ pub fn simulate(
                 energy: None,
             }
         }
-        Model::FiveBar(mechanism) => run_five_bar(mechanism, spec, &mut columns, cancel, progress)?,
+        Model::FiveBar(mechanism) => {
+            run_five_bar(mechanism, spec, &mut columns, cancel, budget, progress)?
+        }
     };
     let series: Vec<Series> = spec
         .observables
@@ -239,11 +257,15 @@ pub fn simulate_simple(spec: &SimulationSpec) -> Result<Simulation, SimulateErro
     simulate(spec, &CancelToken::new(), &NoProgress)
 }
 
+/// Map iterations between two looks at the cancel token and the budget.
+const MAP_CHECK_EVERY: u64 = 1 << 16;
+
 fn run_map(
     map: &Logistic,
     spec: &SimulationSpec,
     columns: &mut [Vec<f64>],
     cancel: &CancelToken,
+    budget: &StepBudget,
     progress: &dyn Progress,
 ) -> Result<Diagnostics, SimulateError> {
     let (transient, stride, count) = map_grid(&spec.window, &spec.sampling)?;
@@ -254,9 +276,15 @@ fn run_map(
         while n < target {
             x = map.next(x);
             n += 1;
-            if n.is_multiple_of(1 << 16) {
+            if n.is_multiple_of(MAP_CHECK_EVERY) {
                 if cancel.is_cancelled() {
                     return Err(SimulateError::Cancelled { t: n as f64 });
+                }
+                if !budget.charge(MAP_CHECK_EVERY) {
+                    return Err(SimulateError::OverBudget {
+                        t: n as f64,
+                        limit: budget.limit(),
+                    });
                 }
                 progress.report(n * PROGRESS_TOTAL / last.max(1), PROGRESS_TOTAL);
             }
@@ -269,6 +297,7 @@ fn run_map(
             });
         }
     }
+    budget.charge(n % MAP_CHECK_EVERY);
     progress.report(PROGRESS_TOTAL, PROGRESS_TOTAL);
     Ok(Diagnostics {
         stats: StepStats::default(),
@@ -283,6 +312,7 @@ fn run_five_bar(
     spec: &SimulationSpec,
     columns: &mut [Vec<f64>],
     cancel: &CancelToken,
+    budget: &StepBudget,
     progress: &dyn Progress,
 ) -> Result<Diagnostics, SimulateError> {
     let grid = SampleGrid::new(&spec.window, &spec.sampling, Some(mechanism.crank_period()))?;
@@ -330,13 +360,14 @@ fn run_five_bar(
         Ok(())
     };
     let mut y_end = y0;
-    let (stats, t_end) = drive(
+    let (stats, t_end) = drive_within(
         mechanism,
         spec.method,
         y0,
         spec.window.end(),
         &grid,
         cancel,
+        budget,
         progress,
         |t, y| {
             monitor(t, y);
@@ -384,6 +415,37 @@ pub fn drive<const N: usize, S: OdeSystem<N>>(
     grid: &SampleGrid,
     cancel: &CancelToken,
     progress: &dyn Progress,
+    on_step: impl FnMut(f64, &[f64; N]),
+    on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+) -> Result<(StepStats, f64), SimulateError> {
+    drive_within(
+        system,
+        method,
+        y0,
+        t_end,
+        grid,
+        cancel,
+        &StepBudget::unlimited(),
+        progress,
+        on_step,
+        on_sample,
+    )
+}
+
+/// [`drive`], charging every accepted step to a job's shared `budget`.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the loop's inputs are all distinct"
+)]
+pub fn drive_within<const N: usize, S: OdeSystem<N>>(
+    system: &S,
+    method: Method,
+    y0: [f64; N],
+    t_end: f64,
+    grid: &SampleGrid,
+    cancel: &CancelToken,
+    budget: &StepBudget,
+    progress: &dyn Progress,
     mut on_step: impl FnMut(f64, &[f64; N]),
     mut on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
 ) -> Result<(StepStats, f64), SimulateError> {
@@ -416,14 +478,23 @@ pub fn drive<const N: usize, S: OdeSystem<N>>(
             }
             j += 1;
         }
-        if steps.is_multiple_of(CHECK_EVERY) && cancel.is_cancelled() {
-            return Err(SimulateError::Cancelled { t });
+        if steps.is_multiple_of(CHECK_EVERY) {
+            if cancel.is_cancelled() {
+                return Err(SimulateError::Cancelled { t });
+            }
+            if !budget.charge(CHECK_EVERY) {
+                return Err(SimulateError::OverBudget {
+                    t,
+                    limit: budget.limit(),
+                });
+            }
         }
         if steps.is_multiple_of(PROGRESS_EVERY) {
             let done = ((t / t_last).min(1.0) * PROGRESS_TOTAL as f64) as u64;
             progress.report(done.min(PROGRESS_TOTAL - 1), PROGRESS_TOTAL);
         }
     }
+    budget.charge(steps % CHECK_EVERY);
     progress.report(PROGRESS_TOTAL, PROGRESS_TOTAL);
     Ok((solver.stats(), solver.t()))
 }

@@ -55,6 +55,22 @@ pub struct SampleGrid {
     pub count: usize,
 }
 
+/// More samples than any limit could allow, and than f64 counts exactly:
+/// a grid this large is refused before its size is turned into an integer.
+pub const MAX_GRID_SAMPLES: f64 = 4_503_599_627_370_496.0; // 2^52
+
+/// A sample count computed in floating point, as an integer, or an error
+/// when it is too large to be meant (never a saturated or wrapped cast).
+fn grid_count(count: f64) -> Result<usize, SimulateError> {
+    if count.is_finite() && count < MAX_GRID_SAMPLES {
+        usize::try_from(count as u64).map_err(|_| invalid("too many samples for this machine"))
+    } else {
+        Err(invalid(format!(
+            "the window holds more than {MAX_GRID_SAMPLES:e} samples"
+        )))
+    }
+}
+
 fn invalid(reason: impl Into<String>) -> SimulateError {
     SimulateError::InvalidSampling {
         reason: reason.into(),
@@ -86,7 +102,7 @@ impl SampleGrid {
                 }
                 // Round-off must not drop the end point of a window that is
                 // a whole number of intervals.
-                let count = (duration / dt * (1.0 + 1e-12)).floor() as usize + 1;
+                let count = grid_count((duration / dt * (1.0 + 1e-12)).floor() + 1.0)?;
                 Ok(SampleGrid {
                     start: transient,
                     spacing: dt,
@@ -100,7 +116,7 @@ impl SampleGrid {
                 Ok(SampleGrid {
                     start: transient,
                     spacing: duration / n as f64,
-                    count: n as usize,
+                    count: grid_count(n as f64)?,
                 })
             }
             Sampling::Poincare => {
@@ -115,7 +131,7 @@ impl SampleGrid {
                 Ok(SampleGrid {
                     start: first * period,
                     spacing: period,
-                    count: (last - first) as usize + 1,
+                    count: grid_count(last - first + 1.0)?,
                 })
             }
         }

@@ -13,23 +13,30 @@
 //! over the window, while a quadratic keeps the estimate unbiased where the
 //! motion curves. Near the ends the window is shifted inwards so that it
 //! keeps its size.
+//!
+//! The points and series are the one part of a spec that runs to tens of
+//! megabytes, so they are read from the body's text into flat buffers,
+//! with the point limit checked as they are read (see `wire`).
 
-use super::error::{SpecError, deserialize, join};
+use super::error::{SpecError, deserialize_slice, join};
 use super::simulate::Portrait;
 use super::spec::Limits;
+use super::wire::{read_numbers, read_points};
 use super::{JobError, RunContext};
 use crate::metric::uniformity::{
     AxisScale, PointSet, Resolution, Uniformity, UniformityOptions, uniformity,
 };
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
-use serde_json::Value;
+use serde_json::value::RawValue;
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct SeriesWire {
-    t: Vec<f64>,
-    x: Vec<f64>,
+struct SeriesWire<'a> {
+    #[serde(borrow)]
+    t: &'a RawValue,
+    #[serde(borrow)]
+    x: &'a RawValue,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -41,9 +48,13 @@ struct VelocityWire {
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct AnalyzeWire {
-    points: Option<Vec<Vec<f64>>>,
-    series: Option<SeriesWire>,
+struct AnalyzeWire<'a> {
+    #[serde(default, rename = "kind")]
+    _kind: Option<serde::de::IgnoredAny>,
+    #[serde(borrow)]
+    points: Option<&'a RawValue>,
+    #[serde(borrow)]
+    series: Option<SeriesWire<'a>>,
     velocity: Option<VelocityWire>,
     scale: Option<AxisScale>,
     resolution: Option<f64>,
@@ -100,8 +111,8 @@ pub struct AnalyzeResult {
     pub velocity: Option<VelocityOut>,
 }
 
-pub(super) fn parse(body: &Value, limits: &Limits) -> Result<AnalyzePlan, SpecError> {
-    let wire: AnalyzeWire = deserialize(body, "")?;
+pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<AnalyzePlan, SpecError> {
+    let wire: AnalyzeWire<'_> = deserialize_slice(json, "")?;
     let resolution = match wire.resolution {
         None => Resolution::default(),
         Some(r) if r.is_finite() && r > 0.0 => Resolution::Absolute(r),
@@ -124,57 +135,33 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<AnalyzePlan, SpecEr
                     "applies to a `series`, not to `points`",
                 ));
             }
+            let points = read_points(
+                points,
+                "/points",
+                limits.max_analyze_points,
+                "points per analysis (--max-analyze-points)",
+            )?;
             if points.len() < 2 {
                 return Err(SpecError::new("/points", "needs at least 2 points"));
             }
-            if points.len() > limits.max_analyze_points {
-                return Err(SpecError::new(
-                    "/points",
-                    format!(
-                        "{} points exceed the limit of {}",
-                        points.len(),
-                        limits.max_analyze_points
-                    ),
-                ));
+            AnalyzeInput::Points {
+                dim: points.dim,
+                coords: points.coords,
             }
-            let dim = points[0].len();
-            if dim == 0 {
-                return Err(SpecError::new(
-                    "/points/0",
-                    "a point needs at least one coordinate",
-                ));
-            }
-            let mut coords = Vec::with_capacity(points.len() * dim);
-            for (i, p) in points.iter().enumerate() {
-                if p.len() != dim {
-                    return Err(SpecError::new(
-                        join("/points", i),
-                        format!("has {} coordinates, the first point has {dim}", p.len()),
-                    ));
-                }
-                coords.extend_from_slice(p);
-            }
-            AnalyzeInput::Points { dim, coords }
         }
         (None, Some(series)) => {
-            let n = series.t.len();
-            if series.x.len() != n {
+            let samples = "samples per analysis (--max-analyze-points)";
+            let t = read_numbers(series.t, "/series/t", limits.max_analyze_points, samples)?;
+            let x = read_numbers(series.x, "/series/x", limits.max_analyze_points, samples)?;
+            let n = t.len();
+            if x.len() != n {
                 return Err(SpecError::new(
                     "/series/x",
-                    format!("has {} values, `t` has {n}", series.x.len()),
-                ));
-            }
-            if n > limits.max_analyze_points {
-                return Err(SpecError::new(
-                    "/series",
-                    format!(
-                        "{n} samples exceed the limit of {}",
-                        limits.max_analyze_points
-                    ),
+                    format!("has {} values, `t` has {n}", x.len()),
                 ));
             }
             for i in 1..n {
-                if !(series.t[i] > series.t[i - 1]) {
+                if !(t[i] > t[i - 1]) {
                     return Err(SpecError::new(
                         join("/series/t", i),
                         "time stamps must increase strictly",
@@ -206,8 +193,8 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<AnalyzePlan, SpecEr
                 ));
             }
             AnalyzeInput::Series {
-                t: series.t,
-                x: series.x,
+                t,
+                x,
                 estimator: VelocityEstimator {
                     method: "local_polynomial",
                     window,

@@ -40,6 +40,19 @@ pub fn join(pointer: &str, token: impl std::fmt::Display) -> String {
     format!("{pointer}/{token}")
 }
 
+/// Longest piece of client text (a field name, an unknown value) quoted in
+/// a message or a pointer: a spec's own strings are bounded by the body
+/// only, and an error must never echo megabytes back.
+pub const MAX_ECHO: usize = 64;
+
+/// `text`, cut to [`MAX_ECHO`] characters (with `...` when cut).
+pub fn echo(text: &str) -> String {
+    match text.char_indices().nth(MAX_ECHO) {
+        None => text.to_owned(),
+        Some((end, _)) => format!("{}...", &text[..end]),
+    }
+}
+
 /// Deserialises `value` into `T`, turning serde's error into a field error
 /// whose pointer is `prefix` plus the path serde had reached (and, for an
 /// unknown field, the field itself).
@@ -47,30 +60,67 @@ pub fn deserialize<T: serde::de::DeserializeOwned>(
     value: &serde_json::Value,
     prefix: &str,
 ) -> Result<T, SpecError> {
-    serde_path_to_error::deserialize::<_, T>(value).map_err(|e| {
-        let mut pointer = prefix.to_string();
-        for segment in e.path().iter() {
-            use serde_path_to_error::Segment;
-            match segment {
-                Segment::Seq { index } => pointer = join(&pointer, index),
-                Segment::Map { key } | Segment::Enum { variant: key } => {
-                    pointer = join(&pointer, key)
-                }
-                Segment::Unknown => {}
+    serde_path_to_error::deserialize::<_, T>(value).map_err(|e| field_error(e, prefix))
+}
+
+/// [`deserialize`] straight from JSON text: no `Value` is built, so a large
+/// part of a spec can go into a compact buffer (and may borrow from the
+/// text, as `&RawValue` does).
+pub fn deserialize_slice<'de, T: serde::Deserialize<'de>>(
+    json: &'de [u8],
+    prefix: &str,
+) -> Result<T, SpecError> {
+    deserialize_seed_slice(json, prefix, std::marker::PhantomData::<T>)
+}
+
+/// [`deserialize_slice`] with a seed (which carries a limit, say).
+pub fn deserialize_seed_slice<'de, S: serde::de::DeserializeSeed<'de>>(
+    json: &'de [u8],
+    prefix: &str,
+    seed: S,
+) -> Result<S::Value, SpecError> {
+    let mut track = serde_path_to_error::Track::new();
+    let mut inner = serde_json::Deserializer::from_slice(json);
+    let value = seed
+        .deserialize(serde_path_to_error::Deserializer::new(
+            &mut inner, &mut track,
+        ))
+        .and_then(|value| inner.end().map(|()| value));
+    value.map_err(|e| field_error(serde_path_to_error::Error::new(track.path(), e), prefix))
+}
+
+fn field_error<E: std::fmt::Display>(e: serde_path_to_error::Error<E>, prefix: &str) -> SpecError {
+    let mut pointer = prefix.to_string();
+    for segment in e.path().iter() {
+        use serde_path_to_error::Segment;
+        match segment {
+            Segment::Seq { index } => pointer = join(&pointer, index),
+            Segment::Map { key } | Segment::Enum { variant: key } => {
+                pointer = join(&pointer, echo(key))
             }
+            Segment::Unknown => {}
         }
-        let message = e.into_inner().to_string();
-        // serde names an unknown field only in its message.
-        if let Some(rest) = message.strip_prefix("unknown field `")
-            && let Some(field) = rest.split('`').next()
-            && !pointer.ends_with(&join("", field))
-        {
-            pointer = join(&pointer, field);
-        }
-        let reason = match message.find(" at line ") {
-            Some(i) => message[..i].to_string(),
-            None => message,
-        };
-        SpecError::new(pointer, reason)
-    })
+    }
+    let message = e.into_inner().to_string();
+    // serde names an unknown field only in its message.
+    if let Some(rest) = message.strip_prefix("unknown field `")
+        && let Some(field) = rest.split('`').next()
+        && !pointer.ends_with(&join("", echo(field)))
+    {
+        pointer = join(&pointer, echo(field));
+    }
+    let reason = match message.find(" at line ") {
+        Some(i) => message[..i].to_string(),
+        None => message,
+    };
+    SpecError::new(pointer, bounded(&reason))
+}
+
+/// A message, cut where it would quote too much of the client's text.
+fn bounded(reason: &str) -> String {
+    const MAX: usize = 4 * MAX_ECHO + 200;
+    match reason.char_indices().nth(MAX) {
+        None => reason.to_owned(),
+        Some((end, _)) => format!("{}...", &reason[..end]),
+    }
 }

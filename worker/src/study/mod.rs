@@ -1,9 +1,15 @@
 //! Studies: the four job kinds of the v1 contract, a spec in and a result
 //! out.
 //!
-//! [`parse`] checks a whole spec before any work starts and reports every
-//! problem with its JSON Pointer; [`run`] executes the checked [`Job`] on
-//! the current rayon pool. The worker never learns where a job came from:
+//! [`parse_json`] checks a whole spec before any work starts and reports
+//! every problem with its JSON Pointer; [`run`] executes the checked
+//! [`Job`] on the current rayon pool. The spec is read straight from its
+//! JSON text into typed wire structs, never through a `serde_json::Value`
+//! of the whole body: a first pass reads only `kind` (and finds any syntax
+//! error), the second the kind's own shape, with the large arrays (points,
+//! series, axis values) kept as raw text until they can be read into
+//! compact buffers with their limits in hand (see `wire`). What a job
+//! costs is counted in one unit for every model (see `work`). The worker never learns where a job came from:
 //! the server and `chaoslab run` both call these two functions, and so get
 //! byte-identical results for the same spec. Parallel work (sweep points,
 //! one swarm iteration's evaluations) is collected by index, and the random
@@ -17,6 +23,8 @@ pub mod pso;
 pub mod simulate;
 pub mod spec;
 pub mod sweep;
+pub mod wire;
+pub mod work;
 
 pub use error::{FieldError, SpecError};
 pub use spec::{Limits, ModelType};
@@ -31,7 +39,7 @@ use std::time::{Duration, Instant};
 pub enum Job {
     Simulate(Box<spec::SimulationPlan>),
     Sweep(sweep::SweepPlan),
-    Optimize(optimize::OptimizePlan),
+    Optimize(Box<optimize::OptimizePlan>),
     Analyze(analyze::AnalyzePlan),
 }
 
@@ -100,25 +108,81 @@ pub fn kind_of(value: &Value) -> Result<JobKind, SpecError> {
             .ok_or_else(|| {
                 SpecError::new(
                     "/kind",
-                    format!("unknown kind `{k}`: one of simulate, sweep, optimize, analyze"),
+                    format!(
+                        "unknown kind `{}`: one of simulate, sweep, optimize, analyze",
+                        error::echo(k)
+                    ),
                 )
             }),
         Some(_) => Err(SpecError::new("/kind", "must be a string")),
     }
 }
 
-/// Checks a job spec completely.
+/// Checks a job spec completely (a spec already in memory as a `Value`:
+/// tests and tools; bodies go through [`parse_json`]).
 pub fn parse(value: &Value, limits: &Limits) -> Result<Job, SpecError> {
-    let kind = kind_of(value)?;
-    let mut body = value.clone();
-    if let Some(object) = body.as_object_mut() {
-        object.remove("kind");
-    }
+    let json = serde_json::to_vec(value)
+        .map_err(|e| SpecError::new("", format!("cannot serialise the spec: {e}")))?;
+    parse_json(&json, limits).map_err(|e| match e {
+        ParseError::Invalid(e) => e,
+        ParseError::Malformed(detail) => SpecError::new("", detail),
+    })
+}
+
+/// Why a body is not a job.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ParseError {
+    /// Not JSON at all (a syntax error, trailing text, an unfinished body).
+    #[error("malformed JSON: {0}")]
+    Malformed(String),
+    #[error("invalid spec: {0}")]
+    Invalid(#[from] SpecError),
+}
+
+/// Checks a job spec, given as JSON text, completely.
+///
+/// # Errors
+/// [`ParseError::Malformed`] when the text is not JSON, else every problem
+/// of the spec with its pointer.
+pub fn parse_json(json: &[u8], limits: &Limits) -> Result<Job, ParseError> {
+    let kind = {
+        let mut probe = serde_json::Deserializer::from_slice(json);
+        let kind = <wire::KindField as serde::Deserialize>::deserialize(&mut probe)
+            .and_then(|kind| probe.end().map(|()| kind))
+            .map_err(|e| ParseError::Malformed(e.to_string()))?;
+        match kind {
+            wire::KindField::NotAnObject => {
+                return Err(SpecError::new("", "a job spec must be a JSON object").into());
+            }
+            wire::KindField::Missing => {
+                return Err(SpecError::new(
+                    "/kind",
+                    "missing: one of simulate, sweep, optimize, analyze",
+                )
+                .into());
+            }
+            wire::KindField::NotAString => {
+                return Err(SpecError::new("/kind", "must be a string").into());
+            }
+            wire::KindField::Named(name) => JobKind::ALL
+                .into_iter()
+                .find(|kind| kind.name() == name)
+                .ok_or_else(|| {
+                    SpecError::new(
+                        "/kind",
+                        format!("unknown kind `{name}`: one of simulate, sweep, optimize, analyze"),
+                    )
+                })?,
+        }
+    };
     Ok(match kind {
-        JobKind::Simulate => Job::Simulate(Box::new(spec::parse_simulation(&body, "", limits)?)),
-        JobKind::Sweep => Job::Sweep(sweep::parse(&body, limits)?),
-        JobKind::Optimize => Job::Optimize(optimize::parse(&body, limits)?),
-        JobKind::Analyze => Job::Analyze(analyze::parse(&body, limits)?),
+        JobKind::Simulate => {
+            let wire: spec::SimulationWire = error::deserialize_slice(json, "")?;
+            Job::Simulate(Box::new(spec::plan_simulation(&wire, "", limits)?))
+        }
+        JobKind::Sweep => Job::Sweep(sweep::parse(json, limits)?),
+        JobKind::Optimize => Job::Optimize(Box::new(optimize::parse(json, limits)?)),
+        JobKind::Analyze => Job::Analyze(analyze::parse(json, limits)?),
     })
 }
 

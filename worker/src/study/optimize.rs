@@ -9,18 +9,21 @@
 //! deterministic, so this is the same portrait), which keeps memory flat
 //! for large swarms.
 
-use super::error::{SpecError, deserialize, join};
+use super::error::{SpecError, deserialize_slice, join};
 use super::pso::{Generation, Goal, SwarmError, SwarmOptions, optimise};
 use super::simulate::{Portrait, evaluate_quietly};
 use super::spec::{
-    Limits, ModelType, SimulationPlan, find_parameter, parse_simulation, set_model_parameter,
+    Limits, ModelType, SimulationPlan, SimulationWire, find_parameter, plan_simulation,
+    set_model_parameter,
 };
-use super::{JobError, RunContext};
+use super::wire::Capped;
+use super::{JobError, RunContext, work};
+use crate::control::StepBudget;
 use crate::metric::uniformity::Uniformity;
 use crate::simulate::Diagnostics;
 use serde::{Deserialize, Serialize};
-use serde_json::Value;
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -41,11 +44,16 @@ struct SwarmWire {
     seed: Option<u64>,
 }
 
+/// Parameters a swarm may list while it is read (eight are allowed).
+const MAX_PARAMETERS_LISTED: usize = 16;
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct OptimizeWire {
-    base: Value,
-    parameters: Vec<BoundWire>,
+    #[serde(default, rename = "kind")]
+    _kind: Option<serde::de::IgnoredAny>,
+    base: SimulationWire,
+    parameters: Capped<BoundWire, MAX_PARAMETERS_LISTED>,
     goal: Goal,
     swarm: Option<SwarmWire>,
 }
@@ -63,8 +71,8 @@ pub struct Bound {
 #[derive(Debug, Clone, PartialEq)]
 pub struct OptimizePlan {
     pub model_type: ModelType,
-    /// The base spec (JSON), into which each particle's parameters go.
-    base: Value,
+    /// The base simulation, into whose model each particle's parameters go.
+    base: SimulationWire,
     limits: Limits,
     pub parameters: Vec<Bound>,
     pub goal: Goal,
@@ -87,7 +95,7 @@ impl OptimizePlan {
                 &join(&join("/parameters", i), "param"),
             )?;
         }
-        parse_simulation(&spec, "/base", &self.limits)
+        plan_simulation(&spec, "/base", &self.limits)
     }
 }
 
@@ -130,18 +138,20 @@ pub struct OptimizeResult {
     pub evaluations: Vec<EvaluationOut>,
 }
 
-pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecError> {
-    let wire: OptimizeWire = deserialize(body, "")?;
-    let base = parse_simulation(&wire.base, "/base", limits)?;
+pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<OptimizePlan, SpecError> {
+    let wire: OptimizeWire = deserialize_slice(json, "")?;
+    let base_wire = wire.base.into_base("/base")?;
+    let base = plan_simulation(&base_wire, "/base", limits)?;
     let model_type = base.model_type;
-    if wire.parameters.is_empty() || wire.parameters.len() > 8 {
+    let wire_parameters = &wire.parameters.0;
+    if wire_parameters.is_empty() || wire_parameters.len() > 8 {
         return Err(SpecError::new(
             "/parameters",
             "give one to eight parameters",
         ));
     }
     let mut parameters = Vec::new();
-    for (i, b) in wire.parameters.iter().enumerate() {
+    for (i, b) in wire_parameters.iter().enumerate() {
         let pointer = join("/parameters", i);
         let info = find_parameter(model_type, &b.param, &join(&pointer, "param"))?;
         if parameters.iter().any(|p: &Bound| p.param == b.param) {
@@ -195,14 +205,29 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecE
         return Err(SpecError::new(
             "/swarm",
             format!(
-                "{evaluations} evaluations (particles x iterations) exceed the limit of {}",
-                limits.max_evaluations
+                "{} evaluations (particles x iterations) exceed the limit of {} (--max-evaluations)",
+                work::count(evaluations as u64),
+                work::count(limits.max_evaluations as u64)
             ),
         ));
     }
+    // Each evaluation costs what the base does when its steps are known in
+    // advance (a parameter can change that, say the crank speed in periods:
+    // the shared budget then stops the job at the same limit).
+    if let Some(cost) = base.work.cost() {
+        work::check_job(
+            base.work.unit,
+            "evaluation",
+            evaluations as u64 + 1,
+            cost * (evaluations as f64 + 1.0),
+            cost,
+            limits,
+            "/swarm",
+        )?;
+    }
     let plan = OptimizePlan {
         model_type,
-        base: wire.base,
+        base: base_wire,
         limits: *limits,
         parameters,
         goal: wire.goal,
@@ -248,13 +273,20 @@ pub(super) fn run(
     let bounds: Vec<(f64, f64)> = plan.parameters.iter().map(|b| (b.min, b.max)).collect();
     let total = plan.evaluations() as u64;
     context.progress.report(0, total);
+    let budget = StepBudget::new(plan.limits.max_job_steps);
+    let over_budget = AtomicBool::new(false);
     let objective = |position: &[f64]| -> Result<(f64, Payload), Option<String>> {
         let sim = plan.plan_at(position).map_err(|e| Some(e.to_string()))?;
-        match evaluate_quietly(&sim, context.cancel) {
+        match evaluate_quietly(&sim, context.cancel, &budget) {
             Ok((simulation, _, uniformity)) => {
                 Ok((uniformity.l, (uniformity, simulation.diagnostics)))
             }
             Err(e) if e.is_cancelled() => Err(None),
+            Err(e) if e.is_over_budget() => {
+                // Stops the swarm as a cancellation would; reported below.
+                over_budget.store(true, Ordering::Relaxed);
+                Err(None)
+            }
             Err(e) => Err(Some(e.to_string())),
         }
     };
@@ -267,7 +299,15 @@ pub(super) fn run(
         objective,
         &on_evaluated,
     )
-    .map_err(|SwarmError::Cancelled| JobError::Cancelled)?;
+    .map_err(|SwarmError::Cancelled| {
+        if over_budget.load(Ordering::Relaxed) {
+            JobError::Failed {
+                reason: work::over_budget(budget.limit()),
+            }
+        } else {
+            JobError::Cancelled
+        }
+    })?;
     let Some(best_index) = outcome.best else {
         let first = outcome
             .evaluations
@@ -287,7 +327,7 @@ pub(super) fn run(
     };
     let best_plan = plan.plan_at(&best.position).map_err(JobError::Invalid)?;
     let (_, portrait, _) =
-        evaluate_quietly(&best_plan, context.cancel).map_err(|e| e.into_job_error())?;
+        evaluate_quietly(&best_plan, context.cancel, &budget).map_err(|e| e.into_job_error())?;
     context.progress.report(total, total);
     Ok(OptimizeResult {
         kind: "optimize",

@@ -2,9 +2,9 @@
 
 use super::spec::{ModelType, PortraitPlan, SimulationPlan};
 use super::{JobError, RunContext};
-use crate::control::{CancelToken, NoProgress, Progress};
+use crate::control::{CancelToken, NoProgress, Progress, StepBudget};
 use crate::metric::uniformity::{PointSet, Uniformity, uniformity};
-use crate::simulate::{Diagnostics, SimulateError, Simulation, simulate};
+use crate::simulate::{Diagnostics, SimulateError, Simulation, simulate_within};
 use serde::{Deserialize, Serialize};
 
 /// A sampled observable with its unit.
@@ -44,14 +44,29 @@ pub enum EvaluationError {
 }
 
 impl EvaluationError {
-    /// Converts to a job error: cancellation stays cancellation.
+    /// Converts to a job error: cancellation stays cancellation, and a
+    /// spent budget names the limit.
     pub fn into_job_error(self) -> JobError {
         match self {
             EvaluationError::Simulate(SimulateError::Cancelled { .. }) => JobError::Cancelled,
+            EvaluationError::Simulate(SimulateError::OverBudget { limit, .. }) => {
+                JobError::Failed {
+                    reason: super::work::over_budget(limit),
+                }
+            }
             other => JobError::Failed {
                 reason: other.to_string(),
             },
         }
+    }
+
+    /// Whether the job's shared step budget ran out: the whole job stops,
+    /// not only this evaluation.
+    pub fn is_over_budget(&self) -> bool {
+        matches!(
+            self,
+            EvaluationError::Simulate(SimulateError::OverBudget { .. })
+        )
     }
 
     pub fn is_cancelled(&self) -> bool {
@@ -97,7 +112,17 @@ pub fn evaluate(
     cancel: &CancelToken,
     progress: &dyn Progress,
 ) -> Result<(Simulation, Portrait, Uniformity), EvaluationError> {
-    let simulation = simulate(&plan.spec, cancel, progress)?;
+    evaluate_within(plan, cancel, &StepBudget::unlimited(), progress)
+}
+
+/// [`evaluate`], charging the steps to a job's shared budget.
+pub fn evaluate_within(
+    plan: &SimulationPlan,
+    cancel: &CancelToken,
+    budget: &StepBudget,
+    progress: &dyn Progress,
+) -> Result<(Simulation, Portrait, Uniformity), EvaluationError> {
+    let simulation = simulate_within(&plan.spec, cancel, budget, progress)?;
     let portrait = portrait_of(&simulation, &plan.portrait, plan.model_type);
     let uniformity = score(&portrait, &plan.portrait)?;
     Ok((simulation, portrait, uniformity))
@@ -133,6 +158,7 @@ pub(super) fn run(
 pub fn evaluate_quietly(
     plan: &SimulationPlan,
     cancel: &CancelToken,
+    budget: &StepBudget,
 ) -> Result<(Simulation, Portrait, Uniformity), EvaluationError> {
-    evaluate(plan, cancel, &NoProgress)
+    evaluate_within(plan, cancel, budget, &NoProgress)
 }

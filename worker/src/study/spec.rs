@@ -9,11 +9,16 @@
 //!
 //! The model stays a JSON object until that second stage because sweeps and
 //! swarms vary model parameters by name: they set one field of the base's
-//! model object and parse the result again, so couplings (l2 from
+//! model object and plan the result again, so couplings (l2 from
 //! total_length, masses from lengths) behave exactly as if the user had
-//! written the varied spec by hand.
+//! written the varied spec by hand. Every list in the wire shape has a
+//! fixed bound and the model object holds scalars only (see `wire`), so a
+//! simulation's wire form stays small whatever the body held; the work it
+//! asks for is counted by the `work` model before any buffer is laid out.
 
-use super::error::{SpecError, deserialize, join};
+use super::error::{SpecError, deserialize, echo, join};
+use super::wire::{Capped, ModelObject};
+use super::work::{self, SimulationWork, amount};
 use crate::integrate::{Dopri5Options, Method};
 use crate::metric::uniformity::{AxisScale, Resolution, UniformityOptions};
 use crate::model::{Duffing, FiveBar, FiveBarConfig, Logistic, ParameterInfo, Stabilisation};
@@ -40,6 +45,9 @@ pub struct Limits {
     pub max_analyze_points: usize,
     /// Bifurcation values kept per sweep point.
     pub max_bifurcation_points: usize,
+    /// Steps of one whole job (sweep points x steps, swarm evaluations x
+    /// steps), in the work model's unit (see `study::work`).
+    pub max_job_steps: u64,
 }
 
 impl Default for Limits {
@@ -51,6 +59,7 @@ impl Default for Limits {
             max_evaluations: 10_000,
             max_analyze_points: 10_000_000,
             max_bifurcation_points: 10_000,
+            max_job_steps: 10_000_000_000,
         }
     }
 }
@@ -130,7 +139,7 @@ enum MethodName {
     Dopri5,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct IntegratorWire {
     method: MethodName,
@@ -155,7 +164,7 @@ enum TimeUnit {
     Periods,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct TimeWire {
     transient: Option<f64>,
@@ -164,7 +173,7 @@ struct TimeWire {
     unit: TimeUnit,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct SamplingWire {
     every: Option<f64>,
@@ -172,29 +181,58 @@ struct SamplingWire {
     poincare: Option<bool>,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct PortraitWire {
     x: Option<String>,
     y: Option<String>,
     z: Option<String>,
     /// For n-D portraits: the axes in order (instead of x, y, z).
-    axes: Option<Vec<String>>,
+    axes: Option<Capped<String, MAX_LISTED>>,
     scale: Option<AxisScale>,
     /// Absolute resolution in the portrait's raw units (default: 1e-9 of
     /// each axis's largest magnitude).
     resolution: Option<f64>,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+/// Names a list in a spec may hold at most (observables, portrait axes):
+/// far more than any model has, far less than a body could.
+pub const MAX_LISTED: usize = 64;
+
+/// One simulation as sent: a simulate job (whose `kind` is accepted and
+/// ignored here) or a sweep's or swarm's `base` (which must not have one).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct SimulationWire {
-    model: Value,
+pub struct SimulationWire {
+    #[serde(default)]
+    kind: Option<serde::de::IgnoredAny>,
+    model: ModelObject,
     integrator: Option<IntegratorWire>,
     time: Option<TimeWire>,
     sampling: Option<SamplingWire>,
-    observables: Option<Vec<String>>,
+    observables: Option<Capped<String, MAX_LISTED>>,
     portrait: Option<PortraitWire>,
+}
+
+impl SimulationWire {
+    /// The `base` of a sweep or swarm, which is a simulation without `kind`.
+    pub(crate) fn into_base(self, pointer: &str) -> Result<SimulationWire, SpecError> {
+        if self.kind.is_some() {
+            return Err(SpecError::new(
+                join(pointer, "kind"),
+                "a base is a simulation spec without `kind`",
+            ));
+        }
+        Ok(self)
+    }
+
+    /// Makes sure `observable` is sampled (a sweep's bifurcation data).
+    pub(crate) fn observe(&mut self, observable: &str) {
+        let list = &mut self.observables.get_or_insert_with(|| Capped(Vec::new())).0;
+        if !list.iter().any(|o| o == observable) {
+            list.push(observable.to_owned());
+        }
+    }
 }
 
 /// The portrait on which L is computed.
@@ -212,15 +250,25 @@ pub struct SimulationPlan {
     pub portrait: PortraitPlan,
     /// The sample grid's size, checked against the limits.
     pub samples: usize,
+    /// What it costs, checked against `--max-steps`.
+    pub work: SimulationWork,
 }
 
 /// The type of the model object at `pointer` (which must hold `type`).
 pub fn model_type(model: &Value, pointer: &str) -> Result<ModelType, SpecError> {
-    let Some(object) = model.as_object() else {
-        return Err(SpecError::new(pointer, "must be an object with a `type`"));
-    };
+    match model.as_object() {
+        Some(fields) => model_type_in(fields, pointer),
+        None => Err(SpecError::new(pointer, "must be an object with a `type`")),
+    }
+}
+
+/// [`model_type`] of a model object's fields.
+fn model_type_in(
+    fields: &serde_json::Map<String, Value>,
+    pointer: &str,
+) -> Result<ModelType, SpecError> {
     let type_pointer = join(pointer, "type");
-    match object.get("type") {
+    match fields.get("type") {
         None => Err(SpecError::new(
             type_pointer,
             "missing: one of five_bar, duffing, logistic",
@@ -228,7 +276,10 @@ pub fn model_type(model: &Value, pointer: &str) -> Result<ModelType, SpecError> 
         Some(Value::String(name)) => ModelType::from_name(name).ok_or_else(|| {
             SpecError::new(
                 type_pointer,
-                format!("unknown model `{name}`: one of five_bar, duffing, logistic"),
+                format!(
+                    "unknown model `{}`: one of five_bar, duffing, logistic",
+                    echo(name)
+                ),
             )
         }),
         Some(_) => Err(SpecError::new(type_pointer, "must be a string")),
@@ -261,12 +312,20 @@ pub fn parse_simulation(
     limits: &Limits,
 ) -> Result<SimulationPlan, SpecError> {
     let wire: SimulationWire = deserialize(value, pointer)?;
+    plan_simulation(&wire, pointer, limits)
+}
+
+/// Checks one simulation's wire form (found at `pointer`) into a plan.
+pub fn plan_simulation(
+    wire: &SimulationWire,
+    pointer: &str,
+    limits: &Limits,
+) -> Result<SimulationPlan, SpecError> {
     let model_pointer = join(pointer, "model");
-    let model_type = model_type(&wire.model, &model_pointer)?;
-    let mut model_fields = wire.model.clone();
-    if let Some(object) = model_fields.as_object_mut() {
-        object.remove("type");
-    }
+    let model_type = model_type_in(&wire.model.0, &model_pointer)?;
+    let mut model_fields = wire.model.0.clone();
+    model_fields.remove("type");
+    let model_fields = Value::Object(model_fields);
     let integrator_pointer = join(pointer, "integrator");
 
     // The integrator, with defaults per model: the paper's RK4 step for
@@ -408,10 +467,17 @@ pub fn parse_simulation(
                     ));
                 }
             };
-            TimeWindow {
+            let window = TimeWindow {
                 transient: transient * scale,
                 duration: t.duration * scale,
+            };
+            if !window.end().is_finite() {
+                return Err(SpecError::new(
+                    join(&time_pointer, "duration"),
+                    "transient + duration is too long to represent",
+                ));
             }
+            window
         }
         None => match &model {
             // Discard 2 s, then 100 crank revolutions.
@@ -431,6 +497,12 @@ pub fn parse_simulation(
             },
         },
     };
+    if !window.end().is_finite() {
+        return Err(SpecError::new(
+            &time_pointer,
+            "the default window (in crank revolutions or forcing periods) is too long to represent: give `time`",
+        ));
+    }
     if model_type == ModelType::Logistic {
         for (name, v) in [
             ("transient", window.transient),
@@ -486,25 +558,15 @@ pub fn parse_simulation(
         return Err(SpecError::new(
             sampling_pointer,
             format!(
-                "{samples} samples exceed the limit of {} per simulation",
-                limits.max_samples
+                "{} samples exceed the limit of {} per simulation (--max-samples)",
+                work::count(samples as u64),
+                work::count(limits.max_samples as u64)
             ),
         ));
     }
-    if let Method::Rk4 { step } = method
-        && model_type != ModelType::Logistic
-    {
-        let steps = (window.end() / step).ceil();
-        if steps > limits.max_steps_per_simulation as f64 {
-            return Err(SpecError::new(
-                join(&integrator_pointer, "step"),
-                format!(
-                    "{steps:.0} RK4 steps exceed the limit of {} per simulation",
-                    limits.max_steps_per_simulation
-                ),
-            ));
-        }
-    }
+    let simulation_work = SimulationWork::of(&method, window.end(), !model.is_flow());
+    let (blame, explain) = work_blame(wire, pointer, &window, method, model_type);
+    work::check_simulation(&simulation_work, limits, &blame, &explain)?;
 
     // Portrait and observables.
     let known = model_type.observables();
@@ -527,7 +589,7 @@ pub fn parse_simulation(
                         "give either `axes` or `x`/`y`/`z`, not both",
                     ));
                 }
-                (Some(axes), true) => axes.clone(),
+                (Some(axes), true) => axes.0.clone(),
                 (None, false) => named,
                 (None, true) => model_type
                     .default_portrait()
@@ -564,7 +626,8 @@ pub fn parse_simulation(
             return Err(SpecError::new(
                 field,
                 format!(
-                    "unknown observable `{axis}` for {}: one of {}",
+                    "unknown observable `{}` for {}: one of {}",
+                    echo(axis),
                     model_type.name(),
                     known.join(", ")
                 ),
@@ -580,19 +643,20 @@ pub fn parse_simulation(
     let observables_pointer = join(pointer, "observables");
     let mut observables: Vec<String> = match &wire.observables {
         Some(list) => {
-            for (i, name) in list.iter().enumerate() {
+            for (i, name) in list.0.iter().enumerate() {
                 if !known.contains(&name.as_str()) {
                     return Err(SpecError::new(
                         join(&observables_pointer, i),
                         format!(
-                            "unknown observable `{name}` for {}: one of {}",
+                            "unknown observable `{}` for {}: one of {}",
+                            echo(name),
                             model_type.name(),
                             known.join(", ")
                         ),
                     ));
                 }
             }
-            list.clone()
+            list.0.clone()
         }
         None => vec![
             if model_type == ModelType::Logistic {
@@ -625,7 +689,52 @@ pub fn parse_simulation(
         },
         portrait: PortraitPlan { axes, options },
         samples,
+        work: simulation_work,
     })
+}
+
+/// The field a simulation's step count is blamed on, and how the count
+/// came about. A step well below the model's default (under half of it) is
+/// the cause; otherwise it
+/// is the longer of the transient and the duration (or the default window,
+/// when no `time` was given).
+fn work_blame(
+    wire: &SimulationWire,
+    pointer: &str,
+    window: &TimeWindow,
+    method: Method,
+    model_type: ModelType,
+) -> (String, String) {
+    let time_pointer = join(pointer, "time");
+    let time_field = match &wire.time {
+        None => time_pointer,
+        Some(t) if t.transient.unwrap_or(0.0) > t.duration => join(&time_pointer, "transient"),
+        Some(_) => join(&time_pointer, "duration"),
+    };
+    let window_text = format!("{} + {}", amount(window.transient), amount(window.duration));
+    match method {
+        _ if model_type == ModelType::Logistic => {
+            (time_field, format!("transient + duration = {window_text}"))
+        }
+        Method::Rk4 { step } => {
+            let default_step = if model_type == ModelType::FiveBar {
+                1e-5
+            } else {
+                PI / 50.0
+            };
+            let given_step = wire.integrator.as_ref().and_then(|i| i.step).is_some();
+            let field = if given_step && step < 0.5 * default_step {
+                join(&join(pointer, "integrator"), "step")
+            } else {
+                time_field
+            };
+            (field, format!("({window_text}) / step {}", amount(step)))
+        }
+        Method::Dopri5(_) => (
+            join(&join(pointer, "integrator"), "max_steps"),
+            "max_steps".to_owned(),
+        ),
+    }
 }
 
 /// The model's parameter named `name`, or a field error at `pointer`
@@ -644,7 +753,8 @@ pub fn find_parameter(
             SpecError::new(
                 pointer,
                 format!(
-                    "unknown parameter `{name}` for {}: one of {}",
+                    "unknown parameter `{}` for {}: one of {}",
+                    echo(name),
                     model_type.name(),
                     known.join(", ")
                 ),
@@ -652,23 +762,21 @@ pub fn find_parameter(
         })
 }
 
-/// Sets `param` of the model object inside a simulation spec to `value`,
-/// checking that the model has such a parameter.
+/// Sets `param` of the model object of a simulation to `value`, checking
+/// that the model has such a parameter.
 pub fn set_model_parameter(
-    simulation: &mut Value,
+    simulation: &mut SimulationWire,
     param: &str,
     value: f64,
     pointer: &str,
 ) -> Result<(), SpecError> {
-    let model_pointer = "/model";
-    let Some(model) = simulation.get_mut("model") else {
-        return Err(SpecError::new(pointer, "the base has no model"));
-    };
-    find_parameter(model_type(model, model_pointer)?, param, pointer)?;
+    let model_type = model_type_in(&simulation.model.0, "/model")?;
+    find_parameter(model_type, param, pointer)?;
     let number = serde_json::Number::from_f64(value)
         .ok_or_else(|| SpecError::new(pointer, "must be a finite number"))?;
-    if let Some(object) = model.as_object_mut() {
-        object.insert(param.to_string(), Value::Number(number));
-    }
+    simulation
+        .model
+        .0
+        .insert(param.to_string(), Value::Number(number));
     Ok(())
 }

@@ -3,35 +3,43 @@
 //!
 //! Every point is parsed and checked before the first one runs (a sweep
 //! into a locking geometry is a spec error, reported at the axis that
-//! caused it). A point that fails at run time (divergence) is recorded as
+//! caused it). The grid's size is multiplied out, with overflow checked,
+//! before any axis is laid out, and the points' steps are summed against
+//! `--max-job-steps`; an adaptive integrator's steps, unknown until they
+//! are taken, are charged to one budget shared by every point instead. A point that fails at run time (divergence) is recorded as
 //! failed with its reason and the sweep goes on. Finished points go to the
 //! [`SweepCheckpoint`](super::SweepCheckpoint) as they finish, and points an
 //! earlier attempt finished are taken from it rather than recomputed; the
 //! result is assembled by index, so neither the thread count nor an
 //! interruption changes a byte of it.
 
-use super::error::{SpecError, deserialize, join};
+use super::error::{SpecError, deserialize_slice, join};
 use super::simulate::evaluate_quietly;
 use super::spec::{
-    Limits, ModelType, SimulationPlan, find_parameter, parse_simulation, set_model_parameter,
+    Limits, ModelType, SimulationPlan, SimulationWire, find_parameter, plan_simulation,
+    set_model_parameter,
 };
-use super::{JobError, RunContext};
+use super::wire::{Capped, read_numbers};
+use super::{JobError, RunContext, work};
+use crate::control::StepBudget;
 use crate::metric::uniformity::Uniformity;
 use crate::simulate::Diagnostics;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use serde_json::Value;
+use serde_json::value::RawValue;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct AxisWire {
+struct AxisWire<'a> {
     param: String,
     from: Option<f64>,
     to: Option<f64>,
     count: Option<u64>,
-    values: Option<Vec<f64>>,
+    /// Read with the sweep's limit in hand (see `wire`).
+    #[serde(borrow)]
+    values: Option<&'a RawValue>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -41,11 +49,17 @@ struct BifurcationWire {
     max_points: Option<usize>,
 }
 
+/// Axes a sweep may list while it is read (three are allowed).
+const MAX_AXES_LISTED: usize = 8;
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct SweepWire {
-    base: Value,
-    axes: Vec<AxisWire>,
+struct SweepWire<'a> {
+    #[serde(default, rename = "kind")]
+    _kind: Option<serde::de::IgnoredAny>,
+    base: SimulationWire,
+    #[serde(borrow)]
+    axes: Capped<AxisWire<'a>, MAX_AXES_LISTED>,
     bifurcation: Option<BifurcationWire>,
 }
 
@@ -76,6 +90,8 @@ pub struct SweepPlan {
     pub points: Vec<PointPlan>,
     /// Observable and number of values kept per point.
     pub bifurcation: Option<(String, usize)>,
+    /// The steps all points may take together (`--max-job-steps`).
+    pub max_job_steps: u64,
 }
 
 /// Whether a point produced a score.
@@ -128,24 +144,27 @@ pub struct SweepResult {
     pub bifurcation: Option<BifurcationOut>,
 }
 
-fn axis_values(axis: &AxisWire, pointer: &str) -> Result<Vec<f64>, SpecError> {
-    let values = match (&axis.values, axis.from, axis.to, axis.count) {
-        (Some(values), None, None, None) => {
-            if values.is_empty() {
-                return Err(SpecError::new(join(pointer, "values"), "must not be empty"));
-            }
-            values.clone()
+/// An axis as given: its values, or the grid that lays them out.
+enum AxisGiven {
+    Values(Vec<f64>),
+    Grid { from: f64, to: f64, count: u64 },
+}
+
+impl AxisGiven {
+    fn len(&self) -> u64 {
+        match self {
+            AxisGiven::Values(values) => values.len() as u64,
+            AxisGiven::Grid { count, .. } => *count,
         }
-        (None, Some(from), Some(to), Some(count)) => {
-            if count == 0 {
-                return Err(SpecError::new(join(pointer, "count"), "must be at least 1"));
-            }
-            if !from.is_finite() || !to.is_finite() {
-                return Err(SpecError::new(pointer, "`from` and `to` must be finite"));
-            }
-            if count == 1 {
-                vec![from]
-            } else {
+    }
+
+    /// The values; only called once the grid's size is known to be
+    /// within the limits.
+    fn values(self) -> Vec<f64> {
+        match self {
+            AxisGiven::Values(values) => values,
+            AxisGiven::Grid { from, count: 1, .. } => vec![from],
+            AxisGiven::Grid { from, to, count } => {
                 let last = (count - 1) as f64;
                 // The end points are exact (r = 4.0 stays 4.0).
                 (0..count)
@@ -159,58 +178,86 @@ fn axis_values(axis: &AxisWire, pointer: &str) -> Result<Vec<f64>, SpecError> {
                     .collect()
             }
         }
-        _ => {
-            return Err(SpecError::new(
-                pointer,
-                "give either `values` or all of `from`, `to` and `count`",
-            ));
-        }
-    };
-    if let Some(j) = values.iter().position(|v| !v.is_finite()) {
-        return Err(SpecError::new(
-            join(&join(pointer, "values"), j),
-            "must be finite",
-        ));
     }
-    Ok(values)
 }
 
-pub(super) fn parse(body: &Value, limits: &Limits) -> Result<SweepPlan, SpecError> {
-    let wire: SweepWire = deserialize(body, "")?;
-    let base = parse_simulation(&wire.base, "/base", limits)?;
+fn axis_given(axis: &AxisWire<'_>, pointer: &str, limits: &Limits) -> Result<AxisGiven, SpecError> {
+    match (&axis.values, axis.from, axis.to, axis.count) {
+        (Some(raw), None, None, None) => {
+            let values = read_numbers(
+                raw,
+                &join(pointer, "values"),
+                limits.max_sweep_points,
+                "points per sweep (--max-sweep-points)",
+            )?;
+            if values.is_empty() {
+                return Err(SpecError::new(join(pointer, "values"), "must not be empty"));
+            }
+            Ok(AxisGiven::Values(values))
+        }
+        (None, Some(from), Some(to), Some(count)) => {
+            if count == 0 {
+                return Err(SpecError::new(join(pointer, "count"), "must be at least 1"));
+            }
+            if !from.is_finite() || !to.is_finite() {
+                return Err(SpecError::new(pointer, "`from` and `to` must be finite"));
+            }
+            Ok(AxisGiven::Grid { from, to, count })
+        }
+        _ => Err(SpecError::new(
+            pointer,
+            "give either `values` or all of `from`, `to` and `count`",
+        )),
+    }
+}
+
+pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<SweepPlan, SpecError> {
+    let wire: SweepWire<'_> = deserialize_slice(json, "")?;
+    let base_wire = wire.base.into_base("/base")?;
+    let base = plan_simulation(&base_wire, "/base", limits)?;
     let model_type = base.model_type;
-    if wire.axes.is_empty() || wire.axes.len() > 3 {
+    let axes_wire = &wire.axes.0;
+    if axes_wire.is_empty() || axes_wire.len() > 3 {
         return Err(SpecError::new("/axes", "a sweep has one to three axes"));
     }
-    let mut axes = Vec::new();
-    for (a, axis) in wire.axes.iter().enumerate() {
+    let mut given = Vec::new();
+    for (a, axis) in axes_wire.iter().enumerate() {
         let pointer = join("/axes", a);
-        let info = find_parameter(model_type, &axis.param, &join(&pointer, "param"))?;
-        if axes.iter().any(|x: &Axis| x.param == axis.param) {
+        find_parameter(model_type, &axis.param, &join(&pointer, "param"))?;
+        if axes_wire[..a].iter().any(|x| x.param == axis.param) {
             return Err(SpecError::new(
                 join(&pointer, "param"),
                 "each parameter may be swept once",
             ));
         }
+        given.push(axis_given(axis, &pointer, limits)?);
+    }
+    // The grid's size before any of it is laid out.
+    let total = given
+        .iter()
+        .try_fold(1u64, |acc, axis| acc.checked_mul(axis.len()));
+    let total = match total.and_then(|t| usize::try_from(t).ok()) {
+        Some(t) if t <= limits.max_sweep_points => t,
+        _ => {
+            let product: f64 = given.iter().map(|a| a.len() as f64).product();
+            return Err(SpecError::new(
+                "/axes",
+                format!(
+                    "{} points exceed the limit of {} per sweep (--max-sweep-points)",
+                    work::amount(product),
+                    work::count(limits.max_sweep_points as u64)
+                ),
+            ));
+        }
+    };
+    let mut axes = Vec::new();
+    for (axis, given) in axes_wire.iter().zip(given) {
+        let info = find_parameter(model_type, &axis.param, "/axes")?;
         axes.push(Axis {
             param: axis.param.clone(),
             unit: info.unit.to_string(),
-            values: axis_values(axis, &pointer)?,
+            values: given.values(),
         });
-    }
-    let total: usize = axes
-        .iter()
-        .map(|a| a.values.len())
-        .try_fold(1usize, |acc, n| acc.checked_mul(n))
-        .unwrap_or(usize::MAX);
-    if total > limits.max_sweep_points {
-        return Err(SpecError::new(
-            "/axes",
-            format!(
-                "{total} points exceed the limit of {} per sweep",
-                limits.max_sweep_points
-            ),
-        ));
     }
     let bifurcation = match &wire.bifurcation {
         None => None,
@@ -220,7 +267,7 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<SweepPlan, SpecErro
                     "/bifurcation/observable",
                     format!(
                         "unknown observable `{}` for {}",
-                        b.observable,
+                        super::error::echo(&b.observable),
                         model_type.name()
                     ),
                 ));
@@ -244,7 +291,7 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<SweepPlan, SpecErro
             rest /= axis.values.len();
         }
         let params: Vec<f64> = index.iter().zip(&axes).map(|(&i, a)| a.values[i]).collect();
-        let mut spec = wire.base.clone();
+        let mut spec = base_wire.clone();
         for (a, (axis, value)) in axes.iter().zip(&params).enumerate() {
             set_model_parameter(
                 &mut spec,
@@ -253,20 +300,11 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<SweepPlan, SpecErro
                 &join(&join("/axes", a), "param"),
             )?;
         }
-        if let Some((observable, _)) = &bifurcation
-            && let Some(object) = spec.as_object_mut()
-        {
+        if let Some((observable, _)) = &bifurcation {
             // The bifurcation observable must be sampled.
-            let list = object
-                .entry("observables")
-                .or_insert_with(|| Value::Array(vec![]));
-            if let Value::Array(items) = list
-                && !items.iter().any(|v| v.as_str() == Some(observable))
-            {
-                items.push(Value::String(observable.clone()));
-            }
+            spec.observe(observable);
         }
-        let plan = parse_simulation(&spec, "/base", limits).map_err(|e| {
+        let plan = plan_simulation(&spec, "/base", limits).map_err(|e| {
             // Blame the axis whose parameter the error names, else the first.
             let first = &e.errors[0];
             let a = axes
@@ -289,11 +327,27 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<SweepPlan, SpecErro
             plan,
         });
     }
+    // Known step counts are summed now; adaptive ones are charged as they
+    // are taken.
+    let costs: Option<Vec<f64>> = points.iter().map(|p| p.plan.work.cost()).collect();
+    if let Some(costs) = costs {
+        let largest = costs.iter().copied().fold(0.0, f64::max);
+        work::check_job(
+            base.work.unit,
+            "point",
+            points.len() as u64,
+            costs.iter().sum(),
+            largest,
+            limits,
+            "/axes",
+        )?;
+    }
     Ok(SweepPlan {
         model_type,
         axes,
         points,
         bifurcation,
+        max_job_steps: limits.max_job_steps,
     })
 }
 
@@ -309,6 +363,7 @@ pub(super) fn run(plan: &SweepPlan, context: &RunContext<'_>) -> Result<SweepRes
             .count() as u64,
     );
     context.progress.report(done.load(Ordering::Relaxed), total);
+    let budget = StepBudget::new(plan.max_job_steps);
     let points: Vec<Result<SweepPoint, JobError>> = plan
         .points
         .par_iter()
@@ -320,7 +375,7 @@ pub(super) fn run(plan: &SweepPlan, context: &RunContext<'_>) -> Result<SweepRes
             if context.cancel.is_cancelled() {
                 return Err(JobError::Cancelled);
             }
-            let finished = match evaluate_quietly(&point.plan, context.cancel) {
+            let finished = match evaluate_quietly(&point.plan, context.cancel, &budget) {
                 Ok((simulation, _, uniformity)) => SweepPoint {
                     index: point.index.clone(),
                     params: point.params.clone(),
@@ -333,7 +388,9 @@ pub(super) fn run(plan: &SweepPlan, context: &RunContext<'_>) -> Result<SweepRes
                     diagnostics: Some(simulation.diagnostics),
                     error: None,
                 },
-                Err(e) if e.is_cancelled() => return Err(JobError::Cancelled),
+                Err(e) if e.is_cancelled() || e.is_over_budget() => {
+                    return Err(e.into_job_error());
+                }
                 Err(e) => SweepPoint {
                     index: point.index.clone(),
                     params: point.params.clone(),

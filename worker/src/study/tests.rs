@@ -419,3 +419,183 @@ fn a_diverging_point_fails_alone() {
         }
     }
 }
+
+/// The first error of a spec that must be refused.
+fn refusal(spec: &Value, limits: &Limits) -> FieldError {
+    parse(spec, limits)
+        .expect_err("refused")
+        .errors
+        .into_iter()
+        .next()
+        .expect("one error")
+}
+
+#[test]
+fn sizes_are_refused_before_anything_is_laid_out() {
+    let limits = Limits::default();
+    // 1e10 axis values would be 80 GB; 9e18 overflowed a capacity.
+    for count in [10_000_000_000u64, 9_000_000_000_000_000_000, u64::MAX] {
+        let spec = json!({ "kind": "sweep", "base": { "model": { "type": "logistic" } },
+                           "axes": [ { "param": "r", "from": 2.8, "to": 4, "count": count } ] });
+        let started = Instant::now();
+        let e = refusal(&spec, &limits);
+        assert!(started.elapsed() < Duration::from_secs(1));
+        assert_eq!(e.pointer, "/axes");
+        assert!(
+            e.reason.contains("exceed the limit of 10,000 per sweep"),
+            "{}",
+            e.reason
+        );
+    }
+    // Three axes whose product overflows u64.
+    let axis = |param: &str| json!({ "param": param, "from": 0.1, "to": 0.2, "count": u64::MAX });
+    let spec = json!({ "kind": "sweep", "base": { "model": { "type": "duffing" } },
+                       "axes": [ axis("F"), axis("w"), axis("r") ] });
+    assert_eq!(refusal(&spec, &limits).pointer, "/axes");
+    // A sample grid of 9e18 samples.
+    let spec = json!({ "kind": "simulate", "model": { "type": "duffing" },
+                       "sampling": { "count": 9_000_000_000_000_000_000u64 } });
+    let e = refusal(&spec, &limits);
+    assert_eq!(e.pointer, "/sampling");
+    let spec = json!({ "kind": "simulate", "model": { "type": "duffing" },
+                       "time": { "duration": 1e300 }, "sampling": { "every": 1e-300 } });
+    assert_eq!(refusal(&spec, &limits).pointer, "/sampling");
+}
+
+#[test]
+fn maps_count_their_iterations_like_every_other_model() {
+    let limits = Limits::default();
+    // The issue's day-long logistic run.
+    let spec = json!({ "kind": "simulate", "model": { "type": "logistic" },
+                       "time": { "transient": 999_999_999_999_999u64, "duration": 2000 },
+                       "sampling": { "every": 1 } });
+    let e = refusal(&spec, &limits);
+    assert_eq!(e.pointer, "/time/transient");
+    assert!(
+        e.reason.starts_with("1.0e15 iterations per simulation")
+            && e.reason.contains("> --max-steps 5e7"),
+        "{}",
+        e.reason
+    );
+    // A sweep of affordable points that adds up to too much.
+    let spec = json!({ "kind": "sweep",
+                       "base": { "model": { "type": "logistic" }, "time": { "transient": 1.0e7, "duration": 1.0e7 },
+                                 "sampling": { "count": 1000 } },
+                       "axes": [ { "param": "r", "from": 2.8, "to": 4, "count": 10000 } ] });
+    let limits = Limits {
+        max_job_steps: 10_000_000_000,
+        ..Limits::default()
+    };
+    let e = refusal(&spec, &limits);
+    assert_eq!(e.pointer, "/axes");
+    assert_eq!(
+        e.reason,
+        "2.0e7 iterations per point x 10,000 points = 2.0e11 > --max-job-steps 1e10"
+    );
+}
+
+#[test]
+fn step_limits_blame_the_field_that_asked_for_the_steps() {
+    let limits = Limits::default();
+    let duffing = |time: Value, integrator: Value| {
+        json!({ "kind": "simulate", "model": { "type": "duffing" }, "time": time,
+                "integrator": integrator, "sampling": { "count": 100 } })
+    };
+    let rk4 = json!({ "method": "rk4", "step": 0.0628 });
+    // A huge duration is the duration's fault, not the step's.
+    let e = refusal(&duffing(json!({ "duration": 1e15 }), rk4.clone()), &limits);
+    assert_eq!(e.pointer, "/time/duration");
+    assert!(!e.reason.contains("inf"), "{}", e.reason);
+    assert!(e.reason.len() < 200, "{}", e.reason);
+    let e = refusal(
+        &duffing(json!({ "transient": 1e15, "duration": 10 }), rk4),
+        &limits,
+    );
+    assert_eq!(e.pointer, "/time/transient");
+    // A tiny step is the step's.
+    let e = refusal(
+        &duffing(
+            json!({ "duration": 100 }),
+            json!({ "method": "rk4", "step": 1e-9 }),
+        ),
+        &limits,
+    );
+    assert_eq!(e.pointer, "/integrator/step");
+    // Numbers past f64's range are refused, not printed 300 digits long.
+    let e = refusal(
+        &duffing(
+            json!({ "transient": 1e308, "duration": 1e308 }),
+            json!({ "method": "rk4" }),
+        ),
+        &limits,
+    );
+    assert_eq!(e.pointer, "/time/duration");
+    let e = refusal(
+        &duffing(
+            json!({ "duration": 1e300 }),
+            json!({ "method": "rk4", "step": 1e-300 }),
+        ),
+        &limits,
+    );
+    assert!(
+        !e.reason.contains("inf") && e.reason.len() < 200,
+        "{}",
+        e.reason
+    );
+}
+
+#[test]
+fn adaptive_sweeps_stop_at_the_job_budget() {
+    // Dormand-Prince steps are not known in advance: the spec is accepted
+    // and the job fails once its points together pass the limit.
+    let spec = json!({ "kind": "sweep",
+                       "base": { "model": { "type": "duffing" }, "integrator": { "method": "dopri5" },
+                                 "time": { "duration": 2000 }, "sampling": { "count": 100 } },
+                       "axes": [ { "param": "F", "from": 0.3, "to": 0.5, "count": 8 } ] });
+    let limits = Limits {
+        max_job_steps: 5_000,
+        ..Limits::default()
+    };
+    let job = parse(&spec, &limits).expect("accepted");
+    let cancel = CancelToken::new();
+    let outcome = run(
+        &job,
+        RunContext {
+            progress: &crate::control::NoProgress,
+            cancel: &cancel,
+            checkpoint: None,
+        },
+    );
+    match outcome {
+        Err(JobError::Failed { reason }) => {
+            assert!(reason.contains("--max-job-steps 5000"), "{reason}")
+        }
+        other => panic!("expected a budget failure, got {other:?}"),
+    }
+    // The same sweep within its budget runs.
+    let job = parse(&spec, &Limits::default()).expect("accepted");
+    assert!(
+        run(
+            &job,
+            RunContext {
+                progress: &crate::control::NoProgress,
+                cancel: &cancel,
+                checkpoint: None,
+            },
+        )
+        .is_ok()
+    );
+}
+
+#[test]
+fn echoed_client_text_is_bounded() {
+    let long = "k".repeat(100_000);
+    let spec = json!({ "kind": "simulate", "model": { "type": long.clone() } });
+    let e = refusal(&spec, &Limits::default());
+    assert!(e.reason.len() < 300, "{} bytes", e.reason.len());
+    let mut spec = json!({ "kind": "simulate", "model": { "type": "duffing" } });
+    spec[long.as_str()] = json!(1);
+    let e = refusal(&spec, &Limits::default());
+    assert!(e.pointer.len() < 100 && e.reason.len() < 1000, "{e:?}");
+    assert!(e.pointer.starts_with('/'));
+}
