@@ -107,7 +107,8 @@ impl Tokens {
     }
 
     /// A file of hex SHA-256 digests, one per line; blank lines and lines
-    /// starting with `#` are skipped.
+    /// starting with `#` are skipped. A line may be what `sha256sum`
+    /// prints (`HEX  -` or `HEX  file`): only its first field counts.
     pub fn from_file(path: &Path) -> Result<Tokens, TokenError> {
         let name = path.display().to_string();
         let text = std::fs::read_to_string(path).map_err(|e| TokenError::Read(name.clone(), e))?;
@@ -117,7 +118,8 @@ impl Tokens {
             if line.is_empty() || line.starts_with('#') {
                 continue;
             }
-            digests.push(parse_digest(line).ok_or(TokenError::BadDigest {
+            let digest = line.split_whitespace().next().unwrap_or(line);
+            digests.push(parse_digest(digest).ok_or(TokenError::BadDigest {
                 file: name.clone(),
                 line: i + 1,
             })?);
@@ -201,10 +203,18 @@ mod tests {
         assert!(!plain.accepts("gamma") && !plain.accepts(""));
         let dir = tempfile::tempdir().expect("tempdir");
         let file = dir.path().join("tokens");
-        std::fs::write(&file, format!("# ops\n\n{}\n", hex(&sha256(b"gamma")))).expect("write");
+        std::fs::write(
+            &file,
+            format!(
+                "# ops\n\n{}\n{}  -\n",
+                hex(&sha256(b"gamma")),
+                hex(&sha256(b"delta"))
+            ),
+        )
+        .expect("write");
         let hashed = Tokens::from_file(&file).expect("tokens");
-        assert!(hashed.accepts("gamma") && !hashed.accepts("alpha"));
-        assert_eq!(plain.union(hashed).len(), 3);
+        assert!(hashed.accepts("gamma") && hashed.accepts("delta") && !hashed.accepts("alpha"));
+        assert_eq!(plain.union(hashed).len(), 4);
     }
 
     #[test]

@@ -8,6 +8,11 @@
 //! values into checked ones (durations, token hashes, the database's
 //! connect options), so the rest of the server never sees an unchecked
 //! setting and a bad flag fails at start-up with a message, not later.
+//!
+//! Every limit the server enforces is a flag here with its default in the
+//! help text (docs/SECURITY.md lists them with what each protects). Counts
+//! accept scientific notation (`--max-job-steps 1e10`), since that is how
+//! the limits are printed in error messages.
 
 use crate::auth::Tokens;
 use chaoslab_worker::study::Limits;
@@ -60,8 +65,78 @@ pub struct ServeArgs {
     pub cors_origins: Vec<String>,
 
     /// Largest request body in bytes (an analyze upload can be large).
-    #[arg(long, env = "CHAOSLAB_MAX_BODY_BYTES", default_value_t = 64 * 1024 * 1024)]
+    #[arg(long, env = "CHAOSLAB_MAX_BODY_BYTES", default_value_t = 64 * 1024 * 1024, value_parser = whole_number_usize)]
     pub max_body_bytes: usize,
+
+    /// Bytes of request bodies being read and checked at once, over all
+    /// clients; a body that would pass it is refused with 503 and
+    /// Retry-After before it is read. Held results count too while they
+    /// are streamed out.
+    #[arg(long, env = "CHAOSLAB_MAX_INFLIGHT_BODY_BYTES", default_value_t = 256 * 1024 * 1024, value_parser = whole_number_usize)]
+    pub max_inflight_body_bytes: usize,
+
+    /// Seconds a client has to send a request's head (the request line and
+    /// headers), counted from the connection or from the previous response.
+    #[arg(
+        long,
+        env = "CHAOSLAB_HEADER_READ_TIMEOUT_SECONDS",
+        default_value_t = 10.0
+    )]
+    pub header_read_timeout_seconds: f64,
+
+    /// Seconds a client has to send a whole request body once its head has
+    /// arrived (64 MiB at 1.1 MB/s fits in the default).
+    #[arg(
+        long,
+        env = "CHAOSLAB_BODY_READ_TIMEOUT_SECONDS",
+        default_value_t = 60.0
+    )]
+    pub body_read_timeout_seconds: f64,
+
+    /// Seconds an idle kept-alive connection stays open between requests
+    /// (at most the header read timeout, which also runs while it waits).
+    #[arg(
+        long,
+        env = "CHAOSLAB_KEEP_ALIVE_TIMEOUT_SECONDS",
+        default_value_t = 5.0
+    )]
+    pub keep_alive_timeout_seconds: f64,
+
+    /// Connections open at once. Kept below the descriptor limit
+    /// (RLIMIT_NOFILE) with room for the database; a new connection beyond
+    /// it closes the longest-idle one.
+    #[arg(long, env = "CHAOSLAB_MAX_CONNECTIONS", default_value_t = 512, value_parser = whole_number_usize)]
+    pub max_connections: usize,
+
+    /// Seconds SIGTERM gives in-flight requests and running jobs before
+    /// the rest is closed and the jobs are requeued.
+    #[arg(long, env = "CHAOSLAB_SHUTDOWN_GRACE_SECONDS", default_value_t = 10.0)]
+    pub shutdown_grace_seconds: f64,
+
+    /// A Host name (with or without port) served besides localhost,
+    /// 127.0.0.1 and [::1], for a reverse proxy (repeat, or
+    /// comma-separate in the variable). Without tokens only these names are
+    /// served (DNS rebinding); with tokens, giving one turns the check on.
+    #[arg(
+        long = "allowed-host",
+        env = "CHAOSLAB_ALLOWED_HOSTS",
+        value_delimiter = ','
+    )]
+    pub allowed_hosts: Vec<String>,
+
+    /// Request-path computations (a sweep point's portrait, plots, CSV)
+    /// running or waiting at once; more are answered 503 with Retry-After.
+    #[arg(long, env = "CHAOSLAB_MAX_REQUEST_TASKS", value_parser = whole_number_usize)]
+    pub max_request_tasks: Option<usize>,
+
+    /// Bytes of recomputed sweep-point portraits kept in memory.
+    #[arg(long, env = "CHAOSLAB_PORTRAIT_CACHE_BYTES", default_value_t = 64 * 1024 * 1024, value_parser = whole_number_usize)]
+    pub portrait_cache_bytes: usize,
+
+    /// Largest result (uncompressed JSON bytes) drawn as a plot or written
+    /// as CSV; larger ones are served as JSON only.
+    #[arg(long, env = "CHAOSLAB_MAX_RENDER_BYTES", default_value_t = 128 * 1024 * 1024, value_parser = whole_number_usize)]
+    pub max_render_bytes: usize,
 
     /// How long a claimed job stays leased without a heartbeat, in seconds.
     #[arg(long, env = "CHAOSLAB_LEASE_SECONDS", default_value_t = 30.0)]
@@ -98,23 +173,28 @@ pub struct ServeArgs {
     pub worker_idle: bool,
 
     /// Points of one sweep at most.
-    #[arg(long, env = "CHAOSLAB_MAX_SWEEP_POINTS", default_value_t = Limits::default().max_sweep_points)]
+    #[arg(long, env = "CHAOSLAB_MAX_SWEEP_POINTS", default_value_t = Limits::default().max_sweep_points, value_parser = whole_number_usize)]
     pub max_sweep_points: usize,
 
     /// Integration steps of one simulation at most.
-    #[arg(long, env = "CHAOSLAB_MAX_STEPS", default_value_t = Limits::default().max_steps_per_simulation)]
+    #[arg(long, env = "CHAOSLAB_MAX_STEPS", default_value_t = Limits::default().max_steps_per_simulation, value_parser = whole_number)]
     pub max_steps: u64,
 
     /// Samples kept by one simulation at most.
-    #[arg(long, env = "CHAOSLAB_MAX_SAMPLES", default_value_t = Limits::default().max_samples)]
+    #[arg(long, env = "CHAOSLAB_MAX_SAMPLES", default_value_t = Limits::default().max_samples, value_parser = whole_number_usize)]
     pub max_samples: usize,
 
     /// Evaluations (particles x iterations) of one optimisation at most.
-    #[arg(long, env = "CHAOSLAB_MAX_EVALUATIONS", default_value_t = Limits::default().max_evaluations)]
+    #[arg(long, env = "CHAOSLAB_MAX_EVALUATIONS", default_value_t = Limits::default().max_evaluations, value_parser = whole_number_usize)]
     pub max_evaluations: usize,
 
+    /// Steps of one whole job at most (sweep points x steps, swarm
+    /// evaluations x steps; map iterations count as steps).
+    #[arg(long, env = "CHAOSLAB_MAX_JOB_STEPS", default_value_t = Limits::default().max_job_steps, value_parser = whole_number)]
+    pub max_job_steps: u64,
+
     /// Points of one analysis at most.
-    #[arg(long, env = "CHAOSLAB_MAX_ANALYZE_POINTS", default_value_t = Limits::default().max_analyze_points)]
+    #[arg(long, env = "CHAOSLAB_MAX_ANALYZE_POINTS", default_value_t = Limits::default().max_analyze_points, value_parser = whole_number_usize)]
     pub max_analyze_points: usize,
 }
 
@@ -142,6 +222,94 @@ pub enum ConfigError {
     CorsOrigin(String),
     #[error("--max-body-bytes must be at least 1024")]
     BodyLimit,
+    #[error("--max-inflight-body-bytes must be at least --max-body-bytes")]
+    InflightLimit,
+    #[error(
+        "--keep-alive-timeout-seconds must not exceed --header-read-timeout-seconds (the header timer also runs while a connection waits for its next request)"
+    )]
+    KeepAliveLonger,
+    #[error("--{0} must be at least 1")]
+    Zero(&'static str),
+    #[error("--allowed-host {0:?} is not a host name")]
+    AllowedHost(String),
+}
+
+/// Parses a count: digits, or scientific notation naming a whole number
+/// (`10000`, `1e10`, `5.0e7`).
+pub fn whole_number(text: &str) -> Result<u64, String> {
+    let text = text.trim();
+    if let Ok(n) = text.parse::<u64>() {
+        return Ok(n);
+    }
+    match text.parse::<f64>() {
+        Ok(x) if x >= 0.0 && x.fract() == 0.0 && x < 18_446_744_073_709_551_616.0 => Ok(x as u64),
+        _ => Err(format!(
+            "`{text}` is not a whole number (digits, or say 1e10)"
+        )),
+    }
+}
+
+fn whole_number_usize(text: &str) -> Result<usize, String> {
+    whole_number(text).and_then(|n| usize::try_from(n).map_err(|e| e.to_string()))
+}
+
+/// How the HTTP listener treats connections.
+#[derive(Debug, Clone)]
+pub struct HttpLimits {
+    pub header_read_timeout: Duration,
+    pub body_read_timeout: Duration,
+    pub keep_alive_timeout: Duration,
+    pub max_connections: usize,
+    pub shutdown_grace: Duration,
+    /// Host names served (lowercase, without port), when checked at all.
+    pub allowed_hosts: Option<Vec<String>>,
+    pub max_inflight_body_bytes: usize,
+    pub max_request_tasks: usize,
+    pub portrait_cache_bytes: usize,
+    pub max_render_bytes: usize,
+}
+
+/// The Host names every server answers to (loopback).
+pub const LOOPBACK_HOSTS: [&str; 3] = ["localhost", "127.0.0.1", "[::1]"];
+
+/// A Host value's name, lowercase, without its port; `None` when it is not
+/// a host name at all.
+pub fn host_name(value: &str) -> Option<String> {
+    let value = value.trim().to_ascii_lowercase();
+    let name = if let Some(rest) = value.strip_prefix('[') {
+        let end = rest.find(']')?;
+        let after = &rest[end + 1..];
+        if !(after.is_empty() || after.strip_prefix(':').is_some_and(is_port)) {
+            return None;
+        }
+        format!("[{}]", &rest[..end])
+    } else {
+        match value.rsplit_once(':') {
+            Some((name, port)) if is_port(port) => name.to_owned(),
+            Some(_) => return None,
+            None => value,
+        }
+    };
+    let valid = match name.strip_prefix('[').and_then(|n| n.strip_suffix(']')) {
+        Some(address) => {
+            !address.is_empty()
+                && address
+                    .chars()
+                    .all(|c| c.is_ascii_hexdigit() || matches!(c, ':' | '.'))
+        }
+        None => {
+            !name.is_empty()
+                && name.len() <= 255
+                && name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_'))
+        }
+    };
+    valid.then_some(name)
+}
+
+fn is_port(text: &str) -> bool {
+    !text.is_empty() && text.len() <= 5 && text.bytes().all(|b| b.is_ascii_digit())
 }
 
 /// Who may call the API.
@@ -170,6 +338,7 @@ pub struct Config {
     pub worker_nice: i32,
     pub worker_idle: bool,
     pub limits: Limits,
+    pub http: HttpLimits,
 }
 
 fn seconds(value: f64, flag: &'static str) -> Result<Duration, ConfigError> {
@@ -234,6 +403,49 @@ impl Config {
         if args.max_body_bytes < 1024 {
             return Err(ConfigError::BodyLimit);
         }
+        if args.max_inflight_body_bytes < args.max_body_bytes {
+            return Err(ConfigError::InflightLimit);
+        }
+        let header_read_timeout = seconds(
+            args.header_read_timeout_seconds,
+            "header-read-timeout-seconds",
+        )?;
+        let keep_alive_timeout = seconds(
+            args.keep_alive_timeout_seconds,
+            "keep-alive-timeout-seconds",
+        )?;
+        if keep_alive_timeout > header_read_timeout {
+            return Err(ConfigError::KeepAliveLonger);
+        }
+        for (flag, value) in [
+            ("max-connections", args.max_connections),
+            ("max-sweep-points", args.max_sweep_points),
+            ("max-samples", args.max_samples),
+            ("max-evaluations", args.max_evaluations),
+            ("max-analyze-points", args.max_analyze_points),
+            ("max-request-tasks", args.max_request_tasks.unwrap_or(1)),
+        ] {
+            if value == 0 {
+                return Err(ConfigError::Zero(flag));
+            }
+        }
+        for (flag, value) in [
+            ("max-steps", args.max_steps),
+            ("max-job-steps", args.max_job_steps),
+        ] {
+            if value == 0 {
+                return Err(ConfigError::Zero(flag));
+            }
+        }
+        let mut allowed: Vec<String> = Vec::new();
+        for host in args
+            .allowed_hosts
+            .iter()
+            .map(|h| h.trim())
+            .filter(|h| !h.is_empty())
+        {
+            allowed.push(host_name(host).ok_or_else(|| ConfigError::AllowedHost(host.to_owned()))?);
+        }
         let origins: Vec<&str> = args
             .cors_origins
             .iter()
@@ -257,9 +469,35 @@ impl Config {
                     .collect::<Result<_, _>>()?,
             )
         };
+        let cores = std::thread::available_parallelism().map_or(1, NonZeroUsize::get);
         let workers = match args.workers {
             Some(n) => n.get(),
-            None => std::thread::available_parallelism().map_or(1, NonZeroUsize::get),
+            None => cores,
+        };
+        // Without tokens the Host check is what stops DNS rebinding; with
+        // tokens it is on when names are given.
+        let allowed_hosts = if tokens.is_none() || !allowed.is_empty() {
+            allowed.extend(LOOPBACK_HOSTS.iter().map(|h| (*h).to_owned()));
+            Some(allowed)
+        } else {
+            None
+        };
+        let http = HttpLimits {
+            header_read_timeout,
+            body_read_timeout: seconds(
+                args.body_read_timeout_seconds,
+                "body-read-timeout-seconds",
+            )?,
+            keep_alive_timeout,
+            max_connections: args.max_connections,
+            shutdown_grace: seconds(args.shutdown_grace_seconds, "shutdown-grace-seconds")?,
+            allowed_hosts,
+            max_inflight_body_bytes: args.max_inflight_body_bytes,
+            // Two per core: as many running as there are cores, as many
+            // again waiting.
+            max_request_tasks: args.max_request_tasks.unwrap_or(2 * cores),
+            portrait_cache_bytes: args.portrait_cache_bytes,
+            max_render_bytes: args.max_render_bytes,
         };
         Ok(Config {
             bind: args.bind,
@@ -282,8 +520,10 @@ impl Config {
                 max_samples: args.max_samples,
                 max_evaluations: args.max_evaluations,
                 max_analyze_points: args.max_analyze_points,
+                max_job_steps: args.max_job_steps,
                 ..Limits::default()
             },
+            http,
         })
     }
 }
@@ -349,7 +589,19 @@ mod tests {
         let db = dir.path().join("a.db");
         let db = db.to_str().expect("utf-8");
         type Case<'a> = (&'a [&'a str], fn(&ConfigError) -> bool);
-        let cases: [Case<'_>; 5] = [
+        let cases: [Case<'_>; 9] = [
+            (&["--keep-alive-timeout-seconds", "20"], |e| {
+                matches!(e, ConfigError::KeepAliveLonger)
+            }),
+            (&["--max-inflight-body-bytes", "2048"], |e| {
+                matches!(e, ConfigError::InflightLimit)
+            }),
+            (&["--max-job-steps", "0"], |e| {
+                matches!(e, ConfigError::Zero("max-job-steps"))
+            }),
+            (&["--allowed-host", "bad host!"], |e| {
+                matches!(e, ConfigError::AllowedHost(_))
+            }),
             (&["--lease-seconds", "1", "--heartbeat-seconds", "2"], |e| {
                 matches!(e, ConfigError::HeartbeatNotShorter)
             }),
@@ -397,5 +649,48 @@ mod tests {
             Config::from_args(&any, None).expect("valid").cors,
             CorsOrigins::Any
         ));
+    }
+
+    #[test]
+    fn counts_take_scientific_notation_and_hosts_lose_their_port() {
+        assert_eq!(whole_number("10000"), Ok(10_000));
+        assert_eq!(whole_number("1e10"), Ok(10_000_000_000));
+        assert_eq!(whole_number("5.0e7"), Ok(50_000_000));
+        assert!(whole_number("1.5").is_err() && whole_number("-1").is_err());
+        assert!(whole_number("1e30").is_err() && whole_number("inf").is_err());
+        assert_eq!(host_name("LocalHost:8080").as_deref(), Some("localhost"));
+        assert_eq!(host_name("[::1]:8080").as_deref(), Some("[::1]"));
+        assert_eq!(host_name("127.0.0.1").as_deref(), Some("127.0.0.1"));
+        assert_eq!(
+            host_name("lab.example.org").as_deref(),
+            Some("lab.example.org")
+        );
+        assert_eq!(host_name("a:b"), None);
+        assert_eq!(host_name("evil.example:80:80"), None);
+        assert_eq!(host_name(""), None);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let db = dir.path().join("a.db");
+        let db = db.to_str().expect("utf-8");
+        let open = Config::from_args(&args(&["--database", db]), None).expect("valid");
+        let hosts = open.http.allowed_hosts.expect("checked without tokens");
+        assert!(hosts.iter().any(|h| h == "localhost"));
+        let with_tokens = Config::from_args(&args(&["--database", db]), Some("t")).expect("valid");
+        assert!(with_tokens.http.allowed_hosts.is_none());
+        let proxied = Config::from_args(
+            &args(&["--database", db, "--allowed-host", "lab.example:443"]),
+            Some("t"),
+        )
+        .expect("valid");
+        assert!(
+            proxied
+                .http
+                .allowed_hosts
+                .expect("checked")
+                .contains(&"lab.example".to_owned())
+        );
+        let limits = Config::from_args(&args(&["--database", db, "--max-job-steps", "1e9"]), None)
+            .expect("valid")
+            .limits;
+        assert_eq!(limits.max_job_steps, 1_000_000_000);
     }
 }

@@ -143,6 +143,23 @@ pub enum ApiError {
     },
     #[error("unauthorized: {detail}")]
     Unauthorized { detail: &'static str },
+    /// A Host this server does not answer to (DNS rebinding, a wrong
+    /// proxy).
+    #[error("misdirected request for host {host:?}")]
+    Misdirected { host: String },
+    /// A state-changing request a browser could have sent cross-site
+    /// without asking first.
+    #[error("cross-site request refused")]
+    CrossSite,
+    /// The body did not arrive within the body read timeout.
+    #[error("request body too slow")]
+    RequestTimeout { seconds: f64 },
+    /// A bounded resource is full; the client should come back.
+    #[error("busy: {detail}")]
+    Busy {
+        detail: &'static str,
+        retry_after: u32,
+    },
     #[error("shutting down")]
     ShuttingDown,
     #[error("internal error: {0}")]
@@ -168,7 +185,10 @@ impl ApiError {
             ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
             ApiError::Conflict { .. } => StatusCode::CONFLICT,
             ApiError::Unauthorized { .. } => StatusCode::UNAUTHORIZED,
-            ApiError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Misdirected { .. } => StatusCode::MISDIRECTED_REQUEST,
+            ApiError::CrossSite => StatusCode::FORBIDDEN,
+            ApiError::RequestTimeout { .. } => StatusCode::REQUEST_TIMEOUT,
+            ApiError::Busy { .. } | ApiError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -230,6 +250,34 @@ impl ApiError {
             ApiError::Unauthorized { detail } => {
                 Problem::new("unauthorized", "Unauthorized", status, *detail)
             }
+            ApiError::Misdirected { host } => Problem::new(
+                "misdirected-request",
+                "This server does not answer to that host",
+                status,
+                format!(
+                    "Host {:?} is not served here: use localhost, 127.0.0.1 or [::1], or start the server with --allowed-host",
+                    chaoslab_worker::study::error::echo(host)
+                ),
+            ),
+            ApiError::CrossSite => Problem::new(
+                "cross-site-request",
+                "A cross-site request was refused",
+                status,
+                "a POST must carry Content-Type: application/json (an empty body is fine where none is read), \
+                 an Authorization header or an X-Requested-With header",
+            ),
+            ApiError::RequestTimeout { seconds } => Problem::new(
+                "request-timeout",
+                "The request body arrived too slowly",
+                status,
+                format!("the whole body must arrive within {seconds} s of the request's head"),
+            ),
+            ApiError::Busy { detail, .. } => Problem::new(
+                "server-busy",
+                "The server is busy",
+                status,
+                format!("{detail}; retry after the time in Retry-After"),
+            ),
             ApiError::ShuttingDown => Problem::new(
                 "shutting-down",
                 "The server is shutting down",
@@ -265,6 +313,9 @@ impl IntoResponse for ApiError {
             }
             ApiError::ShuttingDown => {
                 headers.insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+            }
+            ApiError::Busy { retry_after, .. } => {
+                headers.insert(header::RETRY_AFTER, HeaderValue::from(retry_after));
             }
             _ => {}
         }

@@ -4,8 +4,9 @@
 //! computation: the `dispatch` module takes claimed jobs to a sized rayon
 //! pool and writes their progress and results back, so a slow or failing
 //! job can never stall a request, and a bad request can never touch a job.
-//! `config` turns flags into checked settings, `serve` wires the pieces
-//! together and shuts them down in order, and `cli` is the command line.
+//! `config` turns flags into checked settings, `listener` accepts and times
+//! out connections, `serve` wires the pieces together and shuts them down
+//! in order, and `cli` is the command line.
 //! `events` carries every job's state changes to the live (SSE) streams,
 //! and `dashboard` is the web page the binary serves at `/`.
 //! Everything CPU-bound comes from chaoslab-worker, which knows nothing of
@@ -21,6 +22,7 @@ pub mod error;
 pub mod events;
 pub mod export;
 pub mod instance;
+pub mod listener;
 pub mod plot;
 pub mod serve;
 pub mod store;

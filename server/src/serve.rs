@@ -8,9 +8,12 @@
 //! listener is bound before the first line is
 //! printed, so `listening on http://ADDR` always carries the real port (a
 //! test or a supervisor can bind port 0 and read it). On SIGTERM or Ctrl-C
-//! the HTTP side stops accepting and drains, then the dispatcher stops
-//! claiming and puts running jobs back in the queue, then the database is
-//! closed: a restart picks up exactly where this process stopped.
+//! the listener stops accepting and gives in-flight requests the grace
+//! period (`--shutdown-grace-seconds`) while, at the same time, the
+//! dispatcher stops claiming, interrupts running jobs and puts them back
+//! in the queue; what is left of either after the grace period is dropped
+//! (a job's lease brings it back), then the database is closed and the
+//! process exits 0: a restart picks up exactly where this process stopped.
 
 use crate::api::{self, AppState};
 use crate::config::Config;
@@ -95,6 +98,7 @@ pub async fn run_with(
             worker_nice: config.worker_nice,
             worker_idle: config.worker_idle,
             limits: config.limits,
+            shutdown_grace: config.http.shutdown_grace,
         },
         executor,
     )
@@ -106,26 +110,26 @@ pub async fn run_with(
         stdout.flush()?;
     }
     tracing::info!(%address, database = %config.database_display, workers = config.workers, "chaoslab serving");
-    let state = AppState {
-        store: store.clone(),
-        dispatcher: dispatcher.clone(),
-        limits: config.limits,
-        max_body_bytes: config.max_body_bytes,
-        jobs: api::cache::JobCache::default(),
-        sse_keep_alive: config.sse_keep_alive,
-    };
+    let state = AppState::new(store.clone(), dispatcher.clone(), &config);
     let app = api::app(state, &config);
     let events = dispatcher.events().clone();
-    axum::serve(listener, app)
-        .with_graceful_shutdown(async move {
-            shutdown.await;
-            // Open event streams would hold the graceful shutdown forever.
-            events.close();
+    let (stopping, stop) = tokio::sync::oneshot::channel::<()>();
+    let http = {
+        let limits = config.http.clone();
+        tokio::spawn(async move {
+            crate::listener::serve(listener, app, &limits, async move {
+                let _ = stop.await;
+            })
+            .await;
         })
-        .await
-        .context("serving HTTP")?;
-    tracing::info!("shutting down: requeueing running jobs");
-    dispatcher.shutdown().await;
+    };
+    shutdown.await;
+    tracing::info!("shutting down: draining requests, requeueing running jobs");
+    // Open event streams would otherwise hold the drain until its deadline.
+    events.close();
+    let _ = stopping.send(());
+    let (drained, ()) = tokio::join!(http, dispatcher.shutdown());
+    drained.context("serving HTTP")?;
     let _ = dispatch_loops.await;
     store.close().await;
     tracing::info!("stopped");

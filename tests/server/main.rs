@@ -9,6 +9,7 @@ mod cancel;
 mod concurrency;
 mod crash;
 mod events;
+mod hardening;
 mod jobs;
 mod openapi;
 mod pictures;

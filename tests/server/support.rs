@@ -87,6 +87,8 @@ pub struct Options {
     pub workers: usize,
     pub args: Vec<String>,
     pub env: Vec<(String, String)>,
+    /// A limit on open descriptors (RLIMIT_NOFILE) for the server.
+    pub nofile: Option<u64>,
 }
 
 impl Default for Options {
@@ -95,6 +97,7 @@ impl Default for Options {
             workers: 2,
             args: Vec::new(),
             env: Vec::new(),
+            nofile: None,
         }
     }
 }
@@ -113,6 +116,11 @@ impl Options {
 
     pub fn env(mut self, key: &str, value: &str) -> Self {
         self.env.push((key.to_owned(), value.to_owned()));
+        self
+    }
+
+    pub fn nofile(mut self, limit: u64) -> Self {
+        self.nofile = Some(limit);
         self
     }
 }
@@ -149,7 +157,20 @@ impl Server {
             .iter()
             .find(|(k, _)| k == "CHAOSLAB_TOKEN")
             .map(|(_, v)| v.split(',').next().unwrap_or_default().to_owned());
-        let mut command = Command::new(binary());
+        // With a descriptor limit, a shell sets it and becomes the server.
+        let mut command = match options.nofile {
+            None => Command::new(binary()),
+            Some(limit) => {
+                let mut shell = Command::new("sh");
+                shell.args([
+                    "-c",
+                    "ulimit -n \"$0\" && exec \"$@\"",
+                    &limit.to_string(),
+                    &binary(),
+                ]);
+                shell
+            }
+        };
         command
             .arg("serve")
             .args(["--bind", "127.0.0.1:0", "--database"])
@@ -198,6 +219,11 @@ impl Server {
         }
     }
 
+    /// The server's process id.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
     pub fn url(&self, path: &str) -> String {
         format!("{}{path}", self.base)
     }
@@ -233,9 +259,11 @@ impl Server {
         response.json().await.expect("JSON")
     }
 
-    /// `POST /v1/jobs/{id}/cancel`, whatever it answers.
+    /// `POST /v1/jobs/{id}/cancel`, whatever it answers. It has no body,
+    /// but says it is JSON, as every POST must (see `api::guard`).
     pub async fn cancel(&self, id: &str) -> reqwest::Response {
         self.request(reqwest::Method::POST, &format!("/v1/jobs/{id}/cancel"))
+            .header("content-type", "application/json")
             .send()
             .await
             .expect("request sent")

@@ -9,9 +9,11 @@
 //! path keeps its validators and gzip. A CSV table is derived from the
 //! result alone, so its ETag is the result's SHA-256 with the table, and a
 //! conditional request never reads the blob; writing the table is CPU work
-//! on a blocking thread.
+//! on the request pool (`compute`), for results up to `--max-render-bytes`,
+//! with an estimate of its memory reserved against the budget.
 
 use super::AppState;
+use super::compute::compute;
 use super::extract::{ApiPath, ApiQuery};
 use super::jobs::{self, StoredOrNotModified, job_id, stored_result};
 use super::media;
@@ -98,22 +100,26 @@ async fn csv_result(
     headers: &HeaderMap,
 ) -> Result<Response, ApiError> {
     let id = job_id(raw)?;
-    let (stored, mut out) = match stored_result(&state, &id, headers, None, |_, sha| {
-        etag_of(format!("csv\n{sha}\n{}", table.map_or("default", CsvTable::name)).as_bytes())
-    })
-    .await?
-    {
-        StoredOrNotModified::Stored { result, headers } => (result, headers),
-        StoredOrNotModified::NotModified(response) => return Ok(response),
-    };
+    let (stored, mut out, reservation) =
+        match stored_result(&state, &id, headers, None, |_, sha| {
+            etag_of(format!("csv\n{sha}\n{}", table.map_or("default", CsvTable::name)).as_bytes())
+        })
+        .await?
+        {
+            StoredOrNotModified::Stored {
+                result,
+                headers,
+                reservation,
+            } => (result, headers, reservation),
+            StoredOrNotModified::NotModified(response) => return Ok(response),
+        };
+    let rendering = jobs::reserve_for_rendering(&state, &stored).await?;
     let task_id = id.clone();
-    let (text, name) = tokio::task::spawn_blocking(move || {
-        let json = stored
-            .decode()
-            .map_err(|e| ApiError::Internal(format!("decoding job {task_id}'s result: {e}")))?;
-        let value: serde_json::Value = serde_json::from_slice(&json)
+    let (text, name) = compute(&state, "writing CSV", move |_| {
+        let _held = (reservation, rendering);
+        let reader = std::io::BufReader::new(stored.into_reader());
+        let value: serde_json::Value = serde_json::from_reader(reader)
             .map_err(|e| ApiError::Internal(format!("job {task_id}'s result: {e}")))?;
-        drop(json);
         let name = match table {
             Some(t) => t,
             None => export::tables(&value)
@@ -123,10 +129,9 @@ async fn csv_result(
                 .unwrap_or(CsvTable::Portrait),
         };
         let text = export::to_csv(&value, table).map_err(|e| export_error(&task_id, e))?;
-        Ok::<_, ApiError>((text, name))
+        Ok((text, name))
     })
-    .await
-    .map_err(|e| ApiError::Internal(format!("export task: {e}")))??;
+    .await?;
     out.insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static(export::CONTENT_TYPE),

@@ -6,19 +6,55 @@
 //! string of the wrong shape still gets `application/problem+json`. The
 //! JSON body is handed on as bytes, not parsed: the submit handler parses
 //! and validates it off the async threads and stores the bytes as sent.
+//!
+//! The body is read here rather than by axum's `Bytes`: its size is
+//! checked from `Content-Length` and reserved against the memory budget
+//! before the first byte is read (503 when the budget is full), and it is
+//! gathered into one buffer of that size as it arrives, where collecting
+//! chunks and joining them held the body twice. A body that misses the
+//! body read deadline gets 408.
 
 use super::AppState;
+use super::budget::Reservation;
 use crate::error::ApiError;
-use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
 use axum::extract::{FromRequest, FromRequestParts, Path, Query, Request};
 use axum::http::header;
 use axum::http::request::Parts;
+use futures_util::StreamExt;
 use serde::de::DeserializeOwned;
 
-/// A body sent as `application/json` (or a `+json` type), not yet parsed.
+/// A body sent as `application/json` (or a `+json` type), not yet parsed,
+/// with its share of the memory budget (held until it is dropped).
 #[derive(Debug)]
-pub struct JsonBody(pub Bytes);
+pub struct JsonBody {
+    pub bytes: Vec<u8>,
+    pub reservation: Reservation,
+}
+
+/// What a body without `Content-Length` reserves before its first byte.
+const UNKNOWN_LENGTH_RESERVE: usize = 64 * 1024;
+
+/// Seconds a client is asked to wait when the memory budget is full.
+pub const BUSY_RETRY_SECONDS: u32 = 2;
+
+fn busy() -> ApiError {
+    ApiError::Busy {
+        detail: "the server is reading and checking as many request bodies as its memory budget allows",
+        retry_after: BUSY_RETRY_SECONDS,
+    }
+}
+
+/// Whether a body read failed on the body read deadline.
+fn timed_out(error: &axum::Error) -> bool {
+    let mut source: Option<&(dyn std::error::Error + 'static)> = Some(error);
+    while let Some(e) = source {
+        if e.is::<tower_http::timeout::TimeoutError>() {
+            return true;
+        }
+        source = e.source();
+    }
+    false
+}
 
 /// Whether a Content-Type names JSON.
 pub fn is_json(content_type: &str) -> bool {
@@ -46,21 +82,50 @@ impl FromRequest<AppState> for JsonBody {
                 expected: "application/json",
             });
         }
-        let bytes = Bytes::from_request(request, state)
-            .await
-            .map_err(|e| match e {
-                BytesRejection::FailedToBufferBody(ref inner)
-                    if inner.status() == axum::http::StatusCode::PAYLOAD_TOO_LARGE =>
-                {
-                    ApiError::PayloadTooLarge {
-                        limit: state.max_body_bytes,
+        let limit = state.max_body_bytes;
+        let declared = match request.headers().get(header::CONTENT_LENGTH) {
+            None => None,
+            Some(value) => Some(
+                value
+                    .to_str()
+                    .ok()
+                    .and_then(|v| v.trim().parse::<u64>().ok())
+                    .ok_or_else(|| ApiError::BadRequest("Content-Length is not a number".into()))?,
+            ),
+        };
+        if declared.is_some_and(|n| n > limit as u64) {
+            return Err(ApiError::PayloadTooLarge { limit });
+        }
+        let declared = declared.map(|n| n as usize);
+        let mut reservation = state
+            .budget
+            .try_reserve(declared.unwrap_or(UNKNOWN_LENGTH_RESERVE))
+            .ok_or_else(busy)?;
+        let mut bytes = Vec::with_capacity(declared.unwrap_or(0));
+        let mut stream = request.into_body().into_data_stream();
+        while let Some(chunk) = stream.next().await {
+            let chunk = chunk.map_err(|e| {
+                if timed_out(&e) {
+                    ApiError::RequestTimeout {
+                        seconds: state.body_read_timeout.as_secs_f64(),
                     }
-                }
-                other => {
-                    ApiError::BadRequest(format!("cannot read the body: {}", other.body_text()))
+                } else {
+                    ApiError::BadRequest(format!("cannot read the body: {e}"))
                 }
             })?;
-        Ok(JsonBody(bytes))
+            let length = bytes.len() + chunk.len();
+            if length > limit {
+                return Err(ApiError::PayloadTooLarge { limit });
+            }
+            if length > reservation.bytes() {
+                let want = length.max(2 * reservation.bytes()).min(limit);
+                if !reservation.grow_to(&state.budget, want) {
+                    return Err(busy());
+                }
+            }
+            bytes.extend_from_slice(&chunk);
+        }
+        Ok(JsonBody { bytes, reservation })
     }
 }
 

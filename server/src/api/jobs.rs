@@ -1,17 +1,28 @@
 //! `/v1/jobs`: submit, list, inspect, cancel and delete jobs, and read
 //! their results and portraits.
 //!
-//! A submission is checked completely with the worker's own `study::parse`
-//! before anything is stored, so the queue only ever holds specs that run;
-//! the parse (and the JSON parse before it, and the spec hash) are CPU work
-//! on a blocking thread, since an analyze upload may be tens of megabytes.
-//! The spec is stored as the bytes that were sent. Its content hash is the
-//! SHA-256 of a canonical rendering (object keys sorted at every level,
-//! whatever order the client used), which is what `reuse=true` and
+//! A submission is checked completely with the worker's own
+//! `study::parse_json` before anything is stored, so the queue only ever
+//! holds specs that run; the parse (straight from the text into typed
+//! buffers) and the spec hash are CPU work on a blocking thread, since an
+//! analyze upload may be tens of megabytes, and the body's share of the
+//! memory budget is held until the job is stored. The spec is stored as
+//! the bytes that were sent. Its content hash is the SHA-256 of a
+//! canonical rendering (object keys sorted at every level, whatever order
+//! the client used; see `canonical`), which is what `reuse=true` and
 //! `spec_hash=` match on.
+//!
+//! A result is streamed: a gzip-stored result is sent as stored to a
+//! client that takes gzip, or decompressed chunk by chunk for one that
+//! does not, never decoded whole; the stored bytes count against the
+//! memory budget while they are held. A sweep point's portrait is
+//! recomputed on the request pool (cancelled if the client leaves) and
+//! then kept in the portrait cache.
 
 use super::AppState;
+use super::budget::Reservation;
 use super::cache::Rendered;
+use super::compute::compute;
 use super::extract::{ApiPath, ApiQuery, JsonBody};
 use super::resource::{JobResource, etag_of, not_modified, quoted, retry_after};
 use crate::error::ApiError;
@@ -23,12 +34,15 @@ use axum::body::{Body, Bytes};
 use axum::extract::State;
 use axum::http::{HeaderMap, HeaderName, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use chaoslab_worker::control::{CancelToken, NoProgress};
+use chaoslab_worker::control::NoProgress;
 use chaoslab_worker::study::simulate::Portrait;
 use chaoslab_worker::study::{self, Job, JobKind, Limits};
+use futures_util::StreamExt;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
+use std::io::Read;
 use std::sync::Arc;
+use std::time::Duration;
 
 /// Jobs per page unless asked otherwise, and at most.
 pub const DEFAULT_PAGE_SIZE: u32 = 50;
@@ -37,44 +51,10 @@ pub const MAX_PAGE_SIZE: u32 = 1000;
 /// The header that makes a submission idempotent.
 pub static IDEMPOTENCY_KEY: HeaderName = HeaderName::from_static("idempotency-key");
 
-/// Writes `value` with object keys sorted at every level.
-pub fn write_canonical(value: &Value, out: &mut Vec<u8>) {
-    match value {
-        Value::Object(map) => {
-            let mut entries: Vec<(&String, &Value)> = map.iter().collect();
-            entries.sort_by(|a, b| a.0.cmp(b.0));
-            out.push(b'{');
-            for (i, (key, v)) in entries.into_iter().enumerate() {
-                if i > 0 {
-                    out.push(b',');
-                }
-                let _ = serde_json::to_writer(&mut *out, key);
-                out.push(b':');
-                write_canonical(v, out);
-            }
-            out.push(b'}');
-        }
-        Value::Array(items) => {
-            out.push(b'[');
-            for (i, v) in items.iter().enumerate() {
-                if i > 0 {
-                    out.push(b',');
-                }
-                write_canonical(v, out);
-            }
-            out.push(b']');
-        }
-        scalar => {
-            let _ = serde_json::to_writer(&mut *out, scalar);
-        }
-    }
-}
-
 /// SHA-256 (hex) of a spec's canonical JSON.
 pub fn spec_hash(value: &Value) -> String {
-    let mut canonical = Vec::new();
-    write_canonical(value, &mut canonical);
-    crate::auth::hex(&crate::auth::sha256(&canonical))
+    let json = serde_json::to_vec(value).unwrap_or_default();
+    super::canonical::spec_hash_json(&json).unwrap_or_default()
 }
 
 /// A checked submission.
@@ -85,44 +65,42 @@ struct Checked {
     total: u64,
 }
 
-/// Bodies up to this size are checked on the async thread; larger ones,
-/// and every sweep (whose points are all parsed), on a blocking thread.
+/// Bodies up to this size are checked on the async thread (unless they
+/// are sweeps, whose points are all planned); larger ones on a blocking
+/// thread.
 const INLINE_CHECK_BYTES: usize = 16 * 1024;
 
-fn parse_body(body: &[u8]) -> Result<Value, ApiError> {
-    serde_json::from_slice(body).map_err(|e| ApiError::MalformedJson(e.to_string()))
-}
-
-fn check_spec(body: Bytes, value: Value, limits: &Limits) -> Result<Checked, ApiError> {
-    let job: Job = study::parse(&value, limits).map_err(ApiError::InvalidSpec)?;
-    let hash = spec_hash(&value);
-    drop(value);
-    let spec =
-        String::from_utf8(body.to_vec()).map_err(|e| ApiError::MalformedJson(e.to_string()))?;
+fn check_spec(body: Vec<u8>, limits: &Limits) -> Result<Checked, ApiError> {
+    let job: Job = study::parse_json(&body, limits).map_err(|e| match e {
+        study::ParseError::Malformed(detail) => ApiError::MalformedJson(detail),
+        study::ParseError::Invalid(e) => ApiError::InvalidSpec(e),
+    })?;
+    let hash = super::canonical::spec_hash_json(&body)
+        .map_err(|e| ApiError::MalformedJson(e.to_string()))?;
+    let (kind, total) = (job.kind(), job.work_units());
+    drop(job);
+    let spec = String::from_utf8(body).map_err(|e| ApiError::MalformedJson(e.to_string()))?;
     Ok(Checked {
         spec,
         hash,
-        kind: job.kind(),
-        total: job.work_units(),
+        kind,
+        total,
     })
 }
 
-async fn check_submission(body: Bytes, limits: Limits) -> Result<Checked, ApiError> {
-    if body.len() <= INLINE_CHECK_BYTES {
-        let value = parse_body(&body)?;
-        if study::kind_of(&value).is_ok_and(|k| k != JobKind::Sweep) {
-            return check_spec(body, value, &limits);
-        }
-        return tokio::task::spawn_blocking(move || check_spec(body, value, &limits))
-            .await
-            .map_err(|e| ApiError::Internal(format!("validation task: {e}")))?;
+/// Whether a small body names a sweep (read without building anything).
+fn names_a_sweep(body: &[u8]) -> bool {
+    serde_json::from_slice::<study::wire::KindField>(body)
+        .is_ok_and(|k| k == study::wire::KindField::Named("sweep".into()))
+}
+
+async fn check_submission(body: Vec<u8>, limits: Limits) -> Result<Checked, ApiError> {
+    if body.len() <= INLINE_CHECK_BYTES && !names_a_sweep(&body) {
+        return check_spec(body, &limits);
     }
-    tokio::task::spawn_blocking(move || {
-        let value = parse_body(&body)?;
-        check_spec(body, value, &limits)
-    })
-    .await
-    .map_err(|e| ApiError::Internal(format!("validation task: {e}")))?
+    tokio::task::spawn_blocking(move || check_spec(body, &limits))
+        .await
+        .map_err(|e| ApiError::Internal(format!("validation task: {e}")))?
 }
 
 pub(crate) fn job_id(raw: &str) -> Result<String, ApiError> {
@@ -198,7 +176,7 @@ pub async fn submit(
     State(state): State<AppState>,
     headers: HeaderMap,
     ApiQuery(query): ApiQuery<SubmitQuery>,
-    JsonBody(body): JsonBody,
+    body: JsonBody,
 ) -> Result<Response, ApiError> {
     let key = match headers.get(&IDEMPOTENCY_KEY) {
         None => None,
@@ -218,6 +196,10 @@ pub async fn submit(
             )
         }
     };
+    let JsonBody {
+        bytes: body,
+        reservation,
+    } = body;
     let checked = check_submission(body, state.limits).await?;
     if query.reuse
         && let Some(row) = state.store.find_succeeded(&checked.hash).await?
@@ -232,7 +214,9 @@ pub async fn submit(
         idempotency_key: key,
         progress_total: i64::try_from(checked.total).unwrap_or(i64::MAX),
     };
-    match state.store.insert_job(new, now_micros()).await? {
+    let inserted = state.store.insert_job(new, now_micros()).await?;
+    drop(reservation);
+    match inserted {
         Insertion::Created(row) => {
             state
                 .dispatcher
@@ -431,6 +415,7 @@ pub async fn delete(
     match state.store.delete_job(&id).await? {
         Deletion::Deleted => {
             state.jobs.remove(&id);
+            state.portraits.remove_job(&id);
             Ok(StatusCode::NO_CONTENT.into_response())
         }
         Deletion::NotFinished => Err(ApiError::Conflict {
@@ -469,12 +454,113 @@ pub(crate) async fn succeeded(state: &AppState, id: &str) -> Result<JobRow, ApiE
 
 /// A succeeded job's stored result, or the 304 that saved reading it.
 pub(crate) enum StoredOrNotModified {
-    /// The result, and the response headers so far.
+    /// The result, the response headers so far, and the result's share of
+    /// the memory budget (to be held as long as the bytes are).
     Stored {
         result: StoredResult,
         headers: HeaderMap,
+        reservation: Reservation,
     },
     NotModified(Response),
+}
+
+/// How long a result read waits for room in the memory budget.
+pub const RESULT_WAIT: Duration = Duration::from_secs(10);
+
+/// Chunks a result is streamed in.
+const CHUNK: usize = 256 * 1024;
+
+fn budget_full() -> ApiError {
+    ApiError::Busy {
+        detail: "the server holds as many results as its memory budget allows",
+        retry_after: super::extract::BUSY_RETRY_SECONDS,
+    }
+}
+
+/// Reserves `bytes` of the memory budget for a result, waiting a little.
+pub(crate) async fn reserve_for_result(
+    state: &AppState,
+    bytes: usize,
+) -> Result<Reservation, ApiError> {
+    state
+        .budget
+        .reserve_within(bytes, RESULT_WAIT)
+        .await
+        .ok_or_else(budget_full)
+}
+
+/// What a result read into a `serde_json::Value` (to draw or tabulate)
+/// holds at its peak, per byte of its JSON.
+const RENDER_BYTES_PER_BYTE: usize = 3;
+
+/// Refuses to draw or tabulate a result over `--max-render-bytes`, and
+/// reserves the memory doing so will take.
+pub(crate) async fn reserve_for_rendering(
+    state: &AppState,
+    stored: &StoredResult,
+) -> Result<Reservation, ApiError> {
+    let size = usize::try_from(stored.size).unwrap_or(usize::MAX);
+    if size > state.max_render_bytes {
+        return Err(ApiError::Unprocessable {
+            slug: "result-too-large",
+            title: "The result is too large to draw or tabulate",
+            detail: format!(
+                "the result is {size} bytes of JSON, over this server's --max-render-bytes {}; download it as JSON",
+                state.max_render_bytes
+            ),
+        });
+    }
+    reserve_for_result(state, size.saturating_mul(RENDER_BYTES_PER_BYTE)).await
+}
+
+/// A body streamed from bytes in memory, holding `reservation` until the
+/// last chunk is sent or the client has gone.
+fn held_body(data: Vec<u8>, reservation: Reservation) -> Body {
+    let data = Bytes::from(data);
+    let len = data.len();
+    let chunks = (0..len).step_by(CHUNK).map(move |start| {
+        Ok::<_, std::convert::Infallible>(data.slice(start..(start + CHUNK).min(len)))
+    });
+    Body::from_stream(futures_util::stream::iter(chunks).map(move |chunk| {
+        let _held = &reservation;
+        chunk
+    }))
+}
+
+/// A body that decompresses a stored result chunk by chunk on a blocking
+/// thread; dropping the body (the client went away) stops the thread.
+fn decoded_body(id: String, stored: StoredResult, reservation: Reservation) -> Body {
+    let (tx, rx) = tokio::sync::mpsc::channel::<std::io::Result<Bytes>>(2);
+    tokio::task::spawn_blocking(move || {
+        let _held = reservation;
+        let mut reader = stored.into_reader();
+        loop {
+            let mut chunk = vec![0; CHUNK];
+            let mut filled = 0;
+            while filled < CHUNK {
+                match reader.read(&mut chunk[filled..]) {
+                    Ok(0) => break,
+                    Ok(n) => filled += n,
+                    Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                    Err(e) => {
+                        tracing::error!(job = %id, error = %e, "decoding a stored result");
+                        let _ = tx.blocking_send(Err(e));
+                        return;
+                    }
+                }
+            }
+            if filled == 0 {
+                return;
+            }
+            chunk.truncate(filled);
+            if tx.blocking_send(Ok(Bytes::from(chunk))).is_err() {
+                return;
+            }
+        }
+    });
+    Body::from_stream(futures_util::stream::unfold(rx, |mut rx| async move {
+        rx.recv().await.map(|chunk| (chunk, rx))
+    }))
 }
 
 /// The shared start of every representation of a result (JSON, CSV, a
@@ -508,12 +594,23 @@ pub(crate) async fn stored_result(
         ));
     }
     headers.insert(header::ETAG, etag);
+    let stored_bytes = state
+        .store
+        .result_stored_bytes(id)
+        .await?
+        .ok_or_else(|| ApiError::Internal(format!("job {id}'s result vanished")))?;
+    let reservation =
+        reserve_for_result(state, usize::try_from(stored_bytes).unwrap_or(usize::MAX)).await?;
     let result = state
         .store
         .result(id)
         .await?
         .ok_or_else(|| ApiError::Internal(format!("job {id}'s result vanished")))?;
-    Ok(StoredOrNotModified::Stored { result, headers })
+    Ok(StoredOrNotModified::Stored {
+        result,
+        headers,
+        reservation,
+    })
 }
 
 fn accepts_gzip(headers: &HeaderMap) -> bool {
@@ -541,7 +638,7 @@ pub async fn result(
 ) -> Result<Response, ApiError> {
     let id = job_id(&id)?;
     let gzip = |encoding| encoding == Encoding::Gzip && accepts_gzip(&headers);
-    let (stored, mut out) = match stored_result(
+    let (stored, mut out, reservation) = match stored_result(
         &state,
         &id,
         &headers,
@@ -556,23 +653,28 @@ pub async fn result(
     )
     .await?
     {
-        StoredOrNotModified::Stored { result, headers } => (result, headers),
+        StoredOrNotModified::Stored {
+            result,
+            headers,
+            reservation,
+        } => (result, headers, reservation),
         StoredOrNotModified::NotModified(response) => return Ok(response),
     };
-    let body = if gzip(stored.encoding) {
+    let (length, body) = if gzip(stored.encoding) {
         out.insert(header::CONTENT_ENCODING, HeaderValue::from_static("gzip"));
-        stored.data
+        (stored.data.len(), held_body(stored.data, reservation))
+    } else if stored.encoding == Encoding::Identity {
+        (stored.data.len(), held_body(stored.data, reservation))
     } else {
-        tokio::task::spawn_blocking(move || stored.decode())
-            .await
-            .map_err(|e| ApiError::Internal(format!("decoding task: {e}")))?
-            .map_err(|e| ApiError::Internal(format!("decoding job {id}'s result: {e}")))?
+        let size = usize::try_from(stored.size).unwrap_or(0);
+        (size, decoded_body(id, stored, reservation))
     };
     out.insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static("application/json"),
     );
-    Ok((StatusCode::OK, out, Body::from(body)).into_response())
+    out.insert(header::CONTENT_LENGTH, HeaderValue::from(length));
+    Ok((StatusCode::OK, out, body).into_response())
 }
 
 #[derive(Debug, Deserialize)]
@@ -607,13 +709,13 @@ struct PortraitOut {
 }
 
 /// Every `stride`-th point, with the stride that keeps at most `max`.
-pub fn decimate(points: Vec<Vec<f64>>, max: Option<usize>) -> (usize, Vec<Vec<f64>>) {
+pub fn decimate(points: &[Vec<f64>], max: Option<usize>) -> (usize, Vec<Vec<f64>>) {
     match max {
         Some(max) if max > 0 && points.len() > max => {
             let stride = points.len().div_ceil(max);
-            (stride, points.into_iter().step_by(stride).collect())
+            (stride, points.iter().step_by(stride).cloned().collect())
         }
-        _ => (1, points),
+        _ => (1, points.to_vec()),
     }
 }
 
@@ -649,41 +751,60 @@ pub async fn portrait(
                 row.progress_total
             )));
         }
-        sweep_point_portrait(&state, &id, index).await?
+        // The row was read above and the result's hash is read now, so a
+        // job deleted or recomputed elsewhere is never served from memory.
+        let (_, _, sha) =
+            state.store.result_meta(&id).await?.ok_or_else(|| {
+                ApiError::Internal(format!("job {id} succeeded without a result"))
+            })?;
+        match state.portraits.get(&id, &sha, index) {
+            Some(portrait) => portrait,
+            None => {
+                let portrait = Arc::new(sweep_point_portrait(&state, &id, index).await?);
+                state.portraits.insert(&id, &sha, index, portrait.clone());
+                portrait
+            }
+        }
     } else {
         if params.point.is_some() {
             return Err(ApiError::BadRequest(
                 "`point` applies to sweep jobs only".into(),
             ));
         }
+        let stored_bytes = state.store.result_stored_bytes(&id).await?.unwrap_or(0);
+        let reservation =
+            reserve_for_result(&state, usize::try_from(stored_bytes).unwrap_or(usize::MAX)).await?;
         let stored =
             state.store.result(&id).await?.ok_or_else(|| {
                 ApiError::Internal(format!("job {id} succeeded without a result"))
             })?;
-        let carrier = tokio::task::spawn_blocking(move || {
-            let json = stored.decode().map_err(|e| e.to_string())?;
-            serde_json::from_slice::<PortraitCarrier>(&json).map_err(|e| e.to_string())
+        let task_id = id.clone();
+        let carrier = compute(&state, "reading a portrait", move |_| {
+            let _held = reservation;
+            let reader = std::io::BufReader::new(stored.into_reader());
+            serde_json::from_reader::<_, PortraitCarrier>(reader)
+                .map_err(|e| ApiError::Internal(format!("reading job {task_id}'s result: {e}")))
         })
-        .await
-        .map_err(|e| ApiError::Internal(format!("portrait task: {e}")))?
-        .map_err(|e| ApiError::Internal(format!("reading job {id}'s result: {e}")))?;
-        carrier
-            .portrait
-            .or(carrier.best.map(|b| b.portrait))
-            .ok_or_else(|| {
-                no_portrait(
-                    "this analysis was given its points directly; it has no portrait of its own"
-                        .into(),
-                )
-            })?
+        .await?;
+        Arc::new(
+            carrier
+                .portrait
+                .or(carrier.best.map(|b| b.portrait))
+                .ok_or_else(|| {
+                    no_portrait(
+                        "this analysis was given its points directly; it has no portrait of its own"
+                            .into(),
+                    )
+                })?,
+        )
     };
     let total_points = portrait.points.len();
-    let (stride, points) = decimate(portrait.points, params.max_points);
+    let (stride, points) = decimate(&portrait.points, params.max_points);
     let out = PortraitOut {
         job_id: id,
         point: params.point,
-        axes: portrait.axes,
-        units: portrait.units,
+        axes: portrait.axes.clone(),
+        units: portrait.units.clone(),
         total_points,
         stride,
         points,
@@ -692,7 +813,7 @@ pub async fn portrait(
 }
 
 /// Recomputes one sweep point's simulation (deterministic: the portrait
-/// the sweep scored) on the request-driven CPU pool.
+/// the sweep scored) on the request pool; a client that leaves cancels it.
 async fn sweep_point_portrait(
     state: &AppState,
     id: &str,
@@ -704,28 +825,33 @@ async fn sweep_point_portrait(
         .await?
         .ok_or_else(|| ApiError::JobNotFound { id: id.to_owned() })?;
     let limits = state.limits;
-    state
-        .dispatcher
-        .run_cpu(move || -> Result<Portrait, ApiError> {
-            let value: Value = serde_json::from_str(&spec)
-                .map_err(|e| ApiError::Internal(format!("stored spec: {e}")))?;
-            let Ok(Job::Sweep(plan)) = study::parse(&value, &limits) else {
-                return Err(ApiError::Internal(
-                    "the stored sweep no longer parses".into(),
-                ));
-            };
-            let point = plan.points.get(index).ok_or_else(|| {
-                ApiError::BadRequest(format!(
-                    "point must be below {} for this sweep",
-                    plan.points.len()
-                ))
-            })?;
-            study::simulate::evaluate(&point.plan, &CancelToken::new(), &NoProgress)
-                .map(|(_, portrait, _)| portrait)
-                .map_err(|e| no_portrait(format!("point {index} failed: {e}")))
-        })
-        .await
-        .ok_or_else(|| ApiError::Internal("recomputing a sweep point panicked".into()))?
+    let task_id = id.to_owned();
+    compute(state, "recomputing a sweep point", move |cancel| {
+        let started = std::time::Instant::now();
+        let Ok(Job::Sweep(plan)) = study::parse_json(spec.as_bytes(), &limits) else {
+            return Err(ApiError::Internal(
+                "the stored sweep no longer parses".into(),
+            ));
+        };
+        drop(spec);
+        let point = plan.points.get(index).ok_or_else(|| {
+            ApiError::BadRequest(format!(
+                "point must be below {} for this sweep",
+                plan.points.len()
+            ))
+        })?;
+        let outcome = study::simulate::evaluate(&point.plan, cancel, &NoProgress);
+        match outcome {
+            Ok((_, portrait, _)) => Ok(portrait),
+            Err(e) if e.is_cancelled() => {
+                tracing::info!(job = %task_id, point = index, after_s = started.elapsed().as_secs_f64(),
+                    "portrait recomputation cancelled: the client went away");
+                Err(ApiError::Internal("cancelled".into()))
+            }
+            Err(e) => Err(no_portrait(format!("point {index} failed: {e}"))),
+        }
+    })
+    .await
 }
 
 #[cfg(test)]
@@ -746,10 +872,13 @@ mod tests {
         let c = json!({"kind": "analyze", "points": [[1, 2], [3, 5]], "scale": "raw"});
         assert_ne!(spec_hash(&a), spec_hash(&c));
         let mut canonical = Vec::new();
-        write_canonical(
-            &json!({"b": {"d": 1, "c": [true, null]}, "a": "x"}),
+        super::super::canonical::write_canonical(
+            json!({"b": {"d": 1, "c": [true, null]}, "a": "x"})
+                .to_string()
+                .as_bytes(),
             &mut canonical,
-        );
+        )
+        .expect("canonical");
         assert_eq!(
             String::from_utf8(canonical).expect("utf-8"),
             r#"{"a":"x","b":{"c":[true,null],"d":1}}"#
@@ -774,12 +903,12 @@ mod tests {
     #[test]
     fn decimation_is_an_even_stride() {
         let points: Vec<Vec<f64>> = (0..10).map(|i| vec![f64::from(i)]).collect();
-        assert_eq!(decimate(points.clone(), None), (1, points.clone()));
-        assert_eq!(decimate(points.clone(), Some(20)).1.len(), 10);
-        let (stride, kept) = decimate(points.clone(), Some(4));
+        assert_eq!(decimate(&points, None), (1, points.clone()));
+        assert_eq!(decimate(&points, Some(20)).1.len(), 10);
+        let (stride, kept) = decimate(&points, Some(4));
         assert_eq!(stride, 3);
         assert_eq!(kept, vec![vec![0.0], vec![3.0], vec![6.0], vec![9.0]]);
-        assert_eq!(decimate(points, Some(1)).1, vec![vec![0.0]]);
+        assert_eq!(decimate(&points, Some(1)).1, vec![vec![0.0]]);
     }
 
     #[test]

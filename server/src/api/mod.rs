@@ -5,15 +5,22 @@
 //! document, so a route cannot be added, renamed or dropped without the
 //! document following. [`app`] wraps the routes in the cross-cutting
 //! layers, outermost first: request tracing, the task-local request path
-//! that problems report as `instance`, CORS (so preflights never need a
-//! token), bearer authentication, and the body limit. Fallbacks for unknown
-//! paths and methods answer with problems too, so every error a client can
-//! receive has the same shape.
+//! that problems report as `instance`, the Host and cross-site checks
+//! (`guard`), CORS (so preflights never need a token), bearer
+//! authentication, the body read deadline and the body limit. Fallbacks
+//! for unknown paths and methods answer with problems too, so every error
+//! a client can receive has the same shape. Requests share two bounded
+//! resources: the memory budget for bodies and held results (`budget`) and
+//! the request-path CPU pool (`compute`).
 
+pub mod budget;
 pub mod cache;
+pub mod canonical;
+pub mod compute;
 pub mod events;
 pub mod export;
 pub mod extract;
+pub mod guard;
 pub mod jobs;
 pub mod media;
 pub mod models;
@@ -34,6 +41,7 @@ use axum::routing::{MethodRouter, delete, get, post};
 use chaoslab_worker::study::Limits;
 use serde::Serialize;
 use tower_http::cors::{AllowOrigin, CorsLayer};
+use tower_http::timeout::RequestBodyDeadlineLayer;
 use tower_http::trace::{DefaultMakeSpan, DefaultOnResponse, TraceLayer};
 use tracing::Level;
 
@@ -48,6 +56,36 @@ pub struct AppState {
     pub jobs: cache::JobCache,
     /// How often an idle event stream sends a keep-alive comment.
     pub sse_keep_alive: std::time::Duration,
+    /// Bytes of bodies and held results requests may hold at once.
+    pub budget: budget::MemoryBudget,
+    /// The request-path CPU pool's slots.
+    pub tasks: compute::RequestTasks,
+    /// Recomputed sweep-point portraits.
+    pub portraits: cache::PortraitCache,
+    /// Largest result drawn or written as CSV.
+    pub max_render_bytes: usize,
+    /// How long a body may take to arrive.
+    pub body_read_timeout: std::time::Duration,
+}
+
+impl AppState {
+    /// The state for a server with `config`, around its store and
+    /// dispatcher.
+    pub fn new(store: Store, dispatcher: Dispatcher, config: &Config) -> AppState {
+        AppState {
+            store,
+            dispatcher,
+            limits: config.limits,
+            max_body_bytes: config.max_body_bytes,
+            jobs: cache::JobCache::default(),
+            sse_keep_alive: config.sse_keep_alive,
+            budget: budget::MemoryBudget::new(config.http.max_inflight_body_bytes),
+            tasks: compute::RequestTasks::new(config.http.max_request_tasks),
+            portraits: cache::PortraitCache::new(config.http.portrait_cache_bytes),
+            max_render_bytes: config.http.max_render_bytes,
+            body_read_timeout: config.http.body_read_timeout,
+        }
+    }
 }
 
 /// Every route: method, path (axum syntax, as in OpenAPI), handler.
@@ -124,6 +162,7 @@ fn cors(origins: &CorsOrigins) -> Option<CorsLayer> {
                 header::AUTHORIZATION,
                 header::CONTENT_TYPE,
                 header::IF_NONE_MATCH,
+                HeaderName::from_static(guard::REQUESTED_WITH),
                 HeaderName::from_static("idempotency-key"),
                 HeaderName::from_static("last-event-id"),
             ])
@@ -146,7 +185,8 @@ pub fn app(state: AppState, config: &Config) -> Router {
     let mut router = router
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
-        .layer(DefaultBodyLimit::max(config.max_body_bytes));
+        .layer(DefaultBodyLimit::max(config.max_body_bytes))
+        .layer(RequestBodyDeadlineLayer::new(config.http.body_read_timeout));
     if let Some(tokens) = &config.tokens {
         router = router.layer(axum::middleware::from_fn_with_state(
             tokens.clone(),
@@ -156,7 +196,9 @@ pub fn app(state: AppState, config: &Config) -> Router {
     if let Some(cors) = cors(&config.cors) {
         router = router.layer(cors);
     }
+    let hosts = guard::Hosts(config.http.allowed_hosts.clone().map(std::sync::Arc::new));
     router
+        .layer(axum::middleware::from_fn_with_state(hosts, guard::check))
         .layer(axum::middleware::from_fn(scope_instance))
         // Every request gets a span and a response event at DEBUG: an
         // access log at INFO cost about 40 % of the submission rate in the

@@ -4,15 +4,17 @@
 //! its ETag is the result's SHA-256 combined with the canonical query, and
 //! a conditional request is answered from the result's metadata alone,
 //! without reading the blob or drawing anything. Drawing is CPU work (a
-//! large PNG takes a while): it runs on a blocking thread, never on the
-//! async workers, and at most [`RENDERS`] at once, so a burst of requests
-//! queues instead of spawning a thread (and a frame buffer) each. The query
+//! large PNG takes a while): it runs on the bounded request pool
+//! (`compute`), never on the async workers, for results up to
+//! `--max-render-bytes`, so a burst of requests gets 503 instead of
+//! piling up threads and frame buffers. The query
 //! is checked before the job is looked up, so a malformed request is a 400
 //! whatever state the job is in; a result that cannot be drawn as asked
 //! (a kind it lacks, a sweep point out of range) is a 422 naming what it
 //! has.
 
 use super::AppState;
+use super::compute::compute;
 use super::extract::{ApiPath, ApiQuery};
 use super::jobs::{StoredOrNotModified, job_id, stored_result};
 use super::media;
@@ -23,12 +25,6 @@ use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
-use tokio::sync::Semaphore;
-
-/// Plots drawn at once, at most.
-pub const RENDERS: usize = 4;
-
-static RENDERING: Semaphore = Semaphore::const_new(RENDERS);
 
 /// The content security policy of a served SVG: it may style itself and
 /// do nothing else, even when opened on its own.
@@ -158,31 +154,30 @@ pub async fn plot(
 ) -> Result<Response, ApiError> {
     let id = job_id(&id)?;
     let request = request(params, &headers)?;
-    let (stored, mut out) = match stored_result(&state, &id, &headers, Some("accept"), |_, sha| {
-        etag_of(format!("plot\n{sha}\n{}", canonical(&request)).as_bytes())
-    })
-    .await?
-    {
-        StoredOrNotModified::Stored { result, headers } => (result, headers),
-        StoredOrNotModified::NotModified(response) => return Ok(response),
-    };
-    let _permit = RENDERING
-        .acquire()
-        .await
-        .map_err(|e| ApiError::Internal(format!("plot queue: {e}")))?;
+    let (stored, mut out, reservation) =
+        match stored_result(&state, &id, &headers, Some("accept"), |_, sha| {
+            etag_of(format!("plot\n{sha}\n{}", canonical(&request)).as_bytes())
+        })
+        .await?
+        {
+            StoredOrNotModified::Stored {
+                result,
+                headers,
+                reservation,
+            } => (result, headers, reservation),
+            StoredOrNotModified::NotModified(response) => return Ok(response),
+        };
+    let rendering = super::jobs::reserve_for_rendering(&state, &stored).await?;
     let task_id = id.clone();
     let task_request = request.clone();
-    let drawn = tokio::task::spawn_blocking(move || {
-        let json = stored
-            .decode()
-            .map_err(|e| ApiError::Internal(format!("decoding job {task_id}'s result: {e}")))?;
-        let value: serde_json::Value = serde_json::from_slice(&json)
+    let drawn = compute(&state, "drawing a plot", move |_| {
+        let _held = (reservation, rendering);
+        let reader = std::io::BufReader::new(stored.into_reader());
+        let value: serde_json::Value = serde_json::from_reader(reader)
             .map_err(|e| ApiError::Internal(format!("job {task_id}'s result: {e}")))?;
-        drop(json);
         plot::render(&value, &task_request).map_err(|e| plot_error(&task_id, e))
     })
-    .await
-    .map_err(|e| ApiError::Internal(format!("plot task: {e}")))??;
+    .await?;
     let name = request.kind.map_or("plot", PlotKind::name);
     let disposition = format!(
         "inline; filename=\"{id}-{name}.{}\"",

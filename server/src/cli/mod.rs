@@ -24,7 +24,7 @@ pub enum Command {
     /// The uniformity L of a point file: JSON on stdout.
     Uniformity(uniformity::UniformityArgs),
     /// The HTTP job server with embedded workers and an SQLite queue.
-    Serve(serve::ServeArgs),
+    Serve(Box<serve::ServeArgs>),
     /// Run one job locally: the result JSON on stdout, progress on stderr.
     Run(run::RunArgs),
 }
@@ -58,7 +58,7 @@ impl CliError {
 pub fn run(cli: Cli) -> Result<(), CliError> {
     match cli.command {
         Command::Uniformity(args) => uniformity::run(&args, &mut std::io::stdout().lock())?,
-        Command::Serve(args) => serve::run(args)?,
+        Command::Serve(args) => serve::run(*args)?,
         Command::Run(args) => run::run(&args)?,
     }
     Ok(())

@@ -40,11 +40,8 @@ pub enum RunError {
         path: String,
         source: std::io::Error,
     },
-    #[error("{path} is not JSON: {source}")]
-    Json {
-        path: String,
-        source: serde_json::Error,
-    },
+    #[error("{path} is not JSON: {detail}")]
+    Json { path: String, detail: String },
     #[error("invalid spec: {0}")]
     Invalid(#[from] study::SpecError),
     #[error("the job failed: {reason}")]
@@ -114,25 +111,28 @@ impl Progress for Silent {
     fn report(&self, _done: u64, _total: u64) {}
 }
 
-fn read_spec(path: &PathBuf) -> Result<serde_json::Value, RunError> {
+/// Reads and checks the spec, straight from its text as the server does.
+fn read_job(path: &PathBuf) -> Result<study::Job, RunError> {
     let name = path.display().to_string();
-    let mut text = String::new();
+    let mut text = Vec::new();
     let read = if name == "-" {
-        std::io::stdin().read_to_string(&mut text).map(|_| ())
+        std::io::stdin().read_to_end(&mut text).map(|_| ())
     } else {
-        std::fs::read_to_string(path).map(|t| text = t)
+        std::fs::read(path).map(|t| text = t)
     };
     read.map_err(|source| RunError::Read {
         path: name.clone(),
         source,
     })?;
-    serde_json::from_str(&text).map_err(|source| RunError::Json { path: name, source })
+    study::parse_json(&text, &Limits::default()).map_err(|e| match e {
+        study::ParseError::Malformed(detail) => RunError::Json { path: name, detail },
+        study::ParseError::Invalid(e) => RunError::Invalid(e),
+    })
 }
 
 /// Runs the job and prints its result.
 pub fn run(args: &RunArgs) -> Result<(), RunError> {
-    let spec = read_spec(&args.spec)?;
-    let job = study::parse(&spec, &Limits::default())?;
+    let job = read_job(&args.spec)?;
     let cancel = CancelToken::new();
     let on_interrupt = cancel.clone();
     // A second handler cannot be installed in the same process (tests call

@@ -433,7 +433,11 @@ function updateJob(job) {
 async function cancelJob(id) {
   const issued = stamp();
   try {
-    const job = merge(await apiJson(`/v1/jobs/${id}/cancel`, { method: 'POST' }), issued);
+    // A POST must say it is not a cross-site form (the server's rule).
+    const job = merge(await apiJson(`/v1/jobs/${id}/cancel`, {
+      method: 'POST',
+      headers: { 'X-Requested-With': 'chaoslab-dashboard' },
+    }), issued);
     updateJob(job);
   } catch (error) {
     if (!(error instanceof Unauthorized)) refreshJob(id);

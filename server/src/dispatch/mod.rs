@@ -60,7 +60,7 @@ use tokio::task::JoinHandle;
 pub const PROGRESS_WRITE_INTERVAL: Duration = Duration::from_millis(250);
 
 /// How long shutdown waits for interrupted jobs before leaving them to
-/// their leases.
+/// their leases, unless configured (`--shutdown-grace-seconds`).
 pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 
 /// Runs one checked job: the seam where tests put a job that panics.
@@ -92,6 +92,8 @@ pub struct DispatchConfig {
     /// value only: a client is waiting on it).
     pub worker_idle: bool,
     pub limits: Limits,
+    /// How long shutdown waits for interrupted jobs to stop.
+    pub shutdown_grace: Duration,
 }
 
 /// A job running in this process.
@@ -306,6 +308,28 @@ impl Dispatcher {
         rx.await.ok()?.ok()
     }
 
+    /// [`run_cpu`](Self::run_cpu) for work that can stop early: `f` gets a
+    /// cancel token that fires when the returned future is dropped (the
+    /// client went away), so abandoned work ends within its next check.
+    pub async fn run_cpu_cancellable<T, F>(&self, f: F) -> Option<T>
+    where
+        T: Send + 'static,
+        F: FnOnce(&CancelToken) -> T + Send + 'static,
+    {
+        /// Fires the token unless the work finished first.
+        struct CancelOnDrop(CancelToken);
+        impl Drop for CancelOnDrop {
+            fn drop(&mut self) {
+                self.0.cancel();
+            }
+        }
+        let cancel = CancelOnDrop(CancelToken::new());
+        let token = cancel.0.clone();
+        let result = self.run_cpu(move || f(&token)).await;
+        drop(cancel);
+        result
+    }
+
     /// Stops claiming, interrupts running jobs and requeues them, and
     /// flushes pending progress.
     pub async fn shutdown(&self) {
@@ -319,7 +343,8 @@ impl Dispatcher {
             }
         }
         let all = u32::try_from(inner.config.workers).unwrap_or(u32::MAX);
-        match tokio::time::timeout(SHUTDOWN_GRACE, inner.slots.acquire_many(all)).await {
+        match tokio::time::timeout(inner.config.shutdown_grace, inner.slots.acquire_many(all)).await
+        {
             Ok(_) => {}
             Err(_) => tracing::warn!(
                 running = self.running(),
@@ -717,11 +742,12 @@ async fn execute(
     let limits = inner.config.limits;
     let executor = inner.executor.clone();
     let (tx, rx) = oneshot::channel();
+    let spec = claimed.spec;
     pool.spawn(move || {
         let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
             run_on_worker(
                 &*executor,
-                &claimed.spec,
+                spec,
                 &limits,
                 &sink,
                 &cancel,
@@ -739,21 +765,21 @@ async fn execute(
 
 fn run_on_worker(
     executor: &dyn Executor,
-    spec: &str,
+    spec: String,
     limits: &Limits,
     sink: &ProgressSink,
     cancel: &CancelToken,
     checkpoint: Option<&StoreCheckpoint>,
 ) -> Outcome {
-    let value: serde_json::Value = match serde_json::from_str(spec) {
-        Ok(v) => v,
-        Err(e) => return Outcome::Internal(format!("stored spec is not JSON: {e}")),
-    };
-    let job = match study::parse(&value, limits) {
+    let job = match study::parse_json(spec.as_bytes(), limits) {
         Ok(job) => job,
-        Err(e) => return Outcome::Invalid(e),
+        Err(study::ParseError::Invalid(e)) => return Outcome::Invalid(e),
+        Err(study::ParseError::Malformed(e)) => {
+            return Outcome::Internal(format!("stored spec is not JSON: {e}"));
+        }
     };
-    drop(value);
+    // An analyze spec can be tens of megabytes: not held while it runs.
+    drop(spec);
     let limited = RateLimited::new(sink, PROGRESS_WRITE_INTERVAL);
     let context = RunContext {
         progress: &limited,

@@ -25,6 +25,7 @@ fn config(workers: usize, max_attempts: u32) -> DispatchConfig {
         worker_nice: 10,
         worker_idle: false,
         limits: Limits::default(),
+        shutdown_grace: SHUTDOWN_GRACE,
     }
 }
 

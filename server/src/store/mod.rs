@@ -654,6 +654,17 @@ impl Store {
         )
     }
 
+    /// Bytes the result's blob takes as stored (compressed or not), read
+    /// without the blob: what holding it to stream it out will cost.
+    pub async fn result_stored_bytes(&self, id: &str) -> Result<Option<i64>, StoreError> {
+        Ok(
+            sqlx::query_scalar("SELECT length(data) FROM results WHERE job_id = ?")
+                .bind(id)
+                .fetch_optional(&self.reader)
+                .await?,
+        )
+    }
+
     pub async fn result(&self, id: &str) -> Result<Option<StoredResult>, StoreError> {
         Ok(
             sqlx::query_as("SELECT encoding, size, sha256, data FROM results WHERE job_id = ?")
@@ -665,18 +676,38 @@ impl Store {
 
     /// Claims the oldest queued job for a new attempt leased until
     /// `lease_until`.
+    ///
+    /// The spec is read by a SELECT of its own: SQLite buffers every value
+    /// a RETURNING clause names, so returning a 60 MB spec from the UPDATE
+    /// held it three more times over.
     pub async fn claim(&self, now: i64, lease_until: i64) -> Result<Option<Claimed>, StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let claimed: Option<Claimed> = sqlx::query_as(
+        let claimed: Option<(String, String, i64, i64)> = sqlx::query_as(
             "UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = ?1, \
                  heartbeat_at = ?1, lease_expires_at = ?2 \
              WHERE id = (SELECT id FROM jobs WHERE status = 'queued' ORDER BY created_at, id LIMIT 1) \
-             RETURNING id, kind, spec, attempts, progress_total",
+             RETURNING id, kind, attempts, progress_total",
         )
         .bind(now)
         .bind(lease_until)
         .fetch_optional(&mut *tx)
         .await?;
+        let claimed = match claimed {
+            None => None,
+            Some((id, kind, attempts, progress_total)) => {
+                let spec: String = sqlx::query_scalar("SELECT spec FROM jobs WHERE id = ?")
+                    .bind(&id)
+                    .fetch_one(&mut *tx)
+                    .await?;
+                Some(Claimed {
+                    id,
+                    kind,
+                    spec,
+                    attempts,
+                    progress_total,
+                })
+            }
+        };
         tx.commit().await?;
         Ok(claimed)
     }

@@ -57,6 +57,15 @@ impl StoredResult {
         })
     }
 
+    /// The uncompressed JSON as a reader, decompressed as it is read (so a
+    /// large result is never held decoded whole).
+    pub fn into_reader(self) -> Box<dyn Read + Send> {
+        match self.encoding {
+            Encoding::Identity => Box::new(std::io::Cursor::new(self.data)),
+            Encoding::Gzip => Box::new(GzDecoder::new(std::io::Cursor::new(self.data))),
+        }
+    }
+
     /// The uncompressed JSON.
     pub fn decode(self) -> std::io::Result<Vec<u8>> {
         match self.encoding {
@@ -94,6 +103,13 @@ mod tests {
             stored.sha256,
             crate::auth::hex(&crate::auth::sha256(&large))
         );
+        let mut streamed = Vec::new();
+        stored
+            .clone()
+            .into_reader()
+            .read_to_end(&mut streamed)
+            .expect("reads");
+        assert_eq!(streamed, large);
         assert_eq!(stored.decode().expect("decodes"), large);
     }
 }
