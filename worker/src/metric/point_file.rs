@@ -93,6 +93,10 @@ pub fn parse_points(bytes: &[u8]) -> Result<PointSet, PointFileError> {
     let Some((dimension, _)) = shape else {
         return Err(PointFileError::Empty);
     };
+    // A header alone is no points either (found by the point_file fuzzer).
+    if coords.is_empty() {
+        return Err(PointFileError::Empty);
+    }
     // Rows are complete and every value is finite: this cannot fail.
     PointSet::new(dimension, coords).map_err(|_| PointFileError::Empty)
 }
@@ -196,6 +200,9 @@ mod tests {
             "a half-numeric first row is an error, not a header"
         );
         assert_eq!(parse("# nothing\n\n"), Err(PointFileError::Empty));
+        // Fuzzer regression: a header row with no data was an empty set.
+        assert_eq!(parse("1e999 L1, two\n"), Err(PointFileError::Empty));
+        assert_eq!(parse("x,y\n"), Err(PointFileError::Empty));
         assert_eq!(
             parse_points(b"1 2\n\xff\n"),
             Err(PointFileError::Encoding { line: 2 })

@@ -80,6 +80,14 @@ pub enum MetricError {
     /// A resolution that is negative, NaN or infinite.
     #[error("the resolution must be a finite, non-negative number, got {value}")]
     InvalidResolution { value: f64 },
+    /// L itself is past the largest double (a box astronomically thin on
+    /// one axis for the spread on the others): refused rather than reported
+    /// as infinity, which JSON cannot carry.
+    #[error(
+        "L is too large to represent: the box is far thinner on some axis than the points are \
+         spread on the others (try \"scale\": \"unit\")"
+    )]
+    Unrepresentable,
 }
 
 /// k points of dimension n, stored row-major. Every coordinate is finite.
@@ -326,6 +334,9 @@ pub fn uniformity_with(
     } else {
         sum_of_powers(m, &prepared.extents)
     };
+    if !l.is_finite() {
+        return Err(MetricError::Unrepresentable);
+    }
     Ok(Uniformity {
         l,
         points: points.len(),

@@ -191,3 +191,66 @@ fn norm_does_not_overflow() {
     assert_eq!(norm(&[0.0, 0.0]), 0.0);
     assert!((norm(&[3e300, 4e300]) - 5e300).abs() <= 1e285);
 }
+
+#[test]
+fn an_l_past_the_largest_double_is_refused_not_infinite() {
+    // Found by the uniformity fuzzer: 4-D, one axis 1e-320 thick and
+    // another spread over 1e154, raw units.
+    let coords = vec![
+        1.0000003278255463,
+        1.1383e-320,
+        8.079e-320,
+        8.079e-320,
+        8.079e-320,
+        8.079e-320,
+        8.079e-320,
+        8.079e-320,
+        8.079e-320,
+        8.079e-320,
+        8.079e-320,
+        8.079e-320,
+        8.079e-320,
+        8.079e-320,
+        8.079e-320,
+        6.953355807915794e-309,
+        5.29462817e-315,
+        5.29462817e-315,
+        5.29462817e-315,
+        5.29462817e-315,
+        5.29462817e-315,
+        5.29462817e-315,
+        5.37751863e-315,
+        3.0517578125e-05,
+        0.5,
+        0.5,
+        0.5,
+        0.5,
+        0.5,
+        0.5,
+        0.5,
+        0.5,
+        0.5,
+        0.5,
+        0.5,
+        0.5,
+        0.5,
+        0.5,
+        -2.6815615859885194e+154,
+        -2.681561585988557e+154,
+    ];
+    let points = PointSet::new(4, coords).expect("finite");
+    let raw = UniformityOptions::default();
+    assert_eq!(uniformity(&points, &raw), Err(MetricError::Unrepresentable));
+    assert_eq!(
+        uniformity_brute_force(&points, &raw),
+        Err(MetricError::Unrepresentable)
+    );
+    let unit = UniformityOptions {
+        scale: AxisScale::Unit,
+        ..UniformityOptions::default()
+    };
+    let l = uniformity(&points, &unit)
+        .expect("unit-free L is representable")
+        .l;
+    assert!(l.is_finite() && l >= 0.0, "{l}");
+}
