@@ -193,6 +193,10 @@ pub struct ServeArgs {
     #[arg(long, env = "CHAOSLAB_MAX_JOB_STEPS", default_value_t = Limits::default().max_job_steps, value_parser = whole_number)]
     pub max_job_steps: u64,
 
+    /// Bifurcation values a sweep keeps per point at most.
+    #[arg(long, env = "CHAOSLAB_MAX_BIFURCATION_POINTS", default_value_t = Limits::default().max_bifurcation_points, value_parser = whole_number_usize)]
+    pub max_bifurcation_points: usize,
+
     /// Points of one analysis at most.
     #[arg(long, env = "CHAOSLAB_MAX_ANALYZE_POINTS", default_value_t = Limits::default().max_analyze_points, value_parser = whole_number_usize)]
     pub max_analyze_points: usize,
@@ -521,7 +525,7 @@ impl Config {
                 max_evaluations: args.max_evaluations,
                 max_analyze_points: args.max_analyze_points,
                 max_job_steps: args.max_job_steps,
-                ..Limits::default()
+                max_bifurcation_points: args.max_bifurcation_points,
             },
             http,
         })
