@@ -280,8 +280,10 @@ async fn sigterm_with_a_half_sent_request_exits_within_the_grace_and_requeues() 
         matches!(job["status"].as_str(), Some("queued" | "running")),
         "{job}"
     );
-    assert_eq!(
-        job["attempts"], 0,
+    // Requeued with its attempt given back: at most the new server's own
+    // claim counts (2 would mean the interruption was counted).
+    assert!(
+        job["attempts"].as_i64().is_some_and(|a| a <= 1),
         "the interruption spent no attempt: {job}"
     );
 }
@@ -352,16 +354,21 @@ async fn upload_peaks_kib(bytes: usize, uploads: usize) -> (u64, u64, usize) {
     (queued, ran, body.len())
 }
 
+/// Bodies above glibc's largest mmap threshold (32 MiB), as the issue's
+/// 60 MB ones are: smaller buffers go to per-thread arenas that keep what
+/// is freed, which measures the allocator rather than the server.
+const UPLOAD_BYTES: usize = 36 << 20;
+
 #[tokio::test]
 async fn uploads_cost_a_few_times_their_size_in_memory() {
-    let (one, one_ran, body) = upload_peaks_kib(16 << 20, 1).await;
+    let (one, one_ran, body) = upload_peaks_kib(UPLOAD_BYTES, 1).await;
     let body_kib = body as u64 / 1024;
     eprintln!("one upload of {body_kib} KiB: peak RSS +{one} KiB queued, +{one_ran} KiB run");
     assert!(
         one <= 5 * body_kib,
         "one upload: +{one} KiB for a {body_kib} KiB body"
     );
-    let (three, three_ran, _) = upload_peaks_kib(16 << 20, 3).await;
+    let (three, three_ran, _) = upload_peaks_kib(UPLOAD_BYTES, 3).await;
     eprintln!(
         "three uploads of {body_kib} KiB: peak RSS +{three} KiB queued, +{three_ran} KiB run"
     );
@@ -434,14 +441,16 @@ async fn a_dropped_portrait_request_stops_and_a_full_pool_says_so() {
     let path = format!("/v1/jobs/{id}/portrait?point=0&max_points=100");
     // One request recomputes the point; the pool (one slot) is then full.
     let first = server.request(reqwest::Method::GET, &path).send();
+    let sent = Instant::now();
     let first = tokio::spawn(first);
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    // Time for it to reach the pool, even on a loaded machine.
+    tokio::time::sleep(Duration::from_secs(1)).await;
     let busy = server.get(&format!("/v1/jobs/{id}/portrait?point=1")).await;
     assert!(busy.headers().contains_key("retry-after"));
     assert_problem(busy, 503, "server-busy").await;
     // The client of the first gives up: its computation stops.
     first.abort();
-    let dropped = Instant::now();
+    let since_sent = sent.elapsed().as_secs_f64();
     tokio::time::sleep(Duration::from_secs(1)).await;
     let cpu = cpu_seconds(pid);
     tokio::time::sleep(Duration::from_secs(1)).await;
@@ -461,11 +470,8 @@ async fn a_dropped_portrait_request_stops_and_a_full_pool_says_so() {
         .and_then(|s| s.split_whitespace().next())
         .and_then(|s| s.parse().ok())
         .expect("after_s");
-    // Started about 0.3 s before the drop, stopped within a second of it.
-    assert!(
-        after < 0.3 + dropped.elapsed().as_secs_f64().min(1.0) + 1.0,
-        "{cancelled}"
-    );
+    // It started after it was sent and stopped within a second of the drop.
+    assert!(after < since_sent + 1.0, "{cancelled}");
     // The portrait is still there for a client that waits, and is then
     // kept: the second answer is the same.
     let full = server.get_json(&path).await;
@@ -575,4 +581,25 @@ async fn sha256sum_output_is_a_valid_token_file() {
         .await
         .expect("sent");
     assert_eq!(ok.status(), 200);
+}
+
+#[tokio::test]
+async fn tables_and_plots_of_a_result_over_the_render_limit_are_refused() {
+    let server = Server::start(Options::default().arg("--max-render-bytes", "1024")).await;
+    let id = server.submit(&crate::jobs::tiny_logistic(3.9)).await;
+    assert_eq!(
+        server.finish(&id, Duration::from_secs(30)).await["status"],
+        "succeeded"
+    );
+    let started = Instant::now();
+    let csv = server
+        .get(&format!("/v1/jobs/{id}/result?format=csv"))
+        .await;
+    assert_problem(csv, 422, "result-too-large").await;
+    let plot = server.get(&format!("/v1/jobs/{id}/plot?format=svg")).await;
+    assert_problem(plot, 422, "result-too-large").await;
+    assert!(started.elapsed() < Duration::from_secs(1));
+    // The JSON itself is still served, in full.
+    let json: Value = server.get_json(&format!("/v1/jobs/{id}/result")).await;
+    assert_eq!(json["kind"], "simulate");
 }
