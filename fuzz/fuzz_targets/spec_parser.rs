@@ -48,7 +48,10 @@ fuzz_target!(|data: &[u8]| {
                     e.pointer
                 );
                 assert!(!e.reason.is_empty(), "no reason at {}", e.pointer);
-                assert!(e.pointer.len() < 2048 && e.reason.len() < 2048, "an error echoes too much");
+                assert!(
+                    e.pointer.len() < 2048 && e.reason.len() < 2048,
+                    "an error echoes too much"
+                );
             }
         }
     }

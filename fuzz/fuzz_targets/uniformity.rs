@@ -43,7 +43,8 @@ fuzz_target!(|data: &[u8]| {
     match uniformity(&points, &options) {
         Ok(u) => {
             assert!(u.l.is_finite() && u.l >= 0.0, "L = {}", u.l);
-            let oracle = uniformity_brute_force(&points, &options).expect("the oracle agrees it is valid");
+            let oracle =
+                uniformity_brute_force(&points, &options).expect("the oracle agrees it is valid");
             let tolerance = 1e-9 * oracle.l.abs().max(u.l.abs()) + 1e-300;
             assert!(
                 (u.l - oracle.l).abs() <= tolerance,
