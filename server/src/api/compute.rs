@@ -3,8 +3,10 @@
 //!
 //! The work runs on the dispatcher's request pool (rayon, never a tokio
 //! thread). At most `--max-request-tasks` run or wait there at once; one
-//! more is answered 503 with `Retry-After` at once instead of queueing
-//! without bound behind work whose clients may long be gone. The slot is
+//! more waits at most [`SLOT_WAIT`] for a slot (a dashboard asks for a
+//! few figures at once) and is then answered 503 with `Retry-After`,
+//! instead of queueing without bound behind work whose clients may long
+//! be gone. The slot is
 //! held by the work itself, so it is only free again once the work has
 //! stopped, and the work's cancel token fires when the request's future is
 //! dropped (the client hung up): a simulation notices within its next
@@ -18,6 +20,9 @@ use tokio::sync::Semaphore;
 
 /// Seconds a client is asked to wait when the pool is full.
 pub const RETRY_AFTER_SECONDS: u32 = 2;
+
+/// How long a request waits for a free slot before it is answered 503.
+pub const SLOT_WAIT: std::time::Duration = std::time::Duration::from_secs(1);
 
 /// The slots of the pool (cheap to clone).
 #[derive(Debug, Clone)]
@@ -45,15 +50,14 @@ where
     T: Send + 'static,
     F: FnOnce(&CancelToken) -> Result<T, ApiError> + Send + 'static,
 {
-    let slot = state
-        .tasks
-        .slots
-        .clone()
-        .try_acquire_owned()
-        .map_err(|_| ApiError::Busy {
-            detail: "every slot for request-path computations (portraits, plots, CSV) is taken",
-            retry_after: RETRY_AFTER_SECONDS,
-        })?;
+    let busy = || ApiError::Busy {
+        detail: "every slot for request-path computations (portraits, plots, CSV) is taken",
+        retry_after: RETRY_AFTER_SECONDS,
+    };
+    let slot = tokio::time::timeout(SLOT_WAIT, state.tasks.slots.clone().acquire_owned())
+        .await
+        .map_err(|_| busy())?
+        .map_err(|_| busy())?;
     state
         .dispatcher
         .run_cpu_cancellable(move |cancel| {

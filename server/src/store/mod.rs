@@ -320,20 +320,45 @@ struct InsertRequest {
 /// transaction ran goes into the next one, so a burst of clients costs one
 /// commit per batch instead of one per job. Each request still gets its
 /// own outcome; a failed transaction fails (and stores) none of its batch.
+/// Spec bytes one insert transaction takes at most (a larger spec goes
+/// alone): SQLite copies every value bound to a statement at once, so three
+/// 60 MB analyze uploads in one multi-row INSERT held all three twice more.
+const INSERT_BATCH_BYTES: usize = 8 * 1024 * 1024;
+
 async fn run_inserts(writer: SqlitePool, mut rx: mpsc::Receiver<InsertRequest>) {
-    let mut batch = Vec::with_capacity(INSERT_BATCH);
-    while rx.recv_many(&mut batch, INSERT_BATCH).await > 0 {
-        match insert_batch(&writer, &batch).await {
-            Ok(outcomes) => {
-                for (request, outcome) in batch.drain(..).zip(outcomes) {
-                    let _ = request.reply.send(Ok(outcome));
+    let mut received = Vec::with_capacity(INSERT_BATCH);
+    while rx.recv_many(&mut received, INSERT_BATCH).await > 0 {
+        let mut pending: std::collections::VecDeque<InsertRequest> = received.drain(..).collect();
+        while !pending.is_empty() {
+            let mut batch = Vec::new();
+            let mut bytes = 0;
+            while let Some(next) = pending.front() {
+                let size = next.job.spec.len();
+                if !batch.is_empty() && bytes + size > INSERT_BATCH_BYTES {
+                    break;
+                }
+                bytes += size;
+                if let Some(request) = pending.pop_front() {
+                    batch.push(request);
                 }
             }
-            Err(e) => {
-                let message = e.to_string();
-                for request in batch.drain(..) {
-                    let _ = request.reply.send(Err(StoreError::Batch(message.clone())));
-                }
+            write_batch(&writer, batch).await;
+        }
+    }
+}
+
+/// Writes one batch and answers each of its requests.
+async fn write_batch(writer: &SqlitePool, mut batch: Vec<InsertRequest>) {
+    match insert_batch(writer, &batch).await {
+        Ok(outcomes) => {
+            for (request, outcome) in batch.drain(..).zip(outcomes) {
+                let _ = request.reply.send(Ok(outcome));
+            }
+        }
+        Err(e) => {
+            let message = e.to_string();
+            for request in batch.drain(..) {
+                let _ = request.reply.send(Err(StoreError::Batch(message.clone())));
             }
         }
     }
