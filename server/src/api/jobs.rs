@@ -477,6 +477,14 @@ fn budget_full() -> ApiError {
     }
 }
 
+/// What reading a stored result of `stored_bytes` holds at its peak: SQLite
+/// assembles the blob in its own buffer while sqlx copies it out.
+fn held_while_read(stored_bytes: i64) -> usize {
+    usize::try_from(stored_bytes)
+        .unwrap_or(usize::MAX)
+        .saturating_mul(2)
+}
+
 /// Reserves `bytes` of the memory budget for a result, waiting a little.
 pub(crate) async fn reserve_for_result(
     state: &AppState,
@@ -599,8 +607,7 @@ pub(crate) async fn stored_result(
         .result_stored_bytes(id)
         .await?
         .ok_or_else(|| ApiError::Internal(format!("job {id}'s result vanished")))?;
-    let reservation =
-        reserve_for_result(state, usize::try_from(stored_bytes).unwrap_or(usize::MAX)).await?;
+    let reservation = reserve_for_result(state, held_while_read(stored_bytes)).await?;
     let result = state
         .store
         .result(id)
