@@ -162,13 +162,20 @@ pub enum ApiError {
     },
     #[error("shutting down")]
     ShuttingDown,
+    /// The database cannot be reached for now (restarting, overloaded).
+    #[error("database unavailable: {0}")]
+    Unavailable(String),
     #[error("internal error: {0}")]
     Internal(String),
 }
 
 impl From<crate::store::StoreError> for ApiError {
     fn from(e: crate::store::StoreError) -> Self {
-        ApiError::Internal(e.to_string())
+        if e.is_unavailable() {
+            ApiError::Unavailable(e.to_string())
+        } else {
+            ApiError::Internal(e.to_string())
+        }
     }
 }
 
@@ -188,7 +195,9 @@ impl ApiError {
             ApiError::Misdirected { .. } => StatusCode::MISDIRECTED_REQUEST,
             ApiError::CrossSite => StatusCode::FORBIDDEN,
             ApiError::RequestTimeout { .. } => StatusCode::REQUEST_TIMEOUT,
-            ApiError::Busy { .. } | ApiError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Busy { .. } | ApiError::ShuttingDown | ApiError::Unavailable(_) => {
+                StatusCode::SERVICE_UNAVAILABLE
+            }
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -284,6 +293,12 @@ impl ApiError {
                 status,
                 "retry against the restarted server",
             ),
+            ApiError::Unavailable(_) => Problem::new(
+                "database-unavailable",
+                "The database is unavailable",
+                status,
+                "the server cannot reach its database right now; retry after the time in Retry-After",
+            ),
             ApiError::Internal(_) => Problem::new(
                 "internal",
                 "Internal server error",
@@ -296,8 +311,12 @@ impl ApiError {
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        if let ApiError::Internal(detail) = &self {
-            tracing::error!(%detail, "internal error");
+        match &self {
+            ApiError::Internal(detail) => tracing::error!(%detail, "internal error"),
+            ApiError::Unavailable(detail) => {
+                tracing::warn!(%detail, "database unavailable: answered 503");
+            }
+            _ => {}
         }
         let mut problem = self.problem();
         problem.instance = INSTANCE.try_with(Clone::clone).ok();
@@ -316,6 +335,9 @@ impl IntoResponse for ApiError {
             }
             ApiError::Busy { retry_after, .. } => {
                 headers.insert(header::RETRY_AFTER, HeaderValue::from(retry_after));
+            }
+            ApiError::Unavailable(_) => {
+                headers.insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
             }
             _ => {}
         }
@@ -341,6 +363,20 @@ mod tests {
         );
         let json: serde_json::Value = serde_json::from_str(&p.to_json()).expect("json");
         assert_eq!(json["type"], format!("{PROBLEM_BASE}invalid-spec"));
+    }
+
+    #[test]
+    fn an_unreachable_database_is_a_503_to_retry_not_a_500() {
+        let e = ApiError::from(crate::store::StoreError::Unavailable(
+            "connection refused at 10.0.0.7:5432".into(),
+        ));
+        let response = e.into_response();
+        assert_eq!(response.status(), StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(response.headers()[header::RETRY_AFTER], "1");
+        assert_eq!(response.headers()[header::CONTENT_TYPE], PROBLEM_JSON);
+        let p = ApiError::Unavailable("connection refused at 10.0.0.7:5432".into()).problem();
+        assert!(!p.detail.contains("10.0.0.7"), "{}", p.detail);
+        assert!(p.problem_type.ends_with("/database-unavailable"));
     }
 
     #[test]

@@ -11,7 +11,7 @@
 //!   and bodies have their own deadline (tower-http's, in `api`).
 //! - **A connection cap.** At most `--max-connections` connections are
 //!   served, fewer when the descriptor limit (RLIMIT_NOFILE) is lower, with
-//!   room left for the database. A connection accepted beyond the cap, or
+//!   room left for the database (its pool's connections counted). A connection accepted beyond the cap, or
 //!   an accept that fails for want of descriptors, closes the connection
 //!   that has been idle longest (no request in flight), so a flood of idle
 //!   sockets can never lock out the next client: `/healthz` answers as soon
@@ -48,8 +48,9 @@ use tokio::sync::{Notify, Semaphore, watch};
 use tokio::task::JoinSet;
 use tower::ServiceExt;
 
-/// Descriptors kept free for the database, logs and the runtime when the
-/// connection cap is derived from RLIMIT_NOFILE.
+/// Descriptors kept free for logs, the runtime and the database's files
+/// when the connection cap is derived from RLIMIT_NOFILE; the database's
+/// connections come on top ([`HttpLimits::database_descriptors`]).
 pub const RESERVED_DESCRIPTORS: u64 = 64;
 
 /// Largest request head (request line and headers) accepted; hyper
@@ -59,12 +60,14 @@ pub const MAX_HEAD_BYTES: usize = 64 * 1024;
 /// How long the accept loop pauses when the process is out of descriptors.
 const DESCRIPTOR_BACKOFF: Duration = Duration::from_millis(50);
 
-/// The connection cap for `wanted` connections under a descriptor limit.
-pub fn connection_cap(wanted: usize, descriptor_limit: Option<u64>) -> usize {
+/// The connection cap for `wanted` connections under a descriptor limit,
+/// leaving [`RESERVED_DESCRIPTORS`] and `database` more free.
+pub fn connection_cap(wanted: usize, descriptor_limit: Option<u64>, database: u64) -> usize {
     match descriptor_limit {
         Some(limit) => {
-            let room = if limit > 2 * RESERVED_DESCRIPTORS {
-                limit - RESERVED_DESCRIPTORS
+            let reserved = RESERVED_DESCRIPTORS.saturating_add(database);
+            let room = if limit > 2 * reserved {
+                limit - reserved
             } else {
                 limit / 2
             };
@@ -241,7 +244,11 @@ pub async fn serve(
     limits: &HttpLimits,
     shutdown: impl Future<Output = ()>,
 ) {
-    let cap = connection_cap(limits.max_connections, descriptor_limit());
+    let cap = connection_cap(
+        limits.max_connections,
+        descriptor_limit(),
+        limits.database_descriptors,
+    );
     if cap < limits.max_connections {
         tracing::info!(
             max_connections = cap,
@@ -578,11 +585,14 @@ mod tests {
 
     #[test]
     fn the_cap_leaves_room_below_the_descriptor_limit() {
-        assert_eq!(connection_cap(512, Some(256)), 192);
-        assert_eq!(connection_cap(512, Some(1_048_576)), 512);
-        assert_eq!(connection_cap(512, Some(100)), 50);
-        assert_eq!(connection_cap(512, None), 512);
-        assert_eq!(connection_cap(0, Some(1)), 1);
+        assert_eq!(connection_cap(512, Some(256), 0), 192);
+        // A PostgreSQL pool of 16 and its two connections of its own.
+        assert_eq!(connection_cap(512, Some(256), 18), 174);
+        assert_eq!(connection_cap(512, Some(1_048_576), 1000), 512);
+        assert_eq!(connection_cap(512, Some(100), 0), 50);
+        assert_eq!(connection_cap(512, Some(256), 200), 128);
+        assert_eq!(connection_cap(512, None, 18), 512);
+        assert_eq!(connection_cap(0, Some(1), 0), 1);
     }
 
     #[test]

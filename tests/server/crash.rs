@@ -5,7 +5,7 @@
 //! a SIGTERM puts running work back in the queue without spending an
 //! attempt.
 
-use crate::support::{Options, Server, reference_result};
+use crate::support::{Backend, Options, Server, reference_result};
 use serde_json::{Value, json};
 use std::time::Duration;
 
@@ -23,8 +23,7 @@ fn short_leases(options: Options) -> Options {
         .arg("--heartbeat-seconds", "0.25")
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_sweep_killed_half_way_resumes_where_it_was() {
+async fn a_sweep_killed_half_way_resumes_where_it_was(backend: Backend) {
     let spec = crash_sweep();
     let reference = tokio::task::spawn_blocking({
         let spec = spec.clone();
@@ -32,7 +31,7 @@ async fn a_sweep_killed_half_way_resumes_where_it_was() {
     });
     // The default 30 s lease: the restarted server, alone on the database,
     // must not wait for it.
-    let mut first = Server::start(Options::default().workers(2)).await;
+    let mut first = Server::start(backend, Options::default().workers(2)).await;
     let id = first.submit(&spec).await;
     let seen = first
         .wait_for(&id, Duration::from_secs(60), |j| {
@@ -46,9 +45,14 @@ async fn a_sweep_killed_half_way_resumes_where_it_was() {
         "the sweep finished before the kill: make it longer"
     );
 
-    let second = Server::start_in(first.dir.clone(), Options::default().workers(2)).await;
-    // Well under the lease: the orphan went back to the queue at start-up.
-    let job = second.finish(&id, Duration::from_secs(20)).await;
+    let second = Server::start_in(first.db.clone(), Options::default().workers(2)).await;
+    // Well under the lease (30 s): the orphan went back to the queue at
+    // start-up and runs again at once. Finishing it may take longer on a
+    // busy machine (the job threads run at nice 10).
+    second
+        .wait_for(&id, Duration::from_secs(15), |j| j["attempts"] == 2)
+        .await;
+    let job = second.finish(&id, Duration::from_secs(120)).await;
     assert_eq!(job["status"], "succeeded", "{job}");
     assert_eq!(job["attempts"], 2, "the killed attempt counts");
     let restored = job["checkpoint"]["points_restored"]
@@ -76,11 +80,14 @@ async fn a_sweep_killed_half_way_resumes_where_it_was() {
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_server_beside_one_that_dies_takes_its_sweep_over() {
+async fn a_server_beside_one_that_dies_takes_its_sweep_over(backend: Backend) {
     let spec = crash_sweep();
-    let a = Server::start(short_leases(Options::default().workers(1))).await;
-    let b = Server::start_in(a.dir.clone(), short_leases(Options::default().workers(1))).await;
+    let reference = tokio::task::spawn_blocking({
+        let spec = spec.clone();
+        move || reference_result(&spec)
+    });
+    let a = Server::start(backend, short_leases(Options::default().workers(1))).await;
+    let b = Server::start_in(a.db.clone(), short_leases(Options::default().workers(1))).await;
     let id = a.submit(&spec).await;
     a.wait_for(&id, Duration::from_secs(60), |j| {
         j["progress"]["done"].as_i64().is_some_and(|d| d >= 2)
@@ -107,11 +114,15 @@ async fn a_server_beside_one_that_dies_takes_its_sweep_over() {
         "{}",
         survivor.log_text()
     );
+    // The L grid (and every other byte) as `chaoslab run` prints it.
+    assert!(
+        survivor.result_bytes(&id).await == reference.await.expect("reference"),
+        "the sweep finished by the survivor differs from an uninterrupted run"
+    );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn sigterm_requeues_running_work_without_spending_an_attempt() {
-    let mut first = Server::start(short_leases(Options::default().workers(1))).await;
+async fn sigterm_requeues_running_work_without_spending_an_attempt(backend: Backend) {
+    let mut first = Server::start(backend, short_leases(Options::default().workers(1))).await;
     let id = first.submit(&crash_sweep()).await;
     first
         .wait_for(&id, Duration::from_secs(60), |j| {
@@ -132,7 +143,7 @@ async fn sigterm_requeues_running_work_without_spending_an_attempt() {
         first.log_text()
     );
 
-    let second = Server::start_in(first.dir.clone(), Options::default().workers(2)).await;
+    let second = Server::start_in(first.db.clone(), Options::default().workers(2)).await;
     let queued = second.job(&id).await;
     assert!(
         matches!(
@@ -151,3 +162,9 @@ async fn sigterm_requeues_running_work_without_spending_an_attempt() {
             >= 1
     );
 }
+
+crate::backends!(
+    a_sweep_killed_half_way_resumes_where_it_was,
+    a_server_beside_one_that_dies_takes_its_sweep_over,
+    sigterm_requeues_running_work_without_spending_an_attempt,
+);

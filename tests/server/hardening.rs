@@ -7,8 +7,18 @@
 //! few deadlines asserted are the issue's own (a refusal within 1 s, a
 //! client served within the header timeout, an exit within the grace
 //! period), each far above what the operation takes.
+//!
+//! Where the database takes part (the memory an upload costs on its way
+//! into the store and out of it, the budget a submission waits on, results
+//! streamed from the store, the portrait cache keyed by the stored result,
+//! the requeue at shutdown, and the descriptors the database's connections
+//! take beside the clients') a test runs on both backends (`backends!` at
+//! the end). The rest never reach the store: a refusal by the spec parser,
+//! the listener's timeouts and hyper's own errors, the Host and cross-site
+//! guard, the token file. Those run once, on SQLite, since a second
+//! backend would only start a second server for the same code path.
 
-use crate::support::{Options, Server, assert_problem};
+use crate::support::{Backend, Database, Options, Server, assert_problem};
 use serde_json::{Value, json};
 use std::io::{Read, Write};
 use std::net::TcpStream;
@@ -132,7 +142,7 @@ async fn refused_quickly(server: &Server, spec: &Value) -> Value {
 
 #[tokio::test]
 async fn oversized_sweeps_and_runaway_work_are_refused_at_once() {
-    let server = Server::start(Options::default()).await;
+    let server = Server::start(Backend::Sqlite, Options::default()).await;
     let pid = server.pid();
     let before = status_kib(pid, "VmRSS:");
     for count in [10_000_000_000u64, 1_000_000_000, 9_000_000_000_000_000_000] {
@@ -177,6 +187,7 @@ async fn oversized_sweeps_and_runaway_work_are_refused_at_once() {
 #[tokio::test]
 async fn half_sent_and_silent_connections_are_closed_at_the_header_timeout() {
     let server = Server::start(
+        Backend::Sqlite,
         Options::default()
             .arg("--header-read-timeout-seconds", "1")
             .arg("--keep-alive-timeout-seconds", "1"),
@@ -200,10 +211,10 @@ async fn half_sent_and_silent_connections_are_closed_at_the_header_timeout() {
         .expect("an idle kept-alive connection is closed");
 }
 
-#[tokio::test]
-async fn idle_connections_past_the_descriptor_limit_lock_nobody_out() {
+async fn idle_connections_past_the_descriptor_limit_lock_nobody_out(backend: Backend) {
     let header_timeout = Duration::from_secs(5);
     let server = Server::start(
+        backend,
         Options::default()
             .nofile(256)
             .arg("--header-read-timeout-seconds", "5")
@@ -239,11 +250,10 @@ async fn idle_connections_past_the_descriptor_limit_lock_nobody_out() {
     );
 }
 
-#[tokio::test]
-async fn sigterm_with_a_half_sent_request_exits_within_the_grace_and_requeues() {
-    let dir = std::sync::Arc::new(tempfile::tempdir().expect("tempdir"));
+async fn sigterm_with_a_half_sent_request_exits_within_the_grace_and_requeues(backend: Backend) {
+    let db = Database::new(backend).await;
     let mut server = Server::start_in(
-        dir.clone(),
+        db.clone(),
         Options::default()
             .workers(1)
             .arg("--shutdown-grace-seconds", "1")
@@ -274,7 +284,7 @@ async fn sigterm_with_a_half_sent_request_exits_within_the_grace_and_requeues() 
     );
     drop(server);
     // The interrupted sweep is in the queue for the next server.
-    let next = Server::start_in(dir, Options::default().workers(1)).await;
+    let next = Server::start_in(db, Options::default().workers(1)).await;
     let job = next.job(&id).await;
     assert!(
         matches!(job["status"].as_str(), Some("queued" | "running")),
@@ -314,8 +324,9 @@ fn points_body(bytes: usize) -> String {
 /// Peak RSS growth (KiB) of a fresh server while `uploads` parallel
 /// uploads of one `bytes`-byte body are read, checked and queued (the one
 /// worker is busy, so none runs yet), then the growth once they have run.
-async fn upload_peaks_kib(bytes: usize, uploads: usize) -> (u64, u64, usize) {
+async fn upload_peaks_kib(backend: Backend, bytes: usize, uploads: usize) -> (u64, u64, usize) {
     let server = Server::start(
+        backend,
         Options::default()
             .workers(1)
             .arg("--max-body-bytes", "67108864"),
@@ -359,16 +370,15 @@ async fn upload_peaks_kib(bytes: usize, uploads: usize) -> (u64, u64, usize) {
 /// is freed, which measures the allocator rather than the server.
 const UPLOAD_BYTES: usize = 36 << 20;
 
-#[tokio::test]
-async fn uploads_cost_a_few_times_their_size_in_memory() {
-    let (one, one_ran, body) = upload_peaks_kib(UPLOAD_BYTES, 1).await;
+async fn uploads_cost_a_few_times_their_size_in_memory(backend: Backend) {
+    let (one, one_ran, body) = upload_peaks_kib(backend, UPLOAD_BYTES, 1).await;
     let body_kib = body as u64 / 1024;
     eprintln!("one upload of {body_kib} KiB: peak RSS +{one} KiB queued, +{one_ran} KiB run");
     assert!(
         one <= 5 * body_kib,
         "one upload: +{one} KiB for a {body_kib} KiB body"
     );
-    let (three, three_ran, _) = upload_peaks_kib(UPLOAD_BYTES, 3).await;
+    let (three, three_ran, _) = upload_peaks_kib(backend, UPLOAD_BYTES, 3).await;
     eprintln!(
         "three uploads of {body_kib} KiB: peak RSS +{three} KiB queued, +{three_ran} KiB run"
     );
@@ -378,9 +388,9 @@ async fn uploads_cost_a_few_times_their_size_in_memory() {
     );
 }
 
-#[tokio::test]
-async fn a_full_memory_budget_and_a_slow_body_are_answered() {
+async fn a_full_memory_budget_and_a_slow_body_are_answered(backend: Backend) {
     let server = Server::start(
+        backend,
         Options::default()
             .arg("--max-body-bytes", "1048576")
             .arg("--max-inflight-body-bytes", "1048576")
@@ -431,9 +441,8 @@ fn slow_point_sweep() -> Value {
             "axes": [ { "param": "omega_rpm", "values": [1200, 900] } ] })
 }
 
-#[tokio::test]
-async fn a_dropped_portrait_request_stops_and_a_full_pool_says_so() {
-    let server = Server::start(Options::default().arg("--max-request-tasks", "1")).await;
+async fn a_dropped_portrait_request_stops_and_a_full_pool_says_so(backend: Backend) {
+    let server = Server::start(backend, Options::default().arg("--max-request-tasks", "1")).await;
     let id = server.submit(&slow_point_sweep()).await;
     let job = server.finish(&id, Duration::from_secs(180)).await;
     assert_eq!(job["status"], "succeeded", "{job}");
@@ -482,7 +491,11 @@ async fn a_dropped_portrait_request_stops_and_a_full_pool_says_so() {
 
 #[tokio::test]
 async fn foreign_hosts_and_cross_site_posts_are_refused() {
-    let server = Server::start(Options::default().arg("--allowed-host", "lab.example")).await;
+    let server = Server::start(
+        Backend::Sqlite,
+        Options::default().arg("--allowed-host", "lab.example"),
+    )
+    .await;
     let port = address(&server)
         .rsplit(':')
         .next()
@@ -546,7 +559,7 @@ async fn foreign_hosts_and_cross_site_posts_are_refused() {
 
 #[tokio::test]
 async fn hyper_s_own_errors_are_problems_too() {
-    let server = Server::start(Options::default()).await;
+    let server = Server::start(Backend::Sqlite, Options::default()).await;
     let huge = format!(
         "GET /healthz HTTP/1.1\r\nHost: localhost\r\nX-Filler: {}\r\n\r\n",
         "a".repeat(80 * 1024)
@@ -563,13 +576,13 @@ async fn hyper_s_own_errors_are_problems_too() {
 
 #[tokio::test]
 async fn sha256sum_output_is_a_valid_token_file() {
-    let dir = std::sync::Arc::new(tempfile::tempdir().expect("tempdir"));
-    let file = dir.path().join("tokens");
+    let db = Database::new(Backend::Sqlite).await;
+    let file = db.dir.path().join("tokens");
     // What the README's `printf %s "$TOKEN" | sha256sum > tokens` writes.
     let digest = chaoslab_server::auth::hex(&chaoslab_server::auth::sha256(b"lab-token"));
     std::fs::write(&file, format!("{digest}  -\n")).expect("write");
     let server = Server::start_in(
-        dir.clone(),
+        db.clone(),
         Options::default().arg("--tokens", file.to_str().expect("utf-8")),
     )
     .await;
@@ -583,9 +596,12 @@ async fn sha256sum_output_is_a_valid_token_file() {
     assert_eq!(ok.status(), 200);
 }
 
-#[tokio::test]
-async fn tables_and_plots_of_a_result_over_the_render_limit_are_refused() {
-    let server = Server::start(Options::default().arg("--max-render-bytes", "1024")).await;
+async fn tables_and_plots_of_a_result_over_the_render_limit_are_refused(backend: Backend) {
+    let server = Server::start(
+        backend,
+        Options::default().arg("--max-render-bytes", "1024"),
+    )
+    .await;
     let id = server.submit(&crate::jobs::tiny_logistic(3.9)).await;
     assert_eq!(
         server.finish(&id, Duration::from_secs(30)).await["status"],
@@ -603,3 +619,12 @@ async fn tables_and_plots_of_a_result_over_the_render_limit_are_refused() {
     let json: Value = server.get_json(&format!("/v1/jobs/{id}/result")).await;
     assert_eq!(json["kind"], "simulate");
 }
+
+crate::backends!(
+    idle_connections_past_the_descriptor_limit_lock_nobody_out,
+    sigterm_with_a_half_sent_request_exits_within_the_grace_and_requeues,
+    uploads_cost_a_few_times_their_size_in_memory,
+    a_full_memory_budget_and_a_slow_body_are_answered,
+    a_dropped_portrait_request_stops_and_a_full_pool_says_so,
+    tables_and_plots_of_a_result_over_the_render_limit_are_refused,
+);

@@ -1,16 +1,22 @@
 //! Black-box tests of `chaoslab serve`: every test starts the real binary
-//! on port 0 with its own temporary database and talks HTTP to it.
+//! on port 0 with its own database and talks HTTP to it, once on SQLite
+//! and once on PostgreSQL (`support::backends!`).
 //!
 //! One test binary (zero-to-production's layout), so the binary is built
 //! once and the tests share its start-up cost; `support` holds the harness.
 
 mod bad_input;
 mod cancel;
+mod citations;
 mod concurrency;
 mod crash;
 mod events;
 mod hardening;
 mod jobs;
 mod openapi;
+mod outage;
 mod pictures;
+#[path = "../support/postgres.rs"]
+mod postgres;
+mod servers;
 mod support;

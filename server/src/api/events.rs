@@ -15,6 +15,16 @@
 //! ids grow along a stream; snapshot events carry the hub's head (or no id),
 //! never an id of their own. Streams end when the server shuts down, since
 //! an open stream would otherwise hold the graceful shutdown forever.
+//!
+//! A job may run on another server of the same database. On PostgreSQL its
+//! events arrive as notifications, which are hints: when the hub reports a
+//! gap every stream resyncs. And every job stream reads its job from the
+//! store every [`POLL`], sending the progress the store has when no event
+//! brought it and the final event when the job finished unannounced: so a
+//! job stream ends even if every notification about its job was lost, and
+//! on SQLite, whose servers have no channel between them, shows a job
+//! running on another server at that pace. (The global stream shows the
+//! jobs of this server and, on PostgreSQL, of the others.)
 
 use super::AppState;
 use super::extract::ApiPath;
@@ -32,6 +42,9 @@ use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::broadcast::error::RecvError;
 use tokio::sync::{broadcast, watch};
+
+/// How often a job stream reads its job from the store.
+pub const POLL: Duration = Duration::from_secs(1);
 
 /// The header an `EventSource` resumes with.
 pub static LAST_EVENT_ID: HeaderName = HeaderName::from_static("last-event-id");
@@ -83,11 +96,15 @@ struct Feed {
     job: Option<Arc<str>>,
     live: broadcast::Receiver<Arc<events::Event>>,
     closed: watch::Receiver<bool>,
+    gaps: watch::Receiver<u64>,
     queue: VecDeque<Event>,
     /// The newest hub id dealt with.
     cursor: u64,
     /// Nothing more after the queue (a job's final event was queued).
     ended: bool,
+    /// A job stream's store poll, and the last progress it sent.
+    poll: Option<tokio::time::Interval>,
+    last_progress: Option<(i64, i64)>,
 }
 
 impl Feed {
@@ -97,6 +114,7 @@ impl Feed {
         job: Option<Arc<str>>,
         live: broadcast::Receiver<Arc<events::Event>>,
         closed: watch::Receiver<bool>,
+        gaps: watch::Receiver<u64>,
     ) -> Feed {
         Feed {
             hub,
@@ -104,10 +122,21 @@ impl Feed {
             job,
             live,
             closed,
+            gaps,
             queue: VecDeque::new(),
             cursor: 0,
             ended: false,
+            poll: None,
+            last_progress: None,
         }
+    }
+
+    /// Makes a job stream poll its job.
+    fn polling(mut self) -> Feed {
+        let mut interval = tokio::time::interval_at(tokio::time::Instant::now() + POLL, POLL);
+        interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        self.poll = Some(interval);
+        self
     }
 
     fn accept(&mut self, event: &events::Event) {
@@ -121,6 +150,12 @@ impl Feed {
             }
             if event.kind == EventType::Final {
                 self.ended = true;
+            }
+            if event.kind == EventType::Progress
+                && let Ok(p) = serde_json::from_str::<serde_json::Value>(&event.data)
+                && let (Some(done), Some(total)) = (p["done"].as_i64(), p["total"].as_i64())
+            {
+                self.last_progress = Some((done, total));
             }
         }
         self.queue
@@ -179,6 +214,40 @@ impl Feed {
         Ok(format!("{{\"jobs\":[{}]}}", jobs.join(",")))
     }
 
+    /// Sends what the store knows of the job and no event brought: its
+    /// progress, or its end.
+    async fn poll_job(&mut self) {
+        let Some(job) = self.job.clone() else {
+            return;
+        };
+        match self.store.get_job(&job).await {
+            Ok(Some(row)) if row.status.is_finished() => {
+                let head = self.hub.head();
+                self.resync(head).await;
+            }
+            Ok(Some(row)) => {
+                let progress = (row.progress_done, row.progress_total);
+                // Only for a job this server hears nothing of (running on
+                // another SQLite server, or its notifications lost): a job
+                // the hub follows gets its progress, numbered, from there.
+                if row.status == JobStatus::Running
+                    && self.last_progress != Some(progress)
+                    && !self.hub.follows(&job)
+                {
+                    self.last_progress = Some(progress);
+                    self.queue.push_back(sse(
+                        EventType::Progress.name(),
+                        None,
+                        &events::progress_data(&job, progress.0, progress.1),
+                    ));
+                }
+            }
+            Ok(None) => self.ended = true,
+            // The store is away for a moment: the next poll tries again.
+            Err(e) => tracing::debug!(error = %e, job = %job, "polling a job stream's job failed"),
+        }
+    }
+
     async fn catch_up(&mut self) {
         match self.hub.replay(self.cursor) {
             Replay::Events(missed) => {
@@ -201,10 +270,31 @@ impl Feed {
             if self.ended {
                 return None;
             }
-            let received = tokio::select! {
+            enum Woken {
+                Closed,
+                Received(Result<Arc<events::Event>, RecvError>),
+                Gap,
+                Poll,
+            }
+            let woken = tokio::select! {
                 biased;
-                _ = self.closed.wait_for(|closed| *closed) => return None,
-                received = self.live.recv() => received,
+                _ = self.closed.wait_for(|closed| *closed) => Woken::Closed,
+                received = self.live.recv() => Woken::Received(received),
+                Ok(()) = self.gaps.changed() => Woken::Gap,
+                _ = tick(&mut self.poll) => Woken::Poll,
+            };
+            let received = match woken {
+                Woken::Closed => return None,
+                Woken::Received(received) => received,
+                Woken::Gap => {
+                    let head = self.hub.head();
+                    self.resync(head).await;
+                    continue;
+                }
+                Woken::Poll => {
+                    self.poll_job().await;
+                    continue;
+                }
             };
             match received {
                 Ok(event) => self.accept(&event),
@@ -212,6 +302,16 @@ impl Feed {
                 Err(RecvError::Closed) => return None,
             }
         }
+    }
+}
+
+/// The next tick of a poll, or never without one.
+async fn tick(poll: &mut Option<tokio::time::Interval>) {
+    match poll {
+        Some(interval) => {
+            interval.tick().await;
+        }
+        None => std::future::pending().await,
     }
 }
 
@@ -250,6 +350,7 @@ pub async fn job_events(
         state: seen,
         finished,
         closed,
+        gaps,
     } = hub.subscribe(after, Some(&id));
     let row = state
         .store
@@ -262,7 +363,9 @@ pub async fn job_events(
         Some(Arc::from(id.as_str())),
         live,
         closed,
-    );
+        gaps,
+    )
+    .polling();
     match (after, replay) {
         (None, _) => {
             // The hub's state is exactly as of `head`; the store's (a job
@@ -271,6 +374,7 @@ pub async fn job_events(
             let (done, total) = snapshot
                 .progress
                 .unwrap_or((row.progress_done, row.progress_total));
+            feed.last_progress = Some((done, total));
             let progress = events::progress_data(&id, done, total);
             if snapshot.status.is_finished() {
                 let data = events::status_data(&id, &snapshot, row.error.as_deref());
@@ -321,9 +425,10 @@ pub async fn all_events(
         head,
         replay,
         closed,
+        gaps,
         ..
     } = hub.subscribe(after, None);
-    let mut feed = Feed::new(hub, state.store.clone(), None, live, closed);
+    let mut feed = Feed::new(hub, state.store.clone(), None, live, closed, gaps);
     match (after, replay) {
         // An id without data fires no event but sets the client's last
         // event id, so even a reconnect before the first event resumes.

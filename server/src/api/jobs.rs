@@ -347,7 +347,7 @@ pub async fn get(
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let id = job_id(&id)?;
-    if let Some(rendered) = state.jobs.get(&id) {
+    if let Some(rendered) = state.jobs.get(&id, &state.store).await? {
         // Only finished jobs are cached (and so get no Retry-After).
         return Ok(job_response(
             StatusCode::OK,
@@ -358,6 +358,9 @@ pub async fn get(
             false,
         ));
     }
+    // Taken before the row is read: a deletion after this point that the
+    // cache learns of first keeps this row out of it.
+    let epoch = state.jobs.epoch();
     let row = state
         .store
         .get_job(&id)
@@ -366,7 +369,13 @@ pub async fn get(
     let job_status = row.status;
     let rendered = render(row)?;
     if job_status.is_finished() {
-        state.jobs.insert(&id, rendered.clone());
+        if epoch.is_some() {
+            state.jobs.insert(&id, rendered.clone(), epoch);
+        } else {
+            // The first finished job this server reads: learn the
+            // counter, for the next read to be served from memory.
+            state.jobs.prime(&state.store).await?;
+        }
     }
     Ok(job_response(
         StatusCode::OK,
@@ -477,8 +486,9 @@ fn budget_full() -> ApiError {
     }
 }
 
-/// What reading a stored result of `stored_bytes` holds at its peak: SQLite
-/// assembles the blob in its own buffer while sqlx copies it out.
+/// What reading a stored result of `stored_bytes` holds at its peak: the
+/// database's copy of the blob (SQLite's own buffer, or the PostgreSQL
+/// message) while sqlx copies it out.
 fn held_while_read(stored_bytes: i64) -> usize {
     usize::try_from(stored_bytes)
         .unwrap_or(usize::MAX)
@@ -584,11 +594,9 @@ pub(crate) async fn stored_result(
     etag: impl FnOnce(Encoding, String) -> HeaderValue,
 ) -> Result<StoredOrNotModified, ApiError> {
     succeeded(state, id).await?;
-    let (encoding, _, sha) = state
-        .store
-        .result_meta(id)
-        .await?
-        .ok_or_else(|| ApiError::Internal(format!("job {id} succeeded without a result")))?;
+    let Some((encoding, _, sha)) = state.store.result_meta(id).await? else {
+        return Err(vanished(state, id).await);
+    };
     let etag = etag(encoding, sha);
     let mut headers = HeaderMap::new();
     if let Some(vary) = vary {
@@ -602,22 +610,28 @@ pub(crate) async fn stored_result(
         ));
     }
     headers.insert(header::ETAG, etag);
-    let stored_bytes = state
-        .store
-        .result_stored_bytes(id)
-        .await?
-        .ok_or_else(|| ApiError::Internal(format!("job {id}'s result vanished")))?;
+    let Some(stored_bytes) = state.store.result_stored_bytes(id).await? else {
+        return Err(vanished(state, id).await);
+    };
     let reservation = reserve_for_result(state, held_while_read(stored_bytes)).await?;
-    let result = state
-        .store
-        .result(id)
-        .await?
-        .ok_or_else(|| ApiError::Internal(format!("job {id}'s result vanished")))?;
+    let Some(result) = state.store.result(id).await? else {
+        return Err(vanished(state, id).await);
+    };
     Ok(StoredOrNotModified::Stored {
         result,
         headers,
         reservation,
     })
+}
+
+/// Why a result read a moment ago is gone: its job was deleted meanwhile
+/// (through any server on the database), or the store lost it.
+async fn vanished(state: &AppState, id: &str) -> ApiError {
+    match state.store.get_job(id).await {
+        Ok(None) => ApiError::JobNotFound { id: id.to_owned() },
+        Ok(Some(_)) => ApiError::Internal(format!("job {id}'s result vanished")),
+        Err(e) => e.into(),
+    }
 }
 
 fn accepts_gzip(headers: &HeaderMap) -> bool {
@@ -760,10 +774,9 @@ pub async fn portrait(
         }
         // The row was read above and the result's hash is read now, so a
         // job deleted or recomputed elsewhere is never served from memory.
-        let (_, _, sha) =
-            state.store.result_meta(&id).await?.ok_or_else(|| {
-                ApiError::Internal(format!("job {id} succeeded without a result"))
-            })?;
+        let Some((_, _, sha)) = state.store.result_meta(&id).await? else {
+            return Err(vanished(&state, &id).await);
+        };
         match state.portraits.get(&id, &sha, index) {
             Some(portrait) => portrait,
             None => {
@@ -778,13 +791,13 @@ pub async fn portrait(
                 "`point` applies to sweep jobs only".into(),
             ));
         }
-        let stored_bytes = state.store.result_stored_bytes(&id).await?.unwrap_or(0);
-        let reservation =
-            reserve_for_result(&state, usize::try_from(stored_bytes).unwrap_or(usize::MAX)).await?;
-        let stored =
-            state.store.result(&id).await?.ok_or_else(|| {
-                ApiError::Internal(format!("job {id} succeeded without a result"))
-            })?;
+        let Some(stored_bytes) = state.store.result_stored_bytes(&id).await? else {
+            return Err(vanished(&state, &id).await);
+        };
+        let reservation = reserve_for_result(&state, held_while_read(stored_bytes)).await?;
+        let Some(stored) = state.store.result(&id).await? else {
+            return Err(vanished(&state, &id).await);
+        };
         let task_id = id.clone();
         let carrier = compute(&state, "reading a portrait", move |_| {
             let _held = reservation;

@@ -76,9 +76,9 @@ fn duffing_sweep_separates_periodic_from_chaotic_forcing() {
             // forcing period: after 300 periods successive loops still
             // differ by ~1e-5, far above the 1e-9 resolution. Measured
             // L = 1.297e-6 here; scipy's DOP853 at 1e-12 gives 1.310e-6 on
-            // the same samples. model.md's "L = 0" needs a longer transient
-            // (see `duffing_suppression_and_enhancement` in
-            // tests/paper.rs).
+            // the same samples. L = 0 needs a longer transient (3000
+            // periods, docs/model.md section 3, and
+            // `duffing_suppression_and_enhancement` in worker/tests/paper.rs).
             assert!(
                 l < 1e-5,
                 "F = {f}: slowly converging period-3 orbit, got {l}"
@@ -598,4 +598,194 @@ fn echoed_client_text_is_bounded() {
     let e = refusal(&spec, &Limits::default());
     assert!(e.pointer.len() < 100 && e.reason.len() < 1000, "{e:?}");
     assert!(e.pointer.starts_with('/'));
+}
+
+/// A short five-bar run on RK4 with the given stabilisation, as result
+/// bytes. `step: None` leaves the step to the default (the paper's 1e-5).
+fn five_bar_rk4_bytes(step: Option<f64>, stabilisation: Value) -> Vec<u8> {
+    let mut integrator = json!({ "method": "rk4", "stabilisation": stabilisation });
+    if let Some(h) = step {
+        integrator["step"] = json!(h);
+    }
+    let spec = json!({
+        "kind": "simulate",
+        "model": { "type": "five_bar", "omega_rpm": 1200, "l3": 0.151, "total_length": 0.48 },
+        "integrator": integrator,
+        "time": { "transient": 0.0, "duration": 0.05 },
+        "sampling": { "count": 500 },
+        "observables": ["t", "x4", "x4_dot", "torque", "energy"]
+    });
+    serde_json::to_vec(&run_quietly(&spec)).expect("serialises")
+}
+
+#[test]
+fn the_paper_preset_is_the_papers_constants_byte_for_byte() {
+    for h in [1e-5, 2e-5] {
+        let preset = five_bar_rk4_bytes(Some(h), json!({ "type": "baumgarte", "preset": "paper" }));
+        // alpha = 1/h and beta = sqrt(1/h) as a user computes and writes them.
+        let explicit = five_bar_rk4_bytes(
+            Some(h),
+            json!({ "type": "baumgarte", "alpha": 1.0 / h, "beta": (1.0 / h).sqrt() }),
+        );
+        assert!(
+            preset == explicit,
+            "h = {h}: the preset differs from its constants"
+        );
+        let projected = five_bar_rk4_bytes(Some(h), json!({ "type": "projection" }));
+        assert!(
+            preset != projected,
+            "h = {h}: the stabilisation was ignored"
+        );
+    }
+    // Without a step the preset follows the default step, the paper's 1e-5.
+    let default_step = five_bar_rk4_bytes(None, json!({ "type": "baumgarte", "preset": "paper" }));
+    let paper_step = five_bar_rk4_bytes(
+        Some(1e-5),
+        json!({ "type": "baumgarte", "preset": "paper" }),
+    );
+    assert!(
+        default_step == paper_step,
+        "the preset did not follow the default step"
+    );
+}
+
+#[test]
+fn the_paper_preset_is_refused_where_it_has_no_meaning() {
+    let with = |integrator: Value| json!({ "kind": "simulate", "model": { "type": "five_bar" }, "integrator": integrator });
+    let preset = json!({ "type": "baumgarte", "preset": "paper" });
+    // dopri5 has no fixed step for alpha = 1/h to follow.
+    assert_eq!(
+        pointer_of(with(json!({ "method": "dopri5", "stabilisation": preset }))),
+        "/integrator/stabilisation/preset"
+    );
+    // A preset and constants at once.
+    assert_eq!(
+        pointer_of(with(json!({ "method": "rk4", "stabilisation":
+            { "type": "baumgarte", "preset": "paper", "beta": 1.0 } }))),
+        "/integrator/stabilisation/beta"
+    );
+    // Constants missing, or a preset that does not exist.
+    assert_eq!(
+        pointer_of(with(
+            json!({ "method": "rk4", "stabilisation": { "type": "baumgarte", "alpha": 1.0 } })
+        )),
+        "/integrator/stabilisation/beta"
+    );
+    assert_eq!(
+        pointer_of(with(
+            json!({ "method": "rk4", "stabilisation": { "type": "baumgarte", "preset": "stiff" } })
+        )),
+        "/integrator/stabilisation/preset"
+    );
+    assert_eq!(
+        pointer_of(with(
+            json!({ "method": "rk4", "stabilisation": { "type": "baumgarte", "alpha": -1.0, "beta": 1.0 } })
+        )),
+        "/integrator/stabilisation/alpha"
+    );
+}
+
+/// The five-bar's resolved parameters as numbers, for comparisons that
+/// allow for the rounding of l2 = total_length - l3.
+fn five_bar_numbers(model: &crate::simulate::Model) -> Vec<f64> {
+    let crate::simulate::Model::FiveBar(m) = model else {
+        panic!("not a five-bar")
+    };
+    let p = m.params();
+    vec![
+        p.l1,
+        p.l2,
+        p.l3,
+        p.m1,
+        p.m2,
+        p.m3,
+        p.m4,
+        p.j1,
+        p.j2,
+        p.j3,
+        p.omega_rpm,
+        p.torque2,
+        p.torque3,
+        p.slider_viscous,
+        p.slider_coulomb,
+        p.coulomb_velocity,
+        p.joint_viscous,
+    ]
+}
+
+#[test]
+fn every_listed_default_is_the_default_the_model_uses() {
+    use crate::model::{Duffing, FiveBarConfig, FiveBarParams, Logistic};
+    let table = FiveBarParams::TABLE_1;
+    for model_type in ModelType::ALL {
+        let base = json!({ "model": { "type": model_type.name() } });
+        let plain = spec::parse_simulation(&base, "", &Limits::default()).expect("defaults run");
+        for info in model_type.parameters() {
+            // Derived defaults: what the Table 1 geometry gives.
+            let value = info.default.unwrap_or_else(|| match info.name {
+                "m1" => table.m1,
+                "m2" => table.m2,
+                "m3" => table.m3,
+                "j1" => table.j1,
+                "j2" => table.j2,
+                "j3" => table.j3,
+                "total_length" => table.l2 + table.l3,
+                other => panic!("{other} has no default and no rule for one"),
+            });
+            let mut given = base.clone();
+            given["model"][info.name] = json!(value);
+            let explicit = spec::parse_simulation(&given, "", &Limits::default())
+                .unwrap_or_else(|e| panic!("{} = {value}: {e}", info.name));
+            if model_type == ModelType::FiveBar {
+                let (a, b) = (
+                    five_bar_numbers(&plain.spec.model),
+                    five_bar_numbers(&explicit.spec.model),
+                );
+                for (x, y) in a.iter().zip(&b) {
+                    assert!(
+                        (x - y).abs() <= 1e-15 * x.abs(),
+                        "five_bar {} = {value}: {a:?} != {b:?}",
+                        info.name
+                    );
+                }
+            } else {
+                assert_eq!(
+                    plain.spec.model,
+                    explicit.spec.model,
+                    "{} {}",
+                    model_type.name(),
+                    info.name
+                );
+            }
+        }
+    }
+    // The listed names are exactly the fields a job may give, and the
+    // serialised defaults of the small models are the listed ones.
+    let names = |list: &[crate::model::ParameterInfo]| -> Vec<String> {
+        let mut v: Vec<String> = list.iter().map(|p| p.name.to_string()).collect();
+        v.sort();
+        v
+    };
+    let keys = |value: Value| -> Vec<String> {
+        let mut v: Vec<String> = value.as_object().expect("object").keys().cloned().collect();
+        v.sort();
+        v
+    };
+    let config = serde_json::to_value(FiveBarConfig::default()).expect("serialises");
+    assert_eq!(keys(config), names(FiveBarConfig::PARAMETERS));
+    for (list, defaults) in [
+        (
+            Duffing::PARAMETERS,
+            serde_json::to_value(Duffing::default()).expect("json"),
+        ),
+        (
+            Logistic::PARAMETERS,
+            serde_json::to_value(Logistic::default()).expect("json"),
+        ),
+    ] {
+        assert_eq!(keys(defaults.clone()), names(list));
+        for info in list {
+            assert_eq!(defaults[info.name].as_f64(), info.default, "{}", info.name);
+        }
+    }
 }
