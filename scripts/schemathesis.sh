@@ -77,7 +77,7 @@ status=0
 
 if grep -q -E 'panicked|ERROR' "$work/server.log"; then
     echo "the server logged errors:" >&2
-    grep -E 'panicked|ERROR' "$work/server.log" | head -20 >&2
+    grep -m 20 -E 'panicked|ERROR' "$work/server.log" >&2 || true
     status=1
 fi
 exit "$status"

@@ -860,9 +860,11 @@ async fn sweep_point_portrait(
                 plan.points.len()
             ))
         })?;
-        let outcome = study::simulate::evaluate(&point.plan, cancel, &NoProgress);
+        // The portrait does not depend on the indicators: skip their cost.
+        let plan = point.plan.without_indicators();
+        let outcome = study::simulate::evaluate(&plan, cancel, &NoProgress);
         match outcome {
-            Ok((_, portrait, _)) => Ok(portrait),
+            Ok(e) => Ok(e.portrait),
             Err(e) if e.is_cancelled() => {
                 tracing::info!(job = %task_id, point = index, after_s = started.elapsed().as_secs_f64(),
                     "portrait recomputation cancelled: the client went away");

@@ -18,6 +18,7 @@
 
 pub mod analyze;
 pub mod error;
+pub mod indicators;
 pub mod optimize;
 pub mod pso;
 pub mod simulate;

@@ -1,5 +1,8 @@
 //! The optimize job: a particle swarm over bounded model parameters that
-//! minimises or maximises L (the paper's section 4).
+//! minimises or maximises L (the paper's section 4), or any chaos indicator
+//! the base computes (`"objective": {"indicator": "lyapunov"}` pushes the
+//! largest exponent; L stays the default, and then the result has exactly
+//! its former shape).
 //!
 //! Each evaluation is a full simulation of the base spec with the
 //! particle's parameters set, scored by L; the evaluations of one
@@ -10,6 +13,7 @@
 //! for large swarms.
 
 use super::error::{SpecError, deserialize_slice, join};
+use super::indicators::{Indicator, IndicatorResults};
 use super::pso::{Generation, Goal, SwarmError, SwarmOptions, optimise};
 use super::simulate::{Portrait, evaluate_quietly};
 use super::spec::{
@@ -49,6 +53,12 @@ const MAX_PARAMETERS_LISTED: usize = 16;
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
+struct ObjectiveWire {
+    indicator: Indicator,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
 struct OptimizeWire {
     #[serde(default, rename = "kind")]
     _kind: Option<serde::de::IgnoredAny>,
@@ -56,6 +66,7 @@ struct OptimizeWire {
     parameters: Capped<BoundWire, MAX_PARAMETERS_LISTED>,
     goal: Goal,
     swarm: Option<SwarmWire>,
+    objective: Option<ObjectiveWire>,
 }
 
 /// A bounded parameter.
@@ -77,6 +88,10 @@ pub struct OptimizePlan {
     pub parameters: Vec<Bound>,
     pub goal: Goal,
     pub swarm: SwarmOptions,
+    /// What is minimised or maximised.
+    pub objective: Indicator,
+    /// The unit of the objective ("1" for L and K).
+    objective_unit: &'static str,
 }
 
 impl OptimizePlan {
@@ -108,6 +123,9 @@ pub struct EvaluationOut {
     pub params: Vec<f64>,
     #[serde(rename = "L", skip_serializing_if = "Option::is_none")]
     pub l: Option<f64>,
+    /// The objective's value, when it is not L.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub value: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
 }
@@ -123,6 +141,18 @@ pub struct BestOut {
     pub uniformity: Uniformity,
     pub diagnostics: Diagnostics,
     pub portrait: Portrait,
+    /// The objective's value, when it is not L.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub value: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub indicators: Option<IndicatorResults>,
+}
+
+/// The objective of a swarm that does not optimise L.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ObjectiveOut {
+    pub indicator: Indicator,
+    pub unit: &'static str,
 }
 
 /// The result of an optimize job.
@@ -133,6 +163,10 @@ pub struct OptimizeResult {
     pub goal: Goal,
     pub parameters: Vec<Bound>,
     pub swarm: SwarmOptions,
+    /// Absent when the objective is L; `history` and every evaluation's
+    /// `value` are the objective's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub objective: Option<ObjectiveOut>,
     pub best: BestOut,
     pub history: Vec<Generation>,
     pub evaluations: Vec<EvaluationOut>,
@@ -225,6 +259,23 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<OptimizePlan, SpecEr
             "/swarm",
         )?;
     }
+    let objective = wire
+        .objective
+        .as_ref()
+        .map_or(Indicator::Uniformity, |o| o.indicator);
+    if !objective.computed_by(base.indicators.as_ref()) {
+        return Err(SpecError::new(
+            "/objective/indicator",
+            format!(
+                "the base computes no `{0}`: add \"indicators\": {{\"{0}\": {{}}}} to it",
+                objective.name()
+            ),
+        ));
+    }
+    let objective_unit = match objective {
+        Indicator::Lyapunov => model_type.exponent_unit(),
+        _ => "1",
+    };
     let plan = OptimizePlan {
         model_type,
         base: base_wire,
@@ -232,6 +283,8 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<OptimizePlan, SpecEr
         parameters,
         goal: wire.goal,
         swarm,
+        objective,
+        objective_unit,
     };
     // Every corner of the box must be a valid model (a length range that
     // reaches a locking geometry is a spec error, not a run-time surprise).
@@ -264,7 +317,7 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<OptimizePlan, SpecEr
     Ok(plan)
 }
 
-type Payload = (Uniformity, Diagnostics);
+type Payload = (Uniformity, Diagnostics, Option<IndicatorResults>);
 
 pub(super) fn run(
     plan: &OptimizePlan,
@@ -278,8 +331,13 @@ pub(super) fn run(
     let objective = |position: &[f64]| -> Result<(f64, Payload), Option<String>> {
         let sim = plan.plan_at(position).map_err(|e| Some(e.to_string()))?;
         match evaluate_quietly(&sim, context.cancel, &budget) {
-            Ok((simulation, _, uniformity)) => {
-                Ok((uniformity.l, (uniformity, simulation.diagnostics)))
+            Ok(e) => {
+                let indicators = e.indicators.map(IndicatorResults::without_convergence);
+                let value = plan
+                    .objective
+                    .value(&e.uniformity, indicators.as_ref())
+                    .ok_or_else(|| Some(format!("no {} computed", plan.objective.name())))?;
+                Ok((value, (e.uniformity, e.simulation.diagnostics, indicators)))
             }
             Err(e) if e.is_cancelled() => Err(None),
             Err(e) if e.is_over_budget() => {
@@ -320,14 +378,15 @@ pub(super) fn run(
         });
     };
     let best = &outcome.evaluations[best_index];
-    let Ok((l, (uniformity, diagnostics))) = &best.outcome else {
+    let Ok((value, (uniformity, diagnostics, _))) = &best.outcome else {
         return Err(JobError::Failed {
             reason: "the best evaluation has no value".to_string(),
         });
     };
     let best_plan = plan.plan_at(&best.position).map_err(JobError::Invalid)?;
-    let (_, portrait, _) =
+    let again =
         evaluate_quietly(&best_plan, context.cancel, &budget).map_err(|e| e.into_job_error())?;
+    let optimises_l = plan.objective == Indicator::Uniformity;
     context.progress.report(total, total);
     Ok(OptimizeResult {
         kind: "optimize",
@@ -335,6 +394,10 @@ pub(super) fn run(
         goal: plan.goal,
         parameters: plan.parameters.clone(),
         swarm: plan.swarm,
+        objective: (!optimises_l).then_some(ObjectiveOut {
+            indicator: plan.objective,
+            unit: plan.objective_unit,
+        }),
         best: BestOut {
             params: plan
                 .parameters
@@ -342,12 +405,14 @@ pub(super) fn run(
                 .map(|b| b.param.clone())
                 .zip(best.position.iter().copied())
                 .collect(),
-            l: *l,
+            l: uniformity.l,
             iteration: best.iteration,
             particle: best.particle,
             uniformity: uniformity.clone(),
             diagnostics: diagnostics.clone(),
-            portrait,
+            portrait: again.portrait,
+            value: (!optimises_l).then_some(*value),
+            indicators: again.indicators,
         },
         history: outcome.history,
         evaluations: outcome
@@ -357,7 +422,13 @@ pub(super) fn run(
                 iteration: e.iteration,
                 particle: e.particle,
                 params: e.position.clone(),
-                l: e.outcome.as_ref().ok().map(|o| o.0),
+                l: e.outcome.as_ref().ok().map(|o| o.1.0.l),
+                value: e
+                    .outcome
+                    .as_ref()
+                    .ok()
+                    .filter(|_| !optimises_l)
+                    .map(|o| o.0),
                 error: e.outcome.as_ref().err().cloned(),
             })
             .collect(),

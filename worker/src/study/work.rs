@@ -12,16 +12,33 @@
 //! which fails the job with the same limit named once it has spent it.
 //!
 //! [`SimulationWork::weight`] is the cost of one step relative to a plain
-//! one: 1 for every simulation today; a run that also integrates k tangent
-//! vectors costs about 1 + k plain steps per step, and only has to set it.
+//! one: 1, or 1 + k for a run that carries k Lyapunov tangent vectors
+//! beside its state ([`IndicatorPlan::step_cost_factor`]); the budget is
+//! charged at the same rate. The series indicators (the 0-1 test,
+//! permutation entropy) run once the simulation is over; their arithmetic
+//! ([`IndicatorPlan::series_operations`]) is counted in steps too, at
+//! [`OPERATIONS_PER_STEP`] operations a step, as [`SimulationWork::after`].
+//! An analysis with series indicators is that work alone.
+//!
+//! [`IndicatorPlan::step_cost_factor`]: super::indicators::IndicatorPlan::step_cost_factor
+//! [`IndicatorPlan::series_operations`]: super::indicators::IndicatorPlan::series_operations
 //!
 //! Every number in a message is written by [`amount`], [`count`] or
 //! [`flag_value`]: plain digits while they are short, one-decimal
 //! scientific notation beyond, never `inf` or a 300-digit expansion.
 
 use super::error::SpecError;
+use super::indicators::IndicatorPlan;
 use super::spec::Limits;
 use crate::integrate::Method;
+
+/// Series-indicator operations counted as one step. The step taken as the
+/// unit is the cheapest flow's: a Lorenz RK4 step costs about 260
+/// instructions (105 M for 400,000 steps), and one counted operation of the
+/// 0-1 test about 17 (370 M instructions for its 21.7 M operations at 4,000
+/// samples and 100 frequencies; docs/BENCHMARKS.md), so 16 operations make
+/// a step.
+pub const OPERATIONS_PER_STEP: u64 = 16;
 
 /// How many steps one simulation takes.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -37,16 +54,25 @@ pub enum Steps {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SimulationWork {
     pub steps: Steps,
-    /// Plain steps one step costs (1 unless more is integrated per step).
+    /// Plain steps one step costs (1 + k with k tangent vectors).
     pub weight: u64,
+    /// Steps' worth of work after the run: the series indicators.
+    pub after: f64,
     /// What a step is, for messages: `iterations`, `RK4 steps`, ...
     pub unit: &'static str,
 }
 
 impl SimulationWork {
     /// The work of a simulation of `method` over `end` time units (or
-    /// iterations, for a map).
-    pub fn of(method: &Method, end: f64, is_map: bool) -> SimulationWork {
+    /// iterations, for a map), with `samples` samples and the chaos
+    /// `indicators` it computes.
+    pub fn of(
+        method: &Method,
+        end: f64,
+        is_map: bool,
+        samples: usize,
+        indicators: Option<&IndicatorPlan>,
+    ) -> SimulationWork {
         let (steps, unit) = match method {
             _ if is_map => (Steps::Exact(end), "iterations"),
             Method::Rk4 { step } => (Steps::Exact((end / step).ceil()), "RK4 steps"),
@@ -54,7 +80,8 @@ impl SimulationWork {
         };
         SimulationWork {
             steps,
-            weight: 1,
+            weight: indicators.map_or(1, |i| i.step_cost_factor() as u64),
+            after: series_steps(samples, indicators),
             unit,
         }
     }
@@ -62,10 +89,42 @@ impl SimulationWork {
     /// Plain steps, when known in advance.
     pub fn cost(&self) -> Option<f64> {
         match self.steps {
-            Steps::Exact(n) => Some(n * self.weight as f64),
+            Steps::Exact(n) => Some(n * self.weight as f64 + self.after),
             Steps::AtMost(_) => None,
         }
     }
+
+    /// What is charged to the budget once the run is over.
+    pub fn after_run(&self) -> u64 {
+        self.after as u64
+    }
+
+    /// How the weight and the after-work add to `steps`, for messages: ``,
+    /// ` x 3 (2 tangent vectors)`, ` + 1.4e6 for the series indicators`.
+    fn terms(&self) -> String {
+        let mut out = String::new();
+        if self.weight > 1 {
+            out.push_str(&format!(
+                " x {} ({} Lyapunov tangent vectors)",
+                self.weight,
+                self.weight - 1
+            ));
+        }
+        if self.after > 0.0 {
+            out.push_str(&format!(
+                " + {} for the series indicators",
+                amount(self.after)
+            ));
+        }
+        out
+    }
+}
+
+/// The series indicators' work on `samples` values, in steps.
+pub fn series_steps(samples: usize, indicators: Option<&IndicatorPlan>) -> f64 {
+    indicators.map_or(0.0, |i| {
+        (i.series_operations(samples) as f64 / OPERATIONS_PER_STEP as f64).ceil()
+    })
 }
 
 /// A step count or other large quantity in plain words: `10,000`, `2.0e7`.
@@ -126,9 +185,10 @@ pub fn check_simulation(
         return Err(SpecError::new(
             pointer,
             format!(
-                "{} {} per simulation ({explain}) > --max-steps {}",
+                "{} {} per simulation ({explain}{}) > --max-steps {}",
                 amount(cost),
                 work.unit,
+                work.terms(),
                 flag_value(limit)
             ),
         ));
@@ -171,6 +231,29 @@ pub fn check_job(
         )
     };
     Err(SpecError::new(pointer, reason))
+}
+
+/// Checks an analysis's series indicators (`steps` of work on `samples`
+/// values) against `--max-job-steps`.
+pub fn check_series(
+    steps: f64,
+    samples: usize,
+    limits: &Limits,
+    pointer: &str,
+) -> Result<(), SpecError> {
+    let limit = limits.max_job_steps;
+    if steps <= limit as f64 {
+        return Ok(());
+    }
+    Err(SpecError::new(
+        pointer,
+        format!(
+            "the series indicators on {} samples take {} steps ({OPERATIONS_PER_STEP} operations a step) > --max-job-steps {}",
+            count(samples as u64),
+            amount(steps),
+            flag_value(limit)
+        ),
+    ))
 }
 
 /// The reason a job fails with when its shared budget ran out.
@@ -228,17 +311,19 @@ mod tests {
 
     #[test]
     fn a_simulation_s_steps_are_known_for_fixed_steps_only() {
-        let rk4 = SimulationWork::of(&Method::Rk4 { step: 0.5 }, 10.0, false);
+        let rk4 = SimulationWork::of(&Method::Rk4 { step: 0.5 }, 10.0, false, 10, None);
         assert_eq!(rk4.cost(), Some(20.0));
-        let map = SimulationWork::of(&Method::Rk4 { step: 1.0 }, 3000.0, true);
+        let map = SimulationWork::of(&Method::Rk4 { step: 1.0 }, 3000.0, true, 10, None);
         assert_eq!((map.cost(), map.unit), (Some(3000.0), "iterations"));
         let adaptive = SimulationWork::of(
             &Method::Dopri5(crate::integrate::Dopri5Options::default()),
             10.0,
             false,
+            10,
+            None,
         );
         assert_eq!(adaptive.cost(), None);
-        let huge = SimulationWork::of(&Method::Rk4 { step: 1e-300 }, 1e300, false);
+        let huge = SimulationWork::of(&Method::Rk4 { step: 1e-300 }, 1e300, false, 10, None);
         let e = check_simulation(&huge, &Limits::default(), "/time/duration", "x")
             .expect_err("refused");
         assert!(
