@@ -11,6 +11,7 @@ mod citations;
 mod concurrency;
 mod crash;
 mod events;
+mod hardening;
 mod jobs;
 mod openapi;
 mod outage;

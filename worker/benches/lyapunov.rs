@@ -23,7 +23,7 @@
 //! the per-round ratios: a load that drifts during the measurement then
 //! weighs on both sides alike.
 
-use chaoslab_worker::control::{CancelToken, NoProgress};
+use chaoslab_worker::control::{CancelToken, NoProgress, StepBudget};
 use chaoslab_worker::integrate::Method;
 use chaoslab_worker::metric::zero_one::{frequencies, zero_one_test};
 use chaoslab_worker::model::{FiveBar, FiveBarParams, Lorenz};
@@ -67,6 +67,7 @@ fn lorenz_trajectory(exponents: Option<usize>) -> f64 {
             y0,
             &grid,
             &cancel,
+            &StepBudget::unlimited(),
             &NoProgress,
             |_, _| {},
             |_, _| Ok(()),
@@ -77,6 +78,7 @@ fn lorenz_trajectory(exponents: Option<usize>) -> f64 {
             y0,
             &grid,
             &cancel,
+            &StepBudget::unlimited(),
             &NoProgress,
             |_, _| {},
             |_, _| Ok(()),
@@ -110,6 +112,7 @@ fn five_bar(exponents: Option<usize>) -> f64 {
         mechanism.initial_state(),
         &grid,
         &CancelToken::new(),
+        &StepBudget::unlimited(),
         &NoProgress,
         |_, _| {},
         |_, _| Ok(()),

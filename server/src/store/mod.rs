@@ -485,12 +485,20 @@ impl Store {
         on_backend!(self, s => s.result_meta(id).await)
     }
 
+    /// Bytes the result's blob takes as stored (compressed or not), read
+    /// without the blob: what holding it to stream it out will cost.
+    pub async fn result_stored_bytes(&self, id: &str) -> Result<Option<i64>, StoreError> {
+        on_backend!(self, s => s.result_stored_bytes(id).await)
+    }
+
     pub async fn result(&self, id: &str) -> Result<Option<StoredResult>, StoreError> {
         on_backend!(self, s => s.result(id).await)
     }
 
     /// Claims the oldest queued job for a new attempt leased until
-    /// `lease_until`.
+    /// `lease_until`. The claiming UPDATE returns no spec (a driver would
+    /// buffer a large one once more per row it returns): the spec is read
+    /// beside it.
     pub async fn claim(&self, now: i64, lease_until: i64) -> Result<Option<Claimed>, StoreError> {
         on_backend!(self, s => s.claim(now, lease_until).await)
     }

@@ -109,6 +109,7 @@ suite!(
     cancelling_a_running_job_fences_its_attempt,
     lists_paginate_newest_first_and_filter,
     live_servers_and_notifications,
+    large_specs_and_results_go_in_and_out_whole,
 );
 
 fn job(id: &str, hash: &str, key: Option<&str>) -> NewJob {
@@ -227,6 +228,8 @@ async fn claims_oldest_first_and_fences_completion(fixture: Fixture) {
         (a.id.as_str(), a.attempts, a.kind.as_str()),
         ("a", 1, "analyze")
     );
+    // The spec comes with the claim (read beside the claiming UPDATE).
+    assert_eq!(a.spec, job("a", "h", None).spec);
     let b = store.claim(100, 1000).await.expect("claim").expect("b job");
     assert_eq!(b.id, "b");
     assert_eq!(
@@ -274,7 +277,13 @@ async fn claims_oldest_first_and_fences_completion(fixture: Fixture) {
     assert_eq!((encoding, size), (Encoding::Identity, 7));
     let stored = store.result("a").await.expect("result").expect("present");
     assert_eq!(stored.sha256, sha);
+    assert_eq!(
+        store.result_stored_bytes("a").await.expect("bytes"),
+        Some(7),
+        "the stored blob's length, read without it"
+    );
     assert_eq!(stored.decode().expect("decodes"), b"{\"L\":1}");
+    assert_eq!(store.result_stored_bytes("b").await.expect("bytes"), None);
 
     assert!(!store.complete_failed("b", 2, "{}", 5).await.expect("fail"));
     assert!(
@@ -822,6 +831,62 @@ async fn writes_of_an_attempt_whose_lease_ran_out_are_refused(fixture: Fixture) 
             .await
             .expect("complete")
     );
+}
+
+/// Specs above the insert batch's byte budget, submitted at once, are
+/// each stored whole (in batches of their own) and claimed whole; a
+/// compressed result's stored size is its blob's, not its JSON's.
+async fn large_specs_and_results_go_in_and_out_whole(fixture: Fixture) {
+    let store = &fixture.store;
+    let large = |id: &str, bytes: usize| NewJob {
+        spec: format!(
+            r#"{{"kind":"analyze","tag":"{id}","pad":"{}"}}"#,
+            "p".repeat(bytes)
+        ),
+        ..job(id, id, None)
+    };
+    let jobs = [
+        large("a", 5 << 20),
+        job("b", "b", None),
+        large("c", 5 << 20),
+        large("d", batch::INSERT_BATCH_BYTES + 1),
+    ];
+    let specs: Vec<String> = jobs.iter().map(|j| j.spec.clone()).collect();
+    let inserts = jobs
+        .into_iter()
+        .enumerate()
+        .map(|(i, j)| store.insert_job(j, i as i64));
+    for outcome in futures_util::future::join_all(inserts).await {
+        created(outcome.expect("insert"));
+    }
+    for (id, spec) in ["a", "b", "c", "d"].iter().zip(&specs) {
+        assert_eq!(store.get_spec(id).await.expect("spec").as_ref(), Some(spec));
+        let claimed = store.claim(100, 1000).await.expect("claim").expect("a job");
+        assert_eq!(&claimed.id, id);
+        assert_eq!(&claimed.spec, spec, "{id}'s spec, claimed");
+    }
+    let json = format!(r#"{{"points":[{}0]}}"#, "0.5,".repeat(100_000)).into_bytes();
+    let result = StoredResult::encode(json.clone()).expect("encodes");
+    assert_eq!(result.encoding, Encoding::Gzip);
+    let blob = result.data.len() as i64;
+    let done = Success {
+        result,
+        ..success(b"")
+    };
+    assert!(
+        store
+            .complete_succeeded("a", 1, &done, 200)
+            .await
+            .expect("complete")
+    );
+    assert_eq!(
+        store.result_stored_bytes("a").await.expect("bytes"),
+        Some(blob)
+    );
+    let stored = store.result("a").await.expect("result").expect("present");
+    let mut streamed = Vec::new();
+    std::io::Read::read_to_end(&mut stored.into_reader(), &mut streamed).expect("reads");
+    assert_eq!(streamed, json);
 }
 
 async fn deletions_are_counted_for_every_handle(fixture: Fixture) {

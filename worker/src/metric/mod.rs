@@ -5,5 +5,6 @@
 
 pub mod lyapunov;
 pub mod permutation_entropy;
+pub mod point_file;
 pub mod uniformity;
 pub mod zero_one;

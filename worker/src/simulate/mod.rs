@@ -26,7 +26,7 @@ mod sampling;
 
 pub use sampling::{SampleGrid, Sampling, TimeWindow, map_grid};
 
-use crate::control::{CancelToken, NoProgress, Progress};
+use crate::control::{CancelToken, NoProgress, Progress, StepBudget};
 use crate::integrate::variational::{set_vector, split, split_mut, vector};
 use crate::integrate::{
     DIVERGENCE_LIMIT, IntegrateError, Method, OdeSystem, Solver, StepStats, TangentSystem,
@@ -193,6 +193,9 @@ pub enum SimulateError {
     Integrate(#[from] IntegrateError),
     #[error("cancelled at t = {t}")]
     Cancelled { t: f64 },
+    /// The job's shared step budget ran out (see [`StepBudget`]).
+    #[error("the job's budget of {limit} steps ran out at t = {t}")]
+    OverBudget { t: f64, limit: u64 },
     #[error("unknown observable `{name}` for this model (known: {known})")]
     UnknownObservable { name: String, known: String },
     #[error("invalid sampling: {reason}")]
@@ -220,9 +223,9 @@ pub const PROGRESS_TOTAL: u64 = 1000;
 /// Lyapunov spec the k = 1 instance runs, without tangents.
 macro_rules! by_exponent_count {
     ($spec:expr, $system:expr, $args:expr, $n:literal, [$($k:literal => $m:literal),+ $(,)?]) => {{
-        let (spec, y0, grid, cancel, progress, on_step, on_sample) = $args;
+        let (spec, y0, grid, cancel, budget, progress, on_step, on_sample) = $args;
         match $spec.lyapunov.map_or(1, |l| l.exponents) {
-            $($k => integrate::<$n, $m, _>($system, spec, y0, grid, cancel, progress, on_step, on_sample),)+
+            $($k => integrate::<$n, $m, _>($system, spec, y0, grid, cancel, budget, progress, on_step, on_sample),)+
             k => Err(SimulateError::Lyapunov {
                 t: 0.0,
                 source: LyapunovError::TooManyExponents { asked: k },
@@ -235,6 +238,18 @@ macro_rules! by_exponent_count {
 pub fn simulate(
     spec: &SimulationSpec,
     cancel: &CancelToken,
+    progress: &dyn Progress,
+) -> Result<Simulation, SimulateError> {
+    simulate_within(spec, cancel, &StepBudget::unlimited(), progress)
+}
+
+/// Runs a simulation that charges its steps (map iterations; each weighted
+/// 1 + k when k tangent vectors ride along) to a job's shared `budget`,
+/// stopping with [`SimulateError::OverBudget`] once the job has spent it.
+pub fn simulate_within(
+    spec: &SimulationSpec,
+    cancel: &CancelToken,
+    budget: &StepBudget,
     progress: &dyn Progress,
 ) -> Result<Simulation, SimulateError> {
     let started = Instant::now();
@@ -253,6 +268,7 @@ pub fn simulate(
             spec,
             &mut columns,
             cancel,
+            budget,
             progress,
             |name, n, x| match name {
                 "n" => n as f64,
@@ -260,9 +276,15 @@ pub fn simulate(
                 _ => x[0],
             },
         )?,
-        Model::Henon(map) => run_map(map, spec, &mut columns, cancel, progress, |name, n, x| {
-            Henon::observable(name, n, x).unwrap_or(f64::NAN)
-        })?,
+        Model::Henon(map) => run_map(
+            map,
+            spec,
+            &mut columns,
+            cancel,
+            budget,
+            progress,
+            |name, n, x| Henon::observable(name, n, x).unwrap_or(f64::NAN),
+        )?,
         Model::Duffing(duffing) => {
             let period = Some(duffing.forcing_period());
             let grid = SampleGrid::new(&spec.window, &spec.sampling, period)?;
@@ -273,6 +295,7 @@ pub fn simulate(
                 y0,
                 &grid,
                 cancel,
+                budget,
                 progress,
                 |_: f64, _: &[f64; 2]| {},
                 observe,
@@ -288,6 +311,7 @@ pub fn simulate(
                 y0,
                 &grid,
                 cancel,
+                budget,
                 progress,
                 |_: f64, _: &[f64; 3]| {},
                 observe,
@@ -295,7 +319,9 @@ pub fn simulate(
             by_exponent_count!(spec, lorenz, args, 3, [1 => 6, 2 => 9, 3 => 12])?
                 .plain_diagnostics()
         }
-        Model::FiveBar(mechanism) => run_five_bar(mechanism, spec, &mut columns, cancel, progress)?,
+        Model::FiveBar(mechanism) => {
+            run_five_bar(mechanism, spec, &mut columns, cancel, budget, progress)?
+        }
     };
     let series: Vec<Series> = spec
         .observables
@@ -341,6 +367,9 @@ pub fn simulate_simple(spec: &SimulationSpec) -> Result<Simulation, SimulateErro
     simulate(spec, &CancelToken::new(), &NoProgress)
 }
 
+/// Map iterations between two looks at the cancel token and the budget.
+const MAP_CHECK_EVERY: u64 = 1 << 16;
+
 /// Iterates a map: samples at the grid's iterates and, with a Lyapunov
 /// spec, carries tangent vectors through the tangent map from x_0 up to
 /// iterate transient + duration, averaging over the last `duration`.
@@ -349,6 +378,7 @@ fn run_map<const N: usize, F: IteratedMap<N>>(
     spec: &SimulationSpec,
     columns: &mut [Vec<f64>],
     cancel: &CancelToken,
+    budget: &StepBudget,
     progress: &dyn Progress,
     observe: impl Fn(&str, u64, &[f64; N]) -> f64,
 ) -> Result<(Diagnostics, Option<LyapunovEstimate>), SimulateError> {
@@ -356,6 +386,7 @@ fn run_map<const N: usize, F: IteratedMap<N>>(
     let last_sample = transient + stride * count.saturating_sub(1);
     let window_end = transient + spec.window.duration as u64;
     let mut tangents = spec.lyapunov.map(|l| MapTangents::new(l, N, spec));
+    let weight = step_weight(spec);
     let last = match tangents {
         Some(_) => window_end,
         None => last_sample,
@@ -398,13 +429,20 @@ fn run_map<const N: usize, F: IteratedMap<N>>(
                 value,
             }));
         }
-        if n.is_multiple_of(1 << 16) {
+        if n.is_multiple_of(MAP_CHECK_EVERY) {
             if cancel.is_cancelled() {
                 return Err(SimulateError::Cancelled { t: n as f64 });
+            }
+            if !budget.charge(MAP_CHECK_EVERY * weight) {
+                return Err(SimulateError::OverBudget {
+                    t: n as f64,
+                    limit: budget.limit(),
+                });
             }
             progress.report(n * PROGRESS_TOTAL / last.max(1), PROGRESS_TOTAL);
         }
     }
+    budget.charge(n % MAP_CHECK_EVERY * weight);
     progress.report(PROGRESS_TOTAL, PROGRESS_TOTAL);
     let lyapunov = match tangents {
         Some(t) => Some(t.finish(n).map_err(lyapunov_err(n))?),
@@ -486,6 +524,7 @@ fn run_five_bar(
     spec: &SimulationSpec,
     columns: &mut [Vec<f64>],
     cancel: &CancelToken,
+    budget: &StepBudget,
     progress: &dyn Progress,
 ) -> Result<(Diagnostics, Option<LyapunovEstimate>), SimulateError> {
     let grid = SampleGrid::new(&spec.window, &spec.sampling, Some(mechanism.crank_period()))?;
@@ -532,7 +571,16 @@ fn run_five_bar(
         }
         Ok(())
     };
-    let args = (spec, y0, &grid, cancel, progress, &mut monitor, &mut sample);
+    let args = (
+        spec,
+        y0,
+        &grid,
+        cancel,
+        budget,
+        progress,
+        &mut monitor,
+        &mut sample,
+    );
     let run = by_exponent_count!(spec, mechanism, args, 12, [1 => 20, 2 => 28])?;
     let (stats, t_end, y_end) = (run.stats, run.t, run.y);
     let exchanged = y_end[state::E_EXCHANGED];
@@ -591,10 +639,29 @@ pub fn drive<const N: usize, S: OdeSystem<N>>(
     on_step: impl FnMut(f64, &[f64; N]),
     on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
 ) -> Result<(StepStats, f64), SimulateError> {
+    let unlimited = StepBudget::unlimited();
+    let charge = Charge {
+        budget: &unlimited,
+        weight: 1,
+    };
     let end = drive_plain(
-        system, method, y0, t_end, grid, cancel, progress, on_step, on_sample,
+        system, method, y0, t_end, grid, cancel, charge, progress, on_step, on_sample,
     )?;
     Ok((end.stats, end.t))
+}
+
+/// Where a flow's steps are charged: a job's shared budget, at `weight`
+/// plain steps per step (1 + k with k tangent vectors).
+#[derive(Debug, Clone, Copy)]
+pub struct Charge<'a> {
+    pub budget: &'a StepBudget,
+    pub weight: u64,
+}
+
+/// Plain steps one step of `spec`'s run costs: 1, plus one per tangent
+/// vector (the work model's weight, see `study::work`).
+fn step_weight(spec: &SimulationSpec) -> u64 {
+    1 + spec.lyapunov.map_or(0, |l| l.exponents as u64)
 }
 
 /// [`drive`] with the final state in the answer.
@@ -609,6 +676,7 @@ fn drive_plain<const N: usize, S: OdeSystem<N>>(
     t_end: f64,
     grid: &SampleGrid,
     cancel: &CancelToken,
+    charge: Charge<'_>,
     progress: &dyn Progress,
     mut on_step: impl FnMut(f64, &[f64; N]),
     on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
@@ -620,6 +688,7 @@ fn drive_plain<const N: usize, S: OdeSystem<N>>(
         t_end,
         grid,
         cancel,
+        charge,
         progress,
         |t, y| {
             on_step(t, y);
@@ -644,6 +713,7 @@ pub fn drive_steps<const N: usize, S: OdeSystem<N>>(
     t_end: f64,
     grid: &SampleGrid,
     cancel: &CancelToken,
+    charge: Charge<'_>,
     progress: &dyn Progress,
     mut on_step: impl FnMut(f64, &[f64; N]) -> Result<Option<[f64; N]>, ModelError>,
     mut on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
@@ -679,14 +749,23 @@ pub fn drive_steps<const N: usize, S: OdeSystem<N>>(
             }
             j += 1;
         }
-        if steps.is_multiple_of(CHECK_EVERY) && cancel.is_cancelled() {
-            return Err(SimulateError::Cancelled { t });
+        if steps.is_multiple_of(CHECK_EVERY) {
+            if cancel.is_cancelled() {
+                return Err(SimulateError::Cancelled { t });
+            }
+            if !charge.budget.charge(CHECK_EVERY * charge.weight) {
+                return Err(SimulateError::OverBudget {
+                    t,
+                    limit: charge.budget.limit(),
+                });
+            }
         }
         if steps.is_multiple_of(PROGRESS_EVERY) {
             let done = ((t / t_last).min(1.0) * PROGRESS_TOTAL as f64) as u64;
             progress.report(done.min(PROGRESS_TOTAL - 1), PROGRESS_TOTAL);
         }
     }
+    charge.budget.charge(steps % CHECK_EVERY * charge.weight);
     progress.report(PROGRESS_TOTAL, PROGRESS_TOTAL);
     Ok(DriveEnd {
         stats: solver.stats(),
@@ -732,11 +811,16 @@ pub fn integrate<const N: usize, const M: usize, S: TangentSystem<N>>(
     y0: [f64; N],
     grid: &SampleGrid,
     cancel: &CancelToken,
+    budget: &StepBudget,
     progress: &dyn Progress,
     mut on_step: impl FnMut(f64, &[f64; N]),
     mut on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
 ) -> Result<FlowRun<N>, SimulateError> {
     let t_end = spec.window.end();
+    let charge = Charge {
+        budget,
+        weight: step_weight(spec),
+    };
     let Some(lyapunov) = spec.lyapunov else {
         let end = drive_plain(
             system,
@@ -745,6 +829,7 @@ pub fn integrate<const N: usize, const M: usize, S: TangentSystem<N>>(
             t_end,
             grid,
             cancel,
+            charge,
             progress,
             on_step,
             on_sample,
@@ -794,6 +879,7 @@ pub fn integrate<const N: usize, const M: usize, S: TangentSystem<N>>(
         t_end,
         grid,
         cancel,
+        charge,
         progress,
         |t, y| {
             on_step(t, split::<N, M>(y).0);

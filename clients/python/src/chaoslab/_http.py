@@ -9,11 +9,12 @@ with jitter, for as long as ``retry_seconds`` allows counted from the first
 failure in a row; then :class:`~chaoslab.errors.UnreachableError`.
 Anything else the server answers is handed back as it is.
 
-Requests carry what the server's browser defences ask of a script (its
-cross-site rule: a POST is a script's when it has a JSON Content-Type, an
-Authorization or an ``X-Requested-With`` header): a JSON Content-Type and
-``X-Requested-With`` on every POST, the bearer token when there is one. ``urllib`` speaks HTTP/1.1 and
-sends the URL's Host, as the server requires.
+Requests carry what the server's browser defences ask of a script
+(docs/SECURITY.md: a POST is a script's when it has a JSON Content-Type,
+an Authorization or an ``X-Requested-With`` header): a JSON Content-Type
+and ``X-Requested-With`` on every POST, the bearer token when there is
+one. ``urllib`` speaks HTTP/1.1 and sends the URL's Host, as the server
+requires.
 """
 
 from __future__ import annotations

@@ -338,6 +338,16 @@ impl PgStore {
         )
     }
 
+    /// `octet_length` of a bytea reads the TOAST header, not the value.
+    pub async fn result_stored_bytes(&self, id: &str) -> Result<Option<i64>, StoreError> {
+        let bytes: Option<i32> =
+            sqlx::query_scalar("SELECT octet_length(data) FROM results WHERE job_id = $1")
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?;
+        Ok(bytes.map(i64::from))
+    }
+
     pub async fn result(&self, id: &str) -> Result<Option<StoredResult>, StoreError> {
         Ok(
             sqlx::query_as("SELECT encoding, size, sha256, data FROM results WHERE job_id = $1")
@@ -381,11 +391,14 @@ impl PgStore {
             "WITH next AS ( \
                  SELECT id FROM jobs WHERE status = 'queued' ORDER BY created_at, id \
                  LIMIT 1 FOR UPDATE SKIP LOCKED \
+             ), claimed AS ( \
+                 UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = $1, \
+                     heartbeat_at = $1, lease_expires_at = $2, server_id = $3, claim_token = $4 \
+                 FROM next WHERE jobs.id = next.id \
+                 RETURNING jobs.id, jobs.kind, jobs.attempts, jobs.progress_total \
              ) \
-             UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = $1, \
-                 heartbeat_at = $1, lease_expires_at = $2, server_id = $3, claim_token = $4 \
-             FROM next WHERE jobs.id = next.id \
-             RETURNING jobs.id, jobs.kind, jobs.spec, jobs.attempts, jobs.progress_total",
+             SELECT claimed.id, claimed.kind, jobs.spec, claimed.attempts, claimed.progress_total \
+             FROM claimed JOIN jobs ON jobs.id = claimed.id",
         )
         .bind(now)
         .bind(lease_until)
