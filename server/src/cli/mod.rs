@@ -34,6 +34,18 @@ pub enum Command {
     Remote(remote::RemoteCommand),
 }
 
+/// The bytes of a spec file, or of standard input for `-`: `chaoslab run`
+/// and `chaoslab submit` read their spec alike.
+pub fn read_spec_bytes(path: &std::path::Path) -> std::io::Result<Vec<u8>> {
+    if path.as_os_str() == "-" {
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(&mut std::io::stdin(), &mut bytes)?;
+        Ok(bytes)
+    } else {
+        std::fs::read(path)
+    }
+}
+
 /// Why a subcommand failed.
 #[derive(Debug, thiserror::Error)]
 pub enum CliError {

@@ -12,7 +12,7 @@
 use super::bar::Bar;
 use chaoslab_worker::control::{CancelToken, Progress};
 use chaoslab_worker::study::{self, JobError, Limits, RunContext};
-use std::io::{IsTerminal, Read, Write};
+use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 
 /// Arguments of `chaoslab run`.
@@ -76,15 +76,9 @@ impl Progress for Silent {
 }
 
 /// Reads and checks the spec, straight from its text as the server does.
-fn read_job(path: &PathBuf) -> Result<study::Job, RunError> {
+fn read_job(path: &std::path::Path) -> Result<study::Job, RunError> {
     let name = path.display().to_string();
-    let mut text = Vec::new();
-    let read = if name == "-" {
-        std::io::stdin().read_to_end(&mut text).map(|_| ())
-    } else {
-        std::fs::read(path).map(|t| text = t)
-    };
-    read.map_err(|source| RunError::Read {
+    let text = super::read_spec_bytes(path).map_err(|source| RunError::Read {
         path: name.clone(),
         source,
     })?;

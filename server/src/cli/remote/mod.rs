@@ -27,7 +27,7 @@ use crate::cli::bar::Bar;
 use crate::error::Problem;
 use hyper::body::Bytes;
 use hyper::header::HeaderValue;
-use std::io::{IsTerminal, Read, Seek, Write};
+use std::io::{IsTerminal, Seek, Write};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -341,13 +341,7 @@ pub fn run(command: RemoteCommand) -> Result<(), RemoteError> {
 /// The spec's bytes, checked to be JSON (the server checks the rest).
 fn read_spec(path: &Path) -> Result<Vec<u8>, RemoteError> {
     let name = path.display().to_string();
-    let mut bytes = Vec::new();
-    let read = if name == "-" {
-        std::io::stdin().read_to_end(&mut bytes).map(|_| ())
-    } else {
-        std::fs::read(path).map(|b| bytes = b)
-    };
-    read.map_err(|source| RemoteError::Read {
+    let bytes = super::read_spec_bytes(path).map_err(|source| RemoteError::Read {
         path: name.clone(),
         source,
     })?;
