@@ -329,7 +329,10 @@ async fn the_dashboard_is_public_self_contained_and_strict(backend: Backend) {
             .file_name()
             .into_string()
             .expect("utf-8");
-        let stem = name.trim_end_matches(".json");
+        // Specs only: examples/python and examples/shell are client scripts.
+        let Some(stem) = name.strip_suffix(".json") else {
+            continue;
+        };
         assert!(
             html.contains(&format!("\"name\":\"{stem}\"")),
             "{stem} is offered"

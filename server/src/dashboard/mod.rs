@@ -7,7 +7,7 @@
 //! strict content security policy (`'self'` only, no inline script) holds.
 //! The repository's example specs are compiled in too and embedded in the
 //! page as a JSON data block, which the browser never executes; a test
-//! checks that the list names every file in `examples/`. The page, its
+//! checks that the list names every spec in `examples/`. The page, its
 //! assets and the examples are public (they hold no data); everything the
 //! page shows comes from the API with the user's token, and live progress
 //! comes from `/v1/events` read with `fetch`, so the token travels in the
