@@ -9,12 +9,11 @@
 //! microseconds, and the command exits with status 130 and one line.
 //! `--plot FILE.svg` (or `.png`) also draws the result's main figure.
 
+use super::bar::Bar;
 use chaoslab_worker::control::{CancelToken, Progress};
 use chaoslab_worker::study::{self, JobError, Limits, RunContext};
-use std::io::{IsTerminal, Read, Write};
+use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
-use std::sync::Mutex;
-use std::time::Instant;
 
 /// Arguments of `chaoslab run`.
 #[derive(Debug, Clone, clap::Args)]
@@ -70,41 +69,6 @@ impl RunError {
     }
 }
 
-/// A one-line progress bar on stderr.
-struct Bar {
-    started: Instant,
-    last: Mutex<u64>,
-}
-
-impl Progress for Bar {
-    fn report(&self, done: u64, total: u64) {
-        let Ok(mut last) = self.last.lock() else {
-            return;
-        };
-        if done < *last {
-            return;
-        }
-        *last = done;
-        let fraction = if total == 0 {
-            1.0
-        } else {
-            done as f64 / total as f64
-        };
-        let width = 30;
-        let filled = (fraction * width as f64).round() as usize;
-        let mut err = std::io::stderr().lock();
-        let _ = write!(
-            err,
-            "\r[{}{}] {:5.1}% ({done}/{total}) {:6.1} s",
-            "#".repeat(filled.min(width)),
-            ".".repeat(width - filled.min(width)),
-            100.0 * fraction,
-            self.started.elapsed().as_secs_f64()
-        );
-        let _ = err.flush();
-    }
-}
-
 struct Silent;
 
 impl Progress for Silent {
@@ -112,15 +76,9 @@ impl Progress for Silent {
 }
 
 /// Reads and checks the spec, straight from its text as the server does.
-fn read_job(path: &PathBuf) -> Result<study::Job, RunError> {
+fn read_job(path: &std::path::Path) -> Result<study::Job, RunError> {
     let name = path.display().to_string();
-    let mut text = Vec::new();
-    let read = if name == "-" {
-        std::io::stdin().read_to_end(&mut text).map(|_| ())
-    } else {
-        std::fs::read(path).map(|t| text = t)
-    };
-    read.map_err(|source| RunError::Read {
+    let text = super::read_spec_bytes(path).map_err(|source| RunError::Read {
         path: name.clone(),
         source,
     })?;
@@ -140,10 +98,7 @@ pub fn run(args: &RunArgs) -> Result<(), RunError> {
     let _ = ctrlc::set_handler(move || on_interrupt.cancel());
 
     let terminal = std::io::stderr().is_terminal();
-    let bar = Bar {
-        started: Instant::now(),
-        last: Mutex::new(0),
-    };
+    let bar = Bar::new();
     let progress: &dyn Progress = if terminal { &bar } else { &Silent };
     let mut builder = rayon::ThreadPoolBuilder::new();
     if let Some(n) = args.threads {
@@ -160,9 +115,7 @@ pub fn run(args: &RunArgs) -> Result<(), RunError> {
             },
         )
     });
-    if terminal {
-        eprintln!();
-    }
+    bar.finish();
     let output = outcome.map_err(|e| match e {
         JobError::Invalid(e) => RunError::Invalid(e),
         JobError::Failed { reason } => RunError::Failed { reason },
