@@ -14,6 +14,7 @@ pub mod analyze;
 pub mod error;
 pub mod optimize;
 pub mod pso;
+pub mod shard;
 pub mod simulate;
 pub mod spec;
 pub mod sweep;

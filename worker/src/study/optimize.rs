@@ -8,14 +8,23 @@
 //! best point's portrait is recomputed at the end (simulations are
 //! deterministic, so this is the same portrait), which keeps memory flat
 //! for large swarms.
+//!
+//! The pieces of [`run`] are public for a swarm whose generations are
+//! split into shards across machines: [`OptimizePlan::objective`] is one
+//! evaluation, [`Scored`] its outcome as it is checkpointed and carried
+//! between them, and [`OptimizePlan::finish`] the result from the swarm's
+//! outcome; [`super::pso::SwarmState`] carries the swarm between
+//! generations. `run` is those pieces in a loop, so both give the same
+//! bytes.
 
 use super::error::{SpecError, deserialize, join};
-use super::pso::{Generation, Goal, SwarmError, SwarmOptions, optimise};
+use super::pso::{Generation, Goal, SwarmError, SwarmOptions, SwarmOutcome, optimise};
 use super::simulate::{Portrait, evaluate_quietly};
 use super::spec::{
     Limits, ModelType, SimulationPlan, find_parameter, parse_simulation, set_model_parameter,
 };
 use super::{JobError, RunContext};
+use crate::control::CancelToken;
 use crate::metric::uniformity::Uniformity;
 use crate::simulate::Diagnostics;
 use serde::{Deserialize, Serialize};
@@ -48,6 +57,7 @@ struct OptimizeWire {
     parameters: Vec<BoundWire>,
     goal: Goal,
     swarm: Option<SwarmWire>,
+    shard_points: Option<usize>,
 }
 
 /// A bounded parameter.
@@ -69,6 +79,18 @@ pub struct OptimizePlan {
     pub parameters: Vec<Bound>,
     pub goal: Goal,
     pub swarm: SwarmOptions,
+    /// Evaluations per shard when a generation is split between workers
+    /// (`None`: sized from the work model). Never changes the result.
+    pub shard_points: Option<usize>,
+}
+
+/// One evaluation's outcome: L with its score and diagnostics, or why it
+/// failed. Serialisable, so that a shard's evaluations can be checkpointed
+/// and absorbed by whichever process finishes the generation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Scored {
+    pub position: Vec<f64>,
+    pub outcome: Result<(f64, Payload), String>,
 }
 
 impl OptimizePlan {
@@ -76,8 +98,52 @@ impl OptimizePlan {
         self.swarm.particles * self.swarm.iterations
     }
 
+    /// The search box, one (min, max) per parameter.
+    pub fn bounds(&self) -> Vec<(f64, f64)> {
+        self.parameters.iter().map(|b| (b.min, b.max)).collect()
+    }
+
+    /// L at `position`: the value and what the result keeps of it, or why
+    /// it could not be computed (`Err(None)`: cancelled).
+    pub fn objective(
+        &self,
+        position: &[f64],
+        cancel: &CancelToken,
+    ) -> Result<(f64, Payload), Option<String>> {
+        let sim = self.plan_at(position).map_err(|e| Some(e.to_string()))?;
+        match evaluate_quietly(&sim, cancel) {
+            Ok((simulation, _, uniformity)) => {
+                Ok((uniformity.l, (uniformity, simulation.diagnostics)))
+            }
+            Err(e) if e.is_cancelled() => Err(None),
+            Err(e) => Err(Some(e.to_string())),
+        }
+    }
+
+    /// [`OptimizePlan::objective`] as a checkpointable record; only
+    /// cancellation is an error.
+    pub fn score(&self, position: &[f64], cancel: &CancelToken) -> Result<Scored, JobError> {
+        match self.objective(position, cancel) {
+            // As the swarm records it; a non-finite number would not
+            // survive the trip through JSON either.
+            Ok(value) if value.0.is_finite() => Ok(Scored {
+                position: position.to_vec(),
+                outcome: Ok(value),
+            }),
+            Ok(_) => Ok(Scored {
+                position: position.to_vec(),
+                outcome: Err(super::pso::NOT_FINITE.to_string()),
+            }),
+            Err(Some(reason)) => Ok(Scored {
+                position: position.to_vec(),
+                outcome: Err(reason),
+            }),
+            Err(None) => Err(JobError::Cancelled),
+        }
+    }
+
     /// The simulation at one position of the swarm.
-    fn plan_at(&self, position: &[f64]) -> Result<SimulationPlan, SpecError> {
+    pub(super) fn plan_at(&self, position: &[f64]) -> Result<SimulationPlan, SpecError> {
         let mut spec = self.base.clone();
         for (i, (bound, value)) in self.parameters.iter().zip(position).enumerate() {
             set_model_parameter(
@@ -200,6 +266,7 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecE
             ),
         ));
     }
+    let shard_points = super::shard::check_shard_points(wire.shard_points)?;
     let plan = OptimizePlan {
         model_type,
         base: wire.base,
@@ -207,6 +274,7 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecE
         parameters,
         goal: wire.goal,
         swarm,
+        shard_points,
     };
     // Every corner of the box must be a valid model (a length range that
     // reaches a locking geometry is a spec error, not a run-time surprise).
@@ -239,87 +307,92 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecE
     Ok(plan)
 }
 
-type Payload = (Uniformity, Diagnostics);
+/// What an evaluation keeps for the result.
+pub type Payload = (Uniformity, Diagnostics);
 
 pub(super) fn run(
     plan: &OptimizePlan,
     context: &RunContext<'_>,
 ) -> Result<OptimizeResult, JobError> {
-    let bounds: Vec<(f64, f64)> = plan.parameters.iter().map(|b| (b.min, b.max)).collect();
     let total = plan.evaluations() as u64;
     context.progress.report(0, total);
-    let objective = |position: &[f64]| -> Result<(f64, Payload), Option<String>> {
-        let sim = plan.plan_at(position).map_err(|e| Some(e.to_string()))?;
-        match evaluate_quietly(&sim, context.cancel) {
-            Ok((simulation, _, uniformity)) => {
-                Ok((uniformity.l, (uniformity, simulation.diagnostics)))
-            }
-            Err(e) if e.is_cancelled() => Err(None),
-            Err(e) => Err(Some(e.to_string())),
-        }
-    };
     let on_evaluated = |done: usize| context.progress.report(done as u64, total);
     let outcome = optimise(
-        &bounds,
+        &plan.bounds(),
         plan.goal,
         &plan.swarm,
         context.cancel,
-        objective,
+        |position: &[f64]| plan.objective(position, context.cancel),
         &on_evaluated,
     )
     .map_err(|SwarmError::Cancelled| JobError::Cancelled)?;
-    let Some(best_index) = outcome.best else {
-        let first = outcome
-            .evaluations
-            .iter()
-            .find_map(|e| e.outcome.as_ref().err())
-            .cloned()
-            .unwrap_or_default();
-        return Err(JobError::Failed {
-            reason: format!("every evaluation failed; the first: {first}"),
-        });
-    };
-    let best = &outcome.evaluations[best_index];
-    let Ok((l, (uniformity, diagnostics))) = &best.outcome else {
-        return Err(JobError::Failed {
-            reason: "the best evaluation has no value".to_string(),
-        });
-    };
-    let best_plan = plan.plan_at(&best.position).map_err(JobError::Invalid)?;
-    let (_, portrait, _) =
-        evaluate_quietly(&best_plan, context.cancel).map_err(|e| e.into_job_error())?;
+    let result = plan.finish(outcome, context.cancel)?;
     context.progress.report(total, total);
-    Ok(OptimizeResult {
-        kind: "optimize",
-        model: plan.model_type.name(),
-        goal: plan.goal,
-        parameters: plan.parameters.clone(),
-        swarm: plan.swarm,
-        best: BestOut {
-            params: plan
-                .parameters
+    Ok(result)
+}
+
+impl OptimizePlan {
+    /// The result from the swarm's outcome: the best point's portrait is
+    /// computed again (a simulation is deterministic, so it is the portrait
+    /// that point had), and every evaluation is listed in order.
+    pub fn finish(
+        &self,
+        outcome: SwarmOutcome<Payload>,
+        cancel: &CancelToken,
+    ) -> Result<OptimizeResult, JobError> {
+        let plan = self;
+        let Some(best_index) = outcome.best else {
+            let first = outcome
+                .evaluations
                 .iter()
-                .map(|b| b.param.clone())
-                .zip(best.position.iter().copied())
+                .find_map(|e| e.outcome.as_ref().err())
+                .cloned()
+                .unwrap_or_default();
+            return Err(JobError::Failed {
+                reason: format!("every evaluation failed; the first: {first}"),
+            });
+        };
+        let best = &outcome.evaluations[best_index];
+        let Ok((l, (uniformity, diagnostics))) = &best.outcome else {
+            return Err(JobError::Failed {
+                reason: "the best evaluation has no value".to_string(),
+            });
+        };
+        let best_plan = plan.plan_at(&best.position).map_err(JobError::Invalid)?;
+        let (_, portrait, _) =
+            evaluate_quietly(&best_plan, cancel).map_err(|e| e.into_job_error())?;
+        Ok(OptimizeResult {
+            kind: "optimize",
+            model: plan.model_type.name(),
+            goal: plan.goal,
+            parameters: plan.parameters.clone(),
+            swarm: plan.swarm,
+            best: BestOut {
+                params: plan
+                    .parameters
+                    .iter()
+                    .map(|b| b.param.clone())
+                    .zip(best.position.iter().copied())
+                    .collect(),
+                l: *l,
+                iteration: best.iteration,
+                particle: best.particle,
+                uniformity: uniformity.clone(),
+                diagnostics: diagnostics.clone(),
+                portrait,
+            },
+            history: outcome.history,
+            evaluations: outcome
+                .evaluations
+                .iter()
+                .map(|e| EvaluationOut {
+                    iteration: e.iteration,
+                    particle: e.particle,
+                    params: e.position.clone(),
+                    l: e.outcome.as_ref().ok().map(|o| o.0),
+                    error: e.outcome.as_ref().err().cloned(),
+                })
                 .collect(),
-            l: *l,
-            iteration: best.iteration,
-            particle: best.particle,
-            uniformity: uniformity.clone(),
-            diagnostics: diagnostics.clone(),
-            portrait,
-        },
-        history: outcome.history,
-        evaluations: outcome
-            .evaluations
-            .iter()
-            .map(|e| EvaluationOut {
-                iteration: e.iteration,
-                particle: e.particle,
-                params: e.position.clone(),
-                l: e.outcome.as_ref().ok().map(|o| o.0),
-                error: e.outcome.as_ref().err().cloned(),
-            })
-            .collect(),
-    })
+        })
+    }
 }

@@ -8,6 +8,15 @@
 //! are folded into the personal and global bests in particle order. So the
 //! same seed gives the same swarm on any number of threads.
 //!
+//! The swarm is step-wise ([`SwarmState`]): the positions of a generation,
+//! then [`SwarmState::absorb`] of its evaluations, then
+//! [`SwarmState::advance`] to the next positions. [`optimise`] runs those
+//! steps in a loop on one machine; a job whose generations are split into
+//! shards across machines runs the same steps, carrying the state (which
+//! serialises, random stream position included) from the process that
+//! finished one generation to the processes evaluating the next, so both
+//! give the same swarm.
+//!
 //! Bounds: a coordinate that leaves its interval is clamped to the wall and
 //! that velocity component is zeroed (the particle stops at the wall rather
 //! than bouncing), and speeds are capped at the width of the interval so
@@ -20,6 +29,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+
+/// Why an evaluation whose value is NaN or infinite counts as failed.
+pub const NOT_FINITE: &str = "the objective is not finite";
 
 /// Which way the objective is pushed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -98,6 +110,171 @@ pub enum SwarmError {
     Cancelled,
 }
 
+/// The swarm between two steps: the positions of generation `iteration`
+/// (evaluated or not yet), the velocities, the bests so far, the history
+/// of the generations absorbed, and where the random stream stands.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SwarmState {
+    /// The generation `positions` belong to (0: the random initial swarm).
+    pub iteration: usize,
+    pub positions: Vec<Vec<f64>>,
+    velocities: Vec<Vec<f64>>,
+    /// Per particle: its best (signed) score and where.
+    personal_best: Vec<Option<(f64, Vec<f64>)>>,
+    /// The swarm's best: (signed) score, position, evaluation index.
+    global_best: Option<(f64, Vec<f64>, usize)>,
+    /// One summary per absorbed generation.
+    pub history: Vec<Generation>,
+    seed: u64,
+    /// 32-bit words drawn from the ChaCha8 stream of `seed` so far.
+    words_drawn: u64,
+}
+
+impl SwarmState {
+    /// The random initial swarm of `options.particles` particles.
+    pub fn start(bounds: &[(f64, f64)], options: &SwarmOptions) -> SwarmState {
+        let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
+        let n = options.particles;
+        let positions: Vec<Vec<f64>> = (0..n)
+            .map(|_| {
+                bounds
+                    .iter()
+                    .map(|&(lo, hi)| rng.random_range(lo..=hi))
+                    .collect()
+            })
+            .collect();
+        let velocities: Vec<Vec<f64>> = (0..n)
+            .map(|_| {
+                bounds
+                    .iter()
+                    .map(|&(lo, hi)| 0.1 * (hi - lo) * rng.random_range(-1.0..=1.0))
+                    .collect()
+            })
+            .collect();
+        SwarmState {
+            iteration: 0,
+            positions,
+            velocities,
+            personal_best: vec![None; n],
+            global_best: None,
+            history: Vec::with_capacity(options.iterations),
+            seed: options.seed,
+            words_drawn: words(&rng),
+        }
+    }
+
+    /// Index (`iteration x particles + particle`) of the best evaluation
+    /// absorbed so far; `None` while every one failed.
+    pub fn best(&self) -> Option<usize> {
+        self.global_best.as_ref().map(|(_, _, index)| *index)
+    }
+
+    /// Folds the current generation's evaluations (one per particle, in
+    /// particle order) into the bests and the history; a value that is not
+    /// finite becomes a failure. Returns the outcomes as recorded.
+    pub fn absorb<T>(
+        &mut self,
+        goal: Goal,
+        outcomes: Vec<Result<(f64, T), String>>,
+    ) -> Vec<Result<(f64, T), String>> {
+        let sign = sign(goal);
+        let n = self.positions.len();
+        let mut values = Vec::new();
+        let mut failed = 0;
+        let mut recorded = Vec::with_capacity(outcomes.len());
+        for (p, outcome) in outcomes.into_iter().enumerate() {
+            let outcome = match outcome {
+                Err(reason) => {
+                    failed += 1;
+                    Err(reason)
+                }
+                Ok((value, payload)) if value.is_finite() => {
+                    values.push(value);
+                    let score = sign * value;
+                    let x = &self.positions[p];
+                    if self.personal_best[p]
+                        .as_ref()
+                        .is_none_or(|(b, _)| score < *b)
+                    {
+                        self.personal_best[p] = Some((score, x.clone()));
+                    }
+                    if self.global_best.as_ref().is_none_or(|(b, _, _)| score < *b) {
+                        self.global_best = Some((score, x.clone(), self.iteration * n + p));
+                    }
+                    Ok((value, payload))
+                }
+                Ok(_) => {
+                    failed += 1;
+                    Err(NOT_FINITE.to_string())
+                }
+            };
+            recorded.push(outcome);
+        }
+        self.history.push(Generation {
+            iteration: self.iteration,
+            best: self.global_best.as_ref().map(|(score, _, _)| sign * score),
+            mean: (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64),
+            failed,
+        });
+        recorded
+    }
+
+    /// Moves every particle to the next generation's position.
+    pub fn advance(&mut self, bounds: &[(f64, f64)], options: &SwarmOptions) {
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
+        rng.set_word_pos(u128::from(self.words_drawn));
+        let n = self.positions.len();
+        let dim = bounds.len();
+        // Draw every random number of this generation first, in order.
+        let r: Vec<Vec<(f64, f64)>> = (0..n)
+            .map(|_| {
+                (0..dim)
+                    .map(|_| (rng.random::<f64>(), rng.random::<f64>()))
+                    .collect()
+            })
+            .collect();
+        for (p, r) in r.iter().enumerate() {
+            for (d, &(r1, r2)) in r.iter().enumerate() {
+                let (lo, hi) = bounds[d];
+                let width = hi - lo;
+                let x = self.positions[p][d];
+                let to_own = self.personal_best[p]
+                    .as_ref()
+                    .map_or(0.0, |(_, b)| b[d] - x);
+                let to_swarm = self.global_best.as_ref().map_or(0.0, |(_, b, _)| b[d] - x);
+                let mut vel = options.inertia * self.velocities[p][d]
+                    + options.c1 * r1 * to_own
+                    + options.c2 * r2 * to_swarm;
+                vel = vel.clamp(-width, width);
+                let mut pos = x + vel;
+                if pos < lo {
+                    pos = lo;
+                    vel = 0.0;
+                } else if pos > hi {
+                    pos = hi;
+                    vel = 0.0;
+                }
+                self.positions[p][d] = pos;
+                self.velocities[p][d] = vel;
+            }
+        }
+        self.iteration += 1;
+        self.words_drawn = words(&rng);
+    }
+}
+
+fn sign(goal: Goal) -> f64 {
+    match goal {
+        Goal::Minimize => 1.0,
+        Goal::Maximize => -1.0,
+    }
+}
+
+/// The stream position; 2^64 words are never reached by a bounded swarm.
+fn words(rng: &ChaCha8Rng) -> u64 {
+    u64::try_from(rng.get_word_pos()).unwrap_or(u64::MAX)
+}
+
 /// Runs the swarm. `objective` returns the value (and any payload worth
 /// keeping, such as a portrait) or an error string; it may also report
 /// `Err(None)` for cancellation. `on_evaluated` is told the number of
@@ -113,75 +290,19 @@ pub fn optimise<T: Send, F>(
 where
     F: Fn(&[f64]) -> Result<(f64, T), Option<String>> + Sync,
 {
-    let dim = bounds.len();
-    let n = options.particles;
-    let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
-    let sign = match goal {
-        Goal::Minimize => 1.0,
-        Goal::Maximize => -1.0,
-    };
-    let mut x: Vec<Vec<f64>> = (0..n)
-        .map(|_| {
-            bounds
-                .iter()
-                .map(|&(lo, hi)| rng.random_range(lo..=hi))
-                .collect()
-        })
-        .collect();
-    let mut v: Vec<Vec<f64>> = (0..n)
-        .map(|_| {
-            bounds
-                .iter()
-                .map(|&(lo, hi)| 0.1 * (hi - lo) * rng.random_range(-1.0..=1.0))
-                .collect()
-        })
-        .collect();
-    let mut personal_best: Vec<Option<(f64, Vec<f64>)>> = vec![None; n];
-    let mut global_best: Option<(f64, Vec<f64>, usize)> = None;
-    let mut evaluations: Vec<Evaluation<T>> = Vec::with_capacity(n * options.iterations);
-    let mut history = Vec::with_capacity(options.iterations);
+    let mut state = SwarmState::start(bounds, options);
+    let mut evaluations: Vec<Evaluation<T>> =
+        Vec::with_capacity(options.particles * options.iterations);
     let finished = std::sync::atomic::AtomicUsize::new(0);
-
     for iteration in 0..options.iterations {
         if iteration > 0 {
-            // Draw every random number of this generation first, in order.
-            let r: Vec<Vec<(f64, f64)>> = (0..n)
-                .map(|_| {
-                    (0..dim)
-                        .map(|_| (rng.random::<f64>(), rng.random::<f64>()))
-                        .collect()
-                })
-                .collect();
-            for p in 0..n {
-                for d in 0..dim {
-                    let (lo, hi) = bounds[d];
-                    let width = hi - lo;
-                    let (r1, r2) = r[p][d];
-                    let to_own = personal_best[p]
-                        .as_ref()
-                        .map_or(0.0, |(_, b)| b[d] - x[p][d]);
-                    let to_swarm = global_best.as_ref().map_or(0.0, |(_, b, _)| b[d] - x[p][d]);
-                    let mut vel = options.inertia * v[p][d]
-                        + options.c1 * r1 * to_own
-                        + options.c2 * r2 * to_swarm;
-                    vel = vel.clamp(-width, width);
-                    let mut pos = x[p][d] + vel;
-                    if pos < lo {
-                        pos = lo;
-                        vel = 0.0;
-                    } else if pos > hi {
-                        pos = hi;
-                        vel = 0.0;
-                    }
-                    x[p][d] = pos;
-                    v[p][d] = vel;
-                }
-            }
+            state.advance(bounds, options);
         }
         if cancel.is_cancelled() {
             return Err(SwarmError::Cancelled);
         }
-        let outcomes: Vec<Result<(f64, T), Option<String>>> = x
+        let outcomes: Vec<Result<(f64, T), Option<String>>> = state
+            .positions
             .par_iter()
             .map(|position| {
                 let outcome = objective(position);
@@ -190,48 +311,28 @@ where
                 outcome
             })
             .collect();
-        let mut values = Vec::new();
-        let mut failed = 0;
-        for (p, outcome) in outcomes.into_iter().enumerate() {
-            let outcome = match outcome {
-                Err(None) => return Err(SwarmError::Cancelled),
-                Err(Some(reason)) => {
-                    failed += 1;
-                    Err(reason)
-                }
-                Ok((value, payload)) if value.is_finite() => {
-                    values.push(value);
-                    let score = sign * value;
-                    if personal_best[p].as_ref().is_none_or(|(b, _)| score < *b) {
-                        personal_best[p] = Some((score, x[p].clone()));
-                    }
-                    if global_best.as_ref().is_none_or(|(b, _, _)| score < *b) {
-                        global_best = Some((score, x[p].clone(), evaluations.len()));
-                    }
-                    Ok((value, payload))
-                }
-                Ok(_) => {
-                    failed += 1;
-                    Err("the objective is not finite".to_string())
-                }
-            };
+        let outcomes = outcomes
+            .into_iter()
+            .map(|o| o.map_err(|reason| reason.ok_or(SwarmError::Cancelled)))
+            .map(|o| match o {
+                Ok(value) => Ok(Ok(value)),
+                Err(Ok(reason)) => Ok(Err(reason)),
+                Err(Err(cancelled)) => Err(cancelled),
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let recorded = state.absorb(goal, outcomes);
+        for (p, outcome) in recorded.into_iter().enumerate() {
             evaluations.push(Evaluation {
                 iteration,
                 particle: p,
-                position: x[p].clone(),
+                position: state.positions[p].clone(),
                 outcome,
             });
         }
-        history.push(Generation {
-            iteration,
-            best: global_best.as_ref().map(|(score, _, _)| sign * score),
-            mean: (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64),
-            failed,
-        });
     }
     Ok(SwarmOutcome {
-        best: global_best.map(|(_, _, index)| index),
-        history,
+        best: state.best(),
+        history: state.history,
         evaluations,
     })
 }

@@ -9,20 +9,29 @@
 //! earlier attempt finished are taken from it rather than recomputed; the
 //! result is assembled by index, so neither the thread count nor an
 //! interruption changes a byte of it.
+//!
+//! The same three pieces serve a sweep cut into shards that run on many
+//! machines: [`evaluate_point`] computes one point, [`run_points`] a range
+//! of them (checkpointing each as it finishes), and [`assemble`] builds the
+//! result from every point in index order, so a sweep gathered from shards
+//! is byte for byte the one [`run`] computes in one piece. A point that
+//! panics fails the job naming that point, rather than the whole attempt
+//! being retried into the same panic.
 
 use super::error::{SpecError, deserialize, join};
+use super::shard::{check_shard_points, run_units};
 use super::simulate::evaluate_quietly;
 use super::spec::{
     Limits, ModelType, SimulationPlan, find_parameter, parse_simulation, set_model_parameter,
 };
 use super::{JobError, RunContext};
+use crate::control::CancelToken;
 use crate::metric::uniformity::Uniformity;
 use crate::simulate::Diagnostics;
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::ops::Range;
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -47,6 +56,7 @@ struct SweepWire {
     base: Value,
     axes: Vec<AxisWire>,
     bifurcation: Option<BifurcationWire>,
+    shard_points: Option<usize>,
 }
 
 /// One swept parameter and its values.
@@ -76,6 +86,10 @@ pub struct SweepPlan {
     pub points: Vec<PointPlan>,
     /// Observable and number of values kept per point.
     pub bifurcation: Option<(String, usize)>,
+    /// Points per shard when the sweep is split between workers (`None`:
+    /// sized from the work model, see [`super::shard`]). Never changes the
+    /// result.
+    pub shard_points: Option<usize>,
 }
 
 /// Whether a point produced a score.
@@ -235,6 +249,7 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<SweepPlan, SpecErro
             Some((b.observable.clone(), max_points))
         }
     };
+    let shard_points = check_shard_points(wire.shard_points)?;
     let mut points = Vec::with_capacity(total);
     for flat in 0..total {
         let mut index = vec![0; axes.len()];
@@ -294,71 +309,103 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<SweepPlan, SpecErro
         axes,
         points,
         bifurcation,
+        shard_points,
     })
 }
 
-pub(super) fn run(plan: &SweepPlan, context: &RunContext<'_>) -> Result<SweepResult, JobError> {
+/// Computes point `index` of the grid: its simulation, scored by L. A
+/// simulation that fails (diverges) is a failed point, not an error; only
+/// cancellation is.
+pub fn evaluate_point(
+    plan: &SweepPlan,
+    index: usize,
+    cancel: &CancelToken,
+) -> Result<SweepPoint, JobError> {
+    let point = &plan.points[index];
+    Ok(match evaluate_quietly(&point.plan, cancel) {
+        Ok((simulation, _, uniformity)) => SweepPoint {
+            index: point.index.clone(),
+            params: point.params.clone(),
+            status: PointStatus::Succeeded,
+            uniformity: Some(uniformity),
+            bifurcation: plan.bifurcation.as_ref().map(|(name, max)| {
+                let values = simulation.series(name).unwrap_or(&[]);
+                values[..values.len().min(*max)].to_vec()
+            }),
+            diagnostics: Some(simulation.diagnostics),
+            error: None,
+        },
+        Err(e) if e.is_cancelled() => return Err(JobError::Cancelled),
+        Err(e) => SweepPoint {
+            index: point.index.clone(),
+            params: point.params.clone(),
+            status: PointStatus::Failed,
+            uniformity: None,
+            diagnostics: None,
+            error: Some(e.to_string()),
+            bifurcation: None,
+        },
+    })
+}
+
+/// What computes one point: [`evaluate_point`], or a stand-in (a test's
+/// point that panics, a benchmark's point that only sleeps).
+pub type PointFn<'a> = dyn Fn(usize, &CancelToken) -> Result<SweepPoint, JobError> + Sync + 'a;
+
+/// Runs the points `range` of the grid in parallel on the current rayon
+/// pool and returns them in index order, as [`super::shard::run_units`]
+/// runs units: points the checkpoint already has are taken from it, every
+/// point computed here goes to it as it finishes, `stop` lets the running
+/// points finish and starts no more, and a point that panics fails the
+/// call with the point named.
+pub fn run_points(
+    plan: &SweepPlan,
+    range: Range<usize>,
+    context: &RunContext<'_>,
+    stop: &CancelToken,
+    evaluate: &PointFn<'_>,
+) -> Result<Vec<SweepPoint>, JobError> {
+    let range = range.start.min(plan.points.len())..range.end.min(plan.points.len());
     let restored: HashMap<usize, SweepPoint> = context
         .checkpoint
-        .map(|c| c.completed().into_iter().collect())
-        .unwrap_or_default();
-    let total = plan.points.len() as u64;
-    let done = AtomicU64::new(
-        (0..plan.points.len())
-            .filter(|i| restored.contains_key(i))
-            .count() as u64,
-    );
-    context.progress.report(done.load(Ordering::Relaxed), total);
-    let points: Vec<Result<SweepPoint, JobError>> = plan
-        .points
-        .par_iter()
-        .enumerate()
-        .map(|(i, point)| {
-            if let Some(saved) = restored.get(&i) {
-                return Ok(saved.clone());
-            }
-            if context.cancel.is_cancelled() {
-                return Err(JobError::Cancelled);
-            }
-            let finished = match evaluate_quietly(&point.plan, context.cancel) {
-                Ok((simulation, _, uniformity)) => SweepPoint {
-                    index: point.index.clone(),
-                    params: point.params.clone(),
-                    status: PointStatus::Succeeded,
-                    uniformity: Some(uniformity),
-                    bifurcation: plan.bifurcation.as_ref().map(|(name, max)| {
-                        let values = simulation.series(name).unwrap_or(&[]);
-                        values[..values.len().min(*max)].to_vec()
-                    }),
-                    diagnostics: Some(simulation.diagnostics),
-                    error: None,
-                },
-                Err(e) if e.is_cancelled() => return Err(JobError::Cancelled),
-                Err(e) => SweepPoint {
-                    index: point.index.clone(),
-                    params: point.params.clone(),
-                    status: PointStatus::Failed,
-                    uniformity: None,
-                    diagnostics: None,
-                    error: Some(e.to_string()),
-                    bifurcation: None,
-                },
-            };
-            if let Some(checkpoint) = context.checkpoint {
-                checkpoint.record(i, &finished);
-            }
-            let n = done.fetch_add(1, Ordering::Relaxed) + 1;
-            context.progress.report(n, total);
-            Ok(finished)
+        .map(|c| {
+            c.completed()
+                .into_iter()
+                .filter(|(i, _)| range.contains(i))
+                .collect()
         })
-        .collect();
-    let points: Vec<SweepPoint> = points.into_iter().collect::<Result<_, _>>()?;
-    context.progress.report(total, total);
+        .unwrap_or_default();
+    run_units(
+        range,
+        &restored,
+        context.progress,
+        context.cancel,
+        stop,
+        evaluate,
+        &|i, point| {
+            if let Some(checkpoint) = context.checkpoint {
+                checkpoint.record(i, point);
+            }
+        },
+        &|i| {
+            let at: Vec<String> = plan
+                .axes
+                .iter()
+                .zip(&plan.points[i].params)
+                .map(|(axis, value)| format!("{} = {value}", axis.param))
+                .collect();
+            format!("sweep point {i} ({})", at.join(", "))
+        },
+    )
+}
+
+/// The sweep's result from every point of the grid, in index order.
+pub fn assemble(plan: &SweepPlan, points: Vec<SweepPoint>) -> SweepResult {
     let l = points
         .iter()
         .map(|p| p.uniformity.as_ref().map(|u| u.l))
         .collect();
-    Ok(SweepResult {
+    SweepResult {
         kind: "sweep",
         model: plan.model_type.name(),
         shape: plan.axes.iter().map(|a| a.values.len()).collect(),
@@ -377,5 +424,16 @@ pub(super) fn run(plan: &SweepPlan, context: &RunContext<'_>) -> Result<SweepRes
                 observable: observable.clone(),
                 max_points: *max_points,
             }),
-    })
+    }
+}
+
+pub(super) fn run(plan: &SweepPlan, context: &RunContext<'_>) -> Result<SweepResult, JobError> {
+    let points = run_points(
+        plan,
+        0..plan.points.len(),
+        context,
+        &CancelToken::new(),
+        &|i, cancel| evaluate_point(plan, i, cancel),
+    )?;
+    Ok(assemble(plan, points))
 }

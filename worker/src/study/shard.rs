@@ -1,0 +1,476 @@
+//! Jobs cut into shards that any process on any machine can run: the
+//! study side of the fan-out, with no notion of where a shard runs.
+//!
+//! A job is a sequence of stages, each a set of shards over a range of its
+//! units (the points of a sweep, the evaluations of a swarm generation, or
+//! the whole job for a simulation or an analysis). A shard's units are
+//! computed in parallel ([`run_units`]) and checkpointed one by one as they
+//! finish; when every shard of a stage is done, [`after_stage`] takes all of
+//! the stage's units, in index order, and either gathers the result (a
+//! sweep's [`assemble`](super::sweep::assemble)) or returns the next stage:
+//! a swarm absorbs one generation and moves to the next positions, carried
+//! as a serialised [`SwarmState`] by whichever process finished the
+//! generation. Every step is the one [`super::run`] takes on one machine,
+//! so the result is byte for byte the same whatever ran where, in how many
+//! shards, on how many threads, and however often a shard was restarted.
+//!
+//! Shards are sized to a few seconds of work ([`SHARD_SECONDS`]) from a
+//! rough work model ([`estimated_seconds`]): enough to keep the queue's
+//! per-shard cost (a claim, checkpoints, a completion: milliseconds) small,
+//! and little enough that a lost shard costs seconds and that the shards
+//! of a small job are not stuck behind a long one. `"shard_points"` in a
+//! spec overrides the estimate.
+
+use super::error::SpecError;
+use super::optimize::{OptimizePlan, Payload, Scored};
+use super::pso::{Evaluation, SwarmOutcome, SwarmState};
+use super::spec::{ModelType, SimulationPlan};
+use super::sweep::{SweepPlan, SweepPoint, assemble};
+use super::{Job, JobError, JobResult};
+use crate::control::{CancelToken, Progress};
+use crate::integrate::Method;
+use crate::simulate::Model;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::ops::Range;
+use std::panic::AssertUnwindSafe;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
+/// The work one shard aims at, in seconds on one core.
+pub const SHARD_SECONDS: f64 = 4.0;
+
+/// What a shard does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ShardKind {
+    /// The whole job in one piece (a simulation, an analysis).
+    Whole,
+    /// A range of units: sweep points, or one generation's evaluations.
+    Units,
+    /// A swarm's last step: the best point's portrait and the result.
+    Finish,
+}
+
+impl ShardKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            ShardKind::Whole => "whole",
+            ShardKind::Units => "units",
+            ShardKind::Finish => "finish",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<ShardKind> {
+        [ShardKind::Whole, ShardKind::Units, ShardKind::Finish]
+            .into_iter()
+            .find(|k| k.name() == name)
+    }
+}
+
+/// One shard: `count` units from index `first`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    pub kind: ShardKind,
+    pub first: u64,
+    pub count: u64,
+}
+
+impl Shard {
+    pub fn range(&self) -> Range<usize> {
+        let first = usize::try_from(self.first).unwrap_or(usize::MAX);
+        first..first.saturating_add(usize::try_from(self.count).unwrap_or(usize::MAX))
+    }
+}
+
+/// Why a stage's units could not be gathered.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum StageError {
+    /// A unit is missing or cannot be read back: the store lost or damaged
+    /// it (never a property of the job).
+    #[error("stage {stage}: {reason}")]
+    Damaged { stage: u64, reason: String },
+    /// The job fails (a swarm in which every evaluation failed).
+    #[error("{0}")]
+    Job(#[from] JobError),
+}
+
+/// What follows a finished stage.
+#[derive(Debug, Clone, PartialEq)]
+pub enum NextStage {
+    /// The job's result: it is done.
+    Result(Box<JobResult>),
+    /// Another stage: its shards, and the state they start from.
+    Shards { state: String, shards: Vec<Shard> },
+}
+
+/// Steps of the integrator (iterations of a map) one simulation takes,
+/// and samples kept.
+fn work_of(plan: &SimulationPlan) -> (f64, f64) {
+    let end = plan.spec.window.end();
+    let steps = match (&plan.spec.model, &plan.spec.method) {
+        (Model::Logistic(_), _) => end,
+        (_, Method::Rk4 { step }) => end / step,
+        // An adaptive step is not known before the run. Measured at
+        // rtol = 1e-9: about 330 accepted steps per crank revolution of the
+        // five-bar (at 40 to 400 r/min) and 100 per forcing period of the
+        // Duffing oscillator; an error per step of order h^5 makes the
+        // count grow as rtol^(-1/5).
+        (model, Method::Dopri5(options)) => {
+            let (period, per_period) = match model {
+                Model::FiveBar(m) => (60.0 / m.params().omega_rpm, 330.0),
+                Model::Duffing(m) => (m.forcing_period(), 100.0),
+                Model::Logistic(_) => (1.0, 1.0),
+            };
+            end / period * per_period * (1e-9 / options.rtol).powf(0.2)
+        }
+    };
+    (steps, plan.samples as f64)
+}
+
+/// Seconds one simulation takes on one core, roughly: the cost of a step
+/// of each model and method measured on this project's 2-core machine
+/// (release build, under a load average of 4), plus the metric's cost per
+/// sample. Within a few times either way, which is all shard sizing needs.
+pub fn estimated_seconds(plan: &SimulationPlan) -> f64 {
+    let (steps, samples) = work_of(plan);
+    let per_step = match (plan.model_type, &plan.spec.method) {
+        (ModelType::Logistic, _) => 3e-9,
+        (ModelType::Duffing, Method::Rk4 { .. }) => 6e-8,
+        (ModelType::Duffing, Method::Dopri5(_)) => 2e-7,
+        (ModelType::FiveBar, Method::Rk4 { .. }) => 1.6e-6,
+        (ModelType::FiveBar, Method::Dopri5(_)) => 4.3e-6,
+    };
+    steps * per_step + samples * 2e-7
+}
+
+/// Units per shard: `requested`, or as many as fit in [`SHARD_SECONDS`].
+fn shard_size(requested: Option<usize>, seconds_per_unit: f64, units: usize) -> usize {
+    let size = match requested {
+        Some(n) => n,
+        None if seconds_per_unit > 0.0 && seconds_per_unit.is_finite() => {
+            (SHARD_SECONDS / seconds_per_unit).floor().min(1e12) as usize
+        }
+        None => units,
+    };
+    size.clamp(1, units.max(1))
+}
+
+fn split(first: u64, units: usize, size: usize) -> Vec<Shard> {
+    (0..units)
+        .step_by(size.max(1))
+        .map(|start| Shard {
+            kind: ShardKind::Units,
+            first: first + start as u64,
+            count: size.min(units - start) as u64,
+        })
+        .collect()
+}
+
+fn sweep_shard_size(plan: &SweepPlan) -> usize {
+    let n = plan.points.len();
+    // The first, middle and last points: the grid's corners differ most.
+    let sample: Vec<f64> = [0, n / 2, n.saturating_sub(1)]
+        .iter()
+        .filter_map(|&i| plan.points.get(i))
+        .map(|p| estimated_seconds(&p.plan))
+        .collect();
+    let mean = sample.iter().sum::<f64>() / sample.len().max(1) as f64;
+    shard_size(plan.shard_points, mean, n)
+}
+
+fn generation_shards(plan: &OptimizePlan, generation: usize) -> Vec<Shard> {
+    let particles = plan.swarm.particles;
+    let centre: Vec<f64> = plan
+        .bounds()
+        .iter()
+        .map(|(lo, hi)| 0.5 * (lo + hi))
+        .collect();
+    let seconds = plan.plan_at(&centre).map_or(0.0, |p| estimated_seconds(&p));
+    let size = shard_size(plan.shard_points, seconds, particles);
+    split((generation * particles) as u64, particles, size)
+}
+
+/// The shards of a job's first stage.
+pub fn first_stage(job: &Job) -> Vec<Shard> {
+    match job {
+        Job::Sweep(plan) => split(0, plan.points.len(), sweep_shard_size(plan)),
+        Job::Optimize(plan) => generation_shards(plan, 0),
+        Job::Simulate(_) | Job::Analyze(_) => vec![Shard {
+            kind: ShardKind::Whole,
+            first: 0,
+            count: job.work_units(),
+        }],
+    }
+}
+
+/// The units of `range`, computed in parallel on the current rayon pool
+/// and returned in index order. Units in `restored` are not computed
+/// again; every unit computed here goes to `record` as it finishes, and
+/// `progress` counts the range's units (restored ones included). Once
+/// `stop` is set no further unit starts, and the units already running
+/// finish and are recorded before the call returns [`JobError::Cancelled`]
+/// (a graceful shutdown); `cancel` aborts running units too. A unit that
+/// panics stops the others from starting and fails the call, naming the
+/// unit as `name` describes it.
+#[expect(clippy::too_many_arguments, reason = "each is one independent seam")]
+pub fn run_units<T: Clone + Send + Sync>(
+    range: Range<usize>,
+    restored: &HashMap<usize, T>,
+    progress: &dyn Progress,
+    cancel: &CancelToken,
+    stop: &CancelToken,
+    evaluate: &(dyn Fn(usize, &CancelToken) -> Result<T, JobError> + Sync),
+    record: &(dyn Fn(usize, &T) + Sync),
+    name: &(dyn Fn(usize) -> String + Sync),
+) -> Result<Vec<T>, JobError> {
+    let total = range.len() as u64;
+    let done = AtomicU64::new(range.clone().filter(|i| restored.contains_key(i)).count() as u64);
+    progress.report(done.load(Ordering::Relaxed), total);
+    let halted = AtomicBool::new(false);
+    let units: Vec<Result<T, JobError>> = range
+        .into_par_iter()
+        .map(|i| {
+            if let Some(saved) = restored.get(&i) {
+                return Ok(saved.clone());
+            }
+            if cancel.is_cancelled() || stop.is_cancelled() || halted.load(Ordering::Relaxed) {
+                return Err(JobError::Cancelled);
+            }
+            let unit = match std::panic::catch_unwind(AssertUnwindSafe(|| evaluate(i, cancel))) {
+                Ok(Ok(unit)) => unit,
+                Ok(Err(e)) => {
+                    if e != JobError::Cancelled {
+                        halted.store(true, Ordering::Relaxed);
+                    }
+                    return Err(e);
+                }
+                Err(payload) => {
+                    halted.store(true, Ordering::Relaxed);
+                    return Err(JobError::Failed {
+                        reason: format!("{} panicked: {}", name(i), panic_message(&*payload)),
+                    });
+                }
+            };
+            record(i, &unit);
+            let n = done.fetch_add(1, Ordering::Relaxed) + 1;
+            progress.report(n, total);
+            Ok(unit)
+        })
+        .collect();
+    // The failure that stopped the others, not the cancellations it caused.
+    let mut cancelled = false;
+    let mut finished = Vec::with_capacity(units.len());
+    for unit in units {
+        match unit {
+            Ok(unit) => finished.push(unit),
+            Err(JobError::Cancelled) => cancelled = true,
+            Err(e) => return Err(e),
+        }
+    }
+    if cancelled {
+        return Err(JobError::Cancelled);
+    }
+    progress.report(total, total);
+    Ok(finished)
+}
+
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> &str {
+    if let Some(s) = payload.downcast_ref::<&str>() {
+        s
+    } else if let Some(s) = payload.downcast_ref::<String>() {
+        s
+    } else {
+        "a panic without a message"
+    }
+}
+
+/// What scores one position: [`OptimizePlan::score`], or a stand-in.
+pub type ScoreFn<'a> = dyn Fn(&[f64], &CancelToken) -> Result<Scored, JobError> + Sync + 'a;
+
+/// The swarm before generation 0, or as `state` carries it.
+pub fn swarm_state(plan: &OptimizePlan, state: Option<&str>) -> Result<SwarmState, StageError> {
+    match state {
+        None => Ok(SwarmState::start(&plan.bounds(), &plan.swarm)),
+        Some(text) => serde_json::from_str(text).map_err(|e| StageError::Damaged {
+            stage: 0,
+            reason: format!("the swarm's state cannot be read: {e}"),
+        }),
+    }
+}
+
+/// Evaluates the particles `range` (evaluation indices, generation x
+/// particles + particle) of the swarm in `state`, as [`run_units`] does
+/// for sweep points.
+#[expect(clippy::too_many_arguments, reason = "each is one independent seam")]
+pub fn run_generation(
+    plan: &OptimizePlan,
+    state: &SwarmState,
+    range: Range<usize>,
+    restored: &HashMap<usize, Scored>,
+    progress: &dyn Progress,
+    cancel: &CancelToken,
+    stop: &CancelToken,
+    score: &ScoreFn<'_>,
+    record: &(dyn Fn(usize, &Scored) + Sync),
+) -> Result<Vec<Scored>, JobError> {
+    let particles = plan.swarm.particles;
+    let base = state.iteration * particles;
+    let position = |i: usize| state.positions.get(i.wrapping_sub(base));
+    let range = range.start.max(base)..range.end.min(base + particles);
+    run_units(
+        range,
+        restored,
+        progress,
+        cancel,
+        stop,
+        &|i, cancel| match position(i) {
+            Some(x) => score(x, cancel),
+            None => Err(JobError::Failed {
+                reason: format!("evaluation {i} is not in generation {}", state.iteration),
+            }),
+        },
+        record,
+        &|i| {
+            format!(
+                "evaluation {i} (particle {} of generation {})",
+                i - base,
+                state.iteration
+            )
+        },
+    )
+}
+
+fn decode<T: serde::de::DeserializeOwned>(
+    stage: u64,
+    range: Range<u64>,
+    units: &[(u64, String)],
+) -> Result<Vec<T>, StageError> {
+    let damaged = |reason: String| StageError::Damaged { stage, reason };
+    if units.len() as u64 != range.end - range.start {
+        return Err(damaged(format!(
+            "{} of the {} units {}..{} are saved",
+            units.len(),
+            range.end - range.start,
+            range.start,
+            range.end
+        )));
+    }
+    units
+        .iter()
+        .zip(range)
+        .map(|((index, data), want)| {
+            if *index != want {
+                return Err(damaged(format!("unit {want} is missing")));
+            }
+            serde_json::from_str(data).map_err(|e| damaged(format!("unit {index}: {e}")))
+        })
+        .collect()
+}
+
+/// Every stage's units, in index order: what the stage spans.
+pub fn stage_units(job: &Job, stage: u64) -> Range<u64> {
+    match job {
+        Job::Sweep(plan) => 0..plan.points.len() as u64,
+        Job::Optimize(plan) => {
+            let p = plan.swarm.particles as u64;
+            let g = stage.min(plan.swarm.iterations as u64);
+            if g == plan.swarm.iterations as u64 {
+                // The finishing stage reads every evaluation.
+                0..g * p
+            } else {
+                g * p..(g + 1) * p
+            }
+        }
+        Job::Simulate(_) | Job::Analyze(_) => 0..0,
+    }
+}
+
+/// What follows stage `stage` of `job`, from every unit it spans (index
+/// order, see [`stage_units`]) and the state it started from.
+pub fn after_stage(
+    job: &Job,
+    stage: u64,
+    state: Option<&str>,
+    units: &[(u64, String)],
+) -> Result<NextStage, StageError> {
+    match job {
+        Job::Sweep(plan) => {
+            let points: Vec<SweepPoint> = decode(stage, stage_units(job, stage), units)?;
+            Ok(NextStage::Result(Box::new(JobResult::Sweep(assemble(
+                plan, points,
+            )))))
+        }
+        Job::Optimize(plan) => {
+            let mut swarm = swarm_state(plan, state)?;
+            if swarm.iteration as u64 != stage {
+                return Err(StageError::Damaged {
+                    stage,
+                    reason: format!("the state is of generation {}", swarm.iteration),
+                });
+            }
+            let scored: Vec<Scored> = decode(stage, stage_units(job, stage), units)?;
+            swarm.absorb(plan.goal, scored.into_iter().map(|s| s.outcome).collect());
+            let shards = if swarm.iteration + 1 < plan.swarm.iterations {
+                swarm.advance(&plan.bounds(), &plan.swarm);
+                generation_shards(plan, swarm.iteration)
+            } else {
+                vec![Shard {
+                    kind: ShardKind::Finish,
+                    first: plan.evaluations() as u64,
+                    count: 0,
+                }]
+            };
+            let state = serde_json::to_string(&swarm).map_err(|e| StageError::Damaged {
+                stage,
+                reason: format!("the swarm's state cannot be written: {e}"),
+            })?;
+            Ok(NextStage::Shards { state, shards })
+        }
+        Job::Simulate(_) | Job::Analyze(_) => Err(StageError::Damaged {
+            stage,
+            reason: format!("a {} job has no stages to gather", job.kind().name()),
+        }),
+    }
+}
+
+/// A swarm's last step: the result from the final state and every
+/// evaluation (index order).
+pub fn finish_swarm(
+    plan: &OptimizePlan,
+    state: Option<&str>,
+    units: &[(u64, String)],
+    cancel: &CancelToken,
+) -> Result<JobResult, StageError> {
+    let swarm = swarm_state(plan, state)?;
+    let stage = plan.swarm.iterations as u64;
+    let scored: Vec<Scored> = decode(stage, 0..plan.evaluations() as u64, units)?;
+    let particles = plan.swarm.particles;
+    let evaluations: Vec<Evaluation<Payload>> = scored
+        .into_iter()
+        .enumerate()
+        .map(|(i, s)| Evaluation {
+            iteration: i / particles,
+            particle: i % particles,
+            position: s.position,
+            outcome: s.outcome,
+        })
+        .collect();
+    let outcome = SwarmOutcome {
+        best: swarm.best(),
+        history: swarm.history,
+        evaluations,
+    };
+    Ok(JobResult::Optimize(plan.finish(outcome, cancel)?))
+}
+
+/// A spec's `"shard_points"` checked: at least one.
+pub fn check_shard_points(value: Option<usize>) -> Result<Option<usize>, SpecError> {
+    match value {
+        Some(0) => Err(SpecError::new("/shard_points", "must be at least 1")),
+        other => Ok(other),
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,404 @@
+//! Shards gathered from anywhere give the bytes of one piece: sweeps cut
+//! every which way, interrupted and resumed; swarms whose state crosses a
+//! serialisation between every generation; a panicking point named; a
+//! graceful stop that lets running points finish.
+
+use super::*;
+use crate::control::NoProgress;
+use crate::study::{Limits, RunContext, SweepCheckpoint, parse, run};
+use serde_json::{Value, json};
+use std::sync::Mutex;
+
+fn in_pool<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("pool")
+        .install(f)
+}
+
+fn whole(spec: &Value, threads: usize) -> Vec<u8> {
+    let job = parse(spec, &Limits::default()).expect("valid");
+    let cancel = CancelToken::new();
+    let out = in_pool(threads, || {
+        run(
+            &job,
+            RunContext {
+                progress: &NoProgress,
+                cancel: &cancel,
+                checkpoint: None,
+            },
+        )
+    })
+    .expect("runs");
+    serde_json::to_vec(&out.result).expect("json")
+}
+
+/// A store of units as the server keeps them: JSON by index.
+#[derive(Default)]
+struct Units(Mutex<Vec<(u64, String)>>);
+
+impl Units {
+    fn put<T: Serialize>(&self, index: usize, unit: &T) {
+        let data = serde_json::to_string(unit).expect("json");
+        let mut units = self.0.lock().expect("lock");
+        if !units.iter().any(|(i, _)| *i == index as u64) {
+            units.push((index as u64, data));
+        }
+    }
+
+    fn range(&self, range: Range<u64>) -> Vec<(u64, String)> {
+        let mut units: Vec<(u64, String)> = self
+            .0
+            .lock()
+            .expect("lock")
+            .iter()
+            .filter(|(i, _)| range.contains(i))
+            .cloned()
+            .collect();
+        units.sort_by_key(|(i, _)| *i);
+        units
+    }
+}
+
+impl SweepCheckpoint for Units {
+    fn completed(&self) -> Vec<(usize, SweepPoint)> {
+        self.range(0..u64::MAX)
+            .into_iter()
+            .map(|(i, d)| (i as usize, serde_json::from_str(&d).expect("point")))
+            .collect()
+    }
+    fn record(&self, index: usize, point: &SweepPoint) {
+        self.put(index, point);
+    }
+}
+
+fn small_sweep(shard_points: Option<usize>) -> Value {
+    let mut spec = json!({
+        "kind": "sweep",
+        "base": { "model": { "type": "duffing" }, "integrator": { "method": "rk4", "step": 0.0628 },
+                  "time": { "transient": 100, "duration": 200 }, "sampling": { "count": 500 } },
+        "axes": [ { "param": "F", "from": 0.3, "to": 0.5, "count": 7 },
+                  { "param": "w", "values": [1.0, 1.2] } ],
+        "bifurcation": { "observable": "x", "max_points": 20 }
+    });
+    if let Some(n) = shard_points {
+        spec["shard_points"] = json!(n);
+    }
+    spec
+}
+
+/// Runs every shard of the sweep (each on its own pool, in an order of
+/// the caller's choosing) and gathers the result.
+fn sharded_sweep(spec: &Value, order: &[usize], threads: usize) -> Vec<u8> {
+    let job = parse(spec, &Limits::default()).expect("valid");
+    let Job::Sweep(plan) = &job else {
+        panic!("a sweep")
+    };
+    let shards = first_stage(&job);
+    let units = Units::default();
+    let cancel = CancelToken::new();
+    for &s in order {
+        let shard = shards[s % shards.len()];
+        in_pool(threads, || {
+            crate::study::sweep::run_points(
+                plan,
+                shard.range(),
+                &RunContext {
+                    progress: &NoProgress,
+                    cancel: &cancel,
+                    checkpoint: Some(&units),
+                },
+                &CancelToken::new(),
+                &|i, c| crate::study::sweep::evaluate_point(plan, i, c),
+            )
+        })
+        .expect("shard runs");
+    }
+    let Ok(NextStage::Result(result)) =
+        after_stage(&job, 0, None, &units.range(stage_units(&job, 0)))
+    else {
+        panic!("the sweep gathers")
+    };
+    serde_json::to_vec(&*result).expect("json")
+}
+
+#[test]
+fn a_sweep_gathered_from_shards_in_any_order_is_the_sweep_in_one_piece() {
+    let reference = whole(&small_sweep(None), 1);
+    for (shard_points, order, threads) in [
+        (1, (0..14).rev().collect::<Vec<_>>(), 1),
+        (3, vec![4, 0, 2, 1, 3], 2),
+        (5, vec![2, 1, 0], 1),
+        (14, vec![0], 2),
+    ] {
+        let spec = small_sweep(Some(shard_points));
+        let job = parse(&spec, &Limits::default()).expect("valid");
+        let shards = first_stage(&job);
+        assert_eq!(shards.len(), 14usize.div_ceil(shard_points));
+        assert_eq!(shards.iter().map(|s| s.count).sum::<u64>(), 14);
+        let got = sharded_sweep(&spec, &order, threads);
+        assert!(
+            got == reference,
+            "shards of {shard_points} on {threads} thread(s) gave other bytes"
+        );
+    }
+}
+
+#[test]
+fn a_stopped_shard_keeps_its_finished_points_and_its_successor_restores_them() {
+    let spec = small_sweep(Some(14));
+    let job = parse(&spec, &Limits::default()).expect("valid");
+    let Job::Sweep(plan) = &job else {
+        panic!("a sweep")
+    };
+    let units = Units::default();
+    let stop = CancelToken::new();
+    let started = AtomicU64::new(0);
+    let cancel = CancelToken::new();
+    // The stop comes while the fourth point runs: it finishes, no other starts.
+    let first = in_pool(1, || {
+        crate::study::sweep::run_points(
+            plan,
+            0..14,
+            &RunContext {
+                progress: &NoProgress,
+                cancel: &cancel,
+                checkpoint: Some(&units),
+            },
+            &stop,
+            &|i, c| {
+                if started.fetch_add(1, Ordering::SeqCst) == 3 {
+                    stop.cancel();
+                }
+                crate::study::sweep::evaluate_point(plan, i, c)
+            },
+        )
+    });
+    assert_eq!(first, Err(JobError::Cancelled));
+    assert_eq!(started.load(Ordering::SeqCst), 4);
+    assert_eq!(units.range(0..14).len(), 4, "the running point was kept");
+    let computed = AtomicU64::new(0);
+    in_pool(2, || {
+        crate::study::sweep::run_points(
+            plan,
+            0..14,
+            &RunContext {
+                progress: &NoProgress,
+                cancel: &cancel,
+                checkpoint: Some(&units),
+            },
+            &CancelToken::new(),
+            &|i, c| {
+                computed.fetch_add(1, Ordering::SeqCst);
+                crate::study::sweep::evaluate_point(plan, i, c)
+            },
+        )
+    })
+    .expect("resumes");
+    assert_eq!(
+        computed.load(Ordering::SeqCst),
+        10,
+        "saved points are not redone"
+    );
+    let Ok(NextStage::Result(result)) = after_stage(&job, 0, None, &units.range(0..14)) else {
+        panic!("gathers")
+    };
+    assert!(serde_json::to_vec(&*result).expect("json") == whole(&small_sweep(None), 2));
+}
+
+#[test]
+fn a_point_that_panics_fails_the_shard_with_the_point_named() {
+    let spec = small_sweep(None);
+    let job = parse(&spec, &Limits::default()).expect("valid");
+    let Job::Sweep(plan) = &job else {
+        panic!("a sweep")
+    };
+    let cancel = CancelToken::new();
+    let ran = AtomicU64::new(0);
+    let outcome = in_pool(1, || {
+        crate::study::sweep::run_points(
+            plan,
+            0..14,
+            &RunContext {
+                progress: &NoProgress,
+                cancel: &cancel,
+                checkpoint: None,
+            },
+            &CancelToken::new(),
+            &|i, c| {
+                ran.fetch_add(1, Ordering::SeqCst);
+                assert!(i != 5, "injected failure");
+                crate::study::sweep::evaluate_point(plan, i, c)
+            },
+        )
+    });
+    let Err(JobError::Failed { reason }) = outcome else {
+        panic!("{outcome:?}")
+    };
+    assert!(
+        reason.contains("sweep point 5 (F = ")
+            && reason.contains("w = 1.2")
+            && reason.contains("injected failure"),
+        "{reason}"
+    );
+    assert!(
+        ran.load(Ordering::SeqCst) < 14,
+        "the points after the panic did not start"
+    );
+    // A missing point is damage the gather reports, never a short result.
+    let units = Units::default();
+    units.put(
+        0,
+        &crate::study::sweep::evaluate_point(plan, 0, &cancel).expect("point"),
+    );
+    assert!(matches!(
+        after_stage(&job, 0, None, &units.range(0..14)),
+        Err(StageError::Damaged { .. })
+    ));
+}
+
+fn small_swarm(shard_points: Option<usize>) -> Value {
+    let mut spec = json!({
+        "kind": "optimize",
+        "base": { "model": { "type": "duffing" }, "integrator": { "method": "rk4", "step": 0.0628 },
+                  "time": { "transient": 100, "duration": 100 }, "sampling": { "count": 300 } },
+        "parameters": [ { "param": "F", "min": 0.3, "max": 0.6 }, { "param": "w", "min": 0.9, "max": 1.3 } ],
+        "goal": "maximize",
+        "swarm": { "particles": 7, "iterations": 4, "seed": 11 }
+    });
+    if let Some(n) = shard_points {
+        spec["shard_points"] = json!(n);
+    }
+    spec
+}
+
+/// A swarm run shard by shard, its state serialised between generations
+/// as it travels between processes.
+fn sharded_swarm(spec: &Value, threads: usize) -> Vec<u8> {
+    let job = parse(spec, &Limits::default()).expect("valid");
+    let Job::Optimize(plan) = &job else {
+        panic!("a swarm")
+    };
+    let units = Units::default();
+    let cancel = CancelToken::new();
+    let mut state: Option<String> = None;
+    let mut shards = first_stage(&job);
+    let mut stage = 0;
+    loop {
+        if shards[0].kind == ShardKind::Finish {
+            let all = units.range(stage_units(&job, stage));
+            let result = in_pool(threads, || {
+                finish_swarm(plan, state.as_deref(), &all, &cancel)
+            })
+            .expect("finishes");
+            return serde_json::to_vec(&result).expect("json");
+        }
+        // Last shard first: the order shards finish in must not matter.
+        for shard in shards.iter().rev() {
+            let swarm = swarm_state(plan, state.as_deref()).expect("state");
+            in_pool(threads, || {
+                run_generation(
+                    plan,
+                    &swarm,
+                    shard.range(),
+                    &HashMap::new(),
+                    &NoProgress,
+                    &cancel,
+                    &CancelToken::new(),
+                    &|x, c| plan.score(x, c),
+                    &|i, s| units.put(i, s),
+                )
+            })
+            .expect("generation shard runs");
+        }
+        match after_stage(
+            &job,
+            stage,
+            state.as_deref(),
+            &units.range(stage_units(&job, stage)),
+        )
+        .expect("absorbs")
+        {
+            NextStage::Shards {
+                state: next,
+                shards: more,
+            } => {
+                state = Some(next);
+                shards = more;
+                stage += 1;
+            }
+            NextStage::Result(_) => panic!("a swarm ends in its finishing shard"),
+        }
+    }
+}
+
+#[test]
+fn a_swarm_in_shards_carried_between_processes_is_the_swarm_on_one_thread() {
+    let reference = whole(&small_swarm(None), 1);
+    for (shard_points, threads) in [(1, 1), (3, 2), (7, 1)] {
+        let spec = small_swarm(Some(shard_points));
+        let job = parse(&spec, &Limits::default()).expect("valid");
+        assert_eq!(first_stage(&job).len(), 7usize.div_ceil(shard_points));
+        assert!(
+            sharded_swarm(&spec, threads) == reference,
+            "shards of {shard_points} on {threads} thread(s) gave other bytes"
+        );
+    }
+}
+
+#[test]
+fn the_swarm_state_survives_json_exactly() {
+    let spec = small_swarm(None);
+    let job = parse(&spec, &Limits::default()).expect("valid");
+    let Job::Optimize(plan) = &job else {
+        panic!("a swarm")
+    };
+    let mut swarm = SwarmState::start(&plan.bounds(), &plan.swarm);
+    let outcomes = (0..7).map(|p| Ok((p as f64 * 0.1, ()))).collect();
+    swarm.absorb(plan.goal, outcomes);
+    swarm.advance(&plan.bounds(), &plan.swarm);
+    let back: SwarmState =
+        serde_json::from_str(&serde_json::to_string(&swarm).expect("json")).expect("reads");
+    assert_eq!(back, swarm);
+    let (mut a, mut b) = (swarm, back);
+    a.advance(&plan.bounds(), &plan.swarm);
+    b.advance(&plan.bounds(), &plan.swarm);
+    assert_eq!(a, b, "the random stream resumes where it was");
+}
+
+#[test]
+fn shards_are_sized_to_seconds_of_work_unless_the_spec_says() {
+    let count = |spec: Value| {
+        let job = parse(&spec, &Limits::default()).expect("valid");
+        first_stage(&job)
+    };
+    // 241 logistic points of microseconds each: one shard.
+    let cheap = count(json!({
+        "kind": "sweep", "base": { "model": { "type": "logistic" }, "time": { "transient": 1000, "duration": 2000 } },
+        "axes": [ { "param": "r", "from": 2.8, "to": 4.0, "count": 241 } ] }));
+    assert_eq!(cheap.len(), 1);
+    // Five-bar points of about a second (RK4, 1e-5 s steps, 8 s): a few
+    // per shard, and every point in exactly one shard.
+    let dear = count(json!({
+        "kind": "sweep",
+        "base": { "model": { "type": "five_bar" }, "integrator": { "method": "rk4", "step": 1e-5 },
+                  "time": { "transient": 2.0, "duration": 6.0 }, "sampling": { "count": 1000 } },
+        "axes": [ { "param": "omega_rpm", "from": 100, "to": 400, "count": 40 } ] }));
+    assert!(dear.len() >= 8 && dear.len() <= 40, "{} shards", dear.len());
+    let mut next = 0;
+    for shard in &dear {
+        assert_eq!((shard.kind, shard.first), (ShardKind::Units, next));
+        next += shard.count;
+    }
+    assert_eq!(next, 40);
+    // A simulation is one whole shard over its progress units.
+    let one = count(json!({ "kind": "simulate", "model": { "type": "logistic" },
+                             "time": { "transient": 10, "duration": 50 } }));
+    assert_eq!(one.len(), 1);
+    assert_eq!(one[0].kind, ShardKind::Whole);
+    // The spec's own size wins, and 0 is refused at the field.
+    assert_eq!(count(small_sweep(Some(4))).len(), 4);
+    let zero = parse(&small_sweep(Some(0)), &Limits::default()).expect_err("refused");
+    assert_eq!(zero.errors[0].pointer, "/shard_points");
+}
