@@ -58,9 +58,10 @@ pub struct ServeArgs {
     /// Jobs run at once (default: one per core). Each runs on a rayon pool of
     /// its own with this many threads (at most one per core, 2048 in all),
     /// so a sweep using all of them does not hold up the job beside it; the
-    /// kernel shares the cores between them.
-    #[arg(long, env = "CHAOSLAB_WORKERS")]
-    pub workers: Option<NonZeroUsize>,
+    /// kernel shares the cores between them. 0: an API-only node, whose
+    /// jobs `chaoslab worker` processes run.
+    #[arg(long, env = "CHAOSLAB_WORKERS", value_parser = clap::value_parser!(u32).range(0..=4096))]
+    pub workers: Option<u32>,
 
     /// A file of SHA-256 (hex) hashes of bearer tokens, one per line. Plain
     /// tokens may also come from CHAOSLAB_TOKEN (comma-separated).
@@ -196,7 +197,7 @@ pub struct Config {
     pub limits: Limits,
 }
 
-fn seconds(value: f64, flag: &'static str) -> Result<Duration, ConfigError> {
+pub(crate) fn seconds(value: f64, flag: &'static str) -> Result<Duration, ConfigError> {
     if value.is_finite() && value > 0.0 && value < 1e9 {
         Ok(Duration::from_secs_f64(value))
     } else {
@@ -207,7 +208,7 @@ fn seconds(value: f64, flag: &'static str) -> Result<Duration, ConfigError> {
 /// The URL scheme `database` starts with, if it has one: letters, digits,
 /// `+`, `-` or `.` before a colon, at least two of them (so `C:\jobs.db`
 /// is a path).
-fn scheme(database: &str) -> Option<String> {
+pub(crate) fn scheme(database: &str) -> Option<String> {
     let (head, _) = database.split_once(':')?;
     let mut chars = head.chars();
     let well_formed = chars.next().is_some_and(|c| c.is_ascii_alphabetic())
@@ -337,7 +338,7 @@ impl Config {
             )
         };
         let workers = match args.workers {
-            Some(n) => n.get(),
+            Some(n) => n as usize,
             None => std::thread::available_parallelism().map_or(1, NonZeroUsize::get),
         };
         let (database, database_display) = database(&args.database)?;

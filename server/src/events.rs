@@ -161,6 +161,8 @@ pub enum Change {
     Finished {
         status: JobStatus,
     },
+    /// Shards were queued (see [`EventHub::shards_queued`]).
+    Shards,
 }
 
 /// A change of one job, handed to the relay.
@@ -380,6 +382,25 @@ impl EventHub {
         );
     }
 
+    /// Tasks were queued (a stage gathered into the next, a shard put
+    /// back) for a job that stays running: a hint for idle claimers on
+    /// other servers, not an event of any stream.
+    pub fn shards_queued(&self) {
+        if let Some(relay) = self
+            .inner
+            .relay
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .as_ref()
+        {
+            let _ = relay.send(Relayed {
+                job: String::new(),
+                change: Change::Shards,
+                error: None,
+            });
+        }
+    }
+
     /// The job went back to the queue.
     pub fn requeued(&self, job: &str) {
         self.publish(job, Change::Requeued, None);
@@ -462,6 +483,8 @@ impl EventHub {
                 // A late report of an attempt that lost its job.
                 _ => return,
             },
+            // A hint between servers only: nothing for the streams.
+            Change::Shards => return,
             Change::Requeued => JobState {
                 status: JobStatus::Queued,
                 ..previous.cloned().unwrap_or(JobState {

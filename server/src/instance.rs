@@ -27,12 +27,30 @@
 //!   requeues the running jobs of servers the database no longer counts as
 //!   alive; a clean shutdown leaves the table.
 
-use crate::store::{Store, micros, now_micros};
+use crate::store::{ServerInfo, Store, micros, now_micros};
 use anyhow::Context;
 use std::fs::{File, OpenOptions, TryLockError};
 use std::io;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
+
+/// This machine's host name, as the fleet view shows it.
+pub fn host_name() -> String {
+    ["/proc/sys/kernel/hostname", "/etc/hostname"]
+        .iter()
+        .find_map(|path| {
+            let name = std::fs::read_to_string(path).ok()?;
+            let name = name.trim();
+            (!name.is_empty()).then(|| name.to_owned())
+        })
+        .or_else(|| std::env::var("HOSTNAME").ok().filter(|h| !h.is_empty()))
+        .unwrap_or_else(|| "localhost".to_owned())
+}
+
+/// A process's default name among the workers: `HOST-PID`.
+pub fn default_name() -> String {
+    format!("{}-{}", host_name(), std::process::id())
+}
 
 /// The lock file of a database file.
 pub fn lock_path(database: &Path) -> PathBuf {
@@ -93,8 +111,9 @@ impl ServerLock {
 /// until it stops.
 #[derive(Debug)]
 pub enum Presence {
-    /// SQLite: the shared lock file (none if it could not be made).
-    LockFile(Option<ServerLock>),
+    /// SQLite: the shared lock file (none if it could not be made), and
+    /// the row among the servers (for the fleet view).
+    LockFile(Option<ServerLock>, Store),
     /// PostgreSQL: the row and session lock in the database.
     Registered(Store),
 }
@@ -105,15 +124,16 @@ impl Presence {
     /// the dispatcher claims anything.
     pub async fn announce(
         store: &Store,
+        info: &ServerInfo,
         lease: Duration,
         max_attempts: u32,
     ) -> anyhow::Result<Presence> {
+        let now = now_micros();
+        store
+            .register_server(info, now, now.saturating_add(micros(lease)))
+            .await
+            .context("entering this process among the database's live servers")?;
         let Some(sqlite) = store.as_sqlite() else {
-            let now = now_micros();
-            store
-                .register_server(now, now.saturating_add(micros(lease)))
-                .await
-                .context("entering this server among the database's live servers")?;
             // Each recovered job is logged by name.
             crate::dispatch::requeue_orphans(store, max_attempts, Some(now))
                 .await
@@ -131,7 +151,7 @@ impl Presence {
             Ok(lock) => lock,
             Err(e) => {
                 tracing::warn!(path = %path.display(), error = %e, "cannot take the server lock; jobs left running by a crash wait for their leases");
-                return Ok(Presence::LockFile(None));
+                return Ok(Presence::LockFile(None, store.clone()));
             }
         };
         if lock.alone() {
@@ -142,20 +162,17 @@ impl Presence {
         let shared = tokio::task::spawn_blocking(move || lock.share())
             .await?
             .with_context(|| format!("sharing the server lock {}", path.display()))?;
-        Ok(Presence::LockFile(Some(shared)))
+        Ok(Presence::LockFile(Some(shared), store.clone()))
     }
 
     /// Leaves the live servers (after the dispatcher stopped).
     pub async fn leave(self) {
-        match self {
-            Presence::LockFile(lock) => drop(lock),
-            Presence::Registered(store) => {
-                if let Err(e) = store.deregister_server().await {
-                    // The row expires; the jobs were requeued already.
-                    tracing::warn!(error = %e, "could not leave the table of live servers");
-                }
-            }
+        let (Presence::LockFile(_, store) | Presence::Registered(store)) = &self;
+        if let Err(e) = store.deregister_server().await {
+            // The row expires; the jobs were requeued already.
+            tracing::warn!(error = %e, "could not leave the table of live servers");
         }
+        drop(self);
     }
 }
 

@@ -113,7 +113,7 @@ async fn receive(dispatcher: Dispatcher, origin: String, mut notices: mpsc::Rece
         for relayed in &payload.changes {
             hub.apply_remote(relayed);
             match relayed.change {
-                Change::Created { .. } | Change::Requeued => dispatcher.wake(),
+                Change::Created { .. } | Change::Requeued | Change::Shards => dispatcher.wake(),
                 Change::Finished {
                     status: JobStatus::Cancelled,
                 } => dispatcher.cancel(&relayed.job),

@@ -17,7 +17,7 @@ use crate::api::{self, AppState};
 use crate::config::Config;
 use crate::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
 use crate::instance::Presence;
-use crate::store::{Backend, OpenOptions, Store};
+use crate::store::{Backend, OpenOptions, ServerInfo, Store};
 use anyhow::Context;
 use std::io::Write;
 use std::sync::Arc;
@@ -42,8 +42,17 @@ pub async fn run_with(
     )
     .await
     .with_context(|| format!("opening the database {}", config.database_display))?;
+    let name = crate::instance::default_name();
+    let threads = config.workers * crate::dispatch::threads_per_slot(config.workers, cores());
+    let info = ServerInfo {
+        role: "serve",
+        name: name.clone(),
+        host: crate::instance::host_name(),
+        pid: i64::from(std::process::id()),
+        threads: i64::try_from(threads).unwrap_or(i64::MAX),
+    };
     // Held until the dispatcher has stopped.
-    let presence = Presence::announce(&store, config.lease, config.max_attempts).await?;
+    let presence = Presence::announce(&store, &info, config.lease, config.max_attempts).await?;
     let listener = tokio::net::TcpListener::bind(config.bind)
         .await
         .with_context(|| format!("binding {}", config.bind))?;
@@ -61,6 +70,9 @@ pub async fn run_with(
         store.clone(),
         DispatchConfig {
             workers: config.workers,
+            threads: None,
+            name,
+            grace: crate::dispatch::SHUTDOWN_GRACE,
             lease: config.lease,
             heartbeat: config.heartbeat,
             poll: config.poll,
@@ -109,6 +121,10 @@ pub async fn run_with(
     store.close().await;
     tracing::info!("stopped");
     Ok(())
+}
+
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
 }
 
 /// Completes on SIGTERM or Ctrl-C.

@@ -3,14 +3,23 @@
 //! points, and ends with the bytes of an uninterrupted run; a server that
 //! outlives the one that died takes its work over once the lease runs out;
 //! a SIGTERM puts running work back in the queue without spending an
-//! attempt.
+//! attempt. The first three keep the sweep in one shard (`shard_points`),
+//! so they are about one attempt's checkpoint; the last kills a sweep cut
+//! into shards, of which some are done, some half done, some not started.
 
 use crate::support::{Backend, Options, Server, reference_result};
 use serde_json::{Value, json};
 use std::time::Duration;
 
-/// 12 points of about half a second each.
+/// 12 points of about half a second each, in one shard.
 fn crash_sweep() -> Value {
+    let mut spec = sharded_sweep();
+    spec["shard_points"] = json!(12);
+    spec
+}
+
+/// The same 12 points, cut as the work model says (a few seconds each).
+fn sharded_sweep() -> Value {
     json!({ "kind": "sweep",
             "base": { "model": { "type": "duffing" }, "integrator": { "method": "rk4", "step": 0.0628 },
                       "time": { "transient": 0, "duration": 6.0e5 }, "sampling": { "count": 2000 } },
@@ -163,7 +172,60 @@ async fn sigterm_requeues_running_work_without_spending_an_attempt(backend: Back
     );
 }
 
+async fn a_sweep_in_shards_killed_half_way_still_gives_the_bytes_of_one_run(backend: Backend) {
+    let mut spec = sharded_sweep();
+    spec["shard_points"] = json!(3);
+    let reference = tokio::task::spawn_blocking({
+        let spec = sharded_sweep();
+        move || reference_result(&spec)
+    });
+    let mut first = Server::start(backend, Options::default().workers(2)).await;
+    let id = first.submit(&spec).await;
+    let seen = first
+        .wait_for(&id, Duration::from_secs(60), |j| {
+            j["progress"]["done"].as_i64().is_some_and(|d| d >= 4)
+        })
+        .await;
+    first.kill();
+    let done_before = seen["progress"]["done"].as_i64().expect("done");
+    let shards_before = seen["shards"]["done"].as_i64().expect("shards done");
+    assert_eq!(seen["shards"]["total"], 4);
+    assert!(shards_before < 4, "the sweep finished before the kill");
+    let second = Server::start_in(first.db.clone(), Options::default().workers(2)).await;
+    let job = second.finish(&id, Duration::from_secs(120)).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(
+        (
+            job["shards"]["total"].as_i64(),
+            job["shards"]["done"].as_i64()
+        ),
+        (Some(4), Some(4))
+    );
+    let restored = job["checkpoint"]["points_restored"]
+        .as_i64()
+        .expect("restored");
+    let computed = job["checkpoint"]["points_computed"]
+        .as_i64()
+        .expect("computed");
+    assert_eq!(
+        restored + computed,
+        12,
+        "every point computed once by a shard's last attempt"
+    );
+    // Points saved before the kill: in the shards done then (3 each), or
+    // restored by the next attempt of their shard, never computed again.
+    assert!(
+        3 * shards_before + restored >= done_before,
+        "{restored} restored, {shards_before} shards done, {done_before} points saved before the kill"
+    );
+    assert!(
+        second.result_bytes(&id).await == reference.await.expect("reference"),
+        "a sweep in shards, killed and resumed, differs from an uninterrupted run"
+    );
+}
+
 crate::backends!(
+    a_sweep_in_shards_killed_half_way_still_gives_the_bytes_of_one_run,
     a_sweep_killed_half_way_resumes_where_it_was,
     a_server_beside_one_that_dies_takes_its_sweep_over,
     sigterm_requeues_running_work_without_spending_an_attempt,

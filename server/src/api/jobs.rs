@@ -83,6 +83,8 @@ struct Checked {
     hash: String,
     kind: JobKind,
     total: u64,
+    /// The tasks of its first stage.
+    tasks: Vec<crate::store::NewTask>,
 }
 
 /// Bodies up to this size are checked on the async thread; larger ones,
@@ -104,6 +106,10 @@ fn check_spec(body: Bytes, value: Value, limits: &Limits) -> Result<Checked, Api
         hash,
         kind: job.kind(),
         total: job.work_units(),
+        tasks: study::shard::first_stage(&job)
+            .iter()
+            .map(crate::dispatch::new_task)
+            .collect(),
     })
 }
 
@@ -231,6 +237,7 @@ pub async fn submit(
         spec_hash: checked.hash,
         idempotency_key: key,
         progress_total: i64::try_from(checked.total).unwrap_or(i64::MAX),
+        tasks: checked.tasks,
     };
     match state.store.insert_job(new, now_micros()).await? {
         Insertion::Created(row) => {

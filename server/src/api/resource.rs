@@ -36,6 +36,15 @@ pub struct Timing {
     pub total_seconds: f64,
 }
 
+/// How the job was cut into shards, and who ran them.
+#[derive(Debug, Serialize)]
+pub struct Shards {
+    pub total: i64,
+    pub done: i64,
+    /// Shards completed per worker name.
+    pub workers: std::collections::BTreeMap<String, i64>,
+}
+
 #[derive(Debug, Serialize)]
 pub struct Checkpoint {
     pub points_restored: i64,
@@ -57,6 +66,7 @@ pub struct JobResource {
     pub error: Option<Problem>,
     pub timing: Option<Timing>,
     pub checkpoint: Option<Checkpoint>,
+    pub shards: Option<Shards>,
     pub links: Links,
 }
 
@@ -101,7 +111,17 @@ impl JobResource {
             }),
             _ => None,
         };
+        let shards = (row.shards_total > 0).then(|| Shards {
+            total: row.shards_total,
+            done: row.shards_done,
+            workers: row
+                .shard_workers
+                .as_deref()
+                .and_then(|text| serde_json::from_str(text).ok())
+                .unwrap_or_default(),
+        });
         JobResource {
+            shards,
             links: Links {
                 result: format!("{base}/result"),
                 portrait: format!("{base}/portrait"),

@@ -34,14 +34,15 @@ impl ServeError {
     }
 }
 
-/// Runs the server until SIGTERM or Ctrl-C.
-pub fn run(args: ServeArgs) -> Result<(), ServeError> {
+/// Logs to stderr, filtered by CHAOSLAB_LOG or RUST_LOG (default
+/// `info`); the guard flushes what is left at exit.
+pub fn init_logging() -> tracing_appender::non_blocking::WorkerGuard {
     let filter = EnvFilter::try_from_env("CHAOSLAB_LOG")
         .or_else(|_| EnvFilter::try_from_default_env())
         .unwrap_or_else(|_| EnvFilter::new("info"));
     // Lines are written by a background thread, so a request never waits
-    // on the log's file or pipe; the guard flushes what is left at exit.
-    let (writer, _flush) = tracing_appender::non_blocking::NonBlockingBuilder::default()
+    // on the log's file or pipe.
+    let (writer, flush) = tracing_appender::non_blocking::NonBlockingBuilder::default()
         .lossy(false)
         .thread_name("chaoslab-log")
         .finish(std::io::stderr());
@@ -50,6 +51,12 @@ pub fn run(args: ServeArgs) -> Result<(), ServeError> {
         .with_ansi(std::io::stderr().is_terminal())
         .with_writer(writer)
         .try_init();
+    flush
+}
+
+/// Runs the server until SIGTERM or Ctrl-C.
+pub fn run(args: ServeArgs) -> Result<(), ServeError> {
+    let _flush = init_logging();
     let config = Config::from_args(&args, std::env::var(TOKEN_ENV).ok().as_deref())?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()

@@ -1,43 +1,60 @@
 //! The bridge from rayon threads to the database: progress reports and
-//! finished sweep points travel over a channel to one async writer task.
+//! finished units (sweep points, swarm evaluations) travel over a channel
+//! to one async writer task.
 //!
-//! A worker thread must never wait on SQLite (a busy writer would stall the
-//! whole computation, and a blocking call from a rayon thread could even
-//! deadlock against the tokio side), so [`ProgressSink`] and
-//! [`StoreCheckpoint`] only serialise and `send` on an unbounded channel.
-//! The writer drains whatever has accumulated into one transaction: sweep
-//! points first, then the latest progress of each attempt. Because a
-//! point's message is sent before the progress count that includes it,
-//! and a batch commits atomically, a progress value visible in the
-//! database never counts a point that is not saved.
+//! A worker thread must never wait on the database (a busy writer would
+//! stall the whole computation, and a blocking call from a rayon thread
+//! could even deadlock against the tokio side), so [`ProgressSink`] and
+//! [`UnitLog`] only serialise and `send` on an unbounded channel. The
+//! writer drains whatever has accumulated into one transaction: units
+//! first, then the latest progress of each task's attempt. Because a unit's
+//! message is sent before the progress count that includes it, and a batch
+//! commits atomically, a progress value visible in the database never
+//! counts a unit that is not saved. A [`UnitLog`] also keeps what its
+//! attempt computed, which the completion writes again under its own fence
+//! (a checkpoint write may still be queued here when the task completes).
 
 use crate::events::EventHub;
-use crate::store::{PointRecord, ProgressUpdate, Store};
+use crate::store::{PointRecord, ProgressUpdate, Store, TaskRef};
 use chaoslab_worker::control::Progress;
 use chaoslab_worker::study::SweepCheckpoint;
 use chaoslab_worker::study::sweep::SweepPoint;
 use std::collections::HashMap;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
 use tokio::sync::{mpsc, oneshot};
 
 /// Most messages written in one transaction.
 const BATCH: usize = 1024;
 
+/// One attempt of one task, owned: what the writer's messages carry.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct Attempt {
+    pub job: Arc<str>,
+    pub task: i64,
+    pub attempt: i64,
+}
+
+impl Attempt {
+    pub fn task_ref(&self) -> TaskRef<'_> {
+        TaskRef {
+            job_id: &self.job,
+            task: self.task,
+            attempt: self.attempt,
+        }
+    }
+}
+
 /// What the writer task is told.
 #[derive(Debug)]
 pub enum WriterMessage {
-    Progress {
-        job: Arc<str>,
-        attempt: i64,
-        done: u64,
-        total: u64,
-    },
-    Point {
-        job: Arc<str>,
-        attempt: i64,
+    /// Units of the task done so far (its own range's).
+    Progress { attempt: Attempt, done: u64 },
+    Unit {
+        attempt: Attempt,
         index: usize,
-        data: String,
+        data: Arc<str>,
     },
     /// Answered once everything sent before it is written.
     Flush(oneshot::Sender<()>),
@@ -50,69 +67,63 @@ fn to_i64(n: u64) -> i64 {
 }
 
 /// Runs until every sender is gone; progress is published on `events` once
-/// it is committed.
+/// it is committed. A write gives up after `patience` (the database out of
+/// reach): lost progress is overwritten by the next report, lost units are
+/// written again by the completion or computed again by the next attempt.
 pub async fn run_writer(
     store: Store,
     mut rx: mpsc::UnboundedReceiver<WriterMessage>,
     events: EventHub,
+    patience: Duration,
 ) {
     let mut batch = Vec::with_capacity(BATCH);
     while rx.recv_many(&mut batch, BATCH).await > 0 {
-        let mut points = Vec::new();
-        let mut latest: HashMap<(Arc<str>, i64), (u64, u64)> = HashMap::new();
+        let mut units = Vec::new();
+        let mut latest: HashMap<Attempt, u64> = HashMap::new();
         let mut flushes = Vec::new();
         for message in batch.drain(..) {
             match message {
-                WriterMessage::Progress {
-                    job,
-                    attempt,
-                    done,
-                    total,
-                } => {
-                    latest.insert((job, attempt), (done, total));
+                WriterMessage::Progress { attempt, done } => {
+                    latest.insert(attempt, done);
                 }
-                WriterMessage::Point {
-                    job,
+                WriterMessage::Unit {
                     attempt,
                     index,
                     data,
-                } => points.push((job, attempt, index, data)),
+                } => units.push((attempt, index, data)),
                 WriterMessage::Flush(done) => flushes.push(done),
             }
         }
-        let point_records: Vec<PointRecord<'_>> = points
+        let records: Vec<PointRecord<'_>> = units
             .iter()
-            .map(|(job, attempt, index, data)| PointRecord {
-                job_id: job,
-                attempt: *attempt,
+            .map(|(attempt, index, data)| PointRecord {
+                task: attempt.task_ref(),
                 index: i64::try_from(*index).unwrap_or(i64::MAX),
                 data,
             })
             .collect();
         let updates: Vec<ProgressUpdate<'_>> = latest
             .iter()
-            .map(|((job, attempt), (done, total))| ProgressUpdate {
-                job_id: job,
-                attempt: *attempt,
+            .map(|(attempt, done)| ProgressUpdate {
+                task: attempt.task_ref(),
                 done: to_i64(*done),
-                total: to_i64(*total),
             })
             .collect();
-        if !(point_records.is_empty() && updates.is_empty()) {
-            match store
-                .record_progress(&point_records, &updates, crate::store::now_micros())
-                .await
-            {
-                Ok(()) => {
-                    for u in &updates {
-                        events.progress(u.job_id, u.attempt, u.done, u.total);
+        if !(records.is_empty() && updates.is_empty()) {
+            let write = store.record_progress(&records, &updates, crate::store::now_micros());
+            match tokio::time::timeout(patience, write).await {
+                Ok(Ok(jobs)) => {
+                    for job in &jobs {
+                        events.progress(&job.job_id, job.attempts, job.done, job.total);
                     }
                 }
-                // Lost progress is overwritten by the next report; lost points
-                // are recomputed by a resumed attempt.
-                Err(e) => {
-                    tracing::warn!(error = %e, points = point_records.len(), "progress write failed")
+                Ok(Err(e)) => {
+                    tracing::warn!(error = %e, units = records.len(), "progress write failed")
                 }
+                Err(_) => tracing::warn!(
+                    units = records.len(),
+                    "progress write timed out: the database is out of reach"
+                ),
             }
         }
         for done in flushes {
@@ -124,83 +135,110 @@ pub async fn run_writer(
 /// The worker's progress callback for one attempt.
 #[derive(Debug)]
 pub struct ProgressSink {
-    pub job: Arc<str>,
-    pub attempt: i64,
+    pub attempt: Attempt,
     pub tx: WriterSender,
 }
 
 impl Progress for ProgressSink {
-    fn report(&self, done: u64, total: u64) {
+    fn report(&self, done: u64, _total: u64) {
         let _ = self.tx.send(WriterMessage::Progress {
-            job: self.job.clone(),
-            attempt: self.attempt,
+            attempt: self.attempt.clone(),
             done,
-            total,
         });
     }
 }
 
-/// A sweep's checkpoint in the `sweep_points` table.
+/// The units of one attempt: those saved before it (restored), and those
+/// it computes, each sent to the writer as it finishes and kept for the
+/// completion.
 #[derive(Debug)]
-pub struct StoreCheckpoint {
-    pub job: Arc<str>,
-    pub attempt: i64,
-    pub restored: Vec<(usize, SweepPoint)>,
+pub struct UnitLog {
+    pub attempt: Attempt,
+    pub restored: Vec<(i64, String)>,
+    pub computed: Mutex<Vec<(i64, Arc<str>)>>,
     pub tx: WriterSender,
-    /// Points this attempt computed.
-    pub computed: AtomicU64,
+    /// Units computed by every attempt of this process (the fleet view).
+    pub counter: Arc<AtomicU64>,
 }
 
-impl StoreCheckpoint {
-    /// Decodes saved points; a damaged one is dropped (and recomputed).
+impl UnitLog {
     pub fn new(
-        job: Arc<str>,
-        attempt: i64,
-        saved: Vec<(i64, String)>,
+        attempt: Attempt,
+        restored: Vec<(i64, String)>,
         tx: WriterSender,
-    ) -> StoreCheckpoint {
-        let restored = saved
-            .into_iter()
+        counter: Arc<AtomicU64>,
+    ) -> UnitLog {
+        UnitLog {
+            attempt,
+            restored,
+            computed: Mutex::new(Vec::new()),
+            tx,
+            counter,
+        }
+    }
+
+    /// Records one finished unit (its JSON).
+    pub fn record(&self, index: usize, data: String) {
+        let data: Arc<str> = Arc::from(data);
+        self.counter.fetch_add(1, Ordering::Relaxed);
+        let _ = self.tx.send(WriterMessage::Unit {
+            attempt: self.attempt.clone(),
+            index,
+            data: data.clone(),
+        });
+        self.computed
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .push((i64::try_from(index).unwrap_or(i64::MAX), data));
+    }
+
+    /// Serialises and records one unit.
+    pub fn record_value<T: serde::Serialize>(&self, index: usize, unit: &T) {
+        match serde_json::to_string(unit) {
+            Ok(data) => self.record(index, data),
+            Err(e) => {
+                tracing::warn!(job = %self.attempt.job, index, error = %e, "cannot serialise a unit")
+            }
+        }
+    }
+
+    /// The restored units, decoded; a damaged one is dropped (and
+    /// computed again).
+    pub fn decoded<T: serde::de::DeserializeOwned>(&self) -> HashMap<usize, T> {
+        self.restored
+            .iter()
             .filter_map(|(index, data)| {
-                let index = usize::try_from(index).ok()?;
-                match serde_json::from_str::<SweepPoint>(&data) {
-                    Ok(point) => Some((index, point)),
+                let index = usize::try_from(*index).ok()?;
+                match serde_json::from_str::<T>(data) {
+                    Ok(unit) => Some((index, unit)),
                     Err(e) => {
-                        tracing::warn!(%job, index, error = %e, "dropping a damaged sweep point");
+                        tracing::warn!(job = %self.attempt.job, index, error = %e, "dropping a damaged unit");
                         None
                     }
                 }
             })
-            .collect();
-        StoreCheckpoint {
-            job,
-            attempt,
-            restored,
-            tx,
-            computed: AtomicU64::new(0),
-        }
+            .collect()
+    }
+
+    /// What this attempt computed, as the completion writes it again.
+    pub fn computed(&self) -> Vec<(i64, Arc<str>)> {
+        self.computed
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .clone()
     }
 }
 
-impl SweepCheckpoint for StoreCheckpoint {
+/// A sweep's checkpoint over a [`UnitLog`].
+#[derive(Debug)]
+pub struct SweepUnits<'a>(pub &'a UnitLog);
+
+impl SweepCheckpoint for SweepUnits<'_> {
     fn completed(&self) -> Vec<(usize, SweepPoint)> {
-        self.restored.clone()
+        self.0.decoded::<SweepPoint>().into_iter().collect()
     }
 
     fn record(&self, index: usize, point: &SweepPoint) {
-        self.computed.fetch_add(1, Ordering::Relaxed);
-        match serde_json::to_string(point) {
-            Ok(data) => {
-                let _ = self.tx.send(WriterMessage::Point {
-                    job: self.job.clone(),
-                    attempt: self.attempt,
-                    index,
-                    data,
-                });
-            }
-            Err(e) => {
-                tracing::warn!(job = %self.job, index, error = %e, "cannot serialise a sweep point")
-            }
-        }
+        self.0.record_value(index, point);
     }
 }

@@ -2,7 +2,7 @@
 //! shutdown, with executors that misbehave on purpose.
 
 use super::*;
-use crate::store::{Insertion, JobRow, JobStatus, NewJob};
+use crate::store::{Insertion, JobRow, JobStatus, NewJob, NewTask};
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicUsize};
 use std::time::Instant;
 
@@ -21,6 +21,10 @@ async fn store() -> (tempfile::TempDir, Store) {
 fn config(workers: usize, max_attempts: u32) -> DispatchConfig {
     DispatchConfig {
         workers,
+        threads: None,
+        name: "test".into(),
+        // A whole job never stops at a unit's end: shutdown stops it then.
+        grace: Duration::from_millis(200),
         lease: Duration::from_secs(30),
         heartbeat: Duration::from_millis(100),
         poll: Duration::from_millis(50),
@@ -42,6 +46,7 @@ async fn submit(store: &Store, n: usize) -> Vec<String> {
             spec_hash: "h".into(),
             idempotency_key: None,
             progress_total: 1,
+            tasks: NewTask::whole(1),
         };
         assert!(matches!(
             store.insert_job(job, i as i64).await.expect("insert"),
@@ -167,6 +172,7 @@ async fn an_invalid_stored_spec_fails_for_good() {
         spec_hash: "h".into(),
         idempotency_key: None,
         progress_total: 1,
+        tasks: NewTask::whole(1),
     };
     store.insert_job(job, 1).await.expect("insert");
     dispatcher.wake();
@@ -344,6 +350,7 @@ async fn a_job_beside_one_that_fills_its_pool_still_runs() {
         spec_hash: "h".into(),
         idempotency_key: None,
         progress_total: 1,
+        tasks: NewTask::whole(1),
     };
     store.insert_job(beside, 100).await.expect("insert");
     dispatcher.wake();

@@ -14,11 +14,18 @@
 //! every call is a plain `match` with no boxed future, and a method added
 //! to one backend and not the other fails to compile.
 //!
-//! Every write made on behalf of a running attempt (progress, sweep points,
-//! heartbeats, completion) is matched on the job's id, its attempt number,
-//! `status = 'running'` and an unexpired lease (`lease_expires_at >= now`),
-//! and is a no-op otherwise: a job that was cancelled, or requeued because
-//! its lease ran out, cannot be written by the attempt that lost it.
+//! A job fans out into tasks (see the migration that adds them): the unit
+//! that is claimed, leased and completed. Every write made on behalf of a
+//! running attempt of a task (progress, finished units, heartbeats,
+//! completion) is matched on the task (job id and number), its attempt
+//! number, `status = 'running'` and an unexpired lease
+//! (`lease_expires_at >= now`), and is a no-op otherwise: a task whose job
+//! was cancelled, or that was requeued because its lease ran out, cannot be
+//! written by the attempt that lost it. The attempt that completes the last
+//! task of a stage gathers the stage in the same transaction, through a
+//! callback the store calls with the stage's units ([`Store::complete_task`]):
+//! the job's result, or the next stage's tasks, commit with that completion
+//! or not at all.
 //!
 //! Failures that mean "the database cannot be reached right now" (a
 //! refused or dropped connection, a pool that timed out, a server shutting
@@ -202,12 +209,18 @@ pub struct JobRow {
     pub wall_time_us: Option<i64>,
     pub points_restored: Option<i64>,
     pub points_computed: Option<i64>,
+    /// Tasks the job has been cut into so far, and how many are done.
+    pub shards_total: i64,
+    pub shards_done: i64,
+    /// Shards completed per worker name (a JSON object).
+    pub shard_workers: Option<String>,
 }
 
 macro_rules! job_columns {
     () => {
         "id, kind, status, spec_hash, progress_done, progress_total, attempts, created_at, \
-         started_at, finished_at, error, wall_time_us, points_restored, points_computed"
+         started_at, finished_at, error, wall_time_us, points_restored, points_computed, \
+         shards_total, shards_done, shard_workers"
     };
 }
 pub(crate) use job_columns;
@@ -222,6 +235,28 @@ pub struct NewJob {
     pub spec_hash: String,
     pub idempotency_key: Option<String>,
     pub progress_total: i64,
+    /// The tasks of its first stage.
+    pub tasks: Vec<NewTask>,
+}
+
+/// A task to enqueue: `count` units of the job from index `first`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct NewTask {
+    /// `whole`, `units` or `finish` (see chaoslab_worker's `ShardKind`).
+    pub kind: &'static str,
+    pub first: i64,
+    pub count: i64,
+}
+
+impl NewTask {
+    /// The one task of a job that runs in one piece.
+    pub fn whole(units: i64) -> Vec<NewTask> {
+        vec![NewTask {
+            kind: "whole",
+            first: 0,
+            count: units,
+        }]
+    }
 }
 
 /// What an insert did.
@@ -234,16 +269,89 @@ pub enum Insertion {
     KeyConflict,
 }
 
-/// A claimed job, ready to run.
-#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
+/// A claimed task with what it needs from its job, ready to run.
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Claimed {
-    pub id: String,
+    pub job_id: String,
+    /// The job's kind (`sweep`, ...).
     pub kind: String,
     pub spec: String,
-    /// The attempt number: the fencing token of every write that follows.
-    pub attempts: i64,
+    pub task: i64,
+    pub stage: i64,
+    /// `whole`, `units` or `finish`.
+    pub task_kind: String,
+    pub first: i64,
+    pub count: i64,
+    /// The task's attempt number: the fencing token of every write that
+    /// follows.
+    pub attempt: i64,
+    /// The job's total units of work.
     pub progress_total: i64,
+    /// The state the job's current stage started from.
+    pub state: Option<String>,
+    /// The job's attempts (its tasks' highest) after this claim.
+    pub job_attempts: i64,
+    /// Whether this claim started the job (or raised its attempts), so a
+    /// `started` event is due.
+    pub job_started: bool,
 }
+
+impl Claimed {
+    pub fn task_ref(&self) -> TaskRef<'_> {
+        TaskRef {
+            job_id: &self.job_id,
+            task: self.task,
+            attempt: self.attempt,
+        }
+    }
+}
+
+/// An attempt of a task: the key of every fenced write.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct TaskRef<'a> {
+    pub job_id: &'a str,
+    pub task: i64,
+    pub attempt: i64,
+}
+
+/// What a claim asks for.
+#[derive(Debug, Clone, Copy)]
+pub struct ClaimRequest<'a> {
+    pub now: i64,
+    pub lease_until: i64,
+    /// Tasks to claim at most.
+    pub limit: usize,
+    /// Jobs none of whose tasks may be claimed now.
+    pub exclude_jobs: &'a [&'a str],
+    /// The claiming worker's name, kept on the task.
+    pub worker: &'a str,
+}
+
+/// A task as stored.
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
+pub struct TaskRow {
+    pub job_id: String,
+    pub task: i64,
+    pub stage: i64,
+    pub kind: String,
+    pub first_unit: i64,
+    pub unit_count: i64,
+    pub status: String,
+    pub attempts: i64,
+    pub worker: Option<String>,
+    pub server_id: Option<String>,
+    pub units_done: i64,
+    pub units_restored: Option<i64>,
+    pub units_computed: Option<i64>,
+}
+
+macro_rules! task_columns {
+    () => {
+        "job_id, task, stage, kind, first_unit, unit_count, status, attempts, worker, server_id, \
+         units_done, units_restored, units_computed"
+    };
+}
+pub(crate) use task_columns;
 
 /// Filters and position of a job listing.
 #[derive(Debug, Clone, Default)]
@@ -277,45 +385,139 @@ pub enum Deletion {
 /// What releasing a failed attempt did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Release {
-    Requeued,
+    /// The task is queued again; `job_queued`: and the job too, as no other
+    /// task of it runs.
+    Requeued { job_queued: bool },
+    /// It had used up its attempts: the job failed.
     Failed,
-    /// The attempt no longer held the job.
+    /// The attempt no longer held the task.
     Stale,
 }
 
-/// Progress of one attempt.
+/// Progress of one attempt of a task, in the job's units.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ProgressUpdate<'a> {
-    pub job_id: &'a str,
-    pub attempt: i64,
+    pub task: TaskRef<'a>,
+    pub done: i64,
+}
+
+/// A finished unit (a sweep point, a swarm evaluation) of one attempt.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PointRecord<'a> {
+    pub task: TaskRef<'a>,
+    pub index: i64,
+    /// The unit's JSON.
+    pub data: &'a str,
+}
+
+/// A job's progress as a write left it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct JobProgress {
+    pub job_id: String,
+    /// The job's attempts (its tasks' highest).
+    pub attempts: i64,
     pub done: i64,
     pub total: i64,
 }
 
-/// A finished sweep point of one attempt.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct PointRecord<'a> {
-    pub job_id: &'a str,
-    pub attempt: i64,
-    pub index: i64,
-    /// The point's JSON.
-    pub data: &'a str,
+/// How an attempt of a task ends well.
+#[derive(Debug, Clone)]
+pub struct TaskDone<'a> {
+    /// Units this attempt computed, written again with the completion (a
+    /// checkpoint write may still be in flight): the stage gathered in the
+    /// same transaction sees every unit.
+    pub units: Vec<PointRecord<'a>>,
+    pub units_restored: Option<i64>,
+    pub units_computed: Option<i64>,
+    pub wall_time_us: i64,
+    /// A task that produced the job's result itself (a whole job, a
+    /// swarm's finish): the job succeeds with it.
+    pub result: Option<StoredResult>,
+    /// The worker's name, counted among the job's shard workers.
+    pub worker: &'a str,
 }
 
-/// How a successful attempt ends.
+/// What the attempt completing a stage's last task is given to gather.
 #[derive(Debug, Clone)]
-pub struct Success {
-    pub result: StoredResult,
-    pub wall_time_us: i64,
-    pub points_restored: Option<i64>,
-    pub points_computed: Option<i64>,
+pub struct StageInput {
+    pub stage: i64,
+    pub state: Option<String>,
+    /// The stage's units, by index.
+    pub units: Vec<(i64, String)>,
+}
+
+/// What a gathered stage comes to.
+#[derive(Debug, Clone)]
+pub enum StageOutcome {
+    /// The job's result.
+    Succeeded(StoredResult),
+    /// The next stage: its state and tasks.
+    Next { state: String, tasks: Vec<NewTask> },
+    /// The job fails with this problem (JSON).
+    Failed(String),
+}
+
+/// What completing a task did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Completion {
+    /// The attempt no longer held the task: nothing was written.
+    Fenced,
+    /// Recorded; other tasks of the stage are still to finish.
+    Recorded,
+    /// The stage was gathered into the next one, of this many tasks.
+    NextStage {
+        tasks: usize,
+    },
+    Succeeded,
+    /// The gathered stage failed the job with this problem.
+    Failed(String),
 }
 
 /// Expired leases handled by [`Store::requeue_expired`].
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct Expired {
+    /// Tasks back in the queue, (job, task).
+    pub requeued_tasks: Vec<(String, i64)>,
+    /// Jobs back in the queue (no task of them runs any more).
     pub requeued: Vec<String>,
+    /// Jobs failed: a task of theirs had used up its attempts.
     pub failed: Vec<String>,
+}
+
+/// What a process tells the others about itself.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ServerInfo {
+    /// `serve` or `worker`.
+    pub role: &'static str,
+    pub name: String,
+    pub host: String,
+    pub pid: i64,
+    /// Compute threads (0: an API node).
+    pub threads: i64,
+}
+
+/// A live process that computes, with the tasks it runs.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WorkerRow {
+    pub id: String,
+    pub role: String,
+    pub name: String,
+    pub host: String,
+    pub pid: i64,
+    pub threads: i64,
+    pub started_at: i64,
+    pub heartbeat_at: i64,
+    pub units_done: i64,
+    pub tasks: Vec<TaskRow>,
+}
+
+/// A stage gather: the attempt completing a stage's last task turns the
+/// stage's units into what follows (see [`Store::complete_task`]).
+pub trait Gather: Send + Sync {
+    fn gather(
+        &self,
+        input: StageInput,
+    ) -> impl Future<Output = Result<StageOutcome, StoreError>> + Send;
 }
 
 /// A message from the database's notification channel.
@@ -326,6 +528,41 @@ pub enum Notice {
     /// The listening connection was lost and is back: anything published
     /// meanwhile was missed, so whoever relies on notices should resync.
     Gap,
+}
+
+/// A row of `servers` as the fleet view reads it: id, role, name, host,
+/// pid, threads, started_at, heartbeat_at, units_done.
+pub(crate) type ServerRow = (String, String, String, String, i64, i64, i64, i64, i64);
+
+/// Live servers (id, role, name, host, pid, threads, started_at,
+/// heartbeat_at, units_done) with the running tasks each holds.
+pub(crate) fn with_tasks(servers: Vec<ServerRow>, tasks: Vec<TaskRow>) -> Vec<WorkerRow> {
+    let mut by_server: std::collections::HashMap<String, Vec<TaskRow>> =
+        std::collections::HashMap::new();
+    for task in tasks {
+        if let Some(server) = task.server_id.clone() {
+            by_server.entry(server).or_default().push(task);
+        }
+    }
+    servers
+        .into_iter()
+        .map(
+            |(id, role, name, host, pid, threads, started_at, heartbeat_at, units_done)| {
+                WorkerRow {
+                    tasks: by_server.remove(&id).unwrap_or_default(),
+                    id,
+                    role,
+                    name,
+                    host,
+                    pid,
+                    threads,
+                    started_at,
+                    heartbeat_at,
+                    units_done,
+                }
+            },
+        )
+        .collect()
 }
 
 /// Microseconds since the Unix epoch.
@@ -489,26 +726,34 @@ impl Store {
         on_backend!(self, s => s.result(id).await)
     }
 
-    /// Claims the oldest queued job for a new attempt leased until
-    /// `lease_until`.
-    pub async fn claim(&self, now: i64, lease_until: i64) -> Result<Option<Claimed>, StoreError> {
-        on_backend!(self, s => s.claim(now, lease_until).await)
+    /// This process's id among the servers (a UUID), stamped on the
+    /// tasks it claims.
+    pub fn server_id(&self) -> &str {
+        on_backend!(self, s => s.server_id())
     }
 
-    /// Renews the leases of running attempts (and, on PostgreSQL, this
-    /// server's row among the live servers); returns, per attempt, whether
-    /// it still holds its job.
+    /// Claims up to `request.limit` queued tasks for new attempts leased
+    /// until `request.lease_until`: lowest rank first (shards of
+    /// concurrent jobs interleave), then oldest job.
+    pub async fn claim(&self, request: &ClaimRequest<'_>) -> Result<Vec<Claimed>, StoreError> {
+        on_backend!(self, s => s.claim(request).await)
+    }
+
+    /// Renews the leases of running attempts, and this process's row among
+    /// the live servers (with `units_done`, its completed units); returns,
+    /// per attempt, whether it still holds its task.
     pub async fn heartbeat(
         &self,
-        attempts: &[(&str, i64)],
+        tasks: &[TaskRef<'_>],
         now: i64,
         lease_until: i64,
+        units_done: i64,
     ) -> Result<Vec<bool>, StoreError> {
-        on_backend!(self, s => s.heartbeat(attempts, now, lease_until).await)
+        on_backend!(self, s => s.heartbeat(tasks, now, lease_until, units_done).await)
     }
 
-    /// Requeues running jobs whose lease ran out, or whose server is no
-    /// longer alive (PostgreSQL), or fails them once they used up
+    /// Requeues running tasks whose lease ran out, or whose server is no
+    /// longer alive (PostgreSQL), or fails their jobs once a task used up
     /// `max_attempts`.
     pub async fn requeue_expired(
         &self,
@@ -519,97 +764,122 @@ impl Store {
         on_backend!(self, s => s.requeue_expired(now, max_attempts, exhausted_problem).await)
     }
 
-    /// Writes progress and finished sweep points of running attempts, in
-    /// one transaction; writes of attempts that lost their job are dropped.
+    /// Writes finished units and progress of running attempts in one
+    /// transaction (writes of attempts that lost their task are dropped),
+    /// and returns the progress of the jobs it touched.
     pub async fn record_progress(
         &self,
-        points: &[PointRecord<'_>],
+        units: &[PointRecord<'_>],
         progress: &[ProgressUpdate<'_>],
         now: i64,
-    ) -> Result<(), StoreError> {
-        on_backend!(self, s => s.record_progress(points, progress, now).await)
+    ) -> Result<Vec<JobProgress>, StoreError> {
+        on_backend!(self, s => s.record_progress(units, progress, now).await)
     }
 
-    /// The saved points of a sweep, by index.
+    /// The saved units of a job, by index.
     pub async fn sweep_points(&self, id: &str) -> Result<Vec<(i64, String)>, StoreError> {
-        on_backend!(self, s => s.sweep_points(id).await)
+        self.units(id, 0..i64::MAX).await
     }
 
-    /// The attempt that computed each saved point of a sweep.
+    /// The saved units of a job with an index in `range`, by index.
+    pub async fn units(
+        &self,
+        id: &str,
+        range: std::ops::Range<i64>,
+    ) -> Result<Vec<(i64, String)>, StoreError> {
+        on_backend!(self, s => s.units(id, range).await)
+    }
+
+    /// The attempt that computed each saved unit of a job.
     pub async fn sweep_point_attempts(&self, id: &str) -> Result<Vec<(i64, i64)>, StoreError> {
         on_backend!(self, s => s.sweep_point_attempts(id).await)
     }
 
-    /// Completes an attempt with its result; false if the attempt no
-    /// longer held the job (the result is then dropped).
-    pub async fn complete_succeeded(
-        &self,
-        id: &str,
-        attempt: i64,
-        success: &Success,
-        now: i64,
-    ) -> Result<bool, StoreError> {
-        on_backend!(self, s => s.complete_succeeded(id, attempt, success, now).await)
+    /// A job's tasks, in order.
+    pub async fn tasks(&self, id: &str) -> Result<Vec<TaskRow>, StoreError> {
+        on_backend!(self, s => s.tasks(id).await)
     }
 
-    /// Fails an attempt for good (an invalid spec, a failed computation).
-    pub async fn complete_failed(
+    /// Completes an attempt of a task. Its job succeeds at once if the
+    /// task produced the result (`done.result`); otherwise, if it was the
+    /// last of its stage, `gather` is called inside the same transaction
+    /// with the stage's units (those with an index in `units`) and what it
+    /// returns commits with the completion: the job's result, the next
+    /// stage, or the job's failure. [`Completion::Fenced`] if the attempt
+    /// no longer held the task (nothing is written).
+    pub async fn complete_task(
         &self,
-        id: &str,
-        attempt: i64,
+        task: TaskRef<'_>,
+        done: &TaskDone<'_>,
+        units: std::ops::Range<i64>,
+        now: i64,
+        gather: &impl Gather,
+    ) -> Result<Completion, StoreError> {
+        on_backend!(self, s => s.complete_task(task, done, units, now, gather).await)
+    }
+
+    /// Fails a task's job for good (an invalid spec, a failed computation);
+    /// false if the attempt no longer held its task.
+    pub async fn fail_job(
+        &self,
+        task: TaskRef<'_>,
         problem: &str,
         now: i64,
     ) -> Result<bool, StoreError> {
-        on_backend!(self, s => s.complete_failed(id, attempt, problem, now).await)
+        on_backend!(self, s => s.fail_job(task, problem, now).await)
     }
 
     /// Ends an attempt that failed through no fault of the job (a panic, a
-    /// store error): requeued while attempts remain, else failed.
+    /// store error): the task is requeued while attempts remain, else the
+    /// job fails.
     pub async fn release_failed_attempt(
         &self,
-        id: &str,
-        attempt: i64,
+        task: TaskRef<'_>,
         max_attempts: u32,
         problem: &str,
         now: i64,
     ) -> Result<Release, StoreError> {
-        on_backend!(self, s => s.release_failed_attempt(id, attempt, max_attempts, problem, now).await)
+        on_backend!(self, s => s.release_failed_attempt(task, max_attempts, problem, now).await)
     }
 
-    /// Puts back an attempt interrupted by a shutdown without counting it.
+    /// Puts back an attempt interrupted by a shutdown without counting it:
+    /// `Some(job_queued)` if it held the task (and whether the job went
+    /// back to the queue with it), `None` otherwise.
     pub async fn requeue_interrupted(
         &self,
-        id: &str,
-        attempt: i64,
+        task: TaskRef<'_>,
         now: i64,
-    ) -> Result<bool, StoreError> {
-        on_backend!(self, s => s.requeue_interrupted(id, attempt, now).await)
+    ) -> Result<Option<bool>, StoreError> {
+        on_backend!(self, s => s.requeue_interrupted(task, now).await)
     }
 
-    /// Enters this server among the database's live servers (PostgreSQL: a
-    /// heartbeat row and a session lock that dies with the process; SQLite
-    /// keeps a lock file instead, see [`crate::instance`]).
-    pub async fn register_server(&self, now: i64, until: i64) -> Result<(), StoreError> {
-        match &self.inner {
-            Inner::Sqlite(_) => Err(StoreError::Unsupported("a table of live servers")),
-            Inner::Postgres(s) => s.register_server(now, until).await,
-        }
+    /// The live processes that compute (threads > 0), with their running
+    /// tasks, by name.
+    pub async fn workers(&self, now: i64) -> Result<Vec<WorkerRow>, StoreError> {
+        on_backend!(self, s => s.workers(now).await)
+    }
+
+    /// Enters this process among the database's live servers: a row
+    /// renewed by every heartbeat (and on PostgreSQL a session lock that
+    /// dies with the process; SQLite's recovery keeps its lock file, see
+    /// [`crate::instance`]).
+    pub async fn register_server(
+        &self,
+        info: &ServerInfo,
+        now: i64,
+        until: i64,
+    ) -> Result<(), StoreError> {
+        on_backend!(self, s => s.register_server(info, now, until).await)
     }
 
     /// Leaves the live servers (at a clean shutdown).
     pub async fn deregister_server(&self) -> Result<(), StoreError> {
-        match &self.inner {
-            Inner::Sqlite(_) => Err(StoreError::Unsupported("a table of live servers")),
-            Inner::Postgres(s) => s.deregister_server().await,
-        }
+        on_backend!(self, s => s.deregister_server().await)
     }
 
     /// Ids of the servers the database counts as alive now.
     pub async fn live_servers(&self, now: i64) -> Result<Vec<String>, StoreError> {
-        match &self.inner {
-            Inner::Sqlite(_) => Err(StoreError::Unsupported("a table of live servers")),
-            Inner::Postgres(s) => s.live_servers(now).await,
-        }
+        on_backend!(self, s => s.live_servers(now).await)
     }
 
     /// Sends payloads to every server listening on this database

@@ -8,6 +8,7 @@
 
 use super::*;
 use std::collections::HashSet;
+use std::sync::Arc;
 
 #[path = "../../../tests/support/postgres.rs"]
 #[expect(
@@ -109,6 +110,12 @@ suite!(
     cancelling_a_running_job_fences_its_attempt,
     lists_paginate_newest_first_and_filter,
     live_servers_and_notifications,
+    a_job_in_shards_is_gathered_by_the_completion_of_its_last_shard,
+    shards_completing_at_once_gather_their_stage_exactly_once,
+    claims_interleave_the_shards_of_concurrent_jobs,
+    cancel_and_failure_stop_every_shard_of_the_job,
+    a_job_stays_running_while_any_of_its_shards_runs,
+    workers_are_the_live_processes_that_compute_with_their_shards,
 );
 
 fn job(id: &str, hash: &str, key: Option<&str>) -> NewJob {
@@ -119,6 +126,26 @@ fn job(id: &str, hash: &str, key: Option<&str>) -> NewJob {
         spec_hash: hash.into(),
         idempotency_key: key.map(Into::into),
         progress_total: 1,
+        tasks: NewTask::whole(1),
+    }
+}
+
+/// A job of `shards` tasks over 4 units each.
+fn sharded(id: &str, shards: i64, created_at_hash: &str) -> NewJob {
+    NewJob {
+        id: id.into(),
+        kind: "sweep",
+        spec: r#"{"kind":"sweep"}"#.into(),
+        spec_hash: created_at_hash.into(),
+        idempotency_key: None,
+        progress_total: 4 * shards,
+        tasks: (0..shards)
+            .map(|i| NewTask {
+                kind: "units",
+                first: 4 * i,
+                count: 4,
+            })
+            .collect(),
     }
 }
 
@@ -129,13 +156,61 @@ fn created(i: Insertion) -> JobRow {
     }
 }
 
-fn success(body: &[u8]) -> Success {
-    Success {
-        result: StoredResult::encode(body.to_vec()).expect("encodes"),
-        wall_time_us: 1234,
-        points_restored: Some(2),
-        points_computed: Some(3),
+fn request(now: i64, lease_until: i64, limit: usize) -> ClaimRequest<'static> {
+    ClaimRequest {
+        now,
+        lease_until,
+        limit,
+        exclude_jobs: &[],
+        worker: "w1",
     }
+}
+
+/// Claims one task, if any is queued.
+async fn claim1(store: &Store, now: i64, lease_until: i64) -> Option<Claimed> {
+    let mut claimed = store
+        .claim(&request(now, lease_until, 1))
+        .await
+        .expect("claim");
+    assert!(claimed.len() <= 1);
+    claimed.pop()
+}
+
+fn task<'a>(job_id: &'a str, task: i64, attempt: i64) -> TaskRef<'a> {
+    TaskRef {
+        job_id,
+        task,
+        attempt,
+    }
+}
+
+/// A whole task's successful end, with its result.
+fn whole_done(body: &[u8]) -> TaskDone<'static> {
+    TaskDone {
+        units: Vec::new(),
+        units_restored: Some(2),
+        units_computed: Some(3),
+        wall_time_us: 1234,
+        result: Some(StoredResult::encode(body.to_vec()).expect("encodes")),
+        worker: "w1",
+    }
+}
+
+/// A gather that must not be called (a whole job has none).
+struct NoGather;
+
+impl Gather for NoGather {
+    async fn gather(&self, input: StageInput) -> Result<StageOutcome, StoreError> {
+        panic!("no stage to gather: {input:?}")
+    }
+}
+
+/// Completes a whole task.
+async fn complete(store: &Store, t: TaskRef<'_>, body: &[u8], now: i64) -> Completion {
+    store
+        .complete_task(t, &whole_done(body), 0..0, now, &NoGather)
+        .await
+        .expect("complete")
 }
 
 async fn insert_get_and_reopen(fixture: Fixture) {
@@ -152,9 +227,10 @@ async fn insert_get_and_reopen(fixture: Fixture) {
             row.attempts,
             row.progress_done,
             row.progress_total,
-            row.created_at
+            row.created_at,
+            row.shards_total
         ),
-        (0, 0, 1, 10)
+        (0, 0, 1, 10, 1)
     );
     assert_eq!(store.get_job("a").await.expect("get"), Some(row.clone()));
     assert_eq!(store.get_job("missing").await.expect("get"), None);
@@ -165,6 +241,16 @@ async fn insert_get_and_reopen(fixture: Fixture) {
             .expect("spec")
             .expect("present")
             .contains(r#""tag":"a""#)
+    );
+    let tasks = store.tasks("a").await.expect("tasks");
+    assert_eq!(tasks.len(), 1);
+    assert_eq!(
+        (
+            tasks[0].kind.as_str(),
+            tasks[0].status.as_str(),
+            tasks[0].unit_count
+        ),
+        ("whole", "queued", 1)
     );
     store.ping().await.expect("ping");
     if let Some(sqlite) = store.as_sqlite() {
@@ -204,6 +290,10 @@ async fn idempotency_keys_replay_or_conflict(fixture: Fixture) {
         .expect("insert");
     assert_eq!(conflict, Insertion::KeyConflict);
     assert_eq!(store.get_job("b").await.expect("get"), None);
+    assert!(
+        store.tasks("b").await.expect("tasks").is_empty(),
+        "a replay queues nothing"
+    );
     created(
         store
             .insert_job(job("d", "h2", Some("other")), 4)
@@ -222,37 +312,39 @@ async fn claims_oldest_first_and_fences_completion(fixture: Fixture) {
                 .expect("insert"),
         );
     }
-    let a = store.claim(100, 1000).await.expect("claim").expect("a job");
+    let a = claim1(store, 100, 1000).await.expect("a job");
     assert_eq!(
-        (a.id.as_str(), a.attempts, a.kind.as_str()),
-        ("a", 1, "analyze")
+        (
+            a.job_id.as_str(),
+            a.attempt,
+            a.kind.as_str(),
+            a.task_kind.as_str()
+        ),
+        ("a", 1, "analyze", "whole")
     );
-    let b = store.claim(100, 1000).await.expect("claim").expect("b job");
-    assert_eq!(b.id, "b");
+    assert!(a.job_started && a.job_attempts == 1);
+    assert!(a.spec.contains(r#""tag":"a""#));
+    let b = claim1(store, 100, 1000).await.expect("b job");
+    assert_eq!(b.job_id, "b");
+    assert_eq!(claim1(store, 100, 1000).await, None, "queue empty");
+    let row = store.get_job("a").await.expect("get").expect("row");
     assert_eq!(
-        store.claim(100, 1000).await.expect("claim"),
-        None,
-        "queue empty"
+        (row.status, row.attempts, row.started_at),
+        (JobStatus::Running, 1, Some(100))
     );
 
     // A stale attempt cannot complete; the current one can, once.
-    assert!(
-        !store
-            .complete_succeeded("a", 7, &success(b"{}"), 300)
-            .await
-            .expect("complete")
+    assert_eq!(
+        complete(store, task("a", 0, 7), b"{}", 300).await,
+        Completion::Fenced
     );
-    assert!(
-        store
-            .complete_succeeded("a", 1, &success(b"{\"L\":1}"), 300)
-            .await
-            .expect("complete")
+    assert_eq!(
+        complete(store, a.task_ref(), b"{\"L\":1}", 300).await,
+        Completion::Succeeded
     );
-    assert!(
-        !store
-            .complete_succeeded("a", 1, &success(b"{}"), 301)
-            .await
-            .expect("complete")
+    assert_eq!(
+        complete(store, a.task_ref(), b"{}", 301).await,
+        Completion::Fenced
     );
     let row = store.get_job("a").await.expect("get").expect("row");
     assert_eq!(row.status, JobStatus::Succeeded);
@@ -266,6 +358,8 @@ async fn claims_oldest_first_and_fences_completion(fixture: Fixture) {
         (Some(300), Some(1234), Some(2), Some(3))
     );
     assert_eq!(row.progress_done, row.progress_total);
+    assert_eq!((row.shards_total, row.shards_done), (1, 1));
+    assert_eq!(row.shard_workers.as_deref(), Some(r#"{"w1":1}"#));
     let (encoding, size, sha) = store
         .result_meta("a")
         .await
@@ -276,10 +370,15 @@ async fn claims_oldest_first_and_fences_completion(fixture: Fixture) {
     assert_eq!(stored.sha256, sha);
     assert_eq!(stored.decode().expect("decodes"), b"{\"L\":1}");
 
-    assert!(!store.complete_failed("b", 2, "{}", 5).await.expect("fail"));
+    assert!(
+        !store
+            .fail_job(task("b", 0, 2), "{}", 5)
+            .await
+            .expect("fail")
+    );
     assert!(
         store
-            .complete_failed("b", 1, r#"{"title":"x"}"#, 5)
+            .fail_job(b.task_ref(), r#"{"title":"x"}"#, 5)
             .await
             .expect("fail")
     );
@@ -305,10 +404,10 @@ async fn heartbeats_renew_only_held_leases_and_expired_ones_are_requeued(fixture
             .await
             .expect("insert"),
     );
-    let a = store.claim(10, 20).await.expect("claim").expect("a");
-    let b = store.claim(10, 20).await.expect("claim").expect("b");
+    let a = claim1(store, 10, 20).await.expect("a");
+    let b = claim1(store, 10, 20).await.expect("b");
     let held = store
-        .heartbeat(&[("a", a.attempts), ("b", 99)], 15, 1000)
+        .heartbeat(&[a.task_ref(), task("b", 0, 99)], 15, 1000, 0)
         .await
         .expect("heartbeat");
     assert_eq!(held, vec![true, false]);
@@ -317,6 +416,7 @@ async fn heartbeats_renew_only_held_leases_and_expired_ones_are_requeued(fixture
     assert_eq!(
         expired,
         Expired {
+            requeued_tasks: vec![("b".into(), 0)],
             requeued: vec!["b".into()],
             failed: vec![]
         }
@@ -324,14 +424,22 @@ async fn heartbeats_renew_only_held_leases_and_expired_ones_are_requeued(fixture
     let row = store.get_job("b").await.expect("get").expect("row");
     assert_eq!((row.status, row.started_at), (JobStatus::Queued, None));
     // The lost attempt is fenced out; the next claim is attempt 2.
-    assert!(
-        !store
-            .complete_succeeded("b", b.attempts, &success(b"{}"), 31)
-            .await
-            .expect("complete")
+    assert_eq!(
+        complete(store, b.task_ref(), b"{}", 31).await,
+        Completion::Fenced
     );
-    let b2 = store.claim(40, 50).await.expect("claim").expect("b again");
-    assert_eq!((b2.id.as_str(), b2.attempts), ("b", 2));
+    let b2 = claim1(store, 40, 50).await.expect("b again");
+    assert_eq!((b2.job_id.as_str(), b2.attempt), ("b", 2));
+    assert!(b2.job_started, "attempt 2 starts the job again");
+    assert_eq!(
+        store
+            .get_job("b")
+            .await
+            .expect("get")
+            .expect("row")
+            .attempts,
+        2
+    );
     // With max_attempts = 2 an expired second attempt fails for good.
     let expired = store
         .requeue_expired(60, 2, r#"{"title":"lease"}"#)
@@ -340,6 +448,7 @@ async fn heartbeats_renew_only_held_leases_and_expired_ones_are_requeued(fixture
     assert_eq!(
         expired,
         Expired {
+            requeued_tasks: vec![],
             requeued: vec![],
             failed: vec!["b".into()]
         }
@@ -349,64 +458,74 @@ async fn heartbeats_renew_only_held_leases_and_expired_ones_are_requeued(fixture
         (row.status, row.finished_at, row.error.as_deref()),
         (JobStatus::Failed, Some(60), Some(r#"{"title":"lease"}"#))
     );
+    assert_eq!(
+        store.tasks("b").await.expect("tasks")[0].status,
+        "cancelled"
+    );
 }
 
 async fn progress_and_points_are_fenced_and_cleared_on_success(fixture: Fixture) {
     let store = &fixture.store;
     created(
         store
-            .insert_job(job("s", "h", None), 1)
+            .insert_job(sharded("s", 3, "h"), 1)
             .await
             .expect("insert"),
     );
-    let s = store.claim(1, 1000).await.expect("claim").expect("s");
+    let s = claim1(store, 1, 1000).await.expect("s");
+    assert_eq!((s.task, s.first, s.count), (0, 0, 4));
     let points = [
         PointRecord {
-            job_id: "s",
-            attempt: s.attempts,
+            task: s.task_ref(),
             index: 0,
             data: r#"{"i":0}"#,
         },
         PointRecord {
-            job_id: "s",
-            attempt: s.attempts,
+            task: s.task_ref(),
             index: 2,
             data: r#"{"i":2}"#,
         },
         PointRecord {
-            job_id: "s",
-            attempt: 42,
+            task: task("s", 0, 42),
             index: 1,
             data: r#"{"stale":1}"#,
         },
         PointRecord {
-            job_id: "s",
-            attempt: s.attempts,
+            task: s.task_ref(),
             index: 0,
             data: r#"{"dup":0}"#,
         },
     ];
     let progress = [
         ProgressUpdate {
-            job_id: "s",
-            attempt: s.attempts,
+            task: s.task_ref(),
             done: 2,
-            total: 12,
         },
         ProgressUpdate {
-            job_id: "s",
-            attempt: 42,
-            done: 11,
-            total: 12,
+            task: task("s", 0, 42),
+            done: 4,
         },
     ];
-    store
+    let jobs = store
         .record_progress(&points, &progress, 2)
         .await
         .expect("record");
     assert_eq!(
+        jobs,
+        vec![JobProgress {
+            job_id: "s".into(),
+            attempts: 1,
+            done: 2,
+            total: 12
+        }]
+    );
+    assert_eq!(
         store.sweep_points("s").await.expect("points"),
         vec![(0, r#"{"i":0}"#.to_string()), (2, r#"{"i":2}"#.to_string())]
+    );
+    assert_eq!(
+        store.units("s", 1..3).await.expect("units"),
+        vec![(2, r#"{"i":2}"#.to_string())]
     );
     assert_eq!(
         store.sweep_point_attempts("s").await.expect("attempts"),
@@ -414,11 +533,11 @@ async fn progress_and_points_are_fenced_and_cleared_on_success(fixture: Fixture)
     );
     let row = store.get_job("s").await.expect("get").expect("row");
     assert_eq!((row.progress_done, row.progress_total), (2, 12));
-    assert!(
-        store
-            .complete_succeeded("s", s.attempts, &success(b"[]"), 5)
-            .await
-            .expect("complete")
+    assert_eq!(store.tasks("s").await.expect("tasks")[0].units_done, 2);
+    // A whole result ends the job, and its checkpoint with it.
+    assert_eq!(
+        complete(store, s.task_ref(), b"[]", 5).await,
+        Completion::Succeeded
     );
     assert!(
         store.sweep_points("s").await.expect("points").is_empty(),
@@ -434,31 +553,31 @@ async fn failed_attempts_are_retried_until_the_budget_is_spent(fixture: Fixture)
             .await
             .expect("insert"),
     );
-    let first = store.claim(1, 100).await.expect("claim").expect("p");
+    let first = claim1(store, 1, 100).await.expect("p");
     assert_eq!(
         store
-            .release_failed_attempt("p", 9, 2, "{}", 2)
+            .release_failed_attempt(task("p", 0, 9), 2, "{}", 2)
             .await
             .expect("release"),
         Release::Stale
     );
     assert_eq!(
         store
-            .release_failed_attempt("p", first.attempts, 2, "{}", 2)
+            .release_failed_attempt(first.task_ref(), 2, "{}", 2)
             .await
             .expect("release"),
-        Release::Requeued
+        Release::Requeued { job_queued: true }
     );
     let row = store.get_job("p").await.expect("get").expect("row");
     assert_eq!(
         (row.status, row.error, row.finished_at),
         (JobStatus::Queued, None, None)
     );
-    let second = store.claim(3, 100).await.expect("claim").expect("p");
-    assert_eq!(second.attempts, 2);
+    let second = claim1(store, 3, 100).await.expect("p");
+    assert_eq!(second.attempt, 2);
     assert_eq!(
         store
-            .release_failed_attempt("p", second.attempts, 2, r#"{"title":"panic"}"#, 4)
+            .release_failed_attempt(second.task_ref(), 2, r#"{"title":"panic"}"#, 4)
             .await
             .expect("release"),
         Release::Failed
@@ -478,16 +597,25 @@ async fn interrupted_attempts_go_back_uncounted(fixture: Fixture) {
             .await
             .expect("insert"),
     );
-    let claimed = store.claim(1, 100).await.expect("claim").expect("i");
-    assert!(!store.requeue_interrupted("i", 5, 2).await.expect("requeue"));
-    assert!(
+    let claimed = claim1(store, 1, 100).await.expect("i");
+    assert_eq!(
         store
-            .requeue_interrupted("i", claimed.attempts, 2)
+            .requeue_interrupted(task("i", 0, 5), 2)
             .await
-            .expect("requeue")
+            .expect("requeue"),
+        None
+    );
+    assert_eq!(
+        store
+            .requeue_interrupted(claimed.task_ref(), 2)
+            .await
+            .expect("requeue"),
+        Some(true)
     );
     let row = store.get_job("i").await.expect("get").expect("row");
     assert_eq!((row.status, row.attempts), (JobStatus::Queued, 0));
+    let again = claim1(store, 3, 100).await.expect("i again");
+    assert_eq!(again.attempt, 1, "the interrupted attempt did not count");
 }
 
 async fn cancel_and_delete_follow_the_status(fixture: Fixture) {
@@ -515,12 +643,11 @@ async fn cancel_and_delete_follow_the_status(fixture: Fixture) {
         matches!(store.cancel_job("q", 6).await.expect("cancel"), Cancellation::Cancelled(row) if row.finished_at == Some(5)),
         "idempotent"
     );
-    let r = store.claim(7, 100).await.expect("claim").expect("r");
-    assert!(
-        store
-            .complete_succeeded("r", r.attempts, &success(b"{}"), 8)
-            .await
-            .expect("complete")
+    let r = claim1(store, 7, 100).await.expect("r, not the cancelled q");
+    assert_eq!(r.job_id, "r");
+    assert_eq!(
+        complete(store, r.task_ref(), b"{}", 8).await,
+        Completion::Succeeded
     );
     assert!(
         matches!(store.cancel_job("r", 9).await.expect("cancel"), Cancellation::Finished(row) if row.status == JobStatus::Succeeded)
@@ -538,6 +665,7 @@ async fn cancel_and_delete_follow_the_status(fixture: Fixture) {
         None,
         "the result goes with its job"
     );
+    assert!(store.tasks("r").await.expect("tasks").is_empty());
     assert_eq!(
         store.delete_job("r").await.expect("delete"),
         Deletion::NotFound
@@ -556,20 +684,18 @@ async fn cancelling_a_running_job_fences_its_attempt(fixture: Fixture) {
             .await
             .expect("insert"),
     );
-    let c = store.claim(1, 100).await.expect("claim").expect("c");
+    let c = claim1(store, 1, 100).await.expect("c");
     assert!(matches!(
         store.cancel_job("c", 2).await.expect("cancel"),
         Cancellation::Cancelled(_)
     ));
-    assert!(
-        !store
-            .complete_succeeded("c", c.attempts, &success(b"{}"), 3)
-            .await
-            .expect("complete")
+    assert_eq!(
+        complete(store, c.task_ref(), b"{}", 3).await,
+        Completion::Fenced
     );
     assert_eq!(
         store
-            .heartbeat(&[("c", c.attempts)], 3, 200)
+            .heartbeat(&[c.task_ref()], 3, 200, 0)
             .await
             .expect("heartbeat"),
         vec![false]
@@ -633,8 +759,8 @@ async fn lists_paginate_newest_first_and_filter(fixture: Fixture) {
         .await
         .expect("list");
     assert_eq!(sweeps.len(), 1);
-    let j0 = store.claim(10, 100).await.expect("claim").expect("oldest");
-    assert_eq!(j0.id, "j0");
+    let j0 = claim1(store, 10, 100).await.expect("oldest");
+    assert_eq!(j0.job_id, "j0");
     let running = store
         .list_jobs(&ListQuery {
             status: Some(JobStatus::Running),
@@ -647,11 +773,9 @@ async fn lists_paginate_newest_first_and_filter(fixture: Fixture) {
         running.iter().map(|r| r.id.as_str()).collect::<Vec<_>>(),
         ["j0"]
     );
-    assert!(
-        store
-            .complete_succeeded("j0", 1, &success(b"{}"), 11)
-            .await
-            .expect("complete")
+    assert_eq!(
+        complete(store, j0.task_ref(), b"{}", 11).await,
+        Completion::Succeeded
     );
     assert_eq!(
         store
@@ -700,6 +824,13 @@ async fn a_burst_of_submissions_with_shared_keys_is_one_job_per_key(fixture: Fix
         .await
         .expect("list");
     assert_eq!(all.len(), 8);
+    for row in &all {
+        assert_eq!(
+            fixture.store.tasks(&row.id).await.expect("tasks").len(),
+            1,
+            "one task per job, none for the replays"
+        );
+    }
     // A different spec under a taken key, from the other handle.
     assert_eq!(
         stores[1]
@@ -721,6 +852,14 @@ async fn concurrent_claims_take_each_job_once(fixture: Fixture) {
                 .expect("insert"),
         );
     }
+    // And one job of many shards, claimed in batches.
+    created(
+        fixture
+            .store
+            .insert_job(sharded("many", 20, "h"), 0)
+            .await
+            .expect("insert"),
+    );
     let other = fixture.open_again().await;
     let stores = [fixture.store.clone(), other];
     let mut tasks = tokio::task::JoinSet::new();
@@ -728,9 +867,18 @@ async fn concurrent_claims_take_each_job_once(fixture: Fixture) {
         let store = stores[claimer % 2].clone();
         tasks.spawn(async move {
             let mut mine = Vec::new();
-            while let Some(claimed) = store.claim(1_000, 100_000).await.expect("claim") {
-                assert_eq!(claimed.attempts, 1);
-                mine.push(claimed.id);
+            loop {
+                let claimed = store
+                    .claim(&request(1_000, 100_000, 1 + claimer % 3))
+                    .await
+                    .expect("claim");
+                if claimed.is_empty() {
+                    break;
+                }
+                for c in claimed {
+                    assert_eq!(c.attempt, 1);
+                    mine.push((c.job_id, c.task));
+                }
             }
             mine
         });
@@ -738,10 +886,10 @@ async fn concurrent_claims_take_each_job_once(fixture: Fixture) {
     let mut seen = HashSet::new();
     while let Some(mine) = tasks.join_next().await {
         for id in mine.expect("task") {
-            assert!(seen.insert(id.clone()), "{id} claimed twice");
+            assert!(seen.insert(id.clone()), "{id:?} claimed twice");
         }
     }
-    assert_eq!(seen.len(), JOBS, "every job claimed");
+    assert_eq!(seen.len(), JOBS + 20, "every task claimed");
 }
 
 async fn writes_of_an_attempt_whose_lease_ran_out_are_refused(fixture: Fixture) {
@@ -752,12 +900,12 @@ async fn writes_of_an_attempt_whose_lease_ran_out_are_refused(fixture: Fixture) 
             .await
             .expect("insert"),
     );
-    let l = store.claim(10, 20).await.expect("claim").expect("l");
+    let l = claim1(store, 10, 20).await.expect("l");
     // Nobody reaped it yet, but the lease is over at 21: every write of
     // the attempt is refused, as after a requeue.
     assert_eq!(
         store
-            .heartbeat(&[("l", l.attempts)], 21, 100)
+            .heartbeat(&[l.task_ref()], 21, 100, 0)
             .await
             .expect("heartbeat"),
         vec![false]
@@ -765,16 +913,13 @@ async fn writes_of_an_attempt_whose_lease_ran_out_are_refused(fixture: Fixture) 
     store
         .record_progress(
             &[PointRecord {
-                job_id: "l",
-                attempt: l.attempts,
+                task: l.task_ref(),
                 index: 0,
                 data: "{}",
             }],
             &[ProgressUpdate {
-                job_id: "l",
-                attempt: l.attempts,
+                task: l.task_ref(),
                 done: 1,
-                total: 1,
             }],
             21,
         )
@@ -790,37 +935,29 @@ async fn writes_of_an_attempt_whose_lease_ran_out_are_refused(fixture: Fixture) 
             .progress_done,
         0
     );
-    assert!(
-        !store
-            .complete_succeeded("l", l.attempts, &success(b"{}"), 21)
-            .await
-            .expect("complete")
+    assert_eq!(
+        complete(store, l.task_ref(), b"{}", 21).await,
+        Completion::Fenced
     );
-    assert!(
-        !store
-            .complete_failed("l", l.attempts, "{}", 21)
-            .await
-            .expect("fail")
-    );
+    assert!(!store.fail_job(l.task_ref(), "{}", 21).await.expect("fail"));
     assert_eq!(
         store
-            .release_failed_attempt("l", l.attempts, 3, "{}", 21)
+            .release_failed_attempt(l.task_ref(), 3, "{}", 21)
             .await
             .expect("release"),
         Release::Stale
     );
-    assert!(
-        !store
-            .requeue_interrupted("l", l.attempts, 21)
-            .await
-            .expect("requeue")
-    );
-    // At the lease's last microsecond the attempt still holds the job.
-    assert!(
+    assert_eq!(
         store
-            .complete_succeeded("l", l.attempts, &success(b"{}"), 20)
+            .requeue_interrupted(l.task_ref(), 21)
             .await
-            .expect("complete")
+            .expect("requeue"),
+        None
+    );
+    // At the lease's last microsecond the attempt still holds the task.
+    assert_eq!(
+        complete(store, l.task_ref(), b"{}", 20).await,
+        Completion::Succeeded
     );
 }
 
@@ -835,12 +972,10 @@ async fn deletions_are_counted_for_every_handle(fixture: Fixture) {
                 .await
                 .expect("insert"),
         );
-        let c = store.claim(2, 100).await.expect("claim").expect("job");
-        assert!(
-            store
-                .complete_succeeded(&c.id, c.attempts, &success(b"{}"), 3)
-                .await
-                .expect("complete")
+        let c = claim1(store, 2, 100).await.expect("job");
+        assert_eq!(
+            complete(store, c.task_ref(), b"{}", 3).await,
+            Completion::Succeeded
         );
     }
     assert_eq!(
@@ -863,19 +998,23 @@ async fn deletions_are_counted_for_every_handle(fixture: Fixture) {
     );
 }
 
+fn info(name: &str, threads: i64) -> ServerInfo {
+    ServerInfo {
+        role: if threads > 0 { "worker" } else { "serve" },
+        name: name.into(),
+        host: "lab-1".into(),
+        pid: 4242,
+        threads,
+    }
+}
+
 async fn live_servers_and_notifications(fixture: Fixture) {
     let store = &fixture.store;
+    let now = now_micros();
+    let lease = 60_000_000;
     if store.backend() == Backend::Sqlite {
-        // SQLite has neither: a lock file tells who is alive, and the
-        // servers of one file have no channel between them.
-        assert!(matches!(
-            store.register_server(1, 2).await,
-            Err(StoreError::Unsupported("a table of live servers"))
-        ));
-        assert!(matches!(
-            store.live_servers(1).await,
-            Err(StoreError::Unsupported("a table of live servers"))
-        ));
+        // The servers of one file have no channel between them; their
+        // rows serve the fleet view (recovery is the lock file's).
         assert!(matches!(
             store.publish(&["x".into()]).await,
             Err(StoreError::Unsupported("notifications"))
@@ -884,10 +1023,26 @@ async fn live_servers_and_notifications(fixture: Fixture) {
             store.listen().await,
             Err(StoreError::Unsupported("notifications"))
         ));
+        store
+            .register_server(&info("a", 2), now, now + lease)
+            .await
+            .expect("register");
+        assert_eq!(
+            store.live_servers(now).await.expect("live"),
+            [store.server_id()]
+        );
+        assert!(
+            store
+                .live_servers(now + lease + 1)
+                .await
+                .expect("live")
+                .is_empty(),
+            "a row whose heartbeats stopped has expired"
+        );
+        store.deregister_server().await.expect("leave");
+        assert!(store.live_servers(now).await.expect("live").is_empty());
         return;
     }
-    let now = now_micros();
-    let lease = 60_000_000;
     // Notifications reach every listener, the sender's own included.
     let mut heard = store.listen().await.expect("listen");
     let other = fixture.open_again().await;
@@ -905,11 +1060,11 @@ async fn live_servers_and_notifications(fixture: Fixture) {
 
     // Two live servers; each claims a job.
     store
-        .register_server(now, now + lease)
+        .register_server(&info("a", 2), now, now + lease)
         .await
         .expect("register");
     other
-        .register_server(now, now + lease)
+        .register_server(&info("b", 2), now, now + lease)
         .await
         .expect("register");
     assert_eq!(store.live_servers(now).await.expect("live").len(), 2);
@@ -921,24 +1076,19 @@ async fn live_servers_and_notifications(fixture: Fixture) {
                 .expect("insert"),
         );
     }
-    let mine = store
-        .claim(now, now + lease)
-        .await
-        .expect("claim")
-        .expect("mine");
-    let theirs = other
-        .claim(now, now + lease)
-        .await
-        .expect("claim")
-        .expect("theirs");
-    assert_eq!((mine.id.as_str(), theirs.id.as_str()), ("mine", "theirs"));
+    let mine = claim1(store, now, now + lease).await.expect("mine");
+    let theirs = claim1(&other, now, now + lease).await.expect("theirs");
+    assert_eq!(
+        (mine.job_id.as_str(), theirs.job_id.as_str()),
+        ("mine", "theirs")
+    );
     // Nothing is reaped while both live and their leases hold.
     assert_eq!(
         store.requeue_expired(now, 3, "{}").await.expect("reap"),
         Expired::default()
     );
     // The other server dies without leaving: its session lock goes with
-    // its connections, and its job is requeued at once, lease or not.
+    // its connections, and its task is requeued at once, lease or not.
     other.close().await;
     let deadline = std::time::Instant::now() + Duration::from_secs(10);
     let expired = loop {
@@ -949,6 +1099,7 @@ async fn live_servers_and_notifications(fixture: Fixture) {
         tokio::time::sleep(Duration::from_millis(50)).await;
     };
     assert_eq!(expired.requeued, ["theirs"]);
+    assert_eq!(expired.requeued_tasks, [("theirs".to_string(), 0)]);
     assert_eq!(store.live_servers(now).await.expect("live").len(), 1);
     assert_eq!(
         store
@@ -972,6 +1123,514 @@ async fn live_servers_and_notifications(fixture: Fixture) {
     store.deregister_server().await.expect("leave");
     let expired = store.requeue_expired(now, 3, "{}").await.expect("reap");
     assert_eq!(expired.requeued, ["mine"]);
+}
+
+/// Gathers a stage: records what it saw, returns what the test set.
+struct Recorder {
+    seen: std::sync::Mutex<Vec<StageInput>>,
+    outcome: fn(&StageInput) -> StageOutcome,
+}
+
+impl Recorder {
+    fn new(outcome: fn(&StageInput) -> StageOutcome) -> Recorder {
+        Recorder {
+            seen: std::sync::Mutex::new(Vec::new()),
+            outcome,
+        }
+    }
+
+    fn calls(&self) -> usize {
+        self.seen.lock().expect("lock").len()
+    }
+}
+
+impl Gather for Recorder {
+    async fn gather(&self, input: StageInput) -> Result<StageOutcome, StoreError> {
+        let outcome = (self.outcome)(&input);
+        self.seen.lock().expect("lock").push(input);
+        Ok(outcome)
+    }
+}
+
+/// A shard's end with the units it computed (each unit's JSON its index).
+fn units_done<'a>(t: TaskRef<'a>, data: &'a [String], first: i64) -> TaskDone<'a> {
+    TaskDone {
+        units: data
+            .iter()
+            .enumerate()
+            .map(|(i, d)| PointRecord {
+                task: t,
+                index: first + i as i64,
+                data: d,
+            })
+            .collect(),
+        units_restored: Some(0),
+        units_computed: Some(data.len() as i64),
+        wall_time_us: 10,
+        result: None,
+        worker: "w1",
+    }
+}
+
+fn unit_data(first: i64, count: i64) -> Vec<String> {
+    (first..first + count).map(|i| format!("{i}")).collect()
+}
+
+async fn a_job_in_shards_is_gathered_by_the_completion_of_its_last_shard(fixture: Fixture) {
+    let store = &fixture.store;
+    created(
+        store
+            .insert_job(sharded("g", 3, "h"), 1)
+            .await
+            .expect("insert"),
+    );
+    let claimed = store.claim(&request(2, 1000, 5)).await.expect("claim");
+    assert_eq!(
+        claimed
+            .iter()
+            .map(|c| (c.task, c.first, c.count, c.stage))
+            .collect::<Vec<_>>(),
+        [(0, 0, 4, 0), (1, 4, 4, 0), (2, 8, 4, 0)]
+    );
+    assert_eq!(
+        claimed.iter().filter(|c| c.job_started).count(),
+        1,
+        "one claim started the job"
+    );
+    let next_stage = Recorder::new(|input| StageOutcome::Next {
+        state: format!("after {}", input.stage),
+        tasks: vec![NewTask {
+            kind: "finish",
+            first: 12,
+            count: 0,
+        }],
+    });
+    // The last shard first, then the first: no gather while one is left.
+    for c in [&claimed[2], &claimed[0]] {
+        let data = unit_data(c.first, c.count);
+        let done = store
+            .complete_task(
+                c.task_ref(),
+                &units_done(c.task_ref(), &data, c.first),
+                0..12,
+                3,
+                &next_stage,
+            )
+            .await
+            .expect("complete");
+        assert_eq!(done, Completion::Recorded);
+    }
+    assert_eq!(next_stage.calls(), 0);
+    let row = store.get_job("g").await.expect("get").expect("row");
+    assert_eq!(
+        (row.status, row.progress_done, row.shards_done),
+        (JobStatus::Running, 8, 2)
+    );
+    let c = &claimed[1];
+    let data = unit_data(c.first, c.count);
+    assert_eq!(
+        store
+            .complete_task(
+                c.task_ref(),
+                &units_done(c.task_ref(), &data, c.first),
+                0..12,
+                4,
+                &next_stage
+            )
+            .await
+            .expect("complete"),
+        Completion::NextStage { tasks: 1 }
+    );
+    {
+        let seen = next_stage.seen.lock().expect("lock");
+        assert_eq!(seen.len(), 1);
+        assert_eq!((seen[0].stage, seen[0].state.as_deref()), (0, None));
+        assert_eq!(
+            seen[0].units,
+            (0..12).map(|i| (i, format!("{i}"))).collect::<Vec<_>>(),
+            "every unit of the stage, in index order"
+        );
+    }
+    // The next stage starts from the state the gather returned.
+    let finish = claim1(store, 5, 1000).await.expect("the finishing task");
+    assert_eq!(
+        (
+            finish.task,
+            finish.stage,
+            finish.task_kind.as_str(),
+            finish.state.as_deref()
+        ),
+        (3, 1, "finish", Some("after 0"))
+    );
+    assert!(!finish.job_started, "the job was running already");
+    assert_eq!(
+        complete(store, finish.task_ref(), b"{\"L\":[]}", 6).await,
+        Completion::Succeeded
+    );
+    let row = store.get_job("g").await.expect("get").expect("row");
+    assert_eq!(
+        (
+            row.status,
+            row.attempts,
+            row.progress_done,
+            row.shards_total,
+            row.shards_done
+        ),
+        (JobStatus::Succeeded, 1, 12, 4, 4)
+    );
+    assert_eq!(row.shard_workers.as_deref(), Some(r#"{"w1":4}"#));
+    assert_eq!(
+        (row.points_restored, row.points_computed, row.wall_time_us),
+        (Some(2), Some(15), Some(1264)),
+        "sums over the shards"
+    );
+    assert!(store.sweep_points("g").await.expect("points").is_empty());
+
+    // A gather may fail the job instead.
+    created(
+        store
+            .insert_job(sharded("f", 1, "h"), 7)
+            .await
+            .expect("insert"),
+    );
+    let f = claim1(store, 8, 1000).await.expect("f");
+    let fails = Recorder::new(|_| StageOutcome::Failed(r#"{"title":"every point failed"}"#.into()));
+    let data = unit_data(0, 4);
+    assert_eq!(
+        store
+            .complete_task(
+                f.task_ref(),
+                &units_done(f.task_ref(), &data, 0),
+                0..4,
+                9,
+                &fails
+            )
+            .await
+            .expect("complete"),
+        Completion::Failed(r#"{"title":"every point failed"}"#.into())
+    );
+    let row = store.get_job("f").await.expect("get").expect("row");
+    assert_eq!(
+        (row.status, row.error.as_deref()),
+        (JobStatus::Failed, Some(r#"{"title":"every point failed"}"#))
+    );
+}
+
+async fn shards_completing_at_once_gather_their_stage_exactly_once(fixture: Fixture) {
+    const SHARDS: i64 = 16;
+    let other = fixture.open_again().await;
+    let stores = [fixture.store.clone(), other];
+    created(
+        stores[0]
+            .insert_job(sharded("race", SHARDS, "h"), 1)
+            .await
+            .expect("insert"),
+    );
+    let mut claimed = Vec::new();
+    for i in 0..SHARDS {
+        claimed.push(
+            claim1(&stores[(i % 2) as usize], 2, 100_000)
+                .await
+                .expect("task"),
+        );
+    }
+    let gather = Arc::new(Recorder::new(|input| {
+        assert_eq!(input.units.len() as i64, 4 * SHARDS, "every unit is there");
+        StageOutcome::Succeeded(StoredResult::encode(b"{}".to_vec()).expect("encodes"))
+    }));
+    let mut tasks = tokio::task::JoinSet::new();
+    for (i, c) in claimed.into_iter().enumerate() {
+        let store = stores[i % 2].clone();
+        let gather = gather.clone();
+        tasks.spawn(async move {
+            let data = unit_data(c.first, c.count);
+            store
+                .complete_task(
+                    c.task_ref(),
+                    &units_done(c.task_ref(), &data, c.first),
+                    0..4 * SHARDS,
+                    3,
+                    &*gather,
+                )
+                .await
+                .expect("complete")
+        });
+    }
+    let mut outcomes = Vec::new();
+    while let Some(outcome) = tasks.join_next().await {
+        outcomes.push(outcome.expect("task"));
+    }
+    assert_eq!(gather.calls(), 1, "one gather: {outcomes:?}");
+    assert_eq!(
+        outcomes
+            .iter()
+            .filter(|o| **o == Completion::Succeeded)
+            .count(),
+        1
+    );
+    assert_eq!(
+        outcomes
+            .iter()
+            .filter(|o| **o == Completion::Recorded)
+            .count() as i64,
+        SHARDS - 1
+    );
+    let row = stores[0].get_job("race").await.expect("get").expect("row");
+    assert_eq!(
+        (row.status, row.shards_done),
+        (JobStatus::Succeeded, SHARDS)
+    );
+}
+
+async fn claims_interleave_the_shards_of_concurrent_jobs(fixture: Fixture) {
+    let store = &fixture.store;
+    // A long job first, a short one after: the short one's only shard goes
+    // before the long one's second.
+    created(
+        store
+            .insert_job(sharded("long", 3, "h"), 1)
+            .await
+            .expect("insert"),
+    );
+    created(
+        store
+            .insert_job(job("short", "h", None), 2)
+            .await
+            .expect("insert"),
+    );
+    let mut order = Vec::new();
+    while let Some(c) = claim1(store, 3, 1000).await {
+        order.push((c.job_id, c.task));
+    }
+    assert_eq!(
+        order,
+        [
+            ("long".to_string(), 0),
+            ("short".to_string(), 0),
+            ("long".to_string(), 1),
+            ("long".to_string(), 2)
+        ]
+    );
+    // Excluded jobs are skipped (a server that would not run two shards
+    // of one job side by side).
+    created(
+        store
+            .insert_job(sharded("x", 2, "h"), 4)
+            .await
+            .expect("insert"),
+    );
+    created(
+        store
+            .insert_job(job("y", "h", None), 5)
+            .await
+            .expect("insert"),
+    );
+    let exclude = ["x"];
+    let claimed = store
+        .claim(&ClaimRequest {
+            exclude_jobs: &exclude,
+            ..request(6, 1000, 10)
+        })
+        .await
+        .expect("claim");
+    assert_eq!(
+        claimed
+            .iter()
+            .map(|c| c.job_id.as_str())
+            .collect::<Vec<_>>(),
+        ["y"]
+    );
+}
+
+async fn cancel_and_failure_stop_every_shard_of_the_job(fixture: Fixture) {
+    let store = &fixture.store;
+    created(
+        store
+            .insert_job(sharded("c", 3, "h"), 1)
+            .await
+            .expect("insert"),
+    );
+    let running = store.claim(&request(2, 1000, 2)).await.expect("claim");
+    assert_eq!(running.len(), 2);
+    assert!(matches!(
+        store.cancel_job("c", 3).await.expect("cancel"),
+        Cancellation::Cancelled(_)
+    ));
+    let refs: Vec<TaskRef<'_>> = running.iter().map(Claimed::task_ref).collect();
+    assert_eq!(
+        store.heartbeat(&refs, 4, 1000, 0).await.expect("heartbeat"),
+        vec![false, false],
+        "every running shard learns of it at its next heartbeat"
+    );
+    assert_eq!(
+        claim1(store, 5, 1000).await,
+        None,
+        "the queued shard is gone"
+    );
+    assert!(
+        store
+            .tasks("c")
+            .await
+            .expect("tasks")
+            .iter()
+            .all(|t| t.status == "cancelled")
+    );
+    // A shard that fails its job stops the others too.
+    created(
+        store
+            .insert_job(sharded("f", 3, "h"), 6)
+            .await
+            .expect("insert"),
+    );
+    let f = store.claim(&request(7, 1000, 2)).await.expect("claim");
+    assert!(
+        store
+            .fail_job(f[1].task_ref(), "{}", 8)
+            .await
+            .expect("fail")
+    );
+    assert_eq!(
+        store
+            .heartbeat(&[f[0].task_ref()], 9, 1000, 0)
+            .await
+            .expect("heartbeat"),
+        vec![false]
+    );
+    assert_eq!(claim1(store, 10, 1000).await, None);
+    assert_eq!(
+        store.get_job("f").await.expect("get").expect("row").status,
+        JobStatus::Failed
+    );
+}
+
+async fn a_job_stays_running_while_any_of_its_shards_runs(fixture: Fixture) {
+    let store = &fixture.store;
+    created(
+        store
+            .insert_job(sharded("r", 2, "h"), 1)
+            .await
+            .expect("insert"),
+    );
+    let c = store.claim(&request(2, 10, 2)).await.expect("claim");
+    // One lease runs out; the other is renewed.
+    assert_eq!(
+        store
+            .heartbeat(&[c[1].task_ref()], 5, 1000, 0)
+            .await
+            .expect("heartbeat"),
+        vec![true]
+    );
+    let expired = store.requeue_expired(20, 3, "{}").await.expect("reap");
+    assert_eq!(expired.requeued_tasks, [("r".to_string(), 0)]);
+    assert!(expired.requeued.is_empty(), "a shard of it still runs");
+    assert_eq!(
+        store.get_job("r").await.expect("get").expect("row").status,
+        JobStatus::Running
+    );
+    let again = claim1(store, 21, 1000).await.expect("shard 0 again");
+    assert_eq!((again.task, again.attempt), (0, 2));
+    assert!(again.job_started, "attempt 2 raises the job's attempts");
+    assert_eq!(
+        store
+            .get_job("r")
+            .await
+            .expect("get")
+            .expect("row")
+            .attempts,
+        2
+    );
+    // Shutdown puts both back uncounted: the job is queued again.
+    assert_eq!(
+        store
+            .requeue_interrupted(again.task_ref(), 22)
+            .await
+            .expect("requeue"),
+        Some(false)
+    );
+    assert_eq!(
+        store
+            .requeue_interrupted(c[1].task_ref(), 22)
+            .await
+            .expect("requeue"),
+        Some(true)
+    );
+    let row = store.get_job("r").await.expect("get").expect("row");
+    assert_eq!((row.status, row.attempts), (JobStatus::Queued, 1));
+}
+
+async fn workers_are_the_live_processes_that_compute_with_their_shards(fixture: Fixture) {
+    let store = &fixture.store;
+    let other = fixture.open_again().await;
+    let api = fixture.open_again().await;
+    let now = now_micros();
+    let lease = 60_000_000;
+    store
+        .register_server(&info("w-a", 2), now, now + lease)
+        .await
+        .expect("register");
+    other
+        .register_server(&info("w-b", 1), now, now + lease)
+        .await
+        .expect("register");
+    api.register_server(&info("api", 0), now, now + lease)
+        .await
+        .expect("register");
+    created(
+        store
+            .insert_job(sharded("s", 3, "h"), 1)
+            .await
+            .expect("insert"),
+    );
+    let mine = store
+        .claim(&request(now, now + lease, 2))
+        .await
+        .expect("claim");
+    let theirs = claim1(&other, now, now + lease).await.expect("claim");
+    store
+        .record_progress(
+            &[],
+            &[ProgressUpdate {
+                task: mine[0].task_ref(),
+                done: 3,
+            }],
+            now,
+        )
+        .await
+        .expect("progress");
+    store
+        .heartbeat(&[], now + 1, now + lease, 17)
+        .await
+        .expect("heartbeat");
+    let workers = store.workers(now + 2).await.expect("workers");
+    assert_eq!(
+        workers
+            .iter()
+            .map(|w| (w.name.as_str(), w.threads, w.tasks.len()))
+            .collect::<Vec<_>>(),
+        [("w-a", 2, 2), ("w-b", 1, 1)],
+        "API nodes are not workers"
+    );
+    let a = &workers[0];
+    assert_eq!(
+        (
+            a.role.as_str(),
+            a.host.as_str(),
+            a.pid,
+            a.units_done,
+            a.heartbeat_at
+        ),
+        ("worker", "lab-1", 4242, 17, now + 1)
+    );
+    assert_eq!(
+        a.tasks
+            .iter()
+            .map(|t| (t.task, t.units_done, t.worker.as_deref()))
+            .collect::<Vec<_>>(),
+        [(0, 3, Some("w1")), (1, 0, Some("w1"))]
+    );
+    assert_eq!(workers[1].tasks[0].task, theirs.task);
+    other.deregister_server().await.expect("leave");
+    assert_eq!(store.workers(now + 3).await.expect("workers").len(), 1);
 }
 
 #[test]

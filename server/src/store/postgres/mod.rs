@@ -27,10 +27,12 @@
 mod notify;
 
 use super::batch::{self, InsertRequest};
+use super::sqlite::count_worker;
 use super::{
-    Cancellation, Claimed, Deletion, Encoding, Expired, Insertion, JobRow, JobStatus, ListQuery,
-    NewJob, Notice, OpenOptions, PointRecord, ProgressUpdate, Release, StoreError, StoredResult,
-    Success, job_columns,
+    Cancellation, ClaimRequest, Claimed, Completion, Deletion, Encoding, Expired, Gather,
+    Insertion, JobProgress, JobRow, JobStatus, ListQuery, NewJob, NewTask, Notice, OpenOptions,
+    PointRecord, ProgressUpdate, Release, ServerInfo, ServerRow, StageInput, StageOutcome,
+    StoreError, StoredResult, TaskDone, TaskRef, TaskRow, WorkerRow, job_columns, task_columns,
 };
 use sqlx::postgres::{PgConnectOptions, PgConnection, PgPool, PgPoolOptions};
 use sqlx::{Connection, FromRow, Postgres, QueryBuilder, Row};
@@ -69,6 +71,8 @@ pub struct PgStore {
     registration: Arc<Mutex<Option<Registration>>>,
     /// Tokens of claims sent whose answer was lost.
     unanswered_claims: Arc<Mutex<Vec<String>>>,
+    /// What this server registered as.
+    info: Arc<Mutex<Option<ServerInfo>>>,
 }
 
 /// Live servers, by id: rows not expired whose lock is held, or was not
@@ -79,6 +83,160 @@ const DEAD_SERVERS: &str = "SELECT s.id FROM servers s WHERE s.expires_at < $1 \
          SELECT 1 FROM pg_locks l WHERE l.locktype = 'advisory' AND l.granted \
          AND l.database = (SELECT oid FROM pg_database WHERE datname = current_database()) \
          AND l.classid = 1667787874::oid AND l.objid = s.lock_key::oid AND l.objsubid = 2))";
+
+/// Inserts the tasks of one stage of a job, numbered from `first_task`.
+async fn insert_tasks(
+    tx: &mut PgConnection,
+    job_id: &str,
+    job_created_at: i64,
+    stage: i64,
+    first_task: i64,
+    tasks: &[NewTask],
+) -> Result<(), StoreError> {
+    if tasks.is_empty() {
+        return Ok(());
+    }
+    let kinds: Vec<&str> = tasks.iter().map(|t| t.kind).collect();
+    let firsts: Vec<i64> = tasks.iter().map(|t| t.first).collect();
+    let counts: Vec<i64> = tasks.iter().map(|t| t.count).collect();
+    sqlx::query(
+        "INSERT INTO tasks (job_id, task, stage, rank, kind, first_unit, unit_count, status, job_created_at) \
+         SELECT $1, $2 + v.rank - 1, $3, v.rank - 1, v.kind, v.first, v.count, 'queued', $4 \
+         FROM UNNEST($5::text[], $6::int8[], $7::int8[]) WITH ORDINALITY AS v(kind, first, count, rank)",
+    )
+    .bind(job_id)
+    .bind(first_task)
+    .bind(stage)
+    .bind(job_created_at)
+    .bind(&kinds)
+    .bind(&firsts)
+    .bind(&counts)
+    .execute(&mut *tx)
+    .await?;
+    Ok(())
+}
+
+/// Locks every task of a job, in task order, before its job row: the
+/// order every transaction that writes both keeps (claims and completions
+/// lock one task, then the job), so none waits on another in a cycle.
+async fn lock_tasks(tx: &mut PgConnection, job_id: &str) -> Result<(), StoreError> {
+    sqlx::query("SELECT task FROM tasks WHERE job_id = $1 ORDER BY task FOR UPDATE")
+        .bind(job_id)
+        .fetch_all(&mut *tx)
+        .await?;
+    Ok(())
+}
+
+/// Stops every task of a job that has not finished.
+async fn cancel_tasks(tx: &mut PgConnection, job_ids: &[&str]) -> Result<(), StoreError> {
+    sqlx::query(
+        "UPDATE tasks SET status = 'cancelled', lease_expires_at = NULL \
+         WHERE job_id = ANY($1) AND status IN ('queued', 'running')",
+    )
+    .bind(job_ids)
+    .execute(&mut *tx)
+    .await?;
+    Ok(())
+}
+
+/// Fails a job with `problem` and stops its tasks (locked already).
+async fn fail_job(
+    tx: &mut PgConnection,
+    job_id: &str,
+    problem: &str,
+    now: i64,
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "UPDATE jobs SET status = 'failed', finished_at = $1, lease_expires_at = NULL, error = $2 \
+         WHERE id = $3 AND status IN ('queued', 'running')",
+    )
+    .bind(now)
+    .bind(problem)
+    .bind(job_id)
+    .execute(&mut *tx)
+    .await?;
+    cancel_tasks(tx, &[job_id]).await
+}
+
+/// Puts running jobs back in the queue when none of their tasks runs any
+/// more; those it did.
+async fn requeue_idle_jobs(
+    tx: &mut PgConnection,
+    job_ids: &[&str],
+) -> Result<Vec<String>, StoreError> {
+    Ok(sqlx::query_scalar(
+        "UPDATE jobs SET status = 'queued', started_at = NULL \
+         WHERE id = ANY($1) AND status = 'running' \
+             AND NOT EXISTS (SELECT 1 FROM tasks WHERE tasks.job_id = jobs.id AND tasks.status = 'running') \
+         RETURNING id",
+    )
+    .bind(job_ids)
+    .fetch_all(&mut *tx)
+    .await?)
+}
+
+/// Writes finished units; with `fenced_at`, only those of attempts that
+/// hold their task then.
+async fn insert_units(
+    tx: &mut PgConnection,
+    units: &[PointRecord<'_>],
+    fenced_at: Option<i64>,
+) -> Result<(), StoreError> {
+    if units.is_empty() {
+        return Ok(());
+    }
+    let ids: Vec<&str> = units.iter().map(|p| p.task.job_id).collect();
+    let tasks: Vec<i64> = units.iter().map(|p| p.task.task).collect();
+    let indexes: Vec<i64> = units.iter().map(|p| p.index).collect();
+    let attempts: Vec<i64> = units.iter().map(|p| p.task.attempt).collect();
+    let data: Vec<&str> = units.iter().map(|p| p.data).collect();
+    let fence = if fenced_at.is_some() {
+        "JOIN tasks ON tasks.job_id = v.id AND tasks.task = v.task AND tasks.attempts = v.attempt \
+         AND tasks.status = 'running' AND tasks.lease_expires_at >= $6"
+    } else {
+        "WHERE $6::int8 IS NULL"
+    };
+    sqlx::query(sqlx::AssertSqlSafe(format!(
+        "INSERT INTO sweep_points (job_id, point_index, attempt, data) \
+         SELECT v.id, v.point_index, v.attempt, v.data \
+         FROM UNNEST($1::text[], $2::int8[], $3::int8[], $4::int8[], $5::text[]) \
+             AS v(id, task, point_index, attempt, data) {fence} \
+         ON CONFLICT (job_id, point_index) DO NOTHING"
+    )))
+    .bind(&ids)
+    .bind(&tasks)
+    .bind(&indexes)
+    .bind(&attempts)
+    .bind(&data)
+    .bind(fenced_at)
+    .execute(&mut *tx)
+    .await?;
+    Ok(())
+}
+
+/// The job's fields a claim hands out.
+#[derive(Debug, sqlx::FromRow)]
+struct ClaimedJob {
+    id: String,
+    kind: String,
+    spec: String,
+    status: JobStatus,
+    attempts: i64,
+    progress_total: i64,
+    stage_state: Option<String>,
+}
+
+/// A claimed task's own fields.
+#[derive(Debug, sqlx::FromRow)]
+struct ClaimedTask {
+    job_id: String,
+    task: i64,
+    stage: i64,
+    kind: String,
+    first_unit: i64,
+    unit_count: i64,
+    attempts: i64,
+}
 
 /// The jobs that carry these Idempotency-Keys, by key.
 async fn jobs_by_key(
@@ -126,13 +284,14 @@ async fn insert_batch(
             .collect();
         let totals: Vec<i64> = rows.iter().map(|r| r.job.progress_total).collect();
         let created: Vec<i64> = rows.iter().map(|r| r.now).collect();
+        let shards: Vec<i64> = rows.iter().map(|r| r.job.tasks.len() as i64).collect();
         // Another server may have committed one of the keys since the
         // look-up: that row wins, and its request replays it below.
         let returned: Vec<JobRow> = sqlx::query_as(concat!(
-            "INSERT INTO jobs (id, kind, status, spec, spec_hash, idempotency_key, progress_total, created_at) \
-             SELECT id, kind, 'queued', spec, spec_hash, key, total, created \
-             FROM UNNEST($1::text[], $2::text[], $3::text[], $4::text[], $5::text[], $6::int8[], $7::int8[]) \
-                 AS v(id, kind, spec, spec_hash, key, total, created) \
+            "INSERT INTO jobs (id, kind, status, spec, spec_hash, idempotency_key, progress_total, created_at, shards_total) \
+             SELECT id, kind, 'queued', spec, spec_hash, key, total, created, shards \
+             FROM UNNEST($1::text[], $2::text[], $3::text[], $4::text[], $5::text[], $6::int8[], $7::int8[], $8::int8[]) \
+                 AS v(id, kind, spec, spec_hash, key, total, created, shards) \
              ON CONFLICT (idempotency_key) WHERE idempotency_key IS NOT NULL DO NOTHING \
              RETURNING ",
             job_columns!()
@@ -144,10 +303,44 @@ async fn insert_batch(
         .bind(&keys)
         .bind(&totals)
         .bind(&created)
+        .bind(&shards)
         .fetch_all(&mut *tx)
         .await?;
         for row in returned {
             inserted.insert(row.id.clone(), row);
+        }
+        // All of a batch's tasks in one statement: most jobs have one.
+        let mut t_jobs: Vec<&str> = Vec::new();
+        let mut t_created: Vec<i64> = Vec::new();
+        let mut t_numbers: Vec<i64> = Vec::new();
+        let mut t_kinds: Vec<&str> = Vec::new();
+        let mut t_firsts: Vec<i64> = Vec::new();
+        let mut t_counts: Vec<i64> = Vec::new();
+        for r in rows.iter().filter(|r| inserted.contains_key(&r.job.id)) {
+            for (i, t) in r.job.tasks.iter().enumerate() {
+                t_jobs.push(&r.job.id);
+                t_created.push(r.now);
+                t_numbers.push(i as i64);
+                t_kinds.push(t.kind);
+                t_firsts.push(t.first);
+                t_counts.push(t.count);
+            }
+        }
+        if !t_jobs.is_empty() {
+            sqlx::query(
+                "INSERT INTO tasks (job_id, task, stage, rank, kind, first_unit, unit_count, status, job_created_at) \
+                 SELECT job, n, 0, n, kind, first, count, 'queued', created \
+                 FROM UNNEST($1::text[], $2::int8[], $3::int8[], $4::text[], $5::int8[], $6::int8[]) \
+                     AS v(job, created, n, kind, first, count)",
+            )
+            .bind(&t_jobs)
+            .bind(&t_created)
+            .bind(&t_numbers)
+            .bind(&t_kinds)
+            .bind(&t_firsts)
+            .bind(&t_counts)
+            .execute(&mut *tx)
+            .await?;
         }
         let lost: Vec<&str> = rows
             .iter()
@@ -193,12 +386,8 @@ impl PgStore {
             registered: Arc::new(AtomicBool::new(false)),
             registration: Arc::new(Mutex::new(None)),
             unanswered_claims: Arc::new(Mutex::new(Vec::new())),
+            info: Arc::new(Mutex::new(None)),
         })
-    }
-
-    /// This process's server id.
-    pub fn server_id(&self) -> &str {
-        &self.server_id
     }
 
     pub async fn close(&self) {
@@ -271,6 +460,11 @@ impl PgStore {
     }
 
     pub async fn cancel_job(&self, id: &str, now: i64) -> Result<Cancellation, StoreError> {
+        // Its tasks first, then the job (the order every writer keeps); a
+        // finished job has none left to stop.
+        let mut tx = self.pool.begin().await?;
+        lock_tasks(&mut tx, id).await?;
+        cancel_tasks(&mut tx, &[id]).await?;
         let cancelled: Option<JobRow> = sqlx::query_as(concat!(
             "UPDATE jobs SET status = 'cancelled', finished_at = $1, lease_expires_at = NULL \
              WHERE id = $2 AND status IN ('queued', 'running') RETURNING ",
@@ -278,8 +472,9 @@ impl PgStore {
         ))
         .bind(now)
         .bind(id)
-        .fetch_optional(&self.pool)
+        .fetch_optional(&mut *tx)
         .await?;
+        tx.commit().await?;
         if let Some(row) = cancelled {
             return Ok(Cancellation::Cancelled(row));
         }
@@ -347,60 +542,85 @@ impl PgStore {
         )
     }
 
-    /// Claims the oldest queued job. A claim whose outcome is unknown (the
+    pub fn server_id(&self) -> &str {
+        &self.server_id
+    }
+
+    /// Claims queued tasks. A claim whose outcome is unknown (the
     /// connection failed, so the commit may or may not have happened) is
     /// remembered by its token, and the next call first looks for it: a
     /// claim that did commit is handed out then, with its lease still
     /// running, rather than left to expire.
-    pub async fn claim(&self, now: i64, lease_until: i64) -> Result<Option<Claimed>, StoreError> {
+    pub async fn claim(&self, request: &ClaimRequest<'_>) -> Result<Vec<Claimed>, StoreError> {
         let pending: Vec<String> = self.unanswered_claims.lock().await.clone();
         if !pending.is_empty() {
-            let found = sqlx::query(
-                "SELECT id, kind, spec, attempts, progress_total, claim_token FROM jobs \
-                 WHERE claim_token = ANY($1) AND status = 'running' AND lease_expires_at >= $2 LIMIT 1",
+            let found: Vec<ClaimedTask> = sqlx::query_as(
+                "SELECT job_id, task, stage, kind, first_unit, unit_count, attempts FROM tasks \
+                 WHERE claim_token = ANY($1) AND status = 'running' AND lease_expires_at >= $2",
             )
             .bind(&pending)
-            .bind(now)
-            .fetch_optional(&self.pool)
+            .bind(request.now)
+            .fetch_all(&self.pool)
             .await?;
-            let mut unanswered = self.unanswered_claims.lock().await;
-            match found {
-                Some(row) => {
-                    let token: String = row.try_get("claim_token")?;
-                    unanswered.retain(|t| *t != token);
-                    let claimed = Claimed::from_row(&row)?;
-                    tracing::info!(job = %claimed.id, "found a claim whose answer was lost; running it");
-                    return Ok(Some(claimed));
-                }
-                // None of them committed (or their jobs moved on since).
-                None => unanswered.clear(),
+            self.unanswered_claims.lock().await.clear();
+            if !found.is_empty() {
+                tracing::info!(
+                    tasks = found.len(),
+                    "found claims whose answer was lost; running them"
+                );
+                let mut tx = self.pool.begin().await?;
+                let claimed = self
+                    .claimed_with_jobs(&mut tx, found, request.now, false)
+                    .await?;
+                tx.commit().await?;
+                return Ok(claimed);
             }
         }
         let token = uuid::Uuid::now_v7().simple().to_string();
-        let claimed = sqlx::query_as(
-            "WITH next AS ( \
-                 SELECT id FROM jobs WHERE status = 'queued' ORDER BY created_at, id \
-                 LIMIT 1 FOR UPDATE SKIP LOCKED \
-             ) \
-             UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = $1, \
-                 heartbeat_at = $1, lease_expires_at = $2, server_id = $3, claim_token = $4 \
-             FROM next WHERE jobs.id = next.id \
-             RETURNING jobs.id, jobs.kind, jobs.spec, jobs.attempts, jobs.progress_total",
-        )
-        .bind(now)
-        .bind(lease_until)
-        .bind(
-            self.registered
-                .load(Ordering::SeqCst)
-                .then_some(&*self.server_id),
-        )
-        .bind(&token)
-        .fetch_optional(&self.pool)
+        let outcome = async {
+            let mut tx = self.pool.begin().await?;
+            let found: Vec<ClaimedTask> = sqlx::query_as(
+                "WITH next AS ( \
+                     SELECT t.job_id, t.task FROM tasks t JOIN jobs j ON j.id = t.job_id \
+                     WHERE t.status = 'queued' AND j.status IN ('queued', 'running') \
+                         AND NOT (t.job_id = ANY($6)) \
+                     ORDER BY t.rank, t.job_created_at, t.job_id, t.task \
+                     LIMIT $5 FOR UPDATE OF t SKIP LOCKED \
+                 ) \
+                 UPDATE tasks SET status = 'running', attempts = attempts + 1, started_at = $1, \
+                     heartbeat_at = $1, lease_expires_at = $2, server_id = $3, worker = $4, \
+                     claim_token = $7 \
+                 FROM next WHERE tasks.job_id = next.job_id AND tasks.task = next.task \
+                 RETURNING tasks.job_id, tasks.task, tasks.stage, tasks.kind, tasks.first_unit, \
+                     tasks.unit_count, tasks.attempts",
+            )
+            .bind(request.now)
+            .bind(request.lease_until)
+            .bind(
+                self.registered
+                    .load(Ordering::SeqCst)
+                    .then_some(&*self.server_id),
+            )
+            .bind(request.worker)
+            .bind(request.limit.max(1) as i64)
+            .bind(request.exclude_jobs)
+            .bind(&token)
+            .fetch_all(&mut *tx)
+            .await?;
+            if found.is_empty() {
+                tx.rollback().await?;
+                return Ok(Vec::new());
+            }
+            let claimed = self
+                .claimed_with_jobs(&mut tx, found, request.now, true)
+                .await?;
+            tx.commit().await?;
+            Ok::<_, StoreError>(claimed)
+        }
         .await;
-        match claimed {
+        match outcome {
             Ok(claimed) => Ok(claimed),
             Err(e) => {
-                let e = StoreError::from(e);
                 if e.is_unavailable() {
                     self.unanswered_claims.lock().await.push(token);
                 }
@@ -409,34 +629,126 @@ impl PgStore {
         }
     }
 
+    /// The claimed tasks with their jobs' fields, starting the jobs; a
+    /// task whose job finished meanwhile (cancelled between the pick and
+    /// the claim) is stopped instead of handed out.
+    async fn claimed_with_jobs(
+        &self,
+        tx: &mut PgConnection,
+        found: Vec<ClaimedTask>,
+        now: i64,
+        start: bool,
+    ) -> Result<Vec<Claimed>, StoreError> {
+        let mut ids: Vec<&str> = Vec::new();
+        let mut attempts: Vec<i64> = Vec::new();
+        for t in &found {
+            if let Some(i) = ids.iter().position(|id| *id == t.job_id) {
+                attempts[i] = attempts[i].max(t.attempts);
+            } else {
+                ids.push(&t.job_id);
+                attempts.push(t.attempts);
+            }
+        }
+        let started: Vec<String> = if start {
+            sqlx::query_scalar(
+                "UPDATE jobs SET status = 'running', started_at = COALESCE(started_at, $1), \
+                     attempts = GREATEST(jobs.attempts, v.attempt) \
+                 FROM UNNEST($2::text[], $3::int8[]) AS v(id, attempt) \
+                 WHERE jobs.id = v.id AND jobs.status IN ('queued', 'running') \
+                     AND (jobs.status = 'queued' OR jobs.attempts < v.attempt) \
+                 RETURNING jobs.id",
+            )
+            .bind(now)
+            .bind(&ids)
+            .bind(&attempts)
+            .fetch_all(&mut *tx)
+            .await?
+        } else {
+            Vec::new()
+        };
+        let jobs: Vec<ClaimedJob> = sqlx::query_as(
+            "SELECT id, kind, spec, status, attempts, progress_total, stage_state FROM jobs \
+             WHERE id = ANY($1)",
+        )
+        .bind(&ids)
+        .fetch_all(&mut *tx)
+        .await?;
+        let mut claimed = Vec::with_capacity(found.len());
+        let mut stale: Vec<&str> = Vec::new();
+        let mut started = started;
+        for t in &found {
+            let Some(job) = jobs
+                .iter()
+                .find(|j| j.id == t.job_id)
+                .filter(|j| matches!(j.status, JobStatus::Queued | JobStatus::Running))
+            else {
+                stale.push(&t.job_id);
+                continue;
+            };
+            claimed.push(Claimed {
+                job_id: t.job_id.clone(),
+                kind: job.kind.clone(),
+                spec: job.spec.clone(),
+                task: t.task,
+                stage: t.stage,
+                task_kind: t.kind.clone(),
+                first: t.first_unit,
+                count: t.unit_count,
+                attempt: t.attempts,
+                progress_total: job.progress_total,
+                state: job.stage_state.clone(),
+                job_attempts: job.attempts.max(t.attempts),
+                // One started event per job, on its first claimed task.
+                job_started: match started.iter().position(|id| *id == t.job_id) {
+                    Some(i) => {
+                        started.swap_remove(i);
+                        true
+                    }
+                    None => false,
+                },
+            });
+        }
+        if !stale.is_empty() {
+            cancel_tasks(&mut *tx, &stale).await?;
+        }
+        Ok(claimed)
+    }
+
     pub async fn heartbeat(
         &self,
-        attempts: &[(&str, i64)],
+        tasks: &[TaskRef<'_>],
         now: i64,
         lease_until: i64,
+        units_done: i64,
     ) -> Result<Vec<bool>, StoreError> {
-        self.beat_server(now, lease_until).await?;
-        if attempts.is_empty() {
+        self.beat_server(now, lease_until, units_done).await?;
+        if tasks.is_empty() {
             return Ok(Vec::new());
         }
-        let ids: Vec<&str> = attempts.iter().map(|(id, _)| *id).collect();
-        let numbers: Vec<i64> = attempts.iter().map(|(_, a)| *a).collect();
-        let renewed: Vec<(String, i64)> = sqlx::query_as(
-            "UPDATE jobs SET heartbeat_at = $3, lease_expires_at = $4 \
-             FROM UNNEST($1::text[], $2::int8[]) AS v(id, attempt) \
-             WHERE jobs.id = v.id AND jobs.attempts = v.attempt AND jobs.status = 'running' \
-                 AND jobs.lease_expires_at >= $3 \
-             RETURNING jobs.id, jobs.attempts",
+        let ids: Vec<&str> = tasks.iter().map(|t| t.job_id).collect();
+        let numbers: Vec<i64> = tasks.iter().map(|t| t.task).collect();
+        let attempts: Vec<i64> = tasks.iter().map(|t| t.attempt).collect();
+        let renewed: Vec<(String, i64, i64)> = sqlx::query_as(
+            "UPDATE tasks SET heartbeat_at = $4, lease_expires_at = $5 \
+             FROM UNNEST($1::text[], $2::int8[], $3::int8[]) AS v(id, task, attempt) \
+             WHERE tasks.job_id = v.id AND tasks.task = v.task AND tasks.attempts = v.attempt \
+                 AND tasks.status = 'running' AND tasks.lease_expires_at >= $4 \
+             RETURNING tasks.job_id, tasks.task, tasks.attempts",
         )
         .bind(&ids)
         .bind(&numbers)
+        .bind(&attempts)
         .bind(now)
         .bind(lease_until)
         .fetch_all(&self.pool)
         .await?;
-        Ok(attempts
+        Ok(tasks
             .iter()
-            .map(|(id, attempt)| renewed.iter().any(|(i, a)| i == id && a == attempt))
+            .map(|t| {
+                renewed
+                    .iter()
+                    .any(|(j, n, a)| j == t.job_id && *n == t.task && *a == t.attempt)
+            })
             .collect())
     }
 
@@ -460,22 +772,43 @@ impl PgStore {
             "status = 'running' AND (lease_expires_at < $1 OR (server_id IS NOT NULL AND ( \
                  server_id IN ({DEAD_SERVERS}) OR server_id NOT IN (SELECT id FROM servers))))"
         );
-        let failed: Vec<String> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
-            "UPDATE jobs SET status = 'failed', finished_at = $1, lease_expires_at = NULL, error = $3 \
-             WHERE {orphaned} AND attempts >= $2 RETURNING id"
+        let exhausted: Vec<String> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+            "SELECT DISTINCT job_id FROM tasks WHERE {orphaned} AND attempts >= $2"
         )))
         .bind(now)
         .bind(i64::from(max_attempts))
-        .bind(exhausted_problem)
         .fetch_all(&mut *tx)
         .await?;
-        let requeued: Vec<String> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
-            "UPDATE jobs SET status = 'queued', started_at = NULL, lease_expires_at = NULL, server_id = NULL \
-             WHERE {orphaned} RETURNING id"
+        let mut failed = Vec::new();
+        for job in &exhausted {
+            lock_tasks(&mut tx, job).await?;
+            let n = sqlx::query(
+                "UPDATE jobs SET status = 'failed', finished_at = $1, lease_expires_at = NULL, error = $2 \
+                 WHERE id = $3 AND status = 'running'",
+            )
+            .bind(now)
+            .bind(exhausted_problem)
+            .bind(job)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+            if n == 1 {
+                cancel_tasks(&mut tx, &[job]).await?;
+                failed.push(job.clone());
+            }
+        }
+        let requeued_tasks: Vec<(String, i64)> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+            "UPDATE tasks SET status = 'queued', started_at = NULL, lease_expires_at = NULL, \
+                 server_id = NULL \
+             WHERE {orphaned} RETURNING job_id, task"
         )))
         .bind(now)
         .fetch_all(&mut *tx)
         .await?;
+        let mut jobs: Vec<&str> = requeued_tasks.iter().map(|(j, _)| j.as_str()).collect();
+        jobs.sort_unstable();
+        jobs.dedup();
+        let requeued = requeue_idle_jobs(&mut tx, &jobs).await?;
         sqlx::query(sqlx::AssertSqlSafe(format!(
             "DELETE FROM servers WHERE id IN ({DEAD_SERVERS})"
         )))
@@ -483,65 +816,84 @@ impl PgStore {
         .execute(&mut *tx)
         .await?;
         tx.commit().await?;
-        Ok(Expired { requeued, failed })
+        Ok(Expired {
+            requeued_tasks,
+            requeued,
+            failed,
+        })
     }
 
     pub async fn record_progress(
         &self,
-        points: &[PointRecord<'_>],
+        units: &[PointRecord<'_>],
         progress: &[ProgressUpdate<'_>],
         now: i64,
-    ) -> Result<(), StoreError> {
+    ) -> Result<Vec<JobProgress>, StoreError> {
         let mut tx = self.pool.begin().await?;
-        if !points.is_empty() {
-            let ids: Vec<&str> = points.iter().map(|p| p.job_id).collect();
-            let indexes: Vec<i64> = points.iter().map(|p| p.index).collect();
-            let attempts: Vec<i64> = points.iter().map(|p| p.attempt).collect();
-            let data: Vec<&str> = points.iter().map(|p| p.data).collect();
-            sqlx::query(
-                "INSERT INTO sweep_points (job_id, point_index, attempt, data) \
-                 SELECT v.id, v.point_index, v.attempt, v.data \
-                 FROM UNNEST($1::text[], $2::int8[], $3::int8[], $4::text[]) AS v(id, point_index, attempt, data) \
-                 JOIN jobs ON jobs.id = v.id AND jobs.attempts = v.attempt AND jobs.status = 'running' \
-                     AND jobs.lease_expires_at >= $5 \
-                 ON CONFLICT (job_id, point_index) DO NOTHING",
-            )
-            .bind(&ids)
-            .bind(&indexes)
-            .bind(&attempts)
-            .bind(&data)
-            .bind(now)
+        // A commit lost with a crash of the database costs recomputed
+        // units at most (the fence holds either way): no need to wait for
+        // the WAL to reach the disk.
+        sqlx::query("SET LOCAL synchronous_commit = off")
             .execute(&mut *tx)
             .await?;
-        }
+        insert_units(&mut tx, units, Some(now)).await?;
+        let mut touched = Vec::new();
         if !progress.is_empty() {
-            let ids: Vec<&str> = progress.iter().map(|u| u.job_id).collect();
-            let attempts: Vec<i64> = progress.iter().map(|u| u.attempt).collect();
+            let ids: Vec<&str> = progress.iter().map(|u| u.task.job_id).collect();
+            let tasks: Vec<i64> = progress.iter().map(|u| u.task.task).collect();
+            let attempts: Vec<i64> = progress.iter().map(|u| u.task.attempt).collect();
             let done: Vec<i64> = progress.iter().map(|u| u.done).collect();
-            let total: Vec<i64> = progress.iter().map(|u| u.total).collect();
             sqlx::query(
-                "UPDATE jobs SET progress_done = v.done, progress_total = v.total \
-                 FROM UNNEST($1::text[], $2::int8[], $3::int8[], $4::int8[]) AS v(id, attempt, done, total) \
-                 WHERE jobs.id = v.id AND jobs.attempts = v.attempt AND jobs.status = 'running' \
-                     AND jobs.lease_expires_at >= $5",
+                "UPDATE tasks SET units_done = v.done \
+                 FROM UNNEST($1::text[], $2::int8[], $3::int8[], $4::int8[]) AS v(id, task, attempt, done) \
+                 WHERE tasks.job_id = v.id AND tasks.task = v.task AND tasks.attempts = v.attempt \
+                     AND tasks.status = 'running' AND tasks.lease_expires_at >= $5",
             )
             .bind(&ids)
+            .bind(&tasks)
             .bind(&attempts)
             .bind(&done)
-            .bind(&total)
             .bind(now)
             .execute(&mut *tx)
             .await?;
+            let mut jobs = ids.clone();
+            jobs.sort_unstable();
+            jobs.dedup();
+            let rows: Vec<(String, i64, i64, i64)> = sqlx::query_as(
+                "UPDATE jobs SET progress_done = \
+                     (SELECT COALESCE(SUM(units_done), 0) FROM tasks WHERE tasks.job_id = jobs.id)::int8 \
+                 WHERE id = ANY($1) AND status = 'running' \
+                 RETURNING id, attempts, progress_done, progress_total",
+            )
+            .bind(&jobs)
+            .fetch_all(&mut *tx)
+            .await?;
+            touched = rows
+                .into_iter()
+                .map(|(job_id, attempts, done, total)| JobProgress {
+                    job_id,
+                    attempts,
+                    done,
+                    total,
+                })
+                .collect();
         }
         tx.commit().await?;
-        Ok(())
+        Ok(touched)
     }
 
-    pub async fn sweep_points(&self, id: &str) -> Result<Vec<(i64, String)>, StoreError> {
+    pub async fn units(
+        &self,
+        id: &str,
+        range: std::ops::Range<i64>,
+    ) -> Result<Vec<(i64, String)>, StoreError> {
         Ok(sqlx::query_as(
-            "SELECT point_index, data FROM sweep_points WHERE job_id = $1 ORDER BY point_index",
+            "SELECT point_index, data FROM sweep_points \
+             WHERE job_id = $1 AND point_index >= $2 AND point_index < $3 ORDER BY point_index",
         )
         .bind(id)
+        .bind(range.start)
+        .bind(range.end)
         .fetch_all(&self.pool)
         .await?)
     }
@@ -555,139 +907,302 @@ impl PgStore {
         .await?)
     }
 
-    pub async fn complete_succeeded(
-        &self,
-        id: &str,
-        attempt: i64,
-        success: &Success,
-        now: i64,
-    ) -> Result<bool, StoreError> {
-        let mut tx = self.pool.begin().await?;
-        let n = sqlx::query(
-            "UPDATE jobs SET status = 'succeeded', finished_at = $1, progress_done = progress_total, \
-                 lease_expires_at = NULL, error = NULL, wall_time_us = $2, points_restored = $3, points_computed = $4 \
-             WHERE id = $5 AND attempts = $6 AND status = 'running' AND lease_expires_at >= $1",
-        )
-        .bind(now)
-        .bind(success.wall_time_us)
-        .bind(success.points_restored)
-        .bind(success.points_computed)
+    pub async fn tasks(&self, id: &str) -> Result<Vec<TaskRow>, StoreError> {
+        Ok(sqlx::query_as(concat!(
+            "SELECT ",
+            task_columns!(),
+            " FROM tasks WHERE job_id = $1 ORDER BY task"
+        ))
         .bind(id)
-        .bind(attempt)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        if n == 1 {
-            let r = &success.result;
-            sqlx::query(
-                "INSERT INTO results (job_id, encoding, size, sha256, data) VALUES ($1, $2, $3, $4, $5) \
-                 ON CONFLICT (job_id) DO UPDATE SET encoding = excluded.encoding, size = excluded.size, \
-                     sha256 = excluded.sha256, data = excluded.data",
-            )
-            .bind(id)
-            .bind(r.encoding)
-            .bind(r.size)
-            .bind(&r.sha256)
-            .bind(&r.data)
-            .execute(&mut *tx)
-            .await?;
-            if success.points_computed.is_some() {
-                sqlx::query("DELETE FROM sweep_points WHERE job_id = $1")
-                    .bind(id)
-                    .execute(&mut *tx)
-                    .await?;
-            }
-        }
-        tx.commit().await?;
-        Ok(n == 1)
+        .fetch_all(&self.pool)
+        .await?)
     }
 
-    pub async fn complete_failed(
+    pub async fn complete_task(
         &self,
-        id: &str,
-        attempt: i64,
+        task: TaskRef<'_>,
+        done: &TaskDone<'_>,
+        units: std::ops::Range<i64>,
+        now: i64,
+        gather: &impl Gather,
+    ) -> Result<Completion, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let stage: Option<i64> = sqlx::query_scalar(
+            "UPDATE tasks SET status = 'done', finished_at = $1, lease_expires_at = NULL, \
+                 units_done = unit_count, units_restored = $2, units_computed = $3, \
+                 wall_time_us = $4, worker = $5 \
+             WHERE job_id = $6 AND task = $7 AND attempts = $8 AND status = 'running' \
+                 AND lease_expires_at >= $1 \
+             RETURNING stage",
+        )
+        .bind(now)
+        .bind(done.units_restored)
+        .bind(done.units_computed)
+        .bind(done.wall_time_us)
+        .bind(done.worker)
+        .bind(task.job_id)
+        .bind(task.task)
+        .bind(task.attempt)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some(stage) = stage else {
+            return Ok(Completion::Fenced);
+        };
+        insert_units(&mut tx, &done.units, None).await?;
+        // The job's row lock makes the completions of one job take turns:
+        // the last of a stage, whichever it is, sees every other one done.
+        // NO KEY UPDATE, not UPDATE: the units just written hold a key-share
+        // lock on the row (their foreign key), as do the other completions',
+        // and two of those upgrading to FOR UPDATE would deadlock.
+        let (shard_workers, state, created_at, shards_total): (
+            Option<String>,
+            Option<String>,
+            i64,
+            i64,
+        ) = sqlx::query_as(
+            "SELECT shard_workers, stage_state, created_at, shards_total FROM jobs \
+                 WHERE id = $1 FOR NO KEY UPDATE",
+        )
+        .bind(task.job_id)
+        .fetch_one(&mut *tx)
+        .await?;
+        sqlx::query(
+            "UPDATE jobs SET shards_done = shards_done + 1, shard_workers = $1, progress_done = \
+                 (SELECT COALESCE(SUM(units_done), 0) FROM tasks WHERE job_id = $2)::int8 \
+             WHERE id = $2",
+        )
+        .bind(count_worker(shard_workers.as_deref(), done.worker))
+        .bind(task.job_id)
+        .execute(&mut *tx)
+        .await?;
+        let outcome = match &done.result {
+            Some(result) => StageOutcome::Succeeded(result.clone()),
+            None => {
+                let left: i64 = sqlx::query_scalar(
+                    "SELECT count(*) FROM tasks WHERE job_id = $1 AND stage = $2 AND status != 'done'",
+                )
+                .bind(task.job_id)
+                .bind(stage)
+                .fetch_one(&mut *tx)
+                .await?;
+                if left > 0 {
+                    tx.commit().await?;
+                    return Ok(Completion::Recorded);
+                }
+                let units: Vec<(i64, String)> = sqlx::query_as(
+                    "SELECT point_index, data FROM sweep_points \
+                     WHERE job_id = $1 AND point_index >= $2 AND point_index < $3 ORDER BY point_index",
+                )
+                .bind(task.job_id)
+                .bind(units.start)
+                .bind(units.end)
+                .fetch_all(&mut *tx)
+                .await?;
+                gather
+                    .gather(StageInput {
+                        stage,
+                        state,
+                        units,
+                    })
+                    .await?
+            }
+        };
+        let completion = match outcome {
+            StageOutcome::Succeeded(result) => {
+                sqlx::query(
+                    "UPDATE jobs SET status = 'succeeded', finished_at = $1, \
+                         progress_done = progress_total, lease_expires_at = NULL, error = NULL, \
+                         wall_time_us = s.wall, points_restored = s.restored, points_computed = s.computed \
+                     FROM (SELECT SUM(wall_time_us)::int8 AS wall, SUM(units_restored)::int8 AS restored, \
+                               SUM(units_computed)::int8 AS computed FROM tasks WHERE job_id = $2) AS s \
+                     WHERE id = $2",
+                )
+                .bind(now)
+                .bind(task.job_id)
+                .execute(&mut *tx)
+                .await?;
+                sqlx::query(
+                    "INSERT INTO results (job_id, encoding, size, sha256, data) VALUES ($1, $2, $3, $4, $5) \
+                     ON CONFLICT (job_id) DO UPDATE SET encoding = excluded.encoding, size = excluded.size, \
+                         sha256 = excluded.sha256, data = excluded.data",
+                )
+                .bind(task.job_id)
+                .bind(result.encoding)
+                .bind(result.size)
+                .bind(&result.sha256)
+                .bind(&result.data)
+                .execute(&mut *tx)
+                .await?;
+                sqlx::query("DELETE FROM sweep_points WHERE job_id = $1")
+                    .bind(task.job_id)
+                    .execute(&mut *tx)
+                    .await?;
+                Completion::Succeeded
+            }
+            StageOutcome::Next { state, tasks } => {
+                insert_tasks(
+                    &mut tx,
+                    task.job_id,
+                    created_at,
+                    stage + 1,
+                    shards_total,
+                    &tasks,
+                )
+                .await?;
+                sqlx::query(
+                    "UPDATE jobs SET stage = stage + 1, stage_state = $1, shards_total = shards_total + $2 \
+                     WHERE id = $3",
+                )
+                .bind(&state)
+                .bind(tasks.len() as i64)
+                .bind(task.job_id)
+                .execute(&mut *tx)
+                .await?;
+                Completion::NextStage { tasks: tasks.len() }
+            }
+            StageOutcome::Failed(problem) => {
+                // The other tasks of the stage are all done: none to lock.
+                fail_job(&mut tx, task.job_id, &problem, now).await?;
+                Completion::Failed(problem)
+            }
+        };
+        tx.commit().await?;
+        Ok(completion)
+    }
+
+    /// Whether `task`'s attempt still holds it (its job's tasks locked).
+    async fn holds(tx: &mut PgConnection, task: TaskRef<'_>, now: i64) -> Result<bool, StoreError> {
+        let found: Option<i32> = sqlx::query_scalar(
+            "SELECT 1 FROM tasks WHERE job_id = $1 AND task = $2 AND attempts = $3 \
+                 AND status = 'running' AND lease_expires_at >= $4",
+        )
+        .bind(task.job_id)
+        .bind(task.task)
+        .bind(task.attempt)
+        .bind(now)
+        .fetch_optional(&mut *tx)
+        .await?;
+        Ok(found.is_some())
+    }
+
+    pub async fn fail_job(
+        &self,
+        task: TaskRef<'_>,
         problem: &str,
         now: i64,
     ) -> Result<bool, StoreError> {
-        let n = sqlx::query(
-            "UPDATE jobs SET status = 'failed', finished_at = $1, lease_expires_at = NULL, error = $2 \
-             WHERE id = $3 AND attempts = $4 AND status = 'running' AND lease_expires_at >= $1",
-        )
-        .bind(now)
-        .bind(problem)
-        .bind(id)
-        .bind(attempt)
-        .execute(&self.pool)
-        .await?
-        .rows_affected();
-        Ok(n == 1)
+        let mut tx = self.pool.begin().await?;
+        lock_tasks(&mut tx, task.job_id).await?;
+        let held = Self::holds(&mut tx, task, now).await?;
+        if held {
+            fail_job(&mut tx, task.job_id, problem, now).await?;
+        }
+        tx.commit().await?;
+        Ok(held)
     }
 
     pub async fn release_failed_attempt(
         &self,
-        id: &str,
-        attempt: i64,
+        task: TaskRef<'_>,
         max_attempts: u32,
         problem: &str,
         now: i64,
     ) -> Result<Release, StoreError> {
-        let status: Option<JobStatus> = sqlx::query_scalar(
-            "UPDATE jobs SET \
-                 status = CASE WHEN attempts >= $1 THEN 'failed' ELSE 'queued' END, \
-                 finished_at = CASE WHEN attempts >= $1 THEN $2 ELSE NULL END, \
-                 error = CASE WHEN attempts >= $1 THEN $3 ELSE NULL END, \
-                 started_at = CASE WHEN attempts >= $1 THEN started_at ELSE NULL END, \
-                 lease_expires_at = NULL, server_id = NULL \
-             WHERE id = $4 AND attempts = $5 AND status = 'running' AND lease_expires_at >= $2 \
+        let mut tx = self.pool.begin().await?;
+        lock_tasks(&mut tx, task.job_id).await?;
+        let status: Option<String> = sqlx::query_scalar(
+            "UPDATE tasks SET status = CASE WHEN attempts >= $1 THEN 'cancelled' ELSE 'queued' END, \
+                 started_at = NULL, lease_expires_at = NULL, server_id = NULL \
+             WHERE job_id = $2 AND task = $3 AND attempts = $4 AND status = 'running' \
+                 AND lease_expires_at >= $5 \
              RETURNING status",
         )
         .bind(i64::from(max_attempts))
+        .bind(task.job_id)
+        .bind(task.task)
+        .bind(task.attempt)
         .bind(now)
-        .bind(problem)
-        .bind(id)
-        .bind(attempt)
-        .fetch_optional(&self.pool)
+        .fetch_optional(&mut *tx)
         .await?;
-        Ok(match status {
-            Some(JobStatus::Queued) => Release::Requeued,
-            Some(_) => Release::Failed,
+        let release = match status.as_deref() {
             None => Release::Stale,
-        })
+            Some("queued") => Release::Requeued {
+                job_queued: !requeue_idle_jobs(&mut tx, &[task.job_id]).await?.is_empty(),
+            },
+            Some(_) => {
+                fail_job(&mut tx, task.job_id, problem, now).await?;
+                Release::Failed
+            }
+        };
+        tx.commit().await?;
+        Ok(release)
     }
 
     pub async fn requeue_interrupted(
         &self,
-        id: &str,
-        attempt: i64,
+        task: TaskRef<'_>,
         now: i64,
-    ) -> Result<bool, StoreError> {
+    ) -> Result<Option<bool>, StoreError> {
+        let mut tx = self.pool.begin().await?;
         let n = sqlx::query(
-            "UPDATE jobs SET status = 'queued', attempts = attempts - 1, started_at = NULL, \
+            "UPDATE tasks SET status = 'queued', attempts = attempts - 1, started_at = NULL, \
                  lease_expires_at = NULL, server_id = NULL \
-             WHERE id = $1 AND attempts = $2 AND status = 'running' AND lease_expires_at >= $3",
+             WHERE job_id = $1 AND task = $2 AND attempts = $3 AND status = 'running' \
+                 AND lease_expires_at >= $4",
         )
-        .bind(id)
-        .bind(attempt)
+        .bind(task.job_id)
+        .bind(task.task)
+        .bind(task.attempt)
         .bind(now)
-        .execute(&self.pool)
+        .execute(&mut *tx)
         .await?
         .rows_affected();
-        Ok(n == 1)
+        let outcome = if n == 1 {
+            sqlx::query(
+                "UPDATE jobs SET attempts = \
+                     (SELECT COALESCE(MAX(attempts), 0) FROM tasks WHERE job_id = $1)::int8 \
+                 WHERE id = $1",
+            )
+            .bind(task.job_id)
+            .execute(&mut *tx)
+            .await?;
+            Some(!requeue_idle_jobs(&mut tx, &[task.job_id]).await?.is_empty())
+        } else {
+            None
+        };
+        tx.commit().await?;
+        Ok(outcome)
+    }
+
+    pub async fn workers(&self, now: i64) -> Result<Vec<WorkerRow>, StoreError> {
+        let servers: Vec<ServerRow> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+            "SELECT id, role, name, host, pid, threads, started_at, heartbeat_at, units_done \
+             FROM servers WHERE threads > 0 AND id NOT IN ({DEAD_SERVERS}) ORDER BY name, id"
+        )))
+        .bind(now)
+        .fetch_all(&self.pool)
+        .await?;
+        let tasks: Vec<TaskRow> = sqlx::query_as(concat!(
+            "SELECT ",
+            task_columns!(),
+            " FROM tasks WHERE status = 'running' ORDER BY job_id, task"
+        ))
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(super::with_tasks(servers, tasks))
     }
 
     /// Enters this server in `servers` and takes its session lock on a
     /// connection of its own (kept outside the pool, so it lives exactly as
     /// long as this process or the connection does).
-    pub async fn register_server(&self, now: i64, until: i64) -> Result<(), StoreError> {
-        let lock_key: i32 = sqlx::query_scalar(
-            "INSERT INTO servers (id, started_at, heartbeat_at, expires_at) VALUES ($1, $2, $2, $3) \
-             ON CONFLICT (id) DO UPDATE SET heartbeat_at = $2, expires_at = $3 RETURNING lock_key",
-        )
-        .bind(&*self.server_id)
-        .bind(now)
-        .bind(until)
-        .fetch_one(&self.pool)
-        .await?;
+    pub async fn register_server(
+        &self,
+        info: &ServerInfo,
+        now: i64,
+        until: i64,
+    ) -> Result<(), StoreError> {
+        *self.info.lock().await = Some(info.clone());
+        let lock_key = self.upsert_server(info, now, until, 0).await?;
         let mut registration = self.registration.lock().await;
         let connection = self.take_lock(lock_key).await?;
         *registration = Some(Registration {
@@ -716,20 +1231,42 @@ impl PgStore {
     /// connection died (PostgreSQL restarted, say). A server some reaper
     /// found dead meanwhile comes back as a new entry: the jobs it had
     /// were requeued, and their attempts here are fenced out.
-    async fn beat_server(&self, now: i64, until: i64) -> Result<(), StoreError> {
-        let mut guard = self.registration.lock().await;
-        let Some(registration) = guard.as_mut() else {
-            return Ok(());
-        };
-        let lock_key: i32 = sqlx::query_scalar(
-            "INSERT INTO servers (id, started_at, heartbeat_at, expires_at) VALUES ($1, $2, $2, $3) \
-             ON CONFLICT (id) DO UPDATE SET heartbeat_at = $2, expires_at = $3 RETURNING lock_key",
+    /// Inserts or renews this server's row; its lock key.
+    async fn upsert_server(
+        &self,
+        info: &ServerInfo,
+        now: i64,
+        until: i64,
+        units_done: i64,
+    ) -> Result<i32, StoreError> {
+        Ok(sqlx::query_scalar(
+            "INSERT INTO servers (id, started_at, heartbeat_at, expires_at, role, name, host, pid, threads, units_done) \
+             VALUES ($1, $2, $2, $3, $4, $5, $6, $7, $8, $9) \
+             ON CONFLICT (id) DO UPDATE SET heartbeat_at = $2, expires_at = $3, units_done = $9 \
+             RETURNING lock_key",
         )
         .bind(&*self.server_id)
         .bind(now)
         .bind(until)
+        .bind(info.role)
+        .bind(&info.name)
+        .bind(&info.host)
+        .bind(info.pid)
+        .bind(info.threads)
+        .bind(units_done)
         .fetch_one(&self.pool)
-        .await?;
+        .await?)
+    }
+
+    async fn beat_server(&self, now: i64, until: i64, units_done: i64) -> Result<(), StoreError> {
+        let mut guard = self.registration.lock().await;
+        let Some(registration) = guard.as_mut() else {
+            return Ok(());
+        };
+        let Some(info) = self.info.lock().await.clone() else {
+            return Ok(());
+        };
+        let lock_key = self.upsert_server(&info, now, until, units_done).await?;
         let alive = match registration.connection.as_mut() {
             Some(connection) if registration.lock_key == lock_key => {
                 connection.ping().await.is_ok()

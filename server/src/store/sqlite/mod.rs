@@ -21,9 +21,10 @@
 
 use super::batch::{self, InsertRequest};
 use super::{
-    Cancellation, Claimed, Deletion, Encoding, Expired, Insertion, JobRow, JobStatus, ListQuery,
-    NewJob, OpenOptions, PointRecord, ProgressUpdate, Release, StoreError, StoredResult, Success,
-    job_columns,
+    Cancellation, ClaimRequest, Claimed, Completion, Deletion, Encoding, Expired, Gather,
+    Insertion, JobProgress, JobRow, JobStatus, ListQuery, NewJob, NewTask, OpenOptions,
+    PointRecord, ProgressUpdate, Release, ServerInfo, StageInput, StageOutcome, StoreError,
+    StoredResult, TaskDone, TaskRef, TaskRow, WorkerRow, job_columns, task_columns,
 };
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
@@ -41,6 +42,8 @@ pub struct SqliteStore {
     checkpointer: SqlitePool,
     inserts: mpsc::Sender<InsertRequest>,
     filename: std::path::PathBuf,
+    /// This process's id among the servers.
+    server_id: std::sync::Arc<str>,
 }
 
 const BEGIN_IMMEDIATE: &str = "BEGIN IMMEDIATE";
@@ -102,9 +105,63 @@ async fn checkpoint(
     Ok(())
 }
 
-/// Rows per multi-row progress or checkpoint statement (4 parameters each,
-/// well below SQLite's limit of 32766).
+/// Rows per multi-row progress or checkpoint statement (at most 10
+/// parameters each, well below SQLite's limit of 32766).
 const PROGRESS_CHUNK: usize = 1024;
+
+/// Inserts the tasks of one stage of a job, numbered from `first_task`.
+async fn insert_tasks(
+    tx: &mut sqlx::SqliteConnection,
+    job_id: &str,
+    job_created_at: i64,
+    stage: i64,
+    first_task: i64,
+    tasks: &[NewTask],
+) -> Result<(), StoreError> {
+    for (c, chunk) in tasks.chunks(PROGRESS_CHUNK).enumerate() {
+        let mut q = QueryBuilder::<Sqlite>::new(
+            "INSERT INTO tasks (job_id, task, stage, rank, kind, first_unit, unit_count, status, job_created_at) ",
+        );
+        q.push_values(chunk.iter().enumerate(), |mut row, (i, t)| {
+            let rank = (c * PROGRESS_CHUNK + i) as i64;
+            row.push_bind(job_id)
+                .push_bind(first_task + rank)
+                .push_bind(stage)
+                .push_bind(rank)
+                .push_bind(t.kind)
+                .push_bind(t.first)
+                .push_bind(t.count)
+                .push_bind("queued")
+                .push_bind(job_created_at);
+        });
+        q.build().execute(&mut *tx).await?;
+    }
+    Ok(())
+}
+
+/// The job's fields a claim hands out, read inside the claim.
+#[derive(Debug, sqlx::FromRow)]
+struct ClaimedJob {
+    kind: String,
+    spec: String,
+    status: JobStatus,
+    attempts: i64,
+    progress_total: i64,
+    stage_state: Option<String>,
+}
+
+/// Adds one shard by `worker` to a job's `shard_workers` JSON.
+pub(crate) fn count_worker(shard_workers: Option<&str>, worker: &str) -> String {
+    let mut map: serde_json::Map<String, serde_json::Value> = shard_workers
+        .and_then(|text| serde_json::from_str(text).ok())
+        .unwrap_or_default();
+    let n = map
+        .get(worker)
+        .and_then(serde_json::Value::as_i64)
+        .unwrap_or(0);
+    map.insert(worker.to_owned(), serde_json::Value::from(n + 1));
+    serde_json::Value::Object(map).to_string()
+}
 
 async fn insert_batch(
     writer: &SqlitePool,
@@ -136,23 +193,30 @@ async fn insert_batch(
     let rows = batch::to_insert(batch, &plans);
     if rows.clone().next().is_some() {
         let mut q = QueryBuilder::<Sqlite>::new(
-            "INSERT INTO jobs (id, kind, status, spec, spec_hash, idempotency_key, progress_total, created_at) ",
+            "INSERT INTO jobs (id, kind, status, spec, spec_hash, idempotency_key, progress_total, created_at, shards_total) ",
         );
-        q.push_values(rows, |mut values, InsertRequest { job, now, .. }| {
-            values
-                .push_bind(job.id.as_str())
-                .push_bind(job.kind)
-                .push_bind("queued")
-                .push_bind(job.spec.as_str())
-                .push_bind(job.spec_hash.as_str())
-                .push_bind(job.idempotency_key.as_deref())
-                .push_bind(job.progress_total)
-                .push_bind(*now);
-        });
+        q.push_values(
+            rows.clone(),
+            |mut values, InsertRequest { job, now, .. }| {
+                values
+                    .push_bind(job.id.as_str())
+                    .push_bind(job.kind)
+                    .push_bind("queued")
+                    .push_bind(job.spec.as_str())
+                    .push_bind(job.spec_hash.as_str())
+                    .push_bind(job.idempotency_key.as_deref())
+                    .push_bind(job.progress_total)
+                    .push_bind(*now)
+                    .push_bind(job.tasks.len() as i64);
+            },
+        );
         q.push(concat!(" RETURNING ", job_columns!()));
         // RETURNING yields rows in no promised order: match them by id.
         for row in q.build_query_as::<JobRow>().fetch_all(&mut *tx).await? {
             inserted.insert(row.id.clone(), row);
+        }
+        for InsertRequest { job, now, .. } in rows {
+            insert_tasks(&mut tx, &job.id, *now, 0, 0, &job.tasks).await?;
         }
     }
     tx.commit().await?;
@@ -220,12 +284,17 @@ impl SqliteStore {
             checkpointer,
             inserts,
             filename,
+            server_id: std::sync::Arc::from(uuid::Uuid::now_v7().hyphenated().to_string()),
         })
     }
 
     /// The database file.
     pub fn filename(&self) -> &std::path::Path {
         &self.filename
+    }
+
+    pub fn server_id(&self) -> &str {
+        &self.server_id
     }
 
     /// Waits for in-flight statements and closes the database.
@@ -320,7 +389,16 @@ impl SqliteStore {
         .fetch_optional(&mut *tx)
         .await?;
         let outcome = match cancelled {
-            Some(row) => Cancellation::Cancelled(row),
+            Some(row) => {
+                sqlx::query(
+                    "UPDATE tasks SET status = 'cancelled', lease_expires_at = NULL \
+                     WHERE job_id = ? AND status IN ('queued', 'running')",
+                )
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+                Cancellation::Cancelled(row)
+            }
             None => {
                 let row: Option<JobRow> = sqlx::query_as(concat!(
                     "SELECT ",
@@ -401,57 +479,118 @@ impl SqliteStore {
         )
     }
 
-    /// Claims the oldest queued job for a new attempt leased until
-    /// `lease_until`.
-    pub async fn claim(&self, now: i64, lease_until: i64) -> Result<Option<Claimed>, StoreError> {
+    pub async fn claim(&self, request: &ClaimRequest<'_>) -> Result<Vec<Claimed>, StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let claimed: Option<Claimed> = sqlx::query_as(
-            "UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = ?1, \
-                 heartbeat_at = ?1, lease_expires_at = ?2 \
-             WHERE id = (SELECT id FROM jobs WHERE status = 'queued' ORDER BY created_at, id LIMIT 1) \
-             RETURNING id, kind, spec, attempts, progress_total",
-        )
-        .bind(now)
-        .bind(lease_until)
-        .fetch_optional(&mut *tx)
-        .await?;
+        let mut q = QueryBuilder::<Sqlite>::new(
+            "SELECT t.job_id, t.task FROM tasks t JOIN jobs j ON j.id = t.job_id \
+             WHERE t.status = 'queued' AND j.status IN ('queued', 'running')",
+        );
+        if !request.exclude_jobs.is_empty() {
+            q.push(" AND t.job_id NOT IN (");
+            let mut list = q.separated(", ");
+            for job in request.exclude_jobs {
+                list.push_bind(*job);
+            }
+            q.push(")");
+        }
+        q.push(" ORDER BY t.rank, t.job_created_at, t.job_id, t.task LIMIT ")
+            .push_bind(request.limit.max(1) as i64);
+        let picked: Vec<(String, i64)> = q.build_query_as().fetch_all(&mut *tx).await?;
+        let mut claimed = Vec::with_capacity(picked.len());
+        for (job_id, task) in picked {
+            let (stage, task_kind, first, count, attempt): (i64, String, i64, i64, i64) =
+                sqlx::query_as(
+                    "UPDATE tasks SET status = 'running', attempts = attempts + 1, started_at = ?1, \
+                         heartbeat_at = ?1, lease_expires_at = ?2, server_id = ?3, worker = ?4 \
+                     WHERE job_id = ?5 AND task = ?6 \
+                     RETURNING stage, kind, first_unit, unit_count, attempts",
+                )
+                .bind(request.now)
+                .bind(request.lease_until)
+                .bind(&*self.server_id)
+                .bind(request.worker)
+                .bind(&job_id)
+                .bind(task)
+                .fetch_one(&mut *tx)
+                .await?;
+            let job: ClaimedJob = sqlx::query_as(
+                "SELECT kind, spec, status, attempts, progress_total, stage_state FROM jobs WHERE id = ?",
+            )
+            .bind(&job_id)
+            .fetch_one(&mut *tx)
+            .await?;
+            let job_started = job.status == JobStatus::Queued || job.attempts < attempt;
+            if job_started {
+                sqlx::query(
+                    "UPDATE jobs SET status = 'running', started_at = COALESCE(started_at, ?1), \
+                         attempts = max(attempts, ?2) WHERE id = ?3",
+                )
+                .bind(request.now)
+                .bind(attempt)
+                .bind(&job_id)
+                .execute(&mut *tx)
+                .await?;
+            }
+            claimed.push(Claimed {
+                job_id,
+                kind: job.kind,
+                spec: job.spec,
+                task,
+                stage,
+                task_kind,
+                first,
+                count,
+                attempt,
+                progress_total: job.progress_total,
+                state: job.stage_state,
+                job_attempts: job.attempts.max(attempt),
+                job_started,
+            });
+        }
         tx.commit().await?;
         Ok(claimed)
     }
 
-    /// Renews the leases of running attempts; returns, per attempt, whether
-    /// it still holds its job.
     pub async fn heartbeat(
         &self,
-        attempts: &[(&str, i64)],
+        tasks: &[TaskRef<'_>],
         now: i64,
         lease_until: i64,
+        units_done: i64,
     ) -> Result<Vec<bool>, StoreError> {
-        if attempts.is_empty() {
-            return Ok(Vec::new());
-        }
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let mut held = Vec::with_capacity(attempts.len());
-        for (id, attempt) in attempts {
+        let mut held = Vec::with_capacity(tasks.len());
+        for t in tasks {
             let n = sqlx::query(
-                "UPDATE jobs SET heartbeat_at = ?1, lease_expires_at = ?2 \
-                 WHERE id = ?3 AND attempts = ?4 AND status = 'running' AND lease_expires_at >= ?1",
+                "UPDATE tasks SET heartbeat_at = ?1, lease_expires_at = ?2 \
+                 WHERE job_id = ?3 AND task = ?4 AND attempts = ?5 AND status = 'running' \
+                     AND lease_expires_at >= ?1",
             )
             .bind(now)
             .bind(lease_until)
-            .bind(id)
-            .bind(attempt)
+            .bind(t.job_id)
+            .bind(t.task)
+            .bind(t.attempt)
             .execute(&mut *tx)
             .await?
             .rows_affected();
             held.push(n == 1);
         }
+        sqlx::query(
+            "UPDATE servers SET heartbeat_at = ?1, expires_at = ?2, units_done = ?3 WHERE id = ?4",
+        )
+        .bind(now)
+        .bind(lease_until)
+        .bind(units_done)
+        .bind(&*self.server_id)
+        .execute(&mut *tx)
+        .await?;
         tx.commit().await?;
         Ok(held)
     }
 
-    /// Requeues running jobs whose lease ran out (their process died), or
-    /// fails them once they used up `max_attempts`.
+    /// Requeues running tasks whose lease ran out (their process died), or
+    /// fails their jobs once they used up `max_attempts`.
     pub async fn requeue_expired(
         &self,
         now: i64,
@@ -461,81 +600,112 @@ impl SqliteStore {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let failed: Vec<String> = sqlx::query_scalar(
             "UPDATE jobs SET status = 'failed', finished_at = ?1, lease_expires_at = NULL, error = ?3 \
-             WHERE status = 'running' AND lease_expires_at < ?1 AND attempts >= ?2 RETURNING id",
+             WHERE status = 'running' AND id IN (SELECT job_id FROM tasks \
+                 WHERE status = 'running' AND lease_expires_at < ?1 AND attempts >= ?2) \
+             RETURNING id",
         )
         .bind(now)
         .bind(i64::from(max_attempts))
         .bind(exhausted_problem)
         .fetch_all(&mut *tx)
         .await?;
-        let requeued: Vec<String> = sqlx::query_scalar(
-            "UPDATE jobs SET status = 'queued', started_at = NULL, lease_expires_at = NULL \
-             WHERE status = 'running' AND lease_expires_at < ? RETURNING id",
+        for id in &failed {
+            cancel_tasks(&mut tx, id).await?;
+        }
+        let requeued_tasks: Vec<(String, i64)> = sqlx::query_as(
+            "UPDATE tasks SET status = 'queued', started_at = NULL, lease_expires_at = NULL, \
+                 server_id = NULL \
+             WHERE status = 'running' AND lease_expires_at < ? RETURNING job_id, task",
         )
         .bind(now)
         .fetch_all(&mut *tx)
         .await?;
+        let mut requeued = Vec::new();
+        let mut jobs: Vec<&str> = requeued_tasks.iter().map(|(j, _)| j.as_str()).collect();
+        jobs.sort_unstable();
+        jobs.dedup();
+        for job in jobs {
+            if requeue_idle_job(&mut tx, job).await? {
+                requeued.push(job.to_owned());
+            }
+        }
         tx.commit().await?;
-        Ok(Expired { requeued, failed })
+        Ok(Expired {
+            requeued_tasks,
+            requeued,
+            failed,
+        })
     }
 
-    /// Writes progress and finished sweep points of running attempts, in
-    /// one transaction; writes of attempts that lost their job are dropped.
     pub async fn record_progress(
         &self,
-        points: &[PointRecord<'_>],
+        units: &[PointRecord<'_>],
         progress: &[ProgressUpdate<'_>],
         now: i64,
-    ) -> Result<(), StoreError> {
+    ) -> Result<Vec<JobProgress>, StoreError> {
         // One statement per kind and chunk: the writer is shared with
         // submissions, and every statement is a round trip to its thread.
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        for chunk in points.chunks(PROGRESS_CHUNK) {
-            let mut q = QueryBuilder::<Sqlite>::new(
-                "INSERT INTO sweep_points (job_id, point_index, attempt, data) \
-                 SELECT v.column1, v.column2, v.column3, v.column4 FROM (",
-            );
-            q.push_values(chunk, |mut row, p| {
-                row.push_bind(p.job_id)
-                    .push_bind(p.index)
-                    .push_bind(p.attempt)
-                    .push_bind(p.data);
-            });
-            q.push(
-                ") AS v JOIN jobs ON jobs.id = v.column1 AND jobs.attempts = v.column3 \
-                 AND jobs.status = 'running' AND jobs.lease_expires_at >= ",
-            )
-            .push_bind(now)
-            .push(" WHERE true ON CONFLICT (job_id, point_index) DO NOTHING");
-            q.build().execute(&mut *tx).await?;
-        }
+        insert_units(&mut tx, units, Some(now)).await?;
         for chunk in progress.chunks(PROGRESS_CHUNK) {
-            let mut q = QueryBuilder::<Sqlite>::new(
-                "UPDATE jobs SET progress_done = v.column3, progress_total = v.column4 FROM (",
-            );
+            let mut q =
+                QueryBuilder::<Sqlite>::new("UPDATE tasks SET units_done = v.column4 FROM (");
             q.push_values(chunk, |mut row, u| {
-                row.push_bind(u.job_id)
-                    .push_bind(u.attempt)
-                    .push_bind(u.done)
-                    .push_bind(u.total);
+                row.push_bind(u.task.job_id)
+                    .push_bind(u.task.task)
+                    .push_bind(u.task.attempt)
+                    .push_bind(u.done);
             });
             q.push(
-                ") AS v WHERE jobs.id = v.column1 AND jobs.attempts = v.column2 \
-                 AND jobs.status = 'running' AND jobs.lease_expires_at >= ",
+                ") AS v WHERE tasks.job_id = v.column1 AND tasks.task = v.column2 \
+                 AND tasks.attempts = v.column3 AND tasks.status = 'running' \
+                 AND tasks.lease_expires_at >= ",
             )
             .push_bind(now);
             q.build().execute(&mut *tx).await?;
         }
+        let mut jobs: Vec<&str> = progress.iter().map(|u| u.task.job_id).collect();
+        jobs.sort_unstable();
+        jobs.dedup();
+        let mut touched = Vec::new();
+        for chunk in jobs.chunks(PROGRESS_CHUNK) {
+            let mut q = QueryBuilder::<Sqlite>::new(
+                "UPDATE jobs SET progress_done = \
+                     (SELECT COALESCE(SUM(units_done), 0) FROM tasks WHERE tasks.job_id = jobs.id) \
+                 WHERE status = 'running' AND id IN (",
+            );
+            let mut list = q.separated(", ");
+            for job in chunk {
+                list.push_bind(*job);
+            }
+            q.push(") RETURNING id, attempts, progress_done, progress_total");
+            let rows: Vec<(String, i64, i64, i64)> = q.build_query_as().fetch_all(&mut *tx).await?;
+            touched.extend(
+                rows.into_iter()
+                    .map(|(job_id, attempts, done, total)| JobProgress {
+                        job_id,
+                        attempts,
+                        done,
+                        total,
+                    }),
+            );
+        }
         tx.commit().await?;
-        Ok(())
+        Ok(touched)
     }
 
-    /// The saved points of a sweep, by index.
-    pub async fn sweep_points(&self, id: &str) -> Result<Vec<(i64, String)>, StoreError> {
+    pub async fn units(
+        &self,
+        id: &str,
+        range: std::ops::Range<i64>,
+    ) -> Result<Vec<(i64, String)>, StoreError> {
         Ok(sqlx::query_as(
-            "SELECT point_index, data FROM sweep_points WHERE job_id = ? ORDER BY point_index",
+            "SELECT point_index, data FROM sweep_points \
+             WHERE job_id = ? AND point_index >= ? AND point_index < ? ORDER BY point_index",
         )
         .bind(id)
+        .bind(range.start)
+        .bind(range.end)
         .fetch_all(&self.reader)
         .await?)
     }
@@ -550,135 +720,413 @@ impl SqliteStore {
         .await?)
     }
 
-    /// Completes an attempt with its result; false if the attempt no
-    /// longer held the job (the result is then dropped).
-    pub async fn complete_succeeded(
-        &self,
-        id: &str,
-        attempt: i64,
-        success: &Success,
-        now: i64,
-    ) -> Result<bool, StoreError> {
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let n = sqlx::query(
-            "UPDATE jobs SET status = 'succeeded', finished_at = ?1, progress_done = progress_total, \
-                 lease_expires_at = NULL, error = NULL, wall_time_us = ?2, points_restored = ?3, points_computed = ?4 \
-             WHERE id = ?5 AND attempts = ?6 AND status = 'running' AND lease_expires_at >= ?1",
-        )
-        .bind(now)
-        .bind(success.wall_time_us)
-        .bind(success.points_restored)
-        .bind(success.points_computed)
+    pub async fn tasks(&self, id: &str) -> Result<Vec<TaskRow>, StoreError> {
+        Ok(sqlx::query_as(concat!(
+            "SELECT ",
+            task_columns!(),
+            " FROM tasks WHERE job_id = ? ORDER BY task"
+        ))
         .bind(id)
-        .bind(attempt)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        if n == 1 {
-            let r = &success.result;
-            sqlx::query(
-                "INSERT INTO results (job_id, encoding, size, sha256, data) VALUES (?, ?, ?, ?, ?) \
-                 ON CONFLICT (job_id) DO UPDATE SET encoding = excluded.encoding, size = excluded.size, \
-                     sha256 = excluded.sha256, data = excluded.data",
-            )
-            .bind(id)
-            .bind(r.encoding)
-            .bind(r.size)
-            .bind(&r.sha256)
-            .bind(&r.data)
-            .execute(&mut *tx)
-            .await?;
-            if success.points_computed.is_some() {
-                // A sweep's checkpoint has served its purpose.
-                sqlx::query("DELETE FROM sweep_points WHERE job_id = ?")
-                    .bind(id)
-                    .execute(&mut *tx)
-                    .await?;
-            }
-        }
-        tx.commit().await?;
-        Ok(n == 1)
+        .fetch_all(&self.reader)
+        .await?)
     }
 
-    /// Fails an attempt for good (an invalid spec, a failed computation).
-    pub async fn complete_failed(
+    pub async fn complete_task(
         &self,
-        id: &str,
-        attempt: i64,
+        task: TaskRef<'_>,
+        done: &TaskDone<'_>,
+        units: std::ops::Range<i64>,
+        now: i64,
+        gather: &impl Gather,
+    ) -> Result<Completion, StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        let stage: Option<i64> = sqlx::query_scalar(
+            "UPDATE tasks SET status = 'done', finished_at = ?1, lease_expires_at = NULL, \
+                 units_done = unit_count, units_restored = ?2, units_computed = ?3, \
+                 wall_time_us = ?4, worker = ?5 \
+             WHERE job_id = ?6 AND task = ?7 AND attempts = ?8 AND status = 'running' \
+                 AND lease_expires_at >= ?1 \
+             RETURNING stage",
+        )
+        .bind(now)
+        .bind(done.units_restored)
+        .bind(done.units_computed)
+        .bind(done.wall_time_us)
+        .bind(done.worker)
+        .bind(task.job_id)
+        .bind(task.task)
+        .bind(task.attempt)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some(stage) = stage else {
+            return Ok(Completion::Fenced);
+        };
+        insert_units(&mut tx, &done.units, None).await?;
+        let (shard_workers, state): (Option<String>, Option<String>) =
+            sqlx::query_as("SELECT shard_workers, stage_state FROM jobs WHERE id = ?")
+                .bind(task.job_id)
+                .fetch_one(&mut *tx)
+                .await?;
+        sqlx::query(
+            "UPDATE jobs SET shards_done = shards_done + 1, shard_workers = ?1, progress_done = \
+                 (SELECT COALESCE(SUM(units_done), 0) FROM tasks WHERE job_id = ?2) \
+             WHERE id = ?2",
+        )
+        .bind(count_worker(shard_workers.as_deref(), done.worker))
+        .bind(task.job_id)
+        .execute(&mut *tx)
+        .await?;
+        let outcome = match &done.result {
+            Some(result) => StageOutcome::Succeeded(result.clone()),
+            None => {
+                let left: i64 = sqlx::query_scalar(
+                    "SELECT count(*) FROM tasks WHERE job_id = ? AND stage = ? AND status != 'done'",
+                )
+                .bind(task.job_id)
+                .bind(stage)
+                .fetch_one(&mut *tx)
+                .await?;
+                if left > 0 {
+                    tx.commit().await?;
+                    return Ok(Completion::Recorded);
+                }
+                let units: Vec<(i64, String)> = sqlx::query_as(
+                    "SELECT point_index, data FROM sweep_points \
+                     WHERE job_id = ? AND point_index >= ? AND point_index < ? ORDER BY point_index",
+                )
+                .bind(task.job_id)
+                .bind(units.start)
+                .bind(units.end)
+                .fetch_all(&mut *tx)
+                .await?;
+                gather
+                    .gather(StageInput {
+                        stage,
+                        state,
+                        units,
+                    })
+                    .await?
+            }
+        };
+        let completion = match outcome {
+            StageOutcome::Succeeded(result) => {
+                sqlx::query(
+                    "UPDATE jobs SET status = 'succeeded', finished_at = ?1, \
+                         progress_done = progress_total, lease_expires_at = NULL, error = NULL, \
+                         wall_time_us = (SELECT SUM(wall_time_us) FROM tasks WHERE job_id = ?2), \
+                         points_restored = (SELECT SUM(units_restored) FROM tasks WHERE job_id = ?2), \
+                         points_computed = (SELECT SUM(units_computed) FROM tasks WHERE job_id = ?2) \
+                     WHERE id = ?2",
+                )
+                .bind(now)
+                .bind(task.job_id)
+                .execute(&mut *tx)
+                .await?;
+                sqlx::query(
+                    "INSERT INTO results (job_id, encoding, size, sha256, data) VALUES (?, ?, ?, ?, ?) \
+                     ON CONFLICT (job_id) DO UPDATE SET encoding = excluded.encoding, size = excluded.size, \
+                         sha256 = excluded.sha256, data = excluded.data",
+                )
+                .bind(task.job_id)
+                .bind(result.encoding)
+                .bind(result.size)
+                .bind(&result.sha256)
+                .bind(&result.data)
+                .execute(&mut *tx)
+                .await?;
+                // The checkpoint has served its purpose.
+                sqlx::query("DELETE FROM sweep_points WHERE job_id = ?")
+                    .bind(task.job_id)
+                    .execute(&mut *tx)
+                    .await?;
+                Completion::Succeeded
+            }
+            StageOutcome::Next { state, tasks } => {
+                let (created_at, next_task): (i64, i64) =
+                    sqlx::query_as("SELECT created_at, shards_total FROM jobs WHERE id = ?")
+                        .bind(task.job_id)
+                        .fetch_one(&mut *tx)
+                        .await?;
+                insert_tasks(
+                    &mut tx,
+                    task.job_id,
+                    created_at,
+                    stage + 1,
+                    next_task,
+                    &tasks,
+                )
+                .await?;
+                sqlx::query(
+                    "UPDATE jobs SET stage = stage + 1, stage_state = ?, shards_total = shards_total + ? \
+                     WHERE id = ?",
+                )
+                .bind(&state)
+                .bind(tasks.len() as i64)
+                .bind(task.job_id)
+                .execute(&mut *tx)
+                .await?;
+                Completion::NextStage { tasks: tasks.len() }
+            }
+            StageOutcome::Failed(problem) => {
+                fail_job(&mut tx, task.job_id, &problem, now).await?;
+                Completion::Failed(problem)
+            }
+        };
+        tx.commit().await?;
+        Ok(completion)
+    }
+
+    pub async fn fail_job(
+        &self,
+        task: TaskRef<'_>,
         problem: &str,
         now: i64,
     ) -> Result<bool, StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let n = sqlx::query(
-            "UPDATE jobs SET status = 'failed', finished_at = ?1, lease_expires_at = NULL, error = ?2 \
-             WHERE id = ?3 AND attempts = ?4 AND status = 'running' AND lease_expires_at >= ?1",
-        )
-        .bind(now)
-        .bind(problem)
-        .bind(id)
-        .bind(attempt)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
+        let held = holds(&mut tx, task, now).await?;
+        if held {
+            fail_job(&mut tx, task.job_id, problem, now).await?;
+        }
         tx.commit().await?;
-        Ok(n == 1)
+        Ok(held)
     }
 
-    /// Ends an attempt that failed through no fault of the job (a panic, a
-    /// store error): requeued while attempts remain, else failed.
     pub async fn release_failed_attempt(
         &self,
-        id: &str,
-        attempt: i64,
+        task: TaskRef<'_>,
         max_attempts: u32,
         problem: &str,
         now: i64,
     ) -> Result<Release, StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let status: Option<JobStatus> = sqlx::query_scalar(
-            "UPDATE jobs SET \
-                 status = CASE WHEN attempts >= ?1 THEN 'failed' ELSE 'queued' END, \
-                 finished_at = CASE WHEN attempts >= ?1 THEN ?2 ELSE NULL END, \
-                 error = CASE WHEN attempts >= ?1 THEN ?3 ELSE NULL END, \
-                 started_at = CASE WHEN attempts >= ?1 THEN started_at ELSE NULL END, \
-                 lease_expires_at = NULL \
-             WHERE id = ?4 AND attempts = ?5 AND status = 'running' AND lease_expires_at >= ?2 \
+        let status: Option<String> = sqlx::query_scalar(
+            "UPDATE tasks SET status = CASE WHEN attempts >= ?1 THEN 'cancelled' ELSE 'queued' END, \
+                 started_at = NULL, lease_expires_at = NULL, server_id = NULL \
+             WHERE job_id = ?2 AND task = ?3 AND attempts = ?4 AND status = 'running' \
+                 AND lease_expires_at >= ?5 \
              RETURNING status",
         )
         .bind(i64::from(max_attempts))
+        .bind(task.job_id)
+        .bind(task.task)
+        .bind(task.attempt)
         .bind(now)
-        .bind(problem)
-        .bind(id)
-        .bind(attempt)
         .fetch_optional(&mut *tx)
         .await?;
-        tx.commit().await?;
-        Ok(match status {
-            Some(JobStatus::Queued) => Release::Requeued,
-            Some(_) => Release::Failed,
+        let release = match status.as_deref() {
             None => Release::Stale,
-        })
+            Some("queued") => Release::Requeued {
+                job_queued: requeue_idle_job(&mut tx, task.job_id).await?,
+            },
+            Some(_) => {
+                fail_job(&mut tx, task.job_id, problem, now).await?;
+                Release::Failed
+            }
+        };
+        tx.commit().await?;
+        Ok(release)
     }
 
-    /// Puts back an attempt interrupted by a shutdown without counting it.
     pub async fn requeue_interrupted(
         &self,
-        id: &str,
-        attempt: i64,
+        task: TaskRef<'_>,
         now: i64,
-    ) -> Result<bool, StoreError> {
+    ) -> Result<Option<bool>, StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let n = sqlx::query(
-            "UPDATE jobs SET status = 'queued', attempts = attempts - 1, started_at = NULL, lease_expires_at = NULL \
-             WHERE id = ? AND attempts = ? AND status = 'running' AND lease_expires_at >= ?",
+            "UPDATE tasks SET status = 'queued', attempts = attempts - 1, started_at = NULL, \
+                 lease_expires_at = NULL, server_id = NULL \
+             WHERE job_id = ? AND task = ? AND attempts = ? AND status = 'running' \
+                 AND lease_expires_at >= ?",
         )
-        .bind(id)
-        .bind(attempt)
+        .bind(task.job_id)
+        .bind(task.task)
+        .bind(task.attempt)
         .bind(now)
         .execute(&mut *tx)
         .await?
         .rows_affected();
+        let outcome = if n == 1 {
+            sqlx::query(
+                "UPDATE jobs SET attempts = \
+                     (SELECT COALESCE(MAX(attempts), 0) FROM tasks WHERE job_id = ?1) WHERE id = ?1",
+            )
+            .bind(task.job_id)
+            .execute(&mut *tx)
+            .await?;
+            Some(requeue_idle_job(&mut tx, task.job_id).await?)
+        } else {
+            None
+        };
         tx.commit().await?;
-        Ok(n == 1)
+        Ok(outcome)
     }
+
+    pub async fn register_server(
+        &self,
+        info: &ServerInfo,
+        now: i64,
+        until: i64,
+    ) -> Result<(), StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        sqlx::query(
+            "INSERT INTO servers (id, started_at, heartbeat_at, expires_at, role, name, host, pid, threads) \
+             VALUES (?1, ?2, ?2, ?3, ?4, ?5, ?6, ?7, ?8) \
+             ON CONFLICT (id) DO UPDATE SET heartbeat_at = ?2, expires_at = ?3",
+        )
+        .bind(&*self.server_id)
+        .bind(now)
+        .bind(until)
+        .bind(info.role)
+        .bind(&info.name)
+        .bind(&info.host)
+        .bind(info.pid)
+        .bind(info.threads)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    pub async fn deregister_server(&self) -> Result<(), StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        sqlx::query("DELETE FROM servers WHERE id = ?")
+            .bind(&*self.server_id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    pub async fn live_servers(&self, now: i64) -> Result<Vec<String>, StoreError> {
+        Ok(
+            sqlx::query_scalar("SELECT id FROM servers WHERE expires_at >= ? ORDER BY id")
+                .bind(now)
+                .fetch_all(&self.reader)
+                .await?,
+        )
+    }
+
+    pub async fn workers(&self, now: i64) -> Result<Vec<WorkerRow>, StoreError> {
+        let servers: Vec<ServerRow> = sqlx::query_as(
+            "SELECT id, role, name, host, pid, threads, started_at, heartbeat_at, units_done \
+             FROM servers WHERE expires_at >= ? AND threads > 0 ORDER BY name, id",
+        )
+        .bind(now)
+        .fetch_all(&self.reader)
+        .await?;
+        let tasks: Vec<TaskRow> = sqlx::query_as(concat!(
+            "SELECT ",
+            task_columns!(),
+            " FROM tasks WHERE status = 'running' ORDER BY job_id, task"
+        ))
+        .fetch_all(&self.reader)
+        .await?;
+        Ok(super::with_tasks(servers, tasks))
+    }
+}
+
+/// A row of `servers` as [`SqliteStore::workers`] reads it.
+pub(crate) type ServerRow = super::ServerRow;
+
+/// Whether `task`'s attempt still holds it (inside a write transaction).
+async fn holds(
+    tx: &mut sqlx::SqliteConnection,
+    task: TaskRef<'_>,
+    now: i64,
+) -> Result<bool, StoreError> {
+    let found: Option<i64> = sqlx::query_scalar(
+        "SELECT 1 FROM tasks WHERE job_id = ? AND task = ? AND attempts = ? AND status = 'running' \
+             AND lease_expires_at >= ?",
+    )
+    .bind(task.job_id)
+    .bind(task.task)
+    .bind(task.attempt)
+    .bind(now)
+    .fetch_optional(&mut *tx)
+    .await?;
+    Ok(found.is_some())
+}
+
+/// Stops every task of a job that has not finished.
+async fn cancel_tasks(tx: &mut sqlx::SqliteConnection, job_id: &str) -> Result<(), StoreError> {
+    sqlx::query(
+        "UPDATE tasks SET status = 'cancelled', lease_expires_at = NULL \
+         WHERE job_id = ? AND status IN ('queued', 'running')",
+    )
+    .bind(job_id)
+    .execute(&mut *tx)
+    .await?;
+    Ok(())
+}
+
+/// Fails a running job with `problem`, and stops its tasks.
+async fn fail_job(
+    tx: &mut sqlx::SqliteConnection,
+    job_id: &str,
+    problem: &str,
+    now: i64,
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "UPDATE jobs SET status = 'failed', finished_at = ?, lease_expires_at = NULL, error = ? \
+         WHERE id = ? AND status IN ('queued', 'running')",
+    )
+    .bind(now)
+    .bind(problem)
+    .bind(job_id)
+    .execute(&mut *tx)
+    .await?;
+    cancel_tasks(tx, job_id).await
+}
+
+/// Puts a running job back in the queue when none of its tasks runs any
+/// more; whether it did.
+async fn requeue_idle_job(
+    tx: &mut sqlx::SqliteConnection,
+    job_id: &str,
+) -> Result<bool, StoreError> {
+    let n = sqlx::query(
+        "UPDATE jobs SET status = 'queued', started_at = NULL \
+         WHERE id = ?1 AND status = 'running' \
+             AND NOT EXISTS (SELECT 1 FROM tasks WHERE job_id = ?1 AND status = 'running')",
+    )
+    .bind(job_id)
+    .execute(&mut *tx)
+    .await?
+    .rows_affected();
+    Ok(n == 1)
+}
+
+/// Writes finished units; with `fenced_at`, only those of attempts that
+/// hold their task then (a completion writes its own under its fence).
+async fn insert_units(
+    tx: &mut sqlx::SqliteConnection,
+    units: &[PointRecord<'_>],
+    fenced_at: Option<i64>,
+) -> Result<(), StoreError> {
+    for chunk in units.chunks(PROGRESS_CHUNK) {
+        let mut q = QueryBuilder::<Sqlite>::new(
+            "INSERT INTO sweep_points (job_id, point_index, attempt, data) \
+             SELECT v.column1, v.column3, v.column4, v.column5 FROM (",
+        );
+        q.push_values(chunk, |mut row, p| {
+            row.push_bind(p.task.job_id)
+                .push_bind(p.task.task)
+                .push_bind(p.index)
+                .push_bind(p.task.attempt)
+                .push_bind(p.data);
+        });
+        q.push(") AS v");
+        if let Some(now) = fenced_at {
+            q.push(
+                " JOIN tasks ON tasks.job_id = v.column1 AND tasks.task = v.column2 \
+                 AND tasks.attempts = v.column4 AND tasks.status = 'running' \
+                 AND tasks.lease_expires_at >= ",
+            )
+            .push_bind(now);
+        }
+        q.push(" WHERE true ON CONFLICT (job_id, point_index) DO NOTHING");
+        q.build().execute(&mut *tx).await?;
+    }
+    Ok(())
 }
