@@ -20,6 +20,7 @@ pub mod models;
 pub mod openapi;
 pub mod plot;
 pub mod resource;
+pub mod workers;
 
 use crate::config::{Config, CorsOrigins};
 use crate::dashboard;
@@ -64,6 +65,7 @@ pub fn routes() -> Vec<(Method, &'static str, MethodRouter<AppState>)> {
         (Method::GET, "/v1/jobs/{id}/events", get(events::job_events)),
         (Method::GET, "/v1/events", get(events::all_events)),
         (Method::GET, "/v1/models", get(models::list)),
+        (Method::GET, "/v1/workers", get(workers::list)),
         (Method::GET, "/healthz", get(health)),
         (Method::GET, "/openapi.json", get(openapi::document)),
         (Method::GET, dashboard::INDEX_PATH, get(dashboard::index)),
