@@ -8,7 +8,8 @@
 //! together and shuts them down in order, and `cli` is the command line.
 //! `events` carries every job's state changes to the live (SSE) streams,
 //! and `dashboard` is the web page the binary serves at `/`; `relay` and
-//! `instance` are how servers sharing one database learn of each other.
+//! `instance` are how servers sharing one database learn of each other;
+//! `worker` is `chaoslab worker`, the same dispatcher without the HTTP side.
 //! Everything CPU-bound comes from chaoslab-worker, which knows nothing of
 //! HTTP or SQL.
 
@@ -26,3 +27,4 @@ pub mod plot;
 pub mod relay;
 pub mod serve;
 pub mod store;
+pub mod worker;

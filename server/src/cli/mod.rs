@@ -9,6 +9,7 @@
 pub mod run;
 pub mod serve;
 pub mod uniformity;
+pub mod worker;
 
 /// chaoslab: chaos in under-actuated mechanisms, scored by the uniformity L.
 #[derive(Debug, clap::Parser)]
@@ -25,6 +26,9 @@ pub enum Command {
     Uniformity(uniformity::UniformityArgs),
     /// The HTTP job server with embedded workers and an SQLite queue.
     Serve(serve::ServeArgs),
+    /// A compute-only process: runs the shards of jobs from a shared
+    /// PostgreSQL database.
+    Worker(worker::WorkerArgs),
     /// Run one job locally: the result JSON on stdout, progress on stderr.
     Run(run::RunArgs),
 }
@@ -38,6 +42,8 @@ pub enum CliError {
     Serve(#[from] serve::ServeError),
     #[error(transparent)]
     Run(#[from] run::RunError),
+    #[error(transparent)]
+    Worker(#[from] worker::WorkerError),
 }
 
 impl CliError {
@@ -47,6 +53,7 @@ impl CliError {
             Self::Uniformity(e) => e.exit_code(),
             Self::Serve(e) => e.exit_code(),
             Self::Run(e) => e.exit_code(),
+            Self::Worker(e) => e.exit_code(),
         }
     }
 }
@@ -60,6 +67,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Uniformity(args) => uniformity::run(&args, &mut std::io::stdout().lock())?,
         Command::Serve(args) => serve::run(args)?,
         Command::Run(args) => run::run(&args)?,
+        Command::Worker(args) => worker::run(args)?,
     }
     Ok(())
 }

@@ -1,0 +1,47 @@
+//! `chaoslab worker`: the flags are `worker::WorkerArgs`; this is the glue
+//! that sets up logging and the tokio runtime and runs `worker::run`.
+//!
+//! Logs go to stderr, one line per shard at `info` (filtered by
+//! CHAOSLAB_LOG or RUST_LOG); stdout carries one line once the worker is
+//! registered and listening (`worker NAME running N thread(s)`). A refused
+//! configuration, SQLite among them, exits with status 2; a worker that
+//! fails while running exits with 1.
+
+pub use crate::worker::WorkerArgs;
+use crate::worker::{WorkerConfig, WorkerConfigError};
+
+/// Why `chaoslab worker` stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    #[error("{0}")]
+    Config(#[from] WorkerConfigError),
+    #[error("cannot start the runtime: {0}")]
+    Runtime(std::io::Error),
+    #[error("{0:#}")]
+    Worker(anyhow::Error),
+}
+
+impl WorkerError {
+    /// The process exit status for this failure.
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            WorkerError::Config(_) => 2,
+            WorkerError::Runtime(_) | WorkerError::Worker(_) => 1,
+        }
+    }
+}
+
+/// Runs the worker until SIGTERM or Ctrl-C.
+pub fn run(args: WorkerArgs) -> Result<(), WorkerError> {
+    let _flush = super::serve::init_logging();
+    let config = WorkerConfig::from_args(&args)?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .worker_threads(2)
+        .thread_name("chaoslab-io")
+        .build()
+        .map_err(WorkerError::Runtime)?;
+    runtime
+        .block_on(crate::worker::run(config))
+        .map_err(WorkerError::Worker)
+}

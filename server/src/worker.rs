@@ -1,0 +1,423 @@
+//! `chaoslab worker`: a compute-only process on any machine that reaches
+//! the shared PostgreSQL database. It has no HTTP listener: it claims the
+//! shards of jobs that any `chaoslab serve` accepted, runs them on its own
+//! single-thread slots, and writes their units and outcomes back under
+//! each attempt's fence, exactly as a server's embedded workers do (both
+//! run [`crate::dispatch`]).
+//!
+//! It joins the database's live servers as one more process (a row and a
+//! session lock, so its shards go back to the queue at once if it dies),
+//! relays its jobs' changes to the API nodes' event streams and hears
+//! their cancellations and wake-ups ([`crate::relay`]). On SIGTERM or
+//! Ctrl-C it claims nothing more, lets the units in flight finish within
+//! `--grace-seconds`, puts the rest of each shard back in the queue (taken
+//! over at once, not after the lease), leaves the live servers and exits 0.
+//!
+//! SQLite is refused: its file is shared by processes on one machine only,
+//! where `chaoslab serve` already runs the jobs itself.
+//!
+//! A hidden `--test-executor` replaces the computation of a sweep point
+//! (`sleep:MS`, a point that only sleeps, for the queue's benchmarks;
+//! `panic-at:N`, point N panics, for the tests of a failing point).
+
+use crate::config::{ConfigError, database, scheme, seconds};
+use crate::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
+use crate::instance::Presence;
+use crate::store::{Database, OpenOptions, ServerInfo, Store};
+use anyhow::Context;
+use chaoslab_worker::control::CancelToken;
+use chaoslab_worker::study::sweep::{PointStatus, SweepPlan, SweepPoint};
+use chaoslab_worker::study::{Job, JobError, JobOutput, Limits, RunContext};
+use clap::Args;
+use std::io::Write;
+use std::num::NonZeroUsize;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// Flags of `chaoslab worker`.
+#[derive(Debug, Clone, Args)]
+pub struct WorkerArgs {
+    /// The shared database: a `postgres://user:password@host/db` URL, the
+    /// one the API nodes (`chaoslab serve`) use.
+    #[arg(long, env = "CHAOSLAB_DATABASE")]
+    pub database: String,
+
+    /// Shards run at once, one thread each (default: one per core).
+    #[arg(long, env = "CHAOSLAB_THREADS")]
+    pub threads: Option<NonZeroUsize>,
+
+    /// This worker's name in `GET /v1/workers` and on the shards it runs
+    /// (default: HOST-PID).
+    #[arg(long, env = "CHAOSLAB_WORKER_NAME")]
+    pub name: Option<String>,
+
+    /// Connections to the database (mind its `max_connections` over all
+    /// processes; each also holds two of its own: notifications and its
+    /// liveness lock).
+    #[arg(long, env = "CHAOSLAB_DATABASE_CONNECTIONS", default_value_t = 4,
+          value_parser = clap::value_parser!(u32).range(1..=1000))]
+    pub database_connections: u32,
+
+    /// How long a write waits for a database connection, in seconds.
+    #[arg(long, env = "CHAOSLAB_DATABASE_TIMEOUT_SECONDS", default_value_t = 3.0)]
+    pub database_timeout_seconds: f64,
+
+    /// How long a claimed shard stays leased without a heartbeat, in
+    /// seconds: a worker cut off from the database for longer loses its
+    /// shards to the others, and writes nothing once it is back.
+    #[arg(long, env = "CHAOSLAB_LEASE_SECONDS", default_value_t = 30.0)]
+    pub lease_seconds: f64,
+
+    /// How often running shards renew their lease, in seconds.
+    #[arg(long, env = "CHAOSLAB_HEARTBEAT_SECONDS", default_value_t = 5.0)]
+    pub heartbeat_seconds: f64,
+
+    /// How often the queue is polled when no notification wakes it, in
+    /// seconds.
+    #[arg(long, env = "CHAOSLAB_POLL_SECONDS", default_value_t = 1.0)]
+    pub poll_seconds: f64,
+
+    /// On SIGTERM, how long the units in flight may take to finish before
+    /// they are stopped, in seconds; the rest of each shard goes back to
+    /// the queue either way.
+    #[arg(long, env = "CHAOSLAB_GRACE_SECONDS", default_value_t = 30.0)]
+    pub grace_seconds: f64,
+
+    /// Attempts a shard gets when a process fails it (a panic outside the
+    /// computation, a store error, a dead process).
+    #[arg(long, env = "CHAOSLAB_MAX_ATTEMPTS", default_value_t = 3)]
+    pub max_attempts: u32,
+
+    /// Nice value of the compute threads (0 to 19; 0 leaves them alone).
+    #[arg(long, env = "CHAOSLAB_WORKER_NICE", default_value_t = 0, value_parser = clap::value_parser!(i32).range(0..=19))]
+    pub worker_nice: i32,
+
+    /// Points of one sweep at most (as `serve`'s flag: the worker parses
+    /// every spec it runs under these limits).
+    #[arg(long, env = "CHAOSLAB_MAX_SWEEP_POINTS", default_value_t = Limits::default().max_sweep_points)]
+    pub max_sweep_points: usize,
+
+    /// Integration steps of one simulation at most.
+    #[arg(long, env = "CHAOSLAB_MAX_STEPS", default_value_t = Limits::default().max_steps_per_simulation)]
+    pub max_steps: u64,
+
+    /// Samples kept by one simulation at most.
+    #[arg(long, env = "CHAOSLAB_MAX_SAMPLES", default_value_t = Limits::default().max_samples)]
+    pub max_samples: usize,
+
+    /// Evaluations (particles x iterations) of one optimisation at most.
+    #[arg(long, env = "CHAOSLAB_MAX_EVALUATIONS", default_value_t = Limits::default().max_evaluations)]
+    pub max_evaluations: usize,
+
+    /// Points of one analysis at most.
+    #[arg(long, env = "CHAOSLAB_MAX_ANALYZE_POINTS", default_value_t = Limits::default().max_analyze_points)]
+    pub max_analyze_points: usize,
+
+    /// Replaces the computation of sweep points: `sleep:MS` or `panic-at:N`
+    /// (for the queue's benchmarks and tests).
+    #[arg(long, env = "CHAOSLAB_TEST_EXECUTOR", hide = true)]
+    pub test_executor: Option<String>,
+}
+
+/// The checked configuration of a worker.
+#[derive(Debug, Clone)]
+pub struct WorkerConfig {
+    pub database: Database,
+    pub database_display: String,
+    pub open: OpenOptions,
+    pub dispatch: DispatchConfig,
+    pub executor: TestExecutor,
+}
+
+/// What computes the shards.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TestExecutor {
+    /// The worker's own computations.
+    Study,
+    /// Every sweep point sleeps this long instead of computing.
+    Sleep(Duration),
+    /// Sweep point N panics.
+    PanicAt(usize),
+}
+
+/// Why the configuration was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerConfigError {
+    #[error("{0}")]
+    Config(#[from] ConfigError),
+    #[error(
+        "chaoslab worker needs the PostgreSQL database the API nodes share (a postgres:// URL): \
+         {0:?} is an SQLite file, which only processes on one machine can share, and there \
+         `chaoslab serve` runs the jobs itself (--workers N)"
+    )]
+    Sqlite(String),
+    #[error("--threads {0} is more than the 4096 a worker runs")]
+    Threads(usize),
+    #[error("--name must be 1 to 100 visible characters")]
+    Name,
+    #[error("--test-executor {0:?}: give sleep:MS or panic-at:N")]
+    TestExecutor(String),
+}
+
+impl WorkerConfig {
+    /// Checks the flags.
+    pub fn from_args(args: &WorkerArgs) -> Result<WorkerConfig, WorkerConfigError> {
+        // Refused before anything is opened or created: an SQLite path
+        // must not leave a directory behind.
+        if matches!(scheme(&args.database).as_deref(), None | Some("sqlite")) {
+            return Err(WorkerConfigError::Sqlite(args.database.clone()));
+        }
+        let (database, database_display) = database(&args.database)?;
+        let threads = args.threads.map_or_else(
+            || std::thread::available_parallelism().map_or(1, NonZeroUsize::get),
+            NonZeroUsize::get,
+        );
+        if threads > 4096 {
+            return Err(WorkerConfigError::Threads(threads));
+        }
+        let name = match &args.name {
+            Some(name) => {
+                let name = name.trim();
+                if name.is_empty() || name.len() > 100 || name.chars().any(char::is_control) {
+                    return Err(WorkerConfigError::Name);
+                }
+                name.to_owned()
+            }
+            None => crate::instance::default_name(),
+        };
+        let lease = seconds(args.lease_seconds, "lease-seconds")?;
+        let heartbeat = seconds(args.heartbeat_seconds, "heartbeat-seconds")?;
+        if heartbeat >= lease {
+            return Err(ConfigError::HeartbeatNotShorter.into());
+        }
+        if args.max_attempts == 0 {
+            return Err(ConfigError::MaxAttempts.into());
+        }
+        let executor = match args.test_executor.as_deref() {
+            None => TestExecutor::Study,
+            Some(text) => parse_executor(text)
+                .ok_or_else(|| WorkerConfigError::TestExecutor(text.to_owned()))?,
+        };
+        Ok(WorkerConfig {
+            database,
+            database_display,
+            open: OpenOptions {
+                connections: args.database_connections,
+                acquire_timeout: seconds(
+                    args.database_timeout_seconds,
+                    "database-timeout-seconds",
+                )?,
+            },
+            dispatch: DispatchConfig {
+                workers: threads,
+                threads: Some(1),
+                name,
+                lease,
+                heartbeat,
+                poll: seconds(args.poll_seconds, "poll-seconds")?,
+                max_attempts: args.max_attempts,
+                grace: seconds(args.grace_seconds, "grace-seconds")?,
+                worker_nice: args.worker_nice,
+                worker_idle: false,
+                limits: Limits {
+                    max_sweep_points: args.max_sweep_points,
+                    max_steps_per_simulation: args.max_steps,
+                    max_samples: args.max_samples,
+                    max_evaluations: args.max_evaluations,
+                    max_analyze_points: args.max_analyze_points,
+                    ..Limits::default()
+                },
+            },
+            executor,
+        })
+    }
+}
+
+fn parse_executor(text: &str) -> Option<TestExecutor> {
+    if let Some(ms) = text.strip_prefix("sleep:") {
+        return ms
+            .parse::<u64>()
+            .ok()
+            .map(|ms| TestExecutor::Sleep(Duration::from_millis(ms)));
+    }
+    text.strip_prefix("panic-at:")?
+        .parse()
+        .ok()
+        .map(TestExecutor::PanicAt)
+}
+
+/// The hidden executors: the study's own computation except for sweep
+/// points.
+#[derive(Debug, Clone, Copy)]
+struct Stand(TestExecutor);
+
+impl Executor for Stand {
+    fn execute(&self, job: &Job, context: RunContext<'_>) -> Result<JobOutput, JobError> {
+        StudyExecutor.execute(job, context)
+    }
+
+    fn point(
+        &self,
+        plan: &SweepPlan,
+        index: usize,
+        cancel: &CancelToken,
+    ) -> Result<SweepPoint, JobError> {
+        match self.0 {
+            TestExecutor::Sleep(pause) => {
+                // Sleeps in slices, so a cancel still stops it at once.
+                let deadline = std::time::Instant::now() + pause;
+                while let Some(left) = deadline.checked_duration_since(std::time::Instant::now()) {
+                    if cancel.is_cancelled() {
+                        return Err(JobError::Cancelled);
+                    }
+                    std::thread::sleep(left.min(Duration::from_millis(10)));
+                }
+                Ok(SweepPoint {
+                    index: plan.points[index].index.clone(),
+                    params: plan.points[index].params.clone(),
+                    status: PointStatus::Failed,
+                    uniformity: None,
+                    diagnostics: None,
+                    error: Some("not computed: the benchmark's sleeping executor".into()),
+                    bifurcation: None,
+                })
+            }
+            TestExecutor::PanicAt(n) if n == index => panic!("injected panic at point {index}"),
+            _ => StudyExecutor.point(plan, index, cancel),
+        }
+    }
+}
+
+/// Runs the worker until SIGTERM or Ctrl-C.
+pub async fn run(config: WorkerConfig) -> anyhow::Result<()> {
+    run_with(config, crate::serve::shutdown_signal()).await
+}
+
+/// Runs the worker until `shutdown` completes.
+pub async fn run_with(
+    config: WorkerConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let store = Store::open(&config.database, config.open)
+        .await
+        .with_context(|| format!("opening the database {}", config.database_display))?;
+    let dispatch = config.dispatch;
+    let info = ServerInfo {
+        role: "worker",
+        name: dispatch.name.clone(),
+        host: crate::instance::host_name(),
+        pid: i64::from(std::process::id()),
+        threads: i64::try_from(dispatch.workers).unwrap_or(i64::MAX),
+    };
+    // Held until the dispatcher has stopped; requeues dead processes' shards.
+    let presence = Presence::announce(&store, &info, dispatch.lease, dispatch.max_attempts).await?;
+    let executor: Arc<dyn Executor> = match config.executor {
+        TestExecutor::Study => Arc::new(StudyExecutor),
+        other => Arc::new(Stand(other)),
+    };
+    let (name, threads, grace) = (dispatch.name.clone(), dispatch.workers, dispatch.grace);
+    let (dispatcher, loops) = Dispatcher::start(store.clone(), dispatch, executor)
+        .context("starting the worker pools")?;
+    crate::relay::start(&store, &dispatcher)
+        .await
+        .context("listening for the API nodes on the database")?;
+    {
+        let mut stdout = std::io::stdout().lock();
+        writeln!(stdout, "worker {name} running {threads} thread(s)")?;
+        stdout.flush()?;
+    }
+    tracing::info!(worker = %name, threads, database = %config.database_display, "chaoslab worker running");
+    shutdown.await;
+    tracing::info!(
+        grace_s = grace.as_secs_f64(),
+        "stopping: finishing the units in flight, releasing the rest"
+    );
+    dispatcher.shutdown().await;
+    let _ = loops.await;
+    presence.leave().await;
+    store.close().await;
+    tracing::info!("stopped");
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Wrapper {
+        #[command(flatten)]
+        worker: WorkerArgs,
+    }
+
+    fn args(list: &[&str]) -> WorkerArgs {
+        let mut argv = vec!["worker"];
+        argv.extend_from_slice(list);
+        Wrapper::try_parse_from(argv).expect("parses").worker
+    }
+
+    #[test]
+    fn sqlite_is_refused_with_the_reason_and_nothing_is_created() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("sub/jobs.db");
+        for database in [
+            path.display().to_string(),
+            format!("sqlite://{}", path.display()),
+        ] {
+            let e =
+                WorkerConfig::from_args(&args(&["--database", &database])).expect_err("refused");
+            let message = e.to_string();
+            assert!(
+                matches!(e, WorkerConfigError::Sqlite(_))
+                    && message.contains("postgres://")
+                    && message.contains("chaoslab serve"),
+                "{message}"
+            );
+        }
+        assert!(!dir.path().join("sub").exists());
+        assert!(matches!(
+            WorkerConfig::from_args(&args(&["--database", "mysql://x/y"])),
+            Err(WorkerConfigError::Config(ConfigError::Database(..)))
+        ));
+    }
+
+    #[test]
+    fn a_postgres_url_gives_single_thread_slots_named_as_asked() {
+        let config = WorkerConfig::from_args(&args(&[
+            "--database",
+            "postgres://me:pw@db.lab:5432/jobs",
+            "--threads",
+            "3",
+            "--name",
+            "lab-7",
+        ]))
+        .expect("valid");
+        assert_eq!(config.dispatch.workers, 3);
+        assert_eq!(config.dispatch.threads, Some(1));
+        assert_eq!(config.dispatch.name, "lab-7");
+        assert_eq!(config.dispatch.grace, Duration::from_secs(30));
+        assert_eq!(config.database_display, "postgres://me@db.lab:5432/jobs");
+        assert_eq!(config.executor, TestExecutor::Study);
+        let hidden = WorkerConfig::from_args(&args(&[
+            "--database",
+            "postgres://db/jobs",
+            "--test-executor",
+            "sleep:200",
+        ]))
+        .expect("valid");
+        assert_eq!(
+            hidden.executor,
+            TestExecutor::Sleep(Duration::from_millis(200))
+        );
+        assert!(
+            WorkerConfig::from_args(&args(&[
+                "--database",
+                "postgres://db/jobs",
+                "--test-executor",
+                "fast",
+            ]))
+            .is_err()
+        );
+    }
+}
