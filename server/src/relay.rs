@@ -18,7 +18,7 @@ use crate::events::{Change, Relayed};
 use crate::store::{JobStatus, Notice, Store, StoreError};
 use serde::{Deserialize, Serialize};
 use std::time::Duration;
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, oneshot};
 
 /// PostgreSQL takes payloads under 8000 bytes.
 const MAX_PAYLOAD: usize = 7900;
@@ -33,15 +33,34 @@ struct Payload {
     changes: Vec<Relayed>,
 }
 
+/// The running relay.
+#[derive(Debug, Clone)]
+pub struct Relay {
+    flushes: mpsc::UnboundedSender<oneshot::Sender<()>>,
+}
+
+impl Relay {
+    /// Waits until every change published so far was sent (or given up
+    /// on): a process that shuts down tells the others of the shards it
+    /// put back before it closes the database.
+    pub async fn flush(&self) {
+        let (tx, rx) = oneshot::channel();
+        if self.flushes.send(tx).is_ok() {
+            let _ = tokio::time::timeout(Duration::from_secs(2), rx).await;
+        }
+    }
+}
+
 /// Starts relaying between this server's hub and the others'.
-pub async fn start(store: &Store, dispatcher: &Dispatcher) -> Result<(), StoreError> {
+pub async fn start(store: &Store, dispatcher: &Dispatcher) -> Result<Relay, StoreError> {
     let notices = store.listen().await?;
     let origin = uuid::Uuid::now_v7().hyphenated().to_string();
     let (tx, rx) = mpsc::unbounded_channel();
+    let (flushes, flush_rx) = mpsc::unbounded_channel();
     dispatcher.events().relay_to(tx);
-    tokio::spawn(send(store.clone(), origin.clone(), rx));
+    tokio::spawn(send(store.clone(), origin.clone(), rx, flush_rx));
     tokio::spawn(receive(dispatcher.clone(), origin, notices));
-    Ok(())
+    Ok(Relay { flushes })
 }
 
 /// Packs changes into payloads of at most [`MAX_PAYLOAD`] bytes.
@@ -76,18 +95,43 @@ fn pack(origin: &str, changes: Vec<Relayed>) -> Vec<String> {
     payloads
 }
 
-async fn send(store: Store, origin: String, mut rx: mpsc::UnboundedReceiver<Relayed>) {
+async fn send(
+    store: Store,
+    origin: String,
+    mut rx: mpsc::UnboundedReceiver<Relayed>,
+    mut flushes: mpsc::UnboundedReceiver<oneshot::Sender<()>>,
+) {
     let mut batch = Vec::with_capacity(BATCH);
-    while rx.recv_many(&mut batch, BATCH).await > 0 {
-        let payloads = pack(&origin, std::mem::take(&mut batch));
-        for attempt in 0..3 {
-            match store.publish(&payloads).await {
-                Ok(()) => break,
-                Err(e) => {
-                    tracing::debug!(error = %e, attempt, "could not notify the other servers");
-                    tokio::time::sleep(Duration::from_millis(100 << attempt)).await;
+    loop {
+        let flush = tokio::select! {
+            n = rx.recv_many(&mut batch, BATCH) => {
+                if n == 0 {
+                    return;
+                }
+                None
+            }
+            Some(flush) = flushes.recv() => {
+                // Everything sent before the request is in the channel.
+                while let Ok(change) = rx.try_recv() {
+                    batch.push(change);
+                }
+                Some(flush)
+            }
+        };
+        if !batch.is_empty() {
+            let payloads = pack(&origin, std::mem::take(&mut batch));
+            for attempt in 0..3 {
+                match store.publish(&payloads).await {
+                    Ok(()) => break,
+                    Err(e) => {
+                        tracing::debug!(error = %e, attempt, "could not notify the other servers");
+                        tokio::time::sleep(Duration::from_millis(100 << attempt)).await;
+                    }
                 }
             }
+        }
+        if let Some(flush) = flush {
+            let _ = flush.send(());
         }
     }
 }

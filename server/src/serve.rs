@@ -84,11 +84,15 @@ pub async fn run_with(
         executor,
     )
     .context("starting the worker pools")?;
-    if store.backend() == Backend::Postgres {
-        crate::relay::start(&store, &dispatcher)
-            .await
-            .context("listening for the other servers on the database")?;
-    }
+    let relay = if store.backend() == Backend::Postgres {
+        Some(
+            crate::relay::start(&store, &dispatcher)
+                .await
+                .context("listening for the other servers on the database")?,
+        )
+    } else {
+        None
+    };
     // Announced once everything that can fail at start-up has succeeded.
     {
         let mut stdout = std::io::stdout().lock();
@@ -117,6 +121,9 @@ pub async fn run_with(
     tracing::info!("shutting down: requeueing running jobs");
     dispatcher.shutdown().await;
     let _ = dispatch_loops.await;
+    if let Some(relay) = relay {
+        relay.flush().await;
+    }
     presence.leave().await;
     store.close().await;
     tracing::info!("stopped");

@@ -318,7 +318,7 @@ pub async fn run_with(
     let (name, threads, grace) = (dispatch.name.clone(), dispatch.workers, dispatch.grace);
     let (dispatcher, loops) = Dispatcher::start(store.clone(), dispatch, executor)
         .context("starting the worker pools")?;
-    crate::relay::start(&store, &dispatcher)
+    let relay = crate::relay::start(&store, &dispatcher)
         .await
         .context("listening for the API nodes on the database")?;
     {
@@ -334,6 +334,8 @@ pub async fn run_with(
     );
     dispatcher.shutdown().await;
     let _ = loops.await;
+    // The others hear of the shards put back before this one leaves.
+    relay.flush().await;
     presence.leave().await;
     store.close().await;
     tracing::info!("stopped");

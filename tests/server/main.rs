@@ -18,3 +18,4 @@ mod pictures;
 mod postgres;
 mod servers;
 mod support;
+mod workers;

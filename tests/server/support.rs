@@ -430,6 +430,136 @@ impl Drop for Server {
     }
 }
 
+/// A running `chaoslab worker`.
+#[derive(Debug)]
+pub struct Worker {
+    child: Child,
+    _stdout: BufReader<ChildStdout>,
+    pub name: String,
+    pub log: PathBuf,
+}
+
+impl Worker {
+    /// `chaoslab worker --database URL --name NAME ARGS` (one thread unless
+    /// ARGS say) on
+    /// `db` (a PostgreSQL one), started once it says it runs.
+    pub async fn start(db: &Database, name: &str, args: &[&str]) -> Worker {
+        Worker::start_with(db, name, args, &[]).await
+    }
+
+    /// As [`Worker::start`], with `prefix` before the binary (`ip netns
+    /// exec NS`, say) and the URL as `url` gives it.
+    pub async fn start_with(db: &Database, name: &str, args: &[&str], prefix: &[&str]) -> Worker {
+        Worker::start_on(db, &db.argument(), name, args, prefix).await
+    }
+
+    pub async fn start_on(
+        db: &Database,
+        url: &str,
+        name: &str,
+        args: &[&str],
+        prefix: &[&str],
+    ) -> Worker {
+        let log = db.dir.path().join(format!("worker-{name}.log"));
+        let mut command = match prefix.split_first() {
+            Some((program, rest)) => {
+                let mut c = Command::new(program);
+                c.args(rest).arg(binary());
+                c
+            }
+            None => Command::new(binary()),
+        };
+        command.args(["worker", "--database", url, "--name", name]);
+        if !args.contains(&"--threads") {
+            command.args(["--threads", "1"]);
+        }
+        command
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(&log).expect("log file"));
+        for (key, _) in std::env::vars() {
+            if key.starts_with("CHAOSLAB_") {
+                command.env_remove(key);
+            }
+        }
+        command.env("CHAOSLAB_LOG", "info");
+        let mut child = command.spawn().expect("chaoslab worker starts");
+        let mut stdout = BufReader::new(child.stdout.take().expect("stdout"));
+        let (stdout, line) = tokio::task::spawn_blocking(move || {
+            let mut line = String::new();
+            let _ = stdout.read_line(&mut line);
+            (stdout, line)
+        })
+        .await
+        .expect("reader");
+        if !line.starts_with(&format!("worker {name} running")) {
+            let _ = child.kill();
+            panic!(
+                "first stdout line was {line:?}; log:\n{}",
+                std::fs::read_to_string(&log).unwrap_or_default()
+            );
+        }
+        Worker {
+            child,
+            _stdout: stdout,
+            name: name.to_owned(),
+            log,
+        }
+    }
+
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Sends a signal (`-STOP`, `-CONT`, `-TERM`) without waiting.
+    pub fn signal(&self, signal: &str) {
+        let sent = Command::new("kill")
+            .args([signal, &self.pid().to_string()])
+            .status()
+            .expect("kill runs");
+        assert!(sent.success(), "kill {signal}");
+    }
+
+    /// SIGKILL: the process dies at once, as in a crash.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// Waits for the exit (after a signal).
+    pub fn wait(&mut self, timeout: Duration) -> ExitStatus {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(status) = self.child.try_wait().expect("wait") {
+                return status;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "worker {} did not exit within {timeout:?}; log:\n{}",
+                self.name,
+                self.log_text()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        // A stopped process cannot die of SIGKILL until it runs again.
+        let _ = Command::new("kill")
+            .args(["-CONT", &self.child.id().to_string()])
+            .status();
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
 /// Asserts an RFC 9457 response and returns its body.
 pub async fn assert_problem(response: reqwest::Response, status: u16, slug: &str) -> Value {
     let path = response.url().path().to_owned();

@@ -498,10 +498,7 @@ impl Dispatcher {
                 );
             }
         }
-        let (tx, rx) = oneshot::channel();
-        if inner.writer.send(WriterMessage::Flush(tx)).is_ok() {
-            let _ = rx.await;
-        }
+        flush_writer(inner).await;
         let _ = inner.stopped.send(true);
     }
 }
@@ -1007,7 +1004,8 @@ async fn run_task(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
                 result: finished.result,
                 worker: &inner.config.name,
             };
-            let range = shard::stage_units(&finished.job, u64::try_from(claimed.stage).unwrap_or(0));
+            let range =
+                shard::stage_units(&finished.job, u64::try_from(claimed.stage).unwrap_or(0));
             let range = i64::try_from(range.start).unwrap_or(i64::MAX)
                 ..i64::try_from(range.end).unwrap_or(i64::MAX);
             let gather = StageGather {
@@ -1021,9 +1019,13 @@ async fn run_task(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
             let completed = match completed {
                 // A retry after a connection lost at the commit finds the
                 // first try's commit: it did hold the task.
-                Ok(Completion::Fenced) => committed_earlier(store, fence)
-                    .await
-                    .map(|held| if held { Completion::Recorded } else { Completion::Fenced }),
+                Ok(Completion::Fenced) => committed_earlier(store, fence).await.map(|held| {
+                    if held {
+                        Completion::Recorded
+                    } else {
+                        Completion::Fenced
+                    }
+                }),
                 other => other,
             };
             completed.map(|completion| {
@@ -1058,7 +1060,9 @@ async fn run_task(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
                 .await
                 .map(|held| {
                     if held {
-                        inner.events.finished(&job_id, JobStatus::Failed, Some(&problem));
+                        inner
+                            .events
+                            .finished(&job_id, JobStatus::Failed, Some(&problem));
                     }
                     tracing::info!(job = %job_id, attempt, error = %e, "job spec invalid");
                 })
@@ -1069,12 +1073,18 @@ async fn run_task(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
                 .await
                 .map(|held| {
                     if held {
-                        inner.events.finished(&job_id, JobStatus::Failed, Some(&problem));
+                        inner
+                            .events
+                            .finished(&job_id, JobStatus::Failed, Some(&problem));
                     }
                     tracing::info!(job = %job_id, shard, attempt, %reason, "job failed");
                 })
         }
         Outcome::Cancelled if interrupted.load(Ordering::SeqCst) => {
+            // The units that finished on the way out are saved before the
+            // shard goes back: its next attempt restores them.
+            flush_writer(&inner).await;
+            let now = now_micros();
             with_retries("requeue", patience, || store.requeue_interrupted(fence, now))
                 .await
                 .map(|requeued| {
@@ -1127,6 +1137,14 @@ async fn run_task(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
     // A freed slot, or a shard of a job that this process would not
     // run twice at once: claim again.
     inner.wake.notify_one();
+}
+
+/// Waits until everything sent to the progress writer is written.
+async fn flush_writer(inner: &Inner) {
+    let (tx, rx) = oneshot::channel();
+    if inner.writer.send(WriterMessage::Flush(tx)).is_ok() {
+        let _ = rx.await;
+    }
 }
 
 /// Runs one attempt of a task on its slot's pool.
