@@ -280,6 +280,7 @@ impl Executor for Stand {
                     diagnostics: None,
                     error: Some("not computed: the benchmark's sleeping executor".into()),
                     bifurcation: None,
+                    indicators: None,
                 })
             }
             TestExecutor::PanicAt(n) if n == index => panic!("injected panic at point {index}"),

@@ -1,7 +1,8 @@
 //! `chaoslab worker` processes beside an API-only `chaoslab serve
-//! --workers 0`, on one PostgreSQL database: a five-bar sweep and a swarm
-//! spread over three workers give the bytes of `chaoslab run`, through a
-//! worker killed and another stopped past its lease; SIGTERM hands a
+//! --workers 0`, on one PostgreSQL database: a five-bar sweep, a swarm and
+//! a sweep with indicators spread over three workers give the bytes of
+//! `chaoslab run`, through a worker killed and another stopped past its
+//! lease; SIGTERM hands a
 //! worker's shard to another at once; a cancel reaches every shard within
 //! a second; a panicking point fails the job with the point named; the
 //! fleet is listed by `GET /v1/workers`. SQLite is refused.
@@ -102,7 +103,7 @@ pub fn five_bar_sweep() -> Value {
 
 /// The task rows of a job, straight from the database: (shard, status,
 /// attempts, worker).
-async fn task_rows(db: &Database, job: &str) -> Vec<(i64, String, i64, Option<String>)> {
+pub async fn task_rows(db: &Database, job: &str) -> Vec<(i64, String, i64, Option<String>)> {
     use sqlx::Connection;
     let url = &db.postgres.as_ref().expect("PostgreSQL").url;
     let mut connection = sqlx::PgConnection::connect(url).await.expect("connects");
@@ -212,7 +213,7 @@ async fn three_workers_give_the_bytes_of_chaoslab_run_through_a_kill_and_a_stop(
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_swarm_across_workers_gives_the_bytes_of_one_thread() {
+async fn a_swarm_and_a_sweep_with_indicators_across_workers_give_the_bytes_of_chaoslab_run() {
     let Some(db) = postgres().await else {
         return;
     };
@@ -225,6 +226,16 @@ async fn a_swarm_across_workers_gives_the_bytes_of_one_thread() {
         "swarm": { "particles": 6, "iterations": 4, "seed": 5 },
         "shard_points": 2 });
     let expected = reference(&spec, 1);
+    // Beside it, a sweep whose points carry every indicator: they travel
+    // through the checkpoints and the gather as L does.
+    let indicators = json!({
+        "kind": "sweep",
+        "base": { "model": { "type": "duffing" }, "integrator": { "method": "rk4", "step": 0.0628 },
+                  "time": { "transient": 100, "duration": 200 }, "sampling": { "count": 500 },
+                  "indicators": { "lyapunov": { "exponents": 2 }, "zero_one": {}, "permutation_entropy": {} } },
+        "axes": [ { "param": "F", "from": 0.3, "to": 0.5, "count": 9 } ],
+        "shard_points": 2 });
+    let expected_indicators = reference(&indicators, 2);
     let api = Server::start_in(db.clone(), Options::default().workers(0)).await;
     let _workers = [
         Worker::start(&db, "a", &[]).await,
@@ -232,6 +243,7 @@ async fn a_swarm_across_workers_gives_the_bytes_of_one_thread() {
         Worker::start(&db, "c", &["--threads", "2"]).await,
     ];
     let id = api.submit(&spec).await;
+    let sweep = api.submit(&indicators).await;
     let job = api.finish(&id, Duration::from_secs(120)).await;
     assert_eq!(job["status"], "succeeded", "{job}");
     // Three shards per generation, then the finish.
@@ -240,6 +252,15 @@ async fn a_swarm_across_workers_gives_the_bytes_of_one_thread() {
     assert!(
         api.result_bytes(&id).await == expected.await.expect("reference"),
         "the swarm across workers differs from chaoslab run on one thread"
+    );
+    let job = api.finish(&sweep, Duration::from_secs(120)).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["shards"]["total"], 5, "{job}");
+    let bytes = api.result_bytes(&sweep).await;
+    assert!(String::from_utf8_lossy(&bytes).contains("permutation_entropy"));
+    assert!(
+        bytes == expected_indicators.await.expect("reference"),
+        "the sweep with indicators across workers differs from chaoslab run"
     );
 }
 

@@ -1,8 +1,8 @@
-//! The logistic map x_{n+1} = r x_n (1 - x_n) (model.md section 2; the
+//! The logistic map x_{n+1} = r x_n (1 - x_n) (docs/model.md section 2; the
 //! paper calls r "k"). A map, not a flow: it is iterated, not integrated.
 
 use super::five_bar::ParameterInfo;
-use super::{ModelError, finite};
+use super::{IteratedMap, ModelError, finite};
 use serde::{Deserialize, Serialize};
 
 /// The logistic map's growth rate and starting value; as a job states it,
@@ -18,23 +18,27 @@ pub struct Logistic {
 
 impl Default for Logistic {
     fn default() -> Self {
-        Logistic { r: 3.83, x0: 0.1 }
+        Self::PAPER
     }
 }
 
 impl Logistic {
+    /// The paper's x0 = 0.1, and r = 3.83 (where it sees the period-3
+    /// window open): the one place the defaults are written.
+    pub const PAPER: Logistic = Logistic { r: 3.83, x0: 0.1 };
+
     /// The parameters a job may set (and a sweep or swarm may vary).
     pub const PARAMETERS: &'static [ParameterInfo] = &[
         ParameterInfo {
             name: "r",
             unit: "1",
-            default: Some(3.83),
+            default: Some(Self::PAPER.r),
             description: "growth rate (the paper's k)",
         },
         ParameterInfo {
             name: "x0",
             unit: "1",
-            default: Some(0.1),
+            default: Some(Self::PAPER.x0),
             description: "starting value",
         },
     ];
@@ -67,6 +71,13 @@ impl Logistic {
         self.r * x * (1.0 - x)
     }
 
+    /// The derivative r (1 - 2x): the tangent map, and the factor by which
+    /// one iteration stretches a small interval at x.
+    #[inline]
+    pub fn derivative(&self, x: f64) -> f64 {
+        self.r * (1.0 - 2.0 * x)
+    }
+
     /// Observable names of the v1 contract.
     /// `x_next` is x_{n+1}, for the delay embedding (x_n, x_{n+1}).
     pub const OBSERVABLES: &'static [&'static str] = &["n", "x", "x_next"];
@@ -82,5 +93,21 @@ impl Logistic {
             sample(transient + i, x);
             x = self.next(x);
         }
+    }
+}
+
+impl IteratedMap<1> for Logistic {
+    fn initial_state(&self) -> [f64; 1] {
+        [self.x0]
+    }
+
+    #[inline]
+    fn iterate_state(&self, x: &[f64; 1]) -> [f64; 1] {
+        [self.next(x[0])]
+    }
+
+    #[inline]
+    fn tangent_map(&self, x: &[f64; 1], v: &[f64; 1]) -> [f64; 1] {
+        [self.derivative(x[0]) * v[0]]
     }
 }

@@ -1,5 +1,8 @@
 //! The optimize job: a particle swarm over bounded model parameters that
-//! minimises or maximises L (the paper's section 4).
+//! minimises or maximises L (the paper's section 4), or any chaos indicator
+//! the base computes (`"objective": {"indicator": "lyapunov"}` pushes the
+//! largest exponent; L stays the default, and then the result has exactly
+//! its former shape).
 //!
 //! Each evaluation is a full simulation of the base spec with the
 //! particle's parameters set, scored by L; the evaluations of one
@@ -18,6 +21,7 @@
 //! bytes.
 
 use super::error::{SpecError, deserialize, join};
+use super::indicators::{Indicator, IndicatorResults};
 use super::pso::{Generation, Goal, SwarmError, SwarmOptions, SwarmOutcome, optimise};
 use super::simulate::{Portrait, evaluate_quietly};
 use super::spec::{
@@ -52,12 +56,19 @@ struct SwarmWire {
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
+struct ObjectiveWire {
+    indicator: Indicator,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
 struct OptimizeWire {
     base: Value,
     parameters: Vec<BoundWire>,
     goal: Goal,
     swarm: Option<SwarmWire>,
     shard_points: Option<usize>,
+    objective: Option<ObjectiveWire>,
 }
 
 /// A bounded parameter.
@@ -79,6 +90,10 @@ pub struct OptimizePlan {
     pub parameters: Vec<Bound>,
     pub goal: Goal,
     pub swarm: SwarmOptions,
+    /// What is minimised or maximised.
+    pub objective: Indicator,
+    /// The unit of the objective ("1" for L and K).
+    objective_unit: &'static str,
     /// Evaluations per shard when a generation is split between workers
     /// (`None`: sized from the work model). Never changes the result.
     pub shard_points: Option<usize>,
@@ -103,7 +118,7 @@ impl OptimizePlan {
         self.parameters.iter().map(|b| (b.min, b.max)).collect()
     }
 
-    /// L at `position`: the value and what the result keeps of it, or why
+    /// The objective at `position`: its value and what the result keeps, or why
     /// it could not be computed (`Err(None)`: cancelled).
     pub fn objective(
         &self,
@@ -112,8 +127,13 @@ impl OptimizePlan {
     ) -> Result<(f64, Payload), Option<String>> {
         let sim = self.plan_at(position).map_err(|e| Some(e.to_string()))?;
         match evaluate_quietly(&sim, cancel) {
-            Ok((simulation, _, uniformity)) => {
-                Ok((uniformity.l, (uniformity, simulation.diagnostics)))
+            Ok(e) => {
+                let indicators = e.indicators.map(IndicatorResults::without_convergence);
+                let value = self
+                    .objective
+                    .value(&e.uniformity, indicators.as_ref())
+                    .ok_or_else(|| Some(format!("no {} computed", self.objective.name())))?;
+                Ok((value, (e.uniformity, e.simulation.diagnostics, indicators)))
             }
             Err(e) if e.is_cancelled() => Err(None),
             Err(e) => Err(Some(e.to_string())),
@@ -166,6 +186,9 @@ pub struct EvaluationOut {
     pub params: Vec<f64>,
     #[serde(rename = "L", skip_serializing_if = "Option::is_none")]
     pub l: Option<f64>,
+    /// The objective's value, when it is not L.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub value: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
 }
@@ -181,6 +204,18 @@ pub struct BestOut {
     pub uniformity: Uniformity,
     pub diagnostics: Diagnostics,
     pub portrait: Portrait,
+    /// The objective's value, when it is not L.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub value: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub indicators: Option<IndicatorResults>,
+}
+
+/// The objective of a swarm that does not optimise L.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ObjectiveOut {
+    pub indicator: Indicator,
+    pub unit: &'static str,
 }
 
 /// The result of an optimize job.
@@ -191,6 +226,10 @@ pub struct OptimizeResult {
     pub goal: Goal,
     pub parameters: Vec<Bound>,
     pub swarm: SwarmOptions,
+    /// Absent when the objective is L; `history` and every evaluation's
+    /// `value` are the objective's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub objective: Option<ObjectiveOut>,
     pub best: BestOut,
     pub history: Vec<Generation>,
     pub evaluations: Vec<EvaluationOut>,
@@ -267,6 +306,23 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecE
         ));
     }
     let shard_points = super::shard::check_shard_points(wire.shard_points)?;
+    let objective = wire
+        .objective
+        .as_ref()
+        .map_or(Indicator::Uniformity, |o| o.indicator);
+    if !objective.computed_by(base.indicators.as_ref()) {
+        return Err(SpecError::new(
+            "/objective/indicator",
+            format!(
+                "the base computes no `{0}`: add \"indicators\": {{\"{0}\": {{}}}} to it",
+                objective.name()
+            ),
+        ));
+    }
+    let objective_unit = match objective {
+        Indicator::Lyapunov => model_type.exponent_unit(),
+        _ => "1",
+    };
     let plan = OptimizePlan {
         model_type,
         base: wire.base,
@@ -275,6 +331,8 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecE
         goal: wire.goal,
         swarm,
         shard_points,
+        objective,
+        objective_unit,
     };
     // Every corner of the box must be a valid model (a length range that
     // reaches a locking geometry is a spec error, not a run-time surprise).
@@ -308,7 +366,7 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecE
 }
 
 /// What an evaluation keeps for the result.
-pub type Payload = (Uniformity, Diagnostics);
+pub type Payload = (Uniformity, Diagnostics, Option<IndicatorResults>);
 
 pub(super) fn run(
     plan: &OptimizePlan,
@@ -353,20 +411,24 @@ impl OptimizePlan {
             });
         };
         let best = &outcome.evaluations[best_index];
-        let Ok((l, (uniformity, diagnostics))) = &best.outcome else {
+        let Ok((value, (uniformity, diagnostics, _))) = &best.outcome else {
             return Err(JobError::Failed {
                 reason: "the best evaluation has no value".to_string(),
             });
         };
         let best_plan = plan.plan_at(&best.position).map_err(JobError::Invalid)?;
-        let (_, portrait, _) =
-            evaluate_quietly(&best_plan, cancel).map_err(|e| e.into_job_error())?;
+        let again = evaluate_quietly(&best_plan, cancel).map_err(|e| e.into_job_error())?;
+        let optimises_l = plan.objective == Indicator::Uniformity;
         Ok(OptimizeResult {
             kind: "optimize",
             model: plan.model_type.name(),
             goal: plan.goal,
             parameters: plan.parameters.clone(),
             swarm: plan.swarm,
+            objective: (!optimises_l).then_some(ObjectiveOut {
+                indicator: plan.objective,
+                unit: plan.objective_unit,
+            }),
             best: BestOut {
                 params: plan
                     .parameters
@@ -374,12 +436,14 @@ impl OptimizePlan {
                     .map(|b| b.param.clone())
                     .zip(best.position.iter().copied())
                     .collect(),
-                l: *l,
+                l: uniformity.l,
                 iteration: best.iteration,
                 particle: best.particle,
                 uniformity: uniformity.clone(),
                 diagnostics: diagnostics.clone(),
-                portrait,
+                portrait: again.portrait,
+                value: (!optimises_l).then_some(*value),
+                indicators: again.indicators,
             },
             history: outcome.history,
             evaluations: outcome
@@ -389,7 +453,13 @@ impl OptimizePlan {
                     iteration: e.iteration,
                     particle: e.particle,
                     params: e.position.clone(),
-                    l: e.outcome.as_ref().ok().map(|o| o.0),
+                    l: e.outcome.as_ref().ok().map(|o| o.1.0.l),
+                    value: e
+                        .outcome
+                        .as_ref()
+                        .ok()
+                        .filter(|_| !optimises_l)
+                        .map(|o| o.0),
                     error: e.outcome.as_ref().err().cloned(),
                 })
                 .collect(),

@@ -109,7 +109,7 @@ pub enum NextStage {
 fn work_of(plan: &SimulationPlan) -> (f64, f64) {
     let end = plan.spec.window.end();
     let steps = match (&plan.spec.model, &plan.spec.method) {
-        (Model::Logistic(_), _) => end,
+        (Model::Logistic(_) | Model::Henon(_), _) => end,
         (_, Method::Rk4 { step }) => end / step,
         // An adaptive step is not known before the run. Measured at
         // rtol = 1e-9: about 330 accepted steps per crank revolution of the
@@ -120,7 +120,10 @@ fn work_of(plan: &SimulationPlan) -> (f64, f64) {
             let (period, per_period) = match model {
                 Model::FiveBar(m) => (60.0 / m.params().omega_rpm, 330.0),
                 Model::Duffing(m) => (m.forcing_period(), 100.0),
-                Model::Logistic(_) => (1.0, 1.0),
+                // Not measured: Dopri5 on Lorenz at rtol = 1e-9 is taken to
+                // step about as finely as its RK4 default (h = 0.005).
+                Model::Lorenz(_) => (1.0, 200.0),
+                Model::Logistic(_) | Model::Henon(_) => (1.0, 1.0),
             };
             end / period * per_period * (1e-9 / options.rtol).powf(0.2)
         }
@@ -135,13 +138,27 @@ fn work_of(plan: &SimulationPlan) -> (f64, f64) {
 pub fn estimated_seconds(plan: &SimulationPlan) -> f64 {
     let (steps, samples) = work_of(plan);
     let per_step = match (plan.model_type, &plan.spec.method) {
-        (ModelType::Logistic, _) => 3e-9,
+        (ModelType::Logistic | ModelType::Henon, _) => 3e-9,
+        // 26.7 ms for 400,000 RK4 steps (docs/BENCHMARKS.md, load 7);
+        // Dopri5's step is about 7/4 of that.
+        (ModelType::Lorenz, Method::Rk4 { .. }) => 7e-8,
+        (ModelType::Lorenz, Method::Dopri5(_)) => 1.2e-7,
         (ModelType::Duffing, Method::Rk4 { .. }) => 6e-8,
         (ModelType::Duffing, Method::Dopri5(_)) => 2e-7,
         (ModelType::FiveBar, Method::Rk4 { .. }) => 1.6e-6,
         (ModelType::FiveBar, Method::Dopri5(_)) => 4.3e-6,
     };
-    steps * per_step + samples * 2e-7
+    // Indicators: Lyapunov exponents multiply the integration (tangent
+    // vectors beside the state), the series indicators add about 5 ns per
+    // operation (the 0-1 test of 4000 samples and 100 frequencies: 370
+    // million instructions, docs/BENCHMARKS.md).
+    let (factor, series) = plan.indicators.as_ref().map_or((1.0, 0.0), |i| {
+        (
+            i.step_cost_factor(),
+            i.series_operations(plan.samples) as f64 * 5e-9,
+        )
+    });
+    steps * per_step * factor + samples * 2e-7 + series
 }
 
 /// Units per shard: `requested`, or as many as fit in [`SHARD_SECONDS`].

@@ -146,6 +146,27 @@ fn a_sweep_gathered_from_shards_in_any_order_is_the_sweep_in_one_piece() {
 }
 
 #[test]
+fn a_sweep_with_indicators_gathered_from_shards_is_the_sweep_in_one_piece() {
+    // Every indicator travels through the checkpoint and the gather.
+    let with_indicators = |shard_points: Option<usize>| {
+        let mut spec = small_sweep(shard_points);
+        spec["base"]["indicators"] = json!({
+            "lyapunov": { "exponents": 2 }, "zero_one": {}, "permutation_entropy": {}
+        });
+        spec
+    };
+    let reference = whole(&with_indicators(None), 2);
+    assert!(String::from_utf8_lossy(&reference).contains("permutation_entropy"));
+    for (shard_points, order) in [(3, vec![4, 2, 0, 3, 1]), (14, vec![0])] {
+        let got = sharded_sweep(&with_indicators(Some(shard_points)), &order, 1);
+        assert!(
+            got == reference,
+            "shards of {shard_points} gave other bytes"
+        );
+    }
+}
+
+#[test]
 fn a_stopped_shard_keeps_its_finished_points_and_its_successor_restores_them() {
     let spec = small_sweep(Some(14));
     let job = parse(&spec, &Limits::default()).expect("valid");
@@ -348,6 +369,17 @@ fn a_swarm_in_shards_carried_between_processes_is_the_swarm_on_one_thread() {
 }
 
 #[test]
+fn a_swarm_on_an_indicator_in_shards_is_the_swarm_on_one_thread() {
+    let mut spec = small_swarm(None);
+    spec["base"]["indicators"] = json!({ "lyapunov": {} });
+    spec["objective"] = json!({ "indicator": "lyapunov" });
+    let reference = whole(&spec, 1);
+    assert!(String::from_utf8_lossy(&reference).contains("\"objective\""));
+    spec["shard_points"] = json!(3);
+    assert!(sharded_swarm(&spec, 2) == reference);
+}
+
+#[test]
 fn the_swarm_state_survives_json_exactly() {
     let spec = small_swarm(None);
     let job = parse(&spec, &Limits::default()).expect("valid");
@@ -392,6 +424,15 @@ fn shards_are_sized_to_seconds_of_work_unless_the_spec_says() {
         next += shard.count;
     }
     assert_eq!(next, 40);
+    // Lyapunov exponents multiply the work, so the same grid takes more
+    // shards of fewer points.
+    let dearer = count(json!({
+        "kind": "sweep",
+        "base": { "model": { "type": "five_bar" }, "integrator": { "method": "rk4", "step": 1e-5 },
+                  "time": { "transient": 2.0, "duration": 6.0 }, "sampling": { "count": 1000 },
+                  "indicators": { "lyapunov": { "exponents": 2 } } },
+        "axes": [ { "param": "omega_rpm", "from": 100, "to": 400, "count": 40 } ] }));
+    assert!(dearer.len() > dear.len(), "{} shards", dearer.len());
     // A simulation is one whole shard over its progress units.
     let one = count(json!({ "kind": "simulate", "model": { "type": "logistic" },
                              "time": { "transient": 10, "duration": 50 } }));
