@@ -12,6 +12,7 @@ mod concurrency;
 mod crash;
 mod events;
 mod jobs;
+mod netns;
 mod openapi;
 mod outage;
 mod pictures;

@@ -444,15 +444,11 @@ impl Worker {
     /// ARGS say) on
     /// `db` (a PostgreSQL one), started once it says it runs.
     pub async fn start(db: &Database, name: &str, args: &[&str]) -> Worker {
-        Worker::start_with(db, name, args, &[]).await
+        Worker::start_on(db, &db.argument(), name, args, &[]).await
     }
 
     /// As [`Worker::start`], with `prefix` before the binary (`ip netns
-    /// exec NS`, say) and the URL as `url` gives it.
-    pub async fn start_with(db: &Database, name: &str, args: &[&str], prefix: &[&str]) -> Worker {
-        Worker::start_on(db, &db.argument(), name, args, prefix).await
-    }
-
+    /// exec NS`, say) and the database at `url` (an address of its own).
     pub async fn start_on(
         db: &Database,
         url: &str,

@@ -43,13 +43,15 @@ struct OwnCluster {
     /// Stopped by its own drop (private clusters) rather than only by the
     /// watchdog at exit.
     stop_on_drop: bool,
+    /// `listen_addresses`: loopback, and the addresses of test hosts.
+    listen: String,
 }
 
-fn running_as_root() -> bool {
+pub fn running_as_root() -> bool {
     std::fs::metadata("/proc/self").is_ok_and(|m| m.uid() == 0)
 }
 
-fn in_ci() -> bool {
+pub fn in_ci() -> bool {
     std::env::var("CI").is_ok_and(|v| v == "true")
 }
 
@@ -125,10 +127,11 @@ impl OwnCluster {
         // default), as a real database's do; the shared one may lose its
         // last commits on a crash, which never comes.
         let options = format!(
-            "-p {} -k {} -c listen_addresses=127.0.0.1 -c fsync=off -c synchronous_commit={} \
+            "-p {} -k {} -c listen_addresses={} -c fsync=off -c synchronous_commit={} \
              -c full_page_writes=off -c max_connections=400 -c shared_buffers=64MB",
             self.port,
             self.dir.display(),
+            self.listen,
             if self.stop_on_drop { "on" } else { "off" }
         );
         self.pg_ctl(&[
@@ -157,7 +160,7 @@ impl Cluster {
                 base: url.trim().trim_end_matches('/').to_owned(),
                 own: None,
             }),
-            _ => Cluster::start_own(false),
+            _ => Cluster::start_own(false, &[], None),
         }) {
             Ok(cluster) => Some(cluster),
             Err(reason) => {
@@ -171,7 +174,7 @@ impl Cluster {
     /// that stop and restart the database); needs the binaries even when
     /// `CHAOSLAB_TEST_POSTGRES` is set.
     pub fn private() -> Option<Cluster> {
-        match Cluster::start_own(true) {
+        match Cluster::start_own(true, &[], None) {
             Ok(cluster) => Some(cluster),
             Err(reason) => {
                 skip(&reason);
@@ -180,7 +183,23 @@ impl Cluster {
         }
     }
 
-    fn start_own(stop_on_drop: bool) -> Result<Cluster, String> {
+    /// A private cluster that also listens on `addresses` (of test hosts
+    /// in network namespaces) and lets `network` (a CIDR) in.
+    pub fn private_on(addresses: &[String], network: &str) -> Option<Cluster> {
+        match Cluster::start_own(true, addresses, Some(network)) {
+            Ok(cluster) => Some(cluster),
+            Err(reason) => {
+                skip(&reason);
+                None
+            }
+        }
+    }
+
+    fn start_own(
+        stop_on_drop: bool,
+        addresses: &[String],
+        network: Option<&str>,
+    ) -> Result<Cluster, String> {
         let bin = find_binaries().ok_or_else(|| {
             format!(
                 "no PostgreSQL: set {URL_ENV} or install the server (initdb not found under /usr/lib/postgresql or by pg_config)"
@@ -198,6 +217,10 @@ impl Cluster {
             port: free_port(),
             as_postgres,
             stop_on_drop,
+            listen: std::iter::once("127.0.0.1".to_owned())
+                .chain(addresses.iter().cloned())
+                .collect::<Vec<_>>()
+                .join(","),
         };
         if as_postgres {
             let status = Command::new("chown")
@@ -230,6 +253,15 @@ impl Cluster {
                 "initdb failed: {}",
                 String::from_utf8_lossy(&out.stderr)
             ));
+        }
+        if let Some(network) = network {
+            use std::io::Write;
+            let mut hba = std::fs::OpenOptions::new()
+                .append(true)
+                .open(own.data().join("pg_hba.conf"))
+                .map_err(|e| format!("pg_hba.conf: {e}"))?;
+            writeln!(hba, "host all all {network} trust")
+                .map_err(|e| format!("pg_hba.conf: {e}"))?;
         }
         own.start()?;
         spawn_watchdog(&own);
