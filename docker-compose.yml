@@ -15,6 +15,19 @@
 # PostgreSQL one on CHAOSLAB_POSTGRES_PORT (8081). PostgreSQL itself is not
 # published: servers on other machines reach it however the lab's network
 # allows, with the same URL.
+#
+# The `cluster` profile is the several-machines shape on one: the same
+# PostgreSQL, one API-only node (`serve --workers 0`, on
+# CHAOSLAB_CLUSTER_PORT, 8082) and compute-only `chaoslab worker`s, as many
+# as --scale says, each on CHAOSLAB_WORKER_THREADS threads (1):
+#
+#   CHAOSLAB_TOKEN=... CHAOSLAB_POSTGRES_PASSWORD=... \
+#     docker compose --profile cluster up -d --build --scale worker=4 chaoslab-api worker
+#
+# (naming the services leaves the SQLite server off, as above). Workers
+# listen on nothing; they reach the database and nothing reaches them. On
+# SIGTERM a worker finishes the points in flight within its grace (30 s),
+# hands the rest of its shard back and exits.
 services:
   chaoslab:
     build: .
@@ -40,7 +53,7 @@ services:
     stop_grace_period: 30s
 
   postgres:
-    profiles: ["postgres"]
+    profiles: ["postgres", "cluster"]
     image: postgres:15
     restart: unless-stopped
     environment:
@@ -78,6 +91,54 @@ services:
       start_period: 5s
     stop_signal: SIGTERM
     stop_grace_period: 30s
+
+  chaoslab-api:
+    profiles: ["cluster"]
+    build: .
+    image: chaoslab:latest
+    restart: unless-stopped
+    depends_on:
+      postgres:
+        condition: service_healthy
+    environment:
+      CHAOSLAB_TOKEN: ${CHAOSLAB_TOKEN:?set CHAOSLAB_TOKEN to the bearer token clients will send}
+      CHAOSLAB_BIND: 0.0.0.0:8080
+      CHAOSLAB_DATABASE: postgres://chaoslab:${CHAOSLAB_POSTGRES_PASSWORD:-}@postgres:5432/chaoslab
+      # An API-only node: the workers run the jobs.
+      CHAOSLAB_WORKERS: "0"
+      CHAOSLAB_LOG: ${CHAOSLAB_LOG:-info}
+    ports:
+      - "127.0.0.1:${CHAOSLAB_CLUSTER_PORT:-8082}:8080"
+    healthcheck:
+      test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8080/healthz"]
+      interval: 10s
+      timeout: 3s
+      retries: 3
+      start_period: 5s
+    stop_signal: SIGTERM
+    stop_grace_period: 30s
+
+  worker:
+    profiles: ["cluster"]
+    build: .
+    image: chaoslab:latest
+    command: ["worker"]
+    restart: unless-stopped
+    depends_on:
+      postgres:
+        condition: service_healthy
+    environment:
+      CHAOSLAB_DATABASE: postgres://chaoslab:${CHAOSLAB_POSTGRES_PASSWORD:-}@postgres:5432/chaoslab
+      CHAOSLAB_THREADS: ${CHAOSLAB_WORKER_THREADS:-1}
+      CHAOSLAB_GRACE_SECONDS: "30"
+      CHAOSLAB_LOG: ${CHAOSLAB_LOG:-info}
+    # No listener to probe (the image's check asks for /healthz); the
+    # fleet is seen through the API node's GET /v1/workers.
+    healthcheck:
+      disable: true
+    stop_signal: SIGTERM
+    # The grace, and a little more for handing the shard back.
+    stop_grace_period: 35s
 
 volumes:
   chaoslab-data:
