@@ -7,7 +7,9 @@
 // sweep that it cancels with the page's button; and the five-bar
 // simulation of Figure 8, whose progress bar must reach 100 % and whose
 // phase portrait must load as an image; and the Lorenz spectrum example,
-// whose indicator cards and running-estimate figure must show. Any console error, page
+// whose indicator cards and running-estimate figure must show. The fleet
+// panel must show the server running a shard of the long sweep, and a
+// job's page who ran its shards. Any console error, page
 // error or failed API response fails the run, so a content security policy
 // violation or a broken request cannot pass unnoticed. With CHAOSLAB_TOKEN
 // set it first answers the page's token dialog (the server must require
@@ -134,9 +136,16 @@ try {
     return img && img.complete && img.naturalWidth > 0;
   });
   step('the sweep succeeded and its bifurcation diagram loaded');
+  // Which processes ran its shards, on the job's page.
+  await page.waitForFunction(() => /Shards/.test(document.getElementById('job-meta').textContent)
+    && document.querySelector('#job-meta .ran-by .chip'));
+  step(`its page names who ran its shards (${await page.textContent('#job-meta .ran-by')})`);
 
   const long = await submit('fig7-five-bar-sweep');
   await page.waitForSelector(`li.job-row[data-id="${long}"][data-status="running"]`);
+  // The fleet (GET /v1/workers, polled): this server, running a shard of it.
+  await page.waitForSelector(`#fleet li.worker-row[data-role="serve"] .shards a[href="#/jobs/${long}"]`);
+  step(`the fleet shows the server running it: ${await page.textContent('#fleet-count')}`);
   await page.click('.job-actions button');
   await page.waitForSelector(`#job-status[data-status="cancelled"]`);
   await page.waitForSelector(`li.job-row[data-id="${long}"][data-status="cancelled"]`);

@@ -6,6 +6,8 @@
 // Authorization header, never in a URL. Reconnects resume with
 // Last-Event-ID, so a dropped connection loses nothing. A job's page shows
 // its figures (GET /v1/jobs/{id}/plot) and the diagnostics of its result.
+// The fleet (GET /v1/workers: every serve and worker process that computes,
+// and the shards each runs now) is polled, as it has no events.
 // Nothing here loads from another origin, and the page's content security
 // policy forbids inline script: every element is built with the DOM API.
 'use strict';
@@ -13,6 +15,7 @@
 const TOKEN_KEY = 'chaoslab-token';
 const LABELS_KEY = 'chaoslab-labels';
 const RESULTS_KEPT = 4;
+const FLEET_POLL_MS = 3000;
 
 const state = {
   token: sessionStorage.getItem(TOKEN_KEY),
@@ -26,6 +29,7 @@ const state = {
   lastEventId: null,
   blobUrls: [],
   labels: JSON.parse(sessionStorage.getItem(LABELS_KEY) || '{}'),
+  fleet: [],
 };
 
 const FINISHED = new Set(['succeeded', 'failed', 'cancelled']);
@@ -624,6 +628,14 @@ function renderDetail() {
   if (job.checkpoint) {
     meta.push(...metaItem('Sweep points', `${job.checkpoint.points_computed} computed, ${job.checkpoint.points_restored} restored`));
   }
+  if (job.shards) {
+    meta.push(...metaItem('Shards', `${fmtNumber(job.shards.done)} of ${fmtNumber(job.shards.total)} done`));
+    const ran = Object.entries(job.shards.workers || {});
+    if (ran.length) {
+      meta.push(...metaItem('Run by', el('span', { class: 'ran-by' },
+        ran.map(([name, count]) => el('span', { class: 'chip', title: `${count} shard(s)` }, `${name} × ${count}`)))));
+    }
+  }
   meta.push(...metaItem('Spec hash', el('code', { text: job.spec_hash.slice(0, 12), title: job.spec_hash })));
   $('job-meta').replaceChildren(...meta);
 
@@ -872,6 +884,62 @@ function renderDownloads(id, result) {
   $('job-downloads').hidden = false;
 }
 
+// -------------------------------------------------------------------- fleet
+
+function fmtAgo(iso) {
+  if (!iso) return '–';
+  const s = Math.max(0, (Date.now() - Date.parse(iso)) / 1000);
+  return s < 1 ? 'just now' : `${fmtSeconds(s)} ago`;
+}
+
+function shardItem(shard) {
+  const { first = 0, count = 0 } = shard.units || {};
+  // A sweep's units are its points, a swarm's one generation's evaluations.
+  const what = shard.kind === 'units' && count
+    ? `units ${fmtNumber(first)}–${fmtNumber(first + count - 1)}` : shard.kind;
+  return el('li', { class: 'shard' },
+    el('a', { href: `#/jobs/${shard.job}`, title: shard.job, text: `…${shortId(shard.job)}` }),
+    ` #${shard.shard} ${what} · ${fmtNumber(shard.done)}/${fmtNumber(count)}`);
+}
+
+function workerRow(worker) {
+  const shards = worker.current_shards || [];
+  return el('li', { class: 'worker-row', 'data-name': worker.name, 'data-role': worker.role },
+    el('div', { class: 'row-top' },
+      el('span', { class: 'row-label', text: worker.name }),
+      el('span', { class: 'badge', 'data-role': worker.role, text: worker.role })),
+    el('div', { class: 'row-bottom muted' },
+      el('span', { text: `${worker.host} · pid ${worker.pid} · ${worker.threads} thread${worker.threads === 1 ? '' : 's'}` }),
+      el('span', { text: `${fmtNumber(worker.points_done)} done` }),
+      el('time', { datetime: worker.last_heartbeat, title: `last heartbeat ${worker.last_heartbeat}`, text: fmtAgo(worker.last_heartbeat) })),
+    shards.length ? el('ul', { class: 'shards' }, shards.map(shardItem)) : el('div', { class: 'idle muted', text: 'idle' }));
+}
+
+function renderFleet() {
+  const workers = state.fleet;
+  $('fleet').replaceChildren(...workers.map(workerRow));
+  $('fleet-empty').hidden = workers.length > 0;
+  const busy = workers.filter((w) => (w.current_shards || []).length > 0).length;
+  const threads = workers.reduce((sum, w) => sum + w.threads, 0);
+  $('fleet-count').textContent = workers.length
+    ? `${workers.length} process${workers.length === 1 ? '' : 'es'} · ${threads} threads · ${busy} busy`
+    : '';
+}
+
+async function pollFleet() {
+  for (;;) {
+    try {
+      const fleet = await apiJson('/v1/workers');
+      state.fleet = fleet.workers;
+      renderFleet();
+    } catch (error) {
+      // A token prompt or an unreachable server: the job list says so.
+      if (error instanceof Unauthorized) return;
+    }
+    await sleep(FLEET_POLL_MS);
+  }
+}
+
 // -------------------------------------------------------------------- start
 
 async function start() {
@@ -889,6 +957,10 @@ async function start() {
       return;
     }
     setConnection('offline', 'server unreachable');
+  }
+  if (!state.fleetPolling) {
+    state.fleetPolling = true;
+    pollFleet().finally(() => { state.fleetPolling = false; });
   }
   route();
 }
