@@ -927,6 +927,13 @@ impl PgStore {
         gather: &impl Gather,
     ) -> Result<Completion, StoreError> {
         let mut tx = self.pool.begin().await?;
+        // The units first, then the task's row: the progress writer may be
+        // inserting some of the same units (a shard's last point, say) and
+        // then updating this task's row, so the other order deadlocks
+        // (each waits for the other's transaction, until PostgreSQL's
+        // deadlock_timeout breaks it a second later). A fenced attempt's
+        // units go with the rollback below.
+        insert_units(&mut tx, &done.units, None).await?;
         let stage: Option<i64> = sqlx::query_scalar(
             "UPDATE tasks SET status = 'done', finished_at = $1, lease_expires_at = NULL, \
                  units_done = unit_count, units_restored = $2, units_computed = $3, \
@@ -946,9 +953,9 @@ impl PgStore {
         .fetch_optional(&mut *tx)
         .await?;
         let Some(stage) = stage else {
+            tx.rollback().await?;
             return Ok(Completion::Fenced);
         };
-        insert_units(&mut tx, &done.units, None).await?;
         // The job's row lock makes the completions of one job take turns:
         // the last of a stage, whichever it is, sees every other one done.
         // NO KEY UPDATE, not UPDATE: the units just written hold a key-share
