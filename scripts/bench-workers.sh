@@ -1,0 +1,258 @@
+#!/usr/bin/env bash
+# Benchmarks of `chaoslab worker` fleets on one PostgreSQL database, each
+# scenario on a fresh database with an API-only `chaoslab serve --workers
+# 0` and single-thread workers, all on loopback on this machine:
+#
+#   sweep     the Figure 7 sweep (examples/fig7-five-bar-sweep.json, 407
+#             five-bar points, shards sized by the work model) with 1 and
+#             then 2 workers: wall time from the first claim to the job's
+#             completion, the speed-up, and whether both results are the
+#             same bytes;
+#   tiny      TINY_JOBS (10,000) tiny logistic simulations submitted with
+#             curl (32 in parallel) while 2 workers run them: jobs per
+#             second from the first submission to the last success;
+#   overhead  one worker, a 2,000-point sweep in shards of one point whose
+#             computation is replaced by nothing (the hidden
+#             --test-executor sleep:0): the time from one shard's
+#             completion to the next's, which is the queue's cost per
+#             shard (claim, checkpoint, complete), p50, p90 and mean;
+#   sleep     shards of one point that sleeps 200 ms in place of compute
+#             (--test-executor sleep:200), 40 per worker, with 1, 2, 4, 8
+#             and 16 worker processes: shards per second from the first
+#             claim to the last completion, against W times one worker's.
+#
+# Timestamps come from the database's own rows (jobs.created_at,
+# tasks.started_at and finished_at, written by the processes, in
+# microseconds), so the polling here adds nothing to them. PostgreSQL is a
+# throwaway cluster started from the installed binaries on a free loopback
+# port (as the postgres user when run as root) with its default settings
+# (fsync and synchronous commits on) unless PG_OPTIONS adds some, or
+# BENCH_POSTGRES (a server URL whose user may create databases).
+#
+#   scripts/bench-workers.sh
+#   SCENARIOS="sleep" SLEEP_WORKERS="1 4 16" scripts/bench-workers.sh
+#   PG_OPTIONS="-c synchronous_commit=off" SCENARIOS=tiny scripts/bench-workers.sh
+set -euo pipefail
+
+root=$(cd "$(dirname "$0")/.." && pwd)
+scenarios=${SCENARIOS:-sweep tiny overhead sleep}
+tiny_jobs=${TINY_JOBS:-10000}
+sleep_workers=${SLEEP_WORKERS:-1 2 4 8 16}
+
+bin=${CHAOSLAB_BIN:-}
+if [ -z "$bin" ]; then
+    (cd "$root" && cargo build --release --quiet -p chaoslab-server)
+    bin=$root/target/release/chaoslab
+fi
+
+work=$(mktemp -d)
+chmod 755 "$work"
+pg_base=${BENCH_POSTGRES:-}
+pg_own=
+psql_bin=$(command -v psql || ls -d /usr/lib/postgresql/*/bin/psql 2>/dev/null | tail -n 1 || true)
+api=
+fleet=()
+start_postgres() {
+    [ -n "$pg_base" ] && return 0
+    local pg run=()
+    pg=$(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -n 1)
+    [ -x "$pg/initdb" ] || { echo "no PostgreSQL binaries: install postgresql or set BENCH_POSTGRES" >&2; exit 1; }
+    [ "$(id -u)" -eq 0 ] && run=(runuser -u postgres --)
+    mkdir "$work/pg"
+    [ "$(id -u)" -eq 0 ] && chown postgres: "$work/pg"
+    "${run[@]}" "$pg/initdb" -D "$work/pg/data" -U postgres --auth=trust -E UTF8 --locale=C >/dev/null
+    local port
+    port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+    "${run[@]}" "$pg/pg_ctl" -D "$work/pg/data" -l "$work/pg/log" -w \
+        -o "-p $port -k $work/pg -c listen_addresses=127.0.0.1 -c max_connections=400 ${PG_OPTIONS:-}" start >/dev/null
+    pg_own="${run[*]} $pg/pg_ctl -D $work/pg/data -m fast -w stop"
+    pg_base="postgres://postgres@127.0.0.1:$port"
+    psql_bin=$pg/psql
+}
+stop_all() {
+    local pid
+    for pid in "${fleet[@]}" $api; do kill "$pid" 2>/dev/null || true; done
+    for pid in "${fleet[@]}" $api; do wait "$pid" 2>/dev/null || true; done
+    fleet=()
+    api=
+}
+cleanup() {
+    stop_all
+    if [ -n "$pg_own" ]; then $pg_own >/dev/null 2>&1 || true; fi
+    rm -rf "$work"
+}
+trap cleanup EXIT
+
+# A fresh database and an API-only node on it.
+fresh() {
+    stop_all
+    local name=bench_$RANDOM$RANDOM
+    "$psql_bin" -q "$pg_base/postgres" -c "CREATE DATABASE $name" >/dev/null
+    database=$pg_base/$name
+    : >"$work/api.out"
+    CHAOSLAB_LOG=warn "$bin" serve --bind 127.0.0.1:0 --database "$database" --workers 0 \
+        >"$work/api.out" 2>"$work/api.log" &
+    api=$!
+    for _ in $(seq 1 300); do [ -s "$work/api.out" ] && break; sleep 0.1; done
+    address=$(head -n 1 "$work/api.out" | sed -n 's/^listening on //p')
+    [ -n "$address" ] || { cat "$work/api.log" >&2; exit 1; }
+}
+# start_workers N [worker flags]: N single-thread workers, each running.
+start_workers() {
+    local n=$1 i
+    shift
+    for i in $(seq 1 "$n"); do
+        : >"$work/w$i.out"
+        CHAOSLAB_LOG=warn "$bin" worker --database "$database" --threads 1 --name "w$i" "$@" \
+            >"$work/w$i.out" 2>"$work/w$i.log" &
+        fleet+=("$!")
+    done
+    for i in $(seq 1 "$n"); do
+        for _ in $(seq 1 300); do grep -q running "$work/w$i.out" && break; sleep 0.1; done
+        grep -q running "$work/w$i.out" || { cat "$work/w$i.log" >&2; exit 1; }
+    done
+}
+submit() { # spec -> job id
+    curl -sf -X POST -H 'content-type: application/json' --data-binary "$1" "$address/v1/jobs" |
+        sed -n 's/^{"id":"\([^"]*\)".*/\1/p'
+}
+sql() { "$psql_bin" -At "$database" -c "$1"; }
+wait_job() { # id, up to 900 s
+    local status
+    for _ in $(seq 1 9000); do
+        status=$(sql "SELECT status FROM jobs WHERE id = '$1'")
+        case "$status" in
+        succeeded) return 0 ;;
+        failed | cancelled) echo "job $1 $status" >&2; exit 1 ;;
+        esac
+        sleep 0.1
+    done
+    echo "job $1 never finished" >&2
+    exit 1
+}
+# Seconds from the job's first claim to its completion.
+job_seconds() {
+    sql "SELECT (j.finished_at - MIN(t.started_at)) / 1e6 FROM jobs j JOIN tasks t ON t.job_id = j.id
+         WHERE j.id = '$1' GROUP BY j.finished_at"
+}
+say() { echo "== $*"; }
+# CPU seconds (user + system) spent so far by the API node, the workers and
+# the PostgreSQL cluster's processes: on a machine others load too, the
+# cost of a job that wall time cannot give.
+# `cpu_seconds` is the total; `cpu_seconds api`, `workers`, `postgres` a part.
+cpu_seconds() {
+    local pids=() postmaster
+    case "${1:-all}" in api | all) pids+=($api) ;; esac
+    case "${1:-all}" in workers | all) pids+=("${fleet[@]}") ;; esac
+    if [ -f "$work/pg/data/postmaster.pid" ] && { [ "${1:-all}" = all ] || [ "$1" = postgres ]; }; then
+        postmaster=$(head -n 1 "$work/pg/data/postmaster.pid")
+        pids+=("$postmaster" $(pgrep -P "$postmaster" || true))
+    fi
+    for pid in "${pids[@]}"; do cat "/proc/$pid/stat" 2>/dev/null || true; done |
+        awk -v hz="$(getconf CLK_TCK)" '{ sub(/^.*\) /, ""); t += $12 + $13 } END { printf "%.2f\n", t / hz }'
+}
+cpu_parts() { echo "$(cpu_seconds api) $(cpu_seconds workers) $(cpu_seconds postgres)"; }
+say "$(uptime)"
+say "$(nproc) cores; $("$bin" --version 2>/dev/null || echo chaoslab)"
+start_postgres
+
+for scenario in $scenarios; do
+    case "$scenario" in
+    sweep)
+        spec=$(cat "$root/examples/fig7-five-bar-sweep.json")
+        declare -A seconds digest
+        for w in 1 2; do
+            fresh
+            start_workers "$w"
+            id=$(submit "$spec")
+            wait_job "$id"
+            seconds[$w]=$(printf '%.1f' "$(job_seconds "$id")")
+            digest[$w]=$(curl -sf "$address/v1/jobs/$id/result" | sha256sum | cut -c1-16)
+            shards=$(sql "SELECT COUNT(*) FROM tasks WHERE job_id = '$id'")
+            say "sweep, $w single-thread worker(s): ${seconds[$w]} s, $shards shards, result sha256 ${digest[$w]}; $(uptime | sed 's/.*load/load/')"
+        done
+        python3 -c "import sys; a, b = map(float, sys.argv[1:]); print(f'== sweep speed-up, 2 workers over 1: {a / b:.2f}x')" "${seconds[1]}" "${seconds[2]}"
+        [ "${digest[1]}" = "${digest[2]}" ] && say "sweep: the same bytes on 1 and 2 workers" ||
+            { say "sweep: 1 and 2 workers gave DIFFERENT bytes"; exit 1; }
+        ;;
+    tiny)
+        fresh
+        start_workers 2
+        printf '%s' '{"kind":"simulate","model":{"type":"logistic","r":3.7},"time":{"transient":10,"duration":50}}' >"$work/tiny.json"
+        # One block per request (curl resets its options at each `next`).
+        for i in $(seq 1 "$tiny_jobs"); do
+            [ "$i" -gt 1 ] && echo next
+            printf 'url = "%s/v1/jobs"\nrequest = "POST"\nsilent\nfail\nheader = "content-type: application/json"\ndata-binary = "@%s"\noutput = "/dev/null"\n' \
+                "$address" "$work/tiny.json"
+        done >"$work/tiny.curl"
+        cpu_before=$(cpu_seconds)
+        parts_before=$(cpu_parts)
+        started=$(date +%s.%N)
+        curl -s --no-progress-meter -Z --parallel-max 32 -K "$work/tiny.curl"
+        submitted=$(date +%s.%N)
+        for _ in $(seq 1 3000); do
+            [ "$(sql "SELECT COUNT(*) FROM jobs WHERE status = 'succeeded'")" -ge "$tiny_jobs" ] && break
+            sleep 0.1
+        done
+        cpu_after=$(cpu_seconds)
+        parts_after=$(cpu_parts)
+        python3 -c "
+import sys
+b, a = (list(map(float, x.split())) for x in sys.argv[1:3])
+n = int(sys.argv[3])
+print('== tiny jobs, CPU per job: ' + ', '.join(f'{name} {1000 * (y - x) / n:.2f} ms' for name, x, y in zip(('API node', 'workers', 'PostgreSQL'), b, a)))" \
+            "$parts_before" "$parts_after" "$tiny_jobs"
+        sql "SELECT COUNT(*), (MAX(finished_at) - MIN(created_at)) / 1e6 FROM jobs WHERE status = 'succeeded'" |
+            python3 -c "
+import sys
+n, span = sys.stdin.read().strip().split('|')
+n, span = int(n), float(span)
+submit = float(sys.argv[2]) - float(sys.argv[1])
+cpu = float(sys.argv[4]) - float(sys.argv[3])
+print(f'== tiny jobs, 2 workers: {n} succeeded in {span:.2f} s from the first submission: {n / span:.0f} jobs/s '
+      f'(submissions alone: {n / submit:.0f}/s); CPU {cpu:.1f} s in all (API node, workers, PostgreSQL, '
+      f'curl not counted): {1000 * cpu / n:.2f} ms per job, {2 * n / cpu:.0f} jobs/s if they had both cores')" \
+                "$started" "$submitted" "$cpu_before" "$cpu_after"
+        say "tiny: $(uptime | sed 's/.*load/load/')"
+        ;;
+    overhead)
+        fresh
+        start_workers 1 --test-executor sleep:0
+        cpu_before=$(cpu_seconds)
+        id=$(submit '{"kind":"sweep","base":{"model":{"type":"logistic"},"time":{"transient":10,"duration":50}},"axes":[{"param":"r","from":3.0,"to":4.0,"count":2000}],"shard_points":1}')
+        wait_job "$id"
+        cpu_after=$(cpu_seconds)
+        sql "SELECT finished_at FROM tasks WHERE job_id = '$id' ORDER BY finished_at" | python3 -c "
+import statistics, sys
+t = [int(x) for x in sys.stdin.read().split()]
+d = sorted((b - a) / 1000 for a, b in zip(t, t[1:]))
+p = lambda q: d[min(len(d) - 1, int(q * len(d)))]
+cpu = float(sys.argv[2]) - float(sys.argv[1])
+print(f'== queue overhead per shard (claim, checkpoint, complete), 1 worker, {len(t)} shards: '
+      f'p50 {p(0.5):.2f} ms, p90 {p(0.9):.2f} ms, p99 {p(0.99):.2f} ms, mean {statistics.mean(d):.2f} ms; '
+      f'CPU {1000 * cpu / len(t):.2f} ms per shard (worker, API node, PostgreSQL)')" "$cpu_before" "$cpu_after"
+        say "overhead: $(uptime | sed 's/.*load/load/')"
+        ;;
+    sleep)
+        one=
+        for w in $sleep_workers; do
+            fresh
+            start_workers "$w" --test-executor sleep:200
+            points=$((40 * w))
+            id=$(submit "{\"kind\":\"sweep\",\"base\":{\"model\":{\"type\":\"logistic\"},\"time\":{\"transient\":10,\"duration\":50}},\"axes\":[{\"param\":\"r\",\"from\":3.0,\"to\":4.0,\"count\":$points}],\"shard_points\":1}")
+            wait_job "$id"
+            rate=$(sql "SELECT COUNT(*) / ((MAX(finished_at) - MIN(started_at)) / 1e6) FROM tasks WHERE job_id = '$id'")
+            [ -z "$one" ] && [ "$w" = 1 ] && one=$rate
+            python3 -c "
+import sys
+w, rate, one = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3]
+share = f', {rate / (w * float(one)):.2f} of {w} x one worker' if one else ''
+print(f'== sleep shards (200 ms), {w} workers: {rate:.2f} shards/s{share}')" "$w" "$rate" "${one:-}"
+            say "sleep $w: $(uptime | sed 's/.*load/load/')"
+        done
+        ;;
+    *) echo "unknown scenario $scenario (sweep, tiny, overhead, sleep)" >&2; exit 2 ;;
+    esac
+done
+stop_all
+grep -h ' ERROR ' "$work"/*.log | head -5 || true
