@@ -205,7 +205,7 @@ if [ "$loadgen" = oha ]; then
     echo "== B. POST /v1/jobs at $submit_rate/s while a sweep computes on every core"
     post "$submit_rate"
     # Still running unless the machine is much faster than this one.
-    curl -s -X POST "$address/v1/jobs/$long/cancel" >/dev/null || true
+    curl -s -X POST -H 'content-type: application/json' "$address/v1/jobs/$long/cancel" >/dev/null || true
 fi
 
 start_server

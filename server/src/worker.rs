@@ -25,7 +25,7 @@ use crate::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
 use crate::instance::Presence;
 use crate::store::{Database, OpenOptions, ServerInfo, Store};
 use anyhow::Context;
-use chaoslab_worker::control::CancelToken;
+use chaoslab_worker::control::{CancelToken, StepBudget};
 use chaoslab_worker::study::sweep::{PointStatus, SweepPlan, SweepPoint};
 use chaoslab_worker::study::{Job, JobError, JobOutput, Limits, RunContext};
 use clap::Args;
@@ -261,6 +261,7 @@ impl Executor for Stand {
         plan: &SweepPlan,
         index: usize,
         cancel: &CancelToken,
+        budget: &StepBudget,
     ) -> Result<SweepPoint, JobError> {
         match self.0 {
             TestExecutor::Sleep(pause) => {
@@ -284,7 +285,7 @@ impl Executor for Stand {
                 })
             }
             TestExecutor::PanicAt(n) if n == index => panic!("injected panic at point {index}"),
-            _ => StudyExecutor.point(plan, index, cancel),
+            _ => StudyExecutor.point(plan, index, cancel, budget),
         }
     }
 }

@@ -85,7 +85,7 @@ drive() {
     fi
     if grep -q -E 'panicked|ERROR' "$work/$name/server.log"; then
         echo "the server logged errors ($name):" >&2
-        grep -E 'panicked|ERROR' "$work/$name/server.log" | head -20 >&2
+        grep -m 20 -E 'panicked|ERROR' "$work/$name/server.log" >&2 || true
         exit 1
     fi
 }

@@ -25,7 +25,7 @@ pub enum Command {
     /// The uniformity L of a point file: JSON on stdout.
     Uniformity(uniformity::UniformityArgs),
     /// The HTTP job server with embedded workers and an SQLite queue.
-    Serve(serve::ServeArgs),
+    Serve(Box<serve::ServeArgs>),
     /// A compute-only process: runs the shards of jobs from a shared
     /// PostgreSQL database.
     Worker(worker::WorkerArgs),
@@ -65,7 +65,7 @@ impl CliError {
 pub fn run(cli: Cli) -> Result<(), CliError> {
     match cli.command {
         Command::Uniformity(args) => uniformity::run(&args, &mut std::io::stdout().lock())?,
-        Command::Serve(args) => serve::run(args)?,
+        Command::Serve(args) => serve::run(*args)?,
         Command::Run(args) => run::run(&args)?,
         Command::Worker(args) => worker::run(args)?,
     }

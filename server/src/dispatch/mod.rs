@@ -56,7 +56,7 @@ use crate::store::{
     now_micros,
 };
 use axum::http::StatusCode;
-use chaoslab_worker::control::{CancelToken, RateLimited};
+use chaoslab_worker::control::{CancelToken, RateLimited, StepBudget};
 use chaoslab_worker::study::optimize::{OptimizePlan, Scored};
 use chaoslab_worker::study::shard::{self, ShardKind, StageError};
 use chaoslab_worker::study::sweep::{self, SweepPlan, SweepPoint};
@@ -75,7 +75,8 @@ use tokio::task::JoinHandle;
 /// How often progress reaches the database at most, per task.
 pub const PROGRESS_WRITE_INTERVAL: Duration = Duration::from_millis(250);
 
-/// How long `serve`'s shutdown lets running shards finish their units.
+/// How long shutdown lets running shards finish their units, unless
+/// configured (`serve --shutdown-grace-seconds`, `worker --grace-seconds`).
 pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 
 /// Parsed specs kept per process: a sweep's shards share their job's plan
@@ -88,24 +89,26 @@ pub trait Executor: Send + Sync + 'static {
     /// A job in one piece (a simulation, an analysis).
     fn execute(&self, job: &Job, context: RunContext<'_>) -> Result<JobOutput, JobError>;
 
-    /// One point of a sweep.
+    /// One point of a sweep, within the steps `budget` still has.
     fn point(
         &self,
         plan: &SweepPlan,
         index: usize,
         cancel: &CancelToken,
+        budget: &StepBudget,
     ) -> Result<SweepPoint, JobError> {
-        sweep::evaluate_point(plan, index, cancel)
+        sweep::evaluate_point(plan, index, cancel, budget)
     }
 
-    /// One evaluation of a swarm.
+    /// One evaluation of a swarm, within the steps `budget` still has.
     fn score(
         &self,
         plan: &OptimizePlan,
         position: &[f64],
         cancel: &CancelToken,
+        budget: &StepBudget,
     ) -> Result<Scored, JobError> {
-        plan.score(position, cancel)
+        plan.score(position, cancel, budget)
     }
 }
 
@@ -452,6 +455,28 @@ impl Dispatcher {
         F: FnOnce() -> T + Send + 'static,
     {
         on_pool(&self.inner.cpu, f).await
+    }
+
+    /// [`run_cpu`](Self::run_cpu) for work that can stop early: `f` gets a
+    /// cancel token that fires when the returned future is dropped (the
+    /// client went away), so abandoned work ends within its next check.
+    pub async fn run_cpu_cancellable<T, F>(&self, f: F) -> Option<T>
+    where
+        T: Send + 'static,
+        F: FnOnce(&CancelToken) -> T + Send + 'static,
+    {
+        /// Fires the token unless the work finished first.
+        struct CancelOnDrop(CancelToken);
+        impl Drop for CancelOnDrop {
+            fn drop(&mut self) {
+                self.0.cancel();
+            }
+        }
+        let cancel = CancelOnDrop(CancelToken::new());
+        let token = cancel.0.clone();
+        let result = self.run_cpu(move || f(&token)).await;
+        drop(cancel);
+        result
     }
 
     /// Stops claiming, lets running shards finish the units they started
@@ -865,10 +890,15 @@ async fn plan_of(
     }
     let spec = claimed.spec.clone();
     let limits = inner.config.limits;
+    // Read straight from the text (a `Value` of a large analyze spec would
+    // be many times its size).
     let parsed = on_pool(pool, move || {
-        let value: serde_json::Value = serde_json::from_str(&spec)
-            .map_err(|e| Outcome::Internal(format!("stored spec is not JSON: {e}")))?;
-        study::parse(&value, &limits).map_err(Outcome::Invalid)
+        study::parse_json(spec.as_bytes(), &limits).map_err(|e| match e {
+            study::ParseError::Invalid(e) => Outcome::Invalid(e),
+            study::ParseError::Malformed(e) => {
+                Outcome::Internal(format!("stored spec is not JSON: {e}"))
+            }
+        })
     })
     .await
     .unwrap_or_else(|| Err(Outcome::Internal("parsing the spec panicked".into())))?;
@@ -1298,9 +1328,12 @@ fn run_shard(
                 cancel,
                 checkpoint: Some(&units),
             };
+            // Each shard's points share a budget of the job's whole
+            // --max-job-steps: a bound per process, not across them.
+            let budget = StepBudget::new(plan.max_job_steps);
             sweep::run_points(plan, range, &context, stop, &|i, c| {
                 load.begin();
-                let point = executor.point(plan, i, c);
+                let point = executor.point(plan, i, c, &budget);
                 load.end(wake);
                 point
             })?;
@@ -1309,6 +1342,7 @@ fn run_shard(
         (ShardKind::Units, Job::Optimize(plan)) => {
             let swarm = shard::swarm_state(plan, state).map_err(stage_error)?;
             let restored: HashMap<usize, Scored> = log.decoded();
+            let budget = StepBudget::new(plan.max_job_steps());
             shard::run_generation(
                 plan,
                 &swarm,
@@ -1319,7 +1353,7 @@ fn run_shard(
                 stop,
                 &|x, c| {
                     load.begin();
-                    let scored = executor.score(plan, x, c);
+                    let scored = executor.score(plan, x, c, &budget);
                     load.end(wake);
                     scored
                 },

@@ -37,38 +37,62 @@ pub async fn submit(
     outcome.await.map_err(|_| StoreError::Closed)?
 }
 
+/// Spec bytes one insert transaction takes at most (a larger spec goes
+/// alone): a database driver holds every value bound to a statement at
+/// once (SQLite copies each; PostgreSQL's arrays are built whole before
+/// they are sent), so three 60 MB analyze uploads in one multi-row INSERT
+/// held all three twice more.
+pub const INSERT_BATCH_BYTES: usize = 8 * 1024 * 1024;
+
 /// Runs batches until every sender is gone: `write` commits one batch and
-/// returns each request's outcome, in order. A failed transaction fails
-/// (and stores) none of its batch; an unreachable database stays
-/// [`StoreError::Unavailable`] for every request, so each gets its 503.
+/// returns each request's outcome, in order. What arrived together is cut
+/// into batches of at most [`INSERT_BATCH_BYTES`] of specs, committed one
+/// after the other. A failed transaction fails (and stores) none of its
+/// batch; an unreachable database stays [`StoreError::Unavailable`] for
+/// every request, so each gets its 503.
 pub async fn run_inserts<F, Fut>(mut rx: mpsc::Receiver<InsertRequest>, mut write: F)
 where
     F: FnMut(Vec<InsertRequest>) -> Fut,
     Fut: Future<Output = (Vec<InsertRequest>, Result<Vec<Insertion>, StoreError>)>,
 {
-    let mut batch = Vec::with_capacity(INSERT_BATCH);
-    while rx.recv_many(&mut batch, INSERT_BATCH).await > 0 {
-        let (mut done, outcome) = write(std::mem::take(&mut batch)).await;
-        match outcome {
-            Ok(outcomes) => {
-                for (request, outcome) in done.drain(..).zip(outcomes) {
-                    let _ = request.reply.send(Ok(outcome));
-                }
+    let mut received = Vec::with_capacity(INSERT_BATCH);
+    while rx.recv_many(&mut received, INSERT_BATCH).await > 0 {
+        let mut pending = received.drain(..).peekable();
+        while pending.peek().is_some() {
+            let mut batch = Vec::new();
+            let mut bytes = 0;
+            while let Some(next) = pending
+                .next_if(|r| batch.is_empty() || bytes + r.job.spec.len() <= INSERT_BATCH_BYTES)
+            {
+                bytes += next.job.spec.len();
+                batch.push(next);
             }
-            Err(e) => {
-                let unavailable = e.is_unavailable();
-                let message = e.to_string();
-                for request in done.drain(..) {
-                    let error = if unavailable {
-                        StoreError::Unavailable(message.clone())
-                    } else {
-                        StoreError::Batch(message.clone())
-                    };
-                    let _ = request.reply.send(Err(error));
-                }
+            let (done, outcome) = write(batch).await;
+            answer(done, outcome);
+        }
+    }
+}
+
+/// Sends each request of a written batch its outcome.
+fn answer(done: Vec<InsertRequest>, outcome: Result<Vec<Insertion>, StoreError>) {
+    match outcome {
+        Ok(outcomes) => {
+            for (request, outcome) in done.into_iter().zip(outcomes) {
+                let _ = request.reply.send(Ok(outcome));
             }
         }
-        batch = done;
+        Err(e) => {
+            let unavailable = e.is_unavailable();
+            let message = e.to_string();
+            for request in done {
+                let error = if unavailable {
+                    StoreError::Unavailable(message.clone())
+                } else {
+                    StoreError::Batch(message.clone())
+                };
+                let _ = request.reply.send(Err(error));
+            }
+        }
     }
 }
 
@@ -170,4 +194,74 @@ pub fn outcomes(
         });
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::{Arc, Mutex};
+
+    fn request(
+        spec_bytes: usize,
+    ) -> (
+        InsertRequest,
+        oneshot::Receiver<Result<Insertion, StoreError>>,
+    ) {
+        let (reply, outcome) = oneshot::channel();
+        let job = NewJob {
+            id: format!("j{spec_bytes}"),
+            kind: "analyze",
+            spec: "x".repeat(spec_bytes),
+            spec_hash: String::new(),
+            idempotency_key: None,
+            progress_total: 1,
+            tasks: Vec::new(),
+        };
+        (InsertRequest { job, now: 0, reply }, outcome)
+    }
+
+    /// What arrives together is cut into batches of at most
+    /// INSERT_BATCH_BYTES of specs (a larger spec alone), in order, and
+    /// every request hears back.
+    #[tokio::test]
+    async fn large_specs_are_written_in_batches_of_their_own() {
+        const MB: usize = 1024 * 1024;
+        let sizes = [10, 3 * MB, 3 * MB, 3 * MB, 20 * MB, 10, 20, 7 * MB];
+        let (tx, rx) = mpsc::channel(16);
+        let mut outcomes = Vec::new();
+        for size in sizes {
+            let (request, outcome) = request(size);
+            tx.send(request).await.expect("queued");
+            outcomes.push(outcome);
+        }
+        drop(tx);
+        let written: Arc<Mutex<Vec<Vec<usize>>>> = Arc::default();
+        let log = written.clone();
+        run_inserts(rx, move |batch: Vec<InsertRequest>| {
+            log.lock()
+                .expect("log")
+                .push(batch.iter().map(|r| r.job.spec.len()).collect());
+            async move {
+                let n = batch.len();
+                (batch, Ok(vec![Insertion::KeyConflict; n]))
+            }
+        })
+        .await;
+        let written = written.lock().expect("log").clone();
+        assert_eq!(
+            written,
+            vec![
+                vec![10, 3 * MB, 3 * MB],
+                vec![3 * MB],
+                vec![20 * MB],
+                vec![10, 20, 7 * MB],
+            ]
+        );
+        for outcome in outcomes {
+            assert_eq!(
+                outcome.await.expect("answered").expect("ok"),
+                Insertion::KeyConflict
+            );
+        }
+    }
 }

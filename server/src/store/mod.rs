@@ -722,6 +722,12 @@ impl Store {
         on_backend!(self, s => s.result_meta(id).await)
     }
 
+    /// Bytes the result's blob takes as stored (compressed or not), read
+    /// without the blob: what holding it to stream it out will cost.
+    pub async fn result_stored_bytes(&self, id: &str) -> Result<Option<i64>, StoreError> {
+        on_backend!(self, s => s.result_stored_bytes(id).await)
+    }
+
     pub async fn result(&self, id: &str) -> Result<Option<StoredResult>, StoreError> {
         on_backend!(self, s => s.result(id).await)
     }

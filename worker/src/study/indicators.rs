@@ -479,6 +479,8 @@ impl super::spec::SimulationPlan {
         let mut plan = self.clone();
         plan.indicators = None;
         plan.spec.lyapunov = None;
+        plan.work.weight = 1;
+        plan.work.after = 0.0;
         plan
     }
 }

@@ -20,19 +20,20 @@
 //! generations. `run` is those pieces in a loop, so both give the same
 //! bytes.
 
-use super::error::{SpecError, deserialize, join};
+use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{Indicator, IndicatorResults};
 use super::pso::{Generation, Goal, SwarmError, SwarmOptions, SwarmOutcome, optimise};
 use super::simulate::{Portrait, evaluate_quietly};
 use super::spec::{
-    Limits, ModelType, SimulationPlan, find_parameter, parse_simulation, set_model_parameter,
+    Limits, ModelType, SimulationPlan, SimulationWire, find_parameter, plan_simulation,
+    set_model_parameter,
 };
-use super::{JobError, RunContext};
-use crate::control::CancelToken;
+use super::wire::Capped;
+use super::{JobError, RunContext, work};
+use crate::control::{CancelToken, StepBudget};
 use crate::metric::uniformity::Uniformity;
 use crate::simulate::Diagnostics;
 use serde::{Deserialize, Serialize};
-use serde_json::Value;
 use std::collections::BTreeMap;
 
 #[derive(Debug, Clone, Deserialize)]
@@ -54,6 +55,9 @@ struct SwarmWire {
     seed: Option<u64>,
 }
 
+/// Parameters a swarm may list while it is read (eight are allowed).
+const MAX_PARAMETERS_LISTED: usize = 16;
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ObjectiveWire {
@@ -63,8 +67,10 @@ struct ObjectiveWire {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct OptimizeWire {
-    base: Value,
-    parameters: Vec<BoundWire>,
+    #[serde(default, rename = "kind")]
+    _kind: Option<serde::de::IgnoredAny>,
+    base: SimulationWire,
+    parameters: Capped<BoundWire, MAX_PARAMETERS_LISTED>,
     goal: Goal,
     swarm: Option<SwarmWire>,
     shard_points: Option<usize>,
@@ -84,8 +90,8 @@ pub struct Bound {
 #[derive(Debug, Clone, PartialEq)]
 pub struct OptimizePlan {
     pub model_type: ModelType,
-    /// The base spec (JSON), into which each particle's parameters go.
-    base: Value,
+    /// The base simulation, into whose model each particle's parameters go.
+    base: SimulationWire,
     limits: Limits,
     pub parameters: Vec<Bound>,
     pub goal: Goal,
@@ -124,9 +130,10 @@ impl OptimizePlan {
         &self,
         position: &[f64],
         cancel: &CancelToken,
+        budget: &StepBudget,
     ) -> Result<(f64, Payload), Option<String>> {
         let sim = self.plan_at(position).map_err(|e| Some(e.to_string()))?;
-        match evaluate_quietly(&sim, cancel) {
+        match evaluate_quietly(&sim, cancel, budget) {
             Ok(e) => {
                 let indicators = e.indicators.map(IndicatorResults::without_convergence);
                 let value = self
@@ -135,15 +142,28 @@ impl OptimizePlan {
                     .ok_or_else(|| Some(format!("no {} computed", self.objective.name())))?;
                 Ok((value, (e.uniformity, e.simulation.diagnostics, indicators)))
             }
-            Err(e) if e.is_cancelled() => Err(None),
+            // A spent budget stops the swarm as a cancel would; the
+            // caller tells the two apart by the budget ([`stopped`]).
+            Err(e) if e.is_cancelled() || e.is_over_budget() => Err(None),
             Err(e) => Err(Some(e.to_string())),
         }
     }
 
+    /// The steps all of the swarm's evaluations may take together
+    /// (`--max-job-steps`).
+    pub fn max_job_steps(&self) -> u64 {
+        self.limits.max_job_steps
+    }
+
     /// [`OptimizePlan::objective`] as a checkpointable record; only
-    /// cancellation is an error.
-    pub fn score(&self, position: &[f64], cancel: &CancelToken) -> Result<Scored, JobError> {
-        match self.objective(position, cancel) {
+    /// cancellation and a spent budget are errors.
+    pub fn score(
+        &self,
+        position: &[f64],
+        cancel: &CancelToken,
+        budget: &StepBudget,
+    ) -> Result<Scored, JobError> {
+        match self.objective(position, cancel, budget) {
             // As the swarm records it; a non-finite number would not
             // survive the trip through JSON either.
             Ok(value) if value.0.is_finite() => Ok(Scored {
@@ -158,7 +178,7 @@ impl OptimizePlan {
                 position: position.to_vec(),
                 outcome: Err(reason),
             }),
-            Err(None) => Err(JobError::Cancelled),
+            Err(None) => Err(stopped(budget)),
         }
     }
 
@@ -173,7 +193,7 @@ impl OptimizePlan {
                 &join(&join("/parameters", i), "param"),
             )?;
         }
-        parse_simulation(&spec, "/base", &self.limits)
+        plan_simulation(&spec, "/base", &self.limits)
     }
 }
 
@@ -235,18 +255,20 @@ pub struct OptimizeResult {
     pub evaluations: Vec<EvaluationOut>,
 }
 
-pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecError> {
-    let wire: OptimizeWire = deserialize(body, "")?;
-    let base = parse_simulation(&wire.base, "/base", limits)?;
+pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<OptimizePlan, SpecError> {
+    let wire: OptimizeWire = deserialize_slice(json, "")?;
+    let base_wire = wire.base.into_base("/base")?;
+    let base = plan_simulation(&base_wire, "/base", limits)?;
     let model_type = base.model_type;
-    if wire.parameters.is_empty() || wire.parameters.len() > 8 {
+    let wire_parameters = &wire.parameters.0;
+    if wire_parameters.is_empty() || wire_parameters.len() > 8 {
         return Err(SpecError::new(
             "/parameters",
             "give one to eight parameters",
         ));
     }
     let mut parameters = Vec::new();
-    for (i, b) in wire.parameters.iter().enumerate() {
+    for (i, b) in wire_parameters.iter().enumerate() {
         let pointer = join("/parameters", i);
         let info = find_parameter(model_type, &b.param, &join(&pointer, "param"))?;
         if parameters.iter().any(|p: &Bound| p.param == b.param) {
@@ -300,10 +322,25 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecE
         return Err(SpecError::new(
             "/swarm",
             format!(
-                "{evaluations} evaluations (particles x iterations) exceed the limit of {}",
-                limits.max_evaluations
+                "{} evaluations (particles x iterations) exceed the limit of {} (--max-evaluations)",
+                work::count(evaluations as u64),
+                work::count(limits.max_evaluations as u64)
             ),
         ));
+    }
+    // Each evaluation costs what the base does when its steps are known in
+    // advance (a parameter can change that, say the crank speed in periods:
+    // the shared budget then stops the job at the same limit).
+    if let Some(cost) = base.work.cost() {
+        work::check_job(
+            base.work.unit,
+            "evaluation",
+            evaluations as u64 + 1,
+            cost * (evaluations as f64 + 1.0),
+            cost,
+            limits,
+            "/swarm",
+        )?;
     }
     let shard_points = super::shard::check_shard_points(wire.shard_points)?;
     let objective = wire
@@ -325,7 +362,7 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecE
     };
     let plan = OptimizePlan {
         model_type,
-        base: wire.base,
+        base: base_wire,
         limits: *limits,
         parameters,
         goal: wire.goal,
@@ -365,6 +402,18 @@ pub(super) fn parse(body: &Value, limits: &Limits) -> Result<OptimizePlan, SpecE
     Ok(plan)
 }
 
+/// Why evaluations stopped without an error of their own: the job's step
+/// budget ran out (the job fails with the limit named), or it was cancelled.
+fn stopped(budget: &StepBudget) -> JobError {
+    if budget.is_spent() {
+        JobError::Failed {
+            reason: work::over_budget(budget.limit()),
+        }
+    } else {
+        JobError::Cancelled
+    }
+}
+
 /// What an evaluation keeps for the result.
 pub type Payload = (Uniformity, Diagnostics, Option<IndicatorResults>);
 
@@ -374,17 +423,18 @@ pub(super) fn run(
 ) -> Result<OptimizeResult, JobError> {
     let total = plan.evaluations() as u64;
     context.progress.report(0, total);
+    let budget = StepBudget::new(plan.limits.max_job_steps);
     let on_evaluated = |done: usize| context.progress.report(done as u64, total);
     let outcome = optimise(
         &plan.bounds(),
         plan.goal,
         &plan.swarm,
         context.cancel,
-        |position: &[f64]| plan.objective(position, context.cancel),
+        |position: &[f64]| plan.objective(position, context.cancel, &budget),
         &on_evaluated,
     )
-    .map_err(|SwarmError::Cancelled| JobError::Cancelled)?;
-    let result = plan.finish(outcome, context.cancel)?;
+    .map_err(|SwarmError::Cancelled| stopped(&budget))?;
+    let result = plan.finish(outcome, context.cancel, &budget)?;
     context.progress.report(total, total);
     Ok(result)
 }
@@ -397,6 +447,7 @@ impl OptimizePlan {
         &self,
         outcome: SwarmOutcome<Payload>,
         cancel: &CancelToken,
+        budget: &StepBudget,
     ) -> Result<OptimizeResult, JobError> {
         let plan = self;
         let Some(best_index) = outcome.best else {
@@ -417,7 +468,7 @@ impl OptimizePlan {
             });
         };
         let best_plan = plan.plan_at(&best.position).map_err(JobError::Invalid)?;
-        let again = evaluate_quietly(&best_plan, cancel).map_err(|e| e.into_job_error())?;
+        let again = evaluate_quietly(&best_plan, cancel, budget).map_err(|e| e.into_job_error())?;
         let optimises_l = plan.objective == Indicator::Uniformity;
         Ok(OptimizeResult {
             kind: "optimize",

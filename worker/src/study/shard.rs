@@ -478,7 +478,10 @@ pub fn finish_swarm(
         history: swarm.history,
         evaluations,
     };
-    Ok(JobResult::Optimize(plan.finish(outcome, cancel)?))
+    // The best point's portrait, computed again: one simulation, within
+    // the job's step limit.
+    let budget = crate::control::StepBudget::new(plan.max_job_steps());
+    Ok(JobResult::Optimize(plan.finish(outcome, cancel, &budget)?))
 }
 
 /// A spec's `"shard_points"` checked: at least one.

@@ -533,6 +533,16 @@ impl PgStore {
         )
     }
 
+    /// `octet_length` of a bytea reads the TOAST header, not the value.
+    pub async fn result_stored_bytes(&self, id: &str) -> Result<Option<i64>, StoreError> {
+        let bytes: Option<i32> =
+            sqlx::query_scalar("SELECT octet_length(data) FROM results WHERE job_id = $1")
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?;
+        Ok(bytes.map(i64::from))
+    }
+
     pub async fn result(&self, id: &str) -> Result<Option<StoredResult>, StoreError> {
         Ok(
             sqlx::query_as("SELECT encoding, size, sha256, data FROM results WHERE job_id = $1")

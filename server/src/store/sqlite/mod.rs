@@ -470,6 +470,16 @@ impl SqliteStore {
         )
     }
 
+    /// Bytes the result's blob takes as stored, read without the blob.
+    pub async fn result_stored_bytes(&self, id: &str) -> Result<Option<i64>, StoreError> {
+        Ok(
+            sqlx::query_scalar("SELECT length(data) FROM results WHERE job_id = ?")
+                .bind(id)
+                .fetch_optional(&self.reader)
+                .await?,
+        )
+    }
+
     pub async fn result(&self, id: &str) -> Result<Option<StoredResult>, StoreError> {
         Ok(
             sqlx::query_as("SELECT encoding, size, sha256, data FROM results WHERE job_id = ?")

@@ -110,7 +110,14 @@ fn sharded_sweep(spec: &Value, order: &[usize], threads: usize) -> Vec<u8> {
                     checkpoint: Some(&units),
                 },
                 &CancelToken::new(),
-                &|i, c| crate::study::sweep::evaluate_point(plan, i, c),
+                &|i, c| {
+                    crate::study::sweep::evaluate_point(
+                        plan,
+                        i,
+                        c,
+                        &crate::control::StepBudget::new(plan.max_job_steps),
+                    )
+                },
             )
         })
         .expect("shard runs");
@@ -192,7 +199,12 @@ fn a_stopped_shard_keeps_its_finished_points_and_its_successor_restores_them() {
                 if started.fetch_add(1, Ordering::SeqCst) == 3 {
                     stop.cancel();
                 }
-                crate::study::sweep::evaluate_point(plan, i, c)
+                crate::study::sweep::evaluate_point(
+                    plan,
+                    i,
+                    c,
+                    &crate::control::StepBudget::new(plan.max_job_steps),
+                )
             },
         )
     });
@@ -212,7 +224,12 @@ fn a_stopped_shard_keeps_its_finished_points_and_its_successor_restores_them() {
             &CancelToken::new(),
             &|i, c| {
                 computed.fetch_add(1, Ordering::SeqCst);
-                crate::study::sweep::evaluate_point(plan, i, c)
+                crate::study::sweep::evaluate_point(
+                    plan,
+                    i,
+                    c,
+                    &crate::control::StepBudget::new(plan.max_job_steps),
+                )
             },
         )
     })
@@ -250,7 +267,12 @@ fn a_point_that_panics_fails_the_shard_with_the_point_named() {
             &|i, c| {
                 ran.fetch_add(1, Ordering::SeqCst);
                 assert!(i != 5, "injected failure");
-                crate::study::sweep::evaluate_point(plan, i, c)
+                crate::study::sweep::evaluate_point(
+                    plan,
+                    i,
+                    c,
+                    &crate::control::StepBudget::new(plan.max_job_steps),
+                )
             },
         )
     });
@@ -271,7 +293,13 @@ fn a_point_that_panics_fails_the_shard_with_the_point_named() {
     let units = Units::default();
     units.put(
         0,
-        &crate::study::sweep::evaluate_point(plan, 0, &cancel).expect("point"),
+        &crate::study::sweep::evaluate_point(
+            plan,
+            0,
+            &cancel,
+            &crate::control::StepBudget::new(plan.max_job_steps),
+        )
+        .expect("point"),
     );
     assert!(matches!(
         after_stage(&job, 0, None, &units.range(0..14)),
@@ -327,7 +355,9 @@ fn sharded_swarm(spec: &Value, threads: usize) -> Vec<u8> {
                     &NoProgress,
                     &cancel,
                     &CancelToken::new(),
-                    &|x, c| plan.score(x, c),
+                    &|x, c| {
+                        plan.score(x, c, &crate::control::StepBudget::new(plan.max_job_steps()))
+                    },
                     &|i, s| units.put(i, s),
                 )
             })
