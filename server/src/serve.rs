@@ -20,7 +20,7 @@ use crate::api::{self, AppState};
 use crate::config::Config;
 use crate::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
 use crate::instance::Presence;
-use crate::store::{Backend, OpenOptions, Store};
+use crate::store::{Backend, OpenOptions, ServerInfo, Store};
 use anyhow::Context;
 use std::io::Write;
 use std::sync::Arc;
@@ -45,8 +45,17 @@ pub async fn run_with(
     )
     .await
     .with_context(|| format!("opening the database {}", config.database_display))?;
+    let name = crate::instance::default_name();
+    let threads = config.workers * crate::dispatch::threads_per_slot(config.workers, cores());
+    let info = ServerInfo {
+        role: "serve",
+        name: name.clone(),
+        host: crate::instance::host_name(),
+        pid: i64::from(std::process::id()),
+        threads: i64::try_from(threads).unwrap_or(i64::MAX),
+    };
     // Held until the dispatcher has stopped.
-    let presence = Presence::announce(&store, config.lease, config.max_attempts).await?;
+    let presence = Presence::announce(&store, &info, config.lease, config.max_attempts).await?;
     let listener = tokio::net::TcpListener::bind(config.bind)
         .await
         .with_context(|| format!("binding {}", config.bind))?;
@@ -64,6 +73,9 @@ pub async fn run_with(
         store.clone(),
         DispatchConfig {
             workers: config.workers,
+            threads: None,
+            name,
+            grace: config.http.shutdown_grace,
             lease: config.lease,
             heartbeat: config.heartbeat,
             poll: config.poll,
@@ -71,16 +83,19 @@ pub async fn run_with(
             worker_nice: config.worker_nice,
             worker_idle: config.worker_idle,
             limits: config.limits,
-            shutdown_grace: config.http.shutdown_grace,
         },
         executor,
     )
     .context("starting the worker pools")?;
-    if store.backend() == Backend::Postgres {
-        crate::relay::start(&store, &dispatcher)
-            .await
-            .context("listening for the other servers on the database")?;
-    }
+    let relay = if store.backend() == Backend::Postgres {
+        Some(
+            crate::relay::start(&store, &dispatcher)
+                .await
+                .context("listening for the other servers on the database")?,
+        )
+    } else {
+        None
+    };
     // Announced once everything that can fail at start-up has succeeded.
     {
         let mut stdout = std::io::stdout().lock();
@@ -109,10 +124,17 @@ pub async fn run_with(
     let (drained, ()) = tokio::join!(http, dispatcher.shutdown());
     drained.context("serving HTTP")?;
     let _ = dispatch_loops.await;
+    if let Some(relay) = relay {
+        relay.flush().await;
+    }
     presence.leave().await;
     store.close().await;
     tracing::info!("stopped");
     Ok(())
+}
+
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
 }
 
 /// Completes on SIGTERM or Ctrl-C.

@@ -333,7 +333,12 @@ async fn upload_peaks_kib(backend: Backend, bytes: usize, uploads: usize) -> (u6
     )
     .await;
     let pid = server.pid();
-    let blocker = server.submit(&crate::cancel::long_sweep()).await;
+    // In one shard, so the worker stays on it until it is cancelled (the
+    // shards of other jobs interleave with a sweep's, and an analysis run
+    // while the uploads arrive would be counted as their cost).
+    let mut one_shard = crate::cancel::long_sweep();
+    one_shard["shard_points"] = serde_json::json!(30);
+    let blocker = server.submit(&one_shard).await;
     server
         .wait_for(&blocker, Duration::from_secs(30), |j| {
             j["status"] == "running"

@@ -75,6 +75,12 @@ impl StepBudget {
     pub fn used(&self) -> u64 {
         self.used.load(Ordering::Relaxed)
     }
+
+    /// Whether more than the limit has been charged: what stopped a job
+    /// was its budget, not a cancel.
+    pub fn is_spent(&self) -> bool {
+        self.used() > self.limit
+    }
 }
 
 /// Receives progress as (done, total) units of work. Called from worker

@@ -63,6 +63,8 @@ struct Checked {
     hash: String,
     kind: JobKind,
     total: u64,
+    /// The tasks of its first stage.
+    tasks: Vec<crate::store::NewTask>,
 }
 
 /// Bodies up to this size are checked on the async thread (unless they
@@ -78,6 +80,10 @@ fn check_spec(body: Vec<u8>, limits: &Limits) -> Result<Checked, ApiError> {
     let hash = super::canonical::spec_hash_json(&body)
         .map_err(|e| ApiError::MalformedJson(e.to_string()))?;
     let (kind, total) = (job.kind(), job.work_units());
+    let tasks = study::shard::first_stage(&job)
+        .iter()
+        .map(crate::dispatch::new_task)
+        .collect();
     drop(job);
     let spec = String::from_utf8(body).map_err(|e| ApiError::MalformedJson(e.to_string()))?;
     Ok(Checked {
@@ -85,6 +91,7 @@ fn check_spec(body: Vec<u8>, limits: &Limits) -> Result<Checked, ApiError> {
         hash,
         kind,
         total,
+        tasks,
     })
 }
 
@@ -213,6 +220,7 @@ pub async fn submit(
         spec_hash: checked.hash,
         idempotency_key: key,
         progress_total: i64::try_from(checked.total).unwrap_or(i64::MAX),
+        tasks: checked.tasks,
     };
     let inserted = state.store.insert_job(new, now_micros()).await?;
     drop(reservation);

@@ -11,6 +11,7 @@ pub mod remote;
 pub mod run;
 pub mod serve;
 pub mod uniformity;
+pub mod worker;
 
 /// chaoslab: chaos in under-actuated mechanisms, scored by the uniformity L.
 #[derive(Debug, clap::Parser)]
@@ -27,6 +28,9 @@ pub enum Command {
     Uniformity(uniformity::UniformityArgs),
     /// The HTTP job server with embedded workers and an SQLite queue.
     Serve(Box<serve::ServeArgs>),
+    /// A compute-only process: runs the shards of jobs from a shared
+    /// PostgreSQL database.
+    Worker(worker::WorkerArgs),
     /// Run one job locally: the result JSON on stdout, progress on stderr.
     Run(run::RunArgs),
     /// The commands for a server elsewhere (submit, status, watch, ...).
@@ -57,6 +61,7 @@ pub enum CliError {
     Run(#[from] run::RunError),
     #[error(transparent)]
     Remote(#[from] remote::RemoteError),
+    Worker(#[from] worker::WorkerError),
 }
 
 impl CliError {
@@ -67,6 +72,7 @@ impl CliError {
             Self::Serve(e) => e.exit_code(),
             Self::Run(e) => e.exit_code(),
             Self::Remote(e) => e.exit_code(),
+            Self::Worker(e) => e.exit_code(),
         }
     }
 }
@@ -81,6 +87,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Serve(args) => serve::run(*args)?,
         Command::Run(args) => run::run(&args)?,
         Command::Remote(command) => remote::run(command)?,
+        Command::Worker(args) => worker::run(args)?,
     }
     Ok(())
 }

@@ -215,6 +215,7 @@ mod tests {
             spec_hash: String::new(),
             idempotency_key: None,
             progress_total: 1,
+            tasks: Vec::new(),
         };
         (InsertRequest { job, now: 0, reply }, outcome)
     }

@@ -21,6 +21,7 @@ pub mod error;
 pub mod indicators;
 pub mod optimize;
 pub mod pso;
+pub mod shard;
 pub mod simulate;
 pub mod spec;
 pub mod sweep;

@@ -11,10 +11,18 @@
 //! best point's portrait is recomputed at the end (simulations are
 //! deterministic, so this is the same portrait), which keeps memory flat
 //! for large swarms.
+//!
+//! The pieces of [`run`] are public for a swarm whose generations are
+//! split into shards across machines: [`OptimizePlan::objective`] is one
+//! evaluation, [`Scored`] its outcome as it is checkpointed and carried
+//! between them, and [`OptimizePlan::finish`] the result from the swarm's
+//! outcome; [`super::pso::SwarmState`] carries the swarm between
+//! generations. `run` is those pieces in a loop, so both give the same
+//! bytes.
 
 use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{Indicator, IndicatorResults};
-use super::pso::{Generation, Goal, SwarmError, SwarmOptions, optimise};
+use super::pso::{Generation, Goal, SwarmError, SwarmOptions, SwarmOutcome, optimise};
 use super::simulate::{Portrait, evaluate_quietly};
 use super::spec::{
     Limits, ModelType, SimulationPlan, SimulationWire, find_parameter, plan_simulation,
@@ -22,12 +30,11 @@ use super::spec::{
 };
 use super::wire::Capped;
 use super::{JobError, RunContext, work};
-use crate::control::StepBudget;
+use crate::control::{CancelToken, StepBudget};
 use crate::metric::uniformity::Uniformity;
 use crate::simulate::Diagnostics;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -66,6 +73,7 @@ struct OptimizeWire {
     parameters: Capped<BoundWire, MAX_PARAMETERS_LISTED>,
     goal: Goal,
     swarm: Option<SwarmWire>,
+    shard_points: Option<usize>,
     objective: Option<ObjectiveWire>,
 }
 
@@ -92,6 +100,18 @@ pub struct OptimizePlan {
     pub objective: Indicator,
     /// The unit of the objective ("1" for L and K).
     objective_unit: &'static str,
+    /// Evaluations per shard when a generation is split between workers
+    /// (`None`: sized from the work model). Never changes the result.
+    pub shard_points: Option<usize>,
+}
+
+/// One evaluation's outcome: L with its score and diagnostics, or why it
+/// failed. Serialisable, so that a shard's evaluations can be checkpointed
+/// and absorbed by whichever process finishes the generation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Scored {
+    pub position: Vec<f64>,
+    pub outcome: Result<(f64, Payload), String>,
 }
 
 impl OptimizePlan {
@@ -99,8 +119,71 @@ impl OptimizePlan {
         self.swarm.particles * self.swarm.iterations
     }
 
+    /// The search box, one (min, max) per parameter.
+    pub fn bounds(&self) -> Vec<(f64, f64)> {
+        self.parameters.iter().map(|b| (b.min, b.max)).collect()
+    }
+
+    /// The objective at `position`: its value and what the result keeps, or why
+    /// it could not be computed (`Err(None)`: cancelled).
+    pub fn objective(
+        &self,
+        position: &[f64],
+        cancel: &CancelToken,
+        budget: &StepBudget,
+    ) -> Result<(f64, Payload), Option<String>> {
+        let sim = self.plan_at(position).map_err(|e| Some(e.to_string()))?;
+        match evaluate_quietly(&sim, cancel, budget) {
+            Ok(e) => {
+                let indicators = e.indicators.map(IndicatorResults::without_convergence);
+                let value = self
+                    .objective
+                    .value(&e.uniformity, indicators.as_ref())
+                    .ok_or_else(|| Some(format!("no {} computed", self.objective.name())))?;
+                Ok((value, (e.uniformity, e.simulation.diagnostics, indicators)))
+            }
+            // A spent budget stops the swarm as a cancel would; the
+            // caller tells the two apart by the budget ([`stopped`]).
+            Err(e) if e.is_cancelled() || e.is_over_budget() => Err(None),
+            Err(e) => Err(Some(e.to_string())),
+        }
+    }
+
+    /// The steps all of the swarm's evaluations may take together
+    /// (`--max-job-steps`).
+    pub fn max_job_steps(&self) -> u64 {
+        self.limits.max_job_steps
+    }
+
+    /// [`OptimizePlan::objective`] as a checkpointable record; only
+    /// cancellation and a spent budget are errors.
+    pub fn score(
+        &self,
+        position: &[f64],
+        cancel: &CancelToken,
+        budget: &StepBudget,
+    ) -> Result<Scored, JobError> {
+        match self.objective(position, cancel, budget) {
+            // As the swarm records it; a non-finite number would not
+            // survive the trip through JSON either.
+            Ok(value) if value.0.is_finite() => Ok(Scored {
+                position: position.to_vec(),
+                outcome: Ok(value),
+            }),
+            Ok(_) => Ok(Scored {
+                position: position.to_vec(),
+                outcome: Err(super::pso::NOT_FINITE.to_string()),
+            }),
+            Err(Some(reason)) => Ok(Scored {
+                position: position.to_vec(),
+                outcome: Err(reason),
+            }),
+            Err(None) => Err(stopped(budget)),
+        }
+    }
+
     /// The simulation at one position of the swarm.
-    fn plan_at(&self, position: &[f64]) -> Result<SimulationPlan, SpecError> {
+    pub(super) fn plan_at(&self, position: &[f64]) -> Result<SimulationPlan, SpecError> {
         let mut spec = self.base.clone();
         for (i, (bound, value)) in self.parameters.iter().zip(position).enumerate() {
             set_model_parameter(
@@ -259,6 +342,7 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<OptimizePlan, SpecEr
             "/swarm",
         )?;
     }
+    let shard_points = super::shard::check_shard_points(wire.shard_points)?;
     let objective = wire
         .objective
         .as_ref()
@@ -283,6 +367,7 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<OptimizePlan, SpecEr
         parameters,
         goal: wire.goal,
         swarm,
+        shard_points,
         objective,
         objective_unit,
     };
@@ -317,120 +402,118 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<OptimizePlan, SpecEr
     Ok(plan)
 }
 
-type Payload = (Uniformity, Diagnostics, Option<IndicatorResults>);
+/// Why evaluations stopped without an error of their own: the job's step
+/// budget ran out (the job fails with the limit named), or it was cancelled.
+fn stopped(budget: &StepBudget) -> JobError {
+    if budget.is_spent() {
+        JobError::Failed {
+            reason: work::over_budget(budget.limit()),
+        }
+    } else {
+        JobError::Cancelled
+    }
+}
+
+/// What an evaluation keeps for the result.
+pub type Payload = (Uniformity, Diagnostics, Option<IndicatorResults>);
 
 pub(super) fn run(
     plan: &OptimizePlan,
     context: &RunContext<'_>,
 ) -> Result<OptimizeResult, JobError> {
-    let bounds: Vec<(f64, f64)> = plan.parameters.iter().map(|b| (b.min, b.max)).collect();
     let total = plan.evaluations() as u64;
     context.progress.report(0, total);
     let budget = StepBudget::new(plan.limits.max_job_steps);
-    let over_budget = AtomicBool::new(false);
-    let objective = |position: &[f64]| -> Result<(f64, Payload), Option<String>> {
-        let sim = plan.plan_at(position).map_err(|e| Some(e.to_string()))?;
-        match evaluate_quietly(&sim, context.cancel, &budget) {
-            Ok(e) => {
-                let indicators = e.indicators.map(IndicatorResults::without_convergence);
-                let value = plan
-                    .objective
-                    .value(&e.uniformity, indicators.as_ref())
-                    .ok_or_else(|| Some(format!("no {} computed", plan.objective.name())))?;
-                Ok((value, (e.uniformity, e.simulation.diagnostics, indicators)))
-            }
-            Err(e) if e.is_cancelled() => Err(None),
-            Err(e) if e.is_over_budget() => {
-                // Stops the swarm as a cancellation would; reported below.
-                over_budget.store(true, Ordering::Relaxed);
-                Err(None)
-            }
-            Err(e) => Err(Some(e.to_string())),
-        }
-    };
     let on_evaluated = |done: usize| context.progress.report(done as u64, total);
     let outcome = optimise(
-        &bounds,
+        &plan.bounds(),
         plan.goal,
         &plan.swarm,
         context.cancel,
-        objective,
+        |position: &[f64]| plan.objective(position, context.cancel, &budget),
         &on_evaluated,
     )
-    .map_err(|SwarmError::Cancelled| {
-        if over_budget.load(Ordering::Relaxed) {
-            JobError::Failed {
-                reason: work::over_budget(budget.limit()),
-            }
-        } else {
-            JobError::Cancelled
-        }
-    })?;
-    let Some(best_index) = outcome.best else {
-        let first = outcome
-            .evaluations
-            .iter()
-            .find_map(|e| e.outcome.as_ref().err())
-            .cloned()
-            .unwrap_or_default();
-        return Err(JobError::Failed {
-            reason: format!("every evaluation failed; the first: {first}"),
-        });
-    };
-    let best = &outcome.evaluations[best_index];
-    let Ok((value, (uniformity, diagnostics, _))) = &best.outcome else {
-        return Err(JobError::Failed {
-            reason: "the best evaluation has no value".to_string(),
-        });
-    };
-    let best_plan = plan.plan_at(&best.position).map_err(JobError::Invalid)?;
-    let again =
-        evaluate_quietly(&best_plan, context.cancel, &budget).map_err(|e| e.into_job_error())?;
-    let optimises_l = plan.objective == Indicator::Uniformity;
+    .map_err(|SwarmError::Cancelled| stopped(&budget))?;
+    let result = plan.finish(outcome, context.cancel, &budget)?;
     context.progress.report(total, total);
-    Ok(OptimizeResult {
-        kind: "optimize",
-        model: plan.model_type.name(),
-        goal: plan.goal,
-        parameters: plan.parameters.clone(),
-        swarm: plan.swarm,
-        objective: (!optimises_l).then_some(ObjectiveOut {
-            indicator: plan.objective,
-            unit: plan.objective_unit,
-        }),
-        best: BestOut {
-            params: plan
-                .parameters
+    Ok(result)
+}
+
+impl OptimizePlan {
+    /// The result from the swarm's outcome: the best point's portrait is
+    /// computed again (a simulation is deterministic, so it is the portrait
+    /// that point had), and every evaluation is listed in order.
+    pub fn finish(
+        &self,
+        outcome: SwarmOutcome<Payload>,
+        cancel: &CancelToken,
+        budget: &StepBudget,
+    ) -> Result<OptimizeResult, JobError> {
+        let plan = self;
+        let Some(best_index) = outcome.best else {
+            let first = outcome
+                .evaluations
                 .iter()
-                .map(|b| b.param.clone())
-                .zip(best.position.iter().copied())
+                .find_map(|e| e.outcome.as_ref().err())
+                .cloned()
+                .unwrap_or_default();
+            return Err(JobError::Failed {
+                reason: format!("every evaluation failed; the first: {first}"),
+            });
+        };
+        let best = &outcome.evaluations[best_index];
+        let Ok((value, (uniformity, diagnostics, _))) = &best.outcome else {
+            return Err(JobError::Failed {
+                reason: "the best evaluation has no value".to_string(),
+            });
+        };
+        let best_plan = plan.plan_at(&best.position).map_err(JobError::Invalid)?;
+        let again = evaluate_quietly(&best_plan, cancel, budget).map_err(|e| e.into_job_error())?;
+        let optimises_l = plan.objective == Indicator::Uniformity;
+        Ok(OptimizeResult {
+            kind: "optimize",
+            model: plan.model_type.name(),
+            goal: plan.goal,
+            parameters: plan.parameters.clone(),
+            swarm: plan.swarm,
+            objective: (!optimises_l).then_some(ObjectiveOut {
+                indicator: plan.objective,
+                unit: plan.objective_unit,
+            }),
+            best: BestOut {
+                params: plan
+                    .parameters
+                    .iter()
+                    .map(|b| b.param.clone())
+                    .zip(best.position.iter().copied())
+                    .collect(),
+                l: uniformity.l,
+                iteration: best.iteration,
+                particle: best.particle,
+                uniformity: uniformity.clone(),
+                diagnostics: diagnostics.clone(),
+                portrait: again.portrait,
+                value: (!optimises_l).then_some(*value),
+                indicators: again.indicators,
+            },
+            history: outcome.history,
+            evaluations: outcome
+                .evaluations
+                .iter()
+                .map(|e| EvaluationOut {
+                    iteration: e.iteration,
+                    particle: e.particle,
+                    params: e.position.clone(),
+                    l: e.outcome.as_ref().ok().map(|o| o.1.0.l),
+                    value: e
+                        .outcome
+                        .as_ref()
+                        .ok()
+                        .filter(|_| !optimises_l)
+                        .map(|o| o.0),
+                    error: e.outcome.as_ref().err().cloned(),
+                })
                 .collect(),
-            l: uniformity.l,
-            iteration: best.iteration,
-            particle: best.particle,
-            uniformity: uniformity.clone(),
-            diagnostics: diagnostics.clone(),
-            portrait: again.portrait,
-            value: (!optimises_l).then_some(*value),
-            indicators: again.indicators,
-        },
-        history: outcome.history,
-        evaluations: outcome
-            .evaluations
-            .iter()
-            .map(|e| EvaluationOut {
-                iteration: e.iteration,
-                particle: e.particle,
-                params: e.position.clone(),
-                l: e.outcome.as_ref().ok().map(|o| o.1.0.l),
-                value: e
-                    .outcome
-                    .as_ref()
-                    .ok()
-                    .filter(|_| !optimises_l)
-                    .map(|o| o.0),
-                error: e.outcome.as_ref().err().cloned(),
-            })
-            .collect(),
-    })
+        })
+    }
 }
