@@ -61,6 +61,7 @@ pub enum CliError {
     Run(#[from] run::RunError),
     #[error(transparent)]
     Remote(#[from] remote::RemoteError),
+    #[error(transparent)]
     Worker(#[from] worker::WorkerError),
 }
 
