@@ -44,6 +44,15 @@ class Progress(TypedDict):
     total: int
 
 
+class Shards(TypedDict):
+    """The shards a job was cut into so far, how many are done, and how
+    many each worker ran (``GET /v1/workers`` lists the workers)."""
+
+    total: int
+    done: int
+    workers: dict[str, int]
+
+
 class Job(TypedDict):
     id: str
     kind: JobKind
@@ -57,6 +66,7 @@ class Job(TypedDict):
     error: Problem | None
     timing: dict[str, Any] | None
     checkpoint: dict[str, Any] | None
+    shards: Shards | None
     links: dict[str, str]
 
 
@@ -110,6 +120,7 @@ class _SweepSpecRequired(TypedDict):
 
 class SweepSpec(_SweepSpecRequired, total=False):
     bifurcation: dict[str, Any]
+    shard_points: int
 
 
 class _OptimizeSpecRequired(TypedDict):
@@ -122,6 +133,7 @@ class _OptimizeSpecRequired(TypedDict):
 class OptimizeSpec(_OptimizeSpecRequired, total=False):
     swarm: dict[str, Any]
     objective: dict[str, Any]
+    shard_points: int
 
 
 class _AnalyzeSpecRequired(TypedDict):
