@@ -60,28 +60,10 @@ esac
 work=$(mktemp -d)
 chmod 755 "$work"
 server=
-pg_base=${BENCH_POSTGRES:-}
-pg_own=
+# start_postgres, pg_base, pg_own, psql_bin
+. "$root/scripts/lib/throwaway-postgres.sh"
 backend=sqlite
 database=
-start_postgres() {
-    [ -n "$pg_base" ] && return 0
-    local bin run=()
-    bin=$(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -n 1)
-    [ -x "$bin/initdb" ] || { echo "no PostgreSQL binaries: install postgresql or set BENCH_POSTGRES" >&2; exit 1; }
-    [ "$(id -u)" -eq 0 ] && run=(runuser -u postgres --)
-    mkdir "$work/pg"
-    [ "$(id -u)" -eq 0 ] && chown postgres: "$work/pg"
-    "${run[@]}" "$bin/initdb" -D "$work/pg/data" -U postgres --auth=trust -E UTF8 --locale=C >/dev/null
-    local port
-    port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-    "${run[@]}" "$bin/pg_ctl" -D "$work/pg/data" -l "$work/pg/log" -w \
-        -o "-p $port -k $work/pg -c listen_addresses=127.0.0.1 -c max_connections=200" start >/dev/null
-    pg_own="${run[*]} $bin/pg_ctl -D $work/pg/data -m fast -w stop"
-    pg_base="postgres://postgres@127.0.0.1:$port"
-    psql_bin=$bin/psql
-}
-psql_bin=$(command -v psql || ls -d /usr/lib/postgresql/*/bin/psql 2>/dev/null | tail -n 1 || true)
 stop_server() {
     if [ -n "$server" ]; then
         kill "$server" 2>/dev/null || true

@@ -47,28 +47,10 @@ fi
 
 work=$(mktemp -d)
 chmod 755 "$work"
-pg_base=${BENCH_POSTGRES:-}
-pg_own=
-psql_bin=$(command -v psql || ls -d /usr/lib/postgresql/*/bin/psql 2>/dev/null | tail -n 1 || true)
+# start_postgres, pg_base, pg_own, psql_bin
+. "$root/scripts/lib/throwaway-postgres.sh"
 api=
 fleet=()
-start_postgres() {
-    [ -n "$pg_base" ] && return 0
-    local pg run=()
-    pg=$(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -n 1)
-    [ -x "$pg/initdb" ] || { echo "no PostgreSQL binaries: install postgresql or set BENCH_POSTGRES" >&2; exit 1; }
-    [ "$(id -u)" -eq 0 ] && run=(runuser -u postgres --)
-    mkdir "$work/pg"
-    [ "$(id -u)" -eq 0 ] && chown postgres: "$work/pg"
-    "${run[@]}" "$pg/initdb" -D "$work/pg/data" -U postgres --auth=trust -E UTF8 --locale=C >/dev/null
-    local port
-    port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-    "${run[@]}" "$pg/pg_ctl" -D "$work/pg/data" -l "$work/pg/log" -w \
-        -o "-p $port -k $work/pg -c listen_addresses=127.0.0.1 -c max_connections=400 ${PG_OPTIONS:-}" start >/dev/null
-    pg_own="${run[*]} $pg/pg_ctl -D $work/pg/data -m fast -w stop"
-    pg_base="postgres://postgres@127.0.0.1:$port"
-    psql_bin=$pg/psql
-}
 stop_all() {
     local pid
     for pid in "${fleet[@]}" $api; do kill "$pid" 2>/dev/null || true; done
@@ -154,7 +136,7 @@ cpu_seconds() {
 cpu_parts() { echo "$(cpu_seconds api) $(cpu_seconds workers) $(cpu_seconds postgres)"; }
 say "$(uptime)"
 say "$(nproc) cores; $("$bin" --version 2>/dev/null || echo chaoslab)"
-start_postgres
+start_postgres 400
 
 for scenario in $scenarios; do
     case "$scenario" in
