@@ -1329,7 +1329,9 @@ fn run_shard(
                 checkpoint: Some(&units),
             };
             // Each shard's points share a budget of the job's whole
-            // --max-job-steps: a bound per process, not across them.
+            // --max-job-steps: a bound per shard, not across a job's shards
+            // (the parse-time check bounds the whole job when its cost is
+            // known in advance).
             let budget = StepBudget::new(plan.max_job_steps);
             sweep::run_points(plan, range, &context, stop, &|i, c| {
                 load.begin();
