@@ -9,6 +9,7 @@
 
 pub mod control;
 pub mod integrate;
+pub mod lanes;
 pub mod metric;
 pub mod model;
 pub mod simulate;

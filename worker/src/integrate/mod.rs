@@ -24,12 +24,14 @@
 //! [`Solver::replace_state`].
 
 mod dopri5;
+pub mod lanes;
 mod rk4;
 pub mod variational;
 
 pub use dopri5::Dopri5Options;
 pub use variational::{TangentSystem, Variational};
 
+use crate::lanes::Real;
 use crate::model::ModelError;
 use serde::{Deserialize, Serialize};
 
@@ -316,14 +318,52 @@ impl<const N: usize> Solver<N> {
         &mut self,
         system: &S,
         t_new: f64,
-        mut y_new: [f64; N],
+        y_new: [f64; N],
         f_new: Option<[f64; N]>,
         dopri: Option<&[[f64; N]; 5]>,
     ) -> Result<(), IntegrateError> {
-        let checked = system.divergence_checked();
-        check_finite(t_new, &y_new, checked)?;
-        let model_err = |source| IntegrateError::Model { t: t_new, source };
-        let projected = system.project(t_new, &mut y_new).map_err(model_err)?;
+        let (y_new, projected) = Self::settle(system, t_new, y_new)?;
+        let f = match f_new {
+            Some(f) if !projected => f,
+            _ => {
+                let mut f = [0.0; N];
+                let outcome = system.rhs(t_new, &y_new, &mut f);
+                self.stats.rhs_evaluations += 1;
+                outcome.map_err(|source| IntegrateError::Model { t: t_new, source })?;
+                f
+            }
+        };
+        self.commit(system, t_new, y_new, f, projected, dopri)
+    }
+
+    /// The first half of accepting a step: the new state checked for
+    /// divergence and projected (with whether the projection changed it).
+    /// Lanes call it per lane, evaluate the derivatives of every lane's
+    /// settled state at once, then [`Solver::commit`] per lane.
+    fn settle<S: OdeSystem<N>>(
+        system: &S,
+        t_new: f64,
+        mut y_new: [f64; N],
+    ) -> Result<([f64; N], bool), IntegrateError> {
+        check_finite(t_new, &y_new, system.divergence_checked())?;
+        let projected = system
+            .project(t_new, &mut y_new)
+            .map_err(|source| IntegrateError::Model { t: t_new, source })?;
+        Ok((y_new, projected))
+    }
+
+    /// The second half: the derivative there checked, the pair made
+    /// current, the interpolant recorded.
+    fn commit<S: OdeSystem<N>>(
+        &mut self,
+        system: &S,
+        t_new: f64,
+        y_new: [f64; N],
+        f_new: [f64; N],
+        projected: bool,
+        dopri: Option<&[[f64; N]; 5]>,
+    ) -> Result<(), IntegrateError> {
+        check_finite(t_new, &f_new, system.divergence_checked())?;
         if projected {
             self.stats.projections += 1;
         }
@@ -332,16 +372,7 @@ impl<const N: usize> Solver<N> {
         // current state as it was).
         let next = 1 - self.current;
         self.ys[next] = y_new;
-        match f_new {
-            Some(f) if !projected => self.fs[next] = f,
-            _ => {
-                system
-                    .rhs(t_new, &self.ys[next], &mut self.fs[next])
-                    .map_err(model_err)?;
-                self.stats.rhs_evaluations += 1;
-            }
-        }
-        check_finite(t_new, &self.fs[next], checked)?;
+        self.fs[next] = f_new;
         self.current = next;
         self.t_prev = self.t;
         self.t = t_new;
@@ -387,21 +418,22 @@ fn check_finite<const N: usize>(
 }
 
 /// `out = y + h * sum_j a_j k_j`, the stage combination every explicit
-/// Runge-Kutta method needs.
+/// Runge-Kutta method needs, for one trajectory or for lanes of them (the
+/// same operations either way, see [`crate::lanes`]).
 #[inline(always)]
-fn combine<const N: usize, const S: usize>(
-    y: &[f64; N],
-    h: f64,
+fn combine<L: Real, const N: usize, const S: usize>(
+    y: &[L; N],
+    h: L,
     coefficients: [f64; S],
-    stages: [&[f64; N]; S],
-) -> [f64; N] {
+    stages: [&[L; N]; S],
+) -> [L; N] {
     let mut out = *y;
     for i in 0..N {
-        let mut acc = 0.0;
+        let mut acc = L::splat(0.0);
         for s in 0..S {
-            acc += coefficients[s] * stages[s][i];
+            acc = acc + L::splat(coefficients[s]) * stages[s][i];
         }
-        out[i] += h * acc;
+        out[i] = out[i] + h * acc;
     }
     out
 }

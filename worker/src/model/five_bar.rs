@@ -18,8 +18,10 @@
 //! definite (a kinetic energy), so q'' = M^-1 (Q - h - Phi_q^T mu) and the
 //! multipliers come from the 3 x 3 Schur complement Phi_q M^-1 Phi_q^T, which
 //! is positive definite exactly while the loop is away from a locking
-//! position. Both factorisations are nalgebra Choleskys of fixed-size
-//! matrices; a failing Schur factorisation is how a lock is detected.
+//! position. Both factorisations are explicit LDL^T decompositions of
+//! 3 x 3 matrices, written once over a lane type in [`kernel`] so that a
+//! sweep's points in SIMD lanes get the bits one simulation gets; a
+//! failing Schur factorisation is how a lock is detected.
 //!
 //! The state carries, besides q and q', the work integrals that the energy
 //! balance needs (motor, applied torques, friction) and the total energy
@@ -33,9 +35,11 @@
 //! mass-weighted so the velocity correction changes the kinetic energy least.
 
 use super::{ModelError, finite, non_negative, positive};
+use crate::integrate::lanes::LaneSystem;
 use crate::integrate::variational::{set_vector, vector};
 use crate::integrate::{OdeSystem, TangentSystem};
-use nalgebra::{Cholesky, Matrix3, U3, Vector3};
+use crate::lanes::Lanes;
+use kernel::{Consts, Ldl3, SCHUR_FLOOR};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
@@ -406,7 +410,12 @@ pub struct FiveBar {
     /// 2 alpha and beta^2 of the Baumgarte term (0 when not in use).
     two_alpha: f64,
     beta_sq: f64,
+    /// The same constants as the lane-generic equations take them.
+    kernel: Consts<f64>,
 }
+
+/// Sines and cosines of one state's angles.
+type Trig = kernel::Trig<f64>;
 
 impl FiveBar {
     /// Checks the parameters and precomputes the constant mass terms.
@@ -458,8 +467,11 @@ impl FiveBar {
             }
             Stabilisation::None | Stabilisation::Projection => (0.0, 0.0),
         };
-        Ok(FiveBar {
-            params,
+        let kernel = Consts {
+            l1: p.l1,
+            l2: p.l2,
+            l3: p.l3,
+            m4: p.m4,
             omega: rpm_to_rad_per_s(p.omega_rpm),
             m11: p.m1 * p.l1 * p.l1 / 4.0 + p.j1 + (p.m2 + p.m3) * p.l1 * p.l1,
             m22: p.m2 * p.l2 * p.l2 / 4.0 + p.j2 + p.m3 * p.l2 * p.l2,
@@ -469,6 +481,30 @@ impl FiveBar {
             a23: (p.m3 / 2.0) * p.l2 * p.l3,
             two_alpha,
             beta_sq,
+            baumgarte: if matches!(p.stabilisation, Stabilisation::Baumgarte { .. }) {
+                1.0
+            } else {
+                0.0
+            },
+            torque2: p.torque2,
+            torque3: p.torque3,
+            slider_viscous: p.slider_viscous,
+            slider_coulomb: p.slider_coulomb,
+            coulomb_velocity: p.coulomb_velocity,
+            joint_viscous: p.joint_viscous,
+        };
+        Ok(FiveBar {
+            params,
+            omega: kernel.omega,
+            m11: kernel.m11,
+            m22: kernel.m22,
+            m33: kernel.m33,
+            a12: kernel.a12,
+            a13: kernel.a13,
+            a23: kernel.a23,
+            two_alpha,
+            beta_sq,
+            kernel,
         })
     }
 
@@ -500,15 +536,8 @@ impl FiveBar {
 
     /// The symmetric 3 x 3 angular block of the mass matrix M(q) (the slider
     /// entry M44 = m4 is decoupled).
-    fn angular_mass(&self, trig: &Trig) -> Matrix3<f64> {
-        let m12 = self.a12 * trig.c12;
-        let m13 = self.a13 * trig.c13;
-        let m23 = self.a23 * trig.c23;
-        Matrix3::new(
-            self.m11, m12, m13, //
-            m12, self.m22, m23, //
-            m13, m23, self.m33,
-        )
+    fn angular_mass(&self, trig: &Trig) -> [[f64; 3]; 3] {
+        self.kernel.angular_mass(trig)
     }
 
     /// The full 4 x 4 mass matrix M(q), row-major.
@@ -518,7 +547,7 @@ impl FiveBar {
         let mut m = [[0.0; 4]; 4];
         for i in 0..3 {
             for j in 0..3 {
-                m[i][j] = a[(i, j)];
+                m[i][j] = a[i][j];
             }
         }
         m[3][3] = self.params.m4;
@@ -537,9 +566,11 @@ impl FiveBar {
 
     fn kinetic_energy_trig(&self, trig: &Trig, y: &[f64]) -> f64 {
         let a = self.angular_mass(trig);
-        let w = Vector3::new(y[state::W1], y[state::W2], y[state::W3]);
+        let w = [y[state::W1], y[state::W2], y[state::W3]];
         let v4 = y[state::V4];
-        0.5 * (w.dot(&(a * w)) + self.params.m4 * v4 * v4)
+        let aw = |i: usize| a[i][0] * w[0] + a[i][1] * w[1] + a[i][2] * w[2];
+        let w_aw = w[0] * aw(0) + w[1] * aw(1) + w[2] * aw(2);
+        0.5 * (w_aw + self.params.m4 * v4 * v4)
     }
 
     /// Constraint residuals Phi(q, t): loop x (m), loop y (m), drive (rad).
@@ -586,52 +617,18 @@ impl FiveBar {
 
     /// Phi_q, the 3 x 4 constraint Jacobian.
     fn jacobian(&self, t: &Trig) -> [[f64; 4]; 3] {
-        let p = &self.params;
-        [
-            [p.l1 * t.c1, p.l2 * t.c2, p.l3 * t.c3, 0.0],
-            [-p.l1 * t.s1, -p.l2 * t.s2, -p.l3 * t.s3, -1.0],
-            [1.0, 0.0, 0.0, 0.0],
-        ]
+        self.kernel.jacobian(t)
     }
 
-    /// Generalised friction forces (joint and slider) for velocities q'.
-    fn friction_forces(&self, qd: &[f64; 4]) -> [f64; 4] {
-        let p = &self.params;
-        let c = p.joint_viscous;
-        // Joints O (ground-crank), B (1-2), C (2-3), D (3-slider); each
-        // resists the relative angular rate of the two bodies it joins.
-        let (w1, w2, w3) = (qd[0], qd[1], qd[2]);
-        let rel_b = w2 - w1;
-        let rel_c = w3 - w2;
-        let slider =
-            -p.slider_viscous * qd[3] - p.slider_coulomb * (qd[3] / p.coulomb_velocity).tanh();
-        [
-            -c * w1 + c * rel_b,
-            -c * rel_b + c * rel_c,
-            -c * rel_c - c * w3,
-            slider,
-        ]
-    }
-
-    /// M^-1 Phi_q^T (4 x 3, column c = M^-1 times row c of Phi_q) and the
-    /// Cholesky factor of the Schur complement Phi_q M^-1 Phi_q^T.
-    fn reduced(&self, mass: &Matrix3<f64>, g: &[[f64; 4]; 3]) -> Result<Reduced, ModelError> {
-        let chol = mass.cholesky().ok_or(ModelError::SingularConstraints)?;
-        let inv_m4 = 1.0 / self.params.m4;
-        let mut minv_gt = [[0.0; 4]; 3];
-        for c in 0..3 {
-            let v = chol.solve(&Vector3::new(g[c][0], g[c][1], g[c][2]));
-            minv_gt[c] = [v[0], v[1], v[2], g[c][3] * inv_m4];
+    /// M^-1 Phi_q^T (4 x 3, column c = M^-1 times row c of Phi_q), the
+    /// factor of M's angular block and the Schur complement
+    /// Phi_q M^-1 Phi_q^T.
+    fn reduced(&self, mass: &[[f64; 3]; 3], g: &[[f64; 4]; 3]) -> Result<Reduced, ModelError> {
+        let r = self.kernel.reduced(mass, g);
+        if r.ok == 0 {
+            return Err(ModelError::SingularConstraints);
         }
-        let mut schur = Matrix3::zeros();
-        for r in 0..3 {
-            for c in r..3 {
-                let v: f64 = (0..4).map(|j| g[r][j] * minv_gt[c][j]).sum();
-                schur[(r, c)] = v;
-                schur[(c, r)] = v;
-            }
-        }
-        Ok((chol, minv_gt, schur))
+        Ok((r.chol, r.minv_gt, r.schur))
     }
 
     /// Solves the Lagrange equations of the first kind at (t, y).
@@ -642,70 +639,23 @@ impl FiveBar {
     /// The dynamics at (t, y) with the factorisations that produced them,
     /// which the tangent dynamics reuse.
     fn solve(&self, t: f64, y: &[f64; state::LEN]) -> Result<Solved, ModelError> {
-        let p = &self.params;
-        let q = [y[0], y[1], y[2], y[3]];
-        let qd = [y[4], y[5], y[6], y[7]];
-        let trig = Trig::new(&q);
-        let mass = self.angular_mass(&trig);
-        let g = self.jacobian(&trig);
-        let (chol, minv_gt, schur) = self.reduced(&mass, &g)?;
-        let schur_chol = checked_cholesky(&schur)?;
-
-        let h = self.velocity_terms_trig(&trig, &qd);
-        let friction = self.friction_forces(&qd);
-        let force = [
-            friction[0] - h[0],
-            p.torque2 + friction[1] - h[1],
-            p.torque3 + friction[2] - h[2],
-            friction[3] - h[3],
-        ];
-        let u_ang = chol.solve(&Vector3::new(force[0], force[1], force[2]));
-        let u = [u_ang[0], u_ang[1], u_ang[2], force[3] / p.m4];
-
-        let (w1s, w2s, w3s) = (qd[0] * qd[0], qd[1] * qd[1], qd[2] * qd[2]);
-        let mut rhs = Vector3::new(
-            p.l1 * trig.s1 * w1s + p.l2 * trig.s2 * w2s + p.l3 * trig.s3 * w3s,
-            p.l1 * trig.c1 * w1s + p.l2 * trig.c2 * w2s + p.l3 * trig.c3 * w3s,
-            0.0,
-        );
-        if self.two_alpha != 0.0 || self.beta_sq != 0.0 {
-            let phi = [
-                p.l1 * trig.s1 + p.l2 * trig.s2 + p.l3 * trig.s3,
-                p.l1 * trig.c1 + p.l2 * trig.c2 + p.l3 * trig.c3 - q[3],
-                q[0] - self.omega * t,
-            ];
-            for i in 0..3 {
-                let mut rate: f64 = (0..4).map(|j| g[i][j] * qd[j]).sum();
-                if i == 2 {
-                    rate -= self.omega;
-                }
-                rhs[i] -= self.two_alpha * rate + self.beta_sq * phi[i];
-            }
+        let (solved, ok) = self.kernel.solve(t, y);
+        if ok == 0 {
+            return Err(ModelError::SingularConstraints);
         }
-        // S mu = Phi_q u - (gamma - stabilisation)
-        let mut b = Vector3::zeros();
-        for i in 0..3 {
-            b[i] = (0..4).map(|j| g[i][j] * u[j]).sum::<f64>() - rhs[i];
-        }
-        let mu = schur_chol.solve(&b);
-        let mut qdd = [0.0; 4];
-        for j in 0..4 {
-            qdd[j] = u[j] - (0..3).map(|c| minv_gt[c][j] * mu[c]).sum::<f64>();
-        }
-        let motor_torque = -mu[2];
         Ok(Solved {
             dynamics: Dynamics {
-                qdd,
-                mu: [mu[0], mu[1], mu[2]],
-                motor_torque,
-                torque_power: p.torque2 * qd[1] + p.torque3 * qd[2],
-                friction_power: (0..4).map(|j| friction[j] * qd[j]).sum(),
+                qdd: solved.qdd,
+                mu: solved.mu,
+                motor_torque: -solved.mu[2],
+                torque_power: solved.torque_power,
+                friction_power: solved.friction_power,
             },
-            trig,
-            g,
-            chol,
-            minv_gt,
-            schur_chol,
+            trig: solved.trig,
+            g: solved.g,
+            chol: solved.chol,
+            minv_gt: solved.minv_gt,
+            schur_chol: solved.schur_chol,
         })
     }
 
@@ -808,13 +758,13 @@ impl FiveBar {
                 r2[i] -= self.two_alpha * d_rate + self.beta_sq * d_phi;
             }
         }
-        let u_ang = solved.chol.solve(&Vector3::new(r1[0], r1[1], r1[2]));
+        let u_ang = solved.chol.solve([r1[0], r1[1], r1[2]]);
         let u = [u_ang[0], u_ang[1], u_ang[2], r1[3] / p.m4];
-        let mut b = Vector3::zeros();
+        let mut b = [0.0; 3];
         for i in 0..3 {
             b[i] = dot(&g[i], &u) - r2[i];
         }
-        let dmu = solved.schur_chol.solve(&b);
+        let dmu = solved.schur_chol.solve(b);
         let mut out = [0.0; 4];
         for j in 0..4 {
             out[j] = u[j] - (0..3).map(|c| solved.minv_gt[c][j] * dmu[c]).sum::<f64>();
@@ -858,7 +808,7 @@ impl FiveBar {
         trig: &Trig,
         g: &[[f64; 4]; 3],
         minv_gt: &[[f64; 4]; 3],
-        schur_chol: &Cholesky<f64, U3>,
+        schur_chol: &Ldl3<f64>,
         y: &[f64; state::LEN],
         tangent: &mut [f64],
     ) {
@@ -878,12 +828,12 @@ impl FiveBar {
             0.0,
         ];
         let dot = |row: &[f64; 4], v: &[f64]| -> f64 { (0..4).map(|j| row[j] * v[j]).sum() };
-        let residual = Vector3::new(
+        let residual = [
             dot(&g[0], dv) + dot(&dg0, &qd),
             dot(&g[1], dv) + dot(&dg1, &qd),
             dot(&g[2], dv),
-        );
-        let lambda = schur_chol.solve(&residual);
+        ];
+        let lambda = schur_chol.solve(residual);
         for j in 0..4 {
             dv[j] -= (0..3).map(|c| minv_gt[c][j] * lambda[c]).sum::<f64>();
         }
@@ -917,13 +867,7 @@ impl FiveBar {
     }
 
     fn velocity_terms_trig(&self, t: &Trig, qd: &[f64; 4]) -> [f64; 4] {
-        let (w1s, w2s, w3s) = (qd[0] * qd[0], qd[1] * qd[1], qd[2] * qd[2]);
-        [
-            self.a12 * t.s12 * w2s + self.a13 * t.s13 * w3s,
-            -self.a12 * t.s12 * w1s + self.a23 * t.s23 * w3s,
-            -self.a13 * t.s13 * w1s - self.a23 * t.s23 * w2s,
-            0.0,
-        ]
+        self.kernel.velocity_terms(t, qd)
     }
 
     /// Observable names of the v1 contract.
@@ -990,7 +934,7 @@ impl FiveBar {
             let trig = Trig::new(&q);
             let (_, minv_gt, schur) =
                 self.reduced(&self.angular_mass(&trig), &self.jacobian(&trig))?;
-            let lambda = checked_cholesky(&schur)?.solve(&Vector3::new(phi[0], phi[1], phi[2]));
+            let lambda = checked_cholesky(&schur)?.solve([phi[0], phi[1], phi[2]]);
             for j in 0..4 {
                 y[j] -= (0..3).map(|c| minv_gt[c][j] * lambda[c]).sum::<f64>();
             }
@@ -1007,7 +951,7 @@ impl FiveBar {
         let g = self.jacobian(&trig);
         let (_, minv_gt, schur) = self.reduced(&self.angular_mass(&trig), &g)?;
         let rate = self.constraint_rates(&y[..]);
-        let lambda = checked_cholesky(&schur)?.solve(&Vector3::new(rate[0], rate[1], rate[2]));
+        let lambda = checked_cholesky(&schur)?.solve([rate[0], rate[1], rate[2]]);
         for j in 0..4 {
             y[4 + j] -= (0..3).map(|c| minv_gt[c][j] * lambda[c]).sum::<f64>();
         }
@@ -1015,9 +959,9 @@ impl FiveBar {
     }
 }
 
-/// The Cholesky factor of M's angular block, M^-1 Phi_q^T, and the Schur
-/// complement Phi_q M^-1 Phi_q^T.
-type Reduced = (Cholesky<f64, U3>, [[f64; 4]; 3], Matrix3<f64>);
+/// The factor of M's angular block, M^-1 Phi_q^T, and the Schur
+/// complement Phi_q M^-1 Phi_q^T (lower triangle).
+type Reduced = (Ldl3<f64>, [[f64; 4]; 3], [[f64; 3]; 3]);
 
 /// One solve of the equations of motion and the factorisations behind it.
 #[derive(Debug, Clone)]
@@ -1025,43 +969,19 @@ struct Solved {
     dynamics: Dynamics,
     trig: Trig,
     g: [[f64; 4]; 3],
-    chol: Cholesky<f64, U3>,
+    chol: Ldl3<f64>,
     minv_gt: [[f64; 4]; 3],
-    schur_chol: Cholesky<f64, U3>,
+    schur_chol: Ldl3<f64>,
 }
 
-/// Cholesky of the Schur complement, refusing a numerically singular one:
-/// a pivot below 1e-12 of the largest diagonal entry means the constraint
+/// The factored Schur complement, refusing a numerically singular one: a
+/// pivot below 1e-12 of the largest diagonal entry means the constraint
 /// Jacobian has (nearly) lost rank, i.e. a locking position.
-fn checked_cholesky(schur: &Matrix3<f64>) -> Result<Cholesky<f64, U3>, ModelError> {
-    let scale = schur[(0, 0)].max(schur[(1, 1)]).max(schur[(2, 2)]);
-    let chol = schur.cholesky().ok_or(ModelError::SingularConstraints)?;
-    let l = chol.l_dirty();
-    for i in 0..3 {
-        if !(l[(i, i)] * l[(i, i)] > 1e-12 * scale) {
-            return Err(ModelError::SingularConstraints);
-        }
+fn checked_cholesky(schur: &[[f64; 3]; 3]) -> Result<Ldl3<f64>, ModelError> {
+    match Ldl3::factor(schur, SCHUR_FLOOR) {
+        (factor, 1) => Ok(factor),
+        _ => Err(ModelError::SingularConstraints),
     }
-    Ok(chol)
-}
-
-/// Sines and cosines of the three angles and of their differences,
-/// computed once per evaluation (three sin_cos, the differences by the
-/// addition formulas).
-#[derive(Debug, Clone, Copy)]
-struct Trig {
-    s1: f64,
-    c1: f64,
-    s2: f64,
-    c2: f64,
-    s3: f64,
-    c3: f64,
-    s12: f64,
-    c12: f64,
-    s13: f64,
-    c13: f64,
-    s23: f64,
-    c23: f64,
 }
 
 impl Trig {
@@ -1069,27 +989,6 @@ impl Trig {
     #[inline]
     fn of(y: &[f64]) -> Self {
         Self::new(&[y[0], y[1], y[2], y[3]])
-    }
-
-    #[inline]
-    fn new(q: &[f64; 4]) -> Self {
-        let (s1, c1) = q[0].sin_cos();
-        let (s2, c2) = q[1].sin_cos();
-        let (s3, c3) = q[2].sin_cos();
-        Trig {
-            s1,
-            c1,
-            s2,
-            c2,
-            s3,
-            c3,
-            s12: s1 * c2 - c1 * s2,
-            c12: c1 * c2 + s1 * s2,
-            s13: s1 * c3 - c1 * s3,
-            c13: c1 * c3 + s1 * s3,
-            s23: s2 * c3 - c2 * s3,
-            c23: c2 * c3 + s2 * s3,
-        }
     }
 }
 
@@ -1101,9 +1000,10 @@ impl OdeSystem<{ state::LEN }> for FiveBar {
         y: &[f64; state::LEN],
         dydt: &mut [f64; state::LEN],
     ) -> Result<(), ModelError> {
-        let d = self.dynamics(t, y)?;
-        Self::fill_rhs(y, &d, dydt);
-        Ok(())
+        match self.kernel.rhs(t, y, dydt) {
+            0 => Err(ModelError::SingularConstraints),
+            _ => Ok(()),
+        }
     }
 
     fn project(&self, t: f64, y: &mut [f64; state::LEN]) -> Result<bool, ModelError> {
@@ -1189,12 +1089,12 @@ impl TangentSystem<{ state::LEN }> for FiveBar {
             let mut tangent = [0.0; TANGENT_DIMENSION];
             vector(tangents, k, which, &mut tangent);
             let dq = &mut tangent[..4];
-            let residual = Vector3::new(
+            let residual = [
                 (0..4).map(|j| g[0][j] * dq[j]).sum(),
                 (0..4).map(|j| g[1][j] * dq[j]).sum(),
                 (0..4).map(|j| g[2][j] * dq[j]).sum(),
-            );
-            let lambda = schur_chol.solve(&residual);
+            ];
+            let lambda = schur_chol.solve(residual);
             for j in 0..4 {
                 dq[j] -= (0..3).map(|c| minv_gt[c][j] * lambda[c]).sum::<f64>();
             }
@@ -1272,5 +1172,64 @@ impl FiveBar {
     }
 }
 
+/// Up to `W` mechanisms, one per SIMD lane, integrated together by
+/// [`crate::integrate::lanes`]: the lanes' right-hand side is the
+/// equations of [`kernel`] over [`Lanes`], everything else each lane's own
+/// [`FiveBar`].
+#[derive(Debug, Clone)]
+pub struct FiveBarLanes<const W: usize> {
+    consts: Option<Consts<Lanes<W>>>,
+    members: [Option<FiveBar>; W],
+}
+
+impl<const W: usize> Default for FiveBarLanes<W> {
+    fn default() -> Self {
+        FiveBarLanes {
+            consts: None,
+            members: std::array::from_fn(|_| None),
+        }
+    }
+}
+
+impl<const W: usize> FiveBarLanes<W> {
+    /// Puts `mechanism` into lane `lane` (0 <= lane < W).
+    pub fn set(&mut self, lane: usize, mechanism: FiveBar) {
+        match &mut self.consts {
+            Some(consts) => consts.set_lane(lane, &mechanism.kernel),
+            // The first mechanism fills every lane, so that empty lanes
+            // compute with a valid mechanism's numbers.
+            None => self.consts = Some(Consts::splat(&mechanism.kernel)),
+        }
+        self.members[lane] = Some(mechanism);
+    }
+
+    /// Empties lane `lane` (its numbers stay, and are ignored).
+    pub fn clear(&mut self, lane: usize) {
+        self.members[lane] = None;
+    }
+}
+
+impl<const W: usize> LaneSystem<{ state::LEN }, W> for FiveBarLanes<W> {
+    type Scalar = FiveBar;
+
+    #[inline]
+    fn rhs_lanes(
+        &self,
+        t: Lanes<W>,
+        y: &[Lanes<W>; state::LEN],
+        dydt: &mut [Lanes<W>; state::LEN],
+    ) -> u32 {
+        match &self.consts {
+            Some(consts) => consts.rhs(t, y, dydt),
+            None => 0,
+        }
+    }
+
+    fn member(&self, lane: usize) -> Option<&FiveBar> {
+        self.members.get(lane)?.as_ref()
+    }
+}
+
+pub(crate) mod kernel;
 #[cfg(test)]
 mod tests;

@@ -1,0 +1,256 @@
+//! Fixed-step RK4 for several independent trajectories in SIMD lanes.
+//!
+//! Each lane is an ordinary scalar [`Solver`] (its own system, state, step
+//! size, step count and dense output); a lane step gathers the lanes'
+//! states, evaluates the right-hand side of all of them at once through a
+//! [`LaneSystem`], and hands each lane its new state back through the same
+//! `settle` / `commit` halves of `accept` that the scalar step uses. Both
+//! paths share the stage arithmetic ([`super::rk4::advance`] over
+//! [`Real`]) and the model's equations are written once over [`Real`] too,
+//! so a lane's trajectory is bit for bit the one the scalar solver computes
+//! alone. Whatever is not the common case (a lane whose solve failed,
+//! a projection) is done by that lane's scalar system, with the same bits,
+//! and a lane whose stages failed replays its step on the scalar path, so
+//! errors are the scalar path's errors too.
+
+use super::{IntegrateError, Method, OdeSystem, Solver, rk4};
+use crate::lanes::{Lanes, Real};
+
+/// W copies of a system with different parameters, evaluated together.
+pub trait LaneSystem<const N: usize, const W: usize> {
+    /// One lane's system, which does everything but the lane-parallel
+    /// right-hand side.
+    type Scalar: OdeSystem<N>;
+
+    /// f(t, y) lane by lane; bit i of the answer is set where lane i's
+    /// evaluation succeeded (a cleared bit's numbers are meaningless).
+    fn rhs_lanes(&self, t: Lanes<W>, y: &[Lanes<W>; N], dydt: &mut [Lanes<W>; N]) -> u32;
+
+    /// Lane `lane`'s system, if the lane is occupied.
+    fn member(&self, lane: usize) -> Option<&Self::Scalar>;
+}
+
+/// Lane `lane` of every component.
+#[inline(always)]
+fn lane_of<const N: usize, const W: usize>(values: &[Lanes<W>; N], lane: usize) -> [f64; N] {
+    std::array::from_fn(|i| values[i].0[lane])
+}
+
+#[inline(always)]
+fn set_lane<const N: usize, const W: usize>(values: &mut [Lanes<W>; N], lane: usize, v: &[f64; N]) {
+    for (component, x) in values.iter_mut().zip(v) {
+        component.0[lane] = *x;
+    }
+}
+
+/// Takes one RK4 step in every lane whose solver is `Some` (each solver
+/// must have been started with [`Method::Rk4`] on that lane's
+/// [`LaneSystem::member`]). The answer is each lane's outcome, exactly the
+/// one [`Solver::step`] would have given; empty lanes answer `Ok`.
+pub fn step_rk4<const N: usize, const W: usize, S: LaneSystem<N, W>>(
+    system: &S,
+    solvers: &mut [Option<Solver<N>>; W],
+) -> [Result<(), IntegrateError>; W] {
+    let mut outcome: [Result<(), IntegrateError>; W] = std::array::from_fn(|_| Ok(()));
+    let occupied = |lane: usize, solvers: &[Option<Solver<N>>; W]| {
+        solvers[lane].is_some() && system.member(lane).is_some()
+    };
+    let Some(first) = (0..W).find(|&lane| occupied(lane, solvers)) else {
+        return outcome;
+    };
+    let zero = Lanes::splat(0.0);
+    let (mut t, mut h) = ([0.0; W], [0.0; W]);
+    let (mut y, mut k1) = ([zero; N], [zero; N]);
+    for lane in 0..W {
+        // Empty lanes compute on a copy of the first lane's numbers, so
+        // that no lane meets arithmetic the others do not.
+        let source = if occupied(lane, solvers) { lane } else { first };
+        let Some(solver) = &solvers[source] else {
+            continue;
+        };
+        let step = match solver.method {
+            Method::Rk4 { step } => step,
+            Method::Dopri5(_) => f64::NAN,
+        };
+        t[lane] = solver.t;
+        h[lane] = step;
+        set_lane(&mut y, lane, solver.y());
+        set_lane(&mut k1, lane, solver.derivative());
+    }
+    let mut stages_ok = Lanes::<W>::all_mask();
+    let Ok(y_new) = rk4::advance(
+        |t, y, f| {
+            stages_ok &= system.rhs_lanes(t, y, f);
+            Ok::<(), std::convert::Infallible>(())
+        },
+        Lanes(t),
+        &y,
+        &k1,
+        Lanes(h),
+    );
+    // Settle each lane's new state (divergence check, projection) on its
+    // own; lanes whose stages failed replay the step alone.
+    let mut settled: [Option<(f64, [f64; N], bool)>; W] = [None; W];
+    for lane in 0..W {
+        let (Some(solver), Some(member)) = (&mut solvers[lane], system.member(lane)) else {
+            continue;
+        };
+        if !h[lane].is_finite() || stages_ok >> lane & 1 == 0 {
+            outcome[lane] = solver.step(member);
+            continue;
+        }
+        solver.stats.rhs_evaluations += 3;
+        let t_new = rk4::end_time(solver, h[lane]);
+        match Solver::settle(member, t_new, lane_of(&y_new, lane)) {
+            Ok((y, projected)) => settled[lane] = Some((t_new, y, projected)),
+            Err(e) => outcome[lane] = Err(e),
+        }
+    }
+    let Some(first) = settled.iter().position(Option::is_some) else {
+        return outcome;
+    };
+    // The derivatives at every settled state at once: the next step's
+    // first stages.
+    let (mut t_end, mut y_end) = ([0.0; W], [zero; N]);
+    for lane in 0..W {
+        let Some((t_new, y, _)) = &settled[lane].or(settled[first]) else {
+            continue;
+        };
+        t_end[lane] = *t_new;
+        set_lane(&mut y_end, lane, y);
+    }
+    let mut f_end = [zero; N];
+    let end_ok = system.rhs_lanes(Lanes(t_end), &y_end, &mut f_end);
+    for lane in 0..W {
+        let (Some(solver), Some(member), Some((t_new, y, projected))) =
+            (&mut solvers[lane], system.member(lane), settled[lane])
+        else {
+            continue;
+        };
+        solver.stats.rhs_evaluations += 1;
+        let f = if end_ok >> lane & 1 != 0 {
+            lane_of(&f_end, lane)
+        } else {
+            let mut f = [0.0; N];
+            if let Err(source) = member.rhs(t_new, &y, &mut f) {
+                outcome[lane] = Err(IntegrateError::Model { t: t_new, source });
+                continue;
+            }
+            f
+        };
+        outcome[lane] = solver.commit(member, t_new, y, f, projected, None);
+    }
+    outcome
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::FiveBar;
+    use crate::model::five_bar::{FiveBarConfig, FiveBarLanes, Stabilisation};
+    use proptest::prelude::*;
+
+    const W: usize = 4;
+
+    /// A mechanism of the paper's family (l2 = 0.48 - l3) with friction
+    /// and drift control drawn at random.
+    fn mechanism(l3: f64, rpm: f64, friction: (f64, f64, f64), control: u8, h: f64) -> FiveBar {
+        let stabilisation = match control % 3 {
+            0 => Stabilisation::paper(h),
+            1 => Stabilisation::None,
+            _ => Stabilisation::Projection,
+        };
+        let config = FiveBarConfig {
+            l3: Some(l3),
+            total_length: Some(0.48),
+            omega_rpm: Some(rpm),
+            slider_viscous: Some(friction.0),
+            slider_coulomb: Some(friction.1),
+            joint_viscous: Some(friction.2),
+            ..FiveBarConfig::default()
+        };
+        let params = config.resolve(stabilisation).expect("a valid five-bar");
+        FiveBar::new(params).expect("a valid five-bar")
+    }
+
+    fn bits<const N: usize>(v: &[f64; N]) -> [u64; N] {
+        v.map(f64::to_bits)
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+
+        /// Every lane's state, derivative and counters after each lane
+        /// step are those of the scalar solver stepping that mechanism
+        /// alone, for lanes that started at different step counts (as a
+        /// refilled lane does) with their own step sizes.
+        #[test]
+        fn five_bar_lanes_equal_the_scalar_path_bit_for_bit(
+            l3 in proptest::array::uniform4(0.1f64..0.165),
+            rpm in proptest::array::uniform4(60.0f64..900.0),
+            h in proptest::array::uniform4(2e-6f64..2e-4),
+            control in proptest::array::uniform4(0u8..3),
+            viscous in proptest::array::uniform4(0.0f64..2.0),
+            coulomb in proptest::array::uniform4(prop_oneof![Just(0.0), 0.0f64..0.5]),
+            joint in proptest::array::uniform4(0.0f64..1e-3),
+            head_start in proptest::array::uniform4(0usize..5),
+        ) {
+            let mut lanes = FiveBarLanes::<W>::default();
+            let mut laned: [Option<Solver<12>>; W] = std::array::from_fn(|_| None);
+            let mut alone = Vec::new();
+            for lane in 0..W {
+                let m = mechanism(
+                    l3[lane], rpm[lane], (viscous[lane], coulomb[lane], joint[lane]),
+                    control[lane], h[lane],
+                );
+                let method = Method::Rk4 { step: h[lane] };
+                let mut solver = Solver::new(&m, method, 0.0, m.initial_state())
+                    .expect("starts");
+                for _ in 0..head_start[lane] {
+                    solver.step(&m).expect("steps");
+                }
+                alone.push((m.clone(), solver.clone()));
+                laned[lane] = Some(solver);
+                lanes.set(lane, m);
+            }
+            for _ in 0..150 {
+                let outcome = step_rk4(&lanes, &mut laned);
+                for lane in 0..W {
+                    let (m, scalar) = &mut alone[lane];
+                    prop_assert_eq!(&outcome[lane], &scalar.step(m));
+                    let solver = laned[lane].as_ref().expect("occupied");
+                    prop_assert_eq!(bits(solver.y()), bits(scalar.y()));
+                    prop_assert_eq!(bits(solver.derivative()), bits(scalar.derivative()));
+                    prop_assert_eq!(solver.stats(), scalar.stats());
+                    prop_assert_eq!(solver.t().to_bits(), scalar.t().to_bits());
+                    let mid = 0.5 * (solver.t() + solver.t_prev());
+                    prop_assert_eq!(bits(&solver.interpolate(mid)), bits(&scalar.interpolate(mid)));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn empty_lanes_are_left_alone_and_answer_ok() {
+        let m = mechanism(0.16, 300.0, (0.0, 0.0, 0.0), 0, 1e-5);
+        let mut lanes = FiveBarLanes::<W>::default();
+        lanes.set(2, m.clone());
+        let method = Method::Rk4 { step: 1e-5 };
+        let mut laned: [Option<Solver<12>>; W] = std::array::from_fn(|_| None);
+        laned[2] = Some(Solver::new(&m, method, 0.0, m.initial_state()).expect("starts"));
+        let mut scalar = Solver::new(&m, method, 0.0, m.initial_state()).expect("starts");
+        for _ in 0..10 {
+            let outcome = step_rk4(&lanes, &mut laned);
+            assert!(outcome.iter().all(Result::is_ok));
+            scalar.step(&m).expect("steps");
+        }
+        assert!(laned[0].is_none() && laned[1].is_none() && laned[3].is_none());
+        let solver = laned[2].as_ref().expect("occupied");
+        assert_eq!(bits(solver.y()), bits(scalar.y()));
+        lanes.clear(2);
+        let before = solver.clone();
+        let outcome = step_rk4(&lanes, &mut laned);
+        assert!(outcome.iter().all(Result::is_ok));
+        assert_eq!(bits(laned[2].as_ref().expect("kept").y()), bits(before.y()));
+    }
+}
