@@ -22,6 +22,7 @@
 //! trajectory, its samples and its diagnostics other than the evaluation
 //! count are bit-for-bit those of the run without tangents.
 
+pub mod lanes;
 mod sampling;
 
 pub use sampling::{SampleGrid, Sampling, TimeWindow, map_grid};
@@ -253,14 +254,7 @@ pub fn simulate_within(
     progress: &dyn Progress,
 ) -> Result<Simulation, SimulateError> {
     let started = Instant::now();
-    for name in &spec.observables {
-        if !spec.model.observables().contains(&name.as_str()) {
-            return Err(SimulateError::UnknownObservable {
-                name: name.clone(),
-                known: spec.model.observables().join(", "),
-            });
-        }
-    }
+    check_observables(spec)?;
     let mut columns: Vec<Vec<f64>> = vec![Vec::new(); spec.observables.len()];
     let (diagnostics, lyapunov) = match &spec.model {
         Model::Logistic(map) => run_map(
@@ -323,6 +317,30 @@ pub fn simulate_within(
             run_five_bar(mechanism, spec, &mut columns, cancel, budget, progress)?
         }
     };
+    finish(spec, columns, diagnostics, lyapunov, started)
+}
+
+/// Refuses observables the model does not have.
+fn check_observables(spec: &SimulationSpec) -> Result<(), SimulateError> {
+    for name in &spec.observables {
+        if !spec.model.observables().contains(&name.as_str()) {
+            return Err(SimulateError::UnknownObservable {
+                name: name.clone(),
+                known: spec.model.observables().join(", "),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The simulation from its sampled columns, refusing a non-finite sample.
+fn finish(
+    spec: &SimulationSpec,
+    columns: Vec<Vec<f64>>,
+    diagnostics: Diagnostics,
+    lyapunov: Option<LyapunovEstimate>,
+    started: Instant,
+) -> Result<Simulation, SimulateError> {
     let series: Vec<Series> = spec
         .observables
         .iter()
@@ -529,19 +547,52 @@ fn run_five_bar(
 ) -> Result<(Diagnostics, Option<LyapunovEstimate>), SimulateError> {
     let grid = SampleGrid::new(&spec.window, &spec.sampling, Some(mechanism.crank_period()))?;
     let y0 = mechanism.initial_state();
-    let t0_energy = mechanism.kinetic_energy(&y0);
-    let mut drift = ConstraintDrift {
-        max_position_residual_m: 0.0,
-        max_velocity_residual_m_per_s: 0.0,
-        max_drive_residual_rad: 0.0,
-    };
-    let mut max_residual: f64 = 0.0;
-    let needs_dynamics = spec
-        .observables
-        .iter()
-        .any(|n| FiveBar::observable_needs_dynamics(n));
-    let mut monitor = |t: f64, y: &[f64; state::LEN]| {
-        let (phi, rate, kinetic) = mechanism.checks(t, y);
+    let mut monitor = FiveBarMonitor::new(mechanism, &y0);
+    let mut sampler = FiveBarSampler::new(mechanism, spec, columns);
+    let args = (
+        spec,
+        y0,
+        &grid,
+        cancel,
+        budget,
+        progress,
+        |t: f64, y: &[f64; state::LEN]| monitor.record(t, y),
+        |t: f64, y: &[f64; state::LEN]| sampler.sample(t, y),
+    );
+    let run = by_exponent_count!(spec, mechanism, args, 12, [1 => 20, 2 => 28])?;
+    Ok((monitor.diagnostics(run.stats, run.t, &run.y), run.lyapunov))
+}
+
+/// The five-bar's checks on every accepted step: constraint drift and the
+/// energy balance, from one evaluation of the sines and cosines.
+#[derive(Debug, Clone)]
+struct FiveBarMonitor<'a> {
+    mechanism: &'a FiveBar,
+    t0_energy: f64,
+    drift: ConstraintDrift,
+    max_residual: f64,
+}
+
+impl<'a> FiveBarMonitor<'a> {
+    /// Starts at the initial state (which it checks).
+    fn new(mechanism: &'a FiveBar, y0: &[f64; state::LEN]) -> Self {
+        let mut monitor = FiveBarMonitor {
+            mechanism,
+            t0_energy: mechanism.kinetic_energy(y0),
+            drift: ConstraintDrift {
+                max_position_residual_m: 0.0,
+                max_velocity_residual_m_per_s: 0.0,
+                max_drive_residual_rad: 0.0,
+            },
+            max_residual: 0.0,
+        };
+        monitor.record(0.0, y0);
+        monitor
+    }
+
+    fn record(&mut self, t: f64, y: &[f64; state::LEN]) {
+        let (phi, rate, kinetic) = self.mechanism.checks(t, y);
+        let drift = &mut self.drift;
         drift.max_position_residual_m = drift
             .max_position_residual_m
             .max(phi[0].abs())
@@ -552,61 +603,73 @@ fn run_five_bar(
             .max(rate[1].abs());
         drift.max_drive_residual_rad = drift.max_drive_residual_rad.max(phi[2].abs());
         let work = y[state::W_MOTOR] + y[state::W_TORQUES] + y[state::W_FRICTION];
-        let residual = kinetic - t0_energy - work;
-        max_residual = max_residual.max(residual.abs());
-    };
-    monitor(0.0, &y0);
-    let mut sample = |t: f64, y: &[f64; state::LEN]| -> Result<(), ModelError> {
-        let dynamics = if needs_dynamics {
-            Some(mechanism.dynamics(t, y)?)
+        let residual = kinetic - self.t0_energy - work;
+        self.max_residual = self.max_residual.max(residual.abs());
+    }
+
+    /// The run's diagnostics, from its end.
+    fn diagnostics(&self, stats: StepStats, t_end: f64, y_end: &[f64; state::LEN]) -> Diagnostics {
+        let exchanged = y_end[state::E_EXCHANGED];
+        let energy = EnergyBalance {
+            initial_kinetic_j: self.t0_energy,
+            final_kinetic_j: self.mechanism.kinetic_energy(y_end),
+            work_motor_j: y_end[state::W_MOTOR],
+            work_torques_j: y_end[state::W_TORQUES],
+            work_friction_j: y_end[state::W_FRICTION],
+            exchanged_j: exchanged,
+            max_residual_j: self.max_residual,
+            relative_residual: if exchanged > 0.0 {
+                self.max_residual / exchanged
+            } else {
+                0.0
+            },
+        };
+        Diagnostics {
+            stats,
+            simulated: t_end,
+            constraints: Some(self.drift),
+            energy: Some(energy),
+        }
+    }
+}
+
+/// Pushes the five-bar's observables at each sample onto their columns.
+#[derive(Debug)]
+struct FiveBarSampler<'a> {
+    mechanism: &'a FiveBar,
+    observables: &'a [String],
+    needs_dynamics: bool,
+    columns: &'a mut [Vec<f64>],
+}
+
+impl<'a> FiveBarSampler<'a> {
+    fn new(mechanism: &'a FiveBar, spec: &'a SimulationSpec, columns: &'a mut [Vec<f64>]) -> Self {
+        FiveBarSampler {
+            mechanism,
+            observables: &spec.observables,
+            needs_dynamics: spec
+                .observables
+                .iter()
+                .any(|n| FiveBar::observable_needs_dynamics(n)),
+            columns,
+        }
+    }
+
+    fn sample(&mut self, t: f64, y: &[f64; state::LEN]) -> Result<(), ModelError> {
+        let dynamics = if self.needs_dynamics {
+            Some(self.mechanism.dynamics(t, y)?)
         } else {
             None
         };
-        for (col, name) in columns.iter_mut().zip(&spec.observables) {
+        for (col, name) in self.columns.iter_mut().zip(self.observables) {
             col.push(
-                mechanism
+                self.mechanism
                     .observable(name, t, y, dynamics.as_ref())
                     .unwrap_or(f64::NAN),
             );
         }
         Ok(())
-    };
-    let args = (
-        spec,
-        y0,
-        &grid,
-        cancel,
-        budget,
-        progress,
-        &mut monitor,
-        &mut sample,
-    );
-    let run = by_exponent_count!(spec, mechanism, args, 12, [1 => 20, 2 => 28])?;
-    let (stats, t_end, y_end) = (run.stats, run.t, run.y);
-    let exchanged = y_end[state::E_EXCHANGED];
-    let energy = EnergyBalance {
-        initial_kinetic_j: t0_energy,
-        final_kinetic_j: mechanism.kinetic_energy(&y_end),
-        work_motor_j: y_end[state::W_MOTOR],
-        work_torques_j: y_end[state::W_TORQUES],
-        work_friction_j: y_end[state::W_FRICTION],
-        exchanged_j: exchanged,
-        max_residual_j: max_residual,
-        relative_residual: if exchanged > 0.0 {
-            max_residual / exchanged
-        } else {
-            0.0
-        },
-    };
-    Ok((
-        Diagnostics {
-            stats,
-            simulated: t_end,
-            constraints: Some(drift),
-            energy: Some(energy),
-        },
-        run.lyapunov,
-    ))
+    }
 }
 
 /// Where a driven integration ended.
@@ -719,27 +782,88 @@ pub fn drive_steps<const N: usize, S: OdeSystem<N>>(
     mut on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
 ) -> Result<DriveEnd<N>, SimulateError> {
     let mut solver = Solver::new(system, method, 0.0, y0)?;
-    // Adaptive steps may overshoot t_end; the grid never extends past it.
-    let t_last = t_end.max(grid.last_time().unwrap_or(0.0));
-    let mut j = 0;
-    let sample_err =
-        |t| move |source| SimulateError::Integrate(IntegrateError::Model { t, source });
-    // Samples at the start time (no transient) need no step.
-    while j < grid.count && grid.time(j) <= 0.0 {
-        on_sample(0.0, solver.y()).map_err(sample_err(0.0))?;
-        j += 1;
-    }
-    let mut steps: u64 = 0;
-    while j < grid.count || solver.t() < t_last * (1.0 - 1e-12) {
+    let mut driving = Driving::begin(&solver, t_end, grid, &mut on_sample)?;
+    while driving.wants_step(&solver, grid) {
         solver.step(system)?;
-        steps += 1;
+        driving.after_step(
+            system,
+            &mut solver,
+            grid,
+            cancel,
+            charge,
+            progress,
+            &mut on_step,
+            &mut on_sample,
+        )?;
+    }
+    Ok(driving.end(&solver, charge, progress))
+}
+
+/// Where the driver of one flow stands between two steps: the next sample
+/// of the grid and the steps taken. [`drive_steps`] runs it step after
+/// step; the lanes of [`lanes`] run many side by side, stepping them
+/// together, through the same three calls.
+#[derive(Debug, Clone, Copy)]
+struct Driving {
+    t_last: f64,
+    j: usize,
+    steps: u64,
+}
+
+impl Driving {
+    /// Takes the samples at the start time (no transient), which need no
+    /// step.
+    fn begin<const N: usize>(
+        solver: &Solver<N>,
+        t_end: f64,
+        grid: &SampleGrid,
+        on_sample: &mut impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+    ) -> Result<Self, SimulateError> {
+        // Adaptive steps may overshoot t_end; the grid never extends past it.
+        let t_last = t_end.max(grid.last_time().unwrap_or(0.0));
+        let mut j = 0;
+        while j < grid.count && grid.time(j) <= 0.0 {
+            on_sample(0.0, solver.y()).map_err(sample_err(0.0))?;
+            j += 1;
+        }
+        Ok(Driving {
+            t_last,
+            j,
+            steps: 0,
+        })
+    }
+
+    /// Whether the run needs another step.
+    fn wants_step<const N: usize>(&self, solver: &Solver<N>, grid: &SampleGrid) -> bool {
+        self.j < grid.count || solver.t() < self.t_last * (1.0 - 1e-12)
+    }
+
+    /// After each accepted step: `on_step`, the samples the step covers,
+    /// the looks at the cancel token and the budget, progress.
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "the loop's inputs are all distinct"
+    )]
+    fn after_step<const N: usize, S: OdeSystem<N>>(
+        &mut self,
+        system: &S,
+        solver: &mut Solver<N>,
+        grid: &SampleGrid,
+        cancel: &CancelToken,
+        charge: Charge<'_>,
+        progress: &dyn Progress,
+        on_step: &mut impl FnMut(f64, &[f64; N]) -> Result<Option<[f64; N]>, ModelError>,
+        on_sample: &mut impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+    ) -> Result<(), SimulateError> {
+        self.steps += 1;
+        let steps = self.steps;
         let (t_prev, t) = (solver.t_prev(), solver.t());
         if let Some(replacement) = on_step(t, solver.y()).map_err(sample_err(t))? {
             solver.replace_state(system, replacement)?;
         }
         let tolerance = 1e-9 * (t - t_prev);
-        while j < grid.count && grid.time(j) <= t + tolerance {
-            let ts = grid.time(j);
+        while self.j < grid.count && grid.time(self.j) <= t + tolerance {
+            let ts = grid.time(self.j);
             if (ts - t).abs() <= tolerance {
                 on_sample(t, solver.y()).map_err(sample_err(t))?;
             } else {
@@ -747,7 +871,7 @@ pub fn drive_steps<const N: usize, S: OdeSystem<N>>(
                 system.project(ts, &mut y).map_err(sample_err(ts))?;
                 on_sample(ts, &y).map_err(sample_err(ts))?;
             }
-            j += 1;
+            self.j += 1;
         }
         if steps.is_multiple_of(CHECK_EVERY) {
             if cancel.is_cancelled() {
@@ -761,17 +885,34 @@ pub fn drive_steps<const N: usize, S: OdeSystem<N>>(
             }
         }
         if steps.is_multiple_of(PROGRESS_EVERY) {
-            let done = ((t / t_last).min(1.0) * PROGRESS_TOTAL as f64) as u64;
+            let done = ((t / self.t_last).min(1.0) * PROGRESS_TOTAL as f64) as u64;
             progress.report(done.min(PROGRESS_TOTAL - 1), PROGRESS_TOTAL);
         }
+        Ok(())
     }
-    charge.budget.charge(steps % CHECK_EVERY * charge.weight);
-    progress.report(PROGRESS_TOTAL, PROGRESS_TOTAL);
-    Ok(DriveEnd {
-        stats: solver.stats(),
-        t: solver.t(),
-        y: *solver.y(),
-    })
+
+    /// Charges the steps not yet charged and reports completion.
+    fn end<const N: usize>(
+        &self,
+        solver: &Solver<N>,
+        charge: Charge<'_>,
+        progress: &dyn Progress,
+    ) -> DriveEnd<N> {
+        charge
+            .budget
+            .charge(self.steps % CHECK_EVERY * charge.weight);
+        progress.report(PROGRESS_TOTAL, PROGRESS_TOTAL);
+        DriveEnd {
+            stats: solver.stats(),
+            t: solver.t(),
+            y: *solver.y(),
+        }
+    }
+}
+
+/// A sampling callback's model error, as the integration error at `t`.
+fn sample_err(t: f64) -> impl Fn(ModelError) -> SimulateError {
+    move |source| SimulateError::Integrate(IntegrateError::Model { t, source })
 }
 
 /// A flow run's end, with its exponents when it carried tangents.

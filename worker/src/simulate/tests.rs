@@ -12,6 +12,7 @@
 //! lyapunov_convergence_study`), whose output docs/model.md quotes.
 
 use super::*;
+use crate::control::StepBudget;
 use crate::integrate::Dopri5Options;
 use crate::integrate::variational::checks::tangent_rhs_gap;
 use crate::integrate::variational::vector;
@@ -662,4 +663,83 @@ fn lyapunov_convergence_study() {
         "  N = 4000, 100 frequencies: {:.1} ms (K = {k:.3})",
         started.elapsed().as_secs_f64() * 1e3
     );
+}
+
+/// Simulations run together (five-bar RK4 runs in lanes, refilled as they
+/// finish, the others on the scalar path) answer exactly what each gives
+/// alone: series, diagnostics and errors, bit for bit.
+#[test]
+fn many_simulations_in_lanes_are_each_simulation_alone() {
+    let mut rng = ChaCha8Rng::seed_from_u64(14);
+    let mut specs = Vec::new();
+    for i in 0..21 {
+        let h = rng.random_range(5e-5..2e-4);
+        let stabilisation = match i % 3 {
+            0 => Stabilisation::paper(h),
+            1 => Stabilisation::None,
+            _ => Stabilisation::Projection,
+        };
+        let l3 = rng.random_range(0.1..0.165);
+        let params = FiveBarParams {
+            l3,
+            l2: 0.48 - l3,
+            omega_rpm: rng.random_range(100.0..1200.0),
+            slider_viscous: rng.random_range(0.0..1.0),
+            slider_coulomb: if i % 4 == 0 { 0.2 } else { 0.0 },
+            stabilisation,
+            ..FiveBarParams::default()
+        };
+        let observables = match i % 5 {
+            0 => vec!["t", "x4", "torque"],
+            1 => vec!["energy", "theta3_dot"],
+            // An unknown observable: the run is refused before it starts.
+            2 if i == 7 => vec!["x4", "no_such_observable"],
+            _ => vec!["x4_dm", "x4_dot"],
+        };
+        specs.push(SimulationSpec {
+            model: Model::FiveBar(FiveBar::new(params).expect("valid")),
+            method: rk4(h),
+            window: TimeWindow {
+                transient: if i % 2 == 0 { 0.0 } else { 0.003 },
+                // Different lengths, so lanes finish and refill at
+                // different steps.
+                duration: rng.random_range(0.002..0.03),
+            },
+            sampling: Sampling::Count(rng.random_range(1..60)),
+            observables: observables.into_iter().map(String::from).collect(),
+            lyapunov: None,
+        });
+    }
+    // Runs lanes do not take: adaptive, with tangents, another model.
+    let mut adaptive = specs[3].clone();
+    adaptive.method = dopri(1e-8);
+    let mut tangents = specs[4].clone();
+    tangents.lyapunov = Some(LyapunovSpec {
+        exponents: 1,
+        renormalise_every: 10,
+    });
+    let mut other = spec(duffing(0.3), rk4(0.01), 0.0, 5.0, 1);
+    other.lyapunov = None;
+    specs.splice(5..5, [adaptive, tangents, other]);
+    assert!(specs.iter().filter(|s| lanes::runs_in_lanes(s)).count() > 2 * lanes::LANES);
+
+    let refs: Vec<&SimulationSpec> = specs.iter().collect();
+    let cancel = CancelToken::new();
+    let budget = StepBudget::unlimited();
+    let together = lanes::simulate_many_within(&refs, &cancel, &budget);
+    assert_eq!(together.len(), specs.len());
+    let bits = |r: &Result<Simulation, SimulateError>| match r {
+        Ok(s) => Ok(format!(
+            "{:?} {:?} {:?}",
+            s.series, s.diagnostics, s.lyapunov
+        )),
+        Err(e) => Err(e.clone()),
+    };
+    let mut failed = 0;
+    for (spec, answer) in specs.iter().zip(&together) {
+        let alone = simulate_within(spec, &cancel, &budget, &NoProgress);
+        assert_eq!(bits(answer), bits(&alone));
+        failed += usize::from(alone.is_err());
+    }
+    assert_eq!(failed, 1, "only the unknown observable fails");
 }

@@ -241,43 +241,100 @@ pub fn run_units<T: Clone + Send + Sync>(
     record: &(dyn Fn(usize, &T) + Sync),
     name: &(dyn Fn(usize) -> String + Sync),
 ) -> Result<Vec<T>, JobError> {
+    run_unit_batches(
+        range,
+        restored,
+        progress,
+        cancel,
+        stop,
+        1,
+        evaluate,
+        &|indices, cancel| indices.iter().map(|&i| evaluate(i, cancel)).collect(),
+        record,
+        name,
+    )
+}
+
+/// [`run_units`], each rayon task computing up to `batch` units together
+/// with `evaluate_batch` (whose answers must be, unit by unit, those of
+/// `evaluate`: the sweep's SIMD lanes). A batch that panics is computed
+/// again unit by unit with `evaluate`, to name the unit that panics.
+#[expect(clippy::too_many_arguments, reason = "each is one independent seam")]
+pub fn run_unit_batches<T: Clone + Send + Sync>(
+    range: Range<usize>,
+    restored: &HashMap<usize, T>,
+    progress: &dyn Progress,
+    cancel: &CancelToken,
+    stop: &CancelToken,
+    batch: usize,
+    evaluate: &(dyn Fn(usize, &CancelToken) -> Result<T, JobError> + Sync),
+    evaluate_batch: &(dyn Fn(&[usize], &CancelToken) -> Vec<Result<T, JobError>> + Sync),
+    record: &(dyn Fn(usize, &T) + Sync),
+    name: &(dyn Fn(usize) -> String + Sync),
+) -> Result<Vec<T>, JobError> {
     let total = range.len() as u64;
     let done = AtomicU64::new(range.clone().filter(|i| restored.contains_key(i)).count() as u64);
     progress.report(done.load(Ordering::Relaxed), total);
     let halted = AtomicBool::new(false);
-    let units: Vec<Result<T, JobError>> = range
-        .into_par_iter()
-        .map(|i| {
-            if let Some(saved) = restored.get(&i) {
-                return Ok(saved.clone());
+    let one = |i: usize| -> Result<T, JobError> {
+        match std::panic::catch_unwind(AssertUnwindSafe(|| evaluate(i, cancel))) {
+            Ok(outcome) => outcome,
+            Err(payload) => Err(JobError::Failed {
+                reason: format!("{} panicked: {}", name(i), panic_message(&*payload)),
+            }),
+        }
+    };
+    let indices: Vec<usize> = range.collect();
+    let batches: Vec<Vec<Result<T, JobError>>> = indices
+        .par_chunks(batch.max(1))
+        .map(|chunk| {
+            let todo: Vec<usize> = chunk
+                .iter()
+                .copied()
+                .filter(|i| !restored.contains_key(i))
+                .collect();
+            let mut computed = if todo.is_empty() {
+                Vec::new()
+            } else if cancel.is_cancelled() || stop.is_cancelled() || halted.load(Ordering::Relaxed)
+            {
+                todo.iter().map(|_| Err(JobError::Cancelled)).collect()
+            } else {
+                let together =
+                    std::panic::catch_unwind(AssertUnwindSafe(|| evaluate_batch(&todo, cancel)));
+                match together {
+                    Ok(units) if units.len() == todo.len() => units,
+                    _ => todo.iter().map(|&i| one(i)).collect(),
+                }
             }
-            if cancel.is_cancelled() || stop.is_cancelled() || halted.load(Ordering::Relaxed) {
-                return Err(JobError::Cancelled);
-            }
-            let unit = match std::panic::catch_unwind(AssertUnwindSafe(|| evaluate(i, cancel))) {
-                Ok(Ok(unit)) => unit,
-                Ok(Err(e)) => {
-                    if e != JobError::Cancelled {
-                        halted.store(true, Ordering::Relaxed);
+            .into_iter();
+            let mut out = Vec::with_capacity(chunk.len());
+            for &i in chunk {
+                if let Some(saved) = restored.get(&i) {
+                    out.push(Ok(saved.clone()));
+                    continue;
+                }
+                let unit = computed.next().unwrap_or(Err(JobError::Cancelled));
+                match &unit {
+                    Ok(unit) => {
+                        record(i, unit);
+                        let n = done.fetch_add(1, Ordering::Relaxed) + 1;
+                        progress.report(n, total);
                     }
-                    return Err(e);
+                    Err(e) => {
+                        if *e != JobError::Cancelled {
+                            halted.store(true, Ordering::Relaxed);
+                        }
+                    }
                 }
-                Err(payload) => {
-                    halted.store(true, Ordering::Relaxed);
-                    return Err(JobError::Failed {
-                        reason: format!("{} panicked: {}", name(i), panic_message(&*payload)),
-                    });
-                }
-            };
-            record(i, &unit);
-            let n = done.fetch_add(1, Ordering::Relaxed) + 1;
-            progress.report(n, total);
-            Ok(unit)
+                out.push(unit);
+            }
+            out
         })
         .collect();
+    let units = batches.into_iter().flatten();
     // The failure that stopped the others, not the cancellations it caused.
     let mut cancelled = false;
-    let mut finished = Vec::with_capacity(units.len());
+    let mut finished = Vec::with_capacity(indices.len());
     for unit in units {
         match unit {
             Ok(unit) => finished.push(unit),

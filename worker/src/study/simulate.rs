@@ -6,7 +6,8 @@ use super::spec::{ModelType, PortraitPlan, SimulationPlan};
 use super::{JobError, RunContext};
 use crate::control::{CancelToken, NoProgress, Progress, StepBudget};
 use crate::metric::uniformity::{PointSet, Uniformity, uniformity};
-use crate::simulate::{Diagnostics, SimulateError, Simulation, simulate_within};
+use crate::simulate::lanes::simulate_many_within;
+use crate::simulate::{Diagnostics, SimulateError, Simulation, SimulationSpec, simulate_within};
 use serde::{Deserialize, Serialize};
 
 /// A sampled observable with its unit.
@@ -137,7 +138,17 @@ pub fn evaluate_within(
     budget: &StepBudget,
     progress: &dyn Progress,
 ) -> Result<Evaluation, EvaluationError> {
-    let mut simulation = simulate_within(&plan.spec, cancel, budget, progress)?;
+    let simulation = simulate_within(&plan.spec, cancel, budget, progress)?;
+    evaluated(plan, simulation, budget)
+}
+
+/// Everything computed from a finished simulation: its portrait, L and
+/// the indicators (their work charged to `budget`).
+fn evaluated(
+    plan: &SimulationPlan,
+    mut simulation: Simulation,
+    budget: &StepBudget,
+) -> Result<Evaluation, EvaluationError> {
     if !budget.charge(plan.work.after_run()) {
         return Err(EvaluationError::Simulate(SimulateError::OverBudget {
             t: simulation.diagnostics.simulated,
@@ -193,4 +204,20 @@ pub fn evaluate_quietly(
     budget: &StepBudget,
 ) -> Result<Evaluation, EvaluationError> {
     evaluate_within(plan, cancel, budget, &NoProgress)
+}
+
+/// [`evaluate_quietly`] for several plans at once, the five-bar's RK4 runs
+/// in SIMD lanes ([`crate::simulate::lanes`]): each answer is bit for bit
+/// the one `evaluate_quietly` gives for that plan alone.
+pub fn evaluate_many_quietly(
+    plans: &[&SimulationPlan],
+    cancel: &CancelToken,
+    budget: &StepBudget,
+) -> Vec<Result<Evaluation, EvaluationError>> {
+    let specs: Vec<&SimulationSpec> = plans.iter().map(|p| &p.spec).collect();
+    simulate_many_within(&specs, cancel, budget)
+        .into_iter()
+        .zip(plans)
+        .map(|(simulation, plan)| evaluated(plan, simulation?, budget))
+        .collect()
 }

@@ -27,8 +27,8 @@
 
 use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{IndicatorPlan, IndicatorResults};
-use super::shard::{check_shard_points, run_units};
-use super::simulate::evaluate_quietly;
+use super::shard::{check_shard_points, run_unit_batches};
+use super::simulate::{Evaluation, EvaluationError, evaluate_many_quietly, evaluate_quietly};
 use super::spec::{
     Limits, ModelType, SimulationPlan, SimulationWire, find_parameter, plan_simulation,
     set_model_parameter,
@@ -38,6 +38,7 @@ use super::{JobError, RunContext, work};
 use crate::control::{CancelToken, StepBudget};
 use crate::metric::uniformity::Uniformity;
 use crate::simulate::Diagnostics;
+use crate::simulate::lanes::{LANES, runs_in_lanes};
 use serde::{Deserialize, Serialize};
 use serde_json::value::RawValue;
 use std::collections::HashMap;
@@ -433,7 +434,33 @@ pub fn evaluate_point(
     budget: &StepBudget,
 ) -> Result<SweepPoint, JobError> {
     let point = &plan.points[index];
-    Ok(match evaluate_quietly(&point.plan, cancel, budget) {
+    point_of(plan, index, evaluate_quietly(&point.plan, cancel, budget))
+}
+
+/// [`evaluate_point`] for several points at once, the five-bar's RK4 runs
+/// in SIMD lanes: each answer is the one `evaluate_point` gives alone.
+pub fn evaluate_points(
+    plan: &SweepPlan,
+    indices: &[usize],
+    cancel: &CancelToken,
+    budget: &StepBudget,
+) -> Vec<Result<SweepPoint, JobError>> {
+    let plans: Vec<&SimulationPlan> = indices.iter().map(|&i| &plan.points[i].plan).collect();
+    evaluate_many_quietly(&plans, cancel, budget)
+        .into_iter()
+        .zip(indices)
+        .map(|(evaluation, &i)| point_of(plan, i, evaluation))
+        .collect()
+}
+
+/// Point `index` from its evaluation.
+fn point_of(
+    plan: &SweepPlan,
+    index: usize,
+    evaluation: Result<Evaluation, EvaluationError>,
+) -> Result<SweepPoint, JobError> {
+    let point = &plan.points[index];
+    Ok(match evaluation {
         Ok(e) => SweepPoint {
             index: point.index.clone(),
             params: point.params.clone(),
@@ -478,6 +505,50 @@ pub fn run_points(
     stop: &CancelToken,
     evaluate: &PointFn<'_>,
 ) -> Result<Vec<SweepPoint>, JobError> {
+    run_points_batched(
+        plan,
+        range,
+        context,
+        stop,
+        1,
+        evaluate,
+        &|indices, cancel| indices.iter().map(|&i| evaluate(i, cancel)).collect(),
+    )
+}
+
+/// Points per rayon task when they run in lanes: at least a full set of
+/// lanes, at most four (so that finished lanes are refilled within the
+/// task), and otherwise two tasks per thread. 1 when the points do not
+/// run in lanes, so that a sweep of adaptive runs keeps its finest
+/// load balance.
+pub fn points_per_task(plan: &SweepPlan) -> usize {
+    match plan.points.first() {
+        Some(point) if runs_in_lanes(&point.plan.spec) => plan
+            .points
+            .len()
+            .div_ceil(2 * rayon::current_num_threads())
+            .clamp(LANES, 4 * LANES),
+        _ => 1,
+    }
+}
+
+/// What computes several points at once: [`evaluate_points`], or the
+/// points one by one.
+pub type PointsFn<'a> =
+    dyn Fn(&[usize], &CancelToken) -> Vec<Result<SweepPoint, JobError>> + Sync + 'a;
+
+/// [`run_points`], each rayon task computing `batch` points with
+/// `evaluate_batch` (so that lanes can run them side by side); `evaluate`
+/// recomputes a batch's points one by one to name the one that panicked.
+pub fn run_points_batched(
+    plan: &SweepPlan,
+    range: Range<usize>,
+    context: &RunContext<'_>,
+    stop: &CancelToken,
+    batch: usize,
+    evaluate: &PointFn<'_>,
+    evaluate_batch: &PointsFn<'_>,
+) -> Result<Vec<SweepPoint>, JobError> {
     let range = range.start.min(plan.points.len())..range.end.min(plan.points.len());
     let restored: HashMap<usize, SweepPoint> = context
         .checkpoint
@@ -488,13 +559,15 @@ pub fn run_points(
                 .collect()
         })
         .unwrap_or_default();
-    run_units(
+    run_unit_batches(
         range,
         &restored,
         context.progress,
         context.cancel,
         stop,
+        batch,
         evaluate,
+        evaluate_batch,
         &|i, point| {
             if let Some(checkpoint) = context.checkpoint {
                 checkpoint.record(i, point);
@@ -547,12 +620,14 @@ pub fn assemble(plan: &SweepPlan, points: Vec<SweepPoint>) -> SweepResult {
 
 pub(super) fn run(plan: &SweepPlan, context: &RunContext<'_>) -> Result<SweepResult, JobError> {
     let budget = StepBudget::new(plan.max_job_steps);
-    let points = run_points(
+    let points = run_points_batched(
         plan,
         0..plan.points.len(),
         context,
         &CancelToken::new(),
+        points_per_task(plan),
         &|i, cancel| evaluate_point(plan, i, cancel, &budget),
+        &|indices, cancel| evaluate_points(plan, indices, cancel, &budget),
     )?;
     Ok(assemble(plan, points))
 }

@@ -1254,3 +1254,48 @@ fn every_listed_default_is_the_default_the_model_uses() {
         }
     }
 }
+
+/// A five-bar RK4 sweep runs its points in SIMD lanes, batched per rayon
+/// task: its bytes are the same on any thread count and are those of
+/// every point computed alone on the scalar path.
+#[test]
+fn a_sweep_in_lanes_is_its_points_alone_on_any_thread_count() {
+    let spec = json!({
+        "kind": "sweep",
+        "base": {
+            "model": { "type": "five_bar", "total_length": 0.48, "slider_viscous": 0.2 },
+            "integrator": {
+                "method": "rk4", "step": 1e-4,
+                "stabilisation": { "type": "baumgarte", "preset": "paper" }
+            },
+            "time": { "transient": 0.01, "duration": 0.03 },
+            "sampling": { "count": 50 }
+        },
+        "axes": [ { "param": "omega_rpm", "values": [100, 300, 600, 1200] },
+                  { "param": "l3", "from": 0.1, "to": 0.165, "count": 5 } ],
+        "bifurcation": { "observable": "torque", "max_points": 20 }
+    });
+    let job = parse(&spec, &Limits::default()).expect("valid spec");
+    let Job::Sweep(plan) = &job else {
+        panic!("not a sweep")
+    };
+    assert!(crate::simulate::lanes::runs_in_lanes(
+        &plan.points[0].plan.spec
+    ));
+    let cancel = CancelToken::new();
+    let budget = crate::control::StepBudget::unlimited();
+    let alone: Vec<sweep::SweepPoint> = (0..plan.points.len())
+        .map(|i| sweep::evaluate_point(plan, i, &cancel, &budget).expect("point"))
+        .collect();
+    let alone = serde_json::to_vec(&JobResult::Sweep(sweep::assemble(plan, alone))).expect("json");
+    for threads in [1, 2, 3] {
+        let bytes = in_pool(threads, || {
+            assert!(sweep::points_per_task(plan) >= crate::simulate::lanes::LANES);
+            serde_json::to_vec(&run_quietly(&spec)).expect("json")
+        });
+        assert!(
+            bytes == alone,
+            "{threads} thread(s): lanes differ from the points alone"
+        );
+    }
+}

@@ -1,0 +1,233 @@
+//! A 16-point five-bar sweep in SIMD lanes against the plain C loop of
+//! `benches/anchor/five_bar_rk4.c` (the paper's 7 x 7 system, Gaussian
+//! elimination with partial pivoting at every RK4 stage, `-O3
+//! -march=native`) running the same 16 simulations one after another: RK4
+//! h = 1e-5, the paper's Baumgarte constants, 1 s per point at 300 r/min,
+//! l3 from 0.1 to 0.165 m (l2 = 0.48 - l3), one thread.
+//!
+//! Each run is seconds of work and the machine is shared, so this is a
+//! plain timed run, not a criterion sampling loop: the contenders take
+//! turns, round after round, and the fastest of each is compared, so that
+//! a burst of load hits them alike. The C file is built here (with `cc`,
+//! or `$CC`) and not by a build script, so that `cargo test` never needs a
+//! C compiler. The bench also checks that lanes and scalar agree bit for
+//! bit and that the C loop lands on the same final slider positions (to
+//! 1e-9 m: the same equations, other rounding).
+//!
+//! `cargo bench -p chaoslab-worker --bench lanes`
+
+use chaoslab_worker::control::{CancelToken, NoProgress};
+use chaoslab_worker::integrate::lanes::step_rk4;
+use chaoslab_worker::integrate::{Method, Solver};
+use chaoslab_worker::model::FiveBar;
+use chaoslab_worker::model::five_bar::{FiveBarConfig, FiveBarLanes, Stabilisation, state};
+use chaoslab_worker::study::{Limits, RunContext, parse, run};
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Instant;
+
+const POINTS: usize = 16;
+const STEPS: u64 = 100_000;
+const H: f64 = 1e-5;
+const RPM: f64 = 300.0;
+const L3_FROM: f64 = 0.1;
+const L3_TO: f64 = 0.165;
+const ROUNDS: usize = 3;
+
+fn l3(point: usize) -> f64 {
+    L3_FROM + (L3_TO - L3_FROM) * point as f64 / (POINTS - 1) as f64
+}
+
+fn mechanisms() -> Vec<FiveBar> {
+    (0..POINTS)
+        .map(|p| {
+            let config = FiveBarConfig {
+                l3: Some(l3(p)),
+                total_length: Some(0.48),
+                omega_rpm: Some(RPM),
+                ..FiveBarConfig::default()
+            };
+            FiveBar::new(config.resolve(Stabilisation::paper(H)).expect("valid")).expect("valid")
+        })
+        .collect()
+}
+
+/// Final states of the 16 simulations, one after another.
+fn scalar(mechanisms: &[FiveBar]) -> Vec<[f64; state::LEN]> {
+    mechanisms
+        .iter()
+        .map(|m| {
+            let mut s =
+                Solver::new(m, Method::Rk4 { step: H }, 0.0, m.initial_state()).expect("start");
+            for _ in 0..STEPS {
+                s.step(m).expect("step");
+            }
+            *s.y()
+        })
+        .collect()
+}
+
+/// The same in lanes of W, W points at a time.
+fn lanes<const W: usize>(mechanisms: &[FiveBar]) -> Vec<[f64; state::LEN]> {
+    let mut finals = Vec::with_capacity(mechanisms.len());
+    for batch in mechanisms.chunks(W) {
+        let mut system = FiveBarLanes::<W>::default();
+        let mut solvers: [Option<Solver<{ state::LEN }>>; W] = std::array::from_fn(|_| None);
+        for (lane, m) in batch.iter().enumerate() {
+            system.set(lane, m.clone());
+            solvers[lane] = Some(
+                Solver::new(m, Method::Rk4 { step: H }, 0.0, m.initial_state()).expect("start"),
+            );
+        }
+        for _ in 0..STEPS {
+            for outcome in step_rk4(&system, &mut solvers) {
+                outcome.expect("step");
+            }
+        }
+        finals.extend(solvers.iter().flatten().map(|s| *s.y()));
+    }
+    finals
+}
+
+/// The same 16 points as a sweep job (portraits, L and all), one thread.
+fn sweep_job() -> serde_json::Value {
+    serde_json::json!({
+        "kind": "sweep",
+        "base": {
+            "model": { "type": "five_bar", "total_length": 0.48, "omega_rpm": RPM },
+            "integrator": {
+                "method": "rk4", "step": H,
+                "stabilisation": { "type": "baumgarte", "preset": "paper" }
+            },
+            "time": { "transient": 0.0, "duration": 1.0 },
+            "sampling": { "count": 2000 },
+            "portrait": { "x": "x4_dm", "y": "x4_dot" }
+        },
+        "axes": [ { "param": "l3", "from": L3_FROM, "to": L3_TO, "count": POINTS } ]
+    })
+}
+
+fn build_anchor() -> Option<PathBuf> {
+    let source = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/anchor/five_bar_rk4.c");
+    let binary = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("five_bar_rk4");
+    let cc = std::env::var("CC").unwrap_or_else(|_| "cc".to_string());
+    let built = Command::new(&cc)
+        .args(["-O3", "-march=native", "-o"])
+        .arg(&binary)
+        .arg(source)
+        .arg("-lm")
+        .status();
+    match built {
+        Ok(status) if status.success() => Some(binary),
+        outcome => {
+            println!("C anchor not built ({cc}: {outcome:?}); timing chaoslab alone");
+            None
+        }
+    }
+}
+
+/// The C loop's own timing of its 16 simulations, and its final x4s.
+fn anchor(binary: &PathBuf) -> (f64, Vec<f64>) {
+    let output = Command::new(binary)
+        .args([
+            POINTS.to_string(),
+            STEPS.to_string(),
+            H.to_string(),
+            RPM.to_string(),
+            L3_FROM.to_string(),
+            L3_TO.to_string(),
+        ])
+        .output()
+        .expect("the C anchor runs");
+    assert!(output.status.success(), "the C anchor failed");
+    let text = String::from_utf8(output.stdout).expect("text");
+    let mut lines = text.lines();
+    let seconds = lines.next().and_then(|l| l.parse().ok()).expect("a time");
+    let x4 = lines
+        .map(|l| {
+            l.split_whitespace()
+                .nth(1)
+                .and_then(|v| v.parse().ok())
+                .expect("x4")
+        })
+        .collect();
+    (seconds, x4)
+}
+
+fn timed<T>(f: impl FnOnce() -> T) -> (f64, T) {
+    let started = Instant::now();
+    let out = f();
+    (started.elapsed().as_secs_f64(), out)
+}
+
+fn main() {
+    let mechanisms = mechanisms();
+    let anchor_binary = build_anchor();
+    let job = parse(&sweep_job(), &Limits::default()).expect("valid sweep");
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("pool");
+    let names = ["C anchor", "scalar", "lanes W=4", "lanes W=8", "sweep job"];
+    let mut best = [f64::INFINITY; 5];
+    let mut sweep_bytes: Option<Vec<u8>> = None;
+    for round in 0..ROUNDS {
+        if let Some(binary) = &anchor_binary {
+            let (seconds, x4) = anchor(binary);
+            best[0] = best[0].min(seconds);
+            if round == 0 {
+                let ours = scalar(&mechanisms[..1]);
+                let gap = (ours[0][state::X4] - x4[0]).abs();
+                assert!(gap < 1e-9, "C and chaoslab disagree on x4 by {gap:e} m");
+            }
+        }
+        let (seconds, reference) = timed(|| scalar(&mechanisms));
+        best[1] = best[1].min(seconds);
+        let (seconds, four) = timed(|| lanes::<4>(&mechanisms));
+        best[2] = best[2].min(seconds);
+        let (seconds, eight) = timed(|| lanes::<8>(&mechanisms));
+        best[3] = best[3].min(seconds);
+        let bits = |v: &[[f64; state::LEN]]| -> Vec<u64> {
+            v.iter().flatten().map(|x| x.to_bits()).collect()
+        };
+        assert!(
+            bits(&four) == bits(&reference) && bits(&eight) == bits(&reference),
+            "lanes differ from scalar"
+        );
+        let cancel = CancelToken::new();
+        let (seconds, out) = timed(|| {
+            pool.install(|| {
+                run(
+                    &job,
+                    RunContext {
+                        progress: &NoProgress,
+                        cancel: &cancel,
+                        checkpoint: None,
+                    },
+                )
+            })
+            .expect("sweep")
+        });
+        best[4] = best[4].min(seconds);
+        let bytes = serde_json::to_vec(&out.result).expect("json");
+        assert!(
+            sweep_bytes.as_ref().is_none_or(|b| *b == bytes),
+            "sweep bytes changed"
+        );
+        sweep_bytes = Some(bytes);
+        println!("round {round}: done");
+    }
+    println!(
+        "{POINTS} five-bar points, RK4 h = {H}, paper Baumgarte, 1 s each, one thread (best of {ROUNDS}):"
+    );
+    for (name, seconds) in names.iter().zip(best) {
+        if seconds.is_finite() {
+            let ratio = if best[0].is_finite() {
+                format!(", {:.2} of C", seconds / best[0])
+            } else {
+                String::new()
+            };
+            println!("  {name:<10} {seconds:.3} s{ratio}");
+        }
+    }
+}
