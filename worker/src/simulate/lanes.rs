@@ -27,10 +27,11 @@ use crate::simulate::SampleGrid;
 use std::collections::VecDeque;
 use std::time::Instant;
 
-/// Simulations stepped together. Eight five-bar lanes measured fastest on
-/// the 2-core Xeon of docs/BENCHMARKS.md ("Sweeps in SIMD lanes"), with
-/// the baseline x86-64 target's SSE2.
-pub const LANES: usize = 8;
+/// Simulations stepped together: four five-bar lanes measured faster than
+/// eight (whose working set spills registers) on the Xeon of
+/// docs/BENCHMARKS.md ("Sweeps in SIMD lanes"), with the baseline x86-64
+/// target's SSE2.
+pub const LANES: usize = 4;
 
 /// Whether `spec` runs in lanes: the five-bar, RK4, no Lyapunov exponents.
 pub fn runs_in_lanes(spec: &SimulationSpec) -> bool {
