@@ -164,12 +164,22 @@ fn main() {
     let mechanisms = mechanisms();
     let anchor_binary = build_anchor();
     let job = parse(&sweep_job(), &Limits::default()).expect("valid sweep");
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .build()
-        .expect("pool");
-    let names = ["C anchor", "scalar", "lanes W=4", "lanes W=8", "sweep job"];
-    let mut best = [f64::INFINITY; 5];
+    let pool = |threads| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool")
+    };
+    let pools = [pool(1), pool(2)];
+    let names = [
+        "C anchor",
+        "scalar",
+        "lanes W=4",
+        "lanes W=8",
+        "sweep job, 1 thread",
+        "sweep job, 2 threads",
+    ];
+    let mut best = [f64::INFINITY; 6];
     let mut sweep_bytes: Option<Vec<u8>> = None;
     for round in 0..ROUNDS {
         if let Some(binary) = &anchor_binary {
@@ -194,31 +204,33 @@ fn main() {
             bits(&four) == bits(&reference) && bits(&eight) == bits(&reference),
             "lanes differ from scalar"
         );
-        let cancel = CancelToken::new();
-        let (seconds, out) = timed(|| {
-            pool.install(|| {
-                run(
-                    &job,
-                    RunContext {
-                        progress: &NoProgress,
-                        cancel: &cancel,
-                        checkpoint: None,
-                    },
-                )
-            })
-            .expect("sweep")
-        });
-        best[4] = best[4].min(seconds);
-        let bytes = serde_json::to_vec(&out.result).expect("json");
-        assert!(
-            sweep_bytes.as_ref().is_none_or(|b| *b == bytes),
-            "sweep bytes changed"
-        );
-        sweep_bytes = Some(bytes);
+        for (slot, pool) in [4, 5].into_iter().zip(&pools) {
+            let cancel = CancelToken::new();
+            let (seconds, out) = timed(|| {
+                pool.install(|| {
+                    run(
+                        &job,
+                        RunContext {
+                            progress: &NoProgress,
+                            cancel: &cancel,
+                            checkpoint: None,
+                        },
+                    )
+                })
+                .expect("sweep")
+            });
+            best[slot] = best[slot].min(seconds);
+            let bytes = serde_json::to_vec(&out.result).expect("json");
+            assert!(
+                sweep_bytes.as_ref().is_none_or(|b| *b == bytes),
+                "sweep bytes changed between rounds or thread counts"
+            );
+            sweep_bytes = Some(bytes);
+        }
         println!("round {round}: done");
     }
     println!(
-        "{POINTS} five-bar points, RK4 h = {H}, paper Baumgarte, 1 s each, one thread (best of {ROUNDS}):"
+        "{POINTS} five-bar points, RK4 h = {H}, paper Baumgarte, 1 s each (best of {ROUNDS}):"
     );
     for (name, seconds) in names.iter().zip(best) {
         if seconds.is_finite() {
@@ -227,7 +239,11 @@ fn main() {
             } else {
                 String::new()
             };
-            println!("  {name:<10} {seconds:.3} s{ratio}");
+            println!("  {name:<20} {seconds:.3} s{ratio}");
         }
     }
+    println!(
+        "  sweep speed-up 1 -> 2 threads: {:.2}x (identical bytes)",
+        best[4] / best[5]
+    );
 }

@@ -22,8 +22,10 @@
 
 use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{Indicator, IndicatorResults};
-use super::pso::{Generation, Goal, SwarmError, SwarmOptions, SwarmOutcome, optimise};
-use super::simulate::{Portrait, evaluate_quietly};
+use super::pso::{Generation, Goal, SwarmError, SwarmOptions, SwarmOutcome, optimise_batched};
+use super::simulate::{
+    Evaluation, EvaluationError, Portrait, evaluate_many_quietly, evaluate_quietly,
+};
 use super::spec::{
     Limits, ModelType, SimulationPlan, SimulationWire, find_parameter, plan_simulation,
     set_model_parameter,
@@ -33,6 +35,7 @@ use super::{JobError, RunContext, work};
 use crate::control::{CancelToken, StepBudget};
 use crate::metric::uniformity::Uniformity;
 use crate::simulate::Diagnostics;
+use crate::simulate::lanes::{LANES, runs_in_lanes};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -133,7 +136,61 @@ impl OptimizePlan {
         budget: &StepBudget,
     ) -> Result<(f64, Payload), Option<String>> {
         let sim = self.plan_at(position).map_err(|e| Some(e.to_string()))?;
-        match evaluate_quietly(&sim, cancel, budget) {
+        self.objective_of(evaluate_quietly(&sim, cancel, budget))
+    }
+
+    /// [`OptimizePlan::objective`] at several positions at once, the
+    /// five-bar's RK4 runs in SIMD lanes: each answer is the one
+    /// `objective` gives alone.
+    pub fn objectives(
+        &self,
+        positions: &[Vec<f64>],
+        cancel: &CancelToken,
+        budget: &StepBudget,
+    ) -> Vec<Result<(f64, Payload), Option<String>>> {
+        let plans: Vec<Result<SimulationPlan, String>> = positions
+            .iter()
+            .map(|p| self.plan_at(p).map_err(|e| e.to_string()))
+            .collect();
+        let runnable: Vec<&SimulationPlan> = plans.iter().flatten().collect();
+        let mut evaluations = evaluate_many_quietly(&runnable, cancel, budget).into_iter();
+        plans
+            .iter()
+            .map(|plan| match plan {
+                Err(reason) => Err(Some(reason.clone())),
+                Ok(_) => match evaluations.next() {
+                    Some(evaluation) => self.objective_of(evaluation),
+                    None => Err(None),
+                },
+            })
+            .collect()
+    }
+
+    /// Particles per rayon task: a batch of lanes when the swarm's
+    /// simulations run in them (as [`super::sweep::points_per_task`]
+    /// sizes a sweep's), else one.
+    pub fn particles_per_task(&self) -> usize {
+        let centre: Vec<f64> = self
+            .bounds()
+            .iter()
+            .map(|(lo, hi)| 0.5 * (lo + hi))
+            .collect();
+        match self.plan_at(&centre) {
+            Ok(plan) if runs_in_lanes(&plan.spec) => self
+                .swarm
+                .particles
+                .div_ceil(2 * rayon::current_num_threads())
+                .clamp(LANES, 4 * LANES),
+            _ => 1,
+        }
+    }
+
+    /// The objective from one evaluation.
+    fn objective_of(
+        &self,
+        evaluation: Result<Evaluation, EvaluationError>,
+    ) -> Result<(f64, Payload), Option<String>> {
+        match evaluation {
             Ok(e) => {
                 let indicators = e.indicators.map(IndicatorResults::without_convergence);
                 let value = self
@@ -425,12 +482,13 @@ pub(super) fn run(
     context.progress.report(0, total);
     let budget = StepBudget::new(plan.limits.max_job_steps);
     let on_evaluated = |done: usize| context.progress.report(done as u64, total);
-    let outcome = optimise(
+    let outcome = optimise_batched(
         &plan.bounds(),
         plan.goal,
         &plan.swarm,
         context.cancel,
-        |position: &[f64]| plan.objective(position, context.cancel, &budget),
+        plan.particles_per_task(),
+        |positions: &[Vec<f64>]| plan.objectives(positions, context.cancel, &budget),
         &on_evaluated,
     )
     .map_err(|SwarmError::Cancelled| stopped(&budget))?;

@@ -290,6 +290,33 @@ pub fn optimise<T: Send, F>(
 where
     F: Fn(&[f64]) -> Result<(f64, T), Option<String>> + Sync,
 {
+    optimise_batched(
+        bounds,
+        goal,
+        options,
+        cancel,
+        1,
+        |positions: &[Vec<f64>]| positions.iter().map(|p| objective(p)).collect(),
+        on_evaluated,
+    )
+}
+
+/// [`optimise`], each rayon task evaluating `batch` particles of a
+/// generation at once with `objectives` (whose answers must be, position
+/// by position, those of one evaluation alone: the five-bar's SIMD lanes),
+/// so the swarm is the same whatever the batch.
+pub fn optimise_batched<T: Send, F>(
+    bounds: &[(f64, f64)],
+    goal: Goal,
+    options: &SwarmOptions,
+    cancel: &CancelToken,
+    batch: usize,
+    objectives: F,
+    on_evaluated: &(dyn Fn(usize) + Sync),
+) -> Result<SwarmOutcome<T>, SwarmError>
+where
+    F: Fn(&[Vec<f64>]) -> Vec<Result<(f64, T), Option<String>>> + Sync,
+{
     let mut state = SwarmState::start(bounds, options);
     let mut evaluations: Vec<Evaluation<T>> =
         Vec::with_capacity(options.particles * options.iterations);
@@ -301,16 +328,20 @@ where
         if cancel.is_cancelled() {
             return Err(SwarmError::Cancelled);
         }
-        let outcomes: Vec<Result<(f64, T), Option<String>>> = state
+        let batches: Vec<Vec<Result<(f64, T), Option<String>>>> = state
             .positions
-            .par_iter()
-            .map(|position| {
-                let outcome = objective(position);
-                let done = finished.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-                on_evaluated(done);
-                outcome
+            .par_chunks(batch.max(1))
+            .map(|positions| {
+                let outcomes = objectives(positions);
+                for _ in &outcomes {
+                    let done = finished.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                    on_evaluated(done);
+                }
+                outcomes
             })
             .collect();
+        let outcomes: Vec<Result<(f64, T), Option<String>>> =
+            batches.into_iter().flatten().collect();
         let outcomes = outcomes
             .into_iter()
             .map(|o| o.map_err(|reason| reason.ok_or(SwarmError::Cancelled)))
@@ -358,6 +389,35 @@ mod tests {
         .expect("not cancelled");
         let best = &out.evaluations[out.best.expect("a best")];
         (best.position.clone(), best.outcome.as_ref().expect("ok").0)
+    }
+
+    #[test]
+    fn batches_of_particles_change_nothing() {
+        let options = SwarmOptions {
+            particles: 9,
+            iterations: 5,
+            ..SwarmOptions::default()
+        };
+        let bounds = [(-1.0, 2.0), (0.0, 3.0)];
+        let swarm = |batch: usize| {
+            let out = optimise_batched(
+                &bounds,
+                Goal::Minimize,
+                &options,
+                &CancelToken::new(),
+                batch,
+                |positions: &[Vec<f64>]| positions.iter().map(|x| Ok((rastrigin(x), ()))).collect(),
+                &|_| {},
+            )
+            .expect("not cancelled");
+            let positions: Vec<Vec<f64>> =
+                out.evaluations.iter().map(|e| e.position.clone()).collect();
+            (out.best, positions)
+        };
+        let alone = swarm(1);
+        for batch in [2, 4, 9, 20] {
+            assert_eq!(swarm(batch), alone, "batch {batch}");
+        }
     }
 
     fn sphere(x: &[f64]) -> f64 {

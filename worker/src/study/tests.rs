@@ -1299,3 +1299,47 @@ fn a_sweep_in_lanes_is_its_points_alone_on_any_thread_count() {
         );
     }
 }
+
+/// A five-bar RK4 swarm evaluates each generation's particles in lanes:
+/// its bytes are the same on any thread count (the batches differ), and
+/// every evaluation's L is the one its position gives alone.
+#[test]
+fn a_swarm_in_lanes_is_its_evaluations_alone() {
+    let spec = json!({
+        "kind": "optimize",
+        "base": {
+            "model": { "type": "five_bar", "total_length": 0.48 },
+            "integrator": { "method": "rk4", "step": 1e-4, "stabilisation": { "type": "none" } },
+            "time": { "transient": 0.01, "duration": 0.03 },
+            "sampling": { "count": 60 }
+        },
+        "parameters": [ { "param": "omega_rpm", "min": 40, "max": 1200 },
+                        { "param": "l3", "min": 0.1, "max": 0.165 } ],
+        "goal": "maximize",
+        "swarm": { "particles": 10, "iterations": 2, "seed": 14 }
+    });
+    let job = parse(&spec, &Limits::default()).expect("valid spec");
+    let Job::Optimize(plan) = &job else {
+        panic!("not a swarm")
+    };
+    assert!(plan.particles_per_task() >= crate::simulate::lanes::LANES);
+    let one = in_pool(1, || run_quietly(&spec));
+    let three = in_pool(3, || run_quietly(&spec));
+    let bytes = |r: &JobResult| serde_json::to_vec(r).expect("json");
+    assert!(
+        bytes(&one) == bytes(&three),
+        "the swarm differs between 1 and 3 threads"
+    );
+    let JobResult::Optimize(result) = &one else {
+        panic!("not a swarm")
+    };
+    let cancel = CancelToken::new();
+    let budget = crate::control::StepBudget::unlimited();
+    assert_eq!(result.evaluations.len(), 20);
+    for evaluation in &result.evaluations {
+        let alone = plan
+            .objective(&evaluation.params, &cancel, &budget)
+            .expect("runs");
+        assert_eq!(evaluation.l.map(f64::to_bits), Some(alone.1.0.l.to_bits()));
+    }
+}
