@@ -100,14 +100,14 @@ impl Real for f64 {
 pub struct Lanes<const W: usize>(pub [f64; W]);
 
 macro_rules! lane_operator {
-    ($trait:ident, $method:ident, $op:tt) => {
+    ($trait:ident, $method:ident, $op_assign:tt) => {
         impl<const W: usize> $trait for Lanes<W> {
             type Output = Self;
             #[inline(always)]
             fn $method(self, rhs: Self) -> Self {
                 let mut out = self.0;
                 for (o, r) in out.iter_mut().zip(rhs.0) {
-                    *o = *o $op r;
+                    *o $op_assign r;
                 }
                 Lanes(out)
             }
@@ -115,10 +115,10 @@ macro_rules! lane_operator {
     };
 }
 
-lane_operator!(Add, add, +);
-lane_operator!(Sub, sub, -);
-lane_operator!(Mul, mul, *);
-lane_operator!(Div, div, /);
+lane_operator!(Add, add, +=);
+lane_operator!(Sub, sub, -=);
+lane_operator!(Mul, mul, *=);
+lane_operator!(Div, div, /=);
 
 impl<const W: usize> Neg for Lanes<W> {
     type Output = Self;
@@ -336,8 +336,8 @@ mod tests {
         #[test]
         fn lanes_equal_the_scalar_function(xs in proptest::array::uniform4(-2e6f64..2e6)) {
             let (s, c) = Lanes(xs).sin_cos();
-            for i in 0..4 {
-                let (ss, sc) = sin_cos(xs[i]);
+            for (i, x) in xs.iter().enumerate() {
+                let (ss, sc) = sin_cos(*x);
                 prop_assert_eq!(s.0[i].to_bits(), ss.to_bits());
                 prop_assert_eq!(c.0[i].to_bits(), sc.to_bits());
             }

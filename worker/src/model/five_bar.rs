@@ -606,13 +606,10 @@ impl FiveBar {
     /// Constraint residuals, their rates and the kinetic energy at once,
     /// from one evaluation of the sines and cosines: the per-step check of
     /// drift and energy balance, which runs after every accepted step.
+    /// (Written once over the lane type: sweeps in lanes check four
+    /// states at once, [`FiveBarLanes::checks`].)
     pub fn checks(&self, t: f64, y: &[f64; state::LEN]) -> ([f64; 3], [f64; 3], f64) {
-        let trig = Trig::of(y);
-        (
-            self.constraints_trig(&trig, t, y),
-            self.constraint_rates_trig(&trig, y),
-            self.kinetic_energy_trig(&trig, y),
-        )
+        self.kernel.checks(t, y)
     }
 
     /// Phi_q, the 3 x 4 constraint Jacobian.
@@ -1227,6 +1224,21 @@ impl<const W: usize> LaneSystem<{ state::LEN }, W> for FiveBarLanes<W> {
 
     fn member(&self, lane: usize) -> Option<&FiveBar> {
         self.members.get(lane)?.as_ref()
+    }
+}
+
+impl<const W: usize> FiveBarLanes<W> {
+    /// [`FiveBar::checks`] of every lane's state at once (bit for bit each
+    /// lane's own; meaningless in empty lanes).
+    pub fn checks(
+        &self,
+        t: Lanes<W>,
+        y: &[Lanes<W>; state::LEN],
+    ) -> ([Lanes<W>; 3], [Lanes<W>; 3], Lanes<W>) {
+        match &self.consts {
+            Some(consts) => consts.checks(t, y),
+            None => ([Lanes([0.0; W]); 3], [Lanes([0.0; W]); 3], Lanes([0.0; W])),
+        }
     }
 }
 

@@ -21,6 +21,7 @@ use super::{
 use crate::control::{CancelToken, NoProgress, StepBudget};
 use crate::integrate::lanes::step_rk4;
 use crate::integrate::{Method, Solver};
+use crate::lanes::Lanes;
 use crate::model::FiveBar;
 use crate::model::five_bar::{FiveBarLanes, state};
 use crate::simulate::SampleGrid;
@@ -62,9 +63,13 @@ pub fn simulate_many_within(
     answers
         .into_iter()
         .map(|a| {
-            a.unwrap_or(Err(SimulateError::InvalidSampling {
-                reason: "the simulation was never run".to_string(),
-            }))
+            // Every spec was answered above or by a lane; this is never
+            // reached, and is an error rather than a panic if it were.
+            a.unwrap_or_else(|| {
+                Err(SimulateError::InvalidSampling {
+                    reason: "the simulation was never run".to_string(),
+                })
+            })
         })
         .collect()
 }
@@ -88,21 +93,22 @@ impl<'a> LaneRun<'a> {
         index: usize,
         spec: &'a SimulationSpec,
         mechanism: &'a FiveBar,
-    ) -> Result<(Self, Solver<{ state::LEN }>), Result<Simulation, SimulateError>> {
+    ) -> Result<(Self, Solver<{ state::LEN }>), Box<Result<Simulation, SimulateError>>> {
         let started = Instant::now();
-        check_observables(spec).map_err(Err)?;
+        let over = |e: SimulateError| Box::new(Err(e));
+        check_observables(spec).map_err(over)?;
         let grid = SampleGrid::new(&spec.window, &spec.sampling, Some(mechanism.crank_period()))
-            .map_err(|e| Err(e.into()))?;
+            .map_err(over)?;
         let y0 = mechanism.initial_state();
         let monitor = FiveBarMonitor::new(mechanism, &y0);
         let mut columns = vec![Vec::new(); spec.observables.len()];
-        let solver = Solver::new(mechanism, spec.method, 0.0, y0).map_err(|e| Err(e.into()))?;
+        let solver = Solver::new(mechanism, spec.method, 0.0, y0).map_err(|e| over(e.into()))?;
         let driving = {
             let mut sampler = FiveBarSampler::new(mechanism, spec, &mut columns);
             Driving::begin(&solver, spec.window.end(), &grid, &mut |t, y| {
                 sampler.sample(t, y)
             })
-            .map_err(Err)?
+            .map_err(over)?
         };
         let run = LaneRun {
             index,
@@ -117,10 +123,12 @@ impl<'a> LaneRun<'a> {
         Ok((run, solver))
     }
 
-    /// After a lane step: the scalar driver's `after_step`.
+    /// After a lane step: the scalar driver's `after_step`, with the
+    /// monitor's checks of the new state computed by the lanes.
     fn after_step(
         &mut self,
         solver: &mut Solver<{ state::LEN }>,
+        checks: ([f64; 3], [f64; 3], f64),
         cancel: &CancelToken,
         charge: Charge<'_>,
     ) -> Result<(), SimulateError> {
@@ -133,8 +141,8 @@ impl<'a> LaneRun<'a> {
             cancel,
             charge,
             &NoProgress,
-            &mut |t, y| {
-                monitor.record(t, y);
+            &mut |_, y| {
+                monitor.record_checks(checks, y);
                 Ok(None)
             },
             &mut |t, y| sampler.sample(t, y),
@@ -184,7 +192,7 @@ fn run_lanes<'a>(
                     Ok((run, solver)) => {
                         answers[index] = Some(run.finish(&solver, charge(spec)));
                     }
-                    Err(answer) => answers[index] = Some(answer),
+                    Err(answer) => answers[index] = Some(*answer),
                 }
             }
         }
@@ -192,14 +200,32 @@ fn run_lanes<'a>(
             return;
         }
         let outcomes = step_rk4(&system, &mut solvers);
+        // The per-step checks of every lane's new state at once (the
+        // monitor's share of the step, which is scalar trigonometry
+        // otherwise); stepped lanes' states, the others' are not read.
+        let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); state::LEN]);
+        for (lane, solver) in solvers.iter().enumerate() {
+            if let Some(solver) = solver {
+                t[lane] = solver.t();
+                for (component, value) in y.iter_mut().zip(solver.y()) {
+                    component.0[lane] = *value;
+                }
+            }
+        }
+        let (phi, rate, kinetic) = system.checks(Lanes(t), &y);
         for (lane, outcome) in outcomes.into_iter().enumerate() {
             let (Some(run), Some(solver)) = (&mut runs[lane], &mut solvers[lane]) else {
                 continue;
             };
             let charge = charge(run.spec);
+            let checks = (
+                phi.map(|v| v.0[lane]),
+                rate.map(|v| v.0[lane]),
+                kinetic.0[lane],
+            );
             let outcome = outcome
                 .map_err(SimulateError::from)
-                .and_then(|()| run.after_step(solver, cancel, charge));
+                .and_then(|()| run.after_step(solver, checks, cancel, charge));
             let done = match outcome {
                 Err(e) => Some(Err(e)),
                 Ok(()) if !run.driving.wants_step(solver, &run.grid) => None,

@@ -41,6 +41,11 @@ use std::time::{Duration, Instant};
 
 /// A validated model, ready to simulate.
 #[derive(Debug, Clone, PartialEq)]
+#[expect(
+    clippy::large_enum_variant,
+    reason = "a model is built once per simulation and read on every right-hand side: \
+              a box would add a pointer chase there to save bytes nobody counts"
+)]
 pub enum Model {
     FiveBar(FiveBar),
     Duffing(Duffing),
@@ -591,7 +596,16 @@ impl<'a> FiveBarMonitor<'a> {
     }
 
     fn record(&mut self, t: f64, y: &[f64; state::LEN]) {
-        let (phi, rate, kinetic) = self.mechanism.checks(t, y);
+        self.record_checks(self.mechanism.checks(t, y), y);
+    }
+
+    /// [`FiveBarMonitor::record`] with the checks of y already computed
+    /// (by lanes, four states at once).
+    fn record_checks(
+        &mut self,
+        (phi, rate, kinetic): ([f64; 3], [f64; 3], f64),
+        y: &[f64; state::LEN],
+    ) {
         let drift = &mut self.drift;
         drift.max_position_residual_m = drift
             .max_position_residual_m

@@ -301,6 +301,9 @@ where
     )
 }
 
+/// One evaluation's outcome as the objective reports it.
+type Outcome<T> = Result<(f64, T), Option<String>>;
+
 /// [`optimise`], each rayon task evaluating `batch` particles of a
 /// generation at once with `objectives` (whose answers must be, position
 /// by position, those of one evaluation alone: the five-bar's SIMD lanes),
@@ -315,7 +318,7 @@ pub fn optimise_batched<T: Send, F>(
     on_evaluated: &(dyn Fn(usize) + Sync),
 ) -> Result<SwarmOutcome<T>, SwarmError>
 where
-    F: Fn(&[Vec<f64>]) -> Vec<Result<(f64, T), Option<String>>> + Sync,
+    F: Fn(&[Vec<f64>]) -> Vec<Outcome<T>> + Sync,
 {
     let mut state = SwarmState::start(bounds, options);
     let mut evaluations: Vec<Evaluation<T>> =
@@ -328,7 +331,7 @@ where
         if cancel.is_cancelled() {
             return Err(SwarmError::Cancelled);
         }
-        let batches: Vec<Vec<Result<(f64, T), Option<String>>>> = state
+        let batches: Vec<Vec<Outcome<T>>> = state
             .positions
             .par_chunks(batch.max(1))
             .map(|positions| {
@@ -340,8 +343,7 @@ where
                 outcomes
             })
             .collect();
-        let outcomes: Vec<Result<(f64, T), Option<String>>> =
-            batches.into_iter().flatten().collect();
+        let outcomes: Vec<Outcome<T>> = batches.into_iter().flatten().collect();
         let outcomes = outcomes
             .into_iter()
             .map(|o| o.map_err(|reason| reason.ok_or(SwarmError::Cancelled)))

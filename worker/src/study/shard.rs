@@ -255,6 +255,9 @@ pub fn run_units<T: Clone + Send + Sync>(
     )
 }
 
+/// What computes a batch of units, answering unit by unit.
+pub type BatchFn<'a, T> = dyn Fn(&[usize], &CancelToken) -> Vec<Result<T, JobError>> + Sync + 'a;
+
 /// [`run_units`], each rayon task computing up to `batch` units together
 /// with `evaluate_batch` (whose answers must be, unit by unit, those of
 /// `evaluate`: the sweep's SIMD lanes). A batch that panics is computed
@@ -268,7 +271,7 @@ pub fn run_unit_batches<T: Clone + Send + Sync>(
     stop: &CancelToken,
     batch: usize,
     evaluate: &(dyn Fn(usize, &CancelToken) -> Result<T, JobError> + Sync),
-    evaluate_batch: &(dyn Fn(&[usize], &CancelToken) -> Vec<Result<T, JobError>> + Sync),
+    evaluate_batch: &BatchFn<'_, T>,
     record: &(dyn Fn(usize, &T) + Sync),
     name: &(dyn Fn(usize) -> String + Sync),
 ) -> Result<Vec<T>, JobError> {

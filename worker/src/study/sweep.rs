@@ -11,8 +11,12 @@
 //! reason and the sweep goes on. The chaos indicators of the base are
 //! computed at every point and gathered into grids shaped like L
 //! (`indicators.<name>`), without the Lyapunov running estimates, which
-//! would multiply a grid's size. Finished points go to the
-//! [`SweepCheckpoint`](super::SweepCheckpoint) as they finish, and points an
+//! would multiply a grid's size. A sweep whose points run in SIMD lanes
+//! (the five-bar with RK4, [`crate::simulate::lanes`]) hands each rayon
+//! task a batch of points ([`points_per_task`]); a point's bytes are the
+//! same whichever batch or lane computed it. Finished points go to the
+//! [`SweepCheckpoint`](super::SweepCheckpoint) as they (or their batch)
+//! finish, and points an
 //! earlier attempt finished are taken from it rather than recomputed; the
 //! result is assembled by index, so neither the thread count nor an
 //! interruption changes a byte of it.

@@ -357,6 +357,31 @@ impl<L: Real> Consts<L> {
             motor_power.abs() + d.torque_power.abs() + d.friction_power.abs();
     }
 
+    /// Phi (loop x, loop y, drive), Phi' and the kinetic energy at (t, y),
+    /// from one evaluation of the sines and cosines: the per-step checks.
+    #[inline(always)]
+    pub fn checks(&self, t: L, y: &[L; 12]) -> ([L; 3], [L; 3], L) {
+        let trig = Trig::new(&[y[0], y[1], y[2], y[3]]);
+        let phi = [
+            self.l1 * trig.s1 + self.l2 * trig.s2 + self.l3 * trig.s3,
+            self.l1 * trig.c1 + self.l2 * trig.c2 + self.l3 * trig.c3 - y[super::state::X4],
+            y[super::state::TH1] - self.omega * t,
+        ];
+        let g = self.jacobian(&trig);
+        let qd = [y[4], y[5], y[6], y[7]];
+        let rate = [
+            dot4(&g[0], &qd),
+            dot4(&g[1], &qd),
+            dot4(&g[2], &qd) - self.omega,
+        ];
+        let a = self.angular_mass(&trig);
+        let w = [qd[0], qd[1], qd[2]];
+        let aw = |i: usize| a[i][0] * w[0] + a[i][1] * w[1] + a[i][2] * w[2];
+        let w_aw = w[0] * aw(0) + w[1] * aw(1) + w[2] * aw(2);
+        let kinetic = L::splat(0.5) * (w_aw + self.m4 * qd[3] * qd[3]);
+        (phi, rate, kinetic)
+    }
+
     /// f(t, y) for every lane, and the mask of lanes whose solve succeeded.
     #[inline(always)]
     pub fn rhs(&self, t: L, y: &[L; 12], dydt: &mut [L; 12]) -> u32 {
