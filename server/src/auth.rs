@@ -7,26 +7,20 @@
 //! and the loop does not stop at a match, so neither the comparison nor
 //! the number of configured tokens leaks through timing. When no tokens are
 //! configured the middleware is not installed at all (and the server binds
-//! to loopback unless told otherwise, see `config`).
+//! to loopback unless told otherwise, see `config`). Which routes need a
+//! token is the router's business, not this module's: `api::app` puts the
+//! middleware on the protected routes only (`route_layer`), so the public
+//! ones (liveness, the dashboard's page and assets) are never seen here.
 
+use crate::digest::sha256;
 use crate::error::ApiError;
 use axum::extract::{Request, State};
 use axum::http::header;
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
-use sha2::{Digest, Sha256};
 use std::path::Path;
 use std::sync::Arc;
 use subtle::ConstantTimeEq;
-
-/// Paths that never need a token: liveness probes, and the dashboard's
-/// page and assets (which hold no data; the page asks for a token).
-pub const PUBLIC_PATHS: &[&str] = &[
-    "/healthz",
-    crate::dashboard::INDEX_PATH,
-    crate::dashboard::SCRIPT_PATH,
-    crate::dashboard::STYLE_PATH,
-];
 
 /// Why tokens could not be loaded.
 #[derive(Debug, thiserror::Error)]
@@ -53,25 +47,6 @@ impl std::fmt::Debug for Tokens {
             .field("count", &self.digests.len())
             .finish()
     }
-}
-
-/// SHA-256 of a byte string.
-pub fn sha256(bytes: &[u8]) -> [u8; 32] {
-    let digest = Sha256::digest(bytes);
-    let mut out = [0u8; 32];
-    out.copy_from_slice(&digest);
-    out
-}
-
-/// Lower-case hex.
-pub fn hex(bytes: &[u8]) -> String {
-    const DIGITS: &[u8; 16] = b"0123456789abcdef";
-    let mut s = String::with_capacity(bytes.len() * 2);
-    for b in bytes {
-        s.push(char::from(DIGITS[usize::from(b >> 4)]));
-        s.push(char::from(DIGITS[usize::from(b & 0xf)]));
-    }
-    s
 }
 
 fn parse_digest(text: &str) -> Option<[u8; 32]> {
@@ -165,9 +140,6 @@ pub async fn require_bearer(
     request: Request,
     next: Next,
 ) -> Response {
-    if PUBLIC_PATHS.contains(&request.uri().path()) {
-        return next.run(request).await;
-    }
     let presented = request
         .headers()
         .get(header::AUTHORIZATION)
@@ -195,6 +167,7 @@ pub async fn require_bearer(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::digest::hex;
 
     #[test]
     fn plain_and_hashed_tokens_are_accepted_and_nothing_else() {
@@ -235,9 +208,5 @@ mod tests {
             Tokens::from_plain("a,,b"),
             Err(TokenError::EmptyPlain)
         ));
-        assert_eq!(
-            hex(&sha256(b"abc")),
-            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
-        );
     }
 }

@@ -120,6 +120,10 @@ pub enum ApiError {
     BadRequest(String),
     #[error("invalid job spec: {0}")]
     InvalidSpec(SpecError),
+    /// A path or query parameter that does not parse (a job id that is
+    /// no UUID): a field error named by the parameter.
+    #[error("parameter `{name}`: {reason}")]
+    InvalidParameter { name: &'static str, reason: String },
     #[error("no job {id}")]
     JobNotFound { id: String },
     #[error("no such route")]
@@ -182,7 +186,9 @@ impl From<crate::store::StoreError> for ApiError {
 impl ApiError {
     pub fn status(&self) -> StatusCode {
         match self {
-            ApiError::MalformedJson(_) | ApiError::BadRequest(_) => StatusCode::BAD_REQUEST,
+            ApiError::MalformedJson(_)
+            | ApiError::BadRequest(_)
+            | ApiError::InvalidParameter { .. } => StatusCode::BAD_REQUEST,
             ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::InvalidSpec(_) | ApiError::Unprocessable { .. } => {
@@ -228,6 +234,20 @@ impl ApiError {
                 Problem::new("bad-request", "Bad request", status, detail.clone())
             }
             ApiError::InvalidSpec(e) => Problem::invalid_spec(e),
+            ApiError::InvalidParameter { name, reason } => Problem {
+                // The pointer names the parameter (`/id`), as a spec's
+                // field errors name their field.
+                errors: vec![ProblemField {
+                    pointer: format!("/{name}"),
+                    reason: reason.clone(),
+                }],
+                ..Problem::new(
+                    "invalid-parameter",
+                    "A request parameter is malformed",
+                    status,
+                    format!("parameter `{name}`: {reason}"),
+                )
+            },
             ApiError::JobNotFound { id } => Problem::new(
                 "job-not-found",
                 "No such job",

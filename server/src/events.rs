@@ -32,6 +32,7 @@
 //! shared hub poll the store as well.
 
 use crate::store::{JobStatus, now_micros};
+use chaoslab_worker::study::JobKind;
 use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -84,7 +85,7 @@ pub struct Event {
 /// What the hub knows of an unfinished job.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct JobState {
-    pub kind: Option<String>,
+    pub kind: Option<JobKind>,
     pub status: JobStatus,
     pub attempt: Option<i64>,
     /// (done, total), when known.
@@ -103,7 +104,7 @@ struct StatusData<'a> {
     id: &'a str,
     status: JobStatus,
     #[serde(skip_serializing_if = "Option::is_none")]
-    kind: Option<&'a str>,
+    kind: Option<JobKind>,
     #[serde(skip_serializing_if = "Option::is_none")]
     attempt: Option<i64>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -129,7 +130,7 @@ pub fn status_data(job: &str, state: &JobState, error: Option<&str>) -> String {
     serde_json::to_string(&StatusData {
         id: job,
         status: state.status,
-        kind: state.kind.as_deref(),
+        kind: state.kind,
         attempt: state.attempt,
         done: state.progress.map(|(done, _)| done),
         total: state.progress.map(|(_, total)| total),
@@ -144,11 +145,11 @@ pub fn status_data(job: &str, state: &JobState, error: Option<&str>) -> String {
 #[serde(tag = "change", rename_all = "lowercase")]
 pub enum Change {
     Created {
-        kind: String,
+        kind: JobKind,
         total: i64,
     },
     Started {
-        kind: String,
+        kind: JobKind,
         attempt: i64,
         total: i64,
     },
@@ -345,23 +346,16 @@ impl EventHub {
     }
 
     /// A job was queued by a submission.
-    pub fn created(&self, job: &str, kind: &str, total: i64) {
-        self.publish(
-            job,
-            Change::Created {
-                kind: kind.to_owned(),
-                total,
-            },
-            None,
-        );
+    pub fn created(&self, job: &str, kind: JobKind, total: i64) {
+        self.publish(job, Change::Created { kind, total }, None);
     }
 
     /// An attempt claimed the job.
-    pub fn started(&self, job: &str, kind: &str, attempt: i64, total: i64) {
+    pub fn started(&self, job: &str, kind: JobKind, attempt: i64, total: i64) {
         self.publish(
             job,
             Change::Started {
-                kind: kind.to_owned(),
+                kind,
                 attempt,
                 total,
             },
@@ -442,7 +436,7 @@ impl EventHub {
                     return;
                 }
                 JobState {
-                    kind: Some(kind.clone()),
+                    kind: Some(*kind),
                     status: JobStatus::Queued,
                     attempt: None,
                     progress: Some((0, *total)),
@@ -453,7 +447,7 @@ impl EventHub {
                 attempt,
                 total,
             } => JobState {
-                kind: Some(kind.clone()),
+                kind: Some(*kind),
                 status: JobStatus::Running,
                 attempt: Some(*attempt),
                 progress: Some((previous.and_then(|p| p.progress).map_or(0, |p| p.0), *total)),
@@ -607,9 +601,9 @@ mod tests {
     fn ids_are_consecutive_and_replay_resumes_exactly() {
         let hub = EventHub::with_capacity(100);
         let start = hub.head();
-        hub.created("a", "sweep", 10);
-        hub.started("a", "sweep", 1, 10);
-        hub.created("b", "simulate", 1);
+        hub.created("a", JobKind::Sweep, 10);
+        hub.started("a", JobKind::Sweep, 1, 10);
+        hub.created("b", JobKind::Simulate, 1);
         hub.progress("a", 1, 3, 10);
         let sub = hub.subscribe(Some(start + 1), Some("a"));
         assert_eq!(sub.head, start + 4);
@@ -636,9 +630,9 @@ mod tests {
     #[tokio::test]
     async fn a_subscriber_gets_live_events_after_its_head_only() {
         let hub = EventHub::new();
-        hub.created("a", "simulate", 5);
+        hub.created("a", JobKind::Simulate, 5);
         let mut sub = hub.subscribe(None, None);
-        hub.started("a", "simulate", 1, 5);
+        hub.started("a", JobKind::Simulate, 1, 5);
         let event = sub.live.recv().await.expect("an event");
         assert_eq!(event.id, sub.head + 1);
         assert_eq!(event.kind, EventType::Status);
@@ -654,8 +648,8 @@ mod tests {
     fn the_ring_is_bounded_and_old_ids_resync() {
         let hub = EventHub::with_capacity(3);
         let start = hub.head();
-        hub.created("a", "sweep", 10);
-        hub.started("a", "sweep", 1, 10);
+        hub.created("a", JobKind::Sweep, 10);
+        hub.started("a", JobKind::Sweep, 1, 10);
         for done in 1..=4 {
             hub.progress("a", 1, done, 10);
         }
@@ -671,14 +665,14 @@ mod tests {
     fn stale_and_late_reports_are_dropped() {
         let hub = EventHub::new();
         let start = hub.head();
-        hub.created("a", "simulate", 4);
-        hub.started("a", "simulate", 2, 4);
+        hub.created("a", JobKind::Simulate, 4);
+        hub.started("a", JobKind::Simulate, 2, 4);
         hub.progress("a", 1, 1, 4);
         hub.progress("a", 2, 1, 4);
         hub.progress("a", 2, 1, 4);
         hub.finished("a", JobStatus::Succeeded, None);
         hub.progress("a", 2, 3, 4);
-        hub.created("a", "simulate", 4);
+        hub.created("a", JobKind::Simulate, 4);
         let kinds: Vec<(EventType, String)> = match hub.replay(start) {
             Replay::Events(events) => events.iter().map(|e| (e.kind, e.data.clone())).collect(),
             Replay::Gap => panic!("gap"),

@@ -16,14 +16,20 @@
 
 pub mod api;
 pub mod auth;
+pub mod budget;
 pub mod cli;
+pub mod conditional;
 pub mod config;
 pub mod dashboard;
+pub mod digest;
 pub mod dispatch;
 pub mod error;
 pub mod events;
 pub mod export;
 pub mod instance;
+pub mod jobs;
+#[cfg(test)]
+mod layering;
 pub mod listener;
 pub mod plot;
 pub mod relay;

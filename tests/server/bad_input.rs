@@ -157,10 +157,28 @@ async fn bad_requests_get_problems_and_queued_jobs_still_complete(backend: Backe
         "job-not-found",
     )
     .await;
+    // A string that is no job id is refused where it enters, with the
+    // parameter named, on every route that takes one.
+    for path in [
+        "/v1/jobs/not-a-job-id",
+        "/v1/jobs/not-a-job-id/result",
+        "/v1/jobs/not-a-job-id/portrait",
+        "/v1/jobs/not-a-job-id/plot",
+        "/v1/jobs/not-a-job-id/events",
+    ] {
+        let problem = assert_problem(server.get(path).await, 400, "invalid-parameter").await;
+        assert_eq!(problem["errors"][0]["pointer"], "/id", "{problem}");
+        assert!(
+            problem["errors"][0]["reason"]
+                .as_str()
+                .is_some_and(|r| r.contains("not-a-job-id") && r.contains("UUID")),
+            "{problem}"
+        );
+    }
     assert_problem(
-        server.get("/v1/jobs/not-a-job-id").await,
-        404,
-        "job-not-found",
+        server.cancel("not-a-job-id").await,
+        400,
+        "invalid-parameter",
     )
     .await;
     assert_problem(server.cancel(unknown).await, 404, "job-not-found").await;
@@ -274,7 +292,7 @@ async fn bad_requests_get_problems_and_queued_jobs_still_complete(backend: Backe
 async fn hashed_token_files_are_honoured(backend: Backend) {
     let dir = tempfile::tempdir().expect("tempdir");
     let file = dir.path().join("tokens");
-    let digest = chaoslab_server::auth::hex(&chaoslab_server::auth::sha256(b"from-a-file"));
+    let digest = chaoslab_server::digest::hex(&chaoslab_server::digest::sha256(b"from-a-file"));
     std::fs::write(&file, format!("# lab dashboards\n{digest}\n")).expect("write");
     let server = Server::start(
         backend,

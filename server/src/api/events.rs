@@ -27,10 +27,9 @@
 //! jobs of this server and, on PostgreSQL, of the others.)
 
 use super::AppState;
-use super::extract::ApiPath;
-use super::jobs::{MAX_PAGE_SIZE, job_id};
 use crate::error::ApiError;
 use crate::events::{self, EventHub, EventType, JobState, Replay, Subscription};
+use crate::jobs::{JobId, MAX_PAGE_SIZE};
 use crate::store::{JobRow, JobStatus, ListQuery, Store};
 use axum::extract::State;
 use axum::http::{HeaderMap, HeaderName, HeaderValue, StatusCode};
@@ -64,7 +63,7 @@ fn last_event_id(headers: &HeaderMap) -> Result<Option<u64>, ApiError> {
 
 fn state_of(row: &JobRow) -> JobState {
     JobState {
-        kind: Some(row.kind.clone()),
+        kind: Some(row.kind),
         status: row.status,
         attempt: (row.attempts > 0).then_some(row.attempts),
         progress: Some((row.progress_done, row.progress_total)),
@@ -335,10 +334,10 @@ fn respond(feed: Feed, keep_alive: Duration) -> Response {
 /// `GET /v1/jobs/{id}/events`
 pub async fn job_events(
     State(state): State<AppState>,
-    ApiPath(raw): ApiPath<String>,
+    id: JobId,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let id = job_id(&raw)?;
+    let id = id.into_string();
     let after = last_event_id(&headers)?;
     let hub = state.dispatcher.events().clone();
     // Subscribe before reading the store: whatever happens after the read

@@ -9,17 +9,19 @@
 //! path keeps its validators and gzip. A CSV table is derived from the
 //! result alone, so its ETag is the result's SHA-256 with the table, and a
 //! conditional request never reads the blob; writing the table is CPU work
-//! on the request pool (`compute`), for results up to `--max-render-bytes`,
+//! on the request pool (the job service's `compute`), for results up to
+//! `--max-render-bytes`,
 //! with an estimate of its memory reserved against the budget.
 
 use super::AppState;
-use super::compute::compute;
-use super::extract::{ApiPath, ApiQuery};
-use super::jobs::{self, StoredOrNotModified, job_id, stored_result};
+use super::extract::ApiQuery;
 use super::media;
-use super::resource::etag_of;
+use super::result::with_result;
+use crate::conditional::etag_of;
 use crate::error::ApiError;
 use crate::export::{self, CsvTable, ExportError};
+use crate::jobs::JobId;
+use crate::jobs::result::HeldResult;
 use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -70,7 +72,7 @@ fn wants_csv(params: &ResultParams, headers: &HeaderMap) -> Result<bool, ApiErro
 /// `GET /v1/jobs/{id}/result`
 pub async fn result(
     State(state): State<AppState>,
-    ApiPath(raw): ApiPath<String>,
+    id: JobId,
     ApiQuery(params): ApiQuery<ResultParams>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
@@ -83,9 +85,9 @@ pub async fn result(
         ),
     };
     let mut response = if csv {
-        csv_result(state, &raw, table, &headers).await?
+        csv_result(state, id, table, &headers).await?
     } else {
-        jobs::result(State(state), ApiPath(raw), headers).await?
+        super::result::json(State(state), id, headers).await?
     };
     response
         .headers_mut()
@@ -95,54 +97,53 @@ pub async fn result(
 
 async fn csv_result(
     state: AppState,
-    raw: &str,
+    id: JobId,
     table: Option<CsvTable>,
     headers: &HeaderMap,
 ) -> Result<Response, ApiError> {
-    let id = job_id(raw)?;
-    let (stored, mut out, reservation) =
-        match stored_result(&state, &id, headers, None, |_, sha| {
-            etag_of(format!("csv\n{sha}\n{}", table.map_or("default", CsvTable::name)).as_bytes())
-        })
-        .await?
-        {
-            StoredOrNotModified::Stored {
-                result,
-                headers,
-                reservation,
-            } => (result, headers, reservation),
-            StoredOrNotModified::NotModified(response) => return Ok(response),
-        };
-    let rendering = jobs::reserve_for_rendering(&state, &stored).await?;
-    let task_id = id.clone();
-    let (text, name) = compute(&state, "writing CSV", move |_| {
-        let _held = (reservation, rendering);
-        let reader = std::io::BufReader::new(stored.into_reader());
-        let value: serde_json::Value = serde_json::from_reader(reader)
-            .map_err(|e| ApiError::Internal(format!("job {task_id}'s result: {e}")))?;
-        let name = match table {
-            Some(t) => t,
-            None => export::tables(&value)
-                .map_err(|e| export_error(&task_id, e))?
-                .first()
-                .copied()
-                .unwrap_or(CsvTable::Portrait),
-        };
-        let text = export::to_csv(&value, table).map_err(|e| export_error(&task_id, e))?;
-        Ok((text, name))
+    let etag = |_, sha: String| {
+        etag_of(format!("csv\n{sha}\n{}", table.map_or("default", CsvTable::name)).as_bytes())
+    };
+    with_result(&state, &id, headers, None, etag, |held, mut out| async {
+        let HeldResult {
+            result: stored,
+            reservation,
+        } = held;
+        let rendering = state.jobs.reserve_for_rendering(&stored).await?;
+        let task_id = id.clone();
+        let (text, name) = state
+            .jobs
+            .compute("writing CSV", move |_| {
+                let _held = (reservation, rendering);
+                let reader = std::io::BufReader::new(stored.into_reader());
+                let value: serde_json::Value = serde_json::from_reader(reader)
+                    .map_err(|e| ApiError::Internal(format!("job {task_id}'s result: {e}")))?;
+                let name = match table {
+                    Some(t) => t,
+                    None => export::tables(&value)
+                        .map_err(|e| export_error(task_id.as_str(), e))?
+                        .first()
+                        .copied()
+                        .unwrap_or(CsvTable::Portrait),
+                };
+                let text =
+                    export::to_csv(&value, table).map_err(|e| export_error(task_id.as_str(), e))?;
+                Ok((text, name))
+            })
+            .await?;
+        out.insert(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static(export::CONTENT_TYPE),
+        );
+        if let Ok(value) = HeaderValue::from_str(&format!(
+            "attachment; filename=\"{id}-{}.csv\"",
+            name.name()
+        )) {
+            out.insert(header::CONTENT_DISPOSITION, value);
+        }
+        Ok((StatusCode::OK, out, text).into_response())
     })
-    .await?;
-    out.insert(
-        header::CONTENT_TYPE,
-        HeaderValue::from_static(export::CONTENT_TYPE),
-    );
-    if let Ok(value) = HeaderValue::from_str(&format!(
-        "attachment; filename=\"{id}-{}.csv\"",
-        name.name()
-    )) {
-        out.insert(header::CONTENT_DISPOSITION, value);
-    }
-    Ok((StatusCode::OK, out, text).into_response())
+    .await
 }
 
 #[cfg(test)]

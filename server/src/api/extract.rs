@@ -15,8 +15,9 @@
 //! body read deadline gets 408.
 
 use super::AppState;
-use super::budget::Reservation;
+use crate::budget::Reservation;
 use crate::error::ApiError;
+use crate::jobs::JobId;
 use axum::extract::{FromRequest, FromRequestParts, Path, Query, Request};
 use axum::http::header;
 use axum::http::request::Parts;
@@ -34,8 +35,7 @@ pub struct JsonBody {
 /// What a body without `Content-Length` reserves before its first byte.
 const UNKNOWN_LENGTH_RESERVE: usize = 64 * 1024;
 
-/// Seconds a client is asked to wait when the memory budget is full.
-pub const BUSY_RETRY_SECONDS: u32 = 2;
+pub use crate::budget::BUSY_RETRY_SECONDS;
 
 fn busy() -> ApiError {
     ApiError::Busy {
@@ -98,6 +98,7 @@ impl FromRequest<AppState> for JsonBody {
         }
         let declared = declared.map(|n| n as usize);
         let mut reservation = state
+            .jobs
             .budget
             .try_reserve(declared.unwrap_or(UNKNOWN_LENGTH_RESERVE))
             .ok_or_else(busy)?;
@@ -119,7 +120,7 @@ impl FromRequest<AppState> for JsonBody {
             }
             if length > reservation.bytes() {
                 let want = length.max(2 * reservation.bytes()).min(limit);
-                if !reservation.grow_to(&state.budget, want) {
+                if !reservation.grow_to(&state.jobs.budget, want) {
                     return Err(busy());
                 }
             }
@@ -156,6 +157,21 @@ impl<T: DeserializeOwned + Send, S: Send + Sync> FromRequestParts<S> for ApiPath
             .await
             .map(|Path(p)| ApiPath(p))
             .map_err(|e| ApiError::BadRequest(format!("path: {}", e.body_text())))
+    }
+}
+
+/// A job id from the path's `{id}`, parsed once: a string that is no
+/// UUID is a 400 naming the parameter, before any handler runs.
+impl<S: Send + Sync> FromRequestParts<S> for JobId {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
+        let ApiPath(raw) = ApiPath::<String>::from_request_parts(parts, state).await?;
+        raw.parse()
+            .map_err(|e: crate::jobs::InvalidJobId| ApiError::InvalidParameter {
+                name: "id",
+                reason: e.to_string(),
+            })
     }
 }
 

@@ -6,17 +6,14 @@
 //! document following. [`app`] wraps the routes in the cross-cutting
 //! layers, outermost first: request tracing, the task-local request path
 //! that problems report as `instance`, the Host and cross-site checks
-//! (`guard`), CORS (so preflights never need a token), bearer
-//! authentication, the body read deadline and the body limit. Fallbacks
+//! (`guard`), CORS (so preflights never need a token), the body read
+//! deadline and the body limit; bearer authentication is a `route_layer`
+//! on [`protected_routes`] alone, so [`public_routes`] never meet it. Fallbacks
 //! for unknown paths and methods answer with problems too, so every error
 //! a client can receive has the same shape. Requests share two bounded
-//! resources: the memory budget for bodies and held results (`budget`) and
-//! the request-path CPU pool (`compute`).
+//! resources, both held by the job service (`crate::jobs`): the memory
+//! budget for bodies and held results and the request-path CPU pool.
 
-pub mod budget;
-pub mod cache;
-pub mod canonical;
-pub mod compute;
 pub mod events;
 pub mod export;
 pub mod extract;
@@ -26,20 +23,21 @@ pub mod media;
 pub mod models;
 pub mod openapi;
 pub mod plot;
-pub mod resource;
+pub mod portrait;
+pub mod result;
 pub mod workers;
 
 use crate::config::{Config, CorsOrigins};
 use crate::dashboard;
 use crate::dispatch::Dispatcher;
 use crate::error::{ApiError, scope_instance};
+use crate::jobs::JobService;
 use crate::store::Store;
 use axum::Router;
 use axum::extract::{DefaultBodyLimit, State};
 use axum::http::{HeaderName, Method, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{MethodRouter, delete, get, post};
-use chaoslab_worker::study::Limits;
 use serde::Serialize;
 use tower_http::cors::{AllowOrigin, CorsLayer};
 use tower_http::timeout::RequestBodyDeadlineLayer;
@@ -49,22 +47,14 @@ use tracing::Level;
 /// What every handler can reach.
 #[derive(Debug, Clone)]
 pub struct AppState {
+    /// Everything a request about jobs does goes through here.
+    pub jobs: JobService,
+    /// For what is not a job: health, the fleet, event streams.
     pub store: Store,
     pub dispatcher: Dispatcher,
-    pub limits: Limits,
     pub max_body_bytes: usize,
-    /// Rendered resources of finished jobs.
-    pub jobs: cache::JobCache,
     /// How often an idle event stream sends a keep-alive comment.
     pub sse_keep_alive: std::time::Duration,
-    /// Bytes of bodies and held results requests may hold at once.
-    pub budget: budget::MemoryBudget,
-    /// The request-path CPU pool's slots.
-    pub tasks: compute::RequestTasks,
-    /// Recomputed sweep-point portraits.
-    pub portraits: cache::PortraitCache,
-    /// Largest result drawn or written as CSV.
-    pub max_render_bytes: usize,
     /// How long a body may take to arrive.
     pub body_read_timeout: std::time::Duration,
 }
@@ -74,23 +64,22 @@ impl AppState {
     /// dispatcher.
     pub fn new(store: Store, dispatcher: Dispatcher, config: &Config) -> AppState {
         AppState {
+            jobs: JobService::new(store.clone(), dispatcher.clone(), config),
             store,
             dispatcher,
-            limits: config.limits,
             max_body_bytes: config.max_body_bytes,
-            jobs: cache::JobCache::default(),
             sse_keep_alive: config.sse_keep_alive,
-            budget: budget::MemoryBudget::new(config.http.max_inflight_body_bytes),
-            tasks: compute::RequestTasks::new(config.http.max_request_tasks),
-            portraits: cache::PortraitCache::new(config.http.portrait_cache_bytes),
-            max_render_bytes: config.http.max_render_bytes,
             body_read_timeout: config.http.body_read_timeout,
         }
     }
 }
 
-/// Every route: method, path (axum syntax, as in OpenAPI), handler.
-pub fn routes() -> Vec<(Method, &'static str, MethodRouter<AppState>)> {
+/// A route: method, path (axum syntax, as in OpenAPI), handler.
+pub type Route = (Method, &'static str, MethodRouter<AppState>);
+
+/// The routes that need a bearer token when tokens are configured: every
+/// one that reads or changes jobs, and the contract.
+pub fn protected_routes() -> Vec<Route> {
     vec![
         (Method::POST, "/v1/jobs", post(jobs::submit)),
         (Method::GET, "/v1/jobs", get(jobs::list)),
@@ -98,14 +87,26 @@ pub fn routes() -> Vec<(Method, &'static str, MethodRouter<AppState>)> {
         (Method::DELETE, "/v1/jobs/{id}", delete(jobs::delete)),
         (Method::POST, "/v1/jobs/{id}/cancel", post(jobs::cancel)),
         (Method::GET, "/v1/jobs/{id}/result", get(export::result)),
-        (Method::GET, "/v1/jobs/{id}/portrait", get(jobs::portrait)),
+        (
+            Method::GET,
+            "/v1/jobs/{id}/portrait",
+            get(portrait::portrait),
+        ),
         (Method::GET, "/v1/jobs/{id}/plot", get(plot::plot)),
         (Method::GET, "/v1/jobs/{id}/events", get(events::job_events)),
         (Method::GET, "/v1/events", get(events::all_events)),
         (Method::GET, "/v1/models", get(models::list)),
         (Method::GET, "/v1/workers", get(workers::list)),
-        (Method::GET, "/healthz", get(health)),
         (Method::GET, "/openapi.json", get(openapi::document)),
+    ]
+}
+
+/// The routes that never need a token: the liveness probe, and the
+/// dashboard's page and assets (which hold no data; the page asks for a
+/// token).
+pub fn public_routes() -> Vec<Route> {
+    vec![
+        (Method::GET, "/healthz", get(health)),
         (Method::GET, dashboard::INDEX_PATH, get(dashboard::index)),
         (Method::GET, dashboard::SCRIPT_PATH, get(dashboard::app_js)),
         (
@@ -114,6 +115,13 @@ pub fn routes() -> Vec<(Method, &'static str, MethodRouter<AppState>)> {
             get(dashboard::style_css),
         ),
     ]
+}
+
+/// Every route, protected and public.
+pub fn routes() -> Vec<Route> {
+    let mut all = protected_routes();
+    all.extend(public_routes());
+    all
 }
 
 /// (method, path) of every route.
@@ -180,8 +188,20 @@ fn cors(origins: &CorsOrigins) -> Option<CorsLayer> {
 
 /// The whole application.
 pub fn app(state: AppState, config: &Config) -> Router {
-    let mut router = Router::new();
-    for (_, path, handler) in routes() {
+    let mut protected = Router::new();
+    for (_, path, handler) in protected_routes() {
+        protected = protected.route(path, handler);
+    }
+    if let Some(tokens) = &config.tokens {
+        // On the protected routes only: the public ones are merged in
+        // after, so authentication never needs to know their paths.
+        protected = protected.route_layer(axum::middleware::from_fn_with_state(
+            tokens.clone(),
+            crate::auth::require_bearer,
+        ));
+    }
+    let mut router = protected;
+    for (_, path, handler) in public_routes() {
         router = router.route(path, handler);
     }
     let mut router = router
@@ -189,12 +209,6 @@ pub fn app(state: AppState, config: &Config) -> Router {
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(config.max_body_bytes))
         .layer(RequestBodyDeadlineLayer::new(config.http.body_read_timeout));
-    if let Some(tokens) = &config.tokens {
-        router = router.layer(axum::middleware::from_fn_with_state(
-            tokens.clone(),
-            crate::auth::require_bearer,
-        ));
-    }
     if let Some(cors) = cors(&config.cors) {
         router = router.layer(cors);
     }

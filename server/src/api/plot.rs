@@ -5,7 +5,7 @@
 //! a conditional request is answered from the result's metadata alone,
 //! without reading the blob or drawing anything. Drawing is CPU work (a
 //! large PNG takes a while): it runs on the bounded request pool
-//! (`compute`), never on the async workers, for results up to
+//! (the job service's `compute`), never on the async workers, for results up to
 //! `--max-render-bytes`, so a burst of requests gets 503 instead of
 //! piling up threads and frame buffers. The query
 //! is checked before the job is looked up, so a malformed request is a 400
@@ -14,12 +14,13 @@
 //! has.
 
 use super::AppState;
-use super::compute::compute;
-use super::extract::{ApiPath, ApiQuery};
-use super::jobs::{StoredOrNotModified, job_id, stored_result};
+use super::extract::ApiQuery;
 use super::media;
-use super::resource::etag_of;
+use super::result::with_result;
+use crate::conditional::etag_of;
 use crate::error::ApiError;
+use crate::jobs::JobId;
+use crate::jobs::result::HeldResult;
 use crate::plot::{self, PlotError, PlotFormat, PlotKind, PlotRequest};
 use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
@@ -148,36 +149,43 @@ fn canonical(request: &PlotRequest) -> String {
 /// `GET /v1/jobs/{id}/plot`
 pub async fn plot(
     State(state): State<AppState>,
-    ApiPath(id): ApiPath<String>,
+    id: JobId,
     ApiQuery(params): ApiQuery<PlotParams>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let id = job_id(&id)?;
     let request = request(params, &headers)?;
-    let (stored, mut out, reservation) =
-        match stored_result(&state, &id, &headers, Some("accept"), |_, sha| {
-            etag_of(format!("plot\n{sha}\n{}", canonical(&request)).as_bytes())
-        })
-        .await?
-        {
-            StoredOrNotModified::Stored {
-                result,
-                headers,
-                reservation,
-            } => (result, headers, reservation),
-            StoredOrNotModified::NotModified(response) => return Ok(response),
-        };
-    let rendering = super::jobs::reserve_for_rendering(&state, &stored).await?;
+    let etag = |_, sha: String| etag_of(format!("plot\n{sha}\n{}", canonical(&request)).as_bytes());
+    with_result(&state, &id, &headers, Some("accept"), etag, |held, out| {
+        draw(&state, &id, request.clone(), held, out)
+    })
+    .await
+}
+
+/// Draws a result read for `plot` and sends it with its headers.
+async fn draw(
+    state: &AppState,
+    id: &JobId,
+    request: PlotRequest,
+    held: HeldResult,
+    mut out: HeaderMap,
+) -> Result<Response, ApiError> {
+    let HeldResult {
+        result: stored,
+        reservation,
+    } = held;
+    let rendering = state.jobs.reserve_for_rendering(&stored).await?;
     let task_id = id.clone();
     let task_request = request.clone();
-    let drawn = compute(&state, "drawing a plot", move |_| {
-        let _held = (reservation, rendering);
-        let reader = std::io::BufReader::new(stored.into_reader());
-        let value: serde_json::Value = serde_json::from_reader(reader)
-            .map_err(|e| ApiError::Internal(format!("job {task_id}'s result: {e}")))?;
-        plot::render(&value, &task_request).map_err(|e| plot_error(&task_id, e))
-    })
-    .await?;
+    let drawn = state
+        .jobs
+        .compute("drawing a plot", move |_| {
+            let _held = (reservation, rendering);
+            let reader = std::io::BufReader::new(stored.into_reader());
+            let value: serde_json::Value = serde_json::from_reader(reader)
+                .map_err(|e| ApiError::Internal(format!("job {task_id}'s result: {e}")))?;
+            plot::render(&value, &task_request).map_err(|e| plot_error(task_id.as_str(), e))
+        })
+        .await?;
     let name = request.kind.map_or("plot", PlotKind::name);
     let disposition = format!(
         "inline; filename=\"{id}-{name}.{}\"",

@@ -8,8 +8,8 @@
 //! API-only node (`--workers 0`) is not a worker and is not listed.
 
 use super::AppState;
-use super::resource::rfc3339;
 use crate::error::ApiError;
+use crate::jobs::resource::rfc3339;
 use crate::store::{TaskRow, WorkerRow, now_micros};
 use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, header};

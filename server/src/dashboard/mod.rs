@@ -130,7 +130,7 @@ struct Asset {
 
 impl Asset {
     fn new(body: String, content_type: &'static str) -> Asset {
-        let etag = crate::api::resource::etag_of(body.as_bytes());
+        let etag = crate::conditional::etag_of(body.as_bytes());
         Asset {
             body,
             etag,
@@ -154,7 +154,7 @@ impl Asset {
             header::REFERRER_POLICY,
             HeaderValue::from_static("no-referrer"),
         );
-        if crate::api::resource::not_modified(request, &self.etag) {
+        if crate::conditional::not_modified(request, &self.etag) {
             return (StatusCode::NOT_MODIFIED, headers).into_response();
         }
         headers.insert(

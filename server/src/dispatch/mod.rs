@@ -998,7 +998,7 @@ async fn run_task(inner: Arc<Inner>, claimed: Claimed, slot: Slot) {
         tracing::info!(job = %job_id, kind = %claimed.kind, attempt = claimed.job_attempts, "job started");
         inner.events.started(
             &job_id,
-            &claimed.kind,
+            claimed.kind,
             claimed.job_attempts,
             claimed.progress_total,
         );

@@ -3,6 +3,7 @@
 
 use super::*;
 use crate::store::{Insertion, JobRow, JobStatus, NewJob, NewTask};
+use chaoslab_worker::study::JobKind;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicUsize};
 use std::time::Instant;
 
@@ -41,7 +42,7 @@ async fn submit(store: &Store, n: usize) -> Vec<String> {
         let id = format!("job-{i:03}");
         let job = NewJob {
             id: id.clone(),
-            kind: "analyze",
+            kind: JobKind::Analyze,
             spec: SPEC.into(),
             spec_hash: "h".into(),
             idempotency_key: None,
@@ -167,7 +168,7 @@ async fn an_invalid_stored_spec_fails_for_good() {
     // Valid when stored under other limits, say; the worker refuses it now.
     let job = NewJob {
         id: "bad".into(),
-        kind: "analyze",
+        kind: JobKind::Analyze,
         spec: r#"{"kind":"analyze","points":[[1.0]]}"#.into(),
         spec_hash: "h".into(),
         idempotency_key: None,
@@ -345,7 +346,7 @@ async fn a_job_beside_one_that_fills_its_pool_still_runs() {
     // runs on a pool of its own.
     let beside = NewJob {
         id: "job-beside".into(),
-        kind: "analyze",
+        kind: JobKind::Analyze,
         spec: SPEC.into(),
         spec_hash: "h".into(),
         idempotency_key: None,

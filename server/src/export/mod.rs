@@ -18,7 +18,8 @@
 //! result is parsed with the same typed views as the plots
 //! (`plot::view`), so both refuse a malformed result alike.
 
-use crate::plot::view::{self, Portrait, ResultView};
+use crate::plot::view::{self, Grid as _, PointStatus, Portrait, ResultView};
+use chaoslab_worker::simulate::Diagnostics;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use std::fmt::{self, Write as _};
@@ -133,7 +134,7 @@ fn list(tables: &[CsvTable]) -> String {
 
 /// The tables a result has, its default first.
 pub fn tables(result: &Value) -> Result<Vec<CsvTable>, ExportError> {
-    Ok(tables_of(&ResultView::parse(result)?))
+    Ok(tables_of(&view::parse(result)?))
 }
 
 fn tables_of(view: &ResultView) -> Vec<CsvTable> {
@@ -160,11 +161,11 @@ fn tables_of(view: &ResultView) -> Vec<CsvTable> {
 
 /// Writes one table of a result (`None`: the result's default table).
 pub fn to_csv(result: &Value, table: Option<CsvTable>) -> Result<String, ExportError> {
-    let view = ResultView::parse(result)?;
+    let view = view::parse(result)?;
     let available = tables_of(&view);
     let not_available = |table| ExportError::TableNotAvailable {
         table,
-        result: view.kind(),
+        result: view.kind().name(),
         available: available.clone(),
     };
     let table = match table.or(available.first().copied()) {
@@ -192,10 +193,12 @@ pub fn to_csv(result: &Value, table: Option<CsvTable>) -> Result<String, ExportE
             let Some(c) = &l.convergence else {
                 return Err(not_available(table));
             };
-            let time = match l.unit.as_str() {
-                "1/iteration" => "n".to_string(),
-                "1/s" => column("t", "s"),
-                _ => column("t", "1"),
+            // A map's iterate count has no unit to name.
+            let clock = s.model.clock();
+            let time = if clock.is_map() {
+                clock.observable().to_string()
+            } else {
+                column(clock.observable(), clock.unit())
             };
             csv.header(
                 std::iter::once(time).chain(
@@ -230,7 +233,7 @@ pub fn to_csv(result: &Value, table: Option<CsvTable>) -> Result<String, ExportE
             }
         }
         (ResultView::Optimize(o), CsvTable::History) => {
-            let name = view::Objective::short(o.objective.as_ref());
+            let name = view::objective_short(o.objective.as_ref());
             csv.header([
                 "iteration".to_string(),
                 format!("best_{name}"),
@@ -250,7 +253,7 @@ pub fn to_csv(result: &Value, table: Option<CsvTable>) -> Result<String, ExportE
             let objective: Vec<String> = o
                 .objective
                 .iter()
-                .map(|ob| column(&ob.indicator, &ob.unit))
+                .map(|ob| column(ob.indicator.name(), &ob.unit))
                 .collect();
             csv.header(
                 ["iteration".to_string(), "particle".to_string()]
@@ -283,40 +286,39 @@ fn portrait(csv: &mut Csv, p: &Portrait) {
     }
 }
 
+/// A diagnostic's cell: one field of a point's diagnostics, if it has it.
+type Cell = fn(&Diagnostics) -> Option<String>;
+
 /// Diagnostics worth a column: those every model has, then the five-bar's
 /// energy and constraint checks when any point carries them.
 fn grid(csv: &mut Csv, s: &view::Sweep) {
-    let diagnostics = |p: &view::SweepPoint, path: &[&str]| -> Option<Value> {
-        let mut v = p.diagnostics.as_ref()?;
-        for key in path {
-            v = v.get(key)?;
-        }
-        Some(v.clone())
-    };
-    let simulated = if s.model == "logistic" {
+    let diagnostics = |p: &view::SweepPoint, cell: Cell| p.diagnostics.as_ref().and_then(cell);
+    let simulated = if s.model.clock().is_map() {
         "iterations".to_string()
     } else {
         column("simulated", "s")
     };
-    let mut extra: Vec<(String, &[&str])> = vec![
-        ("steps".to_string(), &["steps"]),
-        ("rejected_steps".to_string(), &["rejected_steps"]),
-        ("rhs_evaluations".to_string(), &["rhs_evaluations"]),
-        (simulated, &["simulated"]),
+    let mut extra: Vec<(String, Cell)> = vec![
+        ("steps".to_string(), |d| Some(d.stats.steps.to_string())),
+        ("rejected_steps".to_string(), |d| {
+            Some(d.stats.rejected_steps.to_string())
+        }),
+        ("rhs_evaluations".to_string(), |d| {
+            Some(d.stats.rhs_evaluations.to_string())
+        }),
+        (simulated, |d| Some(number(d.simulated))),
     ];
-    let optional_columns: [(String, &[&str]); 2] = [
-        (
-            "relative_energy_residual".to_string(),
-            &["energy", "relative_residual"],
-        ),
-        (
-            column("max_position_residual", "m"),
-            &["constraints", "max_position_residual_m"],
-        ),
+    let optional_columns: [(String, Cell); 2] = [
+        ("relative_energy_residual".to_string(), |d| {
+            d.energy.map(|e| number(e.relative_residual))
+        }),
+        (column("max_position_residual", "m"), |d| {
+            d.constraints.map(|c| number(c.max_position_residual_m))
+        }),
     ];
-    for (name, path) in optional_columns {
-        if s.points.iter().any(|p| diagnostics(p, path).is_some()) {
-            extra.push((name, path));
+    for (name, cell) in optional_columns {
+        if s.points.iter().any(|p| diagnostics(p, cell).is_some()) {
+            extra.push((name, cell));
         }
     }
     // The indicators, right after L: one column per exponent, then K and
@@ -373,17 +375,23 @@ fn grid(csv: &mut Csv, s: &view::Sweep) {
                     p.uniformity
                         .as_ref()
                         .map_or(String::new(), |u| u.points.to_string()),
-                    p.status.clone(),
+                    status_name(p.status).to_string(),
                     p.error.clone().unwrap_or_default(),
                 ])
-                .chain(extra.iter().map(|(_, path)| match diagnostics(p, path) {
-                    Some(Value::Number(n)) => match n.as_f64() {
-                        Some(x) if n.is_f64() => number(x),
-                        _ => n.to_string(),
-                    },
-                    _ => String::new(),
-                })),
+                .chain(
+                    extra
+                        .iter()
+                        .map(|(_, cell)| diagnostics(p, *cell).unwrap_or_default()),
+                ),
         );
+    }
+}
+
+/// A point's status as the result spells it.
+fn status_name(status: PointStatus) -> &'static str {
+    match status {
+        PointStatus::Succeeded => "succeeded",
+        PointStatus::Failed => "failed",
     }
 }
 

@@ -14,7 +14,9 @@ use super::PlotError;
 use super::figure::{Axis, BLUE, FAILED, Figure, GREEN, Layer, ORANGE, Panel};
 use super::portrait::with_unit;
 use super::ticks::{bounds, padded, quantity, significant};
-use super::view::{Objective, Optimize, Simulate};
+use super::view::{Optimize, Simulate, objective_label, objective_short};
+use chaoslab_worker::study::Clock;
+use chaoslab_worker::study::pso::Goal;
 
 pub(crate) fn figure(result: &Optimize) -> Figure {
     let history = &result.history;
@@ -56,9 +58,9 @@ pub(crate) fn figure(result: &Optimize) -> Figure {
         .collect::<Vec<_>>()
         .join(", ");
     let objective = result.objective.as_ref();
-    let name = Objective::short(objective);
+    let name = objective_short(objective);
     let best_value = match objective {
-        None => result.best.l,
+        None => Some(result.best.l),
         Some(_) => result.best.value,
     };
     let best_value = best_value.map_or("undefined".to_string(), significant);
@@ -79,13 +81,17 @@ pub(crate) fn figure(result: &Optimize) -> Figure {
     Figure {
         title: format!(
             "{}: swarm convergence ({} {name})",
-            result.model, result.goal
+            result.model.name(),
+            match result.goal {
+                Goal::Minimize => "minimize",
+                Goal::Maximize => "maximize",
+            }
         ),
         notes,
         panels: vec![Panel {
             x: Axis::new("iteration", padded(0.0, last.max(1.0), 0.04)).integer(),
             y: Axis::new(
-                Objective::label(objective),
+                objective_label(objective),
                 legend_room(padded(lo, hi, 0.05)),
             ),
             weight: 1.0,
@@ -148,10 +154,11 @@ pub(crate) fn lyapunov(result: &Simulate) -> Result<Figure, PlotError> {
             reason: "it carries no Lyapunov running estimates",
         });
     };
-    let time = match lyapunov.unit.as_str() {
-        "1/iteration" => quantity("n", "iteration"),
-        "1/s" => quantity("t", "s"),
-        _ => "t".to_string(),
+    // Dimensionless time gets no unit on its axis.
+    let clock = result.model.clock();
+    let time = match clock {
+        Clock::Iterations | Clock::Seconds => quantity(clock.observable(), clock.unit()),
+        Clock::TimeUnits => clock.observable().to_string(),
     };
     let colors = [BLUE, ORANGE, GREEN, FAILED];
     let mut layers = Vec::new();
@@ -179,7 +186,10 @@ pub(crate) fn lyapunov(result: &Simulate) -> Result<Figure, PlotError> {
     let (lo, hi) = (lo.min(0.0), hi.max(0.0));
     let hi = if hi > lo { hi } else { lo + 1.0 };
     Ok(Figure {
-        title: format!("{}: running Lyapunov exponent estimates", result.model),
+        title: format!(
+            "{}: running Lyapunov exponent estimates",
+            result.model.name()
+        ),
         notes: vec![format!(
             "{} estimates over the averaging window; the last is the result",
             c.t.len()

@@ -337,7 +337,7 @@ fn list(kinds: &[PlotKind]) -> String {
 /// The plot kinds a result has, its main plot first (empty for an
 /// analysis of bare points, which carries no portrait).
 pub fn available(result: &Value) -> Result<Vec<PlotKind>, PlotError> {
-    Ok(kinds_of(&ResultView::parse(result)?))
+    Ok(kinds_of(&view::parse(result)?))
 }
 
 fn kinds_of(view: &ResultView) -> Vec<PlotKind> {
@@ -382,7 +382,7 @@ pub fn render(result: &Value, request: &PlotRequest) -> Result<Plot, PlotError> 
             max: MAX_SIDE,
         });
     }
-    let view = ResultView::parse(result)?;
+    let view = view::parse(result)?;
     let figure = build(&view, request)?;
     let bytes = match request.format {
         PlotFormat::Svg => draw_svg(&figure, (width, height))?.into_bytes(),
@@ -424,7 +424,7 @@ pub(crate) struct Budget {
 
 fn build(view: &ResultView, request: &PlotRequest) -> Result<Figure, PlotError> {
     let available = kinds_of(view);
-    let result = view.kind();
+    let result = view.kind().name();
     let Some(&main) = available.first() else {
         return Err(PlotError::NothingToPlot {
             result,

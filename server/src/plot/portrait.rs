@@ -15,8 +15,8 @@ use super::{Budget, PlotError};
 pub(crate) fn simulate(result: &Simulate, budget: Budget) -> Figure {
     figure(
         &result.portrait,
-        format!("{}: phase portrait", result.model),
-        result.uniformity.l,
+        format!("{}: phase portrait", result.model.name()),
+        Some(result.uniformity.l),
         Vec::new(),
         budget,
     )
@@ -39,8 +39,8 @@ pub(crate) fn optimize(result: &Optimize, budget: Budget) -> Figure {
         .join(", ");
     figure(
         &best.portrait,
-        format!("{}: best phase portrait of the swarm", result.model),
-        best.l,
+        format!("{}: best phase portrait of the swarm", result.model.name()),
+        Some(best.l),
         vec![format!(
             "{params} (iteration {}, particle {})",
             best.iteration, best.particle
@@ -57,7 +57,7 @@ pub(crate) fn analyze(result: &Analyze, budget: Budget) -> Result<Figure, PlotEr
     Ok(figure(
         portrait,
         "Measured phase portrait".to_string(),
-        result.uniformity.l,
+        Some(result.uniformity.l),
         Vec::new(),
         budget,
     ))

@@ -22,10 +22,7 @@ pub(crate) fn figure(
     selected: Option<&[String]>,
     budget: Budget,
 ) -> Result<Figure, PlotError> {
-    let time = result
-        .series
-        .iter()
-        .find(|s| s.name == "t" || s.name == "n");
+    let time = result.time_series();
     let names = || result.series.iter().map(|s| s.name.clone()).collect();
     let shown: Vec<&Series> = match selected {
         Some(names_asked) => names_asked
@@ -66,7 +63,7 @@ pub(crate) fn figure(
     }
 
     let samples = shown[0].values.len();
-    let is_map = time.is_some_and(|t| t.name == "n");
+    let is_map = result.model.clock().is_map();
     let (x_values, x_label): (Vec<f64>, String) = match time {
         Some(t) => (t.values.clone(), quantity(&t.name, &t.unit)),
         None => (
@@ -136,7 +133,7 @@ pub(crate) fn figure(
         })
         .collect();
     Ok(Figure {
-        title: format!("{}: time series", result.model),
+        title: format!("{}: time series", result.model.name()),
         notes,
         panels,
         colorbar: None,

@@ -22,7 +22,7 @@ use super::figure::{
 };
 use super::portrait::with_unit;
 use super::ticks::{bounds, padded, quantity, significant};
-use super::view::Sweep;
+use super::view::{Grid as _, Sweep};
 use super::{Budget, PlotError, PlotKind, PlotRequest};
 
 /// The grid points of one axis through a base point.
@@ -269,7 +269,7 @@ pub(crate) fn uniformity(sweep: &Sweep, request: &PlotRequest) -> Result<Figure,
         .chain(selected_note(sweep, request))
         .collect();
     Ok(Figure {
-        title: format!("{}: uniformity L over {param}", sweep.model),
+        title: format!("{}: uniformity L over {param}", sweep.model.name()),
         notes,
         panels: vec![l_panel(sweep, &slice, x, request)],
         colorbar: None,
@@ -290,7 +290,8 @@ pub(crate) fn bifurcation(
     Ok(Figure {
         title: format!(
             "{}: bifurcation diagram and uniformity L over {}",
-            sweep.model, sweep.axes[slice.axis].param
+            sweep.model.name(),
+            sweep.axes[slice.axis].param
         ),
         notes,
         panels: vec![top, bottom],
@@ -476,7 +477,8 @@ pub(crate) fn indicators(
     Ok(Figure {
         title: format!(
             "{}: {listed} over {}",
-            sweep.model, sweep.axes[slice.axis].param
+            sweep.model.name(),
+            sweep.axes[slice.axis].param
         ),
         notes,
         panels,
@@ -583,7 +585,9 @@ pub(crate) fn heat_map(sweep: &Sweep, request: &PlotRequest) -> Result<Figure, P
     Ok(Figure {
         title: format!(
             "{}: uniformity L over {} and {}",
-            sweep.model, x_axis.param, y_axis.param
+            sweep.model.name(),
+            x_axis.param,
+            y_axis.param
         ),
         notes,
         panels: vec![Panel {

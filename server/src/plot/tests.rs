@@ -214,7 +214,7 @@ fn png_text_comes_from_the_embedded_font() {
     };
     let (_, _, wide) = png(800);
     let figure = build(
-        &ResultView::parse(result).expect("parses"),
+        &view::parse(result).expect("parses"),
         &PlotRequest::default(),
     )
     .expect("builds");

@@ -210,7 +210,7 @@ mod tests {
         let (reply, outcome) = oneshot::channel();
         let job = NewJob {
             id: format!("j{spec_bytes}"),
-            kind: "analyze",
+            kind: chaoslab_worker::study::JobKind::Analyze,
             spec: "x".repeat(spec_bytes),
             spec_hash: String::new(),
             idempotency_key: None,

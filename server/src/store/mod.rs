@@ -39,6 +39,7 @@ pub mod sqlite;
 
 pub use result::{Encoding, StoredResult};
 
+use chaoslab_worker::study::JobKind;
 use std::time::Duration;
 
 /// The store's failures.
@@ -189,13 +190,37 @@ macro_rules! text_column {
 }
 
 text_column!(JobStatus, JobStatus::name, JobStatus::from_name);
+
+/// A name that is not one of the job statuses.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown status `{name}`: one of queued, running, succeeded, failed, cancelled")]
+pub struct UnknownStatus {
+    pub name: String,
+}
+
+impl std::str::FromStr for JobStatus {
+    type Err = UnknownStatus;
+
+    fn from_str(name: &str) -> Result<Self, Self::Err> {
+        JobStatus::from_name(name).ok_or_else(|| UnknownStatus {
+            name: name.chars().take(64).collect(),
+        })
+    }
+}
+
+impl std::fmt::Display for JobStatus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
 text_column!(Encoding, Encoding::name, Encoding::from_name);
 
 /// A job row without its spec and result.
 #[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
 pub struct JobRow {
     pub id: String,
-    pub kind: String,
+    #[sqlx(try_from = "String")]
+    pub kind: JobKind,
     pub status: JobStatus,
     pub spec_hash: String,
     pub progress_done: i64,
@@ -229,7 +254,7 @@ pub(crate) use job_columns;
 #[derive(Debug, Clone)]
 pub struct NewJob {
     pub id: String,
-    pub kind: &'static str,
+    pub kind: JobKind,
     /// The submitted JSON text.
     pub spec: String,
     pub spec_hash: String,
@@ -273,8 +298,7 @@ pub enum Insertion {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Claimed {
     pub job_id: String,
-    /// The job's kind (`sweep`, ...).
-    pub kind: String,
+    pub kind: JobKind,
     pub spec: String,
     pub task: i64,
     pub stage: i64,
@@ -357,7 +381,7 @@ pub(crate) use task_columns;
 #[derive(Debug, Clone, Default)]
 pub struct ListQuery {
     pub status: Option<JobStatus>,
-    pub kind: Option<String>,
+    pub kind: Option<JobKind>,
     pub spec_hash: Option<String>,
     /// Only jobs strictly older than this (created_at, id), newest first.
     pub before: Option<(i64, String)>,

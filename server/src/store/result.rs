@@ -53,7 +53,7 @@ impl StoredResult {
     /// Encodes a result's JSON for storage.
     pub fn encode(json: Vec<u8>) -> std::io::Result<StoredResult> {
         let size = i64::try_from(json.len()).unwrap_or(i64::MAX);
-        let sha256 = crate::auth::hex(&crate::auth::sha256(&json));
+        let sha256 = crate::digest::hex(&crate::digest::sha256(&json));
         if json.len() <= COMPRESS_ABOVE {
             return Ok(StoredResult {
                 encoding: Encoding::Identity,
@@ -116,7 +116,7 @@ mod tests {
         assert_eq!(stored.size as usize, large.len());
         assert_eq!(
             stored.sha256,
-            crate::auth::hex(&crate::auth::sha256(&large))
+            crate::digest::hex(&crate::digest::sha256(&large))
         );
         let mut streamed = Vec::new();
         stored

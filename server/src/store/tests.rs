@@ -122,7 +122,7 @@ suite!(
 fn job(id: &str, hash: &str, key: Option<&str>) -> NewJob {
     NewJob {
         id: id.into(),
-        kind: "analyze",
+        kind: JobKind::Analyze,
         spec: format!(r#"{{"kind":"analyze","points":[[0],[1]],"tag":"{id}"}}"#),
         spec_hash: hash.into(),
         idempotency_key: key.map(Into::into),
@@ -135,7 +135,7 @@ fn job(id: &str, hash: &str, key: Option<&str>) -> NewJob {
 fn sharded(id: &str, shards: i64, created_at_hash: &str) -> NewJob {
     NewJob {
         id: id.into(),
-        kind: "sweep",
+        kind: JobKind::Sweep,
         spec: r#"{"kind":"sweep"}"#.into(),
         spec_hash: created_at_hash.into(),
         idempotency_key: None,
@@ -318,7 +318,7 @@ async fn claims_oldest_first_and_fences_completion(fixture: Fixture) {
         (
             a.job_id.as_str(),
             a.attempt,
-            a.kind.as_str(),
+            a.kind.name(),
             a.task_kind.as_str()
         ),
         ("a", 1, "analyze", "whole")
@@ -723,7 +723,7 @@ async fn lists_paginate_newest_first_and_filter(fixture: Fixture) {
             None,
         );
         if i == 3 {
-            j.kind = "sweep";
+            j.kind = JobKind::Sweep;
         }
         created(store.insert_job(j, i / 2).await.expect("insert"));
     }
@@ -759,7 +759,7 @@ async fn lists_paginate_newest_first_and_filter(fixture: Fixture) {
     );
     let sweeps = store
         .list_jobs(&ListQuery {
-            kind: Some("sweep".into()),
+            kind: Some(JobKind::Sweep),
             limit: 10,
             ..ListQuery::default()
         })

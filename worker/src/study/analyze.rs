@@ -30,7 +30,7 @@ use super::indicators::{self, IndicatorPlan, IndicatorResults, IndicatorsWire};
 use super::simulate::Portrait;
 use super::spec::Limits;
 use super::wire::{read_numbers, read_points};
-use super::{JobError, RunContext, work};
+use super::{JobError, JobKind, RunContext, work};
 use crate::metric::uniformity::{
     AxisScale, PointSet, Resolution, Uniformity, UniformityOptions, uniformity,
 };
@@ -69,11 +69,18 @@ struct AnalyzeWire<'a> {
     indicators: Option<IndicatorsWire>,
 }
 
+/// The velocity estimators there are (one, so far).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum VelocityMethod {
+    /// A least-squares polynomial over a centred window, differentiated.
+    LocalPolynomial,
+}
+
 /// How velocities are estimated from a displacement series.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct VelocityEstimator {
-    /// Always `local_polynomial`.
-    pub method: &'static str,
+    pub method: VelocityMethod,
     /// Samples per local fit (odd).
     pub window: usize,
     /// Degree of the local polynomial.
@@ -103,16 +110,16 @@ pub struct AnalyzePlan {
 }
 
 /// The estimated velocity series.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct VelocityOut {
     pub estimator: VelocityEstimator,
     pub values: Vec<f64>,
 }
 
 /// The result of an analyze job.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AnalyzeResult {
-    pub kind: &'static str,
+    pub kind: JobKind,
     pub uniformity: Uniformity,
     /// For a series: the (x, v) portrait that was scored.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -208,7 +215,7 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<AnalyzePlan, SpecErr
                 t,
                 x,
                 estimator: VelocityEstimator {
-                    method: "local_polynomial",
+                    method: VelocityMethod::LocalPolynomial,
                     window,
                     degree,
                 },
@@ -289,7 +296,7 @@ pub(super) fn run(plan: &AnalyzePlan, context: &RunContext<'_>) -> Result<Analyz
         AnalyzeInput::Points { dim, coords } => {
             let set = PointSet::new(*dim, coords.clone()).map_err(failed)?;
             AnalyzeResult {
-                kind: "analyze",
+                kind: JobKind::Analyze,
                 uniformity: uniformity(&set, &plan.options).map_err(failed)?,
                 portrait: None,
                 velocity: None,
@@ -316,7 +323,7 @@ pub(super) fn run(plan: &AnalyzePlan, context: &RunContext<'_>) -> Result<Analyz
             let coords: Vec<f64> = x.iter().zip(&v).flat_map(|(a, b)| [*a, *b]).collect();
             let set = PointSet::new(2, coords).map_err(failed)?;
             AnalyzeResult {
-                kind: "analyze",
+                kind: JobKind::Analyze,
                 uniformity: uniformity(&set, &plan.options).map_err(failed)?,
                 portrait: Some(Portrait {
                     axes: vec!["x".into(), "x_dot".into()],

@@ -17,6 +17,7 @@
 //! number of threads never changes a result.
 
 pub mod analyze;
+pub mod clock;
 pub mod error;
 pub mod indicators;
 pub mod optimize;
@@ -28,6 +29,7 @@ pub mod sweep;
 pub mod wire;
 pub mod work;
 
+pub use clock::Clock;
 pub use error::{FieldError, SpecError};
 pub use spec::{Limits, ModelType};
 
@@ -70,6 +72,42 @@ impl JobKind {
             JobKind::Optimize => "optimize",
             JobKind::Analyze => "analyze",
         }
+    }
+}
+
+/// A name that is not one of the job kinds.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown kind `{name}`: one of simulate, sweep, optimize, analyze")]
+pub struct UnknownKind {
+    /// The name given, shortened for an error message.
+    pub name: String,
+}
+
+impl std::str::FromStr for JobKind {
+    type Err = UnknownKind;
+
+    fn from_str(name: &str) -> Result<Self, Self::Err> {
+        JobKind::ALL
+            .into_iter()
+            .find(|kind| kind.name() == name)
+            .ok_or_else(|| UnknownKind {
+                name: error::echo(name),
+            })
+    }
+}
+
+/// For stores that read the kind back as text (sqlx's `try_from`).
+impl TryFrom<String> for JobKind {
+    type Error = UnknownKind;
+
+    fn try_from(name: String) -> Result<Self, Self::Error> {
+        name.parse()
+    }
+}
+
+impl std::fmt::Display for JobKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
     }
 }
 
@@ -190,6 +228,15 @@ pub fn parse_json(json: &[u8], limits: &Limits) -> Result<Job, ParseError> {
 
 /// A finished job's result: the JSON the API serves. Contains nothing that
 /// depends on the machine or the clock.
+///
+/// These types are the one definition of a result: the worker writes
+/// them and the server reads stored results back through them (plots, CSV,
+/// portraits), so a field added here is seen by both. Each variant carries
+/// its `kind` and (but for an analysis) its `model`, typed, so what a
+/// result is (a map or a flow, its time unit) follows from the result
+/// itself ([`ModelType::clock`]). Reading one back goes through
+/// [`JobResult::deserialize_as`] with the kind named in the result, not
+/// through an untagged guess.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(untagged)]
 pub enum JobResult {
@@ -197,6 +244,41 @@ pub enum JobResult {
     Sweep(sweep::SweepResult),
     Optimize(optimize::OptimizeResult),
     Analyze(analyze::AnalyzeResult),
+}
+
+impl JobResult {
+    pub fn kind(&self) -> JobKind {
+        match self {
+            JobResult::Simulate(_) => JobKind::Simulate,
+            JobResult::Sweep(_) => JobKind::Sweep,
+            JobResult::Optimize(_) => JobKind::Optimize,
+            JobResult::Analyze(_) => JobKind::Analyze,
+        }
+    }
+
+    /// Reads a result of `kind` back from any deserializer (the server
+    /// wraps one that reports the failing field's path).
+    ///
+    /// # Errors
+    /// The deserializer's, when the data is not a result of that kind.
+    pub fn deserialize_as<'de, D: serde::Deserializer<'de>>(
+        kind: JobKind,
+        deserializer: D,
+    ) -> Result<JobResult, D::Error> {
+        use serde::Deserialize as _;
+        Ok(match kind {
+            JobKind::Simulate => {
+                JobResult::Simulate(simulate::SimulateResult::deserialize(deserializer)?)
+            }
+            JobKind::Sweep => JobResult::Sweep(sweep::SweepResult::deserialize(deserializer)?),
+            JobKind::Optimize => {
+                JobResult::Optimize(optimize::OptimizeResult::deserialize(deserializer)?)
+            }
+            JobKind::Analyze => {
+                JobResult::Analyze(analyze::AnalyzeResult::deserialize(deserializer)?)
+            }
+        })
+    }
 }
 
 /// A result with the wall time it took (kept apart: wall time differs

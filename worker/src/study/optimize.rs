@@ -29,7 +29,7 @@ use super::spec::{
     set_model_parameter,
 };
 use super::wire::Capped;
-use super::{JobError, RunContext, work};
+use super::{JobError, JobKind, RunContext, work};
 use crate::control::{CancelToken, StepBudget};
 use crate::metric::uniformity::Uniformity;
 use crate::simulate::Diagnostics;
@@ -78,7 +78,7 @@ struct OptimizeWire {
 }
 
 /// A bounded parameter.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Bound {
     pub param: String,
     pub unit: String,
@@ -198,7 +198,7 @@ impl OptimizePlan {
 }
 
 /// One evaluation as the result reports it.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvaluationOut {
     pub iteration: usize,
     pub particle: usize,
@@ -214,7 +214,7 @@ pub struct EvaluationOut {
 }
 
 /// The best point found.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BestOut {
     pub params: BTreeMap<String, f64>,
     #[serde(rename = "L")]
@@ -232,17 +232,17 @@ pub struct BestOut {
 }
 
 /// The objective of a swarm that does not optimise L.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ObjectiveOut {
     pub indicator: Indicator,
-    pub unit: &'static str,
+    pub unit: String,
 }
 
 /// The result of an optimize job.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct OptimizeResult {
-    pub kind: &'static str,
-    pub model: &'static str,
+    pub kind: JobKind,
+    pub model: ModelType,
     pub goal: Goal,
     pub parameters: Vec<Bound>,
     pub swarm: SwarmOptions,
@@ -471,14 +471,14 @@ impl OptimizePlan {
         let again = evaluate_quietly(&best_plan, cancel, budget).map_err(|e| e.into_job_error())?;
         let optimises_l = plan.objective == Indicator::Uniformity;
         Ok(OptimizeResult {
-            kind: "optimize",
-            model: plan.model_type.name(),
+            kind: JobKind::Optimize,
+            model: plan.model_type,
             goal: plan.goal,
             parameters: plan.parameters.clone(),
             swarm: plan.swarm,
             objective: (!optimises_l).then_some(ObjectiveOut {
                 indicator: plan.objective,
-                unit: plan.objective_unit,
+                unit: plan.objective_unit.to_owned(),
             }),
             best: BestOut {
                 params: plan

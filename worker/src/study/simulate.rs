@@ -3,7 +3,7 @@
 
 use super::indicators::{IndicatorResults, evaluate as evaluate_indicators};
 use super::spec::{ModelType, PortraitPlan, SimulationPlan};
-use super::{JobError, RunContext};
+use super::{JobError, JobKind, RunContext};
 use crate::control::{CancelToken, NoProgress, Progress, StepBudget};
 use crate::metric::uniformity::{PointSet, Uniformity, uniformity};
 use crate::simulate::{Diagnostics, SimulateError, Simulation, simulate_within};
@@ -26,16 +26,25 @@ pub struct Portrait {
 }
 
 /// The result of a simulate job.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SimulateResult {
-    pub kind: &'static str,
-    pub model: &'static str,
+    pub kind: JobKind,
+    pub model: ModelType,
     pub uniformity: Uniformity,
     pub series: Vec<SeriesOut>,
     pub portrait: Portrait,
     pub diagnostics: Diagnostics,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub indicators: Option<IndicatorResults>,
+}
+
+impl SimulateResult {
+    /// The sampled series of the model's time (`t` or `n`), if the spec
+    /// asked for it.
+    pub fn time_series(&self) -> Option<&SeriesOut> {
+        let time = self.model.clock().observable();
+        self.series.iter().find(|s| s.name == time)
+    }
 }
 
 /// Why one evaluation (a simulation and its score) failed.
@@ -175,8 +184,8 @@ pub(super) fn run(
         })
         .collect();
     Ok(SimulateResult {
-        kind: "simulate",
-        model: plan.model_type.name(),
+        kind: JobKind::Simulate,
+        model: plan.model_type,
         uniformity: evaluation.uniformity,
         series,
         portrait: evaluation.portrait,

@@ -34,7 +34,7 @@ use super::spec::{
     set_model_parameter,
 };
 use super::wire::{Capped, read_numbers};
-use super::{JobError, RunContext, work};
+use super::{JobError, JobKind, RunContext, work};
 use crate::control::{CancelToken, StepBudget};
 use crate::metric::uniformity::Uniformity;
 use crate::simulate::Diagnostics;
@@ -145,7 +145,7 @@ pub struct SweepPoint {
 /// Each indicator the base computes as a grid shaped like `L`: row-major,
 /// null where the point failed. The Lyapunov grid holds each point's list
 /// of exponents, largest first.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct IndicatorGrids {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub lyapunov: Option<Vec<Option<Vec<f64>>>>,
@@ -186,7 +186,7 @@ impl IndicatorGrids {
 }
 
 /// The bifurcation data's description (the values are per point).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BifurcationOut {
     pub observable: String,
     pub unit: String,
@@ -194,10 +194,10 @@ pub struct BifurcationOut {
 }
 
 /// The result of a sweep job.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SweepResult {
-    pub kind: &'static str,
-    pub model: &'static str,
+    pub kind: JobKind,
+    pub model: ModelType,
     pub axes: Vec<Axis>,
     /// Points per axis.
     pub shape: Vec<usize>,
@@ -523,8 +523,8 @@ pub fn assemble(plan: &SweepPlan, points: Vec<SweepPoint>) -> SweepResult {
         .as_ref()
         .map(|i| IndicatorGrids::gather(i, &points));
     SweepResult {
-        kind: "sweep",
-        model: plan.model_type.name(),
+        kind: JobKind::Sweep,
+        model: plan.model_type,
         shape: plan.axes.iter().map(|a| a.values.len()).collect(),
         axes: plan.axes.clone(),
         l,

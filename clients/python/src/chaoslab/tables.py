@@ -103,6 +103,9 @@ def _sorted_points(result: dict[str, Any]) -> list[dict[str, Any]]:
     )
 
 
+_MAPS = ("logistic", "henon")
+
+
 def _dig(value: Any, path: Sequence[str]) -> Any:
     for key in path:
         if not isinstance(value, dict) or key not in value:
@@ -113,7 +116,9 @@ def _dig(value: Any, path: Sequence[str]) -> Any:
 
 def _grid(result: dict[str, Any]) -> tuple[list[str], list[Row]]:
     points = _sorted_points(result)
-    simulated = "iterations" if result["model"] == "logistic" else column("simulated", "s")
+    # The maps count iterations, the flows simulated seconds: the server
+    # asks the model's clock (chaoslab-worker's ModelType::clock).
+    simulated = "iterations" if result["model"] in _MAPS else column("simulated", "s")
     extra: list[tuple[str, Sequence[str]]] = [
         ("steps", ["steps"]),
         ("rejected_steps", ["rejected_steps"]),

@@ -34,6 +34,7 @@ use super::{
     PointRecord, ProgressUpdate, Release, ServerInfo, ServerRow, StageInput, StageOutcome,
     StoreError, StoredResult, TaskDone, TaskRef, TaskRow, WorkerRow, job_columns, task_columns,
 };
+use chaoslab_worker::study::JobKind;
 use sqlx::postgres::{PgConnectOptions, PgConnection, PgPool, PgPoolOptions};
 use sqlx::{Connection, FromRow, Postgres, QueryBuilder, Row};
 use std::collections::HashMap;
@@ -218,7 +219,8 @@ async fn insert_units(
 #[derive(Debug, sqlx::FromRow)]
 struct ClaimedJob {
     id: String,
-    kind: String,
+    #[sqlx(try_from = "String")]
+    kind: JobKind,
     spec: String,
     status: JobStatus,
     attempts: i64,
@@ -275,7 +277,7 @@ async fn insert_batch(
     let mut raced = HashMap::new();
     if !rows.is_empty() {
         let ids: Vec<&str> = rows.iter().map(|r| r.job.id.as_str()).collect();
-        let kinds: Vec<&str> = rows.iter().map(|r| r.job.kind).collect();
+        let kinds: Vec<&str> = rows.iter().map(|r| r.job.kind.name()).collect();
         let specs: Vec<&str> = rows.iter().map(|r| r.job.spec.as_str()).collect();
         let hashes: Vec<&str> = rows.iter().map(|r| r.job.spec_hash.as_str()).collect();
         let keys: Vec<Option<&str>> = rows
@@ -448,8 +450,8 @@ impl PgStore {
         if let Some(status) = query.status {
             q.push(" AND status = ").push_bind(status);
         }
-        if let Some(kind) = &query.kind {
-            q.push(" AND kind = ").push_bind(kind.clone());
+        if let Some(kind) = query.kind {
+            q.push(" AND kind = ").push_bind(kind.name());
         }
         if let Some(hash) = &query.spec_hash {
             q.push(" AND spec_hash = ").push_bind(hash.clone());
@@ -697,7 +699,7 @@ impl PgStore {
             };
             claimed.push(Claimed {
                 job_id: t.job_id.clone(),
-                kind: job.kind.clone(),
+                kind: job.kind,
                 spec: job.spec.clone(),
                 task: t.task,
                 stage: t.stage,

@@ -26,6 +26,7 @@ use super::{
     PointRecord, ProgressUpdate, Release, ServerInfo, StageInput, StageOutcome, StoreError,
     StoredResult, TaskDone, TaskRef, TaskRow, WorkerRow, job_columns, task_columns,
 };
+use chaoslab_worker::study::JobKind;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
@@ -142,7 +143,8 @@ async fn insert_tasks(
 /// The job's fields a claim hands out, read inside the claim.
 #[derive(Debug, sqlx::FromRow)]
 struct ClaimedJob {
-    kind: String,
+    #[sqlx(try_from = "String")]
+    kind: JobKind,
     spec: String,
     status: JobStatus,
     attempts: i64,
@@ -200,7 +202,7 @@ async fn insert_batch(
             |mut values, InsertRequest { job, now, .. }| {
                 values
                     .push_bind(job.id.as_str())
-                    .push_bind(job.kind)
+                    .push_bind(job.kind.name())
                     .push_bind("queued")
                     .push_bind(job.spec.as_str())
                     .push_bind(job.spec_hash.as_str())
@@ -365,8 +367,8 @@ impl SqliteStore {
         if let Some(status) = query.status {
             q.push(" AND status = ").push_bind(status);
         }
-        if let Some(kind) = &query.kind {
-            q.push(" AND kind = ").push_bind(kind.clone());
+        if let Some(kind) = query.kind {
+            q.push(" AND kind = ").push_bind(kind.name());
         }
         if let Some(hash) = &query.spec_hash {
             q.push(" AND spec_hash = ").push_bind(hash.clone());

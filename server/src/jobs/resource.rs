@@ -1,15 +1,19 @@
-//! The job resource as clients see it, and the HTTP caching around it.
+//! The job resource as clients see it.
 //!
 //! A stored [`JobRow`] becomes the v1 job resource here and nowhere else:
 //! RFC 3339 timestamps, progress, links, the stored failure problem (given
 //! its `instance`), timing once finished, and a sweep's checkpoint counters.
-//! ETags are computed from the bytes actually sent, so they change exactly
-//! when the representation does, whatever column moved.
+//! ETags are computed from the bytes actually sent (`crate::conditional`),
+//! so they change exactly when the representation does, whatever column
+//! moved.
 
+use super::cache::Rendered;
 use crate::error::Problem;
 use crate::store::{JobRow, JobStatus};
-use axum::http::{HeaderMap, HeaderValue, header};
+use axum::body::Bytes;
+use chaoslab_worker::study::JobKind;
 use serde::Serialize;
+use std::sync::Arc;
 
 #[derive(Debug, Serialize)]
 pub struct ProgressOut {
@@ -55,7 +59,7 @@ pub struct Checkpoint {
 #[derive(Debug, Serialize)]
 pub struct JobResource {
     pub id: String,
-    pub kind: String,
+    pub kind: JobKind,
     pub status: JobStatus,
     pub progress: ProgressOut,
     pub created_at: String,
@@ -68,6 +72,17 @@ pub struct JobResource {
     pub checkpoint: Option<Checkpoint>,
     pub shards: Option<Shards>,
     pub links: Links,
+}
+
+/// A job row rendered as the bytes sent, with their ETag.
+pub fn render(row: JobRow) -> Result<Arc<Rendered>, crate::error::ApiError> {
+    let body = serde_json::to_vec(&JobResource::from_row(row))
+        .map_err(|e| crate::error::ApiError::Internal(format!("serialising a job: {e}")))?;
+    let etag = crate::conditional::etag_of(&body);
+    Ok(Arc::new(Rendered {
+        body: Bytes::from(body),
+        etag,
+    }))
 }
 
 /// RFC 3339 (UTC, microseconds) of a time in microseconds since the epoch.
@@ -147,44 +162,6 @@ impl JobResource {
     }
 }
 
-/// A strong ETag for response bytes.
-pub fn etag_of(bytes: &[u8]) -> HeaderValue {
-    let digest = crate::auth::sha256(bytes);
-    quoted(&crate::auth::hex(&digest[..16]))
-}
-
-/// `"tag"` as a header value.
-pub fn quoted(tag: &str) -> HeaderValue {
-    HeaderValue::from_str(&format!("\"{tag}\""))
-        .unwrap_or_else(|_| HeaderValue::from_static("\"\""))
-}
-
-/// Whether `If-None-Match` matches `etag` (weak comparison, RFC 9110 13.1.2).
-pub fn not_modified(headers: &HeaderMap, etag: &HeaderValue) -> bool {
-    let Ok(ours) = etag.to_str() else {
-        return false;
-    };
-    let ours = ours.trim_start_matches("W/");
-    headers
-        .get_all(header::IF_NONE_MATCH)
-        .iter()
-        .filter_map(|v| v.to_str().ok())
-        .any(|list| {
-            list.split(',')
-                .map(str::trim)
-                .any(|tag| tag == "*" || tag.trim_start_matches("W/") == ours)
-        })
-}
-
-/// Seconds a client should wait before polling a job again.
-pub fn retry_after(status: JobStatus) -> Option<HeaderValue> {
-    match status {
-        JobStatus::Queued => Some(HeaderValue::from_static("2")),
-        JobStatus::Running => Some(HeaderValue::from_static("1")),
-        _ => None,
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -196,21 +173,5 @@ mod tests {
             rfc3339(1_700_000_000_123_456),
             "2023-11-14T22:13:20.123456Z"
         );
-    }
-
-    #[test]
-    fn if_none_match_lists_and_weak_tags() {
-        let tag = quoted("abc");
-        let mut h = HeaderMap::new();
-        assert!(!not_modified(&h, &tag));
-        h.insert(
-            header::IF_NONE_MATCH,
-            HeaderValue::from_static("\"x\", W/\"abc\""),
-        );
-        assert!(not_modified(&h, &tag));
-        h.insert(header::IF_NONE_MATCH, HeaderValue::from_static("\"abcd\""));
-        assert!(!not_modified(&h, &tag));
-        h.insert(header::IF_NONE_MATCH, HeaderValue::from_static("*"));
-        assert!(not_modified(&h, &tag));
     }
 }

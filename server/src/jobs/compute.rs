@@ -12,7 +12,7 @@
 //! dropped (the client hung up): a simulation notices within its next
 //! check, far inside a second.
 
-use super::AppState;
+use super::JobService;
 use crate::error::ApiError;
 use chaoslab_worker::control::CancelToken;
 use std::sync::Arc;
@@ -45,7 +45,7 @@ impl RequestTasks {
 
 /// Runs `work` on the request pool, or answers 503 when the pool is full.
 /// `what` names the work in the error a panic becomes.
-pub async fn compute<T, F>(state: &AppState, what: &'static str, work: F) -> Result<T, ApiError>
+pub async fn compute<T, F>(state: &JobService, what: &'static str, work: F) -> Result<T, ApiError>
 where
     T: Send + 'static,
     F: FnOnce(&CancelToken) -> Result<T, ApiError> + Send + 'static,

@@ -105,12 +105,22 @@ impl Write for HashWriter {
 pub fn spec_hash_json(json: &[u8]) -> Result<String, serde_json::Error> {
     let mut hasher = HashWriter(Sha256::new());
     write_canonical(json, &mut hasher)?;
-    Ok(crate::auth::hex(&hasher.0.finalize()))
+    Ok(crate::digest::hex(&hasher.0.finalize()))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_hash_ignores_key_order_and_whitespace() {
+        let a = br#"{"kind":"analyze","points":[[1,2],[3,4]],"scale":"raw"}"#;
+        let b = br#"{ "scale": "raw", "points": [[1, 2], [3, 4]], "kind": "analyze" }"#;
+        let c = br#"{"kind":"analyze","points":[[1,2],[3,5]],"scale":"raw"}"#;
+        let hash = |json: &[u8]| spec_hash_json(json).expect("JSON");
+        assert_eq!(hash(a), hash(b));
+        assert_ne!(hash(a), hash(c));
+    }
 
     /// The canonical form as it was computed before, through a `Value`.
     fn through_value(value: &Value, out: &mut Vec<u8>) {
@@ -167,7 +177,7 @@ mod tests {
             );
             assert_eq!(
                 spec_hash_json(text.as_bytes()).expect("hash"),
-                crate::auth::hex(&crate::auth::sha256(&expected))
+                crate::digest::hex(&crate::digest::sha256(&expected))
             );
         }
         assert!(spec_hash_json(b"{").is_err());

@@ -15,6 +15,9 @@ use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
+/// Seconds a client is asked to wait when the memory budget is full.
+pub const BUSY_RETRY_SECONDS: u32 = 2;
+
 /// The budget (cheap to clone).
 #[derive(Debug, Clone)]
 pub struct MemoryBudget {

@@ -1,0 +1,388 @@
+//! The module graph of `server/src` has no circles: a test, not a
+//! convention.
+//!
+//! Two circles grew here unnoticed (`api::resource` -> `auth` ->
+//! `dashboard` -> `api`, and `store` -> `auth` -> `error` -> `store`), and
+//! a circle is what makes a module impossible to read, test or move on its
+//! own. So this test reads every source file, takes the paths it names
+//! (`crate::x`, and inside `api/` also `super::x` and `crate::api::x`, with
+//! `{a, b}` groups), and fails on a circle between the top-level modules
+//! or between the submodules of `api`. Comments and test code (a
+//! `#[cfg(test)]` item, a `mod tests;` file) do not count: tests may reach
+//! anywhere. It reads the text rather than the compiler's view, which is
+//! enough for this crate's plain `use` style, and the first test below
+//! holds the reader to a made-up tree with a circle in it.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+/// A module's name in the graph: `store`, or `api::jobs`.
+type Node = String;
+
+/// A source file: its path under `src/` and its text.
+struct Source {
+    path: PathBuf,
+    text: String,
+}
+
+/// The code of a file without comments, string and char literals, and
+/// test-only items; the `mod x;` names declared `#[cfg(test)]` go in
+/// `test_mods`.
+fn code_of(text: &str, test_mods: &mut BTreeSet<String>) -> String {
+    let chars: Vec<char> = text.chars().collect();
+    let mut out = String::with_capacity(text.len());
+    let mut i = 0;
+    while i < chars.len() {
+        let c = chars[i];
+        let next = chars.get(i + 1).copied();
+        if c == '/' && next == Some('/') {
+            while i < chars.len() && chars[i] != '\n' {
+                i += 1;
+            }
+        } else if c == '/' && next == Some('*') {
+            i += 2;
+            while i + 1 < chars.len() && !(chars[i] == '*' && chars[i + 1] == '/') {
+                i += 1;
+            }
+            i += 2;
+        } else if c == 'r' && (next == Some('#') || next == Some('"')) && !ident_before(&chars, i) {
+            // A raw string: r"..." or r#"..."#.
+            let mut hashes = 0;
+            let mut j = i + 1;
+            while chars.get(j) == Some(&'#') {
+                hashes += 1;
+                j += 1;
+            }
+            if chars.get(j) != Some(&'"') {
+                out.push(c);
+                i += 1;
+                continue;
+            }
+            j += 1;
+            loop {
+                match chars.get(j) {
+                    None => break,
+                    Some('"') if (1..=hashes).all(|k| chars.get(j + k) == Some(&'#')) => {
+                        j += 1 + hashes;
+                        break;
+                    }
+                    _ => j += 1,
+                }
+            }
+            out.push_str("\"\"");
+            i = j;
+        } else if c == '"' {
+            i += 1;
+            while i < chars.len() && chars[i] != '"' {
+                i += if chars[i] == '\\' { 2 } else { 1 };
+            }
+            i += 1;
+            out.push_str("\"\"");
+        } else if c == '\'' {
+            // A char literal ('x', '\n', '\u{7f}') or a lifetime ('a).
+            let close = if next == Some('\\') {
+                (i + 2..chars.len().min(i + 12)).find(|&j| chars[j] == '\'')
+            } else if chars.get(i + 2) == Some(&'\'') {
+                Some(i + 2)
+            } else {
+                None
+            };
+            match close {
+                Some(j) => {
+                    out.push_str("' '");
+                    i = j + 1;
+                }
+                None => {
+                    out.push(c);
+                    i += 1;
+                }
+            }
+        } else {
+            out.push(c);
+            i += 1;
+        }
+    }
+    strip_test_items(&out, test_mods)
+}
+
+fn ident_before(chars: &[char], i: usize) -> bool {
+    i > 0 && (chars[i - 1].is_alphanumeric() || chars[i - 1] == '_')
+}
+
+/// Drops every item that follows `#[cfg(test)]` (up to its `;` or its
+/// closing brace), noting `mod x;` declarations.
+fn strip_test_items(code: &str, test_mods: &mut BTreeSet<String>) -> String {
+    const MARK: &str = "#[cfg(test)]";
+    let mut out = String::with_capacity(code.len());
+    let mut rest = code;
+    while let Some(at) = rest.find(MARK) {
+        out.push_str(&rest[..at]);
+        let item = &rest[at + MARK.len()..];
+        let mut depth = 0usize;
+        let mut end = item.len();
+        for (k, ch) in item.char_indices() {
+            match ch {
+                '{' => depth += 1,
+                '}' => {
+                    depth = depth.saturating_sub(1);
+                    if depth == 0 {
+                        end = k + 1;
+                        break;
+                    }
+                }
+                ';' if depth == 0 => {
+                    end = k + 1;
+                    break;
+                }
+                _ => {}
+            }
+        }
+        let declaration = item[..end].trim();
+        if let Some(name) = declaration
+            .split_whitespace()
+            .skip_while(|w| *w != "mod")
+            .nth(1)
+            .and_then(|n| n.strip_suffix(';'))
+        {
+            test_mods.insert(name.to_owned());
+        }
+        rest = &item[end..];
+    }
+    out.push_str(rest);
+    out
+}
+
+/// The first-level names after each occurrence of `prefix` (`a` in
+/// `prefix a::b`, `a` and `b` in `prefix {a, b::c}`).
+fn names_after(code: &str, prefix: &str) -> Vec<String> {
+    let mut names = Vec::new();
+    let mut rest = code;
+    while let Some(at) = rest.find(prefix) {
+        let boundary = rest[..at]
+            .chars()
+            .next_back()
+            .is_none_or(|c| !(c.is_alphanumeric() || c == '_'));
+        rest = &rest[at + prefix.len()..];
+        if !boundary {
+            continue;
+        }
+        if let Some(group) = rest.strip_prefix('{') {
+            let mut depth = 1usize;
+            let mut item = String::new();
+            let mut items = Vec::new();
+            for ch in group.chars() {
+                match ch {
+                    '{' => depth += 1,
+                    '}' => {
+                        depth -= 1;
+                        if depth == 0 {
+                            break;
+                        }
+                    }
+                    ',' if depth == 1 => items.push(std::mem::take(&mut item)),
+                    _ if depth == 1 => item.push(ch),
+                    _ => {}
+                }
+            }
+            items.push(item);
+            names.extend(items.iter().filter_map(|i| leading_ident(i.trim())));
+        } else if let Some(name) = leading_ident(rest) {
+            names.push(name);
+        }
+    }
+    names
+}
+
+fn leading_ident(text: &str) -> Option<String> {
+    let name: String = text
+        .chars()
+        .take_while(|c| c.is_alphanumeric() || *c == '_')
+        .collect();
+    (!name.is_empty() && name != "self").then_some(name)
+}
+
+/// The modules a file belongs to: its top-level module, and (under `api/`)
+/// its api submodule.
+fn owners(path: &Path) -> (Option<String>, Option<String>) {
+    let parts: Vec<String> = path
+        .iter()
+        .map(|p| p.to_string_lossy().trim_end_matches(".rs").to_owned())
+        .collect();
+    let top = match parts.first().map(String::as_str) {
+        None | Some("lib") | Some("main") => None,
+        Some(top) => Some(top.to_owned()),
+    };
+    let api_child = match parts.as_slice() {
+        [api, child, ..] if api == "api" && child != "mod" => Some(child.clone()),
+        _ => None,
+    };
+    (top, api_child)
+}
+
+/// The dependency edges between top-level modules and between api
+/// submodules, test code left out.
+fn edges(sources: &[Source]) -> BTreeSet<(Node, Node)> {
+    let mut test_mods = BTreeSet::new();
+    let code: Vec<(&Path, String)> = sources
+        .iter()
+        .map(|s| (s.path.as_path(), code_of(&s.text, &mut test_mods)))
+        .collect();
+    let is_test = |path: &Path| {
+        path.iter().any(|p| {
+            let name = p.to_string_lossy();
+            test_mods.contains(name.trim_end_matches(".rs"))
+        })
+    };
+    let top_levels: BTreeSet<String> = code.iter().filter_map(|(p, _)| owners(p).0).collect();
+    let api_children: BTreeSet<String> = code.iter().filter_map(|(p, _)| owners(p).1).collect();
+    let mut edges = BTreeSet::new();
+    for (path, code) in &code {
+        if is_test(path) {
+            continue;
+        }
+        let (top, api_child) = owners(path);
+        if let Some(top) = &top {
+            for name in names_after(code, "crate::") {
+                if &name != top && top_levels.contains(&name) {
+                    edges.insert((top.clone(), name));
+                }
+            }
+        }
+        if let Some(child) = &api_child {
+            let direct = path.components().count() == 2 || path.ends_with("mod.rs");
+            let mut named = names_after(code, "crate::api::");
+            if direct {
+                named.extend(names_after(code, "super::"));
+            }
+            for name in named {
+                if &name != child && api_children.contains(&name) {
+                    edges.insert((format!("api::{child}"), format!("api::{name}")));
+                }
+            }
+        }
+    }
+    edges
+}
+
+/// A circle in the graph, as the path that closes it, if there is one.
+fn circle(edges: &BTreeSet<(Node, Node)>) -> Option<Vec<Node>> {
+    let mut next: BTreeMap<&str, Vec<&str>> = BTreeMap::new();
+    for (from, to) in edges {
+        next.entry(from).or_default().push(to);
+    }
+    #[derive(Clone, Copy, PartialEq)]
+    enum Mark {
+        Open,
+        Done,
+    }
+    fn visit<'a>(
+        node: &'a str,
+        next: &BTreeMap<&'a str, Vec<&'a str>>,
+        marks: &mut BTreeMap<&'a str, Mark>,
+        stack: &mut Vec<&'a str>,
+    ) -> Option<Vec<String>> {
+        match marks.get(node) {
+            Some(Mark::Done) => return None,
+            Some(Mark::Open) => {
+                let from = stack.iter().position(|n| *n == node).unwrap_or(0);
+                let mut path: Vec<String> = stack[from..].iter().map(|n| n.to_string()).collect();
+                path.push(node.to_owned());
+                return Some(path);
+            }
+            None => {}
+        }
+        marks.insert(node, Mark::Open);
+        stack.push(node);
+        for to in next.get(node).into_iter().flatten() {
+            if let Some(path) = visit(to, next, marks, stack) {
+                return Some(path);
+            }
+        }
+        stack.pop();
+        marks.insert(node, Mark::Done);
+        None
+    }
+    let mut marks = BTreeMap::new();
+    for node in next.keys() {
+        if let Some(path) = visit(node, &next, &mut marks, &mut Vec::new()) {
+            return Some(path);
+        }
+    }
+    None
+}
+
+fn read_tree(root: &Path, dir: &Path, out: &mut Vec<Source>) {
+    let mut entries: Vec<_> = std::fs::read_dir(dir)
+        .expect("a readable source directory")
+        .map(|e| e.expect("a directory entry").path())
+        .collect();
+    entries.sort();
+    for path in entries {
+        if path.is_dir() {
+            read_tree(root, &path, out);
+        } else if path.extension().is_some_and(|e| e == "rs") {
+            out.push(Source {
+                text: std::fs::read_to_string(&path).expect("a readable source file"),
+                path: path.strip_prefix(root).expect("under src").to_path_buf(),
+            });
+        }
+    }
+}
+
+#[test]
+fn the_reader_finds_a_made_up_circle_and_ignores_comments_and_tests() {
+    let source = |path: &str, text: &str| Source {
+        path: PathBuf::from(path),
+        text: text.to_owned(),
+    };
+    let tree = [
+        source("a.rs", "use crate::b::Thing;\n// crate::c in a comment\n"),
+        source(
+            "b/mod.rs",
+            "use crate::{c, a::x};\nfn f() { let s = \"crate::d\"; }\n",
+        ),
+        source(
+            "c.rs",
+            "//! [`crate::a`]\n#[cfg(test)]\nmod tests { use crate::a; }\n",
+        ),
+        source("d.rs", "#[cfg(test)]\nmod tests;\n"),
+        source("d/tests.rs", "use crate::a;\n"),
+        source("api/x.rs", "use super::{AppState, y::Y};\n"),
+        source("api/y.rs", "use crate::api::x;\n"),
+    ];
+    let found = edges(&tree);
+    let expected: BTreeSet<(Node, Node)> = [
+        ("a", "b"),
+        ("b", "c"),
+        ("b", "a"),
+        ("api::x", "api::y"),
+        ("api::y", "api::x"),
+    ]
+    .into_iter()
+    .map(|(f, t)| (f.to_owned(), t.to_owned()))
+    .collect();
+    assert_eq!(found, expected);
+    let path = circle(&found).expect("a circle");
+    assert_eq!(path.first(), path.last());
+    let acyclic: BTreeSet<(Node, Node)> = [("a", "b"), ("b", "c"), ("a", "c")]
+        .into_iter()
+        .map(|(f, t)| (f.to_owned(), t.to_owned()))
+        .collect();
+    assert_eq!(circle(&acyclic), None);
+}
+
+#[test]
+fn server_modules_import_one_way() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut sources = Vec::new();
+    read_tree(&root, &root, &mut sources);
+    let found = edges(&sources);
+    assert!(
+        found.len() > 20,
+        "the reader found only {} edges",
+        found.len()
+    );
+    if let Some(path) = circle(&found) {
+        panic!("an import circle: {}", path.join(" -> "));
+    }
+}
