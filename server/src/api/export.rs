@@ -21,7 +21,6 @@ use crate::conditional::etag_of;
 use crate::error::ApiError;
 use crate::export::{self, CsvTable, ExportError};
 use crate::jobs::JobId;
-use crate::jobs::result::HeldResult;
 use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -105,29 +104,20 @@ async fn csv_result(
         etag_of(format!("csv\n{sha}\n{}", table.map_or("default", CsvTable::name)).as_bytes())
     };
     with_result(&state, &id, headers, None, etag, |held, mut out| async {
-        let HeldResult {
-            result: stored,
-            reservation,
-        } = held;
-        let rendering = state.jobs.reserve_for_rendering(&stored).await?;
         let task_id = id.clone();
         let (text, name) = state
             .jobs
-            .compute("writing CSV", move |_| {
-                let _held = (reservation, rendering);
-                let reader = std::io::BufReader::new(stored.into_reader());
-                let value: serde_json::Value = serde_json::from_reader(reader)
-                    .map_err(|e| ApiError::Internal(format!("job {task_id}'s result: {e}")))?;
+            .with_result_json(&id, held, "writing CSV", move |value| {
                 let name = match table {
                     Some(t) => t,
-                    None => export::tables(&value)
+                    None => export::tables(value)
                         .map_err(|e| export_error(task_id.as_str(), e))?
                         .first()
                         .copied()
                         .unwrap_or(CsvTable::Portrait),
                 };
                 let text =
-                    export::to_csv(&value, table).map_err(|e| export_error(task_id.as_str(), e))?;
+                    export::to_csv(value, table).map_err(|e| export_error(task_id.as_str(), e))?;
                 Ok((text, name))
             })
             .await?;

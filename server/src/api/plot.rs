@@ -169,21 +169,12 @@ async fn draw(
     held: HeldResult,
     mut out: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let HeldResult {
-        result: stored,
-        reservation,
-    } = held;
-    let rendering = state.jobs.reserve_for_rendering(&stored).await?;
     let task_id = id.clone();
     let task_request = request.clone();
     let drawn = state
         .jobs
-        .compute("drawing a plot", move |_| {
-            let _held = (reservation, rendering);
-            let reader = std::io::BufReader::new(stored.into_reader());
-            let value: serde_json::Value = serde_json::from_reader(reader)
-                .map_err(|e| ApiError::Internal(format!("job {task_id}'s result: {e}")))?;
-            plot::render(&value, &task_request).map_err(|e| plot_error(task_id.as_str(), e))
+        .with_result_json(id, held, "drawing a plot", move |value| {
+            plot::render(value, &task_request).map_err(|e| plot_error(task_id.as_str(), e))
         })
         .await?;
     let name = request.kind.map_or("plot", PlotKind::name);

@@ -99,6 +99,36 @@ impl JobService {
             .await
     }
 
+    /// Reads a held result's JSON on the request pool and hands it to
+    /// `work` there (drawing it, tabulating it), for results up to
+    /// `--max-render-bytes`, with the memory that takes reserved.
+    pub async fn with_result_json<T, F>(
+        &self,
+        id: &JobId,
+        held: HeldResult,
+        what: &'static str,
+        work: F,
+    ) -> Result<T, ApiError>
+    where
+        T: Send + 'static,
+        F: FnOnce(&serde_json::Value) -> Result<T, ApiError> + Send + 'static,
+    {
+        let HeldResult {
+            result: stored,
+            reservation,
+        } = held;
+        let rendering = self.reserve_for_rendering(&stored).await?;
+        let task_id = id.clone();
+        self.compute(what, move |_| {
+            let _held = (reservation, rendering);
+            let reader = std::io::BufReader::new(stored.into_reader());
+            let value: serde_json::Value = serde_json::from_reader(reader)
+                .map_err(|e| ApiError::Internal(format!("job {task_id}'s result: {e}")))?;
+            work(&value)
+        })
+        .await
+    }
+
     /// Reserves `bytes` of the memory budget for a result, waiting a little.
     async fn reserve(&self, bytes: usize) -> Result<Reservation, ApiError> {
         self.budget
