@@ -72,7 +72,9 @@ pub enum Method {
 }
 
 /// Work done by a solver so far.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema,
+)]
 pub struct StepStats {
     /// Accepted steps.
     pub steps: u64,

@@ -52,7 +52,7 @@ pub enum LyapunovError {
 /// The running estimates over the window, for a plot: `exponents[i]` is the
 /// estimate of every exponent at time (or iterate) `t[i]`, counted from the
 /// start of the run.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Convergence {
     pub t: Vec<f64>,
     pub exponents: Vec<Vec<f64>>,

@@ -14,7 +14,7 @@ use std::f64::consts::PI;
 
 /// The Duffing oscillator's coefficients and initial state; as a job states
 /// it, every field optional with the paper's defaults.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct Duffing {
     /// Damping coefficient r.

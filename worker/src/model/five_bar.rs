@@ -175,7 +175,7 @@ impl Default for FiveBarParams {
 /// 0.131 / 0.14 = 0.9357 kg/m), so no single density is assumed.
 /// `total_length` couples l2 = total_length - l3, the paper's
 /// l2 = 0.48 - l3.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FiveBarConfig {
     pub l1: Option<f64>,

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 /// The Henon map's coefficients and starting point; as a job states it,
 /// every field optional with the classical values.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct Henon {
     pub a: f64,

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 /// The logistic map's growth rate and starting value; as a job states it,
 /// both optional with the paper's defaults.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct Logistic {
     /// Growth rate r, in [0, 4] so that [0, 1] maps into itself.

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 /// The Lorenz system's coefficients and initial state; as a job states it,
 /// every field optional with the classical values.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct Lorenz {
     /// Prandtl number sigma.

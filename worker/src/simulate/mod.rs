@@ -122,7 +122,7 @@ pub struct Series {
 }
 
 /// How far the mechanism strayed from its constraints over the run.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ConstraintDrift {
     /// max |Phi1|, |Phi2| over all steps (m).
     pub max_position_residual_m: f64,
@@ -133,7 +133,7 @@ pub struct ConstraintDrift {
 }
 
 /// The energy balance T(t) - T(0) = W_motor + W_torques + W_friction.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct EnergyBalance {
     /// Kinetic energy at the start and at the end (J).
     pub initial_kinetic_j: f64,
@@ -151,7 +151,7 @@ pub struct EnergyBalance {
 }
 
 /// What every simulation reports about its own trustworthiness.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Diagnostics {
     /// Integrator work (zeros for maps, whose work is `iterations`).
     #[serde(flatten)]

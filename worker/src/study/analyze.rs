@@ -38,28 +38,35 @@ use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 use serde_json::value::RawValue;
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "Series")]
 struct SeriesWire<'a> {
     #[serde(borrow)]
+    #[schemars(with = "Vec<f64>")]
     t: &'a RawValue,
     #[serde(borrow)]
+    #[schemars(with = "Vec<f64>")]
     x: &'a RawValue,
 }
 
-#[derive(Debug, Clone, Default, Deserialize)]
+#[derive(Debug, Clone, Default, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "VelocitySpec")]
 struct VelocityWire {
     window: Option<usize>,
     degree: Option<usize>,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
-struct AnalyzeWire<'a> {
+#[schemars(rename = "AnalyzeSpec", transform = super::schema::analyze_kind)]
+pub(crate) struct AnalyzeWire<'a> {
     #[serde(default, rename = "kind")]
+    #[schemars(skip)]
     _kind: Option<serde::de::IgnoredAny>,
     #[serde(borrow)]
+    #[schemars(with = "Option<Vec<Vec<f64>>>")]
     points: Option<&'a RawValue>,
     #[serde(borrow)]
     series: Option<SeriesWire<'a>>,
@@ -70,7 +77,7 @@ struct AnalyzeWire<'a> {
 }
 
 /// How velocities are estimated from a displacement series.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, schemars::JsonSchema)]
 pub struct VelocityEstimator {
     /// Always `local_polynomial`.
     pub method: &'static str,
@@ -103,15 +110,16 @@ pub struct AnalyzePlan {
 }
 
 /// The estimated velocity series.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct VelocityOut {
     pub estimator: VelocityEstimator,
     pub values: Vec<f64>,
 }
 
 /// The result of an analyze job.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct AnalyzeResult {
+    #[schemars(schema_with = "super::schema::analyze_result_kind")]
     pub kind: &'static str,
     pub uniformity: Uniformity,
     /// For a series: the (x, v) portrait that was scored.

@@ -8,7 +8,7 @@
 use serde::Serialize;
 
 /// One problem with one field.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, schemars::JsonSchema)]
 pub struct FieldError {
     /// JSON Pointer to the offending field, e.g. `/model/l3`.
     pub pointer: String,

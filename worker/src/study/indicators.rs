@@ -35,31 +35,35 @@ const DEFAULT_C_COUNT: usize = 100;
 const DEFAULT_ORDER: usize = 5;
 
 /// `indicators` as a spec writes it.
-#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "Indicators")]
 pub struct IndicatorsWire {
     lyapunov: Option<LyapunovWire>,
     zero_one: Option<ZeroOneWire>,
     permutation_entropy: Option<PermutationEntropyWire>,
 }
 
-#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "LyapunovSpec")]
 struct LyapunovWire {
     exponents: Option<usize>,
     renormalise_every: Option<u64>,
 }
 
-#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "ZeroOneSpec")]
 struct ZeroOneWire {
     observable: Option<String>,
     c_count: Option<usize>,
     seed: Option<u64>,
 }
 
-#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "PermutationEntropySpec")]
 struct PermutationEntropyWire {
     observable: Option<String>,
     order: Option<usize>,
@@ -303,7 +307,7 @@ pub fn parse(
 }
 
 /// The Lyapunov exponents as a result reports them.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct LyapunovOut {
     /// The k largest exponents, largest first.
     pub exponents: Vec<f64>,
@@ -324,7 +328,7 @@ pub struct LyapunovOut {
 }
 
 /// The 0-1 test as a result reports it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ZeroOneOut {
     #[serde(rename = "K")]
     pub k: f64,
@@ -336,7 +340,7 @@ pub struct ZeroOneOut {
 }
 
 /// Permutation entropy as a result reports it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct PermutationEntropyOut {
     /// Normalised by ln(order!), in [0, 1].
     pub value: f64,
@@ -348,7 +352,7 @@ pub struct PermutationEntropyOut {
 }
 
 /// `indicators` in a result: the ones the spec asked for.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct IndicatorResults {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lyapunov: Option<LyapunovOut>,
@@ -419,7 +423,9 @@ pub fn evaluate<'a>(
 }
 
 /// What a swarm optimises.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum Indicator {
     /// The uniformity L (the default).

@@ -17,10 +17,12 @@
 //! number of threads never changes a result.
 
 pub mod analyze;
+pub mod defaults;
 pub mod error;
 pub mod indicators;
 pub mod optimize;
 pub mod pso;
+pub mod schema;
 pub mod shard;
 pub mod simulate;
 pub mod spec;
@@ -190,8 +192,9 @@ pub fn parse_json(json: &[u8], limits: &Limits) -> Result<Job, ParseError> {
 
 /// A finished job's result: the JSON the API serves. Contains nothing that
 /// depends on the machine or the clock.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 #[serde(untagged)]
+#[schemars(rename = "Result")]
 pub enum JobResult {
     Simulate(simulate::SimulateResult),
     Sweep(sweep::SweepResult),

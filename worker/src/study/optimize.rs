@@ -36,16 +36,18 @@ use crate::simulate::Diagnostics;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "ParameterBound")]
 struct BoundWire {
     param: String,
     min: f64,
     max: f64,
 }
 
-#[derive(Debug, Clone, Default, Deserialize)]
+#[derive(Debug, Clone, Default, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "SwarmSpec")]
 struct SwarmWire {
     particles: Option<usize>,
     iterations: Option<usize>,
@@ -58,18 +60,22 @@ struct SwarmWire {
 /// Parameters a swarm may list while it is read (eight are allowed).
 const MAX_PARAMETERS_LISTED: usize = 16;
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "Objective")]
 struct ObjectiveWire {
     indicator: Indicator,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
-struct OptimizeWire {
+#[schemars(rename = "OptimizeSpec", transform = super::schema::optimize_kind)]
+pub(crate) struct OptimizeWire {
     #[serde(default, rename = "kind")]
+    #[schemars(skip)]
     _kind: Option<serde::de::IgnoredAny>,
     base: SimulationWire,
+    #[schemars(length(min = 1, max = 8))]
     parameters: Capped<BoundWire, MAX_PARAMETERS_LISTED>,
     goal: Goal,
     swarm: Option<SwarmWire>,
@@ -78,7 +84,7 @@ struct OptimizeWire {
 }
 
 /// A bounded parameter.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct Bound {
     pub param: String,
     pub unit: String,
@@ -198,7 +204,7 @@ impl OptimizePlan {
 }
 
 /// One evaluation as the result reports it.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct EvaluationOut {
     pub iteration: usize,
     pub particle: usize,
@@ -214,7 +220,7 @@ pub struct EvaluationOut {
 }
 
 /// The best point found.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct BestOut {
     pub params: BTreeMap<String, f64>,
     #[serde(rename = "L")]
@@ -232,16 +238,18 @@ pub struct BestOut {
 }
 
 /// The objective of a swarm that does not optimise L.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct ObjectiveOut {
     pub indicator: Indicator,
     pub unit: &'static str,
 }
 
 /// The result of an optimize job.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct OptimizeResult {
+    #[schemars(schema_with = "super::schema::optimize_result_kind")]
     pub kind: &'static str,
+    #[schemars(schema_with = "super::schema::model_name")]
     pub model: &'static str,
     pub goal: Goal,
     pub parameters: Vec<Bound>,

@@ -34,7 +34,7 @@ use serde::{Deserialize, Serialize};
 pub const NOT_FINITE: &str = "the objective is not finite";
 
 /// Which way the objective is pushed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Goal {
     Minimize,
@@ -42,7 +42,7 @@ pub enum Goal {
 }
 
 /// The swarm's settings (Table 2's names).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SwarmOptions {
     pub particles: usize,
     /// Generations, the first being the random initial swarm.
@@ -82,7 +82,7 @@ pub struct Evaluation<T> {
 }
 
 /// One generation's summary.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Generation {
     pub iteration: usize,
     /// Best value found so far (after this generation); null until a

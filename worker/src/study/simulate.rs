@@ -10,7 +10,7 @@ use crate::simulate::{Diagnostics, SimulateError, Simulation, simulate_within};
 use serde::{Deserialize, Serialize};
 
 /// A sampled observable with its unit.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SeriesOut {
     pub name: String,
     pub unit: String,
@@ -18,7 +18,8 @@ pub struct SeriesOut {
 }
 
 /// The phase portrait: one point per sample, coordinates in axis order.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[schemars(rename = "PhasePortrait")]
 pub struct Portrait {
     pub axes: Vec<String>,
     pub units: Vec<String>,
@@ -26,9 +27,11 @@ pub struct Portrait {
 }
 
 /// The result of a simulate job.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct SimulateResult {
+    #[schemars(schema_with = "super::schema::simulate_result_kind")]
     pub kind: &'static str,
+    #[schemars(schema_with = "super::schema::model_name")]
     pub model: &'static str,
     pub uniformity: Uniformity,
     pub series: Vec<SeriesOut>,

@@ -16,6 +16,7 @@
 //! simulation's wire form stays small whatever the body held; the work it
 //! asks for is counted by the `work` model before any buffer is laid out.
 
+use super::defaults;
 use super::error::{SpecError, deserialize, echo, join};
 use super::indicators::{self, IndicatorPlan, IndicatorsWire};
 use super::wire::{Capped, ModelObject};
@@ -28,7 +29,6 @@ use crate::model::{
 use crate::simulate::{Model, SampleGrid, Sampling, SimulationSpec, TimeWindow};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
-use std::f64::consts::PI;
 
 /// Bounds on the work one job may ask for. The server sets them from its
 /// configuration; `chaoslab run` uses the defaults.
@@ -66,10 +66,6 @@ impl Default for Limits {
         }
     }
 }
-
-/// RK4's default step for Lorenz: 0.005, the step of the cost benchmark
-/// (RK4's error in the largest exponent is then below 1e-4).
-const LORENZ_STEP: f64 = 0.005;
 
 /// The model types of the v1 contract.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -175,15 +171,17 @@ impl ModelType {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
+#[schemars(rename = "Method")]
 enum MethodName {
     Rk4,
     Dopri5,
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "Integrator")]
 struct IntegratorWire {
     method: MethodName,
     step: Option<f64>,
@@ -198,8 +196,9 @@ struct IntegratorWire {
 /// The five-bar's drift control as a job states it. Baumgarte takes either
 /// both constants or a named preset, which is resolved once the step is
 /// known ([`resolve_stabilisation`]).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+#[schemars(rename = "Stabilisation")]
 enum StabilisationWire {
     None,
     Baumgarte {
@@ -207,6 +206,7 @@ enum StabilisationWire {
         beta: Option<f64>,
         /// A named set of constants; the one there is, `paper`, is the
         /// paper's Phi'' = -(2/h) Phi' - (1/h) Phi for RK4 with step h.
+        #[schemars(schema_with = "super::schema::preset")]
         preset: Option<String>,
     },
     Projection,
@@ -280,7 +280,7 @@ fn resolve_stabilisation(
 }
 
 /// The unit of `transient` and `duration`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 enum TimeUnit {
     /// Seconds for flows (time units for Duffing), iterations for maps.
@@ -291,8 +291,9 @@ enum TimeUnit {
     Periods,
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "Time")]
 struct TimeWire {
     transient: Option<f64>,
     duration: f64,
@@ -300,16 +301,18 @@ struct TimeWire {
     unit: TimeUnit,
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "Sampling")]
 struct SamplingWire {
     every: Option<f64>,
     count: Option<u64>,
     poincare: Option<bool>,
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "PortraitSpec")]
 struct PortraitWire {
     x: Option<String>,
     y: Option<String>,
@@ -328,10 +331,12 @@ pub const MAX_LISTED: usize = 64;
 
 /// One simulation as sent: a simulate job (whose `kind` is accepted and
 /// ignored here) or a sweep's or swarm's `base` (which must not have one).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "Simulation")]
 pub struct SimulationWire {
     #[serde(default)]
+    #[schemars(skip)]
     kind: Option<serde::de::IgnoredAny>,
     model: ModelObject,
     integrator: Option<IntegratorWire>,
@@ -448,6 +453,13 @@ pub fn parse_simulation(
 }
 
 /// Checks one simulation's wire form (found at `pointer`) into a plan.
+///
+/// One step per part of the spec, in the order each needs the last: the
+/// integrator (whose step the stabilisation preset reads), the model
+/// (built with that stabilisation), the time window (in the model's
+/// periods), the sampling (on that window), the portrait and observables
+/// (of that model), the indicators (on those samples), and last the work
+/// of it all against the limits. Defaults come from `defaults`.
 pub fn plan_simulation(
     wire: &SimulationWire,
     pointer: &str,
@@ -455,365 +467,48 @@ pub fn plan_simulation(
 ) -> Result<SimulationPlan, SpecError> {
     let model_pointer = join(pointer, "model");
     let model_type = model_type_in(&wire.model.0, &model_pointer)?;
-    let mut model_fields = wire.model.0.clone();
-    model_fields.remove("type");
-    let model_fields = Value::Object(model_fields);
-    let integrator_pointer = join(pointer, "integrator");
-
-    // The integrator, with defaults per model: the paper's RK4 step for
-    // Duffing; for the five-bar, Dormand-Prince at a tolerance that agrees
-    // with RK4 h = 1e-5 to 1e-7 m at a twentieth of the work.
-    let (method, stabilisation) = match (&wire.integrator, model_type) {
-        (Some(_), ModelType::Logistic | ModelType::Henon) => {
-            return Err(SpecError::new(
-                integrator_pointer,
-                format!(
-                    "the {} map is iterated, not integrated: leave the integrator out",
-                    model_type.name()
-                ),
-            ));
-        }
-        (None, ModelType::Logistic | ModelType::Henon) => {
-            (Method::Rk4 { step: 1.0 }, Stabilisation::None)
-        }
-        (None, ModelType::Lorenz) => (Method::Rk4 { step: LORENZ_STEP }, Stabilisation::None),
-        (None, ModelType::Duffing) => (Method::Rk4 { step: PI / 50.0 }, Stabilisation::None),
-        (None, ModelType::FiveBar) => (
-            Method::Dopri5(Dopri5Options {
-                rtol: 1e-9,
-                atol: 1e-9,
-                max_steps: limits.max_steps_per_simulation,
-                ..Dopri5Options::default()
-            }),
-            Stabilisation::Projection,
-        ),
-        (Some(i), _) => {
-            let at = |field| join(&integrator_pointer, field);
-            if i.stabilisation.is_some() && model_type != ModelType::FiveBar {
-                return Err(SpecError::new(
-                    at("stabilisation"),
-                    "only a constrained model (five_bar) has constraints to stabilise",
-                ));
-            }
-            let method = match i.method {
-                MethodName::Rk4 => {
-                    for (name, given) in [
-                        ("rtol", i.rtol.is_some()),
-                        ("atol", i.atol.is_some()),
-                        ("min_step", i.min_step.is_some()),
-                        ("max_step", i.max_step.is_some()),
-                        ("max_steps", i.max_steps.is_some()),
-                    ] {
-                        if given {
-                            return Err(SpecError::new(
-                                at(name),
-                                "applies to dopri5 only; rk4 takes a fixed `step`",
-                            ));
-                        }
-                    }
-                    let step = match i.step {
-                        Some(h) => positive(h, &at("step"))?,
-                        None if model_type == ModelType::FiveBar => 1e-5,
-                        None if model_type == ModelType::Lorenz => LORENZ_STEP,
-                        None => PI / 50.0,
-                    };
-                    Method::Rk4 { step }
-                }
-                MethodName::Dopri5 => {
-                    if i.step.is_some() {
-                        return Err(SpecError::new(
-                            at("step"),
-                            "dopri5 chooses its own steps: give rtol and atol (and optionally max_step)",
-                        ));
-                    }
-                    let defaults = Dopri5Options::default();
-                    let max_steps = i.max_steps.unwrap_or(limits.max_steps_per_simulation);
-                    if max_steps > limits.max_steps_per_simulation {
-                        return Err(SpecError::new(
-                            at("max_steps"),
-                            format!(
-                                "exceeds the limit of {} steps per simulation",
-                                limits.max_steps_per_simulation
-                            ),
-                        ));
-                    }
-                    let options = Dopri5Options {
-                        rtol: i.rtol.unwrap_or(defaults.rtol),
-                        atol: i.atol.unwrap_or(defaults.atol),
-                        initial_step: None,
-                        min_step: i.min_step.unwrap_or(defaults.min_step),
-                        max_step: i.max_step.unwrap_or(defaults.max_step),
-                        max_steps,
-                    };
-                    options
-                        .check()
-                        .map_err(|(name, reason)| SpecError::new(at(name), reason))?;
-                    Method::Dopri5(options)
-                }
-            };
-            let stabilisation = match &i.stabilisation {
-                None => Stabilisation::Projection,
-                Some(wire) => resolve_stabilisation(wire, &method, &at("stabilisation"))?,
-            };
-            (method, stabilisation)
-        }
-    };
-
-    let model = match model_type {
-        ModelType::FiveBar => {
-            let config: FiveBarConfig = deserialize(&model_fields, &model_pointer)?;
-            let params = config
-                .resolve(stabilisation)
-                .map_err(|e| model_error(&model_pointer, e))?;
-            Model::FiveBar(FiveBar::new(params).map_err(|e| model_error(&model_pointer, e))?)
-        }
-        ModelType::Duffing => {
-            let d: Duffing = deserialize(&model_fields, &model_pointer)?;
-            Model::Duffing(d.validated().map_err(|e| model_error(&model_pointer, e))?)
-        }
-        ModelType::Logistic => {
-            let l: Logistic = deserialize(&model_fields, &model_pointer)?;
-            Model::Logistic(l.validated().map_err(|e| model_error(&model_pointer, e))?)
-        }
-        ModelType::Henon => {
-            let h: Henon = deserialize(&model_fields, &model_pointer)?;
-            Model::Henon(h.validated().map_err(|e| model_error(&model_pointer, e))?)
-        }
-        ModelType::Lorenz => {
-            let l: Lorenz = deserialize(&model_fields, &model_pointer)?;
-            Model::Lorenz(l.validated().map_err(|e| model_error(&model_pointer, e))?)
-        }
-    };
-
-    // Time window defaults: docs/model.md section 7.
+    let (method, stabilisation) = plan_integrator(
+        wire.integrator.as_ref(),
+        model_type,
+        &join(pointer, "integrator"),
+        limits,
+    )?;
+    let model = build_model(&wire.model, model_type, stabilisation, &model_pointer)?;
     let time_pointer = join(pointer, "time");
-    let window = match &wire.time {
-        Some(t) => {
-            let transient = t.transient.unwrap_or(0.0);
-            if !(transient.is_finite() && transient >= 0.0) {
-                return Err(SpecError::new(
-                    join(&time_pointer, "transient"),
-                    "must be a non-negative finite number",
-                ));
-            }
-            positive(t.duration, &join(&time_pointer, "duration"))?;
-            let scale = match (t.unit, model.section_period()) {
-                (TimeUnit::Seconds, _) => 1.0,
-                (TimeUnit::Periods, Some(period)) => period,
-                (TimeUnit::Periods, None) => {
-                    return Err(SpecError::new(
-                        join(&time_pointer, "unit"),
-                        "a map has no period: its time is counted in iterations",
-                    ));
-                }
-            };
-            let window = TimeWindow {
-                transient: transient * scale,
-                duration: t.duration * scale,
-            };
-            if !window.end().is_finite() {
-                return Err(SpecError::new(
-                    join(&time_pointer, "duration"),
-                    "transient + duration is too long to represent",
-                ));
-            }
-            window
-        }
-        None => match &model {
-            // Discard 2 s, then 100 crank revolutions.
-            Model::FiveBar(m) => TimeWindow {
-                transient: 2.0,
-                duration: 100.0 * m.crank_period(),
-            },
-            // 300 forcing periods, then 4000 steps of pi/50.
-            Model::Duffing(d) => TimeWindow {
-                transient: 300.0 * d.forcing_period(),
-                duration: 4000.0 * PI / 50.0,
-            },
-            // The paper iterates 2000 times per r; Henon alike.
-            Model::Logistic(_) | Model::Henon(_) => TimeWindow {
-                transient: 1000.0,
-                duration: 2000.0,
-            },
-            // 100 time units onto the attractor, then 1000 (some 900
-            // e-foldings of the largest exponent).
-            Model::Lorenz(_) => TimeWindow {
-                transient: 100.0,
-                duration: 1000.0,
-            },
-        },
-    };
-    if !window.end().is_finite() {
-        return Err(SpecError::new(
-            &time_pointer,
-            "the default window (in crank revolutions or forcing periods) is too long to represent: give `time`",
-        ));
-    }
-    if model_type.is_map() {
-        for (name, v) in [
-            ("transient", window.transient),
-            ("duration", window.duration),
-        ] {
-            if v.fract() != 0.0 {
-                return Err(SpecError::new(
-                    join(&time_pointer, name),
-                    "a map counts iterations: must be a whole number",
-                ));
-            }
-        }
-    }
-
+    let window = plan_window(wire.time.as_ref(), &model, model_type, &time_pointer)?;
     let sampling_pointer = join(pointer, "sampling");
-    let sampling = match &wire.sampling {
-        None => match (model_type, method) {
-            (ModelType::Logistic | ModelType::Henon, _) => Sampling::Every(1.0),
-            (ModelType::Duffing, Method::Rk4 { step }) => Sampling::Every(step),
-            _ => Sampling::Count(4000),
-        },
-        Some(s) => {
-            let given = [
-                s.every.is_some(),
-                s.count.is_some(),
-                s.poincare == Some(true),
-            ];
-            if given.iter().filter(|g| **g).count() != 1 {
-                return Err(SpecError::new(
-                    sampling_pointer,
-                    "give exactly one of `every`, `count` or `\"poincare\": true`",
-                ));
-            }
-            if let Some(every) = s.every {
-                Sampling::Every(positive(every, &join(&sampling_pointer, "every"))?)
-            } else if let Some(count) = s.count {
-                Sampling::Count(count)
-            } else {
-                Sampling::Poincare
-            }
-        }
-    };
-    let samples = if model_type.is_map() {
-        let (_, _, count) = crate::simulate::map_grid(&window, &sampling)
-            .map_err(|e| SpecError::new(&sampling_pointer, e.to_string()))?;
-        count as usize
-    } else {
-        SampleGrid::new(&window, &sampling, model.section_period())
-            .map_err(|e| SpecError::new(&sampling_pointer, e.to_string()))?
-            .count
-    };
-    if samples > limits.max_samples {
-        return Err(SpecError::new(
-            sampling_pointer,
-            format!(
-                "{} samples exceed the limit of {} per simulation (--max-samples)",
-                work::count(samples as u64),
-                work::count(limits.max_samples as u64)
-            ),
-        ));
-    }
-
-    // Portrait and observables.
-    let known = model_type.observables();
-    let portrait_pointer = join(pointer, "portrait");
-    let (axes, options) = match &wire.portrait {
-        None => (
-            model_type
-                .default_portrait()
-                .iter()
-                .map(|s| s.to_string())
-                .collect(),
-            UniformityOptions::default(),
-        ),
-        Some(p) => {
-            let named: Vec<String> = [&p.x, &p.y, &p.z].into_iter().flatten().cloned().collect();
-            let axes = match (&p.axes, named.is_empty()) {
-                (Some(_), false) => {
-                    return Err(SpecError::new(
-                        join(&portrait_pointer, "axes"),
-                        "give either `axes` or `x`/`y`/`z`, not both",
-                    ));
-                }
-                (Some(axes), true) => axes.0.clone(),
-                (None, false) => named,
-                (None, true) => model_type
-                    .default_portrait()
-                    .iter()
-                    .map(|s| s.to_string())
-                    .collect(),
-            };
-            let resolution = match p.resolution {
-                None => Resolution::default(),
-                Some(r) => {
-                    Resolution::Absolute(positive(r, &join(&portrait_pointer, "resolution"))?)
-                }
-            };
-            (
-                axes,
-                UniformityOptions {
-                    scale: p.scale.unwrap_or(AxisScale::Raw),
-                    resolution,
-                },
-            )
-        }
-    };
-    if axes.is_empty() {
-        return Err(SpecError::new(portrait_pointer, "needs at least one axis"));
-    }
-    for (i, axis) in axes.iter().enumerate() {
-        if !known.contains(&axis.as_str()) {
-            let field = match (&wire.portrait, i) {
-                (Some(p), _) if p.axes.is_some() => join(&join(&portrait_pointer, "axes"), i),
-                (_, 0) => join(&portrait_pointer, "x"),
-                (_, 1) => join(&portrait_pointer, "y"),
-                _ => join(&portrait_pointer, "z"),
-            };
-            return Err(SpecError::new(
-                field,
-                format!(
-                    "unknown observable `{}` for {}: one of {}",
-                    echo(axis),
-                    model_type.name(),
-                    known.join(", ")
-                ),
-            ));
-        }
-    }
+    let (sampling, samples) = plan_sampling(
+        wire.sampling.as_ref(),
+        &model,
+        model_type,
+        &method,
+        &window,
+        &sampling_pointer,
+        limits,
+    )?;
+    let (axes, options) = plan_portrait(
+        wire.portrait.as_ref(),
+        model_type,
+        &join(pointer, "portrait"),
+    )?;
     if samples < 2 {
         return Err(SpecError::new(
             sampling_pointer,
             "the portrait needs at least 2 samples to score",
         ));
     }
-    let observables_pointer = join(pointer, "observables");
-    let mut observables: Vec<String> = match &wire.observables {
-        Some(list) => {
-            for (i, name) in list.0.iter().enumerate() {
-                if !known.contains(&name.as_str()) {
-                    return Err(SpecError::new(
-                        join(&observables_pointer, i),
-                        format!(
-                            "unknown observable `{}` for {}: one of {}",
-                            echo(name),
-                            model_type.name(),
-                            known.join(", ")
-                        ),
-                    ));
-                }
-            }
-            list.0.clone()
-        }
-        None => vec![if model_type.is_map() { "n" } else { "t" }.to_string()],
-    };
-    for axis in &axes {
-        if !observables.contains(axis) {
-            observables.push(axis.clone());
-        }
-    }
+    let mut observables = plan_observables(
+        wire.observables.as_ref(),
+        model_type,
+        &axes,
+        &join(pointer, "observables"),
+    )?;
     let indicators = indicators::parse(
         wire.indicators.as_ref(),
         &indicators::Context {
             pointer,
             subject: model_type.name(),
-            observables: known,
+            observables: model_type.observables(),
             default_observable: &axes[0],
             samples,
             phase_dimension: Some(model.phase_dimension()),
@@ -826,7 +521,11 @@ pub fn plan_simulation(
         },
     )?;
     if let Some(plan) = &indicators {
-        observables.extend(plan.series_observables().into_iter().map(String::from));
+        for name in plan.series_observables() {
+            if !observables.iter().any(|o| o == name) {
+                observables.push(name.to_owned());
+            }
+        }
     }
     let simulation_work = SimulationWork::of(
         &method,
@@ -837,12 +536,6 @@ pub fn plan_simulation(
     );
     let (blame, explain) = work_blame(wire, pointer, &window, method, model_type);
     work::check_simulation(&simulation_work, limits, &blame, &explain)?;
-    let mut deduplicated = Vec::with_capacity(observables.len());
-    for name in observables {
-        if !deduplicated.contains(&name) {
-            deduplicated.push(name);
-        }
-    }
     Ok(SimulationPlan {
         model_type,
         spec: SimulationSpec {
@@ -850,7 +543,7 @@ pub fn plan_simulation(
             method,
             window,
             sampling,
-            observables: deduplicated,
+            observables,
             lyapunov: indicators.as_ref().and_then(|i| i.lyapunov),
         },
         portrait: PortraitPlan { axes, options },
@@ -858,6 +551,355 @@ pub fn plan_simulation(
         indicators,
         work: simulation_work,
     })
+}
+
+/// The integrator and the drift control: the model's defaults without an
+/// `integrator`, else the method given with only the fields that method
+/// takes.
+fn plan_integrator(
+    wire: Option<&IntegratorWire>,
+    model_type: ModelType,
+    pointer: &str,
+    limits: &Limits,
+) -> Result<(Method, Stabilisation), SpecError> {
+    let Some(i) = wire else {
+        return Ok(defaults::integrator(
+            model_type,
+            limits.max_steps_per_simulation,
+        ));
+    };
+    if model_type.is_map() {
+        return Err(SpecError::new(
+            pointer,
+            format!(
+                "the {} map is iterated, not integrated: leave the integrator out",
+                model_type.name()
+            ),
+        ));
+    }
+    let at = |field| join(pointer, field);
+    if i.stabilisation.is_some() && model_type != ModelType::FiveBar {
+        return Err(SpecError::new(
+            at("stabilisation"),
+            "only a constrained model (five_bar) has constraints to stabilise",
+        ));
+    }
+    let method = match i.method {
+        MethodName::Rk4 => {
+            for (name, given) in [
+                ("rtol", i.rtol.is_some()),
+                ("atol", i.atol.is_some()),
+                ("min_step", i.min_step.is_some()),
+                ("max_step", i.max_step.is_some()),
+                ("max_steps", i.max_steps.is_some()),
+            ] {
+                if given {
+                    return Err(SpecError::new(
+                        at(name),
+                        "applies to dopri5 only; rk4 takes a fixed `step`",
+                    ));
+                }
+            }
+            let step = match i.step {
+                Some(h) => positive(h, &at("step"))?,
+                None => defaults::rk4_step(model_type),
+            };
+            Method::Rk4 { step }
+        }
+        MethodName::Dopri5 => {
+            if i.step.is_some() {
+                return Err(SpecError::new(
+                    at("step"),
+                    "dopri5 chooses its own steps: give rtol and atol (and optionally max_step)",
+                ));
+            }
+            let defaults = Dopri5Options::default();
+            let max_steps = i.max_steps.unwrap_or(limits.max_steps_per_simulation);
+            if max_steps > limits.max_steps_per_simulation {
+                return Err(SpecError::new(
+                    at("max_steps"),
+                    format!(
+                        "exceeds the limit of {} steps per simulation",
+                        limits.max_steps_per_simulation
+                    ),
+                ));
+            }
+            let options = Dopri5Options {
+                rtol: i.rtol.unwrap_or(defaults.rtol),
+                atol: i.atol.unwrap_or(defaults.atol),
+                initial_step: None,
+                min_step: i.min_step.unwrap_or(defaults.min_step),
+                max_step: i.max_step.unwrap_or(defaults.max_step),
+                max_steps,
+            };
+            options
+                .check()
+                .map_err(|(name, reason)| SpecError::new(at(name), reason))?;
+            Method::Dopri5(options)
+        }
+    };
+    let stabilisation = match &i.stabilisation {
+        None => defaults::STABILISATION,
+        Some(wire) => resolve_stabilisation(wire, &method, &at("stabilisation"))?,
+    };
+    Ok((method, stabilisation))
+}
+
+/// The model object read into its parameter struct and built, which
+/// checks the physics.
+fn build_model(
+    object: &ModelObject,
+    model_type: ModelType,
+    stabilisation: Stabilisation,
+    pointer: &str,
+) -> Result<Model, SpecError> {
+    let mut fields = object.0.clone();
+    fields.remove("type");
+    let fields = Value::Object(fields);
+    let invalid = |e| model_error(pointer, e);
+    Ok(match model_type {
+        ModelType::FiveBar => {
+            let config: FiveBarConfig = deserialize(&fields, pointer)?;
+            let params = config.resolve(stabilisation).map_err(invalid)?;
+            Model::FiveBar(FiveBar::new(params).map_err(invalid)?)
+        }
+        ModelType::Duffing => {
+            let d: Duffing = deserialize(&fields, pointer)?;
+            Model::Duffing(d.validated().map_err(invalid)?)
+        }
+        ModelType::Logistic => {
+            let l: Logistic = deserialize(&fields, pointer)?;
+            Model::Logistic(l.validated().map_err(invalid)?)
+        }
+        ModelType::Henon => {
+            let h: Henon = deserialize(&fields, pointer)?;
+            Model::Henon(h.validated().map_err(invalid)?)
+        }
+        ModelType::Lorenz => {
+            let l: Lorenz = deserialize(&fields, pointer)?;
+            Model::Lorenz(l.validated().map_err(invalid)?)
+        }
+    })
+}
+
+/// The time window in the model's own time (seconds, time units or
+/// iterations), `periods` converted; whole numbers for a map.
+fn plan_window(
+    wire: Option<&TimeWire>,
+    model: &Model,
+    model_type: ModelType,
+    pointer: &str,
+) -> Result<TimeWindow, SpecError> {
+    let window = match wire {
+        None => defaults::window(model),
+        Some(t) => {
+            let transient = t.transient.unwrap_or(0.0);
+            if !(transient.is_finite() && transient >= 0.0) {
+                return Err(SpecError::new(
+                    join(pointer, "transient"),
+                    "must be a non-negative finite number",
+                ));
+            }
+            positive(t.duration, &join(pointer, "duration"))?;
+            let scale = match (t.unit, model.section_period()) {
+                (TimeUnit::Seconds, _) => 1.0,
+                (TimeUnit::Periods, Some(period)) => period,
+                (TimeUnit::Periods, None) => {
+                    return Err(SpecError::new(
+                        join(pointer, "unit"),
+                        "a map has no period: its time is counted in iterations",
+                    ));
+                }
+            };
+            let window = TimeWindow {
+                transient: transient * scale,
+                duration: t.duration * scale,
+            };
+            if !window.end().is_finite() {
+                return Err(SpecError::new(
+                    join(pointer, "duration"),
+                    "transient + duration is too long to represent",
+                ));
+            }
+            window
+        }
+    };
+    if !window.end().is_finite() {
+        return Err(SpecError::new(
+            pointer,
+            "the default window (in crank revolutions or forcing periods) is too long to represent: give `time`",
+        ));
+    }
+    if model_type.is_map() {
+        for (name, v) in [
+            ("transient", window.transient),
+            ("duration", window.duration),
+        ] {
+            if v.fract() != 0.0 {
+                return Err(SpecError::new(
+                    join(pointer, name),
+                    "a map counts iterations: must be a whole number",
+                ));
+            }
+        }
+    }
+    Ok(window)
+}
+
+/// The sampling and the number of samples it lays on the window, checked
+/// against `--max-samples`.
+fn plan_sampling(
+    wire: Option<&SamplingWire>,
+    model: &Model,
+    model_type: ModelType,
+    method: &Method,
+    window: &TimeWindow,
+    pointer: &str,
+    limits: &Limits,
+) -> Result<(Sampling, usize), SpecError> {
+    let sampling = match wire {
+        None => defaults::sampling(model_type, method),
+        Some(s) => {
+            let given = [
+                s.every.is_some(),
+                s.count.is_some(),
+                s.poincare == Some(true),
+            ];
+            if given.iter().filter(|g| **g).count() != 1 {
+                return Err(SpecError::new(
+                    pointer,
+                    "give exactly one of `every`, `count` or `\"poincare\": true`",
+                ));
+            }
+            if let Some(every) = s.every {
+                Sampling::Every(positive(every, &join(pointer, "every"))?)
+            } else if let Some(count) = s.count {
+                Sampling::Count(count)
+            } else {
+                Sampling::Poincare
+            }
+        }
+    };
+    let samples = if model_type.is_map() {
+        let (_, _, count) = crate::simulate::map_grid(window, &sampling)
+            .map_err(|e| SpecError::new(pointer, e.to_string()))?;
+        count as usize
+    } else {
+        SampleGrid::new(window, &sampling, model.section_period())
+            .map_err(|e| SpecError::new(pointer, e.to_string()))?
+            .count
+    };
+    if samples > limits.max_samples {
+        return Err(SpecError::new(
+            pointer,
+            format!(
+                "{} samples exceed the limit of {} per simulation (--max-samples)",
+                work::count(samples as u64),
+                work::count(limits.max_samples as u64)
+            ),
+        ));
+    }
+    Ok((sampling, samples))
+}
+
+/// The portrait's axes (the model's default without `portrait`) and how
+/// L is computed on them.
+fn plan_portrait(
+    wire: Option<&PortraitWire>,
+    model_type: ModelType,
+    pointer: &str,
+) -> Result<(Vec<String>, UniformityOptions), SpecError> {
+    let default_axes = || -> Vec<String> {
+        model_type
+            .default_portrait()
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let (axes, options) = match wire {
+        None => (default_axes(), UniformityOptions::default()),
+        Some(p) => {
+            let named: Vec<String> = [&p.x, &p.y, &p.z].into_iter().flatten().cloned().collect();
+            let axes = match (&p.axes, named.is_empty()) {
+                (Some(_), false) => {
+                    return Err(SpecError::new(
+                        join(pointer, "axes"),
+                        "give either `axes` or `x`/`y`/`z`, not both",
+                    ));
+                }
+                (Some(axes), true) => axes.0.clone(),
+                (None, false) => named,
+                (None, true) => default_axes(),
+            };
+            let resolution = match p.resolution {
+                None => Resolution::default(),
+                Some(r) => Resolution::Absolute(positive(r, &join(pointer, "resolution"))?),
+            };
+            (
+                axes,
+                UniformityOptions {
+                    scale: p.scale.unwrap_or(AxisScale::Raw),
+                    resolution,
+                },
+            )
+        }
+    };
+    if axes.is_empty() {
+        return Err(SpecError::new(pointer, "needs at least one axis"));
+    }
+    let known = model_type.observables();
+    for (i, axis) in axes.iter().enumerate() {
+        if !known.contains(&axis.as_str()) {
+            let field = match (wire, i) {
+                (Some(p), _) if p.axes.is_some() => join(&join(pointer, "axes"), i),
+                (_, 0) => join(pointer, "x"),
+                (_, 1) => join(pointer, "y"),
+                _ => join(pointer, "z"),
+            };
+            return Err(unknown_observable(field, axis, model_type));
+        }
+    }
+    Ok((axes, options))
+}
+
+/// The observables sampled: those listed (or the clock), then the
+/// portrait's axes, each once.
+fn plan_observables(
+    wire: Option<&Capped<String, MAX_LISTED>>,
+    model_type: ModelType,
+    axes: &[String],
+    pointer: &str,
+) -> Result<Vec<String>, SpecError> {
+    let listed: Vec<String> = match wire {
+        Some(list) => {
+            for (i, name) in list.0.iter().enumerate() {
+                if !model_type.observables().contains(&name.as_str()) {
+                    return Err(unknown_observable(join(pointer, i), name, model_type));
+                }
+            }
+            list.0.clone()
+        }
+        None => vec![defaults::clock(model_type).to_owned()],
+    };
+    let mut observables: Vec<String> = Vec::with_capacity(listed.len() + axes.len());
+    for name in listed.into_iter().chain(axes.iter().cloned()) {
+        if !observables.contains(&name) {
+            observables.push(name);
+        }
+    }
+    Ok(observables)
+}
+
+fn unknown_observable(field: String, name: &str, model_type: ModelType) -> SpecError {
+    SpecError::new(
+        field,
+        format!(
+            "unknown observable `{}` for {}: one of {}",
+            echo(name),
+            model_type.name(),
+            model_type.observables().join(", ")
+        ),
+    )
 }
 
 /// The field a simulation's step count is blamed on, and how the count
@@ -882,11 +924,7 @@ fn work_blame(
     match method {
         _ if model_type.is_map() => (time_field, format!("transient + duration = {window_text}")),
         Method::Rk4 { step } => {
-            let default_step = match model_type {
-                ModelType::FiveBar => 1e-5,
-                ModelType::Lorenz => LORENZ_STEP,
-                _ => PI / 50.0,
-            };
+            let default_step = defaults::rk4_step(model_type);
             let given_step = wire.integrator.as_ref().and_then(|i| i.step).is_some();
             let field = if given_step && step < 0.5 * default_step {
                 join(&join(pointer, "integrator"), "step")

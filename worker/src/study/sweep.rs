@@ -43,8 +43,9 @@ use serde_json::value::RawValue;
 use std::collections::HashMap;
 use std::ops::Range;
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "SweepAxis")]
 struct AxisWire<'a> {
     param: String,
     from: Option<f64>,
@@ -52,11 +53,13 @@ struct AxisWire<'a> {
     count: Option<u64>,
     /// Read with the sweep's limit in hand (see `wire`).
     #[serde(borrow)]
+    #[schemars(with = "Option<Vec<f64>>")]
     values: Option<&'a RawValue>,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "BifurcationSpec")]
 struct BifurcationWire {
     observable: String,
     max_points: Option<usize>,
@@ -65,20 +68,23 @@ struct BifurcationWire {
 /// Axes a sweep may list while it is read (three are allowed).
 const MAX_AXES_LISTED: usize = 8;
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
-struct SweepWire<'a> {
+#[schemars(rename = "SweepSpec", transform = super::schema::sweep_kind)]
+pub(crate) struct SweepWire<'a> {
     #[serde(default, rename = "kind")]
+    #[schemars(skip)]
     _kind: Option<serde::de::IgnoredAny>,
     base: SimulationWire,
     #[serde(borrow)]
+    #[schemars(length(min = 1, max = 3))]
     axes: Capped<AxisWire<'a>, MAX_AXES_LISTED>,
     bifurcation: Option<BifurcationWire>,
     shard_points: Option<usize>,
 }
 
 /// One swept parameter and its values.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Axis {
     pub param: String,
     pub unit: String,
@@ -115,7 +121,7 @@ pub struct SweepPlan {
 }
 
 /// Whether a point produced a score.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum PointStatus {
     Succeeded,
@@ -123,7 +129,7 @@ pub enum PointStatus {
 }
 
 /// One finished point (also the unit of checkpointing).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SweepPoint {
     pub index: Vec<usize>,
     pub params: Vec<f64>,
@@ -145,7 +151,7 @@ pub struct SweepPoint {
 /// Each indicator the base computes as a grid shaped like `L`: row-major,
 /// null where the point failed. The Lyapunov grid holds each point's list
 /// of exponents, largest first.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct IndicatorGrids {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub lyapunov: Option<Vec<Option<Vec<f64>>>>,
@@ -186,7 +192,7 @@ impl IndicatorGrids {
 }
 
 /// The bifurcation data's description (the values are per point).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct BifurcationOut {
     pub observable: String,
     pub unit: String,
@@ -194,9 +200,11 @@ pub struct BifurcationOut {
 }
 
 /// The result of a sweep job.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct SweepResult {
+    #[schemars(schema_with = "super::schema::sweep_result_kind")]
     pub kind: &'static str,
+    #[schemars(schema_with = "super::schema::model_name")]
     pub model: &'static str,
     pub axes: Vec<Axis>,
     /// Points per axis.

@@ -15,6 +15,7 @@
 
 use super::error::{SpecError, deserialize_seed_slice, echo};
 use super::work::count;
+use schemars::{JsonSchema, Schema, SchemaGenerator, json_schema};
 use serde::de::{self, DeserializeSeed, Deserializer, MapAccess, SeqAccess, Visitor};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -56,6 +57,55 @@ pub const MAX_MODEL_FIELDS: usize = 64;
 /// A model object: `type` and parameters, every value a scalar.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct ModelObject(pub serde_json::Map<String, Value>);
+
+/// A list's schema: its items', at most `N` of them (a field may narrow
+/// the bound with `#[schemars(length(...))]`, as its parser does).
+impl<T: JsonSchema, const N: usize> JsonSchema for Capped<T, N> {
+    fn inline_schema() -> bool {
+        true
+    }
+    fn schema_name() -> std::borrow::Cow<'static, str> {
+        format!("Capped{N}_{}", T::schema_name()).into()
+    }
+    fn json_schema(generator: &mut SchemaGenerator) -> Schema {
+        json_schema!({
+            "type": "array",
+            "items": generator.subschema_for::<T>(),
+            "maxItems": N,
+        })
+    }
+}
+
+/// The model object's schema: one alternative per model, each its
+/// parameter struct's own schema (the struct `plan_simulation` reads the
+/// object into) with `type` fixed to the model's name.
+impl JsonSchema for ModelObject {
+    fn schema_name() -> std::borrow::Cow<'static, str> {
+        "Model".into()
+    }
+    fn json_schema(generator: &mut SchemaGenerator) -> Schema {
+        use super::spec::ModelType;
+        use crate::model::{Duffing, FiveBarConfig, Henon, Logistic, Lorenz};
+        let alternatives: Vec<Schema> = ModelType::ALL
+            .into_iter()
+            .map(|model| {
+                let mut schema = match model {
+                    ModelType::FiveBar => FiveBarConfig::json_schema(generator),
+                    ModelType::Duffing => Duffing::json_schema(generator),
+                    ModelType::Logistic => Logistic::json_schema(generator),
+                    ModelType::Henon => Henon::json_schema(generator),
+                    ModelType::Lorenz => Lorenz::json_schema(generator),
+                };
+                super::schema::add_const_property(&mut schema, "type", model.name());
+                schema
+            })
+            .collect();
+        json_schema!({
+            "description": "A model and any of its parameters; parameters left out take their defaults (GET /v1/models).",
+            "oneOf": alternatives,
+        })
+    }
+}
 
 /// One scalar of a model object.
 struct Scalar(Value);

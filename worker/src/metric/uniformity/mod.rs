@@ -216,7 +216,9 @@ impl From<PointSet> for Vec<Vec<f64>> {
 }
 
 /// The units L is computed in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum AxisScale {
     /// The points' own units, as the paper does: L depends on them.
@@ -254,7 +256,7 @@ pub struct UniformityOptions {
 }
 
 /// The uniformity L of a point set and what it was computed from.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Uniformity {
     /// L = sum M^n / A_v; 0 for a degenerate set; never NaN.
     #[serde(rename = "L")]
