@@ -1,8 +1,131 @@
-//! The committed OpenAPI document, the served one and the router agree.
+//! The committed OpenAPI document is what the code generates, the server
+//! serves it, it matches the router, and the shipped specs satisfy it.
 
 use crate::support::{Backend, Options, Server, openapi_path};
-use serde_json::Value;
+use serde_json::{Value, json};
 use std::collections::BTreeSet;
+use std::path::Path;
+
+#[test]
+fn the_committed_document_is_the_generated_one() {
+    let committed = std::fs::read_to_string(openapi_path()).expect("openapi/openapi.json");
+    let generated = chaoslab_server::api::openapi::text().expect("generates");
+    assert!(
+        committed == generated,
+        "openapi/openapi.json is not what the code generates; regenerate it with \
+         `cargo run -p chaoslab-server -- openapi > openapi/openapi.json`"
+    );
+}
+
+/// A validator of the schema `name` of `doc`, its references resolved in
+/// `doc`.
+fn validator(doc: &Value, name: &str) -> jsonschema::Validator {
+    let root = json!({
+        "$ref": format!("#/components/schemas/{name}"),
+        "components": { "schemas": doc["components"]["schemas"] },
+    });
+    jsonschema::draft202012::new(&root).expect("a valid schema")
+}
+
+fn violations(validator: &jsonschema::Validator, value: &Value) -> Vec<String> {
+    validator
+        .iter_errors(value)
+        .map(|e| format!("{} at {}", e, e.instance_path()))
+        .collect()
+}
+
+/// What a JSON block of the README shows: a whole job spec, a part of a
+/// simulation spec (`"indicators": {...}`), or a problem.
+enum Shown {
+    Spec(Value),
+    SimulationPart(Value),
+    Problem(Value),
+}
+
+/// Every JSON block of the README, by what it shows.
+fn readme_blocks(root: &Path) -> Vec<(String, Shown)> {
+    let readme = std::fs::read_to_string(root.join("README.md")).expect("README.md");
+    let mut out = Vec::new();
+    for (i, block) in readme.split("```json\n").skip(1).enumerate() {
+        let text = block.split("```").next().expect("a fenced block");
+        let name = format!("README.md JSON block {i}");
+        let shown = match serde_json::from_str::<Value>(text) {
+            Ok(value) if value.get("kind").is_some() => Shown::Spec(value),
+            Ok(value) if value.get("status").is_some() => Shown::Problem(value),
+            Ok(value) => panic!("{name} shows neither a spec nor a problem: {value}"),
+            Err(_) => {
+                let part: Value = serde_json::from_str(&format!("{{{text}}}"))
+                    .unwrap_or_else(|e| panic!("{name} is not JSON, nor fields of an object: {e}"));
+                Shown::SimulationPart(part)
+            }
+        };
+        out.push((name, shown));
+    }
+    out
+}
+
+/// Every job spec the repository ships: the files in examples/ and the
+/// README's whole specs.
+fn shipped_specs() -> Vec<(String, Value)> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut specs = Vec::new();
+    for entry in std::fs::read_dir(root.join("examples")).expect("examples/") {
+        let path = entry.expect("entry").path();
+        if path.extension().is_some_and(|e| e == "json") {
+            let text = std::fs::read_to_string(&path).expect("readable");
+            specs.push((
+                path.display().to_string(),
+                serde_json::from_str(&text).expect("JSON"),
+            ));
+        }
+    }
+    let before = specs.len();
+    for (name, shown) in readme_blocks(&root) {
+        if let Shown::Spec(value) = shown {
+            specs.push((name, value));
+        }
+    }
+    assert!(specs.len() > before, "the README shows a job spec");
+    specs
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_shipped_specs_satisfy_the_served_job_spec_schema() {
+    let server = Server::start(Backend::Sqlite, Options::default()).await;
+    let served: Value = server
+        .get("/openapi.json")
+        .await
+        .json()
+        .await
+        .expect("JSON");
+    let spec = validator(&served, "JobSpec");
+    for (name, value) in shipped_specs() {
+        let errors = violations(&spec, &value);
+        assert!(errors.is_empty(), "{name}: {errors:#?}");
+        chaoslab_worker::study::parse(&value, &Default::default())
+            .unwrap_or_else(|e| panic!("{name}: the worker refuses it: {e}"));
+    }
+    // The README's parts of specs and its problem, against their schemas.
+    let simulation = validator(&served, "Simulation");
+    let problem = validator(&served, "Problem");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    for (name, shown) in readme_blocks(&root) {
+        let errors = match shown {
+            Shown::Spec(_) => continue,
+            Shown::SimulationPart(mut part) => {
+                part["model"] = json!({"type": "duffing"});
+                violations(&simulation, &part)
+            }
+            Shown::Problem(value) => violations(&problem, &value),
+        };
+        assert!(errors.is_empty(), "{name}: {errors:#?}");
+    }
+    // A spec the document once refused: the time unit of the paper's
+    // five-bar studies.
+    let periods = json!({"kind": "simulate", "model": {"type": "five_bar"},
+                         "time": {"duration": 2, "unit": "periods"}});
+    assert!(violations(&spec, &periods).is_empty());
+}
 
 fn documented(doc: &Value) -> BTreeSet<(String, String)> {
     let mut out = BTreeSet::new();

@@ -7,6 +7,7 @@
 //! module, a `Command` variant, a `CliError` variant and a match arm.
 
 pub mod bar;
+pub mod openapi;
 pub mod remote;
 pub mod run;
 pub mod serve;
@@ -33,6 +34,8 @@ pub enum Command {
     Worker(worker::WorkerArgs),
     /// Run one job locally: the result JSON on stdout, progress on stderr.
     Run(run::RunArgs),
+    /// The OpenAPI document the server serves, generated from the code.
+    Openapi(openapi::OpenApiArgs),
     /// The commands for a server elsewhere (submit, status, watch, ...).
     #[command(flatten)]
     Remote(remote::RemoteCommand),
@@ -63,6 +66,8 @@ pub enum CliError {
     Remote(#[from] remote::RemoteError),
     #[error(transparent)]
     Worker(#[from] worker::WorkerError),
+    #[error(transparent)]
+    OpenApi(#[from] openapi::OpenApiError),
 }
 
 impl CliError {
@@ -74,6 +79,7 @@ impl CliError {
             Self::Run(e) => e.exit_code(),
             Self::Remote(e) => e.exit_code(),
             Self::Worker(e) => e.exit_code(),
+            Self::OpenApi(e) => e.exit_code(),
         }
     }
 }
@@ -89,6 +95,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Run(args) => run::run(&args)?,
         Command::Remote(command) => remote::run(command)?,
         Command::Worker(args) => worker::run(args)?,
+        Command::Openapi(args) => openapi::run(&args, &mut std::io::stdout().lock())?,
     }
     Ok(())
 }

@@ -1,0 +1,1054 @@
+//! The operations of the HTTP interface, one per route, in the router's
+//! order: what each accepts and answers, problems included. Schemas are
+//! referenced by name; `components.rs` and the worker's schemas define
+//! them.
+
+use axum::http::Method;
+use serde_json::{Value, json};
+
+/// Every documented operation: method, path (as routed) and the OpenAPI
+/// operation object.
+pub(super) fn operations() -> Vec<(Method, &'static str, Value)> {
+    vec![
+        (Method::POST, "/v1/jobs", submit_job()),
+        (Method::GET, "/v1/jobs", list_jobs()),
+        (Method::GET, "/v1/jobs/{id}", get_job()),
+        (Method::DELETE, "/v1/jobs/{id}", delete_job()),
+        (Method::POST, "/v1/jobs/{id}/cancel", cancel_job()),
+        (Method::GET, "/v1/jobs/{id}/result", get_result()),
+        (Method::GET, "/v1/jobs/{id}/portrait", get_portrait()),
+        (Method::GET, "/v1/jobs/{id}/plot", get_plot()),
+        (Method::GET, "/v1/jobs/{id}/events", get_job_events()),
+        (Method::GET, "/v1/events", get_events()),
+        (Method::GET, "/v1/models", list_models()),
+        (Method::GET, "/v1/workers", list_workers()),
+        (Method::GET, "/healthz", health()),
+        (Method::GET, "/openapi.json", openapi()),
+        (Method::GET, "/", dashboard()),
+        (Method::GET, "/dashboard/app.js", dashboard_script()),
+        (Method::GET, "/dashboard/style.css", dashboard_style()),
+    ]
+}
+
+/// `POST /v1/jobs`
+fn submit_job() -> Value {
+    json!({
+        "operationId": "submitJob",
+        "summary": "Validate and enqueue a job",
+        "tags": ["jobs"],
+        "parameters": [
+            {
+                "name": "reuse",
+                "in": "query",
+                "required": false,
+                "schema": {
+                    "type": "boolean"
+                },
+                "description": "Answer with an earlier succeeded job of the same spec (same spec_hash) instead of queueing a new one (200)."
+            },
+            {
+                "name": "Idempotency-Key",
+                "in": "header",
+                "required": false,
+                "schema": {
+                    "type": "string",
+                    "minLength": 1,
+                    "maxLength": 255
+                },
+                "description": "A retry with the same key and spec gets the same job back (200); with another spec, 422."
+            }
+        ],
+        "requestBody": {
+            "required": true,
+            "content": {
+                "application/json": {
+                    "schema": {
+                        "$ref": "#/components/schemas/JobSpec"
+                    }
+                }
+            }
+        },
+        "responses": {
+            "200": {
+                "description": "An existing job: an Idempotency-Key replay, or `reuse=true` found a succeeded job with the same spec.",
+                "headers": {
+                    "Location": {
+                        "$ref": "#/components/headers/Location"
+                    },
+                    "ETag": {
+                        "$ref": "#/components/headers/ETag"
+                    },
+                    "Retry-After": {
+                        "$ref": "#/components/headers/RetryAfter"
+                    }
+                },
+                "content": {
+                    "application/json": {
+                        "schema": {
+                            "$ref": "#/components/schemas/Job"
+                        }
+                    }
+                }
+            },
+            "202": {
+                "description": "Queued.",
+                "headers": {
+                    "Location": {
+                        "$ref": "#/components/headers/Location"
+                    },
+                    "ETag": {
+                        "$ref": "#/components/headers/ETag"
+                    },
+                    "Retry-After": {
+                        "$ref": "#/components/headers/RetryAfter"
+                    }
+                },
+                "content": {
+                    "application/json": {
+                        "schema": {
+                            "$ref": "#/components/schemas/Job"
+                        }
+                    }
+                },
+                "links": {
+                    "GetJob": {
+                        "operationId": "getJob",
+                        "parameters": {
+                            "id": "$response.body#/id"
+                        }
+                    },
+                    "CancelJob": {
+                        "operationId": "cancelJob",
+                        "parameters": {
+                            "id": "$response.body#/id"
+                        }
+                    },
+                    "GetResult": {
+                        "operationId": "getResult",
+                        "parameters": {
+                            "id": "$response.body#/id"
+                        }
+                    },
+                    "GetPortrait": {
+                        "operationId": "getPortrait",
+                        "parameters": {
+                            "id": "$response.body#/id"
+                        }
+                    },
+                    "DeleteJob": {
+                        "operationId": "deleteJob",
+                        "parameters": {
+                            "id": "$response.body#/id"
+                        }
+                    }
+                }
+            },
+            "400": {
+                "$ref": "#/components/responses/BadRequest"
+            },
+            "401": {
+                "$ref": "#/components/responses/Unauthorized"
+            },
+            "403": {
+                "$ref": "#/components/responses/CrossSite"
+            },
+            "408": {
+                "$ref": "#/components/responses/RequestTimeout"
+            },
+            "413": {
+                "$ref": "#/components/responses/PayloadTooLarge"
+            },
+            "415": {
+                "$ref": "#/components/responses/UnsupportedMediaType"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "422": {
+                "$ref": "#/components/responses/Unprocessable"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `GET /v1/jobs`
+fn list_jobs() -> Value {
+    json!({
+        "operationId": "listJobs",
+        "summary": "List jobs, newest first",
+        "tags": ["jobs"],
+        "parameters": [
+            {
+                "name": "status",
+                "in": "query",
+                "schema": {
+                    "type": "string",
+                    "enum": ["queued", "running", "succeeded", "failed", "cancelled"]
+                }
+            },
+            {
+                "name": "kind",
+                "in": "query",
+                "schema": {
+                    "type": "string",
+                    "enum": ["simulate", "sweep", "optimize", "analyze"]
+                }
+            },
+            {
+                "name": "spec_hash",
+                "in": "query",
+                "schema": {
+                    "type": "string"
+                },
+                "description": "Only jobs with this spec hash."
+            },
+            {
+                "name": "page_size",
+                "in": "query",
+                "schema": {
+                    "type": "integer",
+                    "minimum": 1,
+                    "maximum": 1000,
+                    "default": 50
+                }
+            },
+            {
+                "name": "page_token",
+                "in": "query",
+                "schema": {
+                    "type": "string"
+                },
+                "description": "The `next_page_token` of the previous page; stable under inserts."
+            }
+        ],
+        "responses": {
+            "200": {
+                "description": "A page of jobs.",
+                "content": {
+                    "application/json": {
+                        "schema": {
+                            "$ref": "#/components/schemas/JobList"
+                        }
+                    }
+                }
+            },
+            "400": {
+                "$ref": "#/components/responses/BadRequest"
+            },
+            "401": {
+                "$ref": "#/components/responses/Unauthorized"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `GET /v1/jobs/{id}`
+fn get_job() -> Value {
+    json!({
+        "operationId": "getJob",
+        "summary": "The job resource",
+        "tags": ["jobs"],
+        "parameters": [
+            {
+                "$ref": "#/components/parameters/IfNoneMatch"
+            }
+        ],
+        "responses": {
+            "200": {
+                "description": "The job.",
+                "headers": {
+                    "ETag": {
+                        "$ref": "#/components/headers/ETag"
+                    },
+                    "Retry-After": {
+                        "$ref": "#/components/headers/RetryAfter"
+                    }
+                },
+                "content": {
+                    "application/json": {
+                        "schema": {
+                            "$ref": "#/components/schemas/Job"
+                        }
+                    }
+                }
+            },
+            "304": {
+                "$ref": "#/components/responses/NotModified"
+            },
+            "400": {
+                "$ref": "#/components/responses/BadRequest"
+            },
+            "401": {
+                "$ref": "#/components/responses/Unauthorized"
+            },
+            "404": {
+                "$ref": "#/components/responses/NotFound"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `DELETE /v1/jobs/{id}`
+fn delete_job() -> Value {
+    json!({
+        "operationId": "deleteJob",
+        "summary": "Delete a finished job and its result",
+        "tags": ["jobs"],
+        "responses": {
+            "204": {
+                "description": "Deleted."
+            },
+            "400": {
+                "$ref": "#/components/responses/BadRequest"
+            },
+            "401": {
+                "$ref": "#/components/responses/Unauthorized"
+            },
+            "404": {
+                "$ref": "#/components/responses/NotFound"
+            },
+            "409": {
+                "$ref": "#/components/responses/Conflict"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `POST /v1/jobs/{id}/cancel`
+fn cancel_job() -> Value {
+    json!({
+        "operationId": "cancelJob",
+        "summary": "Cancel a queued or running job",
+        "tags": ["jobs"],
+        "responses": {
+            "200": {
+                "description": "Cancelled (or already cancelled); a running job's computation is stopped.",
+                "headers": {
+                    "ETag": {
+                        "$ref": "#/components/headers/ETag"
+                    },
+                    "Retry-After": {
+                        "$ref": "#/components/headers/RetryAfter"
+                    }
+                },
+                "content": {
+                    "application/json": {
+                        "schema": {
+                            "$ref": "#/components/schemas/Job"
+                        }
+                    }
+                }
+            },
+            "400": {
+                "$ref": "#/components/responses/BadRequest"
+            },
+            "401": {
+                "$ref": "#/components/responses/Unauthorized"
+            },
+            "403": {
+                "$ref": "#/components/responses/CrossSite"
+            },
+            "404": {
+                "$ref": "#/components/responses/NotFound"
+            },
+            "409": {
+                "$ref": "#/components/responses/Conflict"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `GET /v1/jobs/{id}/result`
+fn get_result() -> Value {
+    json!({
+        "operationId": "getResult",
+        "summary": "The full result of a succeeded job, as JSON or as a CSV table",
+        "tags": ["jobs"],
+        "parameters": [
+            {
+                "$ref": "#/components/parameters/IfNoneMatch"
+            },
+            {
+                "name": "format",
+                "in": "query",
+                "schema": {
+                    "type": "string",
+                    "enum": ["json", "csv"]
+                },
+                "description": "The representation; without it `Accept` decides (default JSON)."
+            },
+            {
+                "name": "table",
+                "in": "query",
+                "schema": {
+                    "type": "string",
+                    "enum": ["series", "portrait", "grid", "bifurcation", "history", "evaluations", "convergence"]
+                },
+                "description": "CSV only: the table to write. Default: `series` for a simulation, `grid` for a sweep, `history` for an optimisation, `portrait` for an analysis of a series. `convergence`: a simulation's running Lyapunov estimates. A sweep's grid has the indicators as columns (`lambda_1 (unit)`..., `K`, `permutation_entropy`)."
+            }
+        ],
+        "responses": {
+            "200": {
+                "description": "The result, byte for byte what `chaoslab run` prints (gzip-encoded when large and accepted), or one table of it as CSV (with `Content-Disposition: attachment`).",
+                "headers": {
+                    "ETag": {
+                        "$ref": "#/components/headers/ETag"
+                    }
+                },
+                "content": {
+                    "application/json": {
+                        "schema": {
+                            "$ref": "#/components/schemas/Result"
+                        }
+                    },
+                    "text/csv": {
+                        "schema": {
+                            "type": "string"
+                        }
+                    }
+                }
+            },
+            "304": {
+                "$ref": "#/components/responses/NotModified"
+            },
+            "400": {
+                "$ref": "#/components/responses/BadRequest"
+            },
+            "401": {
+                "$ref": "#/components/responses/Unauthorized"
+            },
+            "404": {
+                "$ref": "#/components/responses/NotFound"
+            },
+            "409": {
+                "$ref": "#/components/responses/Conflict"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "422": {
+                "description": "The result has no such table (`table-not-available`; the detail lists those it has).",
+                "content": {
+                    "application/problem+json": {
+                        "schema": {
+                            "$ref": "#/components/schemas/Problem"
+                        }
+                    }
+                }
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        },
+        "description": "JSON unless `format=csv` or `Accept: text/csv` asks for CSV (the query wins). CSV columns are named with their units (`x4_dot (m/s)`); numbers read back as the same doubles; a missing value is an empty field."
+    })
+}
+
+/// `GET /v1/jobs/{id}/portrait`
+fn get_portrait() -> Value {
+    json!({
+        "operationId": "getPortrait",
+        "summary": "The phase-portrait points, decimated on request",
+        "tags": ["jobs"],
+        "parameters": [
+            {
+                "name": "max_points",
+                "in": "query",
+                "schema": {
+                    "type": "integer",
+                    "minimum": 1
+                },
+                "description": "At most this many points: every ceil(n / max_points)-th, starting with the first."
+            },
+            {
+                "name": "point",
+                "in": "query",
+                "schema": {
+                    "type": "integer",
+                    "minimum": 0
+                },
+                "description": "Sweeps only: the grid point (row-major index) whose portrait to recompute."
+            }
+        ],
+        "responses": {
+            "200": {
+                "description": "The portrait (simulate: `portrait`; optimize: the best point's; analyze of a series: the scored (x, v) portrait; sweep: one point's).",
+                "content": {
+                    "application/json": {
+                        "schema": {
+                            "$ref": "#/components/schemas/Portrait"
+                        }
+                    }
+                }
+            },
+            "400": {
+                "$ref": "#/components/responses/BadRequest"
+            },
+            "401": {
+                "$ref": "#/components/responses/Unauthorized"
+            },
+            "404": {
+                "$ref": "#/components/responses/NotFound"
+            },
+            "409": {
+                "$ref": "#/components/responses/Conflict"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `GET /v1/jobs/{id}/plot`
+fn get_plot() -> Value {
+    json!({
+        "operationId": "getPlot",
+        "summary": "A figure of a succeeded job's result, as SVG or PNG",
+        "description": "Drawn from the stored result: a simulation's phase portrait or time series, a sweep's bifurcation diagram, L curve or L map, a swarm's convergence, and for results with chaos indicators L beside them (`indicators`) or a simulation's running exponent estimates (`convergence`). Without `kind`, the result's main figure. The format comes from `format`, else from `Accept` (`image/png` or `image/svg+xml`), else SVG. The ETag combines the result's hash and the query, so a conditional request draws nothing.",
+        "tags": ["jobs"],
+        "parameters": [
+            {
+                "$ref": "#/components/parameters/IfNoneMatch"
+            },
+            {
+                "name": "kind",
+                "in": "query",
+                "schema": {
+                    "type": "string",
+                    "enum": ["portrait", "series", "bifurcation", "uniformity", "heatmap", "convergence", "indicators"]
+                },
+                "description": "The figure (default: the result's main one). `indicators`: a sweep's L, largest Lyapunov exponent, K and permutation entropy in panels on the shared parameter axis; `convergence` of a simulation with Lyapunov exponents: their running estimates."
+            },
+            {
+                "name": "format",
+                "in": "query",
+                "schema": {
+                    "type": "string",
+                    "enum": ["svg", "png"]
+                }
+            },
+            {
+                "name": "width",
+                "in": "query",
+                "schema": {
+                    "type": "integer",
+                    "minimum": 200,
+                    "maximum": 4000,
+                    "default": 800
+                },
+                "description": "Pixels."
+            },
+            {
+                "name": "height",
+                "in": "query",
+                "schema": {
+                    "type": "integer",
+                    "minimum": 200,
+                    "maximum": 4000,
+                    "default": 600
+                },
+                "description": "Pixels."
+            },
+            {
+                "name": "point",
+                "in": "query",
+                "schema": {
+                    "type": "integer",
+                    "minimum": 0
+                },
+                "description": "Sweeps: a grid point (row-major index in `points`); it fixes the axes the figure does not show and is marked."
+            },
+            {
+                "name": "x_axis",
+                "in": "query",
+                "schema": {
+                    "type": "integer",
+                    "minimum": 0
+                },
+                "description": "Sweeps: the axis along x (default 0)."
+            },
+            {
+                "name": "y_axis",
+                "in": "query",
+                "schema": {
+                    "type": "integer",
+                    "minimum": 0
+                },
+                "description": "Heat maps: the axis along y."
+            },
+            {
+                "name": "series",
+                "in": "query",
+                "schema": {
+                    "type": "string"
+                },
+                "description": "Time series: comma-separated observables to draw, in order (default: all but the time)."
+            }
+        ],
+        "responses": {
+            "200": {
+                "description": "The figure.",
+                "headers": {
+                    "ETag": {
+                        "$ref": "#/components/headers/ETag"
+                    }
+                },
+                "content": {
+                    "image/svg+xml": {
+                        "schema": {
+                            "type": "string"
+                        }
+                    },
+                    "image/png": {
+                        "schema": {
+                            "type": "string",
+                            "format": "binary"
+                        }
+                    }
+                }
+            },
+            "304": {
+                "$ref": "#/components/responses/NotModified"
+            },
+            "400": {
+                "$ref": "#/components/responses/BadRequest"
+            },
+            "401": {
+                "$ref": "#/components/responses/Unauthorized"
+            },
+            "404": {
+                "$ref": "#/components/responses/NotFound"
+            },
+            "409": {
+                "$ref": "#/components/responses/Conflict"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "422": {
+                "description": "The result cannot be drawn as asked (`plot-not-available`: a figure it lacks, an option that does not apply, a point out of range); the detail says what it has.",
+                "content": {
+                    "application/problem+json": {
+                        "schema": {
+                            "$ref": "#/components/schemas/Problem"
+                        }
+                    }
+                }
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `GET /v1/jobs/{id}/events`
+fn get_job_events() -> Value {
+    json!({
+        "operationId": "getJobEvents",
+        "summary": "One job's live progress, as server-sent events",
+        "description": "Starts with the job's current state (a `status` and a `progress` event; `progress` and `final` for a finished job) unless `Last-Event-ID` resumes it, and ends right after the `final` event. A `text/event-stream`. Event types, each with JSON data: `status` ({id, status, kind?, attempt?, done?, total?}) when a job is queued, starts or is requeued; `progress` ({id, done, total}) as progress is written (a few per second at most); `final` (like `status`, with `error` for a failed job) once it succeeded, failed or was cancelled; `resync` when `Last-Event-ID` is older than the server's buffer: the current state from the store. Event ids increase. Comments are sent as keep-alives (every 15 s by default, `--sse-keep-alive-seconds`).",
+        "tags": ["events"],
+        "parameters": [
+            {
+                "$ref": "#/components/parameters/LastEventId"
+            }
+        ],
+        "responses": {
+            "200": {
+                "description": "The event stream.",
+                "content": {
+                    "text/event-stream": {
+                        "schema": {
+                            "type": "string"
+                        }
+                    }
+                }
+            },
+            "204": {
+                "description": "Resumed after the job's final event: there is nothing more (an EventSource stops reconnecting)."
+            },
+            "400": {
+                "$ref": "#/components/responses/BadRequest"
+            },
+            "401": {
+                "$ref": "#/components/responses/Unauthorized"
+            },
+            "404": {
+                "$ref": "#/components/responses/NotFound"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `GET /v1/events`
+fn get_events() -> Value {
+    json!({
+        "operationId": "getEvents",
+        "summary": "Every job's live changes, as server-sent events",
+        "description": "Starts with an event that carries only the current id (so a reconnect resumes from it), then every change of every job. A `text/event-stream`. Event types, each with JSON data: `status` ({id, status, kind?, attempt?, done?, total?}) when a job is queued, starts or is requeued; `progress` ({id, done, total}) as progress is written (a few per second at most); `final` (like `status`, with `error` for a failed job) once it succeeded, failed or was cancelled; `resync` when `Last-Event-ID` is older than the server's buffer: the current state from the store. Event ids increase. Comments are sent as keep-alives (every 15 s by default, `--sse-keep-alive-seconds`).",
+        "tags": ["events"],
+        "parameters": [
+            {
+                "$ref": "#/components/parameters/LastEventId"
+            }
+        ],
+        "responses": {
+            "200": {
+                "description": "The event stream.",
+                "content": {
+                    "text/event-stream": {
+                        "schema": {
+                            "type": "string"
+                        }
+                    }
+                }
+            },
+            "400": {
+                "$ref": "#/components/responses/BadRequest"
+            },
+            "401": {
+                "$ref": "#/components/responses/Unauthorized"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `GET /v1/models`
+fn list_models() -> Value {
+    json!({
+        "operationId": "listModels",
+        "summary": "The models, their parameters, units and defaults",
+        "tags": ["models"],
+        "responses": {
+            "200": {
+                "description": "The models.",
+                "content": {
+                    "application/json": {
+                        "schema": {
+                            "$ref": "#/components/schemas/Models"
+                        }
+                    }
+                }
+            },
+            "400": {
+                "$ref": "#/components/responses/BadRequest"
+            },
+            "401": {
+                "$ref": "#/components/responses/Unauthorized"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `GET /v1/workers`
+fn list_workers() -> Value {
+    json!({
+        "operationId": "listWorkers",
+        "summary": "The live processes that compute, and the shards each runs",
+        "description": "Every `chaoslab worker` and every `chaoslab serve` with embedded workers that shares this database, renewed by its heartbeat. API-only nodes (`--workers 0`) are not listed.",
+        "tags": ["operations"],
+        "responses": {
+            "200": {
+                "description": "The fleet.",
+                "content": {
+                    "application/json": {
+                        "schema": {
+                            "$ref": "#/components/schemas/Workers"
+                        }
+                    }
+                }
+            },
+            "401": {
+                "$ref": "#/components/responses/Unauthorized"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `GET /healthz`
+fn health() -> Value {
+    json!({
+        "operationId": "health",
+        "summary": "Liveness: the process and its database answer",
+        "tags": ["operations"],
+        "security": [],
+        "responses": {
+            "200": {
+                "description": "Healthy.",
+                "content": {
+                    "application/json": {
+                        "schema": {
+                            "$ref": "#/components/schemas/Health"
+                        }
+                    }
+                }
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `GET /openapi.json`
+fn openapi() -> Value {
+    json!({
+        "operationId": "openapi",
+        "summary": "This document",
+        "tags": ["operations"],
+        "responses": {
+            "200": {
+                "description": "The OpenAPI 3.1 document.",
+                "content": {
+                    "application/json": {
+                        "schema": {
+                            "type": "object"
+                        }
+                    }
+                }
+            },
+            "400": {
+                "$ref": "#/components/responses/BadRequest"
+            },
+            "401": {
+                "$ref": "#/components/responses/Unauthorized"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `GET /`
+fn dashboard() -> Value {
+    json!({
+        "operationId": "dashboard",
+        "summary": "The dashboard",
+        "tags": ["dashboard"],
+        "security": [],
+        "parameters": [
+            {
+                "$ref": "#/components/parameters/IfNoneMatch"
+            }
+        ],
+        "responses": {
+            "200": {
+                "description": "The dashboard page: job list with live progress, job pages with figures and diagnostics, and a form that submits jobs. Served with a strict content security policy; it asks for a token when the API needs one.",
+                "headers": {
+                    "ETag": {
+                        "$ref": "#/components/headers/ETag"
+                    }
+                },
+                "content": {
+                    "text/html": {
+                        "schema": {
+                            "type": "string"
+                        }
+                    }
+                }
+            },
+            "304": {
+                "$ref": "#/components/responses/NotModified"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `GET /dashboard/app.js`
+fn dashboard_script() -> Value {
+    json!({
+        "operationId": "dashboardScript",
+        "summary": "The dashboard's script",
+        "tags": ["dashboard"],
+        "security": [],
+        "parameters": [
+            {
+                "$ref": "#/components/parameters/IfNoneMatch"
+            }
+        ],
+        "responses": {
+            "200": {
+                "description": "The page's script.",
+                "headers": {
+                    "ETag": {
+                        "$ref": "#/components/headers/ETag"
+                    }
+                },
+                "content": {
+                    "text/javascript": {
+                        "schema": {
+                            "type": "string"
+                        }
+                    }
+                }
+            },
+            "304": {
+                "$ref": "#/components/responses/NotModified"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
+
+/// `GET /dashboard/style.css`
+fn dashboard_style() -> Value {
+    json!({
+        "operationId": "dashboardStyle",
+        "summary": "The dashboard's stylesheet",
+        "tags": ["dashboard"],
+        "security": [],
+        "parameters": [
+            {
+                "$ref": "#/components/parameters/IfNoneMatch"
+            }
+        ],
+        "responses": {
+            "200": {
+                "description": "The page's stylesheet.",
+                "headers": {
+                    "ETag": {
+                        "$ref": "#/components/headers/ETag"
+                    }
+                },
+                "content": {
+                    "text/css": {
+                        "schema": {
+                            "type": "string"
+                        }
+                    }
+                }
+            },
+            "304": {
+                "$ref": "#/components/responses/NotModified"
+            },
+            "421": {
+                "$ref": "#/components/responses/Misdirected"
+            },
+            "500": {
+                "$ref": "#/components/responses/InternalError"
+            },
+            "503": {
+                "$ref": "#/components/responses/Unavailable"
+            }
+        }
+    })
+}
