@@ -18,10 +18,12 @@
 
 pub mod analyze;
 pub mod clock;
+pub mod defaults;
 pub mod error;
 pub mod indicators;
 pub mod optimize;
 pub mod pso;
+pub mod schema;
 pub mod shard;
 pub mod simulate;
 pub mod spec;
@@ -237,8 +239,9 @@ pub fn parse_json(json: &[u8], limits: &Limits) -> Result<Job, ParseError> {
 /// itself ([`ModelType::clock`]). Reading one back goes through
 /// [`JobResult::deserialize_as`] with the kind named in the result, not
 /// through an untagged guess.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 #[serde(untagged)]
+#[schemars(rename = "Result")]
 pub enum JobResult {
     Simulate(simulate::SimulateResult),
     Sweep(sweep::SweepResult),

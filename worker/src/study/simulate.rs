@@ -11,7 +11,7 @@ use crate::simulate::{Diagnostics, SimulateError, Simulation, SimulationSpec, si
 use serde::{Deserialize, Serialize};
 
 /// A sampled observable with its unit.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SeriesOut {
     pub name: String,
     pub unit: String,
@@ -19,7 +19,8 @@ pub struct SeriesOut {
 }
 
 /// The phase portrait: one point per sample, coordinates in axis order.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[schemars(rename = "PhasePortrait")]
 pub struct Portrait {
     pub axes: Vec<String>,
     pub units: Vec<String>,
@@ -27,9 +28,11 @@ pub struct Portrait {
 }
 
 /// The result of a simulate job.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SimulateResult {
+    #[schemars(schema_with = "super::schema::simulate_result_kind")]
     pub kind: JobKind,
+    #[schemars(schema_with = "super::schema::model_name")]
     pub model: ModelType,
     pub uniformity: Uniformity,
     pub series: Vec<SeriesOut>,
