@@ -96,6 +96,27 @@ impl Problem {
         }
     }
 
+    /// The problem stored with a job the processes gave up on (its
+    /// attempts spent on failures of theirs, not of the job's).
+    pub fn job_internal_error(detail: impl Into<String>) -> Self {
+        Problem::new(
+            "job-internal-error",
+            "The server failed to run the job",
+            StatusCode::INTERNAL_SERVER_ERROR,
+            detail,
+        )
+    }
+
+    /// The problem stored with a job whose computation failed.
+    pub fn job_failed(reason: impl Into<String>) -> Self {
+        Problem::new(
+            "job-failed",
+            "The computation failed",
+            StatusCode::UNPROCESSABLE_ENTITY,
+            reason,
+        )
+    }
+
     pub fn with_instance(mut self, instance: impl Into<String>) -> Self {
         self.instance = Some(instance.into());
         self

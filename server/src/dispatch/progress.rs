@@ -13,9 +13,18 @@
 //! counts a unit that is not saved. A [`UnitLog`] also keeps what its
 //! attempt computed, which the completion writes again under its own fence
 //! (a checkpoint write may still be queued here when the task completes).
+//!
+//! Completions that carry their job's result (a simulation, an analysis, a
+//! swarm's finish) go through the same writer: they need no gather, so the
+//! completions of many tiny jobs commit in one transaction with whatever
+//! progress is pending, and the slot that computed one is free for the
+//! next job while it commits. Progress of an attempt completing in the
+//! same batch is dropped (the completion sets it).
 
 use crate::events::EventHub;
-use crate::store::{PointRecord, ProgressUpdate, Store, TaskRef};
+use crate::store::{
+    PointRecord, ProgressUpdate, Store, StoreError, StoredResult, TaskDone, TaskRef,
+};
 use chaoslab_worker::control::Progress;
 use chaoslab_worker::study::SweepCheckpoint;
 use chaoslab_worker::study::sweep::SweepPoint;
@@ -56,8 +65,41 @@ pub enum WriterMessage {
         index: usize,
         data: Arc<str>,
     },
+    /// An attempt that produced its job's result: answered with whether
+    /// it still held its task once the batch is committed.
+    Complete {
+        attempt: Attempt,
+        done: Box<ResultDone>,
+        reply: oneshot::Sender<CompletionReply>,
+    },
     /// Answered once everything sent before it is written.
     Flush(oneshot::Sender<()>),
+}
+
+/// Whether the attempt held its task; or the failure, with the result
+/// handed back for a retry.
+pub type CompletionReply = Result<bool, (StoreError, Option<StoredResult>)>;
+
+/// What a completion with the job's result writes (see [`TaskDone`]).
+#[derive(Debug, Clone)]
+pub struct ResultDone {
+    pub units_restored: Option<i64>,
+    pub units_computed: Option<i64>,
+    pub wall_time_us: i64,
+    pub steps: i64,
+    /// Taken by the writer (never copied: it may be large).
+    pub result: Option<StoredResult>,
+    pub worker: Arc<str>,
+}
+
+/// The same failure for every completion of a batch (the store's error is
+/// one value): unavailable stays unavailable, so the attempt retries.
+fn batch_error(e: &StoreError) -> StoreError {
+    if e.is_unavailable() {
+        StoreError::Unavailable(e.to_string())
+    } else {
+        StoreError::Batch(e.to_string())
+    }
 }
 
 pub type WriterSender = mpsc::UnboundedSender<WriterMessage>;
@@ -81,8 +123,14 @@ pub async fn run_writer(
         let mut units = Vec::new();
         let mut latest: HashMap<Attempt, u64> = HashMap::new();
         let mut flushes = Vec::new();
+        let mut completions = Vec::new();
         for message in batch.drain(..) {
             match message {
+                WriterMessage::Complete {
+                    attempt,
+                    done,
+                    reply,
+                } => completions.push((attempt, done, reply)),
                 WriterMessage::Progress { attempt, done } => {
                     latest.insert(attempt, done);
                 }
@@ -102,6 +150,31 @@ pub async fn run_writer(
                 data,
             })
             .collect();
+        for (attempt, _, _) in &completions {
+            latest.remove(attempt);
+        }
+        let blobs: Vec<Option<StoredResult>> = completions
+            .iter_mut()
+            .map(|(_, d, _)| d.result.take())
+            .collect();
+        let done: Vec<TaskDone<'_>> = completions
+            .iter()
+            .zip(blobs)
+            .map(|((_, d, _), result)| TaskDone {
+                units: Vec::new(),
+                units_restored: d.units_restored,
+                units_computed: d.units_computed,
+                wall_time_us: d.wall_time_us,
+                steps: d.steps,
+                result,
+                worker: &d.worker,
+            })
+            .collect();
+        let results: Vec<(TaskRef<'_>, &TaskDone<'_>)> = completions
+            .iter()
+            .zip(&done)
+            .map(|((attempt, _, _), d)| (attempt.task_ref(), d))
+            .collect();
         let updates: Vec<ProgressUpdate<'_>> = latest
             .iter()
             .map(|(attempt, done)| ProgressUpdate {
@@ -109,22 +182,38 @@ pub async fn run_writer(
                 done: to_i64(*done),
             })
             .collect();
-        if !(records.is_empty() && updates.is_empty()) {
-            let write = store.record_progress(&records, &updates, crate::store::now_micros());
+        let mut replies: Vec<Result<bool, StoreError>> = Vec::new();
+        if !(records.is_empty() && updates.is_empty() && results.is_empty()) {
+            let write =
+                store.record_batch(&records, &updates, &results, crate::store::now_micros());
             match tokio::time::timeout(patience, write).await {
-                Ok(Ok(jobs)) => {
+                Ok(Ok((jobs, held))) => {
                     for job in &jobs {
                         events.progress(&job.job_id, job.attempts, job.done, job.total);
                     }
+                    replies = held.into_iter().map(Ok).collect();
                 }
                 Ok(Err(e)) => {
-                    tracing::warn!(error = %e, units = records.len(), "progress write failed")
+                    tracing::warn!(error = %e, units = records.len(), "progress write failed");
+                    replies = results.iter().map(|_| Err(batch_error(&e))).collect();
                 }
-                Err(_) => tracing::warn!(
-                    units = records.len(),
-                    "progress write timed out: the database is out of reach"
-                ),
+                Err(_) => {
+                    tracing::warn!(
+                        units = records.len(),
+                        "progress write timed out: the database is out of reach"
+                    );
+                    let e = StoreError::Unavailable("the batched write timed out".into());
+                    replies = results.iter().map(|_| Err(batch_error(&e))).collect();
+                }
             }
+        }
+        drop(results);
+        let returned: Vec<Option<StoredResult>> = done.into_iter().map(|d| d.result).collect();
+        drop(records);
+        drop(updates);
+        for (((_, _, reply), outcome), result) in completions.into_iter().zip(replies).zip(returned)
+        {
+            let _ = reply.send(outcome.map_err(|e| (e, result)));
         }
         for done in flushes {
             let _ = done.send(());

@@ -2,7 +2,8 @@
 //! shutdown, with executors that misbehave on purpose.
 
 use super::*;
-use crate::store::{Insertion, JobRow, JobStatus, NewJob, NewTask};
+use crate::store::{Insertion, JobRow, JobStatus, NewJob, NewTask, now_micros};
+use chaoslab_worker::study::{shard, work};
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicUsize};
 use std::time::Instant;
 
@@ -417,4 +418,87 @@ fn slot_pools_are_bounded_by_cores_and_by_the_thread_budget() {
     assert_eq!(threads_per_slot(64, 64), 32, "64 x 32 = 2 048 threads");
     assert_eq!(threads_per_slot(4096, 64), 1);
     assert_eq!(threads_per_slot(0, 0), 1);
+}
+
+/// Every sweep point takes `STEPS_PER_POINT` steps of the job's budget.
+struct CountedSteps;
+
+const STEPS_PER_POINT: u64 = 100;
+
+impl Executor for CountedSteps {
+    fn execute(&self, job: &Job, context: RunContext<'_>) -> Result<JobOutput, JobError> {
+        study::run(job, context)
+    }
+
+    fn point(
+        &self,
+        plan: &SweepPlan,
+        index: usize,
+        _cancel: &CancelToken,
+        budget: &StepBudget,
+    ) -> Result<SweepPoint, JobError> {
+        if !budget.charge(STEPS_PER_POINT) {
+            return Err(JobError::Failed {
+                reason: work::over_budget(budget.limit()),
+            });
+        }
+        Ok(SweepPoint {
+            index: plan.points[index].index.clone(),
+            params: plan.points[index].params.clone(),
+            status: sweep::PointStatus::Failed,
+            uniformity: None,
+            diagnostics: None,
+            error: Some("not computed: the test's step-counting executor".into()),
+            bifurcation: None,
+            indicators: None,
+        })
+    }
+}
+
+/// A sweep of 8 points in 4 shards of 2 (200 steps a shard, 800 the job).
+async fn submit_sharded_sweep(store: &Store, id: &str, limits: &Limits) {
+    let spec = r#"{"kind":"sweep","base":{"model":{"type":"duffing"},"integrator":{"method":"dopri5"},"time":{"duration":10},"sampling":{"count":10}},"axes":[{"param":"F","from":0.3,"to":0.5,"count":8}],"shard_points":2}"#;
+    let job = study::parse_json(spec.as_bytes(), limits)
+        .expect("accepted: adaptive steps are counted as taken");
+    let tasks: Vec<NewTask> = shard::first_stage(&job).iter().map(new_task).collect();
+    assert_eq!(tasks.len(), 4, "{tasks:?}");
+    let job = NewJob {
+        id: id.into(),
+        kind: "sweep",
+        spec: spec.into(),
+        spec_hash: id.into(),
+        idempotency_key: None,
+        progress_total: 8,
+        tasks,
+    };
+    store.insert_job(job, 1).await.expect("insert");
+}
+
+/// Runs that sweep on two single-thread slots under `--max-job-steps`
+/// `limit` to its end.
+async fn sharded_sweep_under(limit: u64) -> JobRow {
+    let (_dir, store) = store().await;
+    let mut config = config(2, 3);
+    config.threads = Some(1);
+    config.limits.max_job_steps = limit;
+    let (dispatcher, _) =
+        Dispatcher::start(store.clone(), config.clone(), Arc::new(CountedSteps)).expect("starts");
+    submit_sharded_sweep(&store, "sweep", &config.limits).await;
+    dispatcher.wake();
+    let row = wait_for(&store, "sweep", |r| r.status.is_finished()).await;
+    dispatcher.shutdown().await;
+    row
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_step_budget_bounds_a_job_not_each_of_its_shards() {
+    // 500 steps: more than any shard takes (200), less than the job (800).
+    // When each shard had a budget of its own, this job succeeded.
+    let over = sharded_sweep_under(500).await;
+    assert_eq!(over.status, JobStatus::Failed, "{over:?}");
+    let problem = over.error.unwrap_or_default();
+    assert!(problem.contains("--max-job-steps 500"), "{problem}");
+    // Within the budget the same job runs.
+    let within = sharded_sweep_under(800).await;
+    assert_eq!(within.status, JobStatus::Succeeded, "{within:?}");
 }

@@ -275,7 +275,11 @@ pub struct Claimed {
     pub job_id: String,
     /// The job's kind (`sweep`, ...).
     pub kind: String,
-    pub spec: String,
+    /// The spec as submitted; `None` when the claim named the job among
+    /// those whose plan the claimer has already ([`ClaimRequest::known_jobs`]).
+    /// Shared by the tasks of one job in one claim: a 60 MB spec is read
+    /// once and never copied.
+    pub spec: Option<std::sync::Arc<String>>,
     pub task: i64,
     pub stage: i64,
     /// `whole`, `units` or `finish`.
@@ -294,6 +298,9 @@ pub struct Claimed {
     /// Whether this claim started the job (or raised its attempts), so a
     /// `started` event is due.
     pub job_started: bool,
+    /// Steps the job's completed tasks took (the job's `--max-job-steps`
+    /// budget is shared by all its tasks, wherever they run).
+    pub steps_used: i64,
 }
 
 impl Claimed {
@@ -323,6 +330,9 @@ pub struct ClaimRequest<'a> {
     pub limit: usize,
     /// Jobs none of whose tasks may be claimed now.
     pub exclude_jobs: &'a [&'a str],
+    /// Jobs whose spec the claimer has parsed already: their tasks come
+    /// without it.
+    pub known_jobs: &'a [&'a str],
     /// The claiming worker's name, kept on the task.
     pub worker: &'a str,
 }
@@ -430,6 +440,8 @@ pub struct TaskDone<'a> {
     pub units_restored: Option<i64>,
     pub units_computed: Option<i64>,
     pub wall_time_us: i64,
+    /// Integration steps this attempt took, added to its job's total.
+    pub steps: i64,
     /// A task that produced the job's result itself (a whole job, a
     /// swarm's finish): the job succeeds with it.
     pub result: Option<StoredResult>,
@@ -441,6 +453,8 @@ pub struct TaskDone<'a> {
 #[derive(Debug, Clone)]
 pub struct StageInput {
     pub stage: i64,
+    /// Steps the job's completed tasks took, this one's included.
+    pub steps_used: i64,
     pub state: Option<String>,
     /// The stage's units, by index.
     pub units: Vec<(i64, String)>,
@@ -518,6 +532,18 @@ pub trait Gather: Send + Sync {
         &self,
         input: StageInput,
     ) -> impl Future<Output = Result<StageOutcome, StoreError>> + Send;
+}
+
+/// The gather of a completion that carries its job's result: never
+/// called, as such a completion gathers nothing.
+pub(crate) struct ResultOnly;
+
+impl Gather for ResultOnly {
+    async fn gather(&self, _input: StageInput) -> Result<StageOutcome, StoreError> {
+        Err(StoreError::Corrupt(
+            "a completion with its job's result asked for a gather".into(),
+        ))
+    }
 }
 
 /// A message from the database's notification channel.
@@ -780,6 +806,22 @@ impl Store {
         now: i64,
     ) -> Result<Vec<JobProgress>, StoreError> {
         on_backend!(self, s => s.record_progress(units, progress, now).await)
+    }
+
+    /// [`Store::record_progress`] and the completions of attempts that
+    /// produced their job's result (`done.result` set; a whole job, a
+    /// swarm's finish) in one transaction, durable if it completes any:
+    /// one commit for a batch of tiny jobs. Per completion, whether the
+    /// attempt still held its task (and its job succeeded) or was fenced
+    /// out (nothing of it written).
+    pub async fn record_batch(
+        &self,
+        units: &[PointRecord<'_>],
+        progress: &[ProgressUpdate<'_>],
+        results: &[(TaskRef<'_>, &TaskDone<'_>)],
+        now: i64,
+    ) -> Result<(Vec<JobProgress>, Vec<bool>), StoreError> {
+        on_backend!(self, s => s.record_batch(units, progress, results, now).await)
     }
 
     /// The saved units of a job, by index.

@@ -163,6 +163,7 @@ fn request(now: i64, lease_until: i64, limit: usize) -> ClaimRequest<'static> {
         lease_until,
         limit,
         exclude_jobs: &[],
+        known_jobs: &[],
         worker: "w1",
     }
 }
@@ -192,6 +193,7 @@ fn whole_done(body: &[u8]) -> TaskDone<'static> {
         units_restored: Some(2),
         units_computed: Some(3),
         wall_time_us: 1234,
+        steps: 0,
         result: Some(StoredResult::encode(body.to_vec()).expect("encodes")),
         worker: "w1",
     }
@@ -324,7 +326,11 @@ async fn claims_oldest_first_and_fences_completion(fixture: Fixture) {
         ("a", 1, "analyze", "whole")
     );
     assert!(a.job_started && a.job_attempts == 1);
-    assert!(a.spec.contains(r#""tag":"a""#));
+    assert!(
+        a.spec
+            .as_deref()
+            .is_some_and(|s| s.contains(r#""tag":"a""#))
+    );
     let b = claim1(store, 100, 1000).await.expect("b job");
     assert_eq!(b.job_id, "b");
     assert_eq!(claim1(store, 100, 1000).await, None, "queue empty");
@@ -998,7 +1004,7 @@ async fn large_specs_and_results_go_in_and_out_whole(fixture: Fixture) {
         assert_eq!(store.get_spec(id).await.expect("spec").as_ref(), Some(spec));
         let claimed = claim1(store, 100, 1000).await.expect("a job");
         assert_eq!(&claimed.job_id, id);
-        assert_eq!(&claimed.spec, spec, "{id}'s spec, claimed");
+        assert_eq!(claimed.spec.as_deref(), Some(spec), "{id}'s spec, claimed");
     }
     let json = format!(r#"{{"points":[{}0]}}"#, "0.5,".repeat(100_000)).into_bytes();
     let result = StoredResult::encode(json.clone()).expect("encodes");
@@ -1228,6 +1234,7 @@ fn units_done<'a>(t: TaskRef<'a>, data: &'a [String], first: i64) -> TaskDone<'a
         units_restored: Some(0),
         units_computed: Some(data.len() as i64),
         wall_time_us: 10,
+        steps: 0,
         result: None,
         worker: "w1",
     }

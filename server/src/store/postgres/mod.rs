@@ -214,16 +214,128 @@ async fn insert_units(
     Ok(())
 }
 
+/// Completes attempts that produced their job's result, in a few
+/// statements whatever their number; per attempt, whether it still held its
+/// task (the rest write nothing). Each such task is the only one of its job
+/// still running (a whole job, a swarm's finish), so no two of these
+/// transactions wait on each other's job rows.
+async fn complete_results(
+    tx: &mut PgConnection,
+    results: &[(TaskRef<'_>, &TaskDone<'_>)],
+    now: i64,
+) -> Result<Vec<bool>, StoreError> {
+    if results.is_empty() {
+        return Ok(Vec::new());
+    }
+    let ids: Vec<&str> = results.iter().map(|(t, _)| t.job_id).collect();
+    let tasks: Vec<i64> = results.iter().map(|(t, _)| t.task).collect();
+    let attempts: Vec<i64> = results.iter().map(|(t, _)| t.attempt).collect();
+    let restored: Vec<Option<i64>> = results.iter().map(|(_, d)| d.units_restored).collect();
+    let computed: Vec<Option<i64>> = results.iter().map(|(_, d)| d.units_computed).collect();
+    let walls: Vec<i64> = results.iter().map(|(_, d)| d.wall_time_us).collect();
+    let workers: Vec<&str> = results.iter().map(|(_, d)| d.worker).collect();
+    let held: Vec<(String, i64)> = sqlx::query_as(
+        "UPDATE tasks SET status = 'done', finished_at = $1, lease_expires_at = NULL, \
+             units_done = unit_count, units_restored = v.restored, units_computed = v.computed, \
+             wall_time_us = v.wall, worker = v.worker \
+         FROM UNNEST($2::text[], $3::int8[], $4::int8[], $5::int8[], $6::int8[], $7::int8[], $8::text[]) \
+             AS v(id, task, attempt, restored, computed, wall, worker) \
+         WHERE tasks.job_id = v.id AND tasks.task = v.task AND tasks.attempts = v.attempt \
+             AND tasks.status = 'running' AND tasks.lease_expires_at >= $1 \
+         RETURNING tasks.job_id, tasks.task",
+    )
+    .bind(now)
+    .bind(&ids)
+    .bind(&tasks)
+    .bind(&attempts)
+    .bind(&restored)
+    .bind(&computed)
+    .bind(&walls)
+    .bind(&workers)
+    .fetch_all(&mut *tx)
+    .await?;
+    let holds: Vec<bool> = results
+        .iter()
+        .map(|(t, _)| held.iter().any(|(j, n)| j == t.job_id && *n == t.task))
+        .collect();
+    let done: Vec<&(TaskRef<'_>, &TaskDone<'_>)> = results
+        .iter()
+        .zip(&holds)
+        .filter_map(|(r, holds)| holds.then_some(r))
+        .collect();
+    if done.is_empty() {
+        return Ok(holds);
+    }
+    let ids: Vec<&str> = done.iter().map(|(t, _)| t.job_id).collect();
+    let workers: Vec<&str> = done.iter().map(|(_, d)| d.worker).collect();
+    let steps: Vec<i64> = done.iter().map(|(_, d)| d.steps).collect();
+    // The shard-worker counts as `count_worker` keeps them (a JSON object
+    // of names to counts), here in jsonb so that no read comes first.
+    sqlx::query(
+        "UPDATE jobs SET status = 'succeeded', finished_at = $1, progress_done = progress_total, \
+             lease_expires_at = NULL, error = NULL, shards_done = shards_done + 1, \
+             steps_used = steps_used + v.steps, \
+             shard_workers = (COALESCE(jobs.shard_workers, '{}')::jsonb || jsonb_build_object(v.worker, \
+                 COALESCE((jobs.shard_workers::jsonb ->> v.worker)::int8, 0) + 1))::text, \
+             wall_time_us = s.wall, points_restored = s.restored, points_computed = s.computed \
+         FROM UNNEST($2::text[], $3::text[], $4::int8[]) AS v(id, worker, steps) \
+             CROSS JOIN LATERAL (SELECT SUM(wall_time_us)::int8 AS wall, \
+                 SUM(units_restored)::int8 AS restored, SUM(units_computed)::int8 AS computed \
+                 FROM tasks WHERE tasks.job_id = v.id) AS s \
+         WHERE jobs.id = v.id",
+    )
+    .bind(now)
+    .bind(&ids)
+    .bind(&workers)
+    .bind(&steps)
+    .execute(&mut *tx)
+    .await?;
+    let mut encodings: Vec<&str> = Vec::with_capacity(done.len());
+    let mut sizes: Vec<i64> = Vec::with_capacity(done.len());
+    let mut hashes: Vec<&str> = Vec::with_capacity(done.len());
+    let mut blobs: Vec<&[u8]> = Vec::with_capacity(done.len());
+    for (_, d) in &done {
+        let Some(result) = &d.result else {
+            return Err(StoreError::Corrupt(
+                "a batched completion without its result".into(),
+            ));
+        };
+        encodings.push(result.encoding.name());
+        sizes.push(result.size);
+        hashes.push(&result.sha256);
+        blobs.push(&result.data);
+    }
+    sqlx::query(
+        "INSERT INTO results (job_id, encoding, size, sha256, data) \
+         SELECT * FROM UNNEST($1::text[], $2::text[], $3::int8[], $4::text[], $5::bytea[]) \
+         ON CONFLICT (job_id) DO UPDATE SET encoding = excluded.encoding, size = excluded.size, \
+             sha256 = excluded.sha256, data = excluded.data",
+    )
+    .bind(&ids)
+    .bind(&encodings)
+    .bind(&sizes)
+    .bind(&hashes)
+    .bind(&blobs)
+    .execute(&mut *tx)
+    .await?;
+    sqlx::query("DELETE FROM sweep_points WHERE job_id = ANY($1)")
+        .bind(&ids)
+        .execute(&mut *tx)
+        .await?;
+    Ok(holds)
+}
+
 /// The job's fields a claim hands out.
 #[derive(Debug, sqlx::FromRow)]
 struct ClaimedJob {
     id: String,
     kind: String,
-    spec: String,
+    spec: Option<String>,
     status: JobStatus,
     attempts: i64,
     progress_total: i64,
     stage_state: Option<String>,
+    steps_used: i64,
 }
 
 /// A claimed task's own fields.
@@ -236,6 +348,55 @@ struct ClaimedTask {
     first_unit: i64,
     unit_count: i64,
     attempts: i64,
+}
+
+/// A row of the one-statement claim: a task with its job's fields.
+#[derive(Debug, sqlx::FromRow)]
+struct ClaimedRow {
+    job_id: String,
+    task: i64,
+    stage: i64,
+    task_kind: String,
+    first_unit: i64,
+    unit_count: i64,
+    attempts: i64,
+    kind: String,
+    spec: Option<String>,
+    job_attempts: i64,
+    job_started: bool,
+    progress_total: i64,
+    stage_state: Option<String>,
+    steps_used: i64,
+}
+
+/// The claim's rows as claimed tasks (ordered by job): one shared spec per
+/// job, one `started` event per job (on its first task).
+fn claimed_rows(rows: Vec<ClaimedRow>) -> Vec<Claimed> {
+    let mut claimed: Vec<Claimed> = Vec::with_capacity(rows.len());
+    for row in rows {
+        let same_job = claimed.last().filter(|c| c.job_id == row.job_id);
+        let (spec, job_started) = match same_job {
+            Some(previous) => (previous.spec.clone(), false),
+            None => (row.spec.map(Arc::new), row.job_started),
+        };
+        claimed.push(Claimed {
+            job_id: row.job_id,
+            kind: row.kind,
+            spec,
+            task: row.task,
+            stage: row.stage,
+            task_kind: row.task_kind,
+            first: row.first_unit,
+            count: row.unit_count,
+            attempt: row.attempts,
+            progress_total: row.progress_total,
+            state: row.stage_state,
+            job_attempts: row.job_attempts,
+            job_started,
+            steps_used: row.steps_used,
+        });
+    }
+    claimed
 }
 
 /// The jobs that carry these Idempotency-Keys, by key.
@@ -580,54 +741,66 @@ impl PgStore {
                 );
                 let mut tx = self.pool.begin().await?;
                 let claimed = self
-                    .claimed_with_jobs(&mut tx, found, request.now, false)
+                    .claimed_with_jobs(&mut tx, found, request.known_jobs)
                     .await?;
                 tx.commit().await?;
                 return Ok(claimed);
             }
         }
         let token = uuid::Uuid::now_v7().simple().to_string();
-        let outcome = async {
-            let mut tx = self.pool.begin().await?;
-            let found: Vec<ClaimedTask> = sqlx::query_as(
-                "WITH next AS ( \
-                     SELECT t.job_id, t.task FROM tasks t JOIN jobs j ON j.id = t.job_id \
-                     WHERE t.status = 'queued' AND j.status IN ('queued', 'running') \
-                         AND NOT (t.job_id = ANY($6)) \
-                     ORDER BY t.rank, t.job_created_at, t.job_id, t.task \
-                     LIMIT $5 FOR UPDATE OF t SKIP LOCKED \
-                 ) \
+        // One statement, so one round trip and one commit: pick the tasks
+        // (the partial index of queued tasks, in claim order, skipping
+        // those another claimer holds), start their attempts, start their
+        // jobs, and read what the attempts need of the jobs. The CTEs see
+        // one snapshot: the outer read of `jobs` gets the rows as before
+        // `started` changed them, hence the COALESCE.
+        let outcome = sqlx::query_as::<_, ClaimedRow>(
+            "WITH next AS ( \
+                 SELECT t.job_id, t.task FROM tasks t JOIN jobs j ON j.id = t.job_id \
+                 WHERE t.status = 'queued' AND j.status IN ('queued', 'running') \
+                     AND NOT (t.job_id = ANY($6)) \
+                 ORDER BY t.rank, t.job_created_at, t.job_id, t.task \
+                 LIMIT $5 FOR UPDATE OF t SKIP LOCKED \
+             ), claimed AS ( \
                  UPDATE tasks SET status = 'running', attempts = attempts + 1, started_at = $1, \
                      heartbeat_at = $1, lease_expires_at = $2, server_id = $3, worker = $4, \
                      claim_token = $7 \
                  FROM next WHERE tasks.job_id = next.job_id AND tasks.task = next.task \
                  RETURNING tasks.job_id, tasks.task, tasks.stage, tasks.kind, tasks.first_unit, \
-                     tasks.unit_count, tasks.attempts",
-            )
-            .bind(request.now)
-            .bind(request.lease_until)
-            .bind(
-                self.registered
-                    .load(Ordering::SeqCst)
-                    .then_some(&*self.server_id),
-            )
-            .bind(request.worker)
-            .bind(request.limit.max(1) as i64)
-            .bind(request.exclude_jobs)
-            .bind(&token)
-            .fetch_all(&mut *tx)
-            .await?;
-            if found.is_empty() {
-                tx.rollback().await?;
-                return Ok(Vec::new());
-            }
-            let claimed = self
-                .claimed_with_jobs(&mut tx, found, request.now, true)
-                .await?;
-            tx.commit().await?;
-            Ok::<_, StoreError>(claimed)
-        }
-        .await;
+                     tasks.unit_count, tasks.attempts \
+             ), per_job AS ( \
+                 SELECT job_id, MAX(attempts) AS attempt FROM claimed GROUP BY job_id \
+             ), started AS ( \
+                 UPDATE jobs SET status = 'running', started_at = COALESCE(started_at, $1), \
+                     attempts = GREATEST(jobs.attempts, p.attempt) \
+                 FROM per_job p \
+                 WHERE jobs.id = p.job_id AND jobs.status IN ('queued', 'running') \
+                     AND (jobs.status = 'queued' OR jobs.attempts < p.attempt) \
+                 RETURNING jobs.id, jobs.attempts \
+             ) \
+             SELECT c.job_id, c.task, c.stage, c.kind AS task_kind, c.first_unit, c.unit_count, \
+                 c.attempts, j.kind, CASE WHEN c.job_id = ANY($8) THEN NULL ELSE j.spec END AS spec, \
+                 COALESCE(s.attempts, j.attempts) AS job_attempts, s.id IS NOT NULL AS job_started, \
+                 j.progress_total, j.stage_state, j.steps_used \
+             FROM claimed c JOIN jobs j ON j.id = c.job_id LEFT JOIN started s ON s.id = c.job_id \
+             ORDER BY c.job_id, c.task",
+        )
+        .bind(request.now)
+        .bind(request.lease_until)
+        .bind(
+            self.registered
+                .load(Ordering::SeqCst)
+                .then_some(&*self.server_id),
+        )
+        .bind(request.worker)
+        .bind(request.limit.max(1) as i64)
+        .bind(request.exclude_jobs)
+        .bind(&token)
+        .bind(request.known_jobs)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(StoreError::from)
+        .map(claimed_rows);
         match outcome {
             Ok(claimed) => Ok(claimed),
             Err(e) => {
@@ -639,53 +812,29 @@ impl PgStore {
         }
     }
 
-    /// The claimed tasks with their jobs' fields, starting the jobs; a
-    /// task whose job finished meanwhile (cancelled between the pick and
-    /// the claim) is stopped instead of handed out.
+    /// Claimed tasks found again after their answer was lost, with their
+    /// jobs' fields (the claim had started the jobs); a task whose job
+    /// finished meanwhile (cancelled) is stopped instead of handed out.
     async fn claimed_with_jobs(
         &self,
         tx: &mut PgConnection,
         found: Vec<ClaimedTask>,
-        now: i64,
-        start: bool,
+        known_jobs: &[&str],
     ) -> Result<Vec<Claimed>, StoreError> {
-        let mut ids: Vec<&str> = Vec::new();
-        let mut attempts: Vec<i64> = Vec::new();
-        for t in &found {
-            if let Some(i) = ids.iter().position(|id| *id == t.job_id) {
-                attempts[i] = attempts[i].max(t.attempts);
-            } else {
-                ids.push(&t.job_id);
-                attempts.push(t.attempts);
-            }
-        }
-        let started: Vec<String> = if start {
-            sqlx::query_scalar(
-                "UPDATE jobs SET status = 'running', started_at = COALESCE(started_at, $1), \
-                     attempts = GREATEST(jobs.attempts, v.attempt) \
-                 FROM UNNEST($2::text[], $3::int8[]) AS v(id, attempt) \
-                 WHERE jobs.id = v.id AND jobs.status IN ('queued', 'running') \
-                     AND (jobs.status = 'queued' OR jobs.attempts < v.attempt) \
-                 RETURNING jobs.id",
-            )
-            .bind(now)
-            .bind(&ids)
-            .bind(&attempts)
-            .fetch_all(&mut *tx)
-            .await?
-        } else {
-            Vec::new()
-        };
+        let mut ids: Vec<&str> = found.iter().map(|t| t.job_id.as_str()).collect();
+        ids.sort_unstable();
+        ids.dedup();
         let jobs: Vec<ClaimedJob> = sqlx::query_as(
-            "SELECT id, kind, spec, status, attempts, progress_total, stage_state FROM jobs \
-             WHERE id = ANY($1)",
+            "SELECT id, kind, CASE WHEN id = ANY($2) THEN NULL ELSE spec END AS spec, status, \
+                 attempts, progress_total, stage_state, steps_used FROM jobs WHERE id = ANY($1)",
         )
         .bind(&ids)
+        .bind(known_jobs)
         .fetch_all(&mut *tx)
         .await?;
         let mut claimed = Vec::with_capacity(found.len());
         let mut stale: Vec<&str> = Vec::new();
-        let mut started = started;
+        let mut specs: HashMap<&str, Option<Arc<String>>> = HashMap::new();
         for t in &found {
             let Some(job) = jobs
                 .iter()
@@ -695,10 +844,14 @@ impl PgStore {
                 stale.push(&t.job_id);
                 continue;
             };
+            let spec = specs
+                .entry(&job.id)
+                .or_insert_with(|| job.spec.clone().map(Arc::new))
+                .clone();
             claimed.push(Claimed {
                 job_id: t.job_id.clone(),
                 kind: job.kind.clone(),
-                spec: job.spec.clone(),
+                spec,
                 task: t.task,
                 stage: t.stage,
                 task_kind: t.kind.clone(),
@@ -708,14 +861,8 @@ impl PgStore {
                 progress_total: job.progress_total,
                 state: job.stage_state.clone(),
                 job_attempts: job.attempts.max(t.attempts),
-                // One started event per job, on its first claimed task.
-                job_started: match started.iter().position(|id| *id == t.job_id) {
-                    Some(i) => {
-                        started.swap_remove(i);
-                        true
-                    }
-                    None => false,
-                },
+                job_started: false,
+                steps_used: job.steps_used,
             });
         }
         if !stale.is_empty() {
@@ -839,13 +986,25 @@ impl PgStore {
         progress: &[ProgressUpdate<'_>],
         now: i64,
     ) -> Result<Vec<JobProgress>, StoreError> {
+        Ok(self.record_batch(units, progress, &[], now).await?.0)
+    }
+
+    pub async fn record_batch(
+        &self,
+        units: &[PointRecord<'_>],
+        progress: &[ProgressUpdate<'_>],
+        results: &[(TaskRef<'_>, &TaskDone<'_>)],
+        now: i64,
+    ) -> Result<(Vec<JobProgress>, Vec<bool>), StoreError> {
         let mut tx = self.pool.begin().await?;
-        // A commit lost with a crash of the database costs recomputed
-        // units at most (the fence holds either way): no need to wait for
-        // the WAL to reach the disk.
-        sqlx::query("SET LOCAL synchronous_commit = off")
-            .execute(&mut *tx)
-            .await?;
+        if results.is_empty() {
+            // A commit lost with a crash of the database costs recomputed
+            // units at most (the fence holds either way): no need to wait
+            // for the WAL to reach the disk. A completion does wait.
+            sqlx::query("SET LOCAL synchronous_commit = off")
+                .execute(&mut *tx)
+                .await?;
+        }
         insert_units(&mut tx, units, Some(now)).await?;
         let mut touched = Vec::new();
         if !progress.is_empty() {
@@ -888,8 +1047,9 @@ impl PgStore {
                 })
                 .collect();
         }
+        let held = complete_results(&mut tx, results, now).await?;
         tx.commit().await?;
-        Ok(touched)
+        Ok((touched, held))
     }
 
     pub async fn units(
@@ -983,14 +1143,16 @@ impl PgStore {
         .bind(task.job_id)
         .fetch_one(&mut *tx)
         .await?;
-        sqlx::query(
+        let steps_used: i64 = sqlx::query_scalar(
             "UPDATE jobs SET shards_done = shards_done + 1, shard_workers = $1, progress_done = \
-                 (SELECT COALESCE(SUM(units_done), 0) FROM tasks WHERE job_id = $2)::int8 \
-             WHERE id = $2",
+                 (SELECT COALESCE(SUM(units_done), 0) FROM tasks WHERE job_id = $2)::int8, \
+                 steps_used = steps_used + $3 \
+             WHERE id = $2 RETURNING steps_used",
         )
         .bind(count_worker(shard_workers.as_deref(), done.worker))
         .bind(task.job_id)
-        .execute(&mut *tx)
+        .bind(done.steps)
+        .fetch_one(&mut *tx)
         .await?;
         let outcome = match &done.result {
             Some(result) => StageOutcome::Succeeded(result.clone()),
@@ -1003,6 +1165,16 @@ impl PgStore {
                 .fetch_one(&mut *tx)
                 .await?;
                 if left > 0 {
+                    // Not the stage's last: its commit need not wait for
+                    // the disk, and the job's row lock (which the job's
+                    // other completions queue on) goes at once. A crash of
+                    // the database may lose it (the shard runs again: no
+                    // result depends on it yet); the durable commit of the
+                    // stage's last completion, later in the WAL, makes
+                    // every earlier one durable with it.
+                    sqlx::query("SET LOCAL synchronous_commit = off")
+                        .execute(&mut *tx)
+                        .await?;
                     tx.commit().await?;
                     return Ok(Completion::Recorded);
                 }
@@ -1018,6 +1190,7 @@ impl PgStore {
                 gather
                     .gather(StageInput {
                         stage,
+                        steps_used,
                         state,
                         units,
                     })

@@ -31,6 +31,7 @@ use sqlx::sqlite::{
 };
 use sqlx::{FromRow, QueryBuilder, Row, Sqlite};
 use std::collections::HashMap;
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::mpsc;
 
@@ -43,7 +44,7 @@ pub struct SqliteStore {
     inserts: mpsc::Sender<InsertRequest>,
     filename: std::path::PathBuf,
     /// This process's id among the servers.
-    server_id: std::sync::Arc<str>,
+    server_id: Arc<str>,
 }
 
 const BEGIN_IMMEDIATE: &str = "BEGIN IMMEDIATE";
@@ -143,11 +144,12 @@ async fn insert_tasks(
 #[derive(Debug, sqlx::FromRow)]
 struct ClaimedJob {
     kind: String,
-    spec: String,
+    spec: Option<String>,
     status: JobStatus,
     attempts: i64,
     progress_total: i64,
     stage_state: Option<String>,
+    steps_used: i64,
 }
 
 /// Adds one shard by `worker` to a job's `shard_workers` JSON.
@@ -284,7 +286,7 @@ impl SqliteStore {
             checkpointer,
             inserts,
             filename,
-            server_id: std::sync::Arc::from(uuid::Uuid::now_v7().hyphenated().to_string()),
+            server_id: Arc::from(uuid::Uuid::now_v7().hyphenated().to_string()),
         })
     }
 
@@ -507,6 +509,7 @@ impl SqliteStore {
             .push_bind(request.limit.max(1) as i64);
         let picked: Vec<(String, i64)> = q.build_query_as().fetch_all(&mut *tx).await?;
         let mut claimed = Vec::with_capacity(picked.len());
+        let mut specs: Vec<(String, Arc<String>)> = Vec::new();
         for (job_id, task) in picked {
             let (stage, task_kind, first, count, attempt): (i64, String, i64, i64, i64) =
                 sqlx::query_as(
@@ -523,12 +526,29 @@ impl SqliteStore {
                 .bind(task)
                 .fetch_one(&mut *tx)
                 .await?;
+            // No spec for a job the claimer knows, nor again for a job
+            // already read in this claim (its tasks share one).
+            let known = request.known_jobs.contains(&job_id.as_str())
+                || specs.iter().any(|(id, _)| *id == job_id);
             let job: ClaimedJob = sqlx::query_as(
-                "SELECT kind, spec, status, attempts, progress_total, stage_state FROM jobs WHERE id = ?",
+                "SELECT kind, CASE WHEN ?2 THEN NULL ELSE spec END AS spec, status, attempts, \
+                     progress_total, stage_state, steps_used FROM jobs WHERE id = ?1",
             )
             .bind(&job_id)
+            .bind(known)
             .fetch_one(&mut *tx)
             .await?;
+            let spec = match job.spec {
+                Some(spec) => {
+                    let spec = Arc::new(spec);
+                    specs.push((job_id.clone(), spec.clone()));
+                    Some(spec)
+                }
+                None => specs
+                    .iter()
+                    .find(|(id, _)| *id == job_id)
+                    .map(|(_, spec)| spec.clone()),
+            };
             let job_started = job.status == JobStatus::Queued || job.attempts < attempt;
             if job_started {
                 sqlx::query(
@@ -544,7 +564,7 @@ impl SqliteStore {
             claimed.push(Claimed {
                 job_id,
                 kind: job.kind,
-                spec: job.spec,
+                spec,
                 task,
                 stage,
                 task_kind,
@@ -555,6 +575,7 @@ impl SqliteStore {
                 state: job.stage_state,
                 job_attempts: job.attempts.max(attempt),
                 job_started,
+                steps_used: job.steps_used,
             });
         }
         tx.commit().await?;
@@ -645,6 +666,27 @@ impl SqliteStore {
             requeued,
             failed,
         })
+    }
+
+    /// Progress, then each completion in a transaction of its own: on one
+    /// machine's file a commit costs little (WAL, `synchronous = NORMAL`),
+    /// and the completion keeps one path.
+    pub async fn record_batch(
+        &self,
+        units: &[PointRecord<'_>],
+        progress: &[ProgressUpdate<'_>],
+        results: &[(TaskRef<'_>, &TaskDone<'_>)],
+        now: i64,
+    ) -> Result<(Vec<JobProgress>, Vec<bool>), StoreError> {
+        let touched = self.record_progress(units, progress, now).await?;
+        let mut held = Vec::with_capacity(results.len());
+        for (task, done) in results {
+            let completion = self
+                .complete_task(*task, done, 0..0, now, &super::ResultOnly)
+                .await?;
+            held.push(completion == Completion::Succeeded);
+        }
+        Ok((touched, held))
     }
 
     pub async fn record_progress(
@@ -777,14 +819,16 @@ impl SqliteStore {
                 .bind(task.job_id)
                 .fetch_one(&mut *tx)
                 .await?;
-        sqlx::query(
+        let steps_used: i64 = sqlx::query_scalar(
             "UPDATE jobs SET shards_done = shards_done + 1, shard_workers = ?1, progress_done = \
-                 (SELECT COALESCE(SUM(units_done), 0) FROM tasks WHERE job_id = ?2) \
-             WHERE id = ?2",
+                 (SELECT COALESCE(SUM(units_done), 0) FROM tasks WHERE job_id = ?2), \
+                 steps_used = steps_used + ?3 \
+             WHERE id = ?2 RETURNING steps_used",
         )
         .bind(count_worker(shard_workers.as_deref(), done.worker))
         .bind(task.job_id)
-        .execute(&mut *tx)
+        .bind(done.steps)
+        .fetch_one(&mut *tx)
         .await?;
         let outcome = match &done.result {
             Some(result) => StageOutcome::Succeeded(result.clone()),
@@ -812,6 +856,7 @@ impl SqliteStore {
                 gather
                     .gather(StageInput {
                         stage,
+                        steps_used,
                         state,
                         units,
                     })

@@ -1,0 +1,198 @@
+//! The claim loop: one permit per slot is taken before a claim, so a task
+//! is never claimed (and its lease never started) while it would only wait
+//! for a thread; single-thread slots claim for every free one in one round
+//! trip, and a server's multi-thread pools take a second shard of a job
+//! only once the first leaves a thread idle ([`busy_jobs`]).
+//!
+//! The one exception to "never claimed while it would wait": while the
+//! shards a process runs are short (tiny jobs), single-thread slots claim
+//! up to [`super::MAX_CLAIM_AHEAD`] tasks per free slot, which wait in a
+//! backlog. Round trips and commits are then shared by many jobs, and a
+//! task that waits there longer than [`BACKLOG_WAIT`] (its slot met a long
+//! shard) goes back to the queue uncounted, for other processes to take.
+
+use super::attempt::{register, release_unstarted, run_task};
+use super::pools::Slot;
+use super::{BACKLOG_WAIT, Inner, Waiting, lock, store_failed, wait_for};
+use crate::store::{ClaimRequest, micros, now_micros};
+use chaoslab_worker::study::shard::ShardKind;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+/// Jobs of which a shard runs here with no thread of its pool idle: a
+/// server with pools of several threads takes no other shard of those
+/// (see the module's documentation). Single-thread slots take any.
+fn busy_jobs(inner: &Inner) -> Vec<Arc<str>> {
+    if inner.threads <= 1 {
+        return Vec::new();
+    }
+    let threads = inner.threads as i64;
+    let running = lock(&inner.running);
+    let mut jobs: Vec<Arc<str>> = running
+        .iter()
+        .filter(|(_, r)| {
+            r.kind != ShardKind::Units
+                || r.load.unstarted.load(Ordering::SeqCst) > 0
+                || r.load.in_flight.load(Ordering::SeqCst) >= threads
+        })
+        .map(|((job, _), _)| job.clone())
+        .collect();
+    jobs.sort_unstable();
+    jobs.dedup();
+    jobs
+}
+
+/// Takes the oldest task of the backlog.
+fn pop_backlog(inner: &Inner) -> Option<Waiting> {
+    lock(&inner.backlog).pop_front()
+}
+
+/// Starts a claimed task on a slot.
+fn start(inner: &Arc<Inner>, waiting: Waiting, slot: Slot) {
+    tokio::spawn(run_task(
+        inner.clone(),
+        waiting.claimed,
+        waiting.registered,
+        slot,
+    ));
+}
+
+/// Puts back the tasks that waited in the backlog longer than `older`.
+pub(super) async fn release_backlog(inner: &Inner, older: Duration) {
+    let stale: Vec<Waiting> = {
+        let mut backlog = lock(&inner.backlog);
+        let mut stale = Vec::new();
+        while backlog.front().is_some_and(|w| w.since.elapsed() >= older) {
+            stale.extend(backlog.pop_front());
+        }
+        stale
+    };
+    if stale.is_empty() {
+        return;
+    }
+    tracing::debug!(
+        tasks = stale.len(),
+        "putting back shards claimed ahead that found no slot"
+    );
+    for waiting in stale {
+        release_unstarted(inner, &waiting.claimed, waiting.registered).await;
+    }
+    inner.wake.notify_one();
+}
+
+/// Releases what waits too long in the backlog, until shutdown (which
+/// releases the rest itself).
+pub(super) async fn backlog_loop(inner: Arc<Inner>) {
+    let mut stop = inner.shutdown.subscribe();
+    loop {
+        tokio::select! {
+            () = tokio::time::sleep(BACKLOG_WAIT / 4) => {}
+            () = wait_for(&mut stop) => break,
+        }
+        release_backlog(&inner, BACKLOG_WAIT).await;
+    }
+}
+
+pub(super) async fn claim_loop(inner: Arc<Inner>) {
+    let mut stop = inner.shutdown.subscribe();
+    let lease = micros(inner.config.lease);
+    'slots: loop {
+        if inner.config.workers == 0 {
+            break;
+        }
+        let permit = tokio::select! {
+            permit = inner.slots.clone().acquire_owned() => match permit {
+                Ok(permit) => permit,
+                Err(_) => break,
+            },
+            () = wait_for(&mut stop) => break,
+        };
+        let mut permits = vec![permit];
+        loop {
+            if *stop.borrow() {
+                break 'slots;
+            }
+            // Tasks claimed ahead run first.
+            while let Some(permit) = permits.pop() {
+                let Some(waiting) = pop_backlog(&inner) else {
+                    permits.push(permit);
+                    break;
+                };
+                let Some(slot) = Slot::take(&inner, permit) else {
+                    tracing::error!("a worker permit without a free pool: claiming stopped");
+                    break 'slots;
+                };
+                start(&inner, waiting, slot);
+            }
+            if permits.is_empty() {
+                continue 'slots;
+            }
+            let busy = busy_jobs(&inner);
+            // Single-thread slots claim for every free one in one round
+            // trip, and while shards are short some more for each, which
+            // wait in the backlog; a server's pools take one shard at a
+            // time.
+            let mut limit = permits.len();
+            if busy.is_empty() && inner.threads <= 1 {
+                while let Ok(more) = inner.slots.clone().try_acquire_owned() {
+                    permits.push(more);
+                }
+                limit = permits.len() * inner.claim_ahead.load(Ordering::Relaxed).max(1);
+            }
+            let exclude: Vec<&str> = busy.iter().map(|j| &**j).collect();
+            let known: Vec<Arc<str>> = lock(&inner.plans).iter().map(|(j, _)| j.clone()).collect();
+            let known: Vec<&str> = known.iter().map(|j| &**j).collect();
+            let now = now_micros();
+            let request = ClaimRequest {
+                now,
+                lease_until: now.saturating_add(lease),
+                limit,
+                exclude_jobs: &exclude,
+                known_jobs: &known,
+                worker: &inner.config.name,
+            };
+            let claimed = tokio::select! {
+                claimed = tokio::time::timeout(inner.config.lease, inner.store.claim(&request)) => claimed,
+                () = wait_for(&mut stop) => break 'slots,
+            };
+            match claimed {
+                Ok(Ok(claimed)) if !claimed.is_empty() => {
+                    for task in claimed {
+                        let registered = register(&inner, &task);
+                        let waiting = Waiting {
+                            claimed: task,
+                            registered,
+                            since: std::time::Instant::now(),
+                        };
+                        match permits.pop() {
+                            Some(permit) => {
+                                let Some(slot) = Slot::take(&inner, permit) else {
+                                    tracing::error!(
+                                        "a worker permit without a free pool: claiming stopped"
+                                    );
+                                    break 'slots;
+                                };
+                                start(&inner, waiting, slot);
+                            }
+                            None => lock(&inner.backlog).push_back(waiting),
+                        }
+                    }
+                    if permits.is_empty() {
+                        continue 'slots;
+                    }
+                    // Fewer tasks than free slots: the rest wait below.
+                    permits.truncate(1);
+                }
+                Ok(Ok(_)) => permits.truncate(1),
+                Ok(Err(e)) => store_failed(&e, "claiming a task failed"),
+                Err(_) => tracing::warn!("claiming a task timed out: the database is out of reach"),
+            }
+            tokio::select! {
+                () = inner.wake.notified() => {}
+                () = tokio::time::sleep(inner.config.poll) => {}
+                () = wait_for(&mut stop) => break 'slots,
+            }
+        }
+    }
+}

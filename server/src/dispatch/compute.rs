@@ -1,0 +1,382 @@
+//! A shard's work on its slot's pool: the job's plan (parsed once per
+//! process and shared by its shards), the units it restores from the
+//! checkpoint, the computation under `catch_unwind`, and the gather that
+//! the completion of a stage's last shard runs inside its transaction. It
+//! returns an [`Outcome`]; writing it back is `attempt`'s.
+
+use super::pools::{Slot, on_pool};
+use super::progress::{Attempt, ProgressSink, SweepUnits, UnitLog};
+use super::{Executor, Inner, Load, PLAN_CACHE, PROGRESS_WRITE_INTERVAL, failed_problem, lock};
+use crate::store::{Claimed, Gather, NewTask, StageInput, StageOutcome, StoreError, StoredResult};
+use chaoslab_worker::control::{CancelToken, RateLimited, StepBudget};
+use chaoslab_worker::study::optimize::Scored;
+use chaoslab_worker::study::shard::{self, ShardKind, StageError};
+use chaoslab_worker::study::{self, Job, JobError, JobResult, RunContext, SpecError};
+use chaoslab_worker::study::{sweep, work};
+use std::collections::HashMap;
+use std::panic::AssertUnwindSafe;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+use tokio::sync::{Notify, oneshot};
+
+/// What an attempt came to, decided on the worker thread.
+pub(super) enum Outcome {
+    /// The task's work is done.
+    Done(Box<Finished>),
+    Invalid(SpecError),
+    Failed(String),
+    Cancelled,
+    /// The process's fault: retried.
+    Internal(String),
+}
+
+/// A task's finished work, ready for its completion.
+pub(super) struct Finished {
+    /// Steps this attempt took (its share of the job's budget).
+    pub(super) steps: i64,
+    pub(super) units: Vec<(i64, Arc<str>)>,
+    pub(super) restored: Option<i64>,
+    pub(super) computed: Option<i64>,
+    pub(super) wall_time: Duration,
+    pub(super) result: Option<StoredResult>,
+    pub(super) job: Arc<Job>,
+}
+
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    if let Some(s) = payload.downcast_ref::<&str>() {
+        (*s).to_owned()
+    } else if let Some(s) = payload.downcast_ref::<String>() {
+        s.clone()
+    } else {
+        "a panic without a message".to_owned()
+    }
+}
+
+/// The job's plan, parsed once per process (on `pool`: a large sweep's
+/// points take a while to check). The claim brings the spec unless this
+/// process had the plan when it claimed; a plan dropped from the cache
+/// since is read again. The spec is shared, never copied.
+async fn plan_of(
+    inner: &Inner,
+    claimed: &Claimed,
+    pool: &rayon::ThreadPool,
+) -> Result<Arc<Job>, Outcome> {
+    let id: Arc<str> = Arc::from(claimed.job_id.as_str());
+    if let Some((_, job)) = lock(&inner.plans).iter().find(|(j, _)| *j == id) {
+        return Ok(job.clone());
+    }
+    let spec = match &claimed.spec {
+        Some(spec) => spec.clone(),
+        None => match inner.store.get_spec(&claimed.job_id).await {
+            Ok(Some(spec)) => Arc::new(spec),
+            Ok(None) => return Err(Outcome::Internal("the job's row is gone".into())),
+            Err(e) => return Err(Outcome::Internal(format!("reading the spec: {e}"))),
+        },
+    };
+    let limits = inner.config.limits;
+    // Read straight from the text (a `Value` of a large analyze spec would
+    // be many times its size).
+    let parsed = on_pool(pool, move || {
+        study::parse_json(spec.as_bytes(), &limits).map_err(|e| match e {
+            study::ParseError::Invalid(e) => Outcome::Invalid(e),
+            study::ParseError::Malformed(e) => {
+                Outcome::Internal(format!("stored spec is not JSON: {e}"))
+            }
+        })
+    })
+    .await
+    .unwrap_or_else(|| Err(Outcome::Internal("parsing the spec panicked".into())))?;
+    let job = Arc::new(parsed);
+    let mut plans = lock(&inner.plans);
+    plans.retain(|(j, _)| *j != id);
+    if plans.len() >= PLAN_CACHE {
+        plans.remove(0);
+    }
+    plans.push((id, job.clone()));
+    Ok(job)
+}
+
+/// The steps a job may take in all, over every shard (`--max-job-steps`
+/// as parsed into its plan); `None` for a job that runs in one piece,
+/// whose computation keeps its own budget.
+pub(super) fn job_step_limit(job: &Job) -> Option<u64> {
+    match job {
+        Job::Sweep(plan) => Some(plan.max_job_steps),
+        Job::Optimize(plan) => Some(plan.max_job_steps()),
+        _ => None,
+    }
+}
+
+/// The gather of a stage, run on the completing task's pool inside the
+/// completion's transaction.
+pub(super) struct StageGather<'a> {
+    pub(super) job: Arc<Job>,
+    pub(super) pool: &'a rayon::ThreadPool,
+}
+
+impl Gather for StageGather<'_> {
+    async fn gather(&self, input: StageInput) -> Result<StageOutcome, StoreError> {
+        let job = self.job.clone();
+        // The stage's shards each started from the steps finished before
+        // they were claimed; together they may have passed the limit.
+        if let Some(limit) = job_step_limit(&job)
+            && u64::try_from(input.steps_used).unwrap_or(0) > limit
+        {
+            return Ok(StageOutcome::Failed(failed_problem(&work::over_budget(
+                limit,
+            ))));
+        }
+        let gathered = on_pool(self.pool, move || {
+            let units: Vec<(u64, String)> = input
+                .units
+                .into_iter()
+                .map(|(i, data)| (u64::try_from(i).unwrap_or(u64::MAX), data))
+                .collect();
+            let stage = u64::try_from(input.stage).unwrap_or(0);
+            match shard::after_stage(&job, stage, input.state.as_deref(), &units) {
+                Ok(shard::NextStage::Result(result)) => {
+                    encode(&result).map(StageOutcome::Succeeded)
+                }
+                Ok(shard::NextStage::Shards { state, shards }) => Ok(StageOutcome::Next {
+                    state,
+                    tasks: shards.iter().map(new_task).collect(),
+                }),
+                Err(StageError::Job(JobError::Failed { reason })) => {
+                    Ok(StageOutcome::Failed(failed_problem(&reason)))
+                }
+                Err(e) => Err(StoreError::Corrupt(e.to_string())),
+            }
+        })
+        .await;
+        gathered.unwrap_or_else(|| Err(StoreError::Corrupt("gathering the stage panicked".into())))
+    }
+}
+
+/// A shard as the store queues it.
+pub fn new_task(shard: &shard::Shard) -> NewTask {
+    NewTask {
+        kind: shard.kind.name(),
+        first: i64::try_from(shard.first).unwrap_or(i64::MAX),
+        count: i64::try_from(shard.count).unwrap_or(i64::MAX),
+    }
+}
+
+/// A result's JSON, stored.
+fn encode(result: &JobResult) -> Result<StoredResult, StoreError> {
+    let json = serde_json::to_vec(result)
+        .map_err(|e| StoreError::Corrupt(format!("serialising the result: {e}")))?;
+    StoredResult::encode(json).map_err(|e| StoreError::Corrupt(format!("encoding the result: {e}")))
+}
+
+/// Runs one attempt of a task on its slot's pool.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the attempt's parts, each used once"
+)]
+pub(super) async fn execute(
+    inner: &Arc<Inner>,
+    slot: &Slot,
+    claimed: &Claimed,
+    kind: ShardKind,
+    task: &Attempt,
+    cancel: &CancelToken,
+    stop: &CancelToken,
+    load: &Arc<Load>,
+) -> Outcome {
+    let job = match plan_of(inner, claimed, slot.pool()).await {
+        Ok(job) => job,
+        Err(outcome) => return outcome,
+    };
+    let range = claimed.first..claimed.first.saturating_add(claimed.count);
+    // What the attempt reads first: saved units of its range, and for a
+    // swarm's finish every evaluation.
+    let restore = match (kind, &*job) {
+        (ShardKind::Units, _) => Some(range.clone()),
+        (ShardKind::Whole, Job::Sweep(_)) => Some(0..claimed.progress_total),
+        (ShardKind::Finish, Job::Optimize(plan)) => Some(0..plan.evaluations() as i64),
+        _ => None,
+    };
+    let restored = match restore {
+        Some(range) => {
+            let read = inner.store.units(&task.job, range);
+            match tokio::time::timeout(inner.config.lease, read).await {
+                Ok(Ok(units)) => units,
+                Ok(Err(e)) => return Outcome::Internal(format!("loading the checkpoint: {e}")),
+                Err(_) => return Outcome::Internal("loading the checkpoint timed out".into()),
+            }
+        }
+        None => Vec::new(),
+    };
+    load.unstarted
+        .fetch_sub(restored.len() as i64, Ordering::SeqCst);
+    let log = UnitLog::new(
+        task.clone(),
+        restored,
+        inner.writer.clone(),
+        inner.units_done.clone(),
+    );
+    let sink = ProgressSink {
+        attempt: task.clone(),
+        tx: inner.writer.clone(),
+    };
+    let executor = inner.executor.clone();
+    let (cancel, stop, load, state) = (
+        cancel.clone(),
+        stop.clone(),
+        load.clone(),
+        claimed.state.clone(),
+    );
+    let wake = inner.clone();
+    let job_for_run = job.clone();
+    // The job's budget, less what its finished tasks took: a job's shards
+    // share one `--max-job-steps`, however many there are and wherever
+    // they run (the stage's gather checks the sum).
+    let budget = StepBudget::new(job_step_limit(&job).unwrap_or(u64::MAX));
+    let before = u64::try_from(claimed.steps_used).unwrap_or(0);
+    budget.charge(before);
+    let (tx, rx) = oneshot::channel();
+    slot.pool().spawn(move || {
+        let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
+            let started = std::time::Instant::now();
+            let limited = RateLimited::new(&sink, PROGRESS_WRITE_INTERVAL);
+            let ran = run_shard(
+                &*executor,
+                &job_for_run,
+                kind,
+                claimed_range(&range),
+                state.as_deref(),
+                &log,
+                &limited,
+                &cancel,
+                &stop,
+                &budget,
+                (&load, &wake.wake),
+            );
+            (ran, started.elapsed())
+        }));
+        let outcome = match outcome {
+            Ok((Ok(result), wall_time)) => {
+                let computed = log.computed();
+                let restored = log.restored.len() as i64;
+                let checkpointed = matches!(&*job_for_run, Job::Sweep(_));
+                match result.map(|r| encode(&r)).transpose() {
+                    Ok(result) => Outcome::Done(Box::new(Finished {
+                        steps: i64::try_from(budget.used().saturating_sub(before))
+                            .unwrap_or(i64::MAX),
+                        restored: checkpointed.then_some(restored),
+                        computed: checkpointed.then_some(computed.len() as i64),
+                        units: if result.is_some() {
+                            Vec::new()
+                        } else {
+                            computed
+                        },
+                        wall_time,
+                        result,
+                        job: job_for_run.clone(),
+                    })),
+                    Err(e) => Outcome::Internal(e.to_string()),
+                }
+            }
+            Ok((Err(JobError::Invalid(e)), _)) => Outcome::Invalid(e),
+            Ok((Err(JobError::Failed { reason }), _)) => Outcome::Failed(reason),
+            Ok((Err(JobError::Cancelled), _)) => Outcome::Cancelled,
+            Err(payload) => Outcome::Internal(format!("panic: {}", panic_message(&*payload))),
+        };
+        let _ = tx.send(outcome);
+    });
+    rx.await
+        .unwrap_or_else(|_| Outcome::Internal("the worker thread went away".into()))
+}
+
+fn claimed_range(range: &std::ops::Range<i64>) -> std::ops::Range<usize> {
+    usize::try_from(range.start).unwrap_or(usize::MAX)
+        ..usize::try_from(range.end).unwrap_or(usize::MAX)
+}
+
+/// The work of one shard, on the current (the slot's) pool: the job's
+/// result for a whole job or a swarm's finish, `None` for a range of units
+/// (each recorded in `log` as it finishes).
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the attempt's parts, each used once"
+)]
+fn run_shard(
+    executor: &dyn Executor,
+    job: &Job,
+    kind: ShardKind,
+    range: std::ops::Range<usize>,
+    state: Option<&str>,
+    log: &UnitLog,
+    progress: &RateLimited<'_>,
+    cancel: &CancelToken,
+    stop: &CancelToken,
+    budget: &StepBudget,
+    // Units starting and ending, for the claim loop's rule on a second
+    // shard of the same job.
+    (load, wake): (&Load, &Notify),
+) -> Result<Option<JobResult>, JobError> {
+    let stage_error = |e: StageError| match e {
+        StageError::Job(e) => e,
+        StageError::Damaged { .. } => JobError::Failed {
+            reason: e.to_string(),
+        },
+    };
+    match (kind, job) {
+        (ShardKind::Units, Job::Sweep(plan)) => {
+            let units = SweepUnits(log);
+            let context = RunContext {
+                progress,
+                cancel,
+                checkpoint: Some(&units),
+            };
+            sweep::run_points(plan, range, &context, stop, &|i, c| {
+                load.begin();
+                let point = executor.point(plan, i, c, budget);
+                load.end(wake);
+                point
+            })?;
+            Ok(None)
+        }
+        (ShardKind::Units, Job::Optimize(plan)) => {
+            let swarm = shard::swarm_state(plan, state).map_err(stage_error)?;
+            let restored: HashMap<usize, Scored> = log.decoded();
+            shard::run_generation(
+                plan,
+                &swarm,
+                range,
+                &restored,
+                progress,
+                cancel,
+                stop,
+                &|x, c| {
+                    load.begin();
+                    let scored = executor.score(plan, x, c, budget);
+                    load.end(wake);
+                    scored
+                },
+                &|i, s| log.record_value(i, s),
+            )?;
+            Ok(None)
+        }
+        (ShardKind::Finish, Job::Optimize(plan)) => {
+            let units: Vec<(u64, String)> = log
+                .restored
+                .iter()
+                .map(|(i, d)| (u64::try_from(*i).unwrap_or(u64::MAX), d.clone()))
+                .collect();
+            shard::finish_swarm(plan, state, &units, cancel)
+                .map(Some)
+                .map_err(stage_error)
+        }
+        (_, job) => {
+            let units = SweepUnits(log);
+            let context = RunContext {
+                progress,
+                cancel,
+                checkpoint: matches!(job, Job::Sweep(_)).then_some(&units as _),
+            };
+            Ok(Some(executor.execute(job, context)?.result))
+        }
+    }
+}
