@@ -11,6 +11,10 @@
 #   tiny      TINY_JOBS (10,000) tiny logistic simulations submitted with
 #             curl (32 in parallel) while 2 workers run them: jobs per
 #             second from the first submission to the last success;
+#   drain     the same TINY_JOBS queued first with no worker running, then
+#             2 workers started: jobs per second from the first claim to
+#             the last success, the queue's own rate without the load
+#             generator's (curl's submissions are slower than the queue);
 #   overhead  one worker, a 2,000-point sweep in shards of one point whose
 #             computation is replaced by nothing (the hidden
 #             --test-executor sleep:0): the time from one shard's
@@ -35,7 +39,7 @@
 set -euo pipefail
 
 root=$(cd "$(dirname "$0")/.." && pwd)
-scenarios=${SCENARIOS:-sweep tiny overhead sleep}
+scenarios=${SCENARIOS:-sweep tiny drain overhead sleep}
 tiny_jobs=${TINY_JOBS:-10000}
 sleep_workers=${SLEEP_WORKERS:-1 2 4 8 16}
 
@@ -118,6 +122,17 @@ job_seconds() {
          WHERE j.id = '$1' GROUP BY j.finished_at"
 }
 say() { echo "== $*"; }
+# The curl config of TINY_JOBS submissions of a tiny simulation to $address.
+tiny_config() {
+    printf '%s' '{"kind":"simulate","model":{"type":"logistic","r":3.7},"time":{"transient":10,"duration":50}}' >"$work/tiny.json"
+    # One block per request (curl resets its options at each `next`).
+    local i
+    for i in $(seq 1 "$tiny_jobs"); do
+        [ "$i" -gt 1 ] && echo next
+        printf 'url = "%s/v1/jobs"\nrequest = "POST"\nsilent\nfail\nheader = "content-type: application/json"\ndata-binary = "@%s"\noutput = "/dev/null"\n' \
+            "$address" "$work/tiny.json"
+    done >"$work/tiny.curl"
+}
 # CPU seconds (user + system) spent so far by the API node, the workers and
 # the PostgreSQL cluster's processes: on a machine others load too, the
 # cost of a job that wall time cannot give.
@@ -157,16 +172,34 @@ for scenario in $scenarios; do
         [ "${digest[1]}" = "${digest[2]}" ] && say "sweep: the same bytes on 1 and 2 workers" ||
             { say "sweep: 1 and 2 workers gave DIFFERENT bytes"; exit 1; }
         ;;
+    drain)
+        fresh
+        tiny_config
+        curl -s --no-progress-meter -Z --parallel-max 32 -K "$work/tiny.curl"
+        [ "$(sql "SELECT COUNT(*) FROM jobs WHERE status = 'queued'")" -ge "$tiny_jobs" ] ||
+            { say "drain: not every job was queued"; exit 1; }
+        parts_before=$(cpu_parts)
+        start_workers 2
+        for _ in $(seq 1 3000); do
+            [ "$(sql "SELECT COUNT(*) FROM jobs WHERE status = 'succeeded'")" -ge "$tiny_jobs" ] && break
+            sleep 0.1
+        done
+        parts_after=$(cpu_parts)
+        sql "SELECT COUNT(*), (MAX(j.finished_at) - (SELECT MIN(started_at) FROM tasks)) / 1e6 FROM jobs j WHERE status = 'succeeded'" |
+            python3 -c "
+import sys
+n, span = sys.stdin.read().strip().split('|')
+n, span = int(n), float(span)
+b, a = (list(map(float, x.split())) for x in sys.argv[1:3])
+parts = ', '.join(f'{name} {1000 * (y - x) / n:.2f} ms' for name, x, y in zip(('API node', 'workers', 'PostgreSQL'), b, a))
+print(f'== drain, 2 workers: {n} queued jobs succeeded in {span:.2f} s from the first claim: {n / span:.0f} jobs/s; CPU per job: {parts}')" \
+                "$parts_before" "$parts_after"
+        say "drain: $(uptime | sed 's/.*load/load/')"
+        ;;
     tiny)
         fresh
         start_workers 2
-        printf '%s' '{"kind":"simulate","model":{"type":"logistic","r":3.7},"time":{"transient":10,"duration":50}}' >"$work/tiny.json"
-        # One block per request (curl resets its options at each `next`).
-        for i in $(seq 1 "$tiny_jobs"); do
-            [ "$i" -gt 1 ] && echo next
-            printf 'url = "%s/v1/jobs"\nrequest = "POST"\nsilent\nfail\nheader = "content-type: application/json"\ndata-binary = "@%s"\noutput = "/dev/null"\n' \
-                "$address" "$work/tiny.json"
-        done >"$work/tiny.curl"
+        tiny_config
         cpu_before=$(cpu_seconds)
         parts_before=$(cpu_parts)
         started=$(date +%s.%N)
@@ -233,7 +266,7 @@ print(f'== sleep shards (200 ms), {w} workers: {rate:.2f} shards/s{share}')" "$w
             say "sleep $w: $(uptime | sed 's/.*load/load/')"
         done
         ;;
-    *) echo "unknown scenario $scenario (sweep, tiny, overhead, sleep)" >&2; exit 2 ;;
+    *) echo "unknown scenario $scenario (sweep, tiny, drain, overhead, sleep)" >&2; exit 2 ;;
     esac
 done
 stop_all

@@ -7,9 +7,9 @@
 //! The one exception to "never claimed while it would wait": while the
 //! shards a process runs are short (tiny jobs), single-thread slots claim
 //! up to [`super::MAX_CLAIM_AHEAD`] tasks per free slot, which wait in a
-//! backlog. Round trips and commits are then shared by many jobs, and a
-//! task that waits there longer than [`BACKLOG_WAIT`] (its slot met a long
-//! shard) goes back to the queue uncounted, for other processes to take.
+//! backlog. Round trips and commits are then shared by many jobs; once no
+//! slot has started a task for [`BACKLOG_WAIT`] (they all met long shards)
+//! the backlog goes back to the queue uncounted, for other processes.
 
 use super::attempt::{register, release_unstarted, run_task};
 use super::pools::Slot;
@@ -18,7 +18,6 @@ use crate::store::{ClaimRequest, micros, now_micros};
 use chaoslab_worker::study::shard::ShardKind;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
-use std::time::Duration;
 
 /// Jobs of which a shard runs here with no thread of its pool idle: a
 /// server with pools of several threads takes no other shard of those
@@ -50,6 +49,7 @@ fn pop_backlog(inner: &Inner) -> Option<Waiting> {
 
 /// Starts a claimed task on a slot.
 fn start(inner: &Arc<Inner>, waiting: Waiting, slot: Slot) {
+    *lock(&inner.last_start) = std::time::Instant::now();
     tokio::spawn(run_task(
         inner.clone(),
         waiting.claimed,
@@ -58,16 +58,9 @@ fn start(inner: &Arc<Inner>, waiting: Waiting, slot: Slot) {
     ));
 }
 
-/// Puts back the tasks that waited in the backlog longer than `older`.
-pub(super) async fn release_backlog(inner: &Inner, older: Duration) {
-    let stale: Vec<Waiting> = {
-        let mut backlog = lock(&inner.backlog);
-        let mut stale = Vec::new();
-        while backlog.front().is_some_and(|w| w.since.elapsed() >= older) {
-            stale.extend(backlog.pop_front());
-        }
-        stale
-    };
+/// Puts back every task of the backlog.
+pub(super) async fn release_backlog(inner: &Inner) {
+    let stale: Vec<Waiting> = lock(&inner.backlog).drain(..).collect();
     if stale.is_empty() {
         return;
     }
@@ -81,8 +74,10 @@ pub(super) async fn release_backlog(inner: &Inner, older: Duration) {
     inner.wake.notify_one();
 }
 
-/// Releases what waits too long in the backlog, until shutdown (which
-/// releases the rest itself).
+/// Puts the backlog back once no slot has started a task for
+/// [`BACKLOG_WAIT`] (every slot is on a long shard), until shutdown (which
+/// releases the rest itself). A backlog that moves is left alone: its
+/// shards are short.
 pub(super) async fn backlog_loop(inner: Arc<Inner>) {
     let mut stop = inner.shutdown.subscribe();
     loop {
@@ -90,7 +85,10 @@ pub(super) async fn backlog_loop(inner: Arc<Inner>) {
             () = tokio::time::sleep(BACKLOG_WAIT / 4) => {}
             () = wait_for(&mut stop) => break,
         }
-        release_backlog(&inner, BACKLOG_WAIT).await;
+        let stuck = lock(&inner.last_start).elapsed() >= BACKLOG_WAIT;
+        if stuck && !lock(&inner.backlog).is_empty() {
+            release_backlog(&inner).await;
+        }
     }
 }
 
@@ -163,7 +161,6 @@ pub(super) async fn claim_loop(inner: Arc<Inner>) {
                         let waiting = Waiting {
                             claimed: task,
                             registered,
-                            since: std::time::Instant::now(),
                         };
                         match permits.pop() {
                             Some(permit) => {

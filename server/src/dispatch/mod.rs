@@ -229,13 +229,15 @@ struct Inner {
     /// Tasks a claim asks for per free slot: doubled after each short
     /// shard up to [`MAX_CLAIM_AHEAD`], back to one after a long one.
     claim_ahead: AtomicUsize,
+    /// When a slot last started a task: a backlog that does not move goes
+    /// back to the queue.
+    last_start: Mutex<std::time::Instant>,
 }
 
 /// A claimed task waiting in the backlog.
 struct Waiting {
     claimed: crate::store::Claimed,
     registered: attempt::Registered,
-    since: std::time::Instant,
 }
 
 /// Tasks claimed per free slot at most: 32 tiny jobs take a single-thread
@@ -243,8 +245,9 @@ struct Waiting {
 /// about what one of each does.
 const MAX_CLAIM_AHEAD: usize = 32;
 
-/// How long a task claimed ahead may wait for a slot before it goes back to
-/// the queue (its slot ran into a long shard): other processes take it.
+/// How long the backlog may go without a slot starting a task before it
+/// goes back to the queue (every slot ran into a long shard): other
+/// processes take it.
 const BACKLOG_WAIT: Duration = Duration::from_millis(200);
 
 impl Inner {
@@ -359,6 +362,7 @@ impl Dispatcher {
             units_done: Arc::new(AtomicU64::new(0)),
             backlog: Mutex::new(VecDeque::new()),
             claim_ahead: AtomicUsize::new(1),
+            last_start: Mutex::new(std::time::Instant::now()),
         });
         tokio::spawn(progress::run_writer(store, writer_rx, events, lease));
         let heartbeat = tokio::spawn(lease::heartbeat_loop(inner.clone()));
@@ -454,7 +458,7 @@ impl Dispatcher {
     pub async fn shutdown(&self) {
         let inner = &self.inner;
         let _ = inner.shutdown.send(true);
-        claim::release_backlog(inner, Duration::ZERO).await;
+        claim::release_backlog(inner).await;
         let running = self.running_tasks();
         {
             let running = lock(&inner.running);
@@ -499,7 +503,7 @@ impl Dispatcher {
             tokio::time::Instant::now() + inner.config.lease.min(Duration::from_secs(10));
         while self.running_tasks() > 0 && tokio::time::Instant::now() < deadline {
             // A claim that was answered as shutdown began.
-            claim::release_backlog(inner, Duration::ZERO).await;
+            claim::release_backlog(inner).await;
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
         flush_writer(inner).await;

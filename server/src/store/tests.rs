@@ -186,6 +186,13 @@ fn task<'a>(job_id: &'a str, task: i64, attempt: i64) -> TaskRef<'a> {
     }
 }
 
+/// A job's shard workers: a JSON object of names to counts (its text is the
+/// backend's: PostgreSQL counts them in jsonb).
+fn shard_workers(row: &JobRow) -> serde_json::Value {
+    serde_json::from_str(row.shard_workers.as_deref().expect("shard workers"))
+        .expect("a JSON object")
+}
+
 /// A whole task's successful end, with its result.
 fn whole_done(body: &[u8]) -> TaskDone<'static> {
     TaskDone {
@@ -366,7 +373,7 @@ async fn claims_oldest_first_and_fences_completion(fixture: Fixture) {
     );
     assert_eq!(row.progress_done, row.progress_total);
     assert_eq!((row.shards_total, row.shards_done), (1, 1));
-    assert_eq!(row.shard_workers.as_deref(), Some(r#"{"w1":1}"#));
+    assert_eq!(shard_workers(&row), serde_json::json!({ "w1": 1 }));
     let (encoding, size, sha) = store
         .result_meta("a")
         .await
@@ -1346,7 +1353,7 @@ async fn a_job_in_shards_is_gathered_by_the_completion_of_its_last_shard(fixture
         ),
         (JobStatus::Succeeded, 1, 12, 4, 4)
     );
-    assert_eq!(row.shard_workers.as_deref(), Some(r#"{"w1":4}"#));
+    assert_eq!(shard_workers(&row), serde_json::json!({ "w1": 4 }));
     assert_eq!(
         (row.points_restored, row.points_computed, row.wall_time_us),
         (Some(2), Some(15), Some(1264)),

@@ -27,7 +27,6 @@
 mod notify;
 
 use super::batch::{self, InsertRequest};
-use super::sqlite::count_worker;
 use super::{
     Cancellation, ClaimRequest, Claimed, Completion, Deletion, Encoding, Expired, Gather,
     Insertion, JobProgress, JobRow, JobStatus, ListQuery, NewJob, NewTask, Notice, OpenOptions,
@@ -1012,29 +1011,40 @@ impl PgStore {
             let tasks: Vec<i64> = progress.iter().map(|u| u.task.task).collect();
             let attempts: Vec<i64> = progress.iter().map(|u| u.task.attempt).collect();
             let done: Vec<i64> = progress.iter().map(|u| u.done).collect();
-            sqlx::query(
-                "UPDATE tasks SET units_done = v.done \
-                 FROM UNNEST($1::text[], $2::int8[], $3::int8[], $4::int8[]) AS v(id, task, attempt, done) \
-                 WHERE tasks.job_id = v.id AND tasks.task = v.task AND tasks.attempts = v.attempt \
-                     AND tasks.status = 'running' AND tasks.lease_expires_at >= $5",
+            // The job's progress is the sum of its tasks': moved by each
+            // task's change, read under the task's row lock (a sum over a
+            // job's tasks on every write was quadratic in its shards).
+            let deltas: Vec<(String, i64)> = sqlx::query_as(
+                "WITH v AS ( \
+                     SELECT * FROM UNNEST($1::text[], $2::int8[], $3::int8[], $4::int8[]) \
+                         AS v(id, task, attempt, done) \
+                 ), old AS ( \
+                     SELECT t.job_id, t.task, t.units_done, v.done FROM tasks t \
+                     JOIN v ON t.job_id = v.id AND t.task = v.task AND t.attempts = v.attempt \
+                     WHERE t.status = 'running' AND t.lease_expires_at >= $5 FOR UPDATE OF t \
+                 ), moved AS ( \
+                     UPDATE tasks SET units_done = old.done FROM old \
+                     WHERE tasks.job_id = old.job_id AND tasks.task = old.task \
+                     RETURNING tasks.job_id, old.done - old.units_done AS delta \
+                 ) \
+                 SELECT job_id, SUM(delta)::int8 FROM moved GROUP BY job_id",
             )
             .bind(&ids)
             .bind(&tasks)
             .bind(&attempts)
             .bind(&done)
             .bind(now)
-            .execute(&mut *tx)
+            .fetch_all(&mut *tx)
             .await?;
-            let mut jobs = ids.clone();
-            jobs.sort_unstable();
-            jobs.dedup();
+            let (jobs, moved): (Vec<String>, Vec<i64>) = deltas.into_iter().unzip();
             let rows: Vec<(String, i64, i64, i64)> = sqlx::query_as(
-                "UPDATE jobs SET progress_done = \
-                     (SELECT COALESCE(SUM(units_done), 0) FROM tasks WHERE tasks.job_id = jobs.id)::int8 \
-                 WHERE id = ANY($1) AND status = 'running' \
-                 RETURNING id, attempts, progress_done, progress_total",
+                "UPDATE jobs SET progress_done = progress_done + d.delta \
+                 FROM UNNEST($1::text[], $2::int8[]) AS d(id, delta) \
+                 WHERE jobs.id = d.id AND jobs.status = 'running' \
+                 RETURNING jobs.id, jobs.attempts, jobs.progress_done, jobs.progress_total",
             )
             .bind(&jobs)
+            .bind(&moved)
             .fetch_all(&mut *tx)
             .await?;
             touched = rows
@@ -1104,13 +1114,21 @@ impl PgStore {
         // deadlock_timeout breaks it a second later). A fenced attempt's
         // units go with the rollback below.
         insert_units(&mut tx, &done.units, None).await?;
-        let stage: Option<i64> = sqlx::query_scalar(
-            "UPDATE tasks SET status = 'done', finished_at = $1, lease_expires_at = NULL, \
+        // With the units this completion adds to the job's progress,
+        // read under the task's row lock.
+        let held: Option<(i64, i64)> = sqlx::query_as(
+            "WITH old AS ( \
+                 SELECT units_done FROM tasks \
+                 WHERE job_id = $6 AND task = $7 AND attempts = $8 AND status = 'running' \
+                     AND lease_expires_at >= $1 FOR UPDATE \
+             ) \
+             UPDATE tasks SET status = 'done', finished_at = $1, lease_expires_at = NULL, \
                  units_done = unit_count, units_restored = $2, units_computed = $3, \
                  wall_time_us = $4, worker = $5 \
+             FROM old \
              WHERE job_id = $6 AND task = $7 AND attempts = $8 AND status = 'running' \
                  AND lease_expires_at >= $1 \
-             RETURNING stage",
+             RETURNING stage, unit_count - old.units_done",
         )
         .bind(now)
         .bind(done.units_restored)
@@ -1122,7 +1140,7 @@ impl PgStore {
         .bind(task.attempt)
         .fetch_optional(&mut *tx)
         .await?;
-        let Some(stage) = stage else {
+        let Some((stage, moved)) = held else {
             tx.rollback().await?;
             return Ok(Completion::Fenced);
         };
@@ -1131,50 +1149,47 @@ impl PgStore {
         // NO KEY UPDATE, not UPDATE: the units just written hold a key-share
         // lock on the row (their foreign key), as do the other completions',
         // and two of those upgrading to FOR UPDATE would deadlock.
-        let (shard_workers, state, created_at, shards_total): (
-            Option<String>,
-            Option<String>,
-            i64,
-            i64,
-        ) = sqlx::query_as(
-            "SELECT shard_workers, stage_state, created_at, shards_total FROM jobs \
-                 WHERE id = $1 FOR NO KEY UPDATE",
-        )
-        .bind(task.job_id)
-        .fetch_one(&mut *tx)
-        .await?;
-        let steps_used: i64 = sqlx::query_scalar(
-            "UPDATE jobs SET shards_done = shards_done + 1, shard_workers = $1, progress_done = \
-                 (SELECT COALESCE(SUM(units_done), 0) FROM tasks WHERE job_id = $2)::int8, \
-                 steps_used = steps_used + $3 \
-             WHERE id = $2 RETURNING steps_used",
-        )
-        .bind(count_worker(shard_workers.as_deref(), done.worker))
-        .bind(task.job_id)
-        .bind(done.steps)
-        .fetch_one(&mut *tx)
-        .await?;
+        // The job's row: its shard count, workers and steps, in one
+        // statement that also takes the row's lock (the shard workers'
+        // counts as `count_worker` keeps them, in jsonb, so that no read
+        // comes first).
+        let (state, created_at, shards_total, steps_used): (Option<String>, i64, i64, i64) =
+            sqlx::query_as(
+                "UPDATE jobs SET shards_done = shards_done + 1, steps_used = steps_used + $2, \
+                     shard_workers = (COALESCE(shard_workers, '{}')::jsonb || jsonb_build_object($3::text, \
+                         COALESCE((shard_workers::jsonb ->> $3::text)::int8, 0) + 1))::text, \
+                     progress_done = progress_done + $4 \
+                 WHERE id = $1 RETURNING stage_state, created_at, shards_total, steps_used",
+            )
+            .bind(task.job_id)
+            .bind(done.steps)
+            .bind(done.worker)
+            .bind(moved)
+            .fetch_one(&mut *tx)
+            .await?;
         let outcome = match &done.result {
             Some(result) => StageOutcome::Succeeded(result.clone()),
             None => {
-                let left: i64 = sqlx::query_scalar(
-                    "SELECT count(*) FROM tasks WHERE job_id = $1 AND stage = $2 AND status != 'done'",
+                // A statement after the row lock above, so its snapshot
+                // sees every completion of the job committed before it.
+                // Not the stage's last: its commit need not wait for the
+                // disk, and the job's row lock (which the job's other
+                // completions queue on) goes at once. A crash of the
+                // database may lose it (the shard runs again: no result
+                // depends on it yet); the durable commit of the stage's
+                // last completion, later in the WAL, makes every earlier
+                // one durable with it.
+                let (left, _): (i64, String) = sqlx::query_as(
+                    "SELECT n, set_config('synchronous_commit', CASE WHEN n > 0 THEN 'off' \
+                         ELSE current_setting('synchronous_commit') END, true) \
+                     FROM (SELECT count(*) AS n FROM tasks WHERE job_id = $1 AND stage = $2 \
+                         AND status != 'done') AS c",
                 )
                 .bind(task.job_id)
                 .bind(stage)
                 .fetch_one(&mut *tx)
                 .await?;
                 if left > 0 {
-                    // Not the stage's last: its commit need not wait for
-                    // the disk, and the job's row lock (which the job's
-                    // other completions queue on) goes at once. A crash of
-                    // the database may lose it (the shard runs again: no
-                    // result depends on it yet); the durable commit of the
-                    // stage's last completion, later in the WAL, makes
-                    // every earlier one durable with it.
-                    sqlx::query("SET LOCAL synchronous_commit = off")
-                        .execute(&mut *tx)
-                        .await?;
                     tx.commit().await?;
                     return Ok(Completion::Recorded);
                 }
