@@ -233,14 +233,23 @@ async fn complete_results(
     let computed: Vec<Option<i64>> = results.iter().map(|(_, d)| d.units_computed).collect();
     let walls: Vec<i64> = results.iter().map(|(_, d)| d.wall_time_us).collect();
     let workers: Vec<&str> = results.iter().map(|(_, d)| d.worker).collect();
+    // Rows locked in (job, task) order, then the jobs' in id order, as
+    // every statement that locks several does: no two wait in a cycle.
     let held: Vec<(String, i64)> = sqlx::query_as(
-        "UPDATE tasks SET status = 'done', finished_at = $1, lease_expires_at = NULL, \
+        "WITH v AS ( \
+             SELECT * FROM UNNEST($2::text[], $3::int8[], $4::int8[], $5::int8[], $6::int8[], \
+                 $7::int8[], $8::text[]) AS v(id, task, attempt, restored, computed, wall, worker) \
+         ), held AS ( \
+             SELECT t.job_id, t.task FROM tasks t \
+             JOIN v ON t.job_id = v.id AND t.task = v.task AND t.attempts = v.attempt \
+             WHERE t.status = 'running' AND t.lease_expires_at >= $1 \
+             ORDER BY t.job_id, t.task FOR UPDATE OF t \
+         ) \
+         UPDATE tasks SET status = 'done', finished_at = $1, lease_expires_at = NULL, \
              units_done = unit_count, units_restored = v.restored, units_computed = v.computed, \
              wall_time_us = v.wall, worker = v.worker \
-         FROM UNNEST($2::text[], $3::int8[], $4::int8[], $5::int8[], $6::int8[], $7::int8[], $8::text[]) \
-             AS v(id, task, attempt, restored, computed, wall, worker) \
-         WHERE tasks.job_id = v.id AND tasks.task = v.task AND tasks.attempts = v.attempt \
-             AND tasks.status = 'running' AND tasks.lease_expires_at >= $1 \
+         FROM held JOIN v ON v.id = held.job_id AND v.task = held.task \
+         WHERE tasks.job_id = held.job_id AND tasks.task = held.task \
          RETURNING tasks.job_id, tasks.task",
     )
     .bind(now)
@@ -271,7 +280,8 @@ async fn complete_results(
     // The shard-worker counts as `count_worker` keeps them (a JSON object
     // of names to counts), here in jsonb so that no read comes first.
     sqlx::query(
-        "UPDATE jobs SET status = 'succeeded', finished_at = $1, progress_done = progress_total, \
+        "WITH locked AS (SELECT id FROM jobs WHERE id = ANY($2) ORDER BY id FOR NO KEY UPDATE) \
+         UPDATE jobs SET status = 'succeeded', finished_at = $1, progress_done = progress_total, \
              lease_expires_at = NULL, error = NULL, shards_done = shards_done + 1, \
              steps_used = steps_used + v.steps, \
              shard_workers = (COALESCE(jobs.shard_workers, '{}')::jsonb || jsonb_build_object(v.worker, \
@@ -281,7 +291,7 @@ async fn complete_results(
              CROSS JOIN LATERAL (SELECT SUM(wall_time_us)::int8 AS wall, \
                  SUM(units_restored)::int8 AS restored, SUM(units_computed)::int8 AS computed \
                  FROM tasks WHERE tasks.job_id = v.id) AS s \
-         WHERE jobs.id = v.id",
+         WHERE jobs.id = v.id AND jobs.id IN (SELECT id FROM locked)",
     )
     .bind(now)
     .bind(&ids)
@@ -885,10 +895,15 @@ impl PgStore {
         let numbers: Vec<i64> = tasks.iter().map(|t| t.task).collect();
         let attempts: Vec<i64> = tasks.iter().map(|t| t.attempt).collect();
         let renewed: Vec<(String, i64, i64)> = sqlx::query_as(
-            "UPDATE tasks SET heartbeat_at = $4, lease_expires_at = $5 \
-             FROM UNNEST($1::text[], $2::int8[], $3::int8[]) AS v(id, task, attempt) \
-             WHERE tasks.job_id = v.id AND tasks.task = v.task AND tasks.attempts = v.attempt \
-                 AND tasks.status = 'running' AND tasks.lease_expires_at >= $4 \
+            "WITH held AS ( \
+                 SELECT t.job_id, t.task FROM tasks t \
+                 JOIN UNNEST($1::text[], $2::int8[], $3::int8[]) AS v(id, task, attempt) \
+                     ON t.job_id = v.id AND t.task = v.task AND t.attempts = v.attempt \
+                 WHERE t.status = 'running' AND t.lease_expires_at >= $4 \
+                 ORDER BY t.job_id, t.task FOR UPDATE OF t \
+             ) \
+             UPDATE tasks SET heartbeat_at = $4, lease_expires_at = $5 FROM held \
+             WHERE tasks.job_id = held.job_id AND tasks.task = held.task \
              RETURNING tasks.job_id, tasks.task, tasks.attempts",
         )
         .bind(&ids)
@@ -1021,7 +1036,8 @@ impl PgStore {
                  ), old AS ( \
                      SELECT t.job_id, t.task, t.units_done, v.done FROM tasks t \
                      JOIN v ON t.job_id = v.id AND t.task = v.task AND t.attempts = v.attempt \
-                     WHERE t.status = 'running' AND t.lease_expires_at >= $5 FOR UPDATE OF t \
+                     WHERE t.status = 'running' AND t.lease_expires_at >= $5 \
+                     ORDER BY t.job_id, t.task FOR UPDATE OF t \
                  ), moved AS ( \
                      UPDATE tasks SET units_done = old.done FROM old \
                      WHERE tasks.job_id = old.job_id AND tasks.task = old.task \
@@ -1038,8 +1054,11 @@ impl PgStore {
             .await?;
             let (jobs, moved): (Vec<String>, Vec<i64>) = deltas.into_iter().unzip();
             let rows: Vec<(String, i64, i64, i64)> = sqlx::query_as(
-                "UPDATE jobs SET progress_done = progress_done + d.delta \
-                 FROM UNNEST($1::text[], $2::int8[]) AS d(id, delta) \
+                "WITH locked AS ( \
+                     SELECT id FROM jobs WHERE id = ANY($1) ORDER BY id FOR NO KEY UPDATE \
+                 ) \
+                 UPDATE jobs SET progress_done = progress_done + d.delta \
+                 FROM UNNEST($1::text[], $2::int8[]) AS d(id, delta) JOIN locked ON locked.id = d.id \
                  WHERE jobs.id = d.id AND jobs.status = 'running' \
                  RETURNING jobs.id, jobs.attempts, jobs.progress_done, jobs.progress_total",
             )
