@@ -206,7 +206,7 @@ pub(super) async fn run_task(
         tracing::info!(job = %job_id, kind = %claimed.kind, attempt = claimed.job_attempts, "job started");
         inner.events.started(
             &job_id,
-            &claimed.kind,
+            claimed.kind,
             claimed.job_attempts,
             claimed.progress_total,
         );

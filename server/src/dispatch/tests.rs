@@ -464,7 +464,7 @@ async fn submit_sharded_sweep(store: &Store, id: &str, limits: &Limits) {
     assert_eq!(tasks.len(), 4, "{tasks:?}");
     let job = NewJob {
         id: id.into(),
-        kind: "sweep",
+        kind: JobKind::Sweep,
         spec: spec.into(),
         spec_hash: id.into(),
         idempotency_key: None,

@@ -230,15 +230,14 @@ pub fn parse_json(json: &[u8], limits: &Limits) -> Result<Job, ParseError> {
 
 /// A finished job's result: the JSON the API serves. Contains nothing that
 /// depends on the machine or the clock.
-///
-/// These types are the one definition of a result: the worker writes
-/// them and the server reads stored results back through them (plots, CSV,
-/// portraits), so a field added here is seen by both. Each variant carries
-/// its `kind` and (but for an analysis) its `model`, typed, so what a
-/// result is (a map or a flow, its time unit) follows from the result
-/// itself ([`ModelType::clock`]). Reading one back goes through
-/// [`JobResult::deserialize_as`] with the kind named in the result, not
-/// through an untagged guess.
+// These types are the one definition of a result: the worker writes
+// them and the server reads stored results back through them (plots, CSV,
+// portraits), so a field added here is seen by both. Each variant carries
+// its `kind` and (but for an analysis) its `model`, typed, so what a
+// result is (a map or a flow, its time unit) follows from the result
+// itself ([`ModelType::clock`]). Reading one back goes through
+// [`JobResult::deserialize_as`] with the kind named in the result, not
+// through an untagged guess.
 #[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 #[serde(untagged)]
 #[schemars(rename = "Result")]

@@ -371,7 +371,8 @@ struct ClaimedRow {
     first_unit: i64,
     unit_count: i64,
     attempts: i64,
-    kind: String,
+    #[sqlx(try_from = "String")]
+    kind: JobKind,
     spec: Option<String>,
     job_attempts: i64,
     job_started: bool,
