@@ -369,7 +369,12 @@ async fn pages_are_stable_under_inserts_and_filter(backend: Backend) {
     expected.extend(older.iter().rev().cloned());
     assert_eq!(seen, expected);
 
+    // The queue is not first in, first out (a worker claims ahead and
+    // shards interleave): wait for each job this test counts below.
     server.finish(&sweep, LONG).await;
+    for id in &older {
+        server.finish(id, LONG).await;
+    }
     let sweeps = server.get_json("/v1/jobs?kind=sweep").await;
     assert_eq!(sweeps["jobs"].as_array().expect("jobs").len(), 1);
     assert!(sweeps["next_page_token"].is_null());
