@@ -101,6 +101,26 @@ async fn complete_through_writer(
     .await
 }
 
+/// Fails the job under the attempt's fence (retried as every completion
+/// is) and, when the fence held, tells the event hub.
+async fn fail_job(
+    inner: &Inner,
+    fence: TaskRef<'_>,
+    problem: &str,
+    now: i64,
+) -> Result<(), StoreError> {
+    let held = with_retries("failure", inner.config.lease, || {
+        inner.store.fail_job(fence, problem, now)
+    })
+    .await?;
+    if held {
+        inner
+            .events
+            .finished(fence.job_id, JobStatus::Failed, Some(problem));
+    }
+    Ok(())
+}
+
 /// Whether a completion refused by the fence was this attempt's own,
 /// committed by a try whose answer the connection lost.
 async fn committed_earlier(store: &Store, task: TaskRef<'_>) -> Result<bool, StoreError> {
@@ -333,29 +353,15 @@ pub(super) async fn run_task(
         },
         Outcome::Invalid(e) => {
             let problem = Problem::invalid_spec(&e).to_json();
-            with_retries("failure", patience, || store.fail_job(fence, &problem, now))
-                .await
-                .map(|held| {
-                    if held {
-                        inner
-                            .events
-                            .finished(&job_id, JobStatus::Failed, Some(&problem));
-                    }
-                    tracing::info!(job = %job_id, attempt, error = %e, "job spec invalid");
-                })
+            fail_job(&inner, fence, &problem, now).await.map(|()| {
+                tracing::info!(job = %job_id, attempt, error = %e, "job spec invalid");
+            })
         }
         Outcome::Failed(reason) => {
             let problem = failed_problem(&reason);
-            with_retries("failure", patience, || store.fail_job(fence, &problem, now))
-                .await
-                .map(|held| {
-                    if held {
-                        inner
-                            .events
-                            .finished(&job_id, JobStatus::Failed, Some(&problem));
-                    }
-                    tracing::info!(job = %job_id, shard, attempt, %reason, "job failed");
-                })
+            fail_job(&inner, fence, &problem, now).await.map(|()| {
+                tracing::info!(job = %job_id, shard, attempt, %reason, "job failed");
+            })
         }
         Outcome::Cancelled if interrupted.load(Ordering::SeqCst) => {
             // The units that finished on the way out are saved before the
