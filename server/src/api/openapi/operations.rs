@@ -30,6 +30,60 @@ pub(super) fn operations() -> Vec<(Method, &'static str, Value)> {
     ]
 }
 
+/// The status codes whose answer is a shared problem response of
+/// `components.responses`, and the name it has there.
+const PROBLEM_RESPONSES: [(u16, &str); 13] = [
+    (304, "NotModified"),
+    (400, "BadRequest"),
+    (401, "Unauthorized"),
+    (403, "CrossSite"),
+    (404, "NotFound"),
+    (408, "RequestTimeout"),
+    (409, "Conflict"),
+    (413, "PayloadTooLarge"),
+    (415, "UnsupportedMediaType"),
+    (421, "Misdirected"),
+    (422, "Unprocessable"),
+    (500, "InternalError"),
+    (503, "Unavailable"),
+];
+
+/// An operation's responses: its own (`specific`, an object keyed by
+/// status) and, for each of `shared`, the shared response of that status
+/// unless `specific` already describes it; in the order of the status
+/// codes, whatever order the map keeps.
+fn responses(specific: Value, shared: &[u16]) -> Value {
+    let mut all: Vec<(String, Value)> = match specific {
+        Value::Object(own) => own.into_iter().collect(),
+        _ => Vec::new(),
+    };
+    for code in shared {
+        let status = code.to_string();
+        if all.iter().any(|(s, _)| *s == status) {
+            continue;
+        }
+        // Every status passed here is in the table; a code that is not
+        // would be left out, and the drift test would show it.
+        if let Some((_, name)) = PROBLEM_RESPONSES.iter().find(|(c, _)| c == code) {
+            all.push((
+                status,
+                json!({ "$ref": format!("#/components/responses/{name}") }),
+            ));
+        }
+    }
+    all.sort_by(|(a, _), (b, _)| a.cmp(b));
+    Value::Object(all.into_iter().collect())
+}
+
+/// A JSON body of the named component schema.
+fn json_content(schema: &str) -> Value {
+    json!({
+        "application/json": {
+            "schema": { "$ref": format!("#/components/schemas/{schema}") }
+        }
+    })
+}
+
 /// `POST /v1/jobs`
 fn submit_job() -> Value {
     json!({
@@ -60,120 +114,75 @@ fn submit_job() -> Value {
         ],
         "requestBody": {
             "required": true,
-            "content": {
-                "application/json": {
-                    "schema": {
-                        "$ref": "#/components/schemas/JobSpec"
-                    }
-                }
-            }
+            "content": json_content("JobSpec")
         },
-        "responses": {
-            "200": {
-                "description": "An existing job: an Idempotency-Key replay, or `reuse=true` found a succeeded job with the same spec.",
-                "headers": {
-                    "Location": {
-                        "$ref": "#/components/headers/Location"
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "An existing job: an Idempotency-Key replay, or `reuse=true` found a succeeded job with the same spec.",
+                    "headers": {
+                        "Location": {
+                            "$ref": "#/components/headers/Location"
+                        },
+                        "ETag": {
+                            "$ref": "#/components/headers/ETag"
+                        },
+                        "Retry-After": {
+                            "$ref": "#/components/headers/RetryAfter"
+                        }
                     },
-                    "ETag": {
-                        "$ref": "#/components/headers/ETag"
-                    },
-                    "Retry-After": {
-                        "$ref": "#/components/headers/RetryAfter"
-                    }
+                    "content": json_content("Job")
                 },
-                "content": {
-                    "application/json": {
-                        "schema": {
-                            "$ref": "#/components/schemas/Job"
+                "202": {
+                    "description": "Queued.",
+                    "headers": {
+                        "Location": {
+                            "$ref": "#/components/headers/Location"
+                        },
+                        "ETag": {
+                            "$ref": "#/components/headers/ETag"
+                        },
+                        "Retry-After": {
+                            "$ref": "#/components/headers/RetryAfter"
+                        }
+                    },
+                    "content": json_content("Job"),
+                    "links": {
+                        "GetJob": {
+                            "operationId": "getJob",
+                            "parameters": {
+                                "id": "$response.body#/id"
+                            }
+                        },
+                        "CancelJob": {
+                            "operationId": "cancelJob",
+                            "parameters": {
+                                "id": "$response.body#/id"
+                            }
+                        },
+                        "GetResult": {
+                            "operationId": "getResult",
+                            "parameters": {
+                                "id": "$response.body#/id"
+                            }
+                        },
+                        "GetPortrait": {
+                            "operationId": "getPortrait",
+                            "parameters": {
+                                "id": "$response.body#/id"
+                            }
+                        },
+                        "DeleteJob": {
+                            "operationId": "deleteJob",
+                            "parameters": {
+                                "id": "$response.body#/id"
+                            }
                         }
                     }
                 }
-            },
-            "202": {
-                "description": "Queued.",
-                "headers": {
-                    "Location": {
-                        "$ref": "#/components/headers/Location"
-                    },
-                    "ETag": {
-                        "$ref": "#/components/headers/ETag"
-                    },
-                    "Retry-After": {
-                        "$ref": "#/components/headers/RetryAfter"
-                    }
-                },
-                "content": {
-                    "application/json": {
-                        "schema": {
-                            "$ref": "#/components/schemas/Job"
-                        }
-                    }
-                },
-                "links": {
-                    "GetJob": {
-                        "operationId": "getJob",
-                        "parameters": {
-                            "id": "$response.body#/id"
-                        }
-                    },
-                    "CancelJob": {
-                        "operationId": "cancelJob",
-                        "parameters": {
-                            "id": "$response.body#/id"
-                        }
-                    },
-                    "GetResult": {
-                        "operationId": "getResult",
-                        "parameters": {
-                            "id": "$response.body#/id"
-                        }
-                    },
-                    "GetPortrait": {
-                        "operationId": "getPortrait",
-                        "parameters": {
-                            "id": "$response.body#/id"
-                        }
-                    },
-                    "DeleteJob": {
-                        "operationId": "deleteJob",
-                        "parameters": {
-                            "id": "$response.body#/id"
-                        }
-                    }
-                }
-            },
-            "400": {
-                "$ref": "#/components/responses/BadRequest"
-            },
-            "401": {
-                "$ref": "#/components/responses/Unauthorized"
-            },
-            "403": {
-                "$ref": "#/components/responses/CrossSite"
-            },
-            "408": {
-                "$ref": "#/components/responses/RequestTimeout"
-            },
-            "413": {
-                "$ref": "#/components/responses/PayloadTooLarge"
-            },
-            "415": {
-                "$ref": "#/components/responses/UnsupportedMediaType"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "422": {
-                "$ref": "#/components/responses/Unprocessable"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[400, 401, 403, 408, 413, 415, 421, 422, 500, 503],
+        )
     })
 }
 
@@ -227,33 +236,15 @@ fn list_jobs() -> Value {
                 "description": "The `next_page_token` of the previous page; stable under inserts."
             }
         ],
-        "responses": {
-            "200": {
-                "description": "A page of jobs.",
-                "content": {
-                    "application/json": {
-                        "schema": {
-                            "$ref": "#/components/schemas/JobList"
-                        }
-                    }
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "A page of jobs.",
+                    "content": json_content("JobList")
                 }
-            },
-            "400": {
-                "$ref": "#/components/responses/BadRequest"
-            },
-            "401": {
-                "$ref": "#/components/responses/Unauthorized"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[400, 401, 421, 500, 503],
+        )
     })
 }
 
@@ -268,47 +259,23 @@ fn get_job() -> Value {
                 "$ref": "#/components/parameters/IfNoneMatch"
             }
         ],
-        "responses": {
-            "200": {
-                "description": "The job.",
-                "headers": {
-                    "ETag": {
-                        "$ref": "#/components/headers/ETag"
-                    },
-                    "Retry-After": {
-                        "$ref": "#/components/headers/RetryAfter"
-                    }
-                },
-                "content": {
-                    "application/json": {
-                        "schema": {
-                            "$ref": "#/components/schemas/Job"
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "The job.",
+                    "headers": {
+                        "ETag": {
+                            "$ref": "#/components/headers/ETag"
+                        },
+                        "Retry-After": {
+                            "$ref": "#/components/headers/RetryAfter"
                         }
-                    }
+                    },
+                    "content": json_content("Job")
                 }
-            },
-            "304": {
-                "$ref": "#/components/responses/NotModified"
-            },
-            "400": {
-                "$ref": "#/components/responses/BadRequest"
-            },
-            "401": {
-                "$ref": "#/components/responses/Unauthorized"
-            },
-            "404": {
-                "$ref": "#/components/responses/NotFound"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[304, 400, 401, 404, 421, 500, 503],
+        )
     })
 }
 
@@ -318,32 +285,14 @@ fn delete_job() -> Value {
         "operationId": "deleteJob",
         "summary": "Delete a finished job and its result",
         "tags": ["jobs"],
-        "responses": {
-            "204": {
-                "description": "Deleted."
-            },
-            "400": {
-                "$ref": "#/components/responses/BadRequest"
-            },
-            "401": {
-                "$ref": "#/components/responses/Unauthorized"
-            },
-            "404": {
-                "$ref": "#/components/responses/NotFound"
-            },
-            "409": {
-                "$ref": "#/components/responses/Conflict"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+        "responses": responses(
+            json!({
+                "204": {
+                    "description": "Deleted."
+                }
+            }),
+            &[400, 401, 404, 409, 421, 500, 503],
+        )
     })
 }
 
@@ -353,50 +302,23 @@ fn cancel_job() -> Value {
         "operationId": "cancelJob",
         "summary": "Cancel a queued or running job",
         "tags": ["jobs"],
-        "responses": {
-            "200": {
-                "description": "Cancelled (or already cancelled); a running job's computation is stopped.",
-                "headers": {
-                    "ETag": {
-                        "$ref": "#/components/headers/ETag"
-                    },
-                    "Retry-After": {
-                        "$ref": "#/components/headers/RetryAfter"
-                    }
-                },
-                "content": {
-                    "application/json": {
-                        "schema": {
-                            "$ref": "#/components/schemas/Job"
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "Cancelled (or already cancelled); a running job's computation is stopped.",
+                    "headers": {
+                        "ETag": {
+                            "$ref": "#/components/headers/ETag"
+                        },
+                        "Retry-After": {
+                            "$ref": "#/components/headers/RetryAfter"
                         }
-                    }
+                    },
+                    "content": json_content("Job")
                 }
-            },
-            "400": {
-                "$ref": "#/components/responses/BadRequest"
-            },
-            "401": {
-                "$ref": "#/components/responses/Unauthorized"
-            },
-            "403": {
-                "$ref": "#/components/responses/CrossSite"
-            },
-            "404": {
-                "$ref": "#/components/responses/NotFound"
-            },
-            "409": {
-                "$ref": "#/components/responses/Conflict"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[400, 401, 403, 404, 409, 421, 500, 503],
+        )
     })
 }
 
@@ -429,62 +351,41 @@ fn get_result() -> Value {
                 "description": "CSV only: the table to write. Default: `series` for a simulation, `grid` for a sweep, `history` for an optimisation, `portrait` for an analysis of a series. `convergence`: a simulation's running Lyapunov estimates. A sweep's grid has the indicators as columns (`lambda_1 (unit)`..., `K`, `permutation_entropy`)."
             }
         ],
-        "responses": {
-            "200": {
-                "description": "The result, byte for byte what `chaoslab run` prints (gzip-encoded when large and accepted), or one table of it as CSV (with `Content-Disposition: attachment`).",
-                "headers": {
-                    "ETag": {
-                        "$ref": "#/components/headers/ETag"
-                    }
-                },
-                "content": {
-                    "application/json": {
-                        "schema": {
-                            "$ref": "#/components/schemas/Result"
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "The result, byte for byte what `chaoslab run` prints (gzip-encoded when large and accepted), or one table of it as CSV (with `Content-Disposition: attachment`).",
+                    "headers": {
+                        "ETag": {
+                            "$ref": "#/components/headers/ETag"
                         }
                     },
-                    "text/csv": {
-                        "schema": {
-                            "type": "string"
+                    "content": {
+                        "application/json": {
+                            "schema": {
+                                "$ref": "#/components/schemas/Result"
+                            }
+                        },
+                        "text/csv": {
+                            "schema": {
+                                "type": "string"
+                            }
+                        }
+                    }
+                },
+                "422": {
+                    "description": "The result has no such table (`table-not-available`; the detail lists those it has).",
+                    "content": {
+                        "application/problem+json": {
+                            "schema": {
+                                "$ref": "#/components/schemas/Problem"
+                            }
                         }
                     }
                 }
-            },
-            "304": {
-                "$ref": "#/components/responses/NotModified"
-            },
-            "400": {
-                "$ref": "#/components/responses/BadRequest"
-            },
-            "401": {
-                "$ref": "#/components/responses/Unauthorized"
-            },
-            "404": {
-                "$ref": "#/components/responses/NotFound"
-            },
-            "409": {
-                "$ref": "#/components/responses/Conflict"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "422": {
-                "description": "The result has no such table (`table-not-available`; the detail lists those it has).",
-                "content": {
-                    "application/problem+json": {
-                        "schema": {
-                            "$ref": "#/components/schemas/Problem"
-                        }
-                    }
-                }
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        },
+            }),
+            &[304, 400, 401, 404, 409, 421, 500, 503],
+        ),
         "description": "JSON unless `format=csv` or `Accept: text/csv` asks for CSV (the query wins). CSV columns are named with their units (`x4_dot (m/s)`); numbers read back as the same doubles; a missing value is an empty field."
     })
 }
@@ -515,39 +416,15 @@ fn get_portrait() -> Value {
                 "description": "Sweeps only: the grid point (row-major index) whose portrait to recompute."
             }
         ],
-        "responses": {
-            "200": {
-                "description": "The portrait (simulate: `portrait`; optimize: the best point's; analyze of a series: the scored (x, v) portrait; sweep: one point's).",
-                "content": {
-                    "application/json": {
-                        "schema": {
-                            "$ref": "#/components/schemas/Portrait"
-                        }
-                    }
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "The portrait (simulate: `portrait`; optimize: the best point's; analyze of a series: the scored (x, v) portrait; sweep: one point's).",
+                    "content": json_content("Portrait")
                 }
-            },
-            "400": {
-                "$ref": "#/components/responses/BadRequest"
-            },
-            "401": {
-                "$ref": "#/components/responses/Unauthorized"
-            },
-            "404": {
-                "$ref": "#/components/responses/NotFound"
-            },
-            "409": {
-                "$ref": "#/components/responses/Conflict"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[400, 401, 404, 409, 421, 500, 503],
+        )
     })
 }
 
@@ -637,63 +514,42 @@ fn get_plot() -> Value {
                 "description": "Time series: comma-separated observables to draw, in order (default: all but the time)."
             }
         ],
-        "responses": {
-            "200": {
-                "description": "The figure.",
-                "headers": {
-                    "ETag": {
-                        "$ref": "#/components/headers/ETag"
-                    }
-                },
-                "content": {
-                    "image/svg+xml": {
-                        "schema": {
-                            "type": "string"
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "The figure.",
+                    "headers": {
+                        "ETag": {
+                            "$ref": "#/components/headers/ETag"
                         }
                     },
-                    "image/png": {
-                        "schema": {
-                            "type": "string",
-                            "format": "binary"
+                    "content": {
+                        "image/svg+xml": {
+                            "schema": {
+                                "type": "string"
+                            }
+                        },
+                        "image/png": {
+                            "schema": {
+                                "type": "string",
+                                "format": "binary"
+                            }
+                        }
+                    }
+                },
+                "422": {
+                    "description": "The result cannot be drawn as asked (`plot-not-available`: a figure it lacks, an option that does not apply, a point out of range); the detail says what it has.",
+                    "content": {
+                        "application/problem+json": {
+                            "schema": {
+                                "$ref": "#/components/schemas/Problem"
+                            }
                         }
                     }
                 }
-            },
-            "304": {
-                "$ref": "#/components/responses/NotModified"
-            },
-            "400": {
-                "$ref": "#/components/responses/BadRequest"
-            },
-            "401": {
-                "$ref": "#/components/responses/Unauthorized"
-            },
-            "404": {
-                "$ref": "#/components/responses/NotFound"
-            },
-            "409": {
-                "$ref": "#/components/responses/Conflict"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "422": {
-                "description": "The result cannot be drawn as asked (`plot-not-available`: a figure it lacks, an option that does not apply, a point out of range); the detail says what it has.",
-                "content": {
-                    "application/problem+json": {
-                        "schema": {
-                            "$ref": "#/components/schemas/Problem"
-                        }
-                    }
-                }
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[304, 400, 401, 404, 409, 421, 500, 503],
+        )
     })
 }
 
@@ -709,39 +565,24 @@ fn get_job_events() -> Value {
                 "$ref": "#/components/parameters/LastEventId"
             }
         ],
-        "responses": {
-            "200": {
-                "description": "The event stream.",
-                "content": {
-                    "text/event-stream": {
-                        "schema": {
-                            "type": "string"
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "The event stream.",
+                    "content": {
+                        "text/event-stream": {
+                            "schema": {
+                                "type": "string"
+                            }
                         }
                     }
+                },
+                "204": {
+                    "description": "Resumed after the job's final event: there is nothing more (an EventSource stops reconnecting)."
                 }
-            },
-            "204": {
-                "description": "Resumed after the job's final event: there is nothing more (an EventSource stops reconnecting)."
-            },
-            "400": {
-                "$ref": "#/components/responses/BadRequest"
-            },
-            "401": {
-                "$ref": "#/components/responses/Unauthorized"
-            },
-            "404": {
-                "$ref": "#/components/responses/NotFound"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[400, 401, 404, 421, 500, 503],
+        )
     })
 }
 
@@ -757,33 +598,21 @@ fn get_events() -> Value {
                 "$ref": "#/components/parameters/LastEventId"
             }
         ],
-        "responses": {
-            "200": {
-                "description": "The event stream.",
-                "content": {
-                    "text/event-stream": {
-                        "schema": {
-                            "type": "string"
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "The event stream.",
+                    "content": {
+                        "text/event-stream": {
+                            "schema": {
+                                "type": "string"
+                            }
                         }
                     }
                 }
-            },
-            "400": {
-                "$ref": "#/components/responses/BadRequest"
-            },
-            "401": {
-                "$ref": "#/components/responses/Unauthorized"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[400, 401, 421, 500, 503],
+        )
     })
 }
 
@@ -793,33 +622,15 @@ fn list_models() -> Value {
         "operationId": "listModels",
         "summary": "The models, their parameters, units and defaults",
         "tags": ["models"],
-        "responses": {
-            "200": {
-                "description": "The models.",
-                "content": {
-                    "application/json": {
-                        "schema": {
-                            "$ref": "#/components/schemas/Models"
-                        }
-                    }
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "The models.",
+                    "content": json_content("Models")
                 }
-            },
-            "400": {
-                "$ref": "#/components/responses/BadRequest"
-            },
-            "401": {
-                "$ref": "#/components/responses/Unauthorized"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[400, 401, 421, 500, 503],
+        )
     })
 }
 
@@ -830,27 +641,15 @@ fn list_workers() -> Value {
         "summary": "The live processes that compute, and the shards each runs",
         "description": "Every `chaoslab worker` and every `chaoslab serve` with embedded workers that shares this database, renewed by its heartbeat. API-only nodes (`--workers 0`) are not listed.",
         "tags": ["operations"],
-        "responses": {
-            "200": {
-                "description": "The fleet.",
-                "content": {
-                    "application/json": {
-                        "schema": {
-                            "$ref": "#/components/schemas/Workers"
-                        }
-                    }
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "The fleet.",
+                    "content": json_content("Workers")
                 }
-            },
-            "401": {
-                "$ref": "#/components/responses/Unauthorized"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[401, 500, 503],
+        )
     })
 }
 
@@ -861,27 +660,15 @@ fn health() -> Value {
         "summary": "Liveness: the process and its database answer",
         "tags": ["operations"],
         "security": [],
-        "responses": {
-            "200": {
-                "description": "Healthy.",
-                "content": {
-                    "application/json": {
-                        "schema": {
-                            "$ref": "#/components/schemas/Health"
-                        }
-                    }
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "Healthy.",
+                    "content": json_content("Health")
                 }
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[421, 500, 503],
+        )
     })
 }
 
@@ -891,33 +678,21 @@ fn openapi() -> Value {
         "operationId": "openapi",
         "summary": "This document",
         "tags": ["operations"],
-        "responses": {
-            "200": {
-                "description": "The OpenAPI 3.1 document.",
-                "content": {
-                    "application/json": {
-                        "schema": {
-                            "type": "object"
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "The OpenAPI 3.1 document.",
+                    "content": {
+                        "application/json": {
+                            "schema": {
+                                "type": "object"
+                            }
                         }
                     }
                 }
-            },
-            "400": {
-                "$ref": "#/components/responses/BadRequest"
-            },
-            "401": {
-                "$ref": "#/components/responses/Unauthorized"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[400, 401, 421, 500, 503],
+        )
     })
 }
 
@@ -933,35 +708,26 @@ fn dashboard() -> Value {
                 "$ref": "#/components/parameters/IfNoneMatch"
             }
         ],
-        "responses": {
-            "200": {
-                "description": "The dashboard page: job list with live progress, job pages with figures and diagnostics, and a form that submits jobs. Served with a strict content security policy; it asks for a token when the API needs one.",
-                "headers": {
-                    "ETag": {
-                        "$ref": "#/components/headers/ETag"
-                    }
-                },
-                "content": {
-                    "text/html": {
-                        "schema": {
-                            "type": "string"
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "The dashboard page: job list with live progress, job pages with figures and diagnostics, and a form that submits jobs. Served with a strict content security policy; it asks for a token when the API needs one.",
+                    "headers": {
+                        "ETag": {
+                            "$ref": "#/components/headers/ETag"
+                        }
+                    },
+                    "content": {
+                        "text/html": {
+                            "schema": {
+                                "type": "string"
+                            }
                         }
                     }
                 }
-            },
-            "304": {
-                "$ref": "#/components/responses/NotModified"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[304, 421, 500, 503],
+        )
     })
 }
 
@@ -977,35 +743,26 @@ fn dashboard_script() -> Value {
                 "$ref": "#/components/parameters/IfNoneMatch"
             }
         ],
-        "responses": {
-            "200": {
-                "description": "The page's script.",
-                "headers": {
-                    "ETag": {
-                        "$ref": "#/components/headers/ETag"
-                    }
-                },
-                "content": {
-                    "text/javascript": {
-                        "schema": {
-                            "type": "string"
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "The page's script.",
+                    "headers": {
+                        "ETag": {
+                            "$ref": "#/components/headers/ETag"
+                        }
+                    },
+                    "content": {
+                        "text/javascript": {
+                            "schema": {
+                                "type": "string"
+                            }
                         }
                     }
                 }
-            },
-            "304": {
-                "$ref": "#/components/responses/NotModified"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[304, 421, 500, 503],
+        )
     })
 }
 
@@ -1021,34 +778,25 @@ fn dashboard_style() -> Value {
                 "$ref": "#/components/parameters/IfNoneMatch"
             }
         ],
-        "responses": {
-            "200": {
-                "description": "The page's stylesheet.",
-                "headers": {
-                    "ETag": {
-                        "$ref": "#/components/headers/ETag"
-                    }
-                },
-                "content": {
-                    "text/css": {
-                        "schema": {
-                            "type": "string"
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "The page's stylesheet.",
+                    "headers": {
+                        "ETag": {
+                            "$ref": "#/components/headers/ETag"
+                        }
+                    },
+                    "content": {
+                        "text/css": {
+                            "schema": {
+                                "type": "string"
+                            }
                         }
                     }
                 }
-            },
-            "304": {
-                "$ref": "#/components/responses/NotModified"
-            },
-            "421": {
-                "$ref": "#/components/responses/Misdirected"
-            },
-            "500": {
-                "$ref": "#/components/responses/InternalError"
-            },
-            "503": {
-                "$ref": "#/components/responses/Unavailable"
-            }
-        }
+            }),
+            &[304, 421, 500, 503],
+        )
     })
 }
