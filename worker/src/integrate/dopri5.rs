@@ -11,6 +11,8 @@
 //! projection moves the state.
 
 use super::{IntegrateError, OdeSystem, Solver, combine};
+use crate::lanes::Real;
+use crate::model::ModelError;
 
 /// Settings of the adaptive integrator.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -148,116 +150,240 @@ fn error_norm<const N: usize>(
     (sum / controlled.max(1) as f64).sqrt()
 }
 
+/// Where a step stands between its attempts: the trial step size and
+/// whether the last attempt was rejected (which caps the next step's
+/// growth). The scalar step keeps it on the stack; a lane keeps it across
+/// lane steps, so that a lane that rejects retries while the others move
+/// on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct Attempt {
+    pub h: f64,
+    pub rejected_last: bool,
+}
+
+impl Attempt {
+    /// The first attempt of a step: the controller's proposal.
+    pub(super) fn start<const N: usize>(solver: &Solver<N>, o: &Dopri5Options) -> Self {
+        Attempt {
+            h: solver.h_next.min(o.max_step),
+            rejected_last: false,
+        }
+    }
+}
+
+/// What an attempt's stages lead to.
+#[derive(Debug, Clone, Copy)]
+pub(super) enum Verdict<const N: usize> {
+    /// The step is accepted: its end point, the derivative there (the
+    /// seventh stage) and the dense output's coefficients, to be handed to
+    /// `accept` (the solver's step size and controller memory are already
+    /// updated).
+    Accept {
+        t_new: f64,
+        y_new: [f64; N],
+        k7: [f64; N],
+        dense: [[f64; N]; 5],
+    },
+    /// Rejected: the attempt's step size is reduced for the next try.
+    Retry,
+}
+
+/// Fails when the step cannot be attempted: too many steps, or a step
+/// size below the minimum (or too small to move t).
+pub(super) fn guard<const N: usize>(
+    solver: &Solver<N>,
+    attempt: &Attempt,
+    o: &Dopri5Options,
+) -> Result<(), IntegrateError> {
+    let (t, h) = (solver.t, attempt.h);
+    if solver.stats.steps + solver.stats.rejected_steps >= o.max_steps {
+        return Err(IntegrateError::TooManySteps {
+            t,
+            steps: solver.stats.steps + solver.stats.rejected_steps,
+        });
+    }
+    if h < o.min_step || t + h == t {
+        return Err(IntegrateError::StepSizeUnderflow {
+            t,
+            step: h,
+            min_step: o.min_step,
+        });
+    }
+    Ok(())
+}
+
+/// The six new stages of one attempt from (t, y) with first stage k1 and
+/// step h, for one trajectory or for lanes of them: k2 .. k7 into `k`, and
+/// the fifth-order end point. k7 is the derivative there.
+#[inline(always)]
+pub(super) fn stages<L: Real, const N: usize, E>(
+    mut rhs: impl FnMut(L, &[L; N], &mut [L; N]) -> Result<(), E>,
+    t: L,
+    y: &[L; N],
+    k1: &[L; N],
+    h: L,
+    k: &mut [[L; N]; 6],
+) -> Result<[L; N], E> {
+    let c = L::splat;
+    let [k2, k3, k4, k5, k6, k7] = k;
+    rhs(t + c(C2) * h, &combine(y, h, [A21], [k1]), k2)?;
+    rhs(t + c(C3) * h, &combine(y, h, [A31, A32], [k1, &*k2]), k3)?;
+    rhs(
+        t + c(C4) * h,
+        &combine(y, h, [A41, A42, A43], [k1, &*k2, &*k3]),
+        k4,
+    )?;
+    rhs(
+        t + c(C5) * h,
+        &combine(y, h, [A51, A52, A53, A54], [k1, &*k2, &*k3, &*k4]),
+        k5,
+    )?;
+    rhs(
+        t + h,
+        &combine(
+            y,
+            h,
+            [A61, A62, A63, A64, A65],
+            [k1, &*k2, &*k3, &*k4, &*k5],
+        ),
+        k6,
+    )?;
+    let y_new = combine(
+        y,
+        h,
+        [A71, A73, A74, A75, A76],
+        [k1, &*k3, &*k4, &*k5, &*k6],
+    );
+    rhs(t + h, &y_new, k7)?;
+    Ok(y_new)
+}
+
+/// Judges an attempt from its stages (`stages` is the end point, or the
+/// evaluation that failed): the error estimate, accept or reject, the
+/// step-size control. Counts the attempt's six evaluations and, on a
+/// rejection, the rejected step.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the attempt's inputs are all distinct"
+)]
+pub(super) fn judge<const N: usize>(
+    solver: &mut Solver<N>,
+    attempt: &mut Attempt,
+    (controlled, checked): (usize, usize),
+    o: &Dopri5Options,
+    y: &[f64; N],
+    k1: &[f64; N],
+    stages: Result<[f64; N], ModelError>,
+    k: &[[f64; N]; 6],
+) -> Result<Verdict<N>, IntegrateError> {
+    let (t, h) = (solver.t, attempt.h);
+    let [_, k3, k4, k5, k6, k7] = k;
+    solver.stats.rhs_evaluations += 6;
+    // A stage that fails or overflows on a trial step is a reason to
+    // try a smaller step, not yet a divergence: only a failure at the
+    // minimum step ends the integration.
+    let y_new = match stages {
+        Ok(y_new)
+            if y_new[..checked]
+                .iter()
+                .chain(&k7[..checked])
+                .all(|v| v.is_finite()) =>
+        {
+            y_new
+        }
+        Ok(_) | Err(_) if h * FAC_MIN >= o.min_step => {
+            solver.stats.rejected_steps += 1;
+            attempt.h *= FAC_MIN;
+            attempt.rejected_last = true;
+            return Ok(Verdict::Retry);
+        }
+        Ok(y_new) => y_new,
+        Err(source) => return Err(IntegrateError::Model { t, source }),
+    };
+    let mut err = [0.0; N];
+    for i in 0..controlled {
+        err[i] = h * (E1 * k1[i] + E3 * k3[i] + E4 * k4[i] + E5 * k5[i] + E6 * k6[i] + E7 * k7[i]);
+    }
+    let e = error_norm(controlled, y, &y_new, &err, o);
+    let fac11 = e.powf(EXPO1);
+    if e <= 1.0 {
+        // PI control: the previous error damps the growth.
+        let mut fac = fac11 / solver.err_prev.powf(BETA);
+        fac = (fac / SAFETY).clamp(1.0 / FAC_MAX, 1.0 / FAC_MIN);
+        let mut h_new = (h / fac).min(o.max_step);
+        if attempt.rejected_last {
+            h_new = h_new.min(h);
+        }
+        solver.err_prev = e.max(1e-4);
+        let mut dense = [[0.0; N]; 5];
+        for i in 0..N {
+            let dy = y_new[i] - y[i];
+            let bspl = h * k1[i] - dy;
+            dense[0][i] = y[i];
+            dense[1][i] = dy;
+            dense[2][i] = bspl;
+            dense[3][i] = dy - h * k7[i] - bspl;
+            dense[4][i] =
+                h * (D1 * k1[i] + D3 * k3[i] + D4 * k4[i] + D5 * k5[i] + D6 * k6[i] + D7 * k7[i]);
+        }
+        solver.h_next = h_new;
+        return Ok(Verdict::Accept {
+            t_new: t + h,
+            y_new,
+            k7: *k7,
+            dense,
+        });
+    }
+    solver.stats.rejected_steps += 1;
+    attempt.h /= (fac11 / SAFETY).min(1.0 / FAC_MIN);
+    attempt.rejected_last = true;
+    Ok(Verdict::Retry)
+}
+
+/// Which leading components steer the step size and which are checked for
+/// divergence.
+pub(super) fn components<const N: usize, S: OdeSystem<N>>(system: &S) -> (usize, usize) {
+    (
+        system.error_controlled().min(N),
+        system.divergence_checked().min(N),
+    )
+}
+
+/// One attempt on the scalar path, accepted (`true`, the solver has
+/// moved) or rejected (`false`, `attempt` holds the smaller step).
+pub(super) fn attempt<const N: usize, S: OdeSystem<N>>(
+    solver: &mut Solver<N>,
+    system: &S,
+    o: &Dopri5Options,
+    attempt: &mut Attempt,
+) -> Result<bool, IntegrateError> {
+    guard(solver, attempt, o)?;
+    let (t, y, k1) = (solver.t, *solver.y(), *solver.derivative());
+    let mut k = [[0.0; N]; 6];
+    let stages = stages(|t, y, f| system.rhs(t, y, f), t, &y, &k1, attempt.h, &mut k);
+    match judge(solver, attempt, components(system), o, &y, &k1, stages, &k)? {
+        Verdict::Accept {
+            t_new,
+            y_new,
+            k7,
+            dense,
+        } => {
+            solver.accept(system, t_new, y_new, Some(k7), Some(&dense))?;
+            Ok(true)
+        }
+        Verdict::Retry => Ok(false),
+    }
+}
+
+/// One accepted step: attempts until one is accepted or the step fails.
 pub(super) fn step<const N: usize, S: OdeSystem<N>>(
     solver: &mut Solver<N>,
     system: &S,
     o: &Dopri5Options,
 ) -> Result<(), IntegrateError> {
-    let t = solver.t;
-    let y = *solver.y();
-    let k1 = *solver.derivative();
-    let controlled = system.error_controlled().min(N);
-    let checked = system.divergence_checked().min(N);
-    let mut h = solver.h_next.min(o.max_step);
-    let mut rejected_last = false;
-    loop {
-        if solver.stats.steps + solver.stats.rejected_steps >= o.max_steps {
-            return Err(IntegrateError::TooManySteps {
-                t,
-                steps: solver.stats.steps + solver.stats.rejected_steps,
-            });
-        }
-        if h < o.min_step || t + h == t {
-            return Err(IntegrateError::StepSizeUnderflow {
-                t,
-                step: h,
-                min_step: o.min_step,
-            });
-        }
-        let mut k2 = [0.0; N];
-        let mut k3 = [0.0; N];
-        let mut k4 = [0.0; N];
-        let mut k5 = [0.0; N];
-        let mut k6 = [0.0; N];
-        let mut k7 = [0.0; N];
-        let stages = (|| {
-            system.rhs(t + C2 * h, &combine(&y, h, [A21], [&k1]), &mut k2)?;
-            system.rhs(t + C3 * h, &combine(&y, h, [A31, A32], [&k1, &k2]), &mut k3)?;
-            system.rhs(
-                t + C4 * h,
-                &combine(&y, h, [A41, A42, A43], [&k1, &k2, &k3]),
-                &mut k4,
-            )?;
-            system.rhs(
-                t + C5 * h,
-                &combine(&y, h, [A51, A52, A53, A54], [&k1, &k2, &k3, &k4]),
-                &mut k5,
-            )?;
-            system.rhs(
-                t + h,
-                &combine(&y, h, [A61, A62, A63, A64, A65], [&k1, &k2, &k3, &k4, &k5]),
-                &mut k6,
-            )?;
-            let y_new = combine(&y, h, [A71, A73, A74, A75, A76], [&k1, &k3, &k4, &k5, &k6]);
-            system.rhs(t + h, &y_new, &mut k7)?;
-            Ok(y_new)
-        })();
-        solver.stats.rhs_evaluations += 6;
-        // A stage that fails or overflows on a trial step is a reason to
-        // try a smaller step, not yet a divergence: only a failure at the
-        // minimum step ends the integration.
-        let y_new = match stages {
-            Ok(y_new)
-                if y_new[..checked]
-                    .iter()
-                    .chain(&k7[..checked])
-                    .all(|v| v.is_finite()) =>
-            {
-                y_new
-            }
-            Ok(_) | Err(_) if h * FAC_MIN >= o.min_step => {
-                solver.stats.rejected_steps += 1;
-                h *= FAC_MIN;
-                rejected_last = true;
-                continue;
-            }
-            Ok(y_new) => y_new,
-            Err(source) => return Err(IntegrateError::Model { t, source }),
-        };
-        let mut err = [0.0; N];
-        for i in 0..controlled {
-            err[i] =
-                h * (E1 * k1[i] + E3 * k3[i] + E4 * k4[i] + E5 * k5[i] + E6 * k6[i] + E7 * k7[i]);
-        }
-        let e = error_norm(controlled, &y, &y_new, &err, o);
-        let fac11 = e.powf(EXPO1);
-        if e <= 1.0 {
-            // PI control: the previous error damps the growth.
-            let mut fac = fac11 / solver.err_prev.powf(BETA);
-            fac = (fac / SAFETY).clamp(1.0 / FAC_MAX, 1.0 / FAC_MIN);
-            let mut h_new = (h / fac).min(o.max_step);
-            if rejected_last {
-                h_new = h_new.min(h);
-            }
-            solver.err_prev = e.max(1e-4);
-            let mut dense = [[0.0; N]; 5];
-            for i in 0..N {
-                let dy = y_new[i] - y[i];
-                let bspl = h * k1[i] - dy;
-                dense[0][i] = y[i];
-                dense[1][i] = dy;
-                dense[2][i] = bspl;
-                dense[3][i] = dy - h * k7[i] - bspl;
-                dense[4][i] = h
-                    * (D1 * k1[i] + D3 * k3[i] + D4 * k4[i] + D5 * k5[i] + D6 * k6[i] + D7 * k7[i]);
-            }
-            solver.h_next = h_new;
-            return solver.accept(system, t + h, y_new, Some(k7), Some(&dense));
-        }
-        solver.stats.rejected_steps += 1;
-        h /= (fac11 / SAFETY).min(1.0 / FAC_MIN);
-        rejected_last = true;
-    }
+    let mut state = Attempt::start(solver, o);
+    while !attempt(solver, system, o, &mut state)? {}
+    Ok(())
 }
 
 /// Hairer's initial-step heuristic: a step for which an explicit Euler step

@@ -28,16 +28,33 @@ pub trait LaneSystem<const N: usize, const W: usize> {
 
     /// Lane `lane`'s system, if the lane is occupied.
     fn member(&self, lane: usize) -> Option<&Self::Scalar>;
+
+    /// Projects the lanes whose bit is set in `lanes` as each lane's
+    /// [`OdeSystem::project`] would, bit for bit, and answers (done,
+    /// changed): the lanes projected here and, of those, the ones whose
+    /// state the projection changed. A lane left out of `done` is projected
+    /// by its scalar system (which also names its error). The default
+    /// leaves every lane to its scalar system.
+    fn project_lanes(&self, _t: Lanes<W>, _y: &mut [Lanes<W>; N], _lanes: u32) -> (u32, u32) {
+        (0, 0)
+    }
 }
 
 /// Lane `lane` of every component.
 #[inline(always)]
-fn lane_of<const N: usize, const W: usize>(values: &[Lanes<W>; N], lane: usize) -> [f64; N] {
+pub(super) fn lane_of<const N: usize, const W: usize>(
+    values: &[Lanes<W>; N],
+    lane: usize,
+) -> [f64; N] {
     std::array::from_fn(|i| values[i].0[lane])
 }
 
 #[inline(always)]
-fn set_lane<const N: usize, const W: usize>(values: &mut [Lanes<W>; N], lane: usize, v: &[f64; N]) {
+pub(super) fn set_lane<const N: usize, const W: usize>(
+    values: &mut [Lanes<W>; N],
+    lane: usize,
+    v: &[f64; N],
+) {
     for (component, x) in values.iter_mut().zip(v) {
         component.0[lane] = *x;
     }

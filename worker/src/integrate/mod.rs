@@ -25,6 +25,7 @@
 
 mod dopri5;
 pub mod lanes;
+pub mod lanes_dopri;
 mod rk4;
 pub mod variational;
 

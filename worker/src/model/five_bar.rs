@@ -38,7 +38,7 @@ use super::{ModelError, finite, non_negative, positive};
 use crate::integrate::lanes::LaneSystem;
 use crate::integrate::variational::{set_vector, vector};
 use crate::integrate::{OdeSystem, TangentSystem};
-use crate::lanes::Lanes;
+use crate::lanes::{Lanes, Real};
 use kernel::{Consts, Ldl3, SCHUR_FLOOR};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
@@ -914,43 +914,20 @@ impl FiveBar {
     }
 
     /// Mass-weighted Newton projection of positions onto Phi = 0, then the
-    /// linear projection of velocities onto Phi' = 0.
+    /// linear projection of velocities onto Phi' = 0 (written once over the
+    /// lane type, [`project`]).
     fn project_state(&self, t: f64, y: &mut [f64; state::LEN]) -> Result<(), ModelError> {
-        // Loop residuals below 1e-14 m are at the round-off of coordinates
-        // of order 0.5 m; the drive residual is judged relative to w t.
-        let tol_loop = 1e-14;
-        let tol_drive = 1e-15 * (self.omega * t).abs().max(1.0);
-        let mut converged = false;
-        for _ in 0..10 {
-            let phi = self.constraints(t, &y[..]);
-            if phi[0].abs() <= tol_loop && phi[1].abs() <= tol_loop && phi[2].abs() <= tol_drive {
-                converged = true;
-                break;
-            }
-            let q = [y[0], y[1], y[2], y[3]];
-            let trig = Trig::new(&q);
-            let (_, minv_gt, schur) =
-                self.reduced(&self.angular_mass(&trig), &self.jacobian(&trig))?;
-            let lambda = checked_cholesky(&schur)?.solve([phi[0], phi[1], phi[2]]);
-            for j in 0..4 {
-                y[j] -= (0..3).map(|c| minv_gt[c][j] * lambda[c]).sum::<f64>();
-            }
+        let outcome = self.kernel.project(t, y);
+        if outcome.singular != 0 {
+            return Err(ModelError::SingularConstraints);
         }
-        if !converged {
-            let phi = self.constraints(t, &y[..]);
-            let residual = phi[0].abs().max(phi[1].abs());
-            if !(residual <= 1e-10) {
-                return Err(ModelError::ProjectionFailed { residual });
-            }
+        if outcome.failed != 0 {
+            return Err(ModelError::ProjectionFailed {
+                residual: outcome.residual,
+            });
         }
-        let q = [y[0], y[1], y[2], y[3]];
-        let trig = Trig::new(&q);
-        let g = self.jacobian(&trig);
-        let (_, minv_gt, schur) = self.reduced(&self.angular_mass(&trig), &g)?;
-        let rate = self.constraint_rates(&y[..]);
-        let lambda = checked_cholesky(&schur)?.solve([rate[0], rate[1], rate[2]]);
-        for j in 0..4 {
-            y[4 + j] -= (0..3).map(|c| minv_gt[c][j] * lambda[c]).sum::<f64>();
+        if outcome.singular_velocity != 0 {
+            return Err(ModelError::SingularConstraints);
         }
         Ok(())
     }
@@ -1225,6 +1202,41 @@ impl<const W: usize> LaneSystem<{ state::LEN }, W> for FiveBarLanes<W> {
     fn member(&self, lane: usize) -> Option<&FiveBar> {
         self.members.get(lane)?.as_ref()
     }
+
+    /// Lanes with [`Stabilisation::Projection`] are projected together,
+    /// the others need none; lanes whose projection fails are left to
+    /// their own mechanism, which names the error.
+    fn project_lanes(&self, t: Lanes<W>, y: &mut [Lanes<W>; state::LEN], lanes: u32) -> (u32, u32) {
+        let Some(consts) = &self.consts else {
+            return (0, 0);
+        };
+        let mut projecting = 0u32;
+        for (lane, member) in self.members.iter().enumerate() {
+            if let Some(m) = member
+                && m.params.stabilisation == Stabilisation::Projection
+            {
+                projecting |= 1 << lane;
+            }
+        }
+        let occupied = self
+            .members
+            .iter()
+            .enumerate()
+            .fold(0u32, |mask, (lane, m)| {
+                mask | u32::from(m.is_some()) << lane
+            });
+        let lanes = lanes & occupied;
+        let projecting = projecting & lanes;
+        if projecting == 0 {
+            return (lanes, 0);
+        }
+        let mut projected = *y;
+        let done = projecting & !consts.project(t, &mut projected).failures();
+        for (component, value) in y.iter_mut().zip(projected) {
+            *component = Real::select(done, value, *component);
+        }
+        ((lanes & !projecting) | done, done)
+    }
 }
 
 impl<const W: usize> FiveBarLanes<W> {
@@ -1243,5 +1255,6 @@ impl<const W: usize> FiveBarLanes<W> {
 }
 
 pub(crate) mod kernel;
+mod project;
 #[cfg(test)]
 mod tests;

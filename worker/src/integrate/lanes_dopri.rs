@@ -1,0 +1,491 @@
+//! Dormand-Prince 5(4) for several independent trajectories in SIMD lanes.
+//!
+//! Each lane is an ordinary scalar [`Solver`] with its own step size,
+//! error norm, controller memory, counters and dense output. A lane step
+//! makes one *attempt* in every lane at once: the six stages of all lanes
+//! are evaluated together through a [`LaneSystem`] (the scalar path's own
+//! stage arithmetic, [`super::dopri5::stages`], over [`Lanes`]), then each
+//! lane is judged on its own by the scalar path's [`super::dopri5::judge`]
+//! (error norm, accept or reject, step-size control, dense output). A lane
+//! that rejects keeps its smaller step for the next lane step while the
+//! others move on, so one stiff point never holds the others to its step;
+//! the driver refills a lane as soon as its run ends. Accepted lanes are
+//! projected together where the system can ([`LaneSystem::project_lanes`],
+//! the five-bar's default stabilisation), the derivatives at the projected
+//! states evaluated together, and each lane committed through the scalar
+//! `commit`. A lane whose stages failed replays its attempt on the scalar
+//! path, a lane the system cannot project is projected by its own scalar
+//! system, so errors and counters are exactly the scalar solver's and a
+//! lane's trajectory is bit for bit the one the scalar solver computes
+//! alone.
+
+use super::dopri5::{self, Attempt, Verdict};
+use super::lanes::{LaneSystem, lane_of, set_lane};
+use super::{IntegrateError, Method, OdeSystem, Solver, check_finite};
+use crate::lanes::{Lanes, Real};
+
+/// A Dormand-Prince solver in a lane, with where its current step stands
+/// between lane steps.
+#[derive(Debug, Clone)]
+pub struct DopriLane<const N: usize> {
+    solver: Solver<N>,
+    /// The attempt in progress (`None`: the next lane step starts a step).
+    attempt: Option<Attempt>,
+}
+
+impl<const N: usize> DopriLane<N> {
+    /// A lane for `solver`, between two steps.
+    pub fn new(solver: Solver<N>) -> Self {
+        DopriLane {
+            solver,
+            attempt: None,
+        }
+    }
+
+    pub fn solver(&self) -> &Solver<N> {
+        &self.solver
+    }
+
+    pub fn solver_mut(&mut self) -> &mut Solver<N> {
+        &mut self.solver
+    }
+
+    pub fn into_solver(self) -> Solver<N> {
+        self.solver
+    }
+}
+
+/// What one lane step did in a lane.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Attempted {
+    /// A step was accepted: the solver moved (its dense output covers it).
+    Accepted,
+    /// The attempt was rejected: the solver is where it was and retries
+    /// with a smaller step at the next lane step.
+    Rejected,
+}
+
+/// One accepted attempt waiting for its projection and derivative.
+struct Pending<const N: usize> {
+    t_new: f64,
+    y: [f64; N],
+    k7: [f64; N],
+    dense: [[f64; N]; 5],
+    projected: bool,
+}
+
+/// Makes one attempt in every lane whose solver is `Some` (each started
+/// with [`Method::Dopri5`] on that lane's [`LaneSystem::member`]; a lane
+/// of another method takes a whole scalar step and answers `Accepted`).
+/// The answer is each lane's outcome; a run of lane steps gives every lane
+/// the accepted steps, rejections, errors and bits that [`Solver::step`]
+/// gives it alone. Empty lanes answer `Rejected` and are left alone.
+pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
+    system: &S,
+    lanes: &mut [Option<DopriLane<N>>; W],
+) -> [Result<Attempted, IntegrateError>; W] {
+    let mut outcome: [Result<Attempted, IntegrateError>; W] =
+        std::array::from_fn(|_| Ok(Attempted::Rejected));
+    // The lanes attempting together, with their options.
+    let mut batch = 0u32;
+    let mut options = [None; W];
+    for lane in 0..W {
+        let (Some(run), Some(member)) = (&mut lanes[lane], system.member(lane)) else {
+            continue;
+        };
+        let Method::Dopri5(o) = run.solver.method else {
+            outcome[lane] = run.solver.step(member).map(|()| Attempted::Accepted);
+            continue;
+        };
+        let attempt = *run
+            .attempt
+            .get_or_insert_with(|| Attempt::start(&run.solver, &o));
+        if let Err(e) = dopri5::guard(&run.solver, &attempt, &o) {
+            run.attempt = None;
+            outcome[lane] = Err(e);
+            continue;
+        }
+        options[lane] = Some(o);
+        batch |= 1 << lane;
+    }
+    if batch == 0 {
+        return outcome;
+    }
+    let first = batch.trailing_zeros() as usize;
+    let zero = Lanes::splat(0.0);
+    let (mut t, mut h) = ([0.0; W], [0.0; W]);
+    let (mut y, mut k1) = ([zero; N], [zero; N]);
+    for lane in 0..W {
+        // Lanes outside the batch compute on a copy of the first batched
+        // lane's numbers, so that no lane meets arithmetic the others do
+        // not.
+        let source = if batch >> lane & 1 != 0 { lane } else { first };
+        let Some(run) = &lanes[source] else {
+            continue;
+        };
+        t[lane] = run.solver.t;
+        h[lane] = run.attempt.map_or(f64::NAN, |a| a.h);
+        set_lane(&mut y, lane, run.solver.y());
+        set_lane(&mut k1, lane, run.solver.derivative());
+    }
+    let mut stages_ok = Lanes::<W>::all_mask();
+    let mut k = [[zero; N]; 6];
+    let Ok(y_new) = dopri5::stages(
+        |t, y, f| {
+            stages_ok &= system.rhs_lanes(t, y, f);
+            Ok::<(), std::convert::Infallible>(())
+        },
+        Lanes(t),
+        &y,
+        &k1,
+        Lanes(h),
+        &mut k,
+    );
+    // Judge each lane on its own; lanes whose stages failed replay their
+    // attempt alone.
+    let mut pending: [Option<Pending<N>>; W] = std::array::from_fn(|_| None);
+    for lane in 0..W {
+        let (Some(run), Some(member), Some(o)) =
+            (&mut lanes[lane], system.member(lane), options[lane])
+        else {
+            continue;
+        };
+        let Some(attempt) = &mut run.attempt else {
+            continue;
+        };
+        let verdict = if stages_ok >> lane & 1 == 0 {
+            match dopri5::attempt(&mut run.solver, member, &o, attempt) {
+                Ok(true) => Ok(None),
+                Ok(false) => {
+                    outcome[lane] = Ok(Attempted::Rejected);
+                    continue;
+                }
+                Err(e) => Err(e),
+            }
+        } else {
+            let k_lane = k.map(|stage| lane_of(&stage, lane));
+            dopri5::judge(
+                &mut run.solver,
+                attempt,
+                dopri5::components(member),
+                &o,
+                &lane_of(&y, lane),
+                &lane_of(&k1, lane),
+                Ok(lane_of(&y_new, lane)),
+                &k_lane,
+            )
+            .map(Some)
+        };
+        match verdict {
+            Ok(Some(Verdict::Retry)) => outcome[lane] = Ok(Attempted::Rejected),
+            Ok(Some(Verdict::Accept {
+                t_new,
+                y_new,
+                k7,
+                dense,
+            })) => {
+                run.attempt = None;
+                // The first half of settling: the divergence check.
+                match check_finite(t_new, &y_new, member.divergence_checked()) {
+                    Ok(()) => {
+                        pending[lane] = Some(Pending {
+                            t_new,
+                            y: y_new,
+                            k7,
+                            dense,
+                            projected: false,
+                        })
+                    }
+                    Err(e) => outcome[lane] = Err(e),
+                }
+            }
+            Ok(None) => {
+                run.attempt = None;
+                outcome[lane] = Ok(Attempted::Accepted);
+            }
+            Err(e) => {
+                run.attempt = None;
+                outcome[lane] = Err(e);
+            }
+        }
+    }
+    settle_and_commit(system, lanes, &mut pending, &mut outcome);
+    outcome
+}
+
+/// The accepted lanes' second half of settling (the projection, in lanes
+/// where the system can), the derivatives at the projected states in
+/// lanes, and each lane's commit.
+fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
+    system: &S,
+    lanes: &mut [Option<DopriLane<N>>; W],
+    pending: &mut [Option<Pending<N>>; W],
+    outcome: &mut [Result<Attempted, IntegrateError>; W],
+) {
+    let accepted = (0..W).fold(0u32, |m, lane| {
+        m | u32::from(pending[lane].is_some()) << lane
+    });
+    if accepted == 0 {
+        return;
+    }
+    let zero = Lanes::splat(0.0);
+    let gather = |pending: &[Option<Pending<N>>; W], mask: u32| {
+        let first = mask.trailing_zeros() as usize;
+        let source = |lane: usize| if mask >> lane & 1 != 0 { lane } else { first };
+        let mut t = [0.0; W];
+        let mut y = [zero; N];
+        for lane in 0..W {
+            if let Some(p) = &pending[source(lane)] {
+                t[lane] = p.t_new;
+                set_lane(&mut y, lane, &p.y);
+            }
+        }
+        (Lanes(t), y)
+    };
+    let (t_end, mut y_end) = gather(pending, accepted);
+    let (done, changed) = system.project_lanes(t_end, &mut y_end, accepted);
+    let mut reevaluate = 0u32;
+    for lane in 0..W {
+        let (Some(p), Some(member)) = (&mut pending[lane], system.member(lane)) else {
+            continue;
+        };
+        if done >> lane & 1 != 0 {
+            p.projected = changed >> lane & 1 != 0;
+            if p.projected {
+                p.y = lane_of(&y_end, lane);
+            }
+        } else {
+            match member.project(p.t_new, &mut p.y) {
+                Ok(projected) => p.projected = projected,
+                Err(source) => {
+                    outcome[lane] = Err(IntegrateError::Model { t: p.t_new, source });
+                    pending[lane] = None;
+                    continue;
+                }
+            }
+        }
+        reevaluate |= u32::from(p.projected) << lane;
+    }
+    // The derivative at every projected state at once (the next step's
+    // first stage); unprojected lanes keep their seventh stage.
+    let mut f_end = [zero; N];
+    let mut f_ok = 0;
+    if reevaluate != 0 {
+        let (t_end, y_end) = gather(pending, reevaluate);
+        f_ok = system.rhs_lanes(t_end, &y_end, &mut f_end);
+    }
+    for lane in 0..W {
+        let (Some(run), Some(member), Some(p)) =
+            (&mut lanes[lane], system.member(lane), pending[lane].take())
+        else {
+            continue;
+        };
+        let solver = &mut run.solver;
+        let f = if !p.projected {
+            p.k7
+        } else {
+            solver.stats.rhs_evaluations += 1;
+            if f_ok >> lane & 1 != 0 {
+                lane_of(&f_end, lane)
+            } else {
+                let mut f = [0.0; N];
+                if let Err(source) = member.rhs(p.t_new, &p.y, &mut f) {
+                    outcome[lane] = Err(IntegrateError::Model { t: p.t_new, source });
+                    continue;
+                }
+                f
+            }
+        };
+        outcome[lane] = solver
+            .commit(member, p.t_new, p.y, f, p.projected, Some(&p.dense))
+            .map(|()| Attempted::Accepted);
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::integrate::Dopri5Options;
+    use crate::model::FiveBar;
+    use crate::model::five_bar::{FiveBarConfig, FiveBarLanes, Stabilisation};
+    use proptest::prelude::*;
+    use proptest::test_runner::TestCaseError;
+
+    const W: usize = 4;
+
+    fn bits<const N: usize>(v: &[f64; N]) -> [u64; N] {
+        v.map(f64::to_bits)
+    }
+
+    /// Steps `solvers` (lane i on `system.member(i)`) in Dormand-Prince
+    /// lanes until every lane has accepted `steps` steps or failed, and
+    /// checks after every lane step that each lane is the scalar solver
+    /// stepping alone: outcome, state, derivative, counters, time, the
+    /// next step size and the dense output, bit for bit. Generic over the
+    /// lane system, so that every model with lanes can have an instance.
+    pub(crate) fn lanes_equal_the_scalar_path<
+        const N: usize,
+        const WIDTH: usize,
+        S: LaneSystem<N, WIDTH>,
+    >(
+        system: &S,
+        solvers: [Option<Solver<N>>; WIDTH],
+        steps: u64,
+    ) -> Result<(), TestCaseError>
+    where
+        S::Scalar: Clone,
+    {
+        let mut alone: [Option<(S::Scalar, Solver<N>)>; WIDTH] = std::array::from_fn(|lane| {
+            Some((system.member(lane)?.clone(), solvers[lane].clone()?))
+        });
+        let mut lanes = solvers.map(|s| s.map(DopriLane::new));
+        // Every lane step makes progress in some lane; the bound only
+        // keeps a broken step from looping for ever.
+        for _ in 0..20 * steps * WIDTH as u64 + 100 {
+            if lanes.iter().all(Option::is_none) {
+                break;
+            }
+            let outcome = step_dopri5(system, &mut lanes);
+            for lane in 0..WIDTH {
+                let (Some(run), Some((m, scalar))) = (&lanes[lane], &mut alone[lane]) else {
+                    continue;
+                };
+                match &outcome[lane] {
+                    Ok(Attempted::Rejected) => continue,
+                    Ok(Attempted::Accepted) => prop_assert_eq!(scalar.step(m), Ok(())),
+                    Err(e) => {
+                        prop_assert_eq!(&scalar.step(m), &Err(e.clone()));
+                        lanes[lane] = None;
+                        continue;
+                    }
+                }
+                let solver = run.solver();
+                prop_assert_eq!(bits(solver.y()), bits(scalar.y()));
+                prop_assert_eq!(bits(solver.derivative()), bits(scalar.derivative()));
+                prop_assert_eq!(solver.stats(), scalar.stats());
+                prop_assert_eq!(solver.t().to_bits(), scalar.t().to_bits());
+                prop_assert_eq!(solver.t_prev().to_bits(), scalar.t_prev().to_bits());
+                prop_assert_eq!(solver.h_next.to_bits(), scalar.h_next.to_bits());
+                prop_assert_eq!(solver.err_prev.to_bits(), scalar.err_prev.to_bits());
+                for theta in [0.25, 0.5, 0.9] {
+                    let at = solver.t_prev() + theta * (solver.t() - solver.t_prev());
+                    prop_assert_eq!(bits(&solver.interpolate(at)), bits(&scalar.interpolate(at)));
+                }
+                if solver.stats().steps >= steps {
+                    lanes[lane] = None;
+                }
+            }
+        }
+        prop_assert!(lanes.iter().all(Option::is_none), "lanes still running");
+        Ok(())
+    }
+
+    /// A mechanism of the paper's family (l2 = 0.48 - l3) with friction
+    /// and drift control drawn at random.
+    fn mechanism(l3: f64, rpm: f64, friction: (f64, f64, f64), control: u8) -> FiveBar {
+        let stabilisation = match control % 3 {
+            0 => Stabilisation::Projection,
+            1 => Stabilisation::None,
+            _ => Stabilisation::paper(1e-4),
+        };
+        let config = FiveBarConfig {
+            l3: Some(l3),
+            total_length: Some(0.48),
+            omega_rpm: Some(rpm),
+            slider_viscous: Some(friction.0),
+            slider_coulomb: Some(friction.1),
+            joint_viscous: Some(friction.2),
+            ..FiveBarConfig::default()
+        };
+        let params = config.resolve(stabilisation).expect("a valid five-bar");
+        FiveBar::new(params).expect("a valid five-bar")
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+
+        /// Five-bar lanes of random mechanisms, tolerances, first steps
+        /// (large ones force rejections) and stabilisations, from
+        /// different step counts as refilled lanes are, give each lane the
+        /// scalar solver's bits.
+        #[test]
+        fn five_bar_dopri_lanes_equal_the_scalar_path_bit_for_bit(
+            l3 in proptest::array::uniform4(0.01f64..0.165),
+            rpm in proptest::array::uniform4(40.0f64..900.0),
+            rtol_exp in proptest::array::uniform4(-11.0f64..-4.0),
+            atol_exp in proptest::array::uniform4(-12.0f64..-5.0),
+            first in proptest::array::uniform4(prop_oneof![Just(None), (1e-4f64..0.2).prop_map(Some)]),
+            control in proptest::array::uniform4(0u8..3),
+            viscous in proptest::array::uniform4(0.0f64..2.0),
+            coulomb in proptest::array::uniform4(prop_oneof![Just(0.0), 0.0f64..0.5]),
+            joint in proptest::array::uniform4(0.0f64..1e-3),
+            head_start in proptest::array::uniform4(0usize..4),
+            max_steps in prop_oneof![Just(100_000_000u64), 5u64..60],
+        ) {
+            let mut lanes = FiveBarLanes::<W>::default();
+            let mut solvers: [Option<Solver<12>>; W] = std::array::from_fn(|_| None);
+            for lane in 0..W {
+                let m = mechanism(
+                    l3[lane], rpm[lane], (viscous[lane], coulomb[lane], joint[lane]),
+                    control[lane],
+                );
+                let options = Dopri5Options {
+                    rtol: 10f64.powf(rtol_exp[lane]),
+                    atol: 10f64.powf(atol_exp[lane]),
+                    initial_step: first[lane],
+                    max_steps,
+                    ..Dopri5Options::default()
+                };
+                let mut solver = Solver::new(&m, Method::Dopri5(options), 0.0, m.initial_state())
+                    .expect("starts");
+                for _ in 0..head_start[lane] {
+                    if solver.step(&m).is_err() {
+                        break;
+                    }
+                }
+                solvers[lane] = Some(solver);
+                lanes.set(lane, m);
+            }
+            lanes_equal_the_scalar_path(&lanes, solvers, 60)?;
+        }
+    }
+
+    #[test]
+    fn rejections_retry_in_their_lane_while_the_others_move_on() {
+        let mut lanes = FiveBarLanes::<W>::default();
+        let mut solvers: [Option<Solver<12>>; W] = std::array::from_fn(|_| None);
+        for lane in 0..W {
+            let m = mechanism(0.16, 300.0, (0.0, 0.0, 0.0), 0);
+            // Lane 1 starts with far too large a step and must reject.
+            let options = Dopri5Options {
+                rtol: 1e-9,
+                atol: 1e-9,
+                initial_step: Some(if lane == 1 { 0.5 } else { 1e-4 }),
+                ..Dopri5Options::default()
+            };
+            solvers[lane] = Some(
+                Solver::new(&m, Method::Dopri5(options), 0.0, m.initial_state()).expect("starts"),
+            );
+            lanes.set(lane, m);
+        }
+        let mut laned = solvers.clone().map(|s| s.map(DopriLane::new));
+        let outcome = step_dopri5(&lanes, &mut laned);
+        assert_eq!(outcome[1], Ok(Attempted::Rejected));
+        assert_eq!(outcome[0], Ok(Attempted::Accepted));
+        let stuck = laned[1].as_ref().expect("occupied").solver();
+        assert_eq!((stuck.stats().steps, stuck.stats().rejected_steps), (0, 1));
+        assert!(laned[0].as_ref().expect("occupied").solver().t() > 0.0);
+        lanes_equal_the_scalar_path(&lanes, solvers, 40).expect("lanes equal the scalar path");
+    }
+
+    #[test]
+    fn empty_lanes_are_left_alone() {
+        let m = mechanism(0.16, 300.0, (0.0, 0.0, 0.0), 0);
+        let mut lanes = FiveBarLanes::<W>::default();
+        lanes.set(2, m.clone());
+        let method = Method::Dopri5(Dopri5Options::default());
+        let mut solvers: [Option<Solver<12>>; W] = std::array::from_fn(|_| None);
+        solvers[2] = Some(Solver::new(&m, method, 0.0, m.initial_state()).expect("starts"));
+        lanes_equal_the_scalar_path(&lanes, solvers, 30).expect("lanes equal the scalar path");
+    }
+}
