@@ -28,17 +28,25 @@ use crate::simulate::SampleGrid;
 use std::collections::VecDeque;
 use std::time::Instant;
 
+#[path = "lanes_dopri.rs"]
+mod dopri;
+
 /// Simulations stepped together: four five-bar lanes measured faster than
 /// eight (whose working set spills registers) on the Xeon of
 /// docs/BENCHMARKS.md ("Sweeps in SIMD lanes"), with the baseline x86-64
 /// target's SSE2.
 pub const LANES: usize = 4;
 
-/// Whether `spec` runs in lanes: the five-bar, RK4, no Lyapunov exponents.
+/// Whether `spec` runs in lanes: the five-bar, RK4 or Dormand-Prince
+/// ([`dopri`]), no Lyapunov exponents.
 pub fn runs_in_lanes(spec: &SimulationSpec) -> bool {
     matches!(
         (&spec.model, spec.method, spec.lyapunov),
-        (Model::FiveBar(_), Method::Rk4 { .. }, None)
+        (
+            Model::FiveBar(_),
+            Method::Rk4 { .. } | Method::Dopri5(_),
+            None
+        )
     )
 }
 
@@ -52,14 +60,20 @@ pub fn simulate_many_within(
 ) -> Vec<Result<Simulation, SimulateError>> {
     let mut answers: Vec<Option<Result<Simulation, SimulateError>>> =
         specs.iter().map(|_| None).collect();
-    let mut queue = VecDeque::new();
+    let (mut queue, mut dopri_queue) = (VecDeque::new(), VecDeque::new());
     for (i, spec) in specs.iter().enumerate() {
-        match &spec.model {
-            Model::FiveBar(mechanism) if runs_in_lanes(spec) => queue.push_back((i, mechanism)),
+        match (&spec.model, spec.method) {
+            (Model::FiveBar(mechanism), Method::Dopri5(_)) if runs_in_lanes(spec) => {
+                dopri_queue.push_back((i, mechanism))
+            }
+            (Model::FiveBar(mechanism), _) if runs_in_lanes(spec) => {
+                queue.push_back((i, mechanism))
+            }
             _ => answers[i] = Some(simulate_within(spec, cancel, budget, &NoProgress)),
         }
     }
     run_lanes(specs, queue, cancel, budget, &mut answers);
+    dopri::run_lanes(specs, dopri_queue, cancel, budget, &mut answers);
     answers
         .into_iter()
         .map(|a| {

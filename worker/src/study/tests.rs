@@ -1260,7 +1260,7 @@ fn every_listed_default_is_the_default_the_model_uses() {
 /// every point computed alone on the scalar path.
 #[test]
 fn a_sweep_in_lanes_is_its_points_alone_on_any_thread_count() {
-    let spec = json!({
+    sweep_in_lanes_is_its_points_alone(json!({
         "kind": "sweep",
         "base": {
             "model": { "type": "five_bar", "total_length": 0.48, "slider_viscous": 0.2 },
@@ -1274,7 +1274,31 @@ fn a_sweep_in_lanes_is_its_points_alone_on_any_thread_count() {
         "axes": [ { "param": "omega_rpm", "values": [100, 300, 600, 1200] },
                   { "param": "l3", "from": 0.1, "to": 0.165, "count": 5 } ],
         "bifurcation": { "observable": "torque", "max_points": 20 }
-    });
+    }));
+}
+
+/// The same with Dormand-Prince lanes and the five-bar's default
+/// projection, over the paper's Figure 7 ranges (whose points take very
+/// different numbers of steps, so lanes refill at different times).
+#[test]
+fn a_dopri_sweep_in_lanes_is_its_points_alone_on_any_thread_count() {
+    sweep_in_lanes_is_its_points_alone(json!({
+        "kind": "sweep",
+        "base": {
+            "model": { "type": "five_bar", "total_length": 0.48 },
+            "integrator": { "method": "dopri5", "rtol": 1e-9, "atol": 1e-9 },
+            "time": { "transient": 0.02, "duration": 0.05 },
+            "sampling": { "count": 40 },
+            "portrait": { "x": "x4_dm", "y": "x4_dot" }
+        },
+        "axes": [ { "param": "omega_rpm", "from": 40, "to": 400, "count": 4 },
+                  { "param": "l3", "from": 0.01, "to": 0.16, "count": 5 } ]
+    }));
+}
+
+/// A sweep run in lanes on 1, 2 and 3 threads gives the bytes of its
+/// points evaluated one by one on the scalar path.
+fn sweep_in_lanes_is_its_points_alone(spec: Value) {
     let job = parse(&spec, &Limits::default()).expect("valid spec");
     let Job::Sweep(plan) = &job else {
         panic!("not a sweep")
