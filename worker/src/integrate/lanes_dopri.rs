@@ -454,7 +454,7 @@ pub(crate) mod tests {
     fn rejections_retry_in_their_lane_while_the_others_move_on() {
         let mut lanes = FiveBarLanes::<W>::default();
         let mut solvers: [Option<Solver<12>>; W] = std::array::from_fn(|_| None);
-        for lane in 0..W {
+        for (lane, solver) in solvers.iter_mut().enumerate() {
             let m = mechanism(0.16, 300.0, (0.0, 0.0, 0.0), 0);
             // Lane 1 starts with far too large a step and must reject.
             let options = Dopri5Options {
@@ -463,7 +463,7 @@ pub(crate) mod tests {
                 initial_step: Some(if lane == 1 { 0.5 } else { 1e-4 }),
                 ..Dopri5Options::default()
             };
-            solvers[lane] = Some(
+            *solver = Some(
                 Solver::new(&m, Method::Dopri5(options), 0.0, m.initial_state()).expect("starts"),
             );
             lanes.set(lane, m);
