@@ -163,7 +163,7 @@ pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
                 Err(e) => Err(e),
             }
         } else {
-            let k_lane = k.map(|stage| lane_of(&stage, lane));
+            let k_lane = std::array::from_fn(|stage| lane_of(&k[stage], lane));
             dopri5::judge(
                 &mut run.solver,
                 attempt,
