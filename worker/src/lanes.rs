@@ -21,6 +21,7 @@ use std::ops::{Add, Div, Mul, Neg, Sub};
 /// The number type the lane-generic models compute with.
 pub trait Real:
     Copy
+    + std::fmt::Debug
     + Add<Output = Self>
     + Sub<Output = Self>
     + Mul<Output = Self>
@@ -33,6 +34,8 @@ pub trait Real:
     fn splat(value: f64) -> Self;
     /// Lane `lane`'s number.
     fn lane(self, lane: usize) -> f64;
+    /// Lane i's number is `f(i)`.
+    fn from_fn(f: impl Fn(usize) -> f64) -> Self;
     fn abs(self) -> Self;
     fn max(self, other: Self) -> Self;
     fn tanh(self) -> Self;
@@ -64,6 +67,10 @@ impl Real for f64 {
     #[inline(always)]
     fn lane(self, _lane: usize) -> f64 {
         self
+    }
+    #[inline(always)]
+    fn from_fn(f: impl Fn(usize) -> f64) -> Self {
+        f(0)
     }
     #[inline(always)]
     fn abs(self) -> Self {
@@ -144,6 +151,10 @@ impl<const W: usize> Real for Lanes<W> {
     #[inline(always)]
     fn lane(self, lane: usize) -> f64 {
         self.0[lane]
+    }
+    #[inline(always)]
+    fn from_fn(f: impl Fn(usize) -> f64) -> Self {
+        Lanes(std::array::from_fn(f))
     }
     #[inline(always)]
     fn abs(self) -> Self {

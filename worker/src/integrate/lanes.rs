@@ -30,6 +30,86 @@ pub trait LaneSystem<const N: usize, const W: usize> {
     fn member(&self, lane: usize) -> Option<&Self::Scalar>;
 }
 
+/// A model whose right-hand side is written once over [`Real`], reading
+/// its coefficients from a record of `L`s: `f64` for one simulation, a
+/// [`Lanes`] per coefficient for W of them. Its scalar
+/// [`OdeSystem::rhs`] is [`LaneModel::rhs_real`] at `f64`, so
+/// [`ModelLanes`] of it give each lane the scalar bits.
+pub trait LaneModel<const N: usize>: OdeSystem<N> + Clone {
+    /// The coefficients the equations read.
+    type Coefficients<L: Real>: Copy + std::fmt::Debug;
+
+    /// The coefficients of `models`, lane i from `models[i]`
+    /// (`models.len()` is `L::WIDTH`).
+    fn coefficients<L: Real>(models: &[&Self]) -> Self::Coefficients<L>;
+
+    /// f(t, y) lane by lane, and the mask of lanes whose evaluation
+    /// succeeded.
+    fn rhs_real<L: Real>(
+        coefficients: &Self::Coefficients<L>,
+        t: L,
+        y: &[L; N],
+        dydt: &mut [L; N],
+    ) -> u32;
+}
+
+/// W models of one kind side by side: the [`LaneSystem`] of any
+/// [`LaneModel`]. Lanes are filled with [`ModelLanes::set`] and emptied
+/// with [`ModelLanes::clear`], as a batch driver refills them; an empty
+/// lane computes with the first occupied lane's coefficients, so that it
+/// meets no arithmetic the others do not.
+#[derive(Debug, Clone)]
+pub struct ModelLanes<M: LaneModel<N>, const N: usize, const W: usize> {
+    members: [Option<M>; W],
+    coefficients: Option<M::Coefficients<Lanes<W>>>,
+}
+
+impl<M: LaneModel<N>, const N: usize, const W: usize> Default for ModelLanes<M, N, W> {
+    fn default() -> Self {
+        ModelLanes {
+            members: std::array::from_fn(|_| None),
+            coefficients: None,
+        }
+    }
+}
+
+impl<M: LaneModel<N>, const N: usize, const W: usize> ModelLanes<M, N, W> {
+    /// Puts `model` into lane `lane` (0 <= lane < W).
+    pub fn set(&mut self, lane: usize, model: M) {
+        self.members[lane] = Some(model);
+        self.gather();
+    }
+
+    /// Empties lane `lane` (its numbers stay, and are ignored).
+    pub fn clear(&mut self, lane: usize) {
+        self.members[lane] = None;
+    }
+
+    fn gather(&mut self) {
+        let Some(first) = self.members.iter().flatten().next() else {
+            return;
+        };
+        let models: [&M; W] = std::array::from_fn(|i| self.members[i].as_ref().unwrap_or(first));
+        self.coefficients = Some(M::coefficients(&models));
+    }
+}
+
+impl<M: LaneModel<N>, const N: usize, const W: usize> LaneSystem<N, W> for ModelLanes<M, N, W> {
+    type Scalar = M;
+
+    #[inline]
+    fn rhs_lanes(&self, t: Lanes<W>, y: &[Lanes<W>; N], dydt: &mut [Lanes<W>; N]) -> u32 {
+        match &self.coefficients {
+            Some(coefficients) => M::rhs_real(coefficients, t, y, dydt),
+            None => 0,
+        }
+    }
+
+    fn member(&self, lane: usize) -> Option<&M> {
+        self.members.get(lane)?.as_ref()
+    }
+}
+
 /// Lane `lane` of every component.
 #[inline(always)]
 fn lane_of<const N: usize, const W: usize>(values: &[Lanes<W>; N], lane: usize) -> [f64; N] {
@@ -146,8 +226,10 @@ pub fn step_rk4<const N: usize, const W: usize, S: LaneSystem<N, W>>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::FiveBar;
+    use crate::model::duffing::DuffingLanes;
     use crate::model::five_bar::{FiveBarConfig, FiveBarLanes, Stabilisation};
+    use crate::model::lorenz::LorenzLanes;
+    use crate::model::{Duffing, FiveBar, Lorenz};
     use proptest::prelude::*;
 
     const W: usize = 4;
@@ -177,6 +259,54 @@ mod tests {
         v.map(f64::to_bits)
     }
 
+    /// Steps `models` in lanes from `y0` (lane i from `head_start[i]`
+    /// scalar steps in, with step `h[i]`, as a refilled lane is) and each
+    /// alone, and
+    /// checks that every lane's outcome, state, derivative, counters, time
+    /// and dense output equal the scalar solver's after every lane step.
+    fn lanes_equal_alone<const N: usize, S: LaneSystem<N, W>>(
+        lanes: &S,
+        models: &[S::Scalar; W],
+        y0: [[f64; N]; W],
+        h: [f64; W],
+        head_start: [usize; W],
+        steps: usize,
+    ) -> Result<(), TestCaseError>
+    where
+        S::Scalar: Clone,
+    {
+        let mut laned: [Option<Solver<N>>; W] = std::array::from_fn(|_| None);
+        let mut alone = Vec::new();
+        for lane in 0..W {
+            let m = &models[lane];
+            let mut solver =
+                Solver::new(m, Method::Rk4 { step: h[lane] }, 0.0, y0[lane]).expect("starts");
+            for _ in 0..head_start[lane] {
+                solver.step(m).expect("steps");
+            }
+            alone.push(solver.clone());
+            laned[lane] = Some(solver);
+        }
+        for _ in 0..steps {
+            let outcome = step_rk4(lanes, &mut laned);
+            for lane in 0..W {
+                let scalar = &mut alone[lane];
+                prop_assert_eq!(&outcome[lane], &scalar.step(&models[lane]));
+                let solver = laned[lane].as_ref().expect("occupied");
+                prop_assert_eq!(bits(solver.y()), bits(scalar.y()));
+                prop_assert_eq!(bits(solver.derivative()), bits(scalar.derivative()));
+                prop_assert_eq!(solver.stats(), scalar.stats());
+                prop_assert_eq!(solver.t().to_bits(), scalar.t().to_bits());
+                let mid = 0.5 * (solver.t() + solver.t_prev());
+                prop_assert_eq!(
+                    bits(&solver.interpolate(mid)),
+                    bits(&scalar.interpolate(mid))
+                );
+            }
+        }
+        Ok(())
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(24))]
 
@@ -195,38 +325,60 @@ mod tests {
             joint in proptest::array::uniform4(0.0f64..1e-3),
             head_start in proptest::array::uniform4(0usize..5),
         ) {
+            let models: [FiveBar; W] = std::array::from_fn(|lane| mechanism(
+                l3[lane], rpm[lane], (viscous[lane], coulomb[lane], joint[lane]),
+                control[lane], h[lane],
+            ));
             let mut lanes = FiveBarLanes::<W>::default();
-            let mut laned: [Option<Solver<12>>; W] = std::array::from_fn(|_| None);
-            let mut alone = Vec::new();
-            for lane in 0..W {
-                let m = mechanism(
-                    l3[lane], rpm[lane], (viscous[lane], coulomb[lane], joint[lane]),
-                    control[lane], h[lane],
-                );
-                let method = Method::Rk4 { step: h[lane] };
-                let mut solver = Solver::new(&m, method, 0.0, m.initial_state())
-                    .expect("starts");
-                for _ in 0..head_start[lane] {
-                    solver.step(&m).expect("steps");
-                }
-                alone.push((m.clone(), solver.clone()));
-                laned[lane] = Some(solver);
-                lanes.set(lane, m);
+            for (lane, m) in models.iter().enumerate() {
+                lanes.set(lane, m.clone());
             }
-            for _ in 0..150 {
-                let outcome = step_rk4(&lanes, &mut laned);
-                for lane in 0..W {
-                    let (m, scalar) = &mut alone[lane];
-                    prop_assert_eq!(&outcome[lane], &scalar.step(m));
-                    let solver = laned[lane].as_ref().expect("occupied");
-                    prop_assert_eq!(bits(solver.y()), bits(scalar.y()));
-                    prop_assert_eq!(bits(solver.derivative()), bits(scalar.derivative()));
-                    prop_assert_eq!(solver.stats(), scalar.stats());
-                    prop_assert_eq!(solver.t().to_bits(), scalar.t().to_bits());
-                    let mid = 0.5 * (solver.t() + solver.t_prev());
-                    prop_assert_eq!(bits(&solver.interpolate(mid)), bits(&scalar.interpolate(mid)));
-                }
+            lanes_equal_alone(&lanes, &models, models.clone().map(|m| m.initial_state()), h, head_start, 150)?;
+        }
+
+        /// The same for Duffing oscillators over their whole parameter
+        /// range, far enough (t up to some 40 periods) that the forcing's
+        /// argument crosses many quadrants.
+        #[test]
+        fn duffing_lanes_equal_the_scalar_path_bit_for_bit(
+            r in proptest::array::uniform4(0.0f64..2.0),
+            k in proptest::array::uniform4(-2.0f64..2.0),
+            s in proptest::array::uniform4(-1.0f64..10.0),
+            f in proptest::array::uniform4(-2.0f64..2.0),
+            w in proptest::array::uniform4(0.05f64..5.0),
+            x0 in proptest::array::uniform4(-1.5f64..1.5),
+            h in proptest::array::uniform4(1e-3f64..0.05),
+            head_start in proptest::array::uniform4(0usize..5),
+        ) {
+            let models: [Duffing; W] = std::array::from_fn(|i| Duffing {
+                r: r[i], k: k[i], s: s[i], f: f[i], w: w[i], x0: x0[i], y0: -x0[i],
+            });
+            let mut lanes = DuffingLanes::<W>::default();
+            for (lane, m) in models.iter().enumerate() {
+                lanes.set(lane, *m);
             }
+            lanes_equal_alone(&lanes, &models, models.map(|m| m.initial_state()), h, head_start, 2000)?;
+        }
+
+        /// The same for Lorenz systems, chaotic and not.
+        #[test]
+        fn lorenz_lanes_equal_the_scalar_path_bit_for_bit(
+            sigma in proptest::array::uniform4(0.5f64..20.0),
+            rho in proptest::array::uniform4(0.0f64..60.0),
+            beta in proptest::array::uniform4(0.1f64..5.0),
+            start in proptest::array::uniform3(-10.0f64..10.0),
+            h in proptest::array::uniform4(1e-4f64..0.01),
+            head_start in proptest::array::uniform4(0usize..5),
+        ) {
+            let models: [Lorenz; W] = std::array::from_fn(|i| Lorenz {
+                sigma: sigma[i], rho: rho[i], beta: beta[i],
+                x0: start[0], y0: start[1], z0: start[2] + i as f64,
+            });
+            let mut lanes = LorenzLanes::<W>::default();
+            for (lane, m) in models.iter().enumerate() {
+                lanes.set(lane, *m);
+            }
+            lanes_equal_alone(&lanes, &models, models.map(|m| m.initial_state()), h, head_start, 2000)?;
         }
     }
 

@@ -8,7 +8,9 @@
 
 use super::five_bar::ParameterInfo;
 use super::{ModelError, finite, non_negative, positive};
+use crate::integrate::lanes::{LaneModel, ModelLanes};
 use crate::integrate::{OdeSystem, TangentSystem};
+use crate::lanes::Real;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
@@ -140,10 +142,48 @@ impl Duffing {
 impl OdeSystem<2> for Duffing {
     #[inline]
     fn rhs(&self, t: f64, y: &[f64; 2], dydt: &mut [f64; 2]) -> Result<(), ModelError> {
-        let x = y[0];
-        dydt[0] = y[1];
-        dydt[1] = -self.r * y[1] + self.k * x - self.s * x * x * x + self.f * (self.w * t).cos();
+        Self::rhs_real(&Self::coefficients(&[self]), t, y, dydt);
         Ok(())
+    }
+}
+
+/// The Duffing oscillator's coefficients as its equations read them, for
+/// one oscillator or several in SIMD lanes.
+#[derive(Debug, Clone, Copy)]
+pub struct DuffingCoefficients<L> {
+    r: L,
+    k: L,
+    s: L,
+    f: L,
+    w: L,
+}
+
+/// Duffing oscillators in SIMD lanes (a sweep over F, say).
+pub type DuffingLanes<const W: usize> = ModelLanes<Duffing, 2, W>;
+
+impl LaneModel<2> for Duffing {
+    type Coefficients<L: Real> = DuffingCoefficients<L>;
+
+    #[inline(always)]
+    fn coefficients<L: Real>(models: &[&Self]) -> DuffingCoefficients<L> {
+        DuffingCoefficients {
+            r: L::from_fn(|i| models[i].r),
+            k: L::from_fn(|i| models[i].k),
+            s: L::from_fn(|i| models[i].s),
+            f: L::from_fn(|i| models[i].f),
+            w: L::from_fn(|i| models[i].w),
+        }
+    }
+
+    /// The forcing's cosine is [`crate::lanes::sin_cos`]'s, not the C
+    /// library's, on the scalar path too: one function, one rounding.
+    #[inline(always)]
+    fn rhs_real<L: Real>(c: &DuffingCoefficients<L>, t: L, y: &[L; 2], dydt: &mut [L; 2]) -> u32 {
+        let x = y[0];
+        let (_, forcing) = (c.w * t).sin_cos();
+        dydt[0] = y[1];
+        dydt[1] = -c.r * y[1] + c.k * x - c.s * x * x * x + c.f * forcing;
+        L::all_mask()
     }
 }
 

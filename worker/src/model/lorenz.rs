@@ -10,7 +10,9 @@
 
 use super::five_bar::ParameterInfo;
 use super::{ModelError, finite, positive};
+use crate::integrate::lanes::{LaneModel, ModelLanes};
 use crate::integrate::{OdeSystem, TangentSystem};
+use crate::lanes::Real;
 use serde::{Deserialize, Serialize};
 
 /// The Lorenz system's coefficients and initial state; as a job states it,
@@ -128,12 +130,43 @@ impl Lorenz {
 
 impl OdeSystem<3> for Lorenz {
     #[inline]
-    fn rhs(&self, _t: f64, y: &[f64; 3], dydt: &mut [f64; 3]) -> Result<(), ModelError> {
-        let [x, v, z] = *y;
-        dydt[0] = self.sigma * (v - x);
-        dydt[1] = x * (self.rho - z) - v;
-        dydt[2] = x * v - self.beta * z;
+    fn rhs(&self, t: f64, y: &[f64; 3], dydt: &mut [f64; 3]) -> Result<(), ModelError> {
+        Self::rhs_real(&Self::coefficients(&[self]), t, y, dydt);
         Ok(())
+    }
+}
+
+/// The Lorenz system's coefficients as its equations read them, for one
+/// system or several in SIMD lanes.
+#[derive(Debug, Clone, Copy)]
+pub struct LorenzCoefficients<L> {
+    sigma: L,
+    rho: L,
+    beta: L,
+}
+
+/// Lorenz systems in SIMD lanes (a sweep over rho, say).
+pub type LorenzLanes<const W: usize> = ModelLanes<Lorenz, 3, W>;
+
+impl LaneModel<3> for Lorenz {
+    type Coefficients<L: Real> = LorenzCoefficients<L>;
+
+    #[inline(always)]
+    fn coefficients<L: Real>(models: &[&Self]) -> LorenzCoefficients<L> {
+        LorenzCoefficients {
+            sigma: L::from_fn(|i| models[i].sigma),
+            rho: L::from_fn(|i| models[i].rho),
+            beta: L::from_fn(|i| models[i].beta),
+        }
+    }
+
+    #[inline(always)]
+    fn rhs_real<L: Real>(c: &LorenzCoefficients<L>, _t: L, y: &[L; 3], dydt: &mut [L; 3]) -> u32 {
+        let [x, v, z] = *y;
+        dydt[0] = c.sigma * (v - x);
+        dydt[1] = x * (c.rho - z) - v;
+        dydt[2] = x * v - c.beta * z;
+        L::all_mask()
     }
 }
 
