@@ -16,7 +16,29 @@
 //! targets it) with no `unsafe` and no run-time dispatch; since no
 //! operation is fused, the target's vector width never changes a bit.
 
+use crate::model::IteratedMap;
 use std::ops::{Add, Div, Mul, Neg, Sub};
+
+/// A map whose iteration is written once over [`Real`], reading its
+/// coefficients from a record of `L`s (as [`crate::integrate::lanes::LaneModel`]
+/// for flows): its scalar [`IteratedMap::iterate_state`] is
+/// [`LaneMap::iterate_real`] at `f64`, so a sweep's maps iterated in lanes
+/// give each lane the scalar bits.
+pub trait LaneMap<const N: usize>: IteratedMap<N> + Clone {
+    /// The coefficients the iteration reads.
+    type Coefficients<L: Real>: Copy + std::fmt::Debug;
+
+    /// The coefficients of `maps`, lane i from `maps[i]` (`maps.len()` is
+    /// `L::WIDTH`).
+    fn coefficients<L: Real>(maps: &[&Self]) -> Self::Coefficients<L>;
+
+    /// F(x) lane by lane.
+    fn iterate_real<L: Real>(coefficients: &Self::Coefficients<L>, x: &[L; N]) -> [L; N];
+
+    /// The named observable at iterate n (NaN for an unknown name): what
+    /// a simulation samples.
+    fn observe(&self, name: &str, n: u64, x: &[f64; N]) -> f64;
+}
 
 /// The number type the lane-generic models compute with.
 pub trait Real:
@@ -45,6 +67,11 @@ pub trait Real:
     fn gt_mask(self, other: Self) -> u32;
     /// Bit `i` set where lane `i` is not zero.
     fn nonzero_mask(self) -> u32;
+    /// Bit `i` set where |lane i| <= `limit` (clear for NaN).
+    #[inline(always)]
+    fn bounded_mask(self, limit: f64) -> u32 {
+        Self::splat(limit.next_up()).gt_mask(self.abs())
+    }
     /// Lane by lane: `when_set` where bit `i` of `mask` is set, else
     /// `otherwise`.
     fn select(mask: u32, when_set: Self, otherwise: Self) -> Self;

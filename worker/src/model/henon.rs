@@ -10,6 +10,7 @@
 
 use super::five_bar::ParameterInfo;
 use super::{IteratedMap, ModelError, finite};
+use crate::lanes::{LaneMap, Real};
 use serde::{Deserialize, Serialize};
 
 /// The Henon map's coefficients and starting point; as a job states it,
@@ -97,12 +98,41 @@ impl IteratedMap<2> for Henon {
 
     #[inline]
     fn iterate_state(&self, s: &[f64; 2]) -> [f64; 2] {
-        [1.0 - self.a * s[0] * s[0] + s[1], self.b * s[0]]
+        Self::iterate_real(&Self::coefficients(&[self]), s)
     }
 
     /// J v with J = [[-2 a x, 1], [b, 0]].
     #[inline]
     fn tangent_map(&self, s: &[f64; 2], v: &[f64; 2]) -> [f64; 2] {
         [-2.0 * self.a * s[0] * v[0] + v[1], self.b * v[0]]
+    }
+}
+
+/// The Henon map's coefficients as its iteration reads them, for one map
+/// or several in SIMD lanes.
+#[derive(Debug, Clone, Copy)]
+pub struct HenonCoefficients<L> {
+    a: L,
+    b: L,
+}
+
+impl LaneMap<2> for Henon {
+    type Coefficients<L: Real> = HenonCoefficients<L>;
+
+    #[inline(always)]
+    fn coefficients<L: Real>(maps: &[&Self]) -> HenonCoefficients<L> {
+        HenonCoefficients {
+            a: L::from_fn(|i| maps[i].a),
+            b: L::from_fn(|i| maps[i].b),
+        }
+    }
+
+    #[inline(always)]
+    fn iterate_real<L: Real>(c: &HenonCoefficients<L>, s: &[L; 2]) -> [L; 2] {
+        [L::splat(1.0) - c.a * s[0] * s[0] + s[1], c.b * s[0]]
+    }
+
+    fn observe(&self, name: &str, n: u64, x: &[f64; 2]) -> f64 {
+        Henon::observable(name, n, x).unwrap_or(f64::NAN)
     }
 }

@@ -3,6 +3,7 @@
 
 use super::five_bar::ParameterInfo;
 use super::{IteratedMap, ModelError, finite};
+use crate::lanes::{LaneMap, Real};
 use serde::{Deserialize, Serialize};
 
 /// The logistic map's growth rate and starting value; as a job states it,
@@ -68,7 +69,7 @@ impl Logistic {
     /// One iteration.
     #[inline]
     pub fn next(&self, x: f64) -> f64 {
-        self.r * x * (1.0 - x)
+        Self::iterate_real(&Self::coefficients(&[self]), &[x])[0]
     }
 
     /// The derivative r (1 - 2x): the tangent map, and the factor by which
@@ -103,11 +104,42 @@ impl IteratedMap<1> for Logistic {
 
     #[inline]
     fn iterate_state(&self, x: &[f64; 1]) -> [f64; 1] {
-        [self.next(x[0])]
+        Self::iterate_real(&Self::coefficients(&[self]), x)
     }
 
     #[inline]
     fn tangent_map(&self, x: &[f64; 1], v: &[f64; 1]) -> [f64; 1] {
         [self.derivative(x[0]) * v[0]]
+    }
+}
+
+/// The logistic map's growth rate as its iteration reads it, for one map
+/// or several in SIMD lanes.
+#[derive(Debug, Clone, Copy)]
+pub struct LogisticCoefficients<L> {
+    r: L,
+}
+
+impl LaneMap<1> for Logistic {
+    type Coefficients<L: Real> = LogisticCoefficients<L>;
+
+    #[inline(always)]
+    fn coefficients<L: Real>(maps: &[&Self]) -> LogisticCoefficients<L> {
+        LogisticCoefficients {
+            r: L::from_fn(|i| maps[i].r),
+        }
+    }
+
+    #[inline(always)]
+    fn iterate_real<L: Real>(c: &LogisticCoefficients<L>, x: &[L; 1]) -> [L; 1] {
+        [c.r * x[0] * (L::splat(1.0) - x[0])]
+    }
+
+    fn observe(&self, name: &str, n: u64, x: &[f64; 1]) -> f64 {
+        match name {
+            "n" => n as f64,
+            "x_next" => self.next(x[0]),
+            _ => x[0],
+        }
     }
 }

@@ -1,45 +1,55 @@
-//! Many simulations at once, the five-bar's RK4 runs in SIMD lanes.
+//! Many simulations at once: the fixed-step flows and the maps run in SIMD
+//! lanes.
 //!
 //! A sweep or a swarm generation hands a task several simulations. Those
-//! that lanes serve (the five-bar with fixed-step RK4 and no tangent
-//! vectors: the paper's formulation) run [`LANES`] at a time, stepped
-//! together by [`crate::integrate::lanes::step_rk4`]; every lane has its
-//! own mechanism, step size, sample grid, checks and step count, and a
-//! lane that finishes (or fails) is refilled with the next simulation at
-//! once, so one long run never holds the others back. Each lane goes
-//! through the scalar driver's own pieces (`Driving`, the five-bar's
-//! monitor and sampler), and its arithmetic is the scalar path's bit for
-//! bit, so a simulation's result does not depend on which lane, batch or
-//! thread ran it: [`simulate_many_within`] answers exactly what
-//! [`simulate_within`] answers for each spec alone. Every other
-//! simulation runs on the scalar path, one after another.
+//! that lanes serve ([`runs_in_lanes`]: a flow with fixed-step RK4, or a
+//! map, without tangent vectors) run [`LANES`] at a time, grouped by
+//! model: flows stepped together by [`crate::integrate::lanes::step_rk4`],
+//! maps iterated together through [`LaneMap::iterate_real`]. Every lane
+//! has its own parameters, step size, sample grid, checks and step count,
+//! and a lane that finishes (or fails) is refilled with the next
+//! simulation of its model at once, so one long run never holds the
+//! others back. A flow's lane goes through the scalar driver's own pieces
+//! (`Driving`, the model's monitor and sampler), a map's lane through the
+//! same events as `run_map` (samples, divergence, the cancel and budget
+//! looks), and the arithmetic is the scalar path's bit for bit, so a
+//! simulation's result does not depend on which lane, batch or thread ran
+//! it: [`simulate_many_within`] answers exactly what [`simulate_within`]
+//! answers for each spec alone. Every other simulation runs on the scalar
+//! path, one after another.
+//!
+//! What differs between the flows (the five-bar's per-step drift and
+//! energy checks, which it computes for all lanes at once, and its
+//! samples, which may need a solve) is the small [`LaneFlow`] trait.
 
 use super::{
-    Charge, Driving, FiveBarMonitor, FiveBarSampler, Model, SimulateError, Simulation,
-    SimulationSpec, check_observables, finish, simulate_within, step_weight,
+    Charge, Diagnostics, Driving, FiveBarMonitor, FiveBarSampler, MAP_CHECK_EVERY, Model,
+    SimulateError, Simulation, SimulationSpec, StepStats, check_observables, finish, map_grid,
+    simulate_within, step_weight,
 };
 use crate::control::{CancelToken, NoProgress, StepBudget};
-use crate::integrate::lanes::step_rk4;
-use crate::integrate::{Method, Solver};
-use crate::lanes::Lanes;
-use crate::model::FiveBar;
+use crate::integrate::lanes::{LaneSystem, ModelLanes, step_rk4};
+use crate::integrate::{DIVERGENCE_LIMIT, IntegrateError, Method, OdeSystem, Solver};
+use crate::lanes::{LaneMap, Lanes, Real};
 use crate::model::five_bar::{FiveBarLanes, state};
+use crate::model::{Duffing, FiveBar, Lorenz, ModelError};
 use crate::simulate::SampleGrid;
 use std::collections::VecDeque;
 use std::time::Instant;
 
 /// Simulations stepped together: four five-bar lanes measured faster than
-/// eight (whose working set spills registers) on the Xeon of
+/// eight (whose working set spills registers) on the machine of
 /// docs/BENCHMARKS.md ("Sweeps in SIMD lanes"), with the baseline x86-64
 /// target's SSE2.
 pub const LANES: usize = 4;
 
-/// Whether `spec` runs in lanes: the five-bar, RK4, no Lyapunov exponents.
+/// Answers, one slot per spec, filled as simulations finish.
+type Answers = [Option<Result<Simulation, SimulateError>>];
+
+/// Whether `spec` runs in lanes: a flow with RK4, or a map, without
+/// Lyapunov exponents.
 pub fn runs_in_lanes(spec: &SimulationSpec) -> bool {
-    matches!(
-        (&spec.model, spec.method, spec.lyapunov),
-        (Model::FiveBar(_), Method::Rk4 { .. }, None)
-    )
+    spec.lyapunov.is_none() && (!spec.model.is_flow() || matches!(spec.method, Method::Rk4 { .. }))
 }
 
 /// Runs every spec, without progress (sweeps and swarms report progress
@@ -52,14 +62,27 @@ pub fn simulate_many_within(
 ) -> Vec<Result<Simulation, SimulateError>> {
     let mut answers: Vec<Option<Result<Simulation, SimulateError>>> =
         specs.iter().map(|_| None).collect();
-    let mut queue = VecDeque::new();
+    let (mut five_bars, mut duffings, mut lorenzes) =
+        (VecDeque::new(), VecDeque::new(), VecDeque::new());
+    let (mut logistics, mut henons) = (VecDeque::new(), VecDeque::new());
     for (i, spec) in specs.iter().enumerate() {
+        if !runs_in_lanes(spec) {
+            answers[i] = Some(simulate_within(spec, cancel, budget, &NoProgress));
+            continue;
+        }
         match &spec.model {
-            Model::FiveBar(mechanism) if runs_in_lanes(spec) => queue.push_back((i, mechanism)),
-            _ => answers[i] = Some(simulate_within(spec, cancel, budget, &NoProgress)),
+            Model::FiveBar(m) => five_bars.push_back((i, m)),
+            Model::Duffing(m) => duffings.push_back((i, m)),
+            Model::Lorenz(m) => lorenzes.push_back((i, m)),
+            Model::Logistic(m) => logistics.push_back((i, m)),
+            Model::Henon(m) => henons.push_back((i, m)),
         }
     }
-    run_lanes(specs, queue, cancel, budget, &mut answers);
+    run_flow_lanes::<12, FiveBar>(specs, five_bars, cancel, budget, &mut answers);
+    run_flow_lanes::<2, Duffing>(specs, duffings, cancel, budget, &mut answers);
+    run_flow_lanes::<3, Lorenz>(specs, lorenzes, cancel, budget, &mut answers);
+    run_map_lanes(specs, logistics, cancel, budget, &mut answers);
+    run_map_lanes(specs, henons, cancel, budget, &mut answers);
     answers
         .into_iter()
         .map(|a| {
@@ -74,135 +97,65 @@ pub fn simulate_many_within(
         .collect()
 }
 
-/// One simulation in a lane: everything of the scalar driver but the step.
-struct LaneRun<'a> {
-    index: usize,
-    spec: &'a SimulationSpec,
-    mechanism: &'a FiveBar,
-    grid: SampleGrid,
-    driving: Driving,
-    monitor: FiveBarMonitor<'a>,
-    columns: Vec<Vec<f64>>,
-    started: Instant,
+/// What a flow model brings to the lanes beyond its equations: its lane
+/// system, its per-step monitor, its samples and its diagnostics, each as
+/// the scalar driver (`simulate_within`) has them.
+trait LaneFlow<const N: usize>: OdeSystem<N> + Clone + Sized + 'static {
+    type System: LaneSystem<N, LANES, Scalar = Self> + Default;
+    /// Whatever the run records after every step.
+    type Monitor<'a>;
+
+    fn put(system: &mut Self::System, lane: usize, model: &Self);
+    fn take(system: &mut Self::System, lane: usize);
+    fn initial_state(&self) -> [f64; N];
+    fn monitor(&self, y0: &[f64; N]) -> Self::Monitor<'_>;
+    /// Records every stepped lane's new state in its monitor (the lanes
+    /// that are `Some` in both).
+    fn record(
+        system: &Self::System,
+        solvers: &[Option<Solver<N>>; LANES],
+        monitors: [Option<&mut Self::Monitor<'_>>; LANES],
+    );
+    /// Pushes the spec's observables at (t, y) onto `columns`.
+    fn sample(
+        &self,
+        spec: &SimulationSpec,
+        columns: &mut [Vec<f64>],
+        t: f64,
+        y: &[f64; N],
+    ) -> Result<(), ModelError>;
+    fn diagnostics(
+        monitor: &Self::Monitor<'_>,
+        stats: StepStats,
+        t: f64,
+        y: &[f64; N],
+    ) -> Diagnostics;
 }
 
-impl<'a> LaneRun<'a> {
-    /// Everything [`super::simulate_within`] does before the first step;
-    /// `Err` when the run is over before it (an error, or nothing to step).
-    fn start(
-        index: usize,
-        spec: &'a SimulationSpec,
-        mechanism: &'a FiveBar,
-    ) -> Result<(Self, Solver<{ state::LEN }>), Box<Result<Simulation, SimulateError>>> {
-        let started = Instant::now();
-        let over = |e: SimulateError| Box::new(Err(e));
-        check_observables(spec).map_err(over)?;
-        let grid = SampleGrid::new(&spec.window, &spec.sampling, Some(mechanism.crank_period()))
-            .map_err(over)?;
-        let y0 = mechanism.initial_state();
-        let monitor = FiveBarMonitor::new(mechanism, &y0);
-        let mut columns = vec![Vec::new(); spec.observables.len()];
-        let solver = Solver::new(mechanism, spec.method, 0.0, y0).map_err(|e| over(e.into()))?;
-        let driving = {
-            let mut sampler = FiveBarSampler::new(mechanism, spec, &mut columns);
-            Driving::begin(&solver, spec.window.end(), &grid, &mut |t, y| {
-                sampler.sample(t, y)
-            })
-            .map_err(over)?
-        };
-        let run = LaneRun {
-            index,
-            spec,
-            mechanism,
-            grid,
-            driving,
-            monitor,
-            columns,
-            started,
-        };
-        Ok((run, solver))
+impl LaneFlow<{ state::LEN }> for FiveBar {
+    type System = FiveBarLanes<LANES>;
+    type Monitor<'a> = FiveBarMonitor<'a>;
+
+    fn put(system: &mut Self::System, lane: usize, model: &Self) {
+        system.set(lane, model.clone());
+    }
+    fn take(system: &mut Self::System, lane: usize) {
+        system.clear(lane);
+    }
+    fn initial_state(&self) -> [f64; state::LEN] {
+        FiveBar::initial_state(self)
+    }
+    fn monitor(&self, y0: &[f64; state::LEN]) -> FiveBarMonitor<'_> {
+        FiveBarMonitor::new(self, y0)
     }
 
-    /// After a lane step: the scalar driver's `after_step`, with the
-    /// monitor's checks of the new state computed by the lanes.
-    fn after_step(
-        &mut self,
-        solver: &mut Solver<{ state::LEN }>,
-        checks: ([f64; 3], [f64; 3], f64),
-        cancel: &CancelToken,
-        charge: Charge<'_>,
-    ) -> Result<(), SimulateError> {
-        let monitor = &mut self.monitor;
-        let mut sampler = FiveBarSampler::new(self.mechanism, self.spec, &mut self.columns);
-        self.driving.after_step(
-            self.mechanism,
-            solver,
-            &self.grid,
-            cancel,
-            charge,
-            &NoProgress,
-            &mut |_, y| {
-                monitor.record_checks(checks, y);
-                Ok(None)
-            },
-            &mut |t, y| sampler.sample(t, y),
-        )
-    }
-
-    /// The finished simulation, as the scalar path assembles it.
-    fn finish(
-        self,
-        solver: &Solver<{ state::LEN }>,
-        charge: Charge<'_>,
-    ) -> Result<Simulation, SimulateError> {
-        let end = self.driving.end(solver, charge, &NoProgress);
-        let diagnostics = self.monitor.diagnostics(end.stats, end.t, &end.y);
-        finish(self.spec, self.columns, diagnostics, None, self.started)
-    }
-}
-
-fn run_lanes<'a>(
-    specs: &[&'a SimulationSpec],
-    mut queue: VecDeque<(usize, &'a FiveBar)>,
-    cancel: &CancelToken,
-    budget: &StepBudget,
-    answers: &mut [Option<Result<Simulation, SimulateError>>],
-) {
-    let charge = |spec: &SimulationSpec| Charge {
-        budget,
-        weight: step_weight(spec),
-    };
-    let mut system = FiveBarLanes::<LANES>::default();
-    let mut solvers: [Option<Solver<{ state::LEN }>>; LANES] = std::array::from_fn(|_| None);
-    let mut runs: [Option<LaneRun<'a>>; LANES] = std::array::from_fn(|_| None);
-    loop {
-        // Refill the empty lanes with the next simulations that need steps.
-        for lane in 0..LANES {
-            while runs[lane].is_none() {
-                let Some((index, mechanism)) = queue.pop_front() else {
-                    break;
-                };
-                let spec = specs[index];
-                match LaneRun::start(index, spec, mechanism) {
-                    Ok((run, solver)) if run.driving.wants_step(&solver, &run.grid) => {
-                        system.set(lane, mechanism.clone());
-                        solvers[lane] = Some(solver);
-                        runs[lane] = Some(run);
-                    }
-                    Ok((run, solver)) => {
-                        answers[index] = Some(run.finish(&solver, charge(spec)));
-                    }
-                    Err(answer) => answers[index] = Some(*answer),
-                }
-            }
-        }
-        if runs.iter().all(Option::is_none) {
-            return;
-        }
-        let outcomes = step_rk4(&system, &mut solvers);
-        // The per-step checks of every lane's new state at once (the
-        // monitor's share of the step, which is scalar trigonometry
-        // otherwise); stepped lanes' states, the others' are not read.
+    /// The checks of every lane's new state at once (the monitor's share
+    /// of the step, which is scalar trigonometry otherwise).
+    fn record(
+        system: &Self::System,
+        solvers: &[Option<Solver<{ state::LEN }>>; LANES],
+        monitors: [Option<&mut FiveBarMonitor<'_>>; LANES],
+    ) {
         let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); state::LEN]);
         for (lane, solver) in solvers.iter().enumerate() {
             if let Some(solver) = solver {
@@ -213,19 +166,226 @@ fn run_lanes<'a>(
             }
         }
         let (phi, rate, kinetic) = system.checks(Lanes(t), &y);
-        for (lane, outcome) in outcomes.into_iter().enumerate() {
-            let (Some(run), Some(solver)) = (&mut runs[lane], &mut solvers[lane]) else {
+        for (lane, monitor) in monitors.into_iter().enumerate() {
+            let (Some(monitor), Some(solver)) = (monitor, &solvers[lane]) else {
                 continue;
             };
-            let charge = charge(run.spec);
             let checks = (
                 phi.map(|v| v.0[lane]),
                 rate.map(|v| v.0[lane]),
                 kinetic.0[lane],
             );
+            monitor.record_checks(checks, solver.y());
+        }
+    }
+
+    fn sample(
+        &self,
+        spec: &SimulationSpec,
+        columns: &mut [Vec<f64>],
+        t: f64,
+        y: &[f64; state::LEN],
+    ) -> Result<(), ModelError> {
+        FiveBarSampler::new(self, spec, columns).sample(t, y)
+    }
+
+    fn diagnostics(
+        monitor: &FiveBarMonitor<'_>,
+        stats: StepStats,
+        t: f64,
+        y: &[f64; state::LEN],
+    ) -> Diagnostics {
+        monitor.diagnostics(stats, t, y)
+    }
+}
+
+/// The flows without per-step checks: Duffing's and Lorenz's.
+macro_rules! plain_lane_flow {
+    ($model:ty, $n:literal) => {
+        impl LaneFlow<$n> for $model {
+            type System = ModelLanes<$model, $n, LANES>;
+            type Monitor<'a> = ();
+
+            fn put(system: &mut Self::System, lane: usize, model: &Self) {
+                system.set(lane, *model);
+            }
+            fn take(system: &mut Self::System, lane: usize) {
+                system.clear(lane);
+            }
+            fn initial_state(&self) -> [f64; $n] {
+                <$model>::initial_state(self)
+            }
+            fn monitor(&self, _y0: &[f64; $n]) {}
+            fn record(
+                _system: &Self::System,
+                _solvers: &[Option<Solver<$n>>; LANES],
+                _monitors: [Option<&mut ()>; LANES],
+            ) {
+            }
+            fn sample(
+                &self,
+                spec: &SimulationSpec,
+                columns: &mut [Vec<f64>],
+                t: f64,
+                y: &[f64; $n],
+            ) -> Result<(), ModelError> {
+                for (column, name) in columns.iter_mut().zip(&spec.observables) {
+                    column.push(<$model>::observable(name, t, y).unwrap_or(f64::NAN));
+                }
+                Ok(())
+            }
+            fn diagnostics(_monitor: &(), stats: StepStats, t: f64, _y: &[f64; $n]) -> Diagnostics {
+                Diagnostics {
+                    stats,
+                    simulated: t,
+                    constraints: None,
+                    energy: None,
+                }
+            }
+        }
+    };
+}
+
+plain_lane_flow!(Duffing, 2);
+plain_lane_flow!(Lorenz, 3);
+
+/// One flow in a lane: everything of the scalar driver but the step.
+struct LaneRun<'a, const N: usize, F: LaneFlow<N>> {
+    index: usize,
+    spec: &'a SimulationSpec,
+    model: &'a F,
+    grid: SampleGrid,
+    driving: Driving,
+    monitor: F::Monitor<'a>,
+    columns: Vec<Vec<f64>>,
+    started: Instant,
+}
+
+impl<'a, const N: usize, F: LaneFlow<N>> LaneRun<'a, N, F> {
+    /// Everything [`super::simulate_within`] does before the first step;
+    /// `Err` when the run is over before it (an error, or nothing to step).
+    fn start(
+        index: usize,
+        spec: &'a SimulationSpec,
+        model: &'a F,
+    ) -> Result<(Self, Solver<N>), Box<Result<Simulation, SimulateError>>> {
+        let started = Instant::now();
+        let over = |e: SimulateError| Box::new(Err(e));
+        check_observables(spec).map_err(over)?;
+        let grid = SampleGrid::new(&spec.window, &spec.sampling, spec.model.section_period())
+            .map_err(over)?;
+        let y0 = model.initial_state();
+        let monitor = model.monitor(&y0);
+        let mut columns = vec![Vec::new(); spec.observables.len()];
+        let solver = Solver::new(model, spec.method, 0.0, y0).map_err(|e| over(e.into()))?;
+        let driving = Driving::begin(&solver, spec.window.end(), &grid, &mut |t, y| {
+            model.sample(spec, &mut columns, t, y)
+        })
+        .map_err(over)?;
+        let run = LaneRun {
+            index,
+            spec,
+            model,
+            grid,
+            driving,
+            monitor,
+            columns,
+            started,
+        };
+        Ok((run, solver))
+    }
+
+    /// After a lane step (whose monitor record is done): the scalar
+    /// driver's `after_step`.
+    fn after_step(
+        &mut self,
+        solver: &mut Solver<N>,
+        cancel: &CancelToken,
+        charge: Charge<'_>,
+    ) -> Result<(), SimulateError> {
+        let (model, spec, columns) = (self.model, self.spec, &mut self.columns);
+        self.driving.after_step(
+            model,
+            solver,
+            &self.grid,
+            cancel,
+            charge,
+            &NoProgress,
+            &mut |_, _| Ok(None),
+            &mut |t, y| model.sample(spec, columns, t, y),
+        )
+    }
+
+    /// The finished simulation, as the scalar path assembles it.
+    fn finish(self, solver: &Solver<N>, charge: Charge<'_>) -> Result<Simulation, SimulateError> {
+        let end = self.driving.end(solver, charge, &NoProgress);
+        let diagnostics = F::diagnostics(&self.monitor, end.stats, end.t, &end.y);
+        finish(self.spec, self.columns, diagnostics, None, self.started)
+    }
+}
+
+fn charge_of<'b>(budget: &'b StepBudget, spec: &SimulationSpec) -> Charge<'b> {
+    Charge {
+        budget,
+        weight: step_weight(spec),
+    }
+}
+
+fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
+    specs: &[&'a SimulationSpec],
+    mut queue: VecDeque<(usize, &'a F)>,
+    cancel: &CancelToken,
+    budget: &StepBudget,
+    answers: &mut Answers,
+) {
+    if queue.is_empty() {
+        return;
+    }
+    let mut system = F::System::default();
+    let mut solvers: [Option<Solver<N>>; LANES] = std::array::from_fn(|_| None);
+    let mut runs: [Option<LaneRun<'a, N, F>>; LANES] = std::array::from_fn(|_| None);
+    loop {
+        // Refill the empty lanes with the next simulations that need steps.
+        for lane in 0..LANES {
+            while runs[lane].is_none() {
+                let Some((index, model)) = queue.pop_front() else {
+                    break;
+                };
+                let spec = specs[index];
+                match LaneRun::start(index, spec, model) {
+                    Ok((run, solver)) if run.driving.wants_step(&solver, &run.grid) => {
+                        F::put(&mut system, lane, model);
+                        solvers[lane] = Some(solver);
+                        runs[lane] = Some(run);
+                    }
+                    Ok((run, solver)) => {
+                        answers[index] = Some(run.finish(&solver, charge_of(budget, spec)));
+                    }
+                    Err(answer) => answers[index] = Some(*answer),
+                }
+            }
+        }
+        if runs.iter().all(Option::is_none) {
+            return;
+        }
+        let outcomes = step_rk4(&system, &mut solvers);
+        {
+            let mut stepped = runs.iter_mut().zip(&outcomes);
+            let monitors = std::array::from_fn(|_| {
+                let (run, outcome) = stepped.next()?;
+                outcome.as_ref().ok()?;
+                run.as_mut().map(|r| &mut r.monitor)
+            });
+            F::record(&system, &solvers, monitors);
+        }
+        for (lane, outcome) in outcomes.into_iter().enumerate() {
+            let (Some(run), Some(solver)) = (&mut runs[lane], &mut solvers[lane]) else {
+                continue;
+            };
+            let charge = charge_of(budget, run.spec);
             let outcome = outcome
                 .map_err(SimulateError::from)
-                .and_then(|()| run.after_step(solver, checks, cancel, charge));
+                .and_then(|()| run.after_step(solver, cancel, charge));
             let done = match outcome {
                 Err(e) => Some(Err(e)),
                 Ok(()) if !run.driving.wants_step(solver, &run.grid) => None,
@@ -234,12 +394,219 @@ fn run_lanes<'a>(
             let (Some(run), Some(solver)) = (runs[lane].take(), solvers[lane].take()) else {
                 continue;
             };
-            system.clear(lane);
+            F::take(&mut system, lane);
             let index = run.index;
             answers[index] = Some(match done {
                 Some(error) => error,
                 None => run.finish(&solver, charge),
             });
+        }
+    }
+}
+
+/// One map in a lane: where `run_map` stands between two iterations.
+struct MapRun<'a, const N: usize, F> {
+    index: usize,
+    spec: &'a SimulationSpec,
+    map: &'a F,
+    transient: u64,
+    stride: u64,
+    count: u64,
+    last: u64,
+    /// The iterate reached, and the samples taken.
+    n: u64,
+    j: u64,
+    x: [f64; N],
+    columns: Vec<Vec<f64>>,
+    started: Instant,
+}
+
+impl<'a, const N: usize, F: LaneMap<N>> MapRun<'a, N, F> {
+    fn start(index: usize, spec: &'a SimulationSpec, map: &'a F) -> Result<Self, SimulateError> {
+        let started = Instant::now();
+        check_observables(spec)?;
+        let (transient, stride, count) = map_grid(&spec.window, &spec.sampling)?;
+        Ok(MapRun {
+            index,
+            spec,
+            map,
+            transient,
+            stride,
+            count,
+            last: transient + stride * count.saturating_sub(1),
+            n: 0,
+            j: 0,
+            x: map.initial_state(),
+            columns: vec![Vec::new(); spec.observables.len()],
+            started,
+        })
+    }
+
+    /// The top of `run_map`'s loop at iterate n: the sample due there;
+    /// whether the run goes on.
+    fn visit(&mut self) -> bool {
+        if self.j < self.count && self.n == self.transient + self.j * self.stride {
+            for (col, name) in self.columns.iter_mut().zip(&self.spec.observables) {
+                col.push(self.map.observe(name, self.n, &self.x));
+            }
+            self.j += 1;
+        }
+        self.n < self.last
+    }
+
+    /// Iterations to the next event: a sample, the end or a look at the
+    /// cancel token and the budget.
+    fn to_next_event(&self) -> u64 {
+        let sample = if self.j < self.count {
+            self.transient + self.j * self.stride
+        } else {
+            self.last
+        };
+        let check = (self.n / MAP_CHECK_EVERY + 1) * MAP_CHECK_EVERY;
+        sample.min(self.last).min(check) - self.n
+    }
+
+    /// `run_map`'s checks after reaching iterate n (by `iterations` from
+    /// `from`, which a diverged lane replays alone to find where).
+    fn arrive(
+        &mut self,
+        from: &[f64; N],
+        iterations: u64,
+        bounded: bool,
+        cancel: &CancelToken,
+        budget: &StepBudget,
+    ) -> Result<(), SimulateError> {
+        if !bounded {
+            let mut x = *from;
+            for k in 1..=iterations {
+                x = self.map.iterate_state(&x);
+                if let Some((component, &value)) = x
+                    .iter()
+                    .enumerate()
+                    .find(|(_, v)| !(v.abs() <= DIVERGENCE_LIMIT))
+                {
+                    return Err(SimulateError::Integrate(IntegrateError::Diverged {
+                        t: (self.n - iterations + k) as f64,
+                        component,
+                        value,
+                    }));
+                }
+            }
+        }
+        if self.n.is_multiple_of(MAP_CHECK_EVERY) {
+            let n = self.n;
+            if cancel.is_cancelled() {
+                return Err(SimulateError::Cancelled { t: n as f64 });
+            }
+            if !budget.charge(MAP_CHECK_EVERY * step_weight(self.spec)) {
+                return Err(SimulateError::OverBudget {
+                    t: n as f64,
+                    limit: budget.limit(),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The finished simulation, as `run_map` assembles it.
+    fn finish(self, budget: &StepBudget) -> Result<Simulation, SimulateError> {
+        budget.charge(self.n % MAP_CHECK_EVERY * step_weight(self.spec));
+        let diagnostics = Diagnostics {
+            stats: StepStats::default(),
+            simulated: self.n as f64,
+            constraints: None,
+            energy: None,
+        };
+        finish(self.spec, self.columns, diagnostics, None, self.started)
+    }
+}
+
+/// Maps in lanes: between two events of any lane (a sample, an end, a
+/// look at the cancel token) every lane iterates with nothing but the
+/// map's arithmetic and a divergence mask.
+fn run_map_lanes<'a, const N: usize, F: LaneMap<N>>(
+    specs: &[&'a SimulationSpec],
+    mut queue: VecDeque<(usize, &'a F)>,
+    cancel: &CancelToken,
+    budget: &StepBudget,
+    answers: &mut Answers,
+) {
+    if queue.is_empty() {
+        return;
+    }
+    let mut runs: [Option<MapRun<'a, N, F>>; LANES] = std::array::from_fn(|_| None);
+    let mut coefficients: Option<F::Coefficients<Lanes<LANES>>> = None;
+    loop {
+        let mut refilled = false;
+        for lane in 0..LANES {
+            while runs[lane].is_none() {
+                let Some((index, map)) = queue.pop_front() else {
+                    break;
+                };
+                match MapRun::start(index, specs[index], map) {
+                    Ok(mut run) => {
+                        if run.visit() {
+                            runs[lane] = Some(run);
+                            refilled = true;
+                        } else {
+                            answers[index] = Some(run.finish(budget));
+                        }
+                    }
+                    Err(e) => answers[index] = Some(Err(e)),
+                }
+            }
+        }
+        let Some(first) = runs.iter().flatten().next() else {
+            return;
+        };
+        if refilled || coefficients.is_none() {
+            // Empty lanes iterate the first lane's map and state.
+            let maps: [&F; LANES] =
+                std::array::from_fn(|i| runs[i].as_ref().map_or(first.map, |r| r.map));
+            coefficients = Some(F::coefficients(&maps));
+        }
+        let Some(c) = &coefficients else {
+            return;
+        };
+        let iterations = runs
+            .iter()
+            .flatten()
+            .map(MapRun::to_next_event)
+            .min()
+            .unwrap_or(1);
+        let from: [[f64; N]; LANES] =
+            std::array::from_fn(|i| runs[i].as_ref().map_or(first.x, |r| r.x));
+        let mut x: [Lanes<LANES>; N] = std::array::from_fn(|k| Lanes::from_fn(|i| from[i][k]));
+        let mut bounded = Lanes::<LANES>::all_mask();
+        for _ in 0..iterations {
+            x = F::iterate_real(c, &x);
+            for component in &x {
+                bounded &= component.bounded_mask(DIVERGENCE_LIMIT);
+            }
+        }
+        for lane in 0..LANES {
+            let Some(run) = &mut runs[lane] else {
+                continue;
+            };
+            run.x = std::array::from_fn(|k| x[k].0[lane]);
+            run.n += iterations;
+            let outcome = run.arrive(
+                &from[lane],
+                iterations,
+                bounded >> lane & 1 != 0,
+                cancel,
+                budget,
+            );
+            let answer = match outcome {
+                Err(e) => Err(e),
+                Ok(()) if run.visit() => continue,
+                Ok(()) => Ok(()),
+            };
+            let Some(run) = runs[lane].take() else {
+                continue;
+            };
+            let index = run.index;
+            answers[index] = Some(answer.and_then(|()| run.finish(budget)));
         }
     }
 }

@@ -33,6 +33,7 @@ use crate::integrate::{
     DIVERGENCE_LIMIT, IntegrateError, Method, OdeSystem, Solver, StepStats, TangentSystem,
     Variational,
 };
+use crate::lanes::LaneMap;
 use crate::metric::lyapunov::{LyapunovError, LyapunovEstimate, Spectrum};
 use crate::model::five_bar::state;
 use crate::model::{Duffing, FiveBar, Henon, IteratedMap, Logistic, Lorenz, ModelError};
@@ -269,11 +270,7 @@ pub fn simulate_within(
             cancel,
             budget,
             progress,
-            |name, n, x| match name {
-                "n" => n as f64,
-                "x_next" => map.next(x[0]),
-                _ => x[0],
-            },
+            |name, n, x| map.observe(name, n, x),
         )?,
         Model::Henon(map) => run_map(
             map,
@@ -282,7 +279,7 @@ pub fn simulate_within(
             cancel,
             budget,
             progress,
-            |name, n, x| Henon::observable(name, n, x).unwrap_or(f64::NAN),
+            |name, n, x| map.observe(name, n, x),
         )?,
         Model::Duffing(duffing) => {
             let period = Some(duffing.forcing_period());

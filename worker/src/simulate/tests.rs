@@ -710,7 +710,8 @@ fn many_simulations_in_lanes_are_each_simulation_alone() {
             lyapunov: None,
         });
     }
-    // Runs lanes do not take: adaptive, with tangents, another model.
+    // Runs lanes do not take (adaptive, with tangents), and another
+    // model's, which runs in lanes of its own.
     let mut adaptive = specs[3].clone();
     adaptive.method = dopri(1e-8);
     let mut tangents = specs[4].clone();
@@ -742,4 +743,167 @@ fn many_simulations_in_lanes_are_each_simulation_alone() {
         failed += usize::from(alone.is_err());
     }
     assert_eq!(failed, 1, "only the unknown observable fails");
+}
+
+/// A random simulation of Duffing, Lorenz, the logistic map or the Henon
+/// map that lanes serve (or, one in seven, one they do not), with its own
+/// parameters, window, sampling and observables.
+fn random_other_spec(rng: &mut ChaCha8Rng, i: usize) -> SimulationSpec {
+    let pick = |rng: &mut ChaCha8Rng, names: &[&str]| -> Vec<String> {
+        let k = rng.random_range(1..=names.len());
+        (0..k)
+            .map(|_| names[rng.random_range(0..names.len())].to_string())
+            .collect()
+    };
+    let (model, method, window, observables) = match i % 4 {
+        0 => {
+            let m = Duffing {
+                r: rng.random_range(0.0..1.5),
+                k: rng.random_range(-1.0..2.0),
+                s: rng.random_range(0.0..6.0),
+                f: rng.random_range(-1.0..1.0),
+                w: rng.random_range(0.2..3.0),
+                x0: rng.random_range(-1.0..1.0),
+                y0: rng.random_range(-1.0..1.0),
+            };
+            let window = TimeWindow {
+                transient: rng.random_range(0.0..5.0),
+                duration: rng.random_range(0.5..40.0),
+            };
+            let observables = pick(rng, Duffing::OBSERVABLES);
+            (
+                Model::Duffing(m),
+                rk4(rng.random_range(0.005..0.05)),
+                window,
+                observables,
+            )
+        }
+        1 => {
+            let m = Lorenz {
+                sigma: rng.random_range(1.0..15.0),
+                rho: rng.random_range(0.5..50.0),
+                beta: rng.random_range(0.5..4.0),
+                x0: rng.random_range(-5.0..5.0),
+                y0: rng.random_range(-5.0..5.0),
+                z0: rng.random_range(0.0..30.0),
+            };
+            let window = TimeWindow {
+                transient: rng.random_range(0.0..2.0),
+                duration: rng.random_range(0.1..10.0),
+            };
+            let observables = pick(rng, Lorenz::OBSERVABLES);
+            (
+                Model::Lorenz(m),
+                rk4(rng.random_range(0.001..0.01)),
+                window,
+                observables,
+            )
+        }
+        2 => {
+            let m = Logistic {
+                r: rng.random_range(2.5..4.0),
+                x0: rng.random_range(0.0..1.0),
+            };
+            let window = TimeWindow {
+                transient: rng.random_range(0..70_000) as f64,
+                duration: rng.random_range(1..140_000) as f64,
+            };
+            let observables = pick(rng, Logistic::OBSERVABLES);
+            (Model::Logistic(m), rk4(1.0), window, observables)
+        }
+        _ => {
+            // Some of these escape to infinity: a divergence, at the
+            // iterate the scalar path reports.
+            let m = Henon {
+                a: rng.random_range(0.5..1.5),
+                b: rng.random_range(-0.4..0.4),
+                x0: rng.random_range(-1.5..1.5),
+                y0: rng.random_range(-0.5..0.5),
+            };
+            let window = TimeWindow {
+                transient: rng.random_range(0..70_000) as f64,
+                duration: rng.random_range(1..140_000) as f64,
+            };
+            let observables = pick(rng, Henon::OBSERVABLES);
+            (Model::Henon(m), rk4(1.0), window, observables)
+        }
+    };
+    let sampling = if model.is_flow() || rng.random_bool(0.5) {
+        Sampling::Count(rng.random_range(1..window.duration.clamp(1.0, 300.0) as u64 + 1))
+    } else {
+        Sampling::Every(rng.random_range(1..2000) as f64)
+    };
+    let mut spec = SimulationSpec {
+        model,
+        method,
+        window,
+        sampling,
+        observables,
+        lyapunov: None,
+    };
+    if i % 7 == 6 {
+        // Not for lanes: with an exponent, or adaptive.
+        if spec.model.is_flow() && i % 2 == 0 {
+            spec.method = dopri(1e-7);
+        } else {
+            spec.lyapunov = Some(LyapunovSpec {
+                exponents: 1,
+                renormalise_every: 10,
+            });
+        }
+    }
+    if i % 13 == 5 {
+        spec.observables.push("no_such_observable".to_string());
+    }
+    spec
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(8))]
+
+    /// Duffing, Lorenz and both maps in lanes, mixed in one batch: each
+    /// simulation's series, diagnostics and error are those it gives alone,
+    /// bit for bit.
+    #[test]
+    fn other_models_in_lanes_are_each_simulation_alone(seed in proptest::prelude::any::<u64>()) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let specs: Vec<SimulationSpec> = (0..28).map(|i| random_other_spec(&mut rng, i)).collect();
+        proptest::prop_assert!(specs.iter().filter(|s| lanes::runs_in_lanes(s)).count() > 20);
+        let refs: Vec<&SimulationSpec> = specs.iter().collect();
+        let cancel = CancelToken::new();
+        let budget = StepBudget::unlimited();
+        let together = lanes::simulate_many_within(&refs, &cancel, &budget);
+        proptest::prop_assert_eq!(together.len(), specs.len());
+        for (spec, answer) in specs.iter().zip(&together) {
+            let alone = simulate_within(spec, &cancel, &budget, &NoProgress);
+            let show = |r: &Result<Simulation, SimulateError>| match r {
+                Ok(s) => Ok(format!("{:?} {:?} {:?}", s.series, s.diagnostics, s.lyapunov)),
+                Err(e) => Err(e.clone()),
+            };
+            proptest::prop_assert_eq!(show(answer), show(&alone), "{:?}", spec);
+        }
+    }
+}
+
+/// A job's budget runs out in lanes as it does alone: at the same look,
+/// with the same error.
+#[test]
+fn maps_in_lanes_stop_at_the_budget_as_alone() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    for i in [2, 3] {
+        let mut spec = random_other_spec(&mut rng, i);
+        spec.window.duration = 300_000.0;
+        spec.observables = vec!["x".to_string()];
+        let cancel = CancelToken::new();
+        let together = lanes::simulate_many_within(&[&spec], &cancel, &StepBudget::new(100_000));
+        let alone = simulate_within(&spec, &cancel, &StepBudget::new(100_000), &NoProgress);
+        assert!(
+            matches!(
+                alone,
+                Err(SimulateError::OverBudget { .. }) | Err(SimulateError::Integrate(_))
+            ),
+            "{alone:?}"
+        );
+        assert_eq!(together[0], alone);
+    }
 }

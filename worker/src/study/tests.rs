@@ -1275,7 +1275,51 @@ fn a_sweep_in_lanes_is_its_points_alone_on_any_thread_count() {
                   { "param": "l3", "from": 0.1, "to": 0.165, "count": 5 } ],
         "bifurcation": { "observable": "torque", "max_points": 20 }
     });
-    let job = parse(&spec, &Limits::default()).expect("valid spec");
+    sweep_in_lanes_is_its_points_alone(&spec);
+}
+
+/// The same for the other models' sweeps: Duffing and Lorenz in RK4
+/// lanes (the softening springs, s = -5, escape), both maps iterated in
+/// lanes (the Henon points from x0 = 2 escape to infinity).
+#[test]
+fn sweeps_of_every_model_in_lanes_are_their_points_alone() {
+    let duffing = json!({
+        "kind": "sweep",
+        "base": { "model": { "type": "duffing" }, "integrator": { "method": "rk4", "step": 0.02 },
+                  "time": { "transient": 20, "duration": 60 }, "sampling": { "count": 200 } },
+        "axes": [ { "param": "F", "from": 0.2, "to": 0.6, "count": 9 },
+                  { "param": "s", "values": [5.0, 1.0, -5.0] } ]
+    });
+    let lorenz = json!({
+        "kind": "sweep",
+        "base": { "model": { "type": "lorenz" }, "integrator": { "method": "rk4", "step": 0.005 },
+                  "time": { "transient": 2, "duration": 8 }, "sampling": { "count": 300 },
+                  "portrait": { "x": "x", "y": "z" } },
+        "axes": [ { "param": "rho", "from": 10, "to": 40, "count": 13 } ]
+    });
+    let logistic = json!({
+        "kind": "sweep",
+        "base": { "model": { "type": "logistic" }, "time": { "transient": 1000, "duration": 70000 },
+                  "sampling": { "count": 500 } },
+        "axes": [ { "param": "r", "from": 2.8, "to": 4.0, "count": 23 } ]
+    });
+    let henon = json!({
+        "kind": "sweep",
+        "base": { "model": { "type": "henon" }, "time": { "transient": 100, "duration": 3000 },
+                  "sampling": { "count": 300 } },
+        "axes": [ { "param": "a", "from": 1.0, "to": 1.6, "count": 7 },
+                  { "param": "x0", "values": [0.0, 0.5, 2.0] } ]
+    });
+    for spec in [duffing, lorenz, logistic, henon] {
+        sweep_in_lanes_is_its_points_alone(&spec);
+    }
+}
+
+/// A sweep whose points run in lanes gives, on 1, 2 and 3 threads (so in
+/// other batches and lanes), the bytes of every point computed alone on
+/// the scalar path.
+fn sweep_in_lanes_is_its_points_alone(spec: &serde_json::Value) {
+    let job = parse(spec, &Limits::default()).expect("valid spec");
     let Job::Sweep(plan) = &job else {
         panic!("not a sweep")
     };
@@ -1291,11 +1335,11 @@ fn a_sweep_in_lanes_is_its_points_alone_on_any_thread_count() {
     for threads in [1, 2, 3] {
         let bytes = in_pool(threads, || {
             assert!(sweep::points_per_task(plan) >= crate::simulate::lanes::LANES);
-            serde_json::to_vec(&run_quietly(&spec)).expect("json")
+            serde_json::to_vec(&run_quietly(spec)).expect("json")
         });
         assert!(
             bytes == alone,
-            "{threads} thread(s): lanes differ from the points alone"
+            "{threads} thread(s): lanes differ from the points alone: {spec}"
         );
     }
 }
