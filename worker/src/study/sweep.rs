@@ -12,7 +12,7 @@
 //! computed at every point and gathered into grids shaped like L
 //! (`indicators.<name>`), without the Lyapunov running estimates, which
 //! would multiply a grid's size. A sweep whose points run in SIMD lanes
-//! (the five-bar with RK4, [`crate::simulate::lanes`]) hands each rayon
+//! (RK4 flows and maps, [`crate::simulate::lanes`]) hands each rayon
 //! task a batch of points ([`points_per_task`]); a point's bytes are the
 //! same whichever batch or lane computed it. Finished points go to the
 //! [`SweepCheckpoint`](super::SweepCheckpoint) as they (or their batch)

@@ -1318,7 +1318,7 @@ fn sweeps_of_every_model_in_lanes_are_their_points_alone() {
 /// A sweep whose points run in lanes gives, on 1, 2 and 3 threads (so in
 /// other batches and lanes), the bytes of every point computed alone on
 /// the scalar path.
-fn sweep_in_lanes_is_its_points_alone(spec: &serde_json::Value) {
+fn sweep_in_lanes_is_its_points_alone(spec: &Value) {
     let job = parse(spec, &Limits::default()).expect("valid spec");
     let Job::Sweep(plan) = &job else {
         panic!("not a sweep")
