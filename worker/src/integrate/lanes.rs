@@ -131,12 +131,27 @@ pub fn step_rk4<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     system: &S,
     solvers: &mut [Option<Solver<N>>; W],
 ) -> [Result<(), IntegrateError>; W] {
+    step_rk4_with_end(system, solvers, |t, y, f| system.rhs_lanes(t, y, f)).0
+}
+
+/// [`step_rk4`], with the right-hand side at the steps' end points (the
+/// next steps' first stages) evaluated by `end_rhs`, which must give
+/// [`LaneSystem::rhs_lanes`]'s bits and may keep what else it computes
+/// there (the five-bar's per-step checks). The mask says which lanes'
+/// new current state is the one `end_rhs` saw (a lane that replayed its
+/// step alone, failed, or is empty is not in it).
+pub fn step_rk4_with_end<const N: usize, const W: usize, S: LaneSystem<N, W>>(
+    system: &S,
+    solvers: &mut [Option<Solver<N>>; W],
+    mut end_rhs: impl FnMut(Lanes<W>, &[Lanes<W>; N], &mut [Lanes<W>; N]) -> u32,
+) -> ([Result<(), IntegrateError>; W], u32) {
+    let mut seen = 0;
     let mut outcome: [Result<(), IntegrateError>; W] = std::array::from_fn(|_| Ok(()));
     let occupied = |lane: usize, solvers: &[Option<Solver<N>>; W]| {
         solvers[lane].is_some() && system.member(lane).is_some()
     };
     let Some(first) = (0..W).find(|&lane| occupied(lane, solvers)) else {
-        return outcome;
+        return (outcome, seen);
     };
     let zero = Lanes::splat(0.0);
     let (mut t, mut h) = ([0.0; W], [0.0; W]);
@@ -187,7 +202,7 @@ pub fn step_rk4<const N: usize, const W: usize, S: LaneSystem<N, W>>(
         }
     }
     let Some(first) = settled.iter().position(Option::is_some) else {
-        return outcome;
+        return (outcome, seen);
     };
     // The derivatives at every settled state at once: the next step's
     // first stages.
@@ -200,7 +215,7 @@ pub fn step_rk4<const N: usize, const W: usize, S: LaneSystem<N, W>>(
         set_lane(&mut y_end, lane, y);
     }
     let mut f_end = [zero; N];
-    let end_ok = system.rhs_lanes(Lanes(t_end), &y_end, &mut f_end);
+    let end_ok = end_rhs(Lanes(t_end), &y_end, &mut f_end);
     for lane in 0..W {
         let (Some(solver), Some(member), Some((t_new, y, projected))) =
             (&mut solvers[lane], system.member(lane), settled[lane])
@@ -219,8 +234,11 @@ pub fn step_rk4<const N: usize, const W: usize, S: LaneSystem<N, W>>(
             f
         };
         outcome[lane] = solver.commit(member, t_new, y, f, projected, None);
+        if outcome[lane].is_ok() && end_ok >> lane & 1 != 0 {
+            seen |= 1 << lane;
+        }
     }
-    outcome
+    (outcome, seen)
 }
 
 #[cfg(test)]

@@ -1240,6 +1240,21 @@ impl<const W: usize> FiveBarLanes<W> {
             None => ([Lanes([0.0; W]); 3], [Lanes([0.0; W]); 3], Lanes([0.0; W])),
         }
     }
+
+    /// [`LaneSystem::rhs_lanes`] and [`FiveBarLanes::checks`] at the same
+    /// states, from one solve: a lane step's end points, where the
+    /// per-step checks read the trigonometry the next first stage needs.
+    pub fn rhs_and_checks(
+        &self,
+        t: Lanes<W>,
+        y: &[Lanes<W>; state::LEN],
+        dydt: &mut [Lanes<W>; state::LEN],
+    ) -> (u32, ([Lanes<W>; 3], [Lanes<W>; 3], Lanes<W>)) {
+        match &self.consts {
+            Some(consts) => consts.rhs_and_checks(t, y, dydt),
+            None => (0, self.checks(t, y)),
+        }
+    }
 }
 
 pub(crate) mod kernel;

@@ -28,7 +28,7 @@ use super::{
     simulate_within, step_weight,
 };
 use crate::control::{CancelToken, NoProgress, StepBudget};
-use crate::integrate::lanes::{LaneSystem, ModelLanes, step_rk4};
+use crate::integrate::lanes::{LaneSystem, ModelLanes, step_rk4, step_rk4_with_end};
 use crate::integrate::{DIVERGENCE_LIMIT, IntegrateError, Method, OdeSystem, Solver};
 use crate::lanes::{LaneMap, Lanes, Real};
 use crate::model::five_bar::{FiveBarLanes, state};
@@ -109,13 +109,13 @@ trait LaneFlow<const N: usize>: OdeSystem<N> + Clone + Sized + 'static {
     fn take(system: &mut Self::System, lane: usize);
     fn initial_state(&self) -> [f64; N];
     fn monitor(&self, y0: &[f64; N]) -> Self::Monitor<'_>;
-    /// Records every stepped lane's new state in its monitor (the lanes
-    /// that are `Some` in both).
-    fn record(
+    /// One RK4 step of every occupied lane; each lane that stepped records
+    /// its new state in its monitor (`monitors[i]` is lane i's run's).
+    fn step(
         system: &Self::System,
-        solvers: &[Option<Solver<N>>; LANES],
+        solvers: &mut [Option<Solver<N>>; LANES],
         monitors: [Option<&mut Self::Monitor<'_>>; LANES],
-    );
+    ) -> [Result<(), IntegrateError>; LANES];
     /// Pushes the spec's observables at (t, y) onto `columns`.
     fn sample(
         &self,
@@ -149,34 +149,39 @@ impl LaneFlow<{ state::LEN }> for FiveBar {
         FiveBarMonitor::new(self, y0)
     }
 
-    /// The checks of every lane's new state at once (the monitor's share
-    /// of the step, which is scalar trigonometry otherwise).
-    fn record(
+    /// The checks of every lane's new state come out of the step's last
+    /// solve, at the end points (the next steps' first stages), which has
+    /// the trigonometry, the Jacobian and the mass matrix they read; a lane
+    /// that stepped alone checks alone, with the same bits.
+    fn step(
         system: &Self::System,
-        solvers: &[Option<Solver<{ state::LEN }>>; LANES],
+        solvers: &mut [Option<Solver<{ state::LEN }>>; LANES],
         monitors: [Option<&mut FiveBarMonitor<'_>>; LANES],
-    ) {
-        let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); state::LEN]);
-        for (lane, solver) in solvers.iter().enumerate() {
-            if let Some(solver) = solver {
-                t[lane] = solver.t();
-                for (component, value) in y.iter_mut().zip(solver.y()) {
-                    component.0[lane] = *value;
-                }
-            }
-        }
-        let (phi, rate, kinetic) = system.checks(Lanes(t), &y);
+    ) -> [Result<(), IntegrateError>; LANES] {
+        let mut checks = None;
+        let (outcomes, seen) = step_rk4_with_end(system, solvers, |t, y, f| {
+            let (ok, at_end) = system.rhs_and_checks(t, y, f);
+            checks = Some(at_end);
+            ok
+        });
         for (lane, monitor) in monitors.into_iter().enumerate() {
-            let (Some(monitor), Some(solver)) = (monitor, &solvers[lane]) else {
+            let (Some(monitor), Some(solver), Ok(())) = (monitor, &solvers[lane], &outcomes[lane])
+            else {
                 continue;
             };
-            let checks = (
-                phi.map(|v| v.0[lane]),
-                rate.map(|v| v.0[lane]),
-                kinetic.0[lane],
-            );
-            monitor.record_checks(checks, solver.y());
+            match &checks {
+                Some((phi, rate, kinetic)) if seen >> lane & 1 != 0 => {
+                    let lane_checks = (
+                        phi.map(|v| v.0[lane]),
+                        rate.map(|v| v.0[lane]),
+                        kinetic.0[lane],
+                    );
+                    monitor.record_checks(lane_checks, solver.y());
+                }
+                _ => monitor.record(solver.t(), solver.y()),
+            }
         }
+        outcomes
     }
 
     fn sample(
@@ -216,11 +221,12 @@ macro_rules! plain_lane_flow {
                 <$model>::initial_state(self)
             }
             fn monitor(&self, _y0: &[f64; $n]) {}
-            fn record(
-                _system: &Self::System,
-                _solvers: &[Option<Solver<$n>>; LANES],
+            fn step(
+                system: &Self::System,
+                solvers: &mut [Option<Solver<$n>>; LANES],
                 _monitors: [Option<&mut ()>; LANES],
-            ) {
+            ) -> [Result<(), IntegrateError>; LANES] {
+                step_rk4(system, solvers)
             }
             fn sample(
                 &self,
@@ -368,16 +374,12 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
         if runs.iter().all(Option::is_none) {
             return;
         }
-        let outcomes = step_rk4(&system, &mut solvers);
-        {
-            let mut stepped = runs.iter_mut().zip(&outcomes);
-            let monitors = std::array::from_fn(|_| {
-                let (run, outcome) = stepped.next()?;
-                outcome.as_ref().ok()?;
-                run.as_mut().map(|r| &mut r.monitor)
-            });
-            F::record(&system, &solvers, monitors);
-        }
+        let outcomes = {
+            let mut occupied = runs.iter_mut();
+            let monitors =
+                std::array::from_fn(|_| occupied.next()?.as_mut().map(|r| &mut r.monitor));
+            F::step(&system, &mut solvers, monitors)
+        };
         for (lane, outcome) in outcomes.into_iter().enumerate() {
             let (Some(run), Some(solver)) = (&mut runs[lane], &mut solvers[lane]) else {
                 continue;

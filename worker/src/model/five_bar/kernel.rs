@@ -134,6 +134,10 @@ impl<L: Real> Ldl3<L> {
     }
 }
 
+/// Phi (loop x, loop y, drive), Phi' and the kinetic energy: the
+/// per-step checks.
+pub(crate) type Checks<L> = ([L; 3], [L; 3], L);
+
 /// Pivot floor of the mass matrix's factorisation: only "positive".
 pub(crate) const MASS_FLOOR: f64 = 0.0;
 /// Pivot floor of the Schur complement's: a pivot below 1e-12 of the
@@ -360,26 +364,42 @@ impl<L: Real> Consts<L> {
     /// Phi (loop x, loop y, drive), Phi' and the kinetic energy at (t, y),
     /// from one evaluation of the sines and cosines: the per-step checks.
     #[inline(always)]
-    pub fn checks(&self, t: L, y: &[L; 12]) -> ([L; 3], [L; 3], L) {
+    pub fn checks(&self, t: L, y: &[L; 12]) -> Checks<L> {
         let trig = Trig::new(&[y[0], y[1], y[2], y[3]]);
+        self.checks_from(t, y, &trig, &self.jacobian(&trig))
+    }
+
+    /// [`Consts::checks`] from the sines, cosines and Jacobian at y, which
+    /// a solve at y has already computed (the same operations either way).
+    #[inline(always)]
+    fn checks_from(&self, t: L, y: &[L; 12], trig: &Trig<L>, g: &[[L; 4]; 3]) -> Checks<L> {
         let phi = [
             self.l1 * trig.s1 + self.l2 * trig.s2 + self.l3 * trig.s3,
             self.l1 * trig.c1 + self.l2 * trig.c2 + self.l3 * trig.c3 - y[super::state::X4],
             y[super::state::TH1] - self.omega * t,
         ];
-        let g = self.jacobian(&trig);
         let qd = [y[4], y[5], y[6], y[7]];
         let rate = [
             dot4(&g[0], &qd),
             dot4(&g[1], &qd),
             dot4(&g[2], &qd) - self.omega,
         ];
-        let a = self.angular_mass(&trig);
+        let a = self.angular_mass(trig);
         let w = [qd[0], qd[1], qd[2]];
         let aw = |i: usize| a[i][0] * w[0] + a[i][1] * w[1] + a[i][2] * w[2];
         let w_aw = w[0] * aw(0) + w[1] * aw(1) + w[2] * aw(2);
         let kinetic = L::splat(0.5) * (w_aw + self.m4 * qd[3] * qd[3]);
         (phi, rate, kinetic)
+    }
+
+    /// [`Consts::rhs`] and [`Consts::checks`] at the same (t, y), from one
+    /// evaluation of the sines and cosines: a step's end point, which is
+    /// the next step's first stage and what the per-step checks read.
+    #[inline(always)]
+    pub fn rhs_and_checks(&self, t: L, y: &[L; 12], dydt: &mut [L; 12]) -> (u32, Checks<L>) {
+        let (solved, ok) = self.solve(t, y);
+        Self::fill_rhs(y, &solved, dydt);
+        (ok, self.checks_from(t, y, &solved.trig, &solved.g))
     }
 
     /// f(t, y) for every lane, and the mask of lanes whose solve succeeded.
