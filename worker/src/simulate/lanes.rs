@@ -540,15 +540,15 @@ fn run_map_lanes<'a, const N: usize, F: LaneMap<N>>(
     let mut coefficients: Option<F::Coefficients<Lanes<LANES>>> = None;
     loop {
         let mut refilled = false;
-        for lane in 0..LANES {
-            while runs[lane].is_none() {
+        for slot in &mut runs {
+            while slot.is_none() {
                 let Some((index, map)) = queue.pop_front() else {
                     break;
                 };
                 match MapRun::start(index, specs[index], map) {
                     Ok(mut run) => {
                         if run.visit() {
-                            runs[lane] = Some(run);
+                            *slot = Some(run);
                             refilled = true;
                         } else {
                             answers[index] = Some(run.finish(budget));

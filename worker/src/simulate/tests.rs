@@ -843,7 +843,7 @@ fn random_other_spec(rng: &mut ChaCha8Rng, i: usize) -> SimulationSpec {
     };
     if i % 7 == 6 {
         // Not for lanes: with an exponent, or adaptive.
-        if spec.model.is_flow() && i % 2 == 0 {
+        if spec.model.is_flow() && i.is_multiple_of(2) {
             spec.method = dopri(1e-7);
         } else {
             spec.lyapunov = Some(LyapunovSpec {
