@@ -16,11 +16,34 @@
 //! targets it) with no `unsafe` and no run-time dispatch; since no
 //! operation is fused, the target's vector width never changes a bit.
 
+use crate::model::IteratedMap;
 use std::ops::{Add, Div, Mul, Neg, Sub};
+
+/// A map whose iteration is written once over [`Real`], reading its
+/// coefficients from a record of `L`s (as [`crate::integrate::lanes::LaneModel`]
+/// for flows): its scalar [`IteratedMap::iterate_state`] is
+/// [`LaneMap::iterate_real`] at `f64`, so a sweep's maps iterated in lanes
+/// give each lane the scalar bits.
+pub trait LaneMap<const N: usize>: IteratedMap<N> + Clone {
+    /// The coefficients the iteration reads.
+    type Coefficients<L: Real>: Copy + std::fmt::Debug;
+
+    /// The coefficients of `maps`, lane i from `maps[i]` (`maps.len()` is
+    /// `L::WIDTH`).
+    fn coefficients<L: Real>(maps: &[&Self]) -> Self::Coefficients<L>;
+
+    /// F(x) lane by lane.
+    fn iterate_real<L: Real>(coefficients: &Self::Coefficients<L>, x: &[L; N]) -> [L; N];
+
+    /// The named observable at iterate n (NaN for an unknown name): what
+    /// a simulation samples.
+    fn observe(&self, name: &str, n: u64, x: &[f64; N]) -> f64;
+}
 
 /// The number type the lane-generic models compute with.
 pub trait Real:
     Copy
+    + std::fmt::Debug
     + Add<Output = Self>
     + Sub<Output = Self>
     + Mul<Output = Self>
@@ -33,6 +56,8 @@ pub trait Real:
     fn splat(value: f64) -> Self;
     /// Lane `lane`'s number.
     fn lane(self, lane: usize) -> f64;
+    /// Lane i's number is `f(i)`.
+    fn from_fn(f: impl Fn(usize) -> f64) -> Self;
     fn abs(self) -> Self;
     fn max(self, other: Self) -> Self;
     fn tanh(self) -> Self;
@@ -42,6 +67,11 @@ pub trait Real:
     fn gt_mask(self, other: Self) -> u32;
     /// Bit `i` set where lane `i` is not zero.
     fn nonzero_mask(self) -> u32;
+    /// Bit `i` set where |lane i| <= `limit` (clear for NaN).
+    #[inline(always)]
+    fn bounded_mask(self, limit: f64) -> u32 {
+        Self::splat(limit.next_up()).gt_mask(self.abs())
+    }
     /// Lane by lane: `when_set` where bit `i` of `mask` is set, else
     /// `otherwise`.
     fn select(mask: u32, when_set: Self, otherwise: Self) -> Self;
@@ -64,6 +94,10 @@ impl Real for f64 {
     #[inline(always)]
     fn lane(self, _lane: usize) -> f64 {
         self
+    }
+    #[inline(always)]
+    fn from_fn(f: impl Fn(usize) -> f64) -> Self {
+        f(0)
     }
     #[inline(always)]
     fn abs(self) -> Self {
@@ -144,6 +178,10 @@ impl<const W: usize> Real for Lanes<W> {
     #[inline(always)]
     fn lane(self, lane: usize) -> f64 {
         self.0[lane]
+    }
+    #[inline(always)]
+    fn from_fn(f: impl Fn(usize) -> f64) -> Self {
+        Lanes(std::array::from_fn(f))
     }
     #[inline(always)]
     fn abs(self) -> Self {

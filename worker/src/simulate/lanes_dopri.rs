@@ -36,7 +36,7 @@ pub(super) fn run_lanes<'a>(
     };
     let mut system = FiveBarLanes::<LANES>::default();
     let mut solvers: [Option<DopriLane<{ state::LEN }>>; LANES] = std::array::from_fn(|_| None);
-    let mut runs: [Option<LaneRun<'a>>; LANES] = std::array::from_fn(|_| None);
+    let mut runs: [Option<LaneRun<'a, { state::LEN }, FiveBar>>; LANES] = std::array::from_fn(|_| None);
     loop {
         for lane in 0..LANES {
             while runs[lane].is_none() {
@@ -102,7 +102,8 @@ pub(super) fn run_lanes<'a>(
                         rate.map(|v| v.0[lane]),
                         kinetic.0[lane],
                     );
-                    run.after_step(solver.solver_mut(), checks, cancel, charge)
+                    run.monitor.record_checks(checks, solver.solver().y());
+                    run.after_step(solver.solver_mut(), cancel, charge)
                 }
                 Err(e) => Err(SimulateError::from(e)),
             };
