@@ -17,21 +17,53 @@ fn the_committed_document_is_the_generated_one() {
     );
 }
 
-/// A validator of the schema `name` of `doc`, its references resolved in
-/// `doc`.
-fn validator(doc: &Value, name: &str) -> jsonschema::Validator {
-    let root = json!({
-        "$ref": format!("#/components/schemas/{name}"),
-        "components": { "schemas": doc["components"]["schemas"] },
-    });
-    jsonschema::draft202012::new(&root).expect("a valid schema")
+/// One schema of the document, compiled: boon keeps what it compiles in a
+/// `Schemas` and names each schema by an index into it.
+struct Validator {
+    schemas: boon::Schemas,
+    index: boon::SchemaIndex,
 }
 
-fn violations(validator: &jsonschema::Validator, value: &Value) -> Vec<String> {
-    validator
-        .iter_errors(value)
-        .map(|e| format!("{} at {}", e, e.instance_path()))
-        .collect()
+/// Where the document is said to live; only a name for the references to
+/// resolve against, as the document is handed over whole and nothing is
+/// loaded.
+const DOCUMENT: &str = "http://chaoslab.invalid/openapi.json";
+
+/// A validator of the schema `name` of `doc`, its references resolved in
+/// `doc`.
+fn validator(doc: &Value, name: &str) -> Validator {
+    let document = json!({ "components": { "schemas": doc["components"]["schemas"] } });
+    let mut compiler = boon::Compiler::new();
+    compiler.set_default_draft(boon::Draft::V2020_12);
+    compiler
+        .add_resource(DOCUMENT, document)
+        .expect("the document is a schema resource");
+    let mut schemas = boon::Schemas::new();
+    let index = compiler
+        .compile(
+            &format!("{DOCUMENT}#/components/schemas/{name}"),
+            &mut schemas,
+        )
+        .unwrap_or_else(|e| panic!("{name} is not a valid schema: {e:#}"));
+    Validator { schemas, index }
+}
+
+/// Every failed keyword under `value`, each with where in `value` it
+/// failed; empty when `value` satisfies the schema.
+fn violations(validator: &Validator, value: &Value) -> Vec<String> {
+    fn leaves(error: &boon::ValidationError<'_, '_>, out: &mut Vec<String>) {
+        if error.causes.is_empty() {
+            out.push(format!("{} at '{}'", error.kind, error.instance_location));
+        }
+        for cause in &error.causes {
+            leaves(cause, out);
+        }
+    }
+    let mut out = Vec::new();
+    if let Err(error) = validator.schemas.validate(value, validator.index) {
+        leaves(&error, &mut out);
+    }
+    out
 }
 
 /// What a JSON block of the README shows: a whole job spec, a part of a
@@ -125,6 +157,22 @@ async fn the_shipped_specs_satisfy_the_served_job_spec_schema() {
     let periods = json!({"kind": "simulate", "model": {"type": "five_bar"},
                          "time": {"duration": 2, "unit": "periods"}});
     assert!(violations(&spec, &periods).is_empty());
+    // And the served schema is not vacuous: it refuses what the worker
+    // refuses, a field no spec has and a model no one has written.
+    let mut unknown_field = periods.clone();
+    unknown_field["colour"] = json!("red");
+    let mut unknown_model = periods;
+    unknown_model["model"]["type"] = json!("pendulum");
+    for bad in [unknown_field, unknown_model] {
+        assert!(
+            chaoslab_worker::study::parse(&bad, &Default::default()).is_err(),
+            "the worker takes {bad}"
+        );
+        assert!(
+            !violations(&spec, &bad).is_empty(),
+            "the served schema takes {bad}"
+        );
+    }
 }
 
 fn documented(doc: &Value) -> BTreeSet<(String, String)> {

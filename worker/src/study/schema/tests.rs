@@ -8,21 +8,53 @@ use serde_json::json;
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
 
-/// A validator of `name` with every component beside it, so that the
-/// `#/components/schemas/...` references resolve as in the document.
-fn validator(name: &str) -> jsonschema::Validator {
-    let root = json!({
-        "$ref": format!("#{DEFINITIONS_PATH}/{name}"),
-        "components": { "schemas": components().expect("no clash") },
-    });
-    jsonschema::draft202012::new(&root).expect("a valid schema")
+/// One schema of the document, compiled: boon keeps what it compiles in a
+/// `Schemas` and names each schema by an index into it.
+struct Validator {
+    schemas: boon::Schemas,
+    index: boon::SchemaIndex,
 }
 
-fn violations(validator: &jsonschema::Validator, value: &Value) -> Vec<String> {
-    validator
-        .iter_errors(value)
-        .map(|e| format!("{} at {}", e, e.instance_path()))
-        .collect()
+/// Where the document is said to live; only a name for the references to
+/// resolve against, as the document is handed over whole and nothing is
+/// loaded.
+const DOCUMENT: &str = "http://chaoslab.invalid/openapi.json";
+
+/// A validator of `name` with every component beside it, so that the
+/// `#/components/schemas/...` references resolve as in the document.
+fn validator(name: &str) -> Validator {
+    let document = json!({ "components": { "schemas": components().expect("no clash") } });
+    let mut compiler = boon::Compiler::new();
+    compiler.set_default_draft(boon::Draft::V2020_12);
+    compiler
+        .add_resource(DOCUMENT, document)
+        .expect("the document is a schema resource");
+    let mut schemas = boon::Schemas::new();
+    let index = compiler
+        .compile(
+            &format!("{DOCUMENT}#{DEFINITIONS_PATH}/{name}"),
+            &mut schemas,
+        )
+        .unwrap_or_else(|e| panic!("{name} is not a valid schema: {e:#}"));
+    Validator { schemas, index }
+}
+
+/// Every failed keyword under `value`, each with where in `value` it
+/// failed; empty when `value` satisfies the schema.
+fn violations(validator: &Validator, value: &Value) -> Vec<String> {
+    fn leaves(error: &boon::ValidationError<'_, '_>, out: &mut Vec<String>) {
+        if error.causes.is_empty() {
+            out.push(format!("{} at '{}'", error.kind, error.instance_location));
+        }
+        for cause in &error.causes {
+            leaves(cause, out);
+        }
+    }
+    let mut out = Vec::new();
+    if let Err(error) = validator.schemas.validate(value, validator.index) {
+        leaves(&error, &mut out);
+    }
+    out
 }
 
 fn examples_dir() -> PathBuf {
