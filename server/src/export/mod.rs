@@ -293,10 +293,13 @@ type Cell = fn(&Diagnostics) -> Option<String>;
 /// energy and constraint checks when any point carries them.
 fn grid(csv: &mut Csv, s: &view::Sweep) {
     let diagnostics = |p: &view::SweepPoint, cell: Cell| p.diagnostics.as_ref().and_then(cell);
-    let simulated = if s.model.clock().is_map() {
+    // The simulated time in the model's own clock: iterations of a map,
+    // seconds of the five-bar, the dimensionless time of Duffing and Lorenz.
+    let clock = s.model.clock();
+    let simulated = if clock.is_map() {
         "iterations".to_string()
     } else {
-        column("simulated", "s")
+        column("simulated", clock.unit())
     };
     let mut extra: Vec<(String, Cell)> = vec![
         ("steps".to_string(), |d| Some(d.stats.steps.to_string())),

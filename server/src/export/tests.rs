@@ -108,6 +108,29 @@ fn a_sweep_grid_has_a_row_per_point_with_status_and_diagnostics() {
 }
 
 #[test]
+fn a_sweeps_simulated_time_is_labelled_in_its_models_clock() {
+    // Duffing's and Lorenz's time is dimensionless; it was once labelled
+    // in seconds, as the five-bar's is.
+    for (name, result, label) in [
+        ("duffing", duffing_sweep_3d(), "simulated (1)"),
+        ("five_bar", five_bar_sweep(), "simulated (s)"),
+        ("logistic", logistic_sweep(), "iterations"),
+    ] {
+        let (header, rows) = read(&to_csv(result, Some(CsvTable::Grid)).expect("exports"));
+        let times: Vec<&String> = header
+            .iter()
+            .filter(|h| h.starts_with("simulated") || *h == "iterations")
+            .collect();
+        assert_eq!(times, [label], "{name}: {header:?}");
+        let column = header.iter().position(|h| h == label).expect("the column");
+        let simulated = result["points"][0]["diagnostics"]["simulated"]
+            .as_f64()
+            .expect("a simulated time");
+        assert_eq!(rows[0][column].parse::<f64>().expect("a number"), simulated);
+    }
+}
+
+#[test]
 fn a_map_sweep_counts_iterations_and_exports_its_bifurcation_values() {
     let result = logistic_sweep();
     let (header, rows) = read(&to_csv(result, None).expect("exports"));
