@@ -89,7 +89,7 @@ pub async fn run_with(
     .context("starting the worker pools")?;
     let relay = if store.backend() == Backend::Postgres {
         Some(
-            crate::relay::start(&store, &dispatcher)
+            crate::relay::start(&store, &dispatcher, crate::relay::Hears::Everything)
                 .await
                 .context("listening for the other servers on the database")?,
         )

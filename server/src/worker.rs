@@ -320,7 +320,7 @@ pub async fn run_with(
     let (name, threads, grace) = (dispatch.name.clone(), dispatch.workers, dispatch.grace);
     let (dispatcher, loops) = Dispatcher::start(store.clone(), dispatch, executor)
         .context("starting the worker pools")?;
-    let relay = crate::relay::start(&store, &dispatcher)
+    let relay = crate::relay::start(&store, &dispatcher, crate::relay::Hears::Control)
         .await
         .context("listening for the API nodes on the database")?;
     {

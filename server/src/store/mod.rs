@@ -571,7 +571,18 @@ impl Gather for ResultOnly {
     }
 }
 
-/// A message from the database's notification channel.
+/// Which notification channel a payload travels on. Every process hears
+/// `Control` (a job queued, shards put back, a cancel: what wakes or stops
+/// a dispatcher); only processes with event streams hear `Events` (a job
+/// started, made progress, finished), so a fleet of workers does not read
+/// each other's progress.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum NoticeChannel {
+    Control,
+    Events,
+}
+
+/// A message from the database's notification channels.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Notice {
     /// A payload some server (maybe this one) published.
@@ -955,21 +966,26 @@ impl Store {
         on_backend!(self, s => s.live_servers(now).await)
     }
 
-    /// Sends payloads to every server listening on this database
-    /// (PostgreSQL NOTIFY; a hint only, receivers also poll).
-    pub async fn publish(&self, payloads: &[String]) -> Result<(), StoreError> {
+    /// Sends payloads, in order, to every server listening on their
+    /// channels on this database (PostgreSQL NOTIFY, in one transaction; a
+    /// hint only, receivers also poll).
+    pub async fn publish(&self, payloads: &[(NoticeChannel, String)]) -> Result<(), StoreError> {
         match &self.inner {
             Inner::Sqlite(_) => Err(StoreError::Unsupported("notifications")),
             Inner::Postgres(s) => s.publish(payloads).await,
         }
     }
 
-    /// Starts listening for published payloads; the receiver also gets a
-    /// [`Notice::Gap`] after every lost and restored connection.
-    pub async fn listen(&self) -> Result<tokio::sync::mpsc::Receiver<Notice>, StoreError> {
+    /// Starts listening for payloads published on `channels`; the
+    /// receiver also gets a [`Notice::Gap`] after every lost and restored
+    /// connection.
+    pub async fn listen(
+        &self,
+        channels: &[NoticeChannel],
+    ) -> Result<tokio::sync::mpsc::Receiver<Notice>, StoreError> {
         match &self.inner {
             Inner::Sqlite(_) => Err(StoreError::Unsupported("notifications")),
-            Inner::Postgres(s) => s.listen().await,
+            Inner::Postgres(s) => s.listen(channels).await,
         }
     }
 }

@@ -29,7 +29,8 @@ mod notify;
 use super::batch::{self, InsertRequest};
 use super::{
     Cancellation, ClaimRequest, Claimed, Completion, Deletion, Encoding, Expired, Gather,
-    Insertion, JobProgress, JobRow, JobStatus, ListQuery, NewJob, NewTask, Notice, OpenOptions,
+    Insertion, JobProgress, JobRow, JobStatus, ListQuery, NewJob, NewTask, Notice, NoticeChannel,
+    OpenOptions,
     PointRecord, ProgressUpdate, Release, ServerInfo, ServerRow, StageInput, StageOutcome,
     StoreError, StoredResult, TaskDone, TaskRef, TaskRow, WorkerRow, job_columns, task_columns,
 };
@@ -1531,11 +1532,14 @@ impl PgStore {
         .await?)
     }
 
-    pub async fn publish(&self, payloads: &[String]) -> Result<(), StoreError> {
+    pub async fn publish(&self, payloads: &[(NoticeChannel, String)]) -> Result<(), StoreError> {
         notify::publish(&self.pool, payloads).await
     }
 
-    pub async fn listen(&self) -> Result<mpsc::Receiver<Notice>, StoreError> {
-        notify::listen((*self.options).clone()).await
+    pub async fn listen(
+        &self,
+        channels: &[NoticeChannel],
+    ) -> Result<mpsc::Receiver<Notice>, StoreError> {
+        notify::listen((*self.options).clone(), channels).await
     }
 }

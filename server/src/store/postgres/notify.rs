@@ -1,39 +1,66 @@
 //! `LISTEN`/`NOTIFY` between the servers of one database.
 //!
-//! One channel, `chaoslab`, carries opaque payloads (the events module
-//! gives them meaning). Publishing is one statement for a whole batch
-//! (`pg_notify` over `UNNEST`), delivered when it commits. Listening needs
+//! Two channels carry opaque payloads (the relay gives them meaning):
+//! `chaoslab` what every process must hear (wake-ups, cancels),
+//! `chaoslab_events` what only processes with event streams want (a job
+//! started, progressed, finished), so that a payload of a busy worker is
+//! not copied to every other worker. Publishing is one statement for a
+//! whole batch (`pg_notify` over `UNNEST`), delivered when it commits; a
+//! listener on both channels gets the payloads of one transaction in the
+//! order they were sent. That commit does not wait for the WAL to reach
+//! the disk: a notification is a hint (see the relay), and a notifying
+//! transaction takes a lock every other one in the cluster queues on, so a
+//! flush under it would serialise every server's notifications behind the
+//! disk. What it announces was committed, durably, before. Listening needs
 //! a connection of its own, held by a task that forwards payloads on a
 //! bounded channel; when the connection drops (PostgreSQL restarted, a
 //! network blip) the task reconnects with a capped backoff and then sends
 //! [`Notice::Gap`], since whatever was published meanwhile is gone: the
 //! receiver resyncs from the tables, which stay the truth.
 
-use super::super::{Notice, StoreError};
+use super::super::{Notice, NoticeChannel, StoreError};
 use sqlx::postgres::{PgConnectOptions, PgListener, PgPool, PgPoolOptions};
 use std::time::Duration;
 use tokio::sync::mpsc;
 
-/// The notification channel.
-pub const CHANNEL: &str = "chaoslab";
+/// A channel's name in PostgreSQL.
+fn channel_name(channel: NoticeChannel) -> &'static str {
+    match channel {
+        NoticeChannel::Control => "chaoslab",
+        NoticeChannel::Events => "chaoslab_events",
+    }
+}
 
 /// Notices buffered for a slow receiver before new ones are dropped (the
 /// receiver then gets a gap and resyncs).
 const BUFFER: usize = 4096;
 
-pub async fn publish(pool: &PgPool, payloads: &[String]) -> Result<(), StoreError> {
+pub async fn publish(
+    pool: &PgPool,
+    payloads: &[(NoticeChannel, String)],
+) -> Result<(), StoreError> {
     if payloads.is_empty() {
         return Ok(());
     }
-    sqlx::query("SELECT pg_notify($1, p) FROM UNNEST($2::text[]) AS p")
-        .bind(CHANNEL)
-        .bind(payloads)
-        .execute(pool)
-        .await?;
+    let channels: Vec<&str> = payloads.iter().map(|(c, _)| channel_name(*c)).collect();
+    let texts: Vec<&str> = payloads.iter().map(|(_, p)| p.as_str()).collect();
+    // One implicit transaction; `set_config(..., true)` holds for it, and
+    // its commit is where synchronous_commit is read.
+    sqlx::query(
+        "SELECT set_config('synchronous_commit', 'off', true), pg_notify(v.channel, v.payload) \
+         FROM UNNEST($1::text[], $2::text[]) AS v(channel, payload)",
+    )
+    .bind(&channels)
+    .bind(&texts)
+    .execute(pool)
+    .await?;
     Ok(())
 }
 
-async fn connect(options: &PgConnectOptions) -> Result<PgListener, sqlx::Error> {
+async fn connect(
+    options: &PgConnectOptions,
+    channels: &[NoticeChannel],
+) -> Result<PgListener, sqlx::Error> {
     // A pool of one, without timeouts, only so PgListener can reconnect.
     let pool = PgPoolOptions::new()
         .max_connections(1)
@@ -42,20 +69,30 @@ async fn connect(options: &PgConnectOptions) -> Result<PgListener, sqlx::Error> 
         .max_lifetime(None)
         .connect_lazy_with(options.clone());
     let mut listener = PgListener::connect_with(&pool).await?;
-    listener.listen(CHANNEL).await?;
+    let names: Vec<&str> = channels.iter().map(|c| channel_name(*c)).collect();
+    listener.listen_all(names).await?;
     Ok(listener)
 }
 
-/// Listens on [`CHANNEL`]; the first connection is made before this
+/// Listens on `channels`; the first connection is made before this
 /// returns, so nothing published after it is missed.
-pub async fn listen(options: PgConnectOptions) -> Result<mpsc::Receiver<Notice>, StoreError> {
-    let first = connect(&options).await?;
+pub async fn listen(
+    options: PgConnectOptions,
+    channels: &[NoticeChannel],
+) -> Result<mpsc::Receiver<Notice>, StoreError> {
+    let channels = channels.to_vec();
+    let first = connect(&options, &channels).await?;
     let (tx, rx) = mpsc::channel(BUFFER);
-    tokio::spawn(run(options, first, tx));
+    tokio::spawn(run(options, channels, first, tx));
     Ok(rx)
 }
 
-async fn run(options: PgConnectOptions, first: PgListener, tx: mpsc::Sender<Notice>) {
+async fn run(
+    options: PgConnectOptions,
+    channels: Vec<NoticeChannel>,
+    first: PgListener,
+    tx: mpsc::Sender<Notice>,
+) {
     let mut listener = Some(first);
     let mut backoff = Duration::from_millis(50);
     let mut overflowed = false;
@@ -65,7 +102,7 @@ async fn run(options: PgConnectOptions, first: PgListener, tx: mpsc::Sender<Noti
                 () = tokio::time::sleep(backoff) => {}
                 () = tx.closed() => return,
             }
-            match connect(&options).await {
+            match connect(&options, &channels).await {
                 Ok(l) => {
                     listener = Some(l);
                     backoff = Duration::from_millis(50);
