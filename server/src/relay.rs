@@ -133,7 +133,8 @@ fn pack(origin: &str, changes: Vec<Relayed>) -> Vec<(NoticeChannel, String)> {
             length = serde_json::to_string(&change).map_or(0, |s| s.len()) + 1;
         }
         let this = channel_of(&change.change);
-        if !current.is_empty() && (this != channel || size + length + origin.len() + 40 > MAX_PAYLOAD)
+        if !current.is_empty()
+            && (this != channel || size + length + origin.len() + 40 > MAX_PAYLOAD)
         {
             payloads.push((channel, encode(std::mem::take(&mut current))));
             size = 0;
@@ -278,12 +279,48 @@ mod tests {
             error: None,
         };
         let changes = vec![
-            change(0, Change::Created { kind: JobKind::Simulate, total: 1 }),
-            change(1, Change::Created { kind: JobKind::Simulate, total: 1 }),
-            change(0, Change::Started { kind: JobKind::Simulate, attempt: 1, total: 1 }),
-            change(0, Change::Finished { status: JobStatus::Succeeded }),
-            change(1, Change::Finished { status: JobStatus::Cancelled }),
-            change(2, Change::Progress { attempt: 1, done: 1, total: 2 }),
+            change(
+                0,
+                Change::Created {
+                    kind: JobKind::Simulate,
+                    total: 1,
+                },
+            ),
+            change(
+                1,
+                Change::Created {
+                    kind: JobKind::Simulate,
+                    total: 1,
+                },
+            ),
+            change(
+                0,
+                Change::Started {
+                    kind: JobKind::Simulate,
+                    attempt: 1,
+                    total: 1,
+                },
+            ),
+            change(
+                0,
+                Change::Finished {
+                    status: JobStatus::Succeeded,
+                },
+            ),
+            change(
+                1,
+                Change::Finished {
+                    status: JobStatus::Cancelled,
+                },
+            ),
+            change(
+                2,
+                Change::Progress {
+                    attempt: 1,
+                    done: 1,
+                    total: 2,
+                },
+            ),
         ];
         let payloads = pack("origin", changes.clone());
         let channels: Vec<NoticeChannel> = payloads.iter().map(|(c, _)| *c).collect();

@@ -30,9 +30,9 @@ use super::batch::{self, InsertRequest};
 use super::{
     Cancellation, ClaimRequest, Claimed, Completion, Deletion, Encoding, Expired, Gather,
     Insertion, JobProgress, JobRow, JobStatus, ListQuery, NewJob, NewTask, Notice, NoticeChannel,
-    OpenOptions,
-    PointRecord, ProgressUpdate, Release, ServerInfo, ServerRow, StageInput, StageOutcome,
-    StoreError, StoredResult, TaskDone, TaskRef, TaskRow, WorkerRow, job_columns, task_columns,
+    OpenOptions, PointRecord, ProgressUpdate, Release, ServerInfo, ServerRow, StageInput,
+    StageOutcome, StoreError, StoredResult, TaskDone, TaskRef, TaskRow, WorkerRow, job_columns,
+    task_columns,
 };
 use chaoslab_worker::study::JobKind;
 use sqlx::postgres::{PgConnectOptions, PgConnection, PgPool, PgPoolOptions};
@@ -279,28 +279,45 @@ async fn complete_results(
     let ids: Vec<&str> = done.iter().map(|(t, _)| t.job_id).collect();
     let workers: Vec<&str> = done.iter().map(|(_, d)| d.worker).collect();
     let steps: Vec<i64> = done.iter().map(|(_, d)| d.steps).collect();
+    let walls: Vec<i64> = done.iter().map(|(_, d)| d.wall_time_us).collect();
+    let restored: Vec<Option<i64>> = done.iter().map(|(_, d)| d.units_restored).collect();
+    let computed: Vec<Option<i64>> = done.iter().map(|(_, d)| d.units_computed).collect();
     // The shard-worker counts as `count_worker` keeps them (a JSON object
-    // of names to counts), here in jsonb so that no read comes first.
-    sqlx::query(
+    // of names to counts), here in jsonb so that no read comes first. A
+    // job of one task (a simulation, an analysis, a sweep run whole) takes
+    // its times and points from this task as it is; only a swarm's finish
+    // sums the tasks before it (the CASE runs the subqueries for it alone).
+    // The jobs whose units are stored come back, for the delete below.
+    let with_units: Vec<String> = sqlx::query_scalar::<_, Option<String>>(
         "WITH locked AS (SELECT id FROM jobs WHERE id = ANY($2) ORDER BY id FOR NO KEY UPDATE) \
          UPDATE jobs SET status = 'succeeded', finished_at = $1, progress_done = progress_total, \
              lease_expires_at = NULL, error = NULL, shards_done = shards_done + 1, \
              steps_used = steps_used + v.steps, \
              shard_workers = (COALESCE(jobs.shard_workers, '{}')::jsonb || jsonb_build_object(v.worker, \
                  COALESCE((jobs.shard_workers::jsonb ->> v.worker)::int8, 0) + 1))::text, \
-             wall_time_us = s.wall, points_restored = s.restored, points_computed = s.computed \
-         FROM UNNEST($2::text[], $3::text[], $4::int8[]) AS v(id, worker, steps) \
-             CROSS JOIN LATERAL (SELECT SUM(wall_time_us)::int8 AS wall, \
-                 SUM(units_restored)::int8 AS restored, SUM(units_computed)::int8 AS computed \
-                 FROM tasks WHERE tasks.job_id = v.id) AS s \
-         WHERE jobs.id = v.id AND jobs.id IN (SELECT id FROM locked)",
+             wall_time_us = CASE WHEN jobs.shards_total = 1 THEN v.wall ELSE \
+                 (SELECT SUM(wall_time_us)::int8 FROM tasks WHERE tasks.job_id = v.id) END, \
+             points_restored = CASE WHEN jobs.shards_total = 1 THEN v.restored ELSE \
+                 (SELECT SUM(units_restored)::int8 FROM tasks WHERE tasks.job_id = v.id) END, \
+             points_computed = CASE WHEN jobs.shards_total = 1 THEN v.computed ELSE \
+                 (SELECT SUM(units_computed)::int8 FROM tasks WHERE tasks.job_id = v.id) END \
+         FROM UNNEST($2::text[], $3::text[], $4::int8[], $5::int8[], $6::int8[], $7::int8[]) \
+             AS v(id, worker, steps, wall, restored, computed) \
+         WHERE jobs.id = v.id AND jobs.id IN (SELECT id FROM locked) \
+         RETURNING CASE WHEN jobs.kind IN ('sweep', 'optimize') THEN jobs.id END",
     )
     .bind(now)
     .bind(&ids)
     .bind(&workers)
     .bind(&steps)
-    .execute(&mut *tx)
-    .await?;
+    .bind(&walls)
+    .bind(&restored)
+    .bind(&computed)
+    .fetch_all(&mut *tx)
+    .await?
+    .into_iter()
+    .flatten()
+    .collect();
     let mut encodings: Vec<&str> = Vec::with_capacity(done.len());
     let mut sizes: Vec<i64> = Vec::with_capacity(done.len());
     let mut hashes: Vec<&str> = Vec::with_capacity(done.len());
@@ -329,10 +346,12 @@ async fn complete_results(
     .bind(&blobs)
     .execute(&mut *tx)
     .await?;
-    sqlx::query("DELETE FROM sweep_points WHERE job_id = ANY($1)")
-        .bind(&ids)
-        .execute(&mut *tx)
-        .await?;
+    if !with_units.is_empty() {
+        sqlx::query("DELETE FROM sweep_points WHERE job_id = ANY($1)")
+            .bind(&with_units)
+            .execute(&mut *tx)
+            .await?;
+    }
     Ok(holds)
 }
 
@@ -767,7 +786,30 @@ impl PgStore {
         // jobs, and read what the attempts need of the jobs. The CTEs see
         // one snapshot: the outer read of `jobs` gets the rows as before
         // `started` changed them, hence the COALESCE.
-        let outcome = sqlx::query_as::<_, ClaimedRow>(
+        //
+        // Its plan must not depend on the statistics: every good plan
+        // walks `tasks_queue` in order and stops at the limit, nested
+        // loops by primary key. A generic plan (prepared statement) cannot
+        // see the LIMIT, guesses a tenth of the queue and hash-joins the
+        // picked tasks with a sequential scan of every task ever queued
+        // (40 ms a claim at 10,000 tasks, growing with the table); a
+        // custom plan on a table not analysed since a burst of submissions
+        // (autovacuum's analyze comes a minute later) guesses 23 queued
+        // rows, bitmap-scans all 10,000 and sorts them (120 ms). So it is
+        // planned for each claim (under a millisecond) with the paths
+        // that read the whole queue switched off, in its own transaction.
+        let mut tx = match self.pool.begin().await {
+            Ok(tx) => tx,
+            Err(e) => return Err(e.into()),
+        };
+        let claim = async {
+            sqlx::raw_sql(
+                "SET LOCAL enable_seqscan = off; SET LOCAL enable_bitmapscan = off; \
+                 SET LOCAL enable_hashjoin = off; SET LOCAL enable_mergejoin = off",
+            )
+            .execute(&mut *tx)
+            .await?;
+            let rows = sqlx::query_as::<_, ClaimedRow>(
             "WITH next AS ( \
                  SELECT t.job_id, t.task FROM tasks t JOIN jobs j ON j.id = t.job_id \
                  WHERE t.status = 'queued' AND j.status IN ('queued', 'running') \
@@ -810,10 +852,13 @@ impl PgStore {
         .bind(request.exclude_jobs)
         .bind(&token)
         .bind(request.known_jobs)
-        .fetch_all(&self.pool)
-        .await
-        .map_err(StoreError::from)
-        .map(claimed_rows);
+        .persistent(false)
+        .fetch_all(&mut *tx)
+        .await?;
+            tx.commit().await?;
+            Ok::<_, sqlx::Error>(rows)
+        };
+        let outcome = claim.await.map_err(StoreError::from).map(claimed_rows);
         match outcome {
             Ok(claimed) => Ok(claimed),
             Err(e) => {
