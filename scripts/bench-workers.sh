@@ -8,13 +8,14 @@
 #             then 2 workers: wall time from the first claim to the job's
 #             completion, the speed-up, and whether both results are the
 #             same bytes;
-#   tiny      TINY_JOBS (10,000) tiny logistic simulations submitted with
-#             curl (32 in parallel) while 2 workers run them: jobs per
-#             second from the first submission to the last success;
+#   tiny      TINY_JOBS (10,000) tiny logistic simulations submitted over
+#             128 keep-alive connections (scripts/lib/post-many.py) while 2
+#             workers run them: jobs per second from the first submission
+#             to the last success, the load generator on the same 2 cores;
 #   drain     the same TINY_JOBS queued first with no worker running, then
 #             2 workers started: jobs per second from the first claim to
 #             the last success, the queue's own rate without the load
-#             generator's (curl's submissions are slower than the queue);
+#             generator's;
 #   overhead  one worker, a 2,000-point sweep in shards of one point whose
 #             computation is replaced by nothing (the hidden
 #             --test-executor sleep:0): the time from one shard's
@@ -122,16 +123,20 @@ job_seconds() {
          WHERE j.id = '$1' GROUP BY j.finished_at"
 }
 say() { echo "== $*"; }
-# The curl config of TINY_JOBS submissions of a tiny simulation to $address.
-tiny_config() {
+# Submits TINY_JOBS tiny simulations to $address, 128 connections at once
+# (scripts/lib/post-many.py: curl -Z reaches only ~600/s here); prints the
+# rate of submissions.
+submit_tiny() {
     printf '%s' '{"kind":"simulate","model":{"type":"logistic","r":3.7},"time":{"transient":10,"duration":50}}' >"$work/tiny.json"
-    # One block per request (curl resets its options at each `next`).
-    local i
-    for i in $(seq 1 "$tiny_jobs"); do
-        [ "$i" -gt 1 ] && echo next
-        printf 'url = "%s/v1/jobs"\nrequest = "POST"\nsilent\nfail\nheader = "content-type: application/json"\ndata-binary = "@%s"\noutput = "/dev/null"\n' \
-            "$address" "$work/tiny.json"
-    done >"$work/tiny.curl"
+    python3 "$root/scripts/lib/post-many.py" "$address/v1/jobs" "$work/tiny.json" "$tiny_jobs" 128
+}
+# Waits until TINY_JOBS jobs succeeded (polled twice a second: the figures
+# come from the rows' own times, and each poll costs PostgreSQL a backend).
+wait_tiny() {
+    for _ in $(seq 1 1200); do
+        [ "$(sql "SELECT COUNT(*) FROM jobs WHERE status = 'succeeded'")" -ge "$tiny_jobs" ] && return 0
+        sleep 0.5
+    done
 }
 # CPU seconds (user + system) spent so far by the API node, the workers and
 # the PostgreSQL cluster's processes: on a machine others load too, the
@@ -174,16 +179,12 @@ for scenario in $scenarios; do
         ;;
     drain)
         fresh
-        tiny_config
-        curl -s --no-progress-meter -Z --parallel-max 32 -K "$work/tiny.curl"
+        submit_tiny >/dev/null
         [ "$(sql "SELECT COUNT(*) FROM jobs WHERE status = 'queued'")" -ge "$tiny_jobs" ] ||
             { say "drain: not every job was queued"; exit 1; }
         parts_before=$(cpu_parts)
         start_workers 2
-        for _ in $(seq 1 3000); do
-            [ "$(sql "SELECT COUNT(*) FROM jobs WHERE status = 'succeeded'")" -ge "$tiny_jobs" ] && break
-            sleep 0.1
-        done
+        wait_tiny
         parts_after=$(cpu_parts)
         sql "SELECT COUNT(*), (MAX(j.finished_at) - (SELECT MIN(started_at) FROM tasks)) / 1e6 FROM jobs j WHERE status = 'succeeded'" |
             python3 -c "
@@ -199,16 +200,12 @@ print(f'== drain, 2 workers: {n} queued jobs succeeded in {span:.2f} s from the 
     tiny)
         fresh
         start_workers 2
-        tiny_config
         cpu_before=$(cpu_seconds)
         parts_before=$(cpu_parts)
         started=$(date +%s.%N)
-        curl -s --no-progress-meter -Z --parallel-max 32 -K "$work/tiny.curl"
+        submit_tiny >/dev/null
         submitted=$(date +%s.%N)
-        for _ in $(seq 1 3000); do
-            [ "$(sql "SELECT COUNT(*) FROM jobs WHERE status = 'succeeded'")" -ge "$tiny_jobs" ] && break
-            sleep 0.1
-        done
+        wait_tiny
         cpu_after=$(cpu_seconds)
         parts_after=$(cpu_parts)
         python3 -c "
@@ -226,7 +223,7 @@ submit = float(sys.argv[2]) - float(sys.argv[1])
 cpu = float(sys.argv[4]) - float(sys.argv[3])
 print(f'== tiny jobs, 2 workers: {n} succeeded in {span:.2f} s from the first submission: {n / span:.0f} jobs/s '
       f'(submissions alone: {n / submit:.0f}/s); CPU {cpu:.1f} s in all (API node, workers, PostgreSQL, '
-      f'curl not counted): {1000 * cpu / n:.2f} ms per job, {2 * n / cpu:.0f} jobs/s if they had both cores')" \
+      f'the load generator not counted): {1000 * cpu / n:.2f} ms per job, {2 * n / cpu:.0f} jobs/s if they had both cores')" \
                 "$started" "$submitted" "$cpu_before" "$cpu_after"
         say "tiny: $(uptime | sed 's/.*load/load/')"
         ;;
