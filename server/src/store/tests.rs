@@ -1090,11 +1090,11 @@ async fn live_servers_and_notifications(fixture: Fixture) {
         // The servers of one file have no channel between them; their
         // rows serve the fleet view (recovery is the lock file's).
         assert!(matches!(
-            store.publish(&["x".into()]).await,
+            store.publish(&[(NoticeChannel::Control, "x".into())]).await,
             Err(StoreError::Unsupported("notifications"))
         ));
         assert!(matches!(
-            store.listen().await,
+            store.listen(&[NoticeChannel::Control]).await,
             Err(StoreError::Unsupported("notifications"))
         ));
         store
@@ -1117,19 +1117,36 @@ async fn live_servers_and_notifications(fixture: Fixture) {
         assert!(store.live_servers(now).await.expect("live").is_empty());
         return;
     }
-    // Notifications reach every listener, the sender's own included.
-    let mut heard = store.listen().await.expect("listen");
+    // Notifications reach every listener of their channel, the sender's
+    // own included, in the order sent; a listener hears no other channel.
+    let mut heard = store
+        .listen(&[NoticeChannel::Control, NoticeChannel::Events])
+        .await
+        .expect("listen");
+    let mut control = store
+        .listen(&[NoticeChannel::Control])
+        .await
+        .expect("listen");
     let other = fixture.open_again().await;
     other
-        .publish(&["one".into(), "two".into()])
+        .publish(&[
+            (NoticeChannel::Control, "one".into()),
+            (NoticeChannel::Events, "two".into()),
+            (NoticeChannel::Control, "three".into()),
+        ])
         .await
         .expect("publish");
-    for expected in ["one", "two"] {
-        let notice = tokio::time::timeout(Duration::from_secs(10), heard.recv())
-            .await
-            .expect("in time")
-            .expect("a notice");
-        assert_eq!(notice, Notice::Payload(expected.into()));
+    for (listener, expected) in [
+        (&mut heard, &["one", "two", "three"][..]),
+        (&mut control, &["one", "three"][..]),
+    ] {
+        for expected in expected {
+            let notice = tokio::time::timeout(Duration::from_secs(10), listener.recv())
+                .await
+                .expect("in time")
+                .expect("a notice");
+            assert_eq!(notice, Notice::Payload((*expected).into()));
+        }
     }
 
     // Two live servers; each claims a job.
