@@ -36,7 +36,8 @@ pub(super) fn run_lanes<'a>(
     };
     let mut system = FiveBarLanes::<LANES>::default();
     let mut solvers: [Option<DopriLane<{ state::LEN }>>; LANES] = std::array::from_fn(|_| None);
-    let mut runs: [Option<LaneRun<'a, { state::LEN }, FiveBar>>; LANES] = std::array::from_fn(|_| None);
+    let mut runs: [Option<LaneRun<'a, { state::LEN }, FiveBar>>; LANES] =
+        std::array::from_fn(|_| None);
     loop {
         for lane in 0..LANES {
             while runs[lane].is_none() {
