@@ -18,11 +18,14 @@ fn crash_sweep() -> Value {
     spec
 }
 
-/// The same 12 points, cut as the work model says (a few seconds each).
+/// The same 12 points, cut as the work model says. A point is about half a
+/// second on a quiet core and two or three times that under the rest of
+/// the suite: long enough to be killed half way, short enough that the
+/// survivor finishes within the tests' minute on a busy machine.
 fn sharded_sweep() -> Value {
     json!({ "kind": "sweep",
             "base": { "model": { "type": "duffing" }, "integrator": { "method": "rk4", "step": 0.0628 },
-                      "time": { "transient": 0, "duration": 6.0e5 }, "sampling": { "count": 2000 } },
+                      "time": { "transient": 0, "duration": 3.0e5 }, "sampling": { "count": 2000 } },
             "axes": [ { "param": "F", "from": 0.40, "to": 0.51, "count": 12 } ] })
 }
 
