@@ -104,6 +104,8 @@ def _sorted_points(result: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 _MAPS = ("logistic", "henon")
+# The flows whose time is in seconds; the others' is dimensionless.
+_FLOW_TIME_UNITS = {"five_bar": "s"}
 
 
 def _dig(value: Any, path: Sequence[str]) -> Any:
@@ -116,9 +118,14 @@ def _dig(value: Any, path: Sequence[str]) -> Any:
 
 def _grid(result: dict[str, Any]) -> tuple[list[str], list[Row]]:
     points = _sorted_points(result)
-    # The maps count iterations, the flows simulated seconds: the server
-    # asks the model's clock (chaoslab-worker's ModelType::clock).
-    simulated = "iterations" if result["model"] in _MAPS else column("simulated", "s")
+    # The maps count iterations, the five-bar seconds, Duffing and Lorenz
+    # dimensionless time (unit 1): the server asks the model's clock
+    # (chaoslab-worker's ModelType::clock).
+    model = result["model"]
+    if model in _MAPS:
+        simulated = "iterations"
+    else:
+        simulated = column("simulated", _FLOW_TIME_UNITS.get(model, "1"))
     extra: list[tuple[str, Sequence[str]]] = [
         ("steps", ["steps"]),
         ("rejected_steps", ["rejected_steps"]),
