@@ -75,6 +75,22 @@ fn responses(specific: Value, shared: &[u16]) -> Value {
     Value::Object(all.into_iter().collect())
 }
 
+/// Response headers described by the shared `components.headers`:
+/// (header name, component name) pairs.
+fn header_refs(headers: &[(&str, &str)]) -> Value {
+    Value::Object(
+        headers
+            .iter()
+            .map(|(name, component)| {
+                (
+                    (*name).to_string(),
+                    json!({ "$ref": format!("#/components/headers/{component}") }),
+                )
+            })
+            .collect(),
+    )
+}
+
 /// A JSON body of the named component schema.
 fn json_content(schema: &str) -> Value {
     json!({
@@ -120,32 +136,12 @@ fn submit_job() -> Value {
             json!({
                 "200": {
                     "description": "An existing job: an Idempotency-Key replay, or `reuse=true` found a succeeded job with the same spec.",
-                    "headers": {
-                        "Location": {
-                            "$ref": "#/components/headers/Location"
-                        },
-                        "ETag": {
-                            "$ref": "#/components/headers/ETag"
-                        },
-                        "Retry-After": {
-                            "$ref": "#/components/headers/RetryAfter"
-                        }
-                    },
+                    "headers": header_refs(&[("Location", "Location"), ("ETag", "ETag"), ("Retry-After", "RetryAfter")]),
                     "content": json_content("Job")
                 },
                 "202": {
                     "description": "Queued.",
-                    "headers": {
-                        "Location": {
-                            "$ref": "#/components/headers/Location"
-                        },
-                        "ETag": {
-                            "$ref": "#/components/headers/ETag"
-                        },
-                        "Retry-After": {
-                            "$ref": "#/components/headers/RetryAfter"
-                        }
-                    },
+                    "headers": header_refs(&[("Location", "Location"), ("ETag", "ETag"), ("Retry-After", "RetryAfter")]),
                     "content": json_content("Job"),
                     "links": {
                         "GetJob": {
@@ -263,14 +259,7 @@ fn get_job() -> Value {
             json!({
                 "200": {
                     "description": "The job.",
-                    "headers": {
-                        "ETag": {
-                            "$ref": "#/components/headers/ETag"
-                        },
-                        "Retry-After": {
-                            "$ref": "#/components/headers/RetryAfter"
-                        }
-                    },
+                    "headers": header_refs(&[("ETag", "ETag"), ("Retry-After", "RetryAfter")]),
                     "content": json_content("Job")
                 }
             }),
@@ -306,14 +295,7 @@ fn cancel_job() -> Value {
             json!({
                 "200": {
                     "description": "Cancelled (or already cancelled); a running job's computation is stopped.",
-                    "headers": {
-                        "ETag": {
-                            "$ref": "#/components/headers/ETag"
-                        },
-                        "Retry-After": {
-                            "$ref": "#/components/headers/RetryAfter"
-                        }
-                    },
+                    "headers": header_refs(&[("ETag", "ETag"), ("Retry-After", "RetryAfter")]),
                     "content": json_content("Job")
                 }
             }),
@@ -355,11 +337,7 @@ fn get_result() -> Value {
             json!({
                 "200": {
                     "description": "The result, byte for byte what `chaoslab run` prints (gzip-encoded when large and accepted), or one table of it as CSV (with `Content-Disposition: attachment`).",
-                    "headers": {
-                        "ETag": {
-                            "$ref": "#/components/headers/ETag"
-                        }
-                    },
+                    "headers": header_refs(&[("ETag", "ETag")]),
                     "content": {
                         "application/json": {
                             "schema": {
@@ -518,11 +496,7 @@ fn get_plot() -> Value {
             json!({
                 "200": {
                     "description": "The figure.",
-                    "headers": {
-                        "ETag": {
-                            "$ref": "#/components/headers/ETag"
-                        }
-                    },
+                    "headers": header_refs(&[("ETag", "ETag")]),
                     "content": {
                         "image/svg+xml": {
                             "schema": {
@@ -712,11 +686,7 @@ fn dashboard() -> Value {
             json!({
                 "200": {
                     "description": "The dashboard page: job list with live progress, job pages with figures and diagnostics, and a form that submits jobs. Served with a strict content security policy; it asks for a token when the API needs one.",
-                    "headers": {
-                        "ETag": {
-                            "$ref": "#/components/headers/ETag"
-                        }
-                    },
+                    "headers": header_refs(&[("ETag", "ETag")]),
                     "content": {
                         "text/html": {
                             "schema": {
@@ -747,11 +717,7 @@ fn dashboard_script() -> Value {
             json!({
                 "200": {
                     "description": "The page's script.",
-                    "headers": {
-                        "ETag": {
-                            "$ref": "#/components/headers/ETag"
-                        }
-                    },
+                    "headers": header_refs(&[("ETag", "ETag")]),
                     "content": {
                         "text/javascript": {
                             "schema": {
@@ -782,11 +748,7 @@ fn dashboard_style() -> Value {
             json!({
                 "200": {
                     "description": "The page's stylesheet.",
-                    "headers": {
-                        "ETag": {
-                            "$ref": "#/components/headers/ETag"
-                        }
-                    },
+                    "headers": header_refs(&[("ETag", "ETag")]),
                     "content": {
                         "text/css": {
                             "schema": {
