@@ -17,23 +17,13 @@ use chaoslab_worker::control::{CancelToken, NoProgress, StepBudget};
 use chaoslab_worker::study::{Job, JobResult, Limits, RunContext, parse, run, sweep};
 use std::time::Instant;
 
+#[path = "common/fig7.rs"]
+mod fig7;
+
 const ROUNDS: usize = 2;
 
 fn main() {
-    let spec = serde_json::json!({
-        "kind": "sweep",
-        "base": {
-            "model": { "type": "five_bar", "total_length": 0.48 },
-            "integrator": { "method": "dopri5", "rtol": 1e-9, "atol": 1e-9 },
-            "time": { "transient": 0.5, "duration": 1.0 },
-            "sampling": { "count": 2000 },
-            "portrait": { "x": "x4_dm", "y": "x4_dot" }
-        },
-        "axes": [
-            { "param": "omega_rpm", "from": 40, "to": 400, "count": 37 },
-            { "param": "l3", "from": 0.01, "to": 0.16, "count": 11 }
-        ]
-    });
+    let spec = fig7::sized_sweep();
     let job = parse(&spec, &Limits::default()).expect("valid");
     let Job::Sweep(plan) = &job else {
         panic!("not a sweep")

@@ -259,7 +259,7 @@ pub fn step_rk4_with_end<const N: usize, const W: usize, S: LaneSystem<N, W>>(
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use crate::model::duffing::DuffingLanes;
     use crate::model::five_bar::{FiveBarConfig, FiveBarLanes, Stabilisation};
@@ -269,14 +269,16 @@ mod tests {
 
     const W: usize = 4;
 
-    /// A mechanism of the paper's family (l2 = 0.48 - l3) with friction
-    /// and drift control drawn at random.
-    fn mechanism(l3: f64, rpm: f64, friction: (f64, f64, f64), control: u8, h: f64) -> FiveBar {
-        let stabilisation = match control % 3 {
-            0 => Stabilisation::paper(h),
-            1 => Stabilisation::None,
-            _ => Stabilisation::Projection,
-        };
+    /// A mechanism of the paper's family (l2 = 0.48 - l3) with the given
+    /// friction (slider viscous, slider Coulomb, joint viscous) and drift
+    /// control; the lane tests here and in `lanes_dopri` draw them at
+    /// random.
+    pub(in crate::integrate) fn paper_family(
+        l3: f64,
+        rpm: f64,
+        friction: (f64, f64, f64),
+        stabilisation: Stabilisation,
+    ) -> FiveBar {
         let config = FiveBarConfig {
             l3: Some(l3),
             total_length: Some(0.48),
@@ -288,6 +290,17 @@ mod tests {
         };
         let params = config.resolve(stabilisation).expect("a valid five-bar");
         FiveBar::new(params).expect("a valid five-bar")
+    }
+
+    /// [`paper_family`] with the drift control picked by `control`: the
+    /// paper's Baumgarte constants for step `h`, none, or projection.
+    fn mechanism(l3: f64, rpm: f64, friction: (f64, f64, f64), control: u8, h: f64) -> FiveBar {
+        let stabilisation = match control % 3 {
+            0 => Stabilisation::paper(h),
+            1 => Stabilisation::None,
+            _ => Stabilisation::Projection,
+        };
+        paper_family(l3, rpm, friction, stabilisation)
     }
 
     fn bits<const N: usize>(v: &[f64; N]) -> [u64; N] {

@@ -306,8 +306,9 @@ fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
 pub(crate) mod tests {
     use super::*;
     use crate::integrate::Dopri5Options;
+    use crate::integrate::lanes::tests::paper_family;
     use crate::model::FiveBar;
-    use crate::model::five_bar::{FiveBarConfig, FiveBarLanes, Stabilisation};
+    use crate::model::five_bar::{FiveBarLanes, Stabilisation};
     use proptest::prelude::*;
     use proptest::test_runner::TestCaseError;
 
@@ -380,25 +381,15 @@ pub(crate) mod tests {
         Ok(())
     }
 
-    /// A mechanism of the paper's family (l2 = 0.48 - l3) with friction
-    /// and drift control drawn at random.
+    /// A mechanism of the paper's family with the drift control picked by
+    /// `control`: projection (the default), none, or Baumgarte.
     fn mechanism(l3: f64, rpm: f64, friction: (f64, f64, f64), control: u8) -> FiveBar {
         let stabilisation = match control % 3 {
             0 => Stabilisation::Projection,
             1 => Stabilisation::None,
             _ => Stabilisation::paper(1e-4),
         };
-        let config = FiveBarConfig {
-            l3: Some(l3),
-            total_length: Some(0.48),
-            omega_rpm: Some(rpm),
-            slider_viscous: Some(friction.0),
-            slider_coulomb: Some(friction.1),
-            joint_viscous: Some(friction.2),
-            ..FiveBarConfig::default()
-        };
-        let params = config.resolve(stabilisation).expect("a valid five-bar");
-        FiveBar::new(params).expect("a valid five-bar")
+        paper_family(l3, rpm, friction, stabilisation)
     }
 
     proptest! {
