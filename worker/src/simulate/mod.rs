@@ -163,7 +163,9 @@ pub struct Diagnostics {
     /// Integrator work (zeros for maps, whose work is `iterations`).
     #[serde(flatten)]
     pub stats: StepStats,
-    /// Map iterations, or flow end time reached (s).
+    /// How far the model ran: map iterations, or the end time the flow
+    /// reached in the model's clock (s for the five-bar, dimensionless for
+    /// Duffing and Lorenz).
     pub simulated: f64,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub constraints: Option<ConstraintDrift>,
