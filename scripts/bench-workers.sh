@@ -37,9 +37,21 @@
 #   scripts/bench-workers.sh
 #   SCENARIOS="sleep" SLEEP_WORKERS="1 4 16" scripts/bench-workers.sh
 #   PG_OPTIONS="-c synchronous_commit=off" SCENARIOS=tiny scripts/bench-workers.sh
+#
+# PG_STATS=1 loads pg_stat_statements into the throwaway cluster and prints,
+# after each scenario, its statements by total execution time (calls, rows,
+# ms) and the transactions committed: where PostgreSQL's share goes.
 set -euo pipefail
 
 root=$(cd "$(dirname "$0")/.." && pwd)
+# Under the kernel's autogroup scheduling (sched_autogroup_enabled), a nice
+# value only ranks the processes of one session: a build at nice 19 in
+# another session still gets a whole session's share of the cores. So the
+# session's own weight follows this script's nice value (`nice -n -5
+# scripts/bench-workers.sh` then means what it says); as root only.
+if [ -w /proc/self/autogroup ] && [ "$(id -u)" -eq 0 ]; then
+    echo "$(nice)" >/proc/self/autogroup 2>/dev/null || true
+fi
 scenarios=${SCENARIOS:-sweep tiny drain overhead sleep}
 tiny_jobs=${TINY_JOBS:-10000}
 sleep_workers=${SLEEP_WORKERS:-1 2 4 8 16}
@@ -65,6 +77,9 @@ stop_all() {
 }
 cleanup() {
     stop_all
+    # BENCH_LOGS=DIR keeps the processes' logs (with WORKER_LOG=info, one
+    # line per task started and done, with its time).
+    if [ -n "${BENCH_LOGS:-}" ]; then mkdir -p "$BENCH_LOGS" && cp "$work"/*.log "$BENCH_LOGS"/ 2>/dev/null || true; fi
     if [ -n "$pg_own" ]; then $pg_own >/dev/null 2>&1 || true; fi
     rm -rf "$work"
 }
@@ -76,6 +91,7 @@ fresh() {
     local name=bench_$RANDOM$RANDOM
     "$psql_bin" -q "$pg_base/postgres" -c "CREATE DATABASE $name" >/dev/null
     database=$pg_base/$name
+    pg_reset
     : >"$work/api.out"
     CHAOSLAB_LOG=warn "$bin" serve --bind 127.0.0.1:0 --database "$database" --workers 0 \
         >"$work/api.out" 2>"$work/api.log" &
@@ -84,13 +100,14 @@ fresh() {
     address=$(head -n 1 "$work/api.out" | sed -n 's/^listening on //p')
     [ -n "$address" ] || { cat "$work/api.log" >&2; exit 1; }
 }
-# start_workers N [worker flags]: N single-thread workers, each running.
+# start_workers N [worker flags]: N single-thread workers (WORKER_THREADS
+# threads each, an observation only), each running.
 start_workers() {
     local n=$1 i
     shift
     for i in $(seq 1 "$n"); do
         : >"$work/w$i.out"
-        CHAOSLAB_LOG=warn "$bin" worker --database "$database" --threads 1 --name "w$i" "$@" \
+        CHAOSLAB_LOG=${WORKER_LOG:-warn} "$bin" worker --database "$database" --threads "${WORKER_THREADS:-1}" --name "w$i" "$@" \
             >"$work/w$i.out" 2>"$work/w$i.log" &
         fleet+=("$!")
     done
@@ -128,7 +145,11 @@ say() { echo "== $*"; }
 # rate of submissions.
 submit_tiny() {
     printf '%s' '{"kind":"simulate","model":{"type":"logistic","r":3.7},"time":{"transient":10,"duration":50}}' >"$work/tiny.json"
+    local before after
+    before=$(awk '{ print $14 + $15 + $16 + $17 }' /proc/$$/stat)
     python3 "$root/scripts/lib/post-many.py" "$address/v1/jobs" "$work/tiny.json" "$tiny_jobs" 128
+    after=$(awk '{ print $14 + $15 + $16 + $17 }' /proc/$$/stat)
+    echo "$before $after $(getconf CLK_TCK)" >"$work/loadgen.cpu"
 }
 # Waits until TINY_JOBS jobs succeeded (polled twice a second: the figures
 # come from the rows' own times, and each poll costs PostgreSQL a backend).
@@ -154,6 +175,24 @@ cpu_seconds() {
         awk -v hz="$(getconf CLK_TCK)" '{ sub(/^.*\) /, ""); t += $12 + $13 } END { printf "%.2f\n", t / hz }'
 }
 cpu_parts() { echo "$(cpu_seconds api) $(cpu_seconds workers) $(cpu_seconds postgres)"; }
+pg_stats=${PG_STATS:-}
+if [ -n "$pg_stats" ]; then
+    PG_OPTIONS="${PG_OPTIONS:-} -c shared_preload_libraries=pg_stat_statements -c pg_stat_statements.track=all"
+fi
+# With PG_STATS: the statements since the scenario's fresh database, by
+# total time, and the commits.
+pg_report() {
+    [ -n "$pg_stats" ] || return 0
+    "$psql_bin" -q "$pg_base/postgres" -c "CREATE EXTENSION IF NOT EXISTS pg_stat_statements" >/dev/null
+    "$psql_bin" -P pager=off "$pg_base/postgres" -c "SELECT calls, rows, round(total_exec_time::numeric, 0) AS ms,
+        round((total_exec_time / calls)::numeric, 3) AS ms_each, left(regexp_replace(query, '\s+', ' ', 'g'), 110) AS query
+        FROM pg_stat_statements ORDER BY total_exec_time DESC LIMIT 14"
+    sql "SELECT 'commits ' || xact_commit || ', rollbacks ' || xact_rollback FROM pg_stat_database WHERE datname = current_database()"
+}
+pg_reset() {
+    [ -n "$pg_stats" ] || return 0
+    "$psql_bin" -q "$pg_base/postgres" -c "CREATE EXTENSION IF NOT EXISTS pg_stat_statements" -c "SELECT pg_stat_statements_reset()" >/dev/null
+}
 say "$(uptime)"
 say "$(nproc) cores; $("$bin" --version 2>/dev/null || echo chaoslab)"
 start_postgres 400
@@ -182,6 +221,7 @@ for scenario in $scenarios; do
         submit_tiny >/dev/null
         [ "$(sql "SELECT COUNT(*) FROM jobs WHERE status = 'queued'")" -ge "$tiny_jobs" ] ||
             { say "drain: not every job was queued"; exit 1; }
+        pg_reset
         parts_before=$(cpu_parts)
         start_workers 2
         wait_tiny
@@ -196,6 +236,7 @@ parts = ', '.join(f'{name} {1000 * (y - x) / n:.2f} ms' for name, x, y in zip(('
 print(f'== drain, 2 workers: {n} queued jobs succeeded in {span:.2f} s from the first claim: {n / span:.0f} jobs/s; CPU per job: {parts}')" \
                 "$parts_before" "$parts_after"
         say "drain: $(uptime | sed 's/.*load/load/')"
+        pg_report
         ;;
     tiny)
         fresh
@@ -225,7 +266,28 @@ print(f'== tiny jobs, 2 workers: {n} succeeded in {span:.2f} s from the first su
       f'(submissions alone: {n / submit:.0f}/s); CPU {cpu:.1f} s in all (API node, workers, PostgreSQL, '
       f'the load generator not counted): {1000 * cpu / n:.2f} ms per job, {2 * n / cpu:.0f} jobs/s if they had both cores')" \
                 "$started" "$submitted" "$cpu_before" "$cpu_after"
+        read -r lg_before lg_after hz <"$work/loadgen.cpu"
+        say "tiny: the load generator's CPU $(python3 -c "import sys; b, a, hz, n = map(float, sys.argv[1:]); print(f'{1000 * (a - b) / hz / n:.2f}')" "$lg_before" "$lg_after" "$hz" "$tiny_jobs") ms per job"
         say "tiny: $(uptime | sed 's/.*load/load/')"
+        pg_report
+        # With PG_STATS also the timeline: jobs submitted, claimed and
+        # succeeded in each half second from the first submission.
+        [ -z "$pg_stats" ] || sql "WITH t0 AS (SELECT MIN(created_at) AS t FROM jobs)
+            SELECT b * 0.5 || ' s: submitted ' || COUNT(*) FILTER (WHERE k = 'c') || ', claimed '
+                || COUNT(*) FILTER (WHERE k = 's') || ', succeeded ' || COUNT(*) FILTER (WHERE k = 'f')
+            FROM (SELECT 'c' AS k, created_at AS at FROM jobs UNION ALL SELECT 's', started_at FROM jobs
+                  UNION ALL SELECT 'f', finished_at FROM jobs) e, t0
+            CROSS JOIN LATERAL (SELECT ((e.at - t0.t) / 500000)::int8 AS b) x GROUP BY b ORDER BY b"
+        # and each worker's claims: how many, their sizes, the time from one
+        # to the next, and from a claim to the last completion of its tasks.
+        [ -z "$pg_stats" ] || sql "WITH c AS (SELECT worker, started_at, COUNT(*) AS n,
+                MAX(finished_at) - started_at AS span FROM tasks GROUP BY worker, started_at),
+            g AS (SELECT *, started_at - LAG(started_at) OVER (PARTITION BY worker ORDER BY started_at) AS gap FROM c)
+            SELECT worker || ': ' || COUNT(*) || ' claims, ' || round(AVG(n), 1) || ' tasks each; gap p50 '
+                || round((percentile_cont(0.5) WITHIN GROUP (ORDER BY gap) / 1000)::numeric, 1) || ' ms, p90 '
+                || round((percentile_cont(0.9) WITHIN GROUP (ORDER BY gap) / 1000)::numeric, 1) || ' ms; claim to last completion p50 '
+                || round((percentile_cont(0.5) WITHIN GROUP (ORDER BY span) / 1000)::numeric, 1) || ' ms'
+            FROM g GROUP BY worker ORDER BY worker"
         ;;
     overhead)
         fresh

@@ -55,6 +55,14 @@ pub struct ServeArgs {
           value_parser = clap::value_parser!(u32).range(1..=1000))]
     pub database_connections: Option<u32>,
 
+    /// Submission batches written at once on PostgreSQL (1 to 64, at most
+    /// half of --database-connections): while one waits for its commit's
+    /// WAL flush, the next is written, and their commits share a flush.
+    /// SQLite, with its one writer, always takes one.
+    #[arg(long, env = "CHAOSLAB_INSERT_TRANSACTIONS", default_value_t = crate::store::INSERT_TRANSACTIONS,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=64))]
+    pub insert_transactions: usize,
+
     /// How long a request waits for a database connection before it is
     /// answered 503 (the database is down or overloaded), in seconds.
     #[arg(long, env = "CHAOSLAB_DATABASE_TIMEOUT_SECONDS", default_value_t = 3.0)]
@@ -359,6 +367,8 @@ pub struct Config {
     pub database_display: String,
     pub database_connections: u32,
     pub database_timeout: Duration,
+    /// Submission batches written at once (PostgreSQL).
+    pub insert_transactions: usize,
     pub workers: usize,
     pub tokens: Option<Tokens>,
     pub cors: CorsOrigins,
@@ -601,6 +611,7 @@ impl Config {
             database_display,
             database_connections,
             database_timeout: seconds(args.database_timeout_seconds, "database-timeout-seconds")?,
+            insert_transactions: args.insert_transactions,
             workers,
             tokens,
             cors,

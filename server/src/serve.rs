@@ -41,6 +41,7 @@ pub async fn run_with(
         OpenOptions {
             connections: config.database_connections,
             acquire_timeout: config.database_timeout,
+            insert_transactions: config.insert_transactions,
         },
     )
     .await
@@ -82,6 +83,7 @@ pub async fn run_with(
             max_attempts: config.max_attempts,
             worker_nice: config.worker_nice,
             worker_idle: config.worker_idle,
+            prefetch: crate::dispatch::DEFAULT_PREFETCH,
             limits: config.limits,
         },
         executor,

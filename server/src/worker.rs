@@ -88,6 +88,15 @@ pub struct WorkerArgs {
     #[arg(long, env = "CHAOSLAB_MAX_ATTEMPTS", default_value_t = 3)]
     pub max_attempts: u32,
 
+    /// Tasks of tiny jobs (shards under 20 ms) claimed per thread in one
+    /// round trip at most (1 to 1024); while shards stay that short the
+    /// next claim goes out while these run, so a worker holds up to one
+    /// and a half times this many per thread (their leases renewed, a
+    /// cancel reaching them; a killed worker's go back with their leases).
+    #[arg(long, env = "CHAOSLAB_PREFETCH", default_value_t = crate::dispatch::DEFAULT_PREFETCH,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=1024))]
+    pub prefetch: usize,
+
     /// Nice value of the compute threads (0 to 19; 0 leaves them alone).
     #[arg(long, env = "CHAOSLAB_WORKER_NICE", default_value_t = 0, value_parser = clap::value_parser!(i32).range(0..=19))]
     pub worker_nice: i32,
@@ -207,6 +216,8 @@ impl WorkerConfig {
                     args.database_timeout_seconds,
                     "database-timeout-seconds",
                 )?,
+                // A worker submits no jobs.
+                insert_transactions: 1,
             },
             dispatch: DispatchConfig {
                 workers: threads,
@@ -219,6 +230,7 @@ impl WorkerConfig {
                 grace: seconds(args.grace_seconds, "grace-seconds")?,
                 worker_nice: args.worker_nice,
                 worker_idle: false,
+                prefetch: args.prefetch,
                 limits: Limits {
                     max_sweep_points: args.max_sweep_points,
                     max_steps_per_simulation: args.max_steps,

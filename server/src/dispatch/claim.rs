@@ -6,15 +6,29 @@
 //!
 //! The one exception to "never claimed while it would wait": while the
 //! shards a process runs are short (tiny jobs), single-thread slots claim
-//! up to [`super::MAX_CLAIM_AHEAD`] tasks per free slot, which wait in a
+//! up to the configured prefetch (`worker --prefetch`,
+//! [`super::DEFAULT_PREFETCH`]) of tasks per free slot, which wait in a
 //! backlog. Round trips and commits are then shared by many jobs; once no
 //! slot has started a task for [`BACKLOG_WAIT`] (they all met long shards)
 //! the backlog goes back to the queue uncounted, for other processes.
+//!
+//! A claim is a durable commit, and a commit waits for the database's WAL
+//! flush (4-10 ms on this project's benchmark machine), while a backlog of
+//! 32 tiny jobs runs in 3-5 ms: a slot that claimed only once its backlog
+//! was empty spent most of its time waiting for the claim (measured: an 18
+//! ms gap after every 32 tasks). So once the prefetch is reached (shards
+//! steadily short) and the backlog is down to half a claim, the next claim
+//! is sent at once in the background ([`prefetch`]), and its tasks join
+//! the backlog while the ones before them run. Each prefetched task is
+//! registered like any claimed one (its lease renewed, a cancel reaching
+//! it), so a worker killed with a backlog loses nothing: the leases run
+//! out and the reaper requeues them; shutdown waits for a prefetch in
+//! flight and puts its tasks back.
 
 use super::attempt::{register, release_unstarted, run_task};
 use super::pools::Slot;
-use super::{BACKLOG_WAIT, Inner, Waiting, lock, store_failed, wait_for};
-use crate::store::{ClaimRequest, micros, now_micros};
+use super::{BACKLOG_WAIT, Inner, PREFETCH_IN_FLIGHT, Waiting, lock, store_failed, wait_for};
+use crate::store::{ClaimRequest, Claimed, StoreError, micros, now_micros};
 use chaoslab_worker::study::shard::ShardKind;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -58,6 +72,70 @@ fn start(inner: &Arc<Inner>, waiting: Waiting, slot: Slot) {
     ));
 }
 
+/// One claim of up to `limit` tasks, skipping the jobs in `exclude`
+/// (within the lease: a database out of reach is an error, not a hang).
+async fn claim(
+    inner: &Inner,
+    limit: usize,
+    exclude: &[&str],
+) -> Result<Result<Vec<Claimed>, StoreError>, tokio::time::error::Elapsed> {
+    let known: Vec<Arc<str>> = lock(&inner.plans).iter().map(|(j, _)| j.clone()).collect();
+    let known: Vec<&str> = known.iter().map(|j| &**j).collect();
+    let now = now_micros();
+    let request = ClaimRequest {
+        now,
+        lease_until: now.saturating_add(micros(inner.config.lease)),
+        limit,
+        exclude_jobs: exclude,
+        known_jobs: &known,
+        worker: &inner.config.name,
+    };
+    tokio::time::timeout(inner.config.lease, inner.store.claim(&request)).await
+}
+
+/// Sends the next claim of short shards while the backlog's tasks still
+/// run (see the module's documentation): only single-thread slots, only
+/// once the prefetch is reached, only when the backlog is down to half a
+/// claim, one claim in flight at most, never during shutdown.
+fn prefetch(inner: &Arc<Inner>) {
+    let per_slot = inner.claim_ahead.load(Ordering::Relaxed);
+    let full = inner.config.prefetch;
+    if inner.threads > 1 || full < 2 || per_slot < full || *inner.shutdown.borrow() {
+        return;
+    }
+    let limit = per_slot.saturating_mul(inner.config.workers.max(1));
+    if lock(&inner.backlog).len() > limit / 2 {
+        return;
+    }
+    if inner
+        .prefetching
+        .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| {
+            (n < PREFETCH_IN_FLIGHT).then_some(n + 1)
+        })
+        .is_err()
+    {
+        return;
+    }
+    let inner = inner.clone();
+    tokio::spawn(async move {
+        match claim(&inner, limit, &[]).await {
+            Ok(Ok(claimed)) => {
+                for task in claimed {
+                    let registered = register(&inner, &task);
+                    lock(&inner.backlog).push_back(Waiting {
+                        claimed: task,
+                        registered,
+                    });
+                }
+            }
+            Ok(Err(e)) => store_failed(&e, "claiming ahead failed"),
+            Err(_) => tracing::warn!("claiming ahead timed out: the database is out of reach"),
+        }
+        inner.prefetching.fetch_sub(1, Ordering::SeqCst);
+        inner.wake.notify_one();
+    });
+}
+
 /// Puts back every task of the backlog.
 pub(super) async fn release_backlog(inner: &Inner) {
     let stale: Vec<Waiting> = lock(&inner.backlog).drain(..).collect();
@@ -94,7 +172,6 @@ pub(super) async fn backlog_loop(inner: Arc<Inner>) {
 
 pub(super) async fn claim_loop(inner: Arc<Inner>) {
     let mut stop = inner.shutdown.subscribe();
-    let lease = micros(inner.config.lease);
     'slots: loop {
         if inner.config.workers == 0 {
             break;
@@ -122,9 +199,19 @@ pub(super) async fn claim_loop(inner: Arc<Inner>) {
                     break 'slots;
                 };
                 start(&inner, waiting, slot);
+                prefetch(&inner);
             }
             if permits.is_empty() {
                 continue 'slots;
+            }
+            if inner.prefetching.load(Ordering::SeqCst) > 0 {
+                // The claim sent ahead brings this slot's next tasks.
+                tokio::select! {
+                    () = inner.wake.notified() => {}
+                    () = tokio::time::sleep(inner.config.poll) => {}
+                    () = wait_for(&mut stop) => break 'slots,
+                }
+                continue;
             }
             let busy = busy_jobs(&inner);
             // Single-thread slots claim for every free one in one round
@@ -139,19 +226,8 @@ pub(super) async fn claim_loop(inner: Arc<Inner>) {
                 limit = permits.len() * inner.claim_ahead.load(Ordering::Relaxed).max(1);
             }
             let exclude: Vec<&str> = busy.iter().map(|j| &**j).collect();
-            let known: Vec<Arc<str>> = lock(&inner.plans).iter().map(|(j, _)| j.clone()).collect();
-            let known: Vec<&str> = known.iter().map(|j| &**j).collect();
-            let now = now_micros();
-            let request = ClaimRequest {
-                now,
-                lease_until: now.saturating_add(lease),
-                limit,
-                exclude_jobs: &exclude,
-                known_jobs: &known,
-                worker: &inner.config.name,
-            };
             let claimed = tokio::select! {
-                claimed = tokio::time::timeout(inner.config.lease, inner.store.claim(&request)) => claimed,
+                claimed = claim(&inner, limit, &exclude) => claimed,
                 () = wait_for(&mut stop) => break 'slots,
             };
             match claimed {
@@ -175,6 +251,7 @@ pub(super) async fn claim_loop(inner: Arc<Inner>) {
                             None => lock(&inner.backlog).push_back(waiting),
                         }
                     }
+                    prefetch(&inner);
                     if permits.is_empty() {
                         continue 'slots;
                     }

@@ -156,6 +156,11 @@ pub struct DispatchConfig {
     /// Job threads under SCHED_IDLE (the request-driven pool keeps its nice
     /// value only: a client is waiting on it).
     pub worker_idle: bool,
+    /// Tasks of short shards (tiny jobs) a single-thread slot claims in one
+    /// round trip at most; while shards stay short, the next such claim is
+    /// sent while the last one's tasks still run (see `claim`). 1: one task
+    /// per claim, none held ahead. [`DEFAULT_PREFETCH`] unless configured.
+    pub prefetch: usize,
     pub limits: Limits,
 }
 
@@ -227,8 +232,10 @@ struct Inner {
     /// shards are short), oldest first.
     backlog: Mutex<VecDeque<Waiting>>,
     /// Tasks a claim asks for per free slot: doubled after each short
-    /// shard up to [`MAX_CLAIM_AHEAD`], back to one after a long one.
+    /// shard up to the configured prefetch, back to one after a long one.
     claim_ahead: AtomicUsize,
+    /// Claims sent ahead while the backlog's tasks run (see `claim`).
+    prefetching: AtomicUsize,
     /// When a slot last started a task: a backlog that does not move goes
     /// back to the queue.
     last_start: Mutex<std::time::Instant>,
@@ -240,10 +247,15 @@ struct Waiting {
     registered: attempt::Registered,
 }
 
-/// Tasks claimed per free slot at most: 32 tiny jobs take a single-thread
-/// slot a few milliseconds, and a claim and a batched completion of 32 cost
-/// about what one of each does.
-const MAX_CLAIM_AHEAD: usize = 32;
+/// Tasks claimed per free slot at most, unless configured (`worker
+/// --prefetch`): 32 tiny jobs take a single-thread slot a few
+/// milliseconds, and a claim and a batched completion of 32 cost about what
+/// one of each does.
+pub const DEFAULT_PREFETCH: usize = 32;
+
+/// Claims sent ahead of the slots' need at most (one is enough: it is
+/// answered within a durable commit, while the tasks already held run).
+const PREFETCH_IN_FLIGHT: usize = 1;
 
 /// How long the backlog may go without a slot starting a task before it
 /// goes back to the queue (every slot ran into a long shard): other
@@ -257,7 +269,7 @@ impl Inner {
             return;
         }
         let next = if short {
-            (self.claim_ahead.load(Ordering::Relaxed) * 2).min(MAX_CLAIM_AHEAD)
+            (self.claim_ahead.load(Ordering::Relaxed) * 2).min(self.config.prefetch.max(1))
         } else {
             1
         };
@@ -362,6 +374,7 @@ impl Dispatcher {
             units_done: Arc::new(AtomicU64::new(0)),
             backlog: Mutex::new(VecDeque::new()),
             claim_ahead: AtomicUsize::new(1),
+            prefetching: AtomicUsize::new(0),
             last_start: Mutex::new(std::time::Instant::now()),
         });
         tokio::spawn(progress::run_writer(store, writer_rx, events, lease));
@@ -501,7 +514,9 @@ impl Dispatcher {
         // result is computed).
         let deadline =
             tokio::time::Instant::now() + inner.config.lease.min(Duration::from_secs(10));
-        while self.running_tasks() > 0 && tokio::time::Instant::now() < deadline {
+        while (self.running_tasks() > 0 || inner.prefetching.load(Ordering::SeqCst) > 0)
+            && tokio::time::Instant::now() < deadline
+        {
             // A claim that was answered as shutdown began.
             claim::release_backlog(inner).await;
             tokio::time::sleep(Duration::from_millis(5)).await;

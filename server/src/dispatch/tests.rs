@@ -32,6 +32,7 @@ fn config(workers: usize, max_attempts: u32) -> DispatchConfig {
         max_attempts,
         worker_nice: 10,
         worker_idle: false,
+        prefetch: DEFAULT_PREFETCH,
         limits: Limits::default(),
     }
 }

@@ -10,7 +10,8 @@
 
 use super::{Insertion, JobRow, NewJob, StoreError};
 use std::collections::HashMap;
-use tokio::sync::{mpsc, oneshot};
+use std::sync::Arc;
+use tokio::sync::{Semaphore, mpsc, oneshot};
 
 /// Submissions committed in one transaction at most.
 pub const INSERT_BATCH: usize = 128;
@@ -44,19 +45,41 @@ pub async fn submit(
 /// held all three twice more.
 pub const INSERT_BATCH_BYTES: usize = 8 * 1024 * 1024;
 
+/// Insert transactions of one server in flight at once on PostgreSQL,
+/// unless configured (`serve --insert-transactions`). A commit waits for
+/// the WAL flush (4-10 ms on the benchmark machine), and one transaction
+/// at a time made that the submissions' pace: 128 clients at once got ~39
+/// jobs per 20 ms. With several, the next batch is written while the last
+/// one waits for its flush, and their commits share the next one.
+/// Concurrent batches are safe there for the reason several API nodes are:
+/// a key committed by another transaction since the look-up loses its
+/// `ON CONFLICT` and replays the winner's row. SQLite has one writer, and
+/// takes one.
+pub const INSERT_TRANSACTIONS: usize = 4;
+
 /// Runs batches until every sender is gone: `write` commits one batch and
 /// returns each request's outcome, in order. What arrived together is cut
-/// into batches of at most [`INSERT_BATCH_BYTES`] of specs, committed one
-/// after the other. A failed transaction fails (and stores) none of its
-/// batch; an unreachable database stays [`StoreError::Unavailable`] for
-/// every request, so each gets its 503.
-pub async fn run_inserts<F, Fut>(mut rx: mpsc::Receiver<InsertRequest>, mut write: F)
+/// into batches of at most [`INSERT_BATCH_BYTES`] of specs; up to `lanes`
+/// of them are written at once, and the next batch is gathered only once a
+/// lane is free (requests arriving meanwhile join it). A failed
+/// transaction fails (and stores) none of its batch; an unreachable
+/// database stays [`StoreError::Unavailable`] for every request, so each
+/// gets its 503. Each request is answered only once its own batch's
+/// commit returned.
+pub async fn run_inserts<F, Fut>(mut rx: mpsc::Receiver<InsertRequest>, lanes: usize, mut write: F)
 where
     F: FnMut(Vec<InsertRequest>) -> Fut,
-    Fut: Future<Output = (Vec<InsertRequest>, Result<Vec<Insertion>, StoreError>)>,
+    Fut: Future<Output = (Vec<InsertRequest>, Result<Vec<Insertion>, StoreError>)> + Send + 'static,
 {
+    let lanes = Arc::new(Semaphore::new(lanes.max(1)));
     let mut received = Vec::with_capacity(INSERT_BATCH);
-    while rx.recv_many(&mut received, INSERT_BATCH).await > 0 {
+    loop {
+        let Ok(mut lane) = lanes.clone().acquire_owned().await else {
+            return;
+        };
+        if rx.recv_many(&mut received, INSERT_BATCH).await == 0 {
+            break;
+        }
         let mut pending = received.drain(..).peekable();
         while pending.peek().is_some() {
             let mut batch = Vec::new();
@@ -67,10 +90,23 @@ where
                 bytes += next.job.spec.len();
                 batch.push(next);
             }
-            let (done, outcome) = write(batch).await;
-            answer(done, outcome);
+            let written = write(batch);
+            tokio::spawn(async move {
+                let (done, outcome) = written.await;
+                answer(done, outcome);
+                drop(lane);
+            });
+            if pending.peek().is_some() {
+                lane = match lanes.clone().acquire_owned().await {
+                    Ok(lane) => lane,
+                    Err(_) => return,
+                };
+            } else {
+                break;
+            }
         }
     }
+    // Every sender is gone: the batches in flight still answer theirs.
 }
 
 /// Sends each request of a written batch its outcome.
@@ -237,7 +273,7 @@ mod tests {
         drop(tx);
         let written: Arc<Mutex<Vec<Vec<usize>>>> = Arc::default();
         let log = written.clone();
-        run_inserts(rx, move |batch: Vec<InsertRequest>| {
+        run_inserts(rx, 1, move |batch: Vec<InsertRequest>| {
             log.lock()
                 .expect("log")
                 .push(batch.iter().map(|r| r.job.spec.len()).collect());
@@ -263,5 +299,52 @@ mod tests {
                 Insertion::KeyConflict
             );
         }
+    }
+
+    /// With two lanes, a batch arriving while the first one still waits
+    /// for its commit is written and answered meanwhile; the first request
+    /// hears back only once its own write returned.
+    #[tokio::test]
+    async fn a_second_batch_is_written_while_the_first_commits() {
+        let (tx, rx) = mpsc::channel(16);
+        let (first, mut first_outcome) = request(10);
+        tx.send(first).await.expect("queued");
+        let started = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let commit = Arc::new(tokio::sync::Notify::new());
+        let (seen, release) = (started.clone(), commit.clone());
+        let runner = tokio::spawn(run_inserts(rx, 2, move |batch: Vec<InsertRequest>| {
+            let n = seen.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            let release = release.clone();
+            async move {
+                if n == 0 {
+                    release.notified().await;
+                }
+                let len = batch.len();
+                (batch, Ok(vec![Insertion::KeyConflict; len]))
+            }
+        }));
+        while started.load(std::sync::atomic::Ordering::SeqCst) == 0 {
+            tokio::task::yield_now().await;
+        }
+        let (second, second_outcome) = request(20);
+        tx.send(second).await.expect("queued");
+        let answered = tokio::time::timeout(std::time::Duration::from_secs(10), second_outcome)
+            .await
+            .expect("the second batch did not wait for the first one's commit");
+        assert_eq!(
+            answered.expect("answered").expect("ok"),
+            Insertion::KeyConflict
+        );
+        assert!(
+            first_outcome.try_recv().is_err(),
+            "the first request was answered before its write returned"
+        );
+        commit.notify_one();
+        assert_eq!(
+            first_outcome.await.expect("answered").expect("ok"),
+            Insertion::KeyConflict
+        );
+        drop(tx);
+        runner.await.expect("the batcher ends");
     }
 }

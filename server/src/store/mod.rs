@@ -33,6 +33,7 @@
 //! `Retry-After`; everything else is an internal error.
 
 mod batch;
+pub use batch::INSERT_TRANSACTIONS;
 pub mod postgres;
 pub mod result;
 pub mod sqlite;
@@ -661,6 +662,9 @@ pub struct OpenOptions {
     /// How long a request waits for a connection before the database
     /// counts as unavailable.
     pub acquire_timeout: Duration,
+    /// Submission batches committed at once on PostgreSQL (SQLite: one);
+    /// see [`INSERT_TRANSACTIONS`].
+    pub insert_transactions: usize,
 }
 
 impl Default for OpenOptions {
@@ -668,6 +672,7 @@ impl Default for OpenOptions {
         OpenOptions {
             connections: 4,
             acquire_timeout: Duration::from_secs(3),
+            insert_transactions: INSERT_TRANSACTIONS,
         }
     }
 }

@@ -65,6 +65,7 @@ fn options() -> OpenOptions {
     OpenOptions {
         connections: 4,
         acquire_timeout: Duration::from_secs(10),
+        ..OpenOptions::default()
     }
 }
 

@@ -564,7 +564,11 @@ impl PgStore {
         sqlx::migrate!("../migrations/postgres").run(&pool).await?;
         let (inserts, rx) = mpsc::channel(4 * batch::INSERT_BATCH);
         let batch_pool = pool.clone();
-        tokio::spawn(batch::run_inserts(rx, move |requests| {
+        // The lanes take connections of the pool: leave most to requests.
+        let lanes = open
+            .insert_transactions
+            .clamp(1, usize::try_from(open.connections / 2).unwrap_or(1).max(1));
+        tokio::spawn(batch::run_inserts(rx, lanes, move |requests| {
             let pool = batch_pool.clone();
             async move {
                 let outcome = insert_batch(&pool, &requests).await;

@@ -267,7 +267,8 @@ impl SqliteStore {
             .await?;
         let (inserts, rx) = mpsc::channel(4 * batch::INSERT_BATCH);
         let batch_writer = writer.clone();
-        tokio::spawn(batch::run_inserts(rx, move |requests| {
+        // One writer: one insert transaction at a time.
+        tokio::spawn(batch::run_inserts(rx, 1, move |requests| {
             let writer = batch_writer.clone();
             async move {
                 let outcome = insert_batch(&writer, &requests).await;
