@@ -90,8 +90,8 @@ pub struct WorkerArgs {
 
     /// Tasks of tiny jobs (shards under 20 ms) claimed per thread in one
     /// round trip at most (1 to 1024); while shards stay that short the
-    /// next claim goes out while these run, so a worker holds up to one
-    /// and a half times this many per thread (their leases renewed, a
+    /// next claim goes out while these run, so a worker holds up to twice
+    /// this many per thread (their leases renewed, a
     /// cancel reaching them; a killed worker's go back with their leases).
     #[arg(long, env = "CHAOSLAB_PREFETCH", default_value_t = crate::dispatch::DEFAULT_PREFETCH,
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=1024))]

@@ -17,9 +17,10 @@
 //! 32 tiny jobs runs in 3-5 ms: a slot that claimed only once its backlog
 //! was empty spent most of its time waiting for the claim (measured: an 18
 //! ms gap after every 32 tasks). So once the prefetch is reached (shards
-//! steadily short) and the backlog is down to half a claim, the next claim
-//! is sent at once in the background ([`prefetch`]), and its tasks join
-//! the backlog while the ones before them run. Each prefetched task is
+//! steadily short) and the backlog holds less than a claim, the next
+//! claim is sent at once in the background ([`prefetch`]), and its tasks
+//! join the backlog while the ones before them run: one claim is always on
+//! its way, and a slot holds at most twice the prefetch. Each prefetched task is
 //! registered like any claimed one (its lease renewed, a cancel reaching
 //! it), so a worker killed with a backlog loses nothing: the leases run
 //! out and the reaper requeues them; shutdown waits for a prefetch in
@@ -95,7 +96,7 @@ async fn claim(
 
 /// Sends the next claim of short shards while the backlog's tasks still
 /// run (see the module's documentation): only single-thread slots, only
-/// once the prefetch is reached, only when the backlog is down to half a
+/// once the prefetch is reached, only when the backlog holds less than a
 /// claim, one claim in flight at most, never during shutdown.
 fn prefetch(inner: &Arc<Inner>) {
     let per_slot = inner.claim_ahead.load(Ordering::Relaxed);
@@ -104,7 +105,7 @@ fn prefetch(inner: &Arc<Inner>) {
         return;
     }
     let limit = per_slot.saturating_mul(inner.config.workers.max(1));
-    if lock(&inner.backlog).len() > limit / 2 {
+    if lock(&inner.backlog).len() >= limit {
         return;
     }
     if inner
