@@ -13,8 +13,8 @@
 //! the backlog goes back to the queue uncounted, for other processes.
 //!
 //! A claim is a durable commit, and a commit waits for the database's WAL
-//! flush (4-10 ms on this project's benchmark machine), while a backlog of
-//! 32 tiny jobs runs in 3-5 ms: a slot that claimed only once its backlog
+//! flush (4-10 ms on this project's benchmark machine, more under load),
+//! while a backlog of 32 tiny jobs runs in 3-5 ms: a slot that claimed only once its backlog
 //! was empty spent most of its time waiting for the claim (measured: an 18
 //! ms gap after every 32 tasks). So once the prefetch is reached (shards
 //! steadily short) and the backlog holds less than a claim, the next
