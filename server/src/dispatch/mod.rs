@@ -248,11 +248,11 @@ struct Waiting {
 }
 
 /// Tasks claimed per free slot at most, unless configured (`worker
-/// --prefetch`): 64 tiny jobs take a single-thread slot under 10 ms, and a
-/// claim and a batched completion of 64 cost about what one of each does
-/// (measured in docs/BENCHMARKS.md, "Issue 12c": 32, 64 and 128 gave
-/// 1,579-1,611, 1,713-1,822 and 1,642-1,747 tiny jobs/s end to end).
-pub const DEFAULT_PREFETCH: usize = 64;
+/// --prefetch`): 32 tiny jobs take a single-thread slot a few
+/// milliseconds, and a claim and a batched completion of 32 cost about what
+/// one of each does (docs/BENCHMARKS.md, "Issue 12c", has 64 and 128
+/// measured beside it, within this machine's noise).
+pub const DEFAULT_PREFETCH: usize = 32;
 
 /// Claims sent ahead of the slots' need at most (one is enough: it is
 /// answered within a durable commit, while the tasks already held run).
