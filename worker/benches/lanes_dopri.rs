@@ -11,7 +11,9 @@
 //! a plain timed run: the two take turns, round after round, and the
 //! fastest of each is compared, so that a burst of load hits them alike.
 //!
-//! `cargo bench -p chaoslab-worker --bench lanes_dopri`
+//! `cargo bench -p chaoslab-worker --bench lanes_dopri`; with
+//! `CHAOSLAB_BENCH_ONLY=scalar` (or `lanes`) the binary runs one half
+//! alone, for a profiler.
 
 use chaoslab_worker::control::{CancelToken, NoProgress, StepBudget};
 use chaoslab_worker::study::{Job, JobResult, Limits, RunContext, parse, run, sweep};
@@ -49,6 +51,7 @@ fn main() {
         let out = run(&job, context).expect("sweep");
         serde_json::to_vec(&out.result).expect("json")
     };
+    let only = std::env::var("CHAOSLAB_BENCH_ONLY").ok();
     let mut best = [f64::INFINITY; 2];
     let mut bytes: [Vec<u8>; 2] = [Vec::new(), Vec::new()];
     for round in 1..=ROUNDS {
@@ -56,6 +59,12 @@ fn main() {
             .into_iter()
             .enumerate()
         {
+            if only
+                .as_deref()
+                .is_some_and(|o| o != ["scalar", "lanes"][which])
+            {
+                continue;
+            }
             let started = Instant::now();
             let out = pool.install(|| if which == 0 { scalar() } else { lanes() });
             let seconds = started.elapsed().as_secs_f64();
@@ -63,7 +72,9 @@ fn main() {
             best[which] = best[which].min(seconds);
             bytes[which] = out;
         }
-        assert!(bytes[0] == bytes[1], "lanes differ from the scalar path");
+        if only.is_none() {
+            assert!(bytes[0] == bytes[1], "lanes differ from the scalar path");
+        }
     }
     println!(
         "fig7-sized sweep (407 points), 1 thread, best of {ROUNDS}: scalar {:.2} s, lanes {:.2} s: \

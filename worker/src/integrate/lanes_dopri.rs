@@ -307,8 +307,10 @@ pub(crate) mod tests {
     use super::*;
     use crate::integrate::Dopri5Options;
     use crate::integrate::lanes::tests::paper_family;
-    use crate::model::FiveBar;
+    use crate::model::duffing::DuffingLanes;
     use crate::model::five_bar::{FiveBarLanes, Stabilisation};
+    use crate::model::lorenz::LorenzLanes;
+    use crate::model::{Duffing, FiveBar, Lorenz};
     use proptest::prelude::*;
     use proptest::test_runner::TestCaseError;
 
@@ -413,31 +415,112 @@ pub(crate) mod tests {
             head_start in proptest::array::uniform4(0usize..4),
             max_steps in prop_oneof![Just(100_000_000u64), 5u64..60],
         ) {
+            let models: [FiveBar; W] = std::array::from_fn(|lane| mechanism(
+                l3[lane], rpm[lane], (viscous[lane], coulomb[lane], joint[lane]),
+                control[lane],
+            ));
             let mut lanes = FiveBarLanes::<W>::default();
-            let mut solvers: [Option<Solver<12>>; W] = std::array::from_fn(|_| None);
-            for lane in 0..W {
-                let m = mechanism(
-                    l3[lane], rpm[lane], (viscous[lane], coulomb[lane], joint[lane]),
-                    control[lane],
-                );
-                let options = Dopri5Options {
-                    rtol: 10f64.powf(rtol_exp[lane]),
-                    atol: 10f64.powf(atol_exp[lane]),
-                    initial_step: first[lane],
-                    max_steps,
-                    ..Dopri5Options::default()
-                };
-                let mut solver = Solver::new(&m, Method::Dopri5(options), 0.0, m.initial_state())
-                    .expect("starts");
-                for _ in 0..head_start[lane] {
-                    if solver.step(&m).is_err() {
-                        break;
-                    }
-                }
-                solvers[lane] = Some(solver);
-                lanes.set(lane, m);
+            for (lane, m) in models.iter().enumerate() {
+                lanes.set(lane, m.clone());
             }
+            let options = std::array::from_fn(|i| options(rtol_exp[i], atol_exp[i], first[i], max_steps));
+            let solvers = started(&models, FiveBar::initial_state, options, head_start);
             lanes_equal_the_scalar_path(&lanes, solvers, 60)?;
+        }
+    }
+
+    /// Dormand-Prince options from a tolerance exponent pair, a first
+    /// step and a step limit, as the proptests draw them.
+    fn options(rtol_exp: f64, atol_exp: f64, first: Option<f64>, max_steps: u64) -> Dopri5Options {
+        Dopri5Options {
+            rtol: 10f64.powf(rtol_exp),
+            atol: 10f64.powf(atol_exp),
+            initial_step: first,
+            max_steps,
+            ..Dopri5Options::default()
+        }
+    }
+
+    /// Solvers for `models` (lane i with `options[i]`), each `head_start[i]`
+    /// steps in, as refilled lanes are.
+    fn started<const N: usize, M: OdeSystem<N>>(
+        models: &[M; W],
+        y0: impl Fn(&M) -> [f64; N],
+        options: [Dopri5Options; W],
+        head_start: [usize; W],
+    ) -> [Option<Solver<N>>; W] {
+        std::array::from_fn(|lane| {
+            let m = &models[lane];
+            let mut solver =
+                Solver::new(m, Method::Dopri5(options[lane]), 0.0, y0(m)).expect("starts");
+            for _ in 0..head_start[lane] {
+                if solver.step(m).is_err() {
+                    break;
+                }
+            }
+            Some(solver)
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(32))]
+
+        /// Duffing oscillators over their whole parameter range (some
+        /// diverge, which is an error in their lane only), with random
+        /// tolerances, first steps (large ones force rejections), step
+        /// limits and head starts: each lane is the scalar solver alone,
+        /// bit for bit, over far enough (400 accepted steps) that the
+        /// forcing's argument crosses many quadrants.
+        #[test]
+        fn duffing_dopri_lanes_equal_the_scalar_path_bit_for_bit(
+            r in proptest::array::uniform4(0.0f64..2.0),
+            k in proptest::array::uniform4(-2.0f64..2.0),
+            s in proptest::array::uniform4(-1.0f64..10.0),
+            f in proptest::array::uniform4(-2.0f64..2.0),
+            w in proptest::array::uniform4(0.05f64..5.0),
+            x0 in proptest::array::uniform4(-1.5f64..1.5),
+            rtol_exp in proptest::array::uniform4(-12.0f64..-3.0),
+            atol_exp in proptest::array::uniform4(-12.0f64..-3.0),
+            first in proptest::array::uniform4(prop_oneof![Just(None), (1e-3f64..5.0).prop_map(Some)]),
+            head_start in proptest::array::uniform4(0usize..4),
+            max_steps in prop_oneof![Just(100_000_000u64), 5u64..300],
+        ) {
+            let models: [Duffing; W] = std::array::from_fn(|i| Duffing {
+                r: r[i], k: k[i], s: s[i], f: f[i], w: w[i], x0: x0[i], y0: -x0[i],
+            });
+            let mut lanes = DuffingLanes::<W>::default();
+            for (lane, m) in models.iter().enumerate() {
+                lanes.set(lane, *m);
+            }
+            let options = std::array::from_fn(|i| options(rtol_exp[i], atol_exp[i], first[i], max_steps));
+            let solvers = started(&models, Duffing::initial_state, options, head_start);
+            lanes_equal_the_scalar_path(&lanes, solvers, 400)?;
+        }
+
+        /// The same for Lorenz systems, chaotic and not.
+        #[test]
+        fn lorenz_dopri_lanes_equal_the_scalar_path_bit_for_bit(
+            sigma in proptest::array::uniform4(0.5f64..20.0),
+            rho in proptest::array::uniform4(0.0f64..60.0),
+            beta in proptest::array::uniform4(0.1f64..5.0),
+            start in proptest::array::uniform3(-10.0f64..10.0),
+            rtol_exp in proptest::array::uniform4(-12.0f64..-3.0),
+            atol_exp in proptest::array::uniform4(-12.0f64..-3.0),
+            first in proptest::array::uniform4(prop_oneof![Just(None), (1e-4f64..1.0).prop_map(Some)]),
+            head_start in proptest::array::uniform4(0usize..4),
+            max_steps in prop_oneof![Just(100_000_000u64), 5u64..300],
+        ) {
+            let models: [Lorenz; W] = std::array::from_fn(|i| Lorenz {
+                sigma: sigma[i], rho: rho[i], beta: beta[i],
+                x0: start[0], y0: start[1], z0: start[2] + i as f64,
+            });
+            let mut lanes = LorenzLanes::<W>::default();
+            for (lane, m) in models.iter().enumerate() {
+                lanes.set(lane, *m);
+            }
+            let options = std::array::from_fn(|i| options(rtol_exp[i], atol_exp[i], first[i], max_steps));
+            let solvers = started(&models, Lorenz::initial_state, options, head_start);
+            lanes_equal_the_scalar_path(&lanes, solvers, 400)?;
         }
     }
 

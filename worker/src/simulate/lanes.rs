@@ -29,6 +29,7 @@ use super::{
 };
 use crate::control::{CancelToken, NoProgress, StepBudget};
 use crate::integrate::lanes::{LaneSystem, ModelLanes, step_rk4, step_rk4_with_end};
+use crate::integrate::lanes_dopri::{Attempted, DopriLane, step_dopri5};
 use crate::integrate::{DIVERGENCE_LIMIT, IntegrateError, Method, OdeSystem, Solver};
 use crate::lanes::{LaneMap, Lanes, Real};
 use crate::model::five_bar::{FiveBarLanes, state};
@@ -49,16 +50,11 @@ pub const LANES: usize = 4;
 /// Answers, one slot per spec, filled as simulations finish.
 type Answers = [Option<Result<Simulation, SimulateError>>];
 
-/// Whether `spec` runs in lanes: a flow with RK4, the five-bar with
-/// Dormand-Prince too ([`dopri`]), or a map, without Lyapunov exponents.
+/// Whether `spec` runs in lanes: any flow (RK4 or Dormand-Prince) or map,
+/// without Lyapunov exponents (whose tangents and re-orthonormalisation
+/// stay on the scalar path).
 pub fn runs_in_lanes(spec: &SimulationSpec) -> bool {
     spec.lyapunov.is_none()
-        && (!spec.model.is_flow()
-            || matches!(spec.method, Method::Rk4 { .. })
-            || matches!(
-                (&spec.model, spec.method),
-                (Model::FiveBar(_), Method::Dopri5(_))
-            ))
 }
 
 /// Runs every spec, without progress (sweeps and swarms report progress
@@ -71,30 +67,35 @@ pub fn simulate_many_within(
 ) -> Vec<Result<Simulation, SimulateError>> {
     let mut answers: Vec<Option<Result<Simulation, SimulateError>>> =
         specs.iter().map(|_| None).collect();
+    // One queue per model and integrator, since lanes step together.
     let (mut five_bars, mut duffings, mut lorenzes) =
         (VecDeque::new(), VecDeque::new(), VecDeque::new());
+    let (mut five_bars_dopri, mut duffings_dopri, mut lorenzes_dopri) =
+        (VecDeque::new(), VecDeque::new(), VecDeque::new());
     let (mut logistics, mut henons) = (VecDeque::new(), VecDeque::new());
-    let mut five_bars_dopri = VecDeque::new();
     for (i, spec) in specs.iter().enumerate() {
         if !runs_in_lanes(spec) {
             answers[i] = Some(simulate_within(spec, cancel, budget, &NoProgress));
             continue;
         }
+        let adaptive = matches!(spec.method, Method::Dopri5(_));
         match &spec.model {
-            Model::FiveBar(m) if matches!(spec.method, Method::Dopri5(_)) => {
-                five_bars_dopri.push_back((i, m))
-            }
+            Model::FiveBar(m) if adaptive => five_bars_dopri.push_back((i, m)),
             Model::FiveBar(m) => five_bars.push_back((i, m)),
+            Model::Duffing(m) if adaptive => duffings_dopri.push_back((i, m)),
             Model::Duffing(m) => duffings.push_back((i, m)),
+            Model::Lorenz(m) if adaptive => lorenzes_dopri.push_back((i, m)),
             Model::Lorenz(m) => lorenzes.push_back((i, m)),
             Model::Logistic(m) => logistics.push_back((i, m)),
             Model::Henon(m) => henons.push_back((i, m)),
         }
     }
-    run_flow_lanes::<12, FiveBar>(specs, five_bars, cancel, budget, &mut answers);
-    dopri::run_lanes(specs, five_bars_dopri, cancel, budget, &mut answers);
-    run_flow_lanes::<2, Duffing>(specs, duffings, cancel, budget, &mut answers);
-    run_flow_lanes::<3, Lorenz>(specs, lorenzes, cancel, budget, &mut answers);
+    run_flow_lanes::<12, FiveBar, Rk4Lanes>(specs, five_bars, cancel, budget, &mut answers);
+    run_flow_lanes::<12, FiveBar, DopriLanes>(specs, five_bars_dopri, cancel, budget, &mut answers);
+    run_flow_lanes::<2, Duffing, Rk4Lanes>(specs, duffings, cancel, budget, &mut answers);
+    run_flow_lanes::<2, Duffing, DopriLanes>(specs, duffings_dopri, cancel, budget, &mut answers);
+    run_flow_lanes::<3, Lorenz, Rk4Lanes>(specs, lorenzes, cancel, budget, &mut answers);
+    run_flow_lanes::<3, Lorenz, DopriLanes>(specs, lorenzes_dopri, cancel, budget, &mut answers);
     run_map_lanes(specs, logistics, cancel, budget, &mut answers);
     run_map_lanes(specs, henons, cancel, budget, &mut answers);
     answers
@@ -130,6 +131,14 @@ trait LaneFlow<const N: usize>: OdeSystem<N> + Clone + Sized + 'static {
         solvers: &mut [Option<Solver<N>>; LANES],
         monitors: [Option<&mut Self::Monitor<'_>>; LANES],
     ) -> [Result<(), IntegrateError>; LANES];
+    /// One Dormand-Prince attempt in every occupied lane
+    /// ([`step_dopri5`]); each lane that accepted records its new state in
+    /// its monitor.
+    fn step_dopri(
+        system: &Self::System,
+        lanes: &mut [Option<DopriLane<N>>; LANES],
+        monitors: [Option<&mut Self::Monitor<'_>>; LANES],
+    ) -> [Result<Attempted, IntegrateError>; LANES];
     /// Pushes the spec's observables at (t, y) onto `columns`.
     fn sample(
         &self,
@@ -198,6 +207,16 @@ impl LaneFlow<{ state::LEN }> for FiveBar {
         outcomes
     }
 
+    fn step_dopri(
+        system: &Self::System,
+        lanes: &mut [Option<DopriLane<{ state::LEN }>>; LANES],
+        monitors: [Option<&mut FiveBarMonitor<'_>>; LANES],
+    ) -> [Result<Attempted, IntegrateError>; LANES] {
+        let outcomes = step_dopri5(system, lanes);
+        dopri::record_checks(system, lanes, &outcomes, monitors);
+        outcomes
+    }
+
     fn sample(
         &self,
         spec: &SimulationSpec,
@@ -241,6 +260,13 @@ macro_rules! plain_lane_flow {
                 _monitors: [Option<&mut ()>; LANES],
             ) -> [Result<(), IntegrateError>; LANES] {
                 step_rk4(system, solvers)
+            }
+            fn step_dopri(
+                system: &Self::System,
+                lanes: &mut [Option<DopriLane<$n>>; LANES],
+                _monitors: [Option<&mut ()>; LANES],
+            ) -> [Result<Attempted, IntegrateError>; LANES] {
+                step_dopri5(system, lanes)
             }
             fn sample(
                 &self,
@@ -351,7 +377,80 @@ fn charge_of<'b>(budget: &'b StepBudget, spec: &SimulationSpec) -> Charge<'b> {
     }
 }
 
-fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
+/// How a flow's lanes step: fixed-step RK4, where every lane moves at
+/// every lane step, or Dormand-Prince, where a lane may reject its attempt
+/// and stay where it is while the others move on.
+trait LaneStep<const N: usize> {
+    /// What a lane holds: its solver (and, for Dormand-Prince, the attempt
+    /// in progress).
+    type Slot;
+    fn slot(solver: Solver<N>) -> Self::Slot;
+    fn solver(slot: &Self::Slot) -> &Solver<N>;
+    fn solver_mut(slot: &mut Self::Slot) -> &mut Solver<N>;
+    /// One lane step of every occupied lane: `Ok(true)` where the lane
+    /// accepted a step (and recorded it in its monitor), `Ok(false)` where
+    /// it rejected one.
+    fn step<F: LaneFlow<N>>(
+        system: &F::System,
+        slots: &mut [Option<Self::Slot>; LANES],
+        monitors: [Option<&mut F::Monitor<'_>>; LANES],
+    ) -> [Result<bool, IntegrateError>; LANES];
+}
+
+/// Fixed-step RK4 lanes ([`step_rk4`]).
+struct Rk4Lanes;
+
+impl<const N: usize> LaneStep<N> for Rk4Lanes {
+    type Slot = Solver<N>;
+    fn slot(solver: Solver<N>) -> Solver<N> {
+        solver
+    }
+    fn solver(slot: &Solver<N>) -> &Solver<N> {
+        slot
+    }
+    fn solver_mut(slot: &mut Solver<N>) -> &mut Solver<N> {
+        slot
+    }
+    fn step<F: LaneFlow<N>>(
+        system: &F::System,
+        slots: &mut [Option<Solver<N>>; LANES],
+        monitors: [Option<&mut F::Monitor<'_>>; LANES],
+    ) -> [Result<bool, IntegrateError>; LANES] {
+        F::step(system, slots, monitors).map(|outcome| outcome.map(|()| true))
+    }
+}
+
+/// Dormand-Prince lanes ([`step_dopri5`]), which accept and reject per
+/// lane.
+struct DopriLanes;
+
+impl<const N: usize> LaneStep<N> for DopriLanes {
+    type Slot = DopriLane<N>;
+    fn slot(solver: Solver<N>) -> DopriLane<N> {
+        DopriLane::new(solver)
+    }
+    fn solver(slot: &DopriLane<N>) -> &Solver<N> {
+        slot.solver()
+    }
+    fn solver_mut(slot: &mut DopriLane<N>) -> &mut Solver<N> {
+        slot.solver_mut()
+    }
+    fn step<F: LaneFlow<N>>(
+        system: &F::System,
+        slots: &mut [Option<DopriLane<N>>; LANES],
+        monitors: [Option<&mut F::Monitor<'_>>; LANES],
+    ) -> [Result<bool, IntegrateError>; LANES] {
+        F::step_dopri(system, slots, monitors)
+            .map(|outcome| outcome.map(|attempted| attempted == Attempted::Accepted))
+    }
+}
+
+/// Runs the queued specs of one flow model and one integrator (`(index
+/// into specs, model)`) in lanes, refilling a lane as soon as its run ends
+/// or fails, and writes each answer at its index. A lane that rejected its
+/// attempt takes no samples and no checks and retries at the next lane
+/// step.
+fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
     specs: &[&'a SimulationSpec],
     mut queue: VecDeque<(usize, &'a F)>,
     cancel: &CancelToken,
@@ -362,7 +461,7 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
         return;
     }
     let mut system = F::System::default();
-    let mut solvers: [Option<Solver<N>>; LANES] = std::array::from_fn(|_| None);
+    let mut solvers: [Option<K::Slot>; LANES] = std::array::from_fn(|_| None);
     let mut runs: [Option<LaneRun<'a, N, F>>; LANES] = std::array::from_fn(|_| None);
     loop {
         // Refill the empty lanes with the next simulations that need steps.
@@ -375,7 +474,7 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
                 match LaneRun::start(index, spec, model) {
                     Ok((run, solver)) if run.driving.wants_step(&solver, &run.grid) => {
                         F::put(&mut system, lane, model);
-                        solvers[lane] = Some(solver);
+                        solvers[lane] = Some(K::slot(solver));
                         runs[lane] = Some(run);
                     }
                     Ok((run, solver)) => {
@@ -392,16 +491,19 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
             let mut occupied = runs.iter_mut();
             let monitors =
                 std::array::from_fn(|_| occupied.next()?.as_mut().map(|r| &mut r.monitor));
-            F::step(&system, &mut solvers, monitors)
+            K::step::<F>(&system, &mut solvers, monitors)
         };
         for (lane, outcome) in outcomes.into_iter().enumerate() {
-            let (Some(run), Some(solver)) = (&mut runs[lane], &mut solvers[lane]) else {
+            let (Some(run), Some(slot)) = (&mut runs[lane], &mut solvers[lane]) else {
                 continue;
             };
+            let solver = K::solver_mut(slot);
             let charge = charge_of(budget, run.spec);
-            let outcome = outcome
-                .map_err(SimulateError::from)
-                .and_then(|()| run.after_step(solver, cancel, charge));
+            let outcome = match outcome {
+                Ok(false) => continue,
+                Ok(true) => run.after_step(solver, cancel, charge),
+                Err(e) => Err(SimulateError::from(e)),
+            };
             let done = match outcome {
                 Err(e) => Some(Err(e)),
                 Ok(()) if !run.driving.wants_step(solver, &run.grid) => None,
@@ -414,7 +516,7 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
             let index = run.index;
             answers[index] = Some(match done {
                 Some(error) => error,
-                None => run.finish(&solver, charge),
+                None => run.finish(K::solver(&solver), charge),
             });
         }
     }

@@ -1,127 +1,67 @@
-//! The five-bar's Dormand-Prince runs of a batch, [`LANES`] at a time.
+//! What the flows' Dormand-Prince lanes add to the lane driver of
+//! [`super`]: the five-bar's per-step checks of the lanes that accepted.
 //!
-//! The same driver as the RK4 lanes of [`super`] (each lane a [`LaneRun`]:
-//! the scalar driver's `Driving`, monitor and sampler), stepped by
-//! [`step_dopri5`], which makes one attempt per lane: a lane that rejects
-//! its attempt takes no samples and no checks and retries at the next lane
-//! step, while the lanes that accepted go through the scalar driver's
-//! `after_step` (samples from the dense output, the per-step checks, the
-//! cancel token and the budget) with the checks of every lane's new state
-//! computed at once. A lane whose run ends, or fails, is refilled from the
-//! queue at once. Every lane's arithmetic is the scalar path's bit for
-//! bit, so a run's answer is the one it gives alone.
+//! The driver is the RK4 lanes' own ([`super::run_flow_lanes`] with
+//! [`super::DopriLanes`]): each lane a [`super::LaneRun`] (the scalar
+//! driver's `Driving`, monitor and sampler), stepped by [`step_dopri5`],
+//! which makes one attempt per lane. A lane that rejects its attempt takes
+//! no samples and no checks and retries at the next lane step, while the
+//! lanes that accepted go through the scalar driver's `after_step`
+//! (samples from the dense output, the cancel token and the budget). A
+//! lane whose run ends, or fails, is refilled from the queue at once.
+//! Every lane's arithmetic is the scalar path's bit for bit, so a run's
+//! answer is the one it gives alone.
 
-use super::{Charge, LANES, LaneRun, step_weight};
-use crate::control::CancelToken;
-use crate::control::StepBudget;
-use crate::integrate::lanes_dopri::{Attempted, DopriLane, step_dopri5};
+use super::{FiveBarMonitor, LANES};
+use crate::integrate::IntegrateError;
+use crate::integrate::lanes_dopri::{Attempted, DopriLane};
 use crate::lanes::Lanes;
-use crate::model::FiveBar;
 use crate::model::five_bar::{FiveBarLanes, state};
-use crate::simulate::{SimulateError, Simulation, SimulationSpec};
-use std::collections::VecDeque;
 
-/// Runs the queued five-bar Dormand-Prince specs (`(index into specs,
-/// mechanism)`), writing each answer at its index.
-pub(super) fn run_lanes<'a>(
-    specs: &[&'a SimulationSpec],
-    mut queue: VecDeque<(usize, &'a FiveBar)>,
-    cancel: &CancelToken,
-    budget: &StepBudget,
-    answers: &mut [Option<Result<Simulation, SimulateError>>],
+/// Records in its monitor the checks of every lane that accepted its
+/// attempt, computed for all of them at once (lanes that did not accept
+/// check a copy of one that did).
+pub(super) fn record_checks(
+    system: &FiveBarLanes<LANES>,
+    lanes: &[Option<DopriLane<{ state::LEN }>>; LANES],
+    outcomes: &[Result<Attempted, IntegrateError>; LANES],
+    monitors: [Option<&mut FiveBarMonitor<'_>>; LANES],
 ) {
-    let charge = |spec: &SimulationSpec| Charge {
-        budget,
-        weight: step_weight(spec),
-    };
-    let mut system = FiveBarLanes::<LANES>::default();
-    let mut solvers: [Option<DopriLane<{ state::LEN }>>; LANES] = std::array::from_fn(|_| None);
-    let mut runs: [Option<LaneRun<'a, { state::LEN }, FiveBar>>; LANES] =
-        std::array::from_fn(|_| None);
-    loop {
-        for lane in 0..LANES {
-            while runs[lane].is_none() {
-                let Some((index, mechanism)) = queue.pop_front() else {
-                    break;
-                };
-                let spec = specs[index];
-                match LaneRun::start(index, spec, mechanism) {
-                    Ok((run, solver)) if run.driving.wants_step(&solver, &run.grid) => {
-                        system.set(lane, mechanism.clone());
-                        solvers[lane] = Some(DopriLane::new(solver));
-                        runs[lane] = Some(run);
-                    }
-                    Ok((run, solver)) => {
-                        answers[index] = Some(run.finish(&solver, charge(spec)));
-                    }
-                    Err(answer) => answers[index] = Some(*answer),
-                }
+    let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); state::LEN]);
+    let mut accepted = 0u32;
+    for (lane, slot) in lanes.iter().enumerate() {
+        if let Some(slot) = slot
+            && outcomes[lane] == Ok(Attempted::Accepted)
+        {
+            accepted |= 1 << lane;
+            t[lane] = slot.solver().t();
+            for (component, value) in y.iter_mut().zip(slot.solver().y()) {
+                component.0[lane] = *value;
             }
         }
-        if runs.iter().all(Option::is_none) {
-            return;
+    }
+    if accepted == 0 {
+        return;
+    }
+    let first = accepted.trailing_zeros() as usize;
+    for lane in (0..LANES).filter(|lane| accepted >> lane & 1 == 0) {
+        t[lane] = t[first];
+        for component in &mut y {
+            component.0[lane] = component.0[first];
         }
-        let outcomes = step_dopri5(&system, &mut solvers);
-        // The per-step checks of the lanes that accepted, at once.
-        let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); state::LEN]);
-        let mut accepted = 0u32;
-        for (lane, solver) in solvers.iter().enumerate() {
-            if let Some(solver) = solver
-                && outcomes[lane] == Ok(Attempted::Accepted)
-            {
-                accepted |= 1 << lane;
-                t[lane] = solver.solver().t();
-                for (component, value) in y.iter_mut().zip(solver.solver().y()) {
-                    component.0[lane] = *value;
-                }
-            }
-        }
-        if accepted == 0 && outcomes.iter().all(Result::is_ok) {
+    }
+    let (phi, rate, kinetic) = system.checks(Lanes(t), &y);
+    for (lane, monitor) in monitors.into_iter().enumerate() {
+        let (Some(monitor), Some(slot)) = (monitor, &lanes[lane]) else {
             continue;
-        }
-        // Lanes that did not accept check a copy of one that did.
-        if accepted != 0 {
-            let first = accepted.trailing_zeros() as usize;
-            for lane in (0..LANES).filter(|lane| accepted >> lane & 1 == 0) {
-                t[lane] = t[first];
-                for component in &mut y {
-                    component.0[lane] = component.0[first];
-                }
-            }
-        }
-        let (phi, rate, kinetic) = system.checks(Lanes(t), &y);
-        for (lane, outcome) in outcomes.into_iter().enumerate() {
-            let (Some(run), Some(solver)) = (&mut runs[lane], &mut solvers[lane]) else {
-                continue;
-            };
-            let charge = charge(run.spec);
-            let outcome = match outcome {
-                Ok(Attempted::Rejected) => continue,
-                Ok(Attempted::Accepted) => {
-                    let checks = (
-                        phi.map(|v| v.0[lane]),
-                        rate.map(|v| v.0[lane]),
-                        kinetic.0[lane],
-                    );
-                    run.monitor.record_checks(checks, solver.solver().y());
-                    run.after_step(solver.solver_mut(), cancel, charge)
-                }
-                Err(e) => Err(SimulateError::from(e)),
-            };
-            let done = match outcome {
-                Err(e) => Some(Err(e)),
-                Ok(()) if !run.driving.wants_step(solver.solver(), &run.grid) => None,
-                Ok(()) => continue,
-            };
-            let (Some(run), Some(solver)) = (runs[lane].take(), solvers[lane].take()) else {
-                continue;
-            };
-            system.clear(lane);
-            let index = run.index;
-            answers[index] = Some(match done {
-                Some(error) => error,
-                None => run.finish(solver.solver(), charge),
-            });
+        };
+        if accepted >> lane & 1 != 0 {
+            let checks = (
+                phi.map(|v| v.0[lane]),
+                rate.map(|v| v.0[lane]),
+                kinetic.0[lane],
+            );
+            monitor.record_checks(checks, slot.solver().y());
         }
     }
 }

@@ -710,8 +710,9 @@ fn many_simulations_in_lanes_are_each_simulation_alone() {
             lyapunov: None,
         });
     }
-    // Runs lanes do not take (adaptive, with tangents), and another
-    // model's, which runs in lanes of its own.
+    // An adaptive run (in Dormand-Prince lanes of its own), one lanes do
+    // not take (with tangents), and another model's, which runs in lanes
+    // of its own.
     let mut adaptive = specs[3].clone();
     adaptive.method = dopri(1e-8);
     let mut tangents = specs[4].clone();
@@ -771,12 +772,12 @@ fn random_other_spec(rng: &mut ChaCha8Rng, i: usize) -> SimulationSpec {
                 duration: rng.random_range(0.5..40.0),
             };
             let observables = pick(rng, Duffing::OBSERVABLES);
-            (
-                Model::Duffing(m),
-                rk4(rng.random_range(0.005..0.05)),
-                window,
-                observables,
-            )
+            let method = if rng.random_bool(0.4) {
+                dopri(10f64.powf(rng.random_range(-11.0..-4.0)))
+            } else {
+                rk4(rng.random_range(0.005..0.05))
+            };
+            (Model::Duffing(m), method, window, observables)
         }
         1 => {
             let m = Lorenz {
@@ -792,12 +793,12 @@ fn random_other_spec(rng: &mut ChaCha8Rng, i: usize) -> SimulationSpec {
                 duration: rng.random_range(0.1..10.0),
             };
             let observables = pick(rng, Lorenz::OBSERVABLES);
-            (
-                Model::Lorenz(m),
-                rk4(rng.random_range(0.001..0.01)),
-                window,
-                observables,
-            )
+            let method = if rng.random_bool(0.4) {
+                dopri(10f64.powf(rng.random_range(-11.0..-4.0)))
+            } else {
+                rk4(rng.random_range(0.001..0.01))
+            };
+            (Model::Lorenz(m), method, window, observables)
         }
         2 => {
             let m = Logistic {
@@ -842,15 +843,11 @@ fn random_other_spec(rng: &mut ChaCha8Rng, i: usize) -> SimulationSpec {
         lyapunov: None,
     };
     if i % 7 == 6 {
-        // Not for lanes: with an exponent, or adaptive.
-        if spec.model.is_flow() && i.is_multiple_of(2) {
-            spec.method = dopri(1e-7);
-        } else {
-            spec.lyapunov = Some(LyapunovSpec {
-                exponents: 1,
-                renormalise_every: 10,
-            });
-        }
+        // Not for lanes: with an exponent.
+        spec.lyapunov = Some(LyapunovSpec {
+            exponents: 1,
+            renormalise_every: 10,
+        });
     }
     if i % 13 == 5 {
         spec.observables.push("no_such_observable".to_string());
@@ -861,7 +858,8 @@ fn random_other_spec(rng: &mut ChaCha8Rng, i: usize) -> SimulationSpec {
 proptest::proptest! {
     #![proptest_config(proptest::prelude::ProptestConfig::with_cases(8))]
 
-    /// Duffing, Lorenz and both maps in lanes, mixed in one batch: each
+    /// Duffing and Lorenz (RK4 and Dormand-Prince) and both maps in lanes,
+    /// mixed in one batch: each
     /// simulation's series, diagnostics and error are those it gives alone,
     /// bit for bit.
     #[test]
