@@ -31,12 +31,22 @@ pub trait LaneSystem<const N: usize, const W: usize> {
 
     /// Projects the lanes whose bit is set in `lanes` as each lane's
     /// [`OdeSystem::project`] would, bit for bit, and answers (done,
-    /// changed): the lanes projected here and, of those, the ones whose
-    /// state the projection changed. A lane left out of `done` is projected
-    /// by its scalar system (which also names its error). The default
-    /// leaves every lane to its scalar system.
-    fn project_lanes(&self, _t: Lanes<W>, _y: &mut [Lanes<W>; N], _lanes: u32) -> (u32, u32) {
-        (0, 0)
+    /// changed, evaluated): the lanes projected here; of those, the ones
+    /// whose state the projection changed; and of those, the ones whose
+    /// derivative at the projected state it wrote into `dydt` (bit for bit
+    /// [`LaneSystem::rhs_lanes`]'s there, which a projection that ends
+    /// with the factorisations the derivative needs gets almost for free).
+    /// A lane left out of `done` is projected by its scalar system (which
+    /// also names its error). The default leaves every lane to its scalar
+    /// system.
+    fn project_lanes(
+        &self,
+        _t: Lanes<W>,
+        _y: &mut [Lanes<W>; N],
+        _lanes: u32,
+        _dydt: &mut [Lanes<W>; N],
+    ) -> (u32, u32, u32) {
+        (0, 0, 0)
     }
 }
 

@@ -72,6 +72,8 @@ struct Pending<const N: usize> {
     k7: [f64; N],
     dense: [[f64; N]; 5],
     projected: bool,
+    /// The derivative at the projected state, once known.
+    f: Option<[f64; N]>,
 }
 
 /// Makes one attempt in every lane whose solver is `Some` (each started
@@ -84,6 +86,22 @@ pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     system: &S,
     lanes: &mut [Option<DopriLane<N>>; W],
 ) -> [Result<Attempted, IntegrateError>; W] {
+    step_dopri5_with(system, lanes, |t, y, mask, f| {
+        system.project_lanes(t, y, mask, f)
+    })
+    .0
+}
+
+/// [`step_dopri5`], with the accepted lanes projected by `project`, which
+/// must do what [`LaneSystem::project_lanes`] does, bit for bit, and may
+/// keep what else it computes at the projected states (the five-bar's
+/// per-step checks). The mask says which lanes' new current state is the
+/// one `project` projected and evaluated.
+pub fn step_dopri5_with<const N: usize, const W: usize, S: LaneSystem<N, W>>(
+    system: &S,
+    lanes: &mut [Option<DopriLane<N>>; W],
+    mut project: impl FnMut(Lanes<W>, &mut [Lanes<W>; N], u32, &mut [Lanes<W>; N]) -> (u32, u32, u32),
+) -> ([Result<Attempted, IntegrateError>; W], u32) {
     let mut outcome: [Result<Attempted, IntegrateError>; W] =
         std::array::from_fn(|_| Ok(Attempted::Rejected));
     // The lanes attempting together, with their options.
@@ -109,7 +127,7 @@ pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
         batch |= 1 << lane;
     }
     if batch == 0 {
-        return outcome;
+        return (outcome, 0);
     }
     let first = batch.trailing_zeros() as usize;
     let zero = Lanes::splat(0.0);
@@ -194,6 +212,7 @@ pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
                             k7,
                             dense,
                             projected: false,
+                            f: None,
                         })
                     }
                     Err(e) => outcome[lane] = Err(e),
@@ -209,24 +228,26 @@ pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
             }
         }
     }
-    settle_and_commit(system, lanes, &mut pending, &mut outcome);
-    outcome
+    let seen = settle_and_commit(system, lanes, &mut pending, &mut outcome, &mut project);
+    (outcome, seen)
 }
 
 /// The accepted lanes' second half of settling (the projection, in lanes
-/// where the system can), the derivatives at the projected states in
-/// lanes, and each lane's commit.
+/// where the system can, with the derivatives there), the derivatives at
+/// the other projected states in lanes, and each lane's commit. Answers
+/// the lanes committed with what `project` computed.
 fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     system: &S,
     lanes: &mut [Option<DopriLane<N>>; W],
     pending: &mut [Option<Pending<N>>; W],
     outcome: &mut [Result<Attempted, IntegrateError>; W],
-) {
+    project: &mut impl FnMut(Lanes<W>, &mut [Lanes<W>; N], u32, &mut [Lanes<W>; N]) -> (u32, u32, u32),
+) -> u32 {
     let accepted = (0..W).fold(0u32, |m, lane| {
         m | u32::from(pending[lane].is_some()) << lane
     });
     if accepted == 0 {
-        return;
+        return 0;
     }
     let zero = Lanes::splat(0.0);
     let gather = |pending: &[Option<Pending<N>>; W], mask: u32| {
@@ -243,7 +264,8 @@ fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
         (Lanes(t), y)
     };
     let (t_end, mut y_end) = gather(pending, accepted);
-    let (done, changed) = system.project_lanes(t_end, &mut y_end, accepted);
+    let mut f_end = [zero; N];
+    let (done, changed, evaluated) = project(t_end, &mut y_end, accepted, &mut f_end);
     let mut reevaluate = 0u32;
     for lane in 0..W {
         let (Some(p), Some(member)) = (&mut pending[lane], system.member(lane)) else {
@@ -253,6 +275,9 @@ fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
             p.projected = changed >> lane & 1 != 0;
             if p.projected {
                 p.y = lane_of(&y_end, lane);
+                if evaluated >> lane & 1 != 0 {
+                    p.f = Some(lane_of(&f_end, lane));
+                }
             }
         } else {
             match member.project(p.t_new, &mut p.y) {
@@ -264,16 +289,22 @@ fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
                 }
             }
         }
-        reevaluate |= u32::from(p.projected) << lane;
+        reevaluate |= u32::from(p.projected && p.f.is_none()) << lane;
     }
-    // The derivative at every projected state at once (the next step's
-    // first stage); unprojected lanes keep their seventh stage.
-    let mut f_end = [zero; N];
-    let mut f_ok = 0;
+    // The derivative at every other projected state at once (the next
+    // step's first stage); unprojected lanes keep their seventh stage.
     if reevaluate != 0 {
         let (t_end, y_end) = gather(pending, reevaluate);
-        f_ok = system.rhs_lanes(t_end, &y_end, &mut f_end);
+        let f_ok = system.rhs_lanes(t_end, &y_end, &mut f_end);
+        for (lane, p) in pending.iter_mut().enumerate() {
+            if let Some(p) = p
+                && reevaluate & f_ok >> lane & 1 != 0
+            {
+                p.f = Some(lane_of(&f_end, lane));
+            }
+        }
     }
+    let mut seen = 0;
     for lane in 0..W {
         let (Some(run), Some(member), Some(p)) =
             (&mut lanes[lane], system.member(lane), pending[lane].take())
@@ -285,21 +316,26 @@ fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
             p.k7
         } else {
             solver.stats.rhs_evaluations += 1;
-            if f_ok >> lane & 1 != 0 {
-                lane_of(&f_end, lane)
-            } else {
-                let mut f = [0.0; N];
-                if let Err(source) = member.rhs(p.t_new, &p.y, &mut f) {
-                    outcome[lane] = Err(IntegrateError::Model { t: p.t_new, source });
-                    continue;
+            match p.f {
+                Some(f) => f,
+                None => {
+                    let mut f = [0.0; N];
+                    if let Err(source) = member.rhs(p.t_new, &p.y, &mut f) {
+                        outcome[lane] = Err(IntegrateError::Model { t: p.t_new, source });
+                        continue;
+                    }
+                    f
                 }
-                f
             }
         };
         outcome[lane] = solver
             .commit(member, p.t_new, p.y, f, p.projected, Some(&p.dense))
             .map(|()| Attempted::Accepted);
+        if outcome[lane].is_ok() && evaluated >> lane & 1 != 0 {
+            seen |= 1 << lane;
+        }
     }
+    seen
 }
 
 #[cfg(test)]

@@ -1206,36 +1206,63 @@ impl<const W: usize> LaneSystem<{ state::LEN }, W> for FiveBarLanes<W> {
     /// Lanes with [`Stabilisation::Projection`] are projected together,
     /// the others need none; lanes whose projection fails are left to
     /// their own mechanism, which names the error.
-    fn project_lanes(&self, t: Lanes<W>, y: &mut [Lanes<W>; state::LEN], lanes: u32) -> (u32, u32) {
+    fn project_lanes(
+        &self,
+        t: Lanes<W>,
+        y: &mut [Lanes<W>; state::LEN],
+        lanes: u32,
+        dydt: &mut [Lanes<W>; state::LEN],
+    ) -> (u32, u32, u32) {
+        let (done, changed, evaluated, _) = self.project_rhs_and_checks(t, y, lanes, dydt);
+        (done, changed, evaluated)
+    }
+}
+
+impl<const W: usize> FiveBarLanes<W> {
+    /// [`LaneSystem::project_lanes`], and the per-step checks
+    /// ([`FiveBarLanes::checks`]) at the projected states, from the
+    /// projection's last factorisations: meaningful in the lanes
+    /// `evaluated`.
+    pub fn project_rhs_and_checks(
+        &self,
+        t: Lanes<W>,
+        y: &mut [Lanes<W>; state::LEN],
+        lanes: u32,
+        dydt: &mut [Lanes<W>; state::LEN],
+    ) -> (u32, u32, u32, kernel::Checks<Lanes<W>>) {
+        let zero = Lanes([0.0; W]);
+        let none = ([zero; 3], [zero; 3], zero);
         let Some(consts) = &self.consts else {
-            return (0, 0);
+            return (0, 0, 0, none);
         };
         let mut projecting = 0u32;
+        let mut occupied = 0u32;
         for (lane, member) in self.members.iter().enumerate() {
-            if let Some(m) = member
-                && m.params.stabilisation == Stabilisation::Projection
-            {
-                projecting |= 1 << lane;
+            if let Some(m) = member {
+                occupied |= 1 << lane;
+                if m.params.stabilisation == Stabilisation::Projection {
+                    projecting |= 1 << lane;
+                }
             }
         }
-        let occupied = self
-            .members
-            .iter()
-            .enumerate()
-            .fold(0u32, |mask, (lane, m)| {
-                mask | u32::from(m.is_some()) << lane
-            });
         let lanes = lanes & occupied;
         let projecting = projecting & lanes;
         if projecting == 0 {
-            return (lanes, 0);
+            return (lanes, 0, 0, none);
         }
         let mut projected = *y;
-        let done = projecting & !consts.project(t, &mut projected).failures();
+        let (outcome, position) = consts.project_at(t, &mut projected, projecting);
+        let done = projecting & !outcome.failures();
         for (component, value) in y.iter_mut().zip(projected) {
             *component = Real::select(done, value, *component);
         }
-        ((lanes & !projecting) | done, done)
+        // The derivative at the projected states from the velocity
+        // projection's factorisations, which are the ones a solve there
+        // computes (the same positions, the same operations).
+        let (solved, ok) = consts.solve_at(&position, t, &projected);
+        Consts::fill_rhs(&projected, &solved, dydt);
+        let checks = consts.checks_from(t, &projected, &position.trig, &position.g);
+        ((lanes & !projecting) | done, done, done & ok, checks)
     }
 }
 

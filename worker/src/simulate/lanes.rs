@@ -1,14 +1,15 @@
-//! Many simulations at once: the fixed-step flows and the maps run in SIMD
-//! lanes.
+//! Many simulations at once: the flows and the maps run in SIMD lanes.
 //!
 //! A sweep or a swarm generation hands a task several simulations. Those
-//! that lanes serve ([`runs_in_lanes`]: a flow with fixed-step RK4, or a
-//! map, without tangent vectors) run [`LANES`] at a time, grouped by
-//! model: flows stepped together by [`crate::integrate::lanes::step_rk4`],
+//! that lanes serve ([`runs_in_lanes`]: a flow, with RK4 or
+//! Dormand-Prince, or a map, without tangent vectors) run [`LANES`] at a
+//! time, grouped by model and integrator: RK4 flows stepped together by
+//! [`crate::integrate::lanes::step_rk4`], Dormand-Prince flows by
+//! [`step_dopri5`] (one attempt per lane, accepted or rejected per lane),
 //! maps iterated together through [`LaneMap::iterate_real`]. Every lane
 //! has its own parameters, step size, sample grid, checks and step count,
 //! and a lane that finishes (or fails) is refilled with the next
-//! simulation of its model at once, so one long run never holds the
+//! simulation of its queue at once, so one long run never holds the
 //! others back. A flow's lane goes through the scalar driver's own pieces
 //! (`Driving`, the model's monitor and sampler), a map's lane through the
 //! same events as `run_map` (samples, divergence, the cancel and budget
@@ -18,9 +19,12 @@
 //! answers for each spec alone. Every other simulation runs on the scalar
 //! path, one after another.
 //!
-//! What differs between the flows (the five-bar's per-step drift and
-//! energy checks, which it computes for all lanes at once, and its
-//! samples, which may need a solve) is the small [`LaneFlow`] trait.
+//! Both integrators share one flow driver; what differs between the flows
+//! (the five-bar's per-step drift and energy checks, which it computes for
+//! all lanes at once, and its samples, which may need a solve) is the
+//! small [`LaneFlow`] trait, and what differs between the integrators (a
+//! Dormand-Prince lane may reject its attempt and stay put) is
+//! [`LaneStep`].
 
 use super::{
     Charge, Diagnostics, Driving, FiveBarMonitor, FiveBarSampler, MAP_CHECK_EVERY, Model,
@@ -29,7 +33,7 @@ use super::{
 };
 use crate::control::{CancelToken, NoProgress, StepBudget};
 use crate::integrate::lanes::{LaneSystem, ModelLanes, step_rk4, step_rk4_with_end};
-use crate::integrate::lanes_dopri::{Attempted, DopriLane, step_dopri5};
+use crate::integrate::lanes_dopri::{Attempted, DopriLane, step_dopri5, step_dopri5_with};
 use crate::integrate::{DIVERGENCE_LIMIT, IntegrateError, Method, OdeSystem, Solver};
 use crate::lanes::{LaneMap, Lanes, Real};
 use crate::model::five_bar::{FiveBarLanes, state};
@@ -212,8 +216,19 @@ impl LaneFlow<{ state::LEN }> for FiveBar {
         lanes: &mut [Option<DopriLane<{ state::LEN }>>; LANES],
         monitors: [Option<&mut FiveBarMonitor<'_>>; LANES],
     ) -> [Result<Attempted, IntegrateError>; LANES] {
-        let outcomes = step_dopri5(system, lanes);
-        dopri::record_checks(system, lanes, &outcomes, monitors);
+        let mut checks = None;
+        let (outcomes, seen) = step_dopri5_with(system, lanes, |t, y, mask, f| {
+            let (done, changed, evaluated, at_end) = system.project_rhs_and_checks(t, y, mask, f);
+            checks = Some(at_end);
+            (done, changed, evaluated)
+        });
+        dopri::record_checks(
+            system,
+            lanes,
+            &outcomes,
+            monitors,
+            checks.map(|c| (c, seen)),
+        );
         outcomes
     }
 

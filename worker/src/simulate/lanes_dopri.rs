@@ -16,16 +16,20 @@ use super::{FiveBarMonitor, LANES};
 use crate::integrate::IntegrateError;
 use crate::integrate::lanes_dopri::{Attempted, DopriLane};
 use crate::lanes::Lanes;
+use crate::model::five_bar::kernel::Checks;
 use crate::model::five_bar::{FiveBarLanes, state};
 
 /// Records in its monitor the checks of every lane that accepted its
-/// attempt, computed for all of them at once (lanes that did not accept
-/// check a copy of one that did).
+/// attempt: from `at_end` (the checks the projection computed at the
+/// projected states, and the lanes whose new state that is), and for the
+/// other lanes computed at once (lanes that did not accept check a copy of
+/// one that did).
 pub(super) fn record_checks(
     system: &FiveBarLanes<LANES>,
     lanes: &[Option<DopriLane<{ state::LEN }>>; LANES],
     outcomes: &[Result<Attempted, IntegrateError>; LANES],
     monitors: [Option<&mut FiveBarMonitor<'_>>; LANES],
+    at_end: Option<(Checks<Lanes<LANES>>, u32)>,
 ) {
     let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); state::LEN]);
     let mut accepted = 0u32;
@@ -40,6 +44,25 @@ pub(super) fn record_checks(
             }
         }
     }
+    let (known, seen) = match at_end {
+        Some((checks, seen)) => (Some(checks), seen & accepted),
+        None => (None, 0),
+    };
+    let mut monitors = monitors;
+    if let Some((phi, rate, kinetic)) = known {
+        for lane in (0..LANES).filter(|lane| seen >> lane & 1 != 0) {
+            let (Some(monitor), Some(slot)) = (&mut monitors[lane], &lanes[lane]) else {
+                continue;
+            };
+            let checks = (
+                phi.map(|v| v.0[lane]),
+                rate.map(|v| v.0[lane]),
+                kinetic.0[lane],
+            );
+            monitor.record_checks(checks, slot.solver().y());
+        }
+    }
+    let accepted = accepted & !seen;
     if accepted == 0 {
         return;
     }

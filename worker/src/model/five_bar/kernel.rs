@@ -153,10 +153,25 @@ pub(crate) fn dot4<L: Real>(row: &[L; 4], v: &[L; 4]) -> L {
 /// M^-1 Phi_q^T (4 x 3, column c = M^-1 times row c of Phi_q), the
 /// factor of M's angular block and the Schur complement
 /// Phi_q M^-1 Phi_q^T (its lower triangle), with the mass factor's mask.
+#[derive(Clone, Copy)]
 pub(crate) struct Reduced<L> {
     pub chol: Ldl3<L>,
     pub minv_gt: [[L; 4]; 3],
     pub schur: [[L; 3]; 3],
+    pub ok: u32,
+}
+
+/// What a solve needs of the positions alone: their sines and cosines,
+/// the Jacobian, M^-1 Phi_q^T with the mass factor, and the factored
+/// Schur complement, with the mask of lanes whose factorisations were
+/// regular. The projection ends with exactly this at the projected
+/// positions, so the derivative there can start from it.
+#[derive(Clone, Copy)]
+pub(crate) struct Position<L> {
+    pub trig: Trig<L>,
+    pub g: [[L; 4]; 3],
+    pub reduced: Reduced<L>,
+    pub schur_chol: Ldl3<L>,
     pub ok: u32,
 }
 
@@ -253,11 +268,17 @@ impl<L: Real> Consts<L> {
     pub fn reduced(&self, mass: &[[L; 3]; 3], g: &[[L; 4]; 3]) -> Reduced<L> {
         let (chol, ok) = Ldl3::factor(mass, MASS_FLOOR);
         let inv_m4 = L::splat(1.0) / self.m4;
-        let column = |c: usize| {
-            let v = chol.solve([g[c][0], g[c][1], g[c][2]]);
-            [v[0], v[1], v[2], g[c][3] * inv_m4]
-        };
-        let minv_gt = [column(0), column(1), column(2)];
+        // A function, not a closure: the closure was left out of line.
+        #[inline(always)]
+        fn column<L: Real>(chol: &Ldl3<L>, row: &[L; 4], inv_m4: L) -> [L; 4] {
+            let v = chol.solve([row[0], row[1], row[2]]);
+            [v[0], v[1], v[2], row[3] * inv_m4]
+        }
+        let minv_gt = [
+            column(&chol, &g[0], inv_m4),
+            column(&chol, &g[1], inv_m4),
+            column(&chol, &g[2], inv_m4),
+        ];
         let zero = L::splat(0.0);
         let mut schur = [[zero; 3]; 3];
         for r in 0..3 {
@@ -279,13 +300,40 @@ impl<L: Real> Consts<L> {
     /// meaningless.
     #[inline(always)]
     pub fn solve(&self, t: L, y: &[L]) -> (Solved<L>, u32) {
-        let q = [y[0], y[1], y[2], y[3]];
-        let qd = [y[4], y[5], y[6], y[7]];
-        let trig = Trig::new(&q);
+        let position = self.position(Trig::new(&[y[0], y[1], y[2], y[3]]));
+        self.solve_at(&position, t, y)
+    }
+
+    /// The factorisations at the positions whose sines and cosines are
+    /// `trig`.
+    #[inline(always)]
+    pub fn position(&self, trig: Trig<L>) -> Position<L> {
         let mass = self.angular_mass(&trig);
         let g = self.jacobian(&trig);
         let reduced = self.reduced(&mass, &g);
         let (schur_chol, schur_ok) = Ldl3::factor(&reduced.schur, SCHUR_FLOOR);
+        Position {
+            trig,
+            g,
+            reduced,
+            schur_chol,
+            ok: reduced.ok & schur_ok,
+        }
+    }
+
+    /// [`Consts::solve`] at (t, y) from the factorisations at y's
+    /// positions, computed already.
+    #[inline(always)]
+    pub fn solve_at(&self, position: &Position<L>, t: L, y: &[L]) -> (Solved<L>, u32) {
+        let q = [y[0], y[1], y[2], y[3]];
+        let qd = [y[4], y[5], y[6], y[7]];
+        let Position {
+            trig,
+            g,
+            reduced,
+            schur_chol,
+            ok,
+        } = *position;
         let chol = reduced.chol;
         let minv_gt = reduced.minv_gt;
 
@@ -344,7 +392,7 @@ impl<L: Real> Consts<L> {
             minv_gt,
             schur_chol,
         };
-        (solved, reduced.ok & schur_ok)
+        (solved, ok)
     }
 
     /// The right-hand side of the state equations from solved dynamics.
@@ -372,7 +420,7 @@ impl<L: Real> Consts<L> {
     /// [`Consts::checks`] from the sines, cosines and Jacobian at y, which
     /// a solve at y has already computed (the same operations either way).
     #[inline(always)]
-    fn checks_from(&self, t: L, y: &[L; 12], trig: &Trig<L>, g: &[[L; 4]; 3]) -> Checks<L> {
+    pub fn checks_from(&self, t: L, y: &[L; 12], trig: &Trig<L>, g: &[[L; 4]; 3]) -> Checks<L> {
         let phi = [
             self.l1 * trig.s1 + self.l2 * trig.s2 + self.l3 * trig.s3,
             self.l1 * trig.c1 + self.l2 * trig.c2 + self.l3 * trig.c3 - y[super::state::X4],

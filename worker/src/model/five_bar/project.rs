@@ -11,7 +11,7 @@
 //! scalar caller turns them into the errors the projection has always
 //! named, in the order it meets them.
 
-use super::kernel::{Consts, Trig};
+use super::kernel::{Consts, Position, Trig};
 use crate::lanes::Real;
 
 /// Newton iterations before the position projection gives up.
@@ -84,13 +84,28 @@ impl<L: Real> Consts<L> {
     /// its bit set.
     #[inline(always)]
     pub fn project(&self, t: L, y: &mut [L; 12]) -> Projection<L> {
+        self.project_at(t, y, L::all_mask()).0
+    }
+
+    /// [`Consts::project`], with the factorisations at the projected
+    /// positions (those of the velocity projection), from which the
+    /// derivative at the projected state can be solved without computing
+    /// them again ([`Consts::solve_at`]). Only the lanes in `lanes` take
+    /// part in the Newton iteration: the others (a lane that rejected its
+    /// step, holding a copy of another lane's state, which its own
+    /// mechanism may never converge on) would otherwise keep every lane
+    /// iterating to the limit. Their numbers are meaningless.
+    #[inline(always)]
+    pub fn project_at(&self, t: L, y: &mut [L; 12], lanes: u32) -> (Projection<L>, Position<L>) {
         let all = L::all_mask();
         let tol_loop = L::splat(TOL_LOOP);
         let tol_drive = L::splat(TOL_DRIVE) * (self.omega * t).abs().max(L::splat(1.0));
-        let mut active = all;
+        let mut active = all & lanes;
         let mut singular = 0;
+        // The sines and cosines of the current positions: computed once
+        // per correction, and after the loop they are the final ones.
+        let mut trig = Trig::new(&[y[0], y[1], y[2], y[3]]);
         for _ in 0..ITERATIONS {
-            let trig = Trig::new(&[y[0], y[1], y[2], y[3]]);
             let phi = self.constraints(&trig, t, y);
             let converged = le_mask(phi[0].abs(), tol_loop)
                 & le_mask(phi[1].abs(), tol_loop)
@@ -107,33 +122,32 @@ impl<L: Real> Consts<L> {
             active &= !fails;
             let lambda = schur.solve(phi);
             correct(active, &mut y[..4], &reduced.minv_gt, &lambda);
+            trig = Trig::new(&[y[0], y[1], y[2], y[3]]);
         }
         // Lanes still active ran every iteration without converging.
         let unconverged = active;
-        let trig = Trig::new(&[y[0], y[1], y[2], y[3]]);
         let residual = {
             let phi = self.constraints(&trig, t, y);
             phi[0].abs().max(phi[1].abs())
         };
         let failed = unconverged & !le_mask(residual, L::splat(ACCEPTED_RESIDUAL));
-        let g = self.jacobian(&trig);
-        let reduced = self.reduced(&self.angular_mass(&trig), &g);
+        let position = self.position(trig);
+        let g = &position.g;
         let qd = [y[4], y[5], y[6], y[7]];
         let rate = [
             super::kernel::dot4(&g[0], &qd),
             super::kernel::dot4(&g[1], &qd),
             super::kernel::dot4(&g[2], &qd) - self.omega,
         ];
-        let (schur, schur_ok) =
-            super::kernel::Ldl3::factor(&reduced.schur, super::kernel::SCHUR_FLOOR);
-        let singular_velocity = all & !(reduced.ok & schur_ok) & !(singular | failed);
-        let lambda = schur.solve(rate);
-        correct(all, &mut y[4..8], &reduced.minv_gt, &lambda);
-        Projection {
+        let singular_velocity = all & !position.ok & !(singular | failed);
+        let lambda = position.schur_chol.solve(rate);
+        correct(all, &mut y[4..8], &position.reduced.minv_gt, &lambda);
+        let projection = Projection {
             singular,
             failed,
             residual,
             singular_velocity,
-        }
+        };
+        (projection, position)
     }
 }
