@@ -48,6 +48,22 @@ pub trait LaneSystem<const N: usize, const W: usize> {
     ) -> (u32, u32, u32) {
         (0, 0, 0)
     }
+
+    /// Projects states without their derivatives, lane i's (if bit i of
+    /// `lanes` is set) as member `members[i]`'s [`OdeSystem::project`]
+    /// would, bit for bit, so that any states of any members fill the
+    /// lanes (a step's interpolated samples). Answers the lanes projected
+    /// here, whether it changed them or not; the others are left to the
+    /// members' scalar systems. The default leaves every lane to them.
+    fn project_states(
+        &self,
+        _t: Lanes<W>,
+        _y: &mut [Lanes<W>; N],
+        _lanes: u32,
+        _members: [usize; W],
+    ) -> u32 {
+        0
+    }
 }
 
 /// A model whose right-hand side is written once over [`Real`], reading

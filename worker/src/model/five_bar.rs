@@ -1216,9 +1216,49 @@ impl<const W: usize> LaneSystem<{ state::LEN }, W> for FiveBarLanes<W> {
         let (done, changed, evaluated, _) = self.project_rhs_and_checks(t, y, lanes, dydt);
         (done, changed, evaluated)
     }
+
+    fn project_states(
+        &self,
+        t: Lanes<W>,
+        y: &mut [Lanes<W>; state::LEN],
+        lanes: u32,
+        members: [usize; W],
+    ) -> u32 {
+        let Some(consts) = &self.consts else {
+            return 0;
+        };
+        let (occupied, projecting) = self.occupied_and_projecting(lanes, members);
+        if projecting == 0 {
+            return occupied;
+        }
+        let consts = consts.gathered(members);
+        let mut projected = *y;
+        let (outcome, _) = consts.project_at(t, &mut projected, projecting);
+        let done = projecting & !outcome.failures();
+        for (component, value) in y.iter_mut().zip(projected) {
+            *component = Real::select(done, value, *component);
+        }
+        (occupied & !projecting) | done
+    }
 }
 
 impl<const W: usize> FiveBarLanes<W> {
+    /// Of `lanes` (lane i holding member `members[i]`'s state), those
+    /// whose member is there, and of those the ones whose mechanism
+    /// projects.
+    fn occupied_and_projecting(&self, lanes: u32, members: [usize; W]) -> (u32, u32) {
+        let (mut occupied, mut projecting) = (0u32, 0u32);
+        for (lane, &member) in members.iter().enumerate() {
+            if let Some(Some(m)) = self.members.get(member) {
+                occupied |= 1 << lane;
+                if m.params.stabilisation == Stabilisation::Projection {
+                    projecting |= 1 << lane;
+                }
+            }
+        }
+        (lanes & occupied, lanes & projecting)
+    }
+
     /// [`LaneSystem::project_lanes`], and the per-step checks
     /// ([`FiveBarLanes::checks`]) at the projected states, from the
     /// projection's last factorisations: meaningful in the lanes
@@ -1235,18 +1275,7 @@ impl<const W: usize> FiveBarLanes<W> {
         let Some(consts) = &self.consts else {
             return (0, 0, 0, none);
         };
-        let mut projecting = 0u32;
-        let mut occupied = 0u32;
-        for (lane, member) in self.members.iter().enumerate() {
-            if let Some(m) = member {
-                occupied |= 1 << lane;
-                if m.params.stabilisation == Stabilisation::Projection {
-                    projecting |= 1 << lane;
-                }
-            }
-        }
-        let lanes = lanes & occupied;
-        let projecting = projecting & lanes;
+        let (lanes, projecting) = self.occupied_and_projecting(lanes, std::array::from_fn(|i| i));
         if projecting == 0 {
             return (lanes, 0, 0, none);
         }

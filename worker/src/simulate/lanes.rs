@@ -19,6 +19,10 @@
 //! answers for each spec alone. Every other simulation runs on the scalar
 //! path, one after another.
 //!
+//! The samples the lanes interpolate at a lane step are projected (where
+//! the model projects) four at a time, whichever lanes they come from,
+//! before each lane's `after_step` takes them in order.
+//!
 //! Both integrators share one flow driver; what differs between the flows
 //! (the five-bar's per-step drift and energy checks, which it computes for
 //! all lanes at once, and its samples, which may need a solve) is the
@@ -120,6 +124,8 @@ pub fn simulate_many_within(
 /// system, its per-step monitor, its samples and its diagnostics, each as
 /// the scalar driver (`simulate_within`) has them.
 trait LaneFlow<const N: usize>: OdeSystem<N> + Clone + Sized + 'static {
+    /// Whether its samples are projected (so worth projecting in lanes).
+    const PROJECTS_SAMPLES: bool;
     type System: LaneSystem<N, LANES, Scalar = Self> + Default;
     /// Whatever the run records after every step.
     type Monitor<'a>;
@@ -160,6 +166,7 @@ trait LaneFlow<const N: usize>: OdeSystem<N> + Clone + Sized + 'static {
 }
 
 impl LaneFlow<{ state::LEN }> for FiveBar {
+    const PROJECTS_SAMPLES: bool = true;
     type System = FiveBarLanes<LANES>;
     type Monitor<'a> = FiveBarMonitor<'a>;
 
@@ -256,6 +263,7 @@ impl LaneFlow<{ state::LEN }> for FiveBar {
 macro_rules! plain_lane_flow {
     ($model:ty, $n:literal) => {
         impl LaneFlow<$n> for $model {
+            const PROJECTS_SAMPLES: bool = false;
             type System = ModelLanes<$model, $n, LANES>;
             type Monitor<'a> = ();
 
@@ -358,21 +366,30 @@ impl<'a, const N: usize, F: LaneFlow<N>> LaneRun<'a, N, F> {
 
     /// After a lane step (whose monitor record is done): the scalar
     /// driver's `after_step`.
+    /// The interpolated samples are projected by `projected`, which holds
+    /// them in order, projected in lanes, or on the scalar path where it
+    /// runs out.
     fn after_step(
         &mut self,
         solver: &mut Solver<N>,
         cancel: &CancelToken,
         charge: Charge<'_>,
+        projected: &mut Projected<N>,
     ) -> Result<(), SimulateError> {
         let (model, spec, columns) = (self.model, self.spec, &mut self.columns);
-        self.driving.after_step(
+        self.driving.after_step_with(
             model,
             solver,
             &self.grid,
-            cancel,
-            charge,
-            &NoProgress,
+            (cancel, charge, &NoProgress),
             &mut |_, _| Ok(None),
+            &mut |t, y| match projected.pop_front() {
+                Some((ts, answer)) if ts.to_bits() == t.to_bits() => {
+                    *y = answer?;
+                    Ok(true)
+                }
+                _ => model.project(t, y),
+            },
             &mut |t, y| model.sample(spec, columns, t, y),
         )
     }
@@ -477,6 +494,8 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
     }
     let mut system = F::System::default();
     let mut solvers: [Option<K::Slot>; LANES] = std::array::from_fn(|_| None);
+    let mut due: [Vec<(f64, [f64; N])>; LANES] = std::array::from_fn(|_| Vec::new());
+    let mut projected: [Projected<N>; LANES] = std::array::from_fn(|_| VecDeque::new());
     let mut runs: [Option<LaneRun<'a, N, F>>; LANES] = std::array::from_fn(|_| None);
     loop {
         // Refill the empty lanes with the next simulations that need steps.
@@ -508,6 +527,14 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
                 std::array::from_fn(|_| occupied.next()?.as_mut().map(|r| &mut r.monitor));
             K::step::<F>(&system, &mut solvers, monitors)
         };
+        project_samples::<N, F, K>(
+            &system,
+            &solvers,
+            &runs,
+            &outcomes,
+            &mut due,
+            &mut projected,
+        );
         for (lane, outcome) in outcomes.into_iter().enumerate() {
             let (Some(run), Some(slot)) = (&mut runs[lane], &mut solvers[lane]) else {
                 continue;
@@ -516,7 +543,7 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
             let charge = charge_of(budget, run.spec);
             let outcome = match outcome {
                 Ok(false) => continue,
-                Ok(true) => run.after_step(solver, cancel, charge),
+                Ok(true) => run.after_step(solver, cancel, charge, &mut projected[lane]),
                 Err(e) => Err(SimulateError::from(e)),
             };
             let done = match outcome {
@@ -536,6 +563,73 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
         }
     }
 }
+
+/// The samples each lane that accepted a step interpolates next (what
+/// its `after_step` will project), projected in lanes: all of them, in
+/// order, [`LANES`] at a time, each with its own lane's mechanism
+/// whichever slot it has, and a sample the system cannot project is
+/// projected alone. Empty when the
+/// flow's samples need no projection. `due` is room for the samples.
+fn project_samples<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
+    system: &F::System,
+    slots: &[Option<K::Slot>; LANES],
+    runs: &[Option<LaneRun<'a, N, F>>; LANES],
+    outcomes: &[Result<bool, IntegrateError>; LANES],
+    due: &mut [Vec<(f64, [f64; N])>; LANES],
+    out: &mut [Projected<N>; LANES],
+) {
+    if !F::PROJECTS_SAMPLES {
+        return;
+    }
+    for lane in 0..LANES {
+        due[lane].clear();
+        out[lane].clear();
+        let (Some(run), Some(slot), Ok(true)) = (&runs[lane], &slots[lane], &outcomes[lane]) else {
+            continue;
+        };
+        let solver = K::solver(slot);
+        due[lane].extend(
+            run.driving
+                .interpolated_times(solver, &run.grid)
+                .map(|ts| (ts, solver.interpolate(ts))),
+        );
+    }
+    // Every due sample of every lane, in order, LANES at a time: slot i
+    // of a batch projects with its own lane's mechanism.
+    let all: Vec<(usize, usize)> = (0..LANES)
+        .flat_map(|lane| (0..due[lane].len()).map(move |k| (lane, k)))
+        .collect();
+    for batch in all.chunks(LANES) {
+        let pick = |slot: usize| batch[slot.min(batch.len() - 1)];
+        let members: [usize; LANES] = std::array::from_fn(|slot| pick(slot).0);
+        let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); N]);
+        for slot in 0..LANES {
+            let (lane, k) = pick(slot);
+            let (ts, state) = due[lane][k];
+            t[slot] = ts;
+            for (component, value) in y.iter_mut().zip(state) {
+                component.0[slot] = value;
+            }
+        }
+        let mask = (1u32 << batch.len()) - 1;
+        let done = system.project_states(Lanes(t), &mut y, mask, members);
+        for (slot, &(lane, k)) in batch.iter().enumerate() {
+            let (ts, mut state) = due[lane][k];
+            let answer = if done >> slot & 1 != 0 {
+                Ok(std::array::from_fn(|i| y[i].0[slot]))
+            } else {
+                match system.member(lane) {
+                    Some(member) => member.project(ts, &mut state).map(|_| state),
+                    None => continue,
+                }
+            };
+            out[lane].push_back((ts, answer));
+        }
+    }
+}
+
+/// A lane's interpolated samples, projected, in order.
+type Projected<const N: usize> = VecDeque<(f64, Result<[f64; N], ModelError>)>;
 
 /// One map in a lane: where `run_map` stands between two iterations.
 struct MapRun<'a, const N: usize, F> {

@@ -866,6 +866,52 @@ impl Driving {
         on_step: &mut impl FnMut(f64, &[f64; N]) -> Result<Option<[f64; N]>, ModelError>,
         on_sample: &mut impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
     ) -> Result<(), SimulateError> {
+        let (steps, samples) = (on_step, on_sample);
+        let mut project = |t: f64, y: &mut [f64; N]| system.project(t, y);
+        self.after_step_with(
+            system,
+            solver,
+            grid,
+            (cancel, charge, progress),
+            steps,
+            &mut project,
+            samples,
+        )
+    }
+
+    /// The grid times the next [`Driving::after_step`] interpolates the
+    /// step at (and projects there), in order: what lanes project for
+    /// several runs at once before their `after_step`s.
+    fn interpolated_times<'g, const N: usize>(
+        &self,
+        solver: &Solver<N>,
+        grid: &'g SampleGrid,
+    ) -> impl Iterator<Item = f64> + 'g {
+        let (t_prev, t) = (solver.t_prev(), solver.t());
+        let tolerance = 1e-9 * (t - t_prev);
+        (self.j..grid.count)
+            .map(|j| grid.time(j))
+            .take_while(move |&ts| ts <= t + tolerance)
+            .filter(move |&ts| (ts - t).abs() > tolerance)
+    }
+
+    /// [`Driving::after_step`] with the projection of the interpolated
+    /// samples done by `project` (which must do what the system's
+    /// [`OdeSystem::project`] does).
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "the loop's inputs are all distinct"
+    )]
+    fn after_step_with<const N: usize, S: OdeSystem<N>>(
+        &mut self,
+        system: &S,
+        solver: &mut Solver<N>,
+        grid: &SampleGrid,
+        (cancel, charge, progress): (&CancelToken, Charge<'_>, &dyn Progress),
+        on_step: &mut impl FnMut(f64, &[f64; N]) -> Result<Option<[f64; N]>, ModelError>,
+        project: &mut impl FnMut(f64, &mut [f64; N]) -> Result<bool, ModelError>,
+        on_sample: &mut impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+    ) -> Result<(), SimulateError> {
         self.steps += 1;
         let steps = self.steps;
         let (t_prev, t) = (solver.t_prev(), solver.t());
@@ -879,7 +925,7 @@ impl Driving {
                 on_sample(t, solver.y()).map_err(sample_err(t))?;
             } else {
                 let mut y = solver.interpolate(ts);
-                system.project(ts, &mut y).map_err(sample_err(ts))?;
+                project(ts, &mut y).map_err(sample_err(ts))?;
                 on_sample(ts, &y).map_err(sample_err(ts))?;
             }
             self.j += 1;

@@ -497,6 +497,16 @@ impl<const W: usize> Consts<Lanes<W>> {
         consts_fields!(build)
     }
 
+    /// Lane i holds lane `lanes[i]`'s constants.
+    pub fn gathered(&self, lanes: [usize; W]) -> Self {
+        macro_rules! build {
+            ($($field:ident),*) => {
+                Consts { $($field: Lanes(lanes.map(|lane| self.$field.0[lane]))),* }
+            };
+        }
+        consts_fields!(build)
+    }
+
     /// Puts one mechanism's constants into lane `lane`.
     pub fn set_lane(&mut self, lane: usize, k: &Consts<f64>) {
         let target = self;
