@@ -603,10 +603,10 @@ fn project_samples<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
         let pick = |slot: usize| batch[slot.min(batch.len() - 1)];
         let members: [usize; LANES] = std::array::from_fn(|slot| pick(slot).0);
         let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); N]);
-        for slot in 0..LANES {
+        for (slot, t) in t.iter_mut().enumerate() {
             let (lane, k) = pick(slot);
             let (ts, state) = due[lane][k];
-            t[slot] = ts;
+            *t = ts;
             for (component, value) in y.iter_mut().zip(state) {
                 component.0[slot] = value;
             }
