@@ -40,7 +40,7 @@ use crate::integrate::lanes::{LaneSystem, ModelLanes, step_rk4, step_rk4_with_en
 use crate::integrate::lanes_dopri::{Attempted, DopriLane, step_dopri5, step_dopri5_with};
 use crate::integrate::{DIVERGENCE_LIMIT, IntegrateError, Method, OdeSystem, Solver};
 use crate::lanes::{LaneMap, Lanes, Real};
-use crate::model::five_bar::{FiveBarLanes, state};
+use crate::model::five_bar::{FiveBarLanes, Stabilisation, state};
 use crate::model::{Duffing, FiveBar, Lorenz, ModelError};
 use crate::simulate::SampleGrid;
 use std::collections::VecDeque;
@@ -125,7 +125,7 @@ pub fn simulate_many_within(
 /// the scalar driver (`simulate_within`) has them.
 trait LaneFlow<const N: usize>: OdeSystem<N> + Clone + Sized + 'static {
     /// Whether its samples are projected (so worth projecting in lanes).
-    const PROJECTS_SAMPLES: bool;
+    fn projects_samples(&self) -> bool;
     type System: LaneSystem<N, LANES, Scalar = Self> + Default;
     /// Whatever the run records after every step.
     type Monitor<'a>;
@@ -166,7 +166,6 @@ trait LaneFlow<const N: usize>: OdeSystem<N> + Clone + Sized + 'static {
 }
 
 impl LaneFlow<{ state::LEN }> for FiveBar {
-    const PROJECTS_SAMPLES: bool = true;
     type System = FiveBarLanes<LANES>;
     type Monitor<'a> = FiveBarMonitor<'a>;
 
@@ -181,6 +180,9 @@ impl LaneFlow<{ state::LEN }> for FiveBar {
     }
     fn monitor(&self, y0: &[f64; state::LEN]) -> FiveBarMonitor<'_> {
         FiveBarMonitor::new(self, y0)
+    }
+    fn projects_samples(&self) -> bool {
+        self.params().stabilisation == Stabilisation::Projection
     }
 
     /// The checks of every lane's new state come out of the step's last
@@ -263,7 +265,6 @@ impl LaneFlow<{ state::LEN }> for FiveBar {
 macro_rules! plain_lane_flow {
     ($model:ty, $n:literal) => {
         impl LaneFlow<$n> for $model {
-            const PROJECTS_SAMPLES: bool = false;
             type System = ModelLanes<$model, $n, LANES>;
             type Monitor<'a> = ();
 
@@ -277,6 +278,9 @@ macro_rules! plain_lane_flow {
                 <$model>::initial_state(self)
             }
             fn monitor(&self, _y0: &[f64; $n]) {}
+            fn projects_samples(&self) -> bool {
+                false
+            }
             fn step(
                 system: &Self::System,
                 solvers: &mut [Option<Solver<$n>>; LANES],
@@ -568,8 +572,8 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
 /// its `after_step` will project), projected in lanes: all of them, in
 /// order, [`LANES`] at a time, each with its own lane's mechanism
 /// whichever slot it has, and a sample the system cannot project is
-/// projected alone. Empty when the
-/// flow's samples need no projection. `due` is room for the samples.
+/// projected alone. Empty for runs whose samples need no projection;
+/// `due` is room for the samples.
 fn project_samples<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
     system: &F::System,
     slots: &[Option<K::Slot>; LANES],
@@ -578,15 +582,15 @@ fn project_samples<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
     due: &mut [Vec<(f64, [f64; N])>; LANES],
     out: &mut [Projected<N>; LANES],
 ) {
-    if !F::PROJECTS_SAMPLES {
-        return;
-    }
     for lane in 0..LANES {
         due[lane].clear();
         out[lane].clear();
         let (Some(run), Some(slot), Ok(true)) = (&runs[lane], &slots[lane], &outcomes[lane]) else {
             continue;
         };
+        if !run.model.projects_samples() {
+            continue;
+        }
         let solver = K::solver(slot);
         due[lane].extend(
             run.driving
