@@ -22,6 +22,8 @@ use std::time::Instant;
 #[path = "common/fig7.rs"]
 mod fig7;
 
+/// Rounds unless `CHAOSLAB_BENCH_ROUNDS` says otherwise (more, on a busy
+/// machine).
 const ROUNDS: usize = 2;
 
 fn main() {
@@ -52,9 +54,13 @@ fn main() {
         serde_json::to_vec(&out.result).expect("json")
     };
     let only = std::env::var("CHAOSLAB_BENCH_ONLY").ok();
+    let rounds = std::env::var("CHAOSLAB_BENCH_ROUNDS")
+        .ok()
+        .and_then(|r| r.parse().ok())
+        .unwrap_or(ROUNDS);
     let mut best = [f64::INFINITY; 2];
     let mut bytes: [Vec<u8>; 2] = [Vec::new(), Vec::new()];
-    for round in 1..=ROUNDS {
+    for round in 1..=rounds {
         for (which, name) in ["scalar path, point after point", "Dormand-Prince lanes"]
             .into_iter()
             .enumerate()
@@ -77,7 +83,7 @@ fn main() {
         }
     }
     println!(
-        "fig7-sized sweep (407 points), 1 thread, best of {ROUNDS}: scalar {:.2} s, lanes {:.2} s: \
+        "fig7-sized sweep (407 points), 1 thread, best of {rounds}: scalar {:.2} s, lanes {:.2} s: \
          {:.2}x (identical result bytes)",
         best[0],
         best[1],
