@@ -31,12 +31,38 @@ pub trait LaneSystem<const N: usize, const W: usize> {
 
     /// Projects the lanes whose bit is set in `lanes` as each lane's
     /// [`OdeSystem::project`] would, bit for bit, and answers (done,
-    /// changed): the lanes projected here and, of those, the ones whose
-    /// state the projection changed. A lane left out of `done` is projected
-    /// by its scalar system (which also names its error). The default
-    /// leaves every lane to its scalar system.
-    fn project_lanes(&self, _t: Lanes<W>, _y: &mut [Lanes<W>; N], _lanes: u32) -> (u32, u32) {
-        (0, 0)
+    /// changed, evaluated): the lanes projected here; of those, the ones
+    /// whose state the projection changed; and of those, the ones whose
+    /// derivative at the projected state it wrote into `dydt` (bit for bit
+    /// [`LaneSystem::rhs_lanes`]'s there, which a projection that ends
+    /// with the factorisations the derivative needs gets almost for free).
+    /// A lane left out of `done` is projected by its scalar system (which
+    /// also names its error). The default leaves every lane to its scalar
+    /// system.
+    fn project_lanes(
+        &self,
+        _t: Lanes<W>,
+        _y: &mut [Lanes<W>; N],
+        _lanes: u32,
+        _dydt: &mut [Lanes<W>; N],
+    ) -> (u32, u32, u32) {
+        (0, 0, 0)
+    }
+
+    /// Projects states without their derivatives, lane i's (if bit i of
+    /// `lanes` is set) as member `members[i]`'s [`OdeSystem::project`]
+    /// would, bit for bit, so that any states of any members fill the
+    /// lanes (a step's interpolated samples). Answers the lanes projected
+    /// here, whether it changed them or not; the others are left to the
+    /// members' scalar systems. The default leaves every lane to them.
+    fn project_states(
+        &self,
+        _t: Lanes<W>,
+        _y: &mut [Lanes<W>; N],
+        _lanes: u32,
+        _members: [usize; W],
+    ) -> u32 {
+        0
     }
 }
 

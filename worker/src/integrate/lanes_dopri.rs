@@ -72,6 +72,8 @@ struct Pending<const N: usize> {
     k7: [f64; N],
     dense: [[f64; N]; 5],
     projected: bool,
+    /// The derivative at the projected state, once known.
+    f: Option<[f64; N]>,
 }
 
 /// Makes one attempt in every lane whose solver is `Some` (each started
@@ -84,6 +86,22 @@ pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     system: &S,
     lanes: &mut [Option<DopriLane<N>>; W],
 ) -> [Result<Attempted, IntegrateError>; W] {
+    step_dopri5_with(system, lanes, |t, y, mask, f| {
+        system.project_lanes(t, y, mask, f)
+    })
+    .0
+}
+
+/// [`step_dopri5`], with the accepted lanes projected by `project`, which
+/// must do what [`LaneSystem::project_lanes`] does, bit for bit, and may
+/// keep what else it computes at the projected states (the five-bar's
+/// per-step checks). The mask says which lanes' new current state is the
+/// one `project` projected and evaluated.
+pub fn step_dopri5_with<const N: usize, const W: usize, S: LaneSystem<N, W>>(
+    system: &S,
+    lanes: &mut [Option<DopriLane<N>>; W],
+    mut project: impl FnMut(Lanes<W>, &mut [Lanes<W>; N], u32, &mut [Lanes<W>; N]) -> (u32, u32, u32),
+) -> ([Result<Attempted, IntegrateError>; W], u32) {
     let mut outcome: [Result<Attempted, IntegrateError>; W] =
         std::array::from_fn(|_| Ok(Attempted::Rejected));
     // The lanes attempting together, with their options.
@@ -109,7 +127,7 @@ pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
         batch |= 1 << lane;
     }
     if batch == 0 {
-        return outcome;
+        return (outcome, 0);
     }
     let first = batch.trailing_zeros() as usize;
     let zero = Lanes::splat(0.0);
@@ -194,6 +212,7 @@ pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
                             k7,
                             dense,
                             projected: false,
+                            f: None,
                         })
                     }
                     Err(e) => outcome[lane] = Err(e),
@@ -209,24 +228,26 @@ pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
             }
         }
     }
-    settle_and_commit(system, lanes, &mut pending, &mut outcome);
-    outcome
+    let seen = settle_and_commit(system, lanes, &mut pending, &mut outcome, &mut project);
+    (outcome, seen)
 }
 
 /// The accepted lanes' second half of settling (the projection, in lanes
-/// where the system can), the derivatives at the projected states in
-/// lanes, and each lane's commit.
+/// where the system can, with the derivatives there), the derivatives at
+/// the other projected states in lanes, and each lane's commit. Answers
+/// the lanes committed with what `project` computed.
 fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     system: &S,
     lanes: &mut [Option<DopriLane<N>>; W],
     pending: &mut [Option<Pending<N>>; W],
     outcome: &mut [Result<Attempted, IntegrateError>; W],
-) {
+    project: &mut impl FnMut(Lanes<W>, &mut [Lanes<W>; N], u32, &mut [Lanes<W>; N]) -> (u32, u32, u32),
+) -> u32 {
     let accepted = (0..W).fold(0u32, |m, lane| {
         m | u32::from(pending[lane].is_some()) << lane
     });
     if accepted == 0 {
-        return;
+        return 0;
     }
     let zero = Lanes::splat(0.0);
     let gather = |pending: &[Option<Pending<N>>; W], mask: u32| {
@@ -243,7 +264,8 @@ fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
         (Lanes(t), y)
     };
     let (t_end, mut y_end) = gather(pending, accepted);
-    let (done, changed) = system.project_lanes(t_end, &mut y_end, accepted);
+    let mut f_end = [zero; N];
+    let (done, changed, evaluated) = project(t_end, &mut y_end, accepted, &mut f_end);
     let mut reevaluate = 0u32;
     for lane in 0..W {
         let (Some(p), Some(member)) = (&mut pending[lane], system.member(lane)) else {
@@ -253,6 +275,9 @@ fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
             p.projected = changed >> lane & 1 != 0;
             if p.projected {
                 p.y = lane_of(&y_end, lane);
+                if evaluated >> lane & 1 != 0 {
+                    p.f = Some(lane_of(&f_end, lane));
+                }
             }
         } else {
             match member.project(p.t_new, &mut p.y) {
@@ -264,16 +289,22 @@ fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
                 }
             }
         }
-        reevaluate |= u32::from(p.projected) << lane;
+        reevaluate |= u32::from(p.projected && p.f.is_none()) << lane;
     }
-    // The derivative at every projected state at once (the next step's
-    // first stage); unprojected lanes keep their seventh stage.
-    let mut f_end = [zero; N];
-    let mut f_ok = 0;
+    // The derivative at every other projected state at once (the next
+    // step's first stage); unprojected lanes keep their seventh stage.
     if reevaluate != 0 {
         let (t_end, y_end) = gather(pending, reevaluate);
-        f_ok = system.rhs_lanes(t_end, &y_end, &mut f_end);
+        let f_ok = system.rhs_lanes(t_end, &y_end, &mut f_end);
+        for (lane, p) in pending.iter_mut().enumerate() {
+            if let Some(p) = p
+                && reevaluate & f_ok >> lane & 1 != 0
+            {
+                p.f = Some(lane_of(&f_end, lane));
+            }
+        }
     }
+    let mut seen = 0;
     for lane in 0..W {
         let (Some(run), Some(member), Some(p)) =
             (&mut lanes[lane], system.member(lane), pending[lane].take())
@@ -285,21 +316,26 @@ fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
             p.k7
         } else {
             solver.stats.rhs_evaluations += 1;
-            if f_ok >> lane & 1 != 0 {
-                lane_of(&f_end, lane)
-            } else {
-                let mut f = [0.0; N];
-                if let Err(source) = member.rhs(p.t_new, &p.y, &mut f) {
-                    outcome[lane] = Err(IntegrateError::Model { t: p.t_new, source });
-                    continue;
+            match p.f {
+                Some(f) => f,
+                None => {
+                    let mut f = [0.0; N];
+                    if let Err(source) = member.rhs(p.t_new, &p.y, &mut f) {
+                        outcome[lane] = Err(IntegrateError::Model { t: p.t_new, source });
+                        continue;
+                    }
+                    f
                 }
-                f
             }
         };
         outcome[lane] = solver
             .commit(member, p.t_new, p.y, f, p.projected, Some(&p.dense))
             .map(|()| Attempted::Accepted);
+        if outcome[lane].is_ok() && evaluated >> lane & 1 != 0 {
+            seen |= 1 << lane;
+        }
     }
+    seen
 }
 
 #[cfg(test)]
@@ -307,8 +343,10 @@ pub(crate) mod tests {
     use super::*;
     use crate::integrate::Dopri5Options;
     use crate::integrate::lanes::tests::paper_family;
-    use crate::model::FiveBar;
+    use crate::model::duffing::DuffingLanes;
     use crate::model::five_bar::{FiveBarLanes, Stabilisation};
+    use crate::model::lorenz::LorenzLanes;
+    use crate::model::{Duffing, FiveBar, Lorenz};
     use proptest::prelude::*;
     use proptest::test_runner::TestCaseError;
 
@@ -413,31 +451,112 @@ pub(crate) mod tests {
             head_start in proptest::array::uniform4(0usize..4),
             max_steps in prop_oneof![Just(100_000_000u64), 5u64..60],
         ) {
+            let models: [FiveBar; W] = std::array::from_fn(|lane| mechanism(
+                l3[lane], rpm[lane], (viscous[lane], coulomb[lane], joint[lane]),
+                control[lane],
+            ));
             let mut lanes = FiveBarLanes::<W>::default();
-            let mut solvers: [Option<Solver<12>>; W] = std::array::from_fn(|_| None);
-            for lane in 0..W {
-                let m = mechanism(
-                    l3[lane], rpm[lane], (viscous[lane], coulomb[lane], joint[lane]),
-                    control[lane],
-                );
-                let options = Dopri5Options {
-                    rtol: 10f64.powf(rtol_exp[lane]),
-                    atol: 10f64.powf(atol_exp[lane]),
-                    initial_step: first[lane],
-                    max_steps,
-                    ..Dopri5Options::default()
-                };
-                let mut solver = Solver::new(&m, Method::Dopri5(options), 0.0, m.initial_state())
-                    .expect("starts");
-                for _ in 0..head_start[lane] {
-                    if solver.step(&m).is_err() {
-                        break;
-                    }
-                }
-                solvers[lane] = Some(solver);
-                lanes.set(lane, m);
+            for (lane, m) in models.iter().enumerate() {
+                lanes.set(lane, m.clone());
             }
+            let options = std::array::from_fn(|i| options(rtol_exp[i], atol_exp[i], first[i], max_steps));
+            let solvers = started(&models, FiveBar::initial_state, options, head_start);
             lanes_equal_the_scalar_path(&lanes, solvers, 60)?;
+        }
+    }
+
+    /// Dormand-Prince options from a tolerance exponent pair, a first
+    /// step and a step limit, as the proptests draw them.
+    fn options(rtol_exp: f64, atol_exp: f64, first: Option<f64>, max_steps: u64) -> Dopri5Options {
+        Dopri5Options {
+            rtol: 10f64.powf(rtol_exp),
+            atol: 10f64.powf(atol_exp),
+            initial_step: first,
+            max_steps,
+            ..Dopri5Options::default()
+        }
+    }
+
+    /// Solvers for `models` (lane i with `options[i]`), each `head_start[i]`
+    /// steps in, as refilled lanes are.
+    fn started<const N: usize, M: OdeSystem<N>>(
+        models: &[M; W],
+        y0: impl Fn(&M) -> [f64; N],
+        options: [Dopri5Options; W],
+        head_start: [usize; W],
+    ) -> [Option<Solver<N>>; W] {
+        std::array::from_fn(|lane| {
+            let m = &models[lane];
+            let mut solver =
+                Solver::new(m, Method::Dopri5(options[lane]), 0.0, y0(m)).expect("starts");
+            for _ in 0..head_start[lane] {
+                if solver.step(m).is_err() {
+                    break;
+                }
+            }
+            Some(solver)
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(32))]
+
+        /// Duffing oscillators over their whole parameter range (some
+        /// diverge, which is an error in their lane only), with random
+        /// tolerances, first steps (large ones force rejections), step
+        /// limits and head starts: each lane is the scalar solver alone,
+        /// bit for bit, over far enough (400 accepted steps) that the
+        /// forcing's argument crosses many quadrants.
+        #[test]
+        fn duffing_dopri_lanes_equal_the_scalar_path_bit_for_bit(
+            r in proptest::array::uniform4(0.0f64..2.0),
+            k in proptest::array::uniform4(-2.0f64..2.0),
+            s in proptest::array::uniform4(-1.0f64..10.0),
+            f in proptest::array::uniform4(-2.0f64..2.0),
+            w in proptest::array::uniform4(0.05f64..5.0),
+            x0 in proptest::array::uniform4(-1.5f64..1.5),
+            rtol_exp in proptest::array::uniform4(-12.0f64..-3.0),
+            atol_exp in proptest::array::uniform4(-12.0f64..-3.0),
+            first in proptest::array::uniform4(prop_oneof![Just(None), (1e-3f64..5.0).prop_map(Some)]),
+            head_start in proptest::array::uniform4(0usize..4),
+            max_steps in prop_oneof![Just(100_000_000u64), 5u64..300],
+        ) {
+            let models: [Duffing; W] = std::array::from_fn(|i| Duffing {
+                r: r[i], k: k[i], s: s[i], f: f[i], w: w[i], x0: x0[i], y0: -x0[i],
+            });
+            let mut lanes = DuffingLanes::<W>::default();
+            for (lane, m) in models.iter().enumerate() {
+                lanes.set(lane, *m);
+            }
+            let options = std::array::from_fn(|i| options(rtol_exp[i], atol_exp[i], first[i], max_steps));
+            let solvers = started(&models, Duffing::initial_state, options, head_start);
+            lanes_equal_the_scalar_path(&lanes, solvers, 400)?;
+        }
+
+        /// The same for Lorenz systems, chaotic and not.
+        #[test]
+        fn lorenz_dopri_lanes_equal_the_scalar_path_bit_for_bit(
+            sigma in proptest::array::uniform4(0.5f64..20.0),
+            rho in proptest::array::uniform4(0.0f64..60.0),
+            beta in proptest::array::uniform4(0.1f64..5.0),
+            start in proptest::array::uniform3(-10.0f64..10.0),
+            rtol_exp in proptest::array::uniform4(-12.0f64..-3.0),
+            atol_exp in proptest::array::uniform4(-12.0f64..-3.0),
+            first in proptest::array::uniform4(prop_oneof![Just(None), (1e-4f64..1.0).prop_map(Some)]),
+            head_start in proptest::array::uniform4(0usize..4),
+            max_steps in prop_oneof![Just(100_000_000u64), 5u64..300],
+        ) {
+            let models: [Lorenz; W] = std::array::from_fn(|i| Lorenz {
+                sigma: sigma[i], rho: rho[i], beta: beta[i],
+                x0: start[0], y0: start[1], z0: start[2] + i as f64,
+            });
+            let mut lanes = LorenzLanes::<W>::default();
+            for (lane, m) in models.iter().enumerate() {
+                lanes.set(lane, *m);
+            }
+            let options = std::array::from_fn(|i| options(rtol_exp[i], atol_exp[i], first[i], max_steps));
+            let solvers = started(&models, Lorenz::initial_state, options, head_start);
+            lanes_equal_the_scalar_path(&lanes, solvers, 400)?;
         }
     }
 

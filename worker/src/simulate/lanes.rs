@@ -1,14 +1,15 @@
-//! Many simulations at once: the fixed-step flows and the maps run in SIMD
-//! lanes.
+//! Many simulations at once: the flows and the maps run in SIMD lanes.
 //!
 //! A sweep or a swarm generation hands a task several simulations. Those
-//! that lanes serve ([`runs_in_lanes`]: a flow with fixed-step RK4, or a
-//! map, without tangent vectors) run [`LANES`] at a time, grouped by
-//! model: flows stepped together by [`crate::integrate::lanes::step_rk4`],
+//! that lanes serve ([`runs_in_lanes`]: a flow, with RK4 or
+//! Dormand-Prince, or a map, without tangent vectors) run [`LANES`] at a
+//! time, grouped by model and integrator: RK4 flows stepped together by
+//! [`crate::integrate::lanes::step_rk4`], Dormand-Prince flows by
+//! [`step_dopri5`] (one attempt per lane, accepted or rejected per lane),
 //! maps iterated together through [`LaneMap::iterate_real`]. Every lane
 //! has its own parameters, step size, sample grid, checks and step count,
 //! and a lane that finishes (or fails) is refilled with the next
-//! simulation of its model at once, so one long run never holds the
+//! simulation of its queue at once, so one long run never holds the
 //! others back. A flow's lane goes through the scalar driver's own pieces
 //! (`Driving`, the model's monitor and sampler), a map's lane through the
 //! same events as `run_map` (samples, divergence, the cancel and budget
@@ -18,9 +19,16 @@
 //! answers for each spec alone. Every other simulation runs on the scalar
 //! path, one after another.
 //!
-//! What differs between the flows (the five-bar's per-step drift and
-//! energy checks, which it computes for all lanes at once, and its
-//! samples, which may need a solve) is the small [`LaneFlow`] trait.
+//! The samples the lanes interpolate at a lane step are projected (where
+//! the model projects) four at a time, whichever lanes they come from,
+//! before each lane's `after_step` takes them in order.
+//!
+//! Both integrators share one flow driver; what differs between the flows
+//! (the five-bar's per-step drift and energy checks, which it computes for
+//! all lanes at once, and its samples, which may need a solve) is the
+//! small [`LaneFlow`] trait, and what differs between the integrators (a
+//! Dormand-Prince lane may reject its attempt and stay put) is
+//! [`LaneStep`].
 
 use super::{
     Charge, Diagnostics, Driving, FiveBarMonitor, FiveBarSampler, MAP_CHECK_EVERY, Model,
@@ -29,9 +37,10 @@ use super::{
 };
 use crate::control::{CancelToken, NoProgress, StepBudget};
 use crate::integrate::lanes::{LaneSystem, ModelLanes, step_rk4, step_rk4_with_end};
+use crate::integrate::lanes_dopri::{Attempted, DopriLane, step_dopri5, step_dopri5_with};
 use crate::integrate::{DIVERGENCE_LIMIT, IntegrateError, Method, OdeSystem, Solver};
 use crate::lanes::{LaneMap, Lanes, Real};
-use crate::model::five_bar::{FiveBarLanes, state};
+use crate::model::five_bar::{FiveBarLanes, Stabilisation, state};
 use crate::model::{Duffing, FiveBar, Lorenz, ModelError};
 use crate::simulate::SampleGrid;
 use std::collections::VecDeque;
@@ -49,16 +58,11 @@ pub const LANES: usize = 4;
 /// Answers, one slot per spec, filled as simulations finish.
 type Answers = [Option<Result<Simulation, SimulateError>>];
 
-/// Whether `spec` runs in lanes: a flow with RK4, the five-bar with
-/// Dormand-Prince too ([`dopri`]), or a map, without Lyapunov exponents.
+/// Whether `spec` runs in lanes: any flow (RK4 or Dormand-Prince) or map,
+/// without Lyapunov exponents (whose tangents and re-orthonormalisation
+/// stay on the scalar path).
 pub fn runs_in_lanes(spec: &SimulationSpec) -> bool {
     spec.lyapunov.is_none()
-        && (!spec.model.is_flow()
-            || matches!(spec.method, Method::Rk4 { .. })
-            || matches!(
-                (&spec.model, spec.method),
-                (Model::FiveBar(_), Method::Dopri5(_))
-            ))
 }
 
 /// Runs every spec, without progress (sweeps and swarms report progress
@@ -71,30 +75,35 @@ pub fn simulate_many_within(
 ) -> Vec<Result<Simulation, SimulateError>> {
     let mut answers: Vec<Option<Result<Simulation, SimulateError>>> =
         specs.iter().map(|_| None).collect();
+    // One queue per model and integrator, since lanes step together.
     let (mut five_bars, mut duffings, mut lorenzes) =
         (VecDeque::new(), VecDeque::new(), VecDeque::new());
+    let (mut five_bars_dopri, mut duffings_dopri, mut lorenzes_dopri) =
+        (VecDeque::new(), VecDeque::new(), VecDeque::new());
     let (mut logistics, mut henons) = (VecDeque::new(), VecDeque::new());
-    let mut five_bars_dopri = VecDeque::new();
     for (i, spec) in specs.iter().enumerate() {
         if !runs_in_lanes(spec) {
             answers[i] = Some(simulate_within(spec, cancel, budget, &NoProgress));
             continue;
         }
+        let adaptive = matches!(spec.method, Method::Dopri5(_));
         match &spec.model {
-            Model::FiveBar(m) if matches!(spec.method, Method::Dopri5(_)) => {
-                five_bars_dopri.push_back((i, m))
-            }
+            Model::FiveBar(m) if adaptive => five_bars_dopri.push_back((i, m)),
             Model::FiveBar(m) => five_bars.push_back((i, m)),
+            Model::Duffing(m) if adaptive => duffings_dopri.push_back((i, m)),
             Model::Duffing(m) => duffings.push_back((i, m)),
+            Model::Lorenz(m) if adaptive => lorenzes_dopri.push_back((i, m)),
             Model::Lorenz(m) => lorenzes.push_back((i, m)),
             Model::Logistic(m) => logistics.push_back((i, m)),
             Model::Henon(m) => henons.push_back((i, m)),
         }
     }
-    run_flow_lanes::<12, FiveBar>(specs, five_bars, cancel, budget, &mut answers);
-    dopri::run_lanes(specs, five_bars_dopri, cancel, budget, &mut answers);
-    run_flow_lanes::<2, Duffing>(specs, duffings, cancel, budget, &mut answers);
-    run_flow_lanes::<3, Lorenz>(specs, lorenzes, cancel, budget, &mut answers);
+    run_flow_lanes::<12, FiveBar, Rk4Lanes>(specs, five_bars, cancel, budget, &mut answers);
+    run_flow_lanes::<12, FiveBar, DopriLanes>(specs, five_bars_dopri, cancel, budget, &mut answers);
+    run_flow_lanes::<2, Duffing, Rk4Lanes>(specs, duffings, cancel, budget, &mut answers);
+    run_flow_lanes::<2, Duffing, DopriLanes>(specs, duffings_dopri, cancel, budget, &mut answers);
+    run_flow_lanes::<3, Lorenz, Rk4Lanes>(specs, lorenzes, cancel, budget, &mut answers);
+    run_flow_lanes::<3, Lorenz, DopriLanes>(specs, lorenzes_dopri, cancel, budget, &mut answers);
     run_map_lanes(specs, logistics, cancel, budget, &mut answers);
     run_map_lanes(specs, henons, cancel, budget, &mut answers);
     answers
@@ -115,6 +124,8 @@ pub fn simulate_many_within(
 /// system, its per-step monitor, its samples and its diagnostics, each as
 /// the scalar driver (`simulate_within`) has them.
 trait LaneFlow<const N: usize>: OdeSystem<N> + Clone + Sized + 'static {
+    /// Whether its samples are projected (so worth projecting in lanes).
+    fn projects_samples(&self) -> bool;
     type System: LaneSystem<N, LANES, Scalar = Self> + Default;
     /// Whatever the run records after every step.
     type Monitor<'a>;
@@ -130,6 +141,14 @@ trait LaneFlow<const N: usize>: OdeSystem<N> + Clone + Sized + 'static {
         solvers: &mut [Option<Solver<N>>; LANES],
         monitors: [Option<&mut Self::Monitor<'_>>; LANES],
     ) -> [Result<(), IntegrateError>; LANES];
+    /// One Dormand-Prince attempt in every occupied lane
+    /// ([`step_dopri5`]); each lane that accepted records its new state in
+    /// its monitor.
+    fn step_dopri(
+        system: &Self::System,
+        lanes: &mut [Option<DopriLane<N>>; LANES],
+        monitors: [Option<&mut Self::Monitor<'_>>; LANES],
+    ) -> [Result<Attempted, IntegrateError>; LANES];
     /// Pushes the spec's observables at (t, y) onto `columns`.
     fn sample(
         &self,
@@ -161,6 +180,9 @@ impl LaneFlow<{ state::LEN }> for FiveBar {
     }
     fn monitor(&self, y0: &[f64; state::LEN]) -> FiveBarMonitor<'_> {
         FiveBarMonitor::new(self, y0)
+    }
+    fn projects_samples(&self) -> bool {
+        self.params().stabilisation == Stabilisation::Projection
     }
 
     /// The checks of every lane's new state come out of the step's last
@@ -195,6 +217,27 @@ impl LaneFlow<{ state::LEN }> for FiveBar {
                 _ => monitor.record(solver.t(), solver.y()),
             }
         }
+        outcomes
+    }
+
+    fn step_dopri(
+        system: &Self::System,
+        lanes: &mut [Option<DopriLane<{ state::LEN }>>; LANES],
+        monitors: [Option<&mut FiveBarMonitor<'_>>; LANES],
+    ) -> [Result<Attempted, IntegrateError>; LANES] {
+        let mut checks = None;
+        let (outcomes, seen) = step_dopri5_with(system, lanes, |t, y, mask, f| {
+            let (done, changed, evaluated, at_end) = system.project_rhs_and_checks(t, y, mask, f);
+            checks = Some(at_end);
+            (done, changed, evaluated)
+        });
+        dopri::record_checks(
+            system,
+            lanes,
+            &outcomes,
+            monitors,
+            checks.map(|c| (c, seen)),
+        );
         outcomes
     }
 
@@ -235,12 +278,22 @@ macro_rules! plain_lane_flow {
                 <$model>::initial_state(self)
             }
             fn monitor(&self, _y0: &[f64; $n]) {}
+            fn projects_samples(&self) -> bool {
+                false
+            }
             fn step(
                 system: &Self::System,
                 solvers: &mut [Option<Solver<$n>>; LANES],
                 _monitors: [Option<&mut ()>; LANES],
             ) -> [Result<(), IntegrateError>; LANES] {
                 step_rk4(system, solvers)
+            }
+            fn step_dopri(
+                system: &Self::System,
+                lanes: &mut [Option<DopriLane<$n>>; LANES],
+                _monitors: [Option<&mut ()>; LANES],
+            ) -> [Result<Attempted, IntegrateError>; LANES] {
+                step_dopri5(system, lanes)
             }
             fn sample(
                 &self,
@@ -317,21 +370,30 @@ impl<'a, const N: usize, F: LaneFlow<N>> LaneRun<'a, N, F> {
 
     /// After a lane step (whose monitor record is done): the scalar
     /// driver's `after_step`.
+    /// The interpolated samples are projected by `projected`, which holds
+    /// them in order, projected in lanes, or on the scalar path where it
+    /// runs out.
     fn after_step(
         &mut self,
         solver: &mut Solver<N>,
         cancel: &CancelToken,
         charge: Charge<'_>,
+        projected: &mut Projected<N>,
     ) -> Result<(), SimulateError> {
         let (model, spec, columns) = (self.model, self.spec, &mut self.columns);
-        self.driving.after_step(
+        self.driving.after_step_with(
             model,
             solver,
             &self.grid,
-            cancel,
-            charge,
-            &NoProgress,
+            (cancel, charge, &NoProgress),
             &mut |_, _| Ok(None),
+            &mut |t, y| match projected.pop_front() {
+                Some((ts, answer)) if ts.to_bits() == t.to_bits() => {
+                    *y = answer?;
+                    Ok(true)
+                }
+                _ => model.project(t, y),
+            },
             &mut |t, y| model.sample(spec, columns, t, y),
         )
     }
@@ -351,7 +413,80 @@ fn charge_of<'b>(budget: &'b StepBudget, spec: &SimulationSpec) -> Charge<'b> {
     }
 }
 
-fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
+/// How a flow's lanes step: fixed-step RK4, where every lane moves at
+/// every lane step, or Dormand-Prince, where a lane may reject its attempt
+/// and stay where it is while the others move on.
+trait LaneStep<const N: usize> {
+    /// What a lane holds: its solver (and, for Dormand-Prince, the attempt
+    /// in progress).
+    type Slot;
+    fn slot(solver: Solver<N>) -> Self::Slot;
+    fn solver(slot: &Self::Slot) -> &Solver<N>;
+    fn solver_mut(slot: &mut Self::Slot) -> &mut Solver<N>;
+    /// One lane step of every occupied lane: `Ok(true)` where the lane
+    /// accepted a step (and recorded it in its monitor), `Ok(false)` where
+    /// it rejected one.
+    fn step<F: LaneFlow<N>>(
+        system: &F::System,
+        slots: &mut [Option<Self::Slot>; LANES],
+        monitors: [Option<&mut F::Monitor<'_>>; LANES],
+    ) -> [Result<bool, IntegrateError>; LANES];
+}
+
+/// Fixed-step RK4 lanes ([`step_rk4`]).
+struct Rk4Lanes;
+
+impl<const N: usize> LaneStep<N> for Rk4Lanes {
+    type Slot = Solver<N>;
+    fn slot(solver: Solver<N>) -> Solver<N> {
+        solver
+    }
+    fn solver(slot: &Solver<N>) -> &Solver<N> {
+        slot
+    }
+    fn solver_mut(slot: &mut Solver<N>) -> &mut Solver<N> {
+        slot
+    }
+    fn step<F: LaneFlow<N>>(
+        system: &F::System,
+        slots: &mut [Option<Solver<N>>; LANES],
+        monitors: [Option<&mut F::Monitor<'_>>; LANES],
+    ) -> [Result<bool, IntegrateError>; LANES] {
+        F::step(system, slots, monitors).map(|outcome| outcome.map(|()| true))
+    }
+}
+
+/// Dormand-Prince lanes ([`step_dopri5`]), which accept and reject per
+/// lane.
+struct DopriLanes;
+
+impl<const N: usize> LaneStep<N> for DopriLanes {
+    type Slot = DopriLane<N>;
+    fn slot(solver: Solver<N>) -> DopriLane<N> {
+        DopriLane::new(solver)
+    }
+    fn solver(slot: &DopriLane<N>) -> &Solver<N> {
+        slot.solver()
+    }
+    fn solver_mut(slot: &mut DopriLane<N>) -> &mut Solver<N> {
+        slot.solver_mut()
+    }
+    fn step<F: LaneFlow<N>>(
+        system: &F::System,
+        slots: &mut [Option<DopriLane<N>>; LANES],
+        monitors: [Option<&mut F::Monitor<'_>>; LANES],
+    ) -> [Result<bool, IntegrateError>; LANES] {
+        F::step_dopri(system, slots, monitors)
+            .map(|outcome| outcome.map(|attempted| attempted == Attempted::Accepted))
+    }
+}
+
+/// Runs the queued specs of one flow model and one integrator (`(index
+/// into specs, model)`) in lanes, refilling a lane as soon as its run ends
+/// or fails, and writes each answer at its index. A lane that rejected its
+/// attempt takes no samples and no checks and retries at the next lane
+/// step.
+fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
     specs: &[&'a SimulationSpec],
     mut queue: VecDeque<(usize, &'a F)>,
     cancel: &CancelToken,
@@ -362,7 +497,9 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
         return;
     }
     let mut system = F::System::default();
-    let mut solvers: [Option<Solver<N>>; LANES] = std::array::from_fn(|_| None);
+    let mut solvers: [Option<K::Slot>; LANES] = std::array::from_fn(|_| None);
+    let mut due: [Vec<(f64, [f64; N])>; LANES] = std::array::from_fn(|_| Vec::new());
+    let mut projected: [Projected<N>; LANES] = std::array::from_fn(|_| VecDeque::new());
     let mut runs: [Option<LaneRun<'a, N, F>>; LANES] = std::array::from_fn(|_| None);
     loop {
         // Refill the empty lanes with the next simulations that need steps.
@@ -375,7 +512,7 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
                 match LaneRun::start(index, spec, model) {
                     Ok((run, solver)) if run.driving.wants_step(&solver, &run.grid) => {
                         F::put(&mut system, lane, model);
-                        solvers[lane] = Some(solver);
+                        solvers[lane] = Some(K::slot(solver));
                         runs[lane] = Some(run);
                     }
                     Ok((run, solver)) => {
@@ -392,16 +529,27 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
             let mut occupied = runs.iter_mut();
             let monitors =
                 std::array::from_fn(|_| occupied.next()?.as_mut().map(|r| &mut r.monitor));
-            F::step(&system, &mut solvers, monitors)
+            K::step::<F>(&system, &mut solvers, monitors)
         };
+        project_samples::<N, F, K>(
+            &system,
+            &solvers,
+            &runs,
+            &outcomes,
+            &mut due,
+            &mut projected,
+        );
         for (lane, outcome) in outcomes.into_iter().enumerate() {
-            let (Some(run), Some(solver)) = (&mut runs[lane], &mut solvers[lane]) else {
+            let (Some(run), Some(slot)) = (&mut runs[lane], &mut solvers[lane]) else {
                 continue;
             };
+            let solver = K::solver_mut(slot);
             let charge = charge_of(budget, run.spec);
-            let outcome = outcome
-                .map_err(SimulateError::from)
-                .and_then(|()| run.after_step(solver, cancel, charge));
+            let outcome = match outcome {
+                Ok(false) => continue,
+                Ok(true) => run.after_step(solver, cancel, charge, &mut projected[lane]),
+                Err(e) => Err(SimulateError::from(e)),
+            };
             let done = match outcome {
                 Err(e) => Some(Err(e)),
                 Ok(()) if !run.driving.wants_step(solver, &run.grid) => None,
@@ -414,11 +562,78 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
             let index = run.index;
             answers[index] = Some(match done {
                 Some(error) => error,
-                None => run.finish(&solver, charge),
+                None => run.finish(K::solver(&solver), charge),
             });
         }
     }
 }
+
+/// The samples each lane that accepted a step interpolates next (what
+/// its `after_step` will project), projected in lanes: all of them, in
+/// order, [`LANES`] at a time, each with its own lane's mechanism
+/// whichever slot it has, and a sample the system cannot project is
+/// projected alone. Empty for runs whose samples need no projection;
+/// `due` is room for the samples.
+fn project_samples<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
+    system: &F::System,
+    slots: &[Option<K::Slot>; LANES],
+    runs: &[Option<LaneRun<'a, N, F>>; LANES],
+    outcomes: &[Result<bool, IntegrateError>; LANES],
+    due: &mut [Vec<(f64, [f64; N])>; LANES],
+    out: &mut [Projected<N>; LANES],
+) {
+    for lane in 0..LANES {
+        due[lane].clear();
+        out[lane].clear();
+        let (Some(run), Some(slot), Ok(true)) = (&runs[lane], &slots[lane], &outcomes[lane]) else {
+            continue;
+        };
+        if !run.model.projects_samples() {
+            continue;
+        }
+        let solver = K::solver(slot);
+        due[lane].extend(
+            run.driving
+                .interpolated_times(solver, &run.grid)
+                .map(|ts| (ts, solver.interpolate(ts))),
+        );
+    }
+    // Every due sample of every lane, in order, LANES at a time: slot i
+    // of a batch projects with its own lane's mechanism.
+    let all: Vec<(usize, usize)> = (0..LANES)
+        .flat_map(|lane| (0..due[lane].len()).map(move |k| (lane, k)))
+        .collect();
+    for batch in all.chunks(LANES) {
+        let pick = |slot: usize| batch[slot.min(batch.len() - 1)];
+        let members: [usize; LANES] = std::array::from_fn(|slot| pick(slot).0);
+        let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); N]);
+        for (slot, t) in t.iter_mut().enumerate() {
+            let (lane, k) = pick(slot);
+            let (ts, state) = due[lane][k];
+            *t = ts;
+            for (component, value) in y.iter_mut().zip(state) {
+                component.0[slot] = value;
+            }
+        }
+        let mask = (1u32 << batch.len()) - 1;
+        let done = system.project_states(Lanes(t), &mut y, mask, members);
+        for (slot, &(lane, k)) in batch.iter().enumerate() {
+            let (ts, mut state) = due[lane][k];
+            let answer = if done >> slot & 1 != 0 {
+                Ok(std::array::from_fn(|i| y[i].0[slot]))
+            } else {
+                match system.member(lane) {
+                    Some(member) => member.project(ts, &mut state).map(|_| state),
+                    None => continue,
+                }
+            };
+            out[lane].push_back((ts, answer));
+        }
+    }
+}
+
+/// A lane's interpolated samples, projected, in order.
+type Projected<const N: usize> = VecDeque<(f64, Result<[f64; N], ModelError>)>;
 
 /// One map in a lane: where `run_map` stands between two iterations.
 struct MapRun<'a, const N: usize, F> {
