@@ -14,11 +14,17 @@
 //! bit and that the C loop lands on the same final slider positions (to
 //! 1e-9 m: the same equations, other rounding).
 //!
+//! The lanes and the sweep job run twice per round, side by side: on the
+//! baseline x86-64 copy of the lane kernels (SSE2) and on the AVX2 copy
+//! that `lanes::dispatch` runs where the CPU has it (the same bytes,
+//! asserted); without AVX2 both rows are the baseline.
+//!
 //! `cargo bench -p chaoslab-worker --bench lanes`
 
 use chaoslab_worker::control::{CancelToken, NoProgress};
 use chaoslab_worker::integrate::lanes::step_rk4;
 use chaoslab_worker::integrate::{Method, Solver};
+use chaoslab_worker::lanes::dispatch::{Simd, set_simd, vectorised};
 use chaoslab_worker::model::FiveBar;
 use chaoslab_worker::model::five_bar::{FiveBarConfig, FiveBarLanes, Stabilisation, state};
 use chaoslab_worker::study::{Limits, RunContext, parse, run};
@@ -80,7 +86,10 @@ fn lanes<const W: usize>(mechanisms: &[FiveBar]) -> Vec<[f64; state::LEN]> {
             );
         }
         for _ in 0..STEPS {
-            for outcome in step_rk4(&system, &mut solvers) {
+            for outcome in vectorised(
+                #[inline(always)]
+                || step_rk4(&system, &mut solvers),
+            ) {
                 outcome.expect("step");
             }
         }
@@ -171,15 +180,19 @@ fn main() {
             .expect("pool")
     };
     let pools = [pool(1), pool(2)];
+    let avx2 = set_simd(Simd::Avx2) == Simd::Avx2;
     let names = [
         "C anchor",
         "scalar",
-        "lanes W=4",
-        "lanes W=8",
-        "sweep job, 1 thread",
-        "sweep job, 2 threads",
+        "lanes W=4, baseline",
+        "lanes W=4, AVX2",
+        "lanes W=8, baseline",
+        "lanes W=8, AVX2",
+        "sweep job, 1 thread, baseline",
+        "sweep job, 1 thread, AVX2",
+        "sweep job, 2 threads, AVX2",
     ];
-    let mut best = [f64::INFINITY; 6];
+    let mut best = [f64::INFINITY; 9];
     let mut sweep_bytes: Option<Vec<u8>> = None;
     for round in 0..ROUNDS {
         if let Some(binary) = &anchor_binary {
@@ -193,18 +206,26 @@ fn main() {
         }
         let (seconds, reference) = timed(|| scalar(&mechanisms));
         best[1] = best[1].min(seconds);
-        let (seconds, four) = timed(|| lanes::<4>(&mechanisms));
-        best[2] = best[2].min(seconds);
-        let (seconds, eight) = timed(|| lanes::<8>(&mechanisms));
-        best[3] = best[3].min(seconds);
         let bits = |v: &[[f64; state::LEN]]| -> Vec<u64> {
             v.iter().flatten().map(|x| x.to_bits()).collect()
         };
-        assert!(
-            bits(&four) == bits(&reference) && bits(&eight) == bits(&reference),
-            "lanes differ from scalar"
-        );
-        for (slot, pool) in [4, 5].into_iter().zip(&pools) {
+        for (slot, simd) in [(2, Simd::Baseline), (3, Simd::Avx2)] {
+            set_simd(simd);
+            let (seconds, four) = timed(|| lanes::<4>(&mechanisms));
+            best[slot] = best[slot].min(seconds);
+            let (seconds, eight) = timed(|| lanes::<8>(&mechanisms));
+            best[slot + 2] = best[slot + 2].min(seconds);
+            assert!(
+                bits(&four) == bits(&reference) && bits(&eight) == bits(&reference),
+                "lanes ({simd:?}) differ from scalar"
+            );
+        }
+        for (slot, simd, pool) in [
+            (6, Simd::Baseline, &pools[0]),
+            (7, Simd::Avx2, &pools[0]),
+            (8, Simd::Avx2, &pools[1]),
+        ] {
+            set_simd(simd);
             let cancel = CancelToken::new();
             let (seconds, out) = timed(|| {
                 pool.install(|| {
@@ -223,14 +244,20 @@ fn main() {
             let bytes = serde_json::to_vec(&out.result).expect("json");
             assert!(
                 sweep_bytes.as_ref().is_none_or(|b| *b == bytes),
-                "sweep bytes changed between rounds or thread counts"
+                "sweep bytes changed between rounds, copies or thread counts"
             );
             sweep_bytes = Some(bytes);
         }
         println!("round {round}: done");
     }
     println!(
-        "{POINTS} five-bar points, RK4 h = {H}, paper Baumgarte, 1 s each (best of {ROUNDS}):"
+        "{POINTS} five-bar points, RK4 h = {H}, paper Baumgarte, 1 s each (best of {ROUNDS}; \
+         AVX2 {}):",
+        if avx2 {
+            "on this CPU"
+        } else {
+            "absent, both copies baseline"
+        }
     );
     for (name, seconds) in names.iter().zip(best) {
         if seconds.is_finite() {
@@ -239,11 +266,17 @@ fn main() {
             } else {
                 String::new()
             };
-            println!("  {name:<20} {seconds:.3} s{ratio}");
+            println!("  {name:<30} {seconds:.3} s{ratio}");
         }
     }
     println!(
+        "  AVX2 over baseline: lanes W=4 {:.2}x, W=8 {:.2}x, sweep job {:.2}x",
+        best[2] / best[3],
+        best[4] / best[5],
+        best[6] / best[7]
+    );
+    println!(
         "  sweep speed-up 1 -> 2 threads: {:.2}x (identical bytes)",
-        best[4] / best[5]
+        best[7] / best[8]
     );
 }

@@ -12,12 +12,16 @@
 //! that both paths call, rather than from the C library.
 //!
 //! [`Lanes`] is a plain array with element-wise operators, which LLVM turns
-//! into SSE2 vector instructions on any x86-64 (and AVX where the build
-//! targets it) with no `unsafe` and no run-time dispatch; since no
-//! operation is fused, the target's vector width never changes a bit.
+//! into SSE2 vector instructions on any x86-64, and into AVX2 ones in the
+//! copy of the lane kernels that [`dispatch::vectorised`] runs where the
+//! CPU has AVX2; every operator is `#[inline(always)]` so that it is
+//! compiled into that copy. Since no operation is fused, the vector width
+//! never changes a bit.
 
 use crate::model::IteratedMap;
 use std::ops::{Add, Div, Mul, Neg, Sub};
+
+pub mod dispatch;
 
 /// A map whose iteration is written once over [`Real`], reading its
 /// coefficients from a record of `L`s (as [`crate::integrate::lanes::LaneModel`]

@@ -107,7 +107,7 @@ impl<M: LaneModel<N>, const N: usize, const W: usize> ModelLanes<M, N, W> {
 impl<M: LaneModel<N>, const N: usize, const W: usize> LaneSystem<N, W> for ModelLanes<M, N, W> {
     type Scalar = M;
 
-    #[inline]
+    #[inline(always)]
     fn rhs_lanes(&self, t: Lanes<W>, y: &[Lanes<W>; N], dydt: &mut [Lanes<W>; N]) -> u32 {
         match &self.coefficients {
             Some(coefficients) => M::rhs_real(coefficients, t, y, dydt),
@@ -115,6 +115,7 @@ impl<M: LaneModel<N>, const N: usize, const W: usize> LaneSystem<N, W> for Model
         }
     }
 
+    #[inline(always)]
     fn member(&self, lane: usize) -> Option<&M> {
         self.members.get(lane)?.as_ref()
     }
@@ -144,11 +145,21 @@ pub(super) fn set_lane<const N: usize, const W: usize>(
 /// must have been started with [`Method::Rk4`] on that lane's
 /// [`LaneSystem::member`]). The answer is each lane's outcome, exactly the
 /// one [`Solver::step`] would have given; empty lanes answer `Ok`.
+/// Always inlined, as is what it calls down to the arithmetic, so that it
+/// compiles into the AVX2 copy when run inside
+/// [`crate::lanes::dispatch::vectorised`].
+#[inline(always)]
 pub fn step_rk4<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     system: &S,
     solvers: &mut [Option<Solver<N>>; W],
 ) -> [Result<(), IntegrateError>; W] {
-    step_rk4_with_end(system, solvers, |t, y, f| system.rhs_lanes(t, y, f)).0
+    step_rk4_with_end(
+        system,
+        solvers,
+        #[inline(always)]
+        |t, y, f| system.rhs_lanes(t, y, f),
+    )
+    .0
 }
 
 /// [`step_rk4`], with the right-hand side at the steps' end points (the
@@ -156,7 +167,9 @@ pub fn step_rk4<const N: usize, const W: usize, S: LaneSystem<N, W>>(
 /// [`LaneSystem::rhs_lanes`]'s bits and may keep what else it computes
 /// there (the five-bar's per-step checks). The mask says which lanes'
 /// new current state is the one `end_rhs` saw (a lane that replayed its
-/// step alone, failed, or is empty is not in it).
+/// step alone, failed, or is empty is not in it). Always inlined, as
+/// [`step_rk4`].
+#[inline(always)]
 pub fn step_rk4_with_end<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     system: &S,
     solvers: &mut [Option<Solver<N>>; W],
@@ -191,6 +204,8 @@ pub fn step_rk4_with_end<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     }
     let mut stages_ok = Lanes::<W>::all_mask();
     let Ok(y_new) = rk4::advance(
+        // Inlined, like everything the lane step calls (`step_rk4`).
+        #[inline(always)]
         |t, y, f| {
             stages_ok &= system.rhs_lanes(t, y, f);
             Ok::<(), std::convert::Infallible>(())

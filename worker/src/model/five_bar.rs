@@ -1186,7 +1186,7 @@ impl<const W: usize> FiveBarLanes<W> {
 impl<const W: usize> LaneSystem<{ state::LEN }, W> for FiveBarLanes<W> {
     type Scalar = FiveBar;
 
-    #[inline]
+    #[inline(always)]
     fn rhs_lanes(
         &self,
         t: Lanes<W>,
@@ -1199,6 +1199,7 @@ impl<const W: usize> LaneSystem<{ state::LEN }, W> for FiveBarLanes<W> {
         }
     }
 
+    #[inline(always)]
     fn member(&self, lane: usize) -> Option<&FiveBar> {
         self.members.get(lane)?.as_ref()
     }
@@ -1206,6 +1207,7 @@ impl<const W: usize> LaneSystem<{ state::LEN }, W> for FiveBarLanes<W> {
     /// Lanes with [`Stabilisation::Projection`] are projected together,
     /// the others need none; lanes whose projection fails are left to
     /// their own mechanism, which names the error.
+    #[inline(always)]
     fn project_lanes(&self, t: Lanes<W>, y: &mut [Lanes<W>; state::LEN], lanes: u32) -> (u32, u32) {
         let Some(consts) = &self.consts else {
             return (0, 0);
@@ -1242,6 +1244,7 @@ impl<const W: usize> LaneSystem<{ state::LEN }, W> for FiveBarLanes<W> {
 impl<const W: usize> FiveBarLanes<W> {
     /// [`FiveBar::checks`] of every lane's state at once (bit for bit each
     /// lane's own; meaningless in empty lanes).
+    #[inline(always)]
     pub fn checks(
         &self,
         t: Lanes<W>,
@@ -1256,6 +1259,7 @@ impl<const W: usize> FiveBarLanes<W> {
     /// [`LaneSystem::rhs_lanes`] and [`FiveBarLanes::checks`] at the same
     /// states, from one solve: a lane step's end points, where the
     /// per-step checks read the trigonometry the next first stage needs.
+    #[inline(always)]
     pub fn rhs_and_checks(
         &self,
         t: Lanes<W>,

@@ -30,6 +30,7 @@ use super::{
 use crate::control::{CancelToken, NoProgress, StepBudget};
 use crate::integrate::lanes::{LaneSystem, ModelLanes, step_rk4, step_rk4_with_end};
 use crate::integrate::{DIVERGENCE_LIMIT, IntegrateError, Method, OdeSystem, Solver};
+use crate::lanes::dispatch::vectorised;
 use crate::lanes::{LaneMap, Lanes, Real};
 use crate::model::five_bar::{FiveBarLanes, state};
 use crate::model::{Duffing, FiveBar, Lorenz, ModelError};
@@ -125,6 +126,8 @@ trait LaneFlow<const N: usize>: OdeSystem<N> + Clone + Sized + 'static {
     fn monitor(&self, y0: &[f64; N]) -> Self::Monitor<'_>;
     /// One RK4 step of every occupied lane; each lane that stepped records
     /// its new state in its monitor (`monitors[i]` is lane i's run's).
+    /// Run inside [`vectorised`], so implementations are
+    /// `#[inline(always)]` down to the arithmetic.
     fn step(
         system: &Self::System,
         solvers: &mut [Option<Solver<N>>; LANES],
@@ -167,17 +170,23 @@ impl LaneFlow<{ state::LEN }> for FiveBar {
     /// solve, at the end points (the next steps' first stages), which has
     /// the trigonometry, the Jacobian and the mass matrix they read; a lane
     /// that stepped alone checks alone, with the same bits.
+    #[inline(always)]
     fn step(
         system: &Self::System,
         solvers: &mut [Option<Solver<{ state::LEN }>>; LANES],
         monitors: [Option<&mut FiveBarMonitor<'_>>; LANES],
     ) -> [Result<(), IntegrateError>; LANES] {
         let mut checks = None;
-        let (outcomes, seen) = step_rk4_with_end(system, solvers, |t, y, f| {
-            let (ok, at_end) = system.rhs_and_checks(t, y, f);
-            checks = Some(at_end);
-            ok
-        });
+        let (outcomes, seen) = step_rk4_with_end(
+            system,
+            solvers,
+            #[inline(always)]
+            |t, y, f| {
+                let (ok, at_end) = system.rhs_and_checks(t, y, f);
+                checks = Some(at_end);
+                ok
+            },
+        );
         for (lane, monitor) in monitors.into_iter().enumerate() {
             let (Some(monitor), Some(solver), Ok(())) = (monitor, &solvers[lane], &outcomes[lane])
             else {
@@ -235,6 +244,7 @@ macro_rules! plain_lane_flow {
                 <$model>::initial_state(self)
             }
             fn monitor(&self, _y0: &[f64; $n]) {}
+            #[inline(always)]
             fn step(
                 system: &Self::System,
                 solvers: &mut [Option<Solver<$n>>; LANES],
@@ -392,7 +402,10 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
             let mut occupied = runs.iter_mut();
             let monitors =
                 std::array::from_fn(|_| occupied.next()?.as_mut().map(|r| &mut r.monitor));
-            F::step(&system, &mut solvers, monitors)
+            vectorised(
+                #[inline(always)]
+                || F::step(&system, &mut solvers, monitors),
+            )
         };
         for (lane, outcome) in outcomes.into_iter().enumerate() {
             let (Some(run), Some(solver)) = (&mut runs[lane], &mut solvers[lane]) else {
@@ -593,13 +606,19 @@ fn run_map_lanes<'a, const N: usize, F: LaneMap<N>>(
         let from: [[f64; N]; LANES] =
             std::array::from_fn(|i| runs[i].as_ref().map_or(first.x, |r| r.x));
         let mut x: [Lanes<LANES>; N] = std::array::from_fn(|k| Lanes::from_fn(|i| from[i][k]));
-        let mut bounded = Lanes::<LANES>::all_mask();
-        for _ in 0..iterations {
-            x = F::iterate_real(c, &x);
-            for component in &x {
-                bounded &= component.bounded_mask(DIVERGENCE_LIMIT);
-            }
-        }
+        let bounded = vectorised(
+            #[inline(always)]
+            || {
+                let mut bounded = Lanes::<LANES>::all_mask();
+                for _ in 0..iterations {
+                    x = F::iterate_real(c, &x);
+                    for component in &x {
+                        bounded &= component.bounded_mask(DIVERGENCE_LIMIT);
+                    }
+                }
+                bounded
+            },
+        );
         for lane in 0..LANES {
             let Some(run) = &mut runs[lane] else {
                 continue;

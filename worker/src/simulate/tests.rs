@@ -907,3 +907,96 @@ fn maps_in_lanes_stop_at_the_budget_as_alone() {
         assert_eq!(together[0], alone);
     }
 }
+
+/// A five-bar simulation for lanes: RK4 or Dormand-Prince, with any drift
+/// control, friction and sampling.
+fn random_five_bar_spec(rng: &mut ChaCha8Rng, i: usize) -> SimulationSpec {
+    let h = rng.random_range(5e-5..2e-4);
+    let stabilisation = match i % 3 {
+        0 => Stabilisation::paper(h),
+        1 => Stabilisation::None,
+        _ => Stabilisation::Projection,
+    };
+    let l3 = rng.random_range(0.05..0.165);
+    let params = FiveBarParams {
+        l3,
+        l2: 0.48 - l3,
+        omega_rpm: rng.random_range(60.0..1200.0),
+        slider_viscous: rng.random_range(0.0..1.0),
+        slider_coulomb: if i.is_multiple_of(4) { 0.2 } else { 0.0 },
+        joint_viscous: rng.random_range(0.0..0.01),
+        stabilisation,
+        ..FiveBarParams::default()
+    };
+    let observables = match i % 3 {
+        0 => vec!["t", "x4", "torque"],
+        1 => vec!["energy", "theta3_dot"],
+        _ => vec!["x4_dm", "x4_dot"],
+    };
+    SimulationSpec {
+        model: Model::FiveBar(FiveBar::new(params).expect("valid")),
+        method: if i.is_multiple_of(2) {
+            rk4(h)
+        } else {
+            dopri(10f64.powf(rng.random_range(-10.0..-6.0)))
+        },
+        window: TimeWindow {
+            transient: if i.is_multiple_of(5) { 0.002 } else { 0.0 },
+            duration: rng.random_range(0.002..0.02),
+        },
+        sampling: Sampling::Count(rng.random_range(1..40)),
+        observables: observables.into_iter().map(String::from).collect(),
+        lyapunov: None,
+    }
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(4))]
+
+    /// The lane kernels' AVX2 copy and their baseline copy
+    /// (`lanes::dispatch`) give the same bytes: one batch of every model
+    /// and both integrators, five-bar RK4 and Dormand-Prince among them,
+    /// run through each copy. Where the CPU lacks AVX2 both runs take the
+    /// baseline copy and the comparison is moot; this machine and CI's
+    /// have it (the test says which ran).
+    #[test]
+    fn avx2_and_baseline_lanes_give_the_same_bytes(seed in proptest::prelude::any::<u64>()) {
+        use crate::lanes::dispatch::{Simd, set_simd, simd};
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut specs: Vec<SimulationSpec> =
+            (0..12).map(|i| random_five_bar_spec(&mut rng, i)).collect();
+        specs.extend((0..16).map(|i| random_other_spec(&mut rng, i)));
+        proptest::prop_assert!(specs.iter().filter(|s| lanes::runs_in_lanes(s)).count() > 20);
+        let refs: Vec<&SimulationSpec> = specs.iter().collect();
+        let cancel = CancelToken::new();
+        let budget = StepBudget::unlimited();
+        let show = |answers: &[Result<Simulation, SimulateError>]| -> Vec<String> {
+            answers
+                .iter()
+                .map(|r| match r {
+                    Ok(s) => {
+                        let bits: Vec<Vec<u64>> = s
+                            .series
+                            .iter()
+                            .map(|c| c.values.iter().map(|v| v.to_bits()).collect())
+                            .collect();
+                        format!("{bits:?} {:?}", s.diagnostics)
+                    }
+                    Err(e) => format!("{e:?}"),
+                })
+                .collect()
+        };
+        let _serial = crate::lanes::dispatch::SWITCH_IN_TESTS.lock();
+        let before = simd();
+        set_simd(Simd::Baseline);
+        let baseline = show(&lanes::simulate_many_within(&refs, &cancel, &budget));
+        let dispatched = set_simd(Simd::Avx2);
+        let avx2 = show(&lanes::simulate_many_within(&refs, &cancel, &budget));
+        set_simd(before);
+        println!("compared the baseline copy with {dispatched:?}");
+        proptest::prop_assert_eq!(dispatched == Simd::Avx2, crate::lanes::dispatch::avx2_available());
+        for (i, (b, a)) in baseline.iter().zip(&avx2).enumerate() {
+            proptest::prop_assert_eq!(b, a, "{:?}", specs[i]);
+        }
+    }
+}

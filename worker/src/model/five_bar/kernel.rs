@@ -253,11 +253,18 @@ impl<L: Real> Consts<L> {
     pub fn reduced(&self, mass: &[[L; 3]; 3], g: &[[L; 4]; 3]) -> Reduced<L> {
         let (chol, ok) = Ldl3::factor(mass, MASS_FLOOR);
         let inv_m4 = L::splat(1.0) / self.m4;
-        let column = |c: usize| {
-            let v = chol.solve([g[c][0], g[c][1], g[c][2]]);
-            [v[0], v[1], v[2], g[c][3] * inv_m4]
-        };
-        let minv_gt = [column(0), column(1), column(2)];
+        // A function rather than a closure, so that it is always inlined
+        // (into the AVX2 copy of the lane kernels too, `lanes::dispatch`).
+        #[inline(always)]
+        fn column<L: Real>(chol: &Ldl3<L>, g: &[L; 4], inv_m4: L) -> [L; 4] {
+            let v = chol.solve([g[0], g[1], g[2]]);
+            [v[0], v[1], v[2], g[3] * inv_m4]
+        }
+        let minv_gt = [
+            column(&chol, &g[0], inv_m4),
+            column(&chol, &g[1], inv_m4),
+            column(&chol, &g[2], inv_m4),
+        ];
         let zero = L::splat(0.0);
         let mut schur = [[zero; 3]; 3];
         for r in 0..3 {
