@@ -80,6 +80,9 @@ struct Pending<const N: usize> {
 /// The answer is each lane's outcome; a run of lane steps gives every lane
 /// the accepted steps, rejections, errors and bits that [`Solver::step`]
 /// gives it alone. Empty lanes answer `Rejected` and are left alone.
+/// Always inlined, down to the arithmetic, so that it compiles into the
+/// AVX2 copy when run inside [`crate::lanes::dispatch::vectorised`].
+#[inline(always)]
 pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     system: &S,
     lanes: &mut [Option<DopriLane<N>>; W],
@@ -131,6 +134,7 @@ pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     let mut stages_ok = Lanes::<W>::all_mask();
     let mut k = [[zero; N]; 6];
     let Ok(y_new) = dopri5::stages(
+        #[inline(always)]
         |t, y, f| {
             stages_ok &= system.rhs_lanes(t, y, f);
             Ok::<(), std::convert::Infallible>(())
@@ -216,6 +220,7 @@ pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
 /// The accepted lanes' second half of settling (the projection, in lanes
 /// where the system can), the derivatives at the projected states in
 /// lanes, and each lane's commit.
+#[inline(always)]
 fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     system: &S,
     lanes: &mut [Option<DopriLane<N>>; W],

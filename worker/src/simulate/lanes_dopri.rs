@@ -16,6 +16,7 @@ use crate::control::CancelToken;
 use crate::control::StepBudget;
 use crate::integrate::lanes_dopri::{Attempted, DopriLane, step_dopri5};
 use crate::lanes::Lanes;
+use crate::lanes::dispatch::vectorised;
 use crate::model::FiveBar;
 use crate::model::five_bar::{FiveBarLanes, state};
 use crate::simulate::{SimulateError, Simulation, SimulationSpec};
@@ -61,7 +62,10 @@ pub(super) fn run_lanes<'a>(
         if runs.iter().all(Option::is_none) {
             return;
         }
-        let outcomes = step_dopri5(&system, &mut solvers);
+        let outcomes = vectorised(
+            #[inline(always)]
+            || step_dopri5(&system, &mut solvers),
+        );
         // The per-step checks of the lanes that accepted, at once.
         let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); state::LEN]);
         let mut accepted = 0u32;
@@ -89,7 +93,10 @@ pub(super) fn run_lanes<'a>(
                 }
             }
         }
-        let (phi, rate, kinetic) = system.checks(Lanes(t), &y);
+        let (phi, rate, kinetic) = vectorised(
+            #[inline(always)]
+            || system.checks(Lanes(t), &y),
+        );
         for (lane, outcome) in outcomes.into_iter().enumerate() {
             let (Some(run), Some(solver)) = (&mut runs[lane], &mut solvers[lane]) else {
                 continue;
