@@ -17,7 +17,10 @@
 //! The lanes and the sweep job run twice per round, side by side: on the
 //! baseline x86-64 copy of the lane kernels (SSE2) and on the AVX2 copy
 //! that `lanes::dispatch` runs where the CPU has it (the same bytes,
-//! asserted); without AVX2 both rows are the baseline.
+//! asserted); without AVX2 both rows are the baseline. Beside each best
+//! wall time the bench prints the best CPU time (this process's, the C
+//! loop's as a waited-for child, from `/proc/self/stat`; Linux only, 10 ms
+//! ticks), which a shared machine inflates far less than wall time.
 //!
 //! `cargo bench -p chaoslab-worker --bench lanes`
 
@@ -163,10 +166,38 @@ fn anchor(binary: &PathBuf) -> (f64, Vec<f64>) {
     (seconds, x4)
 }
 
-fn timed<T>(f: impl FnOnce() -> T) -> (f64, T) {
+/// CPU seconds (user + system) of this process and of its waited-for
+/// children, NaN where `/proc/self/stat` is not there.
+fn cpu_seconds() -> (f64, f64) {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return (f64::NAN, f64::NAN);
+    };
+    // The fields after the command name: utime, stime, cutime, cstime are
+    // the 12th to the 15th, in ticks of 1/100 s (USER_HZ).
+    let after = stat.rsplit(')').next().unwrap_or_default();
+    let field = |i: usize| -> f64 {
+        after
+            .split_whitespace()
+            .nth(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .map_or(f64::NAN, |ticks| ticks / 100.0)
+    };
+    (field(11) + field(12), field(13) + field(14))
+}
+
+/// Wall and CPU seconds of `f`, and its answer.
+fn timed<T>(f: impl FnOnce() -> T) -> ((f64, f64), T) {
+    let (cpu, _) = cpu_seconds();
     let started = Instant::now();
     let out = f();
-    (started.elapsed().as_secs_f64(), out)
+    let wall = started.elapsed().as_secs_f64();
+    ((wall, cpu_seconds().0 - cpu), out)
+}
+
+/// Keeps the best wall and CPU times.
+fn keep(best: &mut (f64, f64), (wall, cpu): (f64, f64)) {
+    best.0 = best.0.min(wall);
+    best.1 = best.1.min(cpu);
 }
 
 fn main() {
@@ -192,12 +223,13 @@ fn main() {
         "sweep job, 1 thread, AVX2",
         "sweep job, 2 threads, AVX2",
     ];
-    let mut best = [f64::INFINITY; 9];
+    let mut best = [(f64::INFINITY, f64::INFINITY); 9];
     let mut sweep_bytes: Option<Vec<u8>> = None;
     for round in 0..ROUNDS {
         if let Some(binary) = &anchor_binary {
+            let (_, children) = cpu_seconds();
             let (seconds, x4) = anchor(binary);
-            best[0] = best[0].min(seconds);
+            keep(&mut best[0], (seconds, cpu_seconds().1 - children));
             if round == 0 {
                 let ours = scalar(&mechanisms[..1]);
                 let gap = (ours[0][state::X4] - x4[0]).abs();
@@ -205,16 +237,16 @@ fn main() {
             }
         }
         let (seconds, reference) = timed(|| scalar(&mechanisms));
-        best[1] = best[1].min(seconds);
+        keep(&mut best[1], seconds);
         let bits = |v: &[[f64; state::LEN]]| -> Vec<u64> {
             v.iter().flatten().map(|x| x.to_bits()).collect()
         };
         for (slot, simd) in [(2, Simd::Baseline), (3, Simd::Avx2)] {
             set_simd(simd);
             let (seconds, four) = timed(|| lanes::<4>(&mechanisms));
-            best[slot] = best[slot].min(seconds);
+            keep(&mut best[slot], seconds);
             let (seconds, eight) = timed(|| lanes::<8>(&mechanisms));
-            best[slot + 2] = best[slot + 2].min(seconds);
+            keep(&mut best[slot + 2], seconds);
             assert!(
                 bits(&four) == bits(&reference) && bits(&eight) == bits(&reference),
                 "lanes ({simd:?}) differ from scalar"
@@ -240,7 +272,7 @@ fn main() {
                 })
                 .expect("sweep")
             });
-            best[slot] = best[slot].min(seconds);
+            keep(&mut best[slot], seconds);
             let bytes = serde_json::to_vec(&out.result).expect("json");
             assert!(
                 sweep_bytes.as_ref().is_none_or(|b| *b == bytes),
@@ -259,24 +291,40 @@ fn main() {
             "absent, both copies baseline"
         }
     );
-    for (name, seconds) in names.iter().zip(best) {
-        if seconds.is_finite() {
-            let ratio = if best[0].is_finite() {
-                format!(", {:.2} of C", seconds / best[0])
-            } else {
-                String::new()
+    println!(
+        "  (wall time, of C; CPU time, of C's CPU time; the 2-thread CPU time is both threads')"
+    );
+    let (c_wall, c_cpu) = best[0];
+    for (name, (wall, cpu)) in names.iter().zip(best) {
+        if wall.is_finite() {
+            let of = |t: f64, c: f64| {
+                if c.is_finite() {
+                    format!(" ({:.2})", t / c)
+                } else {
+                    String::new()
+                }
             };
-            println!("  {name:<30} {seconds:.3} s{ratio}");
+            println!(
+                "  {name:<30} {wall:.3} s{}, CPU {cpu:.2} s{}",
+                of(wall, c_wall),
+                of(cpu, c_cpu)
+            );
         }
     }
+    let gain = |b: usize, a: usize| best[b].0 / best[a].0;
+    let gain_cpu = |b: usize, a: usize| best[b].1 / best[a].1;
     println!(
-        "  AVX2 over baseline: lanes W=4 {:.2}x, W=8 {:.2}x, sweep job {:.2}x",
-        best[2] / best[3],
-        best[4] / best[5],
-        best[6] / best[7]
+        "  AVX2 over baseline (wall / CPU): lanes W=4 {:.2}x / {:.2}x, W=8 {:.2}x / {:.2}x, \
+         sweep job {:.2}x / {:.2}x",
+        gain(2, 3),
+        gain_cpu(2, 3),
+        gain(4, 5),
+        gain_cpu(4, 5),
+        gain(6, 7),
+        gain_cpu(6, 7)
     );
     println!(
         "  sweep speed-up 1 -> 2 threads: {:.2}x (identical bytes)",
-        best[7] / best[8]
+        gain(7, 8)
     );
 }
