@@ -24,9 +24,10 @@
 //! Why a module of our own rather than the `pulp` crate's
 //! `Arch::dispatch`, which hides the same `unsafe`: the two compile to the
 //! same thing (a `#[target_feature]` function around an inlined kernel),
-//! but `pulp` 0.21 brings five crates to every fresh clone's build
-//! (docs/BENCHMARKS.md, "AVX2 at run time") for one `unsafe` call, whose
-//! soundness is argued in one place here instead. This is the only module
+//! but `pulp` 0.22 brings five crates the workspace does not build and
+//! some 10 s of CPU to every fresh clone's build (docs/BENCHMARKS.md,
+//! "AVX2 at run time") for one `unsafe` call, whose soundness is argued
+//! in one place here instead. This is the only module
 //! of the workspace that may use `unsafe` (`unsafe_code = "deny"` in the
 //! workspace, allowed here alone; a test keeps it so), see
 //! docs/SECURITY.md.

@@ -43,8 +43,9 @@ mod dopri;
 
 /// Simulations stepped together: four five-bar lanes measured faster than
 /// eight (whose working set spills registers) on the machine of
-/// docs/BENCHMARKS.md ("Sweeps in SIMD lanes"), with the baseline x86-64
-/// target's SSE2.
+/// docs/BENCHMARKS.md, with the baseline x86-64 target's SSE2 ("Sweeps in
+/// SIMD lanes") and with AVX2 ("AVX2 at run time": 0.41 s of CPU against
+/// 0.52 s).
 pub const LANES: usize = 4;
 
 /// Answers, one slot per spec, filled as simulations finish.
