@@ -82,6 +82,9 @@ struct Pending<const N: usize> {
 /// The answer is each lane's outcome; a run of lane steps gives every lane
 /// the accepted steps, rejections, errors and bits that [`Solver::step`]
 /// gives it alone. Empty lanes answer `Rejected` and are left alone.
+/// Always inlined, down to the arithmetic, so that it compiles into the
+/// AVX2 copy when run inside [`crate::lanes::dispatch::vectorised`].
+#[inline(always)]
 pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     system: &S,
     lanes: &mut [Option<DopriLane<N>>; W],
@@ -96,7 +99,9 @@ pub fn step_dopri5<const N: usize, const W: usize, S: LaneSystem<N, W>>(
 /// must do what [`LaneSystem::project_lanes`] does, bit for bit, and may
 /// keep what else it computes at the projected states (the five-bar's
 /// per-step checks). The mask says which lanes' new current state is the
-/// one `project` projected and evaluated.
+/// one `project` projected and evaluated. Always inlined, as
+/// [`step_dopri5`] is.
+#[inline(always)]
 pub fn step_dopri5_with<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     system: &S,
     lanes: &mut [Option<DopriLane<N>>; W],
@@ -149,6 +154,7 @@ pub fn step_dopri5_with<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     let mut stages_ok = Lanes::<W>::all_mask();
     let mut k = [[zero; N]; 6];
     let Ok(y_new) = dopri5::stages(
+        #[inline(always)]
         |t, y, f| {
             stages_ok &= system.rhs_lanes(t, y, f);
             Ok::<(), std::convert::Infallible>(())
@@ -236,6 +242,7 @@ pub fn step_dopri5_with<const N: usize, const W: usize, S: LaneSystem<N, W>>(
 /// where the system can, with the derivatives there), the derivatives at
 /// the other projected states in lanes, and each lane's commit. Answers
 /// the lanes committed with what `project` computed.
+#[inline(always)]
 fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     system: &S,
     lanes: &mut [Option<DopriLane<N>>; W],

@@ -1186,7 +1186,7 @@ impl<const W: usize> FiveBarLanes<W> {
 impl<const W: usize> LaneSystem<{ state::LEN }, W> for FiveBarLanes<W> {
     type Scalar = FiveBar;
 
-    #[inline]
+    #[inline(always)]
     fn rhs_lanes(
         &self,
         t: Lanes<W>,
@@ -1199,6 +1199,7 @@ impl<const W: usize> LaneSystem<{ state::LEN }, W> for FiveBarLanes<W> {
         }
     }
 
+    #[inline(always)]
     fn member(&self, lane: usize) -> Option<&FiveBar> {
         self.members.get(lane)?.as_ref()
     }
@@ -1206,6 +1207,7 @@ impl<const W: usize> LaneSystem<{ state::LEN }, W> for FiveBarLanes<W> {
     /// Lanes with [`Stabilisation::Projection`] are projected together,
     /// the others need none; lanes whose projection fails are left to
     /// their own mechanism, which names the error.
+    #[inline(always)]
     fn project_lanes(
         &self,
         t: Lanes<W>,
@@ -1217,6 +1219,7 @@ impl<const W: usize> LaneSystem<{ state::LEN }, W> for FiveBarLanes<W> {
         (done, changed, evaluated)
     }
 
+    #[inline(always)]
     fn project_states(
         &self,
         t: Lanes<W>,
@@ -1246,6 +1249,7 @@ impl<const W: usize> FiveBarLanes<W> {
     /// Of `lanes` (lane i holding member `members[i]`'s state), those
     /// whose member is there, and of those the ones whose mechanism
     /// projects.
+    #[inline(always)]
     fn occupied_and_projecting(&self, lanes: u32, members: [usize; W]) -> (u32, u32) {
         let (mut occupied, mut projecting) = (0u32, 0u32);
         for (lane, &member) in members.iter().enumerate() {
@@ -1263,6 +1267,7 @@ impl<const W: usize> FiveBarLanes<W> {
     /// ([`FiveBarLanes::checks`]) at the projected states, from the
     /// projection's last factorisations: meaningful in the lanes
     /// `evaluated`.
+    #[inline(always)]
     pub fn project_rhs_and_checks(
         &self,
         t: Lanes<W>,
@@ -1298,6 +1303,7 @@ impl<const W: usize> FiveBarLanes<W> {
 impl<const W: usize> FiveBarLanes<W> {
     /// [`FiveBar::checks`] of every lane's state at once (bit for bit each
     /// lane's own; meaningless in empty lanes).
+    #[inline(always)]
     pub fn checks(
         &self,
         t: Lanes<W>,
@@ -1312,6 +1318,7 @@ impl<const W: usize> FiveBarLanes<W> {
     /// [`LaneSystem::rhs_lanes`] and [`FiveBarLanes::checks`] at the same
     /// states, from one solve: a lane step's end points, where the
     /// per-step checks read the trigonometry the next first stage needs.
+    #[inline(always)]
     pub fn rhs_and_checks(
         &self,
         t: Lanes<W>,

@@ -39,6 +39,7 @@ use crate::control::{CancelToken, NoProgress, StepBudget};
 use crate::integrate::lanes::{LaneSystem, ModelLanes, step_rk4, step_rk4_with_end};
 use crate::integrate::lanes_dopri::{Attempted, DopriLane, step_dopri5, step_dopri5_with};
 use crate::integrate::{DIVERGENCE_LIMIT, IntegrateError, Method, OdeSystem, Solver};
+use crate::lanes::dispatch::vectorised;
 use crate::lanes::{LaneMap, Lanes, Real};
 use crate::model::five_bar::{FiveBarLanes, Stabilisation, state};
 use crate::model::{Duffing, FiveBar, Lorenz, ModelError};
@@ -51,8 +52,9 @@ mod dopri;
 
 /// Simulations stepped together: four five-bar lanes measured faster than
 /// eight (whose working set spills registers) on the machine of
-/// docs/BENCHMARKS.md ("Sweeps in SIMD lanes"), with the baseline x86-64
-/// target's SSE2.
+/// docs/BENCHMARKS.md, with the baseline x86-64 target's SSE2 ("Sweeps in
+/// SIMD lanes") and with AVX2 ("AVX2 at run time": 0.41 s of CPU against
+/// 0.52 s).
 pub const LANES: usize = 4;
 
 /// Answers, one slot per spec, filled as simulations finish.
@@ -136,6 +138,8 @@ trait LaneFlow<const N: usize>: OdeSystem<N> + Clone + Sized + 'static {
     fn monitor(&self, y0: &[f64; N]) -> Self::Monitor<'_>;
     /// One RK4 step of every occupied lane; each lane that stepped records
     /// its new state in its monitor (`monitors[i]` is lane i's run's).
+    /// Run inside [`vectorised`], so implementations are
+    /// `#[inline(always)]` down to the arithmetic.
     fn step(
         system: &Self::System,
         solvers: &mut [Option<Solver<N>>; LANES],
@@ -143,7 +147,7 @@ trait LaneFlow<const N: usize>: OdeSystem<N> + Clone + Sized + 'static {
     ) -> [Result<(), IntegrateError>; LANES];
     /// One Dormand-Prince attempt in every occupied lane
     /// ([`step_dopri5`]); each lane that accepted records its new state in
-    /// its monitor.
+    /// its monitor. Run inside [`vectorised`] as [`LaneFlow::step`] is.
     fn step_dopri(
         system: &Self::System,
         lanes: &mut [Option<DopriLane<N>>; LANES],
@@ -189,17 +193,23 @@ impl LaneFlow<{ state::LEN }> for FiveBar {
     /// solve, at the end points (the next steps' first stages), which has
     /// the trigonometry, the Jacobian and the mass matrix they read; a lane
     /// that stepped alone checks alone, with the same bits.
+    #[inline(always)]
     fn step(
         system: &Self::System,
         solvers: &mut [Option<Solver<{ state::LEN }>>; LANES],
         monitors: [Option<&mut FiveBarMonitor<'_>>; LANES],
     ) -> [Result<(), IntegrateError>; LANES] {
         let mut checks = None;
-        let (outcomes, seen) = step_rk4_with_end(system, solvers, |t, y, f| {
-            let (ok, at_end) = system.rhs_and_checks(t, y, f);
-            checks = Some(at_end);
-            ok
-        });
+        let (outcomes, seen) = step_rk4_with_end(
+            system,
+            solvers,
+            #[inline(always)]
+            |t, y, f| {
+                let (ok, at_end) = system.rhs_and_checks(t, y, f);
+                checks = Some(at_end);
+                ok
+            },
+        );
         for (lane, monitor) in monitors.into_iter().enumerate() {
             let (Some(monitor), Some(solver), Ok(())) = (monitor, &solvers[lane], &outcomes[lane])
             else {
@@ -220,17 +230,24 @@ impl LaneFlow<{ state::LEN }> for FiveBar {
         outcomes
     }
 
+    #[inline(always)]
     fn step_dopri(
         system: &Self::System,
         lanes: &mut [Option<DopriLane<{ state::LEN }>>; LANES],
         monitors: [Option<&mut FiveBarMonitor<'_>>; LANES],
     ) -> [Result<Attempted, IntegrateError>; LANES] {
         let mut checks = None;
-        let (outcomes, seen) = step_dopri5_with(system, lanes, |t, y, mask, f| {
-            let (done, changed, evaluated, at_end) = system.project_rhs_and_checks(t, y, mask, f);
-            checks = Some(at_end);
-            (done, changed, evaluated)
-        });
+        let (outcomes, seen) = step_dopri5_with(
+            system,
+            lanes,
+            #[inline(always)]
+            |t, y, mask, f| {
+                let (done, changed, evaluated, at_end) =
+                    system.project_rhs_and_checks(t, y, mask, f);
+                checks = Some(at_end);
+                (done, changed, evaluated)
+            },
+        );
         dopri::record_checks(
             system,
             lanes,
@@ -281,6 +298,7 @@ macro_rules! plain_lane_flow {
             fn projects_samples(&self) -> bool {
                 false
             }
+            #[inline(always)]
             fn step(
                 system: &Self::System,
                 solvers: &mut [Option<Solver<$n>>; LANES],
@@ -288,6 +306,7 @@ macro_rules! plain_lane_flow {
             ) -> [Result<(), IntegrateError>; LANES] {
                 step_rk4(system, solvers)
             }
+            #[inline(always)]
             fn step_dopri(
                 system: &Self::System,
                 lanes: &mut [Option<DopriLane<$n>>; LANES],
@@ -447,6 +466,7 @@ impl<const N: usize> LaneStep<N> for Rk4Lanes {
     fn solver_mut(slot: &mut Solver<N>) -> &mut Solver<N> {
         slot
     }
+    #[inline(always)]
     fn step<F: LaneFlow<N>>(
         system: &F::System,
         slots: &mut [Option<Solver<N>>; LANES],
@@ -471,6 +491,7 @@ impl<const N: usize> LaneStep<N> for DopriLanes {
     fn solver_mut(slot: &mut DopriLane<N>) -> &mut Solver<N> {
         slot.solver_mut()
     }
+    #[inline(always)]
     fn step<F: LaneFlow<N>>(
         system: &F::System,
         slots: &mut [Option<DopriLane<N>>; LANES],
@@ -529,7 +550,10 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
             let mut occupied = runs.iter_mut();
             let monitors =
                 std::array::from_fn(|_| occupied.next()?.as_mut().map(|r| &mut r.monitor));
-            K::step::<F>(&system, &mut solvers, monitors)
+            vectorised(
+                #[inline(always)]
+                || K::step::<F>(&system, &mut solvers, monitors),
+            )
         };
         project_samples::<N, F, K>(
             &system,
@@ -616,7 +640,10 @@ fn project_samples<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
             }
         }
         let mask = (1u32 << batch.len()) - 1;
-        let done = system.project_states(Lanes(t), &mut y, mask, members);
+        let done = vectorised(
+            #[inline(always)]
+            || system.project_states(Lanes(t), &mut y, mask, members),
+        );
         for (slot, &(lane, k)) in batch.iter().enumerate() {
             let (ts, mut state) = due[lane][k];
             let answer = if done >> slot & 1 != 0 {
@@ -808,13 +835,19 @@ fn run_map_lanes<'a, const N: usize, F: LaneMap<N>>(
         let from: [[f64; N]; LANES] =
             std::array::from_fn(|i| runs[i].as_ref().map_or(first.x, |r| r.x));
         let mut x: [Lanes<LANES>; N] = std::array::from_fn(|k| Lanes::from_fn(|i| from[i][k]));
-        let mut bounded = Lanes::<LANES>::all_mask();
-        for _ in 0..iterations {
-            x = F::iterate_real(c, &x);
-            for component in &x {
-                bounded &= component.bounded_mask(DIVERGENCE_LIMIT);
-            }
-        }
+        let bounded = vectorised(
+            #[inline(always)]
+            || {
+                let mut bounded = Lanes::<LANES>::all_mask();
+                for _ in 0..iterations {
+                    x = F::iterate_real(c, &x);
+                    for component in &x {
+                        bounded &= component.bounded_mask(DIVERGENCE_LIMIT);
+                    }
+                }
+                bounded
+            },
+        );
         for lane in 0..LANES {
             let Some(run) = &mut runs[lane] else {
                 continue;

@@ -16,6 +16,7 @@ use super::{FiveBarMonitor, LANES};
 use crate::integrate::IntegrateError;
 use crate::integrate::lanes_dopri::{Attempted, DopriLane};
 use crate::lanes::Lanes;
+use crate::lanes::dispatch::vectorised;
 use crate::model::five_bar::kernel::Checks;
 use crate::model::five_bar::{FiveBarLanes, state};
 
@@ -73,7 +74,10 @@ pub(super) fn record_checks(
             component.0[lane] = component.0[first];
         }
     }
-    let (phi, rate, kinetic) = system.checks(Lanes(t), &y);
+    let (phi, rate, kinetic) = vectorised(
+        #[inline(always)]
+        || system.checks(Lanes(t), &y),
+    );
     for (lane, monitor) in monitors.into_iter().enumerate() {
         let (Some(monitor), Some(slot)) = (monitor, &lanes[lane]) else {
             continue;

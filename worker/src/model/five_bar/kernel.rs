@@ -268,11 +268,12 @@ impl<L: Real> Consts<L> {
     pub fn reduced(&self, mass: &[[L; 3]; 3], g: &[[L; 4]; 3]) -> Reduced<L> {
         let (chol, ok) = Ldl3::factor(mass, MASS_FLOOR);
         let inv_m4 = L::splat(1.0) / self.m4;
-        // A function, not a closure: the closure was left out of line.
+        // A function rather than a closure, so that it is always inlined
+        // (into the AVX2 copy of the lane kernels too, `lanes::dispatch`).
         #[inline(always)]
-        fn column<L: Real>(chol: &Ldl3<L>, row: &[L; 4], inv_m4: L) -> [L; 4] {
-            let v = chol.solve([row[0], row[1], row[2]]);
-            [v[0], v[1], v[2], row[3] * inv_m4]
+        fn column<L: Real>(chol: &Ldl3<L>, g: &[L; 4], inv_m4: L) -> [L; 4] {
+            let v = chol.solve([g[0], g[1], g[2]]);
+            [v[0], v[1], v[2], g[3] * inv_m4]
         }
         let minv_gt = [
             column(&chol, &g[0], inv_m4),
