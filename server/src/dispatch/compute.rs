@@ -2,7 +2,10 @@
 //! process and shared by its shards), the units it restores from the
 //! checkpoint, the computation under `catch_unwind`, and the gather that
 //! the completion of a stage's last shard runs inside its transaction. It
-//! returns an [`Outcome`]; writing it back is `attempt`'s.
+//! returns an [`Outcome`]; writing it back is `attempt`'s. A shard's sweep
+//! points and swarm evaluations run as `chaoslab run` runs them, a batch
+//! per rayon task in SIMD lanes, each checkpointed and counted in the
+//! slot's load as its lane finishes it.
 
 use super::pools::{Slot, on_pool};
 use super::progress::{Attempt, ProgressSink, SweepUnits, UnitLog};
@@ -10,9 +13,10 @@ use super::{Executor, Inner, Load, PLAN_CACHE, PROGRESS_WRITE_INTERVAL, failed_p
 use crate::store::{Claimed, Gather, NewTask, StageInput, StageOutcome, StoreError, StoredResult};
 use chaoslab_worker::control::{CancelToken, RateLimited, StepBudget};
 use chaoslab_worker::study::optimize::Scored;
-use chaoslab_worker::study::shard::{self, ShardKind, StageError};
+use chaoslab_worker::study::shard::{self, Batch, ShardKind, StageError};
 use chaoslab_worker::study::{self, Job, JobError, JobResult, RunContext, SpecError};
 use chaoslab_worker::study::{sweep, work};
+use std::cell::Cell;
 use std::collections::HashMap;
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
@@ -330,17 +334,34 @@ fn run_shard(
                 cancel,
                 checkpoint: Some(&units),
             };
-            sweep::run_points(plan, range, &context, stop, &|i, c| {
-                load.begin();
-                let point = executor.point(plan, i, c, budget);
-                load.end(wake);
-                point
-            })?;
+            // As `chaoslab run` computes them: a batch of points per rayon
+            // task, side by side in SIMD lanes, each checkpointed as its
+            // lane finishes it.
+            let per_task = sweep::points_per_task(plan, range.len());
+            sweep::run_points_batched(
+                plan,
+                range,
+                &context,
+                stop,
+                per_task,
+                &|i, c| {
+                    load.begin();
+                    let point = executor.point(plan, i, c, budget);
+                    load.end(wake);
+                    point
+                },
+                &|indices, c, batch| {
+                    counted(load, wake, batch, &mut |batch| {
+                        executor.points(plan, indices, c, budget, batch)
+                    })
+                },
+            )?;
             Ok(None)
         }
         (ShardKind::Units, Job::Optimize(plan)) => {
             let swarm = shard::swarm_state(plan, state).map_err(stage_error)?;
             let restored: HashMap<usize, Scored> = log.decoded();
+            let per_task = plan.particles_per_task(range.len());
             shard::run_generation(
                 plan,
                 &swarm,
@@ -349,11 +370,17 @@ fn run_shard(
                 progress,
                 cancel,
                 stop,
+                per_task,
                 &|x, c| {
                     load.begin();
                     let scored = executor.score(plan, x, c, budget);
                     load.end(wake);
                     scored
+                },
+                &|positions, c, batch| {
+                    counted(load, wake, batch, &mut |batch| {
+                        executor.scores(plan, positions, c, budget, batch)
+                    })
                 },
                 &|i, s| log.record_value(i, s),
             )?;
@@ -379,4 +406,53 @@ fn run_shard(
             Ok(Some(executor.execute(job, context)?.result))
         }
     }
+}
+
+/// Runs a batch whose units count in `load` from their start to their
+/// finish, one by one as the lanes take and leave them (the claim loop's
+/// rule on a second shard of the same job reads it); units a panic left
+/// in flight end with the batch.
+fn counted<T>(
+    load: &Load,
+    wake: &Notify,
+    batch: &mut Batch<'_, T>,
+    run: &mut dyn FnMut(&mut Batch<'_, T>),
+) {
+    struct InFlight<'a> {
+        units: Cell<usize>,
+        load: &'a Load,
+        wake: &'a Notify,
+    }
+    impl Drop for InFlight<'_> {
+        fn drop(&mut self) {
+            for _ in 0..self.units.get() {
+                self.load.end(self.wake);
+            }
+        }
+    }
+    let in_flight = InFlight {
+        units: Cell::new(0),
+        load,
+        wake,
+    };
+    let Batch { start, finish } = batch;
+    let mut start = || {
+        let starts = start();
+        if starts {
+            load.begin();
+            in_flight.units.set(in_flight.units.get() + 1);
+        }
+        starts
+    };
+    let mut finish = |i, unit| {
+        if in_flight.units.get() > 0 {
+            in_flight.units.set(in_flight.units.get() - 1);
+            load.end(wake);
+        }
+        finish(i, unit);
+    };
+    run(&mut Batch {
+        start: &mut start,
+        finish: &mut finish,
+    });
 }

@@ -74,7 +74,7 @@ use crate::store::{Store, StoreError};
 use chaoslab_worker::control::CancelToken;
 use chaoslab_worker::control::StepBudget;
 use chaoslab_worker::study::optimize::{OptimizePlan, Scored};
-use chaoslab_worker::study::shard::ShardKind;
+use chaoslab_worker::study::shard::{Batch, ShardKind};
 use chaoslab_worker::study::sweep::{self, SweepPlan, SweepPoint};
 use chaoslab_worker::study::{self, Job, JobError, JobOutput, Limits, RunContext};
 use pools::{available_cores, lower_priority, on_pool};
@@ -114,6 +114,21 @@ pub trait Executor: Send + Sync + 'static {
         sweep::evaluate_point(plan, index, cancel, budget)
     }
 
+    /// Several points of a sweep side by side, each started when `batch`
+    /// lets it and handed to it as it finishes. By default one by one
+    /// with [`Executor::point`] (so a stand-in that overrides only that
+    /// is what runs); the real executor runs them in SIMD lanes.
+    fn points(
+        &self,
+        plan: &SweepPlan,
+        indices: &[usize],
+        cancel: &CancelToken,
+        budget: &StepBudget,
+        batch: &mut Batch<'_, SweepPoint>,
+    ) {
+        batch.one_by_one(indices, |i| self.point(plan, i, cancel, budget));
+    }
+
     /// One evaluation of a swarm, within the steps `budget` still has.
     fn score(
         &self,
@@ -124,15 +139,57 @@ pub trait Executor: Send + Sync + 'static {
     ) -> Result<Scored, JobError> {
         plan.score(position, cancel, budget)
     }
+
+    /// Several evaluations of a swarm generation, as [`Executor::points`]
+    /// for sweep points (answered by the position's place in `positions`).
+    fn scores(
+        &self,
+        plan: &OptimizePlan,
+        positions: &[&[f64]],
+        cancel: &CancelToken,
+        budget: &StepBudget,
+        batch: &mut Batch<'_, Scored>,
+    ) {
+        for (k, position) in positions.iter().enumerate() {
+            if !(batch.start)() {
+                return;
+            }
+            let scored = self.score(plan, position, cancel, budget);
+            (batch.finish)(k, scored);
+        }
+    }
 }
 
-/// The real thing: the worker's `study` functions.
+/// The real thing: the worker's `study` functions, a shard's points and
+/// particles in SIMD lanes as `chaoslab run` computes them.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct StudyExecutor;
 
 impl Executor for StudyExecutor {
     fn execute(&self, job: &Job, context: RunContext<'_>) -> Result<JobOutput, JobError> {
         study::run(job, context)
+    }
+
+    fn points(
+        &self,
+        plan: &SweepPlan,
+        indices: &[usize],
+        cancel: &CancelToken,
+        budget: &StepBudget,
+        batch: &mut Batch<'_, SweepPoint>,
+    ) {
+        sweep::evaluate_points(plan, indices, cancel, budget, batch);
+    }
+
+    fn scores(
+        &self,
+        plan: &OptimizePlan,
+        positions: &[&[f64]],
+        cancel: &CancelToken,
+        budget: &StepBudget,
+        batch: &mut Batch<'_, Scored>,
+    ) {
+        plan.score_batch(positions, cancel, budget, batch);
     }
 }
 

@@ -16,7 +16,10 @@
 //! simulation's result does not depend on which lane, batch or thread ran
 //! it: [`simulate_many_within`] answers exactly what [`simulate_within`]
 //! answers for each spec alone. Every other simulation runs on the scalar
-//! path, one after another.
+//! path, one after another. [`simulate_many_reporting`] hands each answer
+//! over the moment its lane finishes and asks before it fills a lane, so a
+//! shard checkpoints a lane's point as it ends and a shard told to stop
+//! finishes the lanes it has without starting more.
 //!
 //! What differs between the flows (the five-bar's per-step drift and
 //! energy checks, which it computes for all lanes at once, and its
@@ -46,8 +49,28 @@ mod dopri;
 /// target's SSE2.
 pub const LANES: usize = 4;
 
-/// Answers, one slot per spec, filled as simulations finish.
-type Answers = [Option<Result<Simulation, SimulateError>>];
+/// Where a batch's answers go, each as its simulation finishes, and what
+/// lets the next simulation start (a shard that is stopping starts no
+/// more, and one whose points are checkpointed keeps each as it ends).
+pub(super) struct Answers<'f> {
+    start: &'f mut dyn FnMut() -> bool,
+    done: &'f mut dyn FnMut(usize, Result<Simulation, SimulateError>),
+}
+
+impl Answers<'_> {
+    /// The next simulation of `queue`, if there is one and it may start.
+    pub(super) fn next<Q>(&mut self, queue: &mut VecDeque<Q>) -> Option<Q> {
+        if queue.is_empty() || !(self.start)() {
+            return None;
+        }
+        queue.pop_front()
+    }
+
+    /// Simulation `index` (of the batch's specs) is over.
+    pub(super) fn put(&mut self, index: usize, answer: Result<Simulation, SimulateError>) {
+        (self.done)(index, answer);
+    }
+}
 
 /// Whether `spec` runs in lanes: a flow with RK4, the five-bar with
 /// Dormand-Prince too ([`dopri`]), or a map, without Lyapunov exponents.
@@ -71,13 +94,45 @@ pub fn simulate_many_within(
 ) -> Vec<Result<Simulation, SimulateError>> {
     let mut answers: Vec<Option<Result<Simulation, SimulateError>>> =
         specs.iter().map(|_| None).collect();
+    simulate_many_reporting(specs, cancel, budget, &mut || true, &mut |i, answer| {
+        answers[i] = Some(answer)
+    });
+    answers
+        .into_iter()
+        .map(|a| {
+            // Every spec started and was answered; this is never reached,
+            // and is an error rather than a panic if it were.
+            a.unwrap_or_else(|| {
+                Err(SimulateError::InvalidSampling {
+                    reason: "the simulation was never run".to_string(),
+                })
+            })
+        })
+        .collect()
+}
+
+/// [`simulate_many_within`], each answer handed to `done` (with its
+/// index in `specs`) as its simulation finishes, and `start` asked before
+/// each simulation starts: once it says no, no other starts, and those
+/// not started get no answer. Every simulation that started gets exactly
+/// one.
+pub fn simulate_many_reporting(
+    specs: &[&SimulationSpec],
+    cancel: &CancelToken,
+    budget: &StepBudget,
+    start: &mut dyn FnMut() -> bool,
+    done: &mut dyn FnMut(usize, Result<Simulation, SimulateError>),
+) {
+    let mut answers = Answers { start, done };
     let (mut five_bars, mut duffings, mut lorenzes) =
         (VecDeque::new(), VecDeque::new(), VecDeque::new());
     let (mut logistics, mut henons) = (VecDeque::new(), VecDeque::new());
     let mut five_bars_dopri = VecDeque::new();
     for (i, spec) in specs.iter().enumerate() {
         if !runs_in_lanes(spec) {
-            answers[i] = Some(simulate_within(spec, cancel, budget, &NoProgress));
+            if (answers.start)() {
+                answers.put(i, simulate_within(spec, cancel, budget, &NoProgress));
+            }
             continue;
         }
         match &spec.model {
@@ -97,18 +152,6 @@ pub fn simulate_many_within(
     run_flow_lanes::<3, Lorenz>(specs, lorenzes, cancel, budget, &mut answers);
     run_map_lanes(specs, logistics, cancel, budget, &mut answers);
     run_map_lanes(specs, henons, cancel, budget, &mut answers);
-    answers
-        .into_iter()
-        .map(|a| {
-            // Every spec was answered above or by a lane; this is never
-            // reached, and is an error rather than a panic if it were.
-            a.unwrap_or_else(|| {
-                Err(SimulateError::InvalidSampling {
-                    reason: "the simulation was never run".to_string(),
-                })
-            })
-        })
-        .collect()
 }
 
 /// What a flow model brings to the lanes beyond its equations: its lane
@@ -356,7 +399,7 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
     mut queue: VecDeque<(usize, &'a F)>,
     cancel: &CancelToken,
     budget: &StepBudget,
-    answers: &mut Answers,
+    answers: &mut Answers<'_>,
 ) {
     if queue.is_empty() {
         return;
@@ -368,7 +411,7 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
         // Refill the empty lanes with the next simulations that need steps.
         for lane in 0..LANES {
             while runs[lane].is_none() {
-                let Some((index, model)) = queue.pop_front() else {
+                let Some((index, model)) = answers.next(&mut queue) else {
                     break;
                 };
                 let spec = specs[index];
@@ -379,9 +422,9 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
                         runs[lane] = Some(run);
                     }
                     Ok((run, solver)) => {
-                        answers[index] = Some(run.finish(&solver, charge_of(budget, spec)));
+                        answers.put(index, run.finish(&solver, charge_of(budget, spec)));
                     }
-                    Err(answer) => answers[index] = Some(*answer),
+                    Err(answer) => answers.put(index, *answer),
                 }
             }
         }
@@ -412,10 +455,13 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>>(
             };
             F::take(&mut system, lane);
             let index = run.index;
-            answers[index] = Some(match done {
-                Some(error) => error,
-                None => run.finish(&solver, charge),
-            });
+            answers.put(
+                index,
+                match done {
+                    Some(error) => error,
+                    None => run.finish(&solver, charge),
+                },
+            );
         }
     }
 }
@@ -545,7 +591,7 @@ fn run_map_lanes<'a, const N: usize, F: LaneMap<N>>(
     mut queue: VecDeque<(usize, &'a F)>,
     cancel: &CancelToken,
     budget: &StepBudget,
-    answers: &mut Answers,
+    answers: &mut Answers<'_>,
 ) {
     if queue.is_empty() {
         return;
@@ -556,7 +602,7 @@ fn run_map_lanes<'a, const N: usize, F: LaneMap<N>>(
         let mut refilled = false;
         for slot in &mut runs {
             while slot.is_none() {
-                let Some((index, map)) = queue.pop_front() else {
+                let Some((index, map)) = answers.next(&mut queue) else {
                     break;
                 };
                 match MapRun::start(index, specs[index], map) {
@@ -565,10 +611,10 @@ fn run_map_lanes<'a, const N: usize, F: LaneMap<N>>(
                             *slot = Some(run);
                             refilled = true;
                         } else {
-                            answers[index] = Some(run.finish(budget));
+                            answers.put(index, run.finish(budget));
                         }
                     }
-                    Err(e) => answers[index] = Some(Err(e)),
+                    Err(e) => answers.put(index, Err(e)),
                 }
             }
         }
@@ -622,7 +668,7 @@ fn run_map_lanes<'a, const N: usize, F: LaneMap<N>>(
                 continue;
             };
             let index = run.index;
-            answers[index] = Some(answer.and_then(|()| run.finish(budget)));
+            answers.put(index, answer.and_then(|()| run.finish(budget)));
         }
     }
 }

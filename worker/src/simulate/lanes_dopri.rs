@@ -11,24 +11,24 @@
 //! queue at once. Every lane's arithmetic is the scalar path's bit for
 //! bit, so a run's answer is the one it gives alone.
 
-use super::{Charge, LANES, LaneRun, step_weight};
+use super::{Answers, Charge, LANES, LaneRun, step_weight};
 use crate::control::CancelToken;
 use crate::control::StepBudget;
 use crate::integrate::lanes_dopri::{Attempted, DopriLane, step_dopri5};
 use crate::lanes::Lanes;
 use crate::model::FiveBar;
 use crate::model::five_bar::{FiveBarLanes, state};
-use crate::simulate::{SimulateError, Simulation, SimulationSpec};
+use crate::simulate::{SimulateError, SimulationSpec};
 use std::collections::VecDeque;
 
 /// Runs the queued five-bar Dormand-Prince specs (`(index into specs,
-/// mechanism)`), writing each answer at its index.
+/// mechanism)`), handing each answer to `answers` as its run ends.
 pub(super) fn run_lanes<'a>(
     specs: &[&'a SimulationSpec],
     mut queue: VecDeque<(usize, &'a FiveBar)>,
     cancel: &CancelToken,
     budget: &StepBudget,
-    answers: &mut [Option<Result<Simulation, SimulateError>>],
+    answers: &mut Answers<'_>,
 ) {
     let charge = |spec: &SimulationSpec| Charge {
         budget,
@@ -41,7 +41,7 @@ pub(super) fn run_lanes<'a>(
     loop {
         for lane in 0..LANES {
             while runs[lane].is_none() {
-                let Some((index, mechanism)) = queue.pop_front() else {
+                let Some((index, mechanism)) = answers.next(&mut queue) else {
                     break;
                 };
                 let spec = specs[index];
@@ -52,9 +52,9 @@ pub(super) fn run_lanes<'a>(
                         runs[lane] = Some(run);
                     }
                     Ok((run, solver)) => {
-                        answers[index] = Some(run.finish(&solver, charge(spec)));
+                        answers.put(index, run.finish(&solver, charge(spec)));
                     }
-                    Err(answer) => answers[index] = Some(*answer),
+                    Err(answer) => answers.put(index, *answer),
                 }
             }
         }
@@ -118,10 +118,13 @@ pub(super) fn run_lanes<'a>(
             };
             system.clear(lane);
             let index = run.index;
-            answers[index] = Some(match done {
-                Some(error) => error,
-                None => run.finish(solver.solver(), charge),
-            });
+            answers.put(
+                index,
+                match done {
+                    Some(error) => error,
+                    None => run.finish(solver.solver(), charge),
+                },
+            );
         }
     }
 }

@@ -23,8 +23,10 @@
 use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{Indicator, IndicatorResults};
 use super::pso::{Generation, Goal, SwarmError, SwarmOptions, SwarmOutcome, optimise_batched};
+use super::shard::Batch;
 use super::simulate::{
-    Evaluation, EvaluationError, Portrait, evaluate_many_quietly, evaluate_quietly,
+    Evaluation, EvaluationError, Portrait, evaluate_many_quietly, evaluate_many_reporting,
+    evaluate_quietly,
 };
 use super::spec::{
     Limits, ModelType, SimulationPlan, SimulationWire, find_parameter, plan_simulation,
@@ -175,16 +177,16 @@ impl OptimizePlan {
     /// Particles per rayon task: a batch of lanes when the swarm's
     /// simulations run in them (as [`super::sweep::points_per_task`]
     /// sizes a sweep's), else one.
-    pub fn particles_per_task(&self) -> usize {
+    /// `particles` is how many a call evaluates: the generation's, or a
+    /// shard's share of it.
+    pub fn particles_per_task(&self, particles: usize) -> usize {
         let centre: Vec<f64> = self
             .bounds()
             .iter()
             .map(|(lo, hi)| 0.5 * (lo + hi))
             .collect();
         match self.plan_at(&centre) {
-            Ok(plan) if runs_in_lanes(&plan.spec) => self
-                .swarm
-                .particles
+            Ok(plan) if runs_in_lanes(&plan.spec) => particles
                 .div_ceil(2 * rayon::current_num_threads())
                 .clamp(LANES, 4 * LANES),
             _ => 1,
@@ -226,7 +228,61 @@ impl OptimizePlan {
         cancel: &CancelToken,
         budget: &StepBudget,
     ) -> Result<Scored, JobError> {
-        match self.objective(position, cancel, budget) {
+        self.scored(position, self.objective(position, cancel, budget), budget)
+    }
+
+    /// [`OptimizePlan::score`] at several positions at once, in SIMD lanes
+    /// where the simulations run in them: each position that `batch`
+    /// lets start is answered through it (by its place in `positions`) as
+    /// its evaluation finishes, with what `score` gives for it alone.
+    pub fn score_batch(
+        &self,
+        positions: &[&[f64]],
+        cancel: &CancelToken,
+        budget: &StepBudget,
+        batch: &mut Batch<'_, Scored>,
+    ) {
+        let mut runnable = Vec::with_capacity(positions.len());
+        let mut at = Vec::with_capacity(positions.len());
+        let plans: Vec<Result<SimulationPlan, SpecError>> =
+            positions.iter().map(|p| self.plan_at(p)).collect();
+        for (k, plan) in plans.iter().enumerate() {
+            match plan {
+                Ok(plan) => {
+                    runnable.push(plan);
+                    at.push(k);
+                }
+                Err(e) if (batch.start)() => {
+                    let scored = self.scored(positions[k], Err(Some(e.to_string())), budget);
+                    (batch.finish)(k, scored);
+                }
+                Err(_) => return,
+            }
+        }
+        let Batch { start, finish } = batch;
+        evaluate_many_reporting(
+            &runnable,
+            cancel,
+            budget,
+            &mut **start,
+            &mut |j, evaluation| {
+                let k = at[j];
+                finish(
+                    k,
+                    self.scored(positions[k], self.objective_of(evaluation), budget),
+                );
+            },
+        );
+    }
+
+    /// A position's objective as a checkpointable record.
+    fn scored(
+        &self,
+        position: &[f64],
+        objective: Result<(f64, Payload), Option<String>>,
+        budget: &StepBudget,
+    ) -> Result<Scored, JobError> {
+        match objective {
             // As the swarm records it; a non-finite number would not
             // survive the trip through JSON either.
             Ok(value) if value.0.is_finite() => Ok(Scored {
@@ -495,7 +551,7 @@ pub(super) fn run(
         plan.goal,
         &plan.swarm,
         context.cancel,
-        plan.particles_per_task(),
+        plan.particles_per_task(plan.swarm.particles),
         |positions: &[Vec<f64>]| plan.objectives(positions, context.cancel, &budget),
         &on_evaluated,
     )

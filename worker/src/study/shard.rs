@@ -249,19 +249,58 @@ pub fn run_units<T: Clone + Send + Sync>(
         stop,
         1,
         evaluate,
-        &|indices, cancel| indices.iter().map(|&i| evaluate(i, cancel)).collect(),
+        &|units, cancel, batch| batch.one_by_one(units, |i| evaluate(i, cancel)),
         record,
         name,
     )
 }
 
-/// What computes a batch of units, answering unit by unit.
-pub type BatchFn<'a, T> = dyn Fn(&[usize], &CancelToken) -> Vec<Result<T, JobError>> + Sync + 'a;
+/// A batch's two seams to the task that runs it: `start`, asked before
+/// each unit starts (no: start no more; the units not started stay
+/// undone), and `finish`, told each unit's answer as it finishes (the
+/// task records it then, so a batch that runs for a while checkpoints its
+/// units one by one, not all at its end).
+pub struct Batch<'a, T> {
+    pub start: &'a mut dyn FnMut() -> bool,
+    pub finish: &'a mut dyn FnMut(usize, Result<T, JobError>),
+}
+
+impl<T> std::fmt::Debug for Batch<'_, T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Batch")
+    }
+}
+
+impl<T> Batch<'_, T> {
+    /// The units one after another with `evaluate`: a batch computed
+    /// without lanes.
+    pub fn one_by_one(
+        &mut self,
+        units: &[usize],
+        mut evaluate: impl FnMut(usize) -> Result<T, JobError>,
+    ) {
+        for &i in units {
+            if !(self.start)() {
+                return;
+            }
+            let answer = evaluate(i);
+            (self.finish)(i, answer);
+        }
+    }
+}
+
+/// What computes a batch of units: each it starts (asking
+/// [`Batch::start`] first) is answered through [`Batch::finish`] as it
+/// finishes, in any order.
+pub type BatchFn<'a, T> = dyn Fn(&[usize], &CancelToken, &mut Batch<'_, T>) + Sync + 'a;
 
 /// [`run_units`], each rayon task computing up to `batch` units together
 /// with `evaluate_batch` (whose answers must be, unit by unit, those of
-/// `evaluate`: the sweep's SIMD lanes). A batch that panics is computed
-/// again unit by unit with `evaluate`, to name the unit that panics.
+/// `evaluate`: the sweep's SIMD lanes). Each unit is recorded as the batch
+/// reports it finished, so a task killed mid-batch loses only the units
+/// in flight. A batch that panics, or leaves units unanswered that could
+/// still start, has those units computed again one by one with
+/// `evaluate`, to name the unit that panics.
 #[expect(clippy::too_many_arguments, reason = "each is one independent seam")]
 pub fn run_unit_batches<T: Clone + Send + Sync>(
     range: Range<usize>,
@@ -279,6 +318,8 @@ pub fn run_unit_batches<T: Clone + Send + Sync>(
     let done = AtomicU64::new(range.clone().filter(|i| restored.contains_key(i)).count() as u64);
     progress.report(done.load(Ordering::Relaxed), total);
     let halted = AtomicBool::new(false);
+    let may_start =
+        || !(cancel.is_cancelled() || stop.is_cancelled() || halted.load(Ordering::Relaxed));
     let one = |i: usize| -> Result<T, JobError> {
         match std::panic::catch_unwind(AssertUnwindSafe(|| evaluate(i, cancel))) {
             Ok(outcome) => outcome,
@@ -286,6 +327,29 @@ pub fn run_unit_batches<T: Clone + Send + Sync>(
                 reason: format!("{} panicked: {}", name(i), panic_message(&*payload)),
             }),
         }
+    };
+    // A unit's answer: recorded and counted if it is one, and a failure
+    // stops the other units from starting.
+    let settle = |answers: &mut [Option<Result<T, JobError>>], todo: &[usize], i: usize, unit| {
+        let Ok(at) = todo.binary_search(&i) else {
+            return;
+        };
+        if answers[at].is_some() {
+            return;
+        }
+        match &unit {
+            Ok(unit) => {
+                record(i, unit);
+                let n = done.fetch_add(1, Ordering::Relaxed) + 1;
+                progress.report(n, total);
+            }
+            Err(e) => {
+                if *e != JobError::Cancelled {
+                    halted.store(true, Ordering::Relaxed);
+                }
+            }
+        }
+        answers[at] = Some(unit);
     };
     let indices: Vec<usize> = range.collect();
     let batches: Vec<Vec<Result<T, JobError>>> = indices
@@ -296,42 +360,33 @@ pub fn run_unit_batches<T: Clone + Send + Sync>(
                 .copied()
                 .filter(|i| !restored.contains_key(i))
                 .collect();
-            let mut computed = if todo.is_empty() {
-                Vec::new()
-            } else if cancel.is_cancelled() || stop.is_cancelled() || halted.load(Ordering::Relaxed)
-            {
-                todo.iter().map(|_| Err(JobError::Cancelled)).collect()
-            } else {
-                let together =
-                    std::panic::catch_unwind(AssertUnwindSafe(|| evaluate_batch(&todo, cancel)));
-                match together {
-                    Ok(units) if units.len() == todo.len() => units,
-                    _ => todo.iter().map(|&i| one(i)).collect(),
+            let mut answers: Vec<Option<Result<T, JobError>>> = todo.iter().map(|_| None).collect();
+            if !todo.is_empty() {
+                let mut start = may_start;
+                let mut finish = |i, unit| settle(&mut answers, &todo, i, unit);
+                let mut feed = Batch {
+                    start: &mut start,
+                    finish: &mut finish,
+                };
+                // A panic is answered below, unit by unit.
+                let _ = std::panic::catch_unwind(AssertUnwindSafe(|| {
+                    evaluate_batch(&todo, cancel, &mut feed)
+                }));
+            }
+            for (at, &i) in todo.iter().enumerate() {
+                if answers[at].is_none() && may_start() {
+                    let unit = one(i);
+                    settle(&mut answers, &todo, i, unit);
                 }
             }
-            .into_iter();
-            let mut out = Vec::with_capacity(chunk.len());
-            for &i in chunk {
-                if let Some(saved) = restored.get(&i) {
-                    out.push(Ok(saved.clone()));
-                    continue;
-                }
-                let unit = computed.next().unwrap_or(Err(JobError::Cancelled));
-                match &unit {
-                    Ok(unit) => {
-                        record(i, unit);
-                        let n = done.fetch_add(1, Ordering::Relaxed) + 1;
-                        progress.report(n, total);
-                    }
-                    Err(e) => {
-                        if *e != JobError::Cancelled {
-                            halted.store(true, Ordering::Relaxed);
-                        }
-                    }
-                }
-                out.push(unit);
-            }
-            out
+            let mut answers = answers.into_iter();
+            chunk
+                .iter()
+                .map(|i| match restored.get(i) {
+                    Some(saved) => Ok(saved.clone()),
+                    None => answers.next().flatten().unwrap_or(Err(JobError::Cancelled)),
+                })
+                .collect()
         })
         .collect();
     let units = batches.into_iter().flatten();
@@ -376,9 +431,15 @@ pub fn swarm_state(plan: &OptimizePlan, state: Option<&str>) -> Result<SwarmStat
     }
 }
 
+/// What scores several positions at once, answering through the batch
+/// by the position's place in the slice: [`OptimizePlan::score_batch`],
+/// or the positions one by one.
+pub type ScoresFn<'a> = dyn Fn(&[&[f64]], &CancelToken, &mut Batch<'_, Scored>) + Sync + 'a;
+
 /// Evaluates the particles `range` (evaluation indices, generation x
-/// particles + particle) of the swarm in `state`, as [`run_units`] does
-/// for sweep points.
+/// particles + particle) of the swarm in `state`, as [`run_unit_batches`]
+/// does for sweep points: `batch` particles per rayon task, scored
+/// together by `score_batch` (the lanes), each as `score` scores it alone.
 #[expect(clippy::too_many_arguments, reason = "each is one independent seam")]
 pub fn run_generation(
     plan: &OptimizePlan,
@@ -388,24 +449,52 @@ pub fn run_generation(
     progress: &dyn Progress,
     cancel: &CancelToken,
     stop: &CancelToken,
+    batch: usize,
     score: &ScoreFn<'_>,
+    score_batch: &ScoresFn<'_>,
     record: &(dyn Fn(usize, &Scored) + Sync),
 ) -> Result<Vec<Scored>, JobError> {
     let particles = plan.swarm.particles;
     let base = state.iteration * particles;
     let position = |i: usize| state.positions.get(i.wrapping_sub(base));
+    let missing = |i: usize| JobError::Failed {
+        reason: format!("evaluation {i} is not in generation {}", state.iteration),
+    };
     let range = range.start.max(base)..range.end.min(base + particles);
-    run_units(
+    run_unit_batches(
         range,
         restored,
         progress,
         cancel,
         stop,
+        batch,
         &|i, cancel| match position(i) {
             Some(x) => score(x, cancel),
-            None => Err(JobError::Failed {
-                reason: format!("evaluation {i} is not in generation {}", state.iteration),
-            }),
+            None => Err(missing(i)),
+        },
+        &|units, cancel, batch| {
+            let mut positions: Vec<&[f64]> = Vec::with_capacity(units.len());
+            let mut at = Vec::with_capacity(units.len());
+            for &i in units {
+                match position(i) {
+                    Some(x) => {
+                        positions.push(x);
+                        at.push(i);
+                    }
+                    None if (batch.start)() => (batch.finish)(i, Err(missing(i))),
+                    None => return,
+                }
+            }
+            let Batch { start, finish } = batch;
+            let mut finish = |k: usize, scored| finish(at[k], scored);
+            score_batch(
+                &positions,
+                cancel,
+                &mut Batch {
+                    start: &mut **start,
+                    finish: &mut finish,
+                },
+            );
         },
         record,
         &|i| {

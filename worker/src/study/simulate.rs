@@ -6,7 +6,7 @@ use super::spec::{ModelType, PortraitPlan, SimulationPlan};
 use super::{JobError, JobKind, RunContext};
 use crate::control::{CancelToken, NoProgress, Progress, StepBudget};
 use crate::metric::uniformity::{PointSet, Uniformity, uniformity};
-use crate::simulate::lanes::simulate_many_within;
+use crate::simulate::lanes::simulate_many_reporting;
 use crate::simulate::{Diagnostics, SimulateError, Simulation, SimulationSpec, simulate_within};
 use serde::{Deserialize, Serialize};
 
@@ -226,10 +226,41 @@ pub fn evaluate_many_quietly(
     cancel: &CancelToken,
     budget: &StepBudget,
 ) -> Vec<Result<Evaluation, EvaluationError>> {
-    let specs: Vec<&SimulationSpec> = plans.iter().map(|p| &p.spec).collect();
-    simulate_many_within(&specs, cancel, budget)
+    let mut answers: Vec<Option<Result<Evaluation, EvaluationError>>> =
+        plans.iter().map(|_| None).collect();
+    evaluate_many_reporting(plans, cancel, budget, &mut || true, &mut |i, answer| {
+        answers[i] = Some(answer)
+    });
+    answers
         .into_iter()
-        .zip(plans)
-        .map(|(simulation, plan)| evaluated(plan, simulation?, budget))
+        .map(|a| {
+            // Every plan started, so every one was answered.
+            a.unwrap_or_else(|| {
+                Err(EvaluationError::Simulate(SimulateError::InvalidSampling {
+                    reason: "the simulation was never run".to_string(),
+                }))
+            })
+        })
         .collect()
+}
+
+/// [`evaluate_many_quietly`], each evaluation handed to `done` (with its
+/// index in `plans`) as it finishes and `start` asked before each starts,
+/// as [`simulate_many_reporting`] does for simulations.
+pub fn evaluate_many_reporting(
+    plans: &[&SimulationPlan],
+    cancel: &CancelToken,
+    budget: &StepBudget,
+    start: &mut dyn FnMut() -> bool,
+    done: &mut dyn FnMut(usize, Result<Evaluation, EvaluationError>),
+) {
+    let specs: Vec<&SimulationSpec> = plans.iter().map(|p| &p.spec).collect();
+    simulate_many_reporting(&specs, cancel, budget, start, &mut |i, simulation| {
+        done(
+            i,
+            simulation
+                .map_err(EvaluationError::from)
+                .and_then(|s| evaluated(plans[i], s, budget)),
+        )
+    });
 }

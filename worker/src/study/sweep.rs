@@ -15,15 +15,16 @@
 //! (RK4 flows and maps, [`crate::simulate::lanes`]) hands each rayon
 //! task a batch of points ([`points_per_task`]); a point's bytes are the
 //! same whichever batch or lane computed it. Finished points go to the
-//! [`SweepCheckpoint`](super::SweepCheckpoint) as they (or their batch)
-//! finish, and points an
+//! [`SweepCheckpoint`](super::SweepCheckpoint) as their lanes finish them
+//! (not when the whole batch is done), and points an
 //! earlier attempt finished are taken from it rather than recomputed; the
 //! result is assembled by index, so neither the thread count nor an
 //! interruption changes a byte of it.
 //!
-//! The same three pieces serve a sweep cut into shards that run on many
-//! machines: [`evaluate_point`] computes one point, [`run_points`] a range
-//! of them (checkpointing each as it finishes), and [`assemble`] builds the
+//! The same pieces serve a sweep cut into shards that run on many
+//! machines: [`evaluate_point`] computes one point, [`evaluate_points`] a
+//! batch in lanes, [`run_points_batched`] a range of them (checkpointing
+//! each as it finishes), and [`assemble`] builds the
 //! result from every point in index order, so a sweep gathered from shards
 //! is byte for byte the one [`run`] computes in one piece. A point that
 //! panics fails the job naming that point, rather than the whole attempt
@@ -31,8 +32,8 @@
 
 use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{IndicatorPlan, IndicatorResults};
-use super::shard::{check_shard_points, run_unit_batches};
-use super::simulate::{Evaluation, EvaluationError, evaluate_many_quietly, evaluate_quietly};
+use super::shard::{Batch, BatchFn, check_shard_points, run_unit_batches};
+use super::simulate::{Evaluation, EvaluationError, evaluate_many_reporting, evaluate_quietly};
 use super::spec::{
     Limits, ModelType, SimulationPlan, SimulationWire, find_parameter, plan_simulation,
     set_model_parameter,
@@ -449,20 +450,27 @@ pub fn evaluate_point(
     point_of(plan, index, evaluate_quietly(&point.plan, cancel, budget))
 }
 
-/// [`evaluate_point`] for several points at once, the five-bar's RK4 runs
-/// in SIMD lanes: each answer is the one `evaluate_point` gives alone.
+/// [`evaluate_point`] for several points at once, in SIMD lanes where
+/// their simulations run in them: each point that `batch` lets start is
+/// handed to it as it finishes, the one `evaluate_point` gives alone.
 pub fn evaluate_points(
     plan: &SweepPlan,
     indices: &[usize],
     cancel: &CancelToken,
     budget: &StepBudget,
-) -> Vec<Result<SweepPoint, JobError>> {
+    batch: &mut Batch<'_, SweepPoint>,
+) {
     let plans: Vec<&SimulationPlan> = indices.iter().map(|&i| &plan.points[i].plan).collect();
-    evaluate_many_quietly(&plans, cancel, budget)
-        .into_iter()
-        .zip(indices)
-        .map(|(evaluation, &i)| point_of(plan, i, evaluation))
-        .collect()
+    let Batch { start, finish } = batch;
+    evaluate_many_reporting(
+        &plans,
+        cancel,
+        budget,
+        &mut **start,
+        &mut |k, evaluation| {
+            finish(indices[k], point_of(plan, indices[k], evaluation));
+        },
+    );
 }
 
 /// Point `index` from its evaluation.
@@ -524,20 +532,18 @@ pub fn run_points(
         stop,
         1,
         evaluate,
-        &|indices, cancel| indices.iter().map(|&i| evaluate(i, cancel)).collect(),
+        &|indices, cancel, batch| batch.one_by_one(indices, |i| evaluate(i, cancel)),
     )
 }
 
-/// Points per rayon task when they run in lanes: at least a full set of
-/// lanes, at most four (so that finished lanes are refilled within the
-/// task), and otherwise two tasks per thread. 1 when the points do not
-/// run in lanes, so that a sweep of adaptive runs keeps its finest
-/// load balance.
-pub fn points_per_task(plan: &SweepPlan) -> usize {
+/// Points per rayon task when `points` of the sweep (all of them, or a
+/// shard's) run in lanes: at least a full set of lanes, at most four (so
+/// that finished lanes are refilled within the task), and otherwise two
+/// tasks per thread. 1 when the points do not run in lanes, so that a
+/// sweep of adaptive runs keeps its finest load balance.
+pub fn points_per_task(plan: &SweepPlan, points: usize) -> usize {
     match plan.points.first() {
-        Some(point) if runs_in_lanes(&point.plan.spec) => plan
-            .points
-            .len()
+        Some(point) if runs_in_lanes(&point.plan.spec) => points
             .div_ceil(2 * rayon::current_num_threads())
             .clamp(LANES, 4 * LANES),
         _ => 1,
@@ -545,13 +551,13 @@ pub fn points_per_task(plan: &SweepPlan) -> usize {
 }
 
 /// What computes several points at once: [`evaluate_points`], or the
-/// points one by one.
-pub type PointsFn<'a> =
-    dyn Fn(&[usize], &CancelToken) -> Vec<Result<SweepPoint, JobError>> + Sync + 'a;
+/// points one by one ([`Batch::one_by_one`]).
+pub type PointsFn<'a> = BatchFn<'a, SweepPoint>;
 
 /// [`run_points`], each rayon task computing `batch` points with
-/// `evaluate_batch` (so that lanes can run them side by side); `evaluate`
-/// recomputes a batch's points one by one to name the one that panicked.
+/// `evaluate_batch` (so that lanes can run them side by side), each point
+/// checkpointed as its lane finishes it; `evaluate` recomputes a batch's
+/// unfinished points one by one to name the one that panicked.
 pub fn run_points_batched(
     plan: &SweepPlan,
     range: Range<usize>,
@@ -637,9 +643,9 @@ pub(super) fn run(plan: &SweepPlan, context: &RunContext<'_>) -> Result<SweepRes
         0..plan.points.len(),
         context,
         &CancelToken::new(),
-        points_per_task(plan),
+        points_per_task(plan, plan.points.len()),
         &|i, cancel| evaluate_point(plan, i, cancel, &budget),
-        &|indices, cancel| evaluate_points(plan, indices, cancel, &budget),
+        &|indices, cancel, batch| evaluate_points(plan, indices, cancel, &budget, batch),
     )?;
     Ok(assemble(plan, points))
 }

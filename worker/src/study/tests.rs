@@ -1352,7 +1352,9 @@ fn sweep_in_lanes_is_its_points_alone(spec: &Value) {
     let alone = serde_json::to_vec(&JobResult::Sweep(sweep::assemble(plan, alone))).expect("json");
     for threads in [1, 2, 3] {
         let bytes = in_pool(threads, || {
-            assert!(sweep::points_per_task(plan) >= crate::simulate::lanes::LANES);
+            assert!(
+                sweep::points_per_task(plan, plan.points.len()) >= crate::simulate::lanes::LANES
+            );
             serde_json::to_vec(&run_quietly(spec)).expect("json")
         });
         assert!(
@@ -1384,7 +1386,7 @@ fn a_swarm_in_lanes_is_its_evaluations_alone() {
     let Job::Optimize(plan) = &job else {
         panic!("not a swarm")
     };
-    assert!(plan.particles_per_task() >= crate::simulate::lanes::LANES);
+    assert!(plan.particles_per_task(plan.swarm.particles) >= crate::simulate::lanes::LANES);
     let one = in_pool(1, || run_quietly(&spec));
     let three = in_pool(3, || run_quietly(&spec));
     let bytes = |r: &JobResult| serde_json::to_vec(r).expect("json");

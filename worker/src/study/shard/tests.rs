@@ -100,8 +100,10 @@ fn sharded_sweep(spec: &Value, order: &[usize], threads: usize) -> Vec<u8> {
     let cancel = CancelToken::new();
     for &s in order {
         let shard = shards[s % shards.len()];
+        // In lanes, as the server's shards run.
+        let budget = crate::control::StepBudget::new(plan.max_job_steps);
         in_pool(threads, || {
-            crate::study::sweep::run_points(
+            crate::study::sweep::run_points_batched(
                 plan,
                 shard.range(),
                 &RunContext {
@@ -110,13 +112,10 @@ fn sharded_sweep(spec: &Value, order: &[usize], threads: usize) -> Vec<u8> {
                     checkpoint: Some(&units),
                 },
                 &CancelToken::new(),
-                &|i, c| {
-                    crate::study::sweep::evaluate_point(
-                        plan,
-                        i,
-                        c,
-                        &crate::control::StepBudget::new(plan.max_job_steps),
-                    )
+                crate::study::sweep::points_per_task(plan, shard.range().len()),
+                &|i, c| crate::study::sweep::evaluate_point(plan, i, c, &budget),
+                &|indices, c, batch| {
+                    crate::study::sweep::evaluate_points(plan, indices, c, &budget, batch)
                 },
             )
         })
@@ -355,8 +354,13 @@ fn sharded_swarm(spec: &Value, threads: usize) -> Vec<u8> {
                     &NoProgress,
                     &cancel,
                     &CancelToken::new(),
+                    plan.particles_per_task(shard.range().len()),
                     &|x, c| {
                         plan.score(x, c, &crate::control::StepBudget::new(plan.max_job_steps()))
+                    },
+                    &|positions, c, batch| {
+                        let budget = crate::control::StepBudget::new(plan.max_job_steps());
+                        plan.score_batch(positions, c, &budget, batch)
                     },
                     &|i, s| units.put(i, s),
                 )
@@ -472,4 +476,166 @@ fn shards_are_sized_to_seconds_of_work_unless_the_spec_says() {
     assert_eq!(count(small_sweep(Some(4))).len(), 4);
     let zero = parse(&small_sweep(Some(0)), &Limits::default()).expect_err("refused");
     assert_eq!(zero.errors[0].pointer, "/shard_points");
+}
+
+/// A checkpoint that sets `stop` once it holds `after` points, and counts
+/// the points recorded.
+struct StopAfter<'a> {
+    units: Units,
+    after: usize,
+    stop: &'a CancelToken,
+}
+
+impl SweepCheckpoint for StopAfter<'_> {
+    fn completed(&self) -> Vec<(usize, SweepPoint)> {
+        self.units.completed()
+    }
+    fn record(&self, index: usize, point: &SweepPoint) {
+        self.units.put(index, point);
+        if self.units.range(0..u64::MAX).len() >= self.after {
+            self.stop.cancel();
+        }
+    }
+}
+
+/// The lane batches of a shard checkpoint each point as its lane ends it,
+/// not when the batch does: a stop that comes with the second point lets
+/// the lanes in flight finish and starts no other point of the batch.
+#[test]
+fn lane_batches_checkpoint_each_point_as_it_finishes_and_stop_starts_no_more() {
+    let spec = small_sweep(Some(14));
+    let job = parse(&spec, &Limits::default()).expect("valid");
+    let Job::Sweep(plan) = &job else {
+        panic!("a sweep")
+    };
+    let stop = CancelToken::new();
+    let checkpoint = StopAfter {
+        units: Units::default(),
+        after: 2,
+        stop: &stop,
+    };
+    let cancel = CancelToken::new();
+    let budget = crate::control::StepBudget::new(plan.max_job_steps);
+    let batches = Mutex::new(Vec::new());
+    let first = in_pool(1, || {
+        let batch = crate::study::sweep::points_per_task(plan, 14);
+        assert!(batch >= crate::simulate::lanes::LANES);
+        crate::study::sweep::run_points_batched(
+            plan,
+            0..14,
+            &RunContext {
+                progress: &NoProgress,
+                cancel: &cancel,
+                checkpoint: Some(&checkpoint),
+            },
+            &stop,
+            batch,
+            &|i, c| crate::study::sweep::evaluate_point(plan, i, c, &budget),
+            &|indices, c, batch| {
+                batches.lock().expect("lock").push(indices.len());
+                crate::study::sweep::evaluate_points(plan, indices, c, &budget, batch)
+            },
+        )
+    });
+    assert_eq!(first, Err(JobError::Cancelled));
+    assert!(batches.lock().expect("lock")[0] > 1, "{batches:?}");
+    let kept = checkpoint.units.range(0..14).len();
+    // The second point and the lanes beside it, at most a full set.
+    assert!(
+        (2..2 + crate::simulate::lanes::LANES).contains(&kept),
+        "{kept} points kept"
+    );
+    // The rest, resumed, gives the bytes of the sweep in one piece.
+    in_pool(2, || {
+        crate::study::sweep::run_points_batched(
+            plan,
+            0..14,
+            &RunContext {
+                progress: &NoProgress,
+                cancel: &cancel,
+                checkpoint: Some(&checkpoint.units),
+            },
+            &CancelToken::new(),
+            crate::study::sweep::points_per_task(plan, 14),
+            &|i, c| crate::study::sweep::evaluate_point(plan, i, c, &budget),
+            &|indices, c, batch| {
+                crate::study::sweep::evaluate_points(plan, indices, c, &budget, batch)
+            },
+        )
+    })
+    .expect("resumes");
+    let Ok(NextStage::Result(result)) = after_stage(&job, 0, None, &checkpoint.units.range(0..14))
+    else {
+        panic!("gathers")
+    };
+    assert!(serde_json::to_vec(&*result).expect("json") == whole(&small_sweep(None), 2));
+}
+
+/// A batch that panics keeps the points it finished, and the point that
+/// panics is found by computing the unfinished ones alone.
+#[test]
+fn a_batch_that_panics_keeps_its_finished_points_and_names_the_point() {
+    let spec = small_sweep(Some(14));
+    let job = parse(&spec, &Limits::default()).expect("valid");
+    let Job::Sweep(plan) = &job else {
+        panic!("a sweep")
+    };
+    let units = Units::default();
+    let cancel = CancelToken::new();
+    let budget = crate::control::StepBudget::new(plan.max_job_steps);
+    let alone = Mutex::new(Vec::new());
+    let outcome = in_pool(1, || {
+        crate::study::sweep::run_points_batched(
+            plan,
+            0..14,
+            &RunContext {
+                progress: &NoProgress,
+                cancel: &cancel,
+                checkpoint: Some(&units),
+            },
+            &CancelToken::new(),
+            14,
+            &|i, c| {
+                alone.lock().expect("lock").push(i);
+                assert!(i != 9, "injected failure");
+                crate::study::sweep::evaluate_point(plan, i, c, &budget)
+            },
+            &|indices, c, batch| {
+                let Batch { start, finish } = batch;
+                let mut finish = |i: usize, point| {
+                    assert!(i != 9, "injected failure in the batch");
+                    finish(i, point)
+                };
+                crate::study::sweep::evaluate_points(
+                    plan,
+                    indices,
+                    c,
+                    &budget,
+                    &mut Batch {
+                        start: &mut **start,
+                        finish: &mut finish,
+                    },
+                )
+            },
+        )
+    });
+    let Err(JobError::Failed { reason }) = outcome else {
+        panic!("{outcome:?}")
+    };
+    assert!(
+        reason.contains("sweep point 9 (F = ") && reason.contains("injected failure"),
+        "{reason}"
+    );
+    let kept: Vec<u64> = units.range(0..14).iter().map(|(i, _)| *i).collect();
+    let alone = alone.lock().expect("lock").clone();
+    assert!(
+        kept.len() >= 6,
+        "points finished before the panic: {kept:?}"
+    );
+    assert!(!kept.contains(&9));
+    assert!(alone.contains(&9));
+    assert!(
+        alone.iter().all(|i| !kept.contains(&(*i as u64))),
+        "only unfinished points are computed again: {alone:?} after {kept:?}"
+    );
 }
