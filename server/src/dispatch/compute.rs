@@ -412,7 +412,7 @@ fn run_shard(
 /// finish, one by one as the lanes take and leave them (the claim loop's
 /// rule on a second shard of the same job reads it); units a panic left
 /// in flight end with the batch.
-fn counted<T>(
+pub(super) fn counted<T>(
     load: &Load,
     wake: &Notify,
     batch: &mut Batch<'_, T>,

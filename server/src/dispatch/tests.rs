@@ -502,3 +502,151 @@ async fn the_step_budget_bounds_a_job_not_each_of_its_shards() {
     let within = sharded_sweep_under(800).await;
     assert_eq!(within.status, JobStatus::Succeeded, "{within:?}");
 }
+
+/// The worker's own computation, noting the largest batch of sweep points
+/// and of swarm evaluations a shard handed it.
+#[derive(Default)]
+struct Batching {
+    points: AtomicUsize,
+    scores: AtomicUsize,
+}
+
+impl Executor for Batching {
+    fn execute(&self, job: &Job, context: RunContext<'_>) -> Result<JobOutput, JobError> {
+        StudyExecutor.execute(job, context)
+    }
+
+    fn points(
+        &self,
+        plan: &SweepPlan,
+        indices: &[usize],
+        cancel: &CancelToken,
+        budget: &StepBudget,
+        batch: &mut Batch<'_, SweepPoint>,
+    ) {
+        self.points.fetch_max(indices.len(), Ordering::SeqCst);
+        StudyExecutor.points(plan, indices, cancel, budget, batch);
+    }
+
+    fn scores(
+        &self,
+        plan: &OptimizePlan,
+        positions: &[&[f64]],
+        cancel: &CancelToken,
+        budget: &StepBudget,
+        batch: &mut Batch<'_, Scored>,
+    ) {
+        self.scores.fetch_max(positions.len(), Ordering::SeqCst);
+        StudyExecutor.scores(plan, positions, cancel, budget, batch);
+    }
+}
+
+/// Queues `spec` as the server does (its first stage's shards) and runs
+/// it to the end on one slot of two threads; its result's bytes.
+async fn run_sharded(executor: Arc<Batching>, spec: &str, kind: JobKind) -> Vec<u8> {
+    let (_dir, store) = store().await;
+    let mut config = config(1, 3);
+    config.threads = Some(2);
+    let (dispatcher, _) =
+        Dispatcher::start(store.clone(), config.clone(), executor).expect("starts");
+    let job = study::parse_json(spec.as_bytes(), &config.limits).expect("valid");
+    let tasks: Vec<NewTask> = shard::first_stage(&job).iter().map(new_task).collect();
+    assert!(tasks.len() > 1, "{tasks:?}");
+    let new = NewJob {
+        id: "job".into(),
+        kind,
+        spec: spec.into(),
+        spec_hash: "job".into(),
+        idempotency_key: None,
+        progress_total: job.work_units() as i64,
+        tasks,
+    };
+    store.insert_job(new, 1).await.expect("insert");
+    dispatcher.wake();
+    let row = wait_for(&store, "job", |r| r.status.is_finished()).await;
+    assert_eq!(row.status, JobStatus::Succeeded, "{row:?}");
+    let result = store.result("job").await.expect("read").expect("a result");
+    dispatcher.shutdown().await;
+    result.decode().expect("decodes")
+}
+
+/// `chaoslab run`'s bytes for `spec`.
+fn in_one_piece(spec: &str) -> Vec<u8> {
+    let job = study::parse_json(spec.as_bytes(), &Limits::default()).expect("valid");
+    let cancel = CancelToken::new();
+    let out = study::run(
+        &job,
+        RunContext {
+            progress: &chaoslab_worker::control::NoProgress,
+            cancel: &cancel,
+            checkpoint: None,
+        },
+    )
+    .expect("runs");
+    serde_json::to_vec(&out.result).expect("json")
+}
+
+/// A shard's points and a swarm generation's evaluations reach the
+/// executor in batches (the SIMD lanes'), not one by one as before, and
+/// the result is still `chaoslab run`'s byte for byte.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shards_hand_their_points_and_particles_to_the_lanes_in_batches() {
+    let sweep = r#"{"kind":"sweep","base":{"model":{"type":"duffing"},"integrator":{"method":"rk4","step":0.0628},"time":{"transient":20,"duration":30},"sampling":{"count":100}},"axes":[{"param":"F","from":0.3,"to":0.5,"count":8},{"param":"w","values":[1.0,1.2]}],"shard_points":8}"#;
+    let executor = Arc::new(Batching::default());
+    let got = run_sharded(executor.clone(), sweep, JobKind::Sweep).await;
+    assert!(
+        executor.points.load(Ordering::SeqCst) > 1,
+        "a sweep shard's points were computed one at a time"
+    );
+    assert!(
+        got == in_one_piece(sweep),
+        "the sharded sweep's bytes differ"
+    );
+
+    let swarm = r#"{"kind":"optimize","base":{"model":{"type":"duffing"},"integrator":{"method":"rk4","step":0.0628},"time":{"transient":20,"duration":30},"sampling":{"count":100}},"parameters":[{"param":"F","min":0.3,"max":0.6},{"param":"w","min":0.9,"max":1.3}],"goal":"maximize","swarm":{"particles":16,"iterations":3,"seed":5},"shard_points":8}"#;
+    let executor = Arc::new(Batching::default());
+    let got = run_sharded(executor.clone(), swarm, JobKind::Optimize).await;
+    assert!(
+        executor.scores.load(Ordering::SeqCst) > 1,
+        "a generation's evaluations were scored one at a time"
+    );
+    assert!(
+        got == in_one_piece(swarm),
+        "the sharded swarm's bytes differ"
+    );
+}
+
+/// A batch's units count in the slot's load from their start to their
+/// finish, one by one, and a batch that panics leaves none in flight.
+#[test]
+fn a_batch_counts_each_unit_in_the_load_while_it_runs() {
+    let load = Load {
+        unstarted: AtomicI64::new(4),
+        in_flight: AtomicI64::new(0),
+    };
+    let wake = Notify::new();
+    let finished = std::cell::RefCell::new(Vec::new());
+    let (mut start, mut finish) = (
+        || true,
+        |i: usize, unit: Result<usize, JobError>| finished.borrow_mut().push((i, unit)),
+    );
+    let mut outer = Batch {
+        start: &mut start,
+        finish: &mut finish,
+    };
+    let panicked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        compute::counted(&load, &wake, &mut outer, &mut |batch| {
+            for _ in 0..3 {
+                assert!((batch.start)());
+            }
+            assert_eq!(load.in_flight.load(Ordering::SeqCst), 3);
+            (batch.finish)(7, Ok(7));
+            assert_eq!(load.in_flight.load(Ordering::SeqCst), 2);
+            panic!("a lane panics with two units in flight");
+        })
+    }));
+    assert!(panicked.is_err());
+    assert_eq!(load.in_flight.load(Ordering::SeqCst), 0);
+    assert_eq!(load.unstarted.load(Ordering::SeqCst), 1);
+    assert_eq!(*finished.borrow(), vec![(7, Ok(7))]);
+}

@@ -19,7 +19,13 @@
 //! per-shard cost (a claim, checkpoints, a completion: milliseconds) small,
 //! and little enough that a lost shard costs seconds and that the shards
 //! of a small job are not stuck behind a long one. `"shard_points"` in a
-//! spec overrides the estimate.
+//! spec overrides the estimate. A shard's units run as `chaoslab run` runs
+//! them, a batch per rayon task in SIMD lanes ([`run_unit_batches`]); the
+//! lanes make a unit some 1.2 (Dormand-Prince) to 1.5 (RK4) times quicker
+//! than the estimate, well within what the estimate is good for. A shard
+//! of fewer units than lanes (units of more than a shard's seconds each)
+//! leaves lanes empty; it is not made longer to fill them, since a shard's
+//! units in flight are what a stop waits for and a lost worker loses.
 
 use super::error::SpecError;
 use super::optimize::{OptimizePlan, Payload, Scored};

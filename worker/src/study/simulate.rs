@@ -6,7 +6,7 @@ use super::spec::{ModelType, PortraitPlan, SimulationPlan};
 use super::{JobError, JobKind, RunContext};
 use crate::control::{CancelToken, NoProgress, Progress, StepBudget};
 use crate::metric::uniformity::{PointSet, Uniformity, uniformity};
-use crate::simulate::lanes::simulate_many_reporting;
+use crate::simulate::lanes::{LANES, simulate_many_reporting};
 use crate::simulate::{Diagnostics, SimulateError, Simulation, SimulationSpec, simulate_within};
 use serde::{Deserialize, Serialize};
 
@@ -254,6 +254,18 @@ pub fn evaluate_many_reporting(
     start: &mut dyn FnMut() -> bool,
     done: &mut dyn FnMut(usize, Result<Evaluation, EvaluationError>),
 ) {
+    if plans.len() < LANES {
+        // Fewer than a set of lanes (a shard of one long point, say): the
+        // empty lanes would cost as much as full ones, so these run alone,
+        // with the same bits.
+        for (i, plan) in plans.iter().enumerate() {
+            if !start() {
+                return;
+            }
+            done(i, evaluate_quietly(plan, cancel, budget));
+        }
+        return;
+    }
     let specs: Vec<&SimulationSpec> = plans.iter().map(|p| &p.spec).collect();
     simulate_many_reporting(&specs, cancel, budget, start, &mut |i, simulation| {
         done(
