@@ -269,17 +269,17 @@ async fn sigterm_on_a_worker_hands_its_shard_over_within_two_seconds() {
     let Some(db) = postgres().await else {
         return;
     };
-    // One shard of 72 points of about a twelfth of a second each (on a
-    // quiet core): SIGTERM lets the points in flight finish before the
+    // One shard of 144 points of about a twenty-fifth of a second each (on
+    // a quiet core): SIGTERM lets the points in flight finish before the
     // release, so their length is part of the takeover's time. They run
     // in SIMD lanes, four at a time on the worker's one thread, so four
     // points are in flight and finish together, and under the rest of the
     // suite they take two or three times as long.
     let spec = json!({ "kind": "sweep",
         "base": { "model": { "type": "duffing" }, "integrator": { "method": "rk4", "step": 0.0628 },
-                  "time": { "transient": 0, "duration": 5e4 }, "sampling": { "count": 2000 } },
-        "axes": [ { "param": "F", "from": 0.40, "to": 0.51, "count": 72 } ],
-        "shard_points": 72 });
+                  "time": { "transient": 0, "duration": 2.5e4 }, "sampling": { "count": 2000 } },
+        "axes": [ { "param": "F", "from": 0.40, "to": 0.51, "count": 144 } ],
+        "shard_points": 144 });
     let expected = reference(&spec, 2);
     let api = Server::start_in(db.clone(), Options::default().workers(0)).await;
     // The default lease (30 s): a takeover within 2 s is the release.
