@@ -11,10 +11,13 @@ use crate::support::{Backend, Options, Server, reference_result};
 use serde_json::{Value, json};
 use std::time::Duration;
 
-/// 12 points of about half a second each, in one shard.
+/// 24 points of about half a second each, in one shard: they run four at
+/// a time in SIMD lanes and finish in fours, so 12 could all be done
+/// between two looks at the progress.
 fn crash_sweep() -> Value {
     let mut spec = sharded_sweep();
-    spec["shard_points"] = json!(12);
+    spec["axes"][0]["count"] = json!(24);
+    spec["shard_points"] = json!(24);
     spec
 }
 
@@ -53,7 +56,7 @@ async fn a_sweep_killed_half_way_resumes_where_it_was(backend: Backend) {
     first.kill();
     let done_before = seen["progress"]["done"].as_i64().expect("done");
     assert!(
-        done_before < 12,
+        done_before < 24,
         "the sweep finished before the kill: make it longer"
     );
 
@@ -77,7 +80,7 @@ async fn a_sweep_killed_half_way_resumes_where_it_was(backend: Backend) {
         restored >= done_before,
         "{restored} points restored, {done_before} were saved before the kill"
     );
-    assert_eq!(restored + computed, 12, "no saved point was computed again");
+    assert_eq!(restored + computed, 24, "no saved point was computed again");
     let got = second.result_bytes(&id).await;
     assert!(
         got == reference.await.expect("reference"),
