@@ -17,7 +17,10 @@
 //! simulation's result does not depend on which lane, batch or thread ran
 //! it: [`simulate_many_within`] answers exactly what [`simulate_within`]
 //! answers for each spec alone. Every other simulation runs on the scalar
-//! path, one after another.
+//! path, one after another. [`simulate_many_reporting`] hands each answer
+//! over the moment its lane finishes and asks before it fills a lane, so a
+//! shard checkpoints a lane's point as it ends and a shard told to stop
+//! finishes the lanes it has without starting more.
 //!
 //! The samples the lanes interpolate at a lane step are projected (where
 //! the model projects) four at a time, whichever lanes they come from,
@@ -57,8 +60,28 @@ mod dopri;
 /// 0.52 s).
 pub const LANES: usize = 4;
 
-/// Answers, one slot per spec, filled as simulations finish.
-type Answers = [Option<Result<Simulation, SimulateError>>];
+/// Where a batch's answers go, each as its simulation finishes, and what
+/// lets the next simulation start (a shard that is stopping starts no
+/// more, and one whose points are checkpointed keeps each as it ends).
+pub(super) struct Answers<'f> {
+    start: &'f mut dyn FnMut() -> bool,
+    done: &'f mut dyn FnMut(usize, Result<Simulation, SimulateError>),
+}
+
+impl Answers<'_> {
+    /// The next simulation of `queue`, if there is one and it may start.
+    pub(super) fn next<Q>(&mut self, queue: &mut VecDeque<Q>) -> Option<Q> {
+        if queue.is_empty() || !(self.start)() {
+            return None;
+        }
+        queue.pop_front()
+    }
+
+    /// Simulation `index` (of the batch's specs) is over.
+    pub(super) fn put(&mut self, index: usize, answer: Result<Simulation, SimulateError>) {
+        (self.done)(index, answer);
+    }
+}
 
 /// Whether `spec` runs in lanes: any flow (RK4 or Dormand-Prince) or map,
 /// without Lyapunov exponents (whose tangents and re-orthonormalisation
@@ -77,6 +100,36 @@ pub fn simulate_many_within(
 ) -> Vec<Result<Simulation, SimulateError>> {
     let mut answers: Vec<Option<Result<Simulation, SimulateError>>> =
         specs.iter().map(|_| None).collect();
+    simulate_many_reporting(specs, cancel, budget, &mut || true, &mut |i, answer| {
+        answers[i] = Some(answer)
+    });
+    answers
+        .into_iter()
+        .map(|a| {
+            // Every spec started and was answered; this is never reached,
+            // and is an error rather than a panic if it were.
+            a.unwrap_or_else(|| {
+                Err(SimulateError::InvalidSampling {
+                    reason: "the simulation was never run".to_string(),
+                })
+            })
+        })
+        .collect()
+}
+
+/// [`simulate_many_within`], each answer handed to `done` (with its
+/// index in `specs`) as its simulation finishes, and `start` asked before
+/// each simulation starts: once it says no, no other starts, and those
+/// not started get no answer. Every simulation that started gets exactly
+/// one.
+pub fn simulate_many_reporting(
+    specs: &[&SimulationSpec],
+    cancel: &CancelToken,
+    budget: &StepBudget,
+    start: &mut dyn FnMut() -> bool,
+    done: &mut dyn FnMut(usize, Result<Simulation, SimulateError>),
+) {
+    let mut answers = Answers { start, done };
     // One queue per model and integrator, since lanes step together.
     let (mut five_bars, mut duffings, mut lorenzes) =
         (VecDeque::new(), VecDeque::new(), VecDeque::new());
@@ -85,7 +138,9 @@ pub fn simulate_many_within(
     let (mut logistics, mut henons) = (VecDeque::new(), VecDeque::new());
     for (i, spec) in specs.iter().enumerate() {
         if !runs_in_lanes(spec) {
-            answers[i] = Some(simulate_within(spec, cancel, budget, &NoProgress));
+            if (answers.start)() {
+                answers.put(i, simulate_within(spec, cancel, budget, &NoProgress));
+            }
             continue;
         }
         let adaptive = matches!(spec.method, Method::Dopri5(_));
@@ -108,18 +163,6 @@ pub fn simulate_many_within(
     run_flow_lanes::<3, Lorenz, DopriLanes>(specs, lorenzes_dopri, cancel, budget, &mut answers);
     run_map_lanes(specs, logistics, cancel, budget, &mut answers);
     run_map_lanes(specs, henons, cancel, budget, &mut answers);
-    answers
-        .into_iter()
-        .map(|a| {
-            // Every spec was answered above or by a lane; this is never
-            // reached, and is an error rather than a panic if it were.
-            a.unwrap_or_else(|| {
-                Err(SimulateError::InvalidSampling {
-                    reason: "the simulation was never run".to_string(),
-                })
-            })
-        })
-        .collect()
 }
 
 /// What a flow model brings to the lanes beyond its equations: its lane
@@ -512,7 +555,7 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
     mut queue: VecDeque<(usize, &'a F)>,
     cancel: &CancelToken,
     budget: &StepBudget,
-    answers: &mut Answers,
+    answers: &mut Answers<'_>,
 ) {
     if queue.is_empty() {
         return;
@@ -526,7 +569,7 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
         // Refill the empty lanes with the next simulations that need steps.
         for lane in 0..LANES {
             while runs[lane].is_none() {
-                let Some((index, model)) = queue.pop_front() else {
+                let Some((index, model)) = answers.next(&mut queue) else {
                     break;
                 };
                 let spec = specs[index];
@@ -537,9 +580,9 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
                         runs[lane] = Some(run);
                     }
                     Ok((run, solver)) => {
-                        answers[index] = Some(run.finish(&solver, charge_of(budget, spec)));
+                        answers.put(index, run.finish(&solver, charge_of(budget, spec)));
                     }
-                    Err(answer) => answers[index] = Some(*answer),
+                    Err(answer) => answers.put(index, *answer),
                 }
             }
         }
@@ -584,10 +627,13 @@ fn run_flow_lanes<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
             };
             F::take(&mut system, lane);
             let index = run.index;
-            answers[index] = Some(match done {
-                Some(error) => error,
-                None => run.finish(K::solver(&solver), charge),
-            });
+            answers.put(
+                index,
+                match done {
+                    Some(error) => error,
+                    None => run.finish(K::solver(&solver), charge),
+                },
+            );
         }
     }
 }
@@ -787,7 +833,7 @@ fn run_map_lanes<'a, const N: usize, F: LaneMap<N>>(
     mut queue: VecDeque<(usize, &'a F)>,
     cancel: &CancelToken,
     budget: &StepBudget,
-    answers: &mut Answers,
+    answers: &mut Answers<'_>,
 ) {
     if queue.is_empty() {
         return;
@@ -798,7 +844,7 @@ fn run_map_lanes<'a, const N: usize, F: LaneMap<N>>(
         let mut refilled = false;
         for slot in &mut runs {
             while slot.is_none() {
-                let Some((index, map)) = queue.pop_front() else {
+                let Some((index, map)) = answers.next(&mut queue) else {
                     break;
                 };
                 match MapRun::start(index, specs[index], map) {
@@ -807,10 +853,10 @@ fn run_map_lanes<'a, const N: usize, F: LaneMap<N>>(
                             *slot = Some(run);
                             refilled = true;
                         } else {
-                            answers[index] = Some(run.finish(budget));
+                            answers.put(index, run.finish(budget));
                         }
                     }
-                    Err(e) => answers[index] = Some(Err(e)),
+                    Err(e) => answers.put(index, Err(e)),
                 }
             }
         }
@@ -870,7 +916,7 @@ fn run_map_lanes<'a, const N: usize, F: LaneMap<N>>(
                 continue;
             };
             let index = run.index;
-            answers[index] = Some(answer.and_then(|()| run.finish(budget)));
+            answers.put(index, answer.and_then(|()| run.finish(budget)));
         }
     }
 }
