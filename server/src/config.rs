@@ -68,6 +68,18 @@ pub struct ServeArgs {
     #[arg(long, env = "CHAOSLAB_DATABASE_TIMEOUT_SECONDS", default_value_t = 3.0)]
     pub database_timeout_seconds: f64,
 
+    /// How long a PostgreSQL session may sit idle inside a transaction
+    /// before the database ends it, in seconds: a process cut off from the
+    /// network (or stopped) between two statements of a transaction would
+    /// otherwise hold its row locks until TCP notices, and the reaper that
+    /// hands its shards over would wait behind them.
+    #[arg(
+        long,
+        env = "CHAOSLAB_DATABASE_IDLE_TRANSACTION_SECONDS",
+        default_value_t = 10.0
+    )]
+    pub database_idle_transaction_seconds: f64,
+
     /// Jobs run at once (default: one per core). Each runs on a rayon pool of
     /// its own with this many threads (at most one per core, 2048 in all),
     /// so a sweep using all of them does not hold up the job beside it; the
@@ -367,6 +379,8 @@ pub struct Config {
     pub database_display: String,
     pub database_connections: u32,
     pub database_timeout: Duration,
+    /// A PostgreSQL session's longest idle time inside a transaction.
+    pub database_idle_transaction: Duration,
     /// Submission batches written at once (PostgreSQL).
     pub insert_transactions: usize,
     pub workers: usize,
@@ -611,6 +625,10 @@ impl Config {
             database_display,
             database_connections,
             database_timeout: seconds(args.database_timeout_seconds, "database-timeout-seconds")?,
+            database_idle_transaction: seconds(
+                args.database_idle_transaction_seconds,
+                "database-idle-transaction-seconds",
+            )?,
             insert_transactions: args.insert_transactions,
             workers,
             tokens,

@@ -41,6 +41,7 @@ pub async fn run_with(
         OpenOptions {
             connections: config.database_connections,
             acquire_timeout: config.database_timeout,
+            idle_transaction: config.database_idle_transaction,
             insert_transactions: config.insert_transactions,
         },
     )

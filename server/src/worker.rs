@@ -62,6 +62,18 @@ pub struct WorkerArgs {
     #[arg(long, env = "CHAOSLAB_DATABASE_TIMEOUT_SECONDS", default_value_t = 3.0)]
     pub database_timeout_seconds: f64,
 
+    /// How long a PostgreSQL session may sit idle inside a transaction
+    /// before the database ends it, in seconds: a process cut off from the
+    /// network (or stopped) between two statements of a transaction would
+    /// otherwise hold its row locks until TCP notices, and the reaper that
+    /// hands its shards over would wait behind them.
+    #[arg(
+        long,
+        env = "CHAOSLAB_DATABASE_IDLE_TRANSACTION_SECONDS",
+        default_value_t = 10.0
+    )]
+    pub database_idle_transaction_seconds: f64,
+
     /// How long a claimed shard stays leased without a heartbeat, in
     /// seconds: a worker cut off from the database for longer loses its
     /// shards to the others, and writes nothing once it is back.
@@ -215,6 +227,10 @@ impl WorkerConfig {
                 acquire_timeout: seconds(
                     args.database_timeout_seconds,
                     "database-timeout-seconds",
+                )?,
+                idle_transaction: seconds(
+                    args.database_idle_transaction_seconds,
+                    "database-idle-transaction-seconds",
                 )?,
                 // A worker submits no jobs.
                 insert_transactions: 1,

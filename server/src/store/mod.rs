@@ -662,6 +662,10 @@ pub struct OpenOptions {
     /// How long a request waits for a connection before the database
     /// counts as unavailable.
     pub acquire_timeout: Duration,
+    /// PostgreSQL: how long a session may sit idle inside a transaction
+    /// before the database ends it and releases its locks (its
+    /// `idle_in_transaction_session_timeout`); SQLite has one process.
+    pub idle_transaction: Duration,
     /// Submission batches committed at once on PostgreSQL (SQLite: one);
     /// see [`INSERT_TRANSACTIONS`].
     pub insert_transactions: usize,
@@ -672,6 +676,7 @@ impl Default for OpenOptions {
         OpenOptions {
             connections: 4,
             acquire_timeout: Duration::from_secs(3),
+            idle_transaction: Duration::from_secs(10),
             insert_transactions: INSERT_TRANSACTIONS,
         }
     }
@@ -717,6 +722,15 @@ impl Store {
         match self.inner {
             Inner::Sqlite(_) => Backend::Sqlite,
             Inner::Postgres(_) => Backend::Postgres,
+        }
+    }
+
+    /// The PostgreSQL pool, for tests that look at its sessions.
+    #[cfg(test)]
+    pub(crate) fn postgres_pool(&self) -> Option<&sqlx::PgPool> {
+        match &self.inner {
+            Inner::Sqlite(_) => None,
+            Inner::Postgres(s) => Some(s.pool()),
         }
     }
 

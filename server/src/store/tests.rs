@@ -1746,3 +1746,33 @@ fn migrations_are_numbered_alike_on_both_backends() {
         "every migration exists under one number and name on both backends"
     );
 }
+
+/// A session of the store's that sits idle inside a transaction (its
+/// process cut off from the network, or stopped, between two statements)
+/// is ended by PostgreSQL after `idle_transaction`, so its row locks do
+/// not hold the reaper up until TCP notices; one that keeps talking is
+/// left alone.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn postgres_ends_a_session_left_idle_inside_a_transaction() {
+    let Some(cluster) = harness::Cluster::shared() else {
+        return;
+    };
+    let db = cluster.database().await;
+    let (database, _) = crate::config::database(&db.url).expect("options");
+    let open = |idle_ms| OpenOptions {
+        idle_transaction: Duration::from_millis(idle_ms),
+        ..options()
+    };
+    for (idle_ms, ended) in [(300, true), (60_000, false)] {
+        let store = Store::open(&database, open(idle_ms)).await.expect("opens");
+        let pool = store.postgres_pool().expect("a PostgreSQL store");
+        let mut tx = pool.begin().await.expect("begins");
+        sqlx::query("SELECT 1")
+            .execute(&mut *tx)
+            .await
+            .expect("runs");
+        tokio::time::sleep(Duration::from_millis(1_200)).await;
+        let after = sqlx::query("SELECT 1").execute(&mut *tx).await;
+        assert_eq!(after.is_err(), ended, "idle limit {idle_ms} ms: {after:?}");
+    }
+}

@@ -547,9 +547,22 @@ async fn insert_batch(
 }
 
 impl PgStore {
+    #[cfg(test)]
+    pub(crate) fn pool(&self) -> &PgPool {
+        &self.pool
+    }
+
     /// Connects and migrates the database.
     pub async fn open(options: PgConnectOptions, open: OpenOptions) -> Result<PgStore, StoreError> {
-        let options = options.application_name("chaoslab");
+        // A session left inside a transaction by a process that was cut
+        // off or stopped between two statements keeps its row locks until
+        // the database ends it: without this limit that is when TCP
+        // notices (hours), and the reaper that requeues the process's
+        // shards waits behind those locks all that time.
+        let idle = open.idle_transaction.as_millis().max(1);
+        let options = options
+            .application_name("chaoslab")
+            .options([("idle_in_transaction_session_timeout", format!("{idle}ms"))]);
         let pool = PgPoolOptions::new()
             .max_connections(open.connections.max(2))
             .min_connections(1)
