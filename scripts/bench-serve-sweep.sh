@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# A sweep posted to `chaoslab serve` (SQLite, one slot of every core, its
-# threads at nice 0 as `chaoslab run`'s are, the job cut into shards by
-# the work model as any posted sweep is) beside
+# A sweep posted to `chaoslab serve` on its defaults (SQLite, one slot per
+# core, each slot's pool as many threads as there are slots, so one sweep
+# may use every core; its threads at nice 0 as `chaoslab run`'s are, the
+# job cut into shards by the work model as any posted sweep is) beside
 # `chaoslab run` of the same spec (one process, every core), wall time of
 # each, for one or more release binaries taking turns (a before/after
 # pair: CHAOSLAB_BINS="/tmp/chaoslab-main target/release/chaoslab"), and
@@ -60,7 +61,7 @@ serve_once() { # bin -> prints "seconds sha256 shards"
     local bin=$1 address id status t0 t1 i
     rm -f "$work"/serve.db* "$work/serve.out"
     : >"$work/serve.out"
-    CHAOSLAB_LOG=warn "$bin" serve --bind 127.0.0.1:0 --database "$work/serve.db" --workers 1 \
+    CHAOSLAB_LOG=warn "$bin" serve --bind 127.0.0.1:0 --database "$work/serve.db" \
         --worker-nice 0 --insecure-no-auth >"$work/serve.out" 2>"$work/serve.log" &
     server=$!
     for _ in $(seq 1 300); do [ -s "$work/serve.out" ] && break; sleep 0.1; done
@@ -100,7 +101,7 @@ for round in $(seq 1 "$rounds"); do
     for bin in $bins; do
         read -r s d <<<"$(serve_once "$bin")"
         digests+=("$d")
-        echo "== round $round, $bin: serve --workers 1: $s s (sha256 $d...); load $(load)"
+        echo "== round $round, $bin: serve: $s s (sha256 $d...); load $(load)"
         read -r s d <<<"$(run_once "$bin")"
         digests+=("$d")
         echo "== round $round, $bin: run: $s s (sha256 $d...); load $(load)"
