@@ -34,6 +34,7 @@
 
 mod batch;
 pub use batch::INSERT_TRANSACTIONS;
+mod migrations;
 pub mod postgres;
 pub mod result;
 pub mod sqlite;
@@ -41,6 +42,7 @@ pub mod sqlite;
 pub use result::{Encoding, StoredResult};
 
 use chaoslab_worker::study::JobKind;
+use sqlx::{Decode, Row, Type};
 use std::time::Duration;
 
 /// The store's failures.
@@ -217,10 +219,9 @@ impl std::fmt::Display for JobStatus {
 text_column!(Encoding, Encoding::name, Encoding::from_name);
 
 /// A job row without its spec and result.
-#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct JobRow {
     pub id: String,
-    #[sqlx(try_from = "String")]
     pub kind: JobKind,
     pub status: JobStatus,
     pub spec_hash: String,
@@ -240,6 +241,55 @@ pub struct JobRow {
     pub shards_done: i64,
     /// Shards completed per worker name (a JSON object).
     pub shard_workers: Option<String>,
+}
+
+// The rows are read by hand rather than through `#[derive(sqlx::FromRow)]`,
+// whose proc macro needs sqlx's `macros` feature and the host build that
+// comes with it (see `migrations`). Each impl is the derive's: every field
+// from the column of its name, on any backend whose rows decode its types.
+impl<'r, R: Row> sqlx::FromRow<'r, R> for JobRow
+where
+    &'r str: sqlx::ColumnIndex<R>,
+    String: Decode<'r, R::Database> + Type<R::Database>,
+    i64: Decode<'r, R::Database> + Type<R::Database>,
+    JobStatus: Decode<'r, R::Database> + Type<R::Database>,
+{
+    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
+        Ok(JobRow {
+            id: row.try_get("id")?,
+            kind: job_kind(row, "kind")?,
+            status: row.try_get("status")?,
+            spec_hash: row.try_get("spec_hash")?,
+            progress_done: row.try_get("progress_done")?,
+            progress_total: row.try_get("progress_total")?,
+            attempts: row.try_get("attempts")?,
+            created_at: row.try_get("created_at")?,
+            started_at: row.try_get("started_at")?,
+            finished_at: row.try_get("finished_at")?,
+            error: row.try_get("error")?,
+            wall_time_us: row.try_get("wall_time_us")?,
+            points_restored: row.try_get("points_restored")?,
+            points_computed: row.try_get("points_computed")?,
+            shards_total: row.try_get("shards_total")?,
+            shards_done: row.try_get("shards_done")?,
+            shard_workers: row.try_get("shard_workers")?,
+        })
+    }
+}
+
+/// A `kind` column, TEXT, as a [`JobKind`] (which lives in the worker crate,
+/// so it cannot be a `text_column!` here); a name that is not a kind is
+/// the column's decode error, as the derive's `try_from = "String"` made it.
+pub(crate) fn job_kind<'r, R: Row>(row: &'r R, column: &'r str) -> Result<JobKind, sqlx::Error>
+where
+    &'r str: sqlx::ColumnIndex<R>,
+    String: Decode<'r, R::Database> + Type<R::Database>,
+{
+    let name: String = row.try_get(column)?;
+    JobKind::try_from(name).map_err(|e| sqlx::Error::ColumnDecode {
+        index: column.to_owned(),
+        source: Box::new(e),
+    })
 }
 
 macro_rules! job_columns {
@@ -364,7 +414,7 @@ pub struct ClaimRequest<'a> {
 }
 
 /// A task as stored.
-#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct TaskRow {
     pub job_id: String,
     pub task: i64,
@@ -379,6 +429,31 @@ pub struct TaskRow {
     pub units_done: i64,
     pub units_restored: Option<i64>,
     pub units_computed: Option<i64>,
+}
+
+impl<'r, R: Row> sqlx::FromRow<'r, R> for TaskRow
+where
+    &'r str: sqlx::ColumnIndex<R>,
+    String: Decode<'r, R::Database> + Type<R::Database>,
+    i64: Decode<'r, R::Database> + Type<R::Database>,
+{
+    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
+        Ok(TaskRow {
+            job_id: row.try_get("job_id")?,
+            task: row.try_get("task")?,
+            stage: row.try_get("stage")?,
+            kind: row.try_get("kind")?,
+            first_unit: row.try_get("first_unit")?,
+            unit_count: row.try_get("unit_count")?,
+            status: row.try_get("status")?,
+            attempts: row.try_get("attempts")?,
+            worker: row.try_get("worker")?,
+            server_id: row.try_get("server_id")?,
+            units_done: row.try_get("units_done")?,
+            units_restored: row.try_get("units_restored")?,
+            units_computed: row.try_get("units_computed")?,
+        })
+    }
 }
 
 macro_rules! task_columns {

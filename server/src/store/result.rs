@@ -39,7 +39,7 @@ impl Encoding {
 }
 
 /// A result as it is stored.
-#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct StoredResult {
     pub encoding: Encoding,
     /// Uncompressed size in bytes.
@@ -47,6 +47,25 @@ pub struct StoredResult {
     /// SHA-256 of the uncompressed JSON, hex.
     pub sha256: String,
     pub data: Vec<u8>,
+}
+
+/// Read by hand, as the store's other rows are (`store::JobRow`).
+impl<'r, R: sqlx::Row> sqlx::FromRow<'r, R> for StoredResult
+where
+    &'r str: sqlx::ColumnIndex<R>,
+    Encoding: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
+    i64: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
+    String: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
+    Vec<u8>: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
+{
+    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
+        Ok(StoredResult {
+            encoding: row.try_get("encoding")?,
+            size: row.try_get("size")?,
+            sha256: row.try_get("sha256")?,
+            data: row.try_get("data")?,
+        })
+    }
 }
 
 impl StoredResult {

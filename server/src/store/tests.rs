@@ -1776,3 +1776,127 @@ async fn postgres_ends_a_session_left_idle_inside_a_transaction() {
         assert_eq!(after.is_err(), ended, "idle limit {idle_ms} ms: {after:?}");
     }
 }
+
+/// The store's migrations as sqlx reads them from a backend's folder: what
+/// a binary built with `sqlx::migrate!` applied (the macro ran this reader
+/// at compile time).
+async fn migrations_from_the_folder(backend: &str) -> sqlx::migrate::Migrator {
+    let folder = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../migrations")
+        .join(backend);
+    sqlx::migrate::Migrator::new(folder.as_path())
+        .await
+        .expect("the folder reads")
+}
+
+/// What opening the store on a database does with its applied migrations.
+async fn opens(database: &Database) -> Result<(), StoreError> {
+    Store::open(database, options()).await.map(drop)
+}
+
+/// The first migration's version, whose recorded checksum the tests change.
+const FIRST_MIGRATION: i64 = 20250101000000;
+
+/// A SQLite file migrated from the folder, as the binaries before the
+/// embedded list left it, opens with that list (sqlx checks every applied
+/// checksum at each open) and keeps its rows; the same file with one
+/// checksum changed is refused, so the open does check them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sqlite_opens_a_database_migrated_from_the_folder() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("before.db");
+    let connect = || async {
+        sqlx::sqlite::SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(
+                sqlx::sqlite::SqliteConnectOptions::new()
+                    .filename(&path)
+                    .create_if_missing(true),
+            )
+            .await
+            .expect("connects")
+    };
+    let pool = connect().await;
+    let folder = migrations_from_the_folder("sqlite").await;
+    folder.run(&pool).await.expect("migrates");
+    pool.close().await;
+    let (database, _) = crate::config::database(path.to_str().expect("utf-8")).expect("options");
+    opens(&database)
+        .await
+        .expect("the embedded list accepts it");
+
+    let pool = connect().await;
+    let applied: Vec<(i64, Vec<u8>)> =
+        sqlx::query_as("SELECT version, checksum FROM _sqlx_migrations ORDER BY version")
+            .fetch_all(&pool)
+            .await
+            .expect("reads");
+    let expected: Vec<(i64, Vec<u8>)> = folder
+        .iter()
+        .map(|m| (m.version, m.checksum.to_vec()))
+        .collect();
+    assert_eq!(applied, expected, "nothing applied again, nothing added");
+    sqlx::query("UPDATE _sqlx_migrations SET checksum = x'00' WHERE version = ?")
+        .bind(FIRST_MIGRATION)
+        .execute(&pool)
+        .await
+        .expect("changes a checksum");
+    pool.close().await;
+    let refused = opens(&database).await;
+    assert!(
+        matches!(
+            refused,
+            Err(StoreError::Migrate(
+                sqlx::migrate::MigrateError::VersionMismatch(FIRST_MIGRATION)
+            ))
+        ),
+        "{refused:?}"
+    );
+}
+
+/// The same on PostgreSQL.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn postgres_opens_a_database_migrated_from_the_folder() {
+    let Some(cluster) = harness::Cluster::shared() else {
+        return;
+    };
+    let db = cluster.database().await;
+    let pool = sqlx::postgres::PgPoolOptions::new()
+        .max_connections(1)
+        .connect(&db.url)
+        .await
+        .expect("connects");
+    let folder = migrations_from_the_folder("postgres").await;
+    folder.run(&pool).await.expect("migrates");
+    let (database, _) = crate::config::database(&db.url).expect("options");
+    opens(&database)
+        .await
+        .expect("the embedded list accepts it");
+
+    let applied: Vec<(i64, Vec<u8>)> =
+        sqlx::query_as("SELECT version, checksum FROM _sqlx_migrations ORDER BY version")
+            .fetch_all(&pool)
+            .await
+            .expect("reads");
+    let expected: Vec<(i64, Vec<u8>)> = folder
+        .iter()
+        .map(|m| (m.version, m.checksum.to_vec()))
+        .collect();
+    assert_eq!(applied, expected, "nothing applied again, nothing added");
+    sqlx::query("UPDATE _sqlx_migrations SET checksum = '\\x00' WHERE version = $1")
+        .bind(FIRST_MIGRATION)
+        .execute(&pool)
+        .await
+        .expect("changes a checksum");
+    let refused = opens(&database).await;
+    assert!(
+        matches!(
+            refused,
+            Err(StoreError::Migrate(
+                sqlx::migrate::MigrateError::VersionMismatch(FIRST_MIGRATION)
+            ))
+        ),
+        "{refused:?}"
+    );
+    pool.close().await;
+}

@@ -32,10 +32,10 @@ use super::{
     Insertion, JobProgress, JobRow, JobStatus, ListQuery, NewJob, NewTask, Notice, NoticeChannel,
     OpenOptions, PointRecord, ProgressUpdate, Release, ServerInfo, ServerRow, StageInput,
     StageOutcome, StoreError, StoredResult, TaskDone, TaskRef, TaskRow, WorkerRow, job_columns,
-    task_columns,
+    job_kind, task_columns,
 };
 use chaoslab_worker::study::JobKind;
-use sqlx::postgres::{PgConnectOptions, PgConnection, PgPool, PgPoolOptions};
+use sqlx::postgres::{PgConnectOptions, PgConnection, PgPool, PgPoolOptions, PgRow};
 use sqlx::{Connection, FromRow, Postgres, QueryBuilder, Row};
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -356,10 +356,9 @@ async fn complete_results(
 }
 
 /// The job's fields a claim hands out.
-#[derive(Debug, sqlx::FromRow)]
+#[derive(Debug)]
 struct ClaimedJob {
     id: String,
-    #[sqlx(try_from = "String")]
     kind: JobKind,
     spec: Option<String>,
     status: JobStatus,
@@ -369,8 +368,24 @@ struct ClaimedJob {
     steps_used: i64,
 }
 
+// The claim's rows are read by hand, as `store::JobRow` is (no derive).
+impl FromRow<'_, PgRow> for ClaimedJob {
+    fn from_row(row: &PgRow) -> Result<Self, sqlx::Error> {
+        Ok(ClaimedJob {
+            id: row.try_get("id")?,
+            kind: job_kind(row, "kind")?,
+            spec: row.try_get("spec")?,
+            status: row.try_get("status")?,
+            attempts: row.try_get("attempts")?,
+            progress_total: row.try_get("progress_total")?,
+            stage_state: row.try_get("stage_state")?,
+            steps_used: row.try_get("steps_used")?,
+        })
+    }
+}
+
 /// A claimed task's own fields.
-#[derive(Debug, sqlx::FromRow)]
+#[derive(Debug)]
 struct ClaimedTask {
     job_id: String,
     task: i64,
@@ -381,8 +396,22 @@ struct ClaimedTask {
     attempts: i64,
 }
 
+impl FromRow<'_, PgRow> for ClaimedTask {
+    fn from_row(row: &PgRow) -> Result<Self, sqlx::Error> {
+        Ok(ClaimedTask {
+            job_id: row.try_get("job_id")?,
+            task: row.try_get("task")?,
+            stage: row.try_get("stage")?,
+            kind: row.try_get("kind")?,
+            first_unit: row.try_get("first_unit")?,
+            unit_count: row.try_get("unit_count")?,
+            attempts: row.try_get("attempts")?,
+        })
+    }
+}
+
 /// A row of the one-statement claim: a task with its job's fields.
-#[derive(Debug, sqlx::FromRow)]
+#[derive(Debug)]
 struct ClaimedRow {
     job_id: String,
     task: i64,
@@ -391,7 +420,6 @@ struct ClaimedRow {
     first_unit: i64,
     unit_count: i64,
     attempts: i64,
-    #[sqlx(try_from = "String")]
     kind: JobKind,
     spec: Option<String>,
     job_attempts: i64,
@@ -399,6 +427,27 @@ struct ClaimedRow {
     progress_total: i64,
     stage_state: Option<String>,
     steps_used: i64,
+}
+
+impl FromRow<'_, PgRow> for ClaimedRow {
+    fn from_row(row: &PgRow) -> Result<Self, sqlx::Error> {
+        Ok(ClaimedRow {
+            job_id: row.try_get("job_id")?,
+            task: row.try_get("task")?,
+            stage: row.try_get("stage")?,
+            task_kind: row.try_get("task_kind")?,
+            first_unit: row.try_get("first_unit")?,
+            unit_count: row.try_get("unit_count")?,
+            attempts: row.try_get("attempts")?,
+            kind: job_kind(row, "kind")?,
+            spec: row.try_get("spec")?,
+            job_attempts: row.try_get("job_attempts")?,
+            job_started: row.try_get("job_started")?,
+            progress_total: row.try_get("progress_total")?,
+            stage_state: row.try_get("stage_state")?,
+            steps_used: row.try_get("steps_used")?,
+        })
+    }
 }
 
 /// The claim's rows as claimed tasks (ordered by job): one shared spec per
@@ -574,7 +623,7 @@ impl PgStore {
             .idle_timeout(Some(Duration::from_secs(300)))
             .connect_with(options.clone())
             .await?;
-        sqlx::migrate!("../migrations/postgres").run(&pool).await?;
+        super::migrations::postgres().run(&pool).await?;
         let (inserts, rx) = mpsc::channel(4 * batch::INSERT_BATCH);
         let batch_pool = pool.clone();
         // The lanes take connections of the pool: leave most to requests.

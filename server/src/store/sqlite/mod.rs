@@ -24,11 +24,12 @@ use super::{
     Cancellation, ClaimRequest, Claimed, Completion, Deletion, Encoding, Expired, Gather,
     Insertion, JobProgress, JobRow, JobStatus, ListQuery, NewJob, NewTask, OpenOptions,
     PointRecord, ProgressUpdate, Release, ServerInfo, StageInput, StageOutcome, StoreError,
-    StoredResult, TaskDone, TaskRef, TaskRow, WorkerRow, job_columns, task_columns,
+    StoredResult, TaskDone, TaskRef, TaskRow, WorkerRow, job_columns, job_kind, task_columns,
 };
 use chaoslab_worker::study::JobKind;
 use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
+    SqliteSynchronous,
 };
 use sqlx::{FromRow, QueryBuilder, Row, Sqlite};
 use std::collections::HashMap;
@@ -142,9 +143,8 @@ async fn insert_tasks(
 }
 
 /// The job's fields a claim hands out, read inside the claim.
-#[derive(Debug, sqlx::FromRow)]
+#[derive(Debug)]
 struct ClaimedJob {
-    #[sqlx(try_from = "String")]
     kind: JobKind,
     spec: Option<String>,
     status: JobStatus,
@@ -152,6 +152,21 @@ struct ClaimedJob {
     progress_total: i64,
     stage_state: Option<String>,
     steps_used: i64,
+}
+
+// Read by hand, as `store::JobRow` is (no derive).
+impl FromRow<'_, SqliteRow> for ClaimedJob {
+    fn from_row(row: &SqliteRow) -> Result<Self, sqlx::Error> {
+        Ok(ClaimedJob {
+            kind: job_kind(row, "kind")?,
+            spec: row.try_get("spec")?,
+            status: row.try_get("status")?,
+            attempts: row.try_get("attempts")?,
+            progress_total: row.try_get("progress_total")?,
+            stage_state: row.try_get("stage_state")?,
+            steps_used: row.try_get("steps_used")?,
+        })
+    }
 }
 
 /// Adds one shard by `worker` to a job's `shard_workers` JSON.
@@ -256,7 +271,7 @@ impl SqliteStore {
             .acquire_timeout(Duration::from_secs(60))
             .connect_with(options.clone())
             .await?;
-        sqlx::migrate!("../migrations/sqlite").run(&writer).await?;
+        super::migrations::sqlite().run(&writer).await?;
         let reader = SqlitePoolOptions::new()
             .test_before_acquire(false)
             .max_connections(open.connections.max(1))
