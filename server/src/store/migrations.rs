@@ -55,6 +55,7 @@ const SQLITE: &[File] = files!("sqlite":
     20250201000000 "deletions_and_servers",
     20250301000000 "tasks_and_workers",
     20250401000000 "job_steps",
+    20250501000000 "results_inline",
 );
 
 const POSTGRES: &[File] = files!("postgres":
@@ -62,6 +63,7 @@ const POSTGRES: &[File] = files!("postgres":
     20250201000000 "deletions_and_servers",
     20250301000000 "tasks_and_workers",
     20250401000000 "job_steps",
+    20250501000000 "results_inline",
 );
 
 /// The SQLite store's migrations (`migrations/sqlite/`).
