@@ -866,13 +866,10 @@ impl PgStore {
         // that read the whole queue switched off, in its own transaction.
         //
         // The claim does not wait for the disk (`synchronous_commit` off,
-        // local to it; any later durable commit flushes it first). A
-        // database crash may lose it: its tasks are queued again under the
-        // same attempt number, so a claimer that outlived the crash and the
-        // next one can both hold that attempt. That costs the work twice,
-        // never the result: the points are deterministic and inserted `ON
-        // CONFLICT DO NOTHING`, and only one completion finds the task
-        // still running.
+        // local to it): a claim lost in a crash leaves its tasks queued and
+        // its token unknown, so the fence refuses the claimer's writes and
+        // the tasks run again, and any later durable commit (a checkpoint,
+        // the completion) flushes the claim's WAL before its own.
         let mut tx = match self.pool.begin().await {
             Ok(tx) => tx,
             Err(e) => return Err(e.into()),
