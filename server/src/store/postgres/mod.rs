@@ -864,12 +864,6 @@ impl PgStore {
         // rows, bitmap-scans all 10,000 and sorts them (120 ms). So it is
         // planned for each claim (under a millisecond) with the paths
         // that read the whole queue switched off, in its own transaction.
-        //
-        // The claim does not wait for the disk (`synchronous_commit` off,
-        // local to it): a claim lost in a crash leaves its tasks queued and
-        // its token unknown, so the fence refuses the claimer's writes and
-        // the tasks run again, and any later durable commit (a checkpoint,
-        // the completion) flushes the claim's WAL before its own.
         let mut tx = match self.pool.begin().await {
             Ok(tx) => tx,
             Err(e) => return Err(e.into()),
@@ -877,8 +871,7 @@ impl PgStore {
         let claim = async {
             sqlx::raw_sql(
                 "SET LOCAL enable_seqscan = off; SET LOCAL enable_bitmapscan = off; \
-                 SET LOCAL enable_hashjoin = off; SET LOCAL enable_mergejoin = off; \
-                 SET LOCAL synchronous_commit = off",
+                 SET LOCAL enable_hashjoin = off; SET LOCAL enable_mergejoin = off",
             )
             .execute(&mut *tx)
             .await?;
