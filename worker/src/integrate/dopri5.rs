@@ -134,20 +134,88 @@ const EXPO1: f64 = 0.2 - BETA * 0.75;
 const FAC_MIN: f64 = 0.2; // the step shrinks at most fivefold...
 const FAC_MAX: f64 = 10.0; // ...and grows at most tenfold per step
 
-fn error_norm<const N: usize>(
+/// The squared, scaled error estimate summed over the `controlled`
+/// leading components (Hairer's norm before its mean and root), for one
+/// trajectory or for lanes of them: the same operations in the same order
+/// either way, so that lanes judge their attempts with the scalar bits.
+#[inline(always)]
+pub(super) fn error_sum<L: Real, const N: usize>(
     controlled: usize,
-    y0: &[f64; N],
-    y1: &[f64; N],
-    err: &[f64; N],
-    o: &Dopri5Options,
-) -> f64 {
-    let mut sum = 0.0;
-    for i in 0..controlled {
-        let scale = o.atol + o.rtol * y0[i].abs().max(y1[i].abs());
-        let e = err[i] / scale;
-        sum += e * e;
+    (atol, rtol): (L, L),
+    h: L,
+    (y0, y1): (&[L; N], &[L; N]),
+    k1: &[L; N],
+    k: &[[L; N]; 6],
+) -> L {
+    let c = L::splat;
+    let [_, k3, k4, k5, k6, k7] = k;
+    let mut sum = c(0.0);
+    for i in 0..controlled.min(N) {
+        let err = h
+            * (c(E1) * k1[i]
+                + c(E3) * k3[i]
+                + c(E4) * k4[i]
+                + c(E5) * k5[i]
+                + c(E6) * k6[i]
+                + c(E7) * k7[i]);
+        let scale = atol + rtol * y0[i].abs().max(y1[i].abs());
+        let e = err / scale;
+        sum = sum + e * e;
     }
+    sum
+}
+
+/// The error norm from [`error_sum`]'s sum: the root mean square.
+#[inline(always)]
+pub(super) fn error_norm(sum: f64, controlled: usize) -> f64 {
     (sum / controlled.max(1) as f64).sqrt()
+}
+
+/// Bit `i` set where lane `i`'s end point and its derivative are finite
+/// in the `checked` leading components.
+#[inline(always)]
+pub(super) fn finite_mask<L: Real, const N: usize>(
+    checked: usize,
+    y_new: &[L; N],
+    k7: &[L; N],
+) -> u32 {
+    let mut mask = L::all_mask();
+    for i in 0..checked.min(N) {
+        // |v| < infinity: finite (clear for NaN and infinity).
+        mask &= y_new[i].bounded_mask(f64::MAX) & k7[i].bounded_mask(f64::MAX);
+    }
+    mask
+}
+
+/// The continuous extension's coefficients of an accepted attempt from
+/// (y, k1) with step h to `y_new`, for one trajectory or for lanes of
+/// them (the same operations either way).
+#[inline(always)]
+pub(super) fn dense_output<L: Real, const N: usize>(
+    h: L,
+    (y, y_new): (&[L; N], &[L; N]),
+    k1: &[L; N],
+    k: &[[L; N]; 6],
+) -> [[L; N]; 5] {
+    let c = L::splat;
+    let [_, k3, k4, k5, k6, k7] = k;
+    let mut dense = [[c(0.0); N]; 5];
+    for i in 0..N {
+        let dy = y_new[i] - y[i];
+        let bspl = h * k1[i] - dy;
+        dense[0][i] = y[i];
+        dense[1][i] = dy;
+        dense[2][i] = bspl;
+        dense[3][i] = dy - h * k7[i] - bspl;
+        dense[4][i] = h
+            * (c(D1) * k1[i]
+                + c(D3) * k3[i]
+                + c(D4) * k4[i]
+                + c(D5) * k5[i]
+                + c(D6) * k6[i]
+                + c(D7) * k7[i]);
+    }
+    dense
 }
 
 /// Where a step stands between its attempts: the trial step size and
@@ -169,23 +237,6 @@ impl Attempt {
             rejected_last: false,
         }
     }
-}
-
-/// What an attempt's stages lead to.
-#[derive(Debug, Clone, Copy)]
-pub(super) enum Verdict<const N: usize> {
-    /// The step is accepted: its end point, the derivative there (the
-    /// seventh stage) and the dense output's coefficients, to be handed to
-    /// `accept` (the solver's step size and controller memory are already
-    /// updated).
-    Accept {
-        t_new: f64,
-        y_new: [f64; N],
-        k7: [f64; N],
-        dense: [[f64; N]; 5],
-    },
-    /// Rejected: the attempt's step size is reduced for the next try.
-    Retry,
 }
 
 /// Fails when the step cannot be attempted: too many steps, or a step
@@ -258,53 +309,37 @@ pub(super) fn stages<L: Real, const N: usize, E>(
     Ok(y_new)
 }
 
-/// Judges an attempt from its stages (`stages` is the end point, or the
-/// evaluation that failed): the error estimate, accept or reject, the
-/// step-size control. Counts the attempt's six evaluations and, on a
-/// rejection, the rejected step.
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the attempt's inputs are all distinct"
-)]
-pub(super) fn judge<const N: usize>(
+/// The controller's verdict on an attempt whose stages gave `estimate`:
+/// the evaluation that failed, or whether the end point and its
+/// derivative are finite ([`finite_mask`]) with the error norm
+/// ([`error_norm`]). Accepted (`true`): the solver's next step size and
+/// controller memory are updated, and the caller accepts the end point
+/// with [`dense_output`]. Rejected (`false`): `attempt` holds the smaller
+/// step. Counts the attempt's six evaluations and, on a rejection, the
+/// rejected step. The scalar step and every lane decide here, so that a
+/// lane's step sizes are the scalar path's.
+pub(super) fn decide<const N: usize>(
     solver: &mut Solver<N>,
     attempt: &mut Attempt,
-    (controlled, checked): (usize, usize),
     o: &Dopri5Options,
-    y: &[f64; N],
-    k1: &[f64; N],
-    stages: Result<[f64; N], ModelError>,
-    k: &[[f64; N]; 6],
-) -> Result<Verdict<N>, IntegrateError> {
+    estimate: Result<(bool, f64), ModelError>,
+) -> Result<bool, IntegrateError> {
     let (t, h) = (solver.t, attempt.h);
-    let [_, k3, k4, k5, k6, k7] = k;
     solver.stats.rhs_evaluations += 6;
     // A stage that fails or overflows on a trial step is a reason to
     // try a smaller step, not yet a divergence: only a failure at the
     // minimum step ends the integration.
-    let y_new = match stages {
-        Ok(y_new)
-            if y_new[..checked]
-                .iter()
-                .chain(&k7[..checked])
-                .all(|v| v.is_finite()) =>
-        {
-            y_new
-        }
+    let e = match estimate {
+        Ok((true, e)) => e,
         Ok(_) | Err(_) if h * FAC_MIN >= o.min_step => {
             solver.stats.rejected_steps += 1;
             attempt.h *= FAC_MIN;
             attempt.rejected_last = true;
-            return Ok(Verdict::Retry);
+            return Ok(false);
         }
-        Ok(y_new) => y_new,
+        Ok((false, e)) => e,
         Err(source) => return Err(IntegrateError::Model { t, source }),
     };
-    let mut err = [0.0; N];
-    for i in 0..controlled {
-        err[i] = h * (E1 * k1[i] + E3 * k3[i] + E4 * k4[i] + E5 * k5[i] + E6 * k6[i] + E7 * k7[i]);
-    }
-    let e = error_norm(controlled, y, &y_new, &err, o);
     let fac11 = e.powf(EXPO1);
     if e <= 1.0 {
         // PI control: the previous error damps the growth.
@@ -315,29 +350,13 @@ pub(super) fn judge<const N: usize>(
             h_new = h_new.min(h);
         }
         solver.err_prev = e.max(1e-4);
-        let mut dense = [[0.0; N]; 5];
-        for i in 0..N {
-            let dy = y_new[i] - y[i];
-            let bspl = h * k1[i] - dy;
-            dense[0][i] = y[i];
-            dense[1][i] = dy;
-            dense[2][i] = bspl;
-            dense[3][i] = dy - h * k7[i] - bspl;
-            dense[4][i] =
-                h * (D1 * k1[i] + D3 * k3[i] + D4 * k4[i] + D5 * k5[i] + D6 * k6[i] + D7 * k7[i]);
-        }
         solver.h_next = h_new;
-        return Ok(Verdict::Accept {
-            t_new: t + h,
-            y_new,
-            k7: *k7,
-            dense,
-        });
+        return Ok(true);
     }
     solver.stats.rejected_steps += 1;
     attempt.h /= (fac11 / SAFETY).min(1.0 / FAC_MIN);
     attempt.rejected_last = true;
-    Ok(Verdict::Retry)
+    Ok(false)
 }
 
 /// Which leading components steer the step size and which are checked for
@@ -358,21 +377,25 @@ pub(super) fn attempt<const N: usize, S: OdeSystem<N>>(
     attempt: &mut Attempt,
 ) -> Result<bool, IntegrateError> {
     guard(solver, attempt, o)?;
-    let (t, y, k1) = (solver.t, *solver.y(), *solver.derivative());
+    let (t, y, k1, h) = (solver.t, *solver.y(), *solver.derivative(), attempt.h);
     let mut k = [[0.0; N]; 6];
-    let stages = stages(|t, y, f| system.rhs(t, y, f), t, &y, &k1, attempt.h, &mut k);
-    match judge(solver, attempt, components(system), o, &y, &k1, stages, &k)? {
-        Verdict::Accept {
-            t_new,
-            y_new,
-            k7,
-            dense,
-        } => {
-            solver.accept(system, t_new, y_new, Some(k7), Some(&dense))?;
-            Ok(true)
+    let y_new = match stages(|t, y, f| system.rhs(t, y, f), t, &y, &k1, h, &mut k) {
+        Ok(y_new) => y_new,
+        Err(source) => {
+            // Rejected, or the error: never accepted.
+            decide(solver, attempt, o, Err(source))?;
+            return Ok(false);
         }
-        Verdict::Retry => Ok(false),
+    };
+    let (controlled, checked) = components(system);
+    let finite = finite_mask(checked, &y_new, &k[5]) != 0;
+    let sum = error_sum(controlled, (o.atol, o.rtol), h, (&y, &y_new), &k1, &k);
+    if !decide(solver, attempt, o, Ok((finite, error_norm(sum, controlled))))? {
+        return Ok(false);
     }
+    let dense = dense_output(h, (&y, &y_new), &k1, &k);
+    solver.accept(system, t + h, y_new, Some(k[5]), Some(&dense))?;
+    Ok(true)
 }
 
 /// One accepted step: attempts until one is accepted or the step fails.

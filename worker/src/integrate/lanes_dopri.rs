@@ -4,24 +4,26 @@
 //! error norm, controller memory, counters and dense output. A lane step
 //! makes one *attempt* in every lane at once: the six stages of all lanes
 //! are evaluated together through a [`LaneSystem`] (the scalar path's own
-//! stage arithmetic, [`super::dopri5::stages`], over [`Lanes`]), then each
-//! lane is judged on its own by the scalar path's [`super::dopri5::judge`]
-//! (error norm, accept or reject, step-size control, dense output). A lane
-//! that rejects keeps its smaller step for the next lane step while the
-//! others move on, so one stiff point never holds the others to its step;
-//! the driver refills a lane as soon as its run ends. Accepted lanes are
-//! projected together where the system can ([`LaneSystem::project_lanes`],
-//! the five-bar's default stabilisation), the derivatives at the projected
-//! states evaluated together, and each lane committed through the scalar
-//! `commit`. A lane whose stages failed replays its attempt on the scalar
-//! path, a lane the system cannot project is projected by its own scalar
-//! system, so errors and counters are exactly the scalar solver's and a
-//! lane's trajectory is bit for bit the one the scalar solver computes
-//! alone.
+//! stage arithmetic, [`super::dopri5::stages`], over [`Lanes`]), and so
+//! are the error estimates and the dense output's coefficients (the scalar
+//! path's `error_sum`, `finite_mask` and `dense_output`, written over
+//! [`Real`] for this): only the verdict is a lane's own, the scalar step's
+//! [`super::dopri5::decide`] (accept or reject, the step-size control and
+//! its two `powf`). A lane that rejects keeps its smaller step for the next
+//! lane step while the others move on, so one stiff point never holds the
+//! others to its step; the driver refills a lane as soon as its run ends.
+//! The accepted lanes stay in lane layout through their projection
+//! ([`LaneSystem::project_lanes`], the five-bar's default stabilisation)
+//! and the derivatives at the projected states, and each lane's numbers
+//! leave the lanes once, into its scalar `commit`. A lane whose stages
+//! failed replays its attempt on the scalar path, a lane the system cannot
+//! project is projected by its own scalar system, so errors and counters
+//! are exactly the scalar solver's and a lane's trajectory is bit for bit
+//! the one the scalar solver computes alone.
 
-use super::dopri5::{self, Attempt, Verdict};
+use super::dopri5::{self, Attempt};
 use super::lanes::{LaneSystem, lane_of, set_lane};
-use super::{IntegrateError, Method, OdeSystem, Solver, check_finite};
+use super::{DIVERGENCE_LIMIT, IntegrateError, Method, OdeSystem, Solver, check_finite};
 use crate::lanes::{Lanes, Real};
 
 /// A Dormand-Prince solver in a lane, with where its current step stands
@@ -65,17 +67,6 @@ pub enum Attempted {
     Rejected,
 }
 
-/// One accepted attempt waiting for its projection and derivative.
-struct Pending<const N: usize> {
-    t_new: f64,
-    y: [f64; N],
-    k7: [f64; N],
-    dense: [[f64; N]; 5],
-    projected: bool,
-    /// The derivative at the projected state, once known.
-    f: Option<[f64; N]>,
-}
-
 /// Makes one attempt in every lane whose solver is `Some` (each started
 /// with [`Method::Dopri5`] on that lane's [`LaneSystem::member`]; a lane
 /// of another method takes a whole scalar step and answers `Accepted`).
@@ -109,9 +100,10 @@ pub fn step_dopri5_with<const N: usize, const W: usize, S: LaneSystem<N, W>>(
 ) -> ([Result<Attempted, IntegrateError>; W], u32) {
     let mut outcome: [Result<Attempted, IntegrateError>; W] =
         std::array::from_fn(|_| Ok(Attempted::Rejected));
-    // The lanes attempting together, with their options.
+    // The lanes attempting together, with their options and components.
     let mut batch = 0u32;
     let mut options = [None; W];
+    let mut components = [(0, 0); W];
     for lane in 0..W {
         let (Some(run), Some(member)) = (&mut lanes[lane], system.member(lane)) else {
             continue;
@@ -129,6 +121,7 @@ pub fn step_dopri5_with<const N: usize, const W: usize, S: LaneSystem<N, W>>(
             continue;
         }
         options[lane] = Some(o);
+        components[lane] = dopri5::components(member);
         batch |= 1 << lane;
     }
     if batch == 0 {
@@ -137,17 +130,19 @@ pub fn step_dopri5_with<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     let first = batch.trailing_zeros() as usize;
     let zero = Lanes::splat(0.0);
     let (mut t, mut h) = ([0.0; W], [0.0; W]);
+    let (mut atol, mut rtol) = ([0.0; W], [0.0; W]);
     let (mut y, mut k1) = ([zero; N], [zero; N]);
     for lane in 0..W {
         // Lanes outside the batch compute on a copy of the first batched
         // lane's numbers, so that no lane meets arithmetic the others do
         // not.
         let source = if batch >> lane & 1 != 0 { lane } else { first };
-        let Some(run) = &lanes[source] else {
+        let (Some(run), Some(o)) = (&lanes[source], options[source]) else {
             continue;
         };
         t[lane] = run.solver.t;
         h[lane] = run.attempt.map_or(f64::NAN, |a| a.h);
+        (atol[lane], rtol[lane]) = (o.atol, o.rtol);
         set_lane(&mut y, lane, run.solver.y());
         set_lane(&mut k1, lane, run.solver.derivative());
     }
@@ -165,9 +160,27 @@ pub fn step_dopri5_with<const N: usize, const W: usize, S: LaneSystem<N, W>>(
         Lanes(h),
         &mut k,
     );
-    // Judge each lane on its own; lanes whose stages failed replay their
-    // attempt alone.
-    let mut pending: [Option<Pending<N>>; W] = std::array::from_fn(|_| None);
+    // The error estimates of every lane at once, for the first batched
+    // lane's components; a lane with other components (none of today's
+    // systems has them) estimates alone, with the same operations.
+    let (controlled, checked) = components[first];
+    let finite = dopri5::finite_mask(checked, &y_new, &k[5]);
+    let bounded = y_new[..checked]
+        .iter()
+        .fold(Lanes::<W>::all_mask(), |mask, v| {
+            mask & v.bounded_mask(DIVERGENCE_LIMIT)
+        });
+    let sum = dopri5::error_sum(
+        controlled,
+        (Lanes(atol), Lanes(rtol)),
+        Lanes(h),
+        (&y, &y_new),
+        &k1,
+        &k,
+    );
+    // Each lane's verdict on its own; lanes whose stages failed replay
+    // their attempt alone.
+    let mut accepted = 0u32;
     for lane in 0..W {
         let (Some(run), Some(member), Some(o)) =
             (&mut lanes[lane], system.member(lane), options[lane])
@@ -177,65 +190,89 @@ pub fn step_dopri5_with<const N: usize, const W: usize, S: LaneSystem<N, W>>(
         let Some(attempt) = &mut run.attempt else {
             continue;
         };
-        let verdict = if stages_ok >> lane & 1 == 0 {
-            match dopri5::attempt(&mut run.solver, member, &o, attempt) {
-                Ok(true) => Ok(None),
-                Ok(false) => {
-                    outcome[lane] = Ok(Attempted::Rejected);
+        if stages_ok >> lane & 1 == 0 {
+            outcome[lane] = dopri5::attempt(&mut run.solver, member, &o, attempt).map(|accepted| {
+                if accepted {
+                    Attempted::Accepted
+                } else {
+                    Attempted::Rejected
+                }
+            });
+            if outcome[lane] != Ok(Attempted::Rejected) {
+                run.attempt = None;
+            }
+            continue;
+        }
+        let estimate = if components[lane] == (controlled, checked) {
+            (
+                finite >> lane & 1 != 0,
+                dopri5::error_norm(sum.0[lane], controlled),
+            )
+        } else {
+            let (controlled, checked) = components[lane];
+            let (y, y_new, k1) = (lane_of(&y, lane), lane_of(&y_new, lane), lane_of(&k1, lane));
+            let k = std::array::from_fn(|stage| lane_of(&k[stage], lane));
+            let sum = dopri5::error_sum(controlled, (o.atol, o.rtol), h[lane], (&y, &y_new), &k1, &k);
+            (
+                dopri5::finite_mask(checked, &y_new, &k[5]) != 0,
+                dopri5::error_norm(sum, controlled),
+            )
+        };
+        match dopri5::decide(&mut run.solver, attempt, &o, Ok(estimate)) {
+            Ok(true) => {
+                run.attempt = None;
+                // The first half of settling: the divergence check (alone
+                // where the lanes' check fails, which names the component).
+                if components[lane].1 == checked && bounded >> lane & 1 != 0 {
+                    accepted |= 1 << lane;
                     continue;
                 }
-                Err(e) => Err(e),
-            }
-        } else {
-            let k_lane = std::array::from_fn(|stage| lane_of(&k[stage], lane));
-            dopri5::judge(
-                &mut run.solver,
-                attempt,
-                dopri5::components(member),
-                &o,
-                &lane_of(&y, lane),
-                &lane_of(&k1, lane),
-                Ok(lane_of(&y_new, lane)),
-                &k_lane,
-            )
-            .map(Some)
-        };
-        match verdict {
-            Ok(Some(Verdict::Retry)) => outcome[lane] = Ok(Attempted::Rejected),
-            Ok(Some(Verdict::Accept {
-                t_new,
-                y_new,
-                k7,
-                dense,
-            })) => {
-                run.attempt = None;
-                // The first half of settling: the divergence check.
-                match check_finite(t_new, &y_new, member.divergence_checked()) {
-                    Ok(()) => {
-                        pending[lane] = Some(Pending {
-                            t_new,
-                            y: y_new,
-                            k7,
-                            dense,
-                            projected: false,
-                            f: None,
-                        })
-                    }
+                let y_lane = lane_of(&y_new, lane);
+                match check_finite(t[lane] + h[lane], &y_lane, member.divergence_checked()) {
+                    Ok(()) => accepted |= 1 << lane,
                     Err(e) => outcome[lane] = Err(e),
                 }
             }
-            Ok(None) => {
-                run.attempt = None;
-                outcome[lane] = Ok(Attempted::Accepted);
-            }
+            // Rejected: the next lane step retries with the smaller step.
+            Ok(false) => {}
             Err(e) => {
                 run.attempt = None;
                 outcome[lane] = Err(e);
             }
         }
     }
-    let seen = settle_and_commit(system, lanes, &mut pending, &mut outcome, &mut project);
+    if accepted == 0 {
+        return (outcome, 0);
+    }
+    let end = End {
+        t: Lanes(t) + Lanes(h),
+        y: y_new,
+        k7: k[5],
+        dense: dopri5::dense_output(Lanes(h), (&y, &y_new), &k1, &k),
+    };
+    let seen = settle_and_commit(system, lanes, accepted, &end, &mut outcome, &mut project);
     (outcome, seen)
+}
+
+/// The lanes' accepted attempts, in lane layout: the new time, the
+/// fifth-order end point, the derivative there (the seventh stage) and
+/// the dense output's coefficients (meaningful in the accepted lanes).
+struct End<const N: usize, const W: usize> {
+    t: Lanes<W>,
+    y: [Lanes<W>; N],
+    k7: [Lanes<W>; N],
+    dense: [[Lanes<W>; N]; 5],
+}
+
+/// `values` where bit i of `mask` is set, elsewhere lane `from`'s
+/// numbers (lanes outside a mask compute on a copy of one inside).
+#[inline(always)]
+fn spread<const N: usize, const W: usize>(
+    values: &[Lanes<W>; N],
+    mask: u32,
+    from: usize,
+) -> [Lanes<W>; N] {
+    values.map(|v| Real::select(mask, v, Lanes::splat(v.0[from])))
 }
 
 /// The accepted lanes' second half of settling (the projection, in lanes
@@ -246,97 +283,82 @@ pub fn step_dopri5_with<const N: usize, const W: usize, S: LaneSystem<N, W>>(
 fn settle_and_commit<const N: usize, const W: usize, S: LaneSystem<N, W>>(
     system: &S,
     lanes: &mut [Option<DopriLane<N>>; W],
-    pending: &mut [Option<Pending<N>>; W],
+    accepted: u32,
+    end: &End<N, W>,
     outcome: &mut [Result<Attempted, IntegrateError>; W],
     project: &mut impl FnMut(Lanes<W>, &mut [Lanes<W>; N], u32, &mut [Lanes<W>; N]) -> (u32, u32, u32),
 ) -> u32 {
-    let accepted = (0..W).fold(0u32, |m, lane| {
-        m | u32::from(pending[lane].is_some()) << lane
-    });
-    if accepted == 0 {
-        return 0;
-    }
-    let zero = Lanes::splat(0.0);
-    let gather = |pending: &[Option<Pending<N>>; W], mask: u32| {
-        let first = mask.trailing_zeros() as usize;
-        let source = |lane: usize| if mask >> lane & 1 != 0 { lane } else { first };
-        let mut t = [0.0; W];
-        let mut y = [zero; N];
-        for lane in 0..W {
-            if let Some(p) = &pending[source(lane)] {
-                t[lane] = p.t_new;
-                set_lane(&mut y, lane, &p.y);
-            }
-        }
-        (Lanes(t), y)
-    };
-    let (t_end, mut y_end) = gather(pending, accepted);
-    let mut f_end = [zero; N];
+    let first = accepted.trailing_zeros() as usize;
+    let t_end = Lanes::select(accepted, end.t, Lanes::splat(end.t.0[first]));
+    let mut y_end = spread(&end.y, accepted, first);
+    let mut f_end = [Lanes::splat(0.0); N];
     let (done, changed, evaluated) = project(t_end, &mut y_end, accepted, &mut f_end);
-    let mut reevaluate = 0u32;
-    for lane in 0..W {
-        let (Some(p), Some(member)) = (&mut pending[lane], system.member(lane)) else {
+    // Each accepted lane's settled state: projected here, projected by
+    // its own system, or the end point itself.
+    let here = accepted & done & changed;
+    let mut settled = end.y;
+    for (component, projected) in settled.iter_mut().zip(&y_end) {
+        *component = Real::select(here, *projected, *component);
+    }
+    let mut accepted = accepted;
+    let mut projected = here;
+    let alone = accepted & !done;
+    for lane in (0..W).filter(|lane| alone >> lane & 1 != 0) {
+        let Some(member) = system.member(lane) else {
             continue;
         };
-        if done >> lane & 1 != 0 {
-            p.projected = changed >> lane & 1 != 0;
-            if p.projected {
-                p.y = lane_of(&y_end, lane);
-                if evaluated >> lane & 1 != 0 {
-                    p.f = Some(lane_of(&f_end, lane));
-                }
+        let t_new = end.t.0[lane];
+        let mut y = lane_of(&end.y, lane);
+        match member.project(t_new, &mut y) {
+            Ok(changed) => {
+                projected |= u32::from(changed) << lane;
+                set_lane(&mut settled, lane, &y);
             }
-        } else {
-            match member.project(p.t_new, &mut p.y) {
-                Ok(projected) => p.projected = projected,
-                Err(source) => {
-                    outcome[lane] = Err(IntegrateError::Model { t: p.t_new, source });
-                    pending[lane] = None;
-                    continue;
-                }
+            Err(source) => {
+                outcome[lane] = Err(IntegrateError::Model { t: t_new, source });
+                accepted &= !(1 << lane);
             }
         }
-        reevaluate |= u32::from(p.projected && p.f.is_none()) << lane;
     }
     // The derivative at every other projected state at once (the next
     // step's first stage); unprojected lanes keep their seventh stage.
+    let reevaluate = accepted & projected & !(here & evaluated);
+    let mut f_other = [Lanes::splat(0.0); N];
+    let mut f_ok = 0u32;
     if reevaluate != 0 {
-        let (t_end, y_end) = gather(pending, reevaluate);
-        let f_ok = system.rhs_lanes(t_end, &y_end, &mut f_end);
-        for (lane, p) in pending.iter_mut().enumerate() {
-            if let Some(p) = p
-                && reevaluate & f_ok >> lane & 1 != 0
-            {
-                p.f = Some(lane_of(&f_end, lane));
-            }
-        }
+        let from = reevaluate.trailing_zeros() as usize;
+        let t_other = Lanes::select(reevaluate, end.t, Lanes::splat(end.t.0[from]));
+        let y_other = spread(&settled, reevaluate, from);
+        f_ok = reevaluate & system.rhs_lanes(t_other, &y_other, &mut f_other);
     }
     let mut seen = 0;
-    for lane in 0..W {
-        let (Some(run), Some(member), Some(p)) =
-            (&mut lanes[lane], system.member(lane), pending[lane].take())
-        else {
+    for lane in (0..W).filter(|lane| accepted >> lane & 1 != 0) {
+        let (Some(run), Some(member)) = (&mut lanes[lane], system.member(lane)) else {
             continue;
         };
         let solver = &mut run.solver;
-        let f = if !p.projected {
-            p.k7
+        let (t_new, y) = (end.t.0[lane], lane_of(&settled, lane));
+        let is_projected = projected >> lane & 1 != 0;
+        let f = if !is_projected {
+            lane_of(&end.k7, lane)
         } else {
             solver.stats.rhs_evaluations += 1;
-            match p.f {
-                Some(f) => f,
-                None => {
-                    let mut f = [0.0; N];
-                    if let Err(source) = member.rhs(p.t_new, &p.y, &mut f) {
-                        outcome[lane] = Err(IntegrateError::Model { t: p.t_new, source });
-                        continue;
-                    }
-                    f
+            if (here & evaluated) >> lane & 1 != 0 {
+                lane_of(&f_end, lane)
+            } else if f_ok >> lane & 1 != 0 {
+                lane_of(&f_other, lane)
+            } else {
+                let mut f = [0.0; N];
+                if let Err(source) = member.rhs(t_new, &y, &mut f) {
+                    outcome[lane] = Err(IntegrateError::Model { t: t_new, source });
+                    continue;
                 }
+                f
             }
         };
+        let dense = std::array::from_fn(|row| lane_of(&end.dense[row], lane));
         outcome[lane] = solver
-            .commit(member, p.t_new, p.y, f, p.projected, Some(&p.dense))
+            .commit(member, t_new, y, f, is_projected, Some(&dense))
             .map(|()| Attempted::Accepted);
         if outcome[lane].is_ok() && evaluated >> lane & 1 != 0 {
             seen |= 1 << lane;
