@@ -449,12 +449,13 @@ impl<'a, const N: usize, F: LaneFlow<N>> LaneRun<'a, N, F> {
             &self.grid,
             (cancel, charge, &NoProgress),
             &mut |_, _| Ok(None),
-            &mut |t, y| match projected.pop_front() {
-                Some((ts, answer)) if ts.to_bits() == t.to_bits() => {
-                    *y = answer?;
-                    Ok(true)
+            &mut |t, solver| match projected.pop_front() {
+                Some((ts, answer)) if ts.to_bits() == t.to_bits() => answer,
+                _ => {
+                    let mut y = solver.interpolate(t);
+                    model.project(t, &mut y)?;
+                    Ok(y)
                 }
-                _ => model.project(t, y),
             },
             &mut |t, y| model.sample(spec, columns, t, y),
         )
@@ -670,10 +671,33 @@ fn project_samples<'a, const N: usize, F: LaneFlow<N>, K: LaneStep<N>>(
     }
     // Every due sample of every lane, in order, LANES at a time: slot i
     // of a batch projects with its own lane's mechanism.
-    let all: Vec<(usize, usize)> = (0..LANES)
-        .flat_map(|lane| (0..due[lane].len()).map(move |k| (lane, k)))
-        .collect();
-    for batch in all.chunks(LANES) {
+    let mut batch = [(0, 0); LANES];
+    let mut filled = 0;
+    for lane in 0..LANES {
+        for k in 0..due[lane].len() {
+            batch[filled] = (lane, k);
+            filled += 1;
+            if filled == LANES {
+                project_batch::<N, F>(system, &batch, due, out);
+                filled = 0;
+            }
+        }
+    }
+    if filled > 0 {
+        project_batch::<N, F>(system, &batch[..filled], due, out);
+    }
+}
+
+/// Projects the due samples `batch` names (lane, index), one per slot
+/// (the last repeated into the slots beyond it), and appends each to its
+/// lane's projected samples.
+fn project_batch<const N: usize, F: LaneFlow<N>>(
+    system: &F::System,
+    batch: &[(usize, usize)],
+    due: &[Vec<(f64, [f64; N])>; LANES],
+    out: &mut [Projected<N>; LANES],
+) {
+    {
         let pick = |slot: usize| batch[slot.min(batch.len() - 1)];
         let members: [usize; LANES] = std::array::from_fn(|slot| pick(slot).0);
         let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); N]);

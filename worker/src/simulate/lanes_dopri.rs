@@ -32,17 +32,10 @@ pub(super) fn record_checks(
     monitors: [Option<&mut FiveBarMonitor<'_>>; LANES],
     at_end: Option<(Checks<Lanes<LANES>>, u32)>,
 ) {
-    let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); state::LEN]);
     let mut accepted = 0u32;
     for (lane, slot) in lanes.iter().enumerate() {
-        if let Some(slot) = slot
-            && outcomes[lane] == Ok(Attempted::Accepted)
-        {
+        if slot.is_some() && outcomes[lane] == Ok(Attempted::Accepted) {
             accepted |= 1 << lane;
-            t[lane] = slot.solver().t();
-            for (component, value) in y.iter_mut().zip(slot.solver().y()) {
-                component.0[lane] = *value;
-            }
         }
     }
     let (known, seen) = match at_end {
@@ -67,11 +60,16 @@ pub(super) fn record_checks(
     if accepted == 0 {
         return;
     }
+    // The lanes left check together, the others on a copy of the first.
     let first = accepted.trailing_zeros() as usize;
-    for lane in (0..LANES).filter(|lane| accepted >> lane & 1 == 0) {
-        t[lane] = t[first];
-        for component in &mut y {
-            component.0[lane] = component.0[first];
+    let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); state::LEN]);
+    for lane in 0..LANES {
+        let source = if accepted >> lane & 1 != 0 { lane } else { first };
+        if let Some(slot) = &lanes[source] {
+            t[lane] = slot.solver().t();
+            for (component, value) in y.iter_mut().zip(slot.solver().y()) {
+                component.0[lane] = *value;
+            }
         }
     }
     let (phi, rate, kinetic) = vectorised(

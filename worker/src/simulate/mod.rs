@@ -869,14 +869,18 @@ impl Driving {
         on_sample: &mut impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
     ) -> Result<(), SimulateError> {
         let (steps, samples) = (on_step, on_sample);
-        let mut project = |t: f64, y: &mut [f64; N]| system.project(t, y);
+        let mut at = |t: f64, solver: &Solver<N>| {
+            let mut y = solver.interpolate(t);
+            system.project(t, &mut y)?;
+            Ok(y)
+        };
         self.after_step_with(
             system,
             solver,
             grid,
             (cancel, charge, progress),
             steps,
-            &mut project,
+            &mut at,
             samples,
         )
     }
@@ -897,9 +901,10 @@ impl Driving {
             .filter(move |&ts| (ts - t).abs() > tolerance)
     }
 
-    /// [`Driving::after_step`] with the projection of the interpolated
-    /// samples done by `project` (which must do what the system's
-    /// [`OdeSystem::project`] does).
+    /// [`Driving::after_step`] with the state at each grid time inside
+    /// the step given by `at` (which must give the solver's interpolant
+    /// there projected by the system's [`OdeSystem::project`], bit for
+    /// bit: lanes hand over the samples they projected together).
     #[expect(
         clippy::too_many_arguments,
         reason = "the loop's inputs are all distinct"
@@ -911,7 +916,7 @@ impl Driving {
         grid: &SampleGrid,
         (cancel, charge, progress): (&CancelToken, Charge<'_>, &dyn Progress),
         on_step: &mut impl FnMut(f64, &[f64; N]) -> Result<Option<[f64; N]>, ModelError>,
-        project: &mut impl FnMut(f64, &mut [f64; N]) -> Result<bool, ModelError>,
+        at: &mut impl FnMut(f64, &Solver<N>) -> Result<[f64; N], ModelError>,
         on_sample: &mut impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
     ) -> Result<(), SimulateError> {
         self.steps += 1;
@@ -926,8 +931,7 @@ impl Driving {
             if (ts - t).abs() <= tolerance {
                 on_sample(t, solver.y()).map_err(sample_err(t))?;
             } else {
-                let mut y = solver.interpolate(ts);
-                project(ts, &mut y).map_err(sample_err(ts))?;
+                let y = at(ts, solver).map_err(sample_err(ts))?;
                 on_sample(ts, &y).map_err(sample_err(ts))?;
             }
             self.j += 1;
