@@ -390,7 +390,12 @@ pub(super) fn attempt<const N: usize, S: OdeSystem<N>>(
     let (controlled, checked) = components(system);
     let finite = finite_mask(checked, &y_new, &k[5]) != 0;
     let sum = error_sum(controlled, (o.atol, o.rtol), h, (&y, &y_new), &k1, &k);
-    if !decide(solver, attempt, o, Ok((finite, error_norm(sum, controlled))))? {
+    if !decide(
+        solver,
+        attempt,
+        o,
+        Ok((finite, error_norm(sum, controlled))),
+    )? {
         return Ok(false);
     }
     let dense = dense_output(h, (&y, &y_new), &k1, &k);

@@ -212,7 +212,8 @@ pub fn step_dopri5_with<const N: usize, const W: usize, S: LaneSystem<N, W>>(
             let (controlled, checked) = components[lane];
             let (y, y_new, k1) = (lane_of(&y, lane), lane_of(&y_new, lane), lane_of(&k1, lane));
             let k = std::array::from_fn(|stage| lane_of(&k[stage], lane));
-            let sum = dopri5::error_sum(controlled, (o.atol, o.rtol), h[lane], (&y, &y_new), &k1, &k);
+            let sum =
+                dopri5::error_sum(controlled, (o.atol, o.rtol), h[lane], (&y, &y_new), &k1, &k);
             (
                 dopri5::finite_mask(checked, &y_new, &k[5]) != 0,
                 dopri5::error_norm(sum, controlled),

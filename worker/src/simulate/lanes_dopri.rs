@@ -64,7 +64,11 @@ pub(super) fn record_checks(
     let first = accepted.trailing_zeros() as usize;
     let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); state::LEN]);
     for lane in 0..LANES {
-        let source = if accepted >> lane & 1 != 0 { lane } else { first };
+        let source = if accepted >> lane & 1 != 0 {
+            lane
+        } else {
+            first
+        };
         if let Some(slot) = &lanes[source] {
             t[lane] = slot.solver().t();
             for (component, value) in y.iter_mut().zip(slot.solver().y()) {
