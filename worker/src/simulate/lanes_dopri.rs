@@ -63,14 +63,14 @@ pub(super) fn record_checks(
     // The lanes left check together, the others on a copy of the first.
     let first = accepted.trailing_zeros() as usize;
     let (mut t, mut y) = ([0.0; LANES], [Lanes([0.0; LANES]); state::LEN]);
-    for lane in 0..LANES {
+    for (lane, t) in t.iter_mut().enumerate() {
         let source = if accepted >> lane & 1 != 0 {
             lane
         } else {
             first
         };
         if let Some(slot) = &lanes[source] {
-            t[lane] = slot.solver().t();
+            *t = slot.solver().t();
             for (component, value) in y.iter_mut().zip(slot.solver().y()) {
                 component.0[lane] = *value;
             }
