@@ -1831,27 +1831,14 @@ async fn sqlite_opens_a_database_migrated_from_the_folder() {
             .fetch_all(&pool)
             .await
             .expect("reads");
-    let expected: Vec<(i64, Vec<u8>)> = folder
-        .iter()
-        .map(|m| (m.version, m.checksum.to_vec()))
-        .collect();
-    assert_eq!(applied, expected, "nothing applied again, nothing added");
+    assert_applied_as_listed(&applied, &folder);
     sqlx::query("UPDATE _sqlx_migrations SET checksum = x'00' WHERE version = ?")
         .bind(FIRST_MIGRATION)
         .execute(&pool)
         .await
         .expect("changes a checksum");
     pool.close().await;
-    let refused = opens(&database).await;
-    assert!(
-        matches!(
-            refused,
-            Err(StoreError::Migrate(
-                sqlx::migrate::MigrateError::VersionMismatch(FIRST_MIGRATION)
-            ))
-        ),
-        "{refused:?}"
-    );
+    assert_refused_as_changed(&database).await;
 }
 
 /// The same on PostgreSQL.
@@ -1878,17 +1865,30 @@ async fn postgres_opens_a_database_migrated_from_the_folder() {
             .fetch_all(&pool)
             .await
             .expect("reads");
-    let expected: Vec<(i64, Vec<u8>)> = folder
-        .iter()
-        .map(|m| (m.version, m.checksum.to_vec()))
-        .collect();
-    assert_eq!(applied, expected, "nothing applied again, nothing added");
+    assert_applied_as_listed(&applied, &folder);
     sqlx::query("UPDATE _sqlx_migrations SET checksum = '\\x00' WHERE version = $1")
         .bind(FIRST_MIGRATION)
         .execute(&pool)
         .await
         .expect("changes a checksum");
-    let refused = opens(&database).await;
+    assert_refused_as_changed(&database).await;
+    pool.close().await;
+}
+
+/// The migrations a database records are the folder's, in order, each
+/// once: opening it with the embedded list applied nothing again.
+fn assert_applied_as_listed(applied: &[(i64, Vec<u8>)], folder: &sqlx::migrate::Migrator) {
+    let expected: Vec<(i64, Vec<u8>)> = folder
+        .iter()
+        .map(|m| (m.version, m.checksum.to_vec()))
+        .collect();
+    assert_eq!(applied, expected, "nothing applied again, nothing added");
+}
+
+/// A database whose first recorded checksum was changed is refused with
+/// the version that no longer matches.
+async fn assert_refused_as_changed(database: &Database) {
+    let refused = opens(database).await;
     assert!(
         matches!(
             refused,
@@ -1898,5 +1898,4 @@ async fn postgres_opens_a_database_migrated_from_the_folder() {
         ),
         "{refused:?}"
     );
-    pool.close().await;
 }
