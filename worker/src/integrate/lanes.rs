@@ -348,6 +348,18 @@ pub(super) mod tests {
         v.map(f64::to_bits)
     }
 
+    /// [`step_rk4`] behind a call the optimiser keeps, for the reason
+    /// `lanes_dopri`'s tests give for theirs: inlined into a test's loop,
+    /// the `#[inline(always)]` lane step makes that one test function
+    /// some thousands of LLVM loops to unroll.
+    #[inline(never)]
+    fn lane_step<const N: usize, S: LaneSystem<N, W>>(
+        system: &S,
+        solvers: &mut [Option<Solver<N>>; W],
+    ) -> [Result<(), IntegrateError>; W] {
+        step_rk4(system, solvers)
+    }
+
     /// Steps `models` in lanes from `y0` (lane i from `head_start[i]`
     /// scalar steps in, with step `h[i]`, as a refilled lane is) and each
     /// alone, and
@@ -377,7 +389,7 @@ pub(super) mod tests {
             laned[lane] = Some(solver);
         }
         for _ in 0..steps {
-            let outcome = step_rk4(lanes, &mut laned);
+            let outcome = lane_step(lanes, &mut laned);
             for lane in 0..W {
                 let scalar = &mut alone[lane];
                 prop_assert_eq!(&outcome[lane], &scalar.step(&models[lane]));
@@ -481,7 +493,7 @@ pub(super) mod tests {
         laned[2] = Some(Solver::new(&m, method, 0.0, m.initial_state()).expect("starts"));
         let mut scalar = Solver::new(&m, method, 0.0, m.initial_state()).expect("starts");
         for _ in 0..10 {
-            let outcome = step_rk4(&lanes, &mut laned);
+            let outcome = lane_step(&lanes, &mut laned);
             assert!(outcome.iter().all(Result::is_ok));
             scalar.step(&m).expect("steps");
         }
@@ -490,7 +502,7 @@ pub(super) mod tests {
         assert_eq!(bits(solver.y()), bits(scalar.y()));
         lanes.clear(2);
         let before = solver.clone();
-        let outcome = step_rk4(&lanes, &mut laned);
+        let outcome = lane_step(&lanes, &mut laned);
         assert!(outcome.iter().all(Result::is_ok));
         assert_eq!(bits(laned[2].as_ref().expect("kept").y()), bits(before.y()));
     }

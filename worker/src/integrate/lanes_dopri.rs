@@ -386,6 +386,21 @@ pub(crate) mod tests {
         v.map(f64::to_bits)
     }
 
+    /// [`step_dopri5`] behind a call the optimiser keeps. The lane step is
+    /// `#[inline(always)]` so that it compiles into the AVX2 copy of the
+    /// kernels; inlined into the tests' loops it made each test function
+    /// thousands of LLVM loops, and one instance of
+    /// [`lanes_equal_the_scalar_path`] alone was the largest function of
+    /// the worker's test build (docs/BENCHMARKS.md, "CI time"). The bits
+    /// are the same either way: the lane step is the same code.
+    #[inline(never)]
+    fn lane_step<const N: usize, const WIDTH: usize, S: LaneSystem<N, WIDTH>>(
+        system: &S,
+        lanes: &mut [Option<DopriLane<N>>; WIDTH],
+    ) -> [Result<Attempted, IntegrateError>; WIDTH] {
+        step_dopri5(system, lanes)
+    }
+
     /// Steps `solvers` (lane i on `system.member(i)`) in Dormand-Prince
     /// lanes until every lane has accepted `steps` steps or failed, and
     /// checks after every lane step that each lane is the scalar solver
@@ -414,7 +429,7 @@ pub(crate) mod tests {
             if lanes.iter().all(Option::is_none) {
                 break;
             }
-            let outcome = step_dopri5(system, &mut lanes);
+            let outcome = lane_step(system, &mut lanes);
             for lane in 0..WIDTH {
                 let (Some(run), Some((m, scalar))) = (&lanes[lane], &mut alone[lane]) else {
                     continue;
@@ -609,7 +624,7 @@ pub(crate) mod tests {
             lanes.set(lane, m);
         }
         let mut laned = solvers.clone().map(|s| s.map(DopriLane::new));
-        let outcome = step_dopri5(&lanes, &mut laned);
+        let outcome = lane_step(&lanes, &mut laned);
         assert_eq!(outcome[1], Ok(Attempted::Rejected));
         assert_eq!(outcome[0], Ok(Attempted::Accepted));
         let stuck = laned[1].as_ref().expect("occupied").solver();
