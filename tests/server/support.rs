@@ -14,10 +14,11 @@
 //! failing test can print the log. Dropping a [`Server`] kills the process.
 
 use serde_json::Value;
+use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdout, Command, ExitStatus, Stdio};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, OnceLock, PoisonError};
 use std::time::{Duration, Instant};
 
 /// The binary under test: this package's `chaoslab`, or the one named by
@@ -30,9 +31,25 @@ pub fn binary() -> String {
 /// What `chaoslab run SPEC` prints for `spec`: the bytes a job's result
 /// must equal. Switching to the library (before `chaoslab run` existed) is
 /// the one line below.
+///
+/// Computed once per spec in this test binary, whoever asks first: the
+/// crash tests of both backends compare with the same sweeps, each some
+/// seconds of CPU that the suite's two cores would otherwise spend six
+/// times (docs/BENCHMARKS.md, "CI time"). A caller asking while the first
+/// is computing waits for its bytes.
 pub fn reference_result(spec: &Value) -> Vec<u8> {
-    binary_result(spec)
-    // library_result(spec)
+    static COMPUTED: Mutex<BTreeMap<String, Arc<OnceLock<Vec<u8>>>>> = Mutex::new(BTreeMap::new());
+    let cell = COMPUTED
+        .lock()
+        .unwrap_or_else(PoisonError::into_inner)
+        .entry(spec.to_string())
+        .or_default()
+        .clone();
+    cell.get_or_init(|| {
+        binary_result(spec)
+        // library_result(spec)
+    })
+    .clone()
 }
 
 /// The worker library called exactly as `chaoslab run` calls it.
