@@ -253,9 +253,15 @@ async fn workers_on_hosts_of_their_own_survive_a_link_cut_mid_sweep() {
         by_worker.contains_key("host-0") && by_worker.contains_key("host-2"),
         "{by_worker:?}"
     );
-    // And host-1, alone in its namespace, gave its shard up by itself.
+    // And host-1, alone in its namespace, gave its shard up by itself:
+    // stopped when its lease ran out, or, had it computed the shard's
+    // last points before that, failed to record the outcome (nothing it
+    // wrote landed: the rows above are the other hosts').
     let deadline = Instant::now() + Duration::from_secs(15);
-    while !workers[1].log_text().contains("abandoning the shard") {
+    let gave_up = |log: &str| {
+        log.contains("abandoning the shard") || log.contains("could not record the outcome")
+    };
+    while !gave_up(&workers[1].log_text()) {
         assert!(
             Instant::now() < deadline,
             "the cut-off worker never gave its shard up:\n{}",
