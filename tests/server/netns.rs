@@ -259,7 +259,12 @@ async fn workers_on_hosts_of_their_own_survive_a_link_cut_mid_sweep() {
     // wrote landed: the rows above are the other hosts').
     let deadline = Instant::now() + Duration::from_secs(15);
     let gave_up = |log: &str| {
-        log.contains("abandoning the shard") || log.contains("could not record the outcome")
+        log.lines().any(|line| {
+            (line.contains("abandoning the shard") || line.contains("could not record the outcome"))
+                && held.iter().any(|(shard, attempt)| {
+                    line.contains(&format!("shard={shard} attempt={attempt}"))
+                })
+        })
     };
     while !gave_up(&workers[1].log_text()) {
         assert!(
