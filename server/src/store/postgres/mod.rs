@@ -1286,43 +1286,48 @@ impl PgStore {
         // The job's row: its shard count, workers and steps, in one
         // statement that also takes the row's lock (the shard workers'
         // counts as `count_worker` keeps them, in jsonb, so that no read
-        // comes first).
-        let (state, created_at, shards_total, steps_used): (Option<String>, i64, i64, i64) =
-            sqlx::query_as(
-                "UPDATE jobs SET shards_done = shards_done + 1, steps_used = steps_used + $2, \
-                     shard_workers = (COALESCE(shard_workers, '{}')::jsonb || jsonb_build_object($3::text, \
-                         COALESCE((shard_workers::jsonb ->> $3::text)::int8, 0) + 1))::text, \
-                     progress_done = progress_done + $4 \
-                 WHERE id = $1 RETURNING stage_state, created_at, shards_total, steps_used",
-            )
-            .bind(task.job_id)
-            .bind(done.steps)
-            .bind(done.worker)
-            .bind(moved)
-            .fetch_one(&mut *tx)
-            .await?;
+        // comes first). `shards_total` counts every task inserted (the
+        // first stage's with the job, each next stage's as the last shard
+        // of the one before completes) and `shards_done` every fenced
+        // completion, once per task; so, read under the row's lock, their
+        // difference is the shards of this stage still to complete, with
+        // no scan of the job's tasks (a count of them here was quadratic
+        // in a sweep's shards: 0.9 ms a completion at 2,000). Not the
+        // stage's last and no result: the commit need not wait for the
+        // disk, and the job's row lock (which the job's other completions
+        // queue on) goes at once. A crash of the database may lose it (the
+        // shard runs again: no result depends on it yet); the durable
+        // commit of the stage's last completion, later in the WAL, makes
+        // every earlier one durable with it.
+        let (state, created_at, shards_total, steps_used, left): (
+            Option<String>,
+            i64,
+            i64,
+            i64,
+            i64,
+        ) = sqlx::query_as(
+            "UPDATE jobs SET shards_done = shards_done + 1, steps_used = steps_used + $2, \
+                 shard_workers = (COALESCE(shard_workers, '{}')::jsonb || jsonb_build_object($3::text, \
+                     COALESCE((shard_workers::jsonb ->> $3::text)::int8, 0) + 1))::text, \
+                 progress_done = progress_done + $4 \
+             WHERE id = $1 \
+             RETURNING stage_state, created_at, shards_total, steps_used, shards_total - shards_done, \
+                 set_config('synchronous_commit', CASE WHEN $5 AND shards_total > shards_done THEN 'off' \
+                     ELSE current_setting('synchronous_commit') END, true)",
+        )
+        .bind(task.job_id)
+        .bind(done.steps)
+        .bind(done.worker)
+        .bind(moved)
+        .bind(done.result.is_none())
+        .fetch_one(&mut *tx)
+        .await
+        .map(|(state, created, total, steps, left, _): (_, _, _, _, _, String)| {
+            (state, created, total, steps, left)
+        })?;
         let outcome = match &done.result {
             Some(result) => StageOutcome::Succeeded(result.clone()),
             None => {
-                // A statement after the row lock above, so its snapshot
-                // sees every completion of the job committed before it.
-                // Not the stage's last: its commit need not wait for the
-                // disk, and the job's row lock (which the job's other
-                // completions queue on) goes at once. A crash of the
-                // database may lose it (the shard runs again: no result
-                // depends on it yet); the durable commit of the stage's
-                // last completion, later in the WAL, makes every earlier
-                // one durable with it.
-                let (left, _): (i64, String) = sqlx::query_as(
-                    "SELECT n, set_config('synchronous_commit', CASE WHEN n > 0 THEN 'off' \
-                         ELSE current_setting('synchronous_commit') END, true) \
-                     FROM (SELECT count(*) AS n FROM tasks WHERE job_id = $1 AND stage = $2 \
-                         AND status != 'done') AS c",
-                )
-                .bind(task.job_id)
-                .bind(stage)
-                .fetch_one(&mut *tx)
-                .await?;
                 if left > 0 {
                     tx.commit().await?;
                     return Ok(Completion::Recorded);
