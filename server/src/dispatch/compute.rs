@@ -201,6 +201,10 @@ pub(super) async fn execute(
         (ShardKind::Finish, Job::Optimize(plan)) => Some(0..plan.evaluations() as i64),
         _ => None,
     };
+    let recorded = restore
+        .as_ref()
+        .filter(|_| kind != ShardKind::Finish)
+        .map(|r| usize::try_from(r.end.saturating_sub(r.start)).unwrap_or(usize::MAX));
     let restored = match restore {
         Some(range) => {
             let read = inner.store.units(&task.job, range);
@@ -219,6 +223,7 @@ pub(super) async fn execute(
         restored,
         inner.writer.clone(),
         inner.units_done.clone(),
+        recorded,
     );
     let sink = ProgressSink {
         attempt: task.clone(),

@@ -229,7 +229,13 @@ pub struct ProgressSink {
 }
 
 impl Progress for ProgressSink {
-    fn report(&self, done: u64, _total: u64) {
+    /// A report of the whole range is not written: the completion, right
+    /// behind it, sets the task's count, and the last unit it counts may
+    /// not be saved before then (see [`UnitLog::record`]).
+    fn report(&self, done: u64, total: u64) {
+        if done >= total {
+            return;
+        }
         let _ = self.tx.send(WriterMessage::Progress {
             attempt: self.attempt.clone(),
             done,
@@ -248,6 +254,8 @@ pub struct UnitLog {
     pub tx: WriterSender,
     /// Units computed by every attempt of this process (the fleet view).
     pub counter: Arc<AtomicU64>,
+    /// The units of the attempt's range, when it records them all.
+    pub units: Option<usize>,
 }
 
 impl UnitLog {
@@ -256,6 +264,7 @@ impl UnitLog {
         restored: Vec<(i64, String)>,
         tx: WriterSender,
         counter: Arc<AtomicU64>,
+        units: Option<usize>,
     ) -> UnitLog {
         UnitLog {
             attempt,
@@ -263,22 +272,37 @@ impl UnitLog {
             computed: Mutex::new(Vec::new()),
             tx,
             counter,
+            units,
         }
     }
 
-    /// Records one finished unit (its JSON).
+    /// Records one finished unit (its JSON): kept for the completion and,
+    /// unless it is the range's last, sent to the writer as a checkpoint.
+    /// The last one's checkpoint would race the completion that follows it
+    /// at once with the same row (the completion's insert then waits for
+    /// the writer's transaction: 1.4 ms a shard of one point, measured),
+    /// and a process lost between the two loses that unit, as it loses
+    /// those in flight. A damaged restored unit computed again may end the
+    /// count one unit early: that unit, too, is written by the completion.
     pub fn record(&self, index: usize, data: String) {
         let data: Arc<str> = Arc::from(data);
         self.counter.fetch_add(1, Ordering::Relaxed);
-        let _ = self.tx.send(WriterMessage::Unit {
-            attempt: self.attempt.clone(),
-            index,
-            data: data.clone(),
-        });
-        self.computed
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
-            .push((i64::try_from(index).unwrap_or(i64::MAX), data));
+        let last = {
+            let mut computed = self
+                .computed
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            computed.push((i64::try_from(index).unwrap_or(i64::MAX), data.clone()));
+            self.units
+                .is_some_and(|units| self.restored.len() + computed.len() >= units)
+        };
+        if !last {
+            let _ = self.tx.send(WriterMessage::Unit {
+                attempt: self.attempt.clone(),
+                index,
+                data,
+            });
+        }
     }
 
     /// Serialises and records one unit.
