@@ -37,7 +37,7 @@ use super::{JobError, JobKind, RunContext, work};
 use crate::control::{CancelToken, StepBudget};
 use crate::metric::uniformity::Uniformity;
 use crate::simulate::Diagnostics;
-use crate::simulate::lanes::{LANES, runs_in_lanes};
+use crate::simulate::lanes::runs_in_lanes;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -186,9 +186,7 @@ impl OptimizePlan {
             .map(|(lo, hi)| 0.5 * (lo + hi))
             .collect();
         match self.plan_at(&centre) {
-            Ok(plan) if runs_in_lanes(&plan.spec) => particles
-                .div_ceil(2 * rayon::current_num_threads())
-                .clamp(LANES, 4 * LANES),
+            Ok(plan) if runs_in_lanes(&plan.spec) => super::shard::units_per_lane_task(particles),
             _ => 1,
         }
     }

@@ -18,11 +18,15 @@
 //! rough work model ([`estimated_seconds`]): enough to keep the queue's
 //! per-shard cost (a claim, checkpoints, a completion: milliseconds) small,
 //! and little enough that a lost shard costs seconds and that the shards
-//! of a small job are not stuck behind a long one. `"shard_points"` in a
-//! spec overrides the estimate. A shard's units run as `chaoslab run` runs
-//! them, a batch per rayon task in SIMD lanes ([`run_unit_batches`]); the
-//! lanes make a unit some 1.2 (Dormand-Prince) to 1.5 (RK4) times quicker
-//! than the estimate, well within what the estimate is good for. A shard
+//! of a small job are not stuck behind a long one. A job of less than
+//! [`MIN_SHARDS`] such shards is cut finer, down to [`MIN_SHARD_SECONDS`],
+//! so that a minute's sweep still spreads evenly over a few workers (with
+//! 17 shards two workers could not beat 17/9 = 1.89 times one). Shards of
+//! points that run in lanes hold whole tasks of full lanes
+//! ([`units_per_lane_task`]). `"shard_points"`
+//! in a spec overrides the estimate. A shard's units run as `chaoslab run` runs
+//! them, a batch per rayon task in SIMD lanes ([`run_unit_batches`]), and
+//! the work model counts a step at the lanes' cost for them. A shard
 //! of fewer units than lanes (units of more than a shard's seconds each)
 //! leaves lanes empty; it is not made longer to fill them, since a shard's
 //! units in flight are what a stop waits for and a lost worker loses.
@@ -36,6 +40,7 @@ use super::{Job, JobError, JobResult};
 use crate::control::{CancelToken, Progress};
 use crate::integrate::Method;
 use crate::simulate::Model;
+use crate::simulate::lanes::{LANES, runs_in_lanes};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -45,6 +50,16 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 /// The work one shard aims at, in seconds on one core.
 pub const SHARD_SECONDS: f64 = 4.0;
+
+/// The fewest shards a job is cut into while each keeps at least
+/// [`MIN_SHARD_SECONDS`]: enough that the last shard to finish is a small
+/// part of each worker's share on a fleet of a few (the Figure 7 sweep:
+/// 26 shards of 16 points).
+pub const MIN_SHARDS: usize = 24;
+
+/// The least work a shard is cut to in order to make [`MIN_SHARDS`]: some
+/// hundred times the queue's cost per shard.
+pub const MIN_SHARD_SECONDS: f64 = 0.5;
 
 /// What a shard does.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -139,20 +154,34 @@ fn work_of(plan: &SimulationPlan) -> (f64, f64) {
 
 /// Seconds one simulation takes on one core, roughly: the cost of a step
 /// of each model and method measured on this project's 2-core machine
-/// (release build, under a load average of 4), plus the metric's cost per
-/// sample. Within a few times either way, which is all shard sizing needs.
+/// (release build), plus the metric's cost per sample. Within a few times
+/// either way, which is all shard sizing needs.
 pub fn estimated_seconds(plan: &SimulationPlan) -> f64 {
     let (steps, samples) = work_of(plan);
-    let per_step = match (plan.model_type, &plan.spec.method) {
-        (ModelType::Logistic | ModelType::Henon, _) => 3e-9,
+    let in_lanes = runs_in_lanes(&plan.spec);
+    let per_step = match (plan.model_type, &plan.spec.method, in_lanes) {
+        (ModelType::Logistic | ModelType::Henon, _, _) => 3e-9,
         // 26.7 ms for 400,000 RK4 steps (docs/BENCHMARKS.md, load 7);
         // Dopri5's step is about 7/4 of that.
-        (ModelType::Lorenz, Method::Rk4 { .. }) => 7e-8,
-        (ModelType::Lorenz, Method::Dopri5(_)) => 1.2e-7,
-        (ModelType::Duffing, Method::Rk4 { .. }) => 6e-8,
-        (ModelType::Duffing, Method::Dopri5(_)) => 2e-7,
-        (ModelType::FiveBar, Method::Rk4 { .. }) => 1.6e-6,
-        (ModelType::FiveBar, Method::Dopri5(_)) => 4.3e-6,
+        (ModelType::Lorenz, Method::Rk4 { .. }, _) => 7e-8,
+        (ModelType::Lorenz, Method::Dopri5(_), _) => 1.2e-7,
+        // In lanes, as a sweep's or a swarm's points run: `chaoslab run
+        // --threads 1` of 32-point sweeps on a quiet machine (2026-12-24):
+        // five-bar RK4 at h = 1e-4 s, 8 s, 1.80 s; the Figure 7 sweep
+        // (Dopri5 at 1e-9) 20.8 s for 407 points of some 36,300 steps each
+        // on one worker; Duffing at h = 0.01 and Dopri5 at 1e-9 over
+        // t = 10,000, 2.55 s and 0.85 s.
+        (ModelType::Duffing, Method::Rk4 { .. }, true) => 8e-8,
+        (ModelType::Duffing, Method::Dopri5(_), true) => 1.4e-7,
+        (ModelType::FiveBar, Method::Rk4 { .. }, true) => 7e-7,
+        (ModelType::FiveBar, Method::Dopri5(_), true) => 1.3e-6,
+        // One at a time (a simulation, or tangent vectors beside the
+        // state): the five-bar's measured under a load average of 4; a
+        // Duffing simulation of 10^7 RK4 steps, 1.18 s on a quiet machine.
+        (ModelType::Duffing, Method::Rk4 { .. }, false) => 1.2e-7,
+        (ModelType::Duffing, Method::Dopri5(_), false) => 2e-7,
+        (ModelType::FiveBar, Method::Rk4 { .. }, false) => 1.6e-6,
+        (ModelType::FiveBar, Method::Dopri5(_), false) => 4.3e-6,
     };
     // Indicators: Lyapunov exponents multiply the integration (tangent
     // vectors beside the state), the series indicators add about 5 ns per
@@ -167,12 +196,56 @@ pub fn estimated_seconds(plan: &SimulationPlan) -> f64 {
     steps * per_step * factor + samples * 2e-7 + series
 }
 
-/// Units per shard: `requested`, or as many as fit in [`SHARD_SECONDS`].
-fn shard_size(requested: Option<usize>, seconds_per_unit: f64, units: usize) -> usize {
+/// Most units a rayon task runs in lanes: four sets, so that a lane that
+/// finishes is refilled within the task and the lanes drain (run part
+/// empty) once per task.
+pub const LANE_TASK_UNITS: usize = 4 * LANES;
+
+/// Units per rayon task when `units` (a sweep's points, a generation's
+/// particles, or a shard's share) run in lanes on the current pool: at
+/// least a full set of lanes, at most [`LANE_TASK_UNITS`], and otherwise
+/// two tasks per thread for the pool to balance. On one thread there is
+/// nothing to balance, and every task more is one drain of the lanes
+/// more (measured: the Figure 7 sweep's one-thread worker 18.8 to 22.5 s
+/// in tasks of 12 points, 20.7 to 27.6 s in tasks of 6, against 17.5 s
+/// for `chaoslab run --threads 1` in tasks of 16): one task, then.
+pub fn units_per_lane_task(units: usize) -> usize {
+    let threads = rayon::current_num_threads().max(1);
+    let tasks_per_thread = if threads == 1 { 1 } else { 2 };
+    units
+        .div_ceil(tasks_per_thread * threads)
+        .clamp(LANES, LANE_TASK_UNITS)
+}
+
+/// Units per shard: `requested`, or as many as fit in the seconds a
+/// shard aims at: [`SHARD_SECONDS`], or less (not under
+/// [`MIN_SHARD_SECONDS`]) when that would make fewer than [`MIN_SHARDS`].
+/// When the units run in lanes (`lanes` > 1), rounded down to a multiple
+/// of [`LANE_TASK_UNITS`] when that many fit, else of `lanes`, so that a
+/// shard is whole tasks of full lanes.
+fn shard_size(
+    requested: Option<usize>,
+    seconds_per_unit: f64,
+    units: usize,
+    lanes: usize,
+) -> usize {
     let size = match requested {
         Some(n) => n,
         None if seconds_per_unit > 0.0 && seconds_per_unit.is_finite() => {
-            (SHARD_SECONDS / seconds_per_unit).floor().min(1e12) as usize
+            let job_seconds = seconds_per_unit * units as f64;
+            let seconds = (job_seconds / MIN_SHARDS as f64).clamp(MIN_SHARD_SECONDS, SHARD_SECONDS);
+            let size = (seconds / seconds_per_unit).floor().min(1e12) as usize;
+            let lanes = lanes.max(1);
+            let whole = if lanes > 1 && size >= LANE_TASK_UNITS {
+                LANE_TASK_UNITS
+            } else {
+                lanes
+            };
+            if size >= whole {
+                size / whole * whole
+            } else {
+                size
+            }
         }
         None => units,
     };
@@ -199,7 +272,11 @@ fn sweep_shard_size(plan: &SweepPlan) -> usize {
         .map(|p| estimated_seconds(&p.plan))
         .collect();
     let mean = sample.iter().sum::<f64>() / sample.len().max(1) as f64;
-    shard_size(plan.shard_points, mean, n)
+    let lanes = match plan.points.first() {
+        Some(point) if runs_in_lanes(&point.plan.spec) => LANES,
+        _ => 1,
+    };
+    shard_size(plan.shard_points, mean, n, lanes)
 }
 
 fn generation_shards(plan: &OptimizePlan, generation: usize) -> Vec<Shard> {
@@ -209,8 +286,11 @@ fn generation_shards(plan: &OptimizePlan, generation: usize) -> Vec<Shard> {
         .iter()
         .map(|(lo, hi)| 0.5 * (lo + hi))
         .collect();
-    let seconds = plan.plan_at(&centre).map_or(0.0, |p| estimated_seconds(&p));
-    let size = shard_size(plan.shard_points, seconds, particles);
+    let (seconds, lanes) = plan.plan_at(&centre).map_or((0.0, 1), |p| {
+        let lanes = if runs_in_lanes(&p.spec) { LANES } else { 1 };
+        (estimated_seconds(&p), lanes)
+    });
+    let size = shard_size(plan.shard_points, seconds, particles, lanes);
     split((generation * particles) as u64, particles, size)
 }
 

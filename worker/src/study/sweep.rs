@@ -32,7 +32,7 @@
 
 use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{IndicatorPlan, IndicatorResults};
-use super::shard::{Batch, BatchFn, check_shard_points, run_unit_batches};
+use super::shard::{Batch, BatchFn, check_shard_points, run_unit_batches, units_per_lane_task};
 use super::simulate::{Evaluation, EvaluationError, evaluate_many_reporting, evaluate_quietly};
 use super::spec::{
     Limits, ModelType, SimulationPlan, SimulationWire, find_parameter, plan_simulation,
@@ -43,7 +43,7 @@ use super::{JobError, JobKind, RunContext, work};
 use crate::control::{CancelToken, StepBudget};
 use crate::metric::uniformity::Uniformity;
 use crate::simulate::Diagnostics;
-use crate::simulate::lanes::{LANES, runs_in_lanes};
+use crate::simulate::lanes::runs_in_lanes;
 use serde::{Deserialize, Serialize};
 use serde_json::value::RawValue;
 use std::collections::HashMap;
@@ -537,15 +537,12 @@ pub fn run_points(
 }
 
 /// Points per rayon task when `points` of the sweep (all of them, or a
-/// shard's) run in lanes: at least a full set of lanes, at most four (so
-/// that finished lanes are refilled within the task), and otherwise two
-/// tasks per thread. 1 when the points do not run in lanes, so that a
-/// sweep of adaptive runs keeps its finest load balance.
+/// shard's) run in lanes: [`units_per_lane_task`]. 1 when the points do
+/// not run in lanes, so that a sweep of adaptive runs keeps its finest
+/// load balance.
 pub fn points_per_task(plan: &SweepPlan, points: usize) -> usize {
     match plan.points.first() {
-        Some(point) if runs_in_lanes(&point.plan.spec) => points
-            .div_ceil(2 * rayon::current_num_threads())
-            .clamp(LANES, 4 * LANES),
+        Some(point) if runs_in_lanes(&point.plan.spec) => units_per_lane_task(points),
         _ => 1,
     }
 }

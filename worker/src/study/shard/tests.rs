@@ -446,26 +446,29 @@ fn shards_are_sized_to_seconds_of_work_unless_the_spec_says() {
     assert_eq!(cheap.len(), 1);
     // Five-bar points of about a second (RK4, 1e-5 s steps, 8 s): a few
     // per shard, and every point in exactly one shard.
-    let dear = count(json!({
-        "kind": "sweep",
-        "base": { "model": { "type": "five_bar" }, "integrator": { "method": "rk4", "step": 1e-5 },
-                  "time": { "transient": 2.0, "duration": 6.0 }, "sampling": { "count": 1000 } },
-        "axes": [ { "param": "omega_rpm", "from": 100, "to": 400, "count": 40 } ] }));
-    assert!(dear.len() >= 8 && dear.len() <= 40, "{} shards", dear.len());
+    let five_bar = |count: usize, indicators: Value| {
+        json!({
+            "kind": "sweep",
+            "base": { "model": { "type": "five_bar" }, "integrator": { "method": "rk4", "step": 1e-5 },
+                      "time": { "transient": 2.0, "duration": 6.0 }, "sampling": { "count": 1000 },
+                      "indicators": indicators },
+            "axes": [ { "param": "omega_rpm", "from": 100, "to": 400, "count": count } ] })
+    };
+    let dear = count(five_bar(400, json!({})));
+    assert!(
+        dear.len() >= 80 && dear.len() <= 400,
+        "{} shards",
+        dear.len()
+    );
     let mut next = 0;
     for shard in &dear {
         assert_eq!((shard.kind, shard.first), (ShardKind::Units, next));
         next += shard.count;
     }
-    assert_eq!(next, 40);
+    assert_eq!(next, 400);
     // Lyapunov exponents multiply the work, so the same grid takes more
     // shards of fewer points.
-    let dearer = count(json!({
-        "kind": "sweep",
-        "base": { "model": { "type": "five_bar" }, "integrator": { "method": "rk4", "step": 1e-5 },
-                  "time": { "transient": 2.0, "duration": 6.0 }, "sampling": { "count": 1000 },
-                  "indicators": { "lyapunov": { "exponents": 2 } } },
-        "axes": [ { "param": "omega_rpm", "from": 100, "to": 400, "count": 40 } ] }));
+    let dearer = count(five_bar(400, json!({ "lyapunov": { "exponents": 2 } })));
     assert!(dearer.len() > dear.len(), "{} shards", dearer.len());
     // A simulation is one whole shard over its progress units.
     let one = count(json!({ "kind": "simulate", "model": { "type": "logistic" },
@@ -476,6 +479,62 @@ fn shards_are_sized_to_seconds_of_work_unless_the_spec_says() {
     assert_eq!(count(small_sweep(Some(4))).len(), 4);
     let zero = parse(&small_sweep(Some(0)), &Limits::default()).expect_err("refused");
     assert_eq!(zero.errors[0].pointer, "/shard_points");
+}
+
+/// A sweep of a minute's work (the Figure 7 grid) is cut into at least
+/// [`MIN_SHARDS`] shards, so that two workers share it nearly evenly, each
+/// a whole number of lane sets and none under [`MIN_SHARD_SECONDS`]; a
+/// sweep of many times [`MIN_SHARDS`] shards gets shards of
+/// [`SHARD_SECONDS`].
+#[test]
+fn a_short_sweep_is_cut_into_enough_shards_of_whole_lane_sets() {
+    let fig7: Value = serde_json::from_str(include_str!(
+        "../../../../examples/fig7-five-bar-sweep.json"
+    ))
+    .expect("example spec");
+    let Job::Sweep(plan) = parse(&fig7, &Limits::default()).expect("valid") else {
+        panic!("a sweep");
+    };
+    let seconds = estimated_seconds(&plan.points[0].plan);
+    let shards = first_stage(&Job::Sweep(plan.clone()));
+    assert!(shards.len() >= MIN_SHARDS, "{} shards", shards.len());
+    let (last, full) = shards.split_last().expect("shards");
+    for shard in full {
+        assert_eq!(shard.count as usize % LANES, 0, "{shard:?}");
+        assert_eq!(shard.count, full[0].count, "{shard:?}");
+        assert!(
+            shard.count as f64 * seconds >= MIN_SHARD_SECONDS,
+            "{shard:?}"
+        );
+    }
+    assert_eq!(full[0].count as usize % LANE_TASK_UNITS, 0, "{:?}", full[0]);
+    assert!(last.count <= full[0].count);
+    assert_eq!(last.first + last.count, plan.points.len() as u64);
+    // The same points ten times as long: shards of about SHARD_SECONDS.
+    let mut long = fig7.clone();
+    long["base"]["time"]["duration"] = json!(1000);
+    let Job::Sweep(plan) = parse(&long, &Limits::default()).expect("valid") else {
+        panic!("a sweep");
+    };
+    let seconds = estimated_seconds(&plan.points[0].plan);
+    let shards = first_stage(&Job::Sweep(plan));
+    let per_shard = shards[0].count as f64 * seconds;
+    assert!(
+        per_shard <= SHARD_SECONDS && per_shard > SHARD_SECONDS - LANES as f64 * seconds,
+        "{per_shard} s per shard"
+    );
+}
+
+/// One task per thread on a pool of one (nothing to balance, every task
+/// a drain of the lanes), two per thread otherwise; always at least a set
+/// of lanes and at most [`LANE_TASK_UNITS`].
+#[test]
+fn lane_tasks_are_one_per_thread_on_one_thread_and_two_per_thread_on_more() {
+    let sizes =
+        |threads: usize| in_pool(threads, || [1, 6, 12, 16, 24, 407].map(units_per_lane_task));
+    assert_eq!(sizes(1), [LANES, 6, 12, 16, 16, 16]);
+    assert_eq!(sizes(2), [LANES, LANES, LANES, LANES, 6, 16]);
+    assert_eq!(sizes(3), [LANES, LANES, LANES, LANES, LANES, 16]);
 }
 
 /// A checkpoint that sets `stop` once it holds `after` points, and counts
@@ -519,7 +578,7 @@ fn lane_batches_checkpoint_each_point_as_it_finishes_and_stop_starts_no_more() {
     let batches = Mutex::new(Vec::new());
     let first = in_pool(1, || {
         let batch = crate::study::sweep::points_per_task(plan, 14);
-        assert!(batch >= crate::simulate::lanes::LANES);
+        assert!(batch >= LANES);
         crate::study::sweep::run_points_batched(
             plan,
             0..14,
@@ -541,10 +600,7 @@ fn lane_batches_checkpoint_each_point_as_it_finishes_and_stop_starts_no_more() {
     assert!(batches.lock().expect("lock")[0] > 1, "{batches:?}");
     let kept = checkpoint.units.range(0..14).len();
     // The second point and the lanes beside it, at most a full set.
-    assert!(
-        (2..2 + crate::simulate::lanes::LANES).contains(&kept),
-        "{kept} points kept"
-    );
+    assert!((2..2 + LANES).contains(&kept), "{kept} points kept");
     // The rest, resumed, gives the bytes of the sweep in one piece.
     in_pool(2, || {
         crate::study::sweep::run_points_batched(
