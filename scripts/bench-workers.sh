@@ -4,7 +4,8 @@
 # 0` and single-thread workers, all on loopback on this machine:
 #
 #   sweep     the Figure 7 sweep (examples/fig7-five-bar-sweep.json, 407
-#             five-bar points, shards sized by the work model) with 1 and
+#             five-bar points, shards sized by the work model; SWEEP_SPEC
+#             names another spec file, e.g. one with "shard_points") with 1 and
 #             then 2 workers: wall time from the first claim to the job's
 #             completion, the speed-up, and whether both results are the
 #             same bytes;
@@ -200,7 +201,7 @@ start_postgres 400
 for scenario in $scenarios; do
     case "$scenario" in
     sweep)
-        spec=$(cat "$root/examples/fig7-five-bar-sweep.json")
+        spec=$(cat "${SWEEP_SPEC:-$root/examples/fig7-five-bar-sweep.json}")
         declare -A seconds digest
         for w in 1 2; do
             fresh
@@ -292,6 +293,7 @@ print(f'== tiny jobs, 2 workers: {n} succeeded in {span:.2f} s from the first su
     overhead)
         fresh
         start_workers 1 --test-executor sleep:0
+        pg_reset
         cpu_before=$(cpu_seconds)
         id=$(submit '{"kind":"sweep","base":{"model":{"type":"logistic"},"time":{"transient":10,"duration":50}},"axes":[{"param":"r","from":3.0,"to":4.0,"count":2000}],"shard_points":1}')
         wait_job "$id"
@@ -306,6 +308,7 @@ print(f'== queue overhead per shard (claim, checkpoint, complete), 1 worker, {le
       f'p50 {p(0.5):.2f} ms, p90 {p(0.9):.2f} ms, p99 {p(0.99):.2f} ms, mean {statistics.mean(d):.2f} ms; '
       f'CPU {1000 * cpu / len(t):.2f} ms per shard (worker, API node, PostgreSQL)')" "$cpu_before" "$cpu_after"
         say "overhead: $(uptime | sed 's/.*load/load/')"
+        pg_report
         ;;
     sleep)
         one=
