@@ -79,8 +79,11 @@ stop_all() {
 cleanup() {
     stop_all
     # BENCH_LOGS=DIR keeps the processes' logs (with WORKER_LOG=info, one
-    # line per task started and done, with its time).
-    if [ -n "${BENCH_LOGS:-}" ]; then mkdir -p "$BENCH_LOGS" && cp "$work"/*.log "$BENCH_LOGS"/ 2>/dev/null || true; fi
+    # line per task started and done, with its time) and PostgreSQL's log.
+    if [ -n "${BENCH_LOGS:-}" ]; then
+        mkdir -p "$BENCH_LOGS" && cp "$work"/*.log "$BENCH_LOGS"/ 2>/dev/null || true
+        cp "$work/pg/log" "$BENCH_LOGS/postgres.log" 2>/dev/null || true
+    fi
     if [ -n "$pg_own" ]; then $pg_own >/dev/null 2>&1 || true; fi
     rm -rf "$work"
 }

@@ -1167,20 +1167,34 @@ impl PgStore {
             .bind(now)
             .fetch_all(&mut *tx)
             .await?;
-            let (jobs, moved): (Vec<String>, Vec<i64>) = deltas.into_iter().unzip();
-            let rows: Vec<(String, i64, i64, i64)> = sqlx::query_as(
-                "WITH locked AS ( \
-                     SELECT id FROM jobs WHERE id = ANY($1) ORDER BY id FOR NO KEY UPDATE \
-                 ) \
-                 UPDATE jobs SET progress_done = progress_done + d.delta \
-                 FROM UNNEST($1::text[], $2::int8[]) AS d(id, delta) JOIN locked ON locked.id = d.id \
-                 WHERE jobs.id = d.id AND jobs.status = 'running' \
-                 RETURNING jobs.id, jobs.attempts, jobs.progress_done, jobs.progress_total",
-            )
-            .bind(&jobs)
-            .bind(&moved)
-            .fetch_all(&mut *tx)
-            .await?;
+            // Each job's row by a plain one-row UPDATE, in id order (as
+            // every statement that locks several keeps them), and only
+            // the jobs whose progress moved (a shard's first report, of
+            // no unit done, moves none). One statement locking the rows
+            // in a CTE and updating them in its outer scan deadlocked
+            // against another writer's same statement on a sweep's one
+            // row: the outer scan met an older version of the row that
+            // the other, waiting on this transaction, held the tuple lock
+            // of (PostgreSQL's log, 16 workers on one sweep: four in a
+            // run, each a second of deadlock_timeout for the whole fleet).
+            let mut moved: Vec<(String, i64)> = deltas
+                .into_iter()
+                .filter(|(_, delta)| *delta != 0)
+                .collect();
+            moved.sort_unstable();
+            let mut rows: Vec<(String, i64, i64, i64)> = Vec::with_capacity(moved.len());
+            for (job, delta) in &moved {
+                let row: Option<(String, i64, i64, i64)> = sqlx::query_as(
+                    "UPDATE jobs SET progress_done = progress_done + $2 \
+                     WHERE id = $1 AND status = 'running' \
+                     RETURNING id, attempts, progress_done, progress_total",
+                )
+                .bind(job)
+                .bind(delta)
+                .fetch_optional(&mut *tx)
+                .await?;
+                rows.extend(row);
+            }
             touched = rows
                 .into_iter()
                 .map(|(job_id, attempts, done, total)| JobProgress {
