@@ -125,15 +125,19 @@ submit() { # spec -> job id
         sed -n 's/^{"id":"\([^"]*\)".*/\1/p'
 }
 sql() { "$psql_bin" -At "$database" -c "$1"; }
+# Waits for a job's end, polled twice a second as wait_tiny does: each poll
+# is a psql process and a PostgreSQL backend, and ten a second took some
+# 10 % of the two cores from two computing workers (top: the workers at
+# 88 to 91 % each, the rest in short-lived processes).
 wait_job() { # id, up to 900 s
     local status
-    for _ in $(seq 1 9000); do
+    for _ in $(seq 1 1800); do
         status=$(sql "SELECT status FROM jobs WHERE id = '$1'")
         case "$status" in
         succeeded) return 0 ;;
         failed | cancelled) echo "job $1 $status" >&2; exit 1 ;;
         esac
-        sleep 0.1
+        sleep 0.5
     done
     echo "job $1 never finished" >&2
     exit 1
