@@ -1313,12 +1313,13 @@ impl PgStore {
         // shard runs again: no result depends on it yet); the durable
         // commit of the stage's last completion, later in the WAL, makes
         // every earlier one durable with it.
-        let (state, created_at, shards_total, steps_used, left): (
+        let (state, created_at, shards_total, steps_used, left, _commit): (
             Option<String>,
             i64,
             i64,
             i64,
             i64,
+            String,
         ) = sqlx::query_as(
             "UPDATE jobs SET shards_done = shards_done + 1, steps_used = steps_used + $2, \
                  shard_workers = (COALESCE(shard_workers, '{}')::jsonb || jsonb_build_object($3::text, \
@@ -1335,10 +1336,7 @@ impl PgStore {
         .bind(moved)
         .bind(done.result.is_none())
         .fetch_one(&mut *tx)
-        .await
-        .map(|(state, created, total, steps, left, _): (_, _, _, _, _, String)| {
-            (state, created, total, steps, left)
-        })?;
+        .await?;
         let outcome = match &done.result {
             Some(result) => StageOutcome::Succeeded(result.clone()),
             None => {
