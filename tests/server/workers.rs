@@ -453,3 +453,41 @@ async fn serve_lists_itself_among_the_workers(backend: Backend) {
 }
 
 crate::backends!(serve_lists_itself_among_the_workers,);
+
+/// A job's limits are the accepting server's, whichever process runs it:
+/// an API node with `--max-job-steps 2e10` accepts a 1.5e10-step sweep, and
+/// a worker on its default limits (1e10) runs it to the end rather than
+/// failing it; a job past the raised limit is refused at submission, the
+/// limit named. The worker's hidden sleeping executor stands in for the
+/// points' 1.5e10 iterations (hours of CPU): the spec is parsed and
+/// checked against the limits exactly as for a computed one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_on_its_defaults_runs_a_job_under_the_limits_that_accepted_it() {
+    let Some(db) = postgres().await else {
+        return;
+    };
+    let api = Server::start_in(
+        db.clone(),
+        Options::default().workers(0).arg("--max-job-steps", "2e10"),
+    )
+    .await;
+    let _worker = Worker::start(&db, "defaults", &["--test-executor", "sleep:1"]).await;
+    let sweep = |count: u64| {
+        json!({ "kind": "sweep",
+                "base": { "model": { "type": "logistic" },
+                          "time": { "transient": 0, "duration": 5.0e7 },
+                          "sampling": { "count": 1000 } },
+                "axes": [ { "param": "r", "from": 3.5, "to": 4.0, "count": count } ],
+                "shard_points": 50 })
+    };
+    // 300 points x 5e7 iterations = 1.5e10 steps, over the worker's own 1e10.
+    let id = api.submit(&sweep(300)).await;
+    let job = api.finish(&id, Duration::from_secs(60)).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["attempts"], 1, "{job}");
+    // 500 points = 2.5e10 steps: refused by the API node, the limit named.
+    let response = api.post_json("/v1/jobs", &sweep(500)).await;
+    let problem = crate::support::assert_problem(response, 422, "invalid-spec").await;
+    let reason = problem["errors"][0]["reason"].as_str().expect("reason");
+    assert!(reason.contains("--max-job-steps 2e10"), "{reason}");
+}

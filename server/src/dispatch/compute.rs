@@ -14,7 +14,7 @@ use crate::store::{Claimed, Gather, NewTask, StageInput, StageOutcome, StoreErro
 use chaoslab_worker::control::{CancelToken, RateLimited, StepBudget};
 use chaoslab_worker::study::optimize::Scored;
 use chaoslab_worker::study::shard::{self, Batch, ShardKind, StageError};
-use chaoslab_worker::study::{self, Job, JobError, JobResult, RunContext, SpecError};
+use chaoslab_worker::study::{self, Job, JobError, JobResult, Limits, RunContext, SpecError};
 use chaoslab_worker::study::{sweep, work};
 use std::cell::Cell;
 use std::collections::HashMap;
@@ -78,7 +78,14 @@ async fn plan_of(
             Err(e) => return Err(Outcome::Internal(format!("reading the spec: {e}"))),
         },
     };
-    let limits = inner.config.limits;
+    // The limits the accepting server checked the spec against, so that a
+    // job accepted under raised limits runs under them on every process;
+    // a job stored before limits were kept takes this process's own.
+    let limits = match claimed.limits.as_deref() {
+        Some(text) => serde_json::from_str::<Limits>(text)
+            .map_err(|e| Outcome::Internal(format!("the job's stored limits: {e}")))?,
+        None => inner.config.limits,
+    };
     // Read straight from the text (a `Value` of a large analyze spec would
     // be many times its size).
     let parsed = on_pool(pool, move || {

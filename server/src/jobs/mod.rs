@@ -145,6 +145,9 @@ impl JobService {
             kind: checked.kind,
             spec: checked.spec,
             spec_hash: checked.hash,
+            // Stored with the job so that whichever process runs it
+            // applies these limits, not its own (docs/architecture.md).
+            limits: serde_json::to_string(&self.limits).ok(),
             idempotency_key,
             progress_total: i64::try_from(checked.total).unwrap_or(i64::MAX),
             tasks: checked.tasks,

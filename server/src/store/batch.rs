@@ -249,6 +249,7 @@ mod tests {
             kind: chaoslab_worker::study::JobKind::Analyze,
             spec: "x".repeat(spec_bytes),
             spec_hash: String::new(),
+            limits: None,
             idempotency_key: None,
             progress_total: 1,
             tasks: Vec::new(),

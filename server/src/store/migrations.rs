@@ -56,6 +56,7 @@ const SQLITE: &[File] = files!("sqlite":
     20250301000000 "tasks_and_workers",
     20250401000000 "job_steps",
     20250501000000 "results_inline",
+    20250601000000 "job_limits",
 );
 
 const POSTGRES: &[File] = files!("postgres":
@@ -64,6 +65,7 @@ const POSTGRES: &[File] = files!("postgres":
     20250301000000 "tasks_and_workers",
     20250401000000 "job_steps",
     20250501000000 "results_inline",
+    20250601000000 "job_limits",
 );
 
 /// The SQLite store's migrations (`migrations/sqlite/`).

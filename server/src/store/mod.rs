@@ -309,6 +309,9 @@ pub struct NewJob {
     /// The submitted JSON text.
     pub spec: String,
     pub spec_hash: String,
+    /// The limits the spec was checked against (the worker crate's
+    /// `Limits` as JSON), honoured by every process that runs the job.
+    pub limits: Option<String>,
     pub idempotency_key: Option<String>,
     pub progress_total: i64,
     /// The tasks of its first stage.
@@ -356,6 +359,9 @@ pub struct Claimed {
     /// Shared by the tasks of one job in one claim: a 60 MB spec is read
     /// once and never copied.
     pub spec: Option<std::sync::Arc<String>>,
+    /// The limits the accepting server checked the spec against (JSON);
+    /// `None` for a job stored before they were kept.
+    pub limits: Option<String>,
     pub task: i64,
     pub stage: i64,
     /// `whole`, `units` or `finish`.

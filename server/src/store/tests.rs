@@ -126,6 +126,7 @@ fn job(id: &str, hash: &str, key: Option<&str>) -> NewJob {
         kind: JobKind::Analyze,
         spec: format!(r#"{{"kind":"analyze","points":[[0],[1]],"tag":"{id}"}}"#),
         spec_hash: hash.into(),
+        limits: None,
         idempotency_key: key.map(Into::into),
         progress_total: 1,
         tasks: NewTask::whole(1),
@@ -139,6 +140,7 @@ fn sharded(id: &str, shards: i64, created_at_hash: &str) -> NewJob {
         kind: JobKind::Sweep,
         spec: r#"{"kind":"sweep"}"#.into(),
         spec_hash: created_at_hash.into(),
+        limits: None,
         idempotency_key: None,
         progress_total: 4 * shards,
         tasks: (0..shards)

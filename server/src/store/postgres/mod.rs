@@ -361,6 +361,7 @@ struct ClaimedJob {
     id: String,
     kind: JobKind,
     spec: Option<String>,
+    limits: Option<String>,
     status: JobStatus,
     attempts: i64,
     progress_total: i64,
@@ -375,6 +376,7 @@ impl FromRow<'_, PgRow> for ClaimedJob {
             id: row.try_get("id")?,
             kind: job_kind(row, "kind")?,
             spec: row.try_get("spec")?,
+            limits: row.try_get("limits")?,
             status: row.try_get("status")?,
             attempts: row.try_get("attempts")?,
             progress_total: row.try_get("progress_total")?,
@@ -422,6 +424,7 @@ struct ClaimedRow {
     attempts: i64,
     kind: JobKind,
     spec: Option<String>,
+    limits: Option<String>,
     job_attempts: i64,
     job_started: bool,
     progress_total: i64,
@@ -441,6 +444,7 @@ impl FromRow<'_, PgRow> for ClaimedRow {
             attempts: row.try_get("attempts")?,
             kind: job_kind(row, "kind")?,
             spec: row.try_get("spec")?,
+            limits: row.try_get("limits")?,
             job_attempts: row.try_get("job_attempts")?,
             job_started: row.try_get("job_started")?,
             progress_total: row.try_get("progress_total")?,
@@ -464,6 +468,7 @@ fn claimed_rows(rows: Vec<ClaimedRow>) -> Vec<Claimed> {
             job_id: row.job_id,
             kind: row.kind,
             spec,
+            limits: row.limits,
             task: row.task,
             stage: row.stage,
             task_kind: row.task_kind,
@@ -527,13 +532,14 @@ async fn insert_batch(
         let totals: Vec<i64> = rows.iter().map(|r| r.job.progress_total).collect();
         let created: Vec<i64> = rows.iter().map(|r| r.now).collect();
         let shards: Vec<i64> = rows.iter().map(|r| r.job.tasks.len() as i64).collect();
+        let limits: Vec<Option<&str>> = rows.iter().map(|r| r.job.limits.as_deref()).collect();
         // Another server may have committed one of the keys since the
         // look-up: that row wins, and its request replays it below.
         let returned: Vec<JobRow> = sqlx::query_as(concat!(
-            "INSERT INTO jobs (id, kind, status, spec, spec_hash, idempotency_key, progress_total, created_at, shards_total) \
-             SELECT id, kind, 'queued', spec, spec_hash, key, total, created, shards \
-             FROM UNNEST($1::text[], $2::text[], $3::text[], $4::text[], $5::text[], $6::int8[], $7::int8[], $8::int8[]) \
-                 AS v(id, kind, spec, spec_hash, key, total, created, shards) \
+            "INSERT INTO jobs (id, kind, status, spec, spec_hash, idempotency_key, progress_total, created_at, shards_total, limits) \
+             SELECT id, kind, 'queued', spec, spec_hash, key, total, created, shards, limits \
+             FROM UNNEST($1::text[], $2::text[], $3::text[], $4::text[], $5::text[], $6::int8[], $7::int8[], $8::int8[], $9::text[]) \
+                 AS v(id, kind, spec, spec_hash, key, total, created, shards, limits) \
              ON CONFLICT (idempotency_key) WHERE idempotency_key IS NOT NULL DO NOTHING \
              RETURNING ",
             job_columns!()
@@ -546,6 +552,7 @@ async fn insert_batch(
         .bind(&totals)
         .bind(&created)
         .bind(&shards)
+        .bind(&limits)
         .fetch_all(&mut *tx)
         .await?;
         for row in returned {
@@ -900,7 +907,7 @@ impl PgStore {
                  RETURNING jobs.id, jobs.attempts \
              ) \
              SELECT c.job_id, c.task, c.stage, c.kind AS task_kind, c.first_unit, c.unit_count, \
-                 c.attempts, j.kind, CASE WHEN c.job_id = ANY($8) THEN NULL ELSE j.spec END AS spec, \
+                 c.attempts, j.kind, CASE WHEN c.job_id = ANY($8) THEN NULL ELSE j.spec END AS spec, j.limits, \
                  COALESCE(s.attempts, j.attempts) AS job_attempts, s.id IS NOT NULL AS job_started, \
                  j.progress_total, j.stage_state, j.steps_used \
              FROM claimed c JOIN jobs j ON j.id = c.job_id LEFT JOIN started s ON s.id = c.job_id \
@@ -949,7 +956,7 @@ impl PgStore {
         ids.sort_unstable();
         ids.dedup();
         let jobs: Vec<ClaimedJob> = sqlx::query_as(
-            "SELECT id, kind, CASE WHEN id = ANY($2) THEN NULL ELSE spec END AS spec, status, \
+            "SELECT id, kind, CASE WHEN id = ANY($2) THEN NULL ELSE spec END AS spec, limits, status, \
                  attempts, progress_total, stage_state, steps_used FROM jobs WHERE id = ANY($1)",
         )
         .bind(&ids)
@@ -976,6 +983,7 @@ impl PgStore {
                 job_id: t.job_id.clone(),
                 kind: job.kind,
                 spec,
+                limits: job.limits.clone(),
                 task: t.task,
                 stage: t.stage,
                 task_kind: t.kind.clone(),

@@ -147,6 +147,7 @@ async fn insert_tasks(
 struct ClaimedJob {
     kind: JobKind,
     spec: Option<String>,
+    limits: Option<String>,
     status: JobStatus,
     attempts: i64,
     progress_total: i64,
@@ -160,6 +161,7 @@ impl FromRow<'_, SqliteRow> for ClaimedJob {
         Ok(ClaimedJob {
             kind: job_kind(row, "kind")?,
             spec: row.try_get("spec")?,
+            limits: row.try_get("limits")?,
             status: row.try_get("status")?,
             attempts: row.try_get("attempts")?,
             progress_total: row.try_get("progress_total")?,
@@ -212,7 +214,7 @@ async fn insert_batch(
     let rows = batch::to_insert(batch, &plans);
     if rows.clone().next().is_some() {
         let mut q = QueryBuilder::<Sqlite>::new(
-            "INSERT INTO jobs (id, kind, status, spec, spec_hash, idempotency_key, progress_total, created_at, shards_total) ",
+            "INSERT INTO jobs (id, kind, status, spec, spec_hash, limits, idempotency_key, progress_total, created_at, shards_total) ",
         );
         q.push_values(
             rows.clone(),
@@ -223,6 +225,7 @@ async fn insert_batch(
                     .push_bind("queued")
                     .push_bind(job.spec.as_str())
                     .push_bind(job.spec_hash.as_str())
+                    .push_bind(job.limits.as_deref())
                     .push_bind(job.idempotency_key.as_deref())
                     .push_bind(job.progress_total)
                     .push_bind(*now)
@@ -549,8 +552,8 @@ impl SqliteStore {
             let known = request.known_jobs.contains(&job_id.as_str())
                 || specs.iter().any(|(id, _)| *id == job_id);
             let job: ClaimedJob = sqlx::query_as(
-                "SELECT kind, CASE WHEN ?2 THEN NULL ELSE spec END AS spec, status, attempts, \
-                     progress_total, stage_state, steps_used FROM jobs WHERE id = ?1",
+                "SELECT kind, CASE WHEN ?2 THEN NULL ELSE spec END AS spec, limits, status, \
+                     attempts, progress_total, stage_state, steps_used FROM jobs WHERE id = ?1",
             )
             .bind(&job_id)
             .bind(known)
@@ -583,6 +586,7 @@ impl SqliteStore {
                 job_id,
                 kind: job.kind,
                 spec,
+                limits: job.limits,
                 task,
                 stage,
                 task_kind,
