@@ -130,7 +130,7 @@ services:
     environment:
       CHAOSLAB_DATABASE: postgres://chaoslab:${CHAOSLAB_POSTGRES_PASSWORD:-}@postgres:5432/chaoslab
       CHAOSLAB_THREADS: ${CHAOSLAB_WORKER_THREADS:-1}
-      CHAOSLAB_GRACE_SECONDS: "30"
+      CHAOSLAB_SHUTDOWN_GRACE_SECONDS: "30"
       CHAOSLAB_LOG: ${CHAOSLAB_LOG:-info}
     # No listener to probe (the image's check asks for /healthz); the
     # fleet is seen through the API node's GET /v1/workers.

@@ -20,6 +20,7 @@
 //! the limits are printed in error messages.
 
 use crate::auth::Tokens;
+use crate::flags::{DatabaseArgs, LimitsArgs, LogArgs, QueueArgs, ShutdownArgs};
 use crate::store::Database;
 use chaoslab_worker::study::Limits;
 use clap::Args;
@@ -34,6 +35,15 @@ use std::time::Duration;
 /// The environment variable with comma-separated plain bearer tokens.
 pub const TOKEN_ENV: &str = "CHAOSLAB_TOKEN";
 
+/// `serve`'s database when `--database` is not given.
+pub const DEFAULT_DATABASE: &str = "./data/chaoslab.db";
+
+/// `serve`'s `--shutdown-grace-seconds` when not given: requests are short.
+pub const SERVE_SHUTDOWN_GRACE_SECONDS: f64 = 10.0;
+
+/// `serve`'s `--worker-nice` when not given: the API keeps the CPU it needs.
+pub const SERVE_WORKER_NICE: i32 = 10;
+
 /// Flags of `chaoslab serve`.
 #[derive(Debug, Clone, Args)]
 pub struct ServeArgs {
@@ -42,18 +52,8 @@ pub struct ServeArgs {
     #[arg(long, env = "CHAOSLAB_BIND", default_value = "127.0.0.1:8080")]
     pub bind: SocketAddr,
 
-    /// The database: an SQLite file (a path or a `sqlite:` URL; the
-    /// directory is created) or PostgreSQL (`postgres://user:password@host/db`),
-    /// which any number of servers may share.
-    #[arg(long, env = "CHAOSLAB_DATABASE", default_value = "./data/chaoslab.db")]
-    pub database: String,
-
-    /// Connections to the database: SQLite's readers beside its one
-    /// writer (default 4), or this server's whole PostgreSQL pool (default
-    /// 16; mind the database's `max_connections` over all servers).
-    #[arg(long, env = "CHAOSLAB_DATABASE_CONNECTIONS",
-          value_parser = clap::value_parser!(u32).range(1..=1000))]
-    pub database_connections: Option<u32>,
+    #[command(flatten)]
+    pub database: DatabaseArgs,
 
     /// Submission batches written at once on PostgreSQL (1 to 64, at most
     /// half of --database-connections): while one waits for its commit's
@@ -62,23 +62,6 @@ pub struct ServeArgs {
     #[arg(long, env = "CHAOSLAB_INSERT_TRANSACTIONS", default_value_t = crate::store::INSERT_TRANSACTIONS,
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=64))]
     pub insert_transactions: usize,
-
-    /// How long a request waits for a database connection before it is
-    /// answered 503 (the database is down or overloaded), in seconds.
-    #[arg(long, env = "CHAOSLAB_DATABASE_TIMEOUT_SECONDS", default_value_t = 3.0)]
-    pub database_timeout_seconds: f64,
-
-    /// How long a PostgreSQL session may sit idle inside a transaction
-    /// before the database ends it, in seconds: a process cut off from the
-    /// network (or stopped) between two statements of a transaction would
-    /// otherwise hold its row locks until TCP notices, and the reaper that
-    /// hands its shards over would wait behind them.
-    #[arg(
-        long,
-        env = "CHAOSLAB_DATABASE_IDLE_TRANSACTION_SECONDS",
-        default_value_t = 10.0
-    )]
-    pub database_idle_transaction_seconds: f64,
 
     /// Jobs run at once (default: one per core). Each runs on a rayon pool of
     /// its own with this many threads (at most one per core, 2048 in all),
@@ -150,10 +133,8 @@ pub struct ServeArgs {
     #[arg(long, env = "CHAOSLAB_MAX_CONNECTIONS", default_value_t = 512, value_parser = whole_number_usize)]
     pub max_connections: usize,
 
-    /// Seconds SIGTERM gives in-flight requests and running jobs before
-    /// the rest is closed and the jobs are requeued.
-    #[arg(long, env = "CHAOSLAB_SHUTDOWN_GRACE_SECONDS", default_value_t = 10.0)]
-    pub shutdown_grace_seconds: f64,
+    #[command(flatten)]
+    pub shutdown: ShutdownArgs,
 
     /// A Host name (with or without port) served besides localhost,
     /// 127.0.0.1 and [::1], for a reverse proxy (repeat, or
@@ -180,68 +161,19 @@ pub struct ServeArgs {
     #[arg(long, env = "CHAOSLAB_MAX_RENDER_BYTES", default_value_t = 128 * 1024 * 1024, value_parser = whole_number_usize)]
     pub max_render_bytes: usize,
 
-    /// How long a claimed job stays leased without a heartbeat, in seconds.
-    #[arg(long, env = "CHAOSLAB_LEASE_SECONDS", default_value_t = 30.0)]
-    pub lease_seconds: f64,
-
-    /// How often running jobs renew their lease, in seconds.
-    #[arg(long, env = "CHAOSLAB_HEARTBEAT_SECONDS", default_value_t = 5.0)]
-    pub heartbeat_seconds: f64,
-
-    /// How often the queue is polled when no submission wakes it, in seconds.
-    #[arg(long, env = "CHAOSLAB_POLL_SECONDS", default_value_t = 1.0)]
-    pub poll_seconds: f64,
+    #[command(flatten)]
+    pub queue: QueueArgs,
 
     /// How often an idle event stream (SSE) sends a keep-alive comment, in
     /// seconds, so proxies and clients do not time it out.
     #[arg(long, env = "CHAOSLAB_SSE_KEEP_ALIVE_SECONDS", default_value_t = 15.0)]
     pub sse_keep_alive_seconds: f64,
 
-    /// Attempts a job gets when the server fails it (a panic, a store
-    /// error, a dead process); its own failures are never retried.
-    #[arg(long, env = "CHAOSLAB_MAX_ATTEMPTS", default_value_t = 3)]
-    pub max_attempts: u32,
+    #[command(flatten)]
+    pub limits: LimitsArgs,
 
-    /// Nice value of the job threads (0 to 19; 0 leaves them alone), so
-    /// that computations never starve the API of CPU (Linux only).
-    #[arg(long, env = "CHAOSLAB_WORKER_NICE", default_value_t = 10, value_parser = clap::value_parser!(i32).range(0..=19))]
-    pub worker_nice: i32,
-
-    /// Run the job threads under SCHED_IDLE: they get a core only when
-    /// nothing else on the machine wants it, so requests stay quick while
-    /// every core computes. Best on a dedicated server; on a shared machine
-    /// jobs nearly stop while anything else is busy (Linux only).
-    #[arg(long, env = "CHAOSLAB_WORKER_IDLE")]
-    pub worker_idle: bool,
-
-    /// Points of one sweep at most.
-    #[arg(long, env = "CHAOSLAB_MAX_SWEEP_POINTS", default_value_t = Limits::default().max_sweep_points, value_parser = whole_number_usize)]
-    pub max_sweep_points: usize,
-
-    /// Integration steps of one simulation at most.
-    #[arg(long, env = "CHAOSLAB_MAX_STEPS", default_value_t = Limits::default().max_steps_per_simulation, value_parser = whole_number)]
-    pub max_steps: u64,
-
-    /// Samples kept by one simulation at most.
-    #[arg(long, env = "CHAOSLAB_MAX_SAMPLES", default_value_t = Limits::default().max_samples, value_parser = whole_number_usize)]
-    pub max_samples: usize,
-
-    /// Evaluations (particles x iterations) of one optimisation at most.
-    #[arg(long, env = "CHAOSLAB_MAX_EVALUATIONS", default_value_t = Limits::default().max_evaluations, value_parser = whole_number_usize)]
-    pub max_evaluations: usize,
-
-    /// Steps of one whole job at most (sweep points x steps, swarm
-    /// evaluations x steps; map iterations count as steps).
-    #[arg(long, env = "CHAOSLAB_MAX_JOB_STEPS", default_value_t = Limits::default().max_job_steps, value_parser = whole_number)]
-    pub max_job_steps: u64,
-
-    /// Bifurcation values a sweep keeps per point at most.
-    #[arg(long, env = "CHAOSLAB_MAX_BIFURCATION_POINTS", default_value_t = Limits::default().max_bifurcation_points, value_parser = whole_number_usize)]
-    pub max_bifurcation_points: usize,
-
-    /// Points of one analysis at most.
-    #[arg(long, env = "CHAOSLAB_MAX_ANALYZE_POINTS", default_value_t = Limits::default().max_analyze_points, value_parser = whole_number_usize)]
-    pub max_analyze_points: usize,
+    #[command(flatten)]
+    pub log: LogArgs,
 }
 
 /// Why the configuration was refused.
@@ -280,24 +212,7 @@ pub enum ConfigError {
     AllowedHost(String),
 }
 
-/// Parses a count: digits, or scientific notation naming a whole number
-/// (`10000`, `1e10`, `5.0e7`).
-pub fn whole_number(text: &str) -> Result<u64, String> {
-    let text = text.trim();
-    if let Ok(n) = text.parse::<u64>() {
-        return Ok(n);
-    }
-    match text.parse::<f64>() {
-        Ok(x) if x >= 0.0 && x.fract() == 0.0 && x < 18_446_744_073_709_551_616.0 => Ok(x as u64),
-        _ => Err(format!(
-            "`{text}` is not a whole number (digits, or say 1e10)"
-        )),
-    }
-}
-
-fn whole_number_usize(text: &str) -> Result<usize, String> {
-    whole_number(text).and_then(|n| usize::try_from(n).map_err(|e| e.to_string()))
-}
+pub use crate::flags::{whole_number, whole_number_usize};
 
 /// How the HTTP listener treats connections.
 #[derive(Debug, Clone)]
@@ -396,6 +311,34 @@ pub struct Config {
     pub worker_idle: bool,
     pub limits: Limits,
     pub http: HttpLimits,
+}
+
+/// The queue's checked times, shared by `serve` and `worker`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct QueueTimes {
+    pub lease: Duration,
+    pub heartbeat: Duration,
+    pub poll: Duration,
+}
+
+impl QueueTimes {
+    /// Checks the queue flags: positive times, a heartbeat inside the
+    /// lease, at least one attempt.
+    pub fn check(args: &QueueArgs) -> Result<QueueTimes, ConfigError> {
+        let lease = seconds(args.lease_seconds, "lease-seconds")?;
+        let heartbeat = seconds(args.heartbeat_seconds, "heartbeat-seconds")?;
+        if heartbeat >= lease {
+            return Err(ConfigError::HeartbeatNotShorter);
+        }
+        if args.max_attempts == 0 {
+            return Err(ConfigError::MaxAttempts);
+        }
+        Ok(QueueTimes {
+            lease,
+            heartbeat,
+            poll: seconds(args.poll_seconds, "poll-seconds")?,
+        })
+    }
 }
 
 pub(crate) fn seconds(value: f64, flag: &'static str) -> Result<Duration, ConfigError> {
@@ -504,14 +447,7 @@ impl Config {
         if tokens.is_none() && !args.bind.ip().is_loopback() && !args.insecure_no_auth {
             return Err(ConfigError::InsecureBind(args.bind));
         }
-        let lease = seconds(args.lease_seconds, "lease-seconds")?;
-        let heartbeat = seconds(args.heartbeat_seconds, "heartbeat-seconds")?;
-        if heartbeat >= lease {
-            return Err(ConfigError::HeartbeatNotShorter);
-        }
-        if args.max_attempts == 0 {
-            return Err(ConfigError::MaxAttempts);
-        }
+        let queue = QueueTimes::check(&args.queue)?;
         if args.max_body_bytes < 1024 {
             return Err(ConfigError::BodyLimit);
         }
@@ -531,24 +467,16 @@ impl Config {
         }
         for (flag, value) in [
             ("max-connections", args.max_connections),
-            ("max-sweep-points", args.max_sweep_points),
-            ("max-samples", args.max_samples),
-            ("max-evaluations", args.max_evaluations),
-            ("max-analyze-points", args.max_analyze_points),
             ("max-request-tasks", args.max_request_tasks.unwrap_or(1)),
         ] {
             if value == 0 {
                 return Err(ConfigError::Zero(flag));
             }
         }
-        for (flag, value) in [
-            ("max-steps", args.max_steps),
-            ("max-job-steps", args.max_job_steps),
-        ] {
-            if value == 0 {
-                return Err(ConfigError::Zero(flag));
-            }
-        }
+        let limits = args
+            .limits
+            .limits()
+            .map_err(|zero| ConfigError::Zero(zero.0))?;
         let mut allowed: Vec<String> = Vec::new();
         for host in args
             .allowed_hosts
@@ -594,14 +522,19 @@ impl Config {
         } else {
             None
         };
-        let (database, database_display) = database(&args.database)?;
-        let database_connections =
-            args.database_connections
-                .unwrap_or(if matches!(database, Database::Postgres(_)) {
-                    16
-                } else {
-                    4
-                });
+        let database_path = args
+            .database
+            .database
+            .as_deref()
+            .unwrap_or(DEFAULT_DATABASE);
+        let (database, database_display) = database(database_path)?;
+        let database_connections = args.database.database_connections.unwrap_or(
+            if matches!(database, Database::Postgres(_)) {
+                16
+            } else {
+                4
+            },
+        );
         let http = HttpLimits {
             header_read_timeout,
             body_read_timeout: seconds(
@@ -610,7 +543,12 @@ impl Config {
             )?,
             keep_alive_timeout,
             max_connections: args.max_connections,
-            shutdown_grace: seconds(args.shutdown_grace_seconds, "shutdown-grace-seconds")?,
+            shutdown_grace: seconds(
+                args.shutdown
+                    .shutdown_grace_seconds
+                    .unwrap_or(SERVE_SHUTDOWN_GRACE_SECONDS),
+                "shutdown-grace-seconds",
+            )?,
             allowed_hosts,
             max_inflight_body_bytes: args.max_inflight_body_bytes,
             // Two per core: as many running as there are cores, as many
@@ -624,9 +562,12 @@ impl Config {
             bind: args.bind,
             database_display,
             database_connections,
-            database_timeout: seconds(args.database_timeout_seconds, "database-timeout-seconds")?,
+            database_timeout: seconds(
+                args.database.database_timeout_seconds,
+                "database-timeout-seconds",
+            )?,
             database_idle_transaction: seconds(
-                args.database_idle_transaction_seconds,
+                args.database.database_idle_transaction_seconds,
                 "database-idle-transaction-seconds",
             )?,
             insert_transactions: args.insert_transactions,
@@ -634,23 +575,15 @@ impl Config {
             tokens,
             cors,
             max_body_bytes: args.max_body_bytes,
-            lease,
-            heartbeat,
-            poll: seconds(args.poll_seconds, "poll-seconds")?,
+            lease: queue.lease,
+            heartbeat: queue.heartbeat,
+            poll: queue.poll,
             sse_keep_alive: seconds(args.sse_keep_alive_seconds, "sse-keep-alive-seconds")?,
-            max_attempts: args.max_attempts,
-            worker_nice: args.worker_nice,
-            worker_idle: args.worker_idle,
+            max_attempts: args.queue.max_attempts,
+            worker_nice: args.queue.worker_nice.unwrap_or(SERVE_WORKER_NICE),
+            worker_idle: args.queue.worker_idle,
             database,
-            limits: Limits {
-                max_sweep_points: args.max_sweep_points,
-                max_steps_per_simulation: args.max_steps,
-                max_samples: args.max_samples,
-                max_evaluations: args.max_evaluations,
-                max_analyze_points: args.max_analyze_points,
-                max_job_steps: args.max_job_steps,
-                max_bifurcation_points: args.max_bifurcation_points,
-            },
+            limits,
             http,
         })
     }

@@ -26,6 +26,7 @@ pub mod dispatch;
 pub mod error;
 pub mod events;
 pub mod export;
+pub mod flags;
 pub mod instance;
 pub mod jobs;
 #[cfg(test)]

@@ -10,7 +10,7 @@
 //! relays its jobs' changes to the API nodes' event streams and hears
 //! their cancellations and wake-ups ([`crate::relay`]). On SIGTERM or
 //! Ctrl-C it claims nothing more, lets the units in flight finish within
-//! `--grace-seconds`, puts the rest of each shard back in the queue (taken
+//! `--shutdown-grace-seconds`, puts the rest of each shard back in the queue (taken
 //! over at once, not after the lease), leaves the live servers and exits 0.
 //!
 //! SQLite is refused: its file is shared by processes on one machine only,
@@ -20,27 +20,27 @@
 //! (`sleep:MS`, a point that only sleeps, for the queue's benchmarks;
 //! `panic-at:N`, point N panics, for the tests of a failing point).
 
-use crate::config::{ConfigError, database, scheme, seconds};
+use crate::config::{ConfigError, QueueTimes, database, scheme, seconds};
 use crate::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
+use crate::flags::{DatabaseArgs, LimitsArgs, LogArgs, QueueArgs, ShutdownArgs};
 use crate::instance::Presence;
 use crate::store::{Database, OpenOptions, ServerInfo, Store};
 use anyhow::Context;
 use chaoslab_worker::control::{CancelToken, StepBudget};
 use chaoslab_worker::study::sweep::{PointStatus, SweepPlan, SweepPoint};
-use chaoslab_worker::study::{Job, JobError, JobOutput, Limits, RunContext};
+use chaoslab_worker::study::{Job, JobError, JobOutput, RunContext};
 use clap::Args;
 use std::io::Write;
 use std::num::NonZeroUsize;
 use std::sync::Arc;
 use std::time::Duration;
 
-/// Flags of `chaoslab worker`.
+/// Flags of `chaoslab worker`: its own, and the groups it shares with
+/// `serve` ([`crate::flags`]).
 #[derive(Debug, Clone, Args)]
 pub struct WorkerArgs {
-    /// The shared database: a `postgres://user:password@host/db` URL, the
-    /// one the API nodes (`chaoslab serve`) use.
-    #[arg(long, env = "CHAOSLAB_DATABASE")]
-    pub database: String,
+    #[command(flatten)]
+    pub database: DatabaseArgs,
 
     /// Shards run at once, one thread each (default: one per core).
     #[arg(long, env = "CHAOSLAB_THREADS")]
@@ -51,54 +51,11 @@ pub struct WorkerArgs {
     #[arg(long, env = "CHAOSLAB_WORKER_NAME")]
     pub name: Option<String>,
 
-    /// Connections to the database (mind its `max_connections` over all
-    /// processes; each also holds two of its own: notifications and its
-    /// liveness lock).
-    #[arg(long, env = "CHAOSLAB_DATABASE_CONNECTIONS", default_value_t = 4,
-          value_parser = clap::value_parser!(u32).range(1..=1000))]
-    pub database_connections: u32,
+    #[command(flatten)]
+    pub queue: QueueArgs,
 
-    /// How long a write waits for a database connection, in seconds.
-    #[arg(long, env = "CHAOSLAB_DATABASE_TIMEOUT_SECONDS", default_value_t = 3.0)]
-    pub database_timeout_seconds: f64,
-
-    /// How long a PostgreSQL session may sit idle inside a transaction
-    /// before the database ends it, in seconds: a process cut off from the
-    /// network (or stopped) between two statements of a transaction would
-    /// otherwise hold its row locks until TCP notices, and the reaper that
-    /// hands its shards over would wait behind them.
-    #[arg(
-        long,
-        env = "CHAOSLAB_DATABASE_IDLE_TRANSACTION_SECONDS",
-        default_value_t = 10.0
-    )]
-    pub database_idle_transaction_seconds: f64,
-
-    /// How long a claimed shard stays leased without a heartbeat, in
-    /// seconds: a worker cut off from the database for longer loses its
-    /// shards to the others, and writes nothing once it is back.
-    #[arg(long, env = "CHAOSLAB_LEASE_SECONDS", default_value_t = 30.0)]
-    pub lease_seconds: f64,
-
-    /// How often running shards renew their lease, in seconds.
-    #[arg(long, env = "CHAOSLAB_HEARTBEAT_SECONDS", default_value_t = 5.0)]
-    pub heartbeat_seconds: f64,
-
-    /// How often the queue is polled when no notification wakes it, in
-    /// seconds.
-    #[arg(long, env = "CHAOSLAB_POLL_SECONDS", default_value_t = 1.0)]
-    pub poll_seconds: f64,
-
-    /// On SIGTERM, how long the units in flight may take to finish before
-    /// they are stopped, in seconds; the rest of each shard goes back to
-    /// the queue either way.
-    #[arg(long, env = "CHAOSLAB_GRACE_SECONDS", default_value_t = 30.0)]
-    pub grace_seconds: f64,
-
-    /// Attempts a shard gets when a process fails it (a panic outside the
-    /// computation, a store error, a dead process).
-    #[arg(long, env = "CHAOSLAB_MAX_ATTEMPTS", default_value_t = 3)]
-    pub max_attempts: u32,
+    #[command(flatten)]
+    pub shutdown: ShutdownArgs,
 
     /// Tasks of tiny jobs (shards under 20 ms) claimed per thread in one
     /// round trip at most (1 to 1024); while shards stay that short the
@@ -109,36 +66,24 @@ pub struct WorkerArgs {
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=1024))]
     pub prefetch: usize,
 
-    /// Nice value of the compute threads (0 to 19; 0 leaves them alone).
-    #[arg(long, env = "CHAOSLAB_WORKER_NICE", default_value_t = 0, value_parser = clap::value_parser!(i32).range(0..=19))]
-    pub worker_nice: i32,
+    #[command(flatten)]
+    pub limits: LimitsArgs,
 
-    /// Points of one sweep at most (as `serve`'s flag: the worker parses
-    /// every spec it runs under these limits).
-    #[arg(long, env = "CHAOSLAB_MAX_SWEEP_POINTS", default_value_t = Limits::default().max_sweep_points)]
-    pub max_sweep_points: usize,
-
-    /// Integration steps of one simulation at most.
-    #[arg(long, env = "CHAOSLAB_MAX_STEPS", default_value_t = Limits::default().max_steps_per_simulation)]
-    pub max_steps: u64,
-
-    /// Samples kept by one simulation at most.
-    #[arg(long, env = "CHAOSLAB_MAX_SAMPLES", default_value_t = Limits::default().max_samples)]
-    pub max_samples: usize,
-
-    /// Evaluations (particles x iterations) of one optimisation at most.
-    #[arg(long, env = "CHAOSLAB_MAX_EVALUATIONS", default_value_t = Limits::default().max_evaluations)]
-    pub max_evaluations: usize,
-
-    /// Points of one analysis at most.
-    #[arg(long, env = "CHAOSLAB_MAX_ANALYZE_POINTS", default_value_t = Limits::default().max_analyze_points)]
-    pub max_analyze_points: usize,
+    #[command(flatten)]
+    pub log: LogArgs,
 
     /// Replaces the computation of sweep points: `sleep:MS` or `panic-at:N`
     /// (for the queue's benchmarks and tests).
     #[arg(long, env = "CHAOSLAB_TEST_EXECUTOR", hide = true)]
     pub test_executor: Option<String>,
 }
+
+/// A worker's `--shutdown-grace-seconds` when not given: its units may be
+/// long, and the rest of each shard goes back to the queue either way.
+pub const WORKER_SHUTDOWN_GRACE_SECONDS: f64 = 30.0;
+
+/// A worker's `--database-connections` when not given.
+pub const WORKER_DATABASE_CONNECTIONS: u32 = 4;
 
 /// The checked configuration of a worker.
 #[derive(Debug, Clone)]
@@ -167,6 +112,11 @@ pub enum WorkerConfigError {
     #[error("{0}")]
     Config(#[from] ConfigError),
     #[error(
+        "chaoslab worker needs --database (or CHAOSLAB_DATABASE): the postgres:// URL \
+         the API nodes (`chaoslab serve`) use"
+    )]
+    NoDatabase,
+    #[error(
         "chaoslab worker needs the PostgreSQL database the API nodes share (a postgres:// URL): \
          {0:?} is an SQLite file, which only processes on one machine can share, and there \
          `chaoslab serve` runs the jobs itself (--workers N)"
@@ -185,10 +135,15 @@ impl WorkerConfig {
     pub fn from_args(args: &WorkerArgs) -> Result<WorkerConfig, WorkerConfigError> {
         // Refused before anything is opened or created: an SQLite path
         // must not leave a directory behind.
-        if matches!(scheme(&args.database).as_deref(), None | Some("sqlite")) {
-            return Err(WorkerConfigError::Sqlite(args.database.clone()));
+        let url = args
+            .database
+            .database
+            .as_deref()
+            .ok_or(WorkerConfigError::NoDatabase)?;
+        if matches!(scheme(url).as_deref(), None | Some("sqlite")) {
+            return Err(WorkerConfigError::Sqlite(url.to_owned()));
         }
-        let (database, database_display) = database(&args.database)?;
+        let (database, database_display) = database(url)?;
         let threads = args.threads.map_or_else(
             || std::thread::available_parallelism().map_or(1, NonZeroUsize::get),
             NonZeroUsize::get,
@@ -206,14 +161,11 @@ impl WorkerConfig {
             }
             None => crate::instance::default_name(),
         };
-        let lease = seconds(args.lease_seconds, "lease-seconds")?;
-        let heartbeat = seconds(args.heartbeat_seconds, "heartbeat-seconds")?;
-        if heartbeat >= lease {
-            return Err(ConfigError::HeartbeatNotShorter.into());
-        }
-        if args.max_attempts == 0 {
-            return Err(ConfigError::MaxAttempts.into());
-        }
+        let queue = QueueTimes::check(&args.queue)?;
+        let limits = args
+            .limits
+            .limits()
+            .map_err(|zero| ConfigError::Zero(zero.0))?;
         let executor = match args.test_executor.as_deref() {
             None => TestExecutor::Study,
             Some(text) => parse_executor(text)
@@ -223,13 +175,16 @@ impl WorkerConfig {
             database,
             database_display,
             open: OpenOptions {
-                connections: args.database_connections,
+                connections: args
+                    .database
+                    .database_connections
+                    .unwrap_or(WORKER_DATABASE_CONNECTIONS),
                 acquire_timeout: seconds(
-                    args.database_timeout_seconds,
+                    args.database.database_timeout_seconds,
                     "database-timeout-seconds",
                 )?,
                 idle_transaction: seconds(
-                    args.database_idle_transaction_seconds,
+                    args.database.database_idle_transaction_seconds,
                     "database-idle-transaction-seconds",
                 )?,
                 // A worker submits no jobs.
@@ -239,22 +194,20 @@ impl WorkerConfig {
                 workers: threads,
                 threads: Some(1),
                 name,
-                lease,
-                heartbeat,
-                poll: seconds(args.poll_seconds, "poll-seconds")?,
-                max_attempts: args.max_attempts,
-                grace: seconds(args.grace_seconds, "grace-seconds")?,
-                worker_nice: args.worker_nice,
-                worker_idle: false,
+                lease: queue.lease,
+                heartbeat: queue.heartbeat,
+                poll: queue.poll,
+                max_attempts: args.queue.max_attempts,
+                grace: seconds(
+                    args.shutdown
+                        .shutdown_grace_seconds
+                        .unwrap_or(WORKER_SHUTDOWN_GRACE_SECONDS),
+                    "shutdown-grace-seconds",
+                )?,
+                worker_nice: args.queue.worker_nice.unwrap_or(0),
+                worker_idle: args.queue.worker_idle,
                 prefetch: args.prefetch,
-                limits: Limits {
-                    max_sweep_points: args.max_sweep_points,
-                    max_steps_per_simulation: args.max_steps,
-                    max_samples: args.max_samples,
-                    max_evaluations: args.max_evaluations,
-                    max_analyze_points: args.max_analyze_points,
-                    ..Limits::default()
-                },
+                limits,
             },
             executor,
         })

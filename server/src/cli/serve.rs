@@ -18,6 +18,8 @@ use tracing_subscriber::EnvFilter;
 pub enum ServeError {
     #[error("{0}")]
     Config(#[from] ConfigError),
+    #[error("{0}")]
+    Log(#[from] LogFilterError),
     #[error("cannot start the runtime: {0}")]
     Runtime(std::io::Error),
     #[error("{0:#}")]
@@ -28,18 +30,34 @@ impl ServeError {
     /// The process exit status for this failure.
     pub fn exit_code(&self) -> u8 {
         match self {
-            ServeError::Config(_) => 2,
+            ServeError::Config(_) | ServeError::Log(_) => 2,
             ServeError::Runtime(_) | ServeError::Server(_) => 1,
         }
     }
 }
 
-/// Logs to stderr, filtered by CHAOSLAB_LOG or RUST_LOG (default
-/// `info`); the guard flushes what is left at exit.
-pub fn init_logging() -> tracing_appender::non_blocking::WorkerGuard {
-    let filter = EnvFilter::try_from_env("CHAOSLAB_LOG")
-        .or_else(|_| EnvFilter::try_from_default_env())
-        .unwrap_or_else(|_| EnvFilter::new("info"));
+/// A `--log` filter that does not parse.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "--log {filter:?} is not a log filter ({reason}); say `info`, `debug` or `info,tower_http=debug`"
+)]
+pub struct LogFilterError {
+    pub filter: String,
+    pub reason: String,
+}
+
+/// Logs to stderr, filtered by `--log` (CHAOSLAB_LOG), else RUST_LOG, else
+/// `info`; the guard flushes what is left at exit.
+pub fn init_logging(
+    log: &crate::flags::LogArgs,
+) -> Result<tracing_appender::non_blocking::WorkerGuard, LogFilterError> {
+    let filter = match &log.log {
+        Some(text) => EnvFilter::try_new(text).map_err(|e| LogFilterError {
+            filter: text.clone(),
+            reason: e.to_string(),
+        })?,
+        None => EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")),
+    };
     // Lines are written by a background thread, so a request never waits
     // on the log's file or pipe.
     let (writer, flush) = tracing_appender::non_blocking::NonBlockingBuilder::default()
@@ -51,12 +69,12 @@ pub fn init_logging() -> tracing_appender::non_blocking::WorkerGuard {
         .with_ansi(std::io::stderr().is_terminal())
         .with_writer(writer)
         .try_init();
-    flush
+    Ok(flush)
 }
 
 /// Runs the server until SIGTERM or Ctrl-C.
 pub fn run(args: ServeArgs) -> Result<(), ServeError> {
-    let _flush = init_logging();
+    let _flush = init_logging(&args.log)?;
     let config = Config::from_args(&args, std::env::var(TOKEN_ENV).ok().as_deref())?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
