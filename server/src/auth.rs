@@ -12,12 +12,12 @@
 //! middleware on the protected routes only (`route_layer`), so the public
 //! ones (liveness, the dashboard's page and assets) are never seen here.
 
-use crate::digest::sha256;
 use crate::error::ApiError;
 use axum::extract::{Request, State};
 use axum::http::header;
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
+use chaoslab_queue::digest::sha256;
 use std::path::Path;
 use std::sync::Arc;
 use subtle::ConstantTimeEq;
@@ -167,7 +167,7 @@ pub async fn require_bearer(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::digest::hex;
+    use chaoslab_queue::digest::hex;
 
     #[test]
     fn plain_and_hashed_tokens_are_accepted_and_nothing_else() {

@@ -7,8 +7,8 @@
 //! on nothing but the digest: the dashboard and the API both use it
 //! without importing each other.
 
-use crate::digest::{hex, sha256};
 use axum::http::{HeaderMap, HeaderValue, header};
+use chaoslab_queue::digest::{hex, sha256};
 
 /// A strong ETag for response bytes.
 pub fn etag_of(bytes: &[u8]) -> HeaderValue {

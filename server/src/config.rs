@@ -21,15 +21,15 @@
 
 use crate::auth::Tokens;
 use crate::flags::{DatabaseArgs, LimitsArgs, LogArgs, QueueArgs, ShutdownArgs};
-use crate::store::Database;
+use chaoslab_queue::store::Database;
+#[cfg(test)]
+use chaoslab_queue::store::url::scheme;
+use chaoslab_queue::store::url::{DatabaseUrlError, parse as database};
 use chaoslab_worker::study::Limits;
 use clap::Args;
-use sqlx::postgres::PgConnectOptions;
-use sqlx::sqlite::SqliteConnectOptions;
 use std::net::SocketAddr;
 use std::num::NonZeroUsize;
 use std::path::PathBuf;
-use std::str::FromStr;
 use std::time::Duration;
 
 /// The environment variable with comma-separated plain bearer tokens.
@@ -59,7 +59,7 @@ pub struct ServeArgs {
     /// half of --database-connections): while one waits for its commit's
     /// WAL flush, the next is written, and their commits share a flush.
     /// SQLite, with its one writer, always takes one.
-    #[arg(long, env = "CHAOSLAB_INSERT_TRANSACTIONS", default_value_t = crate::store::INSERT_TRANSACTIONS,
+    #[arg(long, env = "CHAOSLAB_INSERT_TRANSACTIONS", default_value_t = chaoslab_queue::store::INSERT_TRANSACTIONS,
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=64))]
     pub insert_transactions: usize,
 
@@ -179,10 +179,8 @@ pub struct ServeArgs {
 /// Why the configuration was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("--database {0:?}: {1}")]
-    Database(String, String),
-    #[error("cannot create the database directory {0}: {1}")]
-    Directory(PathBuf, std::io::Error),
+    #[error("--database {0}")]
+    Database(#[from] DatabaseUrlError),
     #[error("{0}")]
     Tokens(#[from] crate::auth::TokenError),
     #[error(
@@ -347,87 +345,6 @@ pub(crate) fn seconds(value: f64, flag: &'static str) -> Result<Duration, Config
     } else {
         Err(ConfigError::Duration(flag))
     }
-}
-
-/// The URL scheme `database` starts with, if it has one: letters, digits,
-/// `+`, `-` or `.` before a colon, at least two of them (so `C:\jobs.db`
-/// is a path).
-pub(crate) fn scheme(database: &str) -> Option<String> {
-    let (head, _) = database.split_once(':')?;
-    let mut chars = head.chars();
-    let well_formed = chars.next().is_some_and(|c| c.is_ascii_alphabetic())
-        && chars.all(|c| c.is_ascii_alphanumeric() || matches!(c, '+' | '-' | '.'))
-        && head.len() >= 2;
-    well_formed.then(|| head.to_ascii_lowercase())
-}
-
-/// The database `--database` names: SQLite or PostgreSQL by its scheme.
-pub fn database(database: &str) -> Result<(Database, String), ConfigError> {
-    match scheme(database).as_deref() {
-        Some("postgres" | "postgresql") => {
-            let options = PgConnectOptions::from_str(database)
-                .map_err(|e| ConfigError::Database(redact(database), e.to_string()))?;
-            let display = format!(
-                "postgres://{}@{}:{}/{}",
-                options.get_username(),
-                options.get_host(),
-                options.get_port(),
-                options.get_database().unwrap_or_default()
-            );
-            Ok((Database::Postgres(options), display))
-        }
-        None | Some("sqlite") => Ok((
-            Database::Sqlite(database_options(database)?),
-            database.to_owned(),
-        )),
-        Some(other) => Err(ConfigError::Database(
-            redact(database),
-            format!(
-                "unknown scheme `{other}:`; give a file path, a sqlite: URL or a postgres:// URL \
-                 (a file whose name has a colon: prefix it with ./)"
-            ),
-        )),
-    }
-}
-
-/// A URL without the password it may carry, for messages.
-fn redact(url: &str) -> String {
-    match (url.find("://"), url.rfind('@')) {
-        (Some(start), Some(at)) if at > start => {
-            let credentials = &url[start + 3..at];
-            match credentials.split_once(':') {
-                Some((user, _)) => format!("{}{user}:***{}", &url[..start + 3], &url[at..]),
-                None => url.to_owned(),
-            }
-        }
-        _ => url.to_owned(),
-    }
-}
-
-/// Connect options for a path or a `sqlite:` URL, creating the directory.
-pub fn database_options(database: &str) -> Result<SqliteConnectOptions, ConfigError> {
-    let options = if database.starts_with("sqlite:") {
-        SqliteConnectOptions::from_str(database)
-            .map_err(|e| ConfigError::Database(database.to_owned(), e.to_string()))?
-    } else {
-        SqliteConnectOptions::new().filename(database)
-    };
-    let filename = options.get_filename();
-    if database.contains(":memory:")
-        || database.contains("mode=memory")
-        || filename.as_os_str().is_empty()
-    {
-        return Err(ConfigError::Database(
-            database.to_owned(),
-            "an in-memory database would lose every job on restart; give a file".into(),
-        ));
-    }
-    if let Some(dir) = filename.parent()
-        && !dir.as_os_str().is_empty()
-    {
-        std::fs::create_dir_all(dir).map_err(|e| ConfigError::Directory(dir.to_owned(), e))?;
-    }
-    Ok(options.create_if_missing(true))
 }
 
 impl Config {

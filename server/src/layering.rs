@@ -1,13 +1,17 @@
-//! The module graph of `server/src` has no circles: a test, not a
-//! convention.
+//! The module graph of every crate of the workspace has no circles: a
+//! test, not a convention.
 //!
 //! Two circles grew here unnoticed (`api::resource` -> `auth` ->
 //! `dashboard` -> `api`, and `store` -> `auth` -> `error` -> `store`), and
 //! a circle is what makes a module impossible to read, test or move on its
-//! own. So this test reads every source file, takes the paths it names
-//! (`crate::x`, and inside `api/` also `super::x` and `crate::api::x`, with
-//! `{a, b}` groups), and fails on a circle between the top-level modules
-//! or between the submodules of `api`. Comments and test code (a
+//! own. So this test reads every source file of each crate (the compute
+//! library, the queue, the renderer, the server, the test harness), takes
+//! the paths it names (`crate::x`, and inside a module with rooms of its
+//! own, `api` of the server and `study` of the compute library, also
+//! `super::x` and `crate::api::x`, with `{a, b}` groups), and fails on a
+//! circle between a crate's top-level modules or between the submodules of
+//! one of those rooms. Cargo refuses a circle between crates, so within
+//! them is where one can grow. Comments and test code (a
 //! `#[cfg(test)]` item, a `mod tests;` file) do not count: tests may reach
 //! anywhere. It reads the text rather than the compiler's view, which is
 //! enough for this crate's plain `use` style, and the first test below
@@ -201,9 +205,9 @@ fn leading_ident(text: &str) -> Option<String> {
     (!name.is_empty() && name != "self").then_some(name)
 }
 
-/// The modules a file belongs to: its top-level module, and (under `api/`)
-/// its api submodule.
-fn owners(path: &Path) -> (Option<String>, Option<String>) {
+/// The modules a file belongs to: its top-level module, and (under one of
+/// the `rooms`, `api/` say) the room and its submodule.
+fn owners(path: &Path, rooms: &[&str]) -> (Option<String>, Option<(String, String)>) {
     let parts: Vec<String> = path
         .iter()
         .map(|p| p.to_string_lossy().trim_end_matches(".rs").to_owned())
@@ -212,16 +216,18 @@ fn owners(path: &Path) -> (Option<String>, Option<String>) {
         None | Some("lib") | Some("main") => None,
         Some(top) => Some(top.to_owned()),
     };
-    let api_child = match parts.as_slice() {
-        [api, child, ..] if api == "api" && child != "mod" => Some(child.clone()),
+    let room_child = match parts.as_slice() {
+        [room, child, ..] if rooms.contains(&room.as_str()) && child != "mod" => {
+            Some((room.clone(), child.clone()))
+        }
         _ => None,
     };
-    (top, api_child)
+    (top, room_child)
 }
 
-/// The dependency edges between top-level modules and between api
-/// submodules, test code left out.
-fn edges(sources: &[Source]) -> BTreeSet<(Node, Node)> {
+/// The dependency edges between top-level modules and between the
+/// submodules of each room, test code left out.
+fn edges(sources: &[Source], rooms: &[&str]) -> BTreeSet<(Node, Node)> {
     let mut test_mods = BTreeSet::new();
     let code: Vec<(&Path, String)> = sources
         .iter()
@@ -233,14 +239,20 @@ fn edges(sources: &[Source]) -> BTreeSet<(Node, Node)> {
             test_mods.contains(name.trim_end_matches(".rs"))
         })
     };
-    let top_levels: BTreeSet<String> = code.iter().filter_map(|(p, _)| owners(p).0).collect();
-    let api_children: BTreeSet<String> = code.iter().filter_map(|(p, _)| owners(p).1).collect();
+    let top_levels: BTreeSet<String> = code
+        .iter()
+        .filter_map(|(p, _)| owners(p, rooms).0)
+        .collect();
+    let children: BTreeSet<(String, String)> = code
+        .iter()
+        .filter_map(|(p, _)| owners(p, rooms).1)
+        .collect();
     let mut edges = BTreeSet::new();
     for (path, code) in &code {
         if is_test(path) {
             continue;
         }
-        let (top, api_child) = owners(path);
+        let (top, room_child) = owners(path, rooms);
         if let Some(top) = &top {
             for name in names_after(code, "crate::") {
                 if &name != top && top_levels.contains(&name) {
@@ -248,15 +260,15 @@ fn edges(sources: &[Source]) -> BTreeSet<(Node, Node)> {
                 }
             }
         }
-        if let Some(child) = &api_child {
+        if let Some((room, child)) = &room_child {
             let direct = path.components().count() == 2 || path.ends_with("mod.rs");
-            let mut named = names_after(code, "crate::api::");
+            let mut named = names_after(code, &format!("crate::{room}::"));
             if direct {
                 named.extend(names_after(code, "super::"));
             }
             for name in named {
-                if &name != child && api_children.contains(&name) {
-                    edges.insert((format!("api::{child}"), format!("api::{name}")));
+                if &name != child && children.contains(&(room.clone(), name.clone())) {
+                    edges.insert((format!("{room}::{child}"), format!("{room}::{name}")));
                 }
             }
         }
@@ -350,7 +362,7 @@ fn the_reader_finds_a_made_up_circle_and_ignores_comments_and_tests() {
         source("api/x.rs", "use super::{AppState, y::Y};\n"),
         source("api/y.rs", "use crate::api::x;\n"),
     ];
-    let found = edges(&tree);
+    let found = edges(&tree, &["api"]);
     let expected: BTreeSet<(Node, Node)> = [
         ("a", "b"),
         ("b", "c"),
@@ -371,18 +383,42 @@ fn the_reader_finds_a_made_up_circle_and_ignores_comments_and_tests() {
     assert_eq!(circle(&acyclic), None);
 }
 
+/// Each crate of the workspace, its source folder from the workspace
+/// root, and the modules whose submodules are held to one way too.
+const CRATES: [(&str, &[&str]); 5] = [
+    ("worker/src", &["study"]),
+    ("queue/src", &["store", "dispatch"]),
+    ("render/src", &["plot", "export"]),
+    ("server/src", &["api", "cli", "jobs"]),
+    ("tests/postgres/src", &[]),
+];
+
 #[test]
-fn server_modules_import_one_way() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
-    let mut sources = Vec::new();
-    read_tree(&root, &root, &mut sources);
-    let found = edges(&sources);
-    assert!(
-        found.len() > 20,
-        "the reader found only {} edges",
-        found.len()
-    );
-    if let Some(path) = circle(&found) {
-        panic!("an import circle: {}", path.join(" -> "));
+fn every_crate_imports_one_way() {
+    let workspace = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("the workspace root");
+    let mut circles = Vec::new();
+    for (folder, rooms) in CRATES {
+        let root = workspace.join(folder);
+        let mut sources = Vec::new();
+        read_tree(&root, &root, &mut sources);
+        assert!(!sources.is_empty(), "no sources under {folder}");
+        let found = edges(&sources, rooms);
+        if let Some(path) = circle(&found) {
+            circles.push(format!("{folder}: {}", path.join(" -> ")));
+        }
+        if folder == "server/src" {
+            assert!(
+                found.len() > 20,
+                "the reader found only {} edges",
+                found.len()
+            );
+        }
     }
+    assert!(
+        circles.is_empty(),
+        "import circles:\n{}",
+        circles.join("\n")
+    );
 }

@@ -1,11 +1,11 @@
 //! `chaoslab serve`: opens the store, starts the dispatcher, serves the API
 //! and shuts all of it down in order.
 //!
-//! Start-up joins the database's live servers (see [`crate::instance`]):
+//! Start-up joins the database's live servers (see [`chaoslab_queue::instance`]):
 //! the jobs of servers that died go straight back in the queue; on
 //! PostgreSQL it also starts the relay that carries job events, wake-ups
 //! and cancellations between the servers sharing the database
-//! ([`crate::relay`]). The listener is bound before the first line is
+//! ([`chaoslab_queue::relay`]). The listener is bound before the first line is
 //! printed, so `listening on http://ADDR` always carries the real port (a
 //! test or a supervisor can bind port 0 and read it). On SIGTERM or Ctrl-C
 //! the listener stops accepting and gives in-flight requests the grace
@@ -18,10 +18,10 @@
 
 use crate::api::{self, AppState};
 use crate::config::Config;
-use crate::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
-use crate::instance::Presence;
-use crate::store::{Backend, OpenOptions, ServerInfo, Store};
 use anyhow::Context;
+use chaoslab_queue::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
+use chaoslab_queue::instance::Presence;
+use chaoslab_queue::store::{Backend, OpenOptions, ServerInfo, Store};
 use std::io::Write;
 use std::sync::Arc;
 
@@ -47,12 +47,13 @@ pub async fn run_with(
     )
     .await
     .with_context(|| format!("opening the database {}", config.database_display))?;
-    let name = crate::instance::default_name();
-    let threads = config.workers * crate::dispatch::threads_per_slot(config.workers, cores());
+    let name = chaoslab_queue::instance::default_name();
+    let threads =
+        config.workers * chaoslab_queue::dispatch::threads_per_slot(config.workers, cores());
     let info = ServerInfo {
         role: "serve",
         name: name.clone(),
-        host: crate::instance::host_name(),
+        host: chaoslab_queue::instance::host_name(),
         pid: i64::from(std::process::id()),
         threads: i64::try_from(threads).unwrap_or(i64::MAX),
     };
@@ -84,7 +85,7 @@ pub async fn run_with(
             max_attempts: config.max_attempts,
             worker_nice: config.worker_nice,
             worker_idle: config.worker_idle,
-            prefetch: crate::dispatch::DEFAULT_PREFETCH,
+            prefetch: chaoslab_queue::dispatch::DEFAULT_PREFETCH,
             limits: config.limits,
         },
         executor,
@@ -92,9 +93,13 @@ pub async fn run_with(
     .context("starting the worker pools")?;
     let relay = if store.backend() == Backend::Postgres {
         Some(
-            crate::relay::start(&store, &dispatcher, crate::relay::Hears::Everything)
-                .await
-                .context("listening for the other servers on the database")?,
+            chaoslab_queue::relay::start(
+                &store,
+                &dispatcher,
+                chaoslab_queue::relay::Hears::Everything,
+            )
+            .await
+            .context("listening for the other servers on the database")?,
         )
     } else {
         None

@@ -3,12 +3,12 @@
 //! shards of jobs that any `chaoslab serve` accepted, runs them on its own
 //! single-thread slots, and writes their units and outcomes back under
 //! each attempt's fence, exactly as a server's embedded workers do (both
-//! run [`crate::dispatch`]).
+//! run [`chaoslab_queue::dispatch`]).
 //!
 //! It joins the database's live servers as one more process (a row and a
 //! session lock, so its shards go back to the queue at once if it dies),
 //! relays its jobs' changes to the API nodes' event streams and hears
-//! their cancellations and wake-ups ([`crate::relay`]). On SIGTERM or
+//! their cancellations and wake-ups ([`chaoslab_queue::relay`]). On SIGTERM or
 //! Ctrl-C it claims nothing more, lets the units in flight finish within
 //! `--shutdown-grace-seconds`, puts the rest of each shard back in the queue (taken
 //! over at once, not after the lease), leaves the live servers and exits 0.
@@ -20,12 +20,13 @@
 //! (`sleep:MS`, a point that only sleeps, for the queue's benchmarks;
 //! `panic-at:N`, point N panics, for the tests of a failing point).
 
-use crate::config::{ConfigError, QueueTimes, database, scheme, seconds};
-use crate::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
+use crate::config::{ConfigError, QueueTimes, seconds};
 use crate::flags::{DatabaseArgs, LimitsArgs, LogArgs, QueueArgs, ShutdownArgs};
-use crate::instance::Presence;
-use crate::store::{Database, OpenOptions, ServerInfo, Store};
 use anyhow::Context;
+use chaoslab_queue::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
+use chaoslab_queue::instance::Presence;
+use chaoslab_queue::store::url::{parse as database, scheme};
+use chaoslab_queue::store::{Database, OpenOptions, ServerInfo, Store};
 use chaoslab_worker::control::{CancelToken, StepBudget};
 use chaoslab_worker::study::sweep::{PointStatus, SweepPlan, SweepPoint};
 use chaoslab_worker::study::{Job, JobError, JobOutput, RunContext};
@@ -62,7 +63,7 @@ pub struct WorkerArgs {
     /// next claim goes out while these run, so a worker holds up to twice
     /// this many per thread (their leases renewed, a
     /// cancel reaching them; a killed worker's go back with their leases).
-    #[arg(long, env = "CHAOSLAB_PREFETCH", default_value_t = crate::dispatch::DEFAULT_PREFETCH,
+    #[arg(long, env = "CHAOSLAB_PREFETCH", default_value_t = chaoslab_queue::dispatch::DEFAULT_PREFETCH,
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=1024))]
     pub prefetch: usize,
 
@@ -143,7 +144,7 @@ impl WorkerConfig {
         if matches!(scheme(url).as_deref(), None | Some("sqlite")) {
             return Err(WorkerConfigError::Sqlite(url.to_owned()));
         }
-        let (database, database_display) = database(url)?;
+        let (database, database_display) = database(url).map_err(ConfigError::from)?;
         let threads = args.threads.map_or_else(
             || std::thread::available_parallelism().map_or(1, NonZeroUsize::get),
             NonZeroUsize::get,
@@ -159,7 +160,7 @@ impl WorkerConfig {
                 }
                 name.to_owned()
             }
-            None => crate::instance::default_name(),
+            None => chaoslab_queue::instance::default_name(),
         };
         let queue = QueueTimes::check(&args.queue)?;
         let limits = args
@@ -288,7 +289,7 @@ pub async fn run_with(
     let info = ServerInfo {
         role: "worker",
         name: dispatch.name.clone(),
-        host: crate::instance::host_name(),
+        host: chaoslab_queue::instance::host_name(),
         pid: i64::from(std::process::id()),
         threads: i64::try_from(dispatch.workers).unwrap_or(i64::MAX),
     };
@@ -301,9 +302,10 @@ pub async fn run_with(
     let (name, threads, grace) = (dispatch.name.clone(), dispatch.workers, dispatch.grace);
     let (dispatcher, loops) = Dispatcher::start(store.clone(), dispatch, executor)
         .context("starting the worker pools")?;
-    let relay = crate::relay::start(&store, &dispatcher, crate::relay::Hears::Control)
-        .await
-        .context("listening for the API nodes on the database")?;
+    let relay =
+        chaoslab_queue::relay::start(&store, &dispatcher, chaoslab_queue::relay::Hears::Control)
+            .await
+            .context("listening for the API nodes on the database")?;
     {
         let mut stdout = std::io::stdout().lock();
         writeln!(stdout, "worker {name} running {threads} thread(s)")?;

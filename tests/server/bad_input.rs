@@ -292,7 +292,7 @@ async fn bad_requests_get_problems_and_queued_jobs_still_complete(backend: Backe
 async fn hashed_token_files_are_honoured(backend: Backend) {
     let dir = tempfile::tempdir().expect("tempdir");
     let file = dir.path().join("tokens");
-    let digest = chaoslab_server::digest::hex(&chaoslab_server::digest::sha256(b"from-a-file"));
+    let digest = chaoslab_queue::digest::hex(&chaoslab_queue::digest::sha256(b"from-a-file"));
     std::fs::write(&file, format!("# lab dashboards\n{digest}\n")).expect("write");
     let server = Server::start(
         backend,

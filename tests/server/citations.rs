@@ -19,6 +19,8 @@ const ROOTS: &[&str] = &[
     "examples/",
     "migrations/",
     "openapi/",
+    "queue/",
+    "render/",
     "scripts/",
     "server/",
     "tests/",

@@ -584,7 +584,7 @@ async fn sha256sum_output_is_a_valid_token_file() {
     let db = Database::new(Backend::Sqlite).await;
     let file = db.dir.path().join("tokens");
     // What the README's `printf %s "$TOKEN" | sha256sum > tokens` writes.
-    let digest = chaoslab_server::digest::hex(&chaoslab_server::digest::sha256(b"lab-token"));
+    let digest = chaoslab_queue::digest::hex(&chaoslab_queue::digest::sha256(b"lab-token"));
     std::fs::write(&file, format!("{digest}  -\n")).expect("write");
     let server = Server::start_in(
         db.clone(),

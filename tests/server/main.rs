@@ -17,8 +17,7 @@ mod netns;
 mod openapi;
 mod outage;
 mod pictures;
-#[path = "../support/postgres.rs"]
-mod postgres;
+use chaoslab_test_postgres as postgres;
 mod remote;
 mod servers;
 mod support;

@@ -5,7 +5,7 @@
 //! a `sqlite` and a `postgres` test of each test function, which takes the
 //! [`Backend`] to start its servers on (a temporary SQLite file, or a
 //! database of its own on the harness's PostgreSQL, see
-//! tests/support/postgres.rs). Servers started on one [`Database`] share
+//! tests/postgres/src/lib.rs). Servers started on one [`Database`] share
 //! it, as servers on one machine share a file or many machines one
 //! PostgreSQL.
 //!

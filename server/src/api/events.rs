@@ -1,5 +1,5 @@
 //! `GET /v1/jobs/{id}/events` and `GET /v1/events`: live progress as
-//! server-sent events, fed by the in-process hub (`crate::events`).
+//! server-sent events, fed by the in-process hub (`chaoslab_queue::events`).
 //!
 //! A stream is a small state machine over one hub subscription: a queue of
 //! events ready to send, the live receiver, and a cursor (the newest hub id
@@ -28,13 +28,13 @@
 
 use super::AppState;
 use crate::error::ApiError;
-use crate::events::{self, EventHub, EventType, JobState, Replay, Subscription};
 use crate::jobs::{JobId, MAX_PAGE_SIZE};
-use crate::store::{JobRow, JobStatus, ListQuery, Store};
 use axum::extract::State;
 use axum::http::{HeaderMap, HeaderName, HeaderValue, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
+use chaoslab_queue::events::{self, EventHub, EventType, JobState, Replay, Subscription};
+use chaoslab_queue::store::{JobRow, JobStatus, ListQuery, Store};
 use std::collections::VecDeque;
 use std::convert::Infallible;
 use std::sync::Arc;
@@ -194,7 +194,7 @@ impl Feed {
     }
 
     /// `{"jobs": [...]}`: every queued and running job, as status data.
-    async fn unfinished(&self) -> Result<String, crate::store::StoreError> {
+    async fn unfinished(&self) -> Result<String, chaoslab_queue::store::StoreError> {
         let mut jobs = Vec::new();
         for status in [JobStatus::Running, JobStatus::Queued] {
             let rows = self

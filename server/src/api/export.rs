@@ -19,11 +19,11 @@ use super::media;
 use super::result::with_result;
 use crate::conditional::etag_of;
 use crate::error::ApiError;
-use crate::export::{self, CsvTable, ExportError};
 use crate::jobs::JobId;
 use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
+use chaoslab_render::export::{self, CsvTable, ExportError};
 use serde::Deserialize;
 
 #[derive(Debug, Deserialize)]

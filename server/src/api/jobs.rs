@@ -14,10 +14,10 @@ use crate::conditional::not_modified;
 use crate::error::ApiError;
 use crate::jobs::cache::Rendered;
 use crate::jobs::{JobId, ListFilter, PageToken, Read, Submission, Submitted, resource};
-use crate::store::{JobRow, JobStatus};
 use axum::extract::State;
 use axum::http::{HeaderMap, HeaderName, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
+use chaoslab_queue::store::{JobRow, JobStatus};
 use chaoslab_worker::study::JobKind;
 use serde::Deserialize;
 

@@ -29,15 +29,15 @@ pub mod workers;
 
 use crate::config::{Config, CorsOrigins};
 use crate::dashboard;
-use crate::dispatch::Dispatcher;
 use crate::error::{ApiError, scope_instance};
 use crate::jobs::JobService;
-use crate::store::Store;
 use axum::Router;
 use axum::extract::{DefaultBodyLimit, State};
 use axum::http::{HeaderName, Method, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{MethodRouter, delete, get, post};
+use chaoslab_queue::dispatch::Dispatcher;
+use chaoslab_queue::store::Store;
 use serde::Serialize;
 use tower_http::cors::{AllowOrigin, CorsLayer};
 use tower_http::timeout::RequestBodyDeadlineLayer;

@@ -21,10 +21,10 @@ use crate::conditional::etag_of;
 use crate::error::ApiError;
 use crate::jobs::JobId;
 use crate::jobs::result::HeldResult;
-use crate::plot::{self, PlotError, PlotFormat, PlotKind, PlotRequest};
 use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
+use chaoslab_render::plot::{self, PlotError, PlotFormat, PlotKind, PlotRequest};
 use serde::Deserialize;
 
 /// The content security policy of a served SVG: it may style itself and

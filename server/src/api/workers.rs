@@ -10,10 +10,10 @@
 use super::AppState;
 use crate::error::ApiError;
 use crate::jobs::resource::rfc3339;
-use crate::store::{TaskRow, WorkerRow, now_micros};
 use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
+use chaoslab_queue::store::{TaskRow, WorkerRow, now_micros};
 use serde::Serialize;
 
 #[derive(Debug, Serialize)]

@@ -52,7 +52,7 @@ pub enum RunError {
     #[error("cannot start the worker pool: {0}")]
     Pool(String),
     #[error("cannot draw the plot: {0}")]
-    Plot(#[from] crate::plot::PlotError),
+    Plot(#[from] chaoslab_render::plot::PlotError),
 }
 
 impl RunError {
@@ -123,7 +123,7 @@ pub fn run(args: &RunArgs) -> Result<(), RunError> {
     })?;
     let value = serde_json::to_value(&output.result).map_err(|e| RunError::Write(e.into()))?;
     if let Some(path) = &args.plot {
-        crate::plot::write_plot(&value, path)?;
+        chaoslab_render::plot::write_plot(&value, path)?;
     }
     let mut bytes = serde_json::to_vec(&output.result).map_err(|e| RunError::Write(e.into()))?;
     bytes.push(b'\n');

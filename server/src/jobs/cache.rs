@@ -29,9 +29,9 @@
 //! store before every lookup, so a job deleted or recomputed through
 //! another server on the same database is never served from here.
 
-use crate::store::{Store, StoreError};
 use axum::body::Bytes;
 use axum::http::HeaderValue;
+use chaoslab_queue::store::{Store, StoreError};
 use chaoslab_worker::study::simulate::Portrait;
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex, MutexGuard};

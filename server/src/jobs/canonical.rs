@@ -105,7 +105,7 @@ impl Write for HashWriter {
 pub fn spec_hash_json(json: &[u8]) -> Result<String, serde_json::Error> {
     let mut hasher = HashWriter(Sha256::new());
     write_canonical(json, &mut hasher)?;
-    Ok(crate::digest::hex(&hasher.0.finalize()))
+    Ok(chaoslab_queue::digest::hex(&hasher.0.finalize()))
 }
 
 #[cfg(test)]
@@ -177,7 +177,7 @@ mod tests {
             );
             assert_eq!(
                 spec_hash_json(text.as_bytes()).expect("hash"),
-                crate::digest::hex(&crate::digest::sha256(&expected))
+                chaoslab_queue::digest::hex(&chaoslab_queue::digest::sha256(&expected))
             );
         }
         assert!(spec_hash_json(b"{").is_err());

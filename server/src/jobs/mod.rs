@@ -36,12 +36,12 @@ pub use page::{DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE, PageToken};
 
 use crate::budget::{MemoryBudget, Reservation};
 use crate::config::Config;
-use crate::dispatch::Dispatcher;
 use crate::error::ApiError;
-use crate::store::{
+use cache::{JobCache, PortraitCache, Rendered};
+use chaoslab_queue::dispatch::Dispatcher;
+use chaoslab_queue::store::{
     Cancellation, Deletion, Insertion, JobRow, JobStatus, ListQuery, NewJob, Store, now_micros,
 };
-use cache::{JobCache, PortraitCache, Rendered};
 use chaoslab_worker::study::{JobKind, Limits};
 use resource::JobResource;
 use serde::Serialize;

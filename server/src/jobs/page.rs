@@ -6,7 +6,7 @@
 //! arrives ([`PageToken::from_str`]), and a forged or mangled one is
 //! refused there rather than reaching the store.
 
-use crate::digest::hex;
+use chaoslab_queue::digest::hex;
 use std::str::FromStr;
 
 /// Jobs per page unless asked otherwise, and at most.

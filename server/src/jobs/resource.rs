@@ -9,8 +9,8 @@
 
 use super::cache::Rendered;
 use crate::error::Problem;
-use crate::store::{JobRow, JobStatus};
 use axum::body::Bytes;
+use chaoslab_queue::store::{JobRow, JobStatus};
 use chaoslab_worker::study::JobKind;
 use serde::Serialize;
 use std::sync::Arc;

@@ -12,7 +12,7 @@
 use super::{JobId, JobService};
 use crate::budget::{BUSY_RETRY_SECONDS, Reservation};
 use crate::error::ApiError;
-use crate::store::{Encoding, StoredResult};
+use chaoslab_queue::store::{Encoding, StoredResult};
 use std::time::Duration;
 
 /// How long a result read waits for room in the memory budget.

@@ -10,9 +10,9 @@
 //! The spec is kept as the bytes that were sent; its hash is the SHA-256
 //! of a canonical rendering (see `canonical`).
 
-use crate::dispatch::Dispatcher;
 use crate::error::ApiError;
-use crate::store::NewTask;
+use chaoslab_queue::dispatch::Dispatcher;
+use chaoslab_queue::store::NewTask;
 use chaoslab_worker::study::{self, Job, JobKind, Limits};
 
 /// A checked submission.
@@ -40,7 +40,7 @@ fn check_spec(body: Vec<u8>, limits: &Limits) -> Result<Checked, ApiError> {
     let (kind, total) = (job.kind(), job.work_units());
     let tasks = study::shard::first_stage(&job)
         .iter()
-        .map(crate::dispatch::new_task)
+        .map(chaoslab_queue::dispatch::new_task)
         .collect();
     drop(job);
     let spec = String::from_utf8(body).map_err(|e| ApiError::MalformedJson(e.to_string()))?;

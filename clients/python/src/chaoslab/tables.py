@@ -2,7 +2,7 @@
 
 Each table is built from the result JSON itself, so a result saved to a
 file (or received by ``chaoslab submit --wait``) gives the same tables
-without the server. The shapes follow ``server/src/export/mod.rs`` column
+without the server. The shapes follow ``render/src/export/mod.rs`` column
 for column (names with their units, ``x4_dot (m/s)``; the indicators of a
 sweep beside ``L``: ``lambda_1 (1/s)``..., ``K``, ``permutation_entropy``),
 and ``clients/python/tests/test_tables.py`` holds every table of every result kind to the

@@ -6,7 +6,7 @@ list, the four job specs) follow ``openapi/openapi.json``:
 schema of the same name there, key for key and required for required, so
 the client cannot drift from the server. The result shapes, which the
 OpenAPI document leaves open (``Result`` is an object with a ``kind``), are
-those the server's CSV export reads (``server/src/plot/view.rs``), and are
+those the server's CSV export reads (``render/src/plot/view.rs``), and are
 checked in the tests against real results.
 
 Optional keys are declared through a ``total=False`` subclass of the
@@ -167,7 +167,7 @@ OPENAPI_SCHEMAS: dict[str, type] = {
 }
 
 
-# Result shapes (server/src/plot/view.rs): the keys the tables read.
+# Result shapes (render/src/plot/view.rs): the keys the tables read.
 
 
 class Uniformity(TypedDict):

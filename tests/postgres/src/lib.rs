@@ -1,6 +1,6 @@
 //! A real PostgreSQL for the tests, never a mock: shared by the store's
-//! conformance suite (server/src/store/tests.rs) and the black-box server
-//! tests (tests/server/), which include this file by path.
+//! conformance suite (queue/src/store/tests.rs) and the black-box server
+//! tests (tests/server/), as the dev-only crate chaoslab-test-postgres.
 //!
 //! With `CHAOSLAB_TEST_POSTGRES` set (a server URL whose user may create
 //! databases), the tests use that server. Otherwise the first test that

@@ -54,7 +54,7 @@
 //! outcome, with the retries a completion deserves), `pools` (slots,
 //! threads and their priority) and `progress` (the writer of checkpoints
 //! and progress). No HTTP type appears here: a stored problem is built by
-//! `crate::error`'s constructors, the one place that maps outcomes to
+//! `crate::problem`'s constructors, the one place that maps outcomes to
 //! status codes.
 
 mod attempt;
@@ -68,8 +68,8 @@ pub use compute::new_task;
 pub use lease::requeue_orphans;
 pub use pools::threads_per_slot;
 
-use crate::error::Problem;
 use crate::events::EventHub;
+use crate::problem::Problem;
 use crate::store::{Store, StoreError};
 use chaoslab_worker::control::CancelToken;
 use chaoslab_worker::control::StepBudget;
@@ -307,8 +307,9 @@ struct Waiting {
 /// Tasks claimed per free slot at most, unless configured (`worker
 /// --prefetch`): 32 tiny jobs take a single-thread slot a few
 /// milliseconds, and a claim and a batched completion of 32 cost about what
-/// one of each does (docs/BENCHMARKS.md, "Issue 12c", has 64 and 128
-/// measured beside it, within this machine's noise).
+/// one of each does (docs/BENCHMARKS.md, "Claim prefetch and insert
+/// transactions", has 64 and 128 measured beside it, within this
+/// machine's noise).
 pub const DEFAULT_PREFETCH: usize = 32;
 
 /// Claims sent ahead of the slots' need at most (one is enough: it is

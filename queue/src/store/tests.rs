@@ -10,12 +10,7 @@ use super::*;
 use std::collections::HashSet;
 use std::sync::Arc;
 
-#[path = "../../../tests/support/postgres.rs"]
-#[expect(
-    dead_code,
-    reason = "the private clusters are for the black-box outage test"
-)]
-mod harness;
+use chaoslab_test_postgres as harness;
 
 /// A store on a fresh database, and what it takes to open it again.
 struct Fixture {
@@ -29,8 +24,7 @@ impl Fixture {
     async fn sqlite() -> Option<Fixture> {
         let dir = tempfile::tempdir().expect("tempdir");
         let (database, _) =
-            crate::config::database(dir.path().join("t.db").to_str().expect("utf-8"))
-                .expect("options");
+            url::parse(dir.path().join("t.db").to_str().expect("utf-8")).expect("options");
         let store = Store::open(&database, options()).await.expect("opens");
         Some(Fixture {
             store,
@@ -43,7 +37,7 @@ impl Fixture {
     async fn postgres() -> Option<Fixture> {
         let cluster = harness::Cluster::shared()?;
         let db = cluster.database().await;
-        let (database, _) = crate::config::database(&db.url).expect("options");
+        let (database, _) = url::parse(&db.url).expect("options");
         let store = Store::open(&database, options()).await.expect("opens");
         Some(Fixture {
             store,
@@ -1760,7 +1754,7 @@ async fn postgres_ends_a_session_left_idle_inside_a_transaction() {
         return;
     };
     let db = cluster.database().await;
-    let (database, _) = crate::config::database(&db.url).expect("options");
+    let (database, _) = url::parse(&db.url).expect("options");
     let open = |idle_ms| OpenOptions {
         idle_transaction: Duration::from_millis(idle_ms),
         ..options()
@@ -1822,7 +1816,7 @@ async fn sqlite_opens_a_database_migrated_from_the_folder() {
     let folder = migrations_from_the_folder("sqlite").await;
     folder.run(&pool).await.expect("migrates");
     pool.close().await;
-    let (database, _) = crate::config::database(path.to_str().expect("utf-8")).expect("options");
+    let (database, _) = url::parse(path.to_str().expect("utf-8")).expect("options");
     opens(&database)
         .await
         .expect("the embedded list accepts it");
@@ -1857,7 +1851,7 @@ async fn postgres_opens_a_database_migrated_from_the_folder() {
         .expect("connects");
     let folder = migrations_from_the_folder("postgres").await;
     folder.run(&pool).await.expect("migrates");
-    let (database, _) = crate::config::database(&db.url).expect("options");
+    let (database, _) = url::parse(&db.url).expect("options");
     opens(&database)
         .await
         .expect("the embedded list accepts it");

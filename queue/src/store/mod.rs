@@ -38,6 +38,7 @@ mod migrations;
 pub mod postgres;
 pub mod result;
 pub mod sqlite;
+pub mod url;
 
 pub use result::{Encoding, StoredResult};
 

@@ -9,7 +9,7 @@ use super::compute::{Outcome, StageGather, execute};
 use super::pools::Slot;
 use super::progress::{Attempt, ResultDone, WriterMessage};
 use super::{Inner, Load, Running, TaskKey, exhausted_problem, failed_problem, flush_writer, lock};
-use crate::error::Problem;
+use crate::problem::Problem;
 use crate::store::{
     Claimed, Completion, JobStatus, PointRecord, Release, Store, StoreError, TaskDone, TaskRef,
     micros, now_micros,

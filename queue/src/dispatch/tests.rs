@@ -11,8 +11,8 @@ const SPEC: &str = r#"{"kind":"analyze","points":[[0.1],[0.5],[0.9]]}"#;
 
 async fn store() -> (tempfile::TempDir, Store) {
     let dir = tempfile::tempdir().expect("tempdir");
-    let (database, _) =
-        crate::config::database(dir.path().join("d.db").to_str().expect("utf-8")).expect("options");
+    let (database, _) = crate::store::url::parse(dir.path().join("d.db").to_str().expect("utf-8"))
+        .expect("options");
     let store = Store::open(&database, crate::store::OpenOptions::default())
         .await
         .expect("opens");
