@@ -7,7 +7,9 @@
 //! writes their progress and outcomes back under each attempt's fence and
 //! lease; `events` is the hub of every job's state changes, `relay` carries
 //! them (and cancellations and wake-ups) between the processes of one
-//! database, and `instance` is each process's row and liveness lock there.
+//! database, and `instance` is each process's row and liveness lock there;
+//! `lifecycle` is the one order in which a process that runs jobs starts
+//! and stops them all.
 //! `problem` is the RFC 9457 document stored with a failed job, which the
 //! HTTP server renders as it is.
 //!
@@ -19,6 +21,7 @@ pub mod digest;
 pub mod dispatch;
 pub mod events;
 pub mod instance;
+pub mod lifecycle;
 pub mod problem;
 pub mod relay;
 pub mod store;

@@ -1,5 +1,5 @@
-//! `chaoslab serve`: opens the store, starts the dispatcher, serves the API
-//! and shuts all of it down in order.
+//! `chaoslab serve`: the process life every job-running process shares
+//! ([`chaoslab_queue::lifecycle`]), with the HTTP API as its front.
 //!
 //! Start-up joins the database's live servers (see [`chaoslab_queue::instance`]):
 //! the jobs of servers that died go straight back in the queue; on
@@ -20,8 +20,9 @@ use crate::api::{self, AppState};
 use crate::config::Config;
 use anyhow::Context;
 use chaoslab_queue::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
-use chaoslab_queue::instance::Presence;
-use chaoslab_queue::store::{Backend, OpenOptions, ServerInfo, Store};
+use chaoslab_queue::lifecycle::{self, Front, Process};
+use chaoslab_queue::relay::Hears;
+use chaoslab_queue::store::{OpenOptions, ServerInfo, Store};
 use std::io::Write;
 use std::sync::Arc;
 
@@ -36,45 +37,31 @@ pub async fn run_with(
     executor: Arc<dyn Executor>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
-    let store = Store::open(
-        &config.database,
-        OpenOptions {
+    // Bound before anything starts, so that a port in use fails the start
+    // before a shard is claimed.
+    let listener = tokio::net::TcpListener::bind(config.bind)
+        .await
+        .with_context(|| format!("binding {}", config.bind))?;
+    let name = chaoslab_queue::instance::default_name();
+    let threads =
+        config.workers * chaoslab_queue::dispatch::threads_per_slot(config.workers, cores());
+    let process = Process {
+        database: config.database.clone(),
+        database_display: config.database_display.clone(),
+        open: OpenOptions {
             connections: config.database_connections,
             acquire_timeout: config.database_timeout,
             idle_transaction: config.database_idle_transaction,
             insert_transactions: config.insert_transactions,
         },
-    )
-    .await
-    .with_context(|| format!("opening the database {}", config.database_display))?;
-    let name = chaoslab_queue::instance::default_name();
-    let threads =
-        config.workers * chaoslab_queue::dispatch::threads_per_slot(config.workers, cores());
-    let info = ServerInfo {
-        role: "serve",
-        name: name.clone(),
-        host: chaoslab_queue::instance::host_name(),
-        pid: i64::from(std::process::id()),
-        threads: i64::try_from(threads).unwrap_or(i64::MAX),
-    };
-    // Held until the dispatcher has stopped.
-    let presence = Presence::announce(&store, &info, config.lease, config.max_attempts).await?;
-    let listener = tokio::net::TcpListener::bind(config.bind)
-        .await
-        .with_context(|| format!("binding {}", config.bind))?;
-    let address = listener.local_addr()?;
-    match &config.tokens {
-        Some(tokens) => tracing::info!(tokens = tokens.len(), "bearer authentication on"),
-        None if address.ip().is_loopback() => {
-            tracing::warn!(%address, "no tokens configured: authentication is off, listening on loopback only")
-        }
-        None => {
-            tracing::warn!(%address, "no tokens configured and --insecure-no-auth given: anyone who reaches this address can use the API")
-        }
-    }
-    let (dispatcher, dispatch_loops) = Dispatcher::start(
-        store.clone(),
-        DispatchConfig {
+        info: ServerInfo {
+            role: "serve",
+            name: name.clone(),
+            host: chaoslab_queue::instance::host_name(),
+            pid: i64::from(std::process::id()),
+            threads: i64::try_from(threads).unwrap_or(i64::MAX),
+        },
+        dispatch: DispatchConfig {
             workers: config.workers,
             threads: None,
             name,
@@ -89,56 +76,70 @@ pub async fn run_with(
             limits: config.limits,
         },
         executor,
-    )
-    .context("starting the worker pools")?;
-    let relay = if store.backend() == Backend::Postgres {
-        Some(
-            chaoslab_queue::relay::start(
-                &store,
-                &dispatcher,
-                chaoslab_queue::relay::Hears::Everything,
-            )
-            .await
-            .context("listening for the other servers on the database")?,
-        )
-    } else {
-        None
+        hears: Hears::Everything,
     };
-    // Announced once everything that can fail at start-up has succeeded.
-    {
-        let mut stdout = std::io::stdout().lock();
-        writeln!(stdout, "listening on http://{address}")?;
-        stdout.flush()?;
-    }
-    tracing::info!(%address, database = %config.database_display, workers = config.workers, "chaoslab serving");
-    let state = AppState::new(store.clone(), dispatcher.clone(), &config);
-    let app = api::app(state, &config);
-    let events = dispatcher.events().clone();
-    let (stopping, stop) = tokio::sync::oneshot::channel::<()>();
-    let http = {
+    lifecycle::run(process, Api { config, listener }, shutdown).await
+}
+
+/// The HTTP API, the front of `chaoslab serve`.
+struct Api {
+    config: Config,
+    listener: tokio::net::TcpListener,
+}
+
+/// The API while it serves.
+struct Serving {
+    http: tokio::task::JoinHandle<()>,
+    stop: tokio::sync::oneshot::Sender<()>,
+    events: chaoslab_queue::events::EventHub,
+}
+
+impl Front for Api {
+    type Running = Serving;
+
+    async fn start(self, store: &Store, dispatcher: &Dispatcher) -> anyhow::Result<Serving> {
+        let Api { config, listener } = self;
+        let address = listener.local_addr()?;
+        match &config.tokens {
+            Some(tokens) => tracing::info!(tokens = tokens.len(), "bearer authentication on"),
+            None if address.ip().is_loopback() => {
+                tracing::warn!(%address, "no tokens configured: authentication is off, listening on loopback only")
+            }
+            None => {
+                tracing::warn!(%address, "no tokens configured and --insecure-no-auth given: anyone who reaches this address can use the API")
+            }
+        }
+        // Announced once everything that can fail at start-up has succeeded.
+        {
+            let mut stdout = std::io::stdout().lock();
+            writeln!(stdout, "listening on http://{address}")?;
+            stdout.flush()?;
+        }
+        tracing::info!(%address, database = %config.database_display, workers = config.workers, "chaoslab serving");
+        let state = AppState::new(store.clone(), dispatcher.clone(), &config);
+        let app = api::app(state, &config);
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let limits = config.http.clone();
-        tokio::spawn(async move {
+        let http = tokio::spawn(async move {
             crate::listener::serve(listener, app, &limits, async move {
-                let _ = stop.await;
+                let _ = stopped.await;
             })
             .await;
+        });
+        Ok(Serving {
+            http,
+            stop,
+            events: dispatcher.events().clone(),
         })
-    };
-    shutdown.await;
-    tracing::info!("shutting down: draining requests, requeueing running jobs");
-    // Open event streams would otherwise hold the drain until its deadline.
-    events.close();
-    let _ = stopping.send(());
-    let (drained, ()) = tokio::join!(http, dispatcher.shutdown());
-    drained.context("serving HTTP")?;
-    let _ = dispatch_loops.await;
-    if let Some(relay) = relay {
-        relay.flush().await;
     }
-    presence.leave().await;
-    store.close().await;
-    tracing::info!("stopped");
-    Ok(())
+
+    async fn stop(serving: Serving) -> anyhow::Result<()> {
+        tracing::info!("draining requests");
+        // Open event streams would otherwise hold the drain until its deadline.
+        serving.events.close();
+        let _ = serving.stop.send(());
+        serving.http.await.context("serving HTTP")
+    }
 }
 
 fn cores() -> usize {

@@ -8,10 +8,13 @@
 //! It joins the database's live servers as one more process (a row and a
 //! session lock, so its shards go back to the queue at once if it dies),
 //! relays its jobs' changes to the API nodes' event streams and hears
-//! their cancellations and wake-ups ([`chaoslab_queue::relay`]). On SIGTERM or
-//! Ctrl-C it claims nothing more, lets the units in flight finish within
-//! `--shutdown-grace-seconds`, puts the rest of each shard back in the queue (taken
-//! over at once, not after the lease), leaves the live servers and exits 0.
+//! their cancellations and wake-ups ([`chaoslab_queue::relay`]). On SIGTERM
+//! or Ctrl-C it claims nothing more, lets the units in flight finish within
+//! `--shutdown-grace-seconds`, puts the rest of each shard back in the
+//! queue (taken over at once, not after the lease), leaves the live
+//! servers and exits 0. Those steps are `serve`'s too, written once
+//! ([`chaoslab_queue::lifecycle`]); a worker's front is only its line on
+//! stdout.
 //!
 //! SQLite is refused: its file is shared by processes on one machine only,
 //! where `chaoslab serve` already runs the jobs itself.
@@ -22,9 +25,9 @@
 
 use crate::config::{ConfigError, QueueTimes, seconds};
 use crate::flags::{DatabaseArgs, LimitsArgs, LogArgs, QueueArgs, ShutdownArgs};
-use anyhow::Context;
 use chaoslab_queue::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
-use chaoslab_queue::instance::Presence;
+use chaoslab_queue::lifecycle::{self, Front, Process};
+use chaoslab_queue::relay::Hears;
 use chaoslab_queue::store::url::{parse as database, scheme};
 use chaoslab_queue::store::{Database, OpenOptions, ServerInfo, Store};
 use chaoslab_worker::control::{CancelToken, StepBudget};
@@ -282,49 +285,62 @@ pub async fn run_with(
     config: WorkerConfig,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
-    let store = Store::open(&config.database, config.open)
-        .await
-        .with_context(|| format!("opening the database {}", config.database_display))?;
     let dispatch = config.dispatch;
-    let info = ServerInfo {
-        role: "worker",
-        name: dispatch.name.clone(),
-        host: chaoslab_queue::instance::host_name(),
-        pid: i64::from(std::process::id()),
-        threads: i64::try_from(dispatch.workers).unwrap_or(i64::MAX),
-    };
-    // Held until the dispatcher has stopped; requeues dead processes' shards.
-    let presence = Presence::announce(&store, &info, dispatch.lease, dispatch.max_attempts).await?;
     let executor: Arc<dyn Executor> = match config.executor {
         TestExecutor::Study => Arc::new(StudyExecutor),
         other => Arc::new(Stand(other)),
     };
-    let (name, threads, grace) = (dispatch.name.clone(), dispatch.workers, dispatch.grace);
-    let (dispatcher, loops) = Dispatcher::start(store.clone(), dispatch, executor)
-        .context("starting the worker pools")?;
-    let relay =
-        chaoslab_queue::relay::start(&store, &dispatcher, chaoslab_queue::relay::Hears::Control)
-            .await
-            .context("listening for the API nodes on the database")?;
-    {
-        let mut stdout = std::io::stdout().lock();
-        writeln!(stdout, "worker {name} running {threads} thread(s)")?;
-        stdout.flush()?;
+    let front = Announce {
+        name: dispatch.name.clone(),
+        threads: dispatch.workers,
+        database_display: config.database_display.clone(),
+    };
+    let process = Process {
+        database: config.database,
+        database_display: config.database_display,
+        open: config.open,
+        info: ServerInfo {
+            role: "worker",
+            name: dispatch.name.clone(),
+            host: chaoslab_queue::instance::host_name(),
+            pid: i64::from(std::process::id()),
+            threads: i64::try_from(dispatch.workers).unwrap_or(i64::MAX),
+        },
+        dispatch,
+        executor,
+        hears: Hears::Control,
+    };
+    lifecycle::run(process, front, shutdown).await
+}
+
+/// A worker's front: no listener, a line on stdout once it runs.
+struct Announce {
+    name: String,
+    threads: usize,
+    database_display: String,
+}
+
+impl Front for Announce {
+    type Running = ();
+
+    async fn start(self, _store: &Store, _dispatcher: &Dispatcher) -> anyhow::Result<()> {
+        let Announce {
+            name,
+            threads,
+            database_display,
+        } = self;
+        {
+            let mut stdout = std::io::stdout().lock();
+            writeln!(stdout, "worker {name} running {threads} thread(s)")?;
+            stdout.flush()?;
+        }
+        tracing::info!(worker = %name, threads, database = %database_display, "chaoslab worker running");
+        Ok(())
     }
-    tracing::info!(worker = %name, threads, database = %config.database_display, "chaoslab worker running");
-    shutdown.await;
-    tracing::info!(
-        grace_s = grace.as_secs_f64(),
-        "stopping: finishing the units in flight, releasing the rest"
-    );
-    dispatcher.shutdown().await;
-    let _ = loops.await;
-    // The others hear of the shards put back before this one leaves.
-    relay.flush().await;
-    presence.leave().await;
-    store.close().await;
-    tracing::info!("stopped");
-    Ok(())
+
+    async fn stop((): ()) -> anyhow::Result<()> {
+        Ok(())
+    }
 }
 
 #[cfg(test)]

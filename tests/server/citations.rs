@@ -43,6 +43,14 @@ const SKIPPED_DIRECTORIES: &[&str] = &[
 /// need not exist) and this test, whose strings are about citations.
 const SKIPPED_FILES: &[&str] = &[".gitignore", ".dockerignore", "citations.rs"];
 
+/// Where a file cited by an applied migration has moved. A migration's
+/// text is frozen once released (sqlx refuses a database whose applied
+/// migration's checksum changed), so its comments keep the paths of their
+/// day; each such path must be listed here with where it went, and that
+/// must exist.
+const MOVED_SINCE_A_MIGRATION: &[(&str, &str)] =
+    &[("server/src/instance.rs", "queue/src/instance.rs")];
+
 fn repository() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("..")
@@ -179,7 +187,12 @@ fn every_cited_path_and_section_exists() {
     for (file, text) in &files {
         for (end, token) in citations(text) {
             checked += 1;
-            let target = root.join(token);
+            let mut target = root.join(token);
+            if file.starts_with("migrations/")
+                && let Some((_, now)) = MOVED_SINCE_A_MIGRATION.iter().find(|(old, _)| old == token)
+            {
+                target = root.join(now);
+            }
             if !target.exists() {
                 broken.push(format!("{file}: `{token}` does not exist"));
                 continue;
