@@ -17,9 +17,9 @@
 # allows, with the same URL.
 #
 # The `cluster` profile is the several-machines shape on one: the same
-# PostgreSQL, one API-only node (`serve --workers 0`, on
+# PostgreSQL, one API-only node (`serve --slots 0`, on
 # CHAOSLAB_CLUSTER_PORT, 8082) and compute-only `chaoslab worker`s, as many
-# as --scale says, each on CHAOSLAB_WORKER_THREADS threads (1):
+# as --scale says, each with CHAOSLAB_WORKER_SLOTS slots of one thread (1):
 #
 #   CHAOSLAB_TOKEN=... CHAOSLAB_POSTGRES_PASSWORD=... \
 #     docker compose --profile cluster up -d --build --scale worker=4 chaoslab-api worker
@@ -105,7 +105,7 @@ services:
       CHAOSLAB_BIND: 0.0.0.0:8080
       CHAOSLAB_DATABASE: postgres://chaoslab:${CHAOSLAB_POSTGRES_PASSWORD:-}@postgres:5432/chaoslab
       # An API-only node: the workers run the jobs.
-      CHAOSLAB_WORKERS: "0"
+      CHAOSLAB_SLOTS: "0"
       CHAOSLAB_LOG: ${CHAOSLAB_LOG:-info}
     ports:
       - "127.0.0.1:${CHAOSLAB_CLUSTER_PORT:-8082}:8080"
@@ -129,7 +129,7 @@ services:
         condition: service_healthy
     environment:
       CHAOSLAB_DATABASE: postgres://chaoslab:${CHAOSLAB_POSTGRES_PASSWORD:-}@postgres:5432/chaoslab
-      CHAOSLAB_THREADS: ${CHAOSLAB_WORKER_THREADS:-1}
+      CHAOSLAB_SLOTS: ${CHAOSLAB_WORKER_SLOTS:-1}
       CHAOSLAB_SHUTDOWN_GRACE_SECONDS: "30"
       CHAOSLAB_LOG: ${CHAOSLAB_LOG:-info}
     # No listener to probe (the image's check asks for /healthz); the

@@ -33,7 +33,7 @@ def status(pid, field):
 def measure(binary, body, uploads):
     work = tempfile.mkdtemp()
     server = subprocess.Popen(
-        [binary, "serve", "--bind", "127.0.0.1:0", "--database", work + "/db", "--workers", "1"],
+        [binary, "serve", "--bind", "127.0.0.1:0", "--database", work + "/db", "--slots", "1"],
         stdout=subprocess.PIPE, stderr=open(work + "/log", "w"),
         env={**os.environ, "CHAOSLAB_LOG": "warn"})
     try:

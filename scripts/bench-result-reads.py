@@ -31,7 +31,7 @@ def status(pid, field):
 def main():
     work = tempfile.mkdtemp()
     server = subprocess.Popen(
-        [sys.argv[1], "serve", "--bind", "127.0.0.1:0", "--database", work + "/db", "--workers", "1"],
+        [sys.argv[1], "serve", "--bind", "127.0.0.1:0", "--database", work + "/db", "--slots", "1"],
         stdout=subprocess.PIPE, stderr=open(work + "/log", "w"))
     try:
         api = server.stdout.readline().decode().split("listening on ")[1].strip()

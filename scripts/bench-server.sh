@@ -91,7 +91,7 @@ start_server() {
         database=$work/chaoslab.db
     fi
     CHAOSLAB_LOG=${CHAOSLAB_LOG:-info} "$bin" serve --bind 127.0.0.1:0 --database "$database" \
-        --workers "$workers" ${SERVER_ARGS:-} >"$work/stdout" 2>"$work/server.log" &
+        --slots "$workers" ${SERVER_ARGS:-} >"$work/stdout" 2>"$work/server.log" &
     server=$!
     for _ in $(seq 1 300); do [ -s "$work/stdout" ] && break; sleep 0.1; done
     address=$(head -n 1 "$work/stdout" | sed -n 's/^listening on //p')
@@ -166,7 +166,7 @@ echo "== load average before: $(cut -d' ' -f1-3 /proc/loadavg)"
 for backend in $backends; do
 [ "$backend" = postgres ] && start_postgres
 echo "==== backend: $backend"
-echo "== server: $bin serve --workers $workers ${SERVER_ARGS:+$SERVER_ARGS }(release), CHAOSLAB_LOG=${CHAOSLAB_LOG:-info}; load: $loadgen, $connections connections, ${duration}s per phase"
+echo "== server: $bin serve --slots $workers ${SERVER_ARGS:+$SERVER_ARGS }(release), CHAOSLAB_LOG=${CHAOSLAB_LOG:-info}; load: $loadgen, $connections connections, ${duration}s per phase"
 
 start_server
 id=$(submit "$spec")

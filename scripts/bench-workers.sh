@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Benchmarks of `chaoslab worker` fleets on one PostgreSQL database, each
-# scenario on a fresh database with an API-only `chaoslab serve --workers
+# scenario on a fresh database with an API-only `chaoslab serve --slots
 # 0` and single-thread workers, all on loopback on this machine:
 #
 #   sweep     the Figure 7 sweep (examples/fig7-five-bar-sweep.json, 407
@@ -97,7 +97,7 @@ fresh() {
     database=$pg_base/$name
     pg_reset
     : >"$work/api.out"
-    CHAOSLAB_LOG=warn "$bin" serve --bind 127.0.0.1:0 --database "$database" --workers 0 \
+    CHAOSLAB_LOG=warn "$bin" serve --bind 127.0.0.1:0 --database "$database" --slots 0 \
         >"$work/api.out" 2>"$work/api.log" &
     api=$!
     for _ in $(seq 1 300); do [ -s "$work/api.out" ] && break; sleep 0.1; done
@@ -111,7 +111,7 @@ start_workers() {
     shift
     for i in $(seq 1 "$n"); do
         : >"$work/w$i.out"
-        CHAOSLAB_LOG=${WORKER_LOG:-warn} "$bin" worker --database "$database" --threads "${WORKER_THREADS:-1}" --name "w$i" "$@" \
+        CHAOSLAB_LOG=${WORKER_LOG:-warn} "$bin" worker --database "$database" --slots "${WORKER_THREADS:-1}" --name "w$i" "$@" \
             >"$work/w$i.out" 2>"$work/w$i.log" &
         fleet+=("$!")
     done

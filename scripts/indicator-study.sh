@@ -29,7 +29,7 @@ done
 
 # The figure, from the server exactly as a client would get it.
 work=$(mktemp -d)
-CHAOSLAB_LOG=warn "$bin" serve --bind 127.0.0.1:0 --database "$work/db" --workers 1 \
+CHAOSLAB_LOG=warn "$bin" serve --bind 127.0.0.1:0 --database "$work/db" --slots 1 \
     >"$work/stdout" 2>"$work/stderr" &
 server=$!
 cleanup() {

@@ -58,7 +58,7 @@ EOF
 (cd "$root/clients/python" && "$venv/bin/python" -m pytest -q -p no:cacheprovider tests)
 
 # 3. The examples against a live server.
-CHAOSLAB_LOG=warn "$bin" serve --bind 127.0.0.1:0 --database "$work/chaoslab.db" --workers 2 \
+CHAOSLAB_LOG=warn "$bin" serve --bind 127.0.0.1:0 --database "$work/chaoslab.db" --slots 2 \
     >"$work/stdout" 2>"$work/server.log" &
 server=$!
 for _ in $(seq 1 300); do

@@ -34,7 +34,7 @@ fi
 work=$(mktemp -d)
 token="schemathesis-$$-$RANDOM"
 CHAOSLAB_TOKEN=$token CHAOSLAB_LOG=${CHAOSLAB_LOG:-warn} "$bin" serve \
-    --bind 127.0.0.1:0 --database "$work/chaoslab.db" --workers 2 \
+    --bind 127.0.0.1:0 --database "$work/chaoslab.db" --slots 2 \
     --max-sweep-points 8 --max-steps 200000 --max-samples 5000 \
     --max-evaluations 16 --max-analyze-points 5000 --max-body-bytes 1048576 \
     >"$work/stdout" 2>"$work/server.log" &

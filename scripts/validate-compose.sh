@@ -46,7 +46,7 @@ for name, service in (("chaoslab-api", api), ("worker", worker)):
     assert service.get("profiles") == ["cluster"], f"{name} belongs to the cluster profile"
     assert service["environment"]["CHAOSLAB_DATABASE"] == url, (name, service["environment"])
     assert "postgres" in service["depends_on"], f"{name} waits for its database"
-assert str(api["environment"]["CHAOSLAB_WORKERS"]) == "0", "the API node computes nothing"
+assert str(api["environment"]["CHAOSLAB_SLOTS"]) == "0", "the API node computes nothing"
 assert "command" not in api, "the API node runs the image's `serve`"
 assert worker["command"] == ["worker"], worker.get("command")
 # Scalable: no fixed name, no published port, no probe of a listener.
@@ -54,7 +54,7 @@ assert "container_name" not in worker and not worker.get("ports"), worker
 # (`disable: true`, which docker-compose 1.29 resolves to test: [NONE])
 check = worker["healthcheck"]
 assert check.get("disable") is True or check.get("test") == ["NONE"], check
-assert str(worker["environment"]["CHAOSLAB_THREADS"]) == "1"
+assert str(worker["environment"]["CHAOSLAB_SLOTS"]) == "1"
 assert worker["stop_signal"] == "SIGTERM"
 print("profiles: OK")
 PY

@@ -63,13 +63,14 @@ pub struct ServeArgs {
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=64))]
     pub insert_transactions: usize,
 
-    /// Jobs run at once (default: one per core). Each runs on a rayon pool of
-    /// its own with this many threads (at most one per core, 2048 in all),
-    /// so a sweep using all of them does not hold up the job beside it; the
-    /// kernel shares the cores between them. 0: an API-only node, whose
-    /// jobs `chaoslab worker` processes run.
-    #[arg(long, env = "CHAOSLAB_WORKERS", value_parser = clap::value_parser!(u32).range(0..=4096))]
-    pub workers: Option<u32>,
+    /// Slots: shards run at once (default: one per core). Each slot runs
+    /// its shard on a rayon pool of its own (cores / slots threads, at
+    /// least one, 2048 in all), so a sweep using all of them does not hold
+    /// up the job beside it; the kernel shares the cores between them. 0:
+    /// an API-only node, whose jobs `chaoslab worker` processes run.
+    /// `--workers` and CHAOSLAB_WORKERS are its former names.
+    #[arg(long = "slots", alias = "workers", env = "CHAOSLAB_SLOTS", value_parser = clap::value_parser!(u32).range(0..=4096))]
+    pub slots: Option<u32>,
 
     /// A file of SHA-256 (hex) hashes of bearer tokens, one per line. Plain
     /// tokens may also come from CHAOSLAB_TOKEN (comma-separated).
@@ -206,6 +207,8 @@ pub enum ConfigError {
     KeepAliveLonger,
     #[error("--{0} must be at least 1")]
     Zero(&'static str),
+    #[error("--slots {0} is more than the 4096 a server runs")]
+    Slots(u32),
     #[error("--allowed-host {0:?} is not a host name")]
     AllowedHost(String),
 }
@@ -296,7 +299,8 @@ pub struct Config {
     pub database_idle_transaction: Duration,
     /// Submission batches written at once (PostgreSQL).
     pub insert_transactions: usize,
-    pub workers: usize,
+    /// Shards run at once (`--slots`).
+    pub slots: usize,
     pub tokens: Option<Tokens>,
     pub cors: CorsOrigins,
     pub max_body_bytes: usize,
@@ -427,7 +431,8 @@ impl Config {
             )
         };
         let cores = std::thread::available_parallelism().map_or(1, NonZeroUsize::get);
-        let workers = match args.workers {
+        let slots = match args.slots {
+            Some(n) if n > 4096 => return Err(ConfigError::Slots(n)),
             Some(n) => n as usize,
             None => cores,
         };
@@ -488,7 +493,7 @@ impl Config {
                 "database-idle-transaction-seconds",
             )?,
             insert_transactions: args.insert_transactions,
-            workers,
+            slots,
             tokens,
             cors,
             max_body_bytes: args.max_body_bytes,
@@ -530,7 +535,7 @@ mod tests {
         let a = args(&["--database", db.to_str().expect("utf-8")]);
         let config = Config::from_args(&a, None).expect("valid");
         assert_eq!(config.bind.to_string(), "127.0.0.1:8080");
-        assert!(config.workers >= 1);
+        assert!(config.slots >= 1);
         assert!(config.tokens.is_none());
         assert_eq!(config.lease, Duration::from_secs(30));
         assert!(

@@ -189,6 +189,45 @@ impl LimitsArgs {
     }
 }
 
+/// A variable under a name a flag had before, whose value did not parse.
+#[derive(Debug, thiserror::Error)]
+#[error("{variable} {value:?}: {reason}")]
+pub struct LegacyVariableError {
+    pub variable: &'static str,
+    pub value: String,
+    pub reason: String,
+}
+
+/// Fills `flag` from the variable `old`, a flag's former name, when the
+/// flag was given neither on the command line nor under its own variable:
+/// a renamed variable keeps working for a release, with a warning naming
+/// the new one.
+pub fn from_former_variable<T: std::str::FromStr>(
+    flag: &mut Option<T>,
+    old: &'static str,
+    new: &'static str,
+) -> Result<(), LegacyVariableError>
+where
+    T::Err: std::fmt::Display,
+{
+    if flag.is_some() {
+        return Ok(());
+    }
+    if let Ok(value) = std::env::var(old) {
+        let parsed = value
+            .trim()
+            .parse()
+            .map_err(|e: T::Err| LegacyVariableError {
+                variable: old,
+                value: value.clone(),
+                reason: e.to_string(),
+            })?;
+        tracing::warn!("{old} is deprecated: set {new}");
+        *flag = Some(parsed);
+    }
+    Ok(())
+}
+
 /// Parses a count: digits, or scientific notation naming a whole number
 /// (`10000`, `1e10`, `5.0e7`).
 pub fn whole_number(text: &str) -> Result<u64, String> {
@@ -267,10 +306,29 @@ mod tests {
             let in_group = groups
                 .iter()
                 .any(|g| g.get_arguments().any(|a| a.get_id() == id));
+            // `--slots` means a slot in both, but a serve slot has a pool
+            // of threads and a worker's one thread, and each keeps its
+            // own former name as an alias.
             assert!(
-                !in_worker || in_group || matches!(id, "help" | "version"),
+                !in_worker || in_group || matches!(id, "help" | "version" | "slots"),
                 "{id} is declared twice"
             );
+        }
+    }
+
+    #[test]
+    fn slots_answer_to_their_former_names() {
+        for (name, former) in [("serve", "--workers"), ("worker", "--threads")] {
+            for flag in ["--slots", former] {
+                let matches = subcommand(name)
+                    .try_get_matches_from([name, flag, "3"])
+                    .unwrap_or_else(|e| panic!("{name} {flag}: {e}"));
+                let slots = matches
+                    .get_raw("slots")
+                    .and_then(|mut v| v.next())
+                    .and_then(|v| v.to_str());
+                assert_eq!(slots, Some("3"), "{name} {flag}");
+            }
         }
     }
 

@@ -43,8 +43,7 @@ pub async fn run_with(
         .await
         .with_context(|| format!("binding {}", config.bind))?;
     let name = chaoslab_queue::instance::default_name();
-    let threads =
-        config.workers * chaoslab_queue::dispatch::threads_per_slot(config.workers, cores());
+    let threads = config.slots * chaoslab_queue::dispatch::threads_per_slot(config.slots, cores());
     let process = Process {
         database: config.database.clone(),
         database_display: config.database_display.clone(),
@@ -62,7 +61,7 @@ pub async fn run_with(
             threads: i64::try_from(threads).unwrap_or(i64::MAX),
         },
         dispatch: DispatchConfig {
-            workers: config.workers,
+            workers: config.slots,
             threads: None,
             name,
             grace: config.http.shutdown_grace,
@@ -115,7 +114,7 @@ impl Front for Api {
             writeln!(stdout, "listening on http://{address}")?;
             stdout.flush()?;
         }
-        tracing::info!(%address, database = %config.database_display, workers = config.workers, "chaoslab serving");
+        tracing::info!(%address, database = %config.database_display, slots = config.slots, "chaoslab serving");
         let state = AppState::new(store.clone(), dispatcher.clone(), &config);
         let app = api::app(state, &config);
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();

@@ -46,9 +46,10 @@ pub struct WorkerArgs {
     #[command(flatten)]
     pub database: DatabaseArgs,
 
-    /// Shards run at once, one thread each (default: one per core).
-    #[arg(long, env = "CHAOSLAB_THREADS")]
-    pub threads: Option<NonZeroUsize>,
+    /// Slots: shards run at once, one thread each (default: one per
+    /// core). `--threads` and CHAOSLAB_THREADS are its former names.
+    #[arg(long = "slots", alias = "threads", env = "CHAOSLAB_SLOTS")]
+    pub slots: Option<NonZeroUsize>,
 
     /// This worker's name in `GET /v1/workers` and on the shards it runs
     /// (default: HOST-PID).
@@ -123,11 +124,11 @@ pub enum WorkerConfigError {
     #[error(
         "chaoslab worker needs the PostgreSQL database the API nodes share (a postgres:// URL): \
          {0:?} is an SQLite file, which only processes on one machine can share, and there \
-         `chaoslab serve` runs the jobs itself (--workers N)"
+         `chaoslab serve` runs the jobs itself (--slots N)"
     )]
     Sqlite(String),
-    #[error("--threads {0} is more than the 4096 a worker runs")]
-    Threads(usize),
+    #[error("--slots {0} is more than the 4096 a worker runs")]
+    Slots(usize),
     #[error("--name must be 1 to 100 visible characters")]
     Name,
     #[error("--test-executor {0:?}: give sleep:MS or panic-at:N")]
@@ -148,12 +149,12 @@ impl WorkerConfig {
             return Err(WorkerConfigError::Sqlite(url.to_owned()));
         }
         let (database, database_display) = database(url).map_err(ConfigError::from)?;
-        let threads = args.threads.map_or_else(
+        let slots = args.slots.map_or_else(
             || std::thread::available_parallelism().map_or(1, NonZeroUsize::get),
             NonZeroUsize::get,
         );
-        if threads > 4096 {
-            return Err(WorkerConfigError::Threads(threads));
+        if slots > 4096 {
+            return Err(WorkerConfigError::Slots(slots));
         }
         let name = match &args.name {
             Some(name) => {
@@ -195,7 +196,7 @@ impl WorkerConfig {
                 insert_transactions: 1,
             },
             dispatch: DispatchConfig {
-                workers: threads,
+                workers: slots,
                 threads: Some(1),
                 name,
                 lease: queue.lease,

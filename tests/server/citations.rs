@@ -189,7 +189,9 @@ fn every_cited_path_and_section_exists() {
             checked += 1;
             let mut target = root.join(token);
             if file.starts_with("migrations/")
-                && let Some((_, now)) = MOVED_SINCE_A_MIGRATION.iter().find(|(old, _)| old == token)
+                && let Some((_, now)) = MOVED_SINCE_A_MIGRATION
+                    .iter()
+                    .find(|(old, _)| *old == token)
             {
                 target = root.join(now);
             }

@@ -20,6 +20,8 @@ pub enum ServeError {
     Config(#[from] ConfigError),
     #[error("{0}")]
     Log(#[from] LogFilterError),
+    #[error("{0}")]
+    FormerVariable(#[from] crate::flags::LegacyVariableError),
     #[error("cannot start the runtime: {0}")]
     Runtime(std::io::Error),
     #[error("{0:#}")]
@@ -30,7 +32,7 @@ impl ServeError {
     /// The process exit status for this failure.
     pub fn exit_code(&self) -> u8 {
         match self {
-            ServeError::Config(_) | ServeError::Log(_) => 2,
+            ServeError::Config(_) | ServeError::Log(_) | ServeError::FormerVariable(_) => 2,
             ServeError::Runtime(_) | ServeError::Server(_) => 1,
         }
     }
@@ -73,8 +75,11 @@ pub fn init_logging(
 }
 
 /// Runs the server until SIGTERM or Ctrl-C.
-pub fn run(args: ServeArgs) -> Result<(), ServeError> {
+pub fn run(mut args: ServeArgs) -> Result<(), ServeError> {
     let _flush = init_logging(&args.log)?;
+    // `--slots` was `--workers`; its former variable is honoured for a
+    // release.
+    crate::flags::from_former_variable(&mut args.slots, "CHAOSLAB_WORKERS", "CHAOSLAB_SLOTS")?;
     let config = Config::from_args(&args, std::env::var(TOKEN_ENV).ok().as_deref())?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()

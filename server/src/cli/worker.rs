@@ -7,11 +7,9 @@
 //! configuration, SQLite among them, exits with status 2; a worker that
 //! fails while running exits with 1.
 
+use crate::flags::{LegacyVariableError, from_former_variable};
 pub use crate::worker::WorkerArgs;
 use crate::worker::{WorkerConfig, WorkerConfigError};
-
-/// The worker's grace variable before the flags were shared with `serve`.
-const LEGACY_GRACE_ENV: &str = "CHAOSLAB_GRACE_SECONDS";
 
 /// Why `chaoslab worker` stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -20,8 +18,8 @@ pub enum WorkerError {
     Config(#[from] WorkerConfigError),
     #[error("{0}")]
     Log(#[from] super::serve::LogFilterError),
-    #[error("CHAOSLAB_GRACE_SECONDS {0:?} is not a number of seconds")]
-    LegacyGrace(String),
+    #[error("{0}")]
+    FormerVariable(#[from] LegacyVariableError),
     #[error("cannot start the runtime: {0}")]
     Runtime(std::io::Error),
     #[error("{0:#}")]
@@ -32,7 +30,7 @@ impl WorkerError {
     /// The process exit status for this failure.
     pub fn exit_code(&self) -> u8 {
         match self {
-            WorkerError::Config(_) | WorkerError::Log(_) | WorkerError::LegacyGrace(_) => 2,
+            WorkerError::Config(_) | WorkerError::Log(_) | WorkerError::FormerVariable(_) => 2,
             WorkerError::Runtime(_) | WorkerError::Worker(_) => 1,
         }
     }
@@ -41,18 +39,14 @@ impl WorkerError {
 /// Runs the worker until SIGTERM or Ctrl-C.
 pub fn run(mut args: WorkerArgs) -> Result<(), WorkerError> {
     let _flush = super::serve::init_logging(&args.log)?;
-    // The worker's grace was once read from CHAOSLAB_GRACE_SECONDS; it is
-    // still honoured, for a release, when the shared variable is not set.
-    if args.shutdown.shutdown_grace_seconds.is_none()
-        && let Ok(text) = std::env::var(LEGACY_GRACE_ENV)
-    {
-        let seconds = text
-            .trim()
-            .parse()
-            .map_err(|_| WorkerError::LegacyGrace(text.clone()))?;
-        tracing::warn!("{LEGACY_GRACE_ENV} is deprecated: set CHAOSLAB_SHUTDOWN_GRACE_SECONDS");
-        args.shutdown.shutdown_grace_seconds = Some(seconds);
-    }
+    // Variables the worker's flags had before they were shared with
+    // `serve`, honoured for a release.
+    from_former_variable(
+        &mut args.shutdown.shutdown_grace_seconds,
+        "CHAOSLAB_GRACE_SECONDS",
+        "CHAOSLAB_SHUTDOWN_GRACE_SECONDS",
+    )?;
+    from_former_variable(&mut args.slots, "CHAOSLAB_THREADS", "CHAOSLAB_SLOTS")?;
     let config = WorkerConfig::from_args(&args)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
