@@ -354,95 +354,23 @@ pub(crate) fn seconds(value: f64, flag: &'static str) -> Result<Duration, Config
 impl Config {
     /// Checks the flags; `plain_tokens` is the value of CHAOSLAB_TOKEN.
     pub fn from_args(args: &ServeArgs, plain_tokens: Option<&str>) -> Result<Config, ConfigError> {
-        let mut tokens = match &args.tokens {
-            Some(path) => Some(Tokens::from_file(path)?),
-            None => None,
-        };
-        if let Some(plain) = plain_tokens.filter(|s| !s.trim().is_empty()) {
-            let from_env = Tokens::from_plain(plain)?;
-            tokens = Some(match tokens {
-                Some(file) => file.union(from_env),
-                None => from_env,
-            });
-        }
+        let tokens = tokens_of(args, plain_tokens)?;
         if tokens.is_none() && !args.bind.ip().is_loopback() && !args.insecure_no_auth {
             return Err(ConfigError::InsecureBind(args.bind));
         }
         let queue = QueueTimes::check(&args.queue)?;
-        if args.max_body_bytes < 1024 {
-            return Err(ConfigError::BodyLimit);
-        }
-        if args.max_inflight_body_bytes < args.max_body_bytes {
-            return Err(ConfigError::InflightLimit);
-        }
-        let header_read_timeout = seconds(
-            args.header_read_timeout_seconds,
-            "header-read-timeout-seconds",
-        )?;
-        let keep_alive_timeout = seconds(
-            args.keep_alive_timeout_seconds,
-            "keep-alive-timeout-seconds",
-        )?;
-        if keep_alive_timeout > header_read_timeout {
-            return Err(ConfigError::KeepAliveLonger);
-        }
-        for (flag, value) in [
-            ("max-connections", args.max_connections),
-            ("max-request-tasks", args.max_request_tasks.unwrap_or(1)),
-        ] {
-            if value == 0 {
-                return Err(ConfigError::Zero(flag));
-            }
-        }
         let limits = args
             .limits
             .limits()
             .map_err(|zero| ConfigError::Zero(zero.0))?;
-        let mut allowed: Vec<String> = Vec::new();
-        for host in args
-            .allowed_hosts
-            .iter()
-            .map(|h| h.trim())
-            .filter(|h| !h.is_empty())
-        {
-            allowed.push(host_name(host).ok_or_else(|| ConfigError::AllowedHost(host.to_owned()))?);
-        }
-        let origins: Vec<&str> = args
-            .cors_origins
-            .iter()
-            .map(|s| s.trim())
-            .filter(|s| !s.is_empty())
-            .collect();
-        let cors = if origins.is_empty() {
-            CorsOrigins::None
-        } else if origins.contains(&"*") {
-            CorsOrigins::Any
-        } else {
-            CorsOrigins::List(
-                origins
-                    .iter()
-                    .map(|o| {
-                        axum::http::HeaderValue::from_str(o)
-                            .ok()
-                            .filter(|_| o.starts_with("http://") || o.starts_with("https://"))
-                            .ok_or_else(|| ConfigError::CorsOrigin((*o).to_owned()))
-                    })
-                    .collect::<Result<_, _>>()?,
-            )
-        };
+        let cors = cors_of(&args.cors_origins)?;
         let cores = std::thread::available_parallelism().map_or(1, NonZeroUsize::get);
+        // Checked before the database is parsed, which creates its folder.
+        let mut http = http_limits(args, tokens.is_some(), cores)?;
         let slots = match args.slots {
             Some(n) if n > 4096 => return Err(ConfigError::Slots(n)),
             Some(n) => n as usize,
             None => cores,
-        };
-        // Without tokens the Host check is what stops DNS rebinding; with
-        // tokens it is on when names are given.
-        let allowed_hosts = if tokens.is_none() || !allowed.is_empty() {
-            allowed.extend(LOOPBACK_HOSTS.iter().map(|h| (*h).to_owned()));
-            Some(allowed)
-        } else {
-            None
         };
         let database_path = args
             .database
@@ -457,29 +385,7 @@ impl Config {
                 4
             },
         );
-        let http = HttpLimits {
-            header_read_timeout,
-            body_read_timeout: seconds(
-                args.body_read_timeout_seconds,
-                "body-read-timeout-seconds",
-            )?,
-            keep_alive_timeout,
-            max_connections: args.max_connections,
-            shutdown_grace: seconds(
-                args.shutdown
-                    .shutdown_grace_seconds
-                    .unwrap_or(SERVE_SHUTDOWN_GRACE_SECONDS),
-                "shutdown-grace-seconds",
-            )?,
-            allowed_hosts,
-            max_inflight_body_bytes: args.max_inflight_body_bytes,
-            // Two per core: as many running as there are cores, as many
-            // again waiting.
-            max_request_tasks: args.max_request_tasks.unwrap_or(2 * cores),
-            portrait_cache_bytes: args.portrait_cache_bytes,
-            max_render_bytes: args.max_render_bytes,
-            database_descriptors: u64::from(database_connections) + 2,
-        };
+        http.database_descriptors = u64::from(database_connections) + 2;
         Ok(Config {
             bind: args.bind,
             database_display,
@@ -509,6 +415,111 @@ impl Config {
             http,
         })
     }
+}
+
+/// The bearer tokens: the file's and CHAOSLAB_TOKEN's together.
+fn tokens_of(args: &ServeArgs, plain_tokens: Option<&str>) -> Result<Option<Tokens>, ConfigError> {
+    let mut tokens = match &args.tokens {
+        Some(path) => Some(Tokens::from_file(path)?),
+        None => None,
+    };
+    if let Some(plain) = plain_tokens.filter(|s| !s.trim().is_empty()) {
+        let from_env = Tokens::from_plain(plain)?;
+        tokens = Some(match tokens {
+            Some(file) => file.union(from_env),
+            None => from_env,
+        });
+    }
+    Ok(tokens)
+}
+
+/// The CORS origins: none, any (`*`), or a list of `http(s)://` origins.
+fn cors_of(origins: &[String]) -> Result<CorsOrigins, ConfigError> {
+    let origins: Vec<&str> = origins
+        .iter()
+        .map(|s| s.trim())
+        .filter(|s| !s.is_empty())
+        .collect();
+    if origins.is_empty() {
+        return Ok(CorsOrigins::None);
+    }
+    if origins.contains(&"*") {
+        return Ok(CorsOrigins::Any);
+    }
+    let list = origins
+        .iter()
+        .map(|o| {
+            axum::http::HeaderValue::from_str(o)
+                .ok()
+                .filter(|_| o.starts_with("http://") || o.starts_with("https://"))
+                .ok_or_else(|| ConfigError::CorsOrigin((*o).to_owned()))
+        })
+        .collect::<Result<_, _>>()?;
+    Ok(CorsOrigins::List(list))
+}
+
+/// The Host names served, when they are checked: without tokens the check
+/// is what stops DNS rebinding; with tokens it is on when names are given.
+fn allowed_hosts_of(names: &[String], tokens: bool) -> Result<Option<Vec<String>>, ConfigError> {
+    let mut allowed: Vec<String> = Vec::new();
+    for host in names.iter().map(|h| h.trim()).filter(|h| !h.is_empty()) {
+        allowed.push(host_name(host).ok_or_else(|| ConfigError::AllowedHost(host.to_owned()))?);
+    }
+    if tokens && allowed.is_empty() {
+        return Ok(None);
+    }
+    allowed.extend(LOOPBACK_HOSTS.iter().map(|h| (*h).to_owned()));
+    Ok(Some(allowed))
+}
+
+/// The listener's limits, checked against each other.
+/// `database_descriptors` is left for the caller, who knows the database.
+fn http_limits(args: &ServeArgs, tokens: bool, cores: usize) -> Result<HttpLimits, ConfigError> {
+    if args.max_body_bytes < 1024 {
+        return Err(ConfigError::BodyLimit);
+    }
+    if args.max_inflight_body_bytes < args.max_body_bytes {
+        return Err(ConfigError::InflightLimit);
+    }
+    let header_read_timeout = seconds(
+        args.header_read_timeout_seconds,
+        "header-read-timeout-seconds",
+    )?;
+    let keep_alive_timeout = seconds(
+        args.keep_alive_timeout_seconds,
+        "keep-alive-timeout-seconds",
+    )?;
+    if keep_alive_timeout > header_read_timeout {
+        return Err(ConfigError::KeepAliveLonger);
+    }
+    for (flag, value) in [
+        ("max-connections", args.max_connections),
+        ("max-request-tasks", args.max_request_tasks.unwrap_or(1)),
+    ] {
+        if value == 0 {
+            return Err(ConfigError::Zero(flag));
+        }
+    }
+    Ok(HttpLimits {
+        header_read_timeout,
+        body_read_timeout: seconds(args.body_read_timeout_seconds, "body-read-timeout-seconds")?,
+        keep_alive_timeout,
+        max_connections: args.max_connections,
+        shutdown_grace: seconds(
+            args.shutdown
+                .shutdown_grace_seconds
+                .unwrap_or(SERVE_SHUTDOWN_GRACE_SECONDS),
+            "shutdown-grace-seconds",
+        )?,
+        allowed_hosts: allowed_hosts_of(&args.allowed_hosts, tokens)?,
+        max_inflight_body_bytes: args.max_inflight_body_bytes,
+        // Two per core: as many running as there are cores, as many
+        // again waiting.
+        max_request_tasks: args.max_request_tasks.unwrap_or(2 * cores),
+        portrait_cache_bytes: args.portrait_cache_bytes,
+        max_render_bytes: args.max_render_bytes,
+        database_descriptors: 0,
+    })
 }
 
 #[cfg(test)]

@@ -242,36 +242,9 @@ pub(crate) fn draw<DB: DrawingBackend>(
     let theme = Theme::new(root.dim_in_pixel());
     let (width, _) = root.dim_in_pixel();
     root.fill(&WHITE)?;
-
-    // Header: the title, shrunk to fit the width, and the notes.
     let margin = theme.px(14.0);
-    let usable = f64::from((width as i32 - 2 * margin).max(1));
-    let fit = |reference: f64, text: &str| {
-        let wide = f64::from(text_width(root, text, &theme.font(reference)));
-        if wide > usable {
-            reference * usable / wide
-        } else {
-            reference
-        }
-    };
-    let mut y = margin;
-    let title = theme.font(fit(20.0, &figure.title));
-    root.draw_text(
-        &figure.title,
-        &title.pos(Pos::new(HPos::Center, VPos::Top)),
-        (width as i32 / 2, y),
-    )?;
-    y += line_height(root, &title) + theme.px(6.0);
-    for note in &figure.notes {
-        let style = theme.font(fit(14.0, note)).color(&MUTED);
-        root.draw_text(
-            note,
-            &style.pos(Pos::new(HPos::Center, VPos::Top)),
-            (width as i32 / 2, y),
-        )?;
-        y += line_height(root, &style) + theme.px(3.0);
-    }
-    let (_, body) = root.split_vertically(y + theme.px(6.0));
+    let header = draw_header(root, figure, &theme, margin)?;
+    let (_, body) = root.split_vertically(header + theme.px(6.0));
 
     // Label areas are sized from the labels they hold, and the y area is
     // the same for every panel so stacked plotting areas line up.
@@ -300,33 +273,7 @@ pub(crate) fn draw<DB: DrawingBackend>(
         None => (body, None),
     };
 
-    // Panels share the height so that their plotting areas (not their
-    // areas, which differ by the bottom panel's x labels) follow the
-    // weights.
-    let (_, plots_h) = plots.dim_in_pixel();
-    let last = figure.panels.len().saturating_sub(1);
-    let overhead = |i: usize| {
-        let top = theme.px(if i == 0 { 4.0 } else { 10.0 });
-        if i == last {
-            top + x_area + margin
-        } else {
-            top + tick_size
-        }
-    };
-    let fixed: i32 = (0..figure.panels.len()).map(overhead).sum();
-    let free = f64::from((plots_h as i32 - fixed).max(1));
-    let total = total_weight(figure);
-    let heights: Vec<f64> = figure
-        .panels
-        .iter()
-        .map(|p| free * p.weight / total)
-        .collect();
-    let mut breaks = Vec::new();
-    let mut acc = 0.0;
-    for (i, h) in heights[..last].iter().enumerate() {
-        acc += h + f64::from(overhead(i));
-        breaks.push(acc.round() as i32);
-    }
+    let (heights, breaks) = panel_heights(figure, &plots, &theme, x_area, margin);
     let ticks: Vec<(Ticks, Ticks)> = figure
         .panels
         .iter()
@@ -346,76 +293,203 @@ pub(crate) fn draw<DB: DrawingBackend>(
         .map(|l| text_width(root, l, &tick))
         .max()
         .unwrap_or(0);
-    let y_area = label_h + theme.px(8.0) + widest_tick + 2 * tick_size;
+    let frame = PanelFrame {
+        theme: &theme,
+        margin,
+        x_area,
+        y_area: label_h + theme.px(8.0) + widest_tick + 2 * tick_size,
+        shared_x: figure
+            .panels
+            .first()
+            .map(|p| p.x.range)
+            .unwrap_or((0.0, 1.0)),
+        last: figure.panels.len().saturating_sub(1),
+        tick,
+        label,
+    };
     let areas = plots.split_by_breakpoints::<i32, i32, _, _>([], breaks);
-    let shared_x = figure
-        .panels
-        .first()
-        .map(|p| p.x.range)
-        .unwrap_or((0.0, 1.0));
     for (i, ((panel, area), (x_ticks, y_ticks))) in
         figure.panels.iter().zip(&areas).zip(&ticks).enumerate()
     {
-        let bottom = i == last;
-        let x_ticks = if i == 0 {
-            x_ticks.clone()
-        } else {
-            ticks[0].0.clone()
-        };
-        let mut chart = ChartBuilder::on(area)
-            .margin_top(theme.px(if i == 0 { 4.0 } else { 10.0 }))
-            .margin_right(margin + theme.px(6.0))
-            .margin_left(margin)
-            .margin_bottom(if bottom { margin } else { 0 })
-            .x_label_area_size(if bottom { x_area } else { tick_size })
-            .y_label_area_size(y_area)
-            .build_cartesian_2d(
-                Ticked::new(shared_x, &x_ticks.values),
-                Ticked::new(panel.y.range, &y_ticks.values),
-            )?;
-        let x_format = |v: &f64| {
-            if bottom {
-                x_ticks.label(*v)
-            } else {
-                String::new()
-            }
-        };
-        let y_format = |v: &f64| y_ticks.label(*v);
-        let mut mesh = chart.configure_mesh();
-        mesh.bold_line_style(GRID)
-            .light_line_style(TRANSPARENT)
-            .axis_style(INK)
-            .set_all_tick_mark_size(tick_size)
-            .label_style(tick.clone())
-            .axis_desc_style(fitted(root, &label, &panel.y.label, heights[i], &theme))
-            .x_label_formatter(&x_format)
-            .y_label_formatter(&y_format)
-            .y_desc(panel.y.label.clone());
-        if bottom {
-            mesh.x_desc(panel.x.label.clone());
-        }
-        if !panel.grid {
-            mesh.disable_mesh();
-        }
-        mesh.draw()?;
-        draw_layers(&mut chart, panel, &theme, marks)?;
-        frame(&mut chart, shared_x, panel.y.range)?;
-        if panel.layers.iter().any(has_legend) {
-            chart
-                .configure_series_labels()
-                .position(legend_corner(panel))
-                .margin(theme.px(8.0))
-                .background_style(WHITE.mix(0.9))
-                .border_style(GRID)
-                .label_font(tick.clone())
-                .draw()?;
-        }
+        // Every panel shares the first one's x axis.
+        let x_ticks = if i == 0 { x_ticks } else { &ticks[0].0 };
+        let axes = (x_ticks, y_ticks);
+        draw_panel(root, area, panel, i, axes, heights[i], &frame, marks)?;
     }
 
     if let (Some((area, ticks, labels)), Some(colorbar)) = (bar, &figure.colorbar) {
         draw_colorbar(&area, colorbar, &ticks, &theme, (x_area, labels), margin)?;
     }
     root.present()?;
+    Ok(())
+}
+
+/// The title, shrunk to fit the width, and the notes under it; returns
+/// where the header ends.
+fn draw_header<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    figure: &Figure,
+    theme: &Theme,
+    margin: i32,
+) -> Result<i32, DrawingAreaErrorKind<DB::ErrorType>> {
+    let (width, _) = root.dim_in_pixel();
+    let usable = f64::from((width as i32 - 2 * margin).max(1));
+    let fit = |reference: f64, text: &str| {
+        let wide = f64::from(text_width(root, text, &theme.font(reference)));
+        if wide > usable {
+            reference * usable / wide
+        } else {
+            reference
+        }
+    };
+    let mut y = margin;
+    let title = theme.font(fit(20.0, &figure.title));
+    root.draw_text(
+        &figure.title,
+        &title.pos(Pos::new(HPos::Center, VPos::Top)),
+        (width as i32 / 2, y),
+    )?;
+    y += line_height(root, &title) + theme.px(6.0);
+    for note in &figure.notes {
+        let style = theme.font(fit(14.0, note)).color(&MUTED);
+        root.draw_text(
+            note,
+            &style.pos(Pos::new(HPos::Center, VPos::Top)),
+            (width as i32 / 2, y),
+        )?;
+        y += line_height(root, &style) + theme.px(3.0);
+    }
+    Ok(y)
+}
+
+/// The panels' plotting heights and the breakpoints between their areas.
+/// Panels share the height so that their plotting areas (not their areas,
+/// which differ by the bottom panel's x labels) follow the weights.
+fn panel_heights<DB: DrawingBackend>(
+    figure: &Figure,
+    plots: &DrawingArea<DB, Shift>,
+    theme: &Theme,
+    x_area: i32,
+    margin: i32,
+) -> (Vec<f64>, Vec<i32>) {
+    let (_, plots_h) = plots.dim_in_pixel();
+    let last = figure.panels.len().saturating_sub(1);
+    let overhead = |i: usize| {
+        let top = theme.px(if i == 0 { 4.0 } else { 10.0 });
+        if i == last {
+            top + x_area + margin
+        } else {
+            top + theme.tick_size()
+        }
+    };
+    let fixed: i32 = (0..figure.panels.len()).map(overhead).sum();
+    let free = f64::from((plots_h as i32 - fixed).max(1));
+    let total = total_weight(figure);
+    let heights: Vec<f64> = figure
+        .panels
+        .iter()
+        .map(|p| free * p.weight / total)
+        .collect();
+    let mut breaks = Vec::new();
+    let mut acc = 0.0;
+    for (i, h) in heights[..last].iter().enumerate() {
+        acc += h + f64::from(overhead(i));
+        breaks.push(acc.round() as i32);
+    }
+    (heights, breaks)
+}
+
+/// What every panel of a figure is drawn with.
+struct PanelFrame<'a> {
+    theme: &'a Theme,
+    margin: i32,
+    /// The bottom panel's x label area, and every panel's y label area.
+    x_area: i32,
+    y_area: i32,
+    /// The x range all panels share.
+    shared_x: (f64, f64),
+    /// The bottom panel's index.
+    last: usize,
+    tick: TextStyle<'static>,
+    label: TextStyle<'static>,
+}
+
+/// Draws panel `i` of a figure on its `area`: its mesh and ticks (x
+/// labels on the bottom panel only), its layers, frame and legend.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the panel's own parts beside the frame they share"
+)]
+fn draw_panel<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    area: &DrawingArea<DB, Shift>,
+    panel: &Panel,
+    i: usize,
+    (x_ticks, y_ticks): (&Ticks, &Ticks),
+    height: f64,
+    frame_of: &PanelFrame<'_>,
+    marks: &MarkClass,
+) -> DrawResult<DB> {
+    let PanelFrame {
+        theme,
+        margin,
+        x_area,
+        y_area,
+        shared_x,
+        last,
+        ref tick,
+        ref label,
+    } = *frame_of;
+    let tick_size = theme.tick_size();
+    let bottom = i == last;
+    let mut chart = ChartBuilder::on(area)
+        .margin_top(theme.px(if i == 0 { 4.0 } else { 10.0 }))
+        .margin_right(margin + theme.px(6.0))
+        .margin_left(margin)
+        .margin_bottom(if bottom { margin } else { 0 })
+        .x_label_area_size(if bottom { x_area } else { tick_size })
+        .y_label_area_size(y_area)
+        .build_cartesian_2d(
+            Ticked::new(shared_x, &x_ticks.values),
+            Ticked::new(panel.y.range, &y_ticks.values),
+        )?;
+    let x_format = |v: &f64| {
+        if bottom {
+            x_ticks.label(*v)
+        } else {
+            String::new()
+        }
+    };
+    let y_format = |v: &f64| y_ticks.label(*v);
+    let mut mesh = chart.configure_mesh();
+    mesh.bold_line_style(GRID)
+        .light_line_style(TRANSPARENT)
+        .axis_style(INK)
+        .set_all_tick_mark_size(tick_size)
+        .label_style(tick.clone())
+        .axis_desc_style(fitted(root, label, &panel.y.label, height, theme))
+        .x_label_formatter(&x_format)
+        .y_label_formatter(&y_format)
+        .y_desc(panel.y.label.clone());
+    if bottom {
+        mesh.x_desc(panel.x.label.clone());
+    }
+    if !panel.grid {
+        mesh.disable_mesh();
+    }
+    mesh.draw()?;
+    draw_layers(&mut chart, panel, theme, marks)?;
+    frame(&mut chart, shared_x, panel.y.range)?;
+    if panel.layers.iter().any(has_legend) {
+        chart
+            .configure_series_labels()
+            .position(legend_corner(panel))
+            .margin(theme.px(8.0))
+            .background_style(WHITE.mix(0.9))
+            .border_style(GRID)
+            .label_font(tick.clone())
+            .draw()?;
+    }
     Ok(())
 }
 

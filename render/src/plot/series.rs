@@ -23,27 +23,7 @@ pub(crate) fn figure(
     budget: Budget,
 ) -> Result<Figure, PlotError> {
     let time = result.time_series();
-    let names = || result.series.iter().map(|s| s.name.clone()).collect();
-    let shown: Vec<&Series> = match selected {
-        Some(names_asked) => names_asked
-            .iter()
-            .map(|name| {
-                result
-                    .series
-                    .iter()
-                    .find(|s| &s.name == name)
-                    .ok_or_else(|| PlotError::UnknownSeries {
-                        name: name.clone(),
-                        available: names(),
-                    })
-            })
-            .collect::<Result<_, _>>()?,
-        None => result
-            .series
-            .iter()
-            .filter(|s| Some(s.name.as_str()) != time.map(|t| t.name.as_str()))
-            .collect(),
-    };
+    let shown = shown_series(result, selected, time)?;
     if shown.is_empty() {
         return Err(PlotError::NothingToPlot {
             result: "simulate",
@@ -138,6 +118,36 @@ pub(crate) fn figure(
         panels,
         colorbar: None,
     })
+}
+
+/// The series a plot shows: those asked for, by name, or every one but
+/// the time.
+fn shown_series<'a>(
+    result: &'a Simulate,
+    selected: Option<&[String]>,
+    time: Option<&Series>,
+) -> Result<Vec<&'a Series>, PlotError> {
+    let names = || result.series.iter().map(|s| s.name.clone()).collect();
+    match selected {
+        Some(names_asked) => names_asked
+            .iter()
+            .map(|name| {
+                result
+                    .series
+                    .iter()
+                    .find(|s| &s.name == name)
+                    .ok_or_else(|| PlotError::UnknownSeries {
+                        name: name.clone(),
+                        available: names(),
+                    })
+            })
+            .collect(),
+        None => Ok(result
+            .series
+            .iter()
+            .filter(|s| Some(s.name.as_str()) != time.map(|t| t.name.as_str()))
+            .collect()),
+    }
 }
 
 /// For each of `columns` equal runs of samples: its first, lowest, highest

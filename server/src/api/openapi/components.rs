@@ -76,19 +76,24 @@ pub(super) fn headers() -> Value {
     })
 }
 
+/// A response whose body is a problem document.
+fn problem_response(description: &str) -> Value {
+    json!({
+        "description": description,
+        "content": {
+            "application/problem+json": {
+                "schema": {
+                    "$ref": "#/components/schemas/Problem"
+                }
+            }
+        }
+    })
+}
+
 /// `components.responses`
 pub(super) fn responses() -> Value {
     json!({
-        "BadRequest": {
-            "description": "Malformed JSON, an unreadable body, or a bad query or header value.",
-            "content": {
-                "application/problem+json": {
-                    "schema": {
-                        "$ref": "#/components/schemas/Problem"
-                    }
-                }
-            }
-        },
+        "BadRequest": problem_response("Malformed JSON, an unreadable body, or a bad query or header value."),
         "Unauthorized": {
             "description": "A missing or invalid bearer token.",
             "content": {
@@ -107,66 +112,12 @@ pub(super) fn responses() -> Value {
                 }
             }
         },
-        "NotFound": {
-            "description": "No such job.",
-            "content": {
-                "application/problem+json": {
-                    "schema": {
-                        "$ref": "#/components/schemas/Problem"
-                    }
-                }
-            }
-        },
-        "Conflict": {
-            "description": "The job's state does not allow this (not finished, already finished, no portrait).",
-            "content": {
-                "application/problem+json": {
-                    "schema": {
-                        "$ref": "#/components/schemas/Problem"
-                    }
-                }
-            }
-        },
-        "PayloadTooLarge": {
-            "description": "The body exceeds the server's limit (--max-body-bytes).",
-            "content": {
-                "application/problem+json": {
-                    "schema": {
-                        "$ref": "#/components/schemas/Problem"
-                    }
-                }
-            }
-        },
-        "UnsupportedMediaType": {
-            "description": "The body is not sent as application/json.",
-            "content": {
-                "application/problem+json": {
-                    "schema": {
-                        "$ref": "#/components/schemas/Problem"
-                    }
-                }
-            }
-        },
-        "Unprocessable": {
-            "description": "The job spec is invalid (`errors` lists each field), or an Idempotency-Key was reused for another spec.",
-            "content": {
-                "application/problem+json": {
-                    "schema": {
-                        "$ref": "#/components/schemas/Problem"
-                    }
-                }
-            }
-        },
-        "InternalError": {
-            "description": "The server failed; details are in its log.",
-            "content": {
-                "application/problem+json": {
-                    "schema": {
-                        "$ref": "#/components/schemas/Problem"
-                    }
-                }
-            }
-        },
+        "NotFound": problem_response("No such job."),
+        "Conflict": problem_response("The job's state does not allow this (not finished, already finished, no portrait)."),
+        "PayloadTooLarge": problem_response("The body exceeds the server's limit (--max-body-bytes)."),
+        "UnsupportedMediaType": problem_response("The body is not sent as application/json."),
+        "Unprocessable": problem_response("The job spec is invalid (`errors` lists each field), or an Idempotency-Key was reused for another spec."),
+        "InternalError": problem_response("The server failed; details are in its log."),
         "Unavailable": {
             "description": "Try again later: the server is shutting down (problem type `shutting-down`, Retry-After 5); its database does not answer for now, e.g. while PostgreSQL restarts (problem type `database-unavailable`, Retry-After 1; a submission retried with the same Idempotency-Key is safe); or a bounded resource is full (problem type `server-busy`, Retry-After 2: the memory budget for request bodies and held results, --max-inflight-body-bytes, or the request-path CPU pool, --max-request-tasks).",
             "content": {
@@ -194,36 +145,9 @@ pub(super) fn responses() -> Value {
                 }
             }
         },
-        "Misdirected": {
-            "description": "The Host header names a host this server does not answer to (`misdirected-request`): without tokens only localhost, 127.0.0.1 and [::1] are served, plus the names given with --allowed-host.",
-            "content": {
-                "application/problem+json": {
-                    "schema": {
-                        "$ref": "#/components/schemas/Problem"
-                    }
-                }
-            }
-        },
-        "CrossSite": {
-            "description": "A POST without a JSON Content-Type, an Authorization header or an X-Requested-With header (`cross-site-request`): a browser could send it cross-site without a preflight.",
-            "content": {
-                "application/problem+json": {
-                    "schema": {
-                        "$ref": "#/components/schemas/Problem"
-                    }
-                }
-            }
-        },
-        "RequestTimeout": {
-            "description": "The request body did not arrive within --body-read-timeout-seconds of the request's head (`request-timeout`).",
-            "content": {
-                "application/problem+json": {
-                    "schema": {
-                        "$ref": "#/components/schemas/Problem"
-                    }
-                }
-            }
-        }
+        "Misdirected": problem_response("The Host header names a host this server does not answer to (`misdirected-request`): without tokens only localhost, 127.0.0.1 and [::1] are served, plus the names given with --allowed-host."),
+        "CrossSite": problem_response("A POST without a JSON Content-Type, an Authorization header or an X-Requested-With header (`cross-site-request`): a browser could send it cross-site without a preflight."),
+        "RequestTimeout": problem_response("The request body did not arrive within --body-read-timeout-seconds of the request's head (`request-timeout`).")
     })
 }
 
