@@ -13,9 +13,9 @@
 
 use super::*;
 use crate::control::StepBudget;
-use crate::integrate::Dopri5Options;
 use crate::integrate::variational::checks::tangent_rhs_gap;
-use crate::integrate::variational::vector;
+use crate::integrate::variational::{split, vector};
+use crate::integrate::{Dopri5Options, Solver, Variational};
 use crate::model::{FiveBarParams, Stabilisation};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
