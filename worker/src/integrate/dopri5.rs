@@ -10,9 +10,8 @@
 //! (first same as last), so an accepted step costs six evaluations unless a
 //! projection moves the state.
 
-use super::{IntegrateError, OdeSystem, Solver, combine};
+use super::{IntegrateError, OdeSystem, Solver, SystemError, combine};
 use crate::lanes::Real;
-use crate::model::ModelError;
 
 /// Settings of the adaptive integrator.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -322,7 +321,7 @@ pub(super) fn decide<const N: usize>(
     solver: &mut Solver<N>,
     attempt: &mut Attempt,
     o: &Dopri5Options,
-    estimate: Result<(bool, f64), ModelError>,
+    estimate: Result<(bool, f64), SystemError>,
 ) -> Result<bool, IntegrateError> {
     let (t, h) = (solver.t, attempt.h);
     solver.stats.rhs_evaluations += 6;

@@ -22,29 +22,34 @@
 //! integrators stay generic and never learn that tangents exist; the driver
 //! re-orthonormalises the tangents between steps through
 //! [`Solver::replace_state`].
+//!
+//! Nothing here depends on the models: a system's failures are this
+//! layer's own [`SystemError`], which the models raise and
+//! [`IntegrateError::Model`] carries with the time it happened.
 
 mod dopri5;
+mod error;
 pub mod lanes;
 pub mod lanes_dopri;
 mod rk4;
 pub mod variational;
 
 pub use dopri5::Dopri5Options;
+pub use error::{IntegrateError, SystemError};
 pub use variational::{TangentSystem, Variational};
 
 use crate::lanes::Real;
-use crate::model::ModelError;
 use serde::{Deserialize, Serialize};
 
 /// A first-order system of `N` ordinary differential equations.
 pub trait OdeSystem<const N: usize> {
     /// Evaluates the right-hand side f(t, y) into `dydt`.
-    fn rhs(&self, t: f64, y: &[f64; N], dydt: &mut [f64; N]) -> Result<(), ModelError>;
+    fn rhs(&self, t: f64, y: &[f64; N], dydt: &mut [f64; N]) -> Result<(), SystemError>;
 
     /// Maps a state back onto the system's invariant manifold after an
     /// accepted step. Returns `true` when the state was changed (the solver
     /// then re-evaluates the derivative there). The default does nothing.
-    fn project(&self, _t: f64, _y: &mut [f64; N]) -> Result<bool, ModelError> {
+    fn project(&self, _t: f64, _y: &mut [f64; N]) -> Result<bool, SystemError> {
         Ok(false)
     }
 
@@ -87,35 +92,6 @@ pub struct StepStats {
     pub rhs_evaluations: u64,
     /// Accepted steps after which the projection changed the state.
     pub projections: u64,
-}
-
-/// Why an integration stopped early.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum IntegrateError {
-    #[error("at t = {t}: {source}")]
-    Model {
-        t: f64,
-        #[source]
-        source: ModelError,
-    },
-    #[error("the solution diverged at t = {t}: state component {component} is {value}")]
-    Diverged {
-        t: f64,
-        component: usize,
-        value: f64,
-    },
-    #[error(
-        "step size underflow at t = {t}: the controller asked for h = {step:e}, below the minimum {min_step:e}"
-    )]
-    StepSizeUnderflow { t: f64, step: f64, min_step: f64 },
-    #[error("step limit reached at t = {t}: {steps} steps taken")]
-    TooManySteps { t: f64, steps: u64 },
-    #[error("invalid integrator setting `{name}` = {value}: {reason}")]
-    InvalidSetting {
-        name: &'static str,
-        value: f64,
-        reason: &'static str,
-    },
 }
 
 /// Magnitude above which a state component counts as having overflowed.

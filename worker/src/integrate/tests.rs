@@ -7,7 +7,7 @@ use super::*;
 struct Known;
 
 impl OdeSystem<3> for Known {
-    fn rhs(&self, t: f64, y: &[f64; 3], dydt: &mut [f64; 3]) -> Result<(), ModelError> {
+    fn rhs(&self, t: f64, y: &[f64; 3], dydt: &mut [f64; 3]) -> Result<(), SystemError> {
         dydt[0] = y[1];
         dydt[1] = -y[0];
         dydt[2] = y[2] * t.cos();
@@ -140,7 +140,7 @@ fn dense_output_is_accurate_inside_steps() {
 struct Blowup;
 
 impl OdeSystem<1> for Blowup {
-    fn rhs(&self, _t: f64, y: &[f64; 1], dydt: &mut [f64; 1]) -> Result<(), ModelError> {
+    fn rhs(&self, _t: f64, y: &[f64; 1], dydt: &mut [f64; 1]) -> Result<(), SystemError> {
         dydt[0] = y[0] * y[0];
         Ok(())
     }

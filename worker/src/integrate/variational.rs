@@ -31,8 +31,7 @@
 //!   than vector after vector). [`vector`] and [`set_vector`] read and
 //!   write one vector.
 
-use super::OdeSystem;
-use crate::model::ModelError;
+use super::{OdeSystem, SystemError};
 
 /// A flow whose linearisation is known.
 ///
@@ -64,7 +63,7 @@ pub trait TangentSystem<const N: usize>: OdeSystem<N> {
         y: &[f64; N],
         tangents: &[f64],
         out: &mut [f64],
-    ) -> Result<(), ModelError>;
+    ) -> Result<(), SystemError>;
 
     /// The right-hand side and the Jacobian-vector products at once. The
     /// default calls the two; a model may override it to share work, as
@@ -77,7 +76,7 @@ pub trait TangentSystem<const N: usize>: OdeSystem<N> {
         dydt: &mut [f64; N],
         tangents: &[f64],
         out: &mut [f64],
-    ) -> Result<(), ModelError> {
+    ) -> Result<(), SystemError> {
         self.rhs(t, y, dydt)?;
         self.tangent_rhs(t, y, tangents, out)
     }
@@ -90,7 +89,7 @@ pub trait TangentSystem<const N: usize>: OdeSystem<N> {
         _t: f64,
         _y: &[f64; N],
         _tangents: &mut [f64],
-    ) -> Result<bool, ModelError> {
+    ) -> Result<bool, SystemError> {
         Ok(false)
     }
 
@@ -101,7 +100,7 @@ pub trait TangentSystem<const N: usize>: OdeSystem<N> {
         _t: f64,
         _y: &[f64; N],
         tangents: &mut [f64],
-    ) -> Result<(), ModelError> {
+    ) -> Result<(), SystemError> {
         let k = tangents.len() / self.phase_dimension().max(1);
         tangents.fill(0.0);
         for j in 0..k {
@@ -126,7 +125,7 @@ pub trait TangentSystem<const N: usize>: OdeSystem<N> {
     /// changes none of them in the limit but makes their sum the exact
     /// volume growth. The default, 0, is right when the state's own
     /// coordinates are the phase space (Lorenz, Duffing).
-    fn log_volume_factor(&self, _t: f64, _y: &[f64; N]) -> Result<f64, ModelError> {
+    fn log_volume_factor(&self, _t: f64, _y: &[f64; N]) -> Result<f64, SystemError> {
         Ok(0.0)
     }
 }
@@ -143,10 +142,10 @@ pub struct Variational<'a, S, const N: usize, const M: usize> {
 impl<'a, S: TangentSystem<N>, const N: usize, const M: usize> Variational<'a, S, N, M> {
     /// Wraps `system`; M - N must be a positive multiple of its phase
     /// dimension D, and k = (M - N) / D at most its exponent count.
-    pub fn new(system: &'a S) -> Result<Self, ModelError> {
+    pub fn new(system: &'a S) -> Result<Self, SystemError> {
         const { assert!(M > N, "the tangent vectors need room after the state") };
         let dimension = system.phase_dimension();
-        let invalid = |reason| ModelError::InvalidParameter {
+        let invalid = |reason| SystemError::InvalidParameter {
             name: "exponents",
             value: (M - N) as f64,
             reason,
@@ -183,7 +182,7 @@ impl<'a, S: TangentSystem<N>, const N: usize, const M: usize> Variational<'a, S,
     }
 
     /// The augmented state: `y` followed by the system's initial tangents.
-    pub fn initial_state(&self, t: f64, y: &[f64; N]) -> Result<[f64; M], ModelError> {
+    pub fn initial_state(&self, t: f64, y: &[f64; N]) -> Result<[f64; M], SystemError> {
         let mut out = [0.0; M];
         let (state, tangents) = split_mut::<N, M>(&mut out);
         *state = *y;
@@ -236,13 +235,13 @@ impl<S: TangentSystem<N>, const N: usize, const M: usize> OdeSystem<M>
     /// size and a model's loop over its vectors unrolls (measured: a third
     /// of the instructions of a Lorenz spectrum step otherwise).
     #[inline(always)]
-    fn rhs(&self, t: f64, y: &[f64; M], dydt: &mut [f64; M]) -> Result<(), ModelError> {
+    fn rhs(&self, t: f64, y: &[f64; M], dydt: &mut [f64; M]) -> Result<(), SystemError> {
         let (state, tangents) = split::<N, M>(y);
         let (f, out) = split_mut::<N, M>(dydt);
         self.system.rhs_and_tangent(t, state, f, tangents, out)
     }
 
-    fn project(&self, t: f64, y: &mut [f64; M]) -> Result<bool, ModelError> {
+    fn project(&self, t: f64, y: &mut [f64; M]) -> Result<bool, SystemError> {
         let (state, tangents) = split_mut::<N, M>(y);
         let moved = self.system.project(t, state)?;
         let turned = self.system.project_tangent(t, state, tangents)?;

@@ -9,7 +9,7 @@
 use super::five_bar::ParameterInfo;
 use super::{ModelError, finite, non_negative, positive};
 use crate::integrate::lanes::{LaneModel, ModelLanes};
-use crate::integrate::{OdeSystem, TangentSystem};
+use crate::integrate::{OdeSystem, SystemError, TangentSystem};
 use crate::lanes::Real;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
@@ -141,7 +141,7 @@ impl Duffing {
 
 impl OdeSystem<2> for Duffing {
     #[inline]
-    fn rhs(&self, t: f64, y: &[f64; 2], dydt: &mut [f64; 2]) -> Result<(), ModelError> {
+    fn rhs(&self, t: f64, y: &[f64; 2], dydt: &mut [f64; 2]) -> Result<(), SystemError> {
         Self::rhs_real(&Self::coefficients(&[self]), t, y, dydt);
         Ok(())
     }
@@ -197,7 +197,7 @@ impl TangentSystem<2> for Duffing {
         y: &[f64; 2],
         tangents: &[f64],
         out: &mut [f64],
-    ) -> Result<(), ModelError> {
+    ) -> Result<(), SystemError> {
         let stiffness = self.k - 3.0 * self.s * y[0] * y[0];
         let k = tangents.len() / 2;
         let (dx, dy) = tangents.split_at(k);

@@ -41,7 +41,7 @@
 //! modules of this one rather than separate models.
 
 use super::{ModelError, finite, non_negative, positive};
-use crate::integrate::OdeSystem;
+use crate::integrate::{OdeSystem, SystemError};
 use kernel::{Consts, Ldl3, SCHUR_FLOOR};
 use std::f64::consts::PI;
 
@@ -324,25 +324,25 @@ impl FiveBar {
     /// M^-1 Phi_q^T (4 x 3, column c = M^-1 times row c of Phi_q), the
     /// factor of M's angular block and the Schur complement
     /// Phi_q M^-1 Phi_q^T.
-    fn reduced(&self, mass: &[[f64; 3]; 3], g: &[[f64; 4]; 3]) -> Result<Reduced, ModelError> {
+    fn reduced(&self, mass: &[[f64; 3]; 3], g: &[[f64; 4]; 3]) -> Result<Reduced, SystemError> {
         let r = self.kernel.reduced(mass, g);
         if r.ok == 0 {
-            return Err(ModelError::SingularConstraints);
+            return Err(SystemError::SingularConstraints);
         }
         Ok((r.chol, r.minv_gt, r.schur))
     }
 
     /// Solves the Lagrange equations of the first kind at (t, y).
-    pub fn dynamics(&self, t: f64, y: &[f64; state::LEN]) -> Result<Dynamics, ModelError> {
+    pub fn dynamics(&self, t: f64, y: &[f64; state::LEN]) -> Result<Dynamics, SystemError> {
         Ok(self.solve(t, y)?.dynamics)
     }
 
     /// The dynamics at (t, y) with the factorisations that produced them,
     /// which the tangent dynamics reuse.
-    fn solve(&self, t: f64, y: &[f64; state::LEN]) -> Result<Solved, ModelError> {
+    fn solve(&self, t: f64, y: &[f64; state::LEN]) -> Result<Solved, SystemError> {
         let (solved, ok) = self.kernel.solve(t, y);
         if ok == 0 {
-            return Err(ModelError::SingularConstraints);
+            return Err(SystemError::SingularConstraints);
         }
         Ok(Solved {
             dynamics: Dynamics {
@@ -486,7 +486,7 @@ impl FiveBar {
     /// y: b1 moves along the manifold's direction t_q with the velocity
     /// change that keeps Phi' = 0 (the mass-weighted least one), b2 changes
     /// only the rate along t_q. 8 components each.
-    fn tangent_basis(&self, y: &[f64; state::LEN]) -> Result<[[f64; 8]; 2], ModelError> {
+    fn tangent_basis(&self, y: &[f64; state::LEN]) -> Result<[[f64; 8]; 2], SystemError> {
         let trig = Trig::of(y);
         let g = self.jacobian(&trig);
         let (_, minv_gt, schur) = self.reduced(&self.angular_mass(&trig), &g)?;
@@ -620,18 +620,18 @@ impl FiveBar {
     /// Mass-weighted Newton projection of positions onto Phi = 0, then the
     /// linear projection of velocities onto Phi' = 0 (written once over the
     /// lane type, [`project`]).
-    fn project_state(&self, t: f64, y: &mut [f64; state::LEN]) -> Result<(), ModelError> {
+    fn project_state(&self, t: f64, y: &mut [f64; state::LEN]) -> Result<(), SystemError> {
         let outcome = self.kernel.project(t, y);
         if outcome.singular != 0 {
-            return Err(ModelError::SingularConstraints);
+            return Err(SystemError::SingularConstraints);
         }
         if outcome.failed != 0 {
-            return Err(ModelError::ProjectionFailed {
+            return Err(SystemError::ProjectionFailed {
                 residual: outcome.residual,
             });
         }
         if outcome.singular_velocity != 0 {
-            return Err(ModelError::SingularConstraints);
+            return Err(SystemError::SingularConstraints);
         }
         Ok(())
     }
@@ -655,10 +655,10 @@ struct Solved {
 /// The factored Schur complement, refusing a numerically singular one: a
 /// pivot below 1e-12 of the largest diagonal entry means the constraint
 /// Jacobian has (nearly) lost rank, i.e. a locking position.
-fn checked_cholesky(schur: &[[f64; 3]; 3]) -> Result<Ldl3<f64>, ModelError> {
+fn checked_cholesky(schur: &[[f64; 3]; 3]) -> Result<Ldl3<f64>, SystemError> {
     match Ldl3::factor(schur, SCHUR_FLOOR) {
         (factor, 1) => Ok(factor),
-        _ => Err(ModelError::SingularConstraints),
+        _ => Err(SystemError::SingularConstraints),
     }
 }
 
@@ -677,14 +677,14 @@ impl OdeSystem<{ state::LEN }> for FiveBar {
         t: f64,
         y: &[f64; state::LEN],
         dydt: &mut [f64; state::LEN],
-    ) -> Result<(), ModelError> {
+    ) -> Result<(), SystemError> {
         match self.kernel.rhs(t, y, dydt) {
-            0 => Err(ModelError::SingularConstraints),
+            0 => Err(SystemError::SingularConstraints),
             _ => Ok(()),
         }
     }
 
-    fn project(&self, t: f64, y: &mut [f64; state::LEN]) -> Result<bool, ModelError> {
+    fn project(&self, t: f64, y: &mut [f64; state::LEN]) -> Result<bool, SystemError> {
         match self.params.stabilisation {
             Stabilisation::Projection => {
                 self.project_state(t, y)?;

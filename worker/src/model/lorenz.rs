@@ -11,7 +11,7 @@
 use super::five_bar::ParameterInfo;
 use super::{ModelError, finite, positive};
 use crate::integrate::lanes::{LaneModel, ModelLanes};
-use crate::integrate::{OdeSystem, TangentSystem};
+use crate::integrate::{OdeSystem, SystemError, TangentSystem};
 use crate::lanes::Real;
 use serde::{Deserialize, Serialize};
 
@@ -130,7 +130,7 @@ impl Lorenz {
 
 impl OdeSystem<3> for Lorenz {
     #[inline]
-    fn rhs(&self, t: f64, y: &[f64; 3], dydt: &mut [f64; 3]) -> Result<(), ModelError> {
+    fn rhs(&self, t: f64, y: &[f64; 3], dydt: &mut [f64; 3]) -> Result<(), SystemError> {
         Self::rhs_real(&Self::coefficients(&[self]), t, y, dydt);
         Ok(())
     }
@@ -180,7 +180,7 @@ impl TangentSystem<3> for Lorenz {
         y: &[f64; 3],
         tangents: &[f64],
         out: &mut [f64],
-    ) -> Result<(), ModelError> {
+    ) -> Result<(), SystemError> {
         let [x, v, z] = *y;
         let rz = self.rho - z;
         let k = tangents.len() / 3;

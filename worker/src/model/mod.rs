@@ -35,7 +35,8 @@ pub trait IteratedMap<const N: usize> {
     fn tangent_map(&self, x: &[f64; N], v: &[f64; N]) -> [f64; N];
 }
 
-/// Why a model cannot be built or evaluated.
+/// Why a model cannot be built. (What fails once it is built, while it is
+/// evaluated, is the solver layer's [`crate::integrate::SystemError`].)
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ModelError {
     #[error("parameter `{name}` = {value}: {reason}")]
@@ -52,10 +53,6 @@ pub enum ModelError {
         "the loop can lock: with l1 = {l1} m >= |l2 - l3| = {gap} m links 2 and 3 can both stand vertical, where the constraint Jacobian loses rank"
     )]
     LoopCanLock { l1: f64, l2: f64, l3: f64, gap: f64 },
-    #[error("the constraint Jacobian is singular (the mechanism is at a locking position)")]
-    SingularConstraints,
-    #[error("projection onto the constraints did not converge (|Phi| = {residual:e} m)")]
-    ProjectionFailed { residual: f64 },
 }
 
 /// Checks that a parameter is finite and strictly positive.

@@ -12,8 +12,7 @@ use super::{
     CHECK_EVERY, PROGRESS_EVERY, PROGRESS_TOTAL, SampleGrid, SimulateError, SimulationSpec,
 };
 use crate::control::{CancelToken, Progress, StepBudget};
-use crate::integrate::{IntegrateError, Method, OdeSystem, Solver, StepStats};
-use crate::model::ModelError;
+use crate::integrate::{IntegrateError, Method, OdeSystem, Solver, StepStats, SystemError};
 
 /// Where a driven integration ended.
 #[derive(Debug, Clone, Copy)]
@@ -43,7 +42,7 @@ pub fn drive<const N: usize, S: OdeSystem<N>>(
     cancel: &CancelToken,
     progress: &dyn Progress,
     on_step: impl FnMut(f64, &[f64; N]),
-    on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+    on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), SystemError>,
 ) -> Result<(StepStats, f64), SimulateError> {
     let unlimited = StepBudget::unlimited();
     let charge = Charge {
@@ -85,7 +84,7 @@ pub(super) fn drive_plain<const N: usize, S: OdeSystem<N>>(
     charge: Charge<'_>,
     progress: &dyn Progress,
     mut on_step: impl FnMut(f64, &[f64; N]),
-    on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+    on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), SystemError>,
 ) -> Result<DriveEnd<N>, SimulateError> {
     drive_steps(
         system,
@@ -121,8 +120,8 @@ pub fn drive_steps<const N: usize, S: OdeSystem<N>>(
     cancel: &CancelToken,
     charge: Charge<'_>,
     progress: &dyn Progress,
-    mut on_step: impl FnMut(f64, &[f64; N]) -> Result<Option<[f64; N]>, ModelError>,
-    mut on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+    mut on_step: impl FnMut(f64, &[f64; N]) -> Result<Option<[f64; N]>, SystemError>,
+    mut on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), SystemError>,
 ) -> Result<DriveEnd<N>, SimulateError> {
     let mut solver = Solver::new(system, method, 0.0, y0)?;
     let mut driving = Driving::begin(&solver, t_end, grid, &mut on_sample)?;
@@ -160,7 +159,7 @@ impl Driving {
         solver: &Solver<N>,
         t_end: f64,
         grid: &SampleGrid,
-        on_sample: &mut impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+        on_sample: &mut impl FnMut(f64, &[f64; N]) -> Result<(), SystemError>,
     ) -> Result<Self, SimulateError> {
         // Adaptive steps may overshoot t_end; the grid never extends past it.
         let t_last = t_end.max(grid.last_time().unwrap_or(0.0));
@@ -195,8 +194,8 @@ impl Driving {
         cancel: &CancelToken,
         charge: Charge<'_>,
         progress: &dyn Progress,
-        on_step: &mut impl FnMut(f64, &[f64; N]) -> Result<Option<[f64; N]>, ModelError>,
-        on_sample: &mut impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+        on_step: &mut impl FnMut(f64, &[f64; N]) -> Result<Option<[f64; N]>, SystemError>,
+        on_sample: &mut impl FnMut(f64, &[f64; N]) -> Result<(), SystemError>,
     ) -> Result<(), SimulateError> {
         let (steps, samples) = (on_step, on_sample);
         let mut at = |t: f64, solver: &Solver<N>| {
@@ -245,9 +244,9 @@ impl Driving {
         solver: &mut Solver<N>,
         grid: &SampleGrid,
         (cancel, charge, progress): (&CancelToken, Charge<'_>, &dyn Progress),
-        on_step: &mut impl FnMut(f64, &[f64; N]) -> Result<Option<[f64; N]>, ModelError>,
-        at: &mut impl FnMut(f64, &Solver<N>) -> Result<[f64; N], ModelError>,
-        on_sample: &mut impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+        on_step: &mut impl FnMut(f64, &[f64; N]) -> Result<Option<[f64; N]>, SystemError>,
+        at: &mut impl FnMut(f64, &Solver<N>) -> Result<[f64; N], SystemError>,
+        on_sample: &mut impl FnMut(f64, &[f64; N]) -> Result<(), SystemError>,
     ) -> Result<(), SimulateError> {
         self.steps += 1;
         let steps = self.steps;
@@ -304,6 +303,6 @@ impl Driving {
 }
 
 /// A sampling callback's model error, as the integration error at `t`.
-pub(super) fn sample_err(t: f64) -> impl Fn(ModelError) -> SimulateError {
+pub(super) fn sample_err(t: f64) -> impl Fn(SystemError) -> SimulateError {
     move |source| SimulateError::Integrate(IntegrateError::Model { t, source })
 }

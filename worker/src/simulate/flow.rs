@@ -11,9 +11,8 @@ use super::drive::{Charge, drive_plain, drive_steps, step_weight};
 use super::{Diagnostics, SampleGrid, SimulateError, SimulationSpec};
 use crate::control::{CancelToken, Progress, StepBudget};
 use crate::integrate::variational::{split, split_mut};
-use crate::integrate::{IntegrateError, StepStats, TangentSystem, Variational};
+use crate::integrate::{IntegrateError, StepStats, SystemError, TangentSystem, Variational};
 use crate::metric::lyapunov::{LyapunovEstimate, Spectrum};
-use crate::model::ModelError;
 
 /// A flow run's end, with its exponents when it carried tangents.
 #[derive(Debug, Clone)]
@@ -55,7 +54,7 @@ pub fn integrate<const N: usize, const M: usize, S: TangentSystem<N>>(
     budget: &StepBudget,
     progress: &dyn Progress,
     mut on_step: impl FnMut(f64, &[f64; N]),
-    mut on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), ModelError>,
+    mut on_sample: impl FnMut(f64, &[f64; N]) -> Result<(), SystemError>,
 ) -> Result<FlowRun<N>, SimulateError> {
     let t_end = spec.window.end();
     let charge = Charge {
@@ -147,7 +146,7 @@ pub fn integrate<const N: usize, const M: usize, S: TangentSystem<N>>(
                 Err(e) => {
                     // Stop at once: the run cannot give exponents.
                     failure = Some((t, e));
-                    Err(ModelError::InvalidParameter {
+                    Err(SystemError::InvalidParameter {
                         name: "renormalise_every",
                         value: every as f64,
                         reason: "the tangent vectors could not be re-orthonormalised",

@@ -41,11 +41,11 @@ use super::{
 use crate::control::{CancelToken, NoProgress, StepBudget};
 use crate::integrate::lanes::{LaneSystem, ModelLanes, step_rk4, step_rk4_with_end};
 use crate::integrate::lanes_dopri::{Attempted, DopriLane, step_dopri5, step_dopri5_with};
-use crate::integrate::{IntegrateError, Method, OdeSystem, Solver};
+use crate::integrate::{IntegrateError, Method, OdeSystem, Solver, SystemError};
 use crate::lanes::Lanes;
 use crate::lanes::dispatch::vectorised;
 use crate::model::five_bar::{FiveBarLanes, Stabilisation, state};
-use crate::model::{Duffing, FiveBar, Lorenz, ModelError};
+use crate::model::{Duffing, FiveBar, Lorenz};
 use crate::simulate::SampleGrid;
 use std::collections::VecDeque;
 use std::time::Instant;
@@ -207,7 +207,7 @@ trait LaneFlow<const N: usize>: OdeSystem<N> + Clone + Sized + 'static {
         columns: &mut [Vec<f64>],
         t: f64,
         y: &[f64; N],
-    ) -> Result<(), ModelError>;
+    ) -> Result<(), SystemError>;
     fn diagnostics(
         monitor: &Self::Monitor<'_>,
         stats: StepStats,
@@ -311,7 +311,7 @@ impl LaneFlow<{ state::LEN }> for FiveBar {
         columns: &mut [Vec<f64>],
         t: f64,
         y: &[f64; state::LEN],
-    ) -> Result<(), ModelError> {
+    ) -> Result<(), SystemError> {
         FiveBarSampler::new(self, spec, columns).sample(t, y)
     }
 
@@ -367,7 +367,7 @@ macro_rules! plain_lane_flow {
                 columns: &mut [Vec<f64>],
                 t: f64,
                 y: &[f64; $n],
-            ) -> Result<(), ModelError> {
+            ) -> Result<(), SystemError> {
                 for (column, name) in columns.iter_mut().zip(&spec.observables) {
                     column.push(<$model>::observable(name, t, y).unwrap_or(f64::NAN));
                 }
@@ -734,4 +734,4 @@ fn project_batch<const N: usize, F: LaneFlow<N>>(
 }
 
 /// A lane's interpolated samples, projected, in order.
-type Projected<const N: usize> = VecDeque<(f64, Result<[f64; N], ModelError>)>;
+type Projected<const N: usize> = VecDeque<(f64, Result<[f64; N], SystemError>)>;

@@ -41,11 +41,11 @@ use drive::{Driving, step_weight};
 use map::{MAP_CHECK_EVERY, run_map};
 
 use crate::control::{CancelToken, NoProgress, Progress, StepBudget};
-use crate::integrate::{IntegrateError, Method, StepStats, TangentSystem};
+use crate::integrate::{IntegrateError, Method, StepStats, SystemError, TangentSystem};
 use crate::lanes::LaneMap;
 use crate::metric::lyapunov::{LyapunovError, LyapunovEstimate};
 use crate::model::five_bar::state;
-use crate::model::{Duffing, FiveBar, Henon, Logistic, Lorenz, ModelError};
+use crate::model::{Duffing, FiveBar, Henon, Logistic, Lorenz};
 use serde::{Deserialize, Serialize};
 use std::time::{Duration, Instant};
 
@@ -384,7 +384,7 @@ fn recorder<'a, const N: usize>(
     columns: &'a mut [Vec<f64>],
     names: &'a [String],
     observable: fn(&str, f64, &[f64; N]) -> Option<f64>,
-) -> impl FnMut(f64, &[f64; N]) -> Result<(), ModelError> + 'a {
+) -> impl FnMut(f64, &[f64; N]) -> Result<(), SystemError> + 'a {
     move |t, y| {
         for (column, name) in columns.iter_mut().zip(names) {
             column.push(observable(name, t, y).unwrap_or(f64::NAN));
@@ -525,7 +525,7 @@ impl<'a> FiveBarSampler<'a> {
         }
     }
 
-    fn sample(&mut self, t: f64, y: &[f64; state::LEN]) -> Result<(), ModelError> {
+    fn sample(&mut self, t: f64, y: &[f64; state::LEN]) -> Result<(), SystemError> {
         let dynamics = if self.needs_dynamics {
             Some(self.mechanism.dynamics(t, y)?)
         } else {

@@ -428,7 +428,6 @@ fn model_error(pointer: &str, e: crate::model::ModelError) -> SpecError {
     let field = match &e {
         E::InvalidParameter { name, .. } => join(pointer, name),
         E::LoopCanLock { .. } | E::LoopCannotClose { .. } => join(pointer, "l1"),
-        _ => pointer.to_string(),
     };
     SpecError::new(field, e.to_string())
 }

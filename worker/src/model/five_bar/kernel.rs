@@ -11,7 +11,7 @@
 //! diagonal entry: the Jacobian has nearly lost rank, a locking position)
 //! clears that lane's bit in the returned mask instead of stopping the
 //! other lanes; the scalar caller turns a cleared bit into
-//! [`super::ModelError::SingularConstraints`].
+//! [`crate::integrate::SystemError::SingularConstraints`].
 
 use crate::lanes::{Lanes, Real};
 

@@ -8,9 +8,8 @@
 //! nothing here changes a trajectory.
 
 use super::{FiveBar, Solved, Trig, checked_cholesky, state};
-use crate::integrate::TangentSystem;
 use crate::integrate::variational::{set_vector, vector};
-use crate::model::ModelError;
+use crate::integrate::{SystemError, TangentSystem};
 
 /// Components of a tangent vector: (dq, dq').
 const TANGENT_DIMENSION: usize = 8;
@@ -33,7 +32,7 @@ impl TangentSystem<{ state::LEN }> for FiveBar {
         y: &[f64; state::LEN],
         tangents: &[f64],
         out: &mut [f64],
-    ) -> Result<(), ModelError> {
+    ) -> Result<(), SystemError> {
         let solved = self.solve(t, y)?;
         self.tangents_from(&solved, y, tangents, out);
         Ok(())
@@ -48,7 +47,7 @@ impl TangentSystem<{ state::LEN }> for FiveBar {
         dydt: &mut [f64; state::LEN],
         tangents: &[f64],
         out: &mut [f64],
-    ) -> Result<(), ModelError> {
+    ) -> Result<(), SystemError> {
         let solved = self.solve(t, y)?;
         Self::fill_rhs(y, &solved.dynamics, dydt);
         self.tangents_from(&solved, y, tangents, out);
@@ -67,7 +66,7 @@ impl TangentSystem<{ state::LEN }> for FiveBar {
         _t: f64,
         y: &[f64; state::LEN],
         tangents: &mut [f64],
-    ) -> Result<bool, ModelError> {
+    ) -> Result<bool, SystemError> {
         let trig = Trig::of(y);
         let g = self.jacobian(&trig);
         let (_, minv_gt, schur) = self.reduced(&self.angular_mass(&trig), &g)?;
@@ -98,7 +97,7 @@ impl TangentSystem<{ state::LEN }> for FiveBar {
         _t: f64,
         y: &[f64; state::LEN],
         tangents: &mut [f64],
-    ) -> Result<(), ModelError> {
+    ) -> Result<(), SystemError> {
         let basis = self.tangent_basis(y)?;
         let k = tangents.len() / TANGENT_DIMENSION;
         for (j, b) in basis.iter().enumerate().take(k) {
@@ -123,7 +122,7 @@ impl TangentSystem<{ state::LEN }> for FiveBar {
     /// metric scaled by c^2 measures areas in the symplectic area (over w,
     /// so the factor is invariant under the crank-speed symmetry), and
     /// Omega(b1, b2) = t_q . M t_q > 0 never vanishes.
-    fn log_volume_factor(&self, _t: f64, y: &[f64; state::LEN]) -> Result<f64, ModelError> {
+    fn log_volume_factor(&self, _t: f64, y: &[f64; state::LEN]) -> Result<f64, SystemError> {
         let [b1, b2] = self.tangent_basis(y)?;
         let mut weights = [0.0; TANGENT_DIMENSION];
         self.tangent_weights(&mut weights);
