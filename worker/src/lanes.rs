@@ -17,32 +17,15 @@
 //! CPU has AVX2; every operator is `#[inline(always)]` so that it is
 //! compiled into that copy. Since no operation is fused, the vector width
 //! never changes a bit.
+//!
+//! Nothing here names a model or a solver: the traits written over
+//! [`Real`] that the models implement (`integrate::lanes::LaneModel` for
+//! flows, `integrate::LaneMap` for maps) sit in the solver layer, above
+//! this arithmetic.
 
-use crate::model::IteratedMap;
 use std::ops::{Add, Div, Mul, Neg, Sub};
 
 pub mod dispatch;
-
-/// A map whose iteration is written once over [`Real`], reading its
-/// coefficients from a record of `L`s (as [`crate::integrate::lanes::LaneModel`]
-/// for flows): its scalar [`IteratedMap::iterate_state`] is
-/// [`LaneMap::iterate_real`] at `f64`, so a sweep's maps iterated in lanes
-/// give each lane the scalar bits.
-pub trait LaneMap<const N: usize>: IteratedMap<N> + Clone {
-    /// The coefficients the iteration reads.
-    type Coefficients<L: Real>: Copy + std::fmt::Debug;
-
-    /// The coefficients of `maps`, lane i from `maps[i]` (`maps.len()` is
-    /// `L::WIDTH`).
-    fn coefficients<L: Real>(maps: &[&Self]) -> Self::Coefficients<L>;
-
-    /// F(x) lane by lane.
-    fn iterate_real<L: Real>(coefficients: &Self::Coefficients<L>, x: &[L; N]) -> [L; N];
-
-    /// The named observable at iterate n (NaN for an unknown name): what
-    /// a simulation samples.
-    fn observe(&self, name: &str, n: u64, x: &[f64; N]) -> f64;
-}
 
 /// The number type the lane-generic models compute with.
 pub trait Real:

@@ -31,11 +31,13 @@ mod dopri5;
 mod error;
 pub mod lanes;
 pub mod lanes_dopri;
+pub mod map;
 mod rk4;
 pub mod variational;
 
 pub use dopri5::Dopri5Options;
 pub use error::{IntegrateError, SystemError};
+pub use map::{IteratedMap, LaneMap};
 pub use variational::{TangentSystem, Variational};
 
 use crate::lanes::Real;

@@ -9,8 +9,9 @@
 //! points; the iteration reports that as a divergence.
 
 use super::five_bar::ParameterInfo;
-use super::{IteratedMap, ModelError, finite};
-use crate::lanes::{LaneMap, Real};
+use super::{ModelError, finite};
+use crate::integrate::{IteratedMap, LaneMap};
+use crate::lanes::Real;
 use serde::{Deserialize, Serialize};
 
 /// The Henon map's coefficients and starting point; as a job states it,

@@ -2,8 +2,9 @@
 //! paper calls r "k"). A map, not a flow: it is iterated, not integrated.
 
 use super::five_bar::ParameterInfo;
-use super::{IteratedMap, ModelError, finite};
-use crate::lanes::{LaneMap, Real};
+use super::{ModelError, finite};
+use crate::integrate::{IteratedMap, LaneMap};
+use crate::lanes::Real;
 use serde::{Deserialize, Serialize};
 
 /// The logistic map's growth rate and starting value; as a job states it,

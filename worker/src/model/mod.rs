@@ -6,7 +6,11 @@
 //! implement [`crate::integrate::OdeSystem`] and, beside their right-hand
 //! side, its Jacobian-vector product
 //! ([`crate::integrate::TangentSystem`]); maps implement [`IteratedMap`],
-//! the map and its tangent map. Observables are looked up by the names of
+//! the map and its tangent map (and, for SIMD lanes,
+//! [`crate::integrate::LaneMap`]). Those traits, and the error a model
+//! raises while it is evaluated ([`crate::integrate::SystemError`]), belong
+//! to the solver layer, which this module depends on and which never names
+//! a model. Observables are looked up by the names of
 //! the v1 contract. The logistic map (docs/model.md section 2), Duffing
 //! (section 3) and the five-bar (section 4) are the paper's; the Henon map
 //! and the Lorenz system are the calibration systems of the chaos
@@ -24,16 +28,8 @@ pub use henon::Henon;
 pub use logistic::Logistic;
 pub use lorenz::Lorenz;
 
-/// A map x_{n+1} = F(x_n) of N variables, with its tangent map.
-pub trait IteratedMap<const N: usize> {
-    /// x_0.
-    fn initial_state(&self) -> [f64; N];
-    /// F(x).
-    fn iterate_state(&self, x: &[f64; N]) -> [f64; N];
-    /// DF(x) v, the Jacobian-vector product that carries a tangent vector
-    /// from x_n to x_{n+1}.
-    fn tangent_map(&self, x: &[f64; N], v: &[f64; N]) -> [f64; N];
-}
+// The maps' trait lives in the solver layer, beside the flows'.
+pub use crate::integrate::IteratedMap;
 
 /// Why a model cannot be built. (What fails once it is built, while it is
 /// evaluated, is the solver layer's [`crate::integrate::SystemError`].)

@@ -7,7 +7,7 @@
 //! [`crate::integrate::lanes::step_rk4`], Dormand-Prince flows by
 //! [`step_dopri5`] (one attempt per lane, accepted or rejected per lane),
 //! maps iterated together through
-//! [`crate::lanes::LaneMap::iterate_real`] (in `lanes_maps.rs`). Every lane
+//! [`crate::integrate::LaneMap::iterate_real`] (in `lanes_maps.rs`). Every lane
 //! has its own parameters, step size, sample grid, checks and step count,
 //! and a lane that finishes (or fails) is refilled with the next
 //! simulation of its queue at once, so one long run never holds the

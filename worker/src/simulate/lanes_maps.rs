@@ -13,9 +13,9 @@ use super::super::{
 };
 use super::{Answers, LANES};
 use crate::control::{CancelToken, StepBudget};
-use crate::integrate::{DIVERGENCE_LIMIT, IntegrateError};
+use crate::integrate::{DIVERGENCE_LIMIT, IntegrateError, LaneMap};
 use crate::lanes::dispatch::vectorised;
-use crate::lanes::{LaneMap, Lanes, Real};
+use crate::lanes::{Lanes, Real};
 use std::collections::VecDeque;
 use std::time::Instant;
 

@@ -11,9 +11,8 @@ use super::drive::step_weight;
 use super::{Diagnostics, LyapunovSpec, PROGRESS_TOTAL, SimulateError, SimulationSpec, map_grid};
 use crate::control::{CancelToken, Progress, StepBudget};
 use crate::integrate::variational::{set_vector, vector};
-use crate::integrate::{DIVERGENCE_LIMIT, IntegrateError, StepStats};
+use crate::integrate::{DIVERGENCE_LIMIT, IntegrateError, IteratedMap, StepStats};
 use crate::metric::lyapunov::{LyapunovError, LyapunovEstimate, Spectrum};
-use crate::model::IteratedMap;
 
 /// Map iterations between two looks at the cancel token and the budget.
 pub(super) const MAP_CHECK_EVERY: u64 = 1 << 16;

@@ -41,8 +41,7 @@ use drive::{Driving, step_weight};
 use map::{MAP_CHECK_EVERY, run_map};
 
 use crate::control::{CancelToken, NoProgress, Progress, StepBudget};
-use crate::integrate::{IntegrateError, Method, StepStats, SystemError, TangentSystem};
-use crate::lanes::LaneMap;
+use crate::integrate::{IntegrateError, LaneMap, Method, StepStats, SystemError, TangentSystem};
 use crate::metric::lyapunov::{LyapunovError, LyapunovEstimate};
 use crate::model::five_bar::state;
 use crate::model::{Duffing, FiveBar, Henon, Logistic, Lorenz};
