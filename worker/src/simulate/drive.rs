@@ -302,7 +302,8 @@ impl Driving {
     }
 }
 
-/// A sampling callback's model error, as the integration error at `t`.
+/// A system's error at `t` (raised by a sampling callback, or by an
+/// evaluation outside the solver), as the integration error there.
 pub(super) fn sample_err(t: f64) -> impl Fn(SystemError) -> SimulateError {
     move |source| SimulateError::Integrate(IntegrateError::Model { t, source })
 }

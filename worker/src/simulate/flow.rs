@@ -7,12 +7,12 @@
 //! trajectory, its samples and its checks are the plain run's bit for bit;
 //! `on_step` and `on_sample` never see the tangents.
 
-use super::drive::{Charge, drive_plain, drive_steps, step_weight};
+use super::drive::{Charge, drive_plain, drive_steps, sample_err, step_weight};
 use super::{Diagnostics, SampleGrid, SimulateError, SimulationSpec};
 use crate::control::{CancelToken, Progress, StepBudget};
 use crate::integrate::variational::{split, split_mut};
-use crate::integrate::{IntegrateError, StepStats, SystemError, TangentSystem, Variational};
-use crate::metric::lyapunov::{LyapunovEstimate, Spectrum};
+use crate::integrate::{StepStats, SystemError, TangentSystem, Variational};
+use crate::metric::lyapunov::{LyapunovError, LyapunovEstimate, Spectrum};
 
 /// A flow run's end, with its exponents when it carried tangents.
 #[derive(Debug, Clone)]
@@ -81,34 +81,9 @@ pub fn integrate<const N: usize, const M: usize, S: TangentSystem<N>>(
             lyapunov: None,
         });
     };
-    let model_err = |t| move |source| SimulateError::Integrate(IntegrateError::Model { t, source });
-    let lyapunov_err = |t| move |source| SimulateError::Lyapunov { t, source };
-    let augmented = Variational::<S, N, M>::new(system).map_err(model_err(0.0))?;
-    let mut weights = vec![0.0; augmented.dimension()];
-    system.tangent_weights(&mut weights);
-    let mut spectrum = Spectrum::new(
-        augmented.vectors(),
-        augmented.dimension(),
-        weights,
-        spec.window.duration,
-    );
-    let mut y = augmented.initial_state(0.0, &y0).map_err(model_err(0.0))?;
+    let augmented = Variational::<S, N, M>::new(system).map_err(sample_err(0.0))?;
+    let (mut spectrum, y) = start_tangents(system, &augmented, spec, &y0)?;
     let transient = spec.window.transient;
-    {
-        let (state, tangents) = split_mut::<N, M>(&mut y);
-        if transient <= 0.0 {
-            let factor = system
-                .log_volume_factor(0.0, state)
-                .map_err(model_err(0.0))?;
-            spectrum
-                .begin(0.0, factor, tangents)
-                .map_err(lyapunov_err(0.0))?;
-        } else {
-            spectrum
-                .orthonormalise(tangents)
-                .map_err(lyapunov_err(0.0))?;
-        }
-    }
     let every = lyapunov.renormalise_every;
     let mut since = 0;
     let mut failure = None;
@@ -164,7 +139,7 @@ pub fn integrate<const N: usize, const M: usize, S: TangentSystem<N>>(
     let mut tangents = tangents.to_vec();
     let factor = system
         .log_volume_factor(run.t, state)
-        .map_err(model_err(run.t))?;
+        .map_err(sample_err(run.t))?;
     let estimate = spectrum
         .finish(run.t, factor, &mut tangents)
         .map_err(lyapunov_err(run.t))?;
@@ -174,4 +149,43 @@ pub fn integrate<const N: usize, const M: usize, S: TangentSystem<N>>(
         y: *state,
         lyapunov: Some(estimate),
     })
+}
+
+/// The spectrum and the augmented initial state of a run with tangents:
+/// the system's initial tangents at t = 0, orthonormalised, and the
+/// averaging window opened there already when there is no transient.
+fn start_tangents<const N: usize, const M: usize, S: TangentSystem<N>>(
+    system: &S,
+    augmented: &Variational<'_, S, N, M>,
+    spec: &SimulationSpec,
+    y0: &[f64; N],
+) -> Result<(Spectrum, [f64; M]), SimulateError> {
+    let mut weights = vec![0.0; augmented.dimension()];
+    system.tangent_weights(&mut weights);
+    let mut spectrum = Spectrum::new(
+        augmented.vectors(),
+        augmented.dimension(),
+        weights,
+        spec.window.duration,
+    );
+    let mut y = augmented.initial_state(0.0, y0).map_err(sample_err(0.0))?;
+    let (state, tangents) = split_mut::<N, M>(&mut y);
+    if spec.window.transient <= 0.0 {
+        let factor = system
+            .log_volume_factor(0.0, state)
+            .map_err(sample_err(0.0))?;
+        spectrum
+            .begin(0.0, factor, tangents)
+            .map_err(lyapunov_err(0.0))?;
+    } else {
+        spectrum
+            .orthonormalise(tangents)
+            .map_err(lyapunov_err(0.0))?;
+    }
+    Ok((spectrum, y))
+}
+
+/// A failure of the Lyapunov spectrum at `t`, as the simulation's error.
+fn lyapunov_err(t: f64) -> impl Fn(LyapunovError) -> SimulateError {
+    move |source| SimulateError::Lyapunov { t, source }
 }
