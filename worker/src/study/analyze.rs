@@ -27,10 +27,11 @@
 
 use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{self, IndicatorPlan, IndicatorResults, IndicatorsWire};
+use super::job::{JobError, JobKind, RunContext};
 use super::simulate::Portrait;
 use super::spec::Limits;
 use super::wire::{read_numbers, read_points};
-use super::{JobError, JobKind, RunContext, work};
+use super::work;
 use crate::metric::uniformity::{
     AxisScale, PointSet, Resolution, Uniformity, UniformityOptions, uniformity,
 };

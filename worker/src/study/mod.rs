@@ -21,7 +21,9 @@ pub mod clock;
 pub mod defaults;
 pub mod error;
 pub mod indicators;
+pub mod job;
 pub mod optimize;
+pub mod point;
 pub mod pso;
 pub mod schema;
 pub mod shard;
@@ -33,9 +35,11 @@ pub mod work;
 
 pub use clock::Clock;
 pub use error::{FieldError, SpecError};
+pub use job::{JobError, JobKind, RunContext, UnknownKind};
+pub use point::SweepCheckpoint;
 pub use spec::{Limits, ModelType};
 
-use crate::control::{CancelToken, Progress, RateLimited};
+use crate::control::RateLimited;
 use serde::Serialize;
 use serde_json::Value;
 use std::time::{Duration, Instant};
@@ -47,70 +51,6 @@ pub enum Job {
     Sweep(sweep::SweepPlan),
     Optimize(Box<optimize::OptimizePlan>),
     Analyze(analyze::AnalyzePlan),
-}
-
-/// The job kinds of the v1 contract.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum JobKind {
-    Simulate,
-    Sweep,
-    Optimize,
-    Analyze,
-}
-
-impl JobKind {
-    pub const ALL: [JobKind; 4] = [
-        JobKind::Simulate,
-        JobKind::Sweep,
-        JobKind::Optimize,
-        JobKind::Analyze,
-    ];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            JobKind::Simulate => "simulate",
-            JobKind::Sweep => "sweep",
-            JobKind::Optimize => "optimize",
-            JobKind::Analyze => "analyze",
-        }
-    }
-}
-
-/// A name that is not one of the job kinds.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown kind `{name}`: one of simulate, sweep, optimize, analyze")]
-pub struct UnknownKind {
-    /// The name given, shortened for an error message.
-    pub name: String,
-}
-
-impl std::str::FromStr for JobKind {
-    type Err = UnknownKind;
-
-    fn from_str(name: &str) -> Result<Self, Self::Err> {
-        JobKind::ALL
-            .into_iter()
-            .find(|kind| kind.name() == name)
-            .ok_or_else(|| UnknownKind {
-                name: error::echo(name),
-            })
-    }
-}
-
-/// For stores that read the kind back as text (sqlx's `try_from`).
-impl TryFrom<String> for JobKind {
-    type Error = UnknownKind;
-
-    fn try_from(name: String) -> Result<Self, Self::Error> {
-        name.parse()
-    }
-}
-
-impl std::fmt::Display for JobKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
 }
 
 impl Job {
@@ -289,46 +229,6 @@ impl JobResult {
 pub struct JobOutput {
     pub result: JobResult,
     pub wall_time: Duration,
-}
-
-/// Why a job did not produce a result.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum JobError {
-    /// The spec is wrong: no retry can help.
-    #[error("invalid spec: {0}")]
-    Invalid(#[from] SpecError),
-    /// The computation itself failed (divergence, a locking mechanism):
-    /// deterministic, so no retry can help either.
-    #[error("{reason}")]
-    Failed { reason: String },
-    #[error("cancelled")]
-    Cancelled,
-}
-
-/// Saved sweep points, so that an interrupted sweep resumes instead of
-/// starting again. The server implements it over its database.
-pub trait SweepCheckpoint: Sync {
-    /// Points finished by an earlier attempt, by index.
-    fn completed(&self) -> Vec<(usize, sweep::SweepPoint)>;
-    /// Called once per newly finished point, from worker threads.
-    fn record(&self, index: usize, point: &sweep::SweepPoint);
-}
-
-/// What a running job may talk to.
-#[derive(Clone, Copy)]
-pub struct RunContext<'a> {
-    pub progress: &'a dyn Progress,
-    pub cancel: &'a CancelToken,
-    pub checkpoint: Option<&'a dyn SweepCheckpoint>,
-}
-
-impl std::fmt::Debug for RunContext<'_> {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("RunContext")
-            .field("cancel", self.cancel)
-            .field("checkpoint", &self.checkpoint.is_some())
-            .finish_non_exhaustive()
-    }
 }
 
 /// How often progress is passed on at most.

@@ -22,6 +22,7 @@
 
 use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{Indicator, IndicatorResults};
+use super::job::{JobError, JobKind, RunContext};
 use super::pso::{Generation, Goal, SwarmError, SwarmOptions, SwarmOutcome, optimise_batched};
 use super::shard::Batch;
 use super::simulate::{
@@ -33,7 +34,7 @@ use super::spec::{
     set_model_parameter,
 };
 use super::wire::Capped;
-use super::{JobError, JobKind, RunContext, work};
+use super::work;
 use crate::control::{CancelToken, StepBudget};
 use crate::metric::uniformity::Uniformity;
 use crate::simulate::Diagnostics;

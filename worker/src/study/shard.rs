@@ -32,11 +32,13 @@
 //! units in flight are what a stop waits for and a lost worker loses.
 
 use super::error::SpecError;
+use super::job::JobError;
 use super::optimize::{OptimizePlan, Payload, Scored};
+use super::point::SweepPoint;
 use super::pso::{Evaluation, SwarmOutcome, SwarmState};
 use super::spec::{ModelType, SimulationPlan};
-use super::sweep::{SweepPlan, SweepPoint, assemble};
-use super::{Job, JobError, JobResult};
+use super::sweep::{SweepPlan, assemble};
+use super::{Job, JobResult};
 use crate::control::{CancelToken, Progress};
 use crate::integrate::Method;
 use crate::simulate::Model;

@@ -2,8 +2,8 @@
 //! chaos indicators beside it.
 
 use super::indicators::{IndicatorResults, evaluate as evaluate_indicators};
+use super::job::{JobError, JobKind, RunContext};
 use super::spec::{ModelType, PortraitPlan, SimulationPlan};
-use super::{JobError, JobKind, RunContext};
 use crate::control::{CancelToken, NoProgress, Progress, StepBudget};
 use crate::metric::uniformity::{PointSet, Uniformity, uniformity};
 use crate::simulate::lanes::{LANES, simulate_many_reporting};

@@ -15,7 +15,7 @@
 //! (RK4 flows and maps, [`crate::simulate::lanes`]) hands each rayon
 //! task a batch of points ([`points_per_task`]); a point's bytes are the
 //! same whichever batch or lane computed it. Finished points go to the
-//! [`SweepCheckpoint`](super::SweepCheckpoint) as their lanes finish them
+//! [`SweepCheckpoint`](super::point::SweepCheckpoint) as their lanes finish them
 //! (not when the whole batch is done), and points an
 //! earlier attempt finished are taken from it rather than recomputed; the
 //! result is assembled by index, so neither the thread count nor an
@@ -32,6 +32,7 @@
 
 use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{IndicatorPlan, IndicatorResults};
+use super::job::{JobError, JobKind, RunContext};
 use super::shard::{Batch, BatchFn, check_shard_points, run_unit_batches, units_per_lane_task};
 use super::simulate::{Evaluation, EvaluationError, evaluate_many_reporting, evaluate_quietly};
 use super::spec::{
@@ -39,15 +40,15 @@ use super::spec::{
     set_model_parameter,
 };
 use super::wire::{Capped, read_numbers};
-use super::{JobError, JobKind, RunContext, work};
+use super::work;
 use crate::control::{CancelToken, StepBudget};
-use crate::metric::uniformity::Uniformity;
-use crate::simulate::Diagnostics;
 use crate::simulate::lanes::runs_in_lanes;
 use serde::{Deserialize, Serialize};
 use serde_json::value::RawValue;
 use std::collections::HashMap;
 use std::ops::Range;
+
+pub use super::point::{PointStatus, SweepPoint};
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -124,34 +125,6 @@ pub struct SweepPlan {
     pub max_job_steps: u64,
     /// The indicators every point computes (the base's).
     pub indicators: Option<IndicatorPlan>,
-}
-
-/// Whether a point produced a score.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum PointStatus {
-    Succeeded,
-    Failed,
-}
-
-/// One finished point (also the unit of checkpointing).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-pub struct SweepPoint {
-    pub index: Vec<usize>,
-    pub params: Vec<f64>,
-    pub status: PointStatus,
-    #[serde(skip_serializing_if = "Option::is_none", default)]
-    pub uniformity: Option<Uniformity>,
-    #[serde(skip_serializing_if = "Option::is_none", default)]
-    pub diagnostics: Option<Diagnostics>,
-    #[serde(skip_serializing_if = "Option::is_none", default)]
-    pub error: Option<String>,
-    /// The first `max_points` values of the bifurcation observable.
-    #[serde(skip_serializing_if = "Option::is_none", default)]
-    pub bifurcation: Option<Vec<f64>>,
-    /// The chaos indicators (no Lyapunov running estimates).
-    #[serde(skip_serializing_if = "Option::is_none", default)]
-    pub indicators: Option<IndicatorResults>,
 }
 
 /// Each indicator the base computes as a grid shaped like `L`: row-major,
