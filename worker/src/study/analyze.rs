@@ -28,8 +28,8 @@
 use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{self, IndicatorPlan, IndicatorResults, IndicatorsWire};
 use super::job::{JobError, JobKind, RunContext};
+use super::limits::Limits;
 use super::simulate::Portrait;
-use super::spec::Limits;
 use super::wire::{read_numbers, read_points};
 use super::work;
 use crate::metric::uniformity::{

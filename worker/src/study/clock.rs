@@ -9,7 +9,7 @@
 //! exponent's unit string. The answers sit beside the model table they
 //! follow from.
 
-use super::spec::ModelType;
+use super::model_type::ModelType;
 
 /// How a model's time is counted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -9,7 +9,7 @@
 //! both read them from here, so a default cannot differ between the run
 //! and the explanation of its cost.
 
-use super::spec::ModelType;
+use super::model_type::ModelType;
 use crate::integrate::{Dopri5Options, Method};
 use crate::model::Stabilisation;
 use crate::simulate::{Model, Sampling, TimeWindow};

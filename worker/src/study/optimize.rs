@@ -23,6 +23,8 @@
 use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{Indicator, IndicatorResults};
 use super::job::{JobError, JobKind, RunContext};
+use super::limits::Limits;
+use super::model_type::ModelType;
 use super::pso::{Generation, Goal, SwarmError, SwarmOptions, SwarmOutcome, optimise_batched};
 use super::shard::Batch;
 use super::simulate::{
@@ -30,8 +32,7 @@ use super::simulate::{
     evaluate_quietly,
 };
 use super::spec::{
-    Limits, ModelType, SimulationPlan, SimulationWire, find_parameter, plan_simulation,
-    set_model_parameter,
+    SimulationPlan, SimulationWire, find_parameter, plan_simulation, set_model_parameter,
 };
 use super::wire::Capped;
 use super::work;

@@ -20,7 +20,8 @@
 //! [`components`] gathers both sets under OpenAPI's `#/components/schemas/`
 //! for the server's generated document.
 
-use super::spec::{ModelType, SimulationWire};
+use super::model_type::ModelType;
+use super::spec::SimulationWire;
 use super::{JobKind, JobResult, analyze, optimize, sweep};
 use schemars::generate::{Contract, SchemaSettings};
 use schemars::{JsonSchema, Schema, SchemaGenerator, json_schema};

@@ -33,10 +33,11 @@
 
 use super::error::SpecError;
 use super::job::JobError;
+use super::model_type::ModelType;
 use super::optimize::{OptimizePlan, Payload, Scored};
 use super::point::SweepPoint;
 use super::pso::{Evaluation, SwarmOutcome, SwarmState};
-use super::spec::{ModelType, SimulationPlan};
+use super::spec::SimulationPlan;
 use super::sweep::{SweepPlan, assemble};
 use super::{Job, JobResult};
 use crate::control::{CancelToken, Progress};

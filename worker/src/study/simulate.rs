@@ -3,7 +3,8 @@
 
 use super::indicators::{IndicatorResults, evaluate as evaluate_indicators};
 use super::job::{JobError, JobKind, RunContext};
-use super::spec::{ModelType, PortraitPlan, SimulationPlan};
+use super::model_type::ModelType;
+use super::spec::{PortraitPlan, SimulationPlan};
 use crate::control::{CancelToken, NoProgress, Progress, StepBudget};
 use crate::metric::uniformity::{PointSet, Uniformity, uniformity};
 use crate::simulate::lanes::{LANES, simulate_many_reporting};

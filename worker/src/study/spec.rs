@@ -19,6 +19,8 @@
 use super::defaults;
 use super::error::{SpecError, deserialize, echo, join};
 use super::indicators::{self, IndicatorPlan, IndicatorsWire};
+use super::limits::Limits;
+use super::model_type::ModelType;
 use super::wire::{Capped, ModelObject};
 use super::work::{self, SimulationWork, amount};
 use crate::integrate::{Dopri5Options, Method};
@@ -29,147 +31,6 @@ use crate::model::{
 use crate::simulate::{Model, SampleGrid, Sampling, SimulationSpec, TimeWindow};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
-
-/// Bounds on the work one job may ask for. The server sets them from its
-/// configuration; `chaoslab run` uses the defaults.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct Limits {
-    /// Points of one sweep.
-    pub max_sweep_points: usize,
-    /// Integration steps of one simulation (RK4: known in advance; the
-    /// adaptive method is stopped there).
-    pub max_steps_per_simulation: u64,
-    /// Samples kept by one simulation.
-    pub max_samples: usize,
-    /// Evaluations of one optimisation (particles x iterations).
-    pub max_evaluations: usize,
-    /// Points of one analysis.
-    pub max_analyze_points: usize,
-    /// Bifurcation values kept per sweep point.
-    pub max_bifurcation_points: usize,
-    /// Steps of one whole job (sweep points x steps, swarm evaluations x
-    /// steps), in the work model's unit (see `study::work`).
-    pub max_job_steps: u64,
-}
-
-impl Default for Limits {
-    fn default() -> Self {
-        Limits {
-            max_sweep_points: 10_000,
-            max_steps_per_simulation: 50_000_000,
-            max_samples: 1_000_000,
-            max_evaluations: 10_000,
-            max_analyze_points: 10_000_000,
-            max_bifurcation_points: 10_000,
-            max_job_steps: 10_000_000_000,
-        }
-    }
-}
-
-/// The model types of the v1 contract.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ModelType {
-    FiveBar,
-    Duffing,
-    Logistic,
-    Henon,
-    Lorenz,
-}
-
-impl ModelType {
-    pub const ALL: [ModelType; 5] = [
-        ModelType::FiveBar,
-        ModelType::Duffing,
-        ModelType::Logistic,
-        ModelType::Henon,
-        ModelType::Lorenz,
-    ];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            ModelType::FiveBar => "five_bar",
-            ModelType::Duffing => "duffing",
-            ModelType::Logistic => "logistic",
-            ModelType::Henon => "henon",
-            ModelType::Lorenz => "lorenz",
-        }
-    }
-
-    fn from_name(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|t| t.name() == name)
-    }
-
-    /// Whether the model is a map (iterated, time in iterations).
-    pub fn is_map(self) -> bool {
-        matches!(self, ModelType::Logistic | ModelType::Henon)
-    }
-
-    /// The unit of Lyapunov exponents: per second, per (dimensionless)
-    /// time unit, or per iteration.
-    pub fn exponent_unit(self) -> &'static str {
-        match self {
-            ModelType::FiveBar => "1/s",
-            ModelType::Duffing | ModelType::Lorenz => "1/time unit",
-            ModelType::Logistic | ModelType::Henon => "1/iteration",
-        }
-    }
-
-    fn names() -> String {
-        Self::ALL.map(Self::name).join(", ")
-    }
-
-    /// The numeric parameters a job may set, sweep or optimise.
-    pub fn parameters(self) -> &'static [ParameterInfo] {
-        match self {
-            ModelType::FiveBar => FiveBarConfig::PARAMETERS,
-            ModelType::Duffing => Duffing::PARAMETERS,
-            ModelType::Logistic => Logistic::PARAMETERS,
-            ModelType::Henon => Henon::PARAMETERS,
-            ModelType::Lorenz => Lorenz::PARAMETERS,
-        }
-    }
-
-    /// Observable names.
-    pub fn observables(self) -> &'static [&'static str] {
-        match self {
-            ModelType::FiveBar => FiveBar::OBSERVABLES,
-            ModelType::Duffing => Duffing::OBSERVABLES,
-            ModelType::Logistic => Logistic::OBSERVABLES,
-            ModelType::Henon => Henon::OBSERVABLES,
-            ModelType::Lorenz => Lorenz::OBSERVABLES,
-        }
-    }
-
-    /// The unit of an observable, for labels and CSV headers.
-    pub fn unit(self, observable: &str) -> &'static str {
-        match (self, observable) {
-            (ModelType::FiveBar, "t") => "s",
-            (ModelType::FiveBar, "theta1" | "theta2" | "theta3") => "rad",
-            (ModelType::FiveBar, "theta1_dot" | "theta2_dot" | "theta3_dot") => "rad/s",
-            (ModelType::FiveBar, "x4") => "m",
-            (ModelType::FiveBar, "x4_dm") => "dm",
-            (ModelType::FiveBar, "x4_dot") => "m/s",
-            (ModelType::FiveBar, "torque") => "N m",
-            (ModelType::FiveBar, "energy") => "J",
-            _ => "1",
-        }
-    }
-
-    /// The default phase portrait: the paper's (x4 in dm, x4'), Duffing's
-    /// (x, y), the logistic map's 1-D iterates (docs/model.md section 2),
-    /// the Henon attractor in its plane and Lorenz's butterfly in (x, z).
-    pub fn default_portrait(self) -> &'static [&'static str] {
-        match self {
-            ModelType::FiveBar => &["x4_dm", "x4_dot"],
-            ModelType::Duffing => &["x", "y"],
-            ModelType::Logistic => &["x"],
-            ModelType::Henon => &["x", "y"],
-            ModelType::Lorenz => &["x", "z"],
-        }
-    }
-}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]

@@ -84,7 +84,7 @@ impl JsonSchema for ModelObject {
         "Model".into()
     }
     fn json_schema(generator: &mut SchemaGenerator) -> Schema {
-        use super::spec::ModelType;
+        use super::model_type::ModelType;
         use crate::model::{Duffing, FiveBarConfig, Henon, Logistic, Lorenz};
         let alternatives: Vec<Schema> = ModelType::ALL
             .into_iter()

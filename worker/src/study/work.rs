@@ -29,7 +29,7 @@
 
 use super::error::SpecError;
 use super::indicators::IndicatorPlan;
-use super::spec::Limits;
+use super::limits::Limits;
 use crate::integrate::Method;
 
 /// Series-indicator operations counted as one step. The step taken as the
