@@ -16,6 +16,10 @@
 //! Cost, for the job work model: [`IndicatorPlan::step_cost_factor`]
 //! multiplies a simulation's integration work and
 //! [`IndicatorPlan::series_operations`] adds the series indicators' work.
+//!
+//! Nothing here reads the spec the indicators are part of: the
+//! [`Context`] says all they need to know of it, so the spec, the work
+//! model, the sweep point and the results all build on this module.
 
 use super::error::{SpecError, join};
 use crate::metric::lyapunov::{Convergence, LyapunovEstimate};
@@ -474,19 +478,5 @@ impl Indicator {
                 indicators?.permutation_entropy.as_ref().map(|p| p.value)
             }
         }
-    }
-}
-
-impl super::spec::SimulationPlan {
-    /// The same simulation without its indicators: the trajectory, the
-    /// samples and L are bit-for-bit the same (the tangents never steer the
-    /// steps), at the plain run's cost. For recomputing a portrait.
-    pub fn without_indicators(&self) -> Self {
-        let mut plan = self.clone();
-        plan.indicators = None;
-        plan.spec.lyapunov = None;
-        plan.work.weight = 1;
-        plan.work.after = 0.0;
-        plan
     }
 }

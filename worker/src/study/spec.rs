@@ -251,6 +251,20 @@ pub struct SimulationPlan {
     pub work: SimulationWork,
 }
 
+impl SimulationPlan {
+    /// The same simulation without its indicators: the trajectory, the
+    /// samples and L are bit-for-bit the same (the tangents never steer the
+    /// steps), at the plain run's cost. For recomputing a portrait.
+    pub fn without_indicators(&self) -> Self {
+        let mut plan = self.clone();
+        plan.indicators = None;
+        plan.spec.lyapunov = None;
+        plan.work.weight = 1;
+        plan.work.after = 0.0;
+        plan
+    }
+}
+
 /// The type of the model object at `pointer` (which must hold `type`).
 pub fn model_type(model: &Value, pointer: &str) -> Result<ModelType, SpecError> {
     match model.as_object() {
