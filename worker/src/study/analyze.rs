@@ -61,7 +61,7 @@ struct VelocityWire {
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
-#[schemars(rename = "AnalyzeSpec", transform = super::schema::analyze_kind)]
+#[schemars(rename = "AnalyzeSpec", transform = super::schema_parts::analyze_kind)]
 pub(crate) struct AnalyzeWire<'a> {
     #[serde(default, rename = "kind")]
     #[schemars(skip)]
@@ -127,7 +127,7 @@ pub struct VelocityOut {
 /// The result of an analyze job.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct AnalyzeResult {
-    #[schemars(schema_with = "super::schema::analyze_result_kind")]
+    #[schemars(schema_with = "super::schema_parts::analyze_result_kind")]
     pub kind: JobKind,
     pub uniformity: Uniformity,
     /// For a series: the (x, v) portrait that was scored.

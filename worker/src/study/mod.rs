@@ -28,6 +28,7 @@ pub mod optimize;
 pub mod point;
 pub mod pso;
 pub mod schema;
+pub mod schema_parts;
 pub mod shard;
 pub mod simulate;
 pub mod spec;

@@ -76,7 +76,7 @@ struct ObjectiveWire {
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
-#[schemars(rename = "OptimizeSpec", transform = super::schema::optimize_kind)]
+#[schemars(rename = "OptimizeSpec", transform = super::schema_parts::optimize_kind)]
 pub(crate) struct OptimizeWire {
     #[serde(default, rename = "kind")]
     #[schemars(skip)]
@@ -360,9 +360,9 @@ pub struct ObjectiveOut {
 /// The result of an optimize job.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct OptimizeResult {
-    #[schemars(schema_with = "super::schema::optimize_result_kind")]
+    #[schemars(schema_with = "super::schema_parts::optimize_result_kind")]
     pub kind: JobKind,
-    #[schemars(schema_with = "super::schema::model_name")]
+    #[schemars(schema_with = "super::schema_parts::model_name")]
     pub model: ModelType,
     pub goal: Goal,
     pub parameters: Vec<Bound>,

@@ -19,10 +19,17 @@
 //! serialising contract (a field is required unless it may be skipped).
 //! [`components`] gathers both sets under OpenAPI's `#/components/schemas/`
 //! for the server's generated document.
+//!
+//! This module reads every job kind's wire struct and the whole
+//! [`JobResult`](super::JobResult), so it sits on top, beside `study`
+//! itself; the pieces those types' derives call for (a `kind` made
+//! constant, a model's name) are beneath the kinds, in `schema_parts`, so
+//! that no kind reads the module that reads it.
 
-use super::model_type::ModelType;
+use super::job::JobKind;
+use super::schema_parts::add_const_property;
 use super::spec::SimulationWire;
-use super::{JobKind, JobResult, analyze, optimize, sweep};
+use super::{JobResult, analyze, optimize, sweep};
 use schemars::generate::{Contract, SchemaSettings};
 use schemars::{JsonSchema, Schema, SchemaGenerator, json_schema};
 use serde_json::{Map, Value};
@@ -30,80 +37,6 @@ use std::borrow::Cow;
 
 /// Where the definitions live in the OpenAPI document.
 pub const DEFINITIONS_PATH: &str = "/components/schemas";
-
-/// Sets `properties.<name>` to `{"const": value}` and makes it required.
-pub(crate) fn add_const_property(schema: &mut Schema, name: &str, value: &str) {
-    let Some(object) = schema.as_object_mut() else {
-        return;
-    };
-    let properties = object
-        .entry("properties")
-        .or_insert_with(|| Value::Object(Map::new()));
-    if let Some(properties) = properties.as_object_mut() {
-        // The kind goes first, where a reader looks for it.
-        let mut ordered = Map::new();
-        ordered.insert(name.to_owned(), serde_json::json!({ "const": value }));
-        ordered.extend(std::mem::take(properties));
-        *properties = ordered;
-    }
-    let required = object
-        .entry("required")
-        .or_insert_with(|| Value::Array(Vec::new()));
-    if let Some(required) = required.as_array_mut()
-        && !required.iter().any(|r| r == name)
-    {
-        required.insert(0, Value::String(name.to_owned()));
-    }
-}
-
-pub(crate) fn sweep_kind(schema: &mut Schema) {
-    add_const_property(schema, "kind", JobKind::Sweep.name());
-}
-
-pub(crate) fn optimize_kind(schema: &mut Schema) {
-    add_const_property(schema, "kind", JobKind::Optimize.name());
-}
-
-pub(crate) fn analyze_kind(schema: &mut Schema) {
-    add_const_property(schema, "kind", JobKind::Analyze.name());
-}
-
-fn constant(value: &str) -> Schema {
-    json_schema!({ "type": "string", "const": value })
-}
-
-pub(crate) fn simulate_result_kind(_: &mut SchemaGenerator) -> Schema {
-    constant(JobKind::Simulate.name())
-}
-
-pub(crate) fn sweep_result_kind(_: &mut SchemaGenerator) -> Schema {
-    constant(JobKind::Sweep.name())
-}
-
-pub(crate) fn optimize_result_kind(_: &mut SchemaGenerator) -> Schema {
-    constant(JobKind::Optimize.name())
-}
-
-pub(crate) fn analyze_result_kind(_: &mut SchemaGenerator) -> Schema {
-    constant(JobKind::Analyze.name())
-}
-
-/// A model's name, as results carry it.
-pub(crate) fn model_name(_: &mut SchemaGenerator) -> Schema {
-    json_schema!({
-        "type": "string",
-        "enum": ModelType::ALL.map(ModelType::name),
-    })
-}
-
-/// The Baumgarte preset: one name, `paper`, the parser's only one.
-pub(crate) fn preset(_: &mut SchemaGenerator) -> Schema {
-    json_schema!({
-        "type": ["string", "null"],
-        "enum": ["paper", null],
-        "description": "The paper's constants for RK4's step h: alpha = 1/h, beta = sqrt(1/h) (instead of `alpha` and `beta`; refused with dopri5).",
-    })
-}
 
 /// A simulate job: a [`SimulationWire`] with its `kind`.
 struct SimulateSpec;
@@ -195,7 +128,7 @@ pub fn components() -> Result<Map<String, Value>, SchemaClash> {
     spec.subschema_for::<JobSpec>();
     let mut result = generator(Contract::Serialize);
     result.subschema_for::<JobResult>();
-    result.subschema_for::<super::FieldError>();
+    result.subschema_for::<super::error::FieldError>();
     let mut all = spec.take_definitions(true);
     for (name, schema) in result.take_definitions(true) {
         match all.get(&name) {

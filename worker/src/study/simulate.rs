@@ -31,9 +31,9 @@ pub struct Portrait {
 /// The result of a simulate job.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SimulateResult {
-    #[schemars(schema_with = "super::schema::simulate_result_kind")]
+    #[schemars(schema_with = "super::schema_parts::simulate_result_kind")]
     pub kind: JobKind,
-    #[schemars(schema_with = "super::schema::model_name")]
+    #[schemars(schema_with = "super::schema_parts::model_name")]
     pub model: ModelType,
     pub uniformity: Uniformity,
     pub series: Vec<SeriesOut>,

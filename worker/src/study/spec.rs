@@ -67,7 +67,7 @@ enum StabilisationWire {
         beta: Option<f64>,
         /// A named set of constants; the one there is, `paper`, is the
         /// paper's Phi'' = -(2/h) Phi' - (1/h) Phi for RK4 with step h.
-        #[schemars(schema_with = "super::schema::preset")]
+        #[schemars(schema_with = "super::schema_parts::preset")]
         preset: Option<String>,
     },
     Projection,

@@ -78,7 +78,7 @@ const MAX_AXES_LISTED: usize = 8;
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
-#[schemars(rename = "SweepSpec", transform = super::schema::sweep_kind)]
+#[schemars(rename = "SweepSpec", transform = super::schema_parts::sweep_kind)]
 pub(crate) struct SweepWire<'a> {
     #[serde(default, rename = "kind")]
     #[schemars(skip)]
@@ -182,9 +182,9 @@ pub struct BifurcationOut {
 /// The result of a sweep job.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SweepResult {
-    #[schemars(schema_with = "super::schema::sweep_result_kind")]
+    #[schemars(schema_with = "super::schema_parts::sweep_result_kind")]
     pub kind: JobKind,
-    #[schemars(schema_with = "super::schema::model_name")]
+    #[schemars(schema_with = "super::schema_parts::model_name")]
     pub model: ModelType,
     pub axes: Vec<Axis>,
     /// Points per axis.

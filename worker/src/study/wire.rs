@@ -96,7 +96,7 @@ impl JsonSchema for ModelObject {
                     ModelType::Henon => Henon::json_schema(generator),
                     ModelType::Lorenz => Lorenz::json_schema(generator),
                 };
-                super::schema::add_const_property(&mut schema, "type", model.name());
+                super::schema_parts::add_const_property(&mut schema, "type", model.name());
                 schema
             })
             .collect();

@@ -3,7 +3,7 @@
 
 use super::*;
 use crate::control::{CancelToken, NoProgress};
-use crate::study::{Limits, RunContext, parse, run};
+use crate::study::{Limits, ModelType, RunContext, parse, run};
 use serde_json::json;
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
