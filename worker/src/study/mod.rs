@@ -17,6 +17,7 @@
 //! number of threads never changes a result.
 
 pub mod analyze;
+pub mod batch;
 pub mod clock;
 pub mod defaults;
 pub mod error;

@@ -20,13 +20,13 @@
 //! generations. `run` is those pieces in a loop, so both give the same
 //! bytes.
 
+use super::batch::{Batch, check_shard_points, units_per_lane_task};
 use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{Indicator, IndicatorResults};
 use super::job::{JobError, JobKind, RunContext};
 use super::limits::Limits;
 use super::model_type::ModelType;
 use super::pso::{Generation, Goal, SwarmError, SwarmOptions, SwarmOutcome, optimise_batched};
-use super::shard::Batch;
 use super::simulate::{
     Evaluation, EvaluationError, Portrait, evaluate_many_quietly, evaluate_many_reporting,
     evaluate_quietly,
@@ -188,7 +188,7 @@ impl OptimizePlan {
             .map(|(lo, hi)| 0.5 * (lo + hi))
             .collect();
         match self.plan_at(&centre) {
-            Ok(plan) if runs_in_lanes(&plan.spec) => super::shard::units_per_lane_task(particles),
+            Ok(plan) if runs_in_lanes(&plan.spec) => units_per_lane_task(particles),
             _ => 1,
         }
     }
@@ -463,7 +463,7 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<OptimizePlan, SpecEr
             "/swarm",
         )?;
     }
-    let shard_points = super::shard::check_shard_points(wire.shard_points)?;
+    let shard_points = check_shard_points(wire.shard_points)?;
     let objective = wire
         .objective
         .as_ref()

@@ -30,12 +30,12 @@
 //! panics fails the job naming that point, rather than the whole attempt
 //! being retried into the same panic.
 
+use super::batch::{Batch, BatchFn, check_shard_points, run_unit_batches, units_per_lane_task};
 use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{IndicatorPlan, IndicatorResults};
 use super::job::{JobError, JobKind, RunContext};
 use super::limits::Limits;
 use super::model_type::ModelType;
-use super::shard::{Batch, BatchFn, check_shard_points, run_unit_batches, units_per_lane_task};
 use super::simulate::{Evaluation, EvaluationError, evaluate_many_reporting, evaluate_quietly};
 use super::spec::{
     SimulationPlan, SimulationWire, find_parameter, plan_simulation, set_model_parameter,

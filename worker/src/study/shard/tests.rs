@@ -8,6 +8,7 @@ use crate::control::NoProgress;
 use crate::study::{Limits, RunContext, SweepCheckpoint, parse, run};
 use serde_json::{Value, json};
 use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 fn in_pool<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
     rayon::ThreadPoolBuilder::new()
