@@ -381,74 +381,9 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<OptimizePlan, SpecEr
     let base_wire = wire.base.into_base("/base")?;
     let base = plan_simulation(&base_wire, "/base", limits)?;
     let model_type = base.model_type;
-    let wire_parameters = &wire.parameters.0;
-    if wire_parameters.is_empty() || wire_parameters.len() > 8 {
-        return Err(SpecError::new(
-            "/parameters",
-            "give one to eight parameters",
-        ));
-    }
-    let mut parameters = Vec::new();
-    for (i, b) in wire_parameters.iter().enumerate() {
-        let pointer = join("/parameters", i);
-        let info = find_parameter(model_type, &b.param, &join(&pointer, "param"))?;
-        if parameters.iter().any(|p: &Bound| p.param == b.param) {
-            return Err(SpecError::new(
-                join(&pointer, "param"),
-                "each parameter may appear once",
-            ));
-        }
-        if !(b.min.is_finite() && b.max.is_finite() && b.min < b.max) {
-            return Err(SpecError::new(
-                join(&pointer, "max"),
-                "need finite bounds with min < max",
-            ));
-        }
-        parameters.push(Bound {
-            param: b.param.clone(),
-            unit: info.unit.to_string(),
-            min: b.min,
-            max: b.max,
-        });
-    }
-    let s = wire.swarm.clone().unwrap_or_default();
-    let d = SwarmOptions::default();
-    let swarm = SwarmOptions {
-        particles: s.particles.unwrap_or(d.particles),
-        iterations: s.iterations.unwrap_or(d.iterations),
-        inertia: s.inertia.unwrap_or(d.inertia),
-        c1: s.c1.unwrap_or(d.c1),
-        c2: s.c2.unwrap_or(d.c2),
-        seed: s.seed.unwrap_or(d.seed),
-    };
-    if swarm.particles < 1 {
-        return Err(SpecError::new("/swarm/particles", "must be at least 1"));
-    }
-    if swarm.iterations < 1 {
-        return Err(SpecError::new("/swarm/iterations", "must be at least 1"));
-    }
-    if !(0.0..=1.5).contains(&swarm.inertia) {
-        return Err(SpecError::new("/swarm/inertia", "must lie in [0, 1.5]"));
-    }
-    for (name, c) in [("c1", swarm.c1), ("c2", swarm.c2)] {
-        if !(0.0..=4.0).contains(&c) {
-            return Err(SpecError::new(
-                join("/swarm", name),
-                "must lie in [0, 4] (the paper's range)",
-            ));
-        }
-    }
+    let parameters = parse_bounds(&wire.parameters.0, model_type)?;
+    let swarm = parse_swarm(wire.swarm.as_ref(), limits)?;
     let evaluations = swarm.particles.saturating_mul(swarm.iterations);
-    if evaluations > limits.max_evaluations {
-        return Err(SpecError::new(
-            "/swarm",
-            format!(
-                "{} evaluations (particles x iterations) exceed the limit of {} (--max-evaluations)",
-                work::count(evaluations as u64),
-                work::count(limits.max_evaluations as u64)
-            ),
-        ));
-    }
     // Each evaluation costs what the base does when its steps are known in
     // advance (a parameter can change that, say the crank speed in periods:
     // the shared budget then stops the job at the same limit).
@@ -521,6 +456,88 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<OptimizePlan, SpecEr
         })?;
     }
     Ok(plan)
+}
+
+/// The swarm's `parameters`: one to eight of the model's, each once, with
+/// finite bounds.
+fn parse_bounds(
+    wire_parameters: &[BoundWire],
+    model_type: ModelType,
+) -> Result<Vec<Bound>, SpecError> {
+    if wire_parameters.is_empty() || wire_parameters.len() > 8 {
+        return Err(SpecError::new(
+            "/parameters",
+            "give one to eight parameters",
+        ));
+    }
+    let mut parameters = Vec::new();
+    for (i, b) in wire_parameters.iter().enumerate() {
+        let pointer = join("/parameters", i);
+        let info = find_parameter(model_type, &b.param, &join(&pointer, "param"))?;
+        if parameters.iter().any(|p: &Bound| p.param == b.param) {
+            return Err(SpecError::new(
+                join(&pointer, "param"),
+                "each parameter may appear once",
+            ));
+        }
+        if !(b.min.is_finite() && b.max.is_finite() && b.min < b.max) {
+            return Err(SpecError::new(
+                join(&pointer, "max"),
+                "need finite bounds with min < max",
+            ));
+        }
+        parameters.push(Bound {
+            param: b.param.clone(),
+            unit: info.unit.to_string(),
+            min: b.min,
+            max: b.max,
+        });
+    }
+    Ok(parameters)
+}
+
+/// The swarm's settings, the defaults filled in, and its evaluations
+/// against `--max-evaluations`.
+fn parse_swarm(wire: Option<&SwarmWire>, limits: &Limits) -> Result<SwarmOptions, SpecError> {
+    let s = wire.cloned().unwrap_or_default();
+    let d = SwarmOptions::default();
+    let swarm = SwarmOptions {
+        particles: s.particles.unwrap_or(d.particles),
+        iterations: s.iterations.unwrap_or(d.iterations),
+        inertia: s.inertia.unwrap_or(d.inertia),
+        c1: s.c1.unwrap_or(d.c1),
+        c2: s.c2.unwrap_or(d.c2),
+        seed: s.seed.unwrap_or(d.seed),
+    };
+    if swarm.particles < 1 {
+        return Err(SpecError::new("/swarm/particles", "must be at least 1"));
+    }
+    if swarm.iterations < 1 {
+        return Err(SpecError::new("/swarm/iterations", "must be at least 1"));
+    }
+    if !(0.0..=1.5).contains(&swarm.inertia) {
+        return Err(SpecError::new("/swarm/inertia", "must lie in [0, 1.5]"));
+    }
+    for (name, c) in [("c1", swarm.c1), ("c2", swarm.c2)] {
+        if !(0.0..=4.0).contains(&c) {
+            return Err(SpecError::new(
+                join("/swarm", name),
+                "must lie in [0, 4] (the paper's range)",
+            ));
+        }
+    }
+    let evaluations = swarm.particles.saturating_mul(swarm.iterations);
+    if evaluations > limits.max_evaluations {
+        return Err(SpecError::new(
+            "/swarm",
+            format!(
+                "{} evaluations (particles x iterations) exceed the limit of {} (--max-evaluations)",
+                work::count(evaluations as u64),
+                work::count(limits.max_evaluations as u64)
+            ),
+        ));
+    }
+    Ok(swarm)
 }
 
 /// Why evaluations stopped without an error of their own: the job's step
