@@ -15,6 +15,32 @@
 //! one swarm iteration's evaluations) is collected by index, and the random
 //! numbers of the swarm are drawn on one thread in a fixed order, so the
 //! number of threads never changes a result.
+//!
+//! The modules are floors, each reading only those beneath it, so that
+//! every one can be read with only the ones it names and none names one
+//! above it:
+//!
+//! - the bottom floor, which all the others share: `error` (field errors
+//!   and JSON Pointers),
+//!   `model_type` and `limits` (the model table and the bounds a spec is
+//!   checked against), with `clock` and `defaults` beside the table;
+//!   `indicators` (the chaos indicators' wire shape, plan and output),
+//!   `point` (a sweep's finished point and its checkpoint), `job` (the
+//!   kind, [`JobError`], [`RunContext`]), `batch` (a range of units run in
+//!   parallel batches), `schema_parts` (what the schema derives call for)
+//!   and `pso`;
+//! - the parts of a spec: `work` (what it costs), `wire` (the bounded
+//!   readers), then `spec` (one simulation, wire in, plan out);
+//! - the four job kinds: `simulate`, then `sweep`, `optimize` and
+//!   `analyze`, which evaluate simulations (or score a portrait) as
+//!   `simulate` does;
+//! - this module, which ties the kinds into a [`Job`] and a [`JobResult`]
+//!   and runs them, with the two that read whole jobs beside it: `shard`
+//!   (a job cut into stages of shards) and `schema` (the contract's JSON
+//!   Schemas). Nothing beneath names these.
+//!
+//! The types the server names are re-exported here from the floor that
+//! defines them; inside the study each module imports from that floor.
 
 pub mod analyze;
 pub mod batch;
