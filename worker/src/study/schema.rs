@@ -21,10 +21,10 @@
 //! for the server's generated document.
 //!
 //! This module reads every job kind's wire struct and the whole
-//! [`JobResult`](super::JobResult), so it sits on top, beside `study`
-//! itself; the pieces those types' derives call for (a `kind` made
-//! constant, a model's name) are beneath the kinds, in `schema_parts`, so
-//! that no kind reads the module that reads it.
+//! [`JobResult`], so it sits on top, beside `study` itself; the pieces
+//! those types' derives call for (a `kind` made constant, a model's name)
+//! are beneath the kinds, in `schema_parts`, so that no kind reads the
+//! module that reads it.
 
 use super::job::JobKind;
 use super::schema_parts::add_const_property;

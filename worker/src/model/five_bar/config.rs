@@ -260,7 +260,7 @@ impl FiveBarConfig {
     ];
 
     /// Resolves the defaults and builds the mechanism's parameters
-    /// (validated by [`FiveBar::new`]).
+    /// (validated by [`super::FiveBar::new`]).
     pub fn resolve(&self, stabilisation: Stabilisation) -> Result<FiveBarParams, ModelError> {
         let table = FiveBarParams::TABLE_1;
         let l1 = self.l1.unwrap_or(table.l1);
