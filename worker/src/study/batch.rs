@@ -7,7 +7,8 @@
 //! range through it. So it sits beneath the job kinds, and `shard`
 //! re-exports it where it has always been named. The answers come back
 //! in index order whatever ran where, which is what makes a result the
-//! same on any number of threads.
+//! same on any number of threads. The check of a spec's `"shard_points"`,
+//! which the sweep and the swarm both parse, is here beside it.
 
 use super::error::SpecError;
 use super::job::JobError;

@@ -1,5 +1,9 @@
 //! The simulate job: one simulation, its portrait, its uniformity and the
 //! chaos indicators beside it.
+//!
+//! The first of the job kinds, beneath the other three: a sweep's points
+//! and a swarm's evaluations are [`Evaluation`]s made here, and an
+//! analysis reports its points as a [`Portrait`]. It reads none of them.
 
 use super::indicators::{IndicatorResults, evaluate as evaluate_indicators};
 use super::job::{JobError, JobKind, RunContext};
