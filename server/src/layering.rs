@@ -361,14 +361,19 @@ fn the_reader_finds_a_made_up_circle_and_ignores_comments_and_tests() {
         source("d/tests.rs", "use crate::a;\n"),
         source("api/x.rs", "use super::{AppState, y::Y};\n"),
         source("api/y.rs", "use crate::api::x;\n"),
+        source("study/spec.rs", "use super::work::Limits;\n"),
+        source("study/work/mod.rs", "use crate::study::spec::Plan;\n"),
+        source("study/work/unit.rs", "use super::Unit;\n"),
     ];
-    let found = edges(&tree, &["api"]);
+    let found = edges(&tree, &["api", "study"]);
     let expected: BTreeSet<(Node, Node)> = [
         ("a", "b"),
         ("b", "c"),
         ("b", "a"),
         ("api::x", "api::y"),
         ("api::y", "api::x"),
+        ("study::spec", "study::work"),
+        ("study::work", "study::spec"),
     ]
     .into_iter()
     .map(|(f, t)| (f.to_owned(), t.to_owned()))
@@ -386,7 +391,10 @@ fn the_reader_finds_a_made_up_circle_and_ignores_comments_and_tests() {
 /// Each crate of the workspace, its source folder from the workspace
 /// root, and the modules whose submodules are held to one way too.
 const CRATES: [(&str, &[&str]); 5] = [
-    ("worker/src", &["study"]),
+    (
+        "worker/src",
+        &["study", "simulate", "integrate", "model", "metric"],
+    ),
     ("queue/src", &["store", "dispatch"]),
     ("render/src", &["plot", "export"]),
     ("server/src", &["api", "cli", "jobs"]),
