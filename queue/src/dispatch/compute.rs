@@ -1,28 +1,26 @@
-//! A shard's work on its slot's pool: the job's plan (parsed once per
-//! process and shared by its shards), the units it restores from the
-//! checkpoint, the computation under `catch_unwind`, and the gather that
-//! the completion of a stage's last shard runs inside its transaction. It
-//! returns an [`Outcome`]; writing it back is `attempt`'s. A shard's sweep
-//! points and swarm evaluations run as `chaoslab run` runs them, a batch
-//! per rayon task in SIMD lanes, each checkpointed and counted in the
-//! slot's load as its lane finishes it.
+//! A shard's attempt on its slot's pool, as the queue sees it: the job's
+//! plan (parsed once per process and shared by its shards, under the
+//! limits stored with the job), the saved units it reads first, the
+//! compute library's [`shard::run_shard`] under `catch_unwind`, and the
+//! gather that the completion of a stage's last shard runs inside its
+//! transaction. What a shard is and which study function runs it is the
+//! compute library's; this module supplies where the units go (the
+//! attempt's [`UnitLog`]) and how the slot counts the units in flight. It
+//! returns an [`Outcome`]; writing it back is `attempt`'s.
 
 use super::pools::{Slot, on_pool};
-use super::progress::{Attempt, ProgressSink, SweepUnits, UnitLog};
-use super::{Executor, Inner, Load, PLAN_CACHE, PROGRESS_WRITE_INTERVAL, failed_problem, lock};
+use super::progress::{Attempt, ProgressSink, UnitLog};
+use super::{Inner, Load, PLAN_CACHE, PROGRESS_WRITE_INTERVAL, failed_problem, lock};
 use crate::store::{Claimed, Gather, NewTask, StageInput, StageOutcome, StoreError, StoredResult};
 use chaoslab_worker::control::{CancelToken, RateLimited, StepBudget};
-use chaoslab_worker::study::optimize::Scored;
-use chaoslab_worker::study::shard::{self, Batch, ShardKind, StageError};
-use chaoslab_worker::study::{self, Job, JobError, JobResult, Limits, RunContext, SpecError};
-use chaoslab_worker::study::{sweep, work};
-use std::cell::Cell;
-use std::collections::HashMap;
+use chaoslab_worker::study::shard::{self, ShardContext, ShardKind, StageError, UnitLoad};
+use chaoslab_worker::study::work;
+use chaoslab_worker::study::{self, Job, JobError, JobResult, Limits, SpecError};
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
-use tokio::sync::{Notify, oneshot};
+use tokio::sync::oneshot;
 
 /// What an attempt came to, decided on the worker thread.
 pub(super) enum Outcome {
@@ -108,17 +106,6 @@ async fn plan_of(
     Ok(job)
 }
 
-/// The steps a job may take in all, over every shard (`--max-job-steps`
-/// as parsed into its plan); `None` for a job that runs in one piece,
-/// whose computation keeps its own budget.
-pub(super) fn job_step_limit(job: &Job) -> Option<u64> {
-    match job {
-        Job::Sweep(plan) => Some(plan.max_job_steps),
-        Job::Optimize(plan) => Some(plan.max_job_steps()),
-        _ => None,
-    }
-}
-
 /// The gather of a stage, run on the completing task's pool inside the
 /// completion's transaction.
 pub(super) struct StageGather<'a> {
@@ -131,7 +118,7 @@ impl Gather for StageGather<'_> {
         let job = self.job.clone();
         // The stage's shards each started from the steps finished before
         // they were claimed; together they may have passed the limit.
-        if let Some(limit) = job_step_limit(&job)
+        if let Some(limit) = shard::job_step_limit(&job)
             && u64::try_from(input.steps_used).unwrap_or(0) > limit
         {
             return Ok(StageOutcome::Failed(failed_problem(&work::over_budget(
@@ -202,15 +189,10 @@ pub(super) async fn execute(
     let range = claimed.first..claimed.first.saturating_add(claimed.count);
     // What the attempt reads first: saved units of its range, and for a
     // swarm's finish every evaluation.
-    let restore = match (kind, &*job) {
-        (ShardKind::Units, _) => Some(range.clone()),
-        (ShardKind::Whole, Job::Sweep(_)) => Some(0..claimed.progress_total),
-        (ShardKind::Finish, Job::Optimize(plan)) => Some(0..plan.evaluations() as i64),
-        _ => None,
-    };
+    let restore = shard::units_to_restore(&job, kind, range.clone(), claimed.progress_total);
     let recorded = restore
         .as_ref()
-        .filter(|_| kind != ShardKind::Finish)
+        .filter(|_| kind.records_units())
         .map(|r| usize::try_from(r.end.saturating_sub(r.start)).unwrap_or(usize::MAX));
     let restored = match restore {
         Some(range) => {
@@ -248,7 +230,7 @@ pub(super) async fn execute(
     // The job's budget, less what its finished tasks took: a job's shards
     // share one `--max-job-steps`, however many there are and wherever
     // they run (the stage's gather checks the sum).
-    let budget = StepBudget::new(job_step_limit(&job).unwrap_or(u64::MAX));
+    let budget = StepBudget::new(shard::job_step_limit(&job).unwrap_or(u64::MAX));
     let before = u64::try_from(claimed.steps_used).unwrap_or(0);
     budget.charge(before);
     let (tx, rx) = oneshot::channel();
@@ -256,18 +238,24 @@ pub(super) async fn execute(
         let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
             let started = std::time::Instant::now();
             let limited = RateLimited::new(&sink, PROGRESS_WRITE_INTERVAL);
-            let ran = run_shard(
-                &*executor,
+            let context = ShardContext {
+                executor: &*executor,
+                units: &log,
+                load: &SlotLoad {
+                    load: &load,
+                    wake: &wake.wake,
+                },
+                progress: &limited,
+                cancel: &cancel,
+                stop: &stop,
+                budget: &budget,
+            };
+            let ran = shard::run_shard(
                 &job_for_run,
                 kind,
                 claimed_range(&range),
                 state.as_deref(),
-                &log,
-                &limited,
-                &cancel,
-                &stop,
-                &budget,
-                (&load, &wake.wake),
+                &context,
             );
             (ran, started.elapsed())
         }));
@@ -310,161 +298,20 @@ fn claimed_range(range: &std::ops::Range<i64>) -> std::ops::Range<usize> {
         ..usize::try_from(range.end).unwrap_or(usize::MAX)
 }
 
-/// The work of one shard, on the current (the slot's) pool: the job's
-/// result for a whole job or a swarm's finish, `None` for a range of units
-/// (each recorded in `log` as it finishes).
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the attempt's parts, each used once"
-)]
-fn run_shard(
-    executor: &dyn Executor,
-    job: &Job,
-    kind: ShardKind,
-    range: std::ops::Range<usize>,
-    state: Option<&str>,
-    log: &UnitLog,
-    progress: &RateLimited<'_>,
-    cancel: &CancelToken,
-    stop: &CancelToken,
-    budget: &StepBudget,
-    // Units starting and ending, for the claim loop's rule on a second
-    // shard of the same job.
-    (load, wake): (&Load, &Notify),
-) -> Result<Option<JobResult>, JobError> {
-    let stage_error = |e: StageError| match e {
-        StageError::Job(e) => e,
-        StageError::Damaged { .. } => JobError::Failed {
-            reason: e.to_string(),
-        },
-    };
-    match (kind, job) {
-        (ShardKind::Units, Job::Sweep(plan)) => {
-            let units = SweepUnits(log);
-            let context = RunContext {
-                progress,
-                cancel,
-                checkpoint: Some(&units),
-            };
-            // As `chaoslab run` computes them: a batch of points per rayon
-            // task, side by side in SIMD lanes, each checkpointed as its
-            // lane finishes it.
-            let per_task = sweep::points_per_task(plan, range.len());
-            sweep::run_points_batched(
-                plan,
-                range,
-                &context,
-                stop,
-                per_task,
-                &|i, c| {
-                    load.begin();
-                    let point = executor.point(plan, i, c, budget);
-                    load.end(wake);
-                    point
-                },
-                &|indices, c, batch| {
-                    counted(load, wake, batch, &mut |batch| {
-                        executor.points(plan, indices, c, budget, batch)
-                    })
-                },
-            )?;
-            Ok(None)
-        }
-        (ShardKind::Units, Job::Optimize(plan)) => {
-            let swarm = shard::swarm_state(plan, state).map_err(stage_error)?;
-            let restored: HashMap<usize, Scored> = log.decoded();
-            let per_task = plan.particles_per_task(range.len());
-            shard::run_generation(
-                plan,
-                &swarm,
-                range,
-                &restored,
-                progress,
-                cancel,
-                stop,
-                per_task,
-                &|x, c| {
-                    load.begin();
-                    let scored = executor.score(plan, x, c, budget);
-                    load.end(wake);
-                    scored
-                },
-                &|positions, c, batch| {
-                    counted(load, wake, batch, &mut |batch| {
-                        executor.scores(plan, positions, c, budget, batch)
-                    })
-                },
-                &|i, s| log.record_value(i, s),
-            )?;
-            Ok(None)
-        }
-        (ShardKind::Finish, Job::Optimize(plan)) => {
-            let units: Vec<(u64, String)> = log
-                .restored
-                .iter()
-                .map(|(i, d)| (u64::try_from(*i).unwrap_or(u64::MAX), d.clone()))
-                .collect();
-            shard::finish_swarm(plan, state, &units, cancel)
-                .map(Some)
-                .map_err(stage_error)
-        }
-        (_, job) => {
-            let units = SweepUnits(log);
-            let context = RunContext {
-                progress,
-                cancel,
-                checkpoint: matches!(job, Job::Sweep(_)).then_some(&units as _),
-            };
-            Ok(Some(executor.execute(job, context)?.result))
-        }
-    }
+/// A slot's count of the units in flight, as the compute library's shard
+/// runner moves it; the claim loop's rule on a second shard of the same
+/// job reads it, and wakes on its changes.
+pub(super) struct SlotLoad<'a> {
+    pub(super) load: &'a Load,
+    pub(super) wake: &'a tokio::sync::Notify,
 }
 
-/// Runs a batch whose units count in `load` from their start to their
-/// finish, one by one as the lanes take and leave them (the claim loop's
-/// rule on a second shard of the same job reads it); units a panic left
-/// in flight end with the batch.
-pub(super) fn counted<T>(
-    load: &Load,
-    wake: &Notify,
-    batch: &mut Batch<'_, T>,
-    run: &mut dyn FnMut(&mut Batch<'_, T>),
-) {
-    struct InFlight<'a> {
-        units: Cell<usize>,
-        load: &'a Load,
-        wake: &'a Notify,
+impl UnitLoad for SlotLoad<'_> {
+    fn begin(&self) {
+        self.load.begin();
     }
-    impl Drop for InFlight<'_> {
-        fn drop(&mut self) {
-            for _ in 0..self.units.get() {
-                self.load.end(self.wake);
-            }
-        }
+
+    fn end(&self) {
+        self.load.end(self.wake);
     }
-    let in_flight = InFlight {
-        units: Cell::new(0),
-        load,
-        wake,
-    };
-    let Batch { start, finish } = batch;
-    let mut start = || {
-        let starts = start();
-        if starts {
-            load.begin();
-            in_flight.units.set(in_flight.units.get() + 1);
-        }
-        starts
-    };
-    let mut finish = |i, unit| {
-        if in_flight.units.get() > 0 {
-            in_flight.units.set(in_flight.units.get() - 1);
-            load.end(wake);
-        }
-        finish(i, unit);
-    };
-    run(&mut Batch {
-        start: &mut start,
-        finish: &mut finish,
-    });
 }

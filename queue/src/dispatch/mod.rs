@@ -72,11 +72,8 @@ use crate::events::EventHub;
 use crate::problem::Problem;
 use crate::store::{Store, StoreError};
 use chaoslab_worker::control::CancelToken;
-use chaoslab_worker::control::StepBudget;
-use chaoslab_worker::study::optimize::{OptimizePlan, Scored};
-use chaoslab_worker::study::shard::{Batch, ShardKind};
-use chaoslab_worker::study::sweep::{self, SweepPlan, SweepPoint};
-use chaoslab_worker::study::{self, Job, JobError, JobOutput, Limits, RunContext};
+use chaoslab_worker::study::shard::ShardKind;
+use chaoslab_worker::study::{Job, Limits};
 use pools::{available_cores, lower_priority, on_pool};
 use progress::{WriterMessage, WriterSender};
 use std::collections::{HashMap, VecDeque};
@@ -97,101 +94,9 @@ pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 /// instead of each parsing every point again.
 const PLAN_CACHE: usize = 16;
 
-/// What computes a job: the seam where tests put a job that panics and
-/// benchmarks one that only sleeps. The defaults are the worker's own.
-pub trait Executor: Send + Sync + 'static {
-    /// A job in one piece (a simulation, an analysis).
-    fn execute(&self, job: &Job, context: RunContext<'_>) -> Result<JobOutput, JobError>;
-
-    /// One point of a sweep, within the steps `budget` still has.
-    fn point(
-        &self,
-        plan: &SweepPlan,
-        index: usize,
-        cancel: &CancelToken,
-        budget: &StepBudget,
-    ) -> Result<SweepPoint, JobError> {
-        sweep::evaluate_point(plan, index, cancel, budget)
-    }
-
-    /// Several points of a sweep side by side, each started when `batch`
-    /// lets it and handed to it as it finishes. By default one by one
-    /// with [`Executor::point`] (so a stand-in that overrides only that
-    /// is what runs); the real executor runs them in SIMD lanes.
-    fn points(
-        &self,
-        plan: &SweepPlan,
-        indices: &[usize],
-        cancel: &CancelToken,
-        budget: &StepBudget,
-        batch: &mut Batch<'_, SweepPoint>,
-    ) {
-        batch.one_by_one(indices, |i| self.point(plan, i, cancel, budget));
-    }
-
-    /// One evaluation of a swarm, within the steps `budget` still has.
-    fn score(
-        &self,
-        plan: &OptimizePlan,
-        position: &[f64],
-        cancel: &CancelToken,
-        budget: &StepBudget,
-    ) -> Result<Scored, JobError> {
-        plan.score(position, cancel, budget)
-    }
-
-    /// Several evaluations of a swarm generation, as [`Executor::points`]
-    /// for sweep points (answered by the position's place in `positions`).
-    fn scores(
-        &self,
-        plan: &OptimizePlan,
-        positions: &[&[f64]],
-        cancel: &CancelToken,
-        budget: &StepBudget,
-        batch: &mut Batch<'_, Scored>,
-    ) {
-        for (k, position) in positions.iter().enumerate() {
-            if !(batch.start)() {
-                return;
-            }
-            let scored = self.score(plan, position, cancel, budget);
-            (batch.finish)(k, scored);
-        }
-    }
-}
-
-/// The real thing: the worker's `study` functions, a shard's points and
-/// particles in SIMD lanes as `chaoslab run` computes them.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct StudyExecutor;
-
-impl Executor for StudyExecutor {
-    fn execute(&self, job: &Job, context: RunContext<'_>) -> Result<JobOutput, JobError> {
-        study::run(job, context)
-    }
-
-    fn points(
-        &self,
-        plan: &SweepPlan,
-        indices: &[usize],
-        cancel: &CancelToken,
-        budget: &StepBudget,
-        batch: &mut Batch<'_, SweepPoint>,
-    ) {
-        sweep::evaluate_points(plan, indices, cancel, budget, batch);
-    }
-
-    fn scores(
-        &self,
-        plan: &OptimizePlan,
-        positions: &[&[f64]],
-        cancel: &CancelToken,
-        budget: &StepBudget,
-        batch: &mut Batch<'_, Scored>,
-    ) {
-        plan.score_batch(positions, cancel, budget, batch);
-    }
-}
+/// What computes a shard's units, and the study's own: the compute
+/// library's, named here where the dispatcher takes them.
+pub use chaoslab_worker::study::shard::{Executor, StudyExecutor};
 
 /// The dispatcher's settings.
 #[derive(Debug, Clone)]

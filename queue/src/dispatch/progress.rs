@@ -26,8 +26,7 @@ use crate::store::{
     PointRecord, ProgressUpdate, Store, StoreError, StoredResult, TaskDone, TaskRef,
 };
 use chaoslab_worker::control::Progress;
-use chaoslab_worker::study::SweepCheckpoint;
-use chaoslab_worker::study::sweep::SweepPoint;
+use chaoslab_worker::study::shard::ShardUnits;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -305,34 +304,6 @@ impl UnitLog {
         }
     }
 
-    /// Serialises and records one unit.
-    pub fn record_value<T: serde::Serialize>(&self, index: usize, unit: &T) {
-        match serde_json::to_string(unit) {
-            Ok(data) => self.record(index, data),
-            Err(e) => {
-                tracing::warn!(job = %self.attempt.job, index, error = %e, "cannot serialise a unit")
-            }
-        }
-    }
-
-    /// The restored units, decoded; a damaged one is dropped (and
-    /// computed again).
-    pub fn decoded<T: serde::de::DeserializeOwned>(&self) -> HashMap<usize, T> {
-        self.restored
-            .iter()
-            .filter_map(|(index, data)| {
-                let index = usize::try_from(*index).ok()?;
-                match serde_json::from_str::<T>(data) {
-                    Ok(unit) => Some((index, unit)),
-                    Err(e) => {
-                        tracing::warn!(job = %self.attempt.job, index, error = %e, "dropping a damaged unit");
-                        None
-                    }
-                }
-            })
-            .collect()
-    }
-
     /// What this attempt computed, as the completion writes it again.
     pub fn computed(&self) -> Vec<(i64, Arc<str>)> {
         self.computed
@@ -342,16 +313,17 @@ impl UnitLog {
     }
 }
 
-/// A sweep's checkpoint over a [`UnitLog`].
-#[derive(Debug)]
-pub struct SweepUnits<'a>(pub &'a UnitLog);
-
-impl SweepCheckpoint for SweepUnits<'_> {
-    fn completed(&self) -> Vec<(usize, SweepPoint)> {
-        self.0.decoded::<SweepPoint>().into_iter().collect()
+/// The attempt's units as the compute library's shard runner keeps them.
+impl ShardUnits for UnitLog {
+    fn restored(&self) -> &[(i64, String)] {
+        &self.restored
     }
 
-    fn record(&self, index: usize, point: &SweepPoint) {
-        self.0.record_value(index, point);
+    fn record(&self, index: usize, data: String) {
+        UnitLog::record(self, index, data);
+    }
+
+    fn damaged(&self, index: usize, error: &str) {
+        tracing::warn!(job = %self.attempt.job, index, error, "dropping a damaged unit");
     }
 }

@@ -3,7 +3,11 @@
 
 use super::*;
 use crate::store::{Insertion, JobRow, JobStatus, NewJob, NewTask, now_micros};
-use chaoslab_worker::study::{JobKind, shard, work};
+use chaoslab_worker::control::StepBudget;
+use chaoslab_worker::study::optimize::{OptimizePlan, Scored};
+use chaoslab_worker::study::shard::Batch;
+use chaoslab_worker::study::sweep::{self, SweepPlan, SweepPoint};
+use chaoslab_worker::study::{self, JobError, JobKind, JobOutput, RunContext, shard, work};
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicUsize};
 use std::time::Instant;
 
@@ -641,7 +645,11 @@ fn a_batch_counts_each_unit_in_the_load_while_it_runs() {
         finish: &mut finish,
     };
     let panicked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        compute::counted(&load, &wake, &mut outer, &mut |batch| {
+        let slot_load = compute::SlotLoad {
+            load: &load,
+            wake: &wake,
+        };
+        shard::counted(&slot_load, &mut outer, &mut |batch| {
             for _ in 0..3 {
                 assert!((batch.start)());
             }

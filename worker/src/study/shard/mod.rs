@@ -31,6 +31,11 @@
 //! leaves lanes empty; it is not made longer to fill them, since a shard's
 //! units in flight are what a stop waits for and a lost worker loses.
 //!
+//! How one attempt of a shard runs (which study function a kind of shard
+//! calls, which saved units it reads first) is [`run_shard`] and
+//! [`units_to_restore`], in `run`: the queue that claims the shard only
+//! supplies where units are kept and what computes them.
+//!
 //! The runner of a range of units is beneath the job kinds, in `batch`
 //! (re-exported here, where the server names it), because the sweep and
 //! the swarm run their own points through it. This module is the one
@@ -58,6 +63,12 @@ pub use super::batch::{
     Batch, BatchFn, LANE_TASK_UNITS, check_shard_points, run_unit_batches, run_units,
     units_per_lane_task,
 };
+pub use run::{
+    Executor, ShardContext, ShardUnits, StudyExecutor, UnitLoad, counted, job_step_limit,
+    run_shard, units_to_restore,
+};
+
+mod run;
 
 /// The work one shard aims at, in seconds on one core.
 pub const SHARD_SECONDS: f64 = 4.0;

@@ -696,3 +696,114 @@ fn a_batch_that_panics_keeps_its_finished_points_and_names_the_point() {
         "only unfinished points are computed again: {alone:?} after {kept:?}"
     );
 }
+
+/// One attempt's view of the saved units, as a queue gives it to
+/// [`run_shard`]: those of its restore range, and the shared store.
+struct AttemptUnits<'a> {
+    saved: Vec<(i64, String)>,
+    store: &'a Units,
+}
+
+impl ShardUnits for AttemptUnits<'_> {
+    fn restored(&self) -> &[(i64, String)] {
+        &self.saved
+    }
+
+    fn record(&self, index: usize, data: String) {
+        let mut units = self.store.0.lock().expect("lock");
+        if !units.iter().any(|(i, _)| *i == index as u64) {
+            units.push((index as u64, data));
+        }
+    }
+
+    fn damaged(&self, index: usize, error: &str) {
+        panic!("unit {index} damaged: {error}");
+    }
+}
+
+/// Counts the units in flight, as a slot does.
+#[derive(Default)]
+struct InFlight(std::sync::atomic::AtomicI64);
+
+impl UnitLoad for InFlight {
+    fn begin(&self) {
+        self.0.fetch_add(1, Ordering::SeqCst);
+    }
+
+    fn end(&self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// Every stage of a job run through nothing but the calls a queue makes:
+/// [`first_stage`], then per shard [`units_to_restore`] and [`run_shard`]
+/// (last shard first), then [`after_stage`].
+fn through_run_shard(spec: &Value, threads: usize) -> Vec<u8> {
+    let job = parse(spec, &Limits::default()).expect("valid");
+    let store = Units::default();
+    let load = InFlight::default();
+    let cancel = CancelToken::new();
+    let mut state: Option<String> = None;
+    let mut shards = first_stage(&job);
+    let mut stage = 0;
+    loop {
+        for shard in shards.iter().rev() {
+            let range = shard.first as i64..(shard.first + shard.count) as i64;
+            let restore = units_to_restore(&job, shard.kind, range, 0);
+            let saved = restore
+                .map(|r| store.range(r.start as u64..r.end as u64))
+                .unwrap_or_default()
+                .into_iter()
+                .map(|(i, d)| (i as i64, d))
+                .collect();
+            let units = AttemptUnits {
+                saved,
+                store: &store,
+            };
+            let budget = crate::control::StepBudget::new(job_step_limit(&job).unwrap_or(u64::MAX));
+            let context = ShardContext {
+                executor: &StudyExecutor,
+                units: &units,
+                load: &load,
+                progress: &NoProgress,
+                cancel: &cancel,
+                stop: &CancelToken::new(),
+                budget: &budget,
+            };
+            let ran = in_pool(threads, || {
+                run_shard(&job, shard.kind, shard.range(), state.as_deref(), &context)
+            })
+            .expect("the shard runs");
+            assert_eq!(load.0.load(Ordering::SeqCst), 0, "no unit left in flight");
+            if let Some(result) = ran {
+                return serde_json::to_vec(&result).expect("json");
+            }
+        }
+        match after_stage(
+            &job,
+            stage,
+            state.as_deref(),
+            &store.range(stage_units(&job, stage)),
+        )
+        .expect("the stage gathers")
+        {
+            NextStage::Result(result) => return serde_json::to_vec(&*result).expect("json"),
+            NextStage::Shards {
+                state: next,
+                shards: more,
+            } => {
+                state = Some(next);
+                shards = more;
+                stage += 1;
+            }
+        }
+    }
+}
+
+#[test]
+fn a_job_run_shard_by_shard_through_the_queue_calls_is_the_job_in_one_piece() {
+    let sweep = small_sweep(Some(3));
+    assert_eq!(through_run_shard(&sweep, 2), whole(&sweep, 1), "sweep");
+    let swarm = small_swarm(Some(4));
+    assert_eq!(through_run_shard(&swarm, 2), whole(&swarm, 1), "swarm");
+}
