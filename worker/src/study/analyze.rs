@@ -177,59 +177,7 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<AnalyzePlan, SpecErr
                 coords: points.coords,
             }
         }
-        (None, Some(series)) => {
-            let samples = "samples per analysis (--max-analyze-points)";
-            let t = read_numbers(series.t, "/series/t", limits.max_analyze_points, samples)?;
-            let x = read_numbers(series.x, "/series/x", limits.max_analyze_points, samples)?;
-            let n = t.len();
-            if x.len() != n {
-                return Err(SpecError::new(
-                    "/series/x",
-                    format!("has {} values, `t` has {n}", x.len()),
-                ));
-            }
-            for i in 1..n {
-                if !(t[i] > t[i - 1]) {
-                    return Err(SpecError::new(
-                        join("/series/t", i),
-                        "time stamps must increase strictly",
-                    ));
-                }
-            }
-            let v = wire.velocity.unwrap_or_default();
-            let degree = v.degree.unwrap_or(2);
-            if !(1..=4).contains(&degree) {
-                return Err(SpecError::new(
-                    "/velocity/degree",
-                    "must lie between 1 and 4",
-                ));
-            }
-            let window = v.window.unwrap_or(7);
-            if window.is_multiple_of(2) || window <= degree {
-                return Err(SpecError::new(
-                    "/velocity/window",
-                    "must be odd and larger than the degree",
-                ));
-            }
-            if n < window.max(2) {
-                return Err(SpecError::new(
-                    "/series/t",
-                    format!(
-                        "needs at least {} samples for a window of {window}",
-                        window.max(2)
-                    ),
-                ));
-            }
-            AnalyzeInput::Series {
-                t,
-                x,
-                estimator: VelocityEstimator {
-                    method: VelocityMethod::LocalPolynomial,
-                    window,
-                    degree,
-                },
-            }
-        }
+        (None, Some(series)) => series_input(series, wire.velocity, limits)?,
         _ => {
             return Err(SpecError::new(
                 "",
@@ -270,6 +218,67 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<AnalyzePlan, SpecErr
         input,
         options,
         indicators,
+    })
+}
+
+/// A series to analyse: time stamps that increase strictly, the values
+/// beside them, and the velocity estimator's window and degree checked
+/// against them.
+fn series_input(
+    series: SeriesWire<'_>,
+    velocity: Option<VelocityWire>,
+    limits: &Limits,
+) -> Result<AnalyzeInput, SpecError> {
+    let samples = "samples per analysis (--max-analyze-points)";
+    let t = read_numbers(series.t, "/series/t", limits.max_analyze_points, samples)?;
+    let x = read_numbers(series.x, "/series/x", limits.max_analyze_points, samples)?;
+    let n = t.len();
+    if x.len() != n {
+        return Err(SpecError::new(
+            "/series/x",
+            format!("has {} values, `t` has {n}", x.len()),
+        ));
+    }
+    for i in 1..n {
+        if !(t[i] > t[i - 1]) {
+            return Err(SpecError::new(
+                join("/series/t", i),
+                "time stamps must increase strictly",
+            ));
+        }
+    }
+    let v = velocity.unwrap_or_default();
+    let degree = v.degree.unwrap_or(2);
+    if !(1..=4).contains(&degree) {
+        return Err(SpecError::new(
+            "/velocity/degree",
+            "must lie between 1 and 4",
+        ));
+    }
+    let window = v.window.unwrap_or(7);
+    if window.is_multiple_of(2) || window <= degree {
+        return Err(SpecError::new(
+            "/velocity/window",
+            "must be odd and larger than the degree",
+        ));
+    }
+    if n < window.max(2) {
+        return Err(SpecError::new(
+            "/series/t",
+            format!(
+                "needs at least {} samples for a window of {window}",
+                window.max(2)
+            ),
+        ));
+    }
+    Ok(AnalyzeInput::Series {
+        t,
+        x,
+        estimator: VelocityEstimator {
+            method: VelocityMethod::LocalPolynomial,
+            window,
+            degree,
+        },
     })
 }
 

@@ -195,50 +195,11 @@ pub fn parse(
         return Ok(None);
     };
     let base = join(context.pointer, "indicators");
-    let lyapunov = match &wire.lyapunov {
-        None => None,
-        Some(l) => {
-            let at = join(&base, "lyapunov");
-            let Some(dimension) = context.phase_dimension else {
-                return Err(SpecError::new(
-                    at,
-                    "needs the equations of motion: an analysis has only data (use zero_one or permutation_entropy)",
-                ));
-            };
-            let exponents = l.exponents.unwrap_or(1);
-            if exponents < 1 || exponents > dimension {
-                return Err(SpecError::new(
-                    join(&at, "exponents"),
-                    format!(
-                        "must lie between 1 and {dimension}, the dimension of the phase space of {}",
-                        context.subject
-                    ),
-                ));
-            }
-            let renormalise_every = l.renormalise_every.unwrap_or(DEFAULT_RENORMALISE_EVERY);
-            if !(1..=MAX_RENORMALISE_EVERY).contains(&renormalise_every) {
-                return Err(SpecError::new(
-                    join(&at, "renormalise_every"),
-                    format!("must lie between 1 and {MAX_RENORMALISE_EVERY}"),
-                ));
-            }
-            if let Some(h) = context.fixed_step
-                && context.duration < h
-            {
-                return Err(SpecError::new(
-                    at,
-                    format!(
-                        "the averaging window (duration {}) is shorter than one step ({h})",
-                        context.duration
-                    ),
-                ));
-            }
-            Some(LyapunovSpec {
-                exponents,
-                renormalise_every,
-            })
-        }
-    };
+    let lyapunov = wire
+        .lyapunov
+        .as_ref()
+        .map(|l| lyapunov_of(l, context, join(&base, "lyapunov")))
+        .transpose()?;
     let zero_one = match &wire.zero_one {
         None => None,
         Some(z) => {
@@ -308,6 +269,54 @@ pub fn parse(
         zero_one,
         permutation_entropy,
     }))
+}
+
+/// Checks the Lyapunov part: exponents within the phase space, a
+/// renormalisation interval within bounds, an averaging window of at
+/// least one step; `at` is its pointer.
+fn lyapunov_of(
+    l: &LyapunovWire,
+    context: &Context<'_>,
+    at: String,
+) -> Result<LyapunovSpec, SpecError> {
+    let Some(dimension) = context.phase_dimension else {
+        return Err(SpecError::new(
+            at,
+            "needs the equations of motion: an analysis has only data (use zero_one or permutation_entropy)",
+        ));
+    };
+    let exponents = l.exponents.unwrap_or(1);
+    if exponents < 1 || exponents > dimension {
+        return Err(SpecError::new(
+            join(&at, "exponents"),
+            format!(
+                "must lie between 1 and {dimension}, the dimension of the phase space of {}",
+                context.subject
+            ),
+        ));
+    }
+    let renormalise_every = l.renormalise_every.unwrap_or(DEFAULT_RENORMALISE_EVERY);
+    if !(1..=MAX_RENORMALISE_EVERY).contains(&renormalise_every) {
+        return Err(SpecError::new(
+            join(&at, "renormalise_every"),
+            format!("must lie between 1 and {MAX_RENORMALISE_EVERY}"),
+        ));
+    }
+    if let Some(h) = context.fixed_step
+        && context.duration < h
+    {
+        return Err(SpecError::new(
+            at,
+            format!(
+                "the averaging window (duration {}) is shorter than one step ({h})",
+                context.duration
+            ),
+        ));
+    }
+    Ok(LyapunovSpec {
+        exponents,
+        renormalise_every,
+    })
 }
 
 /// The Lyapunov exponents as a result reports them.

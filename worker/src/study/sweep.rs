@@ -315,8 +315,44 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<SweepPlan, SpecError
             values: given.values(),
         });
     }
-    let bifurcation = match &wire.bifurcation {
-        None => None,
+    let bifurcation = bifurcation_of(wire.bifurcation.as_ref(), model_type, limits)?;
+    let shard_points = check_shard_points(wire.shard_points)?;
+    let points = point_plans(&base_wire, &axes, total, bifurcation.as_ref(), limits)?;
+    // Known step counts are summed now; adaptive ones are charged as they
+    // are taken.
+    let costs: Option<Vec<f64>> = points.iter().map(|p| p.plan.work.cost()).collect();
+    if let Some(costs) = costs {
+        let largest = costs.iter().copied().fold(0.0, f64::max);
+        work::check_job(
+            base.work.unit,
+            "point",
+            points.len() as u64,
+            costs.iter().sum(),
+            largest,
+            limits,
+            "/axes",
+        )?;
+    }
+    Ok(SweepPlan {
+        model_type,
+        axes,
+        points,
+        bifurcation,
+        shard_points,
+        max_job_steps: limits.max_job_steps,
+        indicators: base.indicators,
+    })
+}
+
+/// The bifurcation a sweep keeps per point: its observable (one the model
+/// has) and how many values at most.
+fn bifurcation_of(
+    bifurcation: Option<&BifurcationWire>,
+    model_type: ModelType,
+    limits: &Limits,
+) -> Result<Option<(String, usize)>, SpecError> {
+    match bifurcation {
+        None => Ok(None),
         Some(b) => {
             if !model_type.observables().contains(&b.observable.as_str()) {
                 return Err(SpecError::new(
@@ -335,10 +371,21 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<SweepPlan, SpecError
                     format!("must lie between 1 and {}", limits.max_bifurcation_points),
                 ));
             }
-            Some((b.observable.clone(), max_points))
+            Ok(Some((b.observable.clone(), max_points)))
         }
-    };
-    let shard_points = check_shard_points(wire.shard_points)?;
+    }
+}
+
+/// The grid's points in flat order (the last axis fastest), each the base
+/// spec with the axes' values set and parsed again, so couplings behave as
+/// if the varied spec had been written by hand.
+fn point_plans(
+    base_wire: &SimulationWire,
+    axes: &[Axis],
+    total: usize,
+    bifurcation: Option<&(String, usize)>,
+    limits: &Limits,
+) -> Result<Vec<PointPlan>, SpecError> {
     let mut points = Vec::with_capacity(total);
     for flat in 0..total {
         let mut index = vec![0; axes.len()];
@@ -347,7 +394,7 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<SweepPlan, SpecError
             index[a] = rest % axis.values.len();
             rest /= axis.values.len();
         }
-        let params: Vec<f64> = index.iter().zip(&axes).map(|(&i, a)| a.values[i]).collect();
+        let params: Vec<f64> = index.iter().zip(axes).map(|(&i, a)| a.values[i]).collect();
         let mut spec = base_wire.clone();
         for (a, (axis, value)) in axes.iter().zip(&params).enumerate() {
             set_model_parameter(
@@ -357,7 +404,7 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<SweepPlan, SpecError
                 &join(&join("/axes", a), "param"),
             )?;
         }
-        if let Some((observable, _)) = &bifurcation {
+        if let Some((observable, _)) = bifurcation {
             // The bifurcation observable must be sampled.
             spec.observe(observable);
         }
@@ -384,30 +431,7 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<SweepPlan, SpecError
             plan,
         });
     }
-    // Known step counts are summed now; adaptive ones are charged as they
-    // are taken.
-    let costs: Option<Vec<f64>> = points.iter().map(|p| p.plan.work.cost()).collect();
-    if let Some(costs) = costs {
-        let largest = costs.iter().copied().fold(0.0, f64::max);
-        work::check_job(
-            base.work.unit,
-            "point",
-            points.len() as u64,
-            costs.iter().sum(),
-            largest,
-            limits,
-            "/axes",
-        )?;
-    }
-    Ok(SweepPlan {
-        model_type,
-        axes,
-        points,
-        bifurcation,
-        shard_points,
-        max_job_steps: limits.max_job_steps,
-        indicators: base.indicators,
-    })
+    Ok(points)
 }
 
 /// Computes point `index` of the grid: its simulation, scored by L. A
