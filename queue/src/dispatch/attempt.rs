@@ -11,8 +11,8 @@ use super::progress::{Attempt, ResultDone, WriterMessage};
 use super::{Inner, Load, Running, TaskKey, exhausted_problem, failed_problem, flush_writer, lock};
 use crate::problem::Problem;
 use crate::store::{
-    Claimed, Completion, JobStatus, PointRecord, Release, Store, StoreError, TaskDone, TaskRef,
-    micros, now_micros,
+    AttemptReleaseParams, Claimed, Completion, JobStatus, PointRecord, Release, Store, StoreError,
+    TaskCompleteParams, TaskDone, TaskRef, micros, now_micros,
 };
 use chaoslab_worker::control::CancelToken;
 use chaoslab_worker::study::shard::{self, ShardKind};
@@ -308,8 +308,14 @@ pub(super) async fn run_task(
                     job: finished.job.clone(),
                     pool,
                 };
+                let params = TaskCompleteParams {
+                    task: fence,
+                    done: &done,
+                    units: range,
+                    now,
+                };
                 let completed = with_retries("completion", patience, || {
-                    store.complete_task(fence, &done, range.clone(), now, &gather)
+                    store.complete_task(&params, &gather)
                 })
                 .await;
                 let completed = match completed {
@@ -389,8 +395,14 @@ pub(super) async fn run_task(
                 inner.config.max_attempts,
                 "the server failed while running the job",
             );
+            let params = AttemptReleaseParams {
+                task: fence,
+                max_attempts: inner.config.max_attempts,
+                problem: &problem,
+                now,
+            };
             with_retries("release", patience, || {
-                store.release_failed_attempt(fence, inner.config.max_attempts, &problem, now)
+                store.release_failed_attempt(&params)
             })
             .await
             .map(|release| {

@@ -4,7 +4,9 @@
 //! out, and runs the reaper that requeues the tasks of dead processes.
 
 use super::{Inner, TaskKey, exhausted_problem, lock, store_failed, wait_for};
-use crate::store::{JobStatus, Store, StoreError, TaskRef, micros, now_micros};
+use crate::store::{
+    JobStatus, Store, StoreError, TaskHeartbeatParams, TaskRef, micros, now_micros,
+};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
@@ -41,7 +43,13 @@ pub(super) async fn heartbeat_loop(inner: Arc<Inner>) {
             })
             .collect();
         let units = i64::try_from(inner.units_done.load(Ordering::Relaxed)).unwrap_or(i64::MAX);
-        let beat = inner.store.heartbeat(&tasks, now, until, units);
+        let params = TaskHeartbeatParams {
+            tasks: &tasks,
+            now,
+            lease_until: until,
+            units_done: units,
+        };
+        let beat = inner.store.heartbeat(&params);
         match tokio::time::timeout(patience, beat).await {
             Ok(Ok(still)) => {
                 let running = lock(&inner.running);

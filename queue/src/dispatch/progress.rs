@@ -23,7 +23,8 @@
 
 use crate::events::EventHub;
 use crate::store::{
-    PointRecord, ProgressUpdate, Store, StoreError, StoredResult, TaskDone, TaskRef,
+    BatchRecordParams, PointRecord, ProgressUpdate, Store, StoreError, StoredResult, TaskDone,
+    TaskRef,
 };
 use chaoslab_worker::control::Progress;
 use chaoslab_worker::study::shard::ShardUnits;
@@ -183,8 +184,13 @@ pub async fn run_writer(
             .collect();
         let mut replies: Vec<Result<bool, StoreError>> = Vec::new();
         if !(records.is_empty() && updates.is_empty() && results.is_empty()) {
-            let write =
-                store.record_batch(&records, &updates, &results, crate::store::now_micros());
+            let params = BatchRecordParams {
+                units: &records,
+                progress: &updates,
+                results: &results,
+                now: crate::store::now_micros(),
+            };
+            let write = store.record_batch(&params);
             match tokio::time::timeout(patience, write).await {
                 Ok(Ok((jobs, held))) => {
                     for job in &jobs {

@@ -35,11 +35,16 @@
 mod batch;
 pub use batch::INSERT_TRANSACTIONS;
 mod migrations;
+mod params;
 pub mod postgres;
 pub mod result;
 pub mod sqlite;
 pub mod url;
 
+pub use params::{
+    AttemptReleaseParams, BatchRecordParams, JobListParams, TaskClaimParams, TaskCompleteParams,
+    TaskHeartbeatParams,
+};
 pub use result::{Encoding, StoredResult};
 
 use chaoslab_worker::study::JobKind;
@@ -356,7 +361,7 @@ pub struct Claimed {
     /// The job's kind (`sweep`, ...).
     pub kind: JobKind,
     /// The spec as submitted; `None` when the claim named the job among
-    /// those whose plan the claimer has already ([`ClaimRequest::known_jobs`]).
+    /// those whose plan the claimer has already ([`TaskClaimParams::known_jobs`]).
     /// Shared by the tasks of one job in one claim: a 60 MB spec is read
     /// once and never copied.
     pub spec: Option<std::sync::Arc<String>>,
@@ -402,22 +407,6 @@ pub struct TaskRef<'a> {
     pub job_id: &'a str,
     pub task: i64,
     pub attempt: i64,
-}
-
-/// What a claim asks for.
-#[derive(Debug, Clone, Copy)]
-pub struct ClaimRequest<'a> {
-    pub now: i64,
-    pub lease_until: i64,
-    /// Tasks to claim at most.
-    pub limit: usize,
-    /// Jobs none of whose tasks may be claimed now.
-    pub exclude_jobs: &'a [&'a str],
-    /// Jobs whose spec the claimer has parsed already: their tasks come
-    /// without it.
-    pub known_jobs: &'a [&'a str],
-    /// The claiming worker's name, kept on the task.
-    pub worker: &'a str,
 }
 
 /// A task as stored.
@@ -470,17 +459,6 @@ macro_rules! task_columns {
     };
 }
 pub(crate) use task_columns;
-
-/// Filters and position of a job listing.
-#[derive(Debug, Clone, Default)]
-pub struct ListQuery {
-    pub status: Option<JobStatus>,
-    pub kind: Option<JobKind>,
-    pub spec_hash: Option<String>,
-    /// Only jobs strictly older than this (created_at, id), newest first.
-    pub before: Option<(i64, String)>,
-    pub limit: u32,
-}
 
 /// What a cancellation did.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -855,8 +833,8 @@ impl Store {
     }
 
     /// Jobs newest first, keyset-paginated on (created_at, id).
-    pub async fn list_jobs(&self, query: &ListQuery) -> Result<Vec<JobRow>, StoreError> {
-        on_backend!(self, s => s.list_jobs(query).await)
+    pub async fn list_jobs(&self, params: &JobListParams) -> Result<Vec<JobRow>, StoreError> {
+        on_backend!(self, s => s.list_jobs(params).await)
     }
 
     /// Cancels a queued or running job.
@@ -901,11 +879,11 @@ impl Store {
         on_backend!(self, s => s.server_id())
     }
 
-    /// Claims up to `request.limit` queued tasks for new attempts leased
-    /// until `request.lease_until`: lowest rank first (shards of
+    /// Claims up to `params.limit` queued tasks for new attempts leased
+    /// until `params.lease_until`: lowest rank first (shards of
     /// concurrent jobs interleave), then oldest job.
-    pub async fn claim(&self, request: &ClaimRequest<'_>) -> Result<Vec<Claimed>, StoreError> {
-        on_backend!(self, s => s.claim(request).await)
+    pub async fn claim(&self, params: &TaskClaimParams<'_>) -> Result<Vec<Claimed>, StoreError> {
+        on_backend!(self, s => s.claim(params).await)
     }
 
     /// Renews the leases of running attempts, and this process's row among
@@ -913,12 +891,9 @@ impl Store {
     /// per attempt, whether it still holds its task.
     pub async fn heartbeat(
         &self,
-        tasks: &[TaskRef<'_>],
-        now: i64,
-        lease_until: i64,
-        units_done: i64,
+        params: &TaskHeartbeatParams<'_>,
     ) -> Result<Vec<bool>, StoreError> {
-        on_backend!(self, s => s.heartbeat(tasks, now, lease_until, units_done).await)
+        on_backend!(self, s => s.heartbeat(params).await)
     }
 
     /// Requeues running tasks whose lease ran out, or whose server is no
@@ -953,12 +928,9 @@ impl Store {
     /// out (nothing of it written).
     pub async fn record_batch(
         &self,
-        units: &[PointRecord<'_>],
-        progress: &[ProgressUpdate<'_>],
-        results: &[(TaskRef<'_>, &TaskDone<'_>)],
-        now: i64,
+        params: &BatchRecordParams<'_>,
     ) -> Result<(Vec<JobProgress>, Vec<bool>), StoreError> {
-        on_backend!(self, s => s.record_batch(units, progress, results, now).await)
+        on_backend!(self, s => s.record_batch(params).await)
     }
 
     /// The saved units of a job, by index.
@@ -988,19 +960,16 @@ impl Store {
     /// Completes an attempt of a task. Its job succeeds at once if the
     /// task produced the result (`done.result`); otherwise, if it was the
     /// last of its stage, `gather` is called inside the same transaction
-    /// with the stage's units (those with an index in `units`) and what it
+    /// with the stage's units (those with an index in `params.units`) and what it
     /// returns commits with the completion: the job's result, the next
     /// stage, or the job's failure. [`Completion::Fenced`] if the attempt
     /// no longer held the task (nothing is written).
     pub async fn complete_task(
         &self,
-        task: TaskRef<'_>,
-        done: &TaskDone<'_>,
-        units: std::ops::Range<i64>,
-        now: i64,
+        params: &TaskCompleteParams<'_>,
         gather: &impl Gather,
     ) -> Result<Completion, StoreError> {
-        on_backend!(self, s => s.complete_task(task, done, units, now, gather).await)
+        on_backend!(self, s => s.complete_task(params, gather).await)
     }
 
     /// Fails a task's job for good (an invalid spec, a failed computation);
@@ -1019,12 +988,9 @@ impl Store {
     /// job fails.
     pub async fn release_failed_attempt(
         &self,
-        task: TaskRef<'_>,
-        max_attempts: u32,
-        problem: &str,
-        now: i64,
+        params: &AttemptReleaseParams<'_>,
     ) -> Result<Release, StoreError> {
-        on_backend!(self, s => s.release_failed_attempt(task, max_attempts, problem, now).await)
+        on_backend!(self, s => s.release_failed_attempt(params).await)
     }
 
     /// Puts back an attempt interrupted by a shutdown without counting it:

@@ -154,8 +154,8 @@ fn created(i: Insertion) -> JobRow {
     }
 }
 
-fn request(now: i64, lease_until: i64, limit: usize) -> ClaimRequest<'static> {
-    ClaimRequest {
+fn request(now: i64, lease_until: i64, limit: usize) -> TaskClaimParams<'static> {
+    TaskClaimParams {
         now,
         lease_until,
         limit,
@@ -215,7 +215,15 @@ impl Gather for NoGather {
 /// Completes a whole task.
 async fn complete(store: &Store, t: TaskRef<'_>, body: &[u8], now: i64) -> Completion {
     store
-        .complete_task(t, &whole_done(body), 0..0, now, &NoGather)
+        .complete_task(
+            &TaskCompleteParams {
+                task: t,
+                done: &whole_done(body),
+                units: 0..0,
+                now,
+            },
+            &NoGather,
+        )
         .await
         .expect("complete")
 }
@@ -424,7 +432,12 @@ async fn heartbeats_renew_only_held_leases_and_expired_ones_are_requeued(fixture
     let a = claim1(store, 10, 20).await.expect("a");
     let b = claim1(store, 10, 20).await.expect("b");
     let held = store
-        .heartbeat(&[a.task_ref(), task("b", 0, 99)], 15, 1000, 0)
+        .heartbeat(&TaskHeartbeatParams {
+            tasks: &[a.task_ref(), task("b", 0, 99)],
+            now: 15,
+            lease_until: 1000,
+            units_done: 0,
+        })
         .await
         .expect("heartbeat");
     assert_eq!(held, vec![true, false]);
@@ -573,14 +586,24 @@ async fn failed_attempts_are_retried_until_the_budget_is_spent(fixture: Fixture)
     let first = claim1(store, 1, 100).await.expect("p");
     assert_eq!(
         store
-            .release_failed_attempt(task("p", 0, 9), 2, "{}", 2)
+            .release_failed_attempt(&AttemptReleaseParams {
+                task: task("p", 0, 9),
+                max_attempts: 2,
+                problem: "{}",
+                now: 2
+            })
             .await
             .expect("release"),
         Release::Stale
     );
     assert_eq!(
         store
-            .release_failed_attempt(first.task_ref(), 2, "{}", 2)
+            .release_failed_attempt(&AttemptReleaseParams {
+                task: first.task_ref(),
+                max_attempts: 2,
+                problem: "{}",
+                now: 2
+            })
             .await
             .expect("release"),
         Release::Requeued { job_queued: true }
@@ -594,7 +617,12 @@ async fn failed_attempts_are_retried_until_the_budget_is_spent(fixture: Fixture)
     assert_eq!(second.attempt, 2);
     assert_eq!(
         store
-            .release_failed_attempt(second.task_ref(), 2, r#"{"title":"panic"}"#, 4)
+            .release_failed_attempt(&AttemptReleaseParams {
+                task: second.task_ref(),
+                max_attempts: 2,
+                problem: r#"{"title":"panic"}"#,
+                now: 4
+            })
             .await
             .expect("release"),
         Release::Failed
@@ -712,7 +740,12 @@ async fn cancelling_a_running_job_fences_its_attempt(fixture: Fixture) {
     );
     assert_eq!(
         store
-            .heartbeat(&[c.task_ref()], 3, 200, 0)
+            .heartbeat(&TaskHeartbeatParams {
+                tasks: &[c.task_ref()],
+                now: 3,
+                lease_until: 200,
+                units_done: 0
+            })
             .await
             .expect("heartbeat"),
         vec![false]
@@ -741,10 +774,10 @@ async fn lists_paginate_newest_first_and_filter(fixture: Fixture) {
     let mut before = None;
     loop {
         let page = store
-            .list_jobs(&ListQuery {
+            .list_jobs(&JobListParams {
                 before: before.clone(),
                 limit: 3,
-                ..ListQuery::default()
+                ..JobListParams::default()
             })
             .await
             .expect("list");
@@ -756,10 +789,10 @@ async fn lists_paginate_newest_first_and_filter(fixture: Fixture) {
     }
     assert_eq!(seen, ["j6", "j5", "j4", "j3", "j2", "j1", "j0"]);
     let odd = store
-        .list_jobs(&ListQuery {
+        .list_jobs(&JobListParams {
             spec_hash: Some("odd".into()),
             limit: 10,
-            ..ListQuery::default()
+            ..JobListParams::default()
         })
         .await
         .expect("list");
@@ -768,10 +801,10 @@ async fn lists_paginate_newest_first_and_filter(fixture: Fixture) {
         ["j5", "j3", "j1"]
     );
     let sweeps = store
-        .list_jobs(&ListQuery {
+        .list_jobs(&JobListParams {
             kind: Some(JobKind::Sweep),
             limit: 10,
-            ..ListQuery::default()
+            ..JobListParams::default()
         })
         .await
         .expect("list");
@@ -779,10 +812,10 @@ async fn lists_paginate_newest_first_and_filter(fixture: Fixture) {
     let j0 = claim1(store, 10, 100).await.expect("oldest");
     assert_eq!(j0.job_id, "j0");
     let running = store
-        .list_jobs(&ListQuery {
+        .list_jobs(&JobListParams {
             status: Some(JobStatus::Running),
             limit: 10,
-            ..ListQuery::default()
+            ..JobListParams::default()
         })
         .await
         .expect("list");
@@ -834,9 +867,9 @@ async fn a_burst_of_submissions_with_shared_keys_is_one_job_per_key(fixture: Fix
     assert_eq!(ids.len(), 8, "one job per key: {ids:?}");
     let all = fixture
         .store
-        .list_jobs(&ListQuery {
+        .list_jobs(&JobListParams {
             limit: 100,
-            ..ListQuery::default()
+            ..JobListParams::default()
         })
         .await
         .expect("list");
@@ -922,7 +955,12 @@ async fn writes_of_an_attempt_whose_lease_ran_out_are_refused(fixture: Fixture) 
     // the attempt is refused, as after a requeue.
     assert_eq!(
         store
-            .heartbeat(&[l.task_ref()], 21, 100, 0)
+            .heartbeat(&TaskHeartbeatParams {
+                tasks: &[l.task_ref()],
+                now: 21,
+                lease_until: 100,
+                units_done: 0
+            })
             .await
             .expect("heartbeat"),
         vec![false]
@@ -959,7 +997,12 @@ async fn writes_of_an_attempt_whose_lease_ran_out_are_refused(fixture: Fixture) 
     assert!(!store.fail_job(l.task_ref(), "{}", 21).await.expect("fail"));
     assert_eq!(
         store
-            .release_failed_attempt(l.task_ref(), 3, "{}", 21)
+            .release_failed_attempt(&AttemptReleaseParams {
+                task: l.task_ref(),
+                max_attempts: 3,
+                problem: "{}",
+                now: 21
+            })
             .await
             .expect("release"),
         Release::Stale
@@ -1019,7 +1062,15 @@ async fn large_specs_and_results_go_in_and_out_whole(fixture: Fixture) {
         ..whole_done(b"")
     };
     store
-        .complete_task(task("a", 0, 1), &done, 0..0, 200, &NoGather)
+        .complete_task(
+            &TaskCompleteParams {
+                task: task("a", 0, 1),
+                done: &done,
+                units: 0..0,
+                now: 200,
+            },
+            &NoGather,
+        )
         .await
         .expect("complete");
     assert_eq!(
@@ -1299,10 +1350,12 @@ async fn a_job_in_shards_is_gathered_by_the_completion_of_its_last_shard(fixture
         let data = unit_data(c.first, c.count);
         let done = store
             .complete_task(
-                c.task_ref(),
-                &units_done(c.task_ref(), &data, c.first),
-                0..12,
-                3,
+                &TaskCompleteParams {
+                    task: c.task_ref(),
+                    done: &units_done(c.task_ref(), &data, c.first),
+                    units: 0..12,
+                    now: 3,
+                },
                 &next_stage,
             )
             .await
@@ -1320,10 +1373,12 @@ async fn a_job_in_shards_is_gathered_by_the_completion_of_its_last_shard(fixture
     assert_eq!(
         store
             .complete_task(
-                c.task_ref(),
-                &units_done(c.task_ref(), &data, c.first),
-                0..12,
-                4,
+                &TaskCompleteParams {
+                    task: c.task_ref(),
+                    done: &units_done(c.task_ref(), &data, c.first),
+                    units: 0..12,
+                    now: 4
+                },
                 &next_stage
             )
             .await
@@ -1388,10 +1443,12 @@ async fn a_job_in_shards_is_gathered_by_the_completion_of_its_last_shard(fixture
     assert_eq!(
         store
             .complete_task(
-                f.task_ref(),
-                &units_done(f.task_ref(), &data, 0),
-                0..4,
-                9,
+                &TaskCompleteParams {
+                    task: f.task_ref(),
+                    done: &units_done(f.task_ref(), &data, 0),
+                    units: 0..4,
+                    now: 9
+                },
                 &fails
             )
             .await
@@ -1435,10 +1492,12 @@ async fn shards_completing_at_once_gather_their_stage_exactly_once(fixture: Fixt
             let data = unit_data(c.first, c.count);
             store
                 .complete_task(
-                    c.task_ref(),
-                    &units_done(c.task_ref(), &data, c.first),
-                    0..4 * SHARDS,
-                    3,
+                    &TaskCompleteParams {
+                        task: c.task_ref(),
+                        done: &units_done(c.task_ref(), &data, c.first),
+                        units: 0..4 * SHARDS,
+                        now: 3,
+                    },
                     &*gather,
                 )
                 .await
@@ -1516,7 +1575,7 @@ async fn claims_interleave_the_shards_of_concurrent_jobs(fixture: Fixture) {
     );
     let exclude = ["x"];
     let claimed = store
-        .claim(&ClaimRequest {
+        .claim(&TaskClaimParams {
             exclude_jobs: &exclude,
             ..request(6, 1000, 10)
         })
@@ -1547,7 +1606,15 @@ async fn cancel_and_failure_stop_every_shard_of_the_job(fixture: Fixture) {
     ));
     let refs: Vec<TaskRef<'_>> = running.iter().map(Claimed::task_ref).collect();
     assert_eq!(
-        store.heartbeat(&refs, 4, 1000, 0).await.expect("heartbeat"),
+        store
+            .heartbeat(&TaskHeartbeatParams {
+                tasks: &refs,
+                now: 4,
+                lease_until: 1000,
+                units_done: 0
+            })
+            .await
+            .expect("heartbeat"),
         vec![false, false],
         "every running shard learns of it at its next heartbeat"
     );
@@ -1580,7 +1647,12 @@ async fn cancel_and_failure_stop_every_shard_of_the_job(fixture: Fixture) {
     );
     assert_eq!(
         store
-            .heartbeat(&[f[0].task_ref()], 9, 1000, 0)
+            .heartbeat(&TaskHeartbeatParams {
+                tasks: &[f[0].task_ref()],
+                now: 9,
+                lease_until: 1000,
+                units_done: 0
+            })
             .await
             .expect("heartbeat"),
         vec![false]
@@ -1604,7 +1676,12 @@ async fn a_job_stays_running_while_any_of_its_shards_runs(fixture: Fixture) {
     // One lease runs out; the other is renewed.
     assert_eq!(
         store
-            .heartbeat(&[c[1].task_ref()], 5, 1000, 0)
+            .heartbeat(&TaskHeartbeatParams {
+                tasks: &[c[1].task_ref()],
+                now: 5,
+                lease_until: 1000,
+                units_done: 0
+            })
             .await
             .expect("heartbeat"),
         vec![true]
@@ -1687,7 +1764,12 @@ async fn workers_are_the_live_processes_that_compute_with_their_shards(fixture: 
         .await
         .expect("progress");
     store
-        .heartbeat(&[], now + 1, now + lease, 17)
+        .heartbeat(&TaskHeartbeatParams {
+            tasks: &[],
+            now: now + 1,
+            lease_until: now + lease,
+            units_done: 17,
+        })
         .await
         .expect("heartbeat");
     let workers = store.workers(now + 2).await.expect("workers");

@@ -34,7 +34,7 @@ use axum::http::{HeaderMap, HeaderName, HeaderValue, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use chaoslab_queue::events::{self, EventHub, EventType, JobState, Replay, Subscription};
-use chaoslab_queue::store::{JobRow, JobStatus, ListQuery, Store};
+use chaoslab_queue::store::{JobListParams, JobRow, JobStatus, Store};
 use std::collections::VecDeque;
 use std::convert::Infallible;
 use std::sync::Arc;
@@ -199,10 +199,10 @@ impl Feed {
         for status in [JobStatus::Running, JobStatus::Queued] {
             let rows = self
                 .store
-                .list_jobs(&ListQuery {
+                .list_jobs(&JobListParams {
                     status: Some(status),
                     limit: MAX_PAGE_SIZE,
-                    ..ListQuery::default()
+                    ..JobListParams::default()
                 })
                 .await?;
             jobs.extend(

@@ -40,7 +40,7 @@ use crate::error::ApiError;
 use cache::{JobCache, PortraitCache, Rendered};
 use chaoslab_queue::dispatch::Dispatcher;
 use chaoslab_queue::store::{
-    Cancellation, Deletion, Insertion, JobRow, JobStatus, ListQuery, NewJob, Store, now_micros,
+    Cancellation, Deletion, Insertion, JobListParams, JobRow, JobStatus, NewJob, Store, now_micros,
 };
 use chaoslab_worker::study::{JobKind, Limits};
 use resource::JobResource;
@@ -181,7 +181,7 @@ impl JobService {
         }
         let mut rows = self
             .store
-            .list_jobs(&ListQuery {
+            .list_jobs(&JobListParams {
                 status: filter.status,
                 kind: filter.kind,
                 spec_hash: filter.spec_hash,

@@ -28,10 +28,11 @@ mod notify;
 
 use super::batch::{self, InsertRequest};
 use super::{
-    Cancellation, ClaimRequest, Claimed, Completion, Deletion, Encoding, Expired, Gather,
-    Insertion, JobProgress, JobRow, JobStatus, ListQuery, NewJob, NewTask, Notice, NoticeChannel,
-    OpenOptions, PointRecord, ProgressUpdate, Release, ServerInfo, ServerRow, StageInput,
-    StageOutcome, StoreError, StoredResult, TaskDone, TaskRef, TaskRow, WorkerRow, job_columns,
+    AttemptReleaseParams, BatchRecordParams, Cancellation, Claimed, Completion, Deletion, Encoding,
+    Expired, Gather, Insertion, JobListParams, JobProgress, JobRow, JobStatus, NewJob, NewTask,
+    Notice, NoticeChannel, OpenOptions, PointRecord, ProgressUpdate, Release, ServerInfo,
+    ServerRow, StageInput, StageOutcome, StoreError, StoredResult, TaskClaimParams,
+    TaskCompleteParams, TaskDone, TaskHeartbeatParams, TaskRef, TaskRow, WorkerRow, job_columns,
     job_kind, task_columns,
 };
 use chaoslab_worker::study::JobKind;
@@ -703,7 +704,7 @@ impl PgStore {
         .await?)
     }
 
-    pub async fn list_jobs(&self, query: &ListQuery) -> Result<Vec<JobRow>, StoreError> {
+    pub async fn list_jobs(&self, query: &JobListParams) -> Result<Vec<JobRow>, StoreError> {
         let (created_at, id) = query.before.clone().unwrap_or((i64::MAX, String::new()));
         let mut q = QueryBuilder::<Postgres>::new(concat!(
             "SELECT ",
@@ -827,7 +828,7 @@ impl PgStore {
     /// remembered by its token, and the next call first looks for it: a
     /// claim that did commit is handed out then, with its lease still
     /// running, rather than left to expire.
-    pub async fn claim(&self, request: &ClaimRequest<'_>) -> Result<Vec<Claimed>, StoreError> {
+    pub async fn claim(&self, request: &TaskClaimParams<'_>) -> Result<Vec<Claimed>, StoreError> {
         let pending: Vec<String> = self.unanswered_claims.lock().await.clone();
         if !pending.is_empty() {
             let found: Vec<ClaimedTask> = sqlx::query_as(
@@ -1005,11 +1006,14 @@ impl PgStore {
 
     pub async fn heartbeat(
         &self,
-        tasks: &[TaskRef<'_>],
-        now: i64,
-        lease_until: i64,
-        units_done: i64,
+        params: &TaskHeartbeatParams<'_>,
     ) -> Result<Vec<bool>, StoreError> {
+        let TaskHeartbeatParams {
+            tasks,
+            now,
+            lease_until,
+            units_done,
+        } = *params;
         self.beat_server(now, lease_until, units_done).await?;
         if tasks.is_empty() {
             return Ok(Vec::new());
@@ -1123,16 +1127,25 @@ impl PgStore {
         progress: &[ProgressUpdate<'_>],
         now: i64,
     ) -> Result<Vec<JobProgress>, StoreError> {
-        Ok(self.record_batch(units, progress, &[], now).await?.0)
+        let params = BatchRecordParams {
+            units,
+            progress,
+            results: &[],
+            now,
+        };
+        Ok(self.record_batch(&params).await?.0)
     }
 
     pub async fn record_batch(
         &self,
-        units: &[PointRecord<'_>],
-        progress: &[ProgressUpdate<'_>],
-        results: &[(TaskRef<'_>, &TaskDone<'_>)],
-        now: i64,
+        params: &BatchRecordParams<'_>,
     ) -> Result<(Vec<JobProgress>, Vec<bool>), StoreError> {
+        let BatchRecordParams {
+            units,
+            progress,
+            results,
+            now,
+        } = *params;
         let mut tx = self.pool.begin().await?;
         if results.is_empty() {
             // A commit lost with a crash of the database costs recomputed
@@ -1256,12 +1269,15 @@ impl PgStore {
 
     pub async fn complete_task(
         &self,
-        task: TaskRef<'_>,
-        done: &TaskDone<'_>,
-        units: std::ops::Range<i64>,
-        now: i64,
+        params: &TaskCompleteParams<'_>,
         gather: &impl Gather,
     ) -> Result<Completion, StoreError> {
+        let TaskCompleteParams {
+            task,
+            done,
+            units,
+            now,
+        } = params.clone();
         let mut tx = self.pool.begin().await?;
         // The units first, then the task's row: the progress writer may be
         // inserting some of the same units (a shard's last point, say) and
@@ -1467,11 +1483,14 @@ impl PgStore {
 
     pub async fn release_failed_attempt(
         &self,
-        task: TaskRef<'_>,
-        max_attempts: u32,
-        problem: &str,
-        now: i64,
+        params: &AttemptReleaseParams<'_>,
     ) -> Result<Release, StoreError> {
+        let AttemptReleaseParams {
+            task,
+            max_attempts,
+            problem,
+            now,
+        } = *params;
         let mut tx = self.pool.begin().await?;
         lock_tasks(&mut tx, task.job_id).await?;
         let status: Option<String> = sqlx::query_scalar(

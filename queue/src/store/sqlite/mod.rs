@@ -21,10 +21,11 @@
 
 use super::batch::{self, InsertRequest};
 use super::{
-    Cancellation, ClaimRequest, Claimed, Completion, Deletion, Encoding, Expired, Gather,
-    Insertion, JobProgress, JobRow, JobStatus, ListQuery, NewJob, NewTask, OpenOptions,
-    PointRecord, ProgressUpdate, Release, ServerInfo, StageInput, StageOutcome, StoreError,
-    StoredResult, TaskDone, TaskRef, TaskRow, WorkerRow, job_columns, job_kind, task_columns,
+    AttemptReleaseParams, BatchRecordParams, Cancellation, Claimed, Completion, Deletion, Encoding,
+    Expired, Gather, Insertion, JobListParams, JobProgress, JobRow, JobStatus, NewJob, NewTask,
+    OpenOptions, PointRecord, ProgressUpdate, Release, ServerInfo, StageInput, StageOutcome,
+    StoreError, StoredResult, TaskClaimParams, TaskCompleteParams, TaskHeartbeatParams, TaskRef,
+    TaskRow, WorkerRow, job_columns, job_kind, task_columns,
 };
 use chaoslab_worker::study::JobKind;
 use sqlx::sqlite::{
@@ -377,7 +378,7 @@ impl SqliteStore {
     }
 
     /// Jobs newest first, keyset-paginated on (created_at, id).
-    pub async fn list_jobs(&self, query: &ListQuery) -> Result<Vec<JobRow>, StoreError> {
+    pub async fn list_jobs(&self, query: &JobListParams) -> Result<Vec<JobRow>, StoreError> {
         let (created_at, id) = query.before.clone().unwrap_or((i64::MAX, String::new()));
         let mut q = QueryBuilder::<Sqlite>::new(concat!(
             "SELECT ",
@@ -512,7 +513,7 @@ impl SqliteStore {
         )
     }
 
-    pub async fn claim(&self, request: &ClaimRequest<'_>) -> Result<Vec<Claimed>, StoreError> {
+    pub async fn claim(&self, request: &TaskClaimParams<'_>) -> Result<Vec<Claimed>, StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let mut q = QueryBuilder::<Sqlite>::new(
             "SELECT t.job_id, t.task FROM tasks t JOIN jobs j ON j.id = t.job_id \
@@ -606,11 +607,14 @@ impl SqliteStore {
 
     pub async fn heartbeat(
         &self,
-        tasks: &[TaskRef<'_>],
-        now: i64,
-        lease_until: i64,
-        units_done: i64,
+        params: &TaskHeartbeatParams<'_>,
     ) -> Result<Vec<bool>, StoreError> {
+        let TaskHeartbeatParams {
+            tasks,
+            now,
+            lease_until,
+            units_done,
+        } = *params;
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let mut held = Vec::with_capacity(tasks.len());
         for t in tasks {
@@ -695,17 +699,24 @@ impl SqliteStore {
     /// and the completion keeps one path.
     pub async fn record_batch(
         &self,
-        units: &[PointRecord<'_>],
-        progress: &[ProgressUpdate<'_>],
-        results: &[(TaskRef<'_>, &TaskDone<'_>)],
-        now: i64,
+        params: &BatchRecordParams<'_>,
     ) -> Result<(Vec<JobProgress>, Vec<bool>), StoreError> {
+        let BatchRecordParams {
+            units,
+            progress,
+            results,
+            now,
+        } = *params;
         let touched = self.record_progress(units, progress, now).await?;
         let mut held = Vec::with_capacity(results.len());
         for (task, done) in results {
-            let completion = self
-                .complete_task(*task, done, 0..0, now, &super::ResultOnly)
-                .await?;
+            let params = TaskCompleteParams {
+                task: *task,
+                done,
+                units: 0..0,
+                now,
+            };
+            let completion = self.complete_task(&params, &super::ResultOnly).await?;
             held.push(completion == Completion::Succeeded);
         }
         Ok((touched, held))
@@ -807,12 +818,15 @@ impl SqliteStore {
 
     pub async fn complete_task(
         &self,
-        task: TaskRef<'_>,
-        done: &TaskDone<'_>,
-        units: std::ops::Range<i64>,
-        now: i64,
+        params: &TaskCompleteParams<'_>,
         gather: &impl Gather,
     ) -> Result<Completion, StoreError> {
+        let TaskCompleteParams {
+            task,
+            done,
+            units,
+            now,
+        } = params.clone();
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let stage: Option<i64> = sqlx::query_scalar(
             "UPDATE tasks SET status = 'done', finished_at = ?1, lease_expires_at = NULL, \
@@ -970,11 +984,14 @@ impl SqliteStore {
 
     pub async fn release_failed_attempt(
         &self,
-        task: TaskRef<'_>,
-        max_attempts: u32,
-        problem: &str,
-        now: i64,
+        params: &AttemptReleaseParams<'_>,
     ) -> Result<Release, StoreError> {
+        let AttemptReleaseParams {
+            task,
+            max_attempts,
+            problem,
+            now,
+        } = *params;
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let status: Option<String> = sqlx::query_scalar(
             "UPDATE tasks SET status = CASE WHEN attempts >= ?1 THEN 'cancelled' ELSE 'queued' END, \
