@@ -38,6 +38,7 @@ mod migrations;
 mod params;
 pub mod postgres;
 pub mod result;
+mod shared;
 pub mod sqlite;
 pub mod url;
 
@@ -48,7 +49,7 @@ pub use params::{
 pub use result::{Encoding, StoredResult};
 
 use chaoslab_worker::study::JobKind;
-use sqlx::{Decode, Row, Type};
+use shared::Queries;
 use std::time::Duration;
 
 /// The store's failures.
@@ -249,64 +250,6 @@ pub struct JobRow {
     pub shard_workers: Option<String>,
 }
 
-// The rows are read by hand rather than through `#[derive(sqlx::FromRow)]`,
-// whose proc macro needs sqlx's `macros` feature and the host build that
-// comes with it (see `migrations`). Each impl is the derive's: every field
-// from the column of its name, on any backend whose rows decode its types.
-impl<'r, R: Row> sqlx::FromRow<'r, R> for JobRow
-where
-    &'r str: sqlx::ColumnIndex<R>,
-    String: Decode<'r, R::Database> + Type<R::Database>,
-    i64: Decode<'r, R::Database> + Type<R::Database>,
-    JobStatus: Decode<'r, R::Database> + Type<R::Database>,
-{
-    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
-        Ok(JobRow {
-            id: row.try_get("id")?,
-            kind: job_kind(row, "kind")?,
-            status: row.try_get("status")?,
-            spec_hash: row.try_get("spec_hash")?,
-            progress_done: row.try_get("progress_done")?,
-            progress_total: row.try_get("progress_total")?,
-            attempts: row.try_get("attempts")?,
-            created_at: row.try_get("created_at")?,
-            started_at: row.try_get("started_at")?,
-            finished_at: row.try_get("finished_at")?,
-            error: row.try_get("error")?,
-            wall_time_us: row.try_get("wall_time_us")?,
-            points_restored: row.try_get("points_restored")?,
-            points_computed: row.try_get("points_computed")?,
-            shards_total: row.try_get("shards_total")?,
-            shards_done: row.try_get("shards_done")?,
-            shard_workers: row.try_get("shard_workers")?,
-        })
-    }
-}
-
-/// A `kind` column, TEXT, as a [`JobKind`] (which lives in the worker crate,
-/// so it cannot be a `text_column!` here); a name that is not a kind is
-/// the column's decode error, as the derive's `try_from = "String"` made it.
-pub(crate) fn job_kind<'r, R: Row>(row: &'r R, column: &'r str) -> Result<JobKind, sqlx::Error>
-where
-    &'r str: sqlx::ColumnIndex<R>,
-    String: Decode<'r, R::Database> + Type<R::Database>,
-{
-    let name: String = row.try_get(column)?;
-    JobKind::try_from(name).map_err(|e| sqlx::Error::ColumnDecode {
-        index: column.to_owned(),
-        source: Box::new(e),
-    })
-}
-
-macro_rules! job_columns {
-    () => {
-        "id, kind, status, spec_hash, progress_done, progress_total, attempts, created_at, \
-         started_at, finished_at, error, wall_time_us, points_restored, points_computed, \
-         shards_total, shards_done, shard_workers"
-    };
-}
-pub(crate) use job_columns;
-
 /// A validated job to enqueue.
 #[derive(Debug, Clone)]
 pub struct NewJob {
@@ -426,39 +369,6 @@ pub struct TaskRow {
     pub units_restored: Option<i64>,
     pub units_computed: Option<i64>,
 }
-
-impl<'r, R: Row> sqlx::FromRow<'r, R> for TaskRow
-where
-    &'r str: sqlx::ColumnIndex<R>,
-    String: Decode<'r, R::Database> + Type<R::Database>,
-    i64: Decode<'r, R::Database> + Type<R::Database>,
-{
-    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
-        Ok(TaskRow {
-            job_id: row.try_get("job_id")?,
-            task: row.try_get("task")?,
-            stage: row.try_get("stage")?,
-            kind: row.try_get("kind")?,
-            first_unit: row.try_get("first_unit")?,
-            unit_count: row.try_get("unit_count")?,
-            status: row.try_get("status")?,
-            attempts: row.try_get("attempts")?,
-            worker: row.try_get("worker")?,
-            server_id: row.try_get("server_id")?,
-            units_done: row.try_get("units_done")?,
-            units_restored: row.try_get("units_restored")?,
-            units_computed: row.try_get("units_computed")?,
-        })
-    }
-}
-
-macro_rules! task_columns {
-    () => {
-        "job_id, task, stage, kind, first_unit, unit_count, status, attempts, worker, server_id, \
-         units_done, units_restored, units_computed"
-    };
-}
-pub(crate) use task_columns;
 
 /// What a cancellation did.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -809,7 +719,7 @@ impl Store {
 
     /// Checks that the database answers.
     pub async fn ping(&self) -> Result<(), StoreError> {
-        on_backend!(self, s => s.ping().await)
+        on_backend!(self, s => Queries::ping(s.reads()).await)
     }
 
     /// Enqueues a job, honouring its Idempotency-Key (batched with
@@ -819,22 +729,22 @@ impl Store {
     }
 
     pub async fn get_job(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
-        on_backend!(self, s => s.get_job(id).await)
+        on_backend!(self, s => Queries::get_job(s.reads(), id).await)
     }
 
     /// The spec of a job as submitted.
     pub async fn get_spec(&self, id: &str) -> Result<Option<String>, StoreError> {
-        on_backend!(self, s => s.get_spec(id).await)
+        on_backend!(self, s => Queries::get_spec(s.reads(), id).await)
     }
 
     /// The latest succeeded job with this spec hash.
     pub async fn find_succeeded(&self, spec_hash: &str) -> Result<Option<JobRow>, StoreError> {
-        on_backend!(self, s => s.find_succeeded(spec_hash).await)
+        on_backend!(self, s => Queries::find_succeeded(s.reads(), spec_hash).await)
     }
 
     /// Jobs newest first, keyset-paginated on (created_at, id).
     pub async fn list_jobs(&self, params: &JobListParams) -> Result<Vec<JobRow>, StoreError> {
-        on_backend!(self, s => s.list_jobs(params).await)
+        on_backend!(self, s => Queries::list_jobs(s.reads(), params).await)
     }
 
     /// Cancels a queued or running job.
@@ -852,7 +762,7 @@ impl Store {
     /// one indexed row, the version a cache of finished jobs is checked
     /// against (a finished job changes only by being deleted).
     pub async fn deletions(&self) -> Result<i64, StoreError> {
-        on_backend!(self, s => s.deletions().await)
+        on_backend!(self, s => Queries::deletions(s.reads()).await)
     }
 
     /// The result's encoding, size and hash, without the blob.
@@ -860,7 +770,7 @@ impl Store {
         &self,
         id: &str,
     ) -> Result<Option<(Encoding, i64, String)>, StoreError> {
-        on_backend!(self, s => s.result_meta(id).await)
+        on_backend!(self, s => Queries::result_meta(s.reads(), id).await)
     }
 
     /// Bytes the result's blob takes as stored (compressed or not), read
@@ -870,7 +780,7 @@ impl Store {
     }
 
     pub async fn result(&self, id: &str) -> Result<Option<StoredResult>, StoreError> {
-        on_backend!(self, s => s.result(id).await)
+        on_backend!(self, s => Queries::result(s.reads(), id).await)
     }
 
     /// This process's id among the servers (a UUID), stamped on the
@@ -944,17 +854,17 @@ impl Store {
         id: &str,
         range: std::ops::Range<i64>,
     ) -> Result<Vec<(i64, String)>, StoreError> {
-        on_backend!(self, s => s.units(id, range).await)
+        on_backend!(self, s => Queries::units(s.reads(), id, range).await)
     }
 
     /// The attempt that computed each saved unit of a job.
     pub async fn sweep_point_attempts(&self, id: &str) -> Result<Vec<(i64, i64)>, StoreError> {
-        on_backend!(self, s => s.sweep_point_attempts(id).await)
+        on_backend!(self, s => Queries::sweep_point_attempts(s.reads(), id).await)
     }
 
     /// A job's tasks, in order.
     pub async fn tasks(&self, id: &str) -> Result<Vec<TaskRow>, StoreError> {
-        on_backend!(self, s => s.tasks(id).await)
+        on_backend!(self, s => Queries::tasks(s.reads(), id).await)
     }
 
     /// Completes an attempt of a task. Its job succeeds at once if the

@@ -27,22 +27,27 @@
 mod notify;
 
 use super::batch::{self, InsertRequest};
+use super::shared::{
+    ClaimedJob, ClaimedTask, Queries, TaskInsertParams, job_columns, job_kind, keyed_jobs, settled,
+};
 use super::{
-    AttemptReleaseParams, BatchRecordParams, Cancellation, Claimed, Completion, Deletion, Encoding,
-    Expired, Gather, Insertion, JobListParams, JobProgress, JobRow, JobStatus, NewJob, NewTask,
-    Notice, NoticeChannel, OpenOptions, PointRecord, ProgressUpdate, Release, ServerInfo,
-    ServerRow, StageInput, StageOutcome, StoreError, StoredResult, TaskClaimParams,
-    TaskCompleteParams, TaskDone, TaskHeartbeatParams, TaskRef, TaskRow, WorkerRow, job_columns,
-    job_kind, task_columns,
+    AttemptReleaseParams, BatchRecordParams, Cancellation, Claimed, Completion, Deletion, Expired,
+    Gather, Insertion, JobProgress, JobRow, JobStatus, NewJob, Notice, NoticeChannel, OpenOptions,
+    PointRecord, ProgressUpdate, Release, ServerInfo, ServerRow, StageInput, StageOutcome,
+    StoreError, TaskClaimParams, TaskCompleteParams, TaskDone, TaskHeartbeatParams, TaskRef,
+    WorkerRow,
 };
 use chaoslab_worker::study::JobKind;
 use sqlx::postgres::{PgConnectOptions, PgConnection, PgPool, PgPoolOptions, PgRow};
-use sqlx::{Connection, FromRow, Postgres, QueryBuilder, Row};
+use sqlx::{Connection, FromRow, Postgres, Row};
 use std::collections::HashMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 use tokio::sync::{Mutex, mpsc};
+
+/// The statements PostgreSQL runs as SQLite does.
+type Q = Queries<Postgres>;
 
 /// The first key of every advisory lock chaoslab takes ("chlb").
 const LOCK_NAMESPACE: i32 = 0x6368_6c62;
@@ -89,12 +94,15 @@ const DEAD_SERVERS: &str = "SELECT s.id FROM servers s WHERE s.expires_at < $1 \
 /// Inserts the tasks of one stage of a job, numbered from `first_task`.
 async fn insert_tasks(
     tx: &mut PgConnection,
-    job_id: &str,
-    job_created_at: i64,
-    stage: i64,
-    first_task: i64,
-    tasks: &[NewTask],
+    params: &TaskInsertParams<'_>,
 ) -> Result<(), StoreError> {
+    let TaskInsertParams {
+        job_id,
+        job_created_at,
+        stage,
+        first_task,
+        tasks,
+    } = *params;
     if tasks.is_empty() {
         return Ok(());
     }
@@ -148,15 +156,7 @@ async fn fail_job(
     problem: &str,
     now: i64,
 ) -> Result<(), StoreError> {
-    sqlx::query(
-        "UPDATE jobs SET status = 'failed', finished_at = $1, lease_expires_at = NULL, error = $2 \
-         WHERE id = $3 AND status IN ('queued', 'running')",
-    )
-    .bind(now)
-    .bind(problem)
-    .bind(job_id)
-    .execute(&mut *tx)
-    .await?;
+    Q::fail_job_row(tx, job_id, problem, now).await?;
     cancel_tasks(tx, &[job_id]).await
 }
 
@@ -216,6 +216,77 @@ async fn insert_units(
     Ok(())
 }
 
+/// Writes the progress of running attempts (those that lost their task
+/// write nothing); the progress of the jobs it moved.
+async fn record_progress(
+    tx: &mut PgConnection,
+    progress: &[ProgressUpdate<'_>],
+    now: i64,
+) -> Result<Vec<JobProgress>, StoreError> {
+    if progress.is_empty() {
+        return Ok(Vec::new());
+    }
+    let ids: Vec<&str> = progress.iter().map(|u| u.task.job_id).collect();
+    let tasks: Vec<i64> = progress.iter().map(|u| u.task.task).collect();
+    let attempts: Vec<i64> = progress.iter().map(|u| u.task.attempt).collect();
+    let done: Vec<i64> = progress.iter().map(|u| u.done).collect();
+    // The job's progress is the sum of its tasks': moved by each
+    // task's change, read under the task's row lock (a sum over a
+    // job's tasks on every write was quadratic in its shards).
+    let deltas: Vec<(String, i64)> = sqlx::query_as(
+        "WITH v AS ( \
+                 SELECT * FROM UNNEST($1::text[], $2::int8[], $3::int8[], $4::int8[]) \
+                     AS v(id, task, attempt, done) \
+             ), old AS ( \
+                 SELECT t.job_id, t.task, t.units_done, v.done FROM tasks t \
+                 JOIN v ON t.job_id = v.id AND t.task = v.task AND t.attempts = v.attempt \
+                 WHERE t.status = 'running' AND t.lease_expires_at >= $5 \
+                 ORDER BY t.job_id, t.task FOR UPDATE OF t \
+             ), moved AS ( \
+                 UPDATE tasks SET units_done = old.done FROM old \
+                 WHERE tasks.job_id = old.job_id AND tasks.task = old.task \
+                 RETURNING tasks.job_id, old.done - old.units_done AS delta \
+             ) \
+             SELECT job_id, SUM(delta)::int8 FROM moved GROUP BY job_id",
+    )
+    .bind(&ids)
+    .bind(&tasks)
+    .bind(&attempts)
+    .bind(&done)
+    .bind(now)
+    .fetch_all(&mut *tx)
+    .await?;
+    // Each job's row by a plain one-row UPDATE, in id order (as
+    // every statement that locks several keeps them), and only
+    // the jobs whose progress moved (a shard's first report, of
+    // no unit done, moves none). One statement locking the rows
+    // in a CTE and updating them in its outer scan deadlocked
+    // against another writer's same statement on a sweep's one
+    // row: the outer scan met an older version of the row that
+    // the other, waiting on this transaction, held the tuple lock
+    // of (PostgreSQL's log, 16 workers on one sweep: four in a
+    // run, each a second of deadlock_timeout for the whole fleet).
+    let mut moved: Vec<(String, i64)> = deltas
+        .into_iter()
+        .filter(|(_, delta)| *delta != 0)
+        .collect();
+    moved.sort_unstable();
+    let mut touched: Vec<JobProgress> = Vec::with_capacity(moved.len());
+    for (job, delta) in &moved {
+        let row: Option<JobProgress> = sqlx::query_as(
+            "UPDATE jobs SET progress_done = progress_done + $2 \
+                 WHERE id = $1 AND status = 'running' \
+                 RETURNING id, attempts, progress_done, progress_total",
+        )
+        .bind(job)
+        .bind(delta)
+        .fetch_optional(&mut *tx)
+        .await?;
+        touched.extend(row);
+    }
+    Ok(touched)
+}
+
 /// Completes attempts that produced their job's result, in a few
 /// statements whatever their number; per attempt, whether it still held its
 /// task (the rest write nothing). Each such task is the only one of its job
@@ -229,6 +300,37 @@ async fn complete_results(
     if results.is_empty() {
         return Ok(Vec::new());
     }
+    let held = finish_result_tasks(tx, results, now).await?;
+    let holds: Vec<bool> = results
+        .iter()
+        .map(|(t, _)| held.iter().any(|(j, n)| j == t.job_id && *n == t.task))
+        .collect();
+    let done: Vec<&(TaskRef<'_>, &TaskDone<'_>)> = results
+        .iter()
+        .zip(&holds)
+        .filter_map(|(r, holds)| holds.then_some(r))
+        .collect();
+    if done.is_empty() {
+        return Ok(holds);
+    }
+    let with_units = succeed_jobs(tx, &done, now).await?;
+    insert_results(tx, &done).await?;
+    if !with_units.is_empty() {
+        sqlx::query("DELETE FROM sweep_points WHERE job_id = ANY($1)")
+            .bind(&with_units)
+            .execute(&mut *tx)
+            .await?;
+    }
+    Ok(holds)
+}
+
+/// Marks done the tasks of the attempts that still hold them; those
+/// tasks, (job, task).
+async fn finish_result_tasks(
+    tx: &mut PgConnection,
+    results: &[(TaskRef<'_>, &TaskDone<'_>)],
+    now: i64,
+) -> Result<Vec<(String, i64)>, StoreError> {
     let ids: Vec<&str> = results.iter().map(|(t, _)| t.job_id).collect();
     let tasks: Vec<i64> = results.iter().map(|(t, _)| t.task).collect();
     let attempts: Vec<i64> = results.iter().map(|(t, _)| t.attempt).collect();
@@ -238,7 +340,7 @@ async fn complete_results(
     let workers: Vec<&str> = results.iter().map(|(_, d)| d.worker).collect();
     // Rows locked in (job, task) order, then the jobs' in id order, as
     // every statement that locks several does: no two wait in a cycle.
-    let held: Vec<(String, i64)> = sqlx::query_as(
+    Ok(sqlx::query_as(
         "WITH v AS ( \
              SELECT * FROM UNNEST($2::text[], $3::int8[], $4::int8[], $5::int8[], $6::int8[], \
                  $7::int8[], $8::text[]) AS v(id, task, attempt, restored, computed, wall, worker) \
@@ -264,19 +366,16 @@ async fn complete_results(
     .bind(&walls)
     .bind(&workers)
     .fetch_all(&mut *tx)
-    .await?;
-    let holds: Vec<bool> = results
-        .iter()
-        .map(|(t, _)| held.iter().any(|(j, n)| j == t.job_id && *n == t.task))
-        .collect();
-    let done: Vec<&(TaskRef<'_>, &TaskDone<'_>)> = results
-        .iter()
-        .zip(&holds)
-        .filter_map(|(r, holds)| holds.then_some(r))
-        .collect();
-    if done.is_empty() {
-        return Ok(holds);
-    }
+    .await?)
+}
+
+/// The jobs of completions that produced their result, succeeded with
+/// their task's figures; those whose units are stored, to delete.
+async fn succeed_jobs(
+    tx: &mut PgConnection,
+    done: &[&(TaskRef<'_>, &TaskDone<'_>)],
+    now: i64,
+) -> Result<Vec<String>, StoreError> {
     let ids: Vec<&str> = done.iter().map(|(t, _)| t.job_id).collect();
     let workers: Vec<&str> = done.iter().map(|(_, d)| d.worker).collect();
     let steps: Vec<i64> = done.iter().map(|(_, d)| d.steps).collect();
@@ -289,7 +388,7 @@ async fn complete_results(
     // its times and points from this task as it is; only a swarm's finish
     // sums the tasks before it (the CASE runs the subqueries for it alone).
     // The jobs whose units are stored come back, for the delete below.
-    let with_units: Vec<String> = sqlx::query_scalar::<_, Option<String>>(
+    Ok(sqlx::query_scalar::<_, Option<String>>(
         "WITH locked AS (SELECT id FROM jobs WHERE id = ANY($2) ORDER BY id FOR NO KEY UPDATE) \
          UPDATE jobs SET status = 'succeeded', finished_at = $1, progress_done = progress_total, \
              lease_expires_at = NULL, error = NULL, shards_done = shards_done + 1, \
@@ -318,12 +417,20 @@ async fn complete_results(
     .await?
     .into_iter()
     .flatten()
-    .collect();
+    .collect())
+}
+
+/// The results of the completions that produced them.
+async fn insert_results(
+    tx: &mut PgConnection,
+    done: &[&(TaskRef<'_>, &TaskDone<'_>)],
+) -> Result<(), StoreError> {
+    let ids: Vec<&str> = done.iter().map(|(t, _)| t.job_id).collect();
     let mut encodings: Vec<&str> = Vec::with_capacity(done.len());
     let mut sizes: Vec<i64> = Vec::with_capacity(done.len());
     let mut hashes: Vec<&str> = Vec::with_capacity(done.len());
     let mut blobs: Vec<&[u8]> = Vec::with_capacity(done.len());
-    for (_, d) in &done {
+    for (_, d) in done {
         let Some(result) = &d.result else {
             return Err(StoreError::Corrupt(
                 "a batched completion without its result".into(),
@@ -347,70 +454,164 @@ async fn complete_results(
     .bind(&blobs)
     .execute(&mut *tx)
     .await?;
-    if !with_units.is_empty() {
-        sqlx::query("DELETE FROM sweep_points WHERE job_id = ANY($1)")
-            .bind(&with_units)
-            .execute(&mut *tx)
-            .await?;
-    }
-    Ok(holds)
+    Ok(())
 }
 
-/// The job's fields a claim hands out.
+/// Marks a completed attempt's task done, if the attempt still holds it:
+/// the task's stage, and the units this completion adds to the job's
+/// progress (read under the task's row lock).
+async fn finish_task(
+    tx: &mut PgConnection,
+    task: TaskRef<'_>,
+    done: &TaskDone<'_>,
+    now: i64,
+) -> Result<Option<(i64, i64)>, StoreError> {
+    Ok(sqlx::query_as(
+        "WITH old AS ( \
+             SELECT units_done FROM tasks \
+             WHERE job_id = $6 AND task = $7 AND attempts = $8 AND status = 'running' \
+                 AND lease_expires_at >= $1 FOR UPDATE \
+         ) \
+         UPDATE tasks SET status = 'done', finished_at = $1, lease_expires_at = NULL, \
+             units_done = unit_count, units_restored = $2, units_computed = $3, \
+             wall_time_us = $4, worker = $5 \
+         FROM old \
+         WHERE job_id = $6 AND task = $7 AND attempts = $8 AND status = 'running' \
+             AND lease_expires_at >= $1 \
+         RETURNING stage, unit_count - old.units_done",
+    )
+    .bind(now)
+    .bind(done.units_restored)
+    .bind(done.units_computed)
+    .bind(done.wall_time_us)
+    .bind(done.worker)
+    .bind(task.job_id)
+    .bind(task.task)
+    .bind(task.attempt)
+    .fetch_optional(&mut *tx)
+    .await?)
+}
+
+/// A completed shard as its job's row counted it.
 #[derive(Debug)]
-struct ClaimedJob {
-    id: String,
-    kind: JobKind,
-    spec: Option<String>,
-    limits: Option<String>,
-    status: JobStatus,
-    attempts: i64,
-    progress_total: i64,
-    stage_state: Option<String>,
+struct CountedShard {
+    /// The state the job's stage started from.
+    state: Option<String>,
+    created_at: i64,
+    shards_total: i64,
+    /// Steps the job's completed tasks took, this one's included.
     steps_used: i64,
+    /// Shards of the stage still to complete.
+    left: i64,
 }
 
-// The claim's rows are read by hand, as `store::JobRow` is (no derive).
-impl FromRow<'_, PgRow> for ClaimedJob {
-    fn from_row(row: &PgRow) -> Result<Self, sqlx::Error> {
-        Ok(ClaimedJob {
-            id: row.try_get("id")?,
-            kind: job_kind(row, "kind")?,
-            spec: row.try_get("spec")?,
-            limits: row.try_get("limits")?,
-            status: row.try_get("status")?,
-            attempts: row.try_get("attempts")?,
-            progress_total: row.try_get("progress_total")?,
-            stage_state: row.try_get("stage_state")?,
-            steps_used: row.try_get("steps_used")?,
-        })
-    }
+/// Counts a completed shard on its job's row, `moved` the units it adds to
+/// the job's progress.
+async fn count_shard(
+    tx: &mut PgConnection,
+    job_id: &str,
+    done: &TaskDone<'_>,
+    moved: i64,
+) -> Result<CountedShard, StoreError> {
+    // The job's row lock makes the completions of one job take turns:
+    // the last of a stage, whichever it is, sees every other one done.
+    // NO KEY UPDATE, not UPDATE: the units just written hold a key-share
+    // lock on the row (their foreign key), as do the other completions',
+    // and two of those upgrading to FOR UPDATE would deadlock.
+    // The job's row: its shard count, workers and steps, in one
+    // statement that also takes the row's lock (the shard workers'
+    // counts as `count_worker` keeps them, in jsonb, so that no read
+    // comes first). `shards_total` counts every task inserted (the
+    // first stage's with the job, each next stage's as the last shard
+    // of the one before completes) and `shards_done` every fenced
+    // completion, once per task; so, read under the row's lock, their
+    // difference is the shards of this stage still to complete, with
+    // no scan of the job's tasks (a count of them here was quadratic
+    // in a sweep's shards: 0.9 ms a completion at 2,000). Not the
+    // stage's last and no result: the commit need not wait for the
+    // disk, and the job's row lock (which the job's other completions
+    // queue on) goes at once. A crash of the database may lose it (the
+    // shard runs again: no result depends on it yet); the durable
+    // commit of the stage's last completion, later in the WAL, makes
+    // every earlier one durable with it.
+    let (state, created_at, shards_total, steps_used, left, _commit): (
+        Option<String>,
+        i64,
+        i64,
+        i64,
+        i64,
+        String,
+    ) = sqlx::query_as(
+        "UPDATE jobs SET shards_done = shards_done + 1, steps_used = steps_used + $2, \
+             shard_workers = (COALESCE(shard_workers, '{}')::jsonb || jsonb_build_object($3::text, \
+                 COALESCE((shard_workers::jsonb ->> $3::text)::int8, 0) + 1))::text, \
+             progress_done = progress_done + $4 \
+         WHERE id = $1 \
+         RETURNING stage_state, created_at, shards_total, steps_used, shards_total - shards_done, \
+             set_config('synchronous_commit', CASE WHEN $5 AND shards_total > shards_done THEN 'off' \
+                 ELSE current_setting('synchronous_commit') END, true)",
+    )
+    .bind(job_id)
+    .bind(done.steps)
+    .bind(done.worker)
+    .bind(moved)
+    .bind(done.result.is_none())
+    .fetch_one(&mut *tx)
+    .await?;
+    Ok(CountedShard {
+        state,
+        created_at,
+        shards_total,
+        steps_used,
+        left,
+    })
 }
 
-/// A claimed task's own fields.
-#[derive(Debug)]
-struct ClaimedTask {
-    job_id: String,
-    task: i64,
+/// Writes what a gathered stage (or a task's own result) came to: the
+/// job's success, its next stage, or its failure.
+async fn end_stage(
+    tx: &mut PgConnection,
+    job_id: &str,
+    shard: &CountedShard,
     stage: i64,
-    kind: String,
-    first_unit: i64,
-    unit_count: i64,
-    attempts: i64,
-}
-
-impl FromRow<'_, PgRow> for ClaimedTask {
-    fn from_row(row: &PgRow) -> Result<Self, sqlx::Error> {
-        Ok(ClaimedTask {
-            job_id: row.try_get("job_id")?,
-            task: row.try_get("task")?,
-            stage: row.try_get("stage")?,
-            kind: row.try_get("kind")?,
-            first_unit: row.try_get("first_unit")?,
-            unit_count: row.try_get("unit_count")?,
-            attempts: row.try_get("attempts")?,
-        })
-    }
+    outcome: StageOutcome,
+    now: i64,
+) -> Result<Completion, StoreError> {
+    Ok(match outcome {
+        StageOutcome::Succeeded(result) => {
+            sqlx::query(
+                    "UPDATE jobs SET status = 'succeeded', finished_at = $1, \
+                         progress_done = progress_total, lease_expires_at = NULL, error = NULL, \
+                         wall_time_us = s.wall, points_restored = s.restored, points_computed = s.computed \
+                     FROM (SELECT SUM(wall_time_us)::int8 AS wall, SUM(units_restored)::int8 AS restored, \
+                               SUM(units_computed)::int8 AS computed FROM tasks WHERE job_id = $2) AS s \
+                     WHERE id = $2",
+                )
+                .bind(now)
+                .bind(job_id)
+                .execute(&mut *tx)
+                .await?;
+            Q::keep_result(tx, job_id, &result).await?;
+            Completion::Succeeded
+        }
+        StageOutcome::Next { state, tasks } => {
+            let next = TaskInsertParams {
+                job_id,
+                job_created_at: shard.created_at,
+                stage: stage + 1,
+                first_task: shard.shards_total,
+                tasks: &tasks,
+            };
+            insert_tasks(tx, &next).await?;
+            Q::advance_stage(tx, job_id, &state, tasks.len()).await?;
+            Completion::NextStage { tasks: tasks.len() }
+        }
+        StageOutcome::Failed(problem) => {
+            // The other tasks of the stage are all done: none to lock.
+            fail_job(tx, job_id, &problem, now).await?;
+            Completion::Failed(problem)
+        }
+    })
 }
 
 /// A row of the one-statement claim: a task with its job's fields.
@@ -491,9 +692,8 @@ async fn jobs_by_key(
     tx: &mut PgConnection,
     keys: &[&str],
 ) -> Result<HashMap<String, JobRow>, StoreError> {
-    let mut found = HashMap::new();
     if keys.is_empty() {
-        return Ok(found);
+        return Ok(HashMap::new());
     }
     let rows = sqlx::query(concat!(
         "SELECT idempotency_key, ",
@@ -503,11 +703,7 @@ async fn jobs_by_key(
     .bind(keys)
     .fetch_all(&mut *tx)
     .await?;
-    for row in rows {
-        let key: String = row.try_get("idempotency_key")?;
-        found.insert(key, JobRow::from_row(&row)?);
-    }
-    Ok(found)
+    keyed_jobs(rows)
 }
 
 async fn insert_batch(
@@ -666,64 +862,13 @@ impl PgStore {
         self.pool.close().await;
     }
 
-    pub async fn ping(&self) -> Result<(), StoreError> {
-        sqlx::query("SELECT 1").execute(&self.pool).await?;
-        Ok(())
+    /// The pool that reads go through.
+    pub(crate) fn reads(&self) -> &PgPool {
+        &self.pool
     }
 
     pub async fn insert_job(&self, job: NewJob, now: i64) -> Result<Insertion, StoreError> {
         batch::submit(&self.inserts, job, now).await
-    }
-
-    pub async fn get_job(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
-        Ok(sqlx::query_as(concat!(
-            "SELECT ",
-            job_columns!(),
-            " FROM jobs WHERE id = $1"
-        ))
-        .bind(id)
-        .fetch_optional(&self.pool)
-        .await?)
-    }
-
-    pub async fn get_spec(&self, id: &str) -> Result<Option<String>, StoreError> {
-        Ok(sqlx::query_scalar("SELECT spec FROM jobs WHERE id = $1")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?)
-    }
-
-    pub async fn find_succeeded(&self, spec_hash: &str) -> Result<Option<JobRow>, StoreError> {
-        Ok(sqlx::query_as(concat!(
-            "SELECT ",
-            job_columns!(),
-            " FROM jobs WHERE spec_hash = $1 AND status = 'succeeded' ORDER BY finished_at DESC, id DESC LIMIT 1"
-        ))
-        .bind(spec_hash)
-        .fetch_optional(&self.pool)
-        .await?)
-    }
-
-    pub async fn list_jobs(&self, query: &JobListParams) -> Result<Vec<JobRow>, StoreError> {
-        let (created_at, id) = query.before.clone().unwrap_or((i64::MAX, String::new()));
-        let mut q = QueryBuilder::<Postgres>::new(concat!(
-            "SELECT ",
-            job_columns!(),
-            " FROM jobs WHERE (created_at, id) < ("
-        ));
-        q.push_bind(created_at).push(", ").push_bind(id).push(")");
-        if let Some(status) = query.status {
-            q.push(" AND status = ").push_bind(status);
-        }
-        if let Some(kind) = query.kind {
-            q.push(" AND kind = ").push_bind(kind.name());
-        }
-        if let Some(hash) = &query.spec_hash {
-            q.push(" AND spec_hash = ").push_bind(hash.clone());
-        }
-        q.push(" ORDER BY created_at DESC, id DESC LIMIT ")
-            .push_bind(i64::from(query.limit));
-        Ok(q.build_query_as::<JobRow>().fetch_all(&self.pool).await?)
     }
 
     pub async fn cancel_job(&self, id: &str, now: i64) -> Result<Cancellation, StoreError> {
@@ -732,26 +877,14 @@ impl PgStore {
         let mut tx = self.pool.begin().await?;
         lock_tasks(&mut tx, id).await?;
         cancel_tasks(&mut tx, &[id]).await?;
-        let cancelled: Option<JobRow> = sqlx::query_as(concat!(
-            "UPDATE jobs SET status = 'cancelled', finished_at = $1, lease_expires_at = NULL \
-             WHERE id = $2 AND status IN ('queued', 'running') RETURNING ",
-            job_columns!()
-        ))
-        .bind(now)
-        .bind(id)
-        .fetch_optional(&mut *tx)
-        .await?;
+        let cancelled = Q::cancel_job_row(&mut tx, id, now).await?;
         tx.commit().await?;
         if let Some(row) = cancelled {
             return Ok(Cancellation::Cancelled(row));
         }
         // Not queued or running when the update looked: whatever it is now
         // is final (a finished job never goes back).
-        Ok(match self.get_job(id).await? {
-            None => Cancellation::NotFound,
-            Some(row) if row.status == JobStatus::Cancelled => Cancellation::Cancelled(row),
-            Some(row) => Cancellation::Finished(row),
-        })
+        Ok(settled(Q::get_job(&self.pool, id).await?))
     }
 
     pub async fn delete_job(&self, id: &str) -> Result<Deletion, StoreError> {
@@ -769,35 +902,11 @@ impl PgStore {
         if deleted == 1 {
             return Ok(Deletion::Deleted);
         }
-        let exists: Option<i32> = sqlx::query_scalar("SELECT 1 FROM jobs WHERE id = $1")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?;
-        Ok(if exists.is_some() {
+        Ok(if Q::job_exists(&self.pool, id).await? {
             Deletion::NotFinished
         } else {
             Deletion::NotFound
         })
-    }
-
-    pub async fn deletions(&self) -> Result<i64, StoreError> {
-        Ok(
-            sqlx::query_scalar("SELECT value FROM counters WHERE name = 'deletions'")
-                .fetch_one(&self.pool)
-                .await?,
-        )
-    }
-
-    pub async fn result_meta(
-        &self,
-        id: &str,
-    ) -> Result<Option<(Encoding, i64, String)>, StoreError> {
-        Ok(
-            sqlx::query_as("SELECT encoding, size, sha256 FROM results WHERE job_id = $1")
-                .bind(id)
-                .fetch_optional(&self.pool)
-                .await?,
-        )
     }
 
     /// `octet_length` of a bytea reads the TOAST header, not the value.
@@ -808,15 +917,6 @@ impl PgStore {
                 .fetch_optional(&self.pool)
                 .await?;
         Ok(bytes.map(i64::from))
-    }
-
-    pub async fn result(&self, id: &str) -> Result<Option<StoredResult>, StoreError> {
-        Ok(
-            sqlx::query_as("SELECT encoding, size, sha256, data FROM results WHERE job_id = $1")
-                .bind(id)
-                .fetch_optional(&self.pool)
-                .await?,
-        )
     }
 
     pub fn server_id(&self) -> &str {
@@ -980,23 +1080,7 @@ impl PgStore {
                 .entry(&job.id)
                 .or_insert_with(|| job.spec.clone().map(Arc::new))
                 .clone();
-            claimed.push(Claimed {
-                job_id: t.job_id.clone(),
-                kind: job.kind,
-                spec,
-                limits: job.limits.clone(),
-                task: t.task,
-                stage: t.stage,
-                task_kind: t.kind.clone(),
-                first: t.first_unit,
-                count: t.unit_count,
-                attempt: t.attempts,
-                progress_total: job.progress_total,
-                state: job.stage_state.clone(),
-                job_attempts: job.attempts.max(t.attempts),
-                job_started: false,
-                steps_used: job.steps_used,
-            });
+            claimed.push(t.with_job(job, spec, false));
         }
         if !stale.is_empty() {
             cancel_tasks(&mut *tx, &stale).await?;
@@ -1156,115 +1240,10 @@ impl PgStore {
                 .await?;
         }
         insert_units(&mut tx, units, Some(now)).await?;
-        let mut touched = Vec::new();
-        if !progress.is_empty() {
-            let ids: Vec<&str> = progress.iter().map(|u| u.task.job_id).collect();
-            let tasks: Vec<i64> = progress.iter().map(|u| u.task.task).collect();
-            let attempts: Vec<i64> = progress.iter().map(|u| u.task.attempt).collect();
-            let done: Vec<i64> = progress.iter().map(|u| u.done).collect();
-            // The job's progress is the sum of its tasks': moved by each
-            // task's change, read under the task's row lock (a sum over a
-            // job's tasks on every write was quadratic in its shards).
-            let deltas: Vec<(String, i64)> = sqlx::query_as(
-                "WITH v AS ( \
-                     SELECT * FROM UNNEST($1::text[], $2::int8[], $3::int8[], $4::int8[]) \
-                         AS v(id, task, attempt, done) \
-                 ), old AS ( \
-                     SELECT t.job_id, t.task, t.units_done, v.done FROM tasks t \
-                     JOIN v ON t.job_id = v.id AND t.task = v.task AND t.attempts = v.attempt \
-                     WHERE t.status = 'running' AND t.lease_expires_at >= $5 \
-                     ORDER BY t.job_id, t.task FOR UPDATE OF t \
-                 ), moved AS ( \
-                     UPDATE tasks SET units_done = old.done FROM old \
-                     WHERE tasks.job_id = old.job_id AND tasks.task = old.task \
-                     RETURNING tasks.job_id, old.done - old.units_done AS delta \
-                 ) \
-                 SELECT job_id, SUM(delta)::int8 FROM moved GROUP BY job_id",
-            )
-            .bind(&ids)
-            .bind(&tasks)
-            .bind(&attempts)
-            .bind(&done)
-            .bind(now)
-            .fetch_all(&mut *tx)
-            .await?;
-            // Each job's row by a plain one-row UPDATE, in id order (as
-            // every statement that locks several keeps them), and only
-            // the jobs whose progress moved (a shard's first report, of
-            // no unit done, moves none). One statement locking the rows
-            // in a CTE and updating them in its outer scan deadlocked
-            // against another writer's same statement on a sweep's one
-            // row: the outer scan met an older version of the row that
-            // the other, waiting on this transaction, held the tuple lock
-            // of (PostgreSQL's log, 16 workers on one sweep: four in a
-            // run, each a second of deadlock_timeout for the whole fleet).
-            let mut moved: Vec<(String, i64)> = deltas
-                .into_iter()
-                .filter(|(_, delta)| *delta != 0)
-                .collect();
-            moved.sort_unstable();
-            let mut rows: Vec<(String, i64, i64, i64)> = Vec::with_capacity(moved.len());
-            for (job, delta) in &moved {
-                let row: Option<(String, i64, i64, i64)> = sqlx::query_as(
-                    "UPDATE jobs SET progress_done = progress_done + $2 \
-                     WHERE id = $1 AND status = 'running' \
-                     RETURNING id, attempts, progress_done, progress_total",
-                )
-                .bind(job)
-                .bind(delta)
-                .fetch_optional(&mut *tx)
-                .await?;
-                rows.extend(row);
-            }
-            touched = rows
-                .into_iter()
-                .map(|(job_id, attempts, done, total)| JobProgress {
-                    job_id,
-                    attempts,
-                    done,
-                    total,
-                })
-                .collect();
-        }
+        let touched = record_progress(&mut tx, progress, now).await?;
         let held = complete_results(&mut tx, results, now).await?;
         tx.commit().await?;
         Ok((touched, held))
-    }
-
-    pub async fn units(
-        &self,
-        id: &str,
-        range: std::ops::Range<i64>,
-    ) -> Result<Vec<(i64, String)>, StoreError> {
-        Ok(sqlx::query_as(
-            "SELECT point_index, data FROM sweep_points \
-             WHERE job_id = $1 AND point_index >= $2 AND point_index < $3 ORDER BY point_index",
-        )
-        .bind(id)
-        .bind(range.start)
-        .bind(range.end)
-        .fetch_all(&self.pool)
-        .await?)
-    }
-
-    pub async fn sweep_point_attempts(&self, id: &str) -> Result<Vec<(i64, i64)>, StoreError> {
-        Ok(sqlx::query_as(
-            "SELECT point_index, attempt FROM sweep_points WHERE job_id = $1 ORDER BY point_index",
-        )
-        .bind(id)
-        .fetch_all(&self.pool)
-        .await?)
-    }
-
-    pub async fn tasks(&self, id: &str) -> Result<Vec<TaskRow>, StoreError> {
-        Ok(sqlx::query_as(concat!(
-            "SELECT ",
-            task_columns!(),
-            " FROM tasks WHERE job_id = $1 ORDER BY task"
-        ))
-        .bind(id)
-        .fetch_all(&self.pool)
-        .await?)
     }
 
     pub async fn complete_task(
@@ -1286,183 +1265,25 @@ impl PgStore {
         // deadlock_timeout breaks it a second later). A fenced attempt's
         // units go with the rollback below.
         insert_units(&mut tx, &done.units, None).await?;
-        // With the units this completion adds to the job's progress,
-        // read under the task's row lock.
-        let held: Option<(i64, i64)> = sqlx::query_as(
-            "WITH old AS ( \
-                 SELECT units_done FROM tasks \
-                 WHERE job_id = $6 AND task = $7 AND attempts = $8 AND status = 'running' \
-                     AND lease_expires_at >= $1 FOR UPDATE \
-             ) \
-             UPDATE tasks SET status = 'done', finished_at = $1, lease_expires_at = NULL, \
-                 units_done = unit_count, units_restored = $2, units_computed = $3, \
-                 wall_time_us = $4, worker = $5 \
-             FROM old \
-             WHERE job_id = $6 AND task = $7 AND attempts = $8 AND status = 'running' \
-                 AND lease_expires_at >= $1 \
-             RETURNING stage, unit_count - old.units_done",
-        )
-        .bind(now)
-        .bind(done.units_restored)
-        .bind(done.units_computed)
-        .bind(done.wall_time_us)
-        .bind(done.worker)
-        .bind(task.job_id)
-        .bind(task.task)
-        .bind(task.attempt)
-        .fetch_optional(&mut *tx)
-        .await?;
-        let Some((stage, moved)) = held else {
+        let Some((stage, moved)) = finish_task(&mut tx, task, done, now).await? else {
             tx.rollback().await?;
             return Ok(Completion::Fenced);
         };
-        // The job's row lock makes the completions of one job take turns:
-        // the last of a stage, whichever it is, sees every other one done.
-        // NO KEY UPDATE, not UPDATE: the units just written hold a key-share
-        // lock on the row (their foreign key), as do the other completions',
-        // and two of those upgrading to FOR UPDATE would deadlock.
-        // The job's row: its shard count, workers and steps, in one
-        // statement that also takes the row's lock (the shard workers'
-        // counts as `count_worker` keeps them, in jsonb, so that no read
-        // comes first). `shards_total` counts every task inserted (the
-        // first stage's with the job, each next stage's as the last shard
-        // of the one before completes) and `shards_done` every fenced
-        // completion, once per task; so, read under the row's lock, their
-        // difference is the shards of this stage still to complete, with
-        // no scan of the job's tasks (a count of them here was quadratic
-        // in a sweep's shards: 0.9 ms a completion at 2,000). Not the
-        // stage's last and no result: the commit need not wait for the
-        // disk, and the job's row lock (which the job's other completions
-        // queue on) goes at once. A crash of the database may lose it (the
-        // shard runs again: no result depends on it yet); the durable
-        // commit of the stage's last completion, later in the WAL, makes
-        // every earlier one durable with it.
-        let (state, created_at, shards_total, steps_used, left, _commit): (
-            Option<String>,
-            i64,
-            i64,
-            i64,
-            i64,
-            String,
-        ) = sqlx::query_as(
-            "UPDATE jobs SET shards_done = shards_done + 1, steps_used = steps_used + $2, \
-                 shard_workers = (COALESCE(shard_workers, '{}')::jsonb || jsonb_build_object($3::text, \
-                     COALESCE((shard_workers::jsonb ->> $3::text)::int8, 0) + 1))::text, \
-                 progress_done = progress_done + $4 \
-             WHERE id = $1 \
-             RETURNING stage_state, created_at, shards_total, steps_used, shards_total - shards_done, \
-                 set_config('synchronous_commit', CASE WHEN $5 AND shards_total > shards_done THEN 'off' \
-                     ELSE current_setting('synchronous_commit') END, true)",
-        )
-        .bind(task.job_id)
-        .bind(done.steps)
-        .bind(done.worker)
-        .bind(moved)
-        .bind(done.result.is_none())
-        .fetch_one(&mut *tx)
-        .await?;
-        let outcome = match &done.result {
-            Some(result) => StageOutcome::Succeeded(result.clone()),
-            None => {
-                if left > 0 {
-                    tx.commit().await?;
-                    return Ok(Completion::Recorded);
-                }
-                let units: Vec<(i64, String)> = sqlx::query_as(
-                    "SELECT point_index, data FROM sweep_points \
-                     WHERE job_id = $1 AND point_index >= $2 AND point_index < $3 ORDER BY point_index",
-                )
-                .bind(task.job_id)
-                .bind(units.start)
-                .bind(units.end)
-                .fetch_all(&mut *tx)
-                .await?;
-                gather
-                    .gather(StageInput {
-                        stage,
-                        steps_used,
-                        state,
-                        units,
-                    })
-                    .await?
-            }
+        let shard = count_shard(&mut tx, task.job_id, done, moved).await?;
+        if done.result.is_none() && shard.left > 0 {
+            tx.commit().await?;
+            return Ok(Completion::Recorded);
+        }
+        let input = StageInput {
+            stage,
+            steps_used: shard.steps_used,
+            state: shard.state.clone(),
+            units: Vec::new(),
         };
-        let completion = match outcome {
-            StageOutcome::Succeeded(result) => {
-                sqlx::query(
-                    "UPDATE jobs SET status = 'succeeded', finished_at = $1, \
-                         progress_done = progress_total, lease_expires_at = NULL, error = NULL, \
-                         wall_time_us = s.wall, points_restored = s.restored, points_computed = s.computed \
-                     FROM (SELECT SUM(wall_time_us)::int8 AS wall, SUM(units_restored)::int8 AS restored, \
-                               SUM(units_computed)::int8 AS computed FROM tasks WHERE job_id = $2) AS s \
-                     WHERE id = $2",
-                )
-                .bind(now)
-                .bind(task.job_id)
-                .execute(&mut *tx)
-                .await?;
-                sqlx::query(
-                    "INSERT INTO results (job_id, encoding, size, sha256, data) VALUES ($1, $2, $3, $4, $5) \
-                     ON CONFLICT (job_id) DO UPDATE SET encoding = excluded.encoding, size = excluded.size, \
-                         sha256 = excluded.sha256, data = excluded.data",
-                )
-                .bind(task.job_id)
-                .bind(result.encoding)
-                .bind(result.size)
-                .bind(&result.sha256)
-                .bind(&result.data)
-                .execute(&mut *tx)
-                .await?;
-                sqlx::query("DELETE FROM sweep_points WHERE job_id = $1")
-                    .bind(task.job_id)
-                    .execute(&mut *tx)
-                    .await?;
-                Completion::Succeeded
-            }
-            StageOutcome::Next { state, tasks } => {
-                insert_tasks(
-                    &mut tx,
-                    task.job_id,
-                    created_at,
-                    stage + 1,
-                    shards_total,
-                    &tasks,
-                )
-                .await?;
-                sqlx::query(
-                    "UPDATE jobs SET stage = stage + 1, stage_state = $1, shards_total = shards_total + $2 \
-                     WHERE id = $3",
-                )
-                .bind(&state)
-                .bind(tasks.len() as i64)
-                .bind(task.job_id)
-                .execute(&mut *tx)
-                .await?;
-                Completion::NextStage { tasks: tasks.len() }
-            }
-            StageOutcome::Failed(problem) => {
-                // The other tasks of the stage are all done: none to lock.
-                fail_job(&mut tx, task.job_id, &problem, now).await?;
-                Completion::Failed(problem)
-            }
-        };
+        let outcome = Q::stage_outcome(&mut tx, task.job_id, done, units, input, gather).await?;
+        let completion = end_stage(&mut tx, task.job_id, &shard, stage, outcome, now).await?;
         tx.commit().await?;
         Ok(completion)
-    }
-
-    /// Whether `task`'s attempt still holds it (its job's tasks locked).
-    async fn holds(tx: &mut PgConnection, task: TaskRef<'_>, now: i64) -> Result<bool, StoreError> {
-        let found: Option<i32> = sqlx::query_scalar(
-            "SELECT 1 FROM tasks WHERE job_id = $1 AND task = $2 AND attempts = $3 \
-                 AND status = 'running' AND lease_expires_at >= $4",
-        )
-        .bind(task.job_id)
-        .bind(task.task)
-        .bind(task.attempt)
-        .bind(now)
-        .fetch_optional(&mut *tx)
-        .await?;
-        Ok(found.is_some())
     }
 
     pub async fn fail_job(
@@ -1473,7 +1294,7 @@ impl PgStore {
     ) -> Result<bool, StoreError> {
         let mut tx = self.pool.begin().await?;
         lock_tasks(&mut tx, task.job_id).await?;
-        let held = Self::holds(&mut tx, task, now).await?;
+        let held = Q::holds(&mut tx, task, now).await?;
         if held {
             fail_job(&mut tx, task.job_id, problem, now).await?;
         }
@@ -1493,21 +1314,10 @@ impl PgStore {
         } = *params;
         let mut tx = self.pool.begin().await?;
         lock_tasks(&mut tx, task.job_id).await?;
-        let status: Option<String> = sqlx::query_scalar(
-            "UPDATE tasks SET status = CASE WHEN attempts >= $1 THEN 'cancelled' ELSE 'queued' END, \
-                 started_at = NULL, lease_expires_at = NULL, server_id = NULL \
-             WHERE job_id = $2 AND task = $3 AND attempts = $4 AND status = 'running' \
-                 AND lease_expires_at >= $5 \
-             RETURNING status",
-        )
-        .bind(i64::from(max_attempts))
-        .bind(task.job_id)
-        .bind(task.task)
-        .bind(task.attempt)
-        .bind(now)
-        .fetch_optional(&mut *tx)
-        .await?;
-        let release = match status.as_deref() {
+        let release = match Q::release_task(&mut tx, task, max_attempts, now)
+            .await?
+            .as_deref()
+        {
             None => Release::Stale,
             Some("queued") => Release::Requeued {
                 job_queued: !requeue_idle_jobs(&mut tx, &[task.job_id]).await?.is_empty(),
@@ -1527,28 +1337,7 @@ impl PgStore {
         now: i64,
     ) -> Result<Option<bool>, StoreError> {
         let mut tx = self.pool.begin().await?;
-        let n = sqlx::query(
-            "UPDATE tasks SET status = 'queued', attempts = attempts - 1, started_at = NULL, \
-                 lease_expires_at = NULL, server_id = NULL \
-             WHERE job_id = $1 AND task = $2 AND attempts = $3 AND status = 'running' \
-                 AND lease_expires_at >= $4",
-        )
-        .bind(task.job_id)
-        .bind(task.task)
-        .bind(task.attempt)
-        .bind(now)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        let outcome = if n == 1 {
-            sqlx::query(
-                "UPDATE jobs SET attempts = \
-                     (SELECT COALESCE(MAX(attempts), 0) FROM tasks WHERE job_id = $1)::int8 \
-                 WHERE id = $1",
-            )
-            .bind(task.job_id)
-            .execute(&mut *tx)
-            .await?;
+        let outcome = if Q::uncount_attempt(&mut tx, task, now).await? {
             Some(!requeue_idle_jobs(&mut tx, &[task.job_id]).await?.is_empty())
         } else {
             None
@@ -1565,14 +1354,7 @@ impl PgStore {
         .bind(now)
         .fetch_all(&self.pool)
         .await?;
-        let tasks: Vec<TaskRow> = sqlx::query_as(concat!(
-            "SELECT ",
-            task_columns!(),
-            " FROM tasks WHERE status = 'running' ORDER BY job_id, task"
-        ))
-        .fetch_all(&self.pool)
-        .await?;
-        Ok(super::with_tasks(servers, tasks))
+        Q::fleet(&self.pool, servers).await
     }
 
     /// Enters this server in `servers` and takes its session lock on a
@@ -1668,10 +1450,7 @@ impl PgStore {
     pub async fn deregister_server(&self) -> Result<(), StoreError> {
         let registration = self.registration.lock().await.take();
         self.registered.store(false, Ordering::SeqCst);
-        sqlx::query("DELETE FROM servers WHERE id = $1")
-            .bind(&*self.server_id)
-            .execute(&self.pool)
-            .await?;
+        Q::delete_server(&self.pool, &self.server_id).await?;
         if let Some(connection) = registration.and_then(|r| r.connection) {
             let _ = connection.close().await;
         }

@@ -20,23 +20,26 @@
 //! which no heartbeat row can match on one machine.
 
 use super::batch::{self, InsertRequest};
+use super::shared::{
+    ClaimedJob, ClaimedTask, Queries, TaskInsertParams, job_columns, keyed_jobs, settled,
+};
 use super::{
-    AttemptReleaseParams, BatchRecordParams, Cancellation, Claimed, Completion, Deletion, Encoding,
-    Expired, Gather, Insertion, JobListParams, JobProgress, JobRow, JobStatus, NewJob, NewTask,
-    OpenOptions, PointRecord, ProgressUpdate, Release, ServerInfo, StageInput, StageOutcome,
-    StoreError, StoredResult, TaskClaimParams, TaskCompleteParams, TaskHeartbeatParams, TaskRef,
-    TaskRow, WorkerRow, job_columns, job_kind, task_columns,
+    AttemptReleaseParams, BatchRecordParams, Cancellation, Claimed, Completion, Deletion, Expired,
+    Gather, Insertion, JobProgress, JobRow, JobStatus, NewJob, OpenOptions, PointRecord,
+    ProgressUpdate, Release, ServerInfo, StageInput, StageOutcome, StoreError, TaskClaimParams,
+    TaskCompleteParams, TaskDone, TaskHeartbeatParams, TaskRef, WorkerRow,
 };
-use chaoslab_worker::study::JobKind;
 use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
-    SqliteSynchronous,
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
-use sqlx::{FromRow, QueryBuilder, Row, Sqlite};
+use sqlx::{QueryBuilder, Sqlite};
 use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::mpsc;
+
+/// The statements SQLite runs as PostgreSQL does.
+type Q = Queries<Sqlite>;
 
 /// The SQLite jobs database.
 #[derive(Debug, Clone)]
@@ -116,12 +119,15 @@ const PROGRESS_CHUNK: usize = 1024;
 /// Inserts the tasks of one stage of a job, numbered from `first_task`.
 async fn insert_tasks(
     tx: &mut sqlx::SqliteConnection,
-    job_id: &str,
-    job_created_at: i64,
-    stage: i64,
-    first_task: i64,
-    tasks: &[NewTask],
+    params: &TaskInsertParams<'_>,
 ) -> Result<(), StoreError> {
+    let TaskInsertParams {
+        job_id,
+        job_created_at,
+        stage,
+        first_task,
+        tasks,
+    } = *params;
     for (c, chunk) in tasks.chunks(PROGRESS_CHUNK).enumerate() {
         let mut q = QueryBuilder::<Sqlite>::new(
             "INSERT INTO tasks (job_id, task, stage, rank, kind, first_unit, unit_count, status, job_created_at) ",
@@ -141,35 +147,6 @@ async fn insert_tasks(
         q.build().execute(&mut *tx).await?;
     }
     Ok(())
-}
-
-/// The job's fields a claim hands out, read inside the claim.
-#[derive(Debug)]
-struct ClaimedJob {
-    kind: JobKind,
-    spec: Option<String>,
-    limits: Option<String>,
-    status: JobStatus,
-    attempts: i64,
-    progress_total: i64,
-    stage_state: Option<String>,
-    steps_used: i64,
-}
-
-// Read by hand, as `store::JobRow` is (no derive).
-impl FromRow<'_, SqliteRow> for ClaimedJob {
-    fn from_row(row: &SqliteRow) -> Result<Self, sqlx::Error> {
-        Ok(ClaimedJob {
-            kind: job_kind(row, "kind")?,
-            spec: row.try_get("spec")?,
-            limits: row.try_get("limits")?,
-            status: row.try_get("status")?,
-            attempts: row.try_get("attempts")?,
-            progress_total: row.try_get("progress_total")?,
-            stage_state: row.try_get("stage_state")?,
-            steps_used: row.try_get("steps_used")?,
-        })
-    }
 }
 
 /// Adds one shard by `worker` to a job's `shard_workers` JSON.
@@ -205,10 +182,7 @@ async fn insert_batch(
             list.push_bind(*key);
         }
         q.push(")");
-        for row in q.build().fetch_all(&mut *tx).await? {
-            let key: String = row.try_get("idempotency_key")?;
-            known.insert(key, JobRow::from_row(&row)?);
-        }
+        known = keyed_jobs(q.build().fetch_all(&mut *tx).await?)?;
     }
     let plans = batch::plan(batch, &known);
     let mut inserted: HashMap<String, JobRow> = HashMap::new();
@@ -239,7 +213,14 @@ async fn insert_batch(
             inserted.insert(row.id.clone(), row);
         }
         for InsertRequest { job, now, .. } in rows {
-            insert_tasks(&mut tx, &job.id, *now, 0, 0, &job.tasks).await?;
+            let first = TaskInsertParams {
+                job_id: &job.id,
+                job_created_at: *now,
+                stage: 0,
+                first_task: 0,
+                tasks: &job.tasks,
+            };
+            insert_tasks(&mut tx, &first).await?;
         }
     }
     tx.commit().await?;
@@ -334,10 +315,9 @@ impl SqliteStore {
         Ok(checkpoint(&self.checkpointer, &self.writer, restart_above).await?)
     }
 
-    /// Checks that the database answers.
-    pub async fn ping(&self) -> Result<(), StoreError> {
-        sqlx::query("SELECT 1").execute(&self.reader).await?;
-        Ok(())
+    /// The pool that reads go through, beside the writer.
+    pub(crate) fn reads(&self) -> &SqlitePool {
+        &self.reader
     }
 
     /// Enqueues a job, honouring its Idempotency-Key (batched with
@@ -346,98 +326,15 @@ impl SqliteStore {
         batch::submit(&self.inserts, job, now).await
     }
 
-    pub async fn get_job(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
-        Ok(sqlx::query_as(concat!(
-            "SELECT ",
-            job_columns!(),
-            " FROM jobs WHERE id = ?"
-        ))
-        .bind(id)
-        .fetch_optional(&self.reader)
-        .await?)
-    }
-
-    /// The spec of a job as submitted.
-    pub async fn get_spec(&self, id: &str) -> Result<Option<String>, StoreError> {
-        Ok(sqlx::query_scalar("SELECT spec FROM jobs WHERE id = ?")
-            .bind(id)
-            .fetch_optional(&self.reader)
-            .await?)
-    }
-
-    /// The latest succeeded job with this spec hash.
-    pub async fn find_succeeded(&self, spec_hash: &str) -> Result<Option<JobRow>, StoreError> {
-        Ok(sqlx::query_as(concat!(
-            "SELECT ",
-            job_columns!(),
-            " FROM jobs WHERE spec_hash = ? AND status = 'succeeded' ORDER BY finished_at DESC, id DESC LIMIT 1"
-        ))
-        .bind(spec_hash)
-        .fetch_optional(&self.reader)
-        .await?)
-    }
-
-    /// Jobs newest first, keyset-paginated on (created_at, id).
-    pub async fn list_jobs(&self, query: &JobListParams) -> Result<Vec<JobRow>, StoreError> {
-        let (created_at, id) = query.before.clone().unwrap_or((i64::MAX, String::new()));
-        let mut q = QueryBuilder::<Sqlite>::new(concat!(
-            "SELECT ",
-            job_columns!(),
-            " FROM jobs WHERE (created_at, id) < ("
-        ));
-        q.push_bind(created_at).push(", ").push_bind(id).push(")");
-        if let Some(status) = query.status {
-            q.push(" AND status = ").push_bind(status);
-        }
-        if let Some(kind) = query.kind {
-            q.push(" AND kind = ").push_bind(kind.name());
-        }
-        if let Some(hash) = &query.spec_hash {
-            q.push(" AND spec_hash = ").push_bind(hash.clone());
-        }
-        q.push(" ORDER BY created_at DESC, id DESC LIMIT ")
-            .push_bind(i64::from(query.limit));
-        Ok(q.build_query_as::<JobRow>().fetch_all(&self.reader).await?)
-    }
-
     /// Cancels a queued or running job.
     pub async fn cancel_job(&self, id: &str, now: i64) -> Result<Cancellation, StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let cancelled: Option<JobRow> = sqlx::query_as(concat!(
-            "UPDATE jobs SET status = 'cancelled', finished_at = ?, lease_expires_at = NULL \
-             WHERE id = ? AND status IN ('queued', 'running') RETURNING ",
-            job_columns!()
-        ))
-        .bind(now)
-        .bind(id)
-        .fetch_optional(&mut *tx)
-        .await?;
-        let outcome = match cancelled {
+        let outcome = match Q::cancel_job_row(&mut tx, id, now).await? {
             Some(row) => {
-                sqlx::query(
-                    "UPDATE tasks SET status = 'cancelled', lease_expires_at = NULL \
-                     WHERE job_id = ? AND status IN ('queued', 'running')",
-                )
-                .bind(id)
-                .execute(&mut *tx)
-                .await?;
+                cancel_tasks(&mut tx, id).await?;
                 Cancellation::Cancelled(row)
             }
-            None => {
-                let row: Option<JobRow> = sqlx::query_as(concat!(
-                    "SELECT ",
-                    job_columns!(),
-                    " FROM jobs WHERE id = ?"
-                ))
-                .bind(id)
-                .fetch_optional(&mut *tx)
-                .await?;
-                match row {
-                    None => Cancellation::NotFound,
-                    Some(row) if row.status == JobStatus::Cancelled => Cancellation::Cancelled(row),
-                    Some(row) => Cancellation::Finished(row),
-                }
-            }
+            None => settled(Q::get_job(&mut *tx, id).await?),
         };
         tx.commit().await?;
         Ok(outcome)
@@ -458,55 +355,19 @@ impl SqliteStore {
                 .execute(&mut *tx)
                 .await?;
             Deletion::Deleted
+        } else if Q::job_exists(&mut *tx, id).await? {
+            Deletion::NotFinished
         } else {
-            let exists: Option<i64> = sqlx::query_scalar("SELECT 1 FROM jobs WHERE id = ?")
-                .bind(id)
-                .fetch_optional(&mut *tx)
-                .await?;
-            if exists.is_some() {
-                Deletion::NotFinished
-            } else {
-                Deletion::NotFound
-            }
+            Deletion::NotFound
         };
         tx.commit().await?;
         Ok(outcome)
-    }
-
-    pub async fn deletions(&self) -> Result<i64, StoreError> {
-        Ok(
-            sqlx::query_scalar("SELECT value FROM counters WHERE name = 'deletions'")
-                .fetch_one(&self.reader)
-                .await?,
-        )
-    }
-
-    /// The result's encoding, size and hash, without the blob.
-    pub async fn result_meta(
-        &self,
-        id: &str,
-    ) -> Result<Option<(Encoding, i64, String)>, StoreError> {
-        Ok(
-            sqlx::query_as("SELECT encoding, size, sha256 FROM results WHERE job_id = ?")
-                .bind(id)
-                .fetch_optional(&self.reader)
-                .await?,
-        )
     }
 
     /// Bytes the result's blob takes as stored, read without the blob.
     pub async fn result_stored_bytes(&self, id: &str) -> Result<Option<i64>, StoreError> {
         Ok(
             sqlx::query_scalar("SELECT length(data) FROM results WHERE job_id = ?")
-                .bind(id)
-                .fetch_optional(&self.reader)
-                .await?,
-        )
-    }
-
-    pub async fn result(&self, id: &str) -> Result<Option<StoredResult>, StoreError> {
-        Ok(
-            sqlx::query_as("SELECT encoding, size, sha256, data FROM results WHERE job_id = ?")
                 .bind(id)
                 .fetch_optional(&self.reader)
                 .await?,
@@ -533,34 +394,34 @@ impl SqliteStore {
         let mut claimed = Vec::with_capacity(picked.len());
         let mut specs: Vec<(String, Arc<String>)> = Vec::new();
         for (job_id, task) in picked {
-            let (stage, task_kind, first, count, attempt): (i64, String, i64, i64, i64) =
-                sqlx::query_as(
-                    "UPDATE tasks SET status = 'running', attempts = attempts + 1, started_at = ?1, \
-                         heartbeat_at = ?1, lease_expires_at = ?2, server_id = ?3, worker = ?4 \
-                     WHERE job_id = ?5 AND task = ?6 \
-                     RETURNING stage, kind, first_unit, unit_count, attempts",
-                )
-                .bind(request.now)
-                .bind(request.lease_until)
-                .bind(&*self.server_id)
-                .bind(request.worker)
-                .bind(&job_id)
-                .bind(task)
-                .fetch_one(&mut *tx)
-                .await?;
+            let started: ClaimedTask = sqlx::query_as(
+                "UPDATE tasks SET status = 'running', attempts = attempts + 1, started_at = ?1, \
+                     heartbeat_at = ?1, lease_expires_at = ?2, server_id = ?3, worker = ?4 \
+                 WHERE job_id = ?5 AND task = ?6 \
+                 RETURNING job_id, task, stage, kind, first_unit, unit_count, attempts",
+            )
+            .bind(request.now)
+            .bind(request.lease_until)
+            .bind(&*self.server_id)
+            .bind(request.worker)
+            .bind(&job_id)
+            .bind(task)
+            .fetch_one(&mut *tx)
+            .await?;
+            let attempt = started.attempts;
             // No spec for a job the claimer knows, nor again for a job
             // already read in this claim (its tasks share one).
             let known = request.known_jobs.contains(&job_id.as_str())
                 || specs.iter().any(|(id, _)| *id == job_id);
-            let job: ClaimedJob = sqlx::query_as(
-                "SELECT kind, CASE WHEN ?2 THEN NULL ELSE spec END AS spec, limits, status, \
+            let mut job: ClaimedJob = sqlx::query_as(
+                "SELECT id, kind, CASE WHEN ?2 THEN NULL ELSE spec END AS spec, limits, status, \
                      attempts, progress_total, stage_state, steps_used FROM jobs WHERE id = ?1",
             )
             .bind(&job_id)
             .bind(known)
             .fetch_one(&mut *tx)
             .await?;
-            let spec = match job.spec {
+            let spec = match job.spec.take() {
                 Some(spec) => {
                     let spec = Arc::new(spec);
                     specs.push((job_id.clone(), spec.clone()));
@@ -583,23 +444,7 @@ impl SqliteStore {
                 .execute(&mut *tx)
                 .await?;
             }
-            claimed.push(Claimed {
-                job_id,
-                kind: job.kind,
-                spec,
-                limits: job.limits,
-                task,
-                stage,
-                task_kind,
-                first,
-                count,
-                attempt,
-                progress_total: job.progress_total,
-                state: job.stage_state,
-                job_attempts: job.attempts.max(attempt),
-                job_started,
-                steps_used: job.steps_used,
-            });
+            claimed.push(started.with_job(&job, spec, job_started));
         }
         tx.commit().await?;
         Ok(claimed)
@@ -764,56 +609,14 @@ impl SqliteStore {
                 list.push_bind(*job);
             }
             q.push(") RETURNING id, attempts, progress_done, progress_total");
-            let rows: Vec<(String, i64, i64, i64)> = q.build_query_as().fetch_all(&mut *tx).await?;
             touched.extend(
-                rows.into_iter()
-                    .map(|(job_id, attempts, done, total)| JobProgress {
-                        job_id,
-                        attempts,
-                        done,
-                        total,
-                    }),
+                q.build_query_as::<JobProgress>()
+                    .fetch_all(&mut *tx)
+                    .await?,
             );
         }
         tx.commit().await?;
         Ok(touched)
-    }
-
-    pub async fn units(
-        &self,
-        id: &str,
-        range: std::ops::Range<i64>,
-    ) -> Result<Vec<(i64, String)>, StoreError> {
-        Ok(sqlx::query_as(
-            "SELECT point_index, data FROM sweep_points \
-             WHERE job_id = ? AND point_index >= ? AND point_index < ? ORDER BY point_index",
-        )
-        .bind(id)
-        .bind(range.start)
-        .bind(range.end)
-        .fetch_all(&self.reader)
-        .await?)
-    }
-
-    /// The attempt that computed each saved point of a sweep.
-    pub async fn sweep_point_attempts(&self, id: &str) -> Result<Vec<(i64, i64)>, StoreError> {
-        Ok(sqlx::query_as(
-            "SELECT point_index, attempt FROM sweep_points WHERE job_id = ? ORDER BY point_index",
-        )
-        .bind(id)
-        .fetch_all(&self.reader)
-        .await?)
-    }
-
-    pub async fn tasks(&self, id: &str) -> Result<Vec<TaskRow>, StoreError> {
-        Ok(sqlx::query_as(concat!(
-            "SELECT ",
-            task_columns!(),
-            " FROM tasks WHERE job_id = ? ORDER BY task"
-        ))
-        .bind(id)
-        .fetch_all(&self.reader)
-        .await?)
     }
 
     pub async fn complete_task(
@@ -828,141 +631,23 @@ impl SqliteStore {
             now,
         } = params.clone();
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let stage: Option<i64> = sqlx::query_scalar(
-            "UPDATE tasks SET status = 'done', finished_at = ?1, lease_expires_at = NULL, \
-                 units_done = unit_count, units_restored = ?2, units_computed = ?3, \
-                 wall_time_us = ?4, worker = ?5 \
-             WHERE job_id = ?6 AND task = ?7 AND attempts = ?8 AND status = 'running' \
-                 AND lease_expires_at >= ?1 \
-             RETURNING stage",
-        )
-        .bind(now)
-        .bind(done.units_restored)
-        .bind(done.units_computed)
-        .bind(done.wall_time_us)
-        .bind(done.worker)
-        .bind(task.job_id)
-        .bind(task.task)
-        .bind(task.attempt)
-        .fetch_optional(&mut *tx)
-        .await?;
-        let Some(stage) = stage else {
+        let Some(stage) = finish_task(&mut tx, task, done, now).await? else {
             return Ok(Completion::Fenced);
         };
         insert_units(&mut tx, &done.units, None).await?;
-        let (shard_workers, state): (Option<String>, Option<String>) =
-            sqlx::query_as("SELECT shard_workers, stage_state FROM jobs WHERE id = ?")
-                .bind(task.job_id)
-                .fetch_one(&mut *tx)
-                .await?;
-        let steps_used: i64 = sqlx::query_scalar(
-            "UPDATE jobs SET shards_done = shards_done + 1, shard_workers = ?1, progress_done = \
-                 (SELECT COALESCE(SUM(units_done), 0) FROM tasks WHERE job_id = ?2), \
-                 steps_used = steps_used + ?3 \
-             WHERE id = ?2 RETURNING steps_used",
-        )
-        .bind(count_worker(shard_workers.as_deref(), done.worker))
-        .bind(task.job_id)
-        .bind(done.steps)
-        .fetch_one(&mut *tx)
-        .await?;
-        let outcome = match &done.result {
-            Some(result) => StageOutcome::Succeeded(result.clone()),
-            None => {
-                let left: i64 = sqlx::query_scalar(
-                    "SELECT count(*) FROM tasks WHERE job_id = ? AND stage = ? AND status != 'done'",
-                )
-                .bind(task.job_id)
-                .bind(stage)
-                .fetch_one(&mut *tx)
-                .await?;
-                if left > 0 {
-                    tx.commit().await?;
-                    return Ok(Completion::Recorded);
-                }
-                let units: Vec<(i64, String)> = sqlx::query_as(
-                    "SELECT point_index, data FROM sweep_points \
-                     WHERE job_id = ? AND point_index >= ? AND point_index < ? ORDER BY point_index",
-                )
-                .bind(task.job_id)
-                .bind(units.start)
-                .bind(units.end)
-                .fetch_all(&mut *tx)
-                .await?;
-                gather
-                    .gather(StageInput {
-                        stage,
-                        steps_used,
-                        state,
-                        units,
-                    })
-                    .await?
-            }
+        let (state, steps_used) = count_shard(&mut tx, task.job_id, done).await?;
+        if done.result.is_none() && stage_left(&mut tx, task.job_id, stage).await? > 0 {
+            tx.commit().await?;
+            return Ok(Completion::Recorded);
+        }
+        let input = StageInput {
+            stage,
+            steps_used,
+            state,
+            units: Vec::new(),
         };
-        let completion = match outcome {
-            StageOutcome::Succeeded(result) => {
-                sqlx::query(
-                    "UPDATE jobs SET status = 'succeeded', finished_at = ?1, \
-                         progress_done = progress_total, lease_expires_at = NULL, error = NULL, \
-                         wall_time_us = (SELECT SUM(wall_time_us) FROM tasks WHERE job_id = ?2), \
-                         points_restored = (SELECT SUM(units_restored) FROM tasks WHERE job_id = ?2), \
-                         points_computed = (SELECT SUM(units_computed) FROM tasks WHERE job_id = ?2) \
-                     WHERE id = ?2",
-                )
-                .bind(now)
-                .bind(task.job_id)
-                .execute(&mut *tx)
-                .await?;
-                sqlx::query(
-                    "INSERT INTO results (job_id, encoding, size, sha256, data) VALUES (?, ?, ?, ?, ?) \
-                     ON CONFLICT (job_id) DO UPDATE SET encoding = excluded.encoding, size = excluded.size, \
-                         sha256 = excluded.sha256, data = excluded.data",
-                )
-                .bind(task.job_id)
-                .bind(result.encoding)
-                .bind(result.size)
-                .bind(&result.sha256)
-                .bind(&result.data)
-                .execute(&mut *tx)
-                .await?;
-                // The checkpoint has served its purpose.
-                sqlx::query("DELETE FROM sweep_points WHERE job_id = ?")
-                    .bind(task.job_id)
-                    .execute(&mut *tx)
-                    .await?;
-                Completion::Succeeded
-            }
-            StageOutcome::Next { state, tasks } => {
-                let (created_at, next_task): (i64, i64) =
-                    sqlx::query_as("SELECT created_at, shards_total FROM jobs WHERE id = ?")
-                        .bind(task.job_id)
-                        .fetch_one(&mut *tx)
-                        .await?;
-                insert_tasks(
-                    &mut tx,
-                    task.job_id,
-                    created_at,
-                    stage + 1,
-                    next_task,
-                    &tasks,
-                )
-                .await?;
-                sqlx::query(
-                    "UPDATE jobs SET stage = stage + 1, stage_state = ?, shards_total = shards_total + ? \
-                     WHERE id = ?",
-                )
-                .bind(&state)
-                .bind(tasks.len() as i64)
-                .bind(task.job_id)
-                .execute(&mut *tx)
-                .await?;
-                Completion::NextStage { tasks: tasks.len() }
-            }
-            StageOutcome::Failed(problem) => {
-                fail_job(&mut tx, task.job_id, &problem, now).await?;
-                Completion::Failed(problem)
-            }
-        };
+        let outcome = Q::stage_outcome(&mut tx, task.job_id, done, units, input, gather).await?;
+        let completion = end_stage(&mut tx, task.job_id, stage, outcome, now).await?;
         tx.commit().await?;
         Ok(completion)
     }
@@ -974,7 +659,7 @@ impl SqliteStore {
         now: i64,
     ) -> Result<bool, StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let held = holds(&mut tx, task, now).await?;
+        let held = Q::holds(&mut tx, task, now).await?;
         if held {
             fail_job(&mut tx, task.job_id, problem, now).await?;
         }
@@ -993,21 +678,10 @@ impl SqliteStore {
             now,
         } = *params;
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let status: Option<String> = sqlx::query_scalar(
-            "UPDATE tasks SET status = CASE WHEN attempts >= ?1 THEN 'cancelled' ELSE 'queued' END, \
-                 started_at = NULL, lease_expires_at = NULL, server_id = NULL \
-             WHERE job_id = ?2 AND task = ?3 AND attempts = ?4 AND status = 'running' \
-                 AND lease_expires_at >= ?5 \
-             RETURNING status",
-        )
-        .bind(i64::from(max_attempts))
-        .bind(task.job_id)
-        .bind(task.task)
-        .bind(task.attempt)
-        .bind(now)
-        .fetch_optional(&mut *tx)
-        .await?;
-        let release = match status.as_deref() {
+        let release = match Q::release_task(&mut tx, task, max_attempts, now)
+            .await?
+            .as_deref()
+        {
             None => Release::Stale,
             Some("queued") => Release::Requeued {
                 job_queued: requeue_idle_job(&mut tx, task.job_id).await?,
@@ -1027,27 +701,7 @@ impl SqliteStore {
         now: i64,
     ) -> Result<Option<bool>, StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let n = sqlx::query(
-            "UPDATE tasks SET status = 'queued', attempts = attempts - 1, started_at = NULL, \
-                 lease_expires_at = NULL, server_id = NULL \
-             WHERE job_id = ? AND task = ? AND attempts = ? AND status = 'running' \
-                 AND lease_expires_at >= ?",
-        )
-        .bind(task.job_id)
-        .bind(task.task)
-        .bind(task.attempt)
-        .bind(now)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        let outcome = if n == 1 {
-            sqlx::query(
-                "UPDATE jobs SET attempts = \
-                     (SELECT COALESCE(MAX(attempts), 0) FROM tasks WHERE job_id = ?1) WHERE id = ?1",
-            )
-            .bind(task.job_id)
-            .execute(&mut *tx)
-            .await?;
+        let outcome = if Q::uncount_attempt(&mut tx, task, now).await? {
             Some(requeue_idle_job(&mut tx, task.job_id).await?)
         } else {
             None
@@ -1084,10 +738,7 @@ impl SqliteStore {
 
     pub async fn deregister_server(&self) -> Result<(), StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        sqlx::query("DELETE FROM servers WHERE id = ?")
-            .bind(&*self.server_id)
-            .execute(&mut *tx)
-            .await?;
+        Q::delete_server(&mut *tx, &self.server_id).await?;
         tx.commit().await?;
         Ok(())
     }
@@ -1109,38 +760,132 @@ impl SqliteStore {
         .bind(now)
         .fetch_all(&self.reader)
         .await?;
-        let tasks: Vec<TaskRow> = sqlx::query_as(concat!(
-            "SELECT ",
-            task_columns!(),
-            " FROM tasks WHERE status = 'running' ORDER BY job_id, task"
-        ))
-        .fetch_all(&self.reader)
-        .await?;
-        Ok(super::with_tasks(servers, tasks))
+        Q::fleet(&self.reader, servers).await
     }
+}
+
+/// Marks a completed attempt's task done, if the attempt still holds it;
+/// the task's stage if it did.
+async fn finish_task(
+    tx: &mut sqlx::SqliteConnection,
+    task: TaskRef<'_>,
+    done: &TaskDone<'_>,
+    now: i64,
+) -> Result<Option<i64>, StoreError> {
+    Ok(sqlx::query_scalar(
+        "UPDATE tasks SET status = 'done', finished_at = ?1, lease_expires_at = NULL, \
+             units_done = unit_count, units_restored = ?2, units_computed = ?3, \
+             wall_time_us = ?4, worker = ?5 \
+         WHERE job_id = ?6 AND task = ?7 AND attempts = ?8 AND status = 'running' \
+             AND lease_expires_at >= ?1 \
+         RETURNING stage",
+    )
+    .bind(now)
+    .bind(done.units_restored)
+    .bind(done.units_computed)
+    .bind(done.wall_time_us)
+    .bind(done.worker)
+    .bind(task.job_id)
+    .bind(task.task)
+    .bind(task.attempt)
+    .fetch_optional(&mut *tx)
+    .await?)
+}
+
+/// Counts a completed shard on its job (its worker, its steps, the job's
+/// progress); the state the job's stage started from, and the steps its
+/// completed tasks took.
+async fn count_shard(
+    tx: &mut sqlx::SqliteConnection,
+    job_id: &str,
+    done: &TaskDone<'_>,
+) -> Result<(Option<String>, i64), StoreError> {
+    let (shard_workers, state): (Option<String>, Option<String>) =
+        sqlx::query_as("SELECT shard_workers, stage_state FROM jobs WHERE id = ?")
+            .bind(job_id)
+            .fetch_one(&mut *tx)
+            .await?;
+    let steps_used: i64 = sqlx::query_scalar(
+        "UPDATE jobs SET shards_done = shards_done + 1, shard_workers = ?1, progress_done = \
+             (SELECT COALESCE(SUM(units_done), 0) FROM tasks WHERE job_id = ?2), \
+             steps_used = steps_used + ?3 \
+         WHERE id = ?2 RETURNING steps_used",
+    )
+    .bind(count_worker(shard_workers.as_deref(), done.worker))
+    .bind(job_id)
+    .bind(done.steps)
+    .fetch_one(&mut *tx)
+    .await?;
+    Ok((state, steps_used))
+}
+
+/// Tasks of a job's stage not done yet.
+async fn stage_left(
+    tx: &mut sqlx::SqliteConnection,
+    job_id: &str,
+    stage: i64,
+) -> Result<i64, StoreError> {
+    Ok(sqlx::query_scalar(
+        "SELECT count(*) FROM tasks WHERE job_id = ? AND stage = ? AND status != 'done'",
+    )
+    .bind(job_id)
+    .bind(stage)
+    .fetch_one(&mut *tx)
+    .await?)
+}
+
+/// Writes what a gathered stage (or a task's own result) came to: the
+/// job's success, its next stage, or its failure.
+async fn end_stage(
+    tx: &mut sqlx::SqliteConnection,
+    job_id: &str,
+    stage: i64,
+    outcome: StageOutcome,
+    now: i64,
+) -> Result<Completion, StoreError> {
+    Ok(match outcome {
+        StageOutcome::Succeeded(result) => {
+            sqlx::query(
+                "UPDATE jobs SET status = 'succeeded', finished_at = ?1, \
+                     progress_done = progress_total, lease_expires_at = NULL, error = NULL, \
+                     wall_time_us = (SELECT SUM(wall_time_us) FROM tasks WHERE job_id = ?2), \
+                     points_restored = (SELECT SUM(units_restored) FROM tasks WHERE job_id = ?2), \
+                     points_computed = (SELECT SUM(units_computed) FROM tasks WHERE job_id = ?2) \
+                 WHERE id = ?2",
+            )
+            .bind(now)
+            .bind(job_id)
+            .execute(&mut *tx)
+            .await?;
+            Q::keep_result(tx, job_id, &result).await?;
+            Completion::Succeeded
+        }
+        StageOutcome::Next { state, tasks } => {
+            let (created_at, next_task): (i64, i64) =
+                sqlx::query_as("SELECT created_at, shards_total FROM jobs WHERE id = ?")
+                    .bind(job_id)
+                    .fetch_one(&mut *tx)
+                    .await?;
+            let next = TaskInsertParams {
+                job_id,
+                job_created_at: created_at,
+                stage: stage + 1,
+                first_task: next_task,
+                tasks: &tasks,
+            };
+            insert_tasks(tx, &next).await?;
+            Q::advance_stage(tx, job_id, &state, tasks.len()).await?;
+            Completion::NextStage { tasks: tasks.len() }
+        }
+        StageOutcome::Failed(problem) => {
+            fail_job(tx, job_id, &problem, now).await?;
+            Completion::Failed(problem)
+        }
+    })
 }
 
 /// A row of `servers` as [`SqliteStore::workers`] reads it.
 pub(crate) type ServerRow = super::ServerRow;
-
-/// Whether `task`'s attempt still holds it (inside a write transaction).
-async fn holds(
-    tx: &mut sqlx::SqliteConnection,
-    task: TaskRef<'_>,
-    now: i64,
-) -> Result<bool, StoreError> {
-    let found: Option<i64> = sqlx::query_scalar(
-        "SELECT 1 FROM tasks WHERE job_id = ? AND task = ? AND attempts = ? AND status = 'running' \
-             AND lease_expires_at >= ?",
-    )
-    .bind(task.job_id)
-    .bind(task.task)
-    .bind(task.attempt)
-    .bind(now)
-    .fetch_optional(&mut *tx)
-    .await?;
-    Ok(found.is_some())
-}
 
 /// Stops every task of a job that has not finished.
 async fn cancel_tasks(tx: &mut sqlx::SqliteConnection, job_id: &str) -> Result<(), StoreError> {
@@ -1161,15 +906,7 @@ async fn fail_job(
     problem: &str,
     now: i64,
 ) -> Result<(), StoreError> {
-    sqlx::query(
-        "UPDATE jobs SET status = 'failed', finished_at = ?, lease_expires_at = NULL, error = ? \
-         WHERE id = ? AND status IN ('queued', 'running')",
-    )
-    .bind(now)
-    .bind(problem)
-    .bind(job_id)
-    .execute(&mut *tx)
-    .await?;
+    Q::fail_job_row(tx, job_id, problem, now).await?;
     cancel_tasks(tx, job_id).await
 }
 

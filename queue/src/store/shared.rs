@@ -1,0 +1,696 @@
+//! The statements the two backends run alike, and the decoding of their
+//! rows, each written once.
+//!
+//! Most of the store's SQL reads the same on SQLite and PostgreSQL: a job by
+//! id, a listing, a result, the fenced update of one task. Both take
+//! numbered parameters (`$1`: sqlx binds SQLite's `$NNN` by its number, as
+//! PostgreSQL does), so such a statement is one string here, and the code
+//! that binds its values and fetches its rows is one function, generic over
+//! `sqlx::Database`. The functions hang off [`Queries`], whose one impl
+//! block states what both backends give (executors for pools and
+//! connections, the encoding and decoding of the column types), so each
+//! function needs no bounds of its own; one that needs more of a database
+//! than these is backend SQL, and lives in `sqlite` or `postgres`. A listing
+//! whose text depends on its filters goes through `sqlx::QueryBuilder`,
+//! whose `push_bind` writes each backend's own placeholder. What stays per
+//! backend is what really differs: claims (`FOR UPDATE SKIP LOCKED` against
+//! a read and updates under SQLite's one writer), batches (`UNNEST` arrays
+//! against multi-row `VALUES`), `RETURNING` of what a statement changed in
+//! one round trip, PostgreSQL's lock order and notifications, and how a
+//! write begins (`BEGIN IMMEDIATE` on SQLite).
+//!
+//! Rows are decoded by hand rather than through `#[derive(sqlx::FromRow)]`,
+//! whose proc macro needs sqlx's `macros` feature and the host build that
+//! comes with it (see `migrations`): each impl is the derive's, every field
+//! from the column of its name, generic over the row type, so one impl
+//! reads a row of either backend.
+
+use super::{
+    Cancellation, Claimed, Encoding, Gather, JobListParams, JobProgress, JobRow, JobStatus,
+    NewTask, ServerRow, StageInput, StageOutcome, StoreError, StoredResult, TaskDone, TaskRef,
+    TaskRow, WorkerRow,
+};
+use chaoslab_worker::study::JobKind;
+use sqlx::{
+    ColumnIndex, Database, Decode, Encode, Executor, FromRow, IntoArguments, QueryBuilder, Row,
+    Type,
+};
+use std::collections::HashMap;
+use std::marker::PhantomData;
+use std::sync::Arc;
+
+/// The columns of a [`JobRow`], in a statement's text.
+macro_rules! job_columns {
+    () => {
+        "id, kind, status, spec_hash, progress_done, progress_total, attempts, created_at, \
+         started_at, finished_at, error, wall_time_us, points_restored, points_computed, \
+         shards_total, shards_done, shard_workers"
+    };
+}
+pub(crate) use job_columns;
+
+/// The columns of a [`TaskRow`], in a statement's text.
+macro_rules! task_columns {
+    () => {
+        "job_id, task, stage, kind, first_unit, unit_count, status, attempts, worker, server_id, \
+         units_done, units_restored, units_computed"
+    };
+}
+
+/// How many rows a statement changed, which sqlx gives per backend only.
+pub(crate) trait RowsAffected {
+    fn rows_affected(&self) -> u64;
+}
+
+impl RowsAffected for sqlx::sqlite::SqliteQueryResult {
+    fn rows_affected(&self) -> u64 {
+        sqlx::sqlite::SqliteQueryResult::rows_affected(self)
+    }
+}
+
+impl RowsAffected for sqlx::postgres::PgQueryResult {
+    fn rows_affected(&self) -> u64 {
+        sqlx::postgres::PgQueryResult::rows_affected(self)
+    }
+}
+
+/// The statements both backends run alike, on a pool or a connection of
+/// `DB` (a transaction's, for the writes); never built, only named.
+#[derive(Debug)]
+pub(crate) struct Queries<DB>(PhantomData<DB>);
+
+impl<DB> Queries<DB>
+where
+    DB: Database,
+    DB::Arguments: IntoArguments<DB>,
+    DB::QueryResult: RowsAffected,
+    for<'c> &'c mut DB::Connection: Executor<'c, Database = DB>,
+    for<'r> &'r str: ColumnIndex<DB::Row> + Encode<'r, DB> + Decode<'r, DB> + Type<DB>,
+    usize: ColumnIndex<DB::Row>,
+    for<'q> &'q [u8]: Encode<'q, DB> + Type<DB>,
+    for<'q> i64: Encode<'q, DB> + Decode<'q, DB> + Type<DB>,
+    for<'r> String: Decode<'r, DB> + Type<DB>,
+    for<'r> Vec<u8>: Decode<'r, DB> + Type<DB>,
+    JobStatus: Type<DB>,
+    Encoding: Type<DB>,
+{
+    /// Checks that the database answers.
+    pub(crate) async fn ping<'e>(db: impl Executor<'e, Database = DB>) -> Result<(), StoreError> {
+        sqlx::query("SELECT 1").execute(db).await?;
+        Ok(())
+    }
+
+    pub(crate) async fn get_job<'e>(
+        db: impl Executor<'e, Database = DB>,
+        id: &str,
+    ) -> Result<Option<JobRow>, StoreError> {
+        Ok(sqlx::query_as(concat!(
+            "SELECT ",
+            job_columns!(),
+            " FROM jobs WHERE id = $1"
+        ))
+        .bind(id)
+        .fetch_optional(db)
+        .await?)
+    }
+
+    pub(crate) async fn get_spec<'e>(
+        db: impl Executor<'e, Database = DB>,
+        id: &str,
+    ) -> Result<Option<String>, StoreError> {
+        Ok(sqlx::query_scalar("SELECT spec FROM jobs WHERE id = $1")
+            .bind(id)
+            .fetch_optional(db)
+            .await?)
+    }
+
+    /// Whether a job of this id is stored.
+    pub(crate) async fn job_exists<'e>(
+        db: impl Executor<'e, Database = DB>,
+        id: &str,
+    ) -> Result<bool, StoreError> {
+        let found: i64 = sqlx::query_scalar("SELECT count(*) FROM jobs WHERE id = $1")
+            .bind(id)
+            .fetch_one(db)
+            .await?;
+        Ok(found > 0)
+    }
+
+    pub(crate) async fn find_succeeded<'e>(
+        db: impl Executor<'e, Database = DB>,
+        spec_hash: &str,
+    ) -> Result<Option<JobRow>, StoreError> {
+        Ok(sqlx::query_as(concat!(
+            "SELECT ",
+            job_columns!(),
+            " FROM jobs WHERE spec_hash = $1 AND status = 'succeeded' \
+             ORDER BY finished_at DESC, id DESC LIMIT 1"
+        ))
+        .bind(spec_hash)
+        .fetch_optional(db)
+        .await?)
+    }
+
+    pub(crate) async fn list_jobs<'e>(
+        db: impl Executor<'e, Database = DB>,
+        params: &JobListParams,
+    ) -> Result<Vec<JobRow>, StoreError> {
+        let (created_at, id) = params.before.clone().unwrap_or((i64::MAX, String::new()));
+        let mut q = QueryBuilder::<DB>::new(concat!(
+            "SELECT ",
+            job_columns!(),
+            " FROM jobs WHERE (created_at, id) < ("
+        ));
+        q.push_bind(created_at)
+            .push(", ")
+            .push_bind(id.as_str())
+            .push(")");
+        if let Some(status) = params.status {
+            q.push(" AND status = ").push_bind(status);
+        }
+        if let Some(kind) = params.kind {
+            q.push(" AND kind = ").push_bind(kind.name());
+        }
+        if let Some(hash) = &params.spec_hash {
+            q.push(" AND spec_hash = ").push_bind(hash.as_str());
+        }
+        q.push(" ORDER BY created_at DESC, id DESC LIMIT ")
+            .push_bind(i64::from(params.limit));
+        Ok(q.build_query_as::<JobRow>().fetch_all(db).await?)
+    }
+
+    pub(crate) async fn deletions<'e>(
+        db: impl Executor<'e, Database = DB>,
+    ) -> Result<i64, StoreError> {
+        Ok(
+            sqlx::query_scalar("SELECT value FROM counters WHERE name = 'deletions'")
+                .fetch_one(db)
+                .await?,
+        )
+    }
+
+    /// The result's encoding, size and hash, without the blob.
+    pub(crate) async fn result_meta<'e>(
+        db: impl Executor<'e, Database = DB>,
+        id: &str,
+    ) -> Result<Option<(Encoding, i64, String)>, StoreError> {
+        Ok(
+            sqlx::query_as("SELECT encoding, size, sha256 FROM results WHERE job_id = $1")
+                .bind(id)
+                .fetch_optional(db)
+                .await?,
+        )
+    }
+
+    pub(crate) async fn result<'e>(
+        db: impl Executor<'e, Database = DB>,
+        id: &str,
+    ) -> Result<Option<StoredResult>, StoreError> {
+        Ok(
+            sqlx::query_as("SELECT encoding, size, sha256, data FROM results WHERE job_id = $1")
+                .bind(id)
+                .fetch_optional(db)
+                .await?,
+        )
+    }
+
+    /// The saved units of a job with an index in `range`, by index.
+    pub(crate) async fn units<'e>(
+        db: impl Executor<'e, Database = DB>,
+        id: &str,
+        range: std::ops::Range<i64>,
+    ) -> Result<Vec<(i64, String)>, StoreError> {
+        Ok(sqlx::query_as(
+            "SELECT point_index, data FROM sweep_points \
+             WHERE job_id = $1 AND point_index >= $2 AND point_index < $3 ORDER BY point_index",
+        )
+        .bind(id)
+        .bind(range.start)
+        .bind(range.end)
+        .fetch_all(db)
+        .await?)
+    }
+
+    /// The attempt that computed each saved unit of a job.
+    pub(crate) async fn sweep_point_attempts<'e>(
+        db: impl Executor<'e, Database = DB>,
+        id: &str,
+    ) -> Result<Vec<(i64, i64)>, StoreError> {
+        Ok(sqlx::query_as(
+            "SELECT point_index, attempt FROM sweep_points WHERE job_id = $1 ORDER BY point_index",
+        )
+        .bind(id)
+        .fetch_all(db)
+        .await?)
+    }
+
+    pub(crate) async fn tasks<'e>(
+        db: impl Executor<'e, Database = DB>,
+        id: &str,
+    ) -> Result<Vec<TaskRow>, StoreError> {
+        Ok(sqlx::query_as(concat!(
+            "SELECT ",
+            task_columns!(),
+            " FROM tasks WHERE job_id = $1 ORDER BY task"
+        ))
+        .bind(id)
+        .fetch_all(db)
+        .await?)
+    }
+
+    /// The live servers that compute, as each backend found them, with the
+    /// running tasks each holds.
+    pub(crate) async fn fleet<'e>(
+        db: impl Executor<'e, Database = DB>,
+        servers: Vec<ServerRow>,
+    ) -> Result<Vec<WorkerRow>, StoreError> {
+        let tasks: Vec<TaskRow> = sqlx::query_as(concat!(
+            "SELECT ",
+            task_columns!(),
+            " FROM tasks WHERE status = 'running' ORDER BY job_id, task"
+        ))
+        .fetch_all(db)
+        .await?;
+        Ok(super::with_tasks(servers, tasks))
+    }
+
+    /// Leaves the live servers.
+    pub(crate) async fn delete_server<'e>(
+        db: impl Executor<'e, Database = DB>,
+        id: &str,
+    ) -> Result<(), StoreError> {
+        sqlx::query("DELETE FROM servers WHERE id = $1")
+            .bind(id)
+            .execute(db)
+            .await?;
+        Ok(())
+    }
+
+    /// Cancels a queued or running job's row (not its tasks); the row if
+    /// it did.
+    pub(crate) async fn cancel_job_row(
+        tx: &mut DB::Connection,
+        id: &str,
+        now: i64,
+    ) -> Result<Option<JobRow>, StoreError> {
+        Ok(sqlx::query_as(concat!(
+            "UPDATE jobs SET status = 'cancelled', finished_at = $1, lease_expires_at = NULL \
+             WHERE id = $2 AND status IN ('queued', 'running') RETURNING ",
+            job_columns!()
+        ))
+        .bind(now)
+        .bind(id)
+        .fetch_optional(&mut *tx)
+        .await?)
+    }
+
+    /// Fails a queued or running job's row with `problem` (not its tasks).
+    pub(crate) async fn fail_job_row(
+        tx: &mut DB::Connection,
+        job_id: &str,
+        problem: &str,
+        now: i64,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE jobs SET status = 'failed', finished_at = $1, lease_expires_at = NULL, \
+                 error = $2 \
+             WHERE id = $3 AND status IN ('queued', 'running')",
+        )
+        .bind(now)
+        .bind(problem)
+        .bind(job_id)
+        .execute(&mut *tx)
+        .await?;
+        Ok(())
+    }
+
+    /// Whether `task`'s attempt still holds it (inside a write transaction).
+    pub(crate) async fn holds(
+        tx: &mut DB::Connection,
+        task: TaskRef<'_>,
+        now: i64,
+    ) -> Result<bool, StoreError> {
+        let found: Option<i64> = sqlx::query_scalar(
+            "SELECT task FROM tasks WHERE job_id = $1 AND task = $2 AND attempts = $3 \
+                 AND status = 'running' AND lease_expires_at >= $4",
+        )
+        .bind(task.job_id)
+        .bind(task.task)
+        .bind(task.attempt)
+        .bind(now)
+        .fetch_optional(&mut *tx)
+        .await?;
+        Ok(found.is_some())
+    }
+
+    /// Ends a failed attempt that holds its task: the task goes back to the
+    /// queue (`queued`) while attempts remain, else it stops (`cancelled`,
+    /// and its job is to fail); `None` if the attempt no longer held it.
+    pub(crate) async fn release_task(
+        tx: &mut DB::Connection,
+        task: TaskRef<'_>,
+        max_attempts: u32,
+        now: i64,
+    ) -> Result<Option<String>, StoreError> {
+        Ok(sqlx::query_scalar(
+            "UPDATE tasks SET status = CASE WHEN attempts >= $1 THEN 'cancelled' ELSE 'queued' END, \
+                 started_at = NULL, lease_expires_at = NULL, server_id = NULL \
+             WHERE job_id = $2 AND task = $3 AND attempts = $4 AND status = 'running' \
+                 AND lease_expires_at >= $5 \
+             RETURNING status",
+        )
+        .bind(i64::from(max_attempts))
+        .bind(task.job_id)
+        .bind(task.task)
+        .bind(task.attempt)
+        .bind(now)
+        .fetch_optional(&mut *tx)
+        .await?)
+    }
+
+    /// Puts back an attempt interrupted by a shutdown without counting it,
+    /// and its job's attempts with it; whether the attempt held its task.
+    pub(crate) async fn uncount_attempt(
+        tx: &mut DB::Connection,
+        task: TaskRef<'_>,
+        now: i64,
+    ) -> Result<bool, StoreError> {
+        let n = sqlx::query(
+            "UPDATE tasks SET status = 'queued', attempts = attempts - 1, started_at = NULL, \
+                 lease_expires_at = NULL, server_id = NULL \
+             WHERE job_id = $1 AND task = $2 AND attempts = $3 AND status = 'running' \
+                 AND lease_expires_at >= $4",
+        )
+        .bind(task.job_id)
+        .bind(task.task)
+        .bind(task.attempt)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if n != 1 {
+            return Ok(false);
+        }
+        sqlx::query(
+            "UPDATE jobs SET attempts = \
+                 (SELECT COALESCE(MAX(attempts), 0) FROM tasks WHERE job_id = $1) \
+             WHERE id = $1",
+        )
+        .bind(task.job_id)
+        .execute(&mut *tx)
+        .await?;
+        Ok(true)
+    }
+
+    /// What a completion comes to once nothing else of its stage is left:
+    /// the task's own result, or what `gather` makes of the stage's units
+    /// (those with an index in `units`).
+    pub(crate) async fn stage_outcome(
+        tx: &mut DB::Connection,
+        job_id: &str,
+        done: &TaskDone<'_>,
+        units: std::ops::Range<i64>,
+        stage: StageInput,
+        gather: &impl Gather,
+    ) -> Result<StageOutcome, StoreError> {
+        if let Some(result) = &done.result {
+            return Ok(StageOutcome::Succeeded(result.clone()));
+        }
+        let units = Self::units(&mut *tx, job_id, units).await?;
+        gather.gather(StageInput { units, ..stage }).await
+    }
+
+    /// Keeps a succeeded job's result, and drops its saved units: the
+    /// checkpoint has served its purpose.
+    pub(crate) async fn keep_result(
+        tx: &mut DB::Connection,
+        job_id: &str,
+        result: &StoredResult,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "INSERT INTO results (job_id, encoding, size, sha256, data) \
+             VALUES ($1, $2, $3, $4, $5) \
+             ON CONFLICT (job_id) DO UPDATE SET encoding = excluded.encoding, \
+                 size = excluded.size, sha256 = excluded.sha256, data = excluded.data",
+        )
+        .bind(job_id)
+        .bind(result.encoding)
+        .bind(result.size)
+        .bind(result.sha256.as_str())
+        .bind(result.data.as_slice())
+        .execute(&mut *tx)
+        .await?;
+        sqlx::query("DELETE FROM sweep_points WHERE job_id = $1")
+            .bind(job_id)
+            .execute(&mut *tx)
+            .await?;
+        Ok(())
+    }
+
+    /// Moves a job on to its next stage, of `tasks` tasks (inserted
+    /// already), which starts from `state`.
+    pub(crate) async fn advance_stage(
+        tx: &mut DB::Connection,
+        job_id: &str,
+        state: &str,
+        tasks: usize,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE jobs SET stage = stage + 1, stage_state = $1, \
+                 shards_total = shards_total + $2 \
+             WHERE id = $3",
+        )
+        .bind(state)
+        .bind(tasks as i64)
+        .bind(job_id)
+        .execute(&mut *tx)
+        .await?;
+        Ok(())
+    }
+}
+
+/// The tasks of one stage of a job to insert, numbered from `first_task`
+/// (each backend inserts them its own way: `VALUES` rows, `UNNEST` arrays).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct TaskInsertParams<'a> {
+    pub job_id: &'a str,
+    /// The job's `created_at`, kept on each task for the claim's order.
+    pub job_created_at: i64,
+    pub stage: i64,
+    pub first_task: i64,
+    pub tasks: &'a [NewTask],
+}
+
+/// What a cancellation that found nothing to cancel reports, from the
+/// job's row as it is now.
+pub(crate) fn settled(row: Option<JobRow>) -> Cancellation {
+    match row {
+        None => Cancellation::NotFound,
+        Some(row) if row.status == JobStatus::Cancelled => Cancellation::Cancelled(row),
+        Some(row) => Cancellation::Finished(row),
+    }
+}
+
+/// Rows of `idempotency_key` and the job's columns, by key.
+pub(crate) fn keyed_jobs<R: Row>(rows: Vec<R>) -> Result<HashMap<String, JobRow>, StoreError>
+where
+    for<'r> &'r str: ColumnIndex<R>,
+    for<'r> String: Decode<'r, R::Database> + Type<R::Database>,
+    for<'r> JobRow: FromRow<'r, R>,
+{
+    let mut found = HashMap::with_capacity(rows.len());
+    for row in rows {
+        let key: String = row.try_get("idempotency_key")?;
+        found.insert(key, JobRow::from_row(&row)?);
+    }
+    Ok(found)
+}
+
+// The rows are read by hand rather than through `#[derive(sqlx::FromRow)]`,
+// whose proc macro needs sqlx's `macros` feature and the host build that
+// comes with it (see `migrations`). Each impl is the derive's: every field
+// from the column of its name, on any backend whose rows decode its types.
+impl<'r, R: Row> FromRow<'r, R> for JobRow
+where
+    &'r str: ColumnIndex<R>,
+    String: Decode<'r, R::Database> + Type<R::Database>,
+    i64: Decode<'r, R::Database> + Type<R::Database>,
+    JobStatus: Decode<'r, R::Database> + Type<R::Database>,
+{
+    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
+        Ok(JobRow {
+            id: row.try_get("id")?,
+            kind: job_kind(row, "kind")?,
+            status: row.try_get("status")?,
+            spec_hash: row.try_get("spec_hash")?,
+            progress_done: row.try_get("progress_done")?,
+            progress_total: row.try_get("progress_total")?,
+            attempts: row.try_get("attempts")?,
+            created_at: row.try_get("created_at")?,
+            started_at: row.try_get("started_at")?,
+            finished_at: row.try_get("finished_at")?,
+            error: row.try_get("error")?,
+            wall_time_us: row.try_get("wall_time_us")?,
+            points_restored: row.try_get("points_restored")?,
+            points_computed: row.try_get("points_computed")?,
+            shards_total: row.try_get("shards_total")?,
+            shards_done: row.try_get("shards_done")?,
+            shard_workers: row.try_get("shard_workers")?,
+        })
+    }
+}
+
+/// A `kind` column, TEXT, as a [`JobKind`] (which lives in the worker crate,
+/// so it cannot be a `text_column!` here); a name that is not a kind is
+/// the column's decode error, as the derive's `try_from = "String"` made it.
+pub(crate) fn job_kind<'r, R: Row>(row: &'r R, column: &'r str) -> Result<JobKind, sqlx::Error>
+where
+    &'r str: ColumnIndex<R>,
+    String: Decode<'r, R::Database> + Type<R::Database>,
+{
+    let name: String = row.try_get(column)?;
+    JobKind::try_from(name).map_err(|e| sqlx::Error::ColumnDecode {
+        index: column.to_owned(),
+        source: Box::new(e),
+    })
+}
+
+impl<'r, R: Row> FromRow<'r, R> for TaskRow
+where
+    &'r str: ColumnIndex<R>,
+    String: Decode<'r, R::Database> + Type<R::Database>,
+    i64: Decode<'r, R::Database> + Type<R::Database>,
+{
+    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
+        Ok(TaskRow {
+            job_id: row.try_get("job_id")?,
+            task: row.try_get("task")?,
+            stage: row.try_get("stage")?,
+            kind: row.try_get("kind")?,
+            first_unit: row.try_get("first_unit")?,
+            unit_count: row.try_get("unit_count")?,
+            status: row.try_get("status")?,
+            attempts: row.try_get("attempts")?,
+            worker: row.try_get("worker")?,
+            server_id: row.try_get("server_id")?,
+            units_done: row.try_get("units_done")?,
+            units_restored: row.try_get("units_restored")?,
+            units_computed: row.try_get("units_computed")?,
+        })
+    }
+}
+
+/// The job's fields a claim hands out, read inside the claim.
+#[derive(Debug)]
+pub(crate) struct ClaimedJob {
+    pub id: String,
+    pub kind: JobKind,
+    pub spec: Option<String>,
+    pub limits: Option<String>,
+    pub status: JobStatus,
+    pub attempts: i64,
+    pub progress_total: i64,
+    pub stage_state: Option<String>,
+    pub steps_used: i64,
+}
+
+impl<'r, R: Row> FromRow<'r, R> for ClaimedJob
+where
+    &'r str: ColumnIndex<R>,
+    String: Decode<'r, R::Database> + Type<R::Database>,
+    i64: Decode<'r, R::Database> + Type<R::Database>,
+    JobStatus: Decode<'r, R::Database> + Type<R::Database>,
+{
+    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
+        Ok(ClaimedJob {
+            id: row.try_get("id")?,
+            kind: job_kind(row, "kind")?,
+            spec: row.try_get("spec")?,
+            limits: row.try_get("limits")?,
+            status: row.try_get("status")?,
+            attempts: row.try_get("attempts")?,
+            progress_total: row.try_get("progress_total")?,
+            stage_state: row.try_get("stage_state")?,
+            steps_used: row.try_get("steps_used")?,
+        })
+    }
+}
+
+/// A claimed task's own fields.
+#[derive(Debug)]
+pub(crate) struct ClaimedTask {
+    pub job_id: String,
+    pub task: i64,
+    pub stage: i64,
+    pub kind: String,
+    pub first_unit: i64,
+    pub unit_count: i64,
+    pub attempts: i64,
+}
+
+impl<'r, R: Row> FromRow<'r, R> for ClaimedTask
+where
+    &'r str: ColumnIndex<R>,
+    String: Decode<'r, R::Database> + Type<R::Database>,
+    i64: Decode<'r, R::Database> + Type<R::Database>,
+{
+    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
+        Ok(ClaimedTask {
+            job_id: row.try_get("job_id")?,
+            task: row.try_get("task")?,
+            stage: row.try_get("stage")?,
+            kind: row.try_get("kind")?,
+            first_unit: row.try_get("first_unit")?,
+            unit_count: row.try_get("unit_count")?,
+            attempts: row.try_get("attempts")?,
+        })
+    }
+}
+
+impl ClaimedTask {
+    /// The claimed task with what it needs of its job: `spec` as the claim
+    /// shares it among the job's tasks, `job_started` whether a `started`
+    /// event is due for it.
+    pub(crate) fn with_job(
+        &self,
+        job: &ClaimedJob,
+        spec: Option<Arc<String>>,
+        job_started: bool,
+    ) -> Claimed {
+        Claimed {
+            job_id: self.job_id.clone(),
+            kind: job.kind,
+            spec,
+            limits: job.limits.clone(),
+            task: self.task,
+            stage: self.stage,
+            task_kind: self.kind.clone(),
+            first: self.first_unit,
+            count: self.unit_count,
+            attempt: self.attempts,
+            progress_total: job.progress_total,
+            state: job.stage_state.clone(),
+            job_attempts: job.attempts.max(self.attempts),
+            job_started,
+            steps_used: job.steps_used,
+        }
+    }
+}
+
+/// A job's progress as a write returns it: `id, attempts, progress_done,
+/// progress_total`.
+impl<'r, R: Row> FromRow<'r, R> for JobProgress
+where
+    &'r str: ColumnIndex<R>,
+    String: Decode<'r, R::Database> + Type<R::Database>,
+    i64: Decode<'r, R::Database> + Type<R::Database>,
+{
+    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
+        Ok(JobProgress {
+            job_id: row.try_get("id")?,
+            attempts: row.try_get("attempts")?,
+            done: row.try_get("progress_done")?,
+            total: row.try_get("progress_total")?,
+        })
+    }
+}
