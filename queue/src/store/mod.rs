@@ -890,7 +890,12 @@ impl Store {
         problem: &str,
         now: i64,
     ) -> Result<bool, StoreError> {
-        on_backend!(self, s => s.fail_job(task, problem, now).await)
+        on_backend!(self, s => {
+            let mut tx = s.begin_job_write(task.job_id).await?;
+            let held = Queries::fail_held(&mut tx, task, problem, now).await?;
+            tx.commit().await?;
+            Ok(held)
+        })
     }
 
     /// Ends an attempt that failed through no fault of the job (a panic, a
@@ -900,7 +905,12 @@ impl Store {
         &self,
         params: &AttemptReleaseParams<'_>,
     ) -> Result<Release, StoreError> {
-        on_backend!(self, s => s.release_failed_attempt(params).await)
+        on_backend!(self, s => {
+            let mut tx = s.begin_job_write(params.task.job_id).await?;
+            let release = Queries::release_attempt(&mut tx, params).await?;
+            tx.commit().await?;
+            Ok(release)
+        })
     }
 
     /// Puts back an attempt interrupted by a shutdown without counting it:
@@ -911,7 +921,12 @@ impl Store {
         task: TaskRef<'_>,
         now: i64,
     ) -> Result<Option<bool>, StoreError> {
-        on_backend!(self, s => s.requeue_interrupted(task, now).await)
+        on_backend!(self, s => {
+            let mut tx = s.begin_write().await?;
+            let outcome = Queries::put_back(&mut tx, task, now).await?;
+            tx.commit().await?;
+            Ok(outcome)
+        })
     }
 
     /// The live processes that compute (threads > 0), with their running

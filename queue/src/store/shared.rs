@@ -26,14 +26,14 @@
 //! reads a row of either backend.
 
 use super::{
-    Cancellation, Claimed, Encoding, Gather, JobListParams, JobProgress, JobRow, JobStatus,
-    NewTask, ServerRow, StageInput, StageOutcome, StoreError, StoredResult, TaskDone, TaskRef,
-    TaskRow, WorkerRow,
+    AttemptReleaseParams, Cancellation, Claimed, Encoding, Gather, JobListParams, JobProgress,
+    JobRow, JobStatus, NewTask, Release, ServerRow, StageInput, StageOutcome, StoreError,
+    StoredResult, TaskCompleteParams, TaskDone, TaskRef, TaskRow, WorkerRow,
 };
 use chaoslab_worker::study::JobKind;
 use sqlx::{
     ColumnIndex, Database, Decode, Encode, Executor, FromRow, IntoArguments, QueryBuilder, Row,
-    Type,
+    Transaction, Type,
 };
 use std::collections::HashMap;
 use std::marker::PhantomData;
@@ -89,6 +89,7 @@ where
     usize: ColumnIndex<DB::Row>,
     for<'q> &'q [u8]: Encode<'q, DB> + Type<DB>,
     for<'q> i64: Encode<'q, DB> + Decode<'q, DB> + Type<DB>,
+    for<'q> Option<i64>: Encode<'q, DB>,
     for<'r> String: Decode<'r, DB> + Type<DB>,
     for<'r> Vec<u8>: Decode<'r, DB> + Type<DB>,
     JobStatus: Type<DB>,
@@ -304,8 +305,24 @@ where
         .await?)
     }
 
-    /// Fails a queued or running job's row with `problem` (not its tasks).
-    pub(crate) async fn fail_job_row(
+    /// Stops every task of a job that has not finished.
+    pub(crate) async fn cancel_tasks(
+        tx: &mut DB::Connection,
+        job_id: &str,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE tasks SET status = 'cancelled', lease_expires_at = NULL \
+             WHERE job_id = $1 AND status IN ('queued', 'running')",
+        )
+        .bind(job_id)
+        .execute(&mut *tx)
+        .await?;
+        Ok(())
+    }
+
+    /// Fails a queued or running job with `problem`, and stops its tasks
+    /// (on PostgreSQL, locked already).
+    pub(crate) async fn fail_job(
         tx: &mut DB::Connection,
         job_id: &str,
         problem: &str,
@@ -321,7 +338,102 @@ where
         .bind(job_id)
         .execute(&mut *tx)
         .await?;
-        Ok(())
+        Self::cancel_tasks(tx, job_id).await
+    }
+
+    /// Puts a running job back in the queue when none of its tasks runs
+    /// any more; whether it did.
+    pub(crate) async fn requeue_idle_job(
+        tx: &mut DB::Connection,
+        job_id: &str,
+    ) -> Result<bool, StoreError> {
+        let n = sqlx::query(
+            "UPDATE jobs SET status = 'queued', started_at = NULL \
+             WHERE id = $1 AND status = 'running' \
+                 AND NOT EXISTS (SELECT 1 FROM tasks WHERE job_id = $1 AND status = 'running')",
+        )
+        .bind(job_id)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        Ok(n == 1)
+    }
+
+    /// [`super::Store::fail_job`] inside the backend's transaction for
+    /// one job's tasks.
+    pub(crate) async fn fail_held(
+        tx: &mut Transaction<'_, DB>,
+        task: TaskRef<'_>,
+        problem: &str,
+        now: i64,
+    ) -> Result<bool, StoreError> {
+        let held = Self::holds(tx, task, now).await?;
+        if held {
+            Self::fail_job(tx, task.job_id, problem, now).await?;
+        }
+        Ok(held)
+    }
+
+    /// [`super::Store::release_failed_attempt`] inside the backend's
+    /// transaction for one job's tasks.
+    pub(crate) async fn release_attempt(
+        tx: &mut Transaction<'_, DB>,
+        params: &AttemptReleaseParams<'_>,
+    ) -> Result<Release, StoreError> {
+        let job_id = params.task.job_id;
+        let status = Self::release_task(tx, params.task, params.max_attempts, params.now).await?;
+        Ok(match status.as_deref() {
+            None => Release::Stale,
+            Some("queued") => Release::Requeued {
+                job_queued: Self::requeue_idle_job(tx, job_id).await?,
+            },
+            Some(_) => {
+                Self::fail_job(tx, job_id, params.problem, params.now).await?;
+                Release::Failed
+            }
+        })
+    }
+
+    /// [`super::Store::requeue_interrupted`] inside the backend's write
+    /// transaction.
+    pub(crate) async fn put_back(
+        tx: &mut Transaction<'_, DB>,
+        task: TaskRef<'_>,
+        now: i64,
+    ) -> Result<Option<bool>, StoreError> {
+        Ok(if Self::uncount_attempt(tx, task, now).await? {
+            Some(Self::requeue_idle_job(tx, task.job_id).await?)
+        } else {
+            None
+        })
+    }
+
+    /// Marks a completed attempt's task done by `sql`, which each backend
+    /// words its own way (PostgreSQL also reads the task's progress under
+    /// its row lock), bound alike: `$1` now, `$2` to `$5` the completion's
+    /// figures, `$6` to `$8` the attempt. What `sql` returns if the attempt
+    /// held its task.
+    pub(crate) async fn finish_task<O>(
+        tx: &mut DB::Connection,
+        sql: &'static str,
+        task: TaskRef<'_>,
+        done: &TaskDone<'_>,
+        now: i64,
+    ) -> Result<Option<O>, StoreError>
+    where
+        O: for<'r> FromRow<'r, DB::Row> + Send + Unpin,
+    {
+        Ok(sqlx::query_as(sql)
+            .bind(now)
+            .bind(done.units_restored)
+            .bind(done.units_computed)
+            .bind(done.wall_time_us)
+            .bind(done.worker)
+            .bind(task.job_id)
+            .bind(task.task)
+            .bind(task.attempt)
+            .fetch_optional(&mut *tx)
+            .await?)
     }
 
     /// Whether `task`'s attempt still holds it (inside a write transaction).
@@ -404,19 +516,17 @@ where
 
     /// What a completion comes to once nothing else of its stage is left:
     /// the task's own result, or what `gather` makes of the stage's units
-    /// (those with an index in `units`).
+    /// (those with an index in `params.units`), given to it with `stage`.
     pub(crate) async fn stage_outcome(
         tx: &mut DB::Connection,
-        job_id: &str,
-        done: &TaskDone<'_>,
-        units: std::ops::Range<i64>,
+        params: &TaskCompleteParams<'_>,
         stage: StageInput,
         gather: &impl Gather,
     ) -> Result<StageOutcome, StoreError> {
-        if let Some(result) = &done.result {
+        if let Some(result) = &params.done.result {
             return Ok(StageOutcome::Succeeded(result.clone()));
         }
-        let units = Self::units(&mut *tx, job_id, units).await?;
+        let units = Self::units(&mut *tx, params.task.job_id, params.units.clone()).await?;
         gather.gather(StageInput { units, ..stage }).await
     }
 
@@ -479,6 +589,18 @@ pub(crate) struct TaskInsertParams<'a> {
     pub stage: i64,
     pub first_task: i64,
     pub tasks: &'a [NewTask],
+}
+
+impl StageInput {
+    /// The gather's input of a stage whose units are still to be read.
+    pub(crate) fn of(stage: i64, steps_used: i64, state: Option<String>) -> StageInput {
+        StageInput {
+            stage,
+            steps_used,
+            state,
+            units: Vec::new(),
+        }
+    }
 }
 
 /// What a cancellation that found nothing to cancel reports, from the

@@ -31,15 +31,14 @@ use super::shared::{
     ClaimedJob, ClaimedTask, Queries, TaskInsertParams, job_columns, job_kind, keyed_jobs, settled,
 };
 use super::{
-    AttemptReleaseParams, BatchRecordParams, Cancellation, Claimed, Completion, Deletion, Expired,
-    Gather, Insertion, JobProgress, JobRow, JobStatus, NewJob, Notice, NoticeChannel, OpenOptions,
-    PointRecord, ProgressUpdate, Release, ServerInfo, ServerRow, StageInput, StageOutcome,
-    StoreError, TaskClaimParams, TaskCompleteParams, TaskDone, TaskHeartbeatParams, TaskRef,
-    WorkerRow,
+    BatchRecordParams, Cancellation, Claimed, Completion, Deletion, Expired, Gather, Insertion,
+    JobProgress, JobRow, JobStatus, NewJob, Notice, NoticeChannel, OpenOptions, PointRecord,
+    ProgressUpdate, ServerInfo, ServerRow, StageInput, StageOutcome, StoreError, TaskClaimParams,
+    TaskCompleteParams, TaskDone, TaskHeartbeatParams, TaskRef, WorkerRow,
 };
 use chaoslab_worker::study::JobKind;
 use sqlx::postgres::{PgConnectOptions, PgConnection, PgPool, PgPoolOptions, PgRow};
-use sqlx::{Connection, FromRow, Postgres, Row};
+use sqlx::{Connection, FromRow, Postgres, Row, Transaction};
 use std::collections::HashMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -96,28 +95,21 @@ async fn insert_tasks(
     tx: &mut PgConnection,
     params: &TaskInsertParams<'_>,
 ) -> Result<(), StoreError> {
-    let TaskInsertParams {
-        job_id,
-        job_created_at,
-        stage,
-        first_task,
-        tasks,
-    } = *params;
-    if tasks.is_empty() {
+    if params.tasks.is_empty() {
         return Ok(());
     }
-    let kinds: Vec<&str> = tasks.iter().map(|t| t.kind).collect();
-    let firsts: Vec<i64> = tasks.iter().map(|t| t.first).collect();
-    let counts: Vec<i64> = tasks.iter().map(|t| t.count).collect();
+    let kinds: Vec<&str> = params.tasks.iter().map(|t| t.kind).collect();
+    let firsts: Vec<i64> = params.tasks.iter().map(|t| t.first).collect();
+    let counts: Vec<i64> = params.tasks.iter().map(|t| t.count).collect();
     sqlx::query(
         "INSERT INTO tasks (job_id, task, stage, rank, kind, first_unit, unit_count, status, job_created_at) \
          SELECT $1, $2 + v.rank - 1, $3, v.rank - 1, v.kind, v.first, v.count, 'queued', $4 \
          FROM UNNEST($5::text[], $6::int8[], $7::int8[]) WITH ORDINALITY AS v(kind, first, count, rank)",
     )
-    .bind(job_id)
-    .bind(first_task)
-    .bind(stage)
-    .bind(job_created_at)
+    .bind(params.job_id)
+    .bind(params.first_task)
+    .bind(params.stage)
+    .bind(params.job_created_at)
     .bind(&kinds)
     .bind(&firsts)
     .bind(&counts)
@@ -147,17 +139,6 @@ async fn cancel_tasks(tx: &mut PgConnection, job_ids: &[&str]) -> Result<(), Sto
     .execute(&mut *tx)
     .await?;
     Ok(())
-}
-
-/// Fails a job with `problem` and stops its tasks (locked already).
-async fn fail_job(
-    tx: &mut PgConnection,
-    job_id: &str,
-    problem: &str,
-    now: i64,
-) -> Result<(), StoreError> {
-    Q::fail_job_row(tx, job_id, problem, now).await?;
-    cancel_tasks(tx, &[job_id]).await
 }
 
 /// Puts running jobs back in the queue when none of their tasks runs any
@@ -457,40 +438,22 @@ async fn insert_results(
     Ok(())
 }
 
-/// Marks a completed attempt's task done, if the attempt still holds it:
-/// the task's stage, and the units this completion adds to the job's
-/// progress (read under the task's row lock).
-async fn finish_task(
-    tx: &mut PgConnection,
-    task: TaskRef<'_>,
-    done: &TaskDone<'_>,
-    now: i64,
-) -> Result<Option<(i64, i64)>, StoreError> {
-    Ok(sqlx::query_as(
-        "WITH old AS ( \
-             SELECT units_done FROM tasks \
-             WHERE job_id = $6 AND task = $7 AND attempts = $8 AND status = 'running' \
-                 AND lease_expires_at >= $1 FOR UPDATE \
-         ) \
-         UPDATE tasks SET status = 'done', finished_at = $1, lease_expires_at = NULL, \
-             units_done = unit_count, units_restored = $2, units_computed = $3, \
-             wall_time_us = $4, worker = $5 \
-         FROM old \
+/// Marks a completed attempt's task done, if the attempt still holds it,
+/// bound as [`Queries::finish_task`] binds it: the task's stage, and the
+/// units this completion adds to the job's progress (read under the task's
+/// row lock).
+const FINISH_TASK: &str = "WITH old AS ( \
+         SELECT units_done FROM tasks \
          WHERE job_id = $6 AND task = $7 AND attempts = $8 AND status = 'running' \
-             AND lease_expires_at >= $1 \
-         RETURNING stage, unit_count - old.units_done",
-    )
-    .bind(now)
-    .bind(done.units_restored)
-    .bind(done.units_computed)
-    .bind(done.wall_time_us)
-    .bind(done.worker)
-    .bind(task.job_id)
-    .bind(task.task)
-    .bind(task.attempt)
-    .fetch_optional(&mut *tx)
-    .await?)
-}
+             AND lease_expires_at >= $1 FOR UPDATE \
+     ) \
+     UPDATE tasks SET status = 'done', finished_at = $1, lease_expires_at = NULL, \
+         units_done = unit_count, units_restored = $2, units_computed = $3, \
+         wall_time_us = $4, worker = $5 \
+     FROM old \
+     WHERE job_id = $6 AND task = $7 AND attempts = $8 AND status = 'running' \
+         AND lease_expires_at >= $1 \
+     RETURNING stage, unit_count - old.units_done";
 
 /// A completed shard as its job's row counted it.
 #[derive(Debug)]
@@ -608,7 +571,7 @@ async fn end_stage(
         }
         StageOutcome::Failed(problem) => {
             // The other tasks of the stage are all done: none to lock.
-            fail_job(tx, job_id, &problem, now).await?;
+            Q::fail_job(tx, job_id, &problem, now).await?;
             Completion::Failed(problem)
         }
     })
@@ -862,6 +825,22 @@ impl PgStore {
         self.pool.close().await;
     }
 
+    /// A write transaction.
+    pub(crate) async fn begin_write(&self) -> Result<Transaction<'static, Postgres>, StoreError> {
+        Ok(self.pool.begin().await?)
+    }
+
+    /// A write transaction for a fenced write to one job's tasks, with
+    /// every task of the job locked first ([`lock_tasks`]).
+    pub(crate) async fn begin_job_write(
+        &self,
+        job_id: &str,
+    ) -> Result<Transaction<'static, Postgres>, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        lock_tasks(&mut tx, job_id).await?;
+        Ok(tx)
+    }
+
     /// The pool that reads go through.
     pub(crate) fn reads(&self) -> &PgPool {
         &self.pool
@@ -1092,19 +1071,14 @@ impl PgStore {
         &self,
         params: &TaskHeartbeatParams<'_>,
     ) -> Result<Vec<bool>, StoreError> {
-        let TaskHeartbeatParams {
-            tasks,
-            now,
-            lease_until,
-            units_done,
-        } = *params;
-        self.beat_server(now, lease_until, units_done).await?;
-        if tasks.is_empty() {
+        self.beat_server(params.now, params.lease_until, params.units_done)
+            .await?;
+        if params.tasks.is_empty() {
             return Ok(Vec::new());
         }
-        let ids: Vec<&str> = tasks.iter().map(|t| t.job_id).collect();
-        let numbers: Vec<i64> = tasks.iter().map(|t| t.task).collect();
-        let attempts: Vec<i64> = tasks.iter().map(|t| t.attempt).collect();
+        let ids: Vec<&str> = params.tasks.iter().map(|t| t.job_id).collect();
+        let numbers: Vec<i64> = params.tasks.iter().map(|t| t.task).collect();
+        let attempts: Vec<i64> = params.tasks.iter().map(|t| t.attempt).collect();
         let renewed: Vec<(String, i64, i64)> = sqlx::query_as(
             "WITH held AS ( \
                  SELECT t.job_id, t.task FROM tasks t \
@@ -1120,11 +1094,12 @@ impl PgStore {
         .bind(&ids)
         .bind(&numbers)
         .bind(&attempts)
-        .bind(now)
-        .bind(lease_until)
+        .bind(params.now)
+        .bind(params.lease_until)
         .fetch_all(&self.pool)
         .await?;
-        Ok(tasks
+        Ok(params
+            .tasks
             .iter()
             .map(|t| {
                 renewed
@@ -1224,14 +1199,8 @@ impl PgStore {
         &self,
         params: &BatchRecordParams<'_>,
     ) -> Result<(Vec<JobProgress>, Vec<bool>), StoreError> {
-        let BatchRecordParams {
-            units,
-            progress,
-            results,
-            now,
-        } = *params;
         let mut tx = self.pool.begin().await?;
-        if results.is_empty() {
+        if params.results.is_empty() {
             // A commit lost with a crash of the database costs recomputed
             // units at most (the fence holds either way): no need to wait
             // for the WAL to reach the disk. A completion does wait.
@@ -1239,9 +1208,9 @@ impl PgStore {
                 .execute(&mut *tx)
                 .await?;
         }
-        insert_units(&mut tx, units, Some(now)).await?;
-        let touched = record_progress(&mut tx, progress, now).await?;
-        let held = complete_results(&mut tx, results, now).await?;
+        insert_units(&mut tx, params.units, Some(params.now)).await?;
+        let touched = record_progress(&mut tx, params.progress, params.now).await?;
+        let held = complete_results(&mut tx, params.results, params.now).await?;
         tx.commit().await?;
         Ok((touched, held))
     }
@@ -1251,12 +1220,6 @@ impl PgStore {
         params: &TaskCompleteParams<'_>,
         gather: &impl Gather,
     ) -> Result<Completion, StoreError> {
-        let TaskCompleteParams {
-            task,
-            done,
-            units,
-            now,
-        } = params.clone();
         let mut tx = self.pool.begin().await?;
         // The units first, then the task's row: the progress writer may be
         // inserting some of the same units (a shard's last point, say) and
@@ -1264,86 +1227,30 @@ impl PgStore {
         // (each waits for the other's transaction, until PostgreSQL's
         // deadlock_timeout breaks it a second later). A fenced attempt's
         // units go with the rollback below.
-        insert_units(&mut tx, &done.units, None).await?;
-        let Some((stage, moved)) = finish_task(&mut tx, task, done, now).await? else {
+        insert_units(&mut tx, &params.done.units, None).await?;
+        let finished = Q::finish_task(&mut tx, FINISH_TASK, params.task, params.done, params.now);
+        let Some((stage, moved)) = finished.await? else {
             tx.rollback().await?;
             return Ok(Completion::Fenced);
         };
-        let shard = count_shard(&mut tx, task.job_id, done, moved).await?;
-        if done.result.is_none() && shard.left > 0 {
+        let shard = count_shard(&mut tx, params.task.job_id, params.done, moved).await?;
+        if params.done.result.is_none() && shard.left > 0 {
             tx.commit().await?;
             return Ok(Completion::Recorded);
         }
-        let input = StageInput {
+        let input = StageInput::of(stage, shard.steps_used, shard.state.clone());
+        let outcome = Q::stage_outcome(&mut tx, params, input, gather).await?;
+        let completion = end_stage(
+            &mut tx,
+            params.task.job_id,
+            &shard,
             stage,
-            steps_used: shard.steps_used,
-            state: shard.state.clone(),
-            units: Vec::new(),
-        };
-        let outcome = Q::stage_outcome(&mut tx, task.job_id, done, units, input, gather).await?;
-        let completion = end_stage(&mut tx, task.job_id, &shard, stage, outcome, now).await?;
+            outcome,
+            params.now,
+        )
+        .await?;
         tx.commit().await?;
         Ok(completion)
-    }
-
-    pub async fn fail_job(
-        &self,
-        task: TaskRef<'_>,
-        problem: &str,
-        now: i64,
-    ) -> Result<bool, StoreError> {
-        let mut tx = self.pool.begin().await?;
-        lock_tasks(&mut tx, task.job_id).await?;
-        let held = Q::holds(&mut tx, task, now).await?;
-        if held {
-            fail_job(&mut tx, task.job_id, problem, now).await?;
-        }
-        tx.commit().await?;
-        Ok(held)
-    }
-
-    pub async fn release_failed_attempt(
-        &self,
-        params: &AttemptReleaseParams<'_>,
-    ) -> Result<Release, StoreError> {
-        let AttemptReleaseParams {
-            task,
-            max_attempts,
-            problem,
-            now,
-        } = *params;
-        let mut tx = self.pool.begin().await?;
-        lock_tasks(&mut tx, task.job_id).await?;
-        let release = match Q::release_task(&mut tx, task, max_attempts, now)
-            .await?
-            .as_deref()
-        {
-            None => Release::Stale,
-            Some("queued") => Release::Requeued {
-                job_queued: !requeue_idle_jobs(&mut tx, &[task.job_id]).await?.is_empty(),
-            },
-            Some(_) => {
-                fail_job(&mut tx, task.job_id, problem, now).await?;
-                Release::Failed
-            }
-        };
-        tx.commit().await?;
-        Ok(release)
-    }
-
-    pub async fn requeue_interrupted(
-        &self,
-        task: TaskRef<'_>,
-        now: i64,
-    ) -> Result<Option<bool>, StoreError> {
-        let mut tx = self.pool.begin().await?;
-        let outcome = if Q::uncount_attempt(&mut tx, task, now).await? {
-            Some(!requeue_idle_jobs(&mut tx, &[task.job_id]).await?.is_empty())
-        } else {
-            None
-        };
-        tx.commit().await?;
-        Ok(outcome)
     }
 
     pub async fn workers(&self, now: i64) -> Result<Vec<WorkerRow>, StoreError> {

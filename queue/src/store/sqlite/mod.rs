@@ -24,15 +24,15 @@ use super::shared::{
     ClaimedJob, ClaimedTask, Queries, TaskInsertParams, job_columns, keyed_jobs, settled,
 };
 use super::{
-    AttemptReleaseParams, BatchRecordParams, Cancellation, Claimed, Completion, Deletion, Expired,
-    Gather, Insertion, JobProgress, JobRow, JobStatus, NewJob, OpenOptions, PointRecord,
-    ProgressUpdate, Release, ServerInfo, StageInput, StageOutcome, StoreError, TaskClaimParams,
-    TaskCompleteParams, TaskDone, TaskHeartbeatParams, TaskRef, WorkerRow,
+    BatchRecordParams, Cancellation, Claimed, Completion, Deletion, Expired, Gather, Insertion,
+    JobProgress, JobRow, JobStatus, NewJob, OpenOptions, PointRecord, ProgressUpdate, ServerInfo,
+    StageInput, StageOutcome, StoreError, TaskClaimParams, TaskCompleteParams, TaskDone,
+    TaskHeartbeatParams, WorkerRow,
 };
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
-use sqlx::{QueryBuilder, Sqlite};
+use sqlx::{QueryBuilder, Sqlite, Transaction};
 use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Duration;
@@ -121,28 +121,21 @@ async fn insert_tasks(
     tx: &mut sqlx::SqliteConnection,
     params: &TaskInsertParams<'_>,
 ) -> Result<(), StoreError> {
-    let TaskInsertParams {
-        job_id,
-        job_created_at,
-        stage,
-        first_task,
-        tasks,
-    } = *params;
-    for (c, chunk) in tasks.chunks(PROGRESS_CHUNK).enumerate() {
+    for (c, chunk) in params.tasks.chunks(PROGRESS_CHUNK).enumerate() {
         let mut q = QueryBuilder::<Sqlite>::new(
             "INSERT INTO tasks (job_id, task, stage, rank, kind, first_unit, unit_count, status, job_created_at) ",
         );
         q.push_values(chunk.iter().enumerate(), |mut row, (i, t)| {
             let rank = (c * PROGRESS_CHUNK + i) as i64;
-            row.push_bind(job_id)
-                .push_bind(first_task + rank)
-                .push_bind(stage)
+            row.push_bind(params.job_id)
+                .push_bind(params.first_task + rank)
+                .push_bind(params.stage)
                 .push_bind(rank)
                 .push_bind(t.kind)
                 .push_bind(t.first)
                 .push_bind(t.count)
                 .push_bind("queued")
-                .push_bind(job_created_at);
+                .push_bind(params.job_created_at);
         });
         q.build().execute(&mut *tx).await?;
     }
@@ -315,6 +308,20 @@ impl SqliteStore {
         Ok(checkpoint(&self.checkpointer, &self.writer, restart_above).await?)
     }
 
+    /// A write transaction, on the one writer with its lock taken up front.
+    pub(crate) async fn begin_write(&self) -> Result<Transaction<'static, Sqlite>, StoreError> {
+        Ok(self.writer.begin_with(BEGIN_IMMEDIATE).await?)
+    }
+
+    /// A write transaction for a fenced write to one job's tasks: the
+    /// write lock covers them already.
+    pub(crate) async fn begin_job_write(
+        &self,
+        _job_id: &str,
+    ) -> Result<Transaction<'static, Sqlite>, StoreError> {
+        self.begin_write().await
+    }
+
     /// The pool that reads go through, beside the writer.
     pub(crate) fn reads(&self) -> &SqlitePool {
         &self.reader
@@ -331,7 +338,7 @@ impl SqliteStore {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let outcome = match Q::cancel_job_row(&mut tx, id, now).await? {
             Some(row) => {
-                cancel_tasks(&mut tx, id).await?;
+                Q::cancel_tasks(&mut tx, id).await?;
                 Cancellation::Cancelled(row)
             }
             None => settled(Q::get_job(&mut *tx, id).await?),
@@ -454,22 +461,16 @@ impl SqliteStore {
         &self,
         params: &TaskHeartbeatParams<'_>,
     ) -> Result<Vec<bool>, StoreError> {
-        let TaskHeartbeatParams {
-            tasks,
-            now,
-            lease_until,
-            units_done,
-        } = *params;
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let mut held = Vec::with_capacity(tasks.len());
-        for t in tasks {
+        let mut held = Vec::with_capacity(params.tasks.len());
+        for t in params.tasks {
             let n = sqlx::query(
                 "UPDATE tasks SET heartbeat_at = ?1, lease_expires_at = ?2 \
                  WHERE job_id = ?3 AND task = ?4 AND attempts = ?5 AND status = 'running' \
                      AND lease_expires_at >= ?1",
             )
-            .bind(now)
-            .bind(lease_until)
+            .bind(params.now)
+            .bind(params.lease_until)
             .bind(t.job_id)
             .bind(t.task)
             .bind(t.attempt)
@@ -481,9 +482,9 @@ impl SqliteStore {
         sqlx::query(
             "UPDATE servers SET heartbeat_at = ?1, expires_at = ?2, units_done = ?3 WHERE id = ?4",
         )
-        .bind(now)
-        .bind(lease_until)
-        .bind(units_done)
+        .bind(params.now)
+        .bind(params.lease_until)
+        .bind(params.units_done)
         .bind(&*self.server_id)
         .execute(&mut *tx)
         .await?;
@@ -512,7 +513,7 @@ impl SqliteStore {
         .fetch_all(&mut *tx)
         .await?;
         for id in &failed {
-            cancel_tasks(&mut tx, id).await?;
+            Q::cancel_tasks(&mut tx, id).await?;
         }
         let requeued_tasks: Vec<(String, i64)> = sqlx::query_as(
             "UPDATE tasks SET status = 'queued', started_at = NULL, lease_expires_at = NULL, \
@@ -527,7 +528,7 @@ impl SqliteStore {
         jobs.sort_unstable();
         jobs.dedup();
         for job in jobs {
-            if requeue_idle_job(&mut tx, job).await? {
+            if Q::requeue_idle_job(&mut tx, job).await? {
                 requeued.push(job.to_owned());
             }
         }
@@ -546,20 +547,16 @@ impl SqliteStore {
         &self,
         params: &BatchRecordParams<'_>,
     ) -> Result<(Vec<JobProgress>, Vec<bool>), StoreError> {
-        let BatchRecordParams {
-            units,
-            progress,
-            results,
-            now,
-        } = *params;
-        let touched = self.record_progress(units, progress, now).await?;
-        let mut held = Vec::with_capacity(results.len());
-        for (task, done) in results {
+        let touched = self
+            .record_progress(params.units, params.progress, params.now)
+            .await?;
+        let mut held = Vec::with_capacity(params.results.len());
+        for (task, done) in params.results {
             let params = TaskCompleteParams {
                 task: *task,
                 done,
                 units: 0..0,
-                now,
+                now: params.now,
             };
             let completion = self.complete_task(&params, &super::ResultOnly).await?;
             held.push(completion == Completion::Succeeded);
@@ -624,90 +621,23 @@ impl SqliteStore {
         params: &TaskCompleteParams<'_>,
         gather: &impl Gather,
     ) -> Result<Completion, StoreError> {
-        let TaskCompleteParams {
-            task,
-            done,
-            units,
-            now,
-        } = params.clone();
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let Some(stage) = finish_task(&mut tx, task, done, now).await? else {
+        let finished = Q::finish_task(&mut tx, FINISH_TASK, params.task, params.done, params.now);
+        let Some((stage,)) = finished.await? else {
             return Ok(Completion::Fenced);
         };
-        insert_units(&mut tx, &done.units, None).await?;
-        let (state, steps_used) = count_shard(&mut tx, task.job_id, done).await?;
-        if done.result.is_none() && stage_left(&mut tx, task.job_id, stage).await? > 0 {
+        insert_units(&mut tx, &params.done.units, None).await?;
+        let (state, steps_used) = count_shard(&mut tx, params.task.job_id, params.done).await?;
+        if params.done.result.is_none() && stage_left(&mut tx, params.task.job_id, stage).await? > 0
+        {
             tx.commit().await?;
             return Ok(Completion::Recorded);
         }
-        let input = StageInput {
-            stage,
-            steps_used,
-            state,
-            units: Vec::new(),
-        };
-        let outcome = Q::stage_outcome(&mut tx, task.job_id, done, units, input, gather).await?;
-        let completion = end_stage(&mut tx, task.job_id, stage, outcome, now).await?;
+        let input = StageInput::of(stage, steps_used, state);
+        let outcome = Q::stage_outcome(&mut tx, params, input, gather).await?;
+        let completion = end_stage(&mut tx, params.task.job_id, stage, outcome, params.now).await?;
         tx.commit().await?;
         Ok(completion)
-    }
-
-    pub async fn fail_job(
-        &self,
-        task: TaskRef<'_>,
-        problem: &str,
-        now: i64,
-    ) -> Result<bool, StoreError> {
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let held = Q::holds(&mut tx, task, now).await?;
-        if held {
-            fail_job(&mut tx, task.job_id, problem, now).await?;
-        }
-        tx.commit().await?;
-        Ok(held)
-    }
-
-    pub async fn release_failed_attempt(
-        &self,
-        params: &AttemptReleaseParams<'_>,
-    ) -> Result<Release, StoreError> {
-        let AttemptReleaseParams {
-            task,
-            max_attempts,
-            problem,
-            now,
-        } = *params;
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let release = match Q::release_task(&mut tx, task, max_attempts, now)
-            .await?
-            .as_deref()
-        {
-            None => Release::Stale,
-            Some("queued") => Release::Requeued {
-                job_queued: requeue_idle_job(&mut tx, task.job_id).await?,
-            },
-            Some(_) => {
-                fail_job(&mut tx, task.job_id, problem, now).await?;
-                Release::Failed
-            }
-        };
-        tx.commit().await?;
-        Ok(release)
-    }
-
-    pub async fn requeue_interrupted(
-        &self,
-        task: TaskRef<'_>,
-        now: i64,
-    ) -> Result<Option<bool>, StoreError> {
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let outcome = if Q::uncount_attempt(&mut tx, task, now).await? {
-            Some(requeue_idle_job(&mut tx, task.job_id).await?)
-        } else {
-            None
-        };
-        tx.commit().await?;
-        Ok(outcome)
     }
 
     pub async fn register_server(
@@ -764,33 +694,14 @@ impl SqliteStore {
     }
 }
 
-/// Marks a completed attempt's task done, if the attempt still holds it;
-/// the task's stage if it did.
-async fn finish_task(
-    tx: &mut sqlx::SqliteConnection,
-    task: TaskRef<'_>,
-    done: &TaskDone<'_>,
-    now: i64,
-) -> Result<Option<i64>, StoreError> {
-    Ok(sqlx::query_scalar(
-        "UPDATE tasks SET status = 'done', finished_at = ?1, lease_expires_at = NULL, \
-             units_done = unit_count, units_restored = ?2, units_computed = ?3, \
-             wall_time_us = ?4, worker = ?5 \
-         WHERE job_id = ?6 AND task = ?7 AND attempts = ?8 AND status = 'running' \
-             AND lease_expires_at >= ?1 \
-         RETURNING stage",
-    )
-    .bind(now)
-    .bind(done.units_restored)
-    .bind(done.units_computed)
-    .bind(done.wall_time_us)
-    .bind(done.worker)
-    .bind(task.job_id)
-    .bind(task.task)
-    .bind(task.attempt)
-    .fetch_optional(&mut *tx)
-    .await?)
-}
+/// Marks a completed attempt's task done, if the attempt still holds it,
+/// bound as [`Queries::finish_task`] binds it; the task's stage if it did.
+const FINISH_TASK: &str = "UPDATE tasks SET status = 'done', finished_at = $1, \
+         lease_expires_at = NULL, units_done = unit_count, units_restored = $2, \
+         units_computed = $3, wall_time_us = $4, worker = $5 \
+     WHERE job_id = $6 AND task = $7 AND attempts = $8 AND status = 'running' \
+         AND lease_expires_at >= $1 \
+     RETURNING stage";
 
 /// Counts a completed shard on its job (its worker, its steps, the job's
 /// progress); the state the job's stage started from, and the steps its
@@ -878,7 +789,7 @@ async fn end_stage(
             Completion::NextStage { tasks: tasks.len() }
         }
         StageOutcome::Failed(problem) => {
-            fail_job(tx, job_id, &problem, now).await?;
+            Q::fail_job(tx, job_id, &problem, now).await?;
             Completion::Failed(problem)
         }
     })
@@ -886,47 +797,6 @@ async fn end_stage(
 
 /// A row of `servers` as [`SqliteStore::workers`] reads it.
 pub(crate) type ServerRow = super::ServerRow;
-
-/// Stops every task of a job that has not finished.
-async fn cancel_tasks(tx: &mut sqlx::SqliteConnection, job_id: &str) -> Result<(), StoreError> {
-    sqlx::query(
-        "UPDATE tasks SET status = 'cancelled', lease_expires_at = NULL \
-         WHERE job_id = ? AND status IN ('queued', 'running')",
-    )
-    .bind(job_id)
-    .execute(&mut *tx)
-    .await?;
-    Ok(())
-}
-
-/// Fails a running job with `problem`, and stops its tasks.
-async fn fail_job(
-    tx: &mut sqlx::SqliteConnection,
-    job_id: &str,
-    problem: &str,
-    now: i64,
-) -> Result<(), StoreError> {
-    Q::fail_job_row(tx, job_id, problem, now).await?;
-    cancel_tasks(tx, job_id).await
-}
-
-/// Puts a running job back in the queue when none of its tasks runs any
-/// more; whether it did.
-async fn requeue_idle_job(
-    tx: &mut sqlx::SqliteConnection,
-    job_id: &str,
-) -> Result<bool, StoreError> {
-    let n = sqlx::query(
-        "UPDATE jobs SET status = 'queued', started_at = NULL \
-         WHERE id = ?1 AND status = 'running' \
-             AND NOT EXISTS (SELECT 1 FROM tasks WHERE job_id = ?1 AND status = 'running')",
-    )
-    .bind(job_id)
-    .execute(&mut *tx)
-    .await?
-    .rows_affected();
-    Ok(n == 1)
-}
 
 /// Writes finished units; with `fenced_at`, only those of attempts that
 /// hold their task then (a completion writes its own under its fence).
