@@ -2,17 +2,19 @@
 //! operations on them (claim, heartbeat, complete, requeue), on SQLite or
 //! on PostgreSQL.
 //!
-//! All SQL of the server lives under this module, one submodule per
-//! backend (`sqlite`, `postgres`), each with its own migrations
-//! (`migrations/sqlite/`, `migrations/postgres/`, numbered alike). The rest
-//! of the server holds a [`Store`], chosen once from the database URL at
-//! start-up, and never learns which backend it talks to; the two follow
-//! atuin's and River's shape (one interface, SQL kept per backend, one
-//! conformance suite in `tests.rs` that both must pass), which `sqlx::Any`
-//! cannot give: the claim and the typed queries differ per backend. The
-//! handle is an enum over the two stores rather than a trait object, so
-//! every call is a plain `match` with no boxed future, and a method added
-//! to one backend and not the other fails to compile.
+//! All SQL of the server lives under this module: what reads the same on
+//! both backends once (`shared`, `rows`), and what differs in one
+//! submodule per backend (`sqlite`, `postgres`), each with its own
+//! migrations (`migrations/sqlite/`, `migrations/postgres/`, numbered
+//! alike). The rest of the server holds a [`Store`], chosen once from the
+//! database URL at start-up, and never learns which backend it talks to;
+//! the two follow atuin's and River's shape (one interface, SQL kept per
+//! backend where it differs, one conformance suite in `tests/` that both
+//! must pass), which `sqlx::Any` cannot give: the claim and the typed
+//! queries differ per backend. The handle is an enum over the two stores
+//! rather than a trait object, so every call is a plain `match` with no
+//! boxed future, and a method added to one backend and not the other fails
+//! to compile.
 //!
 //! A job fans out into tasks (see the migration that adds them): the unit
 //! that is claimed, leased and completed. Every write made on behalf of a
@@ -34,196 +36,31 @@
 
 mod batch;
 pub use batch::INSERT_TRANSACTIONS;
+mod error;
 mod migrations;
 mod params;
 pub mod postgres;
 pub mod result;
+mod rows;
 mod shared;
 pub mod sqlite;
+mod status;
 pub mod url;
 
+pub use error::StoreError;
+pub(crate) use params::TaskInsertParams;
 pub use params::{
     AttemptReleaseParams, BatchRecordParams, JobListParams, TaskClaimParams, TaskCompleteParams,
     TaskHeartbeatParams,
 };
 pub use result::{Encoding, StoredResult};
+pub(crate) use rows::ServerRow;
+pub use rows::WorkerRow;
+pub use status::{JobStatus, UnknownStatus};
 
 use chaoslab_worker::study::JobKind;
 use shared::Queries;
 use std::time::Duration;
-
-/// The store's failures.
-#[derive(Debug, thiserror::Error)]
-pub enum StoreError {
-    /// The database cannot be reached now; the request may be retried.
-    #[error("the database is unavailable: {0}")]
-    Unavailable(String),
-    #[error("database: {0}")]
-    Sqlx(sqlx::Error),
-    #[error("migration: {0}")]
-    Migrate(#[from] sqlx::migrate::MigrateError),
-    #[error("stored data is damaged: {0}")]
-    Corrupt(String),
-    /// A batched write failed for every request in its batch.
-    #[error("batched write: {0}")]
-    Batch(String),
-    /// This backend cannot do it (notifications on SQLite).
-    #[error("{0} is not supported by this database backend")]
-    Unsupported(&'static str),
-    #[error("the store is closed")]
-    Closed,
-}
-
-impl From<sqlx::Error> for StoreError {
-    fn from(e: sqlx::Error) -> Self {
-        if is_unavailable(&e) {
-            StoreError::Unavailable(e.to_string())
-        } else {
-            StoreError::Sqlx(e)
-        }
-    }
-}
-
-impl StoreError {
-    /// Whether retrying later may succeed (the database was unreachable).
-    pub fn is_unavailable(&self) -> bool {
-        matches!(self, StoreError::Unavailable(_))
-    }
-}
-
-/// Errors that say the database is out of reach rather than that the
-/// statement was wrong: I/O on the connection, a pool with no connection
-/// to give, and PostgreSQL's connection-exception (08), shutdown (57P01 to
-/// 57P03) and too-many-connections (53300) classes.
-fn is_unavailable(e: &sqlx::Error) -> bool {
-    match e {
-        sqlx::Error::Io(_)
-        | sqlx::Error::PoolTimedOut
-        | sqlx::Error::PoolClosed
-        | sqlx::Error::WorkerCrashed
-        | sqlx::Error::Tls(_) => true,
-        sqlx::Error::Database(db) => db.code().is_some_and(|code| {
-            code.starts_with("08") || matches!(&*code, "57P01" | "57P02" | "57P03" | "53300")
-        }),
-        sqlx::Error::Protocol(message) => message.contains("closed"),
-        _ => false,
-    }
-}
-
-/// A job's status.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum JobStatus {
-    Queued,
-    Running,
-    Succeeded,
-    Failed,
-    Cancelled,
-}
-
-impl JobStatus {
-    pub const ALL: [JobStatus; 5] = [
-        JobStatus::Queued,
-        JobStatus::Running,
-        JobStatus::Succeeded,
-        JobStatus::Failed,
-        JobStatus::Cancelled,
-    ];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            JobStatus::Queued => "queued",
-            JobStatus::Running => "running",
-            JobStatus::Succeeded => "succeeded",
-            JobStatus::Failed => "failed",
-            JobStatus::Cancelled => "cancelled",
-        }
-    }
-
-    pub fn from_name(name: &str) -> Option<JobStatus> {
-        JobStatus::ALL.into_iter().find(|s| s.name() == name)
-    }
-
-    pub fn is_finished(self) -> bool {
-        matches!(
-            self,
-            JobStatus::Succeeded | JobStatus::Failed | JobStatus::Cancelled
-        )
-    }
-}
-
-/// A Rust enum kept as a TEXT column on both backends. sqlx's derive would
-/// declare a PostgreSQL type of that name (an `ENUM` the migrations do not
-/// create), so the impls are written out: encode the name, decode a `&str`.
-macro_rules! text_column {
-    ($ty:ty, $name:expr, $parse:expr) => {
-        impl sqlx::Type<sqlx::Sqlite> for $ty {
-            fn type_info() -> sqlx::sqlite::SqliteTypeInfo {
-                <str as sqlx::Type<sqlx::Sqlite>>::type_info()
-            }
-            fn compatible(ty: &sqlx::sqlite::SqliteTypeInfo) -> bool {
-                <&str as sqlx::Type<sqlx::Sqlite>>::compatible(ty)
-            }
-        }
-        impl sqlx::Type<sqlx::Postgres> for $ty {
-            fn type_info() -> sqlx::postgres::PgTypeInfo {
-                <str as sqlx::Type<sqlx::Postgres>>::type_info()
-            }
-            fn compatible(ty: &sqlx::postgres::PgTypeInfo) -> bool {
-                <&str as sqlx::Type<sqlx::Postgres>>::compatible(ty)
-            }
-        }
-        impl<'q, DB: sqlx::Database> sqlx::Encode<'q, DB> for $ty
-        where
-            &'q str: sqlx::Encode<'q, DB>,
-        {
-            fn encode_by_ref(
-                &self,
-                buf: &mut <DB as sqlx::Database>::ArgumentBuffer,
-            ) -> Result<sqlx::encode::IsNull, sqlx::error::BoxDynError> {
-                let name: &'static str = $name(*self);
-                <&str as sqlx::Encode<'q, DB>>::encode(name, buf)
-            }
-        }
-        impl<'r, DB: sqlx::Database> sqlx::Decode<'r, DB> for $ty
-        where
-            &'r str: sqlx::Decode<'r, DB>,
-        {
-            fn decode(
-                value: <DB as sqlx::Database>::ValueRef<'r>,
-            ) -> Result<Self, sqlx::error::BoxDynError> {
-                let text = <&str as sqlx::Decode<'r, DB>>::decode(value)?;
-                $parse(text).ok_or_else(|| format!("unknown {} {text:?}", stringify!($ty)).into())
-            }
-        }
-    };
-}
-
-text_column!(JobStatus, JobStatus::name, JobStatus::from_name);
-
-/// A name that is not one of the job statuses.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown status `{name}`: one of queued, running, succeeded, failed, cancelled")]
-pub struct UnknownStatus {
-    pub name: String,
-}
-
-impl std::str::FromStr for JobStatus {
-    type Err = UnknownStatus;
-
-    fn from_str(name: &str) -> Result<Self, Self::Err> {
-        JobStatus::from_name(name).ok_or_else(|| UnknownStatus {
-            name: name.chars().take(64).collect(),
-        })
-    }
-}
-
-impl std::fmt::Display for JobStatus {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-text_column!(Encoding, Encoding::name, Encoding::from_name);
 
 /// A job row without its spec and result.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -506,21 +343,6 @@ pub struct ServerInfo {
     pub threads: i64,
 }
 
-/// A live process that computes, with the tasks it runs.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct WorkerRow {
-    pub id: String,
-    pub role: String,
-    pub name: String,
-    pub host: String,
-    pub pid: i64,
-    pub threads: i64,
-    pub started_at: i64,
-    pub heartbeat_at: i64,
-    pub units_done: i64,
-    pub tasks: Vec<TaskRow>,
-}
-
 /// A stage gather: the attempt completing a stage's last task turns the
 /// stage's units into what follows (see [`Store::complete_task`]).
 pub trait Gather: Send + Sync {
@@ -561,41 +383,6 @@ pub enum Notice {
     /// The listening connection was lost and is back: anything published
     /// meanwhile was missed, so whoever relies on notices should resync.
     Gap,
-}
-
-/// A row of `servers` as the fleet view reads it: id, role, name, host,
-/// pid, threads, started_at, heartbeat_at, units_done.
-pub(crate) type ServerRow = (String, String, String, String, i64, i64, i64, i64, i64);
-
-/// Live servers (id, role, name, host, pid, threads, started_at,
-/// heartbeat_at, units_done) with the running tasks each holds.
-pub(crate) fn with_tasks(servers: Vec<ServerRow>, tasks: Vec<TaskRow>) -> Vec<WorkerRow> {
-    let mut by_server: std::collections::HashMap<String, Vec<TaskRow>> =
-        std::collections::HashMap::new();
-    for task in tasks {
-        if let Some(server) = task.server_id.clone() {
-            by_server.entry(server).or_default().push(task);
-        }
-    }
-    servers
-        .into_iter()
-        .map(
-            |(id, role, name, host, pid, threads, started_at, heartbeat_at, units_done)| {
-                WorkerRow {
-                    tasks: by_server.remove(&id).unwrap_or_default(),
-                    id,
-                    role,
-                    name,
-                    host,
-                    pid,
-                    threads,
-                    started_at,
-                    heartbeat_at,
-                    units_done,
-                }
-            },
-        )
-        .collect()
 }
 
 /// Microseconds since the Unix epoch.

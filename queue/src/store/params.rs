@@ -10,7 +10,7 @@
 //! passed by reference, as a claim's and a listing's always were, so a
 //! caller that retries an operation builds its parameters once.
 
-use super::{JobStatus, PointRecord, ProgressUpdate, TaskDone, TaskRef};
+use super::{JobStatus, NewTask, PointRecord, ProgressUpdate, TaskDone, TaskRef};
 use chaoslab_worker::study::JobKind;
 
 /// What a claim asks for ([`super::Store::claim`]).
@@ -85,4 +85,16 @@ pub struct BatchRecordParams<'a> {
     /// Completions of attempts that produced their job's result.
     pub results: &'a [(TaskRef<'a>, &'a TaskDone<'a>)],
     pub now: i64,
+}
+
+/// The tasks of one stage of a job to insert, numbered from `first_task`
+/// (each backend inserts them its own way: `VALUES` rows, `UNNEST` arrays).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct TaskInsertParams<'a> {
+    pub job_id: &'a str,
+    /// The job's `created_at`, kept on each task for the claim's order.
+    pub job_created_at: i64,
+    pub stage: i64,
+    pub first_task: i64,
+    pub tasks: &'a [NewTask],
 }

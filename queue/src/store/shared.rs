@@ -1,5 +1,5 @@
-//! The statements the two backends run alike, and the decoding of their
-//! rows, each written once.
+//! The statements the two backends run alike, written once (the rows they
+//! return are decoded in `rows`, once for both too).
 //!
 //! Most of the store's SQL reads the same on SQLite and PostgreSQL: a job by
 //! id, a listing, a result, the fenced update of one task. Both take
@@ -15,47 +15,22 @@
 //! whose `push_bind` writes each backend's own placeholder. What stays per
 //! backend is what really differs: claims (`FOR UPDATE SKIP LOCKED` against
 //! a read and updates under SQLite's one writer), batches (`UNNEST` arrays
-//! against multi-row `VALUES`), `RETURNING` of what a statement changed in
-//! one round trip, PostgreSQL's lock order and notifications, and how a
-//! write begins (`BEGIN IMMEDIATE` on SQLite).
-//!
-//! Rows are decoded by hand rather than through `#[derive(sqlx::FromRow)]`,
-//! whose proc macro needs sqlx's `macros` feature and the host build that
-//! comes with it (see `migrations`): each impl is the derive's, every field
-//! from the column of its name, generic over the row type, so one impl
-//! reads a row of either backend.
+//! against multi-row `VALUES`), PostgreSQL's statements that do in one
+//! round trip (CTEs and `RETURNING`) what SQLite does in several, its lock
+//! order and its notifications, and how a write begins (`BEGIN IMMEDIATE`
+//! on SQLite).
 
+use super::rows::{job_columns, task_columns};
 use super::{
-    AttemptReleaseParams, Cancellation, Claimed, Encoding, Gather, JobListParams, JobProgress,
-    JobRow, JobStatus, NewTask, Release, ServerRow, StageInput, StageOutcome, StoreError,
-    StoredResult, TaskCompleteParams, TaskDone, TaskRef, TaskRow, WorkerRow,
+    AttemptReleaseParams, Cancellation, Encoding, Gather, JobListParams, JobRow, JobStatus,
+    Release, ServerRow, StageInput, StageOutcome, StoreError, StoredResult, TaskCompleteParams,
+    TaskDone, TaskRef, TaskRow, WorkerRow,
 };
-use chaoslab_worker::study::JobKind;
 use sqlx::{
-    ColumnIndex, Database, Decode, Encode, Executor, FromRow, IntoArguments, QueryBuilder, Row,
+    ColumnIndex, Database, Decode, Encode, Executor, FromRow, IntoArguments, QueryBuilder,
     Transaction, Type,
 };
-use std::collections::HashMap;
 use std::marker::PhantomData;
-use std::sync::Arc;
-
-/// The columns of a [`JobRow`], in a statement's text.
-macro_rules! job_columns {
-    () => {
-        "id, kind, status, spec_hash, progress_done, progress_total, attempts, created_at, \
-         started_at, finished_at, error, wall_time_us, points_restored, points_computed, \
-         shards_total, shards_done, shard_workers"
-    };
-}
-pub(crate) use job_columns;
-
-/// The columns of a [`TaskRow`], in a statement's text.
-macro_rules! task_columns {
-    () => {
-        "job_id, task, stage, kind, first_unit, unit_count, status, attempts, worker, server_id, \
-         units_done, units_restored, units_computed"
-    };
-}
 
 /// How many rows a statement changed, which sqlx gives per backend only.
 pub(crate) trait RowsAffected {
@@ -272,7 +247,7 @@ where
         ))
         .fetch_all(db)
         .await?;
-        Ok(super::with_tasks(servers, tasks))
+        Ok(super::rows::with_tasks(servers, tasks))
     }
 
     /// Leaves the live servers.
@@ -579,18 +554,6 @@ where
     }
 }
 
-/// The tasks of one stage of a job to insert, numbered from `first_task`
-/// (each backend inserts them its own way: `VALUES` rows, `UNNEST` arrays).
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct TaskInsertParams<'a> {
-    pub job_id: &'a str,
-    /// The job's `created_at`, kept on each task for the claim's order.
-    pub job_created_at: i64,
-    pub stage: i64,
-    pub first_task: i64,
-    pub tasks: &'a [NewTask],
-}
-
 impl StageInput {
     /// The gather's input of a stage whose units are still to be read.
     pub(crate) fn of(stage: i64, steps_used: i64, state: Option<String>) -> StageInput {
@@ -610,209 +573,5 @@ pub(crate) fn settled(row: Option<JobRow>) -> Cancellation {
         None => Cancellation::NotFound,
         Some(row) if row.status == JobStatus::Cancelled => Cancellation::Cancelled(row),
         Some(row) => Cancellation::Finished(row),
-    }
-}
-
-/// Rows of `idempotency_key` and the job's columns, by key.
-pub(crate) fn keyed_jobs<R: Row>(rows: Vec<R>) -> Result<HashMap<String, JobRow>, StoreError>
-where
-    for<'r> &'r str: ColumnIndex<R>,
-    for<'r> String: Decode<'r, R::Database> + Type<R::Database>,
-    for<'r> JobRow: FromRow<'r, R>,
-{
-    let mut found = HashMap::with_capacity(rows.len());
-    for row in rows {
-        let key: String = row.try_get("idempotency_key")?;
-        found.insert(key, JobRow::from_row(&row)?);
-    }
-    Ok(found)
-}
-
-// The rows are read by hand rather than through `#[derive(sqlx::FromRow)]`,
-// whose proc macro needs sqlx's `macros` feature and the host build that
-// comes with it (see `migrations`). Each impl is the derive's: every field
-// from the column of its name, on any backend whose rows decode its types.
-impl<'r, R: Row> FromRow<'r, R> for JobRow
-where
-    &'r str: ColumnIndex<R>,
-    String: Decode<'r, R::Database> + Type<R::Database>,
-    i64: Decode<'r, R::Database> + Type<R::Database>,
-    JobStatus: Decode<'r, R::Database> + Type<R::Database>,
-{
-    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
-        Ok(JobRow {
-            id: row.try_get("id")?,
-            kind: job_kind(row, "kind")?,
-            status: row.try_get("status")?,
-            spec_hash: row.try_get("spec_hash")?,
-            progress_done: row.try_get("progress_done")?,
-            progress_total: row.try_get("progress_total")?,
-            attempts: row.try_get("attempts")?,
-            created_at: row.try_get("created_at")?,
-            started_at: row.try_get("started_at")?,
-            finished_at: row.try_get("finished_at")?,
-            error: row.try_get("error")?,
-            wall_time_us: row.try_get("wall_time_us")?,
-            points_restored: row.try_get("points_restored")?,
-            points_computed: row.try_get("points_computed")?,
-            shards_total: row.try_get("shards_total")?,
-            shards_done: row.try_get("shards_done")?,
-            shard_workers: row.try_get("shard_workers")?,
-        })
-    }
-}
-
-/// A `kind` column, TEXT, as a [`JobKind`] (which lives in the worker crate,
-/// so it cannot be a `text_column!` here); a name that is not a kind is
-/// the column's decode error, as the derive's `try_from = "String"` made it.
-pub(crate) fn job_kind<'r, R: Row>(row: &'r R, column: &'r str) -> Result<JobKind, sqlx::Error>
-where
-    &'r str: ColumnIndex<R>,
-    String: Decode<'r, R::Database> + Type<R::Database>,
-{
-    let name: String = row.try_get(column)?;
-    JobKind::try_from(name).map_err(|e| sqlx::Error::ColumnDecode {
-        index: column.to_owned(),
-        source: Box::new(e),
-    })
-}
-
-impl<'r, R: Row> FromRow<'r, R> for TaskRow
-where
-    &'r str: ColumnIndex<R>,
-    String: Decode<'r, R::Database> + Type<R::Database>,
-    i64: Decode<'r, R::Database> + Type<R::Database>,
-{
-    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
-        Ok(TaskRow {
-            job_id: row.try_get("job_id")?,
-            task: row.try_get("task")?,
-            stage: row.try_get("stage")?,
-            kind: row.try_get("kind")?,
-            first_unit: row.try_get("first_unit")?,
-            unit_count: row.try_get("unit_count")?,
-            status: row.try_get("status")?,
-            attempts: row.try_get("attempts")?,
-            worker: row.try_get("worker")?,
-            server_id: row.try_get("server_id")?,
-            units_done: row.try_get("units_done")?,
-            units_restored: row.try_get("units_restored")?,
-            units_computed: row.try_get("units_computed")?,
-        })
-    }
-}
-
-/// The job's fields a claim hands out, read inside the claim.
-#[derive(Debug)]
-pub(crate) struct ClaimedJob {
-    pub id: String,
-    pub kind: JobKind,
-    pub spec: Option<String>,
-    pub limits: Option<String>,
-    pub status: JobStatus,
-    pub attempts: i64,
-    pub progress_total: i64,
-    pub stage_state: Option<String>,
-    pub steps_used: i64,
-}
-
-impl<'r, R: Row> FromRow<'r, R> for ClaimedJob
-where
-    &'r str: ColumnIndex<R>,
-    String: Decode<'r, R::Database> + Type<R::Database>,
-    i64: Decode<'r, R::Database> + Type<R::Database>,
-    JobStatus: Decode<'r, R::Database> + Type<R::Database>,
-{
-    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
-        Ok(ClaimedJob {
-            id: row.try_get("id")?,
-            kind: job_kind(row, "kind")?,
-            spec: row.try_get("spec")?,
-            limits: row.try_get("limits")?,
-            status: row.try_get("status")?,
-            attempts: row.try_get("attempts")?,
-            progress_total: row.try_get("progress_total")?,
-            stage_state: row.try_get("stage_state")?,
-            steps_used: row.try_get("steps_used")?,
-        })
-    }
-}
-
-/// A claimed task's own fields.
-#[derive(Debug)]
-pub(crate) struct ClaimedTask {
-    pub job_id: String,
-    pub task: i64,
-    pub stage: i64,
-    pub kind: String,
-    pub first_unit: i64,
-    pub unit_count: i64,
-    pub attempts: i64,
-}
-
-impl<'r, R: Row> FromRow<'r, R> for ClaimedTask
-where
-    &'r str: ColumnIndex<R>,
-    String: Decode<'r, R::Database> + Type<R::Database>,
-    i64: Decode<'r, R::Database> + Type<R::Database>,
-{
-    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
-        Ok(ClaimedTask {
-            job_id: row.try_get("job_id")?,
-            task: row.try_get("task")?,
-            stage: row.try_get("stage")?,
-            kind: row.try_get("kind")?,
-            first_unit: row.try_get("first_unit")?,
-            unit_count: row.try_get("unit_count")?,
-            attempts: row.try_get("attempts")?,
-        })
-    }
-}
-
-impl ClaimedTask {
-    /// The claimed task with what it needs of its job: `spec` as the claim
-    /// shares it among the job's tasks, `job_started` whether a `started`
-    /// event is due for it.
-    pub(crate) fn with_job(
-        &self,
-        job: &ClaimedJob,
-        spec: Option<Arc<String>>,
-        job_started: bool,
-    ) -> Claimed {
-        Claimed {
-            job_id: self.job_id.clone(),
-            kind: job.kind,
-            spec,
-            limits: job.limits.clone(),
-            task: self.task,
-            stage: self.stage,
-            task_kind: self.kind.clone(),
-            first: self.first_unit,
-            count: self.unit_count,
-            attempt: self.attempts,
-            progress_total: job.progress_total,
-            state: job.stage_state.clone(),
-            job_attempts: job.attempts.max(self.attempts),
-            job_started,
-            steps_used: job.steps_used,
-        }
-    }
-}
-
-/// A job's progress as a write returns it: `id, attempts, progress_done,
-/// progress_total`.
-impl<'r, R: Row> FromRow<'r, R> for JobProgress
-where
-    &'r str: ColumnIndex<R>,
-    String: Decode<'r, R::Database> + Type<R::Database>,
-    i64: Decode<'r, R::Database> + Type<R::Database>,
-{
-    fn from_row(row: &'r R) -> Result<Self, sqlx::Error> {
-        Ok(JobProgress {
-            job_id: row.try_get("id")?,
-            attempts: row.try_get("attempts")?,
-            done: row.try_get("progress_done")?,
-            total: row.try_get("progress_total")?,
-        })
     }
 }

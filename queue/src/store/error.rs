@@ -1,0 +1,62 @@
+//! The store's failures, and which of them mean that the database is out
+//! of reach right now rather than that a statement was wrong: those are
+//! [`StoreError::Unavailable`], which callers may retry (the API answers
+//! them with 503 and `Retry-After`); everything else is an internal error.
+
+/// The store's failures.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The database cannot be reached now; the request may be retried.
+    #[error("the database is unavailable: {0}")]
+    Unavailable(String),
+    #[error("database: {0}")]
+    Sqlx(sqlx::Error),
+    #[error("migration: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("stored data is damaged: {0}")]
+    Corrupt(String),
+    /// A batched write failed for every request in its batch.
+    #[error("batched write: {0}")]
+    Batch(String),
+    /// This backend cannot do it (notifications on SQLite).
+    #[error("{0} is not supported by this database backend")]
+    Unsupported(&'static str),
+    #[error("the store is closed")]
+    Closed,
+}
+
+impl From<sqlx::Error> for StoreError {
+    fn from(e: sqlx::Error) -> Self {
+        if is_unavailable(&e) {
+            StoreError::Unavailable(e.to_string())
+        } else {
+            StoreError::Sqlx(e)
+        }
+    }
+}
+
+impl StoreError {
+    /// Whether retrying later may succeed (the database was unreachable).
+    pub fn is_unavailable(&self) -> bool {
+        matches!(self, StoreError::Unavailable(_))
+    }
+}
+
+/// Errors that say the database is out of reach rather than that the
+/// statement was wrong: I/O on the connection, a pool with no connection
+/// to give, and PostgreSQL's connection-exception (08), shutdown (57P01 to
+/// 57P03) and too-many-connections (53300) classes.
+fn is_unavailable(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Io(_)
+        | sqlx::Error::PoolTimedOut
+        | sqlx::Error::PoolClosed
+        | sqlx::Error::WorkerCrashed
+        | sqlx::Error::Tls(_) => true,
+        sqlx::Error::Database(db) => db.code().is_some_and(|code| {
+            code.starts_with("08") || matches!(&*code, "57P01" | "57P02" | "57P03" | "53300")
+        }),
+        sqlx::Error::Protocol(message) => message.contains("closed"),
+        _ => false,
+    }
+}
