@@ -9,7 +9,7 @@
 //! alike). The rest of the server holds a [`Store`], chosen once from the
 //! database URL at start-up, and never learns which backend it talks to;
 //! the two follow atuin's and River's shape (one interface, SQL kept per
-//! backend where it differs, one conformance suite in `tests/` that both
+//! backend where it differs, one conformance suite in `tests.rs` that both
 //! must pass), which `sqlx::Any` cannot give: the claim and the typed
 //! queries differ per backend. The handle is an enum over the two stores
 //! rather than a trait object, so every call is a plain `match` with no

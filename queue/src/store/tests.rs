@@ -6,8 +6,8 @@
 //! `Unsupported` error. Times are passed in (`now` in every lease-related
 //! call), so leases expire by the test's clock, not the wall's.
 //!
-//! The tests live by concern in `jobs`, `attempts`, `shards` and
-//! `servers`, and are instantiated here, with the fixture and the helpers
+//! The tests live by concern in `tests/` (`jobs`, `attempts`, `shards`,
+//! `servers`), and are instantiated here, with the fixture and the helpers
 //! they share; the migration tests, which run once rather than per
 //! backend, stay at the end of this file.
 
