@@ -48,11 +48,11 @@ mod status;
 pub mod url;
 
 pub use error::StoreError;
-pub(crate) use params::TaskInsertParams;
 pub use params::{
     AttemptReleaseParams, BatchRecordParams, JobListParams, TaskClaimParams, TaskCompleteParams,
     TaskHeartbeatParams,
 };
+pub(crate) use params::{StageEndParams, TaskInsertParams};
 pub use result::{Encoding, StoredResult};
 pub(crate) use rows::ServerRow;
 pub use rows::WorkerRow;

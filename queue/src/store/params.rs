@@ -98,3 +98,20 @@ pub(crate) struct TaskInsertParams<'a> {
     pub first_task: i64,
     pub tasks: &'a [NewTask],
 }
+
+/// How the completion that ends a stage writes what the stage came to
+/// ([`super::shared::Queries::end_stage`]).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct StageEndParams<'a> {
+    pub job_id: &'a str,
+    /// The stage that ended.
+    pub stage: i64,
+    pub now: i64,
+    /// The backend's statement that marks the job succeeded with its
+    /// tasks' figures: `$1` now, `$2` the job.
+    pub succeed: &'static str,
+    /// The job's `created_at` and `shards_total` (the next stage's tasks
+    /// are numbered from the latter) where the completion has read them
+    /// already; `None`: read when a next stage needs them.
+    pub numbering: Option<(i64, i64)>,
+}

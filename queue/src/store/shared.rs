@@ -22,9 +22,9 @@
 
 use super::rows::{job_columns, task_columns};
 use super::{
-    AttemptReleaseParams, Cancellation, Encoding, Gather, JobListParams, JobRow, JobStatus,
-    Release, ServerRow, StageInput, StageOutcome, StoreError, StoredResult, TaskCompleteParams,
-    TaskDone, TaskRef, TaskRow, WorkerRow,
+    AttemptReleaseParams, Cancellation, Completion, Encoding, Gather, JobListParams, JobRow,
+    JobStatus, Release, ServerRow, StageEndParams, StageInput, StageOutcome, StoreError,
+    StoredResult, TaskCompleteParams, TaskDone, TaskInsertParams, TaskRef, TaskRow, WorkerRow,
 };
 use sqlx::{
     ColumnIndex, Database, Decode, Encode, Executor, FromRow, IntoArguments, QueryBuilder,
@@ -49,6 +49,16 @@ impl RowsAffected for sqlx::postgres::PgQueryResult {
     }
 }
 
+/// The one statement of a stage's end that each backend words its own
+/// way: the insert of the next stage's tasks (multi-row `VALUES` on
+/// SQLite, `UNNEST` arrays on PostgreSQL).
+pub(crate) trait InsertTasks: Database {
+    fn insert_tasks<'a>(
+        tx: &'a mut Self::Connection,
+        params: &'a TaskInsertParams<'a>,
+    ) -> impl Future<Output = Result<(), StoreError>> + Send + 'a;
+}
+
 /// The statements both backends run alike, on a pool or a connection of
 /// `DB` (a transaction's, for the writes); never built, only named.
 #[derive(Debug)]
@@ -56,7 +66,7 @@ pub(crate) struct Queries<DB>(PhantomData<DB>);
 
 impl<DB> Queries<DB>
 where
-    DB: Database,
+    DB: InsertTasks,
     DB::Arguments: IntoArguments<DB>,
     DB::QueryResult: RowsAffected,
     for<'c> &'c mut DB::Connection: Executor<'c, Database = DB>,
@@ -530,6 +540,55 @@ where
             .execute(&mut *tx)
             .await?;
         Ok(())
+    }
+
+    /// Writes what a gathered stage (or a task's own result) came to: the
+    /// job's success (by the backend's statement, then its result kept),
+    /// its next stage, or its failure.
+    pub(crate) async fn end_stage(
+        tx: &mut DB::Connection,
+        params: &StageEndParams<'_>,
+        outcome: StageOutcome,
+    ) -> Result<Completion, StoreError> {
+        let job_id = params.job_id;
+        Ok(match outcome {
+            StageOutcome::Succeeded(result) => {
+                sqlx::query(params.succeed)
+                    .bind(params.now)
+                    .bind(job_id)
+                    .execute(&mut *tx)
+                    .await?;
+                Self::keep_result(tx, job_id, &result).await?;
+                Completion::Succeeded
+            }
+            StageOutcome::Next { state, tasks } => {
+                let (created_at, next_task): (i64, i64) = match params.numbering {
+                    Some(numbering) => numbering,
+                    None => {
+                        sqlx::query_as("SELECT created_at, shards_total FROM jobs WHERE id = $1")
+                            .bind(job_id)
+                            .fetch_one(&mut *tx)
+                            .await?
+                    }
+                };
+                let next = TaskInsertParams {
+                    job_id,
+                    job_created_at: created_at,
+                    stage: params.stage + 1,
+                    first_task: next_task,
+                    tasks: &tasks,
+                };
+                DB::insert_tasks(tx, &next).await?;
+                Self::advance_stage(tx, job_id, &state, tasks.len()).await?;
+                Completion::NextStage { tasks: tasks.len() }
+            }
+            StageOutcome::Failed(problem) => {
+                // The stage's other tasks are all done: on PostgreSQL, none
+                // to lock first.
+                Self::fail_job(tx, job_id, &problem, params.now).await?;
+                Completion::Failed(problem)
+            }
+        })
     }
 
     /// Moves a job on to its next stage, of `tasks` tasks (inserted

@@ -3,11 +3,11 @@
 //! the completion of one task that may gather its stage, each statement in
 //! the lock order every writer keeps (units, the task, then the job).
 
-use super::{PgStore, Q, insert_tasks};
-use crate::store::TaskInsertParams;
+use super::{PgStore, Q};
+use crate::store::StageEndParams;
 use crate::store::{
     BatchRecordParams, Completion, Gather, JobProgress, PointRecord, ProgressUpdate, StageInput,
-    StageOutcome, StoreError, TaskCompleteParams, TaskDone, TaskRef,
+    StoreError, TaskCompleteParams, TaskDone, TaskRef,
 };
 use sqlx::postgres::PgConnection;
 
@@ -383,52 +383,14 @@ pub(super) async fn count_shard(
     })
 }
 
-/// Writes what a gathered stage (or a task's own result) came to: the
-/// job's success, its next stage, or its failure.
-pub(super) async fn end_stage(
-    tx: &mut PgConnection,
-    job_id: &str,
-    shard: &CountedShard,
-    stage: i64,
-    outcome: StageOutcome,
-    now: i64,
-) -> Result<Completion, StoreError> {
-    Ok(match outcome {
-        StageOutcome::Succeeded(result) => {
-            sqlx::query(
-                    "UPDATE jobs SET status = 'succeeded', finished_at = $1, \
-                         progress_done = progress_total, lease_expires_at = NULL, error = NULL, \
-                         wall_time_us = s.wall, points_restored = s.restored, points_computed = s.computed \
-                     FROM (SELECT SUM(wall_time_us)::int8 AS wall, SUM(units_restored)::int8 AS restored, \
-                               SUM(units_computed)::int8 AS computed FROM tasks WHERE job_id = $2) AS s \
-                     WHERE id = $2",
-                )
-                .bind(now)
-                .bind(job_id)
-                .execute(&mut *tx)
-                .await?;
-            Q::keep_result(tx, job_id, &result).await?;
-            Completion::Succeeded
-        }
-        StageOutcome::Next { state, tasks } => {
-            let next = TaskInsertParams {
-                job_id,
-                job_created_at: shard.created_at,
-                stage: stage + 1,
-                first_task: shard.shards_total,
-                tasks: &tasks,
-            };
-            insert_tasks(tx, &next).await?;
-            Q::advance_stage(tx, job_id, &state, tasks.len()).await?;
-            Completion::NextStage { tasks: tasks.len() }
-        }
-        StageOutcome::Failed(problem) => {
-            // The other tasks of the stage are all done: none to lock.
-            Q::fail_job(tx, job_id, &problem, now).await?;
-            Completion::Failed(problem)
-        }
-    })
-}
+/// Marks a job succeeded with its tasks' figures, as the end of a stage
+/// does ([`Queries::end_stage`]): `$1` now, `$2` the job.
+const SUCCEED_JOB: &str = "UPDATE jobs SET status = 'succeeded', finished_at = $1, \
+         progress_done = progress_total, lease_expires_at = NULL, error = NULL, \
+         wall_time_us = s.wall, points_restored = s.restored, points_computed = s.computed \
+     FROM (SELECT SUM(wall_time_us)::int8 AS wall, SUM(units_restored)::int8 AS restored, \
+               SUM(units_computed)::int8 AS computed FROM tasks WHERE job_id = $2) AS s \
+     WHERE id = $2";
 
 impl PgStore {
     pub async fn record_progress(
@@ -491,15 +453,14 @@ impl PgStore {
         }
         let input = StageInput::of(stage, shard.steps_used, shard.state.clone());
         let outcome = Q::stage_outcome(&mut tx, params, input, gather).await?;
-        let completion = end_stage(
-            &mut tx,
-            params.task.job_id,
-            &shard,
+        let end = StageEndParams {
+            job_id: params.task.job_id,
             stage,
-            outcome,
-            params.now,
-        )
-        .await?;
+            now: params.now,
+            succeed: SUCCEED_JOB,
+            numbering: Some((shard.created_at, shard.shards_total)),
+        };
+        let completion = Q::end_stage(&mut tx, &end, outcome).await?;
         tx.commit().await?;
         Ok(completion)
     }

@@ -5,7 +5,9 @@
 use crate::store::TaskInsertParams;
 use crate::store::batch::{self, InsertRequest};
 use crate::store::rows::{job_columns, keyed_jobs};
+use crate::store::shared::InsertTasks;
 use crate::store::{Insertion, JobRow, StoreError};
+use sqlx::Postgres;
 use sqlx::postgres::{PgConnection, PgPool};
 use std::collections::HashMap;
 
@@ -122,7 +124,7 @@ pub(super) async fn insert_batch(
 }
 
 /// Inserts the tasks of one stage of a job, numbered from `first_task`.
-pub(super) async fn insert_tasks(
+async fn insert_tasks(
     tx: &mut PgConnection,
     params: &TaskInsertParams<'_>,
 ) -> Result<(), StoreError> {
@@ -147,4 +149,13 @@ pub(super) async fn insert_tasks(
     .execute(&mut *tx)
     .await?;
     Ok(())
+}
+
+impl InsertTasks for Postgres {
+    fn insert_tasks<'a>(
+        tx: &'a mut PgConnection,
+        params: &'a TaskInsertParams<'a>,
+    ) -> impl Future<Output = Result<(), StoreError>> + Send + 'a {
+        insert_tasks(tx, params)
+    }
 }

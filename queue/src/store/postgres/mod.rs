@@ -43,7 +43,7 @@ use super::{
     Cancellation, Deletion, Insertion, NewJob, Notice, NoticeChannel, OpenOptions, ServerInfo,
     StoreError,
 };
-use insert::{insert_batch, insert_tasks};
+use insert::insert_batch;
 use sqlx::postgres::{PgConnectOptions, PgConnection, PgPool, PgPoolOptions};
 use sqlx::{Connection, Postgres, Transaction};
 use std::sync::Arc;

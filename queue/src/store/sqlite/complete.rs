@@ -2,11 +2,11 @@
 //! multi-row statements of bounded size, and the completion of one task,
 //! which may gather its stage, in one transaction of the writer.
 
-use super::{BEGIN_IMMEDIATE, PROGRESS_CHUNK, Q, SqliteStore, insert_tasks};
-use crate::store::TaskInsertParams;
+use super::{BEGIN_IMMEDIATE, PROGRESS_CHUNK, Q, SqliteStore};
+use crate::store::StageEndParams;
 use crate::store::{
     BatchRecordParams, Completion, Gather, JobProgress, PointRecord, ProgressUpdate, StageInput,
-    StageOutcome, StoreError, TaskCompleteParams, TaskDone,
+    StoreError, TaskCompleteParams, TaskDone,
 };
 use sqlx::{QueryBuilder, Sqlite};
 
@@ -61,55 +61,14 @@ pub(super) async fn stage_left(
     .await?)
 }
 
-/// Writes what a gathered stage (or a task's own result) came to: the
-/// job's success, its next stage, or its failure.
-pub(super) async fn end_stage(
-    tx: &mut sqlx::SqliteConnection,
-    job_id: &str,
-    stage: i64,
-    outcome: StageOutcome,
-    now: i64,
-) -> Result<Completion, StoreError> {
-    Ok(match outcome {
-        StageOutcome::Succeeded(result) => {
-            sqlx::query(
-                "UPDATE jobs SET status = 'succeeded', finished_at = ?1, \
-                     progress_done = progress_total, lease_expires_at = NULL, error = NULL, \
-                     wall_time_us = (SELECT SUM(wall_time_us) FROM tasks WHERE job_id = ?2), \
-                     points_restored = (SELECT SUM(units_restored) FROM tasks WHERE job_id = ?2), \
-                     points_computed = (SELECT SUM(units_computed) FROM tasks WHERE job_id = ?2) \
-                 WHERE id = ?2",
-            )
-            .bind(now)
-            .bind(job_id)
-            .execute(&mut *tx)
-            .await?;
-            Q::keep_result(tx, job_id, &result).await?;
-            Completion::Succeeded
-        }
-        StageOutcome::Next { state, tasks } => {
-            let (created_at, next_task): (i64, i64) =
-                sqlx::query_as("SELECT created_at, shards_total FROM jobs WHERE id = ?")
-                    .bind(job_id)
-                    .fetch_one(&mut *tx)
-                    .await?;
-            let next = TaskInsertParams {
-                job_id,
-                job_created_at: created_at,
-                stage: stage + 1,
-                first_task: next_task,
-                tasks: &tasks,
-            };
-            insert_tasks(tx, &next).await?;
-            Q::advance_stage(tx, job_id, &state, tasks.len()).await?;
-            Completion::NextStage { tasks: tasks.len() }
-        }
-        StageOutcome::Failed(problem) => {
-            Q::fail_job(tx, job_id, &problem, now).await?;
-            Completion::Failed(problem)
-        }
-    })
-}
+/// Marks a job succeeded with its tasks' figures, as the end of a stage
+/// does ([`Queries::end_stage`]): `$1` now, `$2` the job.
+const SUCCEED_JOB: &str = "UPDATE jobs SET status = 'succeeded', finished_at = $1, \
+         progress_done = progress_total, lease_expires_at = NULL, error = NULL, \
+         wall_time_us = (SELECT SUM(wall_time_us) FROM tasks WHERE job_id = $2), \
+         points_restored = (SELECT SUM(units_restored) FROM tasks WHERE job_id = $2), \
+         points_computed = (SELECT SUM(units_computed) FROM tasks WHERE job_id = $2) \
+     WHERE id = $2";
 
 /// Adds one shard by `worker` to a job's `shard_workers` JSON.
 pub(crate) fn count_worker(shard_workers: Option<&str>, worker: &str) -> String {
@@ -256,7 +215,14 @@ impl SqliteStore {
         }
         let input = StageInput::of(stage, steps_used, state);
         let outcome = Q::stage_outcome(&mut tx, params, input, gather).await?;
-        let completion = end_stage(&mut tx, params.task.job_id, stage, outcome, params.now).await?;
+        let end = StageEndParams {
+            job_id: params.task.job_id,
+            stage,
+            now: params.now,
+            succeed: SUCCEED_JOB,
+            numbering: None,
+        };
+        let completion = Q::end_stage(&mut tx, &end, outcome).await?;
         tx.commit().await?;
         Ok(completion)
     }

@@ -6,13 +6,14 @@ use super::{BEGIN_IMMEDIATE, PROGRESS_CHUNK};
 use crate::store::TaskInsertParams;
 use crate::store::batch::{self, InsertRequest};
 use crate::store::rows::{job_columns, keyed_jobs};
+use crate::store::shared::InsertTasks;
 use crate::store::{Insertion, JobRow, StoreError};
 use sqlx::sqlite::SqlitePool;
 use sqlx::{QueryBuilder, Sqlite};
 use std::collections::HashMap;
 
 /// Inserts the tasks of one stage of a job, numbered from `first_task`.
-pub(super) async fn insert_tasks(
+async fn insert_tasks(
     tx: &mut sqlx::SqliteConnection,
     params: &TaskInsertParams<'_>,
 ) -> Result<(), StoreError> {
@@ -100,4 +101,13 @@ pub(super) async fn insert_batch(
     }
     tx.commit().await?;
     batch::outcomes(batch, &plans, &inserted, &HashMap::new())
+}
+
+impl InsertTasks for Sqlite {
+    fn insert_tasks<'a>(
+        tx: &'a mut sqlx::sqlite::SqliteConnection,
+        params: &'a TaskInsertParams<'a>,
+    ) -> impl Future<Output = Result<(), StoreError>> + Send + 'a {
+        insert_tasks(tx, params)
+    }
 }

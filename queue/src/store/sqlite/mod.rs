@@ -32,7 +32,7 @@ mod lease;
 use super::batch::{self, InsertRequest};
 use super::shared::{Queries, settled};
 use super::{Cancellation, Deletion, Insertion, NewJob, OpenOptions, StoreError};
-use insert::{insert_batch, insert_tasks};
+use insert::insert_batch;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
