@@ -427,86 +427,9 @@ impl EventHub {
             });
         }
         let mut ring = self.lock();
-        let previous = ring.active.get(job);
-        let state = match &change {
-            Change::Created { kind, total } => {
-                // The dispatcher may have claimed (or even finished) the job
-                // before its submitter got here.
-                if previous.is_some() || ring.finished.contains(job) {
-                    return;
-                }
-                JobState {
-                    kind: Some(*kind),
-                    status: JobStatus::Queued,
-                    attempt: None,
-                    progress: Some((0, *total)),
-                }
-            }
-            Change::Started {
-                kind,
-                attempt,
-                total,
-            } => JobState {
-                kind: Some(*kind),
-                status: JobStatus::Running,
-                attempt: Some(*attempt),
-                progress: Some((previous.and_then(|p| p.progress).map_or(0, |p| p.0), *total)),
-            },
-            Change::Progress {
-                attempt,
-                done,
-                total,
-            } => match previous {
-                Some(p) if p.status == JobStatus::Running && p.attempt == Some(*attempt) => {
-                    if p.progress == Some((*done, *total)) {
-                        return;
-                    }
-                    JobState {
-                        progress: Some((*done, *total)),
-                        ..p.clone()
-                    }
-                }
-                // Another server's job this hub did not see start (it
-                // began before this server did, or its start was lost).
-                None if remote && !ring.finished.contains(job) => JobState {
-                    kind: None,
-                    status: JobStatus::Running,
-                    attempt: Some(*attempt),
-                    progress: Some((*done, *total)),
-                },
-                // A late report of an attempt that lost its job.
-                _ => return,
-            },
-            // A hint between servers only: nothing for the streams.
-            Change::Shards => return,
-            Change::Requeued => JobState {
-                status: JobStatus::Queued,
-                ..previous.cloned().unwrap_or(JobState {
-                    kind: None,
-                    status: JobStatus::Queued,
-                    attempt: None,
-                    progress: None,
-                })
-            },
-            Change::Finished { status } => {
-                let status = *status;
-                if remote && ring.finished.contains(job) {
-                    // Both servers saw it end (a cancel through one of
-                    // them, say): one final event is enough.
-                    return;
-                }
-                let mut state = previous.cloned().unwrap_or(JobState {
-                    kind: None,
-                    status,
-                    attempt: None,
-                    progress: None,
-                });
-                state.status = status;
-                if status == JobStatus::Succeeded {
-                    state.progress = state.progress.map(|(_, total)| (total, total));
-                }
-                state
-            }
+        let finished_before = ring.finished.contains(job);
+        let Some(state) = next_state(&change, ring.active.get(job), finished_before, remote) else {
+            return;
         };
         let (kind, data) = match change {
             Change::Progress { done, total, .. } => {
@@ -584,6 +507,98 @@ impl EventHub {
     pub fn close(&self) {
         let _ = self.inner.closed.send(true);
     }
+}
+
+/// A job's state after `change`, from what the hub knew (`previous`, and
+/// whether it had seen the job end); `None` when the change is not news:
+/// a creation after the claim, a repeated or late progress report, a hint
+/// between servers, a second end of one job.
+fn next_state(
+    change: &Change,
+    previous: Option<&JobState>,
+    finished_before: bool,
+    remote: bool,
+) -> Option<JobState> {
+    Some(match change {
+        Change::Created { kind, total } => {
+            // The dispatcher may have claimed (or even finished) the job
+            // before its submitter got here.
+            if previous.is_some() || finished_before {
+                return None;
+            }
+            JobState {
+                kind: Some(*kind),
+                status: JobStatus::Queued,
+                attempt: None,
+                progress: Some((0, *total)),
+            }
+        }
+        Change::Started {
+            kind,
+            attempt,
+            total,
+        } => JobState {
+            kind: Some(*kind),
+            status: JobStatus::Running,
+            attempt: Some(*attempt),
+            progress: Some((previous.and_then(|p| p.progress).map_or(0, |p| p.0), *total)),
+        },
+        Change::Progress {
+            attempt,
+            done,
+            total,
+        } => match previous {
+            Some(p) if p.status == JobStatus::Running && p.attempt == Some(*attempt) => {
+                if p.progress == Some((*done, *total)) {
+                    return None;
+                }
+                JobState {
+                    progress: Some((*done, *total)),
+                    ..p.clone()
+                }
+            }
+            // Another server's job this hub did not see start (it
+            // began before this server did, or its start was lost).
+            None if remote && !finished_before => JobState {
+                kind: None,
+                status: JobStatus::Running,
+                attempt: Some(*attempt),
+                progress: Some((*done, *total)),
+            },
+            // A late report of an attempt that lost its job.
+            _ => return None,
+        },
+        // A hint between servers only: nothing for the streams.
+        Change::Shards => return None,
+        Change::Requeued => JobState {
+            status: JobStatus::Queued,
+            ..previous.cloned().unwrap_or(JobState {
+                kind: None,
+                status: JobStatus::Queued,
+                attempt: None,
+                progress: None,
+            })
+        },
+        Change::Finished { status } => {
+            let status = *status;
+            if remote && finished_before {
+                // Both servers saw it end (a cancel through one of
+                // them, say): one final event is enough.
+                return None;
+            }
+            let mut state = previous.cloned().unwrap_or(JobState {
+                kind: None,
+                status,
+                attempt: None,
+                progress: None,
+            });
+            state.status = status;
+            if status == JobStatus::Succeeded {
+                state.progress = state.progress.map(|(_, total)| (total, total));
+            }
+            state
+        }
+    })
 }
 
 #[cfg(test)]

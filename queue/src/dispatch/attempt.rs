@@ -5,13 +5,13 @@
 //! it (see [`with_retries`]). Outcomes map to the retry policy: a job's own
 //! failure is final, the process's fault releases the attempt.
 
-use super::compute::{Outcome, StageGather, execute};
+use super::compute::{Finished, Outcome, StageGather, execute};
 use super::pools::Slot;
-use super::progress::{Attempt, ResultDone, WriterMessage};
+use super::progress::{Attempt, WriterMessage};
 use super::{Inner, Load, Running, TaskKey, exhausted_problem, failed_problem, flush_writer, lock};
 use crate::problem::Problem;
 use crate::store::{
-    AttemptReleaseParams, Claimed, Completion, JobStatus, PointRecord, Release, Store, StoreError,
+    AttemptReleaseParams, Claimed, Completion, JobStatus, Release, Store, StoreError,
     TaskCompleteParams, TaskDone, TaskRef, micros, now_micros,
 };
 use chaoslab_worker::control::CancelToken;
@@ -61,13 +61,125 @@ where
     }
 }
 
+/// Completes a shard whose units its stage gathers: under its fence, the
+/// stage gathered in the same transaction when it is the last; retried
+/// while the lease lasts, and told to the event hub.
+async fn complete_in_stage(
+    inner: &Inner,
+    claimed: &Claimed,
+    task: &Attempt,
+    finished: &Finished,
+    pool: &rayon::ThreadPool,
+    units: &str,
+    now: i64,
+) -> Result<(), StoreError> {
+    let (store, patience, fence) = (&inner.store, inner.config.lease, task.task_ref());
+    let (job_id, shard, attempt) = (&task.job, claimed.task, claimed.attempt);
+    let range = shard::stage_units(&finished.job, u64::try_from(claimed.stage).unwrap_or(0));
+    let range = i64::try_from(range.start).unwrap_or(i64::MAX)
+        ..i64::try_from(range.end).unwrap_or(i64::MAX);
+    let gather = StageGather {
+        job: finished.job.clone(),
+        pool,
+    };
+    let params = TaskCompleteParams {
+        task: fence,
+        done: &finished.done,
+        units: range,
+        now,
+    };
+    let completed = with_retries("completion", patience, || {
+        store.complete_task(&params, &gather)
+    })
+    .await;
+    let completed = match completed {
+        // A retry after a connection lost at the commit finds the
+        // first try's commit: it did hold the task.
+        Ok(Completion::Fenced) => committed_earlier(store, fence).await.map(|held| {
+            if held {
+                Completion::Recorded
+            } else {
+                Completion::Fenced
+            }
+        }),
+        other => other,
+    };
+    completed.map(|completion| {
+            let wall_time_s = finished.wall_time.as_secs_f64();
+            match &completion {
+                Completion::Fenced => {
+                    tracing::info!(job = %job_id, shard, units, attempt, "shard done, but it was no longer this attempt's: dropped");
+                }
+                Completion::Recorded => {
+                    tracing::info!(job = %job_id, shard, units, attempt, wall_time_s, "shard done");
+                }
+                Completion::NextStage { tasks } => {
+                    tracing::info!(job = %job_id, shard, units, attempt, wall_time_s, next_stage_shards = tasks, "shard done; stage gathered");
+                    inner.events.shards_queued();
+                    inner.wake.notify_one();
+                }
+                Completion::Succeeded => {
+                    tracing::info!(job = %job_id, shard, units, attempt, wall_time_s, "shard done");
+                    tracing::info!(job = %job_id, attempt, held = true, "job succeeded");
+                    inner.events.finished(job_id, JobStatus::Succeeded, None);
+                }
+                Completion::Failed(problem) => {
+                    tracing::info!(job = %job_id, shard, attempt, "job failed when its stage was gathered");
+                    inner.events.finished(job_id, JobStatus::Failed, Some(problem));
+                }
+            }
+        })
+}
+
+/// Releases an attempt that failed inside the process (a panic outside the
+/// computation, a store error): the shard goes back to the queue, or the
+/// job fails once its attempts are spent.
+async fn release_attempt(
+    inner: &Inner,
+    fence: TaskRef<'_>,
+    cause: &str,
+    now: i64,
+) -> Result<(), StoreError> {
+    let (store, patience) = (&inner.store, inner.config.lease);
+    let (job_id, shard, attempt) = (fence.job_id, fence.task, fence.attempt);
+    tracing::error!(job = %job_id, shard, attempt, %cause, "task attempt failed inside the process");
+    let problem = exhausted_problem(
+        inner.config.max_attempts,
+        "the server failed while running the job",
+    );
+    let params = AttemptReleaseParams {
+        task: fence,
+        max_attempts: inner.config.max_attempts,
+        problem: &problem,
+        now,
+    };
+    with_retries("release", patience, || {
+        store.release_failed_attempt(&params)
+    })
+    .await
+    .map(|release| {
+        match release {
+            Release::Requeued { job_queued: true } => inner.events.requeued(job_id),
+            Release::Requeued { job_queued: false } => inner.events.shards_queued(),
+            Release::Failed => inner
+                .events
+                .finished(job_id, JobStatus::Failed, Some(&problem)),
+            Release::Stale => {}
+        }
+        if matches!(release, Release::Requeued { .. }) {
+            inner.wake.notify_one();
+        }
+        tracing::warn!(job = %job_id, shard, attempt, ?release, "released the attempt");
+    })
+}
+
 /// Completes an attempt that produced its job's result through the
 /// progress writer (see `progress`), retried while the lease lasts; whether
 /// it held its task.
 async fn complete_through_writer(
     inner: &Inner,
     task: &Attempt,
-    mut done: ResultDone,
+    mut done: TaskDone,
     patience: Duration,
 ) -> Result<bool, StoreError> {
     // The result travels to the writer and, if the write fails, back.
@@ -250,19 +362,12 @@ pub(super) async fn run_task(
     let patience = inner.config.lease;
     let fence = task.task_ref();
     let written = match outcome {
-        Outcome::Done(mut finished) if finished.result.is_some() => {
+        Outcome::Done(mut finished) if finished.done.result.is_some() => {
             // Its slot is free now: the next job runs while this one's
             // completion commits, batched with others' by the writer.
             drop(slot.take());
             inner.wake.notify_one();
-            let done = ResultDone {
-                units_restored: finished.restored,
-                units_computed: finished.computed,
-                wall_time_us: micros(finished.wall_time),
-                steps: finished.steps,
-                result: finished.result.take(),
-                worker: Arc::from(inner.config.name.as_str()),
-            };
+            let done = std::mem::take(&mut finished.done);
             let completed = complete_through_writer(&inner, &task, done, patience).await;
             let completed = match completed {
                 Ok(false) => committed_earlier(store, fence).await,
@@ -282,79 +387,7 @@ pub(super) async fn run_task(
         Outcome::Done(finished) => match slot.as_ref().map(Slot::pool) {
             None => Err(StoreError::Corrupt("the shard's slot went away".into())),
             Some(pool) => {
-                let records: Vec<PointRecord<'_>> = finished
-                    .units
-                    .iter()
-                    .map(|(index, data)| PointRecord {
-                        task: fence,
-                        index: *index,
-                        data,
-                    })
-                    .collect();
-                let done = TaskDone {
-                    units: records,
-                    units_restored: finished.restored,
-                    units_computed: finished.computed,
-                    wall_time_us: micros(finished.wall_time),
-                    steps: finished.steps,
-                    result: None,
-                    worker: &inner.config.name,
-                };
-                let range =
-                    shard::stage_units(&finished.job, u64::try_from(claimed.stage).unwrap_or(0));
-                let range = i64::try_from(range.start).unwrap_or(i64::MAX)
-                    ..i64::try_from(range.end).unwrap_or(i64::MAX);
-                let gather = StageGather {
-                    job: finished.job.clone(),
-                    pool,
-                };
-                let params = TaskCompleteParams {
-                    task: fence,
-                    done: &done,
-                    units: range,
-                    now,
-                };
-                let completed = with_retries("completion", patience, || {
-                    store.complete_task(&params, &gather)
-                })
-                .await;
-                let completed = match completed {
-                    // A retry after a connection lost at the commit finds the
-                    // first try's commit: it did hold the task.
-                    Ok(Completion::Fenced) => committed_earlier(store, fence).await.map(|held| {
-                        if held {
-                            Completion::Recorded
-                        } else {
-                            Completion::Fenced
-                        }
-                    }),
-                    other => other,
-                };
-                completed.map(|completion| {
-                    let wall_time_s = finished.wall_time.as_secs_f64();
-                    match &completion {
-                        Completion::Fenced => {
-                            tracing::info!(job = %job_id, shard, units, attempt, "shard done, but it was no longer this attempt's: dropped");
-                        }
-                        Completion::Recorded => {
-                            tracing::info!(job = %job_id, shard, units, attempt, wall_time_s, "shard done");
-                        }
-                        Completion::NextStage { tasks } => {
-                            tracing::info!(job = %job_id, shard, units, attempt, wall_time_s, next_stage_shards = tasks, "shard done; stage gathered");
-                            inner.events.shards_queued();
-                            inner.wake.notify_one();
-                        }
-                        Completion::Succeeded => {
-                            tracing::info!(job = %job_id, shard, units, attempt, wall_time_s, "shard done");
-                            tracing::info!(job = %job_id, attempt, held = true, "job succeeded");
-                            inner.events.finished(&job_id, JobStatus::Succeeded, None);
-                        }
-                        Completion::Failed(problem) => {
-                            tracing::info!(job = %job_id, shard, attempt, "job failed when its stage was gathered");
-                            inner.events.finished(&job_id, JobStatus::Failed, Some(problem));
-                        }
-                    }
-                })
+                complete_in_stage(&inner, &claimed, &task, &finished, pool, &units, now).await
             }
         },
         Outcome::Invalid(e) => {
@@ -389,39 +422,7 @@ pub(super) async fn run_task(
             tracing::info!(job = %job_id, shard, attempt, "shard cancelled");
             Ok(())
         }
-        Outcome::Internal(cause) => {
-            tracing::error!(job = %job_id, shard, attempt, %cause, "task attempt failed inside the process");
-            let problem = exhausted_problem(
-                inner.config.max_attempts,
-                "the server failed while running the job",
-            );
-            let params = AttemptReleaseParams {
-                task: fence,
-                max_attempts: inner.config.max_attempts,
-                problem: &problem,
-                now,
-            };
-            with_retries("release", patience, || {
-                store.release_failed_attempt(&params)
-            })
-            .await
-            .map(|release| {
-                match release {
-                    Release::Requeued { job_queued: true } => inner.events.requeued(&job_id),
-                    Release::Requeued { job_queued: false } => inner.events.shards_queued(),
-                    Release::Failed => {
-                        inner
-                            .events
-                            .finished(&job_id, JobStatus::Failed, Some(&problem))
-                    }
-                    Release::Stale => {}
-                }
-                if matches!(release, Release::Requeued { .. }) {
-                    inner.wake.notify_one();
-                }
-                tracing::warn!(job = %job_id, shard, attempt, ?release, "released the attempt");
-            })
-        }
+        Outcome::Internal(cause) => release_attempt(&inner, task.task_ref(), &cause, now).await,
     };
     if let Err(e) = written {
         // The lease will run out and a reaper requeues the task.

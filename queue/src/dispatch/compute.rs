@@ -11,7 +11,9 @@
 use super::pools::{Slot, on_pool};
 use super::progress::{Attempt, ProgressSink, UnitLog};
 use super::{Inner, Load, PLAN_CACHE, PROGRESS_WRITE_INTERVAL, failed_problem, lock};
-use crate::store::{Claimed, Gather, NewTask, StageInput, StageOutcome, StoreError, StoredResult};
+use crate::store::{
+    Claimed, Gather, NewTask, StageInput, StageOutcome, StoreError, StoredResult, TaskDone, micros,
+};
 use chaoslab_worker::control::{CancelToken, RateLimited, StepBudget};
 use chaoslab_worker::study::shard::{self, ShardContext, ShardKind, StageError, UnitLoad};
 use chaoslab_worker::study::work;
@@ -33,15 +35,11 @@ pub(super) enum Outcome {
     Internal(String),
 }
 
-/// A task's finished work, ready for its completion.
+/// A task's finished work: its completion as the store writes it, and the
+/// job's plan, which the stage's gather reads.
 pub(super) struct Finished {
-    /// Steps this attempt took (its share of the job's budget).
-    pub(super) steps: i64,
-    pub(super) units: Vec<(i64, Arc<str>)>,
-    pub(super) restored: Option<i64>,
-    pub(super) computed: Option<i64>,
+    pub(super) done: TaskDone,
     pub(super) wall_time: Duration,
-    pub(super) result: Option<StoredResult>,
     pub(super) job: Arc<Job>,
 }
 
@@ -167,6 +165,22 @@ fn encode(result: &JobResult) -> Result<StoredResult, StoreError> {
     StoredResult::encode(json).map_err(|e| StoreError::Corrupt(format!("encoding the result: {e}")))
 }
 
+/// The saved units of `range` (none without one), read within the lease.
+async fn saved_units(
+    inner: &Inner,
+    job: &str,
+    range: Option<std::ops::Range<i64>>,
+) -> Result<Vec<(i64, String)>, Outcome> {
+    let Some(range) = range else {
+        return Ok(Vec::new());
+    };
+    match tokio::time::timeout(inner.config.lease, inner.store.units(job, range)).await {
+        Ok(Ok(units)) => Ok(units),
+        Ok(Err(e)) => Err(Outcome::Internal(format!("loading the checkpoint: {e}"))),
+        Err(_) => Err(Outcome::Internal("loading the checkpoint timed out".into())),
+    }
+}
+
 /// Runs one attempt of a task on its slot's pool.
 #[expect(
     clippy::too_many_arguments,
@@ -194,16 +208,9 @@ pub(super) async fn execute(
         .as_ref()
         .filter(|_| kind.records_units())
         .map(|r| usize::try_from(r.end.saturating_sub(r.start)).unwrap_or(usize::MAX));
-    let restored = match restore {
-        Some(range) => {
-            let read = inner.store.units(&task.job, range);
-            match tokio::time::timeout(inner.config.lease, read).await {
-                Ok(Ok(units)) => units,
-                Ok(Err(e)) => return Outcome::Internal(format!("loading the checkpoint: {e}")),
-                Err(_) => return Outcome::Internal("loading the checkpoint timed out".into()),
-            }
-        }
-        None => Vec::new(),
+    let restored = match saved_units(inner, &task.job, restore).await {
+        Ok(units) => units,
+        Err(outcome) => return outcome,
     };
     load.unstarted
         .fetch_sub(restored.len() as i64, Ordering::SeqCst);
@@ -226,6 +233,7 @@ pub(super) async fn execute(
         claimed.state.clone(),
     );
     let wake = inner.clone();
+    let worker: Arc<str> = Arc::from(inner.config.name.as_str());
     let job_for_run = job.clone();
     // The job's budget, less what its finished tasks took: a job's shards
     // share one `--max-job-steps`, however many there are and wherever
@@ -266,17 +274,21 @@ pub(super) async fn execute(
                 let checkpointed = matches!(&*job_for_run, Job::Sweep(_));
                 match result.map(|r| encode(&r)).transpose() {
                     Ok(result) => Outcome::Done(Box::new(Finished {
-                        steps: i64::try_from(budget.used().saturating_sub(before))
-                            .unwrap_or(i64::MAX),
-                        restored: checkpointed.then_some(restored),
-                        computed: checkpointed.then_some(computed.len() as i64),
-                        units: if result.is_some() {
-                            Vec::new()
-                        } else {
-                            computed
+                        done: TaskDone {
+                            steps: i64::try_from(budget.used().saturating_sub(before))
+                                .unwrap_or(i64::MAX),
+                            units_restored: checkpointed.then_some(restored),
+                            units_computed: checkpointed.then_some(computed.len() as i64),
+                            units: if result.is_some() {
+                                Vec::new()
+                            } else {
+                                computed
+                            },
+                            wall_time_us: micros(wall_time),
+                            result,
+                            worker: worker.clone(),
                         },
                         wall_time,
-                        result,
                         job: job_for_run.clone(),
                     })),
                     Err(e) => Outcome::Internal(e.to_string()),

@@ -69,7 +69,7 @@ pub enum WriterMessage {
     /// it still held its task once the batch is committed.
     Complete {
         attempt: Attempt,
-        done: Box<ResultDone>,
+        done: Box<TaskDone>,
         reply: oneshot::Sender<CompletionReply>,
     },
     /// Answered once everything sent before it is written.
@@ -79,18 +79,6 @@ pub enum WriterMessage {
 /// Whether the attempt held its task; or the failure, with the result
 /// handed back for a retry.
 pub type CompletionReply = Result<bool, (StoreError, Option<StoredResult>)>;
-
-/// What a completion with the job's result writes (see [`TaskDone`]).
-#[derive(Debug, Clone)]
-pub struct ResultDone {
-    pub units_restored: Option<i64>,
-    pub units_computed: Option<i64>,
-    pub wall_time_us: i64,
-    pub steps: i64,
-    /// Taken by the writer (never copied: it may be large).
-    pub result: Option<StoredResult>,
-    pub worker: Arc<str>,
-}
 
 /// The same failure for every completion of a batch (the store's error is
 /// one value): unavailable stays unavailable, so the attempt retries.
@@ -153,27 +141,9 @@ pub async fn run_writer(
         for (attempt, _, _) in &completions {
             latest.remove(attempt);
         }
-        let blobs: Vec<Option<StoredResult>> = completions
-            .iter_mut()
-            .map(|(_, d, _)| d.result.take())
-            .collect();
-        let done: Vec<TaskDone<'_>> = completions
+        let results: Vec<(TaskRef<'_>, &TaskDone)> = completions
             .iter()
-            .zip(blobs)
-            .map(|((_, d, _), result)| TaskDone {
-                units: Vec::new(),
-                units_restored: d.units_restored,
-                units_computed: d.units_computed,
-                wall_time_us: d.wall_time_us,
-                steps: d.steps,
-                result,
-                worker: &d.worker,
-            })
-            .collect();
-        let results: Vec<(TaskRef<'_>, &TaskDone<'_>)> = completions
-            .iter()
-            .zip(&done)
-            .map(|((attempt, _, _), d)| (attempt.task_ref(), d))
+            .map(|(attempt, d, _)| (attempt.task_ref(), &**d))
             .collect();
         let updates: Vec<ProgressUpdate<'_>> = latest
             .iter()
@@ -213,12 +183,10 @@ pub async fn run_writer(
             }
         }
         drop(results);
-        let returned: Vec<Option<StoredResult>> = done.into_iter().map(|d| d.result).collect();
         drop(records);
         drop(updates);
-        for (((_, _, reply), outcome), result) in completions.into_iter().zip(replies).zip(returned)
-        {
-            let _ = reply.send(outcome.map_err(|e| (e, result)));
+        for ((_, done, reply), outcome) in completions.into_iter().zip(replies) {
+            let _ = reply.send(outcome.map_err(|e| (e, done.result)));
         }
         for done in flushes {
             let _ = done.send(());

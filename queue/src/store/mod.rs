@@ -263,13 +263,15 @@ pub struct JobProgress {
     pub total: i64,
 }
 
-/// How an attempt of a task ends well.
-#[derive(Debug, Clone)]
-pub struct TaskDone<'a> {
-    /// Units this attempt computed, written again with the completion (a
-    /// checkpoint write may still be in flight): the stage gathered in the
-    /// same transaction sees every unit.
-    pub units: Vec<PointRecord<'a>>,
+/// How an attempt of a task ends well: one value from the attempt that
+/// computed it, through the progress writer when it carries the job's
+/// result, to the store.
+#[derive(Debug, Clone, Default)]
+pub struct TaskDone {
+    /// Units this attempt computed (index, JSON), written again with the
+    /// completion (a checkpoint write may still be in flight): the stage
+    /// gathered in the same transaction sees every unit.
+    pub units: Vec<(i64, std::sync::Arc<str>)>,
     pub units_restored: Option<i64>,
     pub units_computed: Option<i64>,
     pub wall_time_us: i64,
@@ -279,7 +281,21 @@ pub struct TaskDone<'a> {
     /// swarm's finish): the job succeeds with it.
     pub result: Option<StoredResult>,
     /// The worker's name, counted among the job's shard workers.
-    pub worker: &'a str,
+    pub worker: std::sync::Arc<str>,
+}
+
+impl TaskDone {
+    /// The units as the rows of `task`.
+    pub fn records<'a>(&'a self, task: TaskRef<'a>) -> Vec<PointRecord<'a>> {
+        self.units
+            .iter()
+            .map(|(index, data)| PointRecord {
+                task,
+                index: *index,
+                data,
+            })
+            .collect()
+    }
 }
 
 /// What the attempt completing a stage's last task is given to gather.

@@ -70,7 +70,7 @@ pub struct AttemptReleaseParams<'a> {
 #[derive(Debug, Clone)]
 pub struct TaskCompleteParams<'a> {
     pub task: TaskRef<'a>,
-    pub done: &'a TaskDone<'a>,
+    pub done: &'a TaskDone,
     /// The units a gather of the task's stage is given (by index).
     pub units: std::ops::Range<i64>,
     pub now: i64,
@@ -83,7 +83,7 @@ pub struct BatchRecordParams<'a> {
     pub units: &'a [PointRecord<'a>],
     pub progress: &'a [ProgressUpdate<'a>],
     /// Completions of attempts that produced their job's result.
-    pub results: &'a [(TaskRef<'a>, &'a TaskDone<'a>)],
+    pub results: &'a [(TaskRef<'a>, &'a TaskDone)],
     pub now: i64,
 }
 

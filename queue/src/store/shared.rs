@@ -402,7 +402,7 @@ where
         tx: &mut DB::Connection,
         sql: &'static str,
         task: TaskRef<'_>,
-        done: &TaskDone<'_>,
+        done: &TaskDone,
         now: i64,
     ) -> Result<Option<O>, StoreError>
     where
@@ -413,7 +413,7 @@ where
             .bind(done.units_restored)
             .bind(done.units_computed)
             .bind(done.wall_time_us)
-            .bind(done.worker)
+            .bind(&*done.worker)
             .bind(task.job_id)
             .bind(task.task)
             .bind(task.attempt)

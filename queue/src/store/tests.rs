@@ -206,7 +206,7 @@ fn shard_workers(row: &JobRow) -> serde_json::Value {
 }
 
 /// A whole task's successful end, with its result.
-fn whole_done(body: &[u8]) -> TaskDone<'static> {
+fn whole_done(body: &[u8]) -> TaskDone {
     TaskDone {
         units: Vec::new(),
         units_restored: Some(2),
@@ -214,7 +214,7 @@ fn whole_done(body: &[u8]) -> TaskDone<'static> {
         wall_time_us: 1234,
         steps: 0,
         result: Some(StoredResult::encode(body.to_vec()).expect("encodes")),
-        worker: "w1",
+        worker: "w1".into(),
     }
 }
 

@@ -128,7 +128,7 @@ pub(super) async fn record_progress(
 /// transactions wait on each other's job rows.
 pub(super) async fn complete_results(
     tx: &mut PgConnection,
-    results: &[(TaskRef<'_>, &TaskDone<'_>)],
+    results: &[(TaskRef<'_>, &TaskDone)],
     now: i64,
 ) -> Result<Vec<bool>, StoreError> {
     if results.is_empty() {
@@ -139,7 +139,7 @@ pub(super) async fn complete_results(
         .iter()
         .map(|(t, _)| held.iter().any(|(j, n)| j == t.job_id && *n == t.task))
         .collect();
-    let done: Vec<&(TaskRef<'_>, &TaskDone<'_>)> = results
+    let done: Vec<&(TaskRef<'_>, &TaskDone)> = results
         .iter()
         .zip(&holds)
         .filter_map(|(r, holds)| holds.then_some(r))
@@ -162,7 +162,7 @@ pub(super) async fn complete_results(
 /// tasks, (job, task).
 pub(super) async fn finish_result_tasks(
     tx: &mut PgConnection,
-    results: &[(TaskRef<'_>, &TaskDone<'_>)],
+    results: &[(TaskRef<'_>, &TaskDone)],
     now: i64,
 ) -> Result<Vec<(String, i64)>, StoreError> {
     let ids: Vec<&str> = results.iter().map(|(t, _)| t.job_id).collect();
@@ -171,7 +171,7 @@ pub(super) async fn finish_result_tasks(
     let restored: Vec<Option<i64>> = results.iter().map(|(_, d)| d.units_restored).collect();
     let computed: Vec<Option<i64>> = results.iter().map(|(_, d)| d.units_computed).collect();
     let walls: Vec<i64> = results.iter().map(|(_, d)| d.wall_time_us).collect();
-    let workers: Vec<&str> = results.iter().map(|(_, d)| d.worker).collect();
+    let workers: Vec<&str> = results.iter().map(|(_, d)| &*d.worker).collect();
     // Rows locked in (job, task) order, then the jobs' in id order, as
     // every statement that locks several does: no two wait in a cycle.
     Ok(sqlx::query_as(
@@ -207,11 +207,11 @@ pub(super) async fn finish_result_tasks(
 /// their task's figures; those whose units are stored, to delete.
 pub(super) async fn succeed_jobs(
     tx: &mut PgConnection,
-    done: &[&(TaskRef<'_>, &TaskDone<'_>)],
+    done: &[&(TaskRef<'_>, &TaskDone)],
     now: i64,
 ) -> Result<Vec<String>, StoreError> {
     let ids: Vec<&str> = done.iter().map(|(t, _)| t.job_id).collect();
-    let workers: Vec<&str> = done.iter().map(|(_, d)| d.worker).collect();
+    let workers: Vec<&str> = done.iter().map(|(_, d)| &*d.worker).collect();
     let steps: Vec<i64> = done.iter().map(|(_, d)| d.steps).collect();
     let walls: Vec<i64> = done.iter().map(|(_, d)| d.wall_time_us).collect();
     let restored: Vec<Option<i64>> = done.iter().map(|(_, d)| d.units_restored).collect();
@@ -257,7 +257,7 @@ pub(super) async fn succeed_jobs(
 /// The results of the completions that produced them.
 pub(super) async fn insert_results(
     tx: &mut PgConnection,
-    done: &[&(TaskRef<'_>, &TaskDone<'_>)],
+    done: &[&(TaskRef<'_>, &TaskDone)],
 ) -> Result<(), StoreError> {
     let ids: Vec<&str> = done.iter().map(|(t, _)| t.job_id).collect();
     let mut encodings: Vec<&str> = Vec::with_capacity(done.len());
@@ -326,7 +326,7 @@ pub(super) struct CountedShard {
 pub(super) async fn count_shard(
     tx: &mut PgConnection,
     job_id: &str,
-    done: &TaskDone<'_>,
+    done: &TaskDone,
     moved: i64,
 ) -> Result<CountedShard, StoreError> {
     // The job's row lock makes the completions of one job take turns:
@@ -369,7 +369,7 @@ pub(super) async fn count_shard(
     )
     .bind(job_id)
     .bind(done.steps)
-    .bind(done.worker)
+    .bind(&*done.worker)
     .bind(moved)
     .bind(done.result.is_none())
     .fetch_one(&mut *tx)
@@ -440,7 +440,7 @@ impl PgStore {
         // (each waits for the other's transaction, until PostgreSQL's
         // deadlock_timeout breaks it a second later). A fenced attempt's
         // units go with the rollback below.
-        insert_units(&mut tx, &params.done.units, None).await?;
+        insert_units(&mut tx, &params.done.records(params.task), None).await?;
         let finished = Q::finish_task(&mut tx, FINISH_TASK, params.task, params.done, params.now);
         let Some((stage, moved)) = finished.await? else {
             tx.rollback().await?;

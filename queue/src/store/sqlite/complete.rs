@@ -25,7 +25,7 @@ pub(super) const FINISH_TASK: &str = "UPDATE tasks SET status = 'done', finished
 pub(super) async fn count_shard(
     tx: &mut sqlx::SqliteConnection,
     job_id: &str,
-    done: &TaskDone<'_>,
+    done: &TaskDone,
 ) -> Result<(Option<String>, i64), StoreError> {
     let (shard_workers, state): (Option<String>, Option<String>) =
         sqlx::query_as("SELECT shard_workers, stage_state FROM jobs WHERE id = ?")
@@ -38,7 +38,7 @@ pub(super) async fn count_shard(
              steps_used = steps_used + ?3 \
          WHERE id = ?2 RETURNING steps_used",
     )
-    .bind(count_worker(shard_workers.as_deref(), done.worker))
+    .bind(count_worker(shard_workers.as_deref(), &done.worker))
     .bind(job_id)
     .bind(done.steps)
     .fetch_one(&mut *tx)
@@ -206,7 +206,7 @@ impl SqliteStore {
         let Some((stage,)) = finished.await? else {
             return Ok(Completion::Fenced);
         };
-        insert_units(&mut tx, &params.done.units, None).await?;
+        insert_units(&mut tx, &params.done.records(params.task), None).await?;
         let (state, steps_used) = count_shard(&mut tx, params.task.job_id, params.done).await?;
         if params.done.result.is_none() && stage_left(&mut tx, params.task.job_id, stage).await? > 0
         {

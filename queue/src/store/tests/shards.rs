@@ -32,23 +32,19 @@ impl Gather for Recorder {
 }
 
 /// A shard's end with the units it computed (each unit's JSON its index).
-fn units_done<'a>(t: TaskRef<'a>, data: &'a [String], first: i64) -> TaskDone<'a> {
+fn units_done(_: TaskRef<'_>, data: &[String], first: i64) -> TaskDone {
     TaskDone {
         units: data
             .iter()
             .enumerate()
-            .map(|(i, d)| PointRecord {
-                task: t,
-                index: first + i as i64,
-                data: d,
-            })
+            .map(|(i, d)| (first + i as i64, Arc::from(d.as_str())))
             .collect(),
         units_restored: Some(0),
         units_computed: Some(data.len() as i64),
         wall_time_us: 10,
         steps: 0,
         result: None,
-        worker: "w1",
+        worker: "w1".into(),
     }
 }
 
