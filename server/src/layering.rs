@@ -430,3 +430,72 @@ fn every_crate_imports_one_way() {
         circles.join("\n")
     );
 }
+
+/// The packages `Cargo.lock` says each package depends on, by name (a
+/// workspace member's list includes its dev-dependencies).
+fn locked_dependencies(lock: &str) -> BTreeMap<String, Vec<String>> {
+    let mut graph = BTreeMap::new();
+    for package in lock.split("[[package]]").skip(1) {
+        let field = |key: &str| {
+            package.lines().find_map(|line| {
+                line.strip_prefix(key)
+                    .and_then(|rest| rest.trim().strip_prefix('='))
+                    .map(|value| value.trim().trim_matches('"').to_owned())
+            })
+        };
+        let Some(name) = field("name ") else {
+            continue;
+        };
+        let dependencies = package
+            .split_once("dependencies = [")
+            .map(|(_, rest)| rest.split(']').next().unwrap_or(""))
+            .unwrap_or("")
+            .split(',')
+            .filter_map(|d| {
+                d.trim()
+                    .trim_matches('"')
+                    .split(' ')
+                    .next()
+                    .map(str::to_owned)
+            })
+            .filter(|d| !d.is_empty())
+            .collect();
+        graph.insert(name, dependencies);
+    }
+    graph
+}
+
+/// Every package `root` pulls in, itself included.
+fn closure(graph: &BTreeMap<String, Vec<String>>, root: &str) -> BTreeSet<String> {
+    let mut seen = BTreeSet::new();
+    let mut stack = vec![root.to_owned()];
+    while let Some(name) = stack.pop() {
+        if seen.insert(name.clone()) {
+            stack.extend(graph.get(&name).into_iter().flatten().cloned());
+        }
+    }
+    seen
+}
+
+#[test]
+fn the_queue_has_no_http_and_the_compute_library_no_io() {
+    let lock_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.lock");
+    let lock = std::fs::read_to_string(lock_path).expect("Cargo.lock");
+    let graph = locked_dependencies(&lock);
+    let forbidden: [(&str, &[&str]); 4] = [
+        ("chaoslab-queue", &["axum", "hyper", "tower", "tower-http"]),
+        ("chaoslab-worker", &["tokio", "sqlx", "axum", "hyper"]),
+        ("chaoslab-render", &["tokio", "sqlx", "axum", "hyper"]),
+        ("chaoslab-test-postgres", &["axum", "hyper", "tower"]),
+    ];
+    for (package, names) in forbidden {
+        let pulled = closure(&graph, package);
+        assert!(pulled.len() > 5, "{package}: only {pulled:?} found");
+        for name in names {
+            assert!(!pulled.contains(*name), "{package} pulls in {name}");
+        }
+    }
+    // The reader sees what the server does pull in.
+    let server = closure(&graph, "chaoslab-server");
+    assert!(server.contains("axum") && server.contains("chaoslab-queue"));
+}
