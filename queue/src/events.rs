@@ -549,8 +549,16 @@ fn next_state(
             total,
         } => match previous {
             Some(p) if p.status == JobStatus::Running && p.attempt == Some(*attempt) => {
-                if p.progress == Some((*done, *total)) {
-                    return None;
+                // Nothing moved; or a report older than one already
+                // published: a job's progress is written by its shards'
+                // completions and by the progress writer, whose events
+                // may cross on their way here (and between servers), and
+                // a stream shows an attempt's progress in order.
+                match p.progress {
+                    Some((seen, seen_total)) if seen_total == *total && seen >= *done => {
+                        return None;
+                    }
+                    _ => {}
                 }
                 JobState {
                     progress: Some((*done, *total)),
@@ -709,6 +717,30 @@ mod tests {
         );
         let sub = hub.subscribe(Some(hub.head()), Some("a"));
         assert!(sub.finished && sub.state.is_none());
+    }
+
+    /// Reports of one attempt that cross on their way (a completion's and
+    /// the progress writer's, or two servers') are shown in order.
+    #[test]
+    fn an_attempts_progress_never_goes_back() {
+        let hub = EventHub::new();
+        let start = hub.head();
+        hub.started("a", JobKind::Sweep, 1, 16);
+        for done in [2, 5, 14, 13, 14, 16] {
+            hub.progress("a", 1, done, 16);
+        }
+        let done: Vec<i64> = match hub.replay(start) {
+            Replay::Events(events) => events
+                .iter()
+                .filter(|e| e.kind == EventType::Progress)
+                .map(|e| {
+                    let data: serde_json::Value = serde_json::from_str(&e.data).expect("JSON");
+                    data["done"].as_i64().expect("done")
+                })
+                .collect(),
+            Replay::Gap => panic!("gap"),
+        };
+        assert_eq!(done, [2, 5, 14, 16]);
     }
 
     #[test]
