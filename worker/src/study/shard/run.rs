@@ -281,12 +281,7 @@ pub fn run_shard(
                 &run,
                 stop,
                 per_task,
-                &|i, c| {
-                    load.begin();
-                    let point = executor.point(plan, i, c, budget);
-                    load.end();
-                    point
-                },
+                &|i, c| counted_one(load, || executor.point(plan, i, c, budget)),
                 &|indices, c, batch| {
                     counted(load, batch, &mut |batch| {
                         executor.points(plan, indices, c, budget, batch)
@@ -308,12 +303,7 @@ pub fn run_shard(
                 cancel,
                 stop,
                 per_task,
-                &|x, c| {
-                    load.begin();
-                    let scored = executor.score(plan, x, c, budget);
-                    load.end();
-                    scored
-                },
+                &|x, c| counted_one(load, || executor.score(plan, x, c, budget)),
                 &|positions, c, batch| {
                     counted(load, batch, &mut |batch| {
                         executor.scores(plan, positions, c, budget, batch)
@@ -343,6 +333,19 @@ pub fn run_shard(
             Ok(Some(executor.execute(job, run)?.result))
         }
     }
+}
+
+/// Runs one unit, counted in `load` while it runs, a panic included.
+pub(super) fn counted_one<T>(load: &dyn UnitLoad, run: impl FnOnce() -> T) -> T {
+    struct InFlight<'a>(&'a dyn UnitLoad);
+    impl Drop for InFlight<'_> {
+        fn drop(&mut self) {
+            self.0.end();
+        }
+    }
+    load.begin();
+    let _in_flight = InFlight(load);
+    run()
 }
 
 /// Runs a batch whose units count in `load` from their start to their

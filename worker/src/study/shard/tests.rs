@@ -807,3 +807,15 @@ fn a_job_run_shard_by_shard_through_the_queue_calls_is_the_job_in_one_piece() {
     let swarm = small_swarm(Some(4));
     assert_eq!(through_run_shard(&swarm, 2), whole(&swarm, 1), "swarm");
 }
+
+/// A unit run alone leaves the load when it ends, and when it panics.
+#[test]
+fn a_unit_that_panics_leaves_no_unit_in_flight() {
+    let load = InFlight::default();
+    assert_eq!(run::counted_one(&load, || load.0.load(Ordering::SeqCst)), 1);
+    let panicked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        run::counted_one(&load, || panic!("a unit panics"))
+    }));
+    assert!(panicked.is_err());
+    assert_eq!(load.0.load(Ordering::SeqCst), 0);
+}
