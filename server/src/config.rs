@@ -315,6 +315,12 @@ pub struct Config {
     pub http: HttpLimits,
 }
 
+impl From<crate::flags::ZeroLimit> for ConfigError {
+    fn from(zero: crate::flags::ZeroLimit) -> Self {
+        ConfigError::Zero(zero.0)
+    }
+}
+
 /// The queue's checked times, shared by `serve` and `worker`.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct QueueTimes {
@@ -359,10 +365,7 @@ impl Config {
             return Err(ConfigError::InsecureBind(args.bind));
         }
         let queue = QueueTimes::check(&args.queue)?;
-        let limits = args
-            .limits
-            .limits()
-            .map_err(|zero| ConfigError::Zero(zero.0))?;
+        let limits = args.limits.limits()?;
         let cors = cors_of(&args.cors_origins)?;
         let cores = std::thread::available_parallelism().map_or(1, NonZeroUsize::get);
         // Checked before the database is parsed, which creates its folder.

@@ -167,10 +167,7 @@ impl WorkerConfig {
             None => chaoslab_queue::instance::default_name(),
         };
         let queue = QueueTimes::check(&args.queue)?;
-        let limits = args
-            .limits
-            .limits()
-            .map_err(|zero| ConfigError::Zero(zero.0))?;
+        let limits = args.limits.limits().map_err(ConfigError::from)?;
         let executor = match args.test_executor.as_deref() {
             None => TestExecutor::Study,
             Some(text) => parse_executor(text)

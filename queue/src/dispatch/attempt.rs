@@ -105,7 +105,7 @@ async fn complete_in_stage(
         other => other,
     };
     completed.map(|completion| {
-            let wall_time_s = finished.wall_time.as_secs_f64();
+            let wall_time_s = finished.wall_time().as_secs_f64();
             match &completion {
                 Completion::Fenced => {
                     tracing::info!(job = %job_id, shard, units, attempt, "shard done, but it was no longer this attempt's: dropped");
@@ -353,7 +353,7 @@ pub(super) async fn run_task(
         None => Outcome::Internal("no slot".into()),
     };
     if let Outcome::Done(finished) = &outcome {
-        inner.claim_ahead(finished.wall_time < SHORT_SHARD);
+        inner.claim_ahead(finished.wall_time() < SHORT_SHARD);
     }
     let shard = claimed.task;
     let units = format!("{}..{}", claimed.first, claimed.first + claimed.count);
@@ -367,6 +367,7 @@ pub(super) async fn run_task(
             // completion commits, batched with others' by the writer.
             drop(slot.take());
             inner.wake.notify_one();
+            let wall_time_s = finished.wall_time().as_secs_f64();
             let done = std::mem::take(&mut finished.done);
             let completed = complete_through_writer(&inner, &task, done, patience).await;
             let completed = match completed {
@@ -374,7 +375,6 @@ pub(super) async fn run_task(
                 other => other,
             };
             completed.map(|held| {
-                let wall_time_s = finished.wall_time.as_secs_f64();
                 if held {
                     tracing::info!(job = %job_id, shard, units, attempt, wall_time_s, "shard done");
                     tracing::info!(job = %job_id, attempt, held = true, "job succeeded");

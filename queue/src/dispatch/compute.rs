@@ -39,8 +39,14 @@ pub(super) enum Outcome {
 /// job's plan, which the stage's gather reads.
 pub(super) struct Finished {
     pub(super) done: TaskDone,
-    pub(super) wall_time: Duration,
     pub(super) job: Arc<Job>,
+}
+
+impl Finished {
+    /// How long the attempt computed (as its completion records it).
+    pub(super) fn wall_time(&self) -> Duration {
+        Duration::from_micros(u64::try_from(self.done.wall_time_us).unwrap_or(0))
+    }
 }
 
 fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
@@ -288,7 +294,6 @@ pub(super) async fn execute(
                             result,
                             worker: worker.clone(),
                         },
-                        wall_time,
                         job: job_for_run.clone(),
                     })),
                     Err(e) => Outcome::Internal(e.to_string()),
