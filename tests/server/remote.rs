@@ -507,7 +507,11 @@ async fn submit_wait_follows_the_job_across_a_server_restart(backend: Backend) {
     );
     let job = second.job(&id).await;
     assert_eq!(job["status"], "succeeded");
-    assert!(job["attempts"].as_i64() >= Some(2), "{job}");
+    // Resumed by the second server: a shard the first held ran again (a
+    // second attempt), or the first was killed between two shards and the
+    // second ran the rest (two servers among the job's workers).
+    let servers = job["shards"]["workers"].as_object().map_or(0, |w| w.len());
+    assert!(job["attempts"].as_i64() >= Some(2) || servers >= 2, "{job}");
     assert!(std::fs::read(&out).expect("result") == second.result_bytes(&id).await);
     assert_eq!(
         second.get_json("/v1/jobs").await["jobs"]
