@@ -134,6 +134,15 @@ pub struct ServeArgs {
     #[arg(long, env = "CHAOSLAB_MAX_CONNECTIONS", default_value_t = 512, value_parser = whole_number_usize)]
     pub max_connections: usize,
 
+    /// Event streams (`GET /v1/events`, `GET /v1/jobs/{id}/events`) open at
+    /// once; one more is answered 503 with Retry-After. A stream holds its
+    /// connection for as long as it lasts, so the cap stays below the
+    /// connection cap (at most three quarters of it) and ordinary requests
+    /// always find a connection. Default: a quarter of --max-connections
+    /// (none below four connections).
+    #[arg(long, env = "CHAOSLAB_MAX_EVENT_STREAMS", value_parser = whole_number_usize)]
+    pub max_event_streams: Option<usize>,
+
     #[command(flatten)]
     pub shutdown: ShutdownArgs,
 
@@ -207,6 +216,10 @@ pub enum ConfigError {
     KeepAliveLonger,
     #[error("--{0} must be at least 1")]
     Zero(&'static str),
+    #[error(
+        "--max-event-streams must be below --max-connections (a stream holds its connection, and ordinary requests need some)"
+    )]
+    StreamsNotBelowConnections,
     #[error("--slots {0} is more than the 4096 a server runs")]
     Slots(u32),
     #[error("--allowed-host {0:?} is not a host name")]
@@ -222,6 +235,9 @@ pub struct HttpLimits {
     pub body_read_timeout: Duration,
     pub keep_alive_timeout: Duration,
     pub max_connections: usize,
+    /// Event streams open at once (lowered with the connection cap:
+    /// [`crate::listener::Caps`]).
+    pub max_event_streams: usize,
     pub shutdown_grace: Duration,
     /// Host names served (lowercase, without port), when checked at all.
     pub allowed_hosts: Option<Vec<String>>,
@@ -497,17 +513,23 @@ fn http_limits(args: &ServeArgs, tokens: bool, cores: usize) -> Result<HttpLimit
     }
     for (flag, value) in [
         ("max-connections", args.max_connections),
+        ("max-event-streams", args.max_event_streams.unwrap_or(1)),
         ("max-request-tasks", args.max_request_tasks.unwrap_or(1)),
     ] {
         if value == 0 {
             return Err(ConfigError::Zero(flag));
         }
     }
+    let max_event_streams = args.max_event_streams.unwrap_or(args.max_connections / 4);
+    if max_event_streams >= args.max_connections {
+        return Err(ConfigError::StreamsNotBelowConnections);
+    }
     Ok(HttpLimits {
         header_read_timeout,
         body_read_timeout: seconds(args.body_read_timeout_seconds, "body-read-timeout-seconds")?,
         keep_alive_timeout,
         max_connections: args.max_connections,
+        max_event_streams,
         shutdown_grace: seconds(
             args.shutdown
                 .shutdown_grace_seconds

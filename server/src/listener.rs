@@ -16,6 +16,14 @@
 //!   that has been idle longest (no request in flight), so a flood of idle
 //!   sockets can never lock out the next client: `/healthz` answers as soon
 //!   as an idle one is reaped.
+//! - **Event streams counted apart.** A stream keeps its request in flight
+//!   for as long as it lasts, so a connection that carries one can never be
+//!   evicted; were streams let take every slot, the accept loop would wait
+//!   for one to end, and none does. [`Caps`] keeps them to at most three
+//!   quarters of the connection cap (`--max-event-streams`, a quarter by
+//!   default), and the stream routes answer 503 beyond it: a quarter of the
+//!   connections or more always serve ordinary requests, and of those the
+//!   idle are evicted first.
 //! - **Shutdown with a deadline.** On shutdown the listener closes (new
 //!   connections are refused), every connection finishes the request it
 //!   is serving and closes, and whatever is still open after
@@ -76,6 +84,43 @@ pub fn connection_cap(wanted: usize, descriptor_limit: Option<u64>, database: u6
                 .max(1)
         }
         None => wanted.max(1),
+    }
+}
+
+/// The connections served and the event streams among them, as the
+/// descriptor limit allows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Caps {
+    pub connections: usize,
+    pub event_streams: usize,
+}
+
+impl Caps {
+    /// The caps for `limits` under this process's descriptor limit.
+    pub fn of(limits: &HttpLimits) -> Caps {
+        Caps::under(
+            limits.max_connections,
+            limits.max_event_streams,
+            descriptor_limit(),
+            limits.database_descriptors,
+        )
+    }
+
+    /// The caps for `connections` and `streams` wanted, under a descriptor
+    /// limit with `database` descriptors kept for the database.
+    pub fn under(
+        connections: usize,
+        streams: usize,
+        descriptor_limit: Option<u64>,
+        database: u64,
+    ) -> Caps {
+        let connections = connection_cap(connections, descriptor_limit, database);
+        // A quarter (at least one) for requests that are not streams.
+        let ordinary = (connections / 4).max(1);
+        Caps {
+            connections,
+            event_streams: streams.min(connections - ordinary),
+        }
     }
 }
 
@@ -244,14 +289,12 @@ pub async fn serve(
     limits: &HttpLimits,
     shutdown: impl Future<Output = ()>,
 ) {
-    let cap = connection_cap(
-        limits.max_connections,
-        descriptor_limit(),
-        limits.database_descriptors,
-    );
+    let caps = Caps::of(limits);
+    let cap = caps.connections;
     if cap < limits.max_connections {
         tracing::info!(
             max_connections = cap,
+            max_event_streams = caps.event_streams,
             asked = limits.max_connections,
             "connection cap lowered to fit the descriptor limit"
         );
@@ -593,6 +636,36 @@ mod tests {
         assert_eq!(connection_cap(512, Some(256), 200), 128);
         assert_eq!(connection_cap(512, None, 18), 512);
         assert_eq!(connection_cap(0, Some(1), 0), 1);
+    }
+
+    #[test]
+    fn streams_always_leave_a_quarter_of_the_connections() {
+        let caps = |c, s, limit| Caps::under(c, s, limit, 0);
+        assert_eq!(
+            caps(512, 128, None),
+            Caps {
+                connections: 512,
+                event_streams: 128
+            }
+        );
+        // Asked for more than three quarters: held there.
+        assert_eq!(caps(512, 511, None).event_streams, 384);
+        // Lowered with the connection cap: 192 connections under 256 descriptors.
+        assert_eq!(
+            caps(512, 500, Some(256)),
+            Caps {
+                connections: 192,
+                event_streams: 144
+            }
+        );
+        assert_eq!(
+            caps(1, 1, None),
+            Caps {
+                connections: 1,
+                event_streams: 0
+            }
+        );
+        assert_eq!(caps(4, 0, None).event_streams, 0);
     }
 
     #[test]

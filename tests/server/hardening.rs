@@ -250,6 +250,116 @@ async fn idle_connections_past_the_descriptor_limit_lock_nobody_out(backend: Bac
     );
 }
 
+/// The first line of what `stream` has been sent: its status line, or
+/// `None` when the server closed the connection first (or said nothing).
+fn status_line(stream: &mut TcpStream, within: Duration) -> Option<String> {
+    stream.set_read_timeout(Some(within)).expect("timeout");
+    let mut bytes = Vec::new();
+    let mut buf = [0u8; 4096];
+    while !bytes.windows(2).any(|w| w == b"\r\n") {
+        match stream.read(&mut buf) {
+            Ok(0) | Err(_) => break,
+            Ok(n) => bytes.extend_from_slice(&buf[..n]),
+        }
+    }
+    let text = String::from_utf8_lossy(&bytes);
+    text.split_once("\r\n").map(|(line, _)| line.to_owned())
+}
+
+async fn a_thousand_event_streams_leave_room_for_every_other_request(backend: Backend) {
+    let server = Server::start(backend, Options::default().workers(0)).await;
+    let job = server.submit(&crate::jobs::tiny_logistic(3.9)).await;
+    let host = address(&server);
+    // Half follow every job, half the one job: each a request that, let
+    // in, never ends.
+    let mut streams: Vec<TcpStream> = (0..1000)
+        .map(|i| {
+            let path = if i % 2 == 0 {
+                "/v1/events".to_owned()
+            } else {
+                format!("/v1/jobs/{job}/events")
+            };
+            let mut stream = TcpStream::connect(&host).expect("connect");
+            let request =
+                format!("GET {path} HTTP/1.1\r\nHost: {host}\r\nAccept: text/event-stream\r\n\r\n");
+            stream.write_all(request.as_bytes()).expect("write");
+            stream
+        })
+        .collect();
+
+    let client = reqwest::Client::new();
+    let started = Instant::now();
+    let health = client
+        .get(server.url("/healthz"))
+        .timeout(Duration::from_secs(10))
+        .send()
+        .await
+        .expect("/healthz answers");
+    assert_eq!(health.status(), 200);
+    let health_took = started.elapsed();
+    let started = Instant::now();
+    let posted = client
+        .post(server.url("/v1/jobs"))
+        .json(&crate::jobs::tiny_logistic(3.9))
+        .timeout(Duration::from_secs(10))
+        .send()
+        .await
+        .expect("the POST is answered");
+    assert_eq!(posted.status(), 202, "{:?}", posted.text().await);
+    let post_took = started.elapsed();
+    assert!(
+        health_took < Duration::from_secs(1),
+        "/healthz took {health_took:?}"
+    );
+    assert!(
+        post_took < Duration::from_secs(2),
+        "the POST took {post_took:?}"
+    );
+
+    // Of the thousand, the default quarter of the 512 connections got
+    // their stream; every other that was answered got 503 and when to
+    // come back.
+    let mut open = 0;
+    let mut refused = 0;
+    for stream in &mut streams {
+        match status_line(stream, Duration::from_secs(2)).as_deref() {
+            Some("HTTP/1.1 200 OK") => open += 1,
+            Some(line) if line.starts_with("HTTP/1.1 503") => refused += 1,
+            Some(line) => panic!("a stream request got {line:?}"),
+            None => {}
+        }
+    }
+    eprintln!(
+        "of 1000 stream requests: {open} streams, {refused} refused with 503, the rest closed unanswered; /healthz {health_took:?}, POST {post_took:?}"
+    );
+    assert_eq!(open, 128, "{refused} refused");
+    assert!(refused > 0);
+    let (status, head, body) = exchange(
+        &server,
+        format!("GET /v1/events HTTP/1.1\r\nHost: {host}\r\n\r\n").as_bytes(),
+        Duration::from_secs(5),
+    );
+    let problem = problem_of(status, &head, &body, "server-busy");
+    assert!(head.contains("retry-after: 5"), "{head}");
+    assert!(
+        problem["detail"]
+            .as_str()
+            .is_some_and(|d| d.contains("--max-event-streams")),
+        "{problem}"
+    );
+    // A stream that ends gives its place back.
+    drop(streams);
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let mut again = TcpStream::connect(&host).expect("connect");
+    again
+        .write_all(format!("GET /v1/events HTTP/1.1\r\nHost: {host}\r\n\r\n").as_bytes())
+        .expect("write");
+    assert_eq!(
+        status_line(&mut again, Duration::from_secs(5)).as_deref(),
+        Some("HTTP/1.1 200 OK")
+    );
+}
+
 async fn sigterm_with_a_half_sent_request_exits_within_the_grace_and_requeues(backend: Backend) {
     let db = Database::new(backend).await;
     let mut server = Server::start_in(
@@ -627,6 +737,7 @@ async fn tables_and_plots_of_a_result_over_the_render_limit_are_refused(backend:
 
 crate::backends!(
     idle_connections_past_the_descriptor_limit_lock_nobody_out,
+    a_thousand_event_streams_leave_room_for_every_other_request,
     sigterm_with_a_half_sent_request_exits_within_the_grace_and_requeues,
     uploads_cost_a_few_times_their_size_in_memory,
     a_full_memory_budget_and_a_slow_body_are_answered,

@@ -16,6 +16,11 @@
 //! never an id of their own. Streams end when the server shuts down, since
 //! an open stream would otherwise hold the graceful shutdown forever.
 //!
+//! A stream holds a permit of [`AppState::event_streams`] until it ends; a
+//! request that finds none is answered 503 with Retry-After before it
+//! subscribes, so streams can never take the connections that ordinary
+//! requests need (see the listener's caps).
+//!
 //! A job may run on another server of the same database. On PostgreSQL its
 //! events arrive as notifications, which are hints: when the hub reports a
 //! gap every stream resyncs. And every job stream reads its job from the
@@ -40,10 +45,25 @@ use std::convert::Infallible;
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::broadcast::error::RecvError;
-use tokio::sync::{broadcast, watch};
+use tokio::sync::{OwnedSemaphorePermit, broadcast, watch};
 
 /// How often a job stream reads its job from the store.
 pub const POLL: Duration = Duration::from_secs(1);
+
+/// What a client over the stream cap is told to wait, in seconds.
+pub const STREAMS_RETRY_AFTER_SECONDS: u32 = 5;
+
+/// A stream's permit, or the 503 that says the streams are all taken.
+fn stream_permit(state: &AppState) -> Result<OwnedSemaphorePermit, ApiError> {
+    state
+        .event_streams
+        .clone()
+        .try_acquire_owned()
+        .map_err(|_| ApiError::Busy {
+            detail: "every event stream this server allows is open (--max-event-streams)",
+            retry_after: STREAMS_RETRY_AFTER_SECONDS,
+        })
+}
 
 /// The header an `EventSource` resumes with.
 pub static LAST_EVENT_ID: HeaderName = HeaderName::from_static("last-event-id");
@@ -104,6 +124,8 @@ struct Feed {
     /// A job stream's store poll, and the last progress it sent.
     poll: Option<tokio::time::Interval>,
     last_progress: Option<(i64, i64)>,
+    /// Held until the stream ends.
+    _permit: OwnedSemaphorePermit,
 }
 
 impl Feed {
@@ -111,10 +133,14 @@ impl Feed {
         hub: EventHub,
         store: Store,
         job: Option<Arc<str>>,
-        live: broadcast::Receiver<Arc<events::Event>>,
-        closed: watch::Receiver<bool>,
-        gaps: watch::Receiver<u64>,
+        subscribed: (
+            broadcast::Receiver<Arc<events::Event>>,
+            watch::Receiver<bool>,
+            watch::Receiver<u64>,
+        ),
+        permit: OwnedSemaphorePermit,
     ) -> Feed {
+        let (live, closed, gaps) = subscribed;
         Feed {
             hub,
             store,
@@ -127,6 +153,7 @@ impl Feed {
             ended: false,
             poll: None,
             last_progress: None,
+            _permit: permit,
         }
     }
 
@@ -339,6 +366,7 @@ pub async fn job_events(
 ) -> Result<Response, ApiError> {
     let id = id.into_string();
     let after = last_event_id(&headers)?;
+    let permit = stream_permit(&state)?;
     let hub = state.dispatcher.events().clone();
     // Subscribe before reading the store: whatever happens after the read
     // is on the live feed.
@@ -360,9 +388,8 @@ pub async fn job_events(
         hub,
         state.store.clone(),
         Some(Arc::from(id.as_str())),
-        live,
-        closed,
-        gaps,
+        (live, closed, gaps),
+        permit,
     )
     .polling();
     match (after, replay) {
@@ -418,6 +445,7 @@ pub async fn all_events(
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let after = last_event_id(&headers)?;
+    let permit = stream_permit(&state)?;
     let hub = state.dispatcher.events().clone();
     let Subscription {
         live,
@@ -427,7 +455,7 @@ pub async fn all_events(
         gaps,
         ..
     } = hub.subscribe(after, None);
-    let mut feed = Feed::new(hub, state.store.clone(), None, live, closed, gaps);
+    let mut feed = Feed::new(hub, state.store.clone(), None, (live, closed, gaps), permit);
     match (after, replay) {
         // An id without data fires no event but sets the client's last
         // event id, so even a reconnect before the first event resumes.

@@ -39,6 +39,7 @@ use axum::routing::{MethodRouter, delete, get, post};
 use chaoslab_queue::dispatch::Dispatcher;
 use chaoslab_queue::store::Store;
 use serde::Serialize;
+use std::sync::Arc;
 use tower_http::cors::{AllowOrigin, CorsLayer};
 use tower_http::timeout::RequestBodyDeadlineLayer;
 use tower_http::trace::{DefaultMakeSpan, DefaultOnResponse, TraceLayer};
@@ -57,6 +58,8 @@ pub struct AppState {
     pub sse_keep_alive: std::time::Duration,
     /// How long a body may take to arrive.
     pub body_read_timeout: std::time::Duration,
+    /// One permit per event stream open ([`crate::listener::Caps`]).
+    pub event_streams: Arc<tokio::sync::Semaphore>,
 }
 
 impl AppState {
@@ -70,6 +73,9 @@ impl AppState {
             max_body_bytes: config.max_body_bytes,
             sse_keep_alive: config.sse_keep_alive,
             body_read_timeout: config.http.body_read_timeout,
+            event_streams: Arc::new(tokio::sync::Semaphore::new(
+                crate::listener::Caps::of(&config.http).event_streams,
+            )),
         }
     }
 }
@@ -212,7 +218,7 @@ pub fn app(state: AppState, config: &Config) -> Router {
     if let Some(cors) = cors(&config.cors) {
         router = router.layer(cors);
     }
-    let hosts = guard::Hosts(config.http.allowed_hosts.clone().map(std::sync::Arc::new));
+    let hosts = guard::Hosts(config.http.allowed_hosts.clone().map(Arc::new));
     router
         .layer(axum::middleware::from_fn_with_state(hosts, guard::check))
         .layer(axum::middleware::from_fn(scope_instance))
