@@ -12,6 +12,7 @@ mod concurrency;
 mod crash;
 mod events;
 mod hardening;
+mod hostile;
 mod jobs;
 mod netns;
 mod openapi;

@@ -29,11 +29,33 @@ pub struct Event {
     pub data: String,
 }
 
+/// Longest line of an event stream read (the server's are under 1 KiB).
+pub const MAX_LINE_BYTES: usize = 64 * 1024;
+/// Most data one event may carry.
+pub const MAX_EVENT_BYTES: usize = 1024 * 1024;
+
+/// An event stream past the parser's bounds.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum StreamError {
+    #[error("an event-stream line is longer than {MAX_LINE_BYTES} bytes")]
+    LineTooLong,
+    #[error("an event carries more than {MAX_EVENT_BYTES} bytes of data")]
+    EventTooLarge,
+}
+
 /// An incremental `text/event-stream` parser (the WHATWG rules that
 /// matter here: `event`, `data`, `id`, comments, CRLF or LF line ends).
+///
+/// Its memory is bounded whatever the server sends, and each byte is
+/// looked at once: the bytes searched for a line end without finding one
+/// are remembered, a line longer than [`MAX_LINE_BYTES`] or an event whose
+/// data passes [`MAX_EVENT_BYTES`] is an error, and the lines a chunk
+/// completes leave the buffer in one move.
 #[derive(Debug, Default)]
 pub struct Parser {
     buffer: Vec<u8>,
+    /// How much of `buffer` is known to hold no line end.
+    scanned: usize,
     event: Event,
     has_data: bool,
     /// The id to resume from: set at the end of every event that named
@@ -43,54 +65,77 @@ pub struct Parser {
 
 impl Parser {
     /// Feeds bytes, returning every event they complete.
-    pub fn feed(&mut self, bytes: &[u8]) -> Vec<Event> {
+    ///
+    /// # Errors
+    /// A line or an event past the bounds above.
+    pub fn feed(&mut self, bytes: &[u8]) -> Result<Vec<Event>, StreamError> {
         self.buffer.extend_from_slice(bytes);
         let mut events = Vec::new();
-        while let Some(end) = self.buffer.iter().position(|&b| b == b'\n') {
-            let mut line: Vec<u8> = self.buffer.drain(..=end).collect();
-            line.pop();
-            if line.last() == Some(&b'\r') {
-                line.pop();
+        let mut start = 0;
+        while let Some(offset) = self.buffer[self.scanned..].iter().position(|&b| b == b'\n') {
+            let end = self.scanned + offset;
+            if end - start > MAX_LINE_BYTES {
+                return Err(StreamError::LineTooLong);
             }
-            let line = String::from_utf8_lossy(&line);
-            if line.is_empty() {
-                let event = std::mem::take(&mut self.event);
-                if event.id.is_some() {
-                    self.last_id.clone_from(&event.id);
-                }
-                if std::mem::take(&mut self.has_data) {
-                    events.push(Event {
-                        kind: if event.kind.is_empty() {
-                            "message".to_owned()
-                        } else {
-                            event.kind
-                        },
-                        ..event
-                    });
-                }
-                continue;
+            let mut line = &self.buffer[start..end];
+            if let Some(without) = line.strip_suffix(b"\r") {
+                line = without;
             }
-            if line.starts_with(':') {
-                continue;
-            }
-            let (field, value) = match line.split_once(':') {
-                Some((field, value)) => (field, value.strip_prefix(' ').unwrap_or(value)),
-                None => (&*line, ""),
-            };
-            match field {
-                "event" => self.event.kind = value.to_owned(),
-                "data" => {
-                    if self.has_data {
-                        self.event.data.push('\n');
-                    }
-                    self.event.data.push_str(value);
-                    self.has_data = true;
-                }
-                "id" if !value.contains('\0') => self.event.id = Some(value.to_owned()),
-                _ => {}
+            let line = String::from_utf8_lossy(line).into_owned();
+            start = end + 1;
+            self.scanned = start;
+            if let Some(event) = self.line(&line)? {
+                events.push(event);
             }
         }
-        events
+        self.buffer.drain(..start);
+        self.scanned = self.buffer.len();
+        if self.buffer.len() > MAX_LINE_BYTES {
+            return Err(StreamError::LineTooLong);
+        }
+        Ok(events)
+    }
+
+    /// One line, without its end; the event it completes, if any.
+    fn line(&mut self, line: &str) -> Result<Option<Event>, StreamError> {
+        if line.is_empty() {
+            let event = std::mem::take(&mut self.event);
+            if event.id.is_some() {
+                self.last_id.clone_from(&event.id);
+            }
+            if !std::mem::take(&mut self.has_data) {
+                return Ok(None);
+            }
+            let kind = if event.kind.is_empty() {
+                "message".to_owned()
+            } else {
+                event.kind
+            };
+            return Ok(Some(Event { kind, ..event }));
+        }
+        if line.starts_with(':') {
+            return Ok(None);
+        }
+        let (field, value) = match line.split_once(':') {
+            Some((field, value)) => (field, value.strip_prefix(' ').unwrap_or(value)),
+            None => (line, ""),
+        };
+        match field {
+            "event" => self.event.kind = value.to_owned(),
+            "data" => {
+                if self.event.data.len() + value.len() + 1 > MAX_EVENT_BYTES {
+                    return Err(StreamError::EventTooLarge);
+                }
+                if self.has_data {
+                    self.event.data.push('\n');
+                }
+                self.event.data.push_str(value);
+                self.has_data = true;
+            }
+            "id" if !value.contains('\0') => self.event.id = Some(value.to_owned()),
+            _ => {}
+        }
+        Ok(None)
     }
 }
 
@@ -216,7 +261,10 @@ async fn stream(
         let Ok(data) = frame.into_data() else {
             continue;
         };
-        let events = parser.feed(&data);
+        let events = parser.feed(&data).map_err(|e| RemoteError::Protocol {
+            what: format!("the event stream of job {id}"),
+            detail: e.to_string(),
+        })?;
         last_event_id.clone_from(&parser.last_id);
         for event in events {
             let Ok(data) = serde_json::from_str::<EventData>(&event.data) else {
@@ -244,7 +292,7 @@ mod tests {
     #[test]
     fn events_are_split_across_any_chunking() {
         let text = b": live\n\nid: 7\nevent: progress\ndata: {\"done\":1}\n\r\nevent: final\r\ndata: a\r\ndata: b\r\n\r\n";
-        let whole = Parser::default().feed(text);
+        let whole = Parser::default().feed(text).expect("parses");
         assert_eq!(
             whole,
             vec![
@@ -261,16 +309,55 @@ mod tests {
             ]
         );
         let mut parser = Parser::default();
-        let bytewise: Vec<Event> = text.iter().flat_map(|b| parser.feed(&[*b])).collect();
+        let bytewise: Vec<Event> = text
+            .iter()
+            .flat_map(|b| parser.feed(&[*b]).expect("parses"))
+            .collect();
         assert_eq!(bytewise, whole);
     }
 
     #[test]
     fn an_event_without_data_is_not_dispatched_but_sets_the_id() {
         let mut parser = Parser::default();
-        assert!(parser.feed(b"id: 3\n\n").is_empty());
+        assert!(parser.feed(b"id: 3\n\n").expect("parses").is_empty());
         assert_eq!(parser.last_id.as_deref(), Some("3"));
-        assert_eq!(parser.feed(b"data:x\n\n")[0].kind, "message");
+        assert_eq!(
+            parser.feed(b"data:x\n\n").expect("parses")[0].kind,
+            "message"
+        );
         assert_eq!(parser.last_id.as_deref(), Some("3"));
+    }
+
+    #[test]
+    fn a_stream_past_its_bounds_is_an_error_with_little_held() {
+        // Garbage without a line end, fed in chunks: refused once past the
+        // line cap, holding no more than that.
+        let mut parser = Parser::default();
+        let chunk = vec![b'x'; 4096];
+        let mut fed = 0;
+        let refused = loop {
+            match parser.feed(&chunk) {
+                Ok(events) => assert!(events.is_empty()),
+                Err(e) => break e,
+            }
+            fed += chunk.len();
+            assert!(fed <= MAX_LINE_BYTES, "fed {fed} without refusal");
+            assert_eq!(parser.scanned, parser.buffer.len());
+        };
+        assert_eq!(refused, StreamError::LineTooLong);
+        // A line too long even when its end comes in the same chunk.
+        let mut long = vec![b'x'; MAX_LINE_BYTES + 1];
+        long.push(b'\n');
+        assert_eq!(Parser::default().feed(&long), Err(StreamError::LineTooLong));
+        // Data lines that never end their event.
+        let mut parser = Parser::default();
+        let lines = b"data: 0123456789abcdef\n".repeat(1024);
+        let refused = (0..200).find_map(|_| parser.feed(&lines).err());
+        assert_eq!(refused, Some(StreamError::EventTooLarge));
+        // Many lines in one chunk leave the buffer empty.
+        let mut parser = Parser::default();
+        let many = b": keep-alive\n".repeat(10_000);
+        assert!(parser.feed(&many).expect("comments").is_empty());
+        assert!(parser.buffer.is_empty());
     }
 }

@@ -18,6 +18,16 @@
 //! bearer token when there is one, and the Host of the URL given. Bodies
 //! are read frame by frame with an idle timeout, so a stalled server
 //! cannot hang a command, and a download cut off half way starts again.
+//!
+//! The server is trusted no further than its answers need. No redirect is
+//! followed (hyper's client follows none; a 3xx is
+//! [`RemoteError::Redirected`]), so the token never reaches a host the
+//! user did not name. Every call has a total deadline, `--timeout`, from
+//! the first connection to the last byte, retries included, so a server
+//! that sends a byte every few seconds cannot hold a command past it (an
+//! event stream, which lasts as long as its job, has the idle timeout
+//! instead). A JSON answer is read into memory up to 64 MiB and refused
+//! beyond; results and figures are streamed to their file or to stdout.
 
 use super::{RemoteError, Restart};
 use crate::error::Problem;
@@ -95,6 +105,8 @@ pub struct Remote {
     base: String,
     token: Option<HeaderValue>,
     retry_for: Duration,
+    /// The total deadline of one call.
+    timeout: Duration,
     pub verbose: bool,
 }
 
@@ -109,6 +121,7 @@ impl Remote {
         url: &str,
         token: Option<&str>,
         retry_for: Duration,
+        timeout: Duration,
         verbose: bool,
     ) -> Result<Remote, RemoteError> {
         let bad_url = |reason: &str| RemoteError::Url {
@@ -163,8 +176,41 @@ impl Remote {
             base: url.trim_end_matches('/').to_owned(),
             token,
             retry_for,
+            timeout,
             verbose,
         })
+    }
+
+    /// `work` within the total deadline.
+    async fn within<T>(
+        &self,
+        call: &Call,
+        work: impl Future<Output = Result<T, RemoteError>>,
+    ) -> Result<T, RemoteError> {
+        tokio::time::timeout(self.timeout, work)
+            .await
+            .unwrap_or_else(|_| {
+                Err(RemoteError::Deadline {
+                    url: self.url(&call.path),
+                    seconds: self.timeout.as_secs_f64(),
+                })
+            })
+    }
+
+    /// A redirect as the refusal it is here.
+    fn redirected(&self, call: &Call, response: &Response<Incoming>) -> RemoteError {
+        RemoteError::Redirected {
+            url: self.url(&call.path),
+            status: response.status().as_u16(),
+            location: response
+                .headers()
+                .get(header::LOCATION)
+                .and_then(|v| v.to_str().ok())
+                .unwrap_or("nowhere")
+                .chars()
+                .take(200)
+                .collect(),
+        }
     }
 
     /// The full URL of an API path.
@@ -253,28 +299,41 @@ impl Remote {
         &self,
         call: &Call,
     ) -> Result<(StatusCode, HeaderMap, T), RemoteError> {
-        let response = self.send(call).await?;
-        let status = response.status();
-        if !status.is_success() {
-            return Err(RemoteError::from_problem(read_problem(response).await));
-        }
-        let headers = response.headers().clone();
-        let body = read_body(response, MAX_JSON_BYTES).await?;
-        let value = serde_json::from_slice(&body).map_err(|e| RemoteError::Protocol {
-            what: format!("{} {}", call.method, call.path),
-            detail: format!("not the JSON expected: {e}"),
-        })?;
-        Ok((status, headers, value))
+        self.within(call, async {
+            let response = self.send(call).await?;
+            let status = response.status();
+            if status.is_redirection() {
+                return Err(self.redirected(call, &response));
+            }
+            if !status.is_success() {
+                return Err(RemoteError::from_problem(read_problem(response).await));
+            }
+            let headers = response.headers().clone();
+            let body = read_body(response, MAX_JSON_BYTES).await?;
+            let value = serde_json::from_slice(&body).map_err(|e| RemoteError::Protocol {
+                what: format!("{} {}", call.method, call.path),
+                detail: format!("not the JSON expected: {e}"),
+            })?;
+            Ok((status, headers, value))
+        })
+        .await
     }
 
-    /// Sends `call` and copies a successful answer's body to `out`; an
-    /// answer cut off half way is fetched again from the start (within the
-    /// retry window), `out` restarted first.
+    /// Sends `call` and copies a successful answer's body to `out`, frame
+    /// by frame; an answer cut off half way is fetched again from the start
+    /// (within the retry window) when `out` can be restarted.
     pub async fn download(&self, call: &Call, out: &mut dyn Restart) -> Result<(), RemoteError> {
+        self.within(call, self.download_once(call, out)).await
+    }
+
+    async fn download_once(&self, call: &Call, out: &mut dyn Restart) -> Result<(), RemoteError> {
         let mut first_failure: Option<Instant> = None;
         let mut attempt: u32 = 0;
         loop {
             let response = self.send(call).await?;
+            if response.status().is_redirection() {
+                return Err(self.redirected(call, &response));
+            }
             if !response.status().is_success() {
                 return Err(RemoteError::from_problem(read_problem(response).await));
             }
@@ -295,10 +354,12 @@ impl Remote {
                     if since.elapsed() + wait > self.retry_for {
                         return Err(RemoteError::Broken(reason));
                     }
+                    if let Err(e) = out.restart() {
+                        return Err(RemoteError::Broken(format!("{reason}; {e}")));
+                    }
                     if self.verbose {
                         eprintln!("chaoslab: {} {}: {reason}; again", call.method, call.path);
                     }
-                    out.restart().map_err(RemoteError::Write)?;
                     tokio::time::sleep(wait).await;
                     attempt = attempt.saturating_add(1);
                 }
@@ -414,7 +475,10 @@ pub async fn read_body(response: Response<Incoming>, limit: usize) -> Result<Vec
     while let Some(frame) = next_frame(&mut body).await? {
         if let Ok(data) = frame.into_data() {
             if out.len() + data.len() > limit {
-                return Err(RemoteError::Broken(format!("an answer over {limit} bytes")));
+                return Err(RemoteError::Protocol {
+                    what: "the answer".into(),
+                    detail: format!("longer than the {limit} bytes read into memory"),
+                });
             }
             out.extend_from_slice(&data);
         }
@@ -490,7 +554,7 @@ mod tests {
 
     #[test]
     fn urls_are_checked_before_anything_is_sent() {
-        let remote = |url| Remote::new(url, None, Duration::ZERO, false);
+        let remote = |url| Remote::new(url, None, Duration::ZERO, Duration::from_secs(1), false);
         assert!(matches!(
             remote("ftp://host/"),
             Err(RemoteError::Url { .. })

@@ -11,7 +11,8 @@
 //! refused the request, 2 bad input (a spec that is not JSON or that the
 //! server refuses, printed one field error a line as `chaoslab run` prints
 //! them; a bad argument the server names), 3 the server could not be
-//! reached, or stayed unavailable, for the whole retry window.
+//! reached, or stayed unavailable, for the whole retry window, or gave no
+//! complete answer within `--timeout`.
 //!
 //! A submission carries an Idempotency-Key (generated unless `--key` gives
 //! one; `--verbose` prints it), so the retries of `http::Remote`, which
@@ -56,6 +57,17 @@ pub struct Connection {
         value_name = "SECONDS"
     )]
     pub retry_seconds: f64,
+    /// Longest any one request may take, in seconds, retries included,
+    /// from the first connection to the last byte of the answer (an event
+    /// stream followed by `watch` or `submit --wait` lasts as long as its
+    /// job, with a minute's idle timeout instead).
+    #[arg(
+        long,
+        env = "CHAOSLAB_TIMEOUT",
+        default_value_t = 300.0,
+        value_name = "SECONDS"
+    )]
+    pub timeout: f64,
     /// Say on stderr what is retried, and the Idempotency-Key of a
     /// submission.
     #[arg(long, short)]
@@ -73,10 +85,16 @@ impl Connection {
                 "--retry-seconds must be between 0 and 86400".into(),
             ));
         }
+        if !(self.timeout > 0.0 && self.timeout <= 604_800.0) {
+            return Err(RemoteError::Argument(
+                "--timeout must be more than 0 and at most 604800 seconds".into(),
+            ));
+        }
         Remote::new(
             &self.server,
             token,
             Duration::from_secs_f64(self.retry_seconds),
+            Duration::from_secs_f64(self.timeout),
             self.verbose,
         )
     }
@@ -236,6 +254,16 @@ pub enum RemoteError {
     Tls(String),
     #[error("cannot reach {url}: {reason}")]
     Unreachable { url: String, reason: String },
+    #[error("no complete answer from {url} within --timeout {seconds} s")]
+    Deadline { url: String, seconds: f64 },
+    #[error(
+        "{url} answered {status}, a redirect to {location}; chaoslab follows no redirect (give --server the URL the server answers at)"
+    )]
+    Redirected {
+        url: String,
+        status: u16,
+        location: String,
+    },
     #[error("the connection broke: {0}")]
     Broken(String),
     #[error("{what}: {detail}")]
@@ -307,8 +335,11 @@ impl RemoteError {
             | RemoteError::Token => 2,
             // What was asked is malformed: a bad id, table, size or body.
             RemoteError::Refused(p) if matches!(p.status, 400 | 413 | 415 | 422) => 2,
-            RemoteError::Unreachable { .. } | RemoteError::Broken(_) => 3,
+            RemoteError::Unreachable { .. }
+            | RemoteError::Deadline { .. }
+            | RemoteError::Broken(_) => 3,
             RemoteError::Refused(_)
+            | RemoteError::Redirected { .. }
             | RemoteError::Tls(_)
             | RemoteError::Protocol { .. }
             | RemoteError::Failed { .. }
@@ -573,6 +604,7 @@ struct JobPage {
 async fn jobs(args: &JobsArgs) -> Result<(), RemoteError> {
     let remote = args.connection.remote()?;
     let mut token: Option<String> = None;
+    let mut seen = std::collections::HashSet::new();
     let mut printed = 0usize;
     loop {
         let path = format!(
@@ -604,7 +636,18 @@ async fn jobs(args: &JobsArgs) -> Result<(), RemoteError> {
             printed += 1;
         }
         match page.next_page_token {
-            Some(next) if !next.is_empty() => token = Some(next),
+            Some(next) if !next.is_empty() => {
+                if !seen.insert(next.clone()) {
+                    return Err(RemoteError::Protocol {
+                        what: "the job list".into(),
+                        detail: format!(
+                            "the server gave the page token {:?} a second time",
+                            next.chars().take(64).collect::<String>()
+                        ),
+                    });
+                }
+                token = Some(next);
+            }
             _ => return Ok(()),
         }
     }
@@ -620,8 +663,9 @@ fn print(bytes: &[u8]) -> Result<(), RemoteError> {
 }
 
 /// Downloads `call` into the file `output` (through `FILE.part`, renamed
-/// once complete) or onto stdout (held until complete), so an answer cut
-/// off and fetched again never leaves half a file or a doubled stdout.
+/// once complete, so an answer cut off and fetched again never leaves half
+/// a file) or onto stdout as it arrives (memory holds a frame, not the
+/// answer; one cut off after its first bytes is not fetched again there).
 async fn write_output(
     remote: &Remote,
     call: &Call,
@@ -644,16 +688,22 @@ async fn write_output(
             }
         }
         None => {
-            let mut bytes = std::io::Cursor::new(Vec::new());
-            remote.download(call, &mut bytes).await?;
-            print(bytes.get_ref())
+            let mut out = StdoutSink {
+                out: std::io::stdout(),
+                written: false,
+            };
+            match remote.download(call, &mut out).await {
+                // A reader that has gone (`| head`) wanted no more.
+                Err(RemoteError::Write(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+                done => done,
+            }
         }
     }
 }
 
 /// Something a download can be written to and started over in.
-pub trait Restart: Write + Seek {
-    /// Forgets what was written.
+pub trait Restart: Write {
+    /// Forgets what was written, or says why it cannot.
     fn restart(&mut self) -> std::io::Result<()>;
 }
 
@@ -664,10 +714,33 @@ impl Restart for std::fs::File {
     }
 }
 
-impl Restart for std::io::Cursor<Vec<u8>> {
+/// Standard output as a download's sink: started over only while nothing
+/// has reached it.
+struct StdoutSink {
+    out: std::io::Stdout,
+    written: bool,
+}
+
+impl Write for StdoutSink {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.out.write(buf)?;
+        self.written |= n > 0;
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.out.flush()
+    }
+}
+
+impl Restart for StdoutSink {
     fn restart(&mut self) -> std::io::Result<()> {
-        self.get_mut().clear();
-        self.rewind()
+        if self.written {
+            return Err(std::io::Error::other(
+                "part of the answer is on standard output already (--output FILE fetches a broken answer again)",
+            ));
+        }
+        Ok(())
     }
 }
 
