@@ -9,16 +9,19 @@ results as DataFrames.
 from .client import Client, Job, Plot, Result
 from .errors import (
     ChaoslabError,
+    DeadlineExceeded,
     InvalidSpecError,
     JobCancelled,
     JobFailed,
     ProblemError,
+    UnexpectedResponse,
     UnreachableError,
 )
 
 __all__ = [
     "ChaoslabError",
     "Client",
+    "DeadlineExceeded",
     "InvalidSpecError",
     "Job",
     "JobCancelled",
@@ -26,6 +29,7 @@ __all__ = [
     "Plot",
     "ProblemError",
     "Result",
+    "UnexpectedResponse",
     "UnreachableError",
 ]
 __version__ = "0.1.0"

@@ -12,6 +12,12 @@ and after that answer's Retry-After opens the stream again with
 ``Last-Event-ID``, or keeps polling at the Retry-After while no stream can
 be had. So a server restarted under ``wait()`` costs a reconnection, not
 the result.
+
+Every answer is checked for the shape the API documents before it is used
+(:func:`_object`): a server that sends something else gets an
+:class:`~chaoslab.errors.UnexpectedResponse`, never a ``KeyError`` from deep
+inside the client, and a listing whose page token comes round again ends
+with one instead of looping.
 """
 
 from __future__ import annotations
@@ -26,10 +32,23 @@ from pathlib import Path
 from typing import Any, Callable
 
 from . import tables
-from ._http import IDLE_TIMEOUT, Transport, retry_after
-from .errors import JobCancelled, JobFailed, UnreachableError
+from ._http import (
+    DEFAULT_TIMEOUT,
+    IDLE_TIMEOUT,
+    MAX_BODY_BYTES,
+    BrokenAnswer,
+    Transport,
+    retry_after,
+)
+from .errors import (
+    DeadlineExceeded,
+    JobCancelled,
+    JobFailed,
+    UnexpectedResponse,
+    UnreachableError,
+)
 from .progress import bar_for
-from .sse import Parser
+from .sse import MAX_LINE_BYTES, Parser, StreamError
 from .types import Job as JobResource
 from .types import Portrait, Problem
 
@@ -39,6 +58,22 @@ FINISHED = frozenset({"succeeded", "failed", "cancelled"})
 def _query(**pairs: Any) -> str:
     present = {k: str(v) for k, v in pairs.items() if v is not None}
     return "?" + urllib.parse.urlencode(present) if present else ""
+
+
+def _object(url: str, value: Any, **fields: type | tuple[type, ...]) -> dict[str, Any]:
+    """``value`` if it is a JSON object whose ``fields`` have those types."""
+    if not isinstance(value, dict):
+        raise UnexpectedResponse(url, f"expected a JSON object, got {type(value).__name__}")
+    for name, kind in fields.items():
+        if not isinstance(value.get(name), kind):
+            raise UnexpectedResponse(url, f"the answer has no valid {name!r}")
+    return value
+
+
+def _resource(url: str, value: Any) -> JobResource:
+    """A job resource, checked for what :class:`Job` reads."""
+    resource = _object(url, value, id=str, kind=str, status=str, progress=dict)
+    return resource  # type: ignore[return-value]
 
 
 def _spec_bytes(spec: Mapping[str, Any] | str | bytes | os.PathLike[str]) -> bytes:
@@ -58,7 +93,10 @@ class Client:
     """A chaoslab server at ``url`` (default ``CHAOSLAB_URL``, else
     ``http://127.0.0.1:8080``), with a bearer ``token`` when it wants one
     (default ``CHAOSLAB_TOKEN``). Requests are retried on connection errors,
-    429 and 503 for ``retry_seconds`` from the first failure in a row."""
+    429 and 503 for ``retry_seconds`` from the first failure in a row; no
+    call takes longer than ``timeout`` seconds, retries included (an event
+    stream followed by ``Job.wait`` has that call's own ``timeout``), and no
+    answer longer than ``max_body_bytes`` is read into memory."""
 
     def __init__(
         self,
@@ -67,13 +105,15 @@ class Client:
         *,
         retry_seconds: float = 60.0,
         verbose: bool = False,
+        timeout: float = DEFAULT_TIMEOUT,
+        max_body_bytes: int = MAX_BODY_BYTES,
     ) -> None:
         url = url or os.environ.get("CHAOSLAB_URL") or "http://127.0.0.1:8080"
         if token is None:
             token = os.environ.get("CHAOSLAB_TOKEN")
         if token:
             token = token.split(",")[0]
-        self._http = Transport(url, token, retry_seconds, verbose)
+        self._http = Transport(url, token, retry_seconds, verbose, timeout, max_body_bytes)
 
     @property
     def url(self) -> str:
@@ -97,7 +137,7 @@ class Client:
         key = key or str(uuid.uuid4())
         path = "/v1/jobs" + ("?reuse=true" if reuse else "")
         status, _, resource = self._http.json("POST", path, body, {"Idempotency-Key": key})
-        job = Job(self, resource)
+        job = Job(self, _resource(self._http.url(path), resource))
         job.created = status == 202
         job.idempotency_key = key
         return job
@@ -116,6 +156,7 @@ class Client:
     ) -> Iterator[Job]:
         """Every job (newest first) that matches, fetched a page at a time."""
         token: str | None = None
+        seen: set[str] = set()
         while True:
             query = _query(
                 status=status,
@@ -124,20 +165,30 @@ class Client:
                 page_size=page_size,
                 page_token=token,
             )
-            _, _, page = self._http.json("GET", "/v1/jobs" + query)
+            url = self._http.url("/v1/jobs" + query)
+            page = _object(url, self._http.json("GET", "/v1/jobs" + query)[2], jobs=list)
             for resource in page["jobs"]:
-                yield Job(self, resource)
+                yield Job(self, _resource(url, resource))
             token = page.get("next_page_token")
             if not token:
                 return
+            if not isinstance(token, str):
+                raise UnexpectedResponse(url, "next_page_token is not a string")
+            if token in seen:
+                raise UnexpectedResponse(
+                    url, f"the server gave the page token {token!r} a second time"
+                )
+            seen.add(token)
 
     def models(self) -> list[dict[str, Any]]:
         """The models the server knows, their parameters, units and defaults."""
-        return list(self._http.json("GET", "/v1/models")[2]["models"])
+        url = self._http.url("/v1/models")
+        return list(_object(url, self._http.json("GET", "/v1/models")[2], models=list)["models"])
 
     def _get_job(self, job_id: str) -> tuple[Any, JobResource]:
-        _, headers, resource = self._http.json("GET", f"/v1/jobs/{_id(job_id)}")
-        return headers, resource
+        path = f"/v1/jobs/{_id(job_id)}"
+        _, headers, resource = self._http.json("GET", path)
+        return headers, _resource(self._http.url(path), resource)
 
 
 def _id(job_id: str) -> str:
@@ -187,7 +238,8 @@ class Job:
         (False), or a function called with (done, total).
 
         Raises :class:`JobFailed` or :class:`JobCancelled` when the job ended
-        without a result, :class:`TimeoutError` after ``timeout`` seconds.
+        without a result, :class:`~chaoslab.errors.DeadlineExceeded` (a
+        :class:`TimeoutError`) after ``timeout`` seconds.
         """
         bar = bar_for(progress)
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -210,14 +262,14 @@ class Job:
                 return
             headers, self.resource = self.client._get_job(self.id)
             progress = self.resource["progress"]
-            if bar is not None:
-                bar.draw(progress["done"], progress["total"])
+            if bar is not None and isinstance(progress.get("done"), int):
+                bar.draw(progress["done"], int(progress.get("total") or 0))
             if self.status in FINISHED:
                 return
             wait = retry_after(headers)
             wait = 1.0 if wait is None else wait
             if deadline is not None and time.monotonic() + wait > deadline:
-                raise TimeoutError(f"job {self.id} is still {self.status}")
+                raise DeadlineExceeded(self._url(), f"job {self.id} is still {self.status}")
             time.sleep(wait)
 
     def _stream(
@@ -227,7 +279,10 @@ class Job:
         headers = {"Accept": "text/event-stream"}
         if last_event_id is not None:
             headers["Last-Event-ID"] = last_event_id
-        response = self.client._http.send("GET", f"/v1/jobs/{_id(self.id)}/events", None, headers)
+        path = f"/v1/jobs/{_id(self.id)}/events"
+        response = self.client._http.send(
+            "GET", path, None, headers, deadline=deadline, stream=True
+        )
         parser = Parser(last_event_id)
         try:
             content_type = response.headers.get("Content-Type", "")
@@ -235,14 +290,17 @@ class Job:
                 return False, parser.last_id
             while True:
                 if deadline is not None and time.monotonic() > deadline:
-                    raise TimeoutError(f"job {self.id} is still {self.status}")
+                    raise DeadlineExceeded(self._url(), f"job {self.id} is still {self.status}")
                 try:
-                    line = response.raw.readline(64 * 1024)
-                except (OSError, ValueError):
+                    line = response.readline(MAX_LINE_BYTES)
+                except BrokenAnswer:
                     return False, parser.last_id
                 if not line:
                     return False, parser.last_id
-                event = parser.line(line)
+                try:
+                    event = parser.line(line)
+                except StreamError as error:
+                    raise UnexpectedResponse(response.url, str(error)) from None
                 if event is None:
                     continue
                 try:
@@ -251,8 +309,9 @@ class Job:
                     continue
                 if not isinstance(data, dict):
                     continue
-                if bar is not None and "done" in data and "total" in data:
-                    bar.draw(int(data["done"]), int(data["total"]))
+                done, total = data.get("done"), data.get("total")
+                if bar is not None and isinstance(done, int) and isinstance(total, int):
+                    bar.draw(done, total)
                 if event.kind == "final" and data.get("status") in FINISHED:
                     # The stream's word is final; the resource says the rest.
                     self.resource = self.client._get_job(self.id)[1]
@@ -260,10 +319,14 @@ class Job:
         finally:
             response.close()
 
+    def _url(self) -> str:
+        return self.client._http.url(f"/v1/jobs/{_id(self.id)}")
+
     def result(self) -> Result:
         """The result of a succeeded job (a 409 problem while it runs)."""
-        _, _, value = self.client._http.json("GET", f"/v1/jobs/{_id(self.id)}/result")
-        return Result(value, job_id=self.id)
+        path = f"/v1/jobs/{_id(self.id)}/result"
+        _, _, value = self.client._http.json("GET", path)
+        return Result(_object(self.client._http.url(path), value, kind=str), job_id=self.id)
 
     def csv(self, table: str | None = None) -> str:
         """One table of the result as the server's CSV."""
@@ -274,9 +337,9 @@ class Job:
     def portrait(self, point: int | None = None, max_points: int | None = None) -> Portrait:
         """The phase portrait (at most ``max_points``; a sweep's ``point``)."""
         query = _query(point=point, max_points=max_points)
-        portrait: Portrait = self.client._http.json(
-            "GET", f"/v1/jobs/{_id(self.id)}/portrait{query}"
-        )[2]
+        path = f"/v1/jobs/{_id(self.id)}/portrait{query}"
+        value = self.client._http.json("GET", path)[2]
+        portrait: Portrait = _object(self.client._http.url(path), value, points=list)  # type: ignore[assignment]
         return portrait
 
     def plot(self, kind: str | None = None, format: str = "svg", **params: Any) -> Plot:
@@ -293,7 +356,9 @@ class Job:
 
     def cancel(self) -> Job:
         """Cancels a queued or running job (a 409 problem once it has finished)."""
-        _, _, self.resource = self.client._http.json("POST", f"/v1/jobs/{_id(self.id)}/cancel")
+        path = f"/v1/jobs/{_id(self.id)}/cancel"
+        _, _, resource = self.client._http.json("POST", path)
+        self.resource = _resource(self.client._http.url(path), resource)
         return self
 
 

@@ -5,8 +5,13 @@ document the server sent (``status``, ``title``, ``detail``, ``type``,
 ``instance`` and the field ``errors`` with their JSON Pointers), so a
 script can print or inspect exactly what the server said. A server that
 cannot be reached for the whole retry window is :class:`UnreachableError`;
-a job that ended without a result is :class:`JobFailed` or
-:class:`JobCancelled`. All of them are :class:`ChaoslabError`.
+a call that outlived its total deadline is :class:`DeadlineExceeded` (a
+:class:`TimeoutError` too); an answer that is not what the API documents (a
+redirect, a body that is not JSON or lacks a field, one past the size the
+client reads, a broken event stream) is :class:`UnexpectedResponse`; a job
+that ended without a result is :class:`JobFailed` or :class:`JobCancelled`.
+All of them are :class:`ChaoslabError`: a script that catches that sees
+nothing else from the client, whatever the server sends.
 """
 
 from __future__ import annotations
@@ -50,6 +55,25 @@ class UnreachableError(ChaoslabError):
         self.url = url
         self.reason = reason
         super().__init__(f"cannot reach {url}: {reason}")
+
+
+class DeadlineExceeded(ChaoslabError, TimeoutError):
+    """A call (or ``Job.wait``) did not finish within its deadline."""
+
+    def __init__(self, url: str, reason: str | None = None) -> None:
+        self.url = url
+        self.reason = reason
+        why = f" (last: {reason})" if reason else ""
+        super().__init__(f"{url}: no complete answer within the deadline{why}")
+
+
+class UnexpectedResponse(ChaoslabError):
+    """The server answered with something the API does not document."""
+
+    def __init__(self, url: str, reason: str) -> None:
+        self.url = url
+        self.reason = reason
+        super().__init__(f"{url}: unexpected answer: {reason}")
 
 
 class JobFailed(ChaoslabError):
