@@ -14,6 +14,17 @@
 //! [`Process`] (its row, its dispatcher's settings, what its relay hears)
 //! and a [`Front`] (what it starts beside the dispatcher and how that
 //! stops).
+//!
+//! Both ends are bounded by the database's behaviour, not trusting it. At
+//! start-up a database that cannot be reached yet (refused, starting, out
+//! of connections: what a fleet that Slurm or Kubernetes starts before its
+//! database meets) is waited for with back-off, up to
+//! `--database-wait-seconds`, its cause logged; a refusal that waiting
+//! cannot cure (a wrong password) ends the start at once. At shutdown the
+//! whole stop is held to the grace and a second and a half: a database that hangs
+//! (stopped, cut off) costs the steps it blocks, logged, and the process
+//! exits anyway, since the leases hand its shards over and its row
+//! expires.
 
 use crate::dispatch::{DispatchConfig, Dispatcher, Executor};
 use crate::instance::Presence;
@@ -21,6 +32,14 @@ use crate::relay::Hears;
 use crate::store::{Backend, Database, OpenOptions, ServerInfo, Store};
 use anyhow::Context;
 use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// Back-off between attempts to reach the database at start-up.
+const FIRST_WAIT: Duration = Duration::from_millis(500);
+const LONGEST_WAIT: Duration = Duration::from_secs(10);
+/// What the stop may take beyond the grace: the last steps after the work
+/// in flight (flush, leave, close).
+const STOP_MARGIN: Duration = Duration::from_millis(1500);
 
 /// What a process that runs jobs is: everything [`run`] needs besides its
 /// front.
@@ -29,6 +48,8 @@ pub struct Process {
     /// The database as logged: no password.
     pub database_display: String,
     pub open: OpenOptions,
+    /// How long start-up waits for a database it cannot reach yet.
+    pub database_wait: Duration,
     /// Its row among the database's live processes.
     pub info: ServerInfo,
     pub dispatch: DispatchConfig,
@@ -74,7 +95,7 @@ pub async fn run<F: Front>(
     front: F,
     shutdown: impl Future<Output = ()> + Send,
 ) -> anyhow::Result<()> {
-    let store = Store::open(&process.database, process.open)
+    let store = open_waiting(&process)
         .await
         .with_context(|| format!("opening the database {}", process.database_display))?;
     let dispatch = process.dispatch;
@@ -99,13 +120,65 @@ pub async fn run<F: Front>(
         grace_s = grace.as_secs_f64(),
         "stopping: finishing the work in flight, putting the rest back in the queue"
     );
-    let (stopped, ()) = tokio::join!(F::stop(running), dispatcher.shutdown());
-    let _ = loops.await;
-    if let Some(relay) = relay {
-        relay.flush().await;
+    let stop = async {
+        let (stopped, ()) = tokio::join!(F::stop(running), dispatcher.shutdown());
+        let _ = loops.await;
+        if let Some(relay) = relay {
+            relay.flush().await;
+        }
+        presence.leave().await;
+        store.close().await;
+        stopped
+    };
+    match tokio::time::timeout(grace + STOP_MARGIN, stop).await {
+        Ok(stopped) => {
+            tracing::info!("stopped");
+            stopped
+        }
+        Err(_) => {
+            tracing::warn!(
+                grace_s = grace.as_secs_f64(),
+                "stopped without finishing: the database did not answer within the grace; \
+                 the shards not put back return when their leases expire, and this \
+                 process's row when it does"
+            );
+            Ok(())
+        }
     }
-    presence.leave().await;
-    store.close().await;
-    tracing::info!("stopped");
-    stopped
+}
+
+/// Opens the store, waiting with back-off while the database cannot be
+/// reached (PostgreSQL), for at most the process's `database_wait`.
+async fn open_waiting(process: &Process) -> anyhow::Result<Store> {
+    let started = Instant::now();
+    let mut wait = FIRST_WAIT;
+    loop {
+        match Store::open(&process.database, process.open).await {
+            Ok(store) => {
+                if started.elapsed() > FIRST_WAIT {
+                    tracing::info!(
+                        waited_s = started.elapsed().as_secs_f64(),
+                        "the database answers"
+                    );
+                }
+                return Ok(store);
+            }
+            // An SQLite file is there or it is not: only a server waits.
+            Err(e)
+                if e.is_unavailable()
+                    && matches!(process.database, Database::Postgres(_))
+                    && started.elapsed() + wait <= process.database_wait =>
+            {
+                tracing::warn!(
+                    error = %e,
+                    again_in_s = wait.as_secs_f64(),
+                    waited_s = started.elapsed().as_secs_f64(),
+                    "the database cannot be reached yet; waiting (--database-wait-seconds)"
+                );
+                tokio::time::sleep(wait).await;
+                wait = (wait * 2).min(LONGEST_WAIT);
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
 }

@@ -20,11 +20,11 @@
 //! the limits are printed in error messages.
 
 use crate::auth::Tokens;
-use crate::flags::{DatabaseArgs, LimitsArgs, LogArgs, QueueArgs, ShutdownArgs};
-use chaoslab_queue::store::Database;
+use crate::flags::{DatabaseArgs, LimitsArgs, LogArgs, QueueArgs, ShutdownArgs, seconds};
 #[cfg(test)]
 use chaoslab_queue::store::url::scheme;
 use chaoslab_queue::store::url::{DatabaseUrlError, parse as database};
+use chaoslab_queue::store::{Database, OpenOptions};
 use chaoslab_worker::study::Limits;
 use clap::Args;
 use std::net::SocketAddr;
@@ -309,12 +309,10 @@ pub struct Config {
     pub database: Database,
     /// The database as logged: a PostgreSQL URL without its password.
     pub database_display: String,
-    pub database_connections: u32,
-    pub database_timeout: Duration,
-    /// A PostgreSQL session's longest idle time inside a transaction.
-    pub database_idle_transaction: Duration,
-    /// Submission batches written at once (PostgreSQL).
-    pub insert_transactions: usize,
+    /// How the store is opened: its pool, deadlines, submission batches.
+    pub open: OpenOptions,
+    /// How long start-up waits for the database.
+    pub database_wait: Duration,
     /// Shards run at once (`--slots`).
     pub slots: usize,
     pub tokens: Option<Tokens>,
@@ -329,6 +327,12 @@ pub struct Config {
     pub worker_idle: bool,
     pub limits: Limits,
     pub http: HttpLimits,
+}
+
+impl From<crate::flags::NotSeconds> for ConfigError {
+    fn from(e: crate::flags::NotSeconds) -> Self {
+        ConfigError::Duration(e.0)
+    }
 }
 
 impl From<crate::flags::ZeroLimit> for ConfigError {
@@ -362,14 +366,6 @@ impl QueueTimes {
             heartbeat,
             poll: seconds(args.poll_seconds, "poll-seconds")?,
         })
-    }
-}
-
-pub(crate) fn seconds(value: f64, flag: &'static str) -> Result<Duration, ConfigError> {
-    if value.is_finite() && value > 0.0 && value < 1e9 {
-        Ok(Duration::from_secs_f64(value))
-    } else {
-        Err(ConfigError::Duration(flag))
     }
 }
 
@@ -408,16 +404,10 @@ impl Config {
         Ok(Config {
             bind: args.bind,
             database_display,
-            database_connections,
-            database_timeout: seconds(
-                args.database.database_timeout_seconds,
-                "database-timeout-seconds",
-            )?,
-            database_idle_transaction: seconds(
-                args.database.database_idle_transaction_seconds,
-                "database-idle-transaction-seconds",
-            )?,
-            insert_transactions: args.insert_transactions,
+            open: args
+                .database
+                .open_options(database_connections, args.insert_transactions)?,
+            database_wait: args.database.wait()?,
             slots,
             tokens,
             cors,

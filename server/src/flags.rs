@@ -15,8 +15,10 @@
 //! Counts accept scientific notation (`--max-job-steps 1e10`), since that
 //! is how the limits are printed in error messages.
 
+use chaoslab_queue::store::OpenOptions;
 use chaoslab_worker::study::Limits;
 use clap::Args;
+use std::time::Duration;
 
 /// Where the jobs are stored, and how the process talks to it.
 #[derive(Debug, Clone, Args)]
@@ -38,11 +40,26 @@ pub struct DatabaseArgs {
           value_parser = clap::value_parser!(u32).range(1..=1000))]
     pub database_connections: Option<u32>,
 
-    /// How long a call waits for a database connection before it gives up
-    /// (a request is answered 503: the database is down or overloaded), in
-    /// seconds.
-    #[arg(long, env = "CHAOSLAB_DATABASE_TIMEOUT_SECONDS", default_value_t = 3.0)]
+    /// The longest one database call may take, in seconds, its wait for a
+    /// connection included (at most 3 s of it): past it the call fails as
+    /// unavailable, and a request is answered 503 with Retry-After. On
+    /// PostgreSQL a statement that runs as long is cancelled by the
+    /// database too (`statement_timeout`). A database that hangs cannot
+    /// hold a request, a heartbeat or a shutdown longer.
+    #[arg(
+        long,
+        env = "CHAOSLAB_DATABASE_TIMEOUT_SECONDS",
+        default_value_t = 10.0
+    )]
     pub database_timeout_seconds: f64,
+
+    /// How long start-up waits for a PostgreSQL database it cannot reach
+    /// yet (refused, starting up, out of connections), in seconds, trying
+    /// again with back-off and logging why; 0 gives up at the first
+    /// failure. A refusal that waiting cannot cure (authentication) ends
+    /// the start at once.
+    #[arg(long, env = "CHAOSLAB_DATABASE_WAIT_SECONDS", default_value_t = 180.0)]
+    pub database_wait_seconds: f64,
 
     /// How long a PostgreSQL session may sit idle inside a transaction
     /// before the database ends it, in seconds: a process cut off from the
@@ -55,6 +72,57 @@ pub struct DatabaseArgs {
         default_value_t = 10.0
     )]
     pub database_idle_transaction_seconds: f64,
+}
+
+/// The longest wait for a connection within a database call's deadline.
+pub const DATABASE_ACQUIRE_TIMEOUT: Duration = Duration::from_secs(3);
+
+impl DatabaseArgs {
+    /// The store's options from these flags; the pool's size and the
+    /// submission batches are each process's own.
+    pub fn open_options(
+        &self,
+        connections: u32,
+        insert_transactions: usize,
+    ) -> Result<OpenOptions, NotSeconds> {
+        let call_timeout = seconds(self.database_timeout_seconds, "database-timeout-seconds")?;
+        Ok(OpenOptions {
+            connections,
+            acquire_timeout: call_timeout.min(DATABASE_ACQUIRE_TIMEOUT),
+            call_timeout,
+            idle_transaction: seconds(
+                self.database_idle_transaction_seconds,
+                "database-idle-transaction-seconds",
+            )?,
+            insert_transactions,
+        })
+    }
+
+    /// Warns when the database's password was given on the command line,
+    /// where `ps` (and Slurm's `sacct`) show it to everyone on the machine.
+    pub fn warn_about_a_password_in_argv(&self) {
+        let Some(given) = &self.database else {
+            return;
+        };
+        let from_environment = std::env::var("CHAOSLAB_DATABASE").is_ok_and(|v| v == *given);
+        if !from_environment && chaoslab_queue::store::url::has_password(given) {
+            tracing::warn!(
+                "the database password is on the command line, where ps shows it: \
+                 put the URL in CHAOSLAB_DATABASE, or the password in PGPASSWORD or a \
+                 PGPASSFILE (~/.pgpass)"
+            );
+        }
+    }
+
+    /// How long start-up waits for the database.
+    pub fn wait(&self) -> Result<Duration, NotSeconds> {
+        if !(self.database_wait_seconds.is_finite()
+            && (0.0..1e9).contains(&self.database_wait_seconds))
+        {
+            return Err(NotSeconds("database-wait-seconds"));
+        }
+        Ok(Duration::from_secs_f64(self.database_wait_seconds))
+    }
 }
 
 /// How shards are leased, renewed, retried and run.
@@ -149,6 +217,20 @@ pub struct LimitsArgs {
     /// Points of one analysis at most.
     #[arg(long, env = "CHAOSLAB_MAX_ANALYZE_POINTS", default_value_t = Limits::default().max_analyze_points, value_parser = whole_number_usize)]
     pub max_analyze_points: usize,
+}
+
+/// A duration flag that is not a positive number of seconds.
+#[derive(Debug, thiserror::Error)]
+#[error("--{0} must be a positive number of seconds")]
+pub struct NotSeconds(pub &'static str);
+
+/// A duration flag's value, checked: positive, finite, under 1e9 s.
+pub fn seconds(value: f64, flag: &'static str) -> Result<Duration, NotSeconds> {
+    if value.is_finite() && value > 0.0 && value < 1e9 {
+        Ok(Duration::from_secs_f64(value))
+    } else {
+        Err(NotSeconds(flag))
+    }
 }
 
 /// A limit that was given as zero.

@@ -22,7 +22,7 @@ use anyhow::Context;
 use chaoslab_queue::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
 use chaoslab_queue::lifecycle::{self, Front, Process};
 use chaoslab_queue::relay::Hears;
-use chaoslab_queue::store::{OpenOptions, ServerInfo, Store};
+use chaoslab_queue::store::{ServerInfo, Store};
 use std::io::Write;
 use std::sync::Arc;
 
@@ -47,12 +47,8 @@ pub async fn run_with(
     let process = Process {
         database: config.database.clone(),
         database_display: config.database_display.clone(),
-        open: OpenOptions {
-            connections: config.database_connections,
-            acquire_timeout: config.database_timeout,
-            idle_transaction: config.database_idle_transaction,
-            insert_transactions: config.insert_transactions,
-        },
+        open: config.open,
+        database_wait: config.database_wait,
         info: ServerInfo {
             role: "serve",
             name: name.clone(),

@@ -23,7 +23,8 @@
 //! (`sleep:MS`, a point that only sleeps, for the queue's benchmarks;
 //! `panic-at:N`, point N panics, for the tests of a failing point).
 
-use crate::config::{ConfigError, QueueTimes, seconds};
+use crate::config::{ConfigError, QueueTimes};
+use crate::flags::seconds;
 use crate::flags::{DatabaseArgs, LimitsArgs, LogArgs, QueueArgs, ShutdownArgs};
 use chaoslab_queue::dispatch::{DispatchConfig, Dispatcher, Executor, StudyExecutor};
 use chaoslab_queue::lifecycle::{self, Front, Process};
@@ -96,6 +97,8 @@ pub struct WorkerConfig {
     pub database: Database,
     pub database_display: String,
     pub open: OpenOptions,
+    /// How long start-up waits for the database.
+    pub database_wait: Duration,
     pub dispatch: DispatchConfig,
     pub executor: TestExecutor,
 }
@@ -176,22 +179,17 @@ impl WorkerConfig {
         Ok(WorkerConfig {
             database,
             database_display,
-            open: OpenOptions {
-                connections: args
-                    .database
-                    .database_connections
-                    .unwrap_or(WORKER_DATABASE_CONNECTIONS),
-                acquire_timeout: seconds(
-                    args.database.database_timeout_seconds,
-                    "database-timeout-seconds",
-                )?,
-                idle_transaction: seconds(
-                    args.database.database_idle_transaction_seconds,
-                    "database-idle-transaction-seconds",
-                )?,
-                // A worker submits no jobs.
-                insert_transactions: 1,
-            },
+            // A worker submits no jobs: one submission batch.
+            open: args
+                .database
+                .open_options(
+                    args.database
+                        .database_connections
+                        .unwrap_or(WORKER_DATABASE_CONNECTIONS),
+                    1,
+                )
+                .map_err(ConfigError::from)?,
+            database_wait: args.database.wait().map_err(ConfigError::from)?,
             dispatch: DispatchConfig {
                 workers: slots,
                 threads: Some(1),
@@ -205,7 +203,8 @@ impl WorkerConfig {
                         .shutdown_grace_seconds
                         .unwrap_or(WORKER_SHUTDOWN_GRACE_SECONDS),
                     "shutdown-grace-seconds",
-                )?,
+                )
+                .map_err(ConfigError::from)?,
                 worker_nice: args.queue.worker_nice.unwrap_or(0),
                 worker_idle: args.queue.worker_idle,
                 prefetch: args.prefetch,
@@ -297,6 +296,7 @@ pub async fn run_with(
         database: config.database,
         database_display: config.database_display,
         open: config.open,
+        database_wait: config.database_wait,
         info: ServerInfo {
             role: "worker",
             name: dispatch.name.clone(),

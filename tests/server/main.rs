@@ -22,4 +22,5 @@ use chaoslab_test_postgres as postgres;
 mod remote;
 mod servers;
 mod support;
+mod tls;
 mod workers;

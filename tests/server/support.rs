@@ -191,6 +191,8 @@ pub struct Options {
     pub nofile: Option<u64>,
     /// The server's working directory (default: the test's).
     pub cwd: Option<PathBuf>,
+    /// `--database` (default: the test database's own URL or file).
+    pub database: Option<String>,
 }
 
 impl Default for Options {
@@ -201,6 +203,7 @@ impl Default for Options {
             env: Vec::new(),
             nofile: None,
             cwd: None,
+            database: None,
         }
     }
 }
@@ -224,6 +227,12 @@ impl Options {
 
     pub fn nofile(mut self, limit: u64) -> Self {
         self.nofile = Some(limit);
+        self
+    }
+
+    /// `--database URL` instead of the test database's own.
+    pub fn database(mut self, url: &str) -> Self {
+        self.database = Some(url.to_owned());
         self
     }
 
@@ -260,7 +269,7 @@ impl Server {
     /// A server on `db` listening on `bind`: a restart on the address its
     /// clients know.
     pub async fn start_on(db: Arc<Database>, options: Options, bind: &str) -> Server {
-        let database = db.argument();
+        let database = options.database.clone().unwrap_or_else(|| db.argument());
         let log = db.dir.path().join(format!(
             "server-{}.log",
             std::time::SystemTime::now()

@@ -9,7 +9,7 @@ pub enum StoreError {
     /// The database cannot be reached now; the request may be retried.
     #[error("the database is unavailable: {0}")]
     Unavailable(String),
-    #[error("database: {0}")]
+    #[error("database: {}", describe(.0))]
     Sqlx(sqlx::Error),
     #[error("migration: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
@@ -28,7 +28,7 @@ pub enum StoreError {
 impl From<sqlx::Error> for StoreError {
     fn from(e: sqlx::Error) -> Self {
         if is_unavailable(&e) {
-            StoreError::Unavailable(e.to_string())
+            StoreError::Unavailable(describe(&e))
         } else {
             StoreError::Sqlx(e)
         }
@@ -42,19 +42,36 @@ impl StoreError {
     }
 }
 
+/// An error as an operator reads it: the database's own message and its
+/// SQLSTATE, without the source file and line of the server's C code that
+/// sqlx's display adds.
+pub fn describe(e: &sqlx::Error) -> String {
+    match e {
+        sqlx::Error::Database(db) => match db.code() {
+            Some(code) => format!("{} (SQLSTATE {code})", db.message()),
+            None => db.message().to_owned(),
+        },
+        other => other.to_string(),
+    }
+}
+
 /// Errors that say the database is out of reach rather than that the
 /// statement was wrong: I/O on the connection, a pool with no connection
 /// to give, and PostgreSQL's connection-exception (08), shutdown (57P01 to
-/// 57P03) and too-many-connections (53300) classes.
+/// 57P03), too-many-connections (53300) and statement-timeout (57014)
+/// classes.
 fn is_unavailable(e: &sqlx::Error) -> bool {
     match e {
         sqlx::Error::Io(_)
         | sqlx::Error::PoolTimedOut
         | sqlx::Error::PoolClosed
-        | sqlx::Error::WorkerCrashed
-        | sqlx::Error::Tls(_) => true,
+        | sqlx::Error::WorkerCrashed => true,
+        // A handshake broken on the way may heal; a certificate the
+        // authority given did not sign never will.
+        sqlx::Error::Tls(tls) => !tls.to_string().contains("certificate"),
         sqlx::Error::Database(db) => db.code().is_some_and(|code| {
-            code.starts_with("08") || matches!(&*code, "57P01" | "57P02" | "57P03" | "53300")
+            code.starts_with("08")
+                || matches!(&*code, "57P01" | "57P02" | "57P03" | "53300" | "57014")
         }),
         sqlx::Error::Protocol(message) => message.contains("closed"),
         _ => false,

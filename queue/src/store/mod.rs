@@ -435,6 +435,12 @@ pub struct OpenOptions {
     /// How long a request waits for a connection before the database
     /// counts as unavailable.
     pub acquire_timeout: Duration,
+    /// The longest one call of the store may take, its wait for a
+    /// connection included: past it the call fails as unavailable (a
+    /// database that hangs, stopped or cut off, cannot hold a request or a
+    /// shutdown). PostgreSQL is told to cancel a statement that runs as
+    /// long (`statement_timeout`).
+    pub call_timeout: Duration,
     /// PostgreSQL: how long a session may sit idle inside a transaction
     /// before the database ends it and releases its locks (its
     /// `idle_in_transaction_session_timeout`); SQLite has one process.
@@ -449,6 +455,7 @@ impl Default for OpenOptions {
         OpenOptions {
             connections: 4,
             acquire_timeout: Duration::from_secs(3),
+            call_timeout: Duration::from_secs(10),
             idle_transaction: Duration::from_secs(10),
             insert_transactions: INSERT_TRANSACTIONS,
         }
@@ -465,6 +472,8 @@ enum Inner {
 #[derive(Debug, Clone)]
 pub struct Store {
     inner: Inner,
+    /// See [`OpenOptions::call_timeout`].
+    call_timeout: Duration,
 }
 
 /// Calls the same method on whichever backend the store has.
@@ -477,7 +486,31 @@ macro_rules! on_backend {
     };
 }
 
+/// [`on_backend!`] within the store's call deadline ([`Store::within`]).
+macro_rules! bounded {
+    ($self:ident, $s:ident => $call:expr) => {
+        $self.within(async { on_backend!($self, $s => $call) }).await
+    };
+}
+
 impl Store {
+    /// `call`, failed as unavailable once it has taken longer than the
+    /// call deadline. Dropping a call half way is what sqlx expects of a
+    /// cancelled future: a transaction not committed is rolled back, and a
+    /// connection left mid-statement is closed rather than reused.
+    async fn within<T>(
+        &self,
+        call: impl Future<Output = Result<T, StoreError>>,
+    ) -> Result<T, StoreError> {
+        match tokio::time::timeout(self.call_timeout, call).await {
+            Ok(outcome) => outcome,
+            Err(_) => Err(StoreError::Unavailable(format!(
+                "no answer within {} s (--database-timeout-seconds)",
+                self.call_timeout.as_secs_f64()
+            ))),
+        }
+    }
+
     /// Opens (creating if needed) and migrates the database.
     pub async fn open(database: &Database, options: OpenOptions) -> Result<Store, StoreError> {
         let inner = match database {
@@ -488,7 +521,10 @@ impl Store {
                 Inner::Postgres(postgres::PgStore::open(o.clone(), options).await?)
             }
         };
-        Ok(Store { inner })
+        Ok(Store {
+            inner,
+            call_timeout: options.call_timeout,
+        })
     }
 
     pub fn backend(&self) -> Backend {
@@ -522,50 +558,50 @@ impl Store {
 
     /// Checks that the database answers.
     pub async fn ping(&self) -> Result<(), StoreError> {
-        on_backend!(self, s => Queries::ping(s.reads()).await)
+        bounded!(self, s => Queries::ping(s.reads()).await)
     }
 
     /// Enqueues a job, honouring its Idempotency-Key (batched with
     /// concurrent submissions into one transaction).
     pub async fn insert_job(&self, job: NewJob, now: i64) -> Result<Insertion, StoreError> {
-        on_backend!(self, s => s.insert_job(job, now).await)
+        bounded!(self, s => s.insert_job(job, now).await)
     }
 
     pub async fn get_job(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
-        on_backend!(self, s => Queries::get_job(s.reads(), id).await)
+        bounded!(self, s => Queries::get_job(s.reads(), id).await)
     }
 
     /// The spec of a job as submitted.
     pub async fn get_spec(&self, id: &str) -> Result<Option<String>, StoreError> {
-        on_backend!(self, s => Queries::get_spec(s.reads(), id).await)
+        bounded!(self, s => Queries::get_spec(s.reads(), id).await)
     }
 
     /// The latest succeeded job with this spec hash.
     pub async fn find_succeeded(&self, spec_hash: &str) -> Result<Option<JobRow>, StoreError> {
-        on_backend!(self, s => Queries::find_succeeded(s.reads(), spec_hash).await)
+        bounded!(self, s => Queries::find_succeeded(s.reads(), spec_hash).await)
     }
 
     /// Jobs newest first, keyset-paginated on (created_at, id).
     pub async fn list_jobs(&self, params: &JobListParams) -> Result<Vec<JobRow>, StoreError> {
-        on_backend!(self, s => Queries::list_jobs(s.reads(), params).await)
+        bounded!(self, s => Queries::list_jobs(s.reads(), params).await)
     }
 
     /// Cancels a queued or running job.
     pub async fn cancel_job(&self, id: &str, now: i64) -> Result<Cancellation, StoreError> {
-        on_backend!(self, s => s.cancel_job(id, now).await)
+        bounded!(self, s => s.cancel_job(id, now).await)
     }
 
     /// Deletes a finished job with its result and checkpoint, and counts
     /// the deletion (see [`Store::deletions`]).
     pub async fn delete_job(&self, id: &str) -> Result<Deletion, StoreError> {
-        on_backend!(self, s => s.delete_job(id).await)
+        bounded!(self, s => s.delete_job(id).await)
     }
 
     /// How many jobs were ever deleted from this database, by any server:
     /// one indexed row, the version a cache of finished jobs is checked
     /// against (a finished job changes only by being deleted).
     pub async fn deletions(&self) -> Result<i64, StoreError> {
-        on_backend!(self, s => Queries::deletions(s.reads()).await)
+        bounded!(self, s => Queries::deletions(s.reads()).await)
     }
 
     /// The result's encoding, size and hash, without the blob.
@@ -573,17 +609,17 @@ impl Store {
         &self,
         id: &str,
     ) -> Result<Option<(Encoding, i64, String)>, StoreError> {
-        on_backend!(self, s => Queries::result_meta(s.reads(), id).await)
+        bounded!(self, s => Queries::result_meta(s.reads(), id).await)
     }
 
     /// Bytes the result's blob takes as stored (compressed or not), read
     /// without the blob: what holding it to stream it out will cost.
     pub async fn result_stored_bytes(&self, id: &str) -> Result<Option<i64>, StoreError> {
-        on_backend!(self, s => s.result_stored_bytes(id).await)
+        bounded!(self, s => s.result_stored_bytes(id).await)
     }
 
     pub async fn result(&self, id: &str) -> Result<Option<StoredResult>, StoreError> {
-        on_backend!(self, s => Queries::result(s.reads(), id).await)
+        bounded!(self, s => Queries::result(s.reads(), id).await)
     }
 
     /// This process's id among the servers (a UUID), stamped on the
@@ -596,7 +632,7 @@ impl Store {
     /// until `params.lease_until`: lowest rank first (shards of
     /// concurrent jobs interleave), then oldest job.
     pub async fn claim(&self, params: &TaskClaimParams<'_>) -> Result<Vec<Claimed>, StoreError> {
-        on_backend!(self, s => s.claim(params).await)
+        bounded!(self, s => s.claim(params).await)
     }
 
     /// Renews the leases of running attempts, and this process's row among
@@ -606,7 +642,7 @@ impl Store {
         &self,
         params: &TaskHeartbeatParams<'_>,
     ) -> Result<Vec<bool>, StoreError> {
-        on_backend!(self, s => s.heartbeat(params).await)
+        bounded!(self, s => s.heartbeat(params).await)
     }
 
     /// Requeues running tasks whose lease ran out, or whose server is no
@@ -618,7 +654,7 @@ impl Store {
         max_attempts: u32,
         exhausted_problem: &str,
     ) -> Result<Expired, StoreError> {
-        on_backend!(self, s => s.requeue_expired(now, max_attempts, exhausted_problem).await)
+        bounded!(self, s => s.requeue_expired(now, max_attempts, exhausted_problem).await)
     }
 
     /// Writes finished units and progress of running attempts in one
@@ -630,7 +666,7 @@ impl Store {
         progress: &[ProgressUpdate<'_>],
         now: i64,
     ) -> Result<Vec<JobProgress>, StoreError> {
-        on_backend!(self, s => s.record_progress(units, progress, now).await)
+        bounded!(self, s => s.record_progress(units, progress, now).await)
     }
 
     /// [`Store::record_progress`] and the completions of attempts that
@@ -643,7 +679,7 @@ impl Store {
         &self,
         params: &BatchRecordParams<'_>,
     ) -> Result<(Vec<JobProgress>, Vec<bool>), StoreError> {
-        on_backend!(self, s => s.record_batch(params).await)
+        bounded!(self, s => s.record_batch(params).await)
     }
 
     /// The saved units of a job, by index.
@@ -657,17 +693,17 @@ impl Store {
         id: &str,
         range: std::ops::Range<i64>,
     ) -> Result<Vec<(i64, String)>, StoreError> {
-        on_backend!(self, s => Queries::units(s.reads(), id, range).await)
+        bounded!(self, s => Queries::units(s.reads(), id, range).await)
     }
 
     /// The attempt that computed each saved unit of a job.
     pub async fn sweep_point_attempts(&self, id: &str) -> Result<Vec<(i64, i64)>, StoreError> {
-        on_backend!(self, s => Queries::sweep_point_attempts(s.reads(), id).await)
+        bounded!(self, s => Queries::sweep_point_attempts(s.reads(), id).await)
     }
 
     /// A job's tasks, in order.
     pub async fn tasks(&self, id: &str) -> Result<Vec<TaskRow>, StoreError> {
-        on_backend!(self, s => Queries::tasks(s.reads(), id).await)
+        bounded!(self, s => Queries::tasks(s.reads(), id).await)
     }
 
     /// Completes an attempt of a task. Its job succeeds at once if the
@@ -682,7 +718,7 @@ impl Store {
         params: &TaskCompleteParams<'_>,
         gather: &impl Gather,
     ) -> Result<Completion, StoreError> {
-        on_backend!(self, s => s.complete_task(params, gather).await)
+        bounded!(self, s => s.complete_task(params, gather).await)
     }
 
     /// Fails a task's job for good (an invalid spec, a failed computation);
@@ -693,7 +729,7 @@ impl Store {
         problem: &str,
         now: i64,
     ) -> Result<bool, StoreError> {
-        on_backend!(self, s => {
+        bounded!(self, s => {
             let mut tx = s.begin_job_write(task.job_id).await?;
             let held = Queries::fail_held(&mut tx, task, problem, now).await?;
             tx.commit().await?;
@@ -708,7 +744,7 @@ impl Store {
         &self,
         params: &AttemptReleaseParams<'_>,
     ) -> Result<Release, StoreError> {
-        on_backend!(self, s => {
+        bounded!(self, s => {
             let mut tx = s.begin_job_write(params.task.job_id).await?;
             let release = Queries::release_attempt(&mut tx, params).await?;
             tx.commit().await?;
@@ -724,7 +760,7 @@ impl Store {
         task: TaskRef<'_>,
         now: i64,
     ) -> Result<Option<bool>, StoreError> {
-        on_backend!(self, s => {
+        bounded!(self, s => {
             let mut tx = s.begin_write().await?;
             let outcome = Queries::put_back(&mut tx, task, now).await?;
             tx.commit().await?;
@@ -735,7 +771,7 @@ impl Store {
     /// The live processes that compute (threads > 0), with their running
     /// tasks, by name.
     pub async fn workers(&self, now: i64) -> Result<Vec<WorkerRow>, StoreError> {
-        on_backend!(self, s => s.workers(now).await)
+        bounded!(self, s => s.workers(now).await)
     }
 
     /// Enters this process among the database's live servers: a row
@@ -748,17 +784,17 @@ impl Store {
         now: i64,
         until: i64,
     ) -> Result<(), StoreError> {
-        on_backend!(self, s => s.register_server(info, now, until).await)
+        bounded!(self, s => s.register_server(info, now, until).await)
     }
 
     /// Leaves the live servers (at a clean shutdown).
     pub async fn deregister_server(&self) -> Result<(), StoreError> {
-        on_backend!(self, s => s.deregister_server().await)
+        bounded!(self, s => s.deregister_server().await)
     }
 
     /// Ids of the servers the database counts as alive now.
     pub async fn live_servers(&self, now: i64) -> Result<Vec<String>, StoreError> {
-        on_backend!(self, s => s.live_servers(now).await)
+        bounded!(self, s => s.live_servers(now).await)
     }
 
     /// Sends payloads, in order, to every server listening on their

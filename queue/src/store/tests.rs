@@ -64,6 +64,7 @@ fn options() -> OpenOptions {
     OpenOptions {
         connections: 4,
         acquire_timeout: Duration::from_secs(10),
+        call_timeout: Duration::from_secs(30),
         ..OpenOptions::default()
     }
 }

@@ -74,6 +74,11 @@ pub fn parse(database: &str) -> Result<(Database, String), DatabaseUrlError> {
 }
 
 /// A URL without the password it may carry, for messages.
+/// Whether a PostgreSQL URL carries a password (`user:password@`).
+pub fn has_password(url: &str) -> bool {
+    redact(url) != url
+}
+
 fn redact(url: &str) -> String {
     match (url.find("://"), url.rfind('@')) {
         (Some(start), Some(at)) if at > start => {

@@ -14,6 +14,10 @@ pub mod serve;
 pub mod uniformity;
 pub mod worker;
 
+/// How long a process that computes waits, once it has stopped, for the
+/// runtime's tasks to end before it exits without them.
+pub const RUNTIME_SHUTDOWN: std::time::Duration = std::time::Duration::from_millis(500);
+
 /// chaoslab: chaos in under-actuated mechanisms, scored by the uniformity L.
 #[derive(Debug, clap::Parser)]
 #[command(name = "chaoslab", version, about)]

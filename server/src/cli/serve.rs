@@ -77,6 +77,7 @@ pub fn init_logging(
 /// Runs the server until SIGTERM or Ctrl-C.
 pub fn run(mut args: ServeArgs) -> Result<(), ServeError> {
     let _flush = init_logging(&args.log)?;
+    args.database.warn_about_a_password_in_argv();
     // `--slots` was `--workers`; its former variable is honoured for a
     // release.
     crate::flags::from_former_variable(&mut args.slots, "CHAOSLAB_WORKERS", "CHAOSLAB_SLOTS")?;
@@ -86,7 +87,9 @@ pub fn run(mut args: ServeArgs) -> Result<(), ServeError> {
         .thread_name("chaoslab-io")
         .build()
         .map_err(ServeError::Runtime)?;
-    runtime
-        .block_on(crate::serve::run(config))
-        .map_err(ServeError::Server)
+    let outcome = runtime.block_on(crate::serve::run(config));
+    // Tasks still blocked on a database that hangs are dropped, not
+    // waited for: the stop already kept to its grace.
+    runtime.shutdown_timeout(crate::cli::RUNTIME_SHUTDOWN);
+    outcome.map_err(ServeError::Server)
 }

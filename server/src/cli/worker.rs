@@ -39,6 +39,7 @@ impl WorkerError {
 /// Runs the worker until SIGTERM or Ctrl-C.
 pub fn run(mut args: WorkerArgs) -> Result<(), WorkerError> {
     let _flush = super::serve::init_logging(&args.log)?;
+    args.database.warn_about_a_password_in_argv();
     // Variables the worker's flags had before they were shared with
     // `serve`, honoured for a release.
     from_former_variable(
@@ -54,7 +55,9 @@ pub fn run(mut args: WorkerArgs) -> Result<(), WorkerError> {
         .thread_name("chaoslab-io")
         .build()
         .map_err(WorkerError::Runtime)?;
-    runtime
-        .block_on(crate::worker::run(config))
-        .map_err(WorkerError::Worker)
+    let outcome = runtime.block_on(crate::worker::run(config));
+    // Tasks still blocked on a database that hangs are dropped, not
+    // waited for: the stop already kept to its grace.
+    runtime.shutdown_timeout(crate::cli::RUNTIME_SHUTDOWN);
+    outcome.map_err(WorkerError::Worker)
 }

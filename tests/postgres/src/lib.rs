@@ -30,8 +30,22 @@ pub const URL_ENV: &str = "CHAOSLAB_TEST_POSTGRES";
 pub struct Cluster {
     /// `postgres://user@host:port` (with password, if any), no database.
     base: String,
+    /// What every URL of it ends with (`?sslmode=require` on a TLS cluster).
+    params: String,
+    /// The certificate authorities of a TLS cluster.
+    pub tls: Option<TlsFiles>,
     /// The cluster's folder and port, when the harness started it.
     own: Option<OwnCluster>,
+}
+
+/// A TLS cluster's certificate authorities, as PEM files.
+#[derive(Debug, Clone)]
+pub struct TlsFiles {
+    /// The authority that signed the server's certificate (for
+    /// `localhost` and `127.0.0.1`).
+    pub ca: PathBuf,
+    /// An authority that signed nothing of it.
+    pub wrong_ca: PathBuf,
 }
 
 #[derive(Debug)]
@@ -120,6 +134,99 @@ impl OwnCluster {
         }
     }
 
+    /// Makes a throwaway authority, a certificate it signs for
+    /// `localhost` and `127.0.0.1`, and a second authority that signs
+    /// nothing; turns TLS on and lets TCP connections in over TLS only.
+    fn serve_tls(&self) -> Result<TlsFiles, String> {
+        let dir = self.dir.join("tls");
+        std::fs::create_dir_all(&dir).map_err(|e| format!("tls folder: {e}"))?;
+        let path = |name: &str| dir.join(name).display().to_string();
+        std::fs::write(
+            dir.join("server.ext"),
+            "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n",
+        )
+        .map_err(|e| format!("server.ext: {e}"))?;
+        // Two authorities, and the server's key and certificate signed by the
+        // first (no white space in any argument: the lines are split on it).
+        let authority = |stem: &str| {
+            format!(
+                "req -x509 -newkey rsa:2048 -nodes -days 2 -subj /CN=chaoslab-{stem} -keyout {} -out {}",
+                path(&format!("{stem}.key")),
+                path(&format!("{stem}.pem"))
+            )
+        };
+        let steps = [
+            authority("ca"),
+            authority("wrong"),
+            format!(
+                "req -newkey rsa:2048 -nodes -subj /CN=localhost -keyout {} -out {}",
+                path("server.key"),
+                path("server.csr")
+            ),
+            format!(
+                "x509 -req -in {} -CA {} -CAkey {} -CAcreateserial -days 2 -extfile {} -out {}",
+                path("server.csr"),
+                path("ca.pem"),
+                path("ca.key"),
+                path("server.ext"),
+                path("server.crt")
+            ),
+        ];
+        for step in &steps {
+            let args: Vec<&str> = step.split_whitespace().collect();
+            let out = Command::new("openssl")
+                .args(&args)
+                .stdin(Stdio::null())
+                .output()
+                .map_err(|e| format!("openssl (is it installed?): {e}"))?;
+            if !out.status.success() {
+                return Err(format!(
+                    "openssl {args:?}: {}",
+                    String::from_utf8_lossy(&out.stderr)
+                ));
+            }
+        }
+        if self.as_postgres {
+            let status = Command::new("chown")
+                .args(["-R", "postgres:"])
+                .arg(&dir)
+                .status()
+                .map_err(|e| format!("chown: {e}"))?;
+            if !status.success() {
+                return Err("cannot hand the certificates to the postgres user".into());
+            }
+        }
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(
+            dir.join("server.key"),
+            std::fs::Permissions::from_mode(0o600),
+        )
+        .map_err(|e| format!("server.key: {e}"))?;
+        let conf = format!(
+            "\nssl = on\nssl_cert_file = '{}'\nssl_key_file = '{}'\n",
+            path("server.crt"),
+            path("server.key")
+        );
+        let mut postgresql = std::fs::OpenOptions::new()
+            .append(true)
+            .open(self.data().join("postgresql.conf"))
+            .map_err(|e| format!("postgresql.conf: {e}"))?;
+        use std::io::Write;
+        postgresql
+            .write_all(conf.as_bytes())
+            .map_err(|e| format!("postgresql.conf: {e}"))?;
+        // The socket for pg_ctl; TCP over TLS alone.
+        std::fs::write(
+            self.data().join("pg_hba.conf"),
+            "local all all trust\nhostssl all all 127.0.0.1/32 trust\nhostssl all all ::1/128 trust\n",
+        )
+        .map_err(|e| format!("pg_hba.conf: {e}"))?;
+        Ok(TlsFiles {
+            ca: dir.join("ca.pem"),
+            wrong_ca: dir.join("wrong.pem"),
+        })
+    }
+
     fn start(&self) -> Result<(), String> {
         // No fsync: the tests never outlive the machine. A private cluster
         // is stopped as if it crashed, so its commits must reach the WAL
@@ -158,9 +265,11 @@ impl Cluster {
         match SHARED.get_or_init(|| match std::env::var(URL_ENV) {
             Ok(url) if !url.trim().is_empty() => Ok(Cluster {
                 base: url.trim().trim_end_matches('/').to_owned(),
+                params: String::new(),
+                tls: None,
                 own: None,
             }),
-            _ => Cluster::start_own(false, &[], None),
+            _ => Cluster::start_own(false, &[], None, false),
         }) {
             Ok(cluster) => Some(cluster),
             Err(reason) => {
@@ -174,7 +283,7 @@ impl Cluster {
     /// that stop and restart the database); needs the binaries even when
     /// `CHAOSLAB_TEST_POSTGRES` is set.
     pub fn private() -> Option<Cluster> {
-        match Cluster::start_own(true, &[], None) {
+        match Cluster::start_own(true, &[], None, false) {
             Ok(cluster) => Some(cluster),
             Err(reason) => {
                 skip(&reason);
@@ -186,7 +295,21 @@ impl Cluster {
     /// A private cluster that also listens on `addresses` (of test hosts
     /// in network namespaces) and lets `network` (a CIDR) in.
     pub fn private_on(addresses: &[String], network: &str) -> Option<Cluster> {
-        match Cluster::start_own(true, addresses, Some(network)) {
+        match Cluster::start_own(true, addresses, Some(network), false) {
+            Ok(cluster) => Some(cluster),
+            Err(reason) => {
+                skip(&reason);
+                None
+            }
+        }
+    }
+
+    /// A private cluster that takes TCP connections over TLS only
+    /// (`hostssl` lines alone in pg_hba.conf), with a certificate for
+    /// `localhost` and `127.0.0.1` signed by a throwaway authority
+    /// ([`Cluster::tls`]). Its own URLs carry `sslmode=require`.
+    pub fn private_tls() -> Option<Cluster> {
+        match Cluster::start_own(true, &[], None, true) {
             Ok(cluster) => Some(cluster),
             Err(reason) => {
                 skip(&reason);
@@ -199,6 +322,7 @@ impl Cluster {
         stop_on_drop: bool,
         addresses: &[String],
         network: Option<&str>,
+        tls: bool,
     ) -> Result<Cluster, String> {
         let bin = find_binaries().ok_or_else(|| {
             format!(
@@ -263,17 +387,24 @@ impl Cluster {
             writeln!(hba, "host all all {network} trust")
                 .map_err(|e| format!("pg_hba.conf: {e}"))?;
         }
+        let files = if tls { Some(own.serve_tls()?) } else { None };
         own.start()?;
         spawn_watchdog(&own);
         Ok(Cluster {
             base: format!("postgres://postgres@127.0.0.1:{}", own.port),
+            params: if tls {
+                "?sslmode=require".into()
+            } else {
+                String::new()
+            },
+            tls: files,
             own: Some(own),
         })
     }
 
     /// A URL of `database` on this server.
     pub fn url(&self, database: &str) -> String {
-        format!("{}/{database}", self.base)
+        format!("{}/{database}{}", self.base, self.params)
     }
 
     /// A new, empty database, dropped with the returned guard.
@@ -309,6 +440,39 @@ impl Cluster {
     pub fn stop(&self) {
         let own = self.own.as_ref().expect("a cluster of the harness's own");
         own.stop().expect("pg_ctl stop");
+    }
+
+    /// Sends `signal` (`-STOP`, `-CONT`) to the postmaster and every
+    /// process it started (only a cluster the harness started). SIGSTOP is
+    /// a database that hangs with its sockets open, as one on a machine
+    /// that froze or behind a cut cable: nothing is refused, nothing
+    /// answers.
+    pub fn signal_all(&self, signal: &str) {
+        let own = self.own.as_ref().expect("a cluster of the harness's own");
+        let pid_file =
+            std::fs::read_to_string(own.data().join("postmaster.pid")).expect("postmaster.pid");
+        let postmaster = pid_file
+            .lines()
+            .next()
+            .expect("the postmaster's pid")
+            .trim()
+            .to_owned();
+        let children = Command::new("pgrep")
+            .args(["-P", &postmaster])
+            .output()
+            .expect("pgrep runs");
+        let mut pids = vec![postmaster];
+        pids.extend(
+            String::from_utf8_lossy(&children.stdout)
+                .split_whitespace()
+                .map(str::to_owned),
+        );
+        let sent = Command::new("kill")
+            .arg(signal)
+            .args(&pids)
+            .status()
+            .expect("kill runs");
+        assert!(sent.success(), "kill {signal} {pids:?}");
     }
 
     /// Starts it again on the same port, with the same data.

@@ -150,9 +150,27 @@ impl PgStore {
         // notices (hours), and the reaper that requeues the process's
         // shards waits behind those locks all that time.
         let idle = open.idle_transaction.as_millis().max(1);
-        let options = options
-            .application_name("chaoslab")
-            .options([("idle_in_transaction_session_timeout", format!("{idle}ms"))]);
+        // A statement is cancelled by the database once it has run as long
+        // as the store gives a call (the client gives up then too, in
+        // `Store::within`). And the database probes a silent client's
+        // socket after 10 s (three probes 5 s apart), so that the session
+        // of a process that vanished without closing it (a machine lost, a
+        // cable cut) ends in a fraction of a minute with its locks, not
+        // when the kernel's two-hour default notices. sqlx sets no client
+        // keepalive of its own: the call deadline covers that direction.
+        let statement = open.call_timeout.as_millis().max(1);
+        let options = options.application_name("chaoslab").options([
+            ("idle_in_transaction_session_timeout", format!("{idle}ms")),
+            ("statement_timeout", format!("{statement}ms")),
+            ("tcp_keepalives_idle", "10".to_owned()),
+            ("tcp_keepalives_interval", "5".to_owned()),
+            ("tcp_keepalives_count", "3".to_owned()),
+        ]);
+        // One connection first, on its own: a pool that cannot connect says
+        // only that it timed out, this says why (refused, too many
+        // connections, authentication).
+        let first = PgConnection::connect_with(&options).await?;
+        let _ = first.close().await;
         let pool = PgPoolOptions::new()
             .max_connections(open.connections.max(2))
             .min_connections(1)
