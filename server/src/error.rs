@@ -71,6 +71,10 @@ pub enum ApiError {
     },
     #[error("unauthorized: {detail}")]
     Unauthorized { detail: &'static str },
+    /// A valid token whose scope does not cover the request, or a job that
+    /// is not its holder's to change.
+    #[error("forbidden: {detail}")]
+    Forbidden { detail: String },
     /// A Host this server does not answer to (DNS rebinding, a wrong
     /// proxy).
     #[error("misdirected request for host {host:?}")]
@@ -122,6 +126,7 @@ impl ApiError {
             ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
             ApiError::Conflict { .. } => StatusCode::CONFLICT,
             ApiError::Unauthorized { .. } => StatusCode::UNAUTHORIZED,
+            ApiError::Forbidden { .. } => StatusCode::FORBIDDEN,
             ApiError::Misdirected { .. } => StatusCode::MISDIRECTED_REQUEST,
             ApiError::CrossSite => StatusCode::FORBIDDEN,
             ApiError::RequestTimeout { .. } => StatusCode::REQUEST_TIMEOUT,
@@ -203,6 +208,12 @@ impl ApiError {
             ApiError::Unauthorized { detail } => {
                 Problem::new("unauthorized", "Unauthorized", status, *detail)
             }
+            ApiError::Forbidden { detail } => Problem::new(
+                "forbidden",
+                "The token may not do this",
+                status,
+                detail.clone(),
+            ),
             ApiError::Misdirected { host } => Problem::new(
                 "misdirected-request",
                 "This server does not answer to that host",

@@ -14,6 +14,9 @@
 // violation or a broken request cannot pass unnoticed. With CHAOSLAB_TOKEN
 // set it first answers the page's token dialog (the server must require
 // that token); with SCREENSHOT set it saves a 1280 x 800 screenshot there.
+// With READ_ONLY=1 the token is one of scope `read`, and the script checks
+// instead that OTHER_JOB (submitted by OTHER_NAME's token) is listed with
+// its submitter and that the page offers no form and no button.
 import { chromium } from 'playwright-core';
 import { mkdtempSync, rmSync } from 'node:fs';
 import { tmpdir } from 'node:os';
@@ -22,6 +25,7 @@ import { join } from 'node:path';
 const base = process.env.CHAOSLAB_URL;
 const token = process.env.CHAOSLAB_TOKEN || '';
 const screenshot = process.env.SCREENSHOT || '';
+const readOnly = process.env.READ_ONLY === '1';
 const timeout = Number(process.env.BROWSER_TIMEOUT_MS || 60000);
 if (!base) throw new Error('set CHAOSLAB_URL to the server under test');
 
@@ -48,8 +52,10 @@ context.setDefaultTimeout(timeout);
 
 const problems = [];
 let signedIn = !token;
-// Refusals the script provokes on purpose (an invalid spec).
+// Refusals the script provokes on purpose (an invalid spec; a read
+// token's cancel).
 let expectRefusal = false;
+let expectForbidden = false;
 
 try {
   const page = context.pages()[0] || (await context.newPage());
@@ -57,14 +63,16 @@ try {
   page.on('console', (message) => {
     // Before the token is given, the page's first API call is refused on
     // purpose (that is how it learns it needs one).
-    const provoked = (!signedIn && /401/.test(message.text())) || (expectRefusal && /422/.test(message.text()));
+    const provoked = (!signedIn && /401/.test(message.text())) || (expectRefusal && /422/.test(message.text()))
+      || (expectForbidden && /403/.test(message.text()));
     if (message.type() === 'error' && !provoked) {
       problems.push(`console error: ${message.text()}`);
     }
   });
   page.on('response', (response) => {
     const status = response.status();
-    if (status >= 400 && !(status === 401 && !signedIn) && !(status === 422 && expectRefusal)) {
+    if (status >= 400 && !(status === 401 && !signedIn) && !(status === 422 && expectRefusal)
+      && !(status === 403 && expectForbidden)) {
       problems.push(`HTTP ${status} from ${response.url()}`);
     }
   });
@@ -81,6 +89,22 @@ try {
   await page.waitForSelector('#connection[data-state="live"]');
   step('live event stream connected');
 
+  if (readOnly) {
+    await readOnlyChecks(page);
+  } else {
+    await exercise(page);
+  }
+
+  if (problems.length) throw new Error(`the page reported problems:\n  ${problems.join('\n  ')}`);
+  step('dashboard test passed');
+} finally {
+  await context.close();
+  rmSync(profile, { recursive: true, force: true });
+}
+
+// Everything a token that may submit does: the form, the live bars, a
+// cancel, the figures and downloads.
+async function exercise(page) {
   const submit = async (example) => {
     await page.selectOption('#example', example);
     const spec = JSON.parse(await page.inputValue('#spec'));
@@ -200,9 +224,29 @@ try {
   }
   step('the Lorenz spectrum shows its exponents, K, entropy and running estimates');
 
-  if (problems.length) throw new Error(`the page reported problems:\n  ${problems.join('\n  ')}`);
-  step('dashboard test passed');
-} finally {
-  await context.close();
-  rmSync(profile, { recursive: true, force: true });
+}
+
+// A token of scope `read`: the jobs of others are listed with who
+// submitted them, but the page offers no form and no button, and the
+// server refuses the change the page does not offer.
+async function readOnlyChecks(page) {
+  const other = process.env.OTHER_JOB;
+  if (!other) throw new Error('set OTHER_JOB to a running job another token submitted');
+  await page.waitForSelector(`li.job-row[data-id="${other}"]`);
+  if (await page.isVisible('#submit-form')) throw new Error('a read token is offered the submission form');
+  await page.click(`li.job-row[data-id="${other}"] a`);
+  await page.waitForFunction(() => /Submitted by/.test(document.getElementById('job-meta').textContent));
+  const meta = await page.textContent('#job-meta');
+  if (!meta.includes(process.env.OTHER_NAME || '')) throw new Error(`the job page does not say who submitted it: ${meta}`);
+  const buttons = await page.$$eval('li.job-row button, .job-actions button', (found) => found.length);
+  if (buttons) throw new Error(`a read token is offered ${buttons} action buttons`);
+  step('a read token sees the jobs and who submitted them, and no form or button');
+  expectForbidden = true;
+  const status = await page.evaluate(async ([id, bearer]) => (await fetch(`/v1/jobs/${id}/cancel`, {
+    method: 'POST',
+    headers: { Authorization: `Bearer ${bearer}`, 'Content-Type': 'application/json' },
+  })).status, [other, token]);
+  expectForbidden = false;
+  if (status !== 403) throw new Error(`a read token's cancel got ${status}`);
+  step('and the server refuses its cancel (403)');
 }

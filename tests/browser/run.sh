@@ -5,7 +5,9 @@
 # package-lock.json), builds the release binary unless CHAOSLAB_BIN names
 # one, and runs dashboard.mjs twice against `chaoslab serve` on a free
 # loopback port with a temporary database: once with a bearer token (the
-# page must ask for it and send it), once without, saving the screenshot
+# page must ask for it and send it), once with a token of scope `read`
+# beside an admin's (the page must show the admin's job and who submitted
+# it, and offer no form or button), once without, saving the screenshot
 # (docs/dashboard.png unless SCREENSHOT says otherwise; SCREENSHOT= skips).
 #
 #   tests/browser/run.sh
@@ -94,6 +96,25 @@ token="browser-$$-$RANDOM"
 echo "== with a bearer token"
 start token CHAOSLAB_TOKEN="$token"
 drive token CHAOSLAB_TOKEN="$token" SCREENSHOT=
+stop
+
+echo "== with a token that may only read"
+admin="admin-$$-$RANDOM"
+reader="reader-$$-$RANDOM"
+{
+    printf '%s ops admin\n' "$(printf %s "$admin" | sha256sum | cut -d' ' -f1)"
+    printf '%s wall-screen read\n' "$(printf %s "$reader" | sha256sum | cut -d' ' -f1)"
+} >"$work/tokens"
+chmod 600 "$work/tokens"
+start scoped CHAOSLAB_TOKENS="$work/tokens"
+job=$(curl -sf -X POST "$address/v1/jobs" -H "Authorization: Bearer $admin" \
+    -H 'Content-Type: application/json' --data @"$root/examples/fig7-five-bar-sweep.json" |
+    sed -n 's/^{"id":"\([0-9a-f-]*\)".*/\1/p')
+if [ -z "$job" ]; then
+    echo "the admin token's submission failed" >&2
+    exit 1
+fi
+drive scoped CHAOSLAB_TOKEN="$reader" READ_ONLY=1 OTHER_JOB="$job" OTHER_NAME=ops SCREENSHOT=
 stop
 
 echo "== without authentication"

@@ -20,6 +20,7 @@ mod outage;
 mod pictures;
 use chaoslab_test_postgres as postgres;
 mod remote;
+mod scopes;
 mod servers;
 mod support;
 mod tls;

@@ -52,6 +52,7 @@ async fn submit(store: &Store, n: usize) -> Vec<String> {
             spec_hash: "h".into(),
             limits: None,
             idempotency_key: None,
+            submitted_by: None,
             progress_total: 1,
             tasks: NewTask::whole(1),
         };
@@ -179,6 +180,7 @@ async fn an_invalid_stored_spec_fails_for_good() {
         spec_hash: "h".into(),
         limits: None,
         idempotency_key: None,
+        submitted_by: None,
         progress_total: 1,
         tasks: NewTask::whole(1),
     };
@@ -358,6 +360,7 @@ async fn a_job_beside_one_that_fills_its_pool_still_runs() {
         spec_hash: "h".into(),
         limits: None,
         idempotency_key: None,
+        submitted_by: None,
         progress_total: 1,
         tasks: NewTask::whole(1),
     };
@@ -477,6 +480,7 @@ async fn submit_sharded_sweep(store: &Store, id: &str, limits: &Limits) {
         spec_hash: id.into(),
         limits: None,
         idempotency_key: None,
+        submitted_by: None,
         progress_total: 8,
         tasks,
     };
@@ -568,6 +572,7 @@ async fn run_sharded(executor: Arc<Batching>, spec: &str, kind: JobKind) -> Vec<
         spec_hash: "job".into(),
         limits: None,
         idempotency_key: None,
+        submitted_by: None,
         progress_total: job.work_units() as i64,
         tasks,
     };

@@ -251,6 +251,7 @@ mod tests {
             spec_hash: String::new(),
             limits: None,
             idempotency_key: None,
+            submitted_by: None,
             progress_total: 1,
             tasks: Vec::new(),
         };

@@ -57,6 +57,7 @@ const SQLITE: &[File] = files!("sqlite":
     20250401000000 "job_steps",
     20250501000000 "results_inline",
     20250601000000 "job_limits",
+    20250701000000 "job_submitter",
 );
 
 const POSTGRES: &[File] = files!("postgres":
@@ -66,6 +67,7 @@ const POSTGRES: &[File] = files!("postgres":
     20250401000000 "job_steps",
     20250501000000 "results_inline",
     20250601000000 "job_limits",
+    20250701000000 "job_submitter",
 );
 
 /// The SQLite store's migrations (`migrations/sqlite/`).

@@ -85,6 +85,8 @@ pub struct JobRow {
     pub shards_done: i64,
     /// Shards completed per worker name (a JSON object).
     pub shard_workers: Option<String>,
+    /// The name of the token that submitted the job (none without tokens).
+    pub submitted_by: Option<String>,
 }
 
 /// A validated job to enqueue.
@@ -98,7 +100,10 @@ pub struct NewJob {
     /// The limits the spec was checked against (the worker crate's
     /// `Limits` as JSON), honoured by every process that runs the job.
     pub limits: Option<String>,
+    /// As the caller's scope stores it (a named caller's keys are its own).
     pub idempotency_key: Option<String>,
+    /// The name of the token that submitted it.
+    pub submitted_by: Option<String>,
     pub progress_total: i64,
     /// The tasks of its first stage.
     pub tasks: Vec<NewTask>,

@@ -18,7 +18,7 @@ macro_rules! job_columns {
     () => {
         "id, kind, status, spec_hash, progress_done, progress_total, attempts, created_at, \
          started_at, finished_at, error, wall_time_us, points_restored, points_computed, \
-         shards_total, shards_done, shard_workers"
+         shards_total, shards_done, shard_workers, submitted_by"
     };
 }
 pub(crate) use job_columns;
@@ -73,6 +73,7 @@ where
             shards_total: row.try_get("shards_total")?,
             shards_done: row.try_get("shards_done")?,
             shard_workers: row.try_get("shard_workers")?,
+            submitted_by: row.try_get("submitted_by")?,
         })
     }
 }

@@ -138,6 +138,7 @@ fn job(id: &str, hash: &str, key: Option<&str>) -> NewJob {
         spec_hash: hash.into(),
         limits: None,
         idempotency_key: key.map(Into::into),
+        submitted_by: None,
         progress_total: 1,
         tasks: NewTask::whole(1),
     }
@@ -152,6 +153,7 @@ fn sharded(id: &str, shards: i64, created_at_hash: &str) -> NewJob {
         spec_hash: created_at_hash.into(),
         limits: None,
         idempotency_key: None,
+        submitted_by: None,
         progress_total: 4 * shards,
         tasks: (0..shards)
             .map(|i| NewTask {

@@ -10,6 +10,7 @@
 
 use super::AppState;
 use super::extract::{ApiQuery, JsonBody};
+use crate::auth::{Caller, Scope};
 use crate::conditional::not_modified;
 use crate::error::ApiError;
 use crate::jobs::cache::Rendered;
@@ -106,15 +107,18 @@ fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
 /// `POST /v1/jobs`
 pub async fn submit(
     State(state): State<AppState>,
+    caller: Caller,
     headers: HeaderMap,
     ApiQuery(query): ApiQuery<SubmitQuery>,
     body: JsonBody,
 ) -> Result<Response, ApiError> {
+    caller.require(Scope::Submit)?;
     let submission = Submission {
-        idempotency_key: idempotency_key(&headers)?,
+        idempotency_key: idempotency_key(&headers)?.map(|key| caller.scoped_key(key)),
         body: body.bytes,
         reservation: body.reservation,
         reuse: query.reuse,
+        submitted_by: caller.name.as_deref().map(str::to_owned),
     };
     match state.jobs.submit(submission).await? {
         Submitted::Created(row) => row_response(StatusCode::ACCEPTED, row, &headers, true),
@@ -186,16 +190,21 @@ pub async fn get(
 /// `POST /v1/jobs/{id}/cancel`
 pub async fn cancel(
     State(state): State<AppState>,
+    caller: Caller,
     id: JobId,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let row = state.jobs.cancel(&id).await?;
+    let row = state.jobs.cancel(&id, &caller).await?;
     row_response(StatusCode::OK, row, &headers, false)
 }
 
 /// `DELETE /v1/jobs/{id}`
-pub async fn delete(State(state): State<AppState>, id: JobId) -> Result<Response, ApiError> {
-    state.jobs.delete(&id).await?;
+pub async fn delete(
+    State(state): State<AppState>,
+    caller: Caller,
+    id: JobId,
+) -> Result<Response, ApiError> {
+    state.jobs.delete(&id, &caller).await?;
     Ok(StatusCode::NO_CONTENT.into_response())
 }
 

@@ -103,6 +103,7 @@ pub fn protected_routes() -> Vec<Route> {
         (Method::GET, "/v1/events", get(events::all_events)),
         (Method::GET, "/v1/models", get(models::list)),
         (Method::GET, "/v1/workers", get(workers::list)),
+        (Method::GET, "/v1/whoami", get(crate::auth::whoami)),
         (Method::GET, "/openapi.json", get(openapi::document)),
     ]
 }

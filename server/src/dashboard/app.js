@@ -30,6 +30,8 @@ const state = {
   blobUrls: [],
   labels: JSON.parse(sessionStorage.getItem(LABELS_KEY) || '{}'),
   fleet: [],
+  // Who the token is (GET /v1/whoami): the page offers only what it may do.
+  caller: { name: null, scope: 'admin' },
 };
 
 const FINISHED = new Set(['succeeded', 'failed', 'cancelled']);
@@ -375,7 +377,15 @@ function badge(status) {
   return el('span', { class: 'badge', 'data-status': status, text: status });
 }
 
+// Whether this page's token may cancel or delete `job`: an admin any job,
+// a submitter its own, a reader none.
+function mayChange(job) {
+  const { name, scope } = state.caller;
+  return scope === 'admin' || (scope === 'submit' && name !== null && job.submitted_by === name);
+}
+
 function cancelButton(job, text) {
+  if (!mayChange(job)) return null;
   return el('button', {
     class: text ? 'danger' : 'icon danger',
     type: 'button',
@@ -399,6 +409,7 @@ function jobRow(job) {
       progressBar(job, false),
       el('div', { class: 'row-bottom' },
         el('code', { text: `…${shortId(job.id)}`, title: job.id }),
+        job.submitted_by ? el('span', { class: 'row-owner', text: job.submitted_by }) : null,
         el('span', { class: 'row-percent', text: `${percent(job)}%` }),
         el('time', { datetime: job.created_at, text: fmtTime(job.created_at) }))),
     FINISHED.has(job.status) ? null : cancelButton(job));
@@ -624,6 +635,7 @@ function renderDetail() {
     ...metaItem('Started', fmtTime(job.started_at)),
     ...metaItem('Finished', fmtTime(job.finished_at)),
     ...metaItem('Attempts', String(job.attempts)),
+    ...metaItem('Submitted by', job.submitted_by || '(no token)'),
   ];
   if (job.timing) {
     meta.push(...metaItem('Compute time', fmtSeconds(job.timing.wall_time_seconds)));
@@ -946,11 +958,23 @@ async function pollFleet() {
 
 // -------------------------------------------------------------------- start
 
+// Learns what the token may do, and shows only that: no submission form
+// for a token that may only read.
+async function loadCaller() {
+  state.caller = await apiJson('/v1/whoami');
+  $('new-job').hidden = state.caller.scope === 'read';
+}
+
 async function start() {
   if (state.stream) state.stream.abort();
   state.lastEventId = null;
   setConnection('connecting');
   $('sign-out').hidden = !state.token;
+  try {
+    await loadCaller();
+  } catch (error) {
+    if (error instanceof Unauthorized) return;
+  }
   // Subscribe first: the list fetched after it misses nothing.
   openStream();
   try {

@@ -34,6 +34,7 @@ pub mod submit;
 pub use id::{InvalidJobId, JobId};
 pub use page::{DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE, PageToken};
 
+use crate::auth::{Caller, Scope};
 use crate::budget::{MemoryBudget, Reservation};
 use crate::config::Config;
 use crate::error::ApiError;
@@ -72,9 +73,12 @@ pub struct Submission {
     pub body: Vec<u8>,
     /// The body's share of the memory budget, held until it is stored.
     pub reservation: Reservation,
+    /// As stored: scoped by the caller ([`crate::auth::Caller::scoped_key`]).
     pub idempotency_key: Option<String>,
     /// Return an earlier succeeded job with the same spec instead.
     pub reuse: bool,
+    /// The name of the token that submits it.
+    pub submitted_by: Option<String>,
 }
 
 /// What a submission did.
@@ -135,6 +139,7 @@ impl JobService {
             reservation,
             idempotency_key,
             reuse,
+            submitted_by,
         } = submission;
         let checked = submit::check(&self.dispatcher, body, self.limits).await?;
         if reuse && let Some(row) = self.store.find_succeeded(&checked.hash).await? {
@@ -149,6 +154,7 @@ impl JobService {
             // applies these limits, not its own (docs/architecture.md).
             limits: serde_json::to_string(&self.limits).ok(),
             idempotency_key,
+            submitted_by,
             progress_total: i64::try_from(checked.total).unwrap_or(i64::MAX),
             tasks: checked.tasks,
         };
@@ -242,10 +248,25 @@ impl JobService {
         Ok(Read { status, rendered })
     }
 
+    /// Refuses `caller` a change of job `id` that is not theirs to make
+    /// (an admin's is always; no read is needed for it).
+    async fn check_owner(&self, id: &str, caller: &Caller) -> Result<(), ApiError> {
+        if caller.scope == Scope::Admin {
+            return Ok(());
+        }
+        let row = self
+            .store
+            .get_job(id)
+            .await?
+            .ok_or_else(|| ApiError::JobNotFound { id: id.to_owned() })?;
+        caller.may_change(row.submitted_by.as_deref())
+    }
+
     /// Cancels a queued or running job (its attempt here stops at its
-    /// next check; one elsewhere at its next heartbeat).
-    pub async fn cancel(&self, id: &JobId) -> Result<JobRow, ApiError> {
+    /// next check; one elsewhere at its next heartbeat), if `caller` may.
+    pub async fn cancel(&self, id: &JobId, caller: &Caller) -> Result<JobRow, ApiError> {
         let id = id.as_str();
+        self.check_owner(id, caller).await?;
         match self.store.cancel_job(id, now_micros()).await? {
             Cancellation::Cancelled(row) => {
                 self.dispatcher.cancel(id);
@@ -266,9 +287,11 @@ impl JobService {
         }
     }
 
-    /// Deletes a finished job, its result and what this server keeps of it.
-    pub async fn delete(&self, id: &JobId) -> Result<(), ApiError> {
+    /// Deletes a finished job, its result and what this server keeps of
+    /// it, if `caller` may.
+    pub async fn delete(&self, id: &JobId, caller: &Caller) -> Result<(), ApiError> {
         let id = id.as_str();
+        self.check_owner(id, caller).await?;
         match self.store.delete_job(id).await? {
             Deletion::Deleted => {
                 self.cache.remove(id);

@@ -67,6 +67,8 @@ pub struct JobResource {
     pub finished_at: Option<String>,
     pub attempts: i64,
     pub spec_hash: String,
+    /// The name of the token that submitted the job; null without tokens.
+    pub submitted_by: Option<String>,
     pub error: Option<Problem>,
     pub timing: Option<Timing>,
     pub checkpoint: Option<Checkpoint>,
@@ -155,6 +157,7 @@ impl JobResource {
             finished_at: row.finished_at.map(rfc3339),
             attempts: row.attempts,
             spec_hash: row.spec_hash,
+            submitted_by: row.submitted_by,
             error,
             timing,
             checkpoint,

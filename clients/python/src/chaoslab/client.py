@@ -180,6 +180,11 @@ class Client:
                 )
             seen.add(token)
 
+    def whoami(self) -> dict[str, Any]:
+        """The token's name and scope (``read``, ``submit`` or ``admin``)."""
+        url = self._http.url("/v1/whoami")
+        return _object(url, self._http.json("GET", "/v1/whoami")[2], scope=str)
+
     def models(self) -> list[dict[str, Any]]:
         """The models the server knows, their parameters, units and defaults."""
         url = self._http.url("/v1/models")

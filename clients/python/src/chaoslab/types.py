@@ -63,11 +63,17 @@ class Job(TypedDict):
     finished_at: str | None
     attempts: int
     spec_hash: str
+    submitted_by: str | None
     error: Problem | None
     timing: dict[str, Any] | None
     checkpoint: dict[str, Any] | None
     shards: Shards | None
     links: dict[str, str]
+
+
+class Whoami(TypedDict):
+    name: str | None
+    scope: Literal["read", "submit", "admin"]
 
 
 class JobList(TypedDict):
@@ -160,6 +166,7 @@ OPENAPI_SCHEMAS: dict[str, type] = {
     "Portrait": Portrait,
     "Models": Models,
     "Health": Health,
+    "Whoami": Whoami,
     "SimulateSpec": SimulateSpec,
     "SweepSpec": SweepSpec,
     "OptimizeSpec": OptimizeSpec,

@@ -54,13 +54,15 @@ pub(super) async fn insert_batch(
         let created: Vec<i64> = rows.iter().map(|r| r.now).collect();
         let shards: Vec<i64> = rows.iter().map(|r| r.job.tasks.len() as i64).collect();
         let limits: Vec<Option<&str>> = rows.iter().map(|r| r.job.limits.as_deref()).collect();
+        let submitters: Vec<Option<&str>> =
+            rows.iter().map(|r| r.job.submitted_by.as_deref()).collect();
         // Another server may have committed one of the keys since the
         // look-up: that row wins, and its request replays it below.
         let returned: Vec<JobRow> = sqlx::query_as(concat!(
-            "INSERT INTO jobs (id, kind, status, spec, spec_hash, idempotency_key, progress_total, created_at, shards_total, limits) \
-             SELECT id, kind, 'queued', spec, spec_hash, key, total, created, shards, limits \
-             FROM UNNEST($1::text[], $2::text[], $3::text[], $4::text[], $5::text[], $6::int8[], $7::int8[], $8::int8[], $9::text[]) \
-                 AS v(id, kind, spec, spec_hash, key, total, created, shards, limits) \
+            "INSERT INTO jobs (id, kind, status, spec, spec_hash, idempotency_key, progress_total, created_at, shards_total, limits, submitted_by) \
+             SELECT id, kind, 'queued', spec, spec_hash, key, total, created, shards, limits, submitted_by \
+             FROM UNNEST($1::text[], $2::text[], $3::text[], $4::text[], $5::text[], $6::int8[], $7::int8[], $8::int8[], $9::text[], $10::text[]) \
+                 AS v(id, kind, spec, spec_hash, key, total, created, shards, limits, submitted_by) \
              ON CONFLICT (idempotency_key) WHERE idempotency_key IS NOT NULL DO NOTHING \
              RETURNING ",
             job_columns!()
@@ -74,6 +76,7 @@ pub(super) async fn insert_batch(
         .bind(&created)
         .bind(&shards)
         .bind(&limits)
+        .bind(&submitters)
         .fetch_all(&mut *tx)
         .await?;
         for row in returned {

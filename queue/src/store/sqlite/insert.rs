@@ -65,7 +65,7 @@ pub(super) async fn insert_batch(
     let rows = batch::to_insert(batch, &plans);
     if rows.clone().next().is_some() {
         let mut q = QueryBuilder::<Sqlite>::new(
-            "INSERT INTO jobs (id, kind, status, spec, spec_hash, limits, idempotency_key, progress_total, created_at, shards_total) ",
+            "INSERT INTO jobs (id, kind, status, spec, spec_hash, limits, idempotency_key, progress_total, created_at, shards_total, submitted_by) ",
         );
         q.push_values(
             rows.clone(),
@@ -80,7 +80,8 @@ pub(super) async fn insert_batch(
                     .push_bind(job.idempotency_key.as_deref())
                     .push_bind(job.progress_total)
                     .push_bind(*now)
-                    .push_bind(job.tasks.len() as i64);
+                    .push_bind(job.tasks.len() as i64)
+                    .push_bind(job.submitted_by.as_deref());
             },
         );
         q.push(concat!(" RETURNING ", job_columns!()));

@@ -146,7 +146,7 @@ pub(super) fn responses() -> Value {
             }
         },
         "Misdirected": problem_response("The Host header names a host this server does not answer to (`misdirected-request`): without tokens only localhost, 127.0.0.1 and [::1] are served, plus the names given with --allowed-host."),
-        "CrossSite": problem_response("A POST without a JSON Content-Type, an Authorization header or an X-Requested-With header (`cross-site-request`): a browser could send it cross-site without a preflight."),
+        "Forbidden": problem_response("A POST without a JSON Content-Type, an Authorization header or an X-Requested-With header (`cross-site-request`): a browser could send it cross-site without a preflight; or a token whose scope does not allow the request, or a job that is not its holder's to change (`forbidden`)."),
         "RequestTimeout": problem_response("The request body did not arrive within --body-read-timeout-seconds of the request's head (`request-timeout`).")
     })
 }
@@ -160,6 +160,7 @@ pub(super) fn resource_schemas() -> Vec<(&'static str, Value)> {
         ("Portrait", portrait()),
         ("Models", models()),
         ("Health", health()),
+        ("Whoami", whoami()),
         ("Workers", workers()),
         ("Worker", worker()),
         ("Shard", shard()),
@@ -207,7 +208,7 @@ fn problem() -> Value {
 fn job() -> Value {
     json!({
         "type": "object",
-        "required": ["id", "kind", "status", "progress", "created_at", "started_at", "finished_at", "attempts", "spec_hash", "error", "timing", "checkpoint", "shards", "links"],
+        "required": ["id", "kind", "status", "progress", "created_at", "started_at", "finished_at", "attempts", "spec_hash", "submitted_by", "error", "timing", "checkpoint", "shards", "links"],
         "properties": {
             "id": {
                 "type": "string",
@@ -257,6 +258,10 @@ fn job() -> Value {
                 "type": "string",
                 "pattern": "^[0-9a-f]{64}$",
                 "description": "SHA-256 of the spec's canonical JSON (keys sorted)."
+            },
+            "submitted_by": {
+                "type": ["string", "null"],
+                "description": "The name of the token that submitted the job (its line in the tokens file, or `token-` and its digest's first eight hex digits); null on a server without tokens. Its holder may cancel and delete it, besides an admin."
             },
             "error": {
                 "oneOf": [
@@ -501,6 +506,25 @@ fn models() -> Value {
 }
 
 /// `Health`
+/// `Whoami`
+fn whoami() -> Value {
+    json!({
+        "type": "object",
+        "required": ["name", "scope"],
+        "properties": {
+            "name": {
+                "type": ["string", "null"],
+                "description": "The token's name; null on a server without tokens."
+            },
+            "scope": {
+                "type": "string",
+                "enum": ["read", "submit", "admin"],
+                "description": "`read`: every GET. `submit`: also submit jobs, and cancel or delete its own. `admin`: anything. Every request is admin on a server without tokens."
+            }
+        }
+    })
+}
+
 fn health() -> Value {
     json!({
         "type": "object",

@@ -22,6 +22,7 @@ pub(super) fn operations() -> Vec<(Method, &'static str, Value)> {
         (Method::GET, "/v1/events", get_events()),
         (Method::GET, "/v1/models", list_models()),
         (Method::GET, "/v1/workers", list_workers()),
+        (Method::GET, "/v1/whoami", whoami()),
         (Method::GET, "/healthz", health()),
         (Method::GET, "/openapi.json", openapi()),
         (Method::GET, "/", dashboard()),
@@ -36,7 +37,7 @@ const PROBLEM_RESPONSES: [(u16, &str); 13] = [
     (304, "NotModified"),
     (400, "BadRequest"),
     (401, "Unauthorized"),
-    (403, "CrossSite"),
+    (403, "Forbidden"),
     (404, "NotFound"),
     (408, "RequestTimeout"),
     (409, "Conflict"),
@@ -125,7 +126,7 @@ fn submit_job() -> Value {
                     "minLength": 1,
                     "maxLength": 255
                 },
-                "description": "A retry with the same key and spec gets the same job back (200); with another spec, 422."
+                "description": "A retry with the same key and spec gets the same job back (200); with another spec, 422. Keys are the token's own: the same key sent with another token's name is another key."
             }
         ],
         "requestBody": {
@@ -280,7 +281,7 @@ fn delete_job() -> Value {
                     "description": "Deleted."
                 }
             }),
-            &[400, 401, 404, 409, 421, 500, 503],
+            &[400, 401, 403, 404, 409, 421, 500, 503],
         )
     })
 }
@@ -623,6 +624,25 @@ fn list_workers() -> Value {
                 }
             }),
             &[401, 500, 503],
+        )
+    })
+}
+
+/// `GET /v1/whoami`
+fn whoami() -> Value {
+    json!({
+        "operationId": "whoami",
+        "summary": "The token's name and scope",
+        "description": "What the presented token may do, so that a page offers only that (the dashboard hides the buttons of a `read` token, and a `submit` token's on other users' jobs).",
+        "tags": ["operations"],
+        "responses": responses(
+            json!({
+                "200": {
+                    "description": "The caller.",
+                    "content": json_content("Whoami")
+                }
+            }),
+            &[401, 421, 500],
         )
     })
 }
