@@ -11,7 +11,7 @@ pub enum StoreError {
     Unavailable(String),
     #[error("database: {}", describe(.0))]
     Sqlx(sqlx::Error),
-    #[error("migration: {0}")]
+    #[error("{}", describe_migration(.0))]
     Migrate(#[from] sqlx::migrate::MigrateError),
     #[error("stored data is damaged: {0}")]
     Corrupt(String),
@@ -55,6 +55,34 @@ pub fn describe(e: &sqlx::Error) -> String {
     }
 }
 
+/// A migration failure said once, with what to do about it (sqlx's own
+/// text begins "migration N", which a "migration:" prefix repeated).
+pub fn describe_migration(e: &sqlx::migrate::MigrateError) -> String {
+    use sqlx::migrate::MigrateError as M;
+    match e {
+        M::VersionMissing(version) => format!(
+            "the database has migration {version}, which this chaoslab does not know: a newer \
+             version migrated it; run that version (or one after it) on this database"
+        ),
+        M::VersionMismatch(version) => format!(
+            "the database's migration {version} differs from this chaoslab's: the database was \
+             migrated by a build whose migration {version} was another file"
+        ),
+        other => format!(
+            "migrating the database: {}",
+            describe_migration_cause(other)
+        ),
+    }
+}
+
+fn describe_migration_cause(e: &sqlx::migrate::MigrateError) -> String {
+    match e {
+        sqlx::migrate::MigrateError::Execute(inner)
+        | sqlx::migrate::MigrateError::ExecuteMigration(inner, _) => describe(inner),
+        other => other.to_string(),
+    }
+}
+
 /// Errors that say the database is out of reach rather than that the
 /// statement was wrong: I/O on the connection, a pool with no connection
 /// to give, and PostgreSQL's connection-exception (08), shutdown (57P01 to
@@ -75,5 +103,22 @@ fn is_unavailable(e: &sqlx::Error) -> bool {
         }),
         sqlx::Error::Protocol(message) => message.contains("closed"),
         _ => false,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_migration_this_build_does_not_know_is_said_once_with_what_to_do() {
+        let text = StoreError::Migrate(sqlx::migrate::MigrateError::VersionMissing(20991231000000))
+            .to_string();
+        assert!(
+            text.starts_with("the database has migration 20991231000000"),
+            "{text}"
+        );
+        assert_eq!(text.matches("20991231000000").count(), 1, "{text}");
+        assert!(text.contains("run that version"), "{text}");
     }
 }

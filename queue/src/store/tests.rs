@@ -418,4 +418,11 @@ async fn assert_refused_as_changed(database: &Database) {
         ),
         "{refused:?}"
     );
+    // Said once, with what happened.
+    let text = refused.err().map(|e| e.to_string()).unwrap_or_default();
+    assert_eq!(text.matches("migration").count(), 2, "{text}");
+    assert!(
+        text.contains(&format!("migration {FIRST_MIGRATION} differs")),
+        "{text}"
+    );
 }
