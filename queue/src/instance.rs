@@ -129,6 +129,18 @@ impl Presence {
         max_attempts: u32,
     ) -> anyhow::Result<Presence> {
         let now = now_micros();
+        // Names tell a fleet's processes apart (logs, GET /v1/workers, the
+        // shards each ran): a second live one of a name is a mistake.
+        if let Some((host, pid)) = store
+            .live_namesake(&info.name, now)
+            .await
+            .context("looking for a live process of the same name")?
+        {
+            anyhow::bail!(
+                "a live process named {:?} runs already on this database (host {host}, pid {pid}): give this one another --name",
+                info.name
+            );
+        }
         store
             .register_server(info, now, now.saturating_add(micros(lease)))
             .await

@@ -491,3 +491,35 @@ async fn a_worker_on_its_defaults_runs_a_job_under_the_limits_that_accepted_it()
     let reason = problem["errors"][0]["reason"].as_str().expect("reason");
     assert!(reason.contains("--max-job-steps 2e10"), "{reason}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_second_live_worker_of_a_name_is_refused_and_a_restarted_one_is_not() {
+    let Some(db) = postgres().await else {
+        return;
+    };
+    let mut first = Worker::start(&db, "twin", &[]).await;
+    let out = std::process::Command::new(binary())
+        .args([
+            "worker",
+            "--database",
+            &db.argument(),
+            "--name",
+            "twin",
+            "--threads",
+            "1",
+        ])
+        .env("CHAOSLAB_LOG", "warn")
+        .stdin(std::process::Stdio::null())
+        .output()
+        .expect("chaoslab worker runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("a live process named \"twin\" runs already"),
+        "{stderr}"
+    );
+    // Killed, its row outlives it until its lease, but it holds no lock:
+    // a worker restarted under the name starts at once.
+    first.kill();
+    let _again = Worker::start(&db, "twin", &[]).await;
+}

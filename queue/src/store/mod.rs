@@ -797,6 +797,20 @@ impl Store {
         bounded!(self, s => s.deregister_server().await)
     }
 
+    /// Another live process that goes by `name` (PostgreSQL, where the
+    /// fleet's workers are named): its host and pid. On SQLite, where every
+    /// process is on this machine and named by its pid, none.
+    pub async fn live_namesake(
+        &self,
+        name: &str,
+        now: i64,
+    ) -> Result<Option<(String, i64)>, StoreError> {
+        match &self.inner {
+            Inner::Sqlite(_) => Ok(None),
+            Inner::Postgres(s) => self.within(s.live_namesake(name, now)).await,
+        }
+    }
+
     /// Ids of the servers the database counts as alive now.
     pub async fn live_servers(&self, now: i64) -> Result<Vec<String>, StoreError> {
         bounded!(self, s => s.live_servers(now).await)

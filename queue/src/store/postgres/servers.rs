@@ -125,6 +125,25 @@ impl PgStore {
         Ok(())
     }
 
+    /// A live process of the database that goes by `name`: its host and
+    /// pid. A process that died holds no lock, so its row does not count
+    /// even before it expires (a worker restarted under its name starts).
+    pub async fn live_namesake(
+        &self,
+        name: &str,
+        now: i64,
+    ) -> Result<Option<(String, i64)>, StoreError> {
+        Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
+            "SELECT host, pid FROM servers WHERE name = $2 AND id <> $3 \
+                 AND id NOT IN ({DEAD_SERVERS}) ORDER BY id LIMIT 1"
+        )))
+        .bind(now)
+        .bind(name)
+        .bind(&*self.server_id)
+        .fetch_optional(&self.pool)
+        .await?)
+    }
+
     pub async fn live_servers(&self, now: i64) -> Result<Vec<String>, StoreError> {
         Ok(sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
             "SELECT id FROM servers WHERE id NOT IN ({DEAD_SERVERS}) ORDER BY id"
