@@ -205,31 +205,10 @@ impl ApiError {
                 title,
                 detail,
             } => Problem::new(slug, title, status, detail.clone()),
-            ApiError::Unauthorized { detail } => {
-                Problem::new("unauthorized", "Unauthorized", status, *detail)
-            }
-            ApiError::Forbidden { detail } => Problem::new(
-                "forbidden",
-                "The token may not do this",
-                status,
-                detail.clone(),
-            ),
-            ApiError::Misdirected { host } => Problem::new(
-                "misdirected-request",
-                "This server does not answer to that host",
-                status,
-                format!(
-                    "Host {:?} is not served here: use localhost, 127.0.0.1 or [::1], or start the server with --allowed-host",
-                    chaoslab_worker::study::error::echo(host)
-                ),
-            ),
-            ApiError::CrossSite => Problem::new(
-                "cross-site-request",
-                "A cross-site request was refused",
-                status,
-                "a POST must carry Content-Type: application/json (an empty body is fine where none is read), \
-                 an Authorization header or an X-Requested-With header",
-            ),
+            ApiError::Unauthorized { .. }
+            | ApiError::Forbidden { .. }
+            | ApiError::Misdirected { .. }
+            | ApiError::CrossSite => self.access_problem(status),
             ApiError::RequestTimeout { seconds } => Problem::new(
                 "request-timeout",
                 "The request body arrived too slowly",
@@ -260,6 +239,40 @@ impl ApiError {
                 status,
                 "the server failed; the error is logged",
             ),
+        }
+    }
+
+    /// The problem of a request refused for who sent it or from where:
+    /// no token, a token whose scope does not cover it, a foreign Host, a
+    /// cross-site form. [`ApiError::problem`] sends only these here.
+    fn access_problem(&self, status: StatusCode) -> Problem {
+        match self {
+            ApiError::Unauthorized { detail } => {
+                Problem::new("unauthorized", "Unauthorized", status, *detail)
+            }
+            ApiError::Forbidden { detail } => Problem::new(
+                "forbidden",
+                "The token may not do this",
+                status,
+                detail.clone(),
+            ),
+            ApiError::Misdirected { host } => Problem::new(
+                "misdirected-request",
+                "This server does not answer to that host",
+                status,
+                format!(
+                    "Host {:?} is not served here: use localhost, 127.0.0.1 or [::1], or start the server with --allowed-host",
+                    chaoslab_worker::study::error::echo(host)
+                ),
+            ),
+            ApiError::CrossSite => Problem::new(
+                "cross-site-request",
+                "A cross-site request was refused",
+                status,
+                "a POST must carry Content-Type: application/json (an empty body is fine where none is read), \
+                 an Authorization header or an X-Requested-With header",
+            ),
+            other => other.problem(),
         }
     }
 }

@@ -499,3 +499,103 @@ fn the_queue_has_no_http_and_the_compute_library_no_io() {
     let server = closure(&graph, "chaoslab-server");
     assert!(server.contains("axum") && server.contains("chaoslab-queue"));
 }
+
+/// The longest non-test source file and function the code keeps to, and
+/// the functions kept whole past it on purpose (`docs/architecture.md`,
+/// "Sizes", says why).
+const MAX_FILE_LINES: usize = 800;
+const MAX_FN_LINES: usize = 120;
+const LONG_FUNCTIONS: [(&str, &str); 2] = [
+    ("server/src/api/openapi/components.rs", "job"),
+    ("worker/src/integrate/lanes_dopri.rs", "step_dopri5_with"),
+];
+
+/// The functions of a rustfmt-formatted file outside its test module, as
+/// (name, lines from the signature to the closing brace): a function's
+/// closing brace stands alone at its signature's indentation.
+fn function_lengths(text: &str) -> Vec<(String, usize)> {
+    let lines: Vec<&str> = text.lines().collect();
+    let end = lines
+        .windows(2)
+        .position(|w| w[0].trim() == "#[cfg(test)]" && w[1].trim_start().starts_with("mod tests"))
+        .unwrap_or(lines.len());
+    let mut found = Vec::new();
+    for (start, line) in lines[..end].iter().enumerate() {
+        let body = line.trim_start();
+        let indent = &line[..line.len() - body.len()];
+        let signature = body
+            .trim_start_matches("pub(crate) ")
+            .trim_start_matches("pub(super) ")
+            .trim_start_matches("pub ")
+            .trim_start_matches("const ")
+            .trim_start_matches("async ");
+        let Some(rest) = signature.strip_prefix("fn ") else {
+            continue;
+        };
+        if body.trim_end().ends_with(';') {
+            // A declaration (a trait's), no body.
+            continue;
+        }
+        let name: String = rest
+            .chars()
+            .take_while(|c| c.is_alphanumeric() || *c == '_')
+            .collect();
+        let close = format!("{indent}}}");
+        let Some(last) = lines[start..end].iter().position(|l| *l == close) else {
+            continue;
+        };
+        found.push((name, last + 1));
+    }
+    found
+}
+
+#[test]
+fn no_source_file_or_function_outgrows_its_size() {
+    let workspace = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("the workspace root");
+    let mut over = Vec::new();
+    let mut functions = 0;
+    for (folder, _) in CRATES {
+        let root = workspace.join(folder);
+        let mut sources = Vec::new();
+        read_tree(&root, &root, &mut sources);
+        for source in &sources {
+            let test_file = source.path.file_name().is_some_and(|n| n == "tests.rs")
+                || source.path.components().any(|c| c.as_os_str() == "tests");
+            if test_file {
+                continue;
+            }
+            let file = format!("{folder}/{}", source.path.display());
+            let lines = source.text.lines().count();
+            if lines > MAX_FILE_LINES {
+                over.push(format!("{file}: {lines} lines"));
+            }
+            for (name, length) in function_lengths(&source.text) {
+                functions += 1;
+                let kept = LONG_FUNCTIONS.contains(&(file.as_str(), name.as_str()));
+                if length > MAX_FN_LINES && !kept {
+                    over.push(format!("{file}: fn {name}, {length} lines"));
+                }
+            }
+        }
+    }
+    assert!(
+        functions > 1000,
+        "the reader found only {functions} functions"
+    );
+    assert!(
+        over.is_empty(),
+        "over {MAX_FILE_LINES} lines a file or {MAX_FN_LINES} a function (cut it, or name it in docs/architecture.md, \"Sizes\", and LONG_FUNCTIONS):\n{}",
+        over.join("\n")
+    );
+}
+
+#[test]
+fn the_size_reader_measures_a_function_to_its_closing_brace() {
+    let text = "fn a() {\n    let x = 1;\n}\n\nimpl T {\n    pub fn b(&self) -> u8 {\n        if x {\n        }\n        2\n    }\n    fn c();\n}\n#[cfg(test)]\nmod tests {\n    fn long() {\n    }\n}\n";
+    assert_eq!(
+        function_lengths(text),
+        vec![("a".to_owned(), 3), ("b".to_owned(), 5)]
+    );
+}

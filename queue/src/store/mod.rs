@@ -38,6 +38,7 @@ mod batch;
 pub use batch::INSERT_TRANSACTIONS;
 mod error;
 mod migrations;
+mod open;
 mod params;
 pub mod postgres;
 pub mod result;
@@ -48,6 +49,7 @@ mod status;
 pub mod url;
 
 pub use error::StoreError;
+pub use open::{Backend, Database, OpenOptions, micros, now_micros};
 pub use params::{
     AttemptReleaseParams, BatchRecordParams, JobListParams, TaskClaimParams, TaskCompleteParams,
     TaskHeartbeatParams,
@@ -404,67 +406,6 @@ pub enum Notice {
     /// The listening connection was lost and is back: anything published
     /// meanwhile was missed, so whoever relies on notices should resync.
     Gap,
-}
-
-/// Microseconds since the Unix epoch.
-pub fn now_micros() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| i64::try_from(d.as_micros()).unwrap_or(i64::MAX))
-}
-
-/// Microseconds of a duration, saturating.
-pub fn micros(d: Duration) -> i64 {
-    i64::try_from(d.as_micros()).unwrap_or(i64::MAX)
-}
-
-/// Where the jobs live, parsed from `--database`.
-#[derive(Debug, Clone)]
-pub enum Database {
-    Sqlite(sqlx::sqlite::SqliteConnectOptions),
-    Postgres(sqlx::postgres::PgConnectOptions),
-}
-
-/// Which backend a store runs on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Backend {
-    Sqlite,
-    Postgres,
-}
-
-/// How a store is opened.
-#[derive(Debug, Clone, Copy)]
-pub struct OpenOptions {
-    /// Reader connections on SQLite; the whole pool on PostgreSQL.
-    pub connections: u32,
-    /// How long a request waits for a connection before the database
-    /// counts as unavailable.
-    pub acquire_timeout: Duration,
-    /// The longest one call of the store may take, its wait for a
-    /// connection included: past it the call fails as unavailable (a
-    /// database that hangs, stopped or cut off, cannot hold a request or a
-    /// shutdown). PostgreSQL is told to cancel a statement that runs as
-    /// long (`statement_timeout`).
-    pub call_timeout: Duration,
-    /// PostgreSQL: how long a session may sit idle inside a transaction
-    /// before the database ends it and releases its locks (its
-    /// `idle_in_transaction_session_timeout`); SQLite has one process.
-    pub idle_transaction: Duration,
-    /// Submission batches committed at once on PostgreSQL (SQLite: one);
-    /// see [`INSERT_TRANSACTIONS`].
-    pub insert_transactions: usize,
-}
-
-impl Default for OpenOptions {
-    fn default() -> Self {
-        OpenOptions {
-            connections: 4,
-            acquire_timeout: Duration::from_secs(3),
-            call_timeout: Duration::from_secs(10),
-            idle_transaction: Duration::from_secs(10),
-            insert_transactions: INSERT_TRANSACTIONS,
-        }
-    }
 }
 
 #[derive(Debug, Clone)]
