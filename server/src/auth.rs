@@ -315,7 +315,8 @@ impl Tokens {
     }
 
     /// Whether `token` is one of ours.
-    pub fn accepts(&self, token: &str) -> bool {
+    #[cfg(test)]
+    fn accepts(&self, token: &str) -> bool {
         self.caller(token).is_some()
     }
 }

@@ -281,15 +281,16 @@ impl http_body::Body for Observed {
     }
 }
 
-/// Serves `app` on `listener` until `shutdown` completes, then drains the
-/// open connections for at most the grace period.
+/// Serves `app` on `listener`, at most `caps.connections` connections at
+/// once, until `shutdown` completes, then drains the open connections for
+/// at most the grace period.
 pub async fn serve(
     listener: TcpListener,
     app: Router,
     limits: &HttpLimits,
+    caps: Caps,
     shutdown: impl Future<Output = ()>,
 ) {
-    let caps = Caps::of(limits);
     let cap = caps.connections;
     if cap < limits.max_connections {
         tracing::info!(

@@ -111,12 +111,19 @@ impl Front for Api {
             stdout.flush()?;
         }
         tracing::info!(%address, database = %config.database_display, slots = config.slots, "chaoslab serving");
-        let state = AppState::new(store.clone(), dispatcher.clone(), &config);
+        // The caps once, for the listener and the stream routes alike.
+        let caps = crate::listener::Caps::of(&config.http);
+        let state = AppState::new(
+            store.clone(),
+            dispatcher.clone(),
+            &config,
+            caps.event_streams,
+        );
         let app = api::app(state, &config);
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let limits = config.http.clone();
         let http = tokio::spawn(async move {
-            crate::listener::serve(listener, app, &limits, async move {
+            crate::listener::serve(listener, app, &limits, caps, async move {
                 let _ = stopped.await;
             })
             .await;

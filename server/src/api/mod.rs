@@ -64,8 +64,14 @@ pub struct AppState {
 
 impl AppState {
     /// The state for a server with `config`, around its store and
-    /// dispatcher.
-    pub fn new(store: Store, dispatcher: Dispatcher, config: &Config) -> AppState {
+    /// dispatcher, with `event_streams` streams allowed at once (the
+    /// listener's [`crate::listener::Caps`]).
+    pub fn new(
+        store: Store,
+        dispatcher: Dispatcher,
+        config: &Config,
+        event_streams: usize,
+    ) -> AppState {
         AppState {
             jobs: JobService::new(store.clone(), dispatcher.clone(), config),
             store,
@@ -73,9 +79,7 @@ impl AppState {
             max_body_bytes: config.max_body_bytes,
             sse_keep_alive: config.sse_keep_alive,
             body_read_timeout: config.http.body_read_timeout,
-            event_streams: Arc::new(tokio::sync::Semaphore::new(
-                crate::listener::Caps::of(&config.http).event_streams,
-            )),
+            event_streams: Arc::new(tokio::sync::Semaphore::new(event_streams)),
         }
     }
 }
