@@ -27,7 +27,7 @@
 //!   requeues the running jobs of servers the database no longer counts as
 //!   alive; a clean shutdown leaves the table.
 
-use crate::store::{ServerInfo, Store, micros, now_micros};
+use crate::store::{ServerInfo, Store, micros};
 use anyhow::Context;
 use std::fs::{File, OpenOptions, TryLockError};
 use std::io;
@@ -128,7 +128,7 @@ impl Presence {
         lease: Duration,
         max_attempts: u32,
     ) -> anyhow::Result<Presence> {
-        let now = now_micros();
+        let now = store.now();
         // Names tell a fleet's processes apart (logs, GET /v1/workers, the
         // shards each ran): a second live one of a name is a mistake.
         if let Some((host, pid)) = store

@@ -8,6 +8,7 @@
 mod bad_input;
 mod cancel;
 mod citations;
+mod clocks;
 mod concurrency;
 mod crash;
 mod events;

@@ -12,7 +12,7 @@ use super::{Inner, Load, Running, TaskKey, exhausted_problem, failed_problem, fl
 use crate::problem::Problem;
 use crate::store::{
     AttemptReleaseParams, Claimed, Completion, JobStatus, Release, Store, StoreError,
-    TaskCompleteParams, TaskDone, TaskRef, micros, now_micros,
+    TaskCompleteParams, TaskDone, TaskRef, micros,
 };
 use chaoslab_worker::control::CancelToken;
 use chaoslab_worker::study::shard::{self, ShardKind};
@@ -270,7 +270,7 @@ pub(super) fn register(inner: &Inner, claimed: &Claimed) -> Registered {
         .unstarted
         .store(claimed.count, Ordering::SeqCst);
     let lease_until = Arc::new(AtomicI64::new(
-        now_micros().saturating_add(micros(inner.config.lease)),
+        inner.store.now().saturating_add(micros(inner.config.lease)),
     ));
     lock(&inner.running).insert(
         key,
@@ -298,7 +298,7 @@ pub(super) fn register(inner: &Inner, claimed: &Claimed) -> Registered {
 pub(super) async fn release_unstarted(inner: &Inner, claimed: &Claimed, registered: Registered) {
     let fence = claimed.task_ref();
     let released = with_retries("release", inner.config.lease, || {
-        inner.store.requeue_interrupted(fence, now_micros())
+        inner.store.requeue_interrupted(fence, inner.store.now())
     })
     .await;
     match released {
@@ -357,8 +357,8 @@ pub(super) async fn run_task(
     }
     let shard = claimed.task;
     let units = format!("{}..{}", claimed.first, claimed.first + claimed.count);
-    let now = now_micros();
     let store = &inner.store;
+    let now = store.now();
     let patience = inner.config.lease;
     let fence = task.task_ref();
     let written = match outcome {
@@ -406,7 +406,7 @@ pub(super) async fn run_task(
             // The units that finished on the way out are saved before the
             // shard goes back: its next attempt restores them.
             flush_writer(&inner).await;
-            let now = now_micros();
+            let now = store.now();
             with_retries("requeue", patience, || store.requeue_interrupted(fence, now))
                 .await
                 .map(|requeued| {

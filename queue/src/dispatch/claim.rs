@@ -29,7 +29,7 @@
 use super::attempt::{register, release_unstarted, run_task};
 use super::pools::Slot;
 use super::{BACKLOG_WAIT, Inner, PREFETCH_IN_FLIGHT, Waiting, lock, store_failed, wait_for};
-use crate::store::{Claimed, StoreError, TaskClaimParams, micros, now_micros};
+use crate::store::{Claimed, StoreError, TaskClaimParams, micros};
 use chaoslab_worker::study::shard::ShardKind;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -82,7 +82,7 @@ async fn claim(
 ) -> Result<Result<Vec<Claimed>, StoreError>, tokio::time::error::Elapsed> {
     let known: Vec<Arc<str>> = lock(&inner.plans).iter().map(|(j, _)| j.clone()).collect();
     let known: Vec<&str> = known.iter().map(|j| &**j).collect();
-    let now = now_micros();
+    let now = inner.store.now();
     let request = TaskClaimParams {
         now,
         lease_until: now.saturating_add(micros(inner.config.lease)),

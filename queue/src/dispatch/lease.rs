@@ -2,11 +2,11 @@
 //! attempts (and its row among the live servers), stops an attempt that
 //! finds itself fenced out or that could not renew before its lease ran
 //! out, and runs the reaper that requeues the tasks of dead processes.
+//! Every lease it writes or judges is on the database's clock, read again
+//! at each beat (`Store::now`, `Store::read_clock`).
 
 use super::{Inner, TaskKey, exhausted_problem, lock, store_failed, wait_for};
-use crate::store::{
-    JobStatus, Store, StoreError, TaskHeartbeatParams, TaskRef, micros, now_micros,
-};
+use crate::store::{JobStatus, Store, StoreError, TaskHeartbeatParams, TaskRef, micros};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
@@ -32,7 +32,12 @@ pub(super) async fn heartbeat_loop(inner: Arc<Inner>) {
             .iter()
             .map(|(key, r)| (key.clone(), r.attempt))
             .collect();
-        let now = now_micros();
+        // The database's clock read again first, so that the leases this
+        // beat writes follow it (an unanswered reading keeps the last).
+        if let Ok(Err(e)) = tokio::time::timeout(patience, inner.store.read_clock()).await {
+            tracing::debug!(error = %e, "the database's clock could not be read");
+        }
+        let now = inner.store.now();
         let until = now.saturating_add(micros(inner.config.lease));
         let tasks: Vec<TaskRef<'_>> = held
             .iter()
@@ -72,7 +77,7 @@ pub(super) async fn heartbeat_loop(inner: Arc<Inner>) {
                 }
                 // Past the lease it last renewed an attempt may have been
                 // taken over: stop it, it can write nothing anyway.
-                let now = now_micros();
+                let now = inner.store.now();
                 for ((job, task), r) in lock(&inner.running).iter() {
                     if r.lease_until.load(Ordering::SeqCst) < now && !r.cancel.is_cancelled() {
                         tracing::warn!(job = %job, shard = task, attempt = r.attempt, "lease ran out without a heartbeat; abandoning the shard");
@@ -87,7 +92,7 @@ pub(super) async fn heartbeat_loop(inner: Arc<Inner>) {
 async fn reap_expired(inner: &Inner, problem: &str, patience: Duration) {
     let reaped = inner
         .store
-        .requeue_expired(now_micros(), inner.config.max_attempts, problem);
+        .requeue_expired(inner.store.now(), inner.config.max_attempts, problem);
     match tokio::time::timeout(patience, reaped).await {
         Ok(Ok(expired)) => {
             for (job, task) in &expired.requeued_tasks {

@@ -158,7 +158,7 @@ pub async fn run_writer(
                 units: &records,
                 progress: &updates,
                 results: &results,
-                now: crate::store::now_micros(),
+                now: store.now(),
             };
             let write = store.record_batch(&params);
             match tokio::time::timeout(patience, write).await {

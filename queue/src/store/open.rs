@@ -1,8 +1,8 @@
 //! How a store is opened: which database (`Database`, parsed from
 //! `--database` by `url`), on which backend, with which pool and deadlines
-//! (`OpenOptions`), and the clock every row is stamped with. Kept apart
-//! from the `Store` handle so that a process's configuration can name
-//! these without the store's operations.
+//! (`OpenOptions`), and this machine's clock (which `clock` corrects to
+//! the database's). Kept apart from the `Store` handle so that a
+//! process's configuration can name these without the store's operations.
 
 use super::INSERT_TRANSACTIONS;
 use std::time::Duration;

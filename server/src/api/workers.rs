@@ -13,7 +13,7 @@ use crate::jobs::resource::rfc3339;
 use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use chaoslab_queue::store::{TaskRow, WorkerRow, now_micros};
+use chaoslab_queue::store::{TaskRow, WorkerRow};
 use serde::Serialize;
 
 #[derive(Debug, Serialize)]
@@ -86,7 +86,7 @@ fn worker(row: WorkerRow) -> WorkerOut {
 
 /// `GET /v1/workers`
 pub async fn list(State(state): State<AppState>) -> Result<Response, ApiError> {
-    let rows = state.store.workers(now_micros()).await?;
+    let rows = state.store.workers(state.store.now()).await?;
     let list = WorkerList {
         workers: rows.into_iter().map(worker).collect(),
     };

@@ -41,7 +41,7 @@ use crate::error::ApiError;
 use cache::{JobCache, PortraitCache, Rendered};
 use chaoslab_queue::dispatch::Dispatcher;
 use chaoslab_queue::store::{
-    Cancellation, Deletion, Insertion, JobListParams, JobRow, JobStatus, NewJob, Store, now_micros,
+    Cancellation, Deletion, Insertion, JobListParams, JobRow, JobStatus, NewJob, Store,
 };
 use chaoslab_worker::study::{JobKind, Limits};
 use resource::JobResource;
@@ -158,7 +158,7 @@ impl JobService {
             progress_total: i64::try_from(checked.total).unwrap_or(i64::MAX),
             tasks: checked.tasks,
         };
-        let inserted = self.store.insert_job(new, now_micros()).await?;
+        let inserted = self.store.insert_job(new, self.store.now()).await?;
         drop(reservation);
         match inserted {
             Insertion::Created(row) => {
@@ -267,7 +267,7 @@ impl JobService {
     pub async fn cancel(&self, id: &JobId, caller: &Caller) -> Result<JobRow, ApiError> {
         let id = id.as_str();
         self.check_owner(id, caller).await?;
-        match self.store.cancel_job(id, now_micros()).await? {
+        match self.store.cancel_job(id, self.store.now()).await? {
             Cancellation::Cancelled(row) => {
                 self.dispatcher.cancel(id);
                 self.dispatcher

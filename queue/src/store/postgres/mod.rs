@@ -142,6 +142,15 @@ impl PgStore {
         &self.pool
     }
 
+    /// The database's clock, in microseconds since the Unix epoch.
+    pub async fn clock_timestamp(&self) -> Result<i64, StoreError> {
+        Ok(
+            sqlx::query_scalar("SELECT (extract(epoch FROM clock_timestamp()) * 1000000)::int8")
+                .fetch_one(&self.pool)
+                .await?,
+        )
+    }
+
     /// Connects and migrates the database.
     pub async fn open(options: PgConnectOptions, open: OpenOptions) -> Result<PgStore, StoreError> {
         // A session left inside a transaction by a process that was cut
