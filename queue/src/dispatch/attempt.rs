@@ -97,7 +97,7 @@ async fn complete_in_stage(
         // first try's commit: it did hold the task.
         Ok(Completion::Fenced) => committed_earlier(store, fence).await.map(|held| {
             if held {
-                Completion::Recorded
+                Completion::Recorded { progress: None }
             } else {
                 Completion::Fenced
             }
@@ -110,8 +110,11 @@ async fn complete_in_stage(
                 Completion::Fenced => {
                     tracing::info!(job = %job_id, shard, units, attempt, "shard done, but it was no longer this attempt's: dropped");
                 }
-                Completion::Recorded => {
+                Completion::Recorded { progress } => {
                     tracing::info!(job = %job_id, shard, units, attempt, wall_time_s, "shard done");
+                    if let Some(p) = progress {
+                        inner.events.progress(job_id, p.attempts, p.done, p.total);
+                    }
                 }
                 Completion::NextStage { tasks } => {
                     tracing::info!(job = %job_id, shard, units, attempt, wall_time_s, next_stage_shards = tasks, "shard done; stage gathered");

@@ -182,8 +182,13 @@ pub enum StageOutcome {
 pub enum Completion {
     /// The attempt no longer held the task: nothing was written.
     Fenced,
-    /// Recorded; other tasks of the stage are still to finish.
-    Recorded,
+    /// Recorded; other tasks of the stage are still to finish. With the
+    /// job's progress after it when known (a completion moves it as the
+    /// progress writer does, and may be the only write that does: a
+    /// shard whose units all finish at once), for the event hub.
+    Recorded {
+        progress: Option<JobProgress>,
+    },
     /// The stage was gathered into the next one, of this many tasks.
     NextStage {
         tasks: usize,

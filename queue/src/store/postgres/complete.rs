@@ -319,6 +319,8 @@ pub(super) struct CountedShard {
     steps_used: i64,
     /// Shards of the stage still to complete.
     left: i64,
+    /// The job's progress with this shard counted.
+    progress: JobProgress,
 }
 
 /// Counts a completed shard on its job's row, `moved` the units it adds to
@@ -350,14 +352,7 @@ pub(super) async fn count_shard(
     // shard runs again: no result depends on it yet); the durable
     // commit of the stage's last completion, later in the WAL, makes
     // every earlier one durable with it.
-    let (state, created_at, shards_total, steps_used, left, _commit): (
-        Option<String>,
-        i64,
-        i64,
-        i64,
-        i64,
-        String,
-    ) = sqlx::query_as(
+    let row: (Option<String>, i64, i64, i64, i64, String, i64, i64, i64) = sqlx::query_as(
         "UPDATE jobs SET shards_done = shards_done + 1, steps_used = steps_used + $2, \
              shard_workers = (COALESCE(shard_workers, '{}')::jsonb || jsonb_build_object($3::text, \
                  COALESCE((shard_workers::jsonb ->> $3::text)::int8, 0) + 1))::text, \
@@ -365,7 +360,8 @@ pub(super) async fn count_shard(
          WHERE id = $1 \
          RETURNING stage_state, created_at, shards_total, steps_used, shards_total - shards_done, \
              set_config('synchronous_commit', CASE WHEN $5 AND shards_total > shards_done THEN 'off' \
-                 ELSE current_setting('synchronous_commit') END, true)",
+                 ELSE current_setting('synchronous_commit') END, true), \
+             attempts, progress_done, progress_total",
     )
     .bind(job_id)
     .bind(done.steps)
@@ -374,12 +370,19 @@ pub(super) async fn count_shard(
     .bind(done.result.is_none())
     .fetch_one(&mut *tx)
     .await?;
+    let (state, created_at, shards_total, steps_used, left, _commit, attempts, done, total) = row;
     Ok(CountedShard {
         state,
         created_at,
         shards_total,
         steps_used,
         left,
+        progress: JobProgress {
+            job_id: job_id.to_owned(),
+            attempts,
+            done,
+            total,
+        },
     })
 }
 
@@ -449,7 +452,9 @@ impl PgStore {
         let shard = count_shard(&mut tx, params.task.job_id, params.done, moved).await?;
         if params.done.result.is_none() && shard.left > 0 {
             tx.commit().await?;
-            return Ok(Completion::Recorded);
+            return Ok(Completion::Recorded {
+                progress: Some(shard.progress),
+            });
         }
         let input = StageInput::of(stage, shard.steps_used, shard.state.clone());
         let outcome = Q::stage_outcome(&mut tx, params, input, gather).await?;

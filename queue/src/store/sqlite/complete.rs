@@ -20,30 +20,36 @@ pub(super) const FINISH_TASK: &str = "UPDATE tasks SET status = 'done', finished
      RETURNING stage";
 
 /// Counts a completed shard on its job (its worker, its steps, the job's
-/// progress); the state the job's stage started from, and the steps its
-/// completed tasks took.
+/// progress); the state the job's stage started from, the steps its
+/// completed tasks took, and its progress.
 pub(super) async fn count_shard(
     tx: &mut sqlx::SqliteConnection,
     job_id: &str,
     done: &TaskDone,
-) -> Result<(Option<String>, i64), StoreError> {
+) -> Result<(Option<String>, i64, JobProgress), StoreError> {
     let (shard_workers, state): (Option<String>, Option<String>) =
         sqlx::query_as("SELECT shard_workers, stage_state FROM jobs WHERE id = ?")
             .bind(job_id)
             .fetch_one(&mut *tx)
             .await?;
-    let steps_used: i64 = sqlx::query_scalar(
+    let (steps_used, attempts, progress_done, total): (i64, i64, i64, i64) = sqlx::query_as(
         "UPDATE jobs SET shards_done = shards_done + 1, shard_workers = ?1, progress_done = \
              (SELECT COALESCE(SUM(units_done), 0) FROM tasks WHERE job_id = ?2), \
              steps_used = steps_used + ?3 \
-         WHERE id = ?2 RETURNING steps_used",
+         WHERE id = ?2 RETURNING steps_used, attempts, progress_done, progress_total",
     )
     .bind(count_worker(shard_workers.as_deref(), &done.worker))
     .bind(job_id)
     .bind(done.steps)
     .fetch_one(&mut *tx)
     .await?;
-    Ok((state, steps_used))
+    let progress = JobProgress {
+        job_id: job_id.to_owned(),
+        attempts,
+        done: progress_done,
+        total,
+    };
+    Ok((state, steps_used, progress))
 }
 
 /// Tasks of a job's stage not done yet.
@@ -207,11 +213,14 @@ impl SqliteStore {
             return Ok(Completion::Fenced);
         };
         insert_units(&mut tx, &params.done.records(params.task), None).await?;
-        let (state, steps_used) = count_shard(&mut tx, params.task.job_id, params.done).await?;
+        let (state, steps_used, progress) =
+            count_shard(&mut tx, params.task.job_id, params.done).await?;
         if params.done.result.is_none() && stage_left(&mut tx, params.task.job_id, stage).await? > 0
         {
             tx.commit().await?;
-            return Ok(Completion::Recorded);
+            return Ok(Completion::Recorded {
+                progress: Some(progress),
+            });
         }
         let input = StageInput::of(stage, steps_used, state);
         let outcome = Q::stage_outcome(&mut tx, params, input, gather).await?;

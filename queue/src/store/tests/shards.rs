@@ -83,8 +83,10 @@ pub(super) async fn a_job_in_shards_is_gathered_by_the_completion_of_its_last_sh
             count: 0,
         }],
     });
-    // The last shard first, then the first: no gather while one is left.
-    for c in [&claimed[2], &claimed[0]] {
+    // The last shard first, then the first: no gather while one is left;
+    // each completion says where it left the job's progress (the event
+    // hub's progress event, when no report of the writer moved it).
+    for (c, progress_done) in [(&claimed[2], 4), (&claimed[0], 8)] {
         let data = unit_data(c.first, c.count);
         let done = store
             .complete_task(
@@ -98,7 +100,17 @@ pub(super) async fn a_job_in_shards_is_gathered_by_the_completion_of_its_last_sh
             )
             .await
             .expect("complete");
-        assert_eq!(done, Completion::Recorded);
+        let Completion::Recorded {
+            progress: Some(progress),
+        } = done
+        else {
+            panic!("recorded with its progress: {done:?}");
+        };
+        assert_eq!(
+            (progress.job_id.as_str(), progress.done, progress.total),
+            ("g", progress_done, 12)
+        );
+        assert_eq!(progress.attempts, 1);
     }
     assert_eq!(next_stage.calls(), 0);
     let row = store.get_job("g").await.expect("get").expect("row");
@@ -257,7 +269,7 @@ pub(super) async fn shards_completing_at_once_gather_their_stage_exactly_once(fi
     assert_eq!(
         outcomes
             .iter()
-            .filter(|o| **o == Completion::Recorded)
+            .filter(|o| matches!(o, Completion::Recorded { .. }))
             .count() as i64,
         SHARDS - 1
     );
