@@ -97,8 +97,10 @@ fresh() {
     database=$pg_base/$name
     pg_reset
     : >"$work/api.out"
+    # No floor on a shard's work: overhead and sleep measure the queue's
+    # cost per shard with shards of one point of nothing on purpose.
     CHAOSLAB_LOG=warn "$bin" serve --bind 127.0.0.1:0 --database "$database" --slots 0 \
-        >"$work/api.out" 2>"$work/api.log" &
+        --min-shard-seconds 0 >"$work/api.out" 2>"$work/api.log" &
     api=$!
     for _ in $(seq 1 300); do [ -s "$work/api.out" ] && break; sleep 0.1; done
     address=$(head -n 1 "$work/api.out" | sed -n 's/^listening on //p')

@@ -217,6 +217,17 @@ pub struct LimitsArgs {
     /// Points of one analysis at most.
     #[arg(long, env = "CHAOSLAB_MAX_ANALYZE_POINTS", default_value_t = Limits::default().max_analyze_points, value_parser = whole_number_usize)]
     pub max_analyze_points: usize,
+
+    /// The least work of one shard, in seconds on one core by the work
+    /// model, whatever a spec's "shard_points" asks (unless the job is
+    /// smaller); 0 lifts the floor.
+    #[arg(long, env = "CHAOSLAB_MIN_SHARD_SECONDS", default_value_t = Limits::default().min_shard_seconds, value_parser = non_negative_seconds)]
+    pub min_shard_seconds: f64,
+
+    /// Shards (queue tasks) of one stage of a job at most, however small a
+    /// spec's "shard_points" asks them to be.
+    #[arg(long, env = "CHAOSLAB_MAX_SHARDS_PER_JOB", default_value_t = Limits::default().max_shards_per_job, value_parser = whole_number_usize)]
+    pub max_shards_per_job: usize,
 }
 
 /// A duration flag that is not a positive number of seconds.
@@ -246,6 +257,7 @@ impl LimitsArgs {
             ("max-samples", self.max_samples),
             ("max-evaluations", self.max_evaluations),
             ("max-analyze-points", self.max_analyze_points),
+            ("max-shards-per-job", self.max_shards_per_job),
         ] {
             if value == 0 {
                 return Err(ZeroLimit(flag));
@@ -267,6 +279,8 @@ impl LimitsArgs {
             max_analyze_points: self.max_analyze_points,
             max_job_steps: self.max_job_steps,
             max_bifurcation_points: self.max_bifurcation_points,
+            min_shard_seconds: self.min_shard_seconds,
+            max_shards_per_job: self.max_shards_per_job,
         })
     }
 }
@@ -322,6 +336,15 @@ pub fn whole_number(text: &str) -> Result<u64, String> {
         _ => Err(format!(
             "`{text}` is not a whole number (digits, or say 1e10)"
         )),
+    }
+}
+
+/// A number of seconds that may be zero: finite, at least 0, under 1e9.
+pub fn non_negative_seconds(text: &str) -> Result<f64, String> {
+    match text.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() && (0.0..1e9).contains(&v) => Ok(v),
+        Ok(_) => Err("must be a number of seconds, 0 or more".into()),
+        Err(e) => Err(e.to_string()),
     }
 }
 

@@ -23,6 +23,7 @@ use chaoslab_test_postgres as postgres;
 mod remote;
 mod scopes;
 mod servers;
+mod shards;
 mod support;
 mod tls;
 mod workers;

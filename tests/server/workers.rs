@@ -236,7 +236,15 @@ async fn a_swarm_and_a_sweep_with_indicators_across_workers_give_the_bytes_of_ch
         "axes": [ { "param": "F", "from": 0.3, "to": 0.5, "count": 9 } ],
         "shard_points": 2 });
     let expected_indicators = reference(&indicators, 2);
-    let api = Server::start_in(db.clone(), Options::default().workers(0)).await;
+    // Points of milliseconds, cut into shards of two on purpose: no floor
+    // on a shard's work (the limits the API node stores with the jobs).
+    let api = Server::start_in(
+        db.clone(),
+        Options::default()
+            .workers(0)
+            .arg("--min-shard-seconds", "0"),
+    )
+    .await;
     let _workers = [
         Worker::start(&db, "a", &[]).await,
         Worker::start(&db, "b", &[]).await,

@@ -37,7 +37,12 @@ fn config(workers: usize, max_attempts: u32) -> DispatchConfig {
         worker_nice: 10,
         worker_idle: false,
         prefetch: DEFAULT_PREFETCH,
-        limits: Limits::default(),
+        // No floor on a shard's work: these tests cut jobs of milliseconds
+        // into several shards on purpose.
+        limits: Limits {
+            min_shard_seconds: 0.0,
+            ..Limits::default()
+        },
     }
 }
 

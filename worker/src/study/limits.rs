@@ -28,6 +28,31 @@ pub struct Limits {
     /// Steps of one whole job (sweep points x steps, swarm evaluations x
     /// steps), in the work model's unit (see `study::work`).
     pub max_job_steps: u64,
+    /// The least work a shard is given, in seconds on one core by the work
+    /// model, whatever a spec's `shard_points` asks (unless the job, or
+    /// its stage, is smaller): a shard costs the queue a claim, its
+    /// checkpoints and a completion, milliseconds, so shards of a few
+    /// microseconds of work spend their time on the queue. 0 lifts it.
+    pub min_shard_seconds: f64,
+    /// Shards of one stage of a job at most: the queue's tasks of one job,
+    /// however small its shards are asked to be.
+    pub max_shards_per_job: usize,
+}
+
+/// How finely a job may be cut into shards (see [`Limits`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ShardLimits {
+    pub min_seconds: f64,
+    pub max_shards: usize,
+}
+
+impl Limits {
+    pub fn shards(&self) -> ShardLimits {
+        ShardLimits {
+            min_seconds: self.min_shard_seconds,
+            max_shards: self.max_shards_per_job,
+        }
+    }
 }
 
 impl Default for Limits {
@@ -40,6 +65,8 @@ impl Default for Limits {
             max_analyze_points: 10_000_000,
             max_bifurcation_points: 10_000,
             max_job_steps: 10_000_000_000,
+            min_shard_seconds: 0.1,
+            max_shards_per_job: 1_000,
         }
     }
 }

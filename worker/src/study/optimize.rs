@@ -132,6 +132,11 @@ impl OptimizePlan {
         self.swarm.particles * self.swarm.iterations
     }
 
+    /// How finely a generation may be cut, whatever `shard_points` asks.
+    pub fn shard_limits(&self) -> super::limits::ShardLimits {
+        self.limits.shards()
+    }
+
     /// The search box, one (min, max) per parameter.
     pub fn bounds(&self) -> Vec<(f64, f64)> {
         self.parameters.iter().map(|b| (b.min, b.max)).collect()

@@ -34,7 +34,7 @@ use super::batch::{Batch, BatchFn, check_shard_points, run_unit_batches, units_p
 use super::error::{SpecError, deserialize_slice, join};
 use super::indicators::{IndicatorPlan, IndicatorResults};
 use super::job::{JobError, JobKind, RunContext};
-use super::limits::Limits;
+use super::limits::{Limits, ShardLimits};
 use super::model_type::ModelType;
 use super::simulate::{Evaluation, EvaluationError, evaluate_many_reporting, evaluate_quietly};
 use super::spec::{
@@ -122,6 +122,9 @@ pub struct SweepPlan {
     /// sized from the work model, see [`super::shard`]). Never changes the
     /// result.
     pub shard_points: Option<usize>,
+    /// How finely the sweep may be cut, whatever `shard_points` asks
+    /// (`--min-shard-seconds`, `--max-shards-per-job`).
+    pub shard_limits: ShardLimits,
     /// The steps all points may take together (`--max-job-steps`).
     pub max_job_steps: u64,
     /// The indicators every point computes (the base's).
@@ -339,6 +342,7 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<SweepPlan, SpecError
         points,
         bifurcation,
         shard_points,
+        shard_limits: limits.shards(),
         max_job_steps: limits.max_job_steps,
         indicators: base.indicators,
     })

@@ -44,6 +44,7 @@
 //! study reads it.
 
 use super::job::JobError;
+use super::limits::ShardLimits;
 use super::model_type::ModelType;
 use super::optimize::{OptimizePlan, Payload, Scored};
 use super::point::SweepPoint;
@@ -223,12 +224,15 @@ pub fn estimated_seconds(plan: &SimulationPlan) -> f64 {
 /// [`MIN_SHARD_SECONDS`]) when that would make fewer than [`MIN_SHARDS`].
 /// When the units run in lanes (`lanes` > 1), rounded down to a multiple
 /// of [`LANE_TASK_UNITS`] when that many fit, else of `lanes`, so that a
-/// shard is whole tasks of full lanes.
+/// shard is whole tasks of full lanes. Then held to `bounds`: at least
+/// their seconds of work by the estimate (a request for shards of a few
+/// microseconds is raised), and no more shards than they allow.
 fn shard_size(
     requested: Option<usize>,
     seconds_per_unit: f64,
     units: usize,
     lanes: usize,
+    bounds: ShardLimits,
 ) -> usize {
     let size = match requested {
         Some(n) => n,
@@ -250,7 +254,14 @@ fn shard_size(
         }
         None => units,
     };
-    size.clamp(1, units.max(1))
+    let estimated = seconds_per_unit > 0.0 && seconds_per_unit.is_finite();
+    let floor = if estimated && bounds.min_seconds > 0.0 {
+        (bounds.min_seconds / seconds_per_unit).ceil().min(1e12) as usize
+    } else {
+        1
+    };
+    let cap = units.div_ceil(bounds.max_shards.max(1));
+    size.max(floor).max(cap).clamp(1, units.max(1))
 }
 
 fn split(first: u64, units: usize, size: usize) -> Vec<Shard> {
@@ -277,7 +288,7 @@ fn sweep_shard_size(plan: &SweepPlan) -> usize {
         Some(point) if runs_in_lanes(&point.plan.spec) => LANES,
         _ => 1,
     };
-    shard_size(plan.shard_points, mean, n, lanes)
+    shard_size(plan.shard_points, mean, n, lanes, plan.shard_limits)
 }
 
 fn generation_shards(plan: &OptimizePlan, generation: usize) -> Vec<Shard> {
@@ -291,7 +302,13 @@ fn generation_shards(plan: &OptimizePlan, generation: usize) -> Vec<Shard> {
         let lanes = if runs_in_lanes(&p.spec) { LANES } else { 1 };
         (estimated_seconds(&p), lanes)
     });
-    let size = shard_size(plan.shard_points, seconds, particles, lanes);
+    let size = shard_size(
+        plan.shard_points,
+        seconds,
+        particles,
+        lanes,
+        plan.shard_limits(),
+    );
     split((generation * particles) as u64, particles, size)
 }
 

@@ -10,6 +10,15 @@ use serde_json::{Value, json};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
 
+/// The default limits with no floor on a shard's work: these tests cut
+/// cheap jobs into many shards on purpose (the floor has its own test).
+fn unfloored() -> Limits {
+    Limits {
+        min_shard_seconds: 0.0,
+        ..Limits::default()
+    }
+}
+
 fn in_pool<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
@@ -19,7 +28,7 @@ fn in_pool<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
 }
 
 fn whole(spec: &Value, threads: usize) -> Vec<u8> {
-    let job = parse(spec, &Limits::default()).expect("valid");
+    let job = parse(spec, &unfloored()).expect("valid");
     let cancel = CancelToken::new();
     let out = in_pool(threads, || {
         run(
@@ -92,7 +101,7 @@ fn small_sweep(shard_points: Option<usize>) -> Value {
 /// Runs every shard of the sweep (each on its own pool, in an order of
 /// the caller's choosing) and gathers the result.
 fn sharded_sweep(spec: &Value, order: &[usize], threads: usize) -> Vec<u8> {
-    let job = parse(spec, &Limits::default()).expect("valid");
+    let job = parse(spec, &unfloored()).expect("valid");
     let Job::Sweep(plan) = &job else {
         panic!("a sweep")
     };
@@ -140,7 +149,7 @@ fn a_sweep_gathered_from_shards_in_any_order_is_the_sweep_in_one_piece() {
         (14, vec![0], 2),
     ] {
         let spec = small_sweep(Some(shard_points));
-        let job = parse(&spec, &Limits::default()).expect("valid");
+        let job = parse(&spec, &unfloored()).expect("valid");
         let shards = first_stage(&job);
         assert_eq!(shards.len(), 14usize.div_ceil(shard_points));
         assert_eq!(shards.iter().map(|s| s.count).sum::<u64>(), 14);
@@ -176,7 +185,7 @@ fn a_sweep_with_indicators_gathered_from_shards_is_the_sweep_in_one_piece() {
 #[test]
 fn a_stopped_shard_keeps_its_finished_points_and_its_successor_restores_them() {
     let spec = small_sweep(Some(14));
-    let job = parse(&spec, &Limits::default()).expect("valid");
+    let job = parse(&spec, &unfloored()).expect("valid");
     let Job::Sweep(plan) = &job else {
         panic!("a sweep")
     };
@@ -248,7 +257,7 @@ fn a_stopped_shard_keeps_its_finished_points_and_its_successor_restores_them() {
 #[test]
 fn a_point_that_panics_fails_the_shard_with_the_point_named() {
     let spec = small_sweep(None);
-    let job = parse(&spec, &Limits::default()).expect("valid");
+    let job = parse(&spec, &unfloored()).expect("valid");
     let Job::Sweep(plan) = &job else {
         panic!("a sweep")
     };
@@ -325,7 +334,7 @@ fn small_swarm(shard_points: Option<usize>) -> Value {
 /// A swarm run shard by shard, its state serialised between generations
 /// as it travels between processes.
 fn sharded_swarm(spec: &Value, threads: usize) -> Vec<u8> {
-    let job = parse(spec, &Limits::default()).expect("valid");
+    let job = parse(spec, &unfloored()).expect("valid");
     let Job::Optimize(plan) = &job else {
         panic!("a swarm")
     };
@@ -394,7 +403,7 @@ fn a_swarm_in_shards_carried_between_processes_is_the_swarm_on_one_thread() {
     let reference = whole(&small_swarm(None), 1);
     for (shard_points, threads) in [(1, 1), (3, 2), (7, 1)] {
         let spec = small_swarm(Some(shard_points));
-        let job = parse(&spec, &Limits::default()).expect("valid");
+        let job = parse(&spec, &unfloored()).expect("valid");
         assert_eq!(first_stage(&job).len(), 7usize.div_ceil(shard_points));
         assert!(
             sharded_swarm(&spec, threads) == reference,
@@ -417,7 +426,7 @@ fn a_swarm_on_an_indicator_in_shards_is_the_swarm_on_one_thread() {
 #[test]
 fn the_swarm_state_survives_json_exactly() {
     let spec = small_swarm(None);
-    let job = parse(&spec, &Limits::default()).expect("valid");
+    let job = parse(&spec, &unfloored()).expect("valid");
     let Job::Optimize(plan) = &job else {
         panic!("a swarm")
     };
@@ -437,7 +446,7 @@ fn the_swarm_state_survives_json_exactly() {
 #[test]
 fn shards_are_sized_to_seconds_of_work_unless_the_spec_says() {
     let count = |spec: Value| {
-        let job = parse(&spec, &Limits::default()).expect("valid");
+        let job = parse(&spec, &unfloored()).expect("valid");
         first_stage(&job)
     };
     // 241 logistic points of microseconds each: one shard.
@@ -478,8 +487,60 @@ fn shards_are_sized_to_seconds_of_work_unless_the_spec_says() {
     assert_eq!(one[0].kind, ShardKind::Whole);
     // The spec's own size wins, and 0 is refused at the field.
     assert_eq!(count(small_sweep(Some(4))).len(), 4);
-    let zero = parse(&small_sweep(Some(0)), &Limits::default()).expect_err("refused");
+    let zero = parse(&small_sweep(Some(0)), &unfloored()).expect_err("refused");
     assert_eq!(zero.errors[0].pointer, "/shard_points");
+}
+
+/// A spec's `shard_points` is a request: shards of microseconds are given
+/// at least `--min-shard-seconds` of work by the model (unless the job is
+/// smaller), and no job is cut into more than `--max-shards-per-job`.
+#[test]
+fn shard_points_is_held_to_the_floor_and_the_cap_of_the_limits() {
+    let shards = |spec: &Value, limits: &Limits| {
+        let job = parse(spec, limits).expect("valid");
+        first_stage(&job)
+    };
+    // 10,000 logistic points of about 10 us each by the model (60
+    // iterations, 50 samples), one per shard asked: at least 0.1 s per
+    // shard, so two shards of some 9,800 points, not 10,000 shards.
+    let tiny = json!({
+        "kind": "sweep", "base": { "model": { "type": "logistic" }, "time": { "transient": 10, "duration": 50 } },
+        "axes": [ { "param": "r", "from": 3.0, "to": 4.0, "count": 10000 } ], "shard_points": 1 });
+    let floored = shards(&tiny, &Limits::default());
+    let Job::Sweep(plan) = parse(&tiny, &Limits::default()).expect("valid") else {
+        panic!("a sweep")
+    };
+    let seconds = estimated_seconds(&plan.points[0].plan);
+    assert!(
+        floored.len() > 1,
+        "a job larger than the floor is still cut"
+    );
+    let (last, full) = floored.split_last().expect("shards");
+    for shard in full {
+        assert!(shard.count as f64 * seconds >= 0.1, "{shard:?}");
+        assert!((shard.count as f64 - 1.0) * seconds < 0.1, "{shard:?}");
+    }
+    assert_eq!(last.first + last.count, 10_000);
+    // Without the floor, the cap: 1,000 shards of 10 points.
+    let capped = shards(&tiny, &unfloored());
+    assert_eq!(capped.len(), 1_000);
+    assert!(capped.iter().all(|s| s.count == 10), "{:?}", capped[0]);
+    let few = Limits {
+        max_shards_per_job: 7,
+        ..unfloored()
+    };
+    assert_eq!(shards(&tiny, &few).len(), 7);
+    // A job smaller than the floor is one shard; a swarm's generations
+    // are held alike, in their first stage and in every next one.
+    assert_eq!(shards(&small_sweep(Some(1)), &Limits::default()).len(), 1);
+    let swarm = small_swarm(Some(1));
+    assert_eq!(shards(&swarm, &unfloored()).len(), 7);
+    assert_eq!(shards(&swarm, &Limits::default()).len(), 1);
+    let two = Limits {
+        max_shards_per_job: 2,
+        ..unfloored()
+    };
+    assert_eq!(shards(&swarm, &two).len(), 2);
 }
 
 /// A sweep of a minute's work (the Figure 7 grid) is cut into at least
@@ -493,7 +554,7 @@ fn a_short_sweep_is_cut_into_enough_shards_of_whole_lane_sets() {
         "../../../../examples/fig7-five-bar-sweep.json"
     ))
     .expect("example spec");
-    let Job::Sweep(plan) = parse(&fig7, &Limits::default()).expect("valid") else {
+    let Job::Sweep(plan) = parse(&fig7, &unfloored()).expect("valid") else {
         panic!("a sweep");
     };
     let seconds = estimated_seconds(&plan.points[0].plan);
@@ -514,7 +575,7 @@ fn a_short_sweep_is_cut_into_enough_shards_of_whole_lane_sets() {
     // The same points ten times as long: shards of about SHARD_SECONDS.
     let mut long = fig7.clone();
     long["base"]["time"]["duration"] = json!(1000);
-    let Job::Sweep(plan) = parse(&long, &Limits::default()).expect("valid") else {
+    let Job::Sweep(plan) = parse(&long, &unfloored()).expect("valid") else {
         panic!("a sweep");
     };
     let seconds = estimated_seconds(&plan.points[0].plan);
@@ -564,7 +625,7 @@ impl SweepCheckpoint for StopAfter<'_> {
 #[test]
 fn lane_batches_checkpoint_each_point_as_it_finishes_and_stop_starts_no_more() {
     let spec = small_sweep(Some(14));
-    let job = parse(&spec, &Limits::default()).expect("valid");
+    let job = parse(&spec, &unfloored()).expect("valid");
     let Job::Sweep(plan) = &job else {
         panic!("a sweep")
     };
@@ -633,7 +694,7 @@ fn lane_batches_checkpoint_each_point_as_it_finishes_and_stop_starts_no_more() {
 #[test]
 fn a_batch_that_panics_keeps_its_finished_points_and_names_the_point() {
     let spec = small_sweep(Some(14));
-    let job = parse(&spec, &Limits::default()).expect("valid");
+    let job = parse(&spec, &unfloored()).expect("valid");
     let Job::Sweep(plan) = &job else {
         panic!("a sweep")
     };
@@ -739,7 +800,7 @@ impl UnitLoad for InFlight {
 /// [`first_stage`], then per shard [`units_to_restore`] and [`run_shard`]
 /// (last shard first), then [`after_stage`].
 fn through_run_shard(spec: &Value, threads: usize) -> Vec<u8> {
-    let job = parse(spec, &Limits::default()).expect("valid");
+    let job = parse(spec, &unfloored()).expect("valid");
     let store = Units::default();
     let load = InFlight::default();
     let cancel = CancelToken::new();
