@@ -58,6 +58,7 @@ const SQLITE: &[File] = files!("sqlite":
     20250501000000 "results_inline",
     20250601000000 "job_limits",
     20250701000000 "job_submitter",
+    20250801000000 "job_spec_parts",
 );
 
 const POSTGRES: &[File] = files!("postgres":
@@ -68,6 +69,7 @@ const POSTGRES: &[File] = files!("postgres":
     20250501000000 "results_inline",
     20250601000000 "job_limits",
     20250701000000 "job_submitter",
+    20250801000000 "job_spec_parts",
 );
 
 /// The SQLite store's migrations (`migrations/sqlite/`).

@@ -51,6 +51,7 @@ pub mod postgres;
 pub mod result;
 mod rows;
 mod shared;
+mod spec_parts;
 pub mod sqlite;
 mod status;
 pub mod url;

@@ -100,14 +100,28 @@ where
         .await?)
     }
 
+    /// A job's spec, its parts (`spec_parts`) read one by one and joined;
+    /// `None` when the job has none (it is gone).
     pub(crate) async fn get_spec<'e>(
-        db: impl Executor<'e, Database = DB>,
+        db: impl Executor<'e, Database = DB> + Copy,
         id: &str,
     ) -> Result<Option<String>, StoreError> {
-        Ok(sqlx::query_scalar("SELECT spec FROM jobs WHERE id = $1")
+        let mut spec: Option<String> = None;
+        for part in 0_i64.. {
+            let chunk: Option<String> = sqlx::query_scalar(
+                "SELECT chunk FROM job_spec_parts WHERE job_id = $1 AND part = $2",
+            )
             .bind(id)
+            .bind(part)
             .fetch_optional(db)
-            .await?)
+            .await?;
+            match (chunk, &mut spec) {
+                (None, _) => break,
+                (Some(chunk), None) => spec = Some(chunk),
+                (Some(chunk), Some(text)) => text.push_str(&chunk),
+            }
+        }
+        Ok(spec)
     }
 
     /// Whether a job of this id is stored.

@@ -314,6 +314,20 @@ async fn opens(database: &Database) -> Result<(), StoreError> {
     Store::open(database, options()).await.map(drop)
 }
 
+/// One connection to the SQLite file at `path`, made if missing, with no
+/// migration run.
+async fn sqlite_file(path: &std::path::Path) -> sqlx::SqlitePool {
+    sqlx::sqlite::SqlitePoolOptions::new()
+        .max_connections(1)
+        .connect_with(
+            sqlx::sqlite::SqliteConnectOptions::new()
+                .filename(path)
+                .create_if_missing(true),
+        )
+        .await
+        .expect("connects")
+}
+
 /// The first migration's version, whose recorded checksum the tests change.
 const FIRST_MIGRATION: i64 = 20250101000000;
 
@@ -325,17 +339,7 @@ const FIRST_MIGRATION: i64 = 20250101000000;
 async fn sqlite_opens_a_database_migrated_from_the_folder() {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("before.db");
-    let connect = || async {
-        sqlx::sqlite::SqlitePoolOptions::new()
-            .max_connections(1)
-            .connect_with(
-                sqlx::sqlite::SqliteConnectOptions::new()
-                    .filename(&path)
-                    .create_if_missing(true),
-            )
-            .await
-            .expect("connects")
-    };
+    let connect = || sqlite_file(&path);
     let pool = connect().await;
     let folder = migrations_from_the_folder("sqlite").await;
     folder.run(&pool).await.expect("migrates");
@@ -425,4 +429,44 @@ async fn assert_refused_as_changed(database: &Database) {
         text.contains(&format!("migration {FIRST_MIGRATION} differs")),
         "{text}"
     );
+}
+
+/// A job queued before specs moved to `job_spec_parts` keeps its spec
+/// through the migration, byte for byte, and the column is gone.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_queued_before_its_spec_moved_keeps_it() {
+    const PARTS: i64 = 20250801000000;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("before.db");
+    let pool = sqlite_file(&path).await;
+    let mut before = migrations_from_the_folder("sqlite").await;
+    before.migrations = before
+        .migrations
+        .iter()
+        .filter(|m| m.version < PARTS)
+        .cloned()
+        .collect::<Vec<_>>()
+        .into();
+    before.run(&pool).await.expect("migrates to the one before");
+    let spec = r#"{"kind":"analyze","points":[[0.5, 1e-3],[1,2]],"note":"é"}"#;
+    sqlx::query(
+        "INSERT INTO jobs (id, kind, status, spec, spec_hash, progress_total, created_at) \
+         VALUES ('old', 'analyze', 'queued', ?, 'h', 2, 1)",
+    )
+    .bind(spec)
+    .execute(&pool)
+    .await
+    .expect("an old job");
+    pool.close().await;
+    let (database, _) = url::parse(path.to_str().expect("utf-8")).expect("options");
+    let store = Store::open(&database, options()).await.expect("migrates");
+    assert_eq!(
+        store.get_spec("old").await.expect("reads").as_deref(),
+        Some(spec)
+    );
+    let columns: Vec<String> = sqlx::query_scalar("SELECT name FROM pragma_table_info('jobs')")
+        .fetch_all(store.as_sqlite().expect("SQLite").reads())
+        .await
+        .expect("columns");
+    assert!(!columns.iter().any(|c| c == "spec"), "{columns:?}");
 }

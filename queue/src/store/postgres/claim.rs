@@ -173,7 +173,9 @@ impl PgStore {
                  RETURNING jobs.id, jobs.attempts \
              ) \
              SELECT c.job_id, c.task, c.stage, c.kind AS task_kind, c.first_unit, c.unit_count, \
-                 c.attempts, j.kind, CASE WHEN c.job_id = ANY($8) THEN NULL ELSE j.spec END AS spec, j.limits, \
+                 c.attempts, j.kind, CASE WHEN c.job_id = ANY($8) THEN NULL \
+                 ELSE (SELECT p.chunk FROM job_spec_parts p WHERE p.job_id = c.job_id AND p.part = 0 \
+                     AND NOT EXISTS (SELECT 1 FROM job_spec_parts q WHERE q.job_id = c.job_id AND q.part = 1)) END AS spec, j.limits, \
                  COALESCE(s.attempts, j.attempts) AS job_attempts, s.id IS NOT NULL AS job_started, \
                  j.progress_total, j.stage_state, j.steps_used \
              FROM claimed c JOIN jobs j ON j.id = c.job_id LEFT JOIN started s ON s.id = c.job_id \
@@ -222,7 +224,9 @@ impl PgStore {
         ids.sort_unstable();
         ids.dedup();
         let jobs: Vec<ClaimedJob> = sqlx::query_as(
-            "SELECT id, kind, CASE WHEN id = ANY($2) THEN NULL ELSE spec END AS spec, limits, status, \
+            "SELECT id, kind, CASE WHEN id = ANY($2) THEN NULL \
+                 ELSE (SELECT p.chunk FROM job_spec_parts p WHERE p.job_id = jobs.id AND p.part = 0 \
+                     AND NOT EXISTS (SELECT 1 FROM job_spec_parts q WHERE q.job_id = jobs.id AND q.part = 1)) END AS spec, limits, status, \
                  attempts, progress_total, stage_state, steps_used FROM jobs WHERE id = ANY($1)",
         )
         .bind(&ids)

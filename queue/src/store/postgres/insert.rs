@@ -6,6 +6,7 @@ use crate::store::TaskInsertParams;
 use crate::store::batch::{self, InsertRequest};
 use crate::store::rows::{job_columns, keyed_jobs};
 use crate::store::shared::InsertTasks;
+use crate::store::spec_parts;
 use crate::store::{Insertion, JobRow, StoreError};
 use sqlx::Postgres;
 use sqlx::postgres::{PgConnection, PgPool};
@@ -44,7 +45,6 @@ pub(super) async fn insert_batch(
     if !rows.is_empty() {
         let ids: Vec<&str> = rows.iter().map(|r| r.job.id.as_str()).collect();
         let kinds: Vec<&str> = rows.iter().map(|r| r.job.kind.name()).collect();
-        let specs: Vec<&str> = rows.iter().map(|r| r.job.spec.as_str()).collect();
         let hashes: Vec<&str> = rows.iter().map(|r| r.job.spec_hash.as_str()).collect();
         let keys: Vec<Option<&str>> = rows
             .iter()
@@ -59,17 +59,16 @@ pub(super) async fn insert_batch(
         // Another server may have committed one of the keys since the
         // look-up: that row wins, and its request replays it below.
         let returned: Vec<JobRow> = sqlx::query_as(concat!(
-            "INSERT INTO jobs (id, kind, status, spec, spec_hash, idempotency_key, progress_total, created_at, shards_total, limits, submitted_by) \
-             SELECT id, kind, 'queued', spec, spec_hash, key, total, created, shards, limits, submitted_by \
-             FROM UNNEST($1::text[], $2::text[], $3::text[], $4::text[], $5::text[], $6::int8[], $7::int8[], $8::int8[], $9::text[], $10::text[]) \
-                 AS v(id, kind, spec, spec_hash, key, total, created, shards, limits, submitted_by) \
+            "INSERT INTO jobs (id, kind, status, spec_hash, idempotency_key, progress_total, created_at, shards_total, limits, submitted_by) \
+             SELECT id, kind, 'queued', spec_hash, key, total, created, shards, limits, submitted_by \
+             FROM UNNEST($1::text[], $2::text[], $3::text[], $4::text[], $5::int8[], $6::int8[], $7::int8[], $8::text[], $9::text[]) \
+                 AS v(id, kind, spec_hash, key, total, created, shards, limits, submitted_by) \
              ON CONFLICT (idempotency_key) WHERE idempotency_key IS NOT NULL DO NOTHING \
              RETURNING ",
             job_columns!()
         ))
         .bind(&ids)
         .bind(&kinds)
-        .bind(&specs)
         .bind(&hashes)
         .bind(&keys)
         .bind(&totals)
@@ -81,6 +80,27 @@ pub(super) async fn insert_batch(
         .await?;
         for row in returned {
             inserted.insert(row.id.clone(), row);
+        }
+        // The specs of the jobs inserted (not of those another server's
+        // commit of their key beat), in parts, a part's worth of text per
+        // statement (see `spec_parts`).
+        let specs = rows
+            .iter()
+            .filter(|r| inserted.contains_key(&r.job.id))
+            .map(|r| (r.job.id.as_str(), r.job.spec.as_str()));
+        for group in spec_parts::groups(specs) {
+            let ids: Vec<&str> = group.iter().map(|p| p.job_id).collect();
+            let numbers: Vec<i64> = group.iter().map(|p| p.part).collect();
+            let chunks: Vec<&str> = group.iter().map(|p| p.chunk).collect();
+            sqlx::query(
+                "INSERT INTO job_spec_parts (job_id, part, chunk) \
+                 SELECT * FROM UNNEST($1::text[], $2::int8[], $3::text[])",
+            )
+            .bind(&ids)
+            .bind(&numbers)
+            .bind(&chunks)
+            .execute(&mut *tx)
+            .await?;
         }
         // All of a batch's tasks in one statement: most jobs have one.
         let mut t_jobs: Vec<&str> = Vec::new();

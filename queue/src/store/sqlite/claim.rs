@@ -49,7 +49,9 @@ impl SqliteStore {
             let known = request.known_jobs.contains(&job_id.as_str())
                 || specs.iter().any(|(id, _)| *id == job_id);
             let mut job: ClaimedJob = sqlx::query_as(
-                "SELECT id, kind, CASE WHEN ?2 THEN NULL ELSE spec END AS spec, limits, status, \
+                "SELECT id, kind, CASE WHEN ?2 THEN NULL ELSE (SELECT p.chunk FROM job_spec_parts p WHERE p.job_id = jobs.id AND p.part = 0 \
+                     AND NOT EXISTS (SELECT 1 FROM job_spec_parts q WHERE q.job_id = jobs.id AND q.part = 1)) END AS spec, \
+                     limits, status, \
                      attempts, progress_total, stage_state, steps_used FROM jobs WHERE id = ?1",
             )
             .bind(&job_id)

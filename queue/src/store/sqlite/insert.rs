@@ -7,6 +7,7 @@ use crate::store::TaskInsertParams;
 use crate::store::batch::{self, InsertRequest};
 use crate::store::rows::{job_columns, keyed_jobs};
 use crate::store::shared::InsertTasks;
+use crate::store::spec_parts;
 use crate::store::{Insertion, JobRow, StoreError};
 use sqlx::sqlite::SqlitePool;
 use sqlx::{QueryBuilder, Sqlite};
@@ -65,7 +66,7 @@ pub(super) async fn insert_batch(
     let rows = batch::to_insert(batch, &plans);
     if rows.clone().next().is_some() {
         let mut q = QueryBuilder::<Sqlite>::new(
-            "INSERT INTO jobs (id, kind, status, spec, spec_hash, limits, idempotency_key, progress_total, created_at, shards_total, submitted_by) ",
+            "INSERT INTO jobs (id, kind, status, spec_hash, limits, idempotency_key, progress_total, created_at, shards_total, submitted_by) ",
         );
         q.push_values(
             rows.clone(),
@@ -74,7 +75,6 @@ pub(super) async fn insert_batch(
                     .push_bind(job.id.as_str())
                     .push_bind(job.kind.name())
                     .push_bind("queued")
-                    .push_bind(job.spec.as_str())
                     .push_bind(job.spec_hash.as_str())
                     .push_bind(job.limits.as_deref())
                     .push_bind(job.idempotency_key.as_deref())
@@ -88,6 +88,22 @@ pub(super) async fn insert_batch(
         // RETURNING yields rows in no promised order: match them by id.
         for row in q.build_query_as::<JobRow>().fetch_all(&mut *tx).await? {
             inserted.insert(row.id.clone(), row);
+        }
+        // The specs in parts, a part's worth of text per statement (see
+        // `spec_parts`).
+        let specs = rows
+            .clone()
+            .map(|r| (r.job.id.as_str(), r.job.spec.as_str()));
+        for group in spec_parts::groups(specs) {
+            let mut q =
+                QueryBuilder::<Sqlite>::new("INSERT INTO job_spec_parts (job_id, part, chunk) ");
+            q.push_values(group, |mut values, p| {
+                values
+                    .push_bind(p.job_id)
+                    .push_bind(p.part)
+                    .push_bind(p.chunk);
+            });
+            q.build().execute(&mut *tx).await?;
         }
         for InsertRequest { job, now, .. } in rows {
             let first = TaskInsertParams {

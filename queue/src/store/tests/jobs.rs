@@ -323,8 +323,11 @@ pub(super) async fn lists_paginate_newest_first_and_filter(fixture: Fixture) {
 }
 
 /// Specs above the insert batch's byte budget, submitted at once, are
-/// each stored whole (in batches of their own) and claimed whole; a
-/// compressed result's stored size is its blob's, not its JSON's.
+/// each stored whole (in batches of their own, in parts of a MiB) and
+/// read back whole: with the claim when they are one part, by
+/// `get_spec` (as the dispatcher does) when they are more; a spec of
+/// characters of several bytes is cut between them. A compressed
+/// result's stored size is its blob's, not its JSON's.
 pub(super) async fn large_specs_and_results_go_in_and_out_whole(fixture: Fixture) {
     let store = &fixture.store;
     let large = |id: &str, bytes: usize| NewJob {
@@ -339,6 +342,10 @@ pub(super) async fn large_specs_and_results_go_in_and_out_whole(fixture: Fixture
         job("b", "b", None),
         large("c", 5 << 20),
         large("d", batch::INSERT_BATCH_BYTES + 1),
+        NewJob {
+            spec: format!(r#"{{"kind":"analyze","pad":"{}"}}"#, "€".repeat(700_000)),
+            ..job("e", "e", None)
+        },
     ];
     let specs: Vec<String> = jobs.iter().map(|j| j.spec.clone()).collect();
     let inserts = jobs
@@ -348,11 +355,19 @@ pub(super) async fn large_specs_and_results_go_in_and_out_whole(fixture: Fixture
     for outcome in futures_util::future::join_all(inserts).await {
         created(outcome.expect("insert"));
     }
-    for (id, spec) in ["a", "b", "c", "d"].iter().zip(&specs) {
-        assert_eq!(store.get_spec(id).await.expect("spec").as_ref(), Some(spec));
+    for (id, spec) in ["a", "b", "c", "d", "e"].iter().zip(&specs) {
+        assert!(
+            store.get_spec(id).await.expect("spec").as_ref() == Some(spec),
+            "{id}'s spec, read"
+        );
         let claimed = claim1(store, 100, 1000).await.expect("a job");
         assert_eq!(&claimed.job_id, id);
-        assert_eq!(claimed.spec.as_deref(), Some(spec), "{id}'s spec, claimed");
+        let with_the_claim = spec.len() <= (1 << 20);
+        assert!(
+            claimed.spec.as_deref() == with_the_claim.then_some(spec),
+            "{id}'s spec, claimed: {} bytes",
+            claimed.spec.map_or(0, |s| s.len())
+        );
     }
     let json = format!(r#"{{"points":[{}0]}}"#, "0.5,".repeat(100_000)).into_bytes();
     let result = StoredResult::encode(json.clone()).expect("encodes");
