@@ -489,17 +489,28 @@ async fn uploads_cost_a_few_times_their_size_in_memory(backend: Backend) {
     let (one, one_ran, body) = upload_peaks_kib(backend, UPLOAD_BYTES, 1).await;
     let body_kib = body as u64 / 1024;
     eprintln!("one upload of {body_kib} KiB: peak RSS +{one} KiB queued, +{one_ran} KiB run");
+    // The spec is stored and read in parts of a MiB and the job row does
+    // not carry it (docs/BENCHMARKS.md, "Memory of large analyze
+    // uploads"): about 1.4 x to queue, under 3 x over the job's life.
     assert!(
-        one <= 5 * body_kib,
-        "one upload: +{one} KiB for a {body_kib} KiB body"
+        one <= 2 * body_kib,
+        "one upload: +{one} KiB queued for a {body_kib} KiB body"
+    );
+    assert!(
+        4 * one_ran <= 13 * body_kib,
+        "one upload: +{one_ran} KiB over its job's life for a {body_kib} KiB body"
     );
     let (three, three_ran, _) = upload_peaks_kib(backend, UPLOAD_BYTES, 3).await;
     eprintln!(
         "three uploads of {body_kib} KiB: peak RSS +{three} KiB queued, +{three_ran} KiB run"
     );
     assert!(
-        three <= 8 * body_kib,
-        "three uploads: +{three} KiB for {body_kib} KiB bodies"
+        2 * three <= 9 * body_kib,
+        "three uploads: +{three} KiB queued for {body_kib} KiB bodies"
+    );
+    assert!(
+        three_ran <= 6 * body_kib,
+        "three uploads: +{three_ran} KiB over their jobs' lives for {body_kib} KiB bodies"
     );
 }
 

@@ -98,10 +98,9 @@ pub struct VelocityEstimator {
 /// What is scored.
 #[derive(Debug, Clone, PartialEq)]
 pub enum AnalyzeInput {
-    Points {
-        dim: usize,
-        coords: Vec<f64>,
-    },
+    /// Checked as the metric takes them when the spec is read, so that the
+    /// run borrows them rather than copying a set of a million points.
+    Points(PointSet),
     Series {
         t: Vec<f64>,
         x: Vec<f64>,
@@ -172,10 +171,10 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<AnalyzePlan, SpecErr
             if points.len() < 2 {
                 return Err(SpecError::new("/points", "needs at least 2 points"));
             }
-            AnalyzeInput::Points {
-                dim: points.dim,
-                coords: points.coords,
-            }
+            AnalyzeInput::Points(
+                PointSet::new(points.dim, points.coords)
+                    .map_err(|e| SpecError::new("/points", e.to_string()))?,
+            )
         }
         (None, Some(series)) => series_input(series, wire.velocity, limits)?,
         _ => {
@@ -186,12 +185,12 @@ pub(super) fn parse(json: &[u8], limits: &Limits) -> Result<AnalyzePlan, SpecErr
         }
     };
     let columns: Vec<String> = match &input {
-        AnalyzeInput::Points { dim, .. } => (0..*dim).map(|i| i.to_string()).collect(),
+        AnalyzeInput::Points(set) => (0..set.dimension()).map(|i| i.to_string()).collect(),
         AnalyzeInput::Series { .. } => vec!["x".to_string(), "x_dot".to_string()],
     };
     let names: Vec<&str> = columns.iter().map(String::as_str).collect();
     let samples = match &input {
-        AnalyzeInput::Points { dim, coords } => coords.len() / dim,
+        AnalyzeInput::Points(set) => set.len(),
         AnalyzeInput::Series { t, .. } => t.len(),
     };
     let indicators = indicators::parse(
@@ -311,17 +310,17 @@ pub(super) fn run(plan: &AnalyzePlan, context: &RunContext<'_>) -> Result<Analyz
         reason: e.to_string(),
     };
     let result = match &plan.input {
-        AnalyzeInput::Points { dim, coords } => {
-            let set = PointSet::new(*dim, coords.clone()).map_err(failed)?;
+        AnalyzeInput::Points(set) => {
+            let (dim, coords) = (set.dimension(), set.coords());
             AnalyzeResult {
                 kind: JobKind::Analyze,
-                uniformity: uniformity(&set, &plan.options).map_err(failed)?,
+                uniformity: uniformity(set, &plan.options).map_err(failed)?,
                 portrait: None,
                 velocity: None,
                 indicators: plan.indicators.as_ref().map(|i| {
                     let column = |name: &str| -> Option<Vec<f64>> {
                         let c: usize = name.parse().ok()?;
-                        Some(coords.iter().skip(c).step_by(*dim).copied().collect())
+                        Some(coords.iter().skip(c).step_by(dim).copied().collect())
                     };
                     let read: Vec<(&str, Vec<f64>)> = i
                         .series_observables()

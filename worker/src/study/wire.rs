@@ -249,12 +249,39 @@ pub fn read_points(
     cap: usize,
     limit: &str,
 ) -> Result<FlatPoints, SpecError> {
-    deserialize_seed_slice(raw.get().as_bytes(), pointer, Points { cap, limit })
+    let text = raw.get().as_bytes();
+    // Every point opens a bracket (and nothing else in an array of points
+    // does): the buffer is sized once, not grown by doubling, which for a
+    // million points left copies of up to twice the set behind in the
+    // allocator's arenas of the threads that check uploads.
+    let expected = text
+        .iter()
+        .filter(|&&b| b == b'[')
+        .count()
+        .saturating_sub(1);
+    let expected = expected.min(cap);
+    // A number takes a character and a separator at least: what the text
+    // can hold bounds the buffer, whatever the first point claims.
+    let numbers = text.len() / 2;
+    deserialize_seed_slice(
+        text,
+        pointer,
+        Points {
+            cap,
+            limit,
+            expected,
+            numbers,
+        },
+    )
 }
 
 struct Points<'a> {
     cap: usize,
     limit: &'a str,
+    /// Points the text holds, as its brackets count them.
+    expected: usize,
+    /// Numbers the text can hold at most.
+    numbers: usize,
 }
 
 impl<'de> DeserializeSeed<'de> for Points<'_> {
@@ -296,6 +323,8 @@ impl<'de> Visitor<'de> for Points<'_> {
             };
             if first {
                 out.dim = dim;
+                let rest = self.expected.saturating_sub(1).saturating_mul(dim);
+                out.coords.reserve_exact(rest.min(self.numbers));
             }
             points += 1;
         }

@@ -492,10 +492,14 @@ impl<'a> Prepared<'a> {
                 resolution,
             }
         } else {
-            let coords: Vec<f64> = points
-                .points()
-                .flat_map(|row| row.iter().zip(&extents).map(|(x, e)| x * p / e))
-                .collect();
+            // Sized first: a collected flat_map grows by doubling, to up to
+            // twice the set (a million points: 24 MB more at the peak).
+            let mut coords: Vec<f64> = Vec::with_capacity(points.coords.len());
+            coords.extend(
+                points
+                    .points()
+                    .flat_map(|row| row.iter().zip(&extents).map(|(x, e)| x * p / e)),
+            );
             let bounds = Bounds::of(&coords, n);
             let unit_resolution: Vec<f64> = scaled_resolution
                 .iter()
