@@ -321,6 +321,7 @@ pub struct Config {
     pub lease: Duration,
     pub heartbeat: Duration,
     pub poll: Duration,
+    pub task_history: Duration,
     pub sse_keep_alive: Duration,
     pub max_attempts: u32,
     pub worker_nice: i32,
@@ -347,6 +348,7 @@ pub(crate) struct QueueTimes {
     pub lease: Duration,
     pub heartbeat: Duration,
     pub poll: Duration,
+    pub task_history: Duration,
 }
 
 impl QueueTimes {
@@ -365,6 +367,7 @@ impl QueueTimes {
             lease,
             heartbeat,
             poll: seconds(args.poll_seconds, "poll-seconds")?,
+            task_history: seconds(args.task_history_seconds, "task-history-seconds")?,
         })
     }
 }
@@ -415,6 +418,7 @@ impl Config {
             lease: queue.lease,
             heartbeat: queue.heartbeat,
             poll: queue.poll,
+            task_history: queue.task_history,
             sse_keep_alive: seconds(args.sse_keep_alive_seconds, "sse-keep-alive-seconds")?,
             max_attempts: args.queue.max_attempts,
             worker_nice: args.queue.worker_nice.unwrap_or(SERVE_WORKER_NICE),

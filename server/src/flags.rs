@@ -142,6 +142,12 @@ pub struct QueueArgs {
     #[arg(long, env = "CHAOSLAB_POLL_SECONDS", default_value_t = 1.0)]
     pub poll_seconds: f64,
 
+    /// How long the shards (task rows) of a finished job stay in the
+    /// database, in seconds, before they are deleted; its job row keeps
+    /// the shard counts and who ran them, and its result stays.
+    #[arg(long, env = "CHAOSLAB_TASK_HISTORY_SECONDS", default_value_t = 600.0)]
+    pub task_history_seconds: f64,
+
     /// Attempts a shard gets when a process fails it (a panic outside the
     /// computation, a store error, a dead process); a job's own failures
     /// are never retried.

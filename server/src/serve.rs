@@ -64,6 +64,7 @@ pub async fn run_with(
             lease: config.lease,
             heartbeat: config.heartbeat,
             poll: config.poll,
+            task_history: config.task_history,
             max_attempts: config.max_attempts,
             worker_nice: config.worker_nice,
             worker_idle: config.worker_idle,

@@ -197,6 +197,7 @@ impl WorkerConfig {
                 lease: queue.lease,
                 heartbeat: queue.heartbeat,
                 poll: queue.poll,
+                task_history: queue.task_history,
                 max_attempts: args.queue.max_attempts,
                 grace: seconds(
                     args.shutdown

@@ -3,13 +3,15 @@
 //! finds itself fenced out or that could not renew before its lease ran
 //! out, and runs the reaper that requeues the tasks of dead processes.
 //! Every lease it writes or judges is on the database's clock, read again
-//! at each beat (`Store::now`, `Store::read_clock`).
+//! at each beat (`Store::now`, `Store::read_clock`). Every half minute it
+//! also deletes the tasks of jobs finished for longer than the history
+//! keeps them (`--task-history-seconds`).
 
 use super::{Inner, TaskKey, exhausted_problem, lock, store_failed, wait_for};
 use crate::store::{JobStatus, Store, StoreError, TaskHeartbeatParams, TaskRef, micros};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 pub(super) async fn heartbeat_loop(inner: Arc<Inner>) {
     let mut stopped = inner.stopped.subscribe();
@@ -20,8 +22,10 @@ pub(super) async fn heartbeat_loop(inner: Arc<Inner>) {
     // A heartbeat that does not answer within this is given up on (a
     // network cut leaves queries hanging until TCP gives up, far later).
     let patience = inner.config.heartbeat.max(Duration::from_secs(1));
+    let mut last_sweep = None;
     loop {
         reap_expired(&inner, &problem, patience).await;
+        sweep_finished(&inner, patience, &mut last_sweep).await;
         tokio::select! {
             () = tokio::time::sleep(inner.config.heartbeat) => {}
             () = wait_for(&mut stopped) => break,
@@ -112,6 +116,31 @@ async fn reap_expired(inner: &Inner, problem: &str, patience: Duration) {
         }
         Ok(Err(e)) => store_failed(&e, "requeueing expired leases failed"),
         Err(_) => tracing::warn!("requeueing expired leases timed out"),
+    }
+}
+
+/// How often a process sweeps away the tasks of jobs finished for longer
+/// than `--task-history-seconds` (a write on SQLite's one writer, so not
+/// with every beat).
+const SWEEP_EVERY: Duration = Duration::from_secs(30);
+
+/// Deletes the tasks of jobs finished for longer than the history keeps
+/// them, when the last sweep is [`SWEEP_EVERY`] old (or none was made).
+async fn sweep_finished(inner: &Inner, patience: Duration, last: &mut Option<Instant>) {
+    if last.is_some_and(|at| at.elapsed() < SWEEP_EVERY) {
+        return;
+    }
+    *last = Some(Instant::now());
+    let before = inner
+        .store
+        .now()
+        .saturating_sub(micros(inner.config.task_history));
+    let swept = inner.store.drop_finished_tasks(before);
+    match tokio::time::timeout(patience, swept).await {
+        Ok(Ok(0)) => {}
+        Ok(Ok(tasks)) => tracing::debug!(tasks, "finished jobs' tasks deleted"),
+        Ok(Err(e)) => store_failed(&e, "deleting finished jobs' tasks failed"),
+        Err(_) => tracing::warn!("deleting finished jobs' tasks timed out"),
     }
 }
 

@@ -110,6 +110,9 @@ pub struct DispatchConfig {
     pub lease: Duration,
     pub heartbeat: Duration,
     pub poll: Duration,
+    /// How long the tasks of a finished job are kept before the reaper
+    /// deletes them (`--task-history-seconds`).
+    pub task_history: Duration,
     pub max_attempts: u32,
     /// How long shutdown lets running shards finish their units.
     pub grace: Duration,

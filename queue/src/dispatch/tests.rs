@@ -33,6 +33,7 @@ fn config(workers: usize, max_attempts: u32) -> DispatchConfig {
         lease: Duration::from_secs(30),
         heartbeat: Duration::from_millis(100),
         poll: Duration::from_millis(50),
+        task_history: Duration::from_secs(600),
         max_attempts,
         worker_nice: 10,
         worker_idle: false,

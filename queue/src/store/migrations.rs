@@ -59,6 +59,7 @@ const SQLITE: &[File] = files!("sqlite":
     20250601000000 "job_limits",
     20250701000000 "job_submitter",
     20250801000000 "job_spec_parts",
+    20250901000000 "finished_tasks",
 );
 
 const POSTGRES: &[File] = files!("postgres":
@@ -70,6 +71,7 @@ const POSTGRES: &[File] = files!("postgres":
     20250601000000 "job_limits",
     20250701000000 "job_submitter",
     20250801000000 "job_spec_parts",
+    20250901000000 "finished_tasks",
 );
 
 /// The SQLite store's migrations (`migrations/sqlite/`).

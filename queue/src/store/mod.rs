@@ -72,6 +72,10 @@ use chaoslab_worker::study::JobKind;
 use shared::Queries;
 use std::time::Duration;
 
+/// Finished jobs whose tasks one sweep deletes at most (the next beat
+/// takes the next ones): a statement of bounded length however many wait.
+pub const FINISHED_JOBS_PER_SWEEP: i64 = 100;
+
 /// A job row without its spec and result.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct JobRow {
@@ -438,6 +442,12 @@ impl Store {
         exhausted_problem: &str,
     ) -> Result<Expired, StoreError> {
         bounded!(self, s => s.requeue_expired(now, max_attempts, exhausted_problem).await)
+    }
+
+    /// Deletes the tasks of jobs finished before `before`, a batch of jobs
+    /// at a time (one process at a time on PostgreSQL); how many went.
+    pub async fn drop_finished_tasks(&self, before: i64) -> Result<u64, StoreError> {
+        bounded!(self, s => s.drop_finished_tasks(before).await)
     }
 
     /// Writes finished units and progress of running attempts in one

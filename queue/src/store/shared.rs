@@ -124,6 +124,27 @@ where
         Ok(spec)
     }
 
+    /// Deletes the tasks of up to `jobs` jobs finished before `before`
+    /// (their job rows keep the shard counts); how many tasks went.
+    pub(crate) async fn drop_finished_tasks<'e>(
+        db: impl Executor<'e, Database = DB>,
+        before: i64,
+        jobs: i64,
+    ) -> Result<u64, StoreError> {
+        Ok(sqlx::query(
+            "DELETE FROM tasks WHERE job_id IN ( \
+                 SELECT DISTINCT t.job_id FROM tasks t JOIN jobs j ON j.id = t.job_id \
+                 WHERE t.status IN ('done', 'cancelled') \
+                     AND j.status IN ('succeeded', 'failed', 'cancelled') AND j.finished_at < $1 \
+                 LIMIT $2)",
+        )
+        .bind(before)
+        .bind(jobs)
+        .execute(db)
+        .await?
+        .rows_affected())
+    }
+
     /// Whether a job of this id is stored.
     pub(crate) async fn job_exists<'e>(
         db: impl Executor<'e, Database = DB>,

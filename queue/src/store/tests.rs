@@ -118,6 +118,7 @@ suite!(
     a_job_stays_running_while_any_of_its_shards_runs,
     workers_are_the_live_processes_that_compute_with_their_shards,
     large_specs_and_results_go_in_and_out_whole,
+    finished_jobs_lose_their_tasks_after_the_history,
 );
 
 mod attempts;

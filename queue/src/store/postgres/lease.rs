@@ -1,11 +1,33 @@
 //! Leases on PostgreSQL: heartbeats renew the leases of many attempts in
 //! one statement, and one reaper at a time (under an advisory lock)
-//! requeues the tasks of expired leases and of dead servers.
+//! requeues the tasks of expired leases and of dead servers; one sweeper
+//! at a time (under another) deletes the tasks of long-finished jobs.
 
 use super::{
-    DEAD_SERVERS, LOCK_NAMESPACE, PgStore, REAPER_LOCK, cancel_tasks, lock_tasks, requeue_idle_jobs,
+    DEAD_SERVERS, LOCK_NAMESPACE, PgStore, Q, REAPER_LOCK, cancel_tasks, lock_tasks,
+    requeue_idle_jobs,
 };
-use crate::store::{Expired, StoreError, TaskHeartbeatParams};
+use crate::store::{Expired, FINISHED_JOBS_PER_SWEEP, StoreError, TaskHeartbeatParams};
+
+/// The second key of the lock of the sweep of finished jobs' tasks:
+/// negative, since the servers' session locks take the positive keys of
+/// the same namespace (their `lock_key`, a serial) and 0 is the reaper's.
+const SWEEPER_LOCK: i32 = -1;
+
+/// Takes chaoslab's advisory lock `key` for the rest of the transaction,
+/// if no other session holds it; whether it did.
+async fn lock_for_the_transaction(
+    tx: &mut sqlx::PgConnection,
+    key: i32,
+) -> Result<bool, StoreError> {
+    Ok(
+        sqlx::query_scalar("SELECT pg_try_advisory_xact_lock($1, $2)")
+            .bind(LOCK_NAMESPACE)
+            .bind(key)
+            .fetch_one(&mut *tx)
+            .await?,
+    )
+}
 
 impl PgStore {
     pub async fn heartbeat(
@@ -50,6 +72,17 @@ impl PgStore {
             .collect())
     }
 
+    /// Under a lock of its own, so that one process at a time sweeps.
+    pub async fn drop_finished_tasks(&self, before: i64) -> Result<u64, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        if !lock_for_the_transaction(&mut tx, SWEEPER_LOCK).await? {
+            return Ok(0);
+        }
+        let dropped = Q::drop_finished_tasks(&mut *tx, before, FINISHED_JOBS_PER_SWEEP).await?;
+        tx.commit().await?;
+        Ok(dropped)
+    }
+
     pub async fn requeue_expired(
         &self,
         now: i64,
@@ -57,12 +90,7 @@ impl PgStore {
         exhausted_problem: &str,
     ) -> Result<Expired, StoreError> {
         let mut tx = self.pool.begin().await?;
-        let reaper: bool = sqlx::query_scalar("SELECT pg_try_advisory_xact_lock($1, $2)")
-            .bind(LOCK_NAMESPACE)
-            .bind(REAPER_LOCK)
-            .fetch_one(&mut *tx)
-            .await?;
-        if !reaper {
+        if !lock_for_the_transaction(&mut tx, REAPER_LOCK).await? {
             // Another server is reaping right now.
             return Ok(Expired::default());
         }

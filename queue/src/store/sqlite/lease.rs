@@ -3,7 +3,9 @@
 //! that ran out held (the write lock keeps two from doing it at once).
 
 use super::{BEGIN_IMMEDIATE, Q, SqliteStore};
-use crate::store::{Expired, ServerInfo, StoreError, TaskHeartbeatParams, WorkerRow};
+use crate::store::{
+    Expired, FINISHED_JOBS_PER_SWEEP, ServerInfo, StoreError, TaskHeartbeatParams, WorkerRow,
+};
 
 /// A row of `servers` as [`SqliteStore::workers`] reads it.
 pub(crate) type ServerRow = crate::store::ServerRow;
@@ -46,6 +48,10 @@ impl SqliteStore {
 
     /// Requeues running tasks whose lease ran out (their process died), or
     /// fails their jobs once they used up `max_attempts`.
+    pub async fn drop_finished_tasks(&self, before: i64) -> Result<u64, StoreError> {
+        Q::drop_finished_tasks(&self.writer, before, FINISHED_JOBS_PER_SWEEP).await
+    }
+
     pub async fn requeue_expired(
         &self,
         now: i64,

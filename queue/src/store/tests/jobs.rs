@@ -398,3 +398,53 @@ pub(super) async fn large_specs_and_results_go_in_and_out_whole(fixture: Fixture
     std::io::Read::read_to_end(&mut stored.into_reader(), &mut streamed).expect("reads");
     assert_eq!(streamed, json);
 }
+
+/// The tasks of a job finished before the sweep's time are deleted, in
+/// full; the job row keeps its figures; a job still running and one
+/// finished since keep theirs.
+pub(super) async fn finished_jobs_lose_their_tasks_after_the_history(fixture: Fixture) {
+    let store = &fixture.store;
+    for (i, id) in ["done", "late", "running"].iter().enumerate() {
+        created(
+            store
+                .insert_job(job(id, id, None), i as i64)
+                .await
+                .expect("insert"),
+        );
+    }
+    for (id, now) in [("done", 100), ("late", 300)] {
+        let claimed = claim1(store, now - 1, 10_000).await.expect("a job");
+        assert_eq!(claimed.job_id, id);
+        let done = whole_done(b"{}");
+        let completed = store
+            .complete_task(
+                &TaskCompleteParams {
+                    task: task(id, 0, 1),
+                    done: &done,
+                    units: 0..0,
+                    now,
+                },
+                &NoGather,
+            )
+            .await
+            .expect("complete");
+        assert_eq!(completed, Completion::Succeeded);
+    }
+    assert_eq!(
+        claim1(store, 400, 10_000).await.expect("a job").job_id,
+        "running"
+    );
+    assert_eq!(store.drop_finished_tasks(100).await.expect("sweep"), 0);
+    assert_eq!(store.drop_finished_tasks(200).await.expect("sweep"), 1);
+    assert!(store.tasks("done").await.expect("tasks").is_empty());
+    assert_eq!(store.tasks("late").await.expect("tasks").len(), 1);
+    assert_eq!(store.tasks("running").await.expect("tasks").len(), 1);
+    let row = store.get_job("done").await.expect("get").expect("row");
+    assert_eq!(
+        (row.status, row.shards_done, row.shards_total),
+        (JobStatus::Succeeded, 1, 1)
+    );
+    assert!(store.result("done").await.expect("result").is_some());
+    assert_eq!(store.drop_finished_tasks(i64::MAX).await.expect("sweep"), 1);
+    assert_eq!(store.tasks("running").await.expect("tasks").len(), 1);
+}
