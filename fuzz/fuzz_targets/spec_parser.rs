@@ -32,6 +32,7 @@ fuzz_target!(|data: &[u8]| {
         max_analyze_points: 10_000,
         max_bifurcation_points: 100,
         max_job_steps: 10_000_000,
+        ..Limits::default()
     };
     match parse_json(data, &limits) {
         Ok(job) => {
