@@ -4,8 +4,8 @@
 //!
 //! Memory is read from /proc (VmRSS, VmHWM) and CPU time from
 //! /proc/PID/stat, both of which the machine's load cannot inflate; the
-//! few deadlines asserted are the issue's own (a refusal within 1 s, a
-//! client served within the header timeout, an exit within the grace
+//! few deadlines asserted are the documented ones (a refusal within 1 s,
+//! a client served within the header timeout, an exit within the grace
 //! period), each far above what the operation takes.
 //!
 //! Where the database takes part (the memory an upload costs on its way
@@ -480,9 +480,10 @@ async fn upload_peaks_kib(backend: Backend, bytes: usize, uploads: usize) -> (u6
     (queued, ran, body.len())
 }
 
-/// Bodies above glibc's largest mmap threshold (32 MiB), as the issue's
-/// 60 MB ones are: smaller buffers go to per-thread arenas that keep what
-/// is freed, which measures the allocator rather than the server.
+/// Bodies above glibc's largest mmap threshold (32 MiB), as the 60 MB
+/// ones of `scripts/bench-memory.py` are: smaller buffers go to per-thread
+/// arenas that keep what is freed, which measures the allocator rather
+/// than the server.
 const UPLOAD_BYTES: usize = 36 << 20;
 
 async fn uploads_cost_a_few_times_their_size_in_memory(backend: Backend) {
