@@ -1,7 +1,8 @@
 //! SHA-256 and lower-case hex, the two digests the server keeps.
 //!
 //! Tokens (`auth`), stored results (`store`), ETags (`conditional`) and
-//! spec hashes (`api::canonical`) all hash with SHA-256 and print hex; the
+//! spec hashes (the compute library's `study::canonical`) all hash with
+//! SHA-256 and print hex; the
 //! helpers live here, below every one of them, so that none of those
 //! modules has to reach into another (the store once imported `auth` for
 //! its hash, and `auth` imports the error type that imports the store).

@@ -15,14 +15,14 @@
 //!
 //! The submodules hold one concern each: [`id`] (job ids parsed once),
 //! [`page`] (the list's paging token), [`submit`] (a spec checked before
-//! it is stored), [`canonical`] (the spec hash), [`resource`] (the job as
+//! it is stored, its hash from the compute library's `study::canonical`),
+//! [`resource`] (the job as
 //! clients see it), [`cache`] (finished jobs and sweep-point portraits in
 //! memory), [`result`] (stored results read within the memory budget),
 //! [`portrait`] (a job's portrait, recomputed for a sweep point) and
 //! [`compute`] (the bounded request pool).
 
 pub mod cache;
-pub mod canonical;
 pub mod compute;
 pub mod id;
 pub mod page;

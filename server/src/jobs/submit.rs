@@ -35,7 +35,8 @@ fn check_spec(body: Vec<u8>, limits: &Limits) -> Result<Checked, ApiError> {
         study::ParseError::Malformed(detail) => ApiError::MalformedJson(detail),
         study::ParseError::Invalid(e) => ApiError::InvalidSpec(e),
     })?;
-    let hash = super::canonical::spec_hash_json(&body)
+    let hash = study::canonical::spec_digest(&body)
+        .map(|digest| chaoslab_queue::digest::hex(&digest))
         .map_err(|e| ApiError::MalformedJson(e.to_string()))?;
     let (kind, total) = (job.kind(), job.work_units());
     let tasks = study::shard::first_stage(&job)

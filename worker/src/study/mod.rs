@@ -44,6 +44,7 @@
 
 pub mod analyze;
 pub mod batch;
+pub mod canonical;
 pub mod clock;
 pub mod defaults;
 pub mod error;

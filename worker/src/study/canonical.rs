@@ -11,6 +11,11 @@
 //! the body is built: a stored `spec_hash` and one computed now agree.
 //! The spec has passed validation before it is hashed, so its objects are
 //! small and its depth is bounded by the parser's recursion limit.
+//!
+//! It lives in the compute library, beside the spec's reading, and not in
+//! the server: serde_json's reader is instantiated here for this walk, and
+//! this crate is the one the test build optimises (the server's code is
+//! built unoptimised there, which made hashing a 26 MB upload take 5 s).
 
 use serde::de::{SeqAccess, Visitor};
 use serde_json::Value;
@@ -98,14 +103,15 @@ impl Write for HashWriter {
     }
 }
 
-/// SHA-256 (hex) of the canonical form of the JSON text `json`.
+/// SHA-256 of the canonical form of the JSON text `json` (the server
+/// prints it in hex as the `spec_hash`).
 ///
 /// # Errors
 /// The text is not JSON.
-pub fn spec_hash_json(json: &[u8]) -> Result<String, serde_json::Error> {
+pub fn spec_digest(json: &[u8]) -> Result<[u8; 32], serde_json::Error> {
     let mut hasher = HashWriter(Sha256::new());
     write_canonical(json, &mut hasher)?;
-    Ok(chaoslab_queue::digest::hex(&hasher.0.finalize()))
+    Ok(hasher.0.finalize().into())
 }
 
 #[cfg(test)]
@@ -117,7 +123,7 @@ mod tests {
         let a = br#"{"kind":"analyze","points":[[1,2],[3,4]],"scale":"raw"}"#;
         let b = br#"{ "scale": "raw", "points": [[1, 2], [3, 4]], "kind": "analyze" }"#;
         let c = br#"{"kind":"analyze","points":[[1,2],[3,5]],"scale":"raw"}"#;
-        let hash = |json: &[u8]| spec_hash_json(json).expect("JSON");
+        let hash = |json: &[u8]| spec_digest(json).expect("JSON");
         assert_eq!(hash(a), hash(b));
         assert_ne!(hash(a), hash(c));
     }
@@ -176,10 +182,10 @@ mod tests {
                 "{text}"
             );
             assert_eq!(
-                spec_hash_json(text.as_bytes()).expect("hash"),
-                chaoslab_queue::digest::hex(&chaoslab_queue::digest::sha256(&expected))
+                spec_digest(text.as_bytes()).expect("hash"),
+                <[u8; 32]>::from(Sha256::digest(&expected))
             );
         }
-        assert!(spec_hash_json(b"{").is_err());
+        assert!(spec_digest(b"{").is_err());
     }
 }
