@@ -134,9 +134,11 @@ async fn workers_an_hour_off_neither_take_a_live_shard_nor_keep_a_dead_one() {
         shards_of(w, "ahead").iter().any(|(job, _, _)| *job == id)
     })
     .await;
+    // The taker is up before the stop, so that its start-up is not
+    // counted; it finds nothing to claim until the lease runs out.
+    let _normal = Worker::start(&db, "normal", LEASE).await;
     ahead.signal("-STOP");
     let stopped = Instant::now();
-    let _normal = Worker::start(&db, "normal", LEASE).await;
     wait_fleet(&api, Duration::from_secs(15), |w| {
         shards_of(w, "normal").iter().any(|(job, _, _)| *job == id)
     })
