@@ -3,7 +3,8 @@
 //! finds itself fenced out or that could not renew before its lease ran
 //! out, and runs the reaper that requeues the tasks of dead processes.
 //! Every lease it writes or judges is on the database's clock, read again
-//! at each beat (`Store::now`, `Store::read_clock`). Every half minute it
+//! at each beat (`Store::now`: the beat's renewal of this process's row
+//! brings the database's time back). Every half minute it
 //! also deletes the tasks of jobs finished for longer than the history
 //! keeps them (`--task-history-seconds`).
 
@@ -36,11 +37,6 @@ pub(super) async fn heartbeat_loop(inner: Arc<Inner>) {
             .iter()
             .map(|(key, r)| (key.clone(), r.attempt))
             .collect();
-        // The database's clock read again first, so that the leases this
-        // beat writes follow it (an unanswered reading keeps the last).
-        if let Ok(Err(e)) = tokio::time::timeout(patience, inner.store.read_clock()).await {
-            tracing::debug!(error = %e, "the database's clock could not be read");
-        }
         let now = inner.store.now();
         let until = now.saturating_add(micros(inner.config.lease));
         let tasks: Vec<TaskRef<'_>> = held

@@ -5,7 +5,9 @@
 //! it, and write leases of its own that outlive its death by an hour; one
 //! an hour behind would write leases already expired. So each process
 //! keeps its offset from the database's clock (`clock_timestamp()`),
-//! measured at start-up and again with every heartbeat, and stamps its
+//! measured at start-up and again with every heartbeat (the renewal of
+//! its row among the live servers returns the database's time, so the
+//! reading costs no round trip of its own), and stamps its
 //! times as its own clock plus that offset: the leases of every process
 //! then read on one clock, the database's, within half a round trip.
 //!

@@ -237,8 +237,6 @@ pub struct Store {
     inner: Inner,
     /// See [`OpenOptions::call_timeout`].
     call_timeout: Duration,
-    /// The database's clock, as this process reads it.
-    clock: Clock,
 }
 
 /// Calls the same method on whichever backend the store has.
@@ -286,32 +284,21 @@ impl Store {
                 Inner::Postgres(postgres::PgStore::open(o.clone(), options).await?)
             }
         };
-        let store = Store {
+        Ok(Store {
             inner,
             call_timeout: options.call_timeout,
-            clock: Clock::default(),
-        };
-        store.read_clock().await?;
-        Ok(store)
+        })
     }
 
     /// Now, in microseconds since the Unix epoch, on the database's clock
     /// (see [`Clock`]): what every time this process writes is stamped
-    /// with and every lease it judges is compared to.
+    /// with and every lease it judges is compared to. SQLite's is this
+    /// machine's; PostgreSQL's is read at open and with every heartbeat.
     pub fn now(&self) -> i64 {
-        self.clock.now()
-    }
-
-    /// Reads the database's clock again (PostgreSQL; SQLite's is this
-    /// machine's): called at open and with every heartbeat.
-    pub async fn read_clock(&self) -> Result<(), StoreError> {
-        let Inner::Postgres(s) = &self.inner else {
-            return Ok(());
-        };
-        let sent = now_micros();
-        let database = self.within(s.clock_timestamp()).await?;
-        self.clock.observe(sent, database, now_micros());
-        Ok(())
+        match &self.inner {
+            Inner::Sqlite(_) => now_micros(),
+            Inner::Postgres(s) => s.now(),
+        }
     }
 
     pub fn backend(&self) -> Backend {

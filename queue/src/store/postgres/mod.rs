@@ -40,8 +40,8 @@ mod servers;
 use super::batch::{self, InsertRequest};
 use super::shared::{Queries, settled};
 use super::{
-    Cancellation, Deletion, Insertion, NewJob, Notice, NoticeChannel, OpenOptions, ServerInfo,
-    StoreError,
+    Cancellation, Clock, Deletion, Insertion, NewJob, Notice, NoticeChannel, OpenOptions,
+    ServerInfo, StoreError,
 };
 use insert::insert_batch;
 use sqlx::postgres::{PgConnectOptions, PgConnection, PgPool, PgPoolOptions};
@@ -85,6 +85,9 @@ pub struct PgStore {
     unanswered_claims: Arc<Mutex<Vec<String>>>,
     /// What this server registered as.
     info: Arc<Mutex<Option<ServerInfo>>>,
+    /// The database's clock as this process reads it: at open, then with
+    /// every renewal of its row among the live servers (`upsert_server`).
+    clock: Clock,
 }
 
 /// Live servers, by id: rows not expired whose lock is held, or was not
@@ -142,11 +145,16 @@ impl PgStore {
         &self.pool
     }
 
+    /// Now, in microseconds since the Unix epoch, on the database's clock.
+    pub fn now(&self) -> i64 {
+        self.clock.now()
+    }
+
     /// The database's clock, in microseconds since the Unix epoch.
-    pub async fn clock_timestamp(&self) -> Result<i64, StoreError> {
+    async fn clock_timestamp(pool: &PgPool) -> Result<i64, StoreError> {
         Ok(
             sqlx::query_scalar("SELECT (extract(epoch FROM clock_timestamp()) * 1000000)::int8")
-                .fetch_one(&self.pool)
+                .fetch_one(pool)
                 .await?,
         )
     }
@@ -205,6 +213,10 @@ impl PgStore {
                 (requests, outcome)
             }
         }));
+        let clock = Clock::default();
+        let sent = super::now_micros();
+        let database = Self::clock_timestamp(&pool).await?;
+        clock.observe(sent, database, super::now_micros());
         Ok(PgStore {
             pool,
             options: Arc::new(options),
@@ -214,6 +226,7 @@ impl PgStore {
             registration: Arc::new(Mutex::new(None)),
             unanswered_claims: Arc::new(Mutex::new(Vec::new())),
             info: Arc::new(Mutex::new(None)),
+            clock,
         })
     }
 

@@ -3,7 +3,7 @@
 //! with the process, so a dead server is known at once.
 
 use super::{DEAD_SERVERS, LOCK_NAMESPACE, PgStore, Q, Registration};
-use crate::store::{ServerInfo, ServerRow, StoreError, WorkerRow};
+use crate::store::{ServerInfo, ServerRow, StoreError, WorkerRow, now_micros};
 use sqlx::Connection;
 use sqlx::postgres::PgConnection;
 use std::sync::atomic::Ordering;
@@ -67,11 +67,15 @@ impl PgStore {
         until: i64,
         units_done: i64,
     ) -> Result<i32, StoreError> {
-        Ok(sqlx::query_scalar(
+        // The database's clock comes back with the row: the reading that
+        // keeps this process's offset from it (`Clock`), with no round
+        // trip of its own.
+        let sent = now_micros();
+        let (lock_key, database): (i32, i64) = sqlx::query_as(
             "INSERT INTO servers (id, started_at, heartbeat_at, expires_at, role, name, host, pid, threads, units_done) \
              VALUES ($1, $2, $2, $3, $4, $5, $6, $7, $8, $9) \
              ON CONFLICT (id) DO UPDATE SET heartbeat_at = $2, expires_at = $3, units_done = $9 \
-             RETURNING lock_key",
+             RETURNING lock_key, (extract(epoch FROM clock_timestamp()) * 1000000)::int8",
         )
         .bind(&*self.server_id)
         .bind(now)
@@ -83,7 +87,9 @@ impl PgStore {
         .bind(info.threads)
         .bind(units_done)
         .fetch_one(&self.pool)
-        .await?)
+        .await?;
+        self.clock.observe(sent, database, now_micros());
+        Ok(lock_key)
     }
 
     pub(super) async fn beat_server(
